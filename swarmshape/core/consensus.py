@@ -1,0 +1,116 @@
+"""Three-stage edge-based dynamic average consensus of the shape (SPEC.md section 4).
+
+Robot ``i`` feeds six signals ``z_i`` and estimates their swarm averages as
+``gamma_i = z_i + sum_j xi_ij``. Stage 1 averages the points (the centre),
+stage 2 the second moments about robot i's own centre estimate (the
+orientation), stage 3 the variances along robot i's own axis estimate (the
+spreads). The edge states change by ``xi_ij' = -2 rho tanh(c (gamma_i -
+gamma_j))``; with ``xi_ij = -xi_ji`` the sum of the estimates equals the sum of
+the inputs at every instant (the invariant).
+
+Discrete time. A step of length ``dt`` changes an edge by
+``-A tanh((kappa / A) (gamma_i - gamma_j))`` with ``A = 2 rho dt`` (the paper's
+largest rate per step, kept) and ``kappa`` the step's slope at zero. The
+paper's own slope is ``2 rho c dt``; whenever that is too steep for stability
+the slope is capped at a Metropolis-Hastings weight ``beta / (1 + max(d_i,
+d_j))``. Since ``tanh(x)/x <= 1`` every edge's effective gain then lies in
+``[0, kappa]``, so the per-step update matrix is symmetric, doubly stochastic
+and nonnegative for ``beta <= 1``: the disagreement can never grow, at any
+rate and any degree, with only the two ends' degrees known locally.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .shape import wrap_axis
+
+N_CHANNELS = 6
+
+
+@dataclass(frozen=True)
+class EstimatorParams:
+    rho: float = 79.0
+    c: float = 2.0
+    beta: float = 0.5  # Metropolis cap on the per-step slope; < 1 keeps the self-weight positive
+    settle_tol: float = 0.05  # |gamma_i - gamma_j| (m, m^2) under which a robot counts as settled
+    spread_floor: float = 0.05  # m^2, the smallest s1, s2 the controller divides by
+
+    def __post_init__(self) -> None:
+        if not self.rho > 0 or not self.c > 0:
+            raise ValueError("estimator.rho and estimator.c must be > 0")
+        if not 0 < self.beta <= 1:
+            raise ValueError(f"estimator.beta must be in (0, 1], got {self.beta}")
+        if not self.settle_tol > 0 or not self.spread_floor > 0:
+            raise ValueError("estimator.settle_tol and estimator.spread_floor must be > 0")
+
+
+def step_rate(params: EstimatorParams, dt: float) -> float:
+    """``A = 2 rho dt``: the largest change of one edge in one step."""
+    return 2.0 * params.rho * dt
+
+
+def step_slope(params: EstimatorParams, dt: float, deg_i, deg_j) -> np.ndarray:
+    """Slope at zero of one step: the paper's ``2 rho c dt``, capped by the Metropolis weight."""
+    paper = 2.0 * params.rho * params.c * dt
+    metropolis = params.beta / (1.0 + np.maximum(deg_i, deg_j))
+    return np.minimum(paper, metropolis)
+
+
+def paper_substeps(params: EstimatorParams, dt: float, lambda_max: float, margin: float = 0.5) -> int:
+    """Sub-steps so that the paper's law stepped explicitly has ``2 rho c h lambda_max <= margin``."""
+    return max(1, int(np.ceil(2.0 * params.rho * params.c * dt * lambda_max / margin)))
+
+
+def edge_increment(gamma_i: np.ndarray, gamma_j: np.ndarray, rate, slope) -> np.ndarray:
+    """Change of ``xi_ij`` in one step; antisymmetric in (i, j) by construction."""
+    rate, slope = (np.asarray(v, dtype=float) for v in (rate, slope))
+    rate, slope = (v[..., None] if v.ndim else v for v in (rate, slope))  # per edge -> per channel
+    return -rate * np.tanh((slope / rate) * (gamma_i - gamma_j))
+
+
+def estimates(q: np.ndarray, xi_sum: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The three stages for points ``q`` (..., 2) and edge sums ``xi_sum`` (..., 6).
+
+    Returns ``(z, gamma)``, each (..., 6). Stage 2 uses the centre estimate of
+    stage 1 and stage 3 the orientation estimate of stage 2, both the robot's own.
+    """
+    z = np.empty(q.shape[:-1] + (N_CHANNELS,))
+    gamma = np.empty_like(z)
+    z[..., 0:2] = q
+    gamma[..., 0:2] = q + xi_sum[..., 0:2]
+    d = q - gamma[..., 0:2]
+    z[..., 2] = 2.0 * d[..., 0] * d[..., 1]
+    z[..., 3] = d[..., 0] ** 2 - d[..., 1] ** 2
+    gamma[..., 2:4] = z[..., 2:4] + xi_sum[..., 2:4]
+    th = 0.5 * np.arctan2(gamma[..., 2], gamma[..., 3])
+    c, s = np.cos(th), np.sin(th)
+    px = c * d[..., 0] + s * d[..., 1]
+    py = -s * d[..., 0] + c * d[..., 1]
+    z[..., 4] = px * px
+    z[..., 5] = py * py
+    gamma[..., 4:6] = z[..., 4:6] + xi_sum[..., 4:6]
+    return z, gamma
+
+
+def shape_estimate(gamma: np.ndarray) -> np.ndarray:
+    """``abar = (mu_x, mu_y, theta, s2, s1)`` from a robot's six estimates (unfloored)."""
+    th = wrap_axis(0.5 * np.arctan2(gamma[..., 2], gamma[..., 3]))
+    return np.stack([gamma[..., 0], gamma[..., 1], th, gamma[..., 5], gamma[..., 4]], axis=-1)
+
+
+def laplacian_lambda_max(n: int, edges: np.ndarray) -> float:
+    """Largest eigenvalue of the unweighted graph Laplacian (for the reference's sub-step count)."""
+    if len(edges) == 0:
+        return 0.0
+    Lap = np.zeros((n, n))
+    i, j = edges[:, 0], edges[:, 1]
+    np.add.at(Lap, (i, j), -1.0)
+    np.add.at(Lap, (j, i), -1.0)
+    np.add.at(Lap, (i, i), 1.0)
+    np.add.at(Lap, (j, j), 1.0)
+    if n > 400:  # Gershgorin bound: cheap and safe for large swarms
+        return float(2 * np.max(np.diag(Lap)))
+    return float(np.max(np.linalg.eigvalsh(Lap)))

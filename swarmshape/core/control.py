@@ -1,0 +1,66 @@
+"""Swarm controller: from the shape error to each robot's reference velocity (SPEC.md section 3).
+
+``w = Kbar (zeta - abar) + zetadot`` is the rate the shape should move at; each
+robot takes its block of the minimum-norm solution ``pinv(J) w`` of
+``J v = w``, where ``J`` is the Jacobian of ``Phi``. Because the Gram matrix
+``J J^T`` is diagonal and depends on the shape alone, that block needs only the
+robot's own point and its own shape estimate.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .shape import MU_X, MU_Y, S1, S2, THETA, shape_error
+from .vehicle import VehicleParams, output, saturate, tracking_input
+
+
+def shape_rate_command(zeta: np.ndarray, zeta_dot: np.ndarray, estimate: np.ndarray,
+                       gain: np.ndarray) -> np.ndarray:
+    """``w = Kbar (zeta - abar) + zetadot`` with the orientation error wrapped modulo pi."""
+    return np.asarray(gain) * shape_error(zeta, estimate) + zeta_dot
+
+
+def reference_velocity(q: np.ndarray, estimate: np.ndarray, w: np.ndarray, spread_floor: float) -> np.ndarray:
+    """Robot ``i``'s block of ``pinv(J) w`` from its point ``q`` (..., 2) and its estimate (..., 5).
+
+    ``s1, s2`` are floored at ``spread_floor`` (> 0) so a zero start-up spread never divides by
+    zero; the orientation term carries ``(s1 - s2)``, so it vanishes as the shape turns circular.
+    """
+    if not spread_floor > 0:
+        raise ValueError("spread_floor must be > 0")
+    th = estimate[..., THETA]
+    s1 = np.maximum(estimate[..., S1], spread_floor)
+    s2 = np.maximum(estimate[..., S2], spread_floor)
+    c, s = np.cos(th), np.sin(th)
+    e1 = np.stack([c, s], axis=-1)
+    e2 = np.stack([-s, c], axis=-1)
+    d = q - estimate[..., [MU_X, MU_Y]]
+    px = np.sum(d * e1, axis=-1)
+    py = np.sum(d * e2, axis=-1)
+    k_theta = (s1 - s2) / (s1 + s2) * w[..., THETA]
+    return (w[..., [MU_X, MU_Y]]
+            + k_theta[..., None] * (py[..., None] * e1 + px[..., None] * e2)
+            + (py * w[..., S2] / (2 * s2))[..., None] * e2
+            + (px * w[..., S1] / (2 * s1))[..., None] * e1)
+
+
+def robot_command(x: np.ndarray, q_ref: np.ndarray, estimate: np.ndarray, zeta: np.ndarray, zeta_dot: np.ndarray,
+                  moving: np.ndarray, kbar, kchk: float, spread_floor: float, params: VehicleParams,
+                  dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """One control tick of one robot or many: swarm controller, then tracking controller.
+
+    Returns ``(u, q_ref_next, v_ref, saturated)``. A robot that is not ``moving`` (warm-up,
+    unsettled estimate, no neighbours, stale inputs) is commanded to stand still and its
+    reference is reset to its own point, so it starts from ``q_d = q`` when it may move.
+    """
+    q = output(x, params)
+    w = shape_rate_command(zeta, zeta_dot, estimate, kbar)
+    v_ref = reference_velocity(q, estimate, w, spread_floor)
+    u_raw = tracking_input(x, q_ref, v_ref, kchk, params)
+    u, saturated = saturate(u_raw, x, dt, params)
+    moving = np.asarray(moving, dtype=bool)
+    u = np.where(moving[..., None], u, 0.0)
+    v_ref = np.where(moving[..., None], v_ref, 0.0)
+    q_ref_next = np.where(moving[..., None], q_ref + v_ref * dt, q)
+    return u, q_ref_next, v_ref, saturated & moving

@@ -1,0 +1,284 @@
+"""The consensus estimator over a lossy network: one robot's side, and all robots at once.
+
+SPEC.md section 5: if both ends of an edge step their own copy from what each
+last heard, a lost or late packet makes ``xi_ij + xi_ji`` drift and the estimate
+carries a bias forever. Here each edge state has **one owner**, the end with the
+smaller id; it alone integrates ``xi_ij`` and sends the value with every
+message; the other end uses ``xi_ji = -xi_ij`` as last received. The invariant
+``sum gamma = sum z`` is then exact whenever the latest message got through,
+and a loss only delays the mirror by the ticks missed: bounded, never
+accumulated.
+
+One tick ``k`` of robot ``i``:
+1. decide which edges are active: a neighbour heard within ``timeout`` ticks
+   whose own latest message lists ``i`` as heard (a two-way check, so both ends
+   agree an edge exists; a robot that joins, or a link that comes back, starts
+   that edge at zero);
+2. ``gamma_i(k) = stages(q_i, sum of active edge states)``;
+3. for each owned active edge with a neighbour sample ``gamma_j(k')`` not used
+   yet, step the edge with the time-paired difference ``gamma_i(k') -
+   gamma_j(k')`` (a consistent snapshot: moving robots do not bias it);
+4. send ``gamma_i(k)``, the degree, the owned edge states and the heard list.
+
+:class:`RobotEstimator` is what an agent process runs; :class:`SwarmEstimator`
+is the same protocol vectorised over every edge for the in-process simulator,
+with the radio deciding which directed messages arrive. Both are pure: no
+clocks, no sockets; ticks are integers.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .consensus import N_CHANNELS, EstimatorParams, edge_increment, estimates, step_rate, step_slope
+
+HISTORY_TICKS = 16  # own estimates kept for time pairing; older neighbour samples are not used
+
+
+@dataclass
+class _Link:
+    owned: bool
+    xi: np.ndarray = field(default_factory=lambda: np.zeros(N_CHANNELS))  # owner's xi_(min,max)
+    heard_tick: int | None = None  # own tick at which the latest message arrived
+    k: int = -1  # the neighbour's tick of that message
+    gamma: np.ndarray = field(default_factory=lambda: np.zeros(N_CHANNELS))
+    degree: int = 0
+    hears_me: bool = False
+    used_k: int = -1
+    active: bool = False
+
+    def reset(self) -> None:
+        self.xi = np.zeros(N_CHANNELS)
+        self.used_k = -1
+        self.active = False
+
+
+@dataclass
+class EstimatorOutput:
+    z: np.ndarray
+    gamma: np.ndarray
+    disagreement: float  # largest time-paired |gamma_i - gamma_j| over active edges (inf if none)
+    degree: int
+    message: dict  # the consensus message body (protocol kind "consensus" minus v, t, seq, id)
+
+
+class RobotEstimator:
+    """Robot ``rid``'s side of the edge protocol, for an agent process."""
+
+    def __init__(self, rid: int, neighbours, params: EstimatorParams, dt: float, timeout_ticks: int):
+        if timeout_ticks < 1:
+            raise ValueError("timeout_ticks must be >= 1")
+        self.rid = rid
+        self.params = params
+        self.dt = dt
+        self.timeout_ticks = timeout_ticks
+        self.links: dict[int, _Link] = {j: _Link(owned=rid < j) for j in neighbours if j != rid}
+        self._history: dict[int, np.ndarray] = {}
+        self._tick = 0
+
+    def receive(self, j: int, k: int, gamma, degree: int, edges: dict, peers) -> bool:
+        """Take a validated consensus message of neighbour ``j``; False if ``j`` is not a neighbour."""
+        link = self.links.get(j)
+        if link is None or k <= link.k:
+            return False  # not a neighbour, or an old/duplicate sample
+        link.heard_tick = self._tick + 1  # the tick that will first use it
+        link.k = k
+        link.gamma = np.asarray(gamma, dtype=float)
+        link.degree = int(degree)
+        link.hears_me = self.rid in peers
+        if not link.owned:
+            xi = edges.get(self.rid)
+            link.xi = np.zeros(N_CHANNELS) if xi is None else np.asarray(xi, dtype=float)
+        return True
+
+    def forget(self, j: int) -> None:
+        """Drop the edge to ``j`` now (its liveliness token vanished or the link was cut)."""
+        link = self.links.get(j)
+        if link is not None:
+            link.reset()
+            link.heard_tick = None
+            link.k = -1
+            link.hears_me = False
+
+    def _heard(self, link: _Link, tick: int) -> bool:
+        return link.heard_tick is not None and tick - link.heard_tick <= self.timeout_ticks
+
+    def step(self, tick: int, q) -> EstimatorOutput:
+        self._tick = tick
+        for link in self.links.values():
+            active = self._heard(link, tick) and link.hears_me
+            if link.active and not active:
+                link.reset()
+            link.active = active
+        active = [(j, link) for j, link in self.links.items() if link.active]
+        xi_sum = np.zeros(N_CHANNELS)
+        for _, link in active:
+            xi_sum += link.xi if link.owned else -link.xi
+        z, gamma = estimates(np.asarray(q, dtype=float), xi_sum)
+        self._history[tick] = gamma
+        self._history.pop(tick - HISTORY_TICKS, None)
+        degree = len(active)
+        rate = step_rate(self.params, self.dt)
+        disagreement = np.inf if not active else 0.0
+        for _, link in active:
+            own = self._history.get(link.k)
+            if own is None:
+                continue
+            disagreement = max(disagreement, float(np.max(np.abs(own - link.gamma))))
+            if link.owned and link.k > link.used_k:
+                slope = step_slope(self.params, self.dt, degree, link.degree)
+                link.xi = link.xi + edge_increment(own, link.gamma, rate, slope)
+                link.used_k = link.k
+        message = {
+            "k": tick,
+            "gamma": gamma.tolist(),
+            "degree": degree,
+            "edges": {j: link.xi.tolist() for j, link in active if link.owned},
+            "peers": sorted(j for j, link in self.links.items() if self._heard(link, tick)),
+            "settled": bool(disagreement <= self.params.settle_tol),
+        }
+        return EstimatorOutput(z, gamma, disagreement, degree, message)
+
+    def edge_states(self) -> dict[int, np.ndarray]:
+        """``xi_ij`` as this robot uses it, per active neighbour (for tests of the invariant)."""
+        return {j: (link.xi if link.owned else -link.xi) for j, link in self.links.items() if link.active}
+
+
+class SwarmEstimator:
+    """The same protocol for all robots at once, vectorised over edges (the simulator's estimator).
+
+    Edges are given as index pairs ``(i, j)`` with ``i < j`` into the robot arrays; ``i`` owns the
+    edge. Direction 0 carries messages ``i -> j``, direction 1 ``j -> i``. The caller decides with
+    :meth:`deliver` which directed messages of this tick arrive (the radio model).
+    """
+
+    def __init__(self, n: int, edges: np.ndarray, params: EstimatorParams, dt: float, timeout_ticks: int):
+        edges = np.asarray(edges, dtype=int).reshape(-1, 2)
+        if np.any(edges[:, 0] >= edges[:, 1]):
+            raise ValueError("SwarmEstimator edges must be (i, j) with i < j")
+        self.n, self.edges, self.params, self.dt = n, edges, params, dt
+        self.timeout_ticks = timeout_ticks
+        E = len(edges)
+        self.xi = np.zeros((E, N_CHANNELS))  # owner's value
+        self.mirror = np.zeros((E, N_CHANNELS))  # non-owner's copy
+        self.heard_tick = np.full((E, 2), -10**9)
+        self.rx_k = np.full((E, 2), -1)
+        self.rx_gamma = np.zeros((E, 2, N_CHANNELS))
+        self.rx_degree = np.zeros((E, 2), dtype=int)
+        self.rx_hears = np.zeros((E, 2), dtype=bool)
+        self.used_k = np.full(E, -1)
+        self.active = np.zeros((E, 2), dtype=bool)  # [:, 0] at the owner, [:, 1] at the other end
+        self.history = np.zeros((HISTORY_TICKS, n, N_CHANNELS))
+        self.history_tick = np.full(HISTORY_TICKS, -1)
+        self._sent: dict | None = None
+
+    def step(self, tick: int, q: np.ndarray) -> EstimatorOutput:
+        i, j = self.edges[:, 0], self.edges[:, 1]
+        heard = tick - self.heard_tick <= self.timeout_ticks  # [:,0]: j heard i; [:,1]: i heard j
+        # the owner i listens on direction 1, the other end j on direction 0
+        active = np.stack([heard[:, 1] & self.rx_hears[:, 1], heard[:, 0] & self.rx_hears[:, 0]], axis=1)
+        lost_owner = self.active[:, 0] & ~active[:, 0]
+        self.xi[lost_owner] = 0.0
+        self.used_k[lost_owner] = -1
+        self.mirror[self.active[:, 1] & ~active[:, 1]] = 0.0
+        self.active = active
+        xi_sum = np.zeros((self.n, N_CHANNELS))
+        np.add.at(xi_sum, i[active[:, 0]], self.xi[active[:, 0]])
+        np.add.at(xi_sum, j[active[:, 1]], -self.mirror[active[:, 1]])
+        z, gamma = estimates(q, xi_sum)
+        slot = tick % HISTORY_TICKS
+        self.history[slot] = gamma
+        self.history_tick[slot] = tick
+        degree = np.bincount(i[active[:, 0]], minlength=self.n) + np.bincount(j[active[:, 1]], minlength=self.n)
+
+        # time-paired own estimates for each active end that has a usable sample
+        disagreement = np.zeros(self.n)
+        for end, (me, d) in enumerate(((i, 1), (j, 0))):
+            k_rx = self.rx_k[:, d]
+            usable = active[:, end] & (self.history_tick[k_rx % HISTORY_TICKS] == k_rx) & (k_rx >= 0)
+            own = self.history[k_rx % HISTORY_TICKS, me]
+            diff = np.max(np.abs(own - self.rx_gamma[:, d]), axis=1)
+            np.maximum.at(disagreement, me[usable], diff[usable])
+            if end == 0:
+                upd = usable & (k_rx > self.used_k)
+                slope = step_slope(self.params, self.dt, degree[i[upd]], self.rx_degree[upd, 1])
+                self.xi[upd] += edge_increment(own[upd], self.rx_gamma[upd, 1], step_rate(self.params, self.dt),
+                                               slope)
+                self.used_k[upd] = k_rx[upd]
+        disagreement[degree == 0] = np.inf
+        # what each end would send this tick: gamma, degree, owned states, whom it hears
+        self._sent = {"tick": tick, "gamma": gamma.copy(), "degree": degree, "xi": self.xi.copy(),
+                      "hears": heard.copy()}
+        return EstimatorOutput(z, gamma, disagreement, int(degree.sum()), {})
+
+    def deliver(self, arrived: np.ndarray) -> None:
+        """Apply this tick's messages that arrived: ``arrived`` (E, 2) by direction."""
+        sent = self._sent
+        if sent is None:
+            return
+        i, j = self.edges[:, 0], self.edges[:, 1]
+        for d, sender in enumerate((i, j)):
+            a = arrived[:, d]
+            self.heard_tick[a, d] = sent["tick"] + 1  # received before the receiver's next tick
+            self.rx_k[a, d] = sent["tick"]
+            self.rx_gamma[a, d] = sent["gamma"][sender[a]]
+            self.rx_degree[a, d] = sent["degree"][sender[a]]
+            # the sender lists the receiver if it heard the receiver (on the opposite direction)
+            self.rx_hears[a, d] = sent["hears"][a, 1 - d]
+        self.mirror[arrived[:, 0]] = sent["xi"][arrived[:, 0]]
+
+    def edge_sum(self) -> np.ndarray:
+        """Per robot, the sum of edge states it uses now (xi_ij, with its sign)."""
+        i, j = self.edges[:, 0], self.edges[:, 1]
+        out = np.zeros((self.n, N_CHANNELS))
+        np.add.at(out, i[self.active[:, 0]], self.xi[self.active[:, 0]])
+        np.add.at(out, j[self.active[:, 1]], -self.mirror[self.active[:, 1]])
+        return out
+
+
+class IdealSwarmEstimator:
+    """The paper's estimator on a perfect network: synchronous, ``xi_ji = -xi_ij`` held exactly.
+
+    This is the continuous-time reference. The paper's gains are integrated with
+    ``substeps`` explicit sub-steps per call so that the linearised step stays well inside
+    the stability bound (see :func:`swarmshape.core.consensus.paper_substeps`).
+    """
+
+    def __init__(self, n: int, edges: np.ndarray, params: EstimatorParams, dt: float, substeps: int):
+        self.n, self.edges, self.params = n, np.asarray(edges, dtype=int).reshape(-1, 2), params
+        self.h = dt / substeps
+        self.substeps = substeps
+        self.xi = np.zeros((len(self.edges), N_CHANNELS))
+        self.active = np.zeros(len(self.edges), dtype=bool)
+
+    def set_active(self, active: np.ndarray) -> None:
+        """Edges that exist now; an edge that goes loses its state at both ends, one that comes starts at 0."""
+        self.xi[self.active & ~active] = 0.0
+        self.active = active.copy()
+
+    def edge_sum(self) -> np.ndarray:
+        i, j = self.edges[self.active, 0], self.edges[self.active, 1]
+        out = np.zeros((self.n, N_CHANNELS))
+        np.add.at(out, i, self.xi[self.active])
+        np.add.at(out, j, -self.xi[self.active])
+        return out
+
+    def step(self, tick: int, q: np.ndarray) -> EstimatorOutput:
+        i, j = self.edges[self.active, 0], self.edges[self.active, 1]
+        degree = np.bincount(i, minlength=self.n) + np.bincount(j, minlength=self.n)
+        rate = step_rate(self.params, self.h)
+        slope = 2.0 * self.params.rho * self.params.c * self.h  # the paper's law, exactly
+        z, gamma = estimates(q, self.edge_sum())
+        out_gamma = gamma
+        for s in range(self.substeps):
+            if s:
+                _, gamma = estimates(q, self.edge_sum())
+            self.xi[self.active] += edge_increment(gamma[i], gamma[j], rate, slope)
+        diff = np.max(np.abs(out_gamma[i] - out_gamma[j]), axis=1) if len(i) else np.zeros(0)
+        disagreement = np.zeros(self.n)
+        np.maximum.at(disagreement, i, diff)
+        np.maximum.at(disagreement, j, diff)
+        disagreement[degree == 0] = np.inf
+        return EstimatorOutput(z, out_gamma, disagreement, int(degree.sum()), {})

@@ -1,0 +1,118 @@
+"""A run as time series, and its summary: the same schema for `swarm sim` and `swarm run`.
+
+:class:`Series` is what both the in-process simulator and the MCAP log of a
+networked run turn into; :func:`summarize` computes ``summary.json`` from it,
+so the two are compared by one piece of code.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .core.shape import SHAPE_NAMES, abstract_shape, shape_error
+from .trajectory import Trajectory
+
+CHANNEL_NAMES = ("q_x", "q_y", "2dxdy", "dx2-dy2", "px2", "py2")
+
+
+@dataclass
+class Series:
+    """Samples at times ``t`` (mission time, s) of ``N`` robots; NaN where a robot has no sample."""
+
+    ids: list[int]
+    t: np.ndarray  # (T,)
+    x: np.ndarray  # (T, N, 4) vehicle state
+    u: np.ndarray  # (T, N, 2) input (v, omega)
+    q: np.ndarray  # (T, N, 2) virtual points
+    estimate: np.ndarray  # (T, N, 5) each robot's shape estimate
+    gamma: np.ndarray  # (T, N, 6)
+    z: np.ndarray  # (T, N, 6)
+    alive: np.ndarray  # (T, N) bool: part of the swarm's shape (not disabled, joined)
+    running: np.ndarray  # (T, N) bool: its estimator runs (the invariant is over these)
+    moving: np.ndarray  # (T, N) bool
+    zeta: np.ndarray  # (T, 5) the desired shape the robots were tracking
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def true_shape(self) -> np.ndarray:
+        """``Phi`` of the alive robots' points at each sample."""
+        out = np.full((len(self.t), 5), np.nan)
+        for k in range(len(self.t)):
+            m = self.alive[k] & np.all(np.isfinite(self.q[k]), axis=1)
+            if m.sum() >= 2:
+                out[k] = abstract_shape(self.q[k, m])
+        return out
+
+    def save_npz(self, path: Path) -> None:
+        np.savez_compressed(path, ids=np.array(self.ids), t=self.t, x=self.x, u=self.u, q=self.q,
+                            estimate=self.estimate, gamma=self.gamma, z=self.z, alive=self.alive,
+                            running=self.running, moving=self.moving, zeta=self.zeta,
+                            true_shape=self.true_shape())
+
+    @classmethod
+    def load_npz(cls, path: Path) -> Series:
+        d = np.load(path)
+        return cls(ids=[int(i) for i in d["ids"]], t=d["t"], x=d["x"], u=d["u"], q=d["q"],
+                   estimate=d["estimate"], gamma=d["gamma"], z=d["z"], alive=d["alive"], running=d["running"],
+                   moving=d["moving"], zeta=d["zeta"])
+
+
+def _per_shape(values: np.ndarray) -> dict[str, float]:
+    return {name: float(v) for name, v in zip(SHAPE_NAMES, values, strict=True)}
+
+
+def summarize(s: Series, *, scenario: str, duration_s: float, rate_hz: float, wall_s: float,
+              metric_start_s: float, extra: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The ``summary.json`` of a run (keys fixed by the issue; NaN becomes null)."""
+    a = s.true_shape()
+    win = (s.t >= metric_start_s) & np.all(np.isfinite(a), axis=1)
+    if win.any():
+        err = shape_error(s.zeta[win], a[win])
+        rms = np.sqrt(np.mean(err**2, axis=0))
+        est_err = np.abs(shape_error(s.estimate[win], a[win][:, None, :]))
+        est_err = np.where(s.alive[win][..., None], est_err, np.nan)
+        est_max = np.nanmax(est_err.reshape(-1, 5), axis=0)
+    else:
+        rms = est_max = np.full(5, np.nan)
+    inv = np.full(6, 0.0)
+    for k in range(len(s.t)):
+        m = s.running[k] & np.all(np.isfinite(s.gamma[k]), axis=1)
+        if m.any():
+            inv = np.maximum(inv, np.abs(s.gamma[k, m].mean(axis=0) - s.z[k, m].mean(axis=0)))
+    alive_end = [i for i, al in zip(s.ids, s.alive[-1], strict=True) if al] if len(s.t) else []
+    out = {
+        "scenario": scenario,
+        "robots": len(s.ids),
+        "alive_at_end": alive_end,
+        "duration_s": duration_s,
+        "rate_hz": rate_hz,
+        "wall_s": round(wall_s, 3),
+        "metric_window_s": [metric_start_s, float(s.t[-1]) if len(s.t) else None],
+        "tracking_rms": _per_shape(rms),
+        "estimator_max_error": _per_shape(est_max),
+        "invariant_max_abs": {name: float(v) for name, v in zip(CHANNEL_NAMES, inv, strict=True)},
+    }
+    if extra:
+        out.update(extra)
+    return out
+
+
+def zeta_series(traj: Trajectory, t: np.ndarray) -> np.ndarray:
+    return traj.evaluate(t)[0]
+
+
+def write_summary(summary: dict[str, Any], path: Path) -> None:
+    def clean(v):
+        if isinstance(v, float) and not np.isfinite(v):
+            return None
+        if isinstance(v, dict):
+            return {k: clean(x) for k, x in v.items()}
+        if isinstance(v, list):
+            return [clean(x) for x in v]
+        return v
+
+    path.write_text(json.dumps(clean(summary), indent=2) + "\n")

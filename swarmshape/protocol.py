@@ -1,0 +1,285 @@
+"""Keys and wire messages of a swarm: the one module every process imports.
+
+Every message is a msgpack map with a schema version ``v``, SI units and an
+explicit timestamp ``t`` (seconds on the clock the sender runs on). Receivers
+call :func:`decode`, which validates type, shape, finiteness, sender id against
+the key, version and size, and raises :class:`ProtocolError` naming the problem;
+:class:`DropCounter` counts what was dropped, by reason. Nothing malformed gets
+past :func:`decode`, so nothing malformed reaches the control core.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from collections import Counter
+from dataclasses import dataclass
+from typing import Any
+
+import msgpack
+
+SCHEMA_VERSION = 1
+MAX_PAYLOAD_BYTES = 64 * 1024
+N_CHANNELS = 6  # consensus channels: mu_x, mu_y, 2 dx dy, dx^2 - dy^2, p_x^2, p_y^2
+
+_NAME_RE = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
+
+
+class ProtocolError(ValueError):
+    """A message or key that fails validation; ``reason`` is a short counter label."""
+
+    def __init__(self, reason: str, detail: str = ""):
+        super().__init__(f"{reason}: {detail}" if detail else reason)
+        self.reason = reason
+
+
+# ----------------------------------------------------------------------------- keys
+@dataclass(frozen=True)
+class Keys:
+    """Key expressions of one swarm, all under ``swarm/<name>``."""
+
+    name: str
+
+    def __post_init__(self) -> None:
+        if not _NAME_RE.match(self.name):
+            raise ValueError(f"swarm name {self.name!r} must be 1-64 characters of [A-Za-z0-9_-]")
+
+    @property
+    def prefix(self) -> str:
+        return f"swarm/{self.name}"
+
+    @property
+    def all(self) -> str:
+        return f"{self.prefix}/**"
+
+    def state(self, rid: int | str) -> str:
+        return f"{self.prefix}/robot/{rid}/state"
+
+    def cmd(self, rid: int | str) -> str:
+        return f"{self.prefix}/robot/{rid}/cmd"
+
+    def consensus(self, rid: int | str) -> str:
+        return f"{self.prefix}/robot/{rid}/consensus"
+
+    def telemetry(self, rid: int | str) -> str:
+        return f"{self.prefix}/robot/{rid}/telemetry"
+
+    def vehicle_status(self, rid: int | str) -> str:
+        """Bridge -> agent: the link to the real vehicle (heartbeat, mode, armed)."""
+        return f"{self.prefix}/robot/{rid}/vehicle"
+
+    def alive(self, rid: int | str) -> str:
+        return f"{self.prefix}/alive/{rid}"
+
+    @property
+    def mission(self) -> str:
+        return f"{self.prefix}/mission"
+
+    @property
+    def clock(self) -> str:
+        return f"{self.prefix}/world/clock"
+
+    @property
+    def radio(self) -> str:
+        return f"{self.prefix}/world/radio"
+
+    @property
+    def events(self) -> str:
+        return f"{self.prefix}/world/events"
+
+    def robot_id(self, key: str) -> int:
+        """The robot id in ``swarm/<name>/robot/<id>/...`` or ``swarm/<name>/alive/<id>``."""
+        parts = str(key).split("/")
+        if len(parts) >= 4 and parts[0] == "swarm" and parts[1] == self.name and parts[2] in ("robot", "alive"):
+            try:
+                rid = int(parts[3])
+            except ValueError:
+                raise ProtocolError("bad_key", f"robot id in {key!r} is not an integer") from None
+            if rid < 0:
+                raise ProtocolError("bad_key", f"robot id in {key!r} is negative")
+            return rid
+        raise ProtocolError("bad_key", f"{key!r} is not a robot key of swarm {self.name!r}")
+
+
+# ----------------------------------------------------------------------------- schemas
+# A field spec is one of: "float" (finite), "int", "bool", "str", ("floats", n) (list of n finite floats),
+# ("floats?", n) (same, or None), "ids" (list of non-negative ints), "edges" (map int -> n floats),
+# "map" (any map; checked by the kind's own validator), plus optional fields marked with a trailing "?".
+_COMMON = {"v": "int", "t": "float", "seq": "int"}
+SCHEMAS: dict[str, dict[str, Any]] = {
+    # vehicle -> agent. x, y east/north in the swarm's frame (m); heading from east, CCW (rad);
+    # steering angle (rad); speed (m/s, signed, measured). source: "world" or "bridge".
+    "state": {**_COMMON, "id": "int", "x": "float", "y": "float", "heading": "float",
+              "steering": "float", "speed": "float?", "source": "str?"},
+    # agent -> vehicle: forward speed (m/s) and steering rate (rad/s); stop=True means brake and hold.
+    "cmd": {**_COMMON, "id": "int", "speed": "float", "steer_rate": "float", "stop": "bool",
+            "steering": "float?", "reason": "str?"},
+    # agent -> neighbours: tick index k, estimates gamma (6 channels), degree (active edges), the edge
+    # states this robot owns (to neighbours with a larger id), the neighbours it hears (for the two-way
+    # link check), and whether its estimate has settled.
+    "consensus": {**_COMMON, "id": "int", "k": "int", "gamma": ("floats", N_CHANNELS), "degree": "int",
+                  "edges": "edges", "peers": "ids", "settled": "bool"},
+    # agent -> recorder: what the agent believes and does, and its loop statistics.
+    "telemetry": {**_COMMON, "id": "int", "k": "int", "estimate": ("floats", 5), "gamma": ("floats", N_CHANNELS),
+                  "z": ("floats", N_CHANNELS), "q": ("floats", 2), "q_ref": ("floats", 2),
+                  "speed": "float", "steer_rate": "float", "heading": "float", "steering": "float",
+                  "mode": "str", "neighbours": "ids", "stats": "map", "mission_t": "float",
+                  "zeta": ("floats", 5), "disagreement": "float?"},
+    # bridge -> agent: the health of the real vehicle link.
+    "vehicle": {**_COMMON, "id": "int", "heartbeat_ok": "bool", "mode": "str", "armed": "bool",
+                "detail": "str?"},
+    # world -> all: simulation clock (t is the simulation time), speed-up factor.
+    "clock": {**_COMMON, "speed": "float"},
+    # world -> agents: the radio model the agents' receive path honours.
+    "radio": {**_COMMON, "loss": "float", "delay_s": "float", "disabled": "ids", "cut": "pairs",
+              "link_loss": "pairloss"},
+    # world -> all: a fault or mission event that took effect (for the log).
+    "event": {**_COMMON, "kind": "str", "detail": "map"},
+    # operator -> all: a new desired trajectory, switched to at mission time ``start``.
+    "mission": {**_COMMON, "trajectory": "map"},
+}
+
+
+def _is_finite_number(x: Any) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def _check_field(kind: str, name: str, spec: Any, value: Any) -> Any:
+    def bad(what: str) -> ProtocolError:
+        return ProtocolError("bad_field", f"{kind}.{name}: {what}")
+
+    if spec == "float":
+        if not _is_finite_number(value):
+            raise bad(f"expected a finite number, got {value!r:.40}")
+        return float(value)
+    if spec == "int":
+        if not isinstance(value, int) or isinstance(value, bool):
+            raise bad(f"expected an integer, got {type(value).__name__}")
+        return value
+    if spec == "bool":
+        if not isinstance(value, bool):
+            raise bad(f"expected a boolean, got {type(value).__name__}")
+        return value
+    if spec == "str":
+        if not isinstance(value, str) or len(value) > 256:
+            raise bad("expected a string of at most 256 characters")
+        return value
+    if spec == "map":
+        if not isinstance(value, dict):
+            raise bad("expected a map")
+        return value
+    if spec == "ids":
+        if not isinstance(value, (list, tuple)) or len(value) > 10000:
+            raise bad("expected a list of robot ids")
+        if not all(isinstance(i, int) and not isinstance(i, bool) and i >= 0 for i in value):
+            raise bad("robot ids must be non-negative integers")
+        return [int(i) for i in value]
+    if spec == "pairs":
+        if not isinstance(value, (list, tuple)) or len(value) > 100000:
+            raise bad("expected a list of [i, j] pairs")
+        out = []
+        for p in value:
+            if not (isinstance(p, (list, tuple)) and len(p) == 2
+                    and all(isinstance(i, int) and not isinstance(i, bool) and i >= 0 for i in p)):
+                raise bad("each pair must be two non-negative integers")
+            out.append((int(p[0]), int(p[1])))
+        return out
+    if spec == "pairloss":
+        if not isinstance(value, (list, tuple)) or len(value) > 100000:
+            raise bad("expected a list of [i, j, loss]")
+        out = []
+        for p in value:
+            if not (isinstance(p, (list, tuple)) and len(p) == 3
+                    and all(isinstance(i, int) and not isinstance(i, bool) and i >= 0 for i in p[:2])
+                    and _is_finite_number(p[2]) and 0.0 <= p[2] <= 1.0):
+                raise bad("each entry must be [i, j, loss] with loss in [0, 1]")
+            out.append((int(p[0]), int(p[1]), float(p[2])))
+        return out
+    if spec == "edges":
+        if not isinstance(value, dict) or len(value) > 10000:
+            raise bad("expected a map of neighbour id -> edge state")
+        out = {}
+        for j, xi in value.items():
+            if not isinstance(j, int) or isinstance(j, bool) or j < 0:
+                raise bad("edge keys must be non-negative integer robot ids")
+            out[j] = _check_field(kind, f"{name}[{j}]", ("floats", N_CHANNELS), xi)
+        return out
+    if isinstance(spec, tuple) and spec[0] == "floats":
+        n = spec[1]
+        if not isinstance(value, (list, tuple)) or len(value) != n:
+            raise bad(f"expected a list of {n} numbers")
+        if not all(_is_finite_number(x) for x in value):
+            raise bad("all entries must be finite numbers")
+        return [float(x) for x in value]
+    raise AssertionError(f"unknown spec {spec!r}")  # pragma: no cover - schema bug
+
+
+def validate(kind: str, msg: Any) -> dict[str, Any]:
+    """Check ``msg`` against the schema of ``kind``; returns a normalised copy."""
+    schema = SCHEMAS[kind]
+    if not isinstance(msg, dict):
+        raise ProtocolError("not_a_map", f"{kind} message is a {type(msg).__name__}")
+    version = msg.get("v")
+    if version != SCHEMA_VERSION:
+        raise ProtocolError("bad_version", f"{kind} message has schema version {version!r}, "
+                            f"this build speaks {SCHEMA_VERSION}")
+    out: dict[str, Any] = {}
+    for name, spec in schema.items():
+        optional = isinstance(spec, str) and spec.endswith("?")
+        base = spec[:-1] if optional else spec
+        if name not in msg or msg[name] is None:
+            if optional:
+                continue
+            raise ProtocolError("missing_field", f"{kind}.{name}")
+        out[name] = _check_field(kind, name, base, msg[name])
+    if out["seq"] < 0:
+        raise ProtocolError("bad_field", f"{kind}.seq is negative")
+    return out
+
+
+def encode(kind: str, msg: dict[str, Any]) -> bytes:
+    """Validate and pack a message (``v`` is filled in); raises ProtocolError on a bad message."""
+    full = {"v": SCHEMA_VERSION, **msg}
+    validate(kind, full)
+    data = msgpack.packb(full, use_bin_type=True)
+    if len(data) > MAX_PAYLOAD_BYTES:
+        raise ProtocolError("oversized", f"{kind} message is {len(data)} bytes")
+    return data
+
+
+def decode(kind: str, payload: bytes | bytearray | memoryview, *, sender: int | None = None) -> dict[str, Any]:
+    """Unpack and validate one received payload; ``sender`` is the robot id taken from the key."""
+    raw = bytes(payload)
+    if len(raw) > MAX_PAYLOAD_BYTES:
+        raise ProtocolError("oversized", f"{len(raw)} bytes > {MAX_PAYLOAD_BYTES}")
+    try:
+        msg = msgpack.unpackb(raw, raw=False, strict_map_key=False, max_buffer_size=MAX_PAYLOAD_BYTES)
+    except Exception as exc:  # msgpack raises several unrelated types on garbage
+        raise ProtocolError("undecodable", f"{type(exc).__name__}: {exc}") from None
+    out = validate(kind, msg)
+    if sender is not None and "id" in out and out["id"] != sender:
+        raise ProtocolError("id_mismatch", f"{kind} from key of robot {sender} says id {out['id']}")
+    return out
+
+
+class DropCounter:
+    """Counts accepted and dropped messages by kind and reason; thread-safe enough for callbacks."""
+
+    def __init__(self) -> None:
+        self.accepted: Counter[str] = Counter()
+        self.dropped: Counter[str] = Counter()
+        self.last_error: str = ""
+
+    def ok(self, kind: str) -> None:
+        self.accepted[kind] += 1
+
+    def drop(self, kind: str, err: ProtocolError) -> None:
+        self.dropped[f"{kind}.{err.reason}"] += 1
+        self.last_error = f"{kind}: {err}"
+
+    @property
+    def total_dropped(self) -> int:
+        return sum(self.dropped.values())
+
+    def snapshot(self) -> dict[str, Any]:
+        return {"accepted": dict(self.accepted), "dropped": dict(self.dropped)}

@@ -1,0 +1,491 @@
+"""The scenario format (TOML): robots, graph, trajectory, gains, rates, limits, faults, network.
+
+:func:`load` reads a file, :func:`paper` is the built-in default (SPEC.md
+section 6), :func:`from_dict` validates a table. Every mistake raises
+:class:`ScenarioError` naming the key and the problem. Times are mission time
+(s): the mission starts at 0, after ``rates.warmup_s`` of estimator warm-up
+during which the robots hold still.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .core.consensus import EstimatorParams
+from .core.vehicle import VehicleParams
+from .trajectory import Trajectory, TrajectoryError
+from .trajectory import from_dict as trajectory_from_dict
+
+
+class ScenarioError(ValueError):
+    pass
+
+
+@dataclass(frozen=True)
+class Robot:
+    id: int
+    state: tuple[float, float, float, float]  # X, Y, theta, phi
+    join_at: float | None = None  # mission time it joins; None: from the start
+    mavlink: str | None = None  # pymavlink connection string: a bridged vehicle instead of a simulated one
+
+
+@dataclass(frozen=True)
+class Fault:
+    kind: str  # disable | cut | restore | loss
+    at: float
+    robot: int | None = None
+    link: tuple[int, int] | None = None
+    loss: float | None = None
+
+
+@dataclass(frozen=True)
+class Radio:
+    loss: float = 0.0  # probability that one directed message is lost
+    delay_s: float = 0.0  # added one-way delay
+    link_loss: tuple[tuple[int, int, float], ...] = ()  # per-link overrides (i, j, loss)
+    seed: int = 1
+
+
+@dataclass(frozen=True)
+class Network:
+    router: str = "tcp/127.0.0.1:7447"  # the local router's listen endpoint
+    lease_ms: int = 1000
+    neighbour_timeout_s: float = 0.5  # an edge whose neighbour is silent this long is dropped
+    state_timeout_s: float = 0.25  # no vehicle state this long: stop
+    hosts: tuple[dict, ...] = ()  # other hosts (name, router endpoint, robots) for multi-host deploys
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    robots: tuple[Robot, ...]
+    edges: tuple[tuple[int, int], ...]
+    trajectory: Trajectory
+    kbar: tuple[float, ...]
+    kchk: float
+    vehicle: VehicleParams
+    estimator: EstimatorParams
+    rate_hz: float = 50.0  # communication / control rate of agents (and of `swarm sim --mode rate`)
+    reference_hz: float = 1000.0  # internal step of the continuous-time reference
+    warmup_s: float = 2.0
+    duration_s: float = 60.0
+    metric_start_s: float = 30.0
+    faults: tuple[Fault, ...] = ()
+    radio: Radio = field(default_factory=Radio)
+    network: Network = field(default_factory=Network)
+    source: str = "built-in"
+
+    @property
+    def ids(self) -> list[int]:
+        return [r.id for r in self.robots]
+
+    def neighbours(self, rid: int) -> list[int]:
+        return sorted({j for i, j in self.edges if i == rid} | {i for i, j in self.edges if j == rid})
+
+    def robot(self, rid: int) -> Robot:
+        for r in self.robots:
+            if r.id == rid:
+                return r
+        raise ScenarioError(f"no robot with id {rid}")
+
+    def with_overrides(self, **kw) -> Scenario:
+        return replace(self, **kw)
+
+
+PAPER_TOML = """
+name = "paper"
+duration_s = 60.0
+
+[metrics]
+window_start_s = 30.0
+
+[rates]
+control_hz = 50.0
+reference_hz = 1000.0
+warmup_s = 2.0
+
+[vehicle]
+wheelbase_m = 0.2
+lookahead_m = 0.05
+max_speed_mps = 5.0
+max_steering_rad = 1.2
+max_steering_rate_radps = 5.0
+
+[gains]
+kbar = [2.5, 2.5, 3.0, 0.06, 0.08]   # mu_x, mu_y, theta, s2, s1
+kchk = 0.0008
+
+[estimator]
+rho = 79.0
+c = 2.0
+beta = 0.5
+settle_tol = 0.05
+spread_floor = 0.05
+
+[trajectory]
+kind = "winding_road"
+start = 0.0
+
+[graph]
+edges = [[1,4],[1,2],[2,3],[3,6],[4,5],[7,8],[5,6],[6,9],[9,8],[2,5],[4,7],[8,5]]
+
+[[robots]]
+id = 1
+state = [0.0, 0.0, 0.0, 0.0]
+[[robots]]
+id = 2
+state = [0.0, 2.0, 0.0, 0.0]
+[[robots]]
+id = 3
+state = [0.0, 4.0, 0.0, 0.0]
+[[robots]]
+id = 4
+state = [2.0, 0.0, 0.0, 0.0]
+[[robots]]
+id = 5
+state = [2.0, 2.0, 0.0, 0.0]
+[[robots]]
+id = 6
+state = [2.0, 4.0, 0.0, 0.0]
+[[robots]]
+id = 7
+state = [4.0, 0.0, 0.0, 0.0]
+[[robots]]
+id = 8
+state = [4.0, 2.0, 0.0, 0.0]
+[[robots]]
+id = 9
+state = [4.0, 4.0, 0.0, 0.0]
+
+[[faults]]
+kind = "disable"
+at = 20.0
+robot = 2
+"""
+
+
+# ----------------------------------------------------------------------------- helpers
+def _num(d: dict, key: str, where: str, default=None, *, lo=None, hi=None, positive=False) -> float:
+    if key not in d:
+        if default is None:
+            raise ScenarioError(f"{where}.{key}: missing")
+        return default
+    v = d[key]
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise ScenarioError(f"{where}.{key}: expected a finite number, got {v!r}")
+    v = float(v)
+    if positive and not v > 0:
+        raise ScenarioError(f"{where}.{key}: must be > 0, got {v}")
+    if lo is not None and v < lo:
+        raise ScenarioError(f"{where}.{key}: must be >= {lo}, got {v}")
+    if hi is not None and v > hi:
+        raise ScenarioError(f"{where}.{key}: must be <= {hi}, got {v}")
+    return v
+
+
+def _int(d: dict, key: str, where: str, default=None, lo=None) -> int:
+    if key not in d:
+        if default is None:
+            raise ScenarioError(f"{where}.{key}: missing")
+        return default
+    v = d[key]
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise ScenarioError(f"{where}.{key}: expected an integer, got {v!r}")
+    if lo is not None and v < lo:
+        raise ScenarioError(f"{where}.{key}: must be >= {lo}, got {v}")
+    return v
+
+
+def _table(d: dict, key: str, where: str = "") -> dict:
+    v = d.get(key, {})
+    if not isinstance(v, dict):
+        raise ScenarioError(f"{where}{key}: expected a table")
+    return v
+
+
+def _check_keys(d: dict, known: set[str], where: str) -> None:
+    unknown = sorted(set(d) - known)
+    if unknown:
+        raise ScenarioError(f"{where}: unknown key(s) {unknown}; known: {sorted(known)}")
+
+
+def _floats(v: Any, n: int, where: str) -> tuple[float, ...]:
+    if not isinstance(v, list) or len(v) != n or not all(
+            isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in v):
+        raise ScenarioError(f"{where}: expected a list of {n} finite numbers, got {v!r}")
+    return tuple(float(x) for x in v)
+
+
+# ----------------------------------------------------------------------------- robots and graph
+def _robots(d: dict) -> list[Robot]:
+    if "robots" in d and "layout" in d:
+        raise ScenarioError("give either [[robots]] or [layout], not both")
+    if "layout" in d:
+        return _layout(_table(d, "layout"))
+    raw = d.get("robots")
+    if not isinstance(raw, list) or not raw:
+        raise ScenarioError("robots: expected at least one [[robots]] entry (or a [layout] table)")
+    out = []
+    for n, r in enumerate(raw):
+        where = f"robots[{n}]"
+        if not isinstance(r, dict):
+            raise ScenarioError(f"{where}: expected a table")
+        _check_keys(r, {"id", "state", "join_at", "mavlink"}, where)
+        rid = _int(r, "id", where, lo=0)
+        state = _floats(r.get("state"), 4, f"{where}.state")
+        if abs(state[3]) >= math.pi / 2:
+            raise ScenarioError(f"{where}.state: steering angle {state[3]} must be inside (-pi/2, pi/2)")
+        join = _num(r, "join_at", where, default=-1.0)
+        mav = r.get("mavlink")
+        if mav is not None and (not isinstance(mav, str) or not mav):
+            raise ScenarioError(f"{where}.mavlink: expected a pymavlink connection string")
+        out.append(Robot(rid, state, join if join >= 0 else None, mav))
+    ids = [r.id for r in out]
+    if len(set(ids)) != len(ids):
+        dup = sorted({i for i in ids if ids.count(i) > 1})
+        raise ScenarioError(f"robots: duplicate id(s) {dup}")
+    return out
+
+
+def _layout(t: dict) -> list[Robot]:
+    _check_keys(t, {"kind", "count", "spacing", "seed", "heading", "area"}, "layout")
+    kind = t.get("kind", "grid")
+    count = _int(t, "count", "layout", lo=1)
+    heading = _num(t, "heading", "layout", 0.0)
+    if kind == "grid":
+        spacing = _num(t, "spacing", "layout", 2.0, positive=True)
+        cols = int(math.ceil(math.sqrt(count)))
+        pts = [((k // cols) * spacing, (k % cols) * spacing) for k in range(count)]
+    elif kind == "random":
+        rng = np.random.default_rng(_int(t, "seed", "layout", 1))
+        side = _num(t, "area", "layout", 2.0 * math.sqrt(count), positive=True)
+        pts = [tuple(p) for p in rng.uniform(0, side, size=(count, 2))]
+    else:
+        raise ScenarioError(f"layout.kind = {kind!r}: expected 'grid' or 'random'")
+    return [Robot(k + 1, (float(x), float(y), heading, 0.0)) for k, (x, y) in enumerate(pts)]
+
+
+def _graph(t: dict, robots: list[Robot]) -> list[tuple[int, int]]:
+    kind = t.get("kind", "explicit" if "edges" in t else None)
+    ids = [r.id for r in robots]
+    idset = set(ids)
+    if kind == "explicit":
+        _check_keys(t, {"kind", "edges"}, "graph")
+        raw = t.get("edges")
+        if not isinstance(raw, list):
+            raise ScenarioError("graph.edges: expected a list of [i, j] pairs")
+        edges = []
+        for n, e in enumerate(raw):
+            if not (isinstance(e, list) and len(e) == 2 and all(isinstance(x, int) and not isinstance(x, bool)
+                                                                for x in e)):
+                raise ScenarioError(f"graph.edges[{n}]: expected [i, j] robot ids, got {e!r}")
+            i, j = e
+            if i == j:
+                raise ScenarioError(f"graph.edges[{n}]: self-loop {i}-{j}")
+            for x in (i, j):
+                if x not in idset:
+                    raise ScenarioError(f"graph.edges[{n}]: robot {x} is not in [[robots]]")
+            edges.append((min(i, j), max(i, j)))
+    elif kind == "ring":
+        _check_keys(t, {"kind"}, "graph")
+        edges = [(min(a, b), max(a, b)) for a, b in zip(ids, ids[1:] + ids[:1], strict=True) if a != b]
+    elif kind in ("grid", "random_geometric"):
+        _check_keys(t, {"kind", "radius"}, "graph")
+        default = 2.0 * 1.01 if kind == "grid" else None
+        radius = _num(t, "radius", "graph", default, positive=True)
+        P = np.array([r.state[:2] for r in robots])
+        from scipy.spatial import cKDTree
+
+        pairs = cKDTree(P).query_pairs(radius, output_type="ndarray")
+        edges = [(min(ids[a], ids[b]), max(ids[a], ids[b])) for a, b in pairs]
+    else:
+        raise ScenarioError(f"graph.kind = {kind!r}: expected explicit (with edges), ring, grid or "
+                            "random_geometric")
+    edges = sorted(set(edges))
+    _require_connected(ids, edges)
+    return edges
+
+
+def _require_connected(ids: list[int], edges: list[tuple[int, int]]) -> None:
+    if len(ids) == 1:
+        return
+    adj: dict[int, set[int]] = {i: set() for i in ids}
+    for i, j in edges:
+        adj[i].add(j)
+        adj[j].add(i)
+    seen, todo = {ids[0]}, [ids[0]]
+    while todo:
+        for j in adj[todo.pop()] - seen:
+            seen.add(j)
+            todo.append(j)
+    if len(seen) != len(ids):
+        missing = sorted(set(ids) - seen)[:10]
+        raise ScenarioError(f"graph: not connected; robots {missing} cannot reach robot {ids[0]} "
+                            "(the estimator needs a connected graph)")
+
+
+def _faults(raw: Any, ids: set[int], edges: set[tuple[int, int]]) -> list[Fault]:
+    if raw is None:
+        return []
+    if not isinstance(raw, list):
+        raise ScenarioError("faults: expected a list of [[faults]] tables")
+    out = []
+    for n, f in enumerate(raw):
+        where = f"faults[{n}]"
+        if not isinstance(f, dict):
+            raise ScenarioError(f"{where}: expected a table")
+        _check_keys(f, {"kind", "at", "robot", "link", "loss"}, where)
+        kind = f.get("kind")
+        at = _num(f, "at", where, lo=0.0)
+        if kind == "disable":
+            rid = _int(f, "robot", where)
+            if rid not in ids:
+                raise ScenarioError(f"{where}.robot: robot {rid} is not in [[robots]]")
+            out.append(Fault(kind, at, robot=rid))
+        elif kind in ("cut", "restore"):
+            link = f.get("link")
+            if not (isinstance(link, list) and len(link) == 2 and all(isinstance(x, int) for x in link)):
+                raise ScenarioError(f"{where}.link: expected [i, j]")
+            key = (min(link), max(link))
+            if key not in edges:
+                raise ScenarioError(f"{where}.link: {link} is not an edge of the graph")
+            out.append(Fault(kind, at, link=key))
+        elif kind == "loss":
+            out.append(Fault(kind, at, loss=_num(f, "loss", where, lo=0.0, hi=1.0)))
+        else:
+            raise ScenarioError(f"{where}.kind = {kind!r}: expected disable, cut, restore or loss")
+    return sorted(out, key=lambda x: x.at)
+
+
+# ----------------------------------------------------------------------------- top level
+TOP_KEYS = {"name", "duration_s", "metrics", "rates", "vehicle", "gains", "estimator", "trajectory", "graph",
+            "robots", "layout", "faults", "radio", "network"}
+
+
+def from_dict(d: dict, source: str = "<dict>") -> Scenario:
+    if not isinstance(d, dict):
+        raise ScenarioError("scenario must be a TOML table")
+    _check_keys(d, TOP_KEYS, "scenario")
+    name = d.get("name", "swarm")
+    if not isinstance(name, str) or not name.replace("-", "").replace("_", "").isalnum() or len(name) > 64:
+        raise ScenarioError(f"name: {name!r} must be 1-64 characters of letters, digits, '-' and '_'")
+    robots = _robots(d)
+    ids = [r.id for r in robots]
+    edges = _graph(_table(d, "graph"), robots)
+
+    rates = _table(d, "rates")
+    _check_keys(rates, {"control_hz", "reference_hz", "warmup_s"}, "rates")
+    metrics = _table(d, "metrics")
+    _check_keys(metrics, {"window_start_s"}, "metrics")
+
+    v = _table(d, "vehicle")
+    _check_keys(v, {"wheelbase_m", "lookahead_m", "max_speed_mps", "max_steering_rad", "max_steering_rate_radps"},
+                "vehicle")
+    try:
+        vehicle = VehicleParams(
+            wheelbase=_num(v, "wheelbase_m", "vehicle", 0.2, positive=True),
+            lookahead=_num(v, "lookahead_m", "vehicle", 0.05),
+            max_speed=_num(v, "max_speed_mps", "vehicle", 5.0, positive=True),
+            max_steering=_num(v, "max_steering_rad", "vehicle", 1.2, positive=True),
+            max_steering_rate=_num(v, "max_steering_rate_radps", "vehicle", 5.0, positive=True),
+        )
+    except ValueError as exc:
+        raise ScenarioError(str(exc)) from None
+
+    g = _table(d, "gains")
+    _check_keys(g, {"kbar", "kchk"}, "gains")
+    kbar = _floats(g.get("kbar", [2.5, 2.5, 3.0, 0.06, 0.08]), 5, "gains.kbar")
+    if any(k < 0 for k in kbar):
+        raise ScenarioError("gains.kbar: gains must be >= 0")
+    kchk = _num(g, "kchk", "gains", 0.0008, lo=0.0)
+
+    e = _table(d, "estimator")
+    _check_keys(e, {"rho", "c", "beta", "settle_tol", "spread_floor"}, "estimator")
+    try:
+        est = EstimatorParams(
+            rho=_num(e, "rho", "estimator", 79.0, positive=True),
+            c=_num(e, "c", "estimator", 2.0, positive=True),
+            beta=_num(e, "beta", "estimator", 0.5, positive=True, hi=1.0),
+            settle_tol=_num(e, "settle_tol", "estimator", 0.05, positive=True),
+            spread_floor=_num(e, "spread_floor", "estimator", 0.05, positive=True),
+        )
+    except ValueError as exc:
+        raise ScenarioError(str(exc)) from None
+
+    try:
+        traj = trajectory_from_dict(d.get("trajectory", {"kind": "winding_road"}))
+    except TrajectoryError as exc:
+        raise ScenarioError(str(exc)) from None
+
+    r = _table(d, "radio")
+    _check_keys(r, {"loss", "delay_s", "links", "seed"}, "radio")
+    link_loss = []
+    for n, ll in enumerate(r.get("links", [])):
+        where = f"radio.links[{n}]"
+        if not isinstance(ll, dict):
+            raise ScenarioError(f"{where}: expected a table with link = [i, j] and loss")
+        _check_keys(ll, {"link", "loss"}, where)
+        link = ll.get("link")
+        if not (isinstance(link, list) and len(link) == 2 and (min(link), max(link)) in set(edges)):
+            raise ScenarioError(f"{where}.link: expected [i, j], an edge of the graph")
+        link_loss.append((min(link), max(link), _num(ll, "loss", where, lo=0.0, hi=1.0)))
+    radio = Radio(loss=_num(r, "loss", "radio", 0.0, lo=0.0, hi=1.0),
+                  delay_s=_num(r, "delay_s", "radio", 0.0, lo=0.0, hi=5.0),
+                  link_loss=tuple(link_loss), seed=_int(r, "seed", "radio", 1))
+
+    nw = _table(d, "network")
+    _check_keys(nw, {"router", "lease_ms", "neighbour_timeout_s", "state_timeout_s", "hosts"}, "network")
+    router = nw.get("router", "tcp/127.0.0.1:7447")
+    if not isinstance(router, str) or "/" not in router:
+        raise ScenarioError(f"network.router: {router!r} must be a zenoh endpoint like tcp/127.0.0.1:7447")
+    hosts = nw.get("hosts", [])
+    if not isinstance(hosts, list) or not all(isinstance(h, dict) for h in hosts):
+        raise ScenarioError("network.hosts: expected a list of tables")
+    network = Network(router=router, lease_ms=_int(nw, "lease_ms", "network", 1000, lo=100),
+                      neighbour_timeout_s=_num(nw, "neighbour_timeout_s", "network", 0.5, positive=True),
+                      state_timeout_s=_num(nw, "state_timeout_s", "network", 0.25, positive=True),
+                      hosts=tuple(hosts))
+
+    sc = Scenario(
+        name=name, robots=tuple(robots), edges=tuple(edges), trajectory=traj, kbar=kbar, kchk=kchk,
+        vehicle=vehicle, estimator=est,
+        rate_hz=_num(rates, "control_hz", "rates", 50.0, positive=True, hi=2000.0),
+        reference_hz=_num(rates, "reference_hz", "rates", 1000.0, positive=True, hi=100000.0),
+        warmup_s=_num(rates, "warmup_s", "rates", 2.0, lo=0.0),
+        duration_s=_num(d, "duration_s", "scenario", 60.0, positive=True),
+        metric_start_s=_num(metrics, "window_start_s", "metrics", 30.0, lo=0.0),
+        faults=tuple(_faults(d.get("faults"), set(ids), set(edges))),
+        radio=radio, network=network, source=source,
+    )
+    if sc.metric_start_s >= sc.duration_s:
+        raise ScenarioError(f"metrics.window_start_s = {sc.metric_start_s} must be below duration_s = "
+                            f"{sc.duration_s}")
+    return sc
+
+
+def paper() -> Scenario:
+    """The paper's scenario (SPEC.md section 6)."""
+    return from_dict(tomllib.loads(PAPER_TOML), source="built-in paper scenario")
+
+
+def load(path: str | Path | None) -> Scenario:
+    """Load a scenario file; ``None`` or ``"paper"`` gives the built-in paper scenario."""
+    if path is None or str(path) == "paper":
+        return paper()
+    p = Path(path)
+    if not p.is_file():
+        raise ScenarioError(f"scenario file {p} does not exist")
+    try:
+        d = tomllib.loads(p.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{p}: not valid TOML: {exc}") from None
+    try:
+        return from_dict(d, source=str(p))
+    except ScenarioError as exc:
+        raise ScenarioError(f"{p}: {exc}") from None

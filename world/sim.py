@@ -1,0 +1,163 @@
+"""The in-process simulator: every robot of a scenario, vectorised with numpy.
+
+Two modes share one loop and the core's step functions:
+
+- ``reference``: the continuous-time reference. Control and vehicles step at
+  ``reference_hz`` (1 kHz by default) on a perfect network; the estimator runs
+  the paper's law with enough sub-steps to be stable (SPEC.md section 5).
+- ``rate``: what the agent processes do. Everything steps at the communication
+  rate (``control_hz``); the estimator is the networked edge protocol
+  (:class:`~swarmshape.core.edges.SwarmEstimator`), messages take one tick and
+  the radio model loses them at random.
+
+Faults (robot disabled, links cut and restored, loss changes) and robots that
+join late are applied at their mission times.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from swarmshape.core.consensus import laplacian_lambda_max, paper_substeps, shape_estimate
+from swarmshape.core.control import robot_command
+from swarmshape.core.edges import IdealSwarmEstimator, SwarmEstimator
+from swarmshape.core.vehicle import integrate, output
+from swarmshape.metrics import Series
+from swarmshape.scenario import Scenario
+
+MODES = ("reference", "rate")
+
+
+@dataclass
+class SimOptions:
+    mode: str = "reference"
+    rate_hz: float | None = None  # default: scenario's reference_hz or control_hz by mode
+    record_hz: float = 50.0
+    record: bool = True
+    seed: int | None = None
+
+
+@dataclass
+class SimResult:
+    series: Series | None
+    wall_s: float
+    ticks: int
+    rate_hz: float
+    substeps: int
+    saturated_ticks: int
+    estimator_note: str
+
+
+def _edge_index(sc: Scenario) -> tuple[list[int], np.ndarray]:
+    ids = sorted(sc.ids)
+    index = {rid: k for k, rid in enumerate(ids)}
+    edges = np.array([(index[i], index[j]) for i, j in sc.edges], dtype=int).reshape(-1, 2)
+    return ids, edges
+
+
+def simulate(sc: Scenario, opts: SimOptions | None = None,
+             progress: Callable[[float, float], None] | None = None) -> SimResult:
+    """Run a scenario in-process; ``progress(t, duration)`` is called about once per simulated second."""
+    opts = opts or SimOptions()
+    if opts.mode not in MODES:
+        raise ValueError(f"mode {opts.mode!r}: expected one of {MODES}")
+    rate = opts.rate_hz or (sc.reference_hz if opts.mode == "reference" else sc.rate_hz)
+    dt = 1.0 / rate
+    ids, edges = _edge_index(sc)
+    n, E = len(ids), len(edges)
+    index = {rid: k for k, rid in enumerate(ids)}
+    vp, ep = sc.vehicle, sc.estimator
+    timeout_ticks = max(1, int(round(sc.network.neighbour_timeout_s * rate)))
+
+    if opts.mode == "reference":
+        substeps = paper_substeps(ep, dt, laplacian_lambda_max(n, edges))
+        est = IdealSwarmEstimator(n, edges, ep, dt, substeps)
+        note = f"paper law (rho={ep.rho}, c={ep.c}) with {substeps} sub-steps per {dt * 1e3:.3g} ms tick"
+    else:
+        substeps = 1
+        est = SwarmEstimator(n, edges, ep, dt, timeout_ticks)
+        note = (f"networked edge protocol at {rate:g} Hz, slope min(2 rho c dt, {ep.beta}/(1+max deg)), "
+                f"loss {sc.radio.loss:g}")
+    rng = np.random.default_rng(sc.radio.seed if opts.seed is None else opts.seed)
+
+    x = np.array([sc.robot(i).state for i in ids], dtype=float)
+    present = np.array([sc.robot(i).join_at is None for i in ids])
+    join_at = np.array([np.inf if sc.robot(i).join_at is None else sc.robot(i).join_at for i in ids])
+    disabled = np.zeros(n, dtype=bool)
+    link_up = np.ones(E, dtype=bool)
+    edge_pos = {(ids[a], ids[b]): e for e, (a, b) in enumerate(edges)}
+    loss_global = sc.radio.loss
+    link_loss = np.full(E, np.nan)
+    for i, j, p in sc.radio.link_loss:
+        link_loss[edge_pos[(i, j)]] = p
+    settled_once = np.zeros(n, dtype=bool)
+    q_ref = output(x, vp)
+    faults = list(sc.faults)
+    kbar = np.array(sc.kbar)
+
+    start_tick = -int(round(sc.warmup_s * rate))
+    end_tick = int(round(sc.duration_s * rate))
+    record_every = max(1, int(round(rate / opts.record_hz))) if opts.record else 0
+    rec: dict[str, list] = {k: [] for k in ("t", "x", "u", "q", "est", "gamma", "z", "alive", "running",
+                                            "moving", "zeta")}
+    saturated_ticks = 0
+    wall0 = time.perf_counter()
+    next_progress = 1.0
+    for tick in range(start_tick, end_tick + 1):
+        t = tick * dt
+        while faults and faults[0].at <= t + 1e-9:
+            f = faults.pop(0)
+            if f.kind == "disable":
+                disabled[index[f.robot]] = True
+            elif f.kind in ("cut", "restore"):
+                link_up[edge_pos[f.link]] = f.kind == "restore"
+            elif f.kind == "loss":
+                loss_global = f.loss
+        joining = ~present & (join_at <= t + 1e-9)
+        if joining.any():
+            present |= joining
+            q_ref[joining] = output(x[joining], vp)
+        alive = present & ~disabled
+        edge_ok = link_up & alive[edges[:, 0]] & alive[edges[:, 1]] if E else np.zeros(0, dtype=bool)
+
+        q = output(x, vp)
+        if opts.mode == "reference":
+            est.set_active(edge_ok)
+        zeta, zeta_dot = sc.trajectory.evaluate(max(t, 0.0))
+        out = est.step(tick, q)
+        estimate = shape_estimate(out.gamma)
+        settled_once |= alive & (out.disagreement <= ep.settle_tol)
+        deg_ok = out.disagreement < np.inf if n > 1 else np.ones(n, dtype=bool)
+        moving = alive & settled_once & deg_ok & (t >= 0)
+        u, q_ref, _, sat = robot_command(x, q_ref, estimate, zeta, zeta_dot, moving, kbar, sc.kchk,
+                                         ep.spread_floor, vp, dt)
+        saturated_ticks += int(sat.any())
+
+        if record_every and tick >= 0 and tick % record_every == 0:
+            for k, v in (("t", t), ("x", x), ("u", u), ("q", q), ("est", estimate), ("gamma", out.gamma),
+                         ("z", out.z), ("alive", alive), ("running", present), ("moving", moving),
+                         ("zeta", zeta)):
+                rec[k].append(np.array(v, copy=True))
+
+        x = np.where(alive[:, None], integrate(x, u, dt, vp), x)
+        if opts.mode == "rate" and E:
+            loss = np.where(np.isnan(link_loss), loss_global, link_loss)
+            arrived = (edge_ok[:, None] & (rng.random((E, 2)) >= loss[:, None]))
+            est.deliver(arrived)
+        if progress and t >= next_progress:
+            progress(t, sc.duration_s)
+            next_progress += 1.0
+    wall = time.perf_counter() - wall0
+
+    series = None
+    if opts.record:
+        series = Series(ids=ids, t=np.array(rec["t"]), x=np.array(rec["x"]), u=np.array(rec["u"]),
+                        q=np.array(rec["q"]), estimate=np.array(rec["est"]), gamma=np.array(rec["gamma"]),
+                        z=np.array(rec["z"]), alive=np.array(rec["alive"]), running=np.array(rec["running"]),
+                        moving=np.array(rec["moving"]), zeta=np.array(rec["zeta"]),
+                        meta={"mode": opts.mode, "estimator": note})
+    return SimResult(series, wall, end_tick - start_tick + 1, rate, substeps, saturated_ticks, note)
