@@ -13,10 +13,14 @@ Discrete time. A step of length ``dt`` changes an edge by
 largest rate per step, kept) and ``kappa`` the step's slope at zero. The
 paper's own slope is ``2 rho c dt``; whenever that is too steep for stability
 the slope is capped at a Metropolis-Hastings weight ``beta / (1 + max(d_i,
-d_j))``. Since ``tanh(x)/x <= 1`` every edge's effective gain then lies in
-``[0, kappa]``, so the per-step update matrix is symmetric, doubly stochastic
-and nonnegative for ``beta <= 1``: the disagreement can never grow, at any
-rate and any degree, with only the two ends' degrees known locally.
+d_j))``, which needs only the two ends' degrees. Since ``tanh(x)/x <= 1``
+every edge's effective gain lies in ``[0, kappa]``, so the weighted Laplacian
+``W`` of one step has eigenvalues in ``[0, 2 beta d/(1+d)] < [0, 2 beta)``.
+Over a network a robot steps with what it heard one tick ago, ``x(k+1) = x(k)
+- W x(k-1)``, which is stable exactly when the eigenvalues of ``W`` are in
+``[0, 1)``: ``beta <= 0.5`` (the default) is stable by construction at any
+rate and any degree. (Measured on the paper's scenario at 50 Hz: 0.7 still
+converges, 0.8 diverges.)
 """
 
 from __future__ import annotations
@@ -34,7 +38,7 @@ N_CHANNELS = 6
 class EstimatorParams:
     rho: float = 79.0
     c: float = 2.0
-    beta: float = 0.5  # Metropolis cap on the per-step slope; < 1 keeps the self-weight positive
+    beta: float = 0.5  # Metropolis cap on the per-step slope; <= 0.5 is stable with one tick of delay
     settle_tol: float = 0.05  # |gamma_i - gamma_j| (m, m^2) under which a robot counts as settled
     spread_floor: float = 0.05  # m^2, the smallest s1, s2 the controller divides by
 
@@ -59,7 +63,7 @@ def step_slope(params: EstimatorParams, dt: float, deg_i, deg_j) -> np.ndarray:
     return np.minimum(paper, metropolis)
 
 
-def paper_substeps(params: EstimatorParams, dt: float, lambda_max: float, margin: float = 0.5) -> int:
+def paper_substeps(params: EstimatorParams, dt: float, lambda_max: float, margin: float = 1.0) -> int:
     """Sub-steps so that the paper's law stepped explicitly has ``2 rho c h lambda_max <= margin``."""
     return max(1, int(np.ceil(2.0 * params.rho * params.c * dt * lambda_max / margin)))
 
@@ -99,6 +103,27 @@ def shape_estimate(gamma: np.ndarray) -> np.ndarray:
     """``abar = (mu_x, mu_y, theta, s2, s1)`` from a robot's six estimates (unfloored)."""
     th = wrap_axis(0.5 * np.arctan2(gamma[..., 2], gamma[..., 3]))
     return np.stack([gamma[..., 0], gamma[..., 1], th, gamma[..., 5], gamma[..., 4]], axis=-1)
+
+
+class EdgeScatter:
+    """Sums per-edge rows onto robots, ``out[r] = sum of rows of edges whose given end is r``.
+
+    A matrix product with the (dense for small swarms, sparse for large) end-indicator
+    matrix; ``np.add.at`` costs far more per call, and this runs several times a tick.
+    """
+
+    def __init__(self, n: int, ends: np.ndarray):
+        ends = np.asarray(ends, dtype=int)
+        if n <= 64:
+            self._m = np.zeros((n, len(ends)))
+            self._m[ends, np.arange(len(ends))] = 1.0
+        else:
+            from scipy.sparse import csr_matrix
+
+            self._m = csr_matrix((np.ones(len(ends)), (ends, np.arange(len(ends)))), shape=(n, len(ends)))
+
+    def __call__(self, rows: np.ndarray) -> np.ndarray:
+        return np.asarray(self._m @ rows)
 
 
 def laplacian_lambda_max(n: int, edges: np.ndarray) -> float:

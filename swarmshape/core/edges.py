@@ -32,7 +32,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .consensus import N_CHANNELS, EstimatorParams, edge_increment, estimates, step_rate, step_slope
+from .consensus import (
+    N_CHANNELS,
+    EdgeScatter,
+    EstimatorParams,
+    edge_increment,
+    estimates,
+    step_rate,
+    step_slope,
+)
 
 HISTORY_TICKS = 16  # own estimates kept for time pairing; older neighbour samples are not used
 
@@ -173,6 +181,7 @@ class SwarmEstimator:
         self.history = np.zeros((HISTORY_TICKS, n, N_CHANNELS))
         self.history_tick = np.full(HISTORY_TICKS, -1)
         self._sent: dict | None = None
+        self._at_i, self._at_j = EdgeScatter(n, edges[:, 0]), EdgeScatter(n, edges[:, 1])
 
     def step(self, tick: int, q: np.ndarray) -> EstimatorOutput:
         i, j = self.edges[:, 0], self.edges[:, 1]
@@ -184,10 +193,7 @@ class SwarmEstimator:
         self.used_k[lost_owner] = -1
         self.mirror[self.active[:, 1] & ~active[:, 1]] = 0.0
         self.active = active
-        xi_sum = np.zeros((self.n, N_CHANNELS))
-        np.add.at(xi_sum, i[active[:, 0]], self.xi[active[:, 0]])
-        np.add.at(xi_sum, j[active[:, 1]], -self.mirror[active[:, 1]])
-        z, gamma = estimates(q, xi_sum)
+        z, gamma = estimates(q, self.edge_sum())
         slot = tick % HISTORY_TICKS
         self.history[slot] = gamma
         self.history_tick[slot] = tick
@@ -231,11 +237,7 @@ class SwarmEstimator:
 
     def edge_sum(self) -> np.ndarray:
         """Per robot, the sum of edge states it uses now (xi_ij, with its sign)."""
-        i, j = self.edges[:, 0], self.edges[:, 1]
-        out = np.zeros((self.n, N_CHANNELS))
-        np.add.at(out, i[self.active[:, 0]], self.xi[self.active[:, 0]])
-        np.add.at(out, j[self.active[:, 1]], -self.mirror[self.active[:, 1]])
-        return out
+        return (self._at_i(self.xi * self.active[:, :1]) - self._at_j(self.mirror * self.active[:, 1:]))
 
 
 class IdealSwarmEstimator:
@@ -252,6 +254,7 @@ class IdealSwarmEstimator:
         self.substeps = substeps
         self.xi = np.zeros((len(self.edges), N_CHANNELS))
         self.active = np.zeros(len(self.edges), dtype=bool)
+        self._scatter = EdgeScatter(n, self.edges[:, 0]), EdgeScatter(n, self.edges[:, 1])
 
     def set_active(self, active: np.ndarray) -> None:
         """Edges that exist now; an edge that goes loses its state at both ends, one that comes starts at 0."""
@@ -259,11 +262,8 @@ class IdealSwarmEstimator:
         self.active = active.copy()
 
     def edge_sum(self) -> np.ndarray:
-        i, j = self.edges[self.active, 0], self.edges[self.active, 1]
-        out = np.zeros((self.n, N_CHANNELS))
-        np.add.at(out, i, self.xi[self.active])
-        np.add.at(out, j, -self.xi[self.active])
-        return out
+        xi = self.xi * self.active[:, None]
+        return self._scatter[0](xi) - self._scatter[1](xi)
 
     def step(self, tick: int, q: np.ndarray) -> EstimatorOutput:
         i, j = self.edges[self.active, 0], self.edges[self.active, 1]

@@ -1,0 +1,64 @@
+"""What every run leaves in its output folder: summary.json, time series, figures."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .metrics import Series, summarize, write_summary
+from .scenario import Scenario
+
+
+def write_csv(s: Series, out: Path) -> None:
+    """``shape.csv`` (true and desired shape per sample) and ``robots.csv`` (one row per robot and sample)."""
+    a = s.true_shape()
+    names = ("mu_x", "mu_y", "theta", "s2", "s1")
+    with open(out / "shape.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["t", *names, *(f"{n}_desired" for n in names)])
+        for k in range(len(s.t)):
+            w.writerow([f"{s.t[k]:.4f}", *(f"{v:.6g}" for v in a[k]), *(f"{v:.6g}" for v in s.zeta[k])])
+    with open(out / "robots.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["t", "id", "alive", "moving", "x", "y", "heading", "steering", "speed", "steer_rate",
+                    *(f"est_{n}" for n in names)])
+        for k in range(len(s.t)):
+            for r, rid in enumerate(s.ids):
+                if not s.running[k, r]:
+                    continue
+                w.writerow([f"{s.t[k]:.4f}", rid, int(s.alive[k, r]), int(s.moving[k, r]),
+                            *(f"{v:.6g}" for v in s.x[k, r]), *(f"{v:.6g}" for v in s.u[k, r]),
+                            *(f"{v:.6g}" for v in s.estimate[k, r])])
+
+
+def write_outputs(s: Series, sc: Scenario, out: Path, *, rate_hz: float, wall_s: float, figures: bool = True,
+                  title: str = "", extra: dict[str, Any] | None = None) -> dict[str, Any]:
+    out.mkdir(parents=True, exist_ok=True)
+    summary = summarize(s, scenario=sc.name, duration_s=sc.duration_s, rate_hz=rate_hz, wall_s=wall_s,
+                        metric_start_s=sc.metric_start_s, extra=extra)
+    write_summary(summary, out / "summary.json")
+    s.save_npz(out / "series.npz")
+    write_csv(s, out)
+    if figures:
+        from .figures import fault_events, plot_all
+
+        plot_all(s, out, title=title or sc.name, events=fault_events(sc))
+    return summary
+
+
+def format_summary(summary: dict[str, Any]) -> str:
+    """A few human lines for the terminal."""
+    def row(d):
+        return "  ".join(f"{k}={v:.4g}" if isinstance(v, float) and np.isfinite(v) else f"{k}={v}"
+                         for k, v in d.items())
+
+    return "\n".join([
+        f"scenario {summary['scenario']}: {summary['robots']} robots, {summary['duration_s']:g} s at "
+        f"{summary['rate_hz']:g} Hz, wall {summary['wall_s']:.1f} s; alive at end: {summary['alive_at_end']}",
+        f"  tracking RMS (t >= {summary['metric_window_s'][0]:g} s): {row(summary['tracking_rms'])}",
+        f"  estimator max error:      {row(summary['estimator_max_error'])}",
+        f"  invariant max |mean gamma - mean z|: {max(summary['invariant_max_abs'].values()):.3g}",
+    ])

@@ -1,0 +1,176 @@
+"""The consensus estimator: the invariant, discrete-time stability, and the networked protocol."""
+
+import numpy as np
+import pytest
+
+from swarmshape.core.consensus import (
+    EstimatorParams,
+    edge_increment,
+    estimates,
+    laplacian_lambda_max,
+    paper_substeps,
+    shape_estimate,
+    step_rate,
+)
+from swarmshape.core.edges import IdealSwarmEstimator, RobotEstimator, SwarmEstimator
+from swarmshape.core.shape import abstract_shape, shape_error
+from swarmshape.scenario import paper
+
+P = EstimatorParams()
+
+
+def random_connected_graph(n, p, rng):
+    while True:
+        edges = np.array([(i, j) for i in range(n) for j in range(i + 1, n) if rng.random() < p]).reshape(-1, 2)
+        reach, todo = {0}, [0]
+        while todo:
+            k = todo.pop()
+            for a, b in edges:
+                for u, v in ((a, b), (b, a)):
+                    if u == k and v not in reach:
+                        reach.add(v)
+                        todo.append(v)
+        if len(reach) == n:
+            return edges
+
+
+def moving_points(n, t, rng_seed=0):
+    """Points on an elongated, turning, travelling formation: every z_i keeps changing."""
+    rng = np.random.default_rng(rng_seed)
+    base = rng.normal(size=(n, 2)) * [3.0, 1.0]
+    th = 0.3 * t
+    R = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+    return base @ R.T + np.array([t, 2 * np.sin(0.2 * t)])
+
+
+def paper_graph():
+    sc = paper()
+    ids = sorted(sc.ids)
+    return len(ids), np.array([(ids.index(i), ids.index(j)) for i, j in sc.edges])
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_invariant_holds_on_random_graphs_and_after_removals(seed):
+    rng = np.random.default_rng(seed)
+    n = 12
+    edges = random_connected_graph(n, 0.3, rng)
+    est = IdealSwarmEstimator(n, edges, P, dt=1e-3, substeps=paper_substeps(P, 1e-3, laplacian_lambda_max(n, edges)))
+    present = np.ones(n, dtype=bool)
+    active = np.ones(len(edges), dtype=bool)
+    for tick in range(600):
+        if tick == 200:  # a robot goes: both ends of its edges drop them
+            present[3] = False
+        if tick == 400:  # and two links are cut
+            active[:2] = False
+        est.set_active(active & present[edges[:, 0]] & present[edges[:, 1]])
+        out = est.step(tick, moving_points(n, tick * 1e-3, seed))
+        np.testing.assert_allclose(out.gamma[present].sum(0), out.z[present].sum(0), atol=1e-9)
+
+
+def test_estimates_reach_the_true_shape():
+    n, edges = paper_graph()
+    q = moving_points(n, 0.0)
+    est = IdealSwarmEstimator(n, edges, P, dt=1e-3, substeps=2)
+    est.set_active(np.ones(len(edges), dtype=bool))
+    for tick in range(300):
+        out = est.step(tick, q)
+    err = shape_error(shape_estimate(out.gamma), abstract_shape(q)[None])
+    assert np.max(np.abs(err)) < 1e-6
+
+
+@pytest.mark.parametrize("rate_hz", [20, 50, 100])
+def test_discrete_estimator_is_stable_where_the_paper_gains_stepped_naively_diverge(rate_hz):
+    n, edges = paper_graph()
+    dt = 1.0 / rate_hz
+    q = moving_points(n, 0.0)
+    truth = abstract_shape(q)
+    ours = SwarmEstimator(n, edges, P, dt, timeout_ticks=25)
+    naive = IdealSwarmEstimator(n, edges, P, dt, substeps=1)  # the paper's rho, c stepped once per tick
+    naive.set_active(np.ones(len(edges), dtype=bool))
+    everything = np.ones((len(edges), 2), dtype=bool)
+    naive_late = []
+    for tick in range(20 * rate_hz):
+        out = ours.step(tick, q)
+        ours.deliver(everything)
+        gamma_naive = naive.step(tick, q).gamma
+        if tick >= 10 * rate_hz:
+            naive_late.append(np.max(np.abs(gamma_naive[:, :2] - truth[:2])))
+    err = np.abs(shape_error(shape_estimate(out.gamma), truth[None]))
+    assert np.max(err) < 1e-3, f"discrete estimator did not converge at {rate_hz} Hz"
+    assert 2 * P.rho * P.c * dt * laplacian_lambda_max(n, edges) > 2  # outside the explicit-step bound
+    # the paper's law stepped once per tick never settles: tanh bounds each step at 2 rho dt, so the
+    # centre estimates keep jumping by metres (a limit cycle) instead of converging
+    assert min(naive_late) > 0.5, "the paper's gains stepped once per tick should not converge"
+
+
+def run_lossy(estimator_kind, loss, ticks, seed=3):
+    """Mean |sum gamma - sum z| / N over time, for ours or a naive both-ends-step estimator."""
+    n, edges = paper_graph()
+    dt = 0.02
+    rng = np.random.default_rng(seed)
+    E = len(edges)
+    if estimator_kind == "ours":
+        est = SwarmEstimator(n, edges, P, dt, timeout_ticks=25)
+    xi = np.zeros((E, 2, 6))  # naive: each end's own copy (xi_ij at i, xi_ji at j)
+    heard = np.zeros((E, 2, 6))  # naive: what each end last heard of the other's gamma
+    errs = []
+    for tick in range(ticks):
+        q = moving_points(n, tick * dt)
+        if estimator_kind == "ours":
+            out = est.step(tick, q)
+            z, gamma = out.z, out.gamma
+            est.deliver(rng.random((E, 2)) >= loss)
+        else:
+            s = np.zeros((n, 6))
+            np.add.at(s, edges[:, 0], xi[:, 0])
+            np.add.at(s, edges[:, 1], xi[:, 1])
+            z, gamma = estimates(q, s)
+            slope = P.beta / 5.0
+            for end, (me, other) in enumerate(((0, 1), (1, 0))):
+                xi[:, end] += edge_increment(gamma[edges[:, me]], heard[:, end], step_rate(P, dt), slope)
+            got = rng.random((E, 2)) >= loss
+            heard[got[:, 1], 0] = gamma[edges[got[:, 1], 1]]
+            heard[got[:, 0], 1] = gamma[edges[got[:, 0], 0]]
+        errs.append(np.max(np.abs(gamma.sum(0) - z.sum(0))) / n)
+    return np.array(errs)
+
+
+def test_invariant_stays_bounded_under_loss_while_the_naive_update_drifts():
+    ticks = 3000  # 60 s at 50 Hz
+    assert run_lossy("ours", 0.0, ticks).max() < 1e-9  # no loss: exact at every tick
+    ours = run_lossy("ours", 0.2, ticks)
+    naive = run_lossy("naive", 0.2, ticks)
+    first, last = slice(ticks // 10, ticks // 2), slice(ticks // 2, ticks)
+    # ours: a mirror lags by the increments of the ticks its owner's messages were lost, never more.
+    # These points spin (channels change by up to ~10 m^2/s), so a few lost ticks are a few tenths;
+    # what matters is that the error does not grow from the first half of the run to the second.
+    assert ours.max() < 0.5
+    assert ours[last].max() < 1.5 * ours[first].max()
+    # naive: every missed exchange leaves a permanent residue, so the error keeps growing
+    assert naive[last].mean() > 3 * naive[first].mean()
+    assert naive[-1] > 20 * ours.max()
+
+
+def test_per_robot_estimators_over_messages_equal_the_vectorised_one():
+    """The agent's RobotEstimator, wired by message dicts, is the simulator's SwarmEstimator."""
+    n, edges = paper_graph()
+    dt, E = 0.02, len(edges)
+    rng = np.random.default_rng(11)
+    vec = SwarmEstimator(n, edges, P, dt, timeout_ticks=5)
+    robots = [RobotEstimator(r, [int(b) if a == r else int(a) for a, b in edges if r in (a, b)], P, dt, 5)
+              for r in range(n)]
+    for tick in range(400):
+        q = moving_points(n, tick * dt)
+        out = vec.step(tick, q)
+        msgs = [robots[r].step(tick, q[r]).message for r in range(n)]
+        for r in range(n):
+            np.testing.assert_allclose(msgs[r]["gamma"], out.gamma[r], atol=1e-9)
+        arrived = rng.random((E, 2)) >= 0.3
+        if 150 <= tick < 170:
+            arrived[0] = False  # a link outage long enough to time the edge out
+        vec.deliver(arrived)
+        for e, (a, b) in enumerate(edges):
+            for d, (src, dst) in enumerate(((a, b), (b, a))):
+                if arrived[e, d]:
+                    m = msgs[src]
+                    robots[dst].receive(int(src), m["k"], m["gamma"], m["degree"], m["edges"], m["peers"])

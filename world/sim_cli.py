@@ -1,0 +1,60 @@
+"""``swarm sim``: the in-process simulator from the command line."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from swarmshape.report import format_summary, write_outputs
+from swarmshape.scenario import Radio, load
+
+from .sim import MODES, SimOptions, simulate
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("sim", help="simulate a scenario in-process (vectorised reference)",
+                       description="Run a scenario in one process: the continuous-time reference (--mode reference, "
+                                   "paper gains at reference_hz) or what the agent processes do at their "
+                                   "communication rate (--mode rate). Writes summary.json, series.npz, CSVs and "
+                                   "figures to --out.")
+    p.add_argument("scenario", nargs="?", default=None, help="scenario TOML (default: the paper's scenario)")
+    p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument("--mode", choices=MODES, default="reference")
+    p.add_argument("--rate", type=float, default=None, help="step rate in Hz (default: by mode, from the scenario)")
+    p.add_argument("--duration", type=float, default=None, help="override duration_s")
+    p.add_argument("--loss", type=float, default=None, help="override radio.loss (rate mode)")
+    p.add_argument("--seed", type=int, default=None, help="radio random seed")
+    p.add_argument("--no-figures", action="store_true")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    sc = load(args.scenario)
+    if args.duration is not None:
+        if args.duration <= sc.metric_start_s:
+            raise ValueError(f"--duration {args.duration} must exceed the metric window start {sc.metric_start_s}")
+        sc = sc.with_overrides(duration_s=args.duration)
+    if args.loss is not None:
+        if not 0 <= args.loss <= 1:
+            raise ValueError("--loss must be in [0, 1]")
+        sc = sc.with_overrides(radio=Radio(args.loss, sc.radio.delay_s, sc.radio.link_loss, sc.radio.seed))
+    if args.rate is not None and not 0 < args.rate <= 100000:
+        raise ValueError("--rate must be in (0, 100000] Hz")
+
+    def progress(t: float, total: float) -> None:
+        if not args.quiet and (int(t) % 10 == 0):
+            print(f"sim: t = {t:5.1f} / {total:g} s", file=sys.stderr, flush=True)
+
+    res = simulate(sc, SimOptions(mode=args.mode, rate_hz=args.rate, seed=args.seed), progress=progress)
+    summary = write_outputs(res.series, sc, args.out, rate_hz=res.rate_hz, wall_s=res.wall_s,
+                            figures=not args.no_figures, title=f"{sc.name} ({args.mode}, {res.rate_hz:g} Hz)",
+                            extra={"mode": args.mode, "estimator": res.estimator_note,
+                                   "saturated_ticks": res.saturated_ticks})
+    if not args.quiet:
+        print(f"sim: {res.estimator_note}", file=sys.stderr)
+        print(format_summary(summary))
+        print(f"wrote {args.out}/summary.json, series.npz, shape.csv, robots.csv"
+              + ("" if args.no_figures else ", fig1..fig5 PNGs"))
+    return 0
