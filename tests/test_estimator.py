@@ -126,7 +126,7 @@ def run_lossy(estimator_kind, loss, ticks, seed=3):
             np.add.at(s, edges[:, 1], xi[:, 1])
             z, gamma = estimates(q, s)
             slope = P.beta / 5.0
-            for end, (me, other) in enumerate(((0, 1), (1, 0))):
+            for end, me in enumerate((0, 1)):
                 xi[:, end] += edge_increment(gamma[edges[:, me]], heard[:, end], step_rate(P, dt), slope)
             got = rng.random((E, 2)) >= loss
             heard[got[:, 1], 0] = gamma[edges[got[:, 1], 1]]
