@@ -253,7 +253,7 @@ def decode(kind: str, payload: bytes | bytearray | memoryview, *, sender: int | 
     if len(raw) > MAX_PAYLOAD_BYTES:
         raise ProtocolError("oversized", f"{len(raw)} bytes > {MAX_PAYLOAD_BYTES}")
     try:
-        msg = msgpack.unpackb(raw, raw=False, strict_map_key=False, max_buffer_size=MAX_PAYLOAD_BYTES)
+        msg = msgpack.unpackb(raw, raw=False, strict_map_key=False)
     except Exception as exc:  # msgpack raises several unrelated types on garbage
         raise ProtocolError("undecodable", f"{type(exc).__name__}: {exc}") from None
     out = validate(kind, msg)

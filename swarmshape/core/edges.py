@@ -43,23 +43,24 @@ from .consensus import (
 )
 
 HISTORY_TICKS = 16  # own estimates kept for time pairing; older neighbour samples are not used
+NEVER = -(1 << 62)  # "no tick yet": ticks are mission time / dt and are negative during warm-up
 
 
 @dataclass
 class _Link:
     owned: bool
     xi: np.ndarray = field(default_factory=lambda: np.zeros(N_CHANNELS))  # owner's xi_(min,max)
-    heard_tick: int | None = None  # own tick at which the latest message arrived
-    k: int = -1  # the neighbour's tick of that message
+    heard_tick: int = NEVER  # own tick that first uses the latest message
+    k: int = NEVER  # the neighbour's tick of that message
     gamma: np.ndarray = field(default_factory=lambda: np.zeros(N_CHANNELS))
     degree: int = 0
     hears_me: bool = False
-    used_k: int = -1
+    used_k: int = NEVER
     active: bool = False
 
     def reset(self) -> None:
         self.xi = np.zeros(N_CHANNELS)
-        self.used_k = -1
+        self.used_k = NEVER
         self.active = False
 
 
@@ -106,12 +107,12 @@ class RobotEstimator:
         link = self.links.get(j)
         if link is not None:
             link.reset()
-            link.heard_tick = None
-            link.k = -1
+            link.heard_tick = NEVER
+            link.k = NEVER
             link.hears_me = False
 
     def _heard(self, link: _Link, tick: int) -> bool:
-        return link.heard_tick is not None and tick - link.heard_tick <= self.timeout_ticks
+        return link.heard_tick != NEVER and tick - link.heard_tick <= self.timeout_ticks
 
     def step(self, tick: int, q) -> EstimatorOutput:
         self._tick = tick
@@ -171,26 +172,26 @@ class SwarmEstimator:
         E = len(edges)
         self.xi = np.zeros((E, N_CHANNELS))  # owner's value
         self.mirror = np.zeros((E, N_CHANNELS))  # non-owner's copy
-        self.heard_tick = np.full((E, 2), -10**9)
-        self.rx_k = np.full((E, 2), -1)
+        self.heard_tick = np.full((E, 2), NEVER)
+        self.rx_k = np.full((E, 2), NEVER)
         self.rx_gamma = np.zeros((E, 2, N_CHANNELS))
         self.rx_degree = np.zeros((E, 2), dtype=int)
         self.rx_hears = np.zeros((E, 2), dtype=bool)
-        self.used_k = np.full(E, -1)
+        self.used_k = np.full(E, NEVER)
         self.active = np.zeros((E, 2), dtype=bool)  # [:, 0] at the owner, [:, 1] at the other end
         self.history = np.zeros((HISTORY_TICKS, n, N_CHANNELS))
-        self.history_tick = np.full(HISTORY_TICKS, -1)
+        self.history_tick = np.full(HISTORY_TICKS, NEVER)
         self._sent: dict | None = None
         self._at_i, self._at_j = EdgeScatter(n, edges[:, 0]), EdgeScatter(n, edges[:, 1])
 
     def step(self, tick: int, q: np.ndarray) -> EstimatorOutput:
         i, j = self.edges[:, 0], self.edges[:, 1]
-        heard = tick - self.heard_tick <= self.timeout_ticks  # [:,0]: j heard i; [:,1]: i heard j
+        heard = (self.heard_tick != NEVER) & (tick - self.heard_tick <= self.timeout_ticks)  # [:,0]: j heard i
         # the owner i listens on direction 1, the other end j on direction 0
         active = np.stack([heard[:, 1] & self.rx_hears[:, 1], heard[:, 0] & self.rx_hears[:, 0]], axis=1)
         lost_owner = self.active[:, 0] & ~active[:, 0]
         self.xi[lost_owner] = 0.0
-        self.used_k[lost_owner] = -1
+        self.used_k[lost_owner] = NEVER
         self.mirror[self.active[:, 1] & ~active[:, 1]] = 0.0
         self.active = active
         z, gamma = estimates(q, self.edge_sum())
@@ -203,7 +204,7 @@ class SwarmEstimator:
         disagreement = np.zeros(self.n)
         for end, (me, d) in enumerate(((i, 1), (j, 0))):
             k_rx = self.rx_k[:, d]
-            usable = active[:, end] & (self.history_tick[k_rx % HISTORY_TICKS] == k_rx) & (k_rx >= 0)
+            usable = active[:, end] & (k_rx != NEVER) & (self.history_tick[k_rx % HISTORY_TICKS] == k_rx)
             own = self.history[k_rx % HISTORY_TICKS, me]
             diff = np.max(np.abs(own - self.rx_gamma[:, d]), axis=1)
             np.maximum.at(disagreement, me[usable], diff[usable])

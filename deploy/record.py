@@ -1,0 +1,358 @@
+"""``swarm record``: everything on a swarm's keys into one MCAP log that Foxglove opens.
+
+One channel per zenoh key, topic = the key (``swarm/<name>/robot/3/state``, ...), each message
+re-encoded from the msgpack wire format to JSON with a JSON Schema derived from
+``protocol.SCHEMAS``, because Foxglove decodes JSON but not msgpack. Two more channels:
+
+- ``swarm/<name>/alive/*``: liveliness events ``{key, id, alive}`` (PUT = joined, DELETE = gone),
+  including the tokens that already existed when the recorder started;
+- ``recorder/invalid``: one record ``{key, kind, reason, detail, size}`` per sample that failed
+  ``protocol.decode`` (or had no message key of the swarm); the payload itself is not written.
+
+Times: ``log_time`` is the recorder's receive wall time (ns); ``publish_time`` is the message's own
+``t`` (its sender's clock, which is the simulation clock in a simulated run) in ns, or 0 when that
+does not fit an unsigned 64-bit ns count. The MCAP ``sequence`` is the message's ``seq``.
+
+Threads: zenoh callbacks only timestamp and enqueue; every MCAP write happens in the thread that
+calls :func:`record`. Chunks close at ``mcap_log.CHUNK_SIZE`` or every ``FLUSH_EVERY_S``, whichever
+comes first, and are flushed to the OS, so a SIGKILL loses at most the last fraction of a second;
+``mcap_log.read_messages`` and ``mcap_log.recover`` read such a file. Metadata records: ``swarmshape``
+(swarm name, at the start) and ``swarmshape.recorder`` (the final counters, at a clean stop).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import queue
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, NamedTuple
+
+import zenoh
+from mcap.writer import Writer
+
+from deploy.mcap_log import FLUSH_EVERY_S, new_writer
+from swarmshape.protocol import N_CHANNELS, SCHEMA_VERSION, SCHEMAS, DropCounter, Keys, ProtocolError, decode
+from swarmshape.transport import ZenohOptions, options_from_env
+
+INVALID_TOPIC = "recorder/invalid"
+QUEUE_MAX = 50_000  # samples waiting for the writer; beyond this they are dropped and counted
+_POLL_S = 0.1  # how long the writer waits for a sample before checking stop, flush and progress
+
+_ROBOT_KEYS: dict[str, Callable[[Keys, int], str]] = {
+    "state": Keys.state, "cmd": Keys.cmd, "consensus": Keys.consensus,
+    "telemetry": Keys.telemetry, "vehicle": Keys.vehicle_status,
+}
+
+
+def classify(keys: Keys, key: str) -> tuple[str, int | None]:
+    """The message kind a key carries and the robot id in it; raises ProtocolError if it carries none."""
+    fixed = {keys.clock: "clock", keys.radio: "radio", keys.events: "event", keys.mission: "mission"}
+    if key in fixed:
+        return fixed[key], None
+    kind = key.rsplit("/", 1)[-1]
+    if kind in _ROBOT_KEYS:
+        rid = keys.robot_id(key)
+        if key == _ROBOT_KEYS[kind](keys, rid):
+            return kind, rid
+    raise ProtocolError("unknown_key", f"{key!r} is not a message key of swarm {keys.name!r}")
+
+
+# ----------------------------------------------------------------------------- JSON and schemas
+def _field_schema(spec: Any) -> dict[str, Any]:
+    """JSON Schema of one protocol field spec (see protocol.SCHEMAS)."""
+    if isinstance(spec, tuple):  # ("floats", n)
+        return {"type": "array", "items": {"type": "number"}, "minItems": spec[1], "maxItems": spec[1]}
+    ids = {"type": "array", "items": {"type": "integer", "minimum": 0}}
+    return {
+        "float": {"type": "number"},
+        "int": {"type": "integer"},
+        "bool": {"type": "boolean"},
+        "str": {"type": "string"},
+        "map": {"type": "object"},
+        "ids": ids,
+        "pairs": {"type": "array", "items": {**ids, "minItems": 2, "maxItems": 2}},
+        "pairloss": {"type": "array", "items": {"type": "array", "minItems": 3, "maxItems": 3}},
+        "edges": {"type": "object", "additionalProperties": _field_schema(("floats", N_CHANNELS))},
+    }[spec]
+
+
+def json_schema(kind: str) -> dict[str, Any]:
+    """JSON Schema of a recorded message kind: a protocol kind, ``alive`` or ``invalid``."""
+    if kind == "alive":
+        props: dict[str, Any] = {"key": {"type": "string"}, "id": {"type": "integer"},
+                                 "alive": {"type": "boolean"}}
+        required = list(props)
+    elif kind == "invalid":
+        props = {"key": {"type": "string"}, "kind": {"type": "string"}, "reason": {"type": "string"},
+                 "detail": {"type": "string"}, "size": {"type": "integer"}}
+        required = list(props)
+    else:
+        props, required = {}, []
+        for name, spec in SCHEMAS[kind].items():
+            optional = isinstance(spec, str) and spec.endswith("?")
+            props[name] = _field_schema(spec[:-1] if optional else spec)
+            if not optional:
+                required.append(name)
+    return {"title": f"swarmshape.{kind}", "type": "object", "properties": props, "required": required}
+
+
+def jsonable(x: Any) -> Any:
+    """``x`` as plain JSON; only the free-form map fields need it (NaN -> null, bytes -> hex, keys -> str)."""
+    if isinstance(x, dict):
+        return {k if isinstance(k, str) else str(k): jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [jsonable(v) for v in x]
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if x is None or isinstance(x, (str, int, float)):
+        return x
+    if isinstance(x, (bytes, bytearray)):
+        return x.hex()
+    return str(x)  # msgpack extension types
+
+
+# ----------------------------------------------------------------------------- recording
+class _Sample(NamedTuple):
+    log_time: int  # receive wall time, ns
+    key: str
+    kind: zenoh.SampleKind
+    payload: bytes
+    liveliness: bool
+
+
+class _Inbox:
+    """Hands samples from zenoh's callback threads to the writer thread without ever blocking zenoh."""
+
+    def __init__(self) -> None:
+        self.queue: queue.Queue[_Sample] = queue.Queue(QUEUE_MAX)
+        self.dropped = 0
+        self._lock = threading.Lock()
+
+    def on_data(self, sample: zenoh.Sample) -> None:
+        now = time.time_ns()
+        self._put(_Sample(now, str(sample.key_expr), sample.kind, sample.payload.to_bytes(), False))
+
+    def on_alive(self, sample: zenoh.Sample) -> None:
+        self._put(_Sample(time.time_ns(), str(sample.key_expr), sample.kind, b"", True))
+
+    def _put(self, sample: _Sample) -> None:
+        try:
+            self.queue.put_nowait(sample)
+        except queue.Full:
+            with self._lock:
+                self.dropped += 1
+
+
+@dataclass
+class RecordStats:
+    """What a recording saw. ``counts`` is by kind (accepted) and ``kind.reason`` (invalid)."""
+
+    swarm: str
+    counts: DropCounter = field(default_factory=DropCounter)
+    queue_drops: int = 0  # samples lost because the writer fell QUEUE_MAX behind
+    channels: int = 0
+    started_ns: int = 0
+    stopped_ns: int = 0
+
+    @property
+    def written(self) -> int:
+        """Messages written as data, liveliness events included."""
+        return sum(self.counts.accepted.values())
+
+    @property
+    def invalid(self) -> int:
+        return self.counts.total_dropped
+
+    @property
+    def received(self) -> int:
+        return self.written + self.invalid + self.queue_drops
+
+    def metadata(self) -> dict[str, str]:
+        return {
+            "swarm": self.swarm, "written": str(self.written), "invalid": str(self.invalid),
+            "queue_drops": str(self.queue_drops), "channels": str(self.channels),
+            "accepted_by_kind": json.dumps(dict(self.counts.accepted)),
+            "invalid_by_reason": json.dumps(dict(self.counts.dropped)),
+            "last_error": self.counts.last_error,
+            "started_ns": str(self.started_ns), "stopped_ns": str(self.stopped_ns),
+        }
+
+
+class _Sink:
+    """Turns samples into MCAP records: validates, picks or creates the channel, writes JSON."""
+
+    def __init__(self, writer: Writer, keys: Keys, stats: RecordStats):
+        self.writer = writer
+        self.keys = keys
+        self.stats = stats
+        self.alive_topic = f"{keys.prefix}/alive/*"
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, int] = {}
+
+    def write(self, s: _Sample) -> None:
+        if s.liveliness:
+            self._alive(s)
+            return
+        kind = "key"  # the label of a sample whose key names no message kind
+        try:
+            kind, rid = classify(self.keys, s.key)
+            if s.kind != zenoh.SampleKind.PUT:
+                raise ProtocolError("delete", "a DELETE sample carries no message")
+            msg = decode(kind, s.payload, sender=rid)
+        except ProtocolError as err:
+            self._invalid(s, kind, err)
+            return
+        t_ns = msg["t"] * 1e9
+        self._emit(s.key, kind, s.log_time, int(t_ns) if 0 <= t_ns < 2**64 else 0, msg["seq"], msg)
+
+    def _alive(self, s: _Sample) -> None:
+        try:
+            rid = self.keys.robot_id(s.key)
+            if s.key != self.keys.alive(rid):
+                raise ProtocolError("bad_key", f"{s.key!r} is not the liveliness key of robot {rid}")
+        except ProtocolError as err:
+            self._invalid(s, "alive", err)
+            return
+        msg = {"key": s.key, "id": rid, "alive": s.kind == zenoh.SampleKind.PUT}
+        self._emit(self.alive_topic, "alive", s.log_time, s.log_time, 0, msg)
+
+    def _invalid(self, s: _Sample, kind: str, err: ProtocolError) -> None:
+        """Count the sample and note it on INVALID_TOPIC; its payload is not kept."""
+        self.stats.counts.drop(kind, err)
+        info = {"key": s.key, "kind": kind, "reason": err.reason, "detail": str(err), "size": len(s.payload)}
+        self._emit(INVALID_TOPIC, "invalid", s.log_time, s.log_time, 0, info, count=False)
+
+    def _emit(self, topic: str, kind: str, log_time: int, publish_time: int, seq: int, msg: dict[str, Any],
+              count: bool = True) -> None:
+        channel = self._channels.get(topic)
+        if channel is None:
+            channel = self._channels[topic] = self.writer.register_channel(
+                topic, "json", self._schema(kind), {"kind": kind})
+            self.stats.channels = len(self._channels)
+        data = json.dumps(jsonable(msg), separators=(",", ":"), allow_nan=False).encode()
+        self.writer.add_message(channel, log_time, data, publish_time, seq & 0xFFFFFFFF)
+        if count:
+            self.stats.counts.ok(kind)
+
+    def _schema(self, kind: str) -> int:
+        if kind not in self._schemas:
+            self._schemas[kind] = self.writer.register_schema(
+                f"swarmshape.{kind}", "jsonschema", json.dumps(json_schema(kind)).encode())
+        return self._schemas[kind]
+
+
+def record(name: str, out_path: str | os.PathLike[str], options: ZenohOptions, stop: threading.Event,
+           duration: float | None = None, *, on_ready: Callable[[], None] | None = None,
+           on_progress: Callable[[RecordStats], None] | None = None,
+           progress_every: float = 2.0) -> RecordStats:
+    """Record swarm ``name`` into ``out_path`` until ``stop`` is set or ``duration`` seconds pass.
+
+    ``on_ready`` runs once the subscriptions are declared; ``on_progress`` every ``progress_every``
+    seconds. Both run in this thread, which is also the only one that writes the file.
+    """
+    if duration is not None and not duration > 0:
+        raise ValueError(f"record duration must be positive, got {duration}")
+    keys = Keys(name)
+    stats = RecordStats(swarm=name, started_ns=time.time_ns())
+    inbox = _Inbox()
+    with options.open() as session, open(out_path, "wb") as f:
+        writer = new_writer(f, library=f"swarmshape record (wire schema v{SCHEMA_VERSION})")
+        writer.add_metadata("swarmshape", {"swarm": name, "prefix": keys.prefix,
+                                           "schema_version": str(SCHEMA_VERSION)})
+        sink = _Sink(writer, keys, stats)
+        subscribers = [
+            session.liveliness().declare_subscriber(f"{keys.prefix}/alive/*", inbox.on_alive, history=True),
+            session.declare_subscriber(keys.all, inbox.on_data),
+        ]
+        try:
+            if on_ready:
+                on_ready()
+            _drain_until_stopped(inbox, sink, stop, duration, on_progress, progress_every)
+        finally:
+            for sub in subscribers:
+                sub.undeclare()
+            while not inbox.queue.empty():  # what arrived before the undeclare
+                sink.write(inbox.queue.get_nowait())
+            stats.queue_drops = inbox.dropped
+            stats.stopped_ns = time.time_ns()
+            writer.add_metadata("swarmshape.recorder", stats.metadata())
+            writer.finish()
+    return stats
+
+
+def _drain_until_stopped(inbox: _Inbox, sink: _Sink, stop: threading.Event, duration: float | None,
+                         on_progress: Callable[[RecordStats], None] | None, progress_every: float) -> None:
+    """The writer loop: write samples as they come, close a chunk every FLUSH_EVERY_S, report progress."""
+    now = time.monotonic()
+    deadline = None if duration is None else now + duration
+    next_flush, next_progress = now + FLUSH_EVERY_S, now + progress_every
+    while not stop.is_set() and (deadline is None or now < deadline):
+        try:
+            sample = inbox.queue.get(timeout=_POLL_S)
+        except queue.Empty:
+            pass
+        else:
+            sink.write(sample)
+        now = time.monotonic()
+        if now >= next_flush:
+            sink.writer.flush()  # close the chunk and hand it to the OS: what a SIGKILL cannot take
+            next_flush = now + FLUSH_EVERY_S
+        if on_progress and now >= next_progress:
+            sink.stats.queue_drops = inbox.dropped
+            on_progress(sink.stats)
+            next_progress = now + progress_every
+
+
+# ----------------------------------------------------------------------------- command line
+def add_parser(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "record", help="record everything on a swarm's keys into one MCAP file",
+        description="Record every message and liveliness event of a swarm into one MCAP file "
+                    "(JSON with JSON Schemas, readable by Foxglove) until SIGINT/SIGTERM or --duration.")
+    p.add_argument("--name", required=True, help="swarm name (keys under swarm/NAME)")
+    p.add_argument("--out", required=True, metavar="FILE.mcap", help="the log to write (overwritten)")
+    p.add_argument("--connect", action="append", metavar="ENDPOINT",
+                   help="zenoh router to connect to, repeatable (default: $SWARM_ZENOH_CONNECT "
+                        "or tcp/127.0.0.1:7447)")
+    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    p.add_argument("--progress-every", type=float, default=2.0, metavar="S",
+                   help="seconds between progress lines on stderr (default 2)")
+    p.set_defaults(func=_main)
+
+
+def _main(args: argparse.Namespace) -> int:
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    options = ZenohOptions(connect=args.connect) if args.connect else options_from_env()
+    last = [time.monotonic(), 0]
+
+    def progress(stats: RecordStats) -> None:
+        now = time.monotonic()
+        rate = (stats.received - last[1]) / (now - last[0])
+        last[:] = [now, stats.received]
+        _say(f"received={stats.received} written={stats.written} invalid={stats.invalid} "
+             f"dropped={stats.queue_drops} channels={stats.channels} rate={rate:.0f}/s")
+
+    try:
+        stats = record(args.name, args.out, options, stop, args.duration,
+                       on_ready=lambda: _say(f"ready: recording {Keys(args.name).all} to {args.out}"),
+                       on_progress=progress, progress_every=args.progress_every)
+    except zenoh.ZError as exc:
+        _say(f"error: zenoh: {exc}")
+        return 1
+    _say(f"done: {stats.written} messages on {stats.channels} channels, {stats.invalid} invalid, "
+         f"{stats.queue_drops} dropped -> {args.out}")
+    return 0
+
+
+def _say(line: str) -> None:
+    print(f"swarm record: {line}", file=sys.stderr, flush=True)
