@@ -80,9 +80,10 @@ def summarize(s: Series, *, scenario: str, duration_s: float, rate_hz: float, wa
         rms = est_max = np.full(5, np.nan)
     inv = np.full(6, 0.0)
     for k in range(len(s.t)):
-        m = s.running[k] & np.all(np.isfinite(s.gamma[k]), axis=1)
-        if m.any():
-            inv = np.maximum(inv, np.abs(s.gamma[k, m].mean(axis=0) - s.z[k, m].mean(axis=0)))
+        m = s.running[k]
+        if not m.any() or not np.all(np.isfinite(s.gamma[k, m])):
+            continue  # a running robot's sample is missing: the sum over robots is not defined here
+        inv = np.maximum(inv, np.abs(s.gamma[k, m].mean(axis=0) - s.z[k, m].mean(axis=0)))
     alive_end = [i for i, al in zip(s.ids, s.alive[-1], strict=True) if al] if len(s.t) else []
     out = {
         "scenario": scenario,

@@ -72,3 +72,11 @@ def options_from_env(default_router: str = "tcp/127.0.0.1:7447") -> ZenohOptions
     """Client options from ``SWARM_ZENOH_CONNECT`` (comma-separated endpoints) or the default router."""
     eps = [e.strip() for e in os.environ.get("SWARM_ZENOH_CONNECT", default_router).split(",") if e.strip()]
     return ZenohOptions(mode="client", connect=eps)
+
+
+def install_stop_handlers(stop) -> None:
+    """SIGTERM and SIGINT set ``stop`` so a process leaves its ``with session`` block and exits cleanly."""
+    import signal
+
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())

@@ -39,7 +39,7 @@ class EstimatorParams:
     rho: float = 79.0
     c: float = 2.0
     beta: float = 0.5  # Metropolis cap on the per-step slope; <= 0.5 is stable with one tick of delay
-    settle_tol: float = 0.05  # |gamma_i - gamma_j| (m, m^2) under which a robot counts as settled
+    settle_tol: float = 0.05  # see disagreement(): m for the centre, fraction of the spread for the rest
     spread_floor: float = 0.05  # m^2, the smallest s1, s2 the controller divides by
 
     def __post_init__(self) -> None:
@@ -124,6 +124,19 @@ class EdgeScatter:
 
     def __call__(self, rows: np.ndarray) -> np.ndarray:
         return np.asarray(self._m @ rows)
+
+
+def disagreement(own: np.ndarray, other: np.ndarray) -> np.ndarray:
+    """How far two robots' estimates differ, in units the settle tolerance is given in.
+
+    Centre channels in metres; the four moment channels relative to the spread
+    ``s1 + s2`` (own estimate, at least 1 m^2), so one tolerance means the same at
+    start-up (spread 0) and on the road (spread 25 m^2). Shape (...,).
+    """
+    centre = np.max(np.abs(own[..., :2] - other[..., :2]), axis=-1)
+    scale = np.maximum(own[..., 4] + own[..., 5], 1.0)
+    moments = np.max(np.abs(own[..., 2:] - other[..., 2:]), axis=-1) / scale
+    return np.maximum(centre, moments)
 
 
 def laplacian_lambda_max(n: int, edges: np.ndarray) -> float:

@@ -36,6 +36,7 @@ from .consensus import (
     N_CHANNELS,
     EdgeScatter,
     EstimatorParams,
+    disagreement,
     edge_increment,
     estimates,
     step_rate,
@@ -68,7 +69,7 @@ class _Link:
 class EstimatorOutput:
     z: np.ndarray
     gamma: np.ndarray
-    disagreement: float  # largest time-paired |gamma_i - gamma_j| over active edges (inf if none)
+    disagreement: float  # largest time-paired consensus.disagreement over active edges (inf if none)
     degree: int
     message: dict  # the consensus message body (protocol kind "consensus" minus v, t, seq, id)
 
@@ -130,12 +131,12 @@ class RobotEstimator:
         self._history.pop(tick - HISTORY_TICKS, None)
         degree = len(active)
         rate = step_rate(self.params, self.dt)
-        disagreement = np.inf if not active else 0.0
+        worst = np.inf if not active else 0.0
         for _, link in active:
             own = self._history.get(link.k)
             if own is None:
                 continue
-            disagreement = max(disagreement, float(np.max(np.abs(own - link.gamma))))
+            worst = max(worst, float(disagreement(own, link.gamma)))
             if link.owned and link.k > link.used_k:
                 slope = step_slope(self.params, self.dt, degree, link.degree)
                 link.xi = link.xi + edge_increment(own, link.gamma, rate, slope)
@@ -146,9 +147,9 @@ class RobotEstimator:
             "degree": degree,
             "edges": {j: link.xi.tolist() for j, link in active if link.owned},
             "peers": sorted(j for j, link in self.links.items() if self._heard(link, tick)),
-            "settled": bool(disagreement <= self.params.settle_tol),
+            "settled": bool(worst <= self.params.settle_tol),
         }
-        return EstimatorOutput(z, gamma, disagreement, degree, message)
+        return EstimatorOutput(z, gamma, worst, degree, message)
 
     def edge_states(self) -> dict[int, np.ndarray]:
         """``xi_ij`` as this robot uses it, per active neighbour (for tests of the invariant)."""
@@ -201,24 +202,24 @@ class SwarmEstimator:
         degree = np.bincount(i[active[:, 0]], minlength=self.n) + np.bincount(j[active[:, 1]], minlength=self.n)
 
         # time-paired own estimates for each active end that has a usable sample
-        disagreement = np.zeros(self.n)
+        worst = np.zeros(self.n)
         for end, (me, d) in enumerate(((i, 1), (j, 0))):
             k_rx = self.rx_k[:, d]
             usable = active[:, end] & (k_rx != NEVER) & (self.history_tick[k_rx % HISTORY_TICKS] == k_rx)
             own = self.history[k_rx % HISTORY_TICKS, me]
-            diff = np.max(np.abs(own - self.rx_gamma[:, d]), axis=1)
-            np.maximum.at(disagreement, me[usable], diff[usable])
+            diff = disagreement(own, self.rx_gamma[:, d])
+            np.maximum.at(worst, me[usable], diff[usable])
             if end == 0:
                 upd = usable & (k_rx > self.used_k)
                 slope = step_slope(self.params, self.dt, degree[i[upd]], self.rx_degree[upd, 1])
                 self.xi[upd] += edge_increment(own[upd], self.rx_gamma[upd, 1], step_rate(self.params, self.dt),
                                                slope)
                 self.used_k[upd] = k_rx[upd]
-        disagreement[degree == 0] = np.inf
+        worst[degree == 0] = np.inf
         # what each end would send this tick: gamma, degree, owned states, whom it hears
         self._sent = {"tick": tick, "gamma": gamma.copy(), "degree": degree, "xi": self.xi.copy(),
                       "hears": heard.copy()}
-        return EstimatorOutput(z, gamma, disagreement, int(degree.sum()), {})
+        return EstimatorOutput(z, gamma, worst, int(degree.sum()), {})
 
     def deliver(self, arrived: np.ndarray) -> None:
         """Apply this tick's messages that arrived: ``arrived`` (E, 2) by direction."""
@@ -277,9 +278,8 @@ class IdealSwarmEstimator:
             if s:
                 _, gamma = estimates(q, self.edge_sum())
             self.xi[self.active] += edge_increment(gamma[i], gamma[j], rate, slope)
-        diff = np.max(np.abs(out_gamma[i] - out_gamma[j]), axis=1) if len(i) else np.zeros(0)
-        disagreement = np.zeros(self.n)
-        np.maximum.at(disagreement, i, diff)
-        np.maximum.at(disagreement, j, diff)
-        disagreement[degree == 0] = np.inf
-        return EstimatorOutput(z, out_gamma, disagreement, int(degree.sum()), {})
+        worst = np.zeros(self.n)
+        np.maximum.at(worst, i, disagreement(out_gamma[i], out_gamma[j]))
+        np.maximum.at(worst, j, disagreement(out_gamma[j], out_gamma[i]))
+        worst[degree == 0] = np.inf
+        return EstimatorOutput(z, out_gamma, worst, int(degree.sum()), {})

@@ -1,0 +1,123 @@
+"""One robot's controller as a pure step: the agent process wraps it in a clock and zenoh I/O.
+
+Per tick ``k`` (mission time ``t = k dt``): the edge-protocol estimator, the
+swarm controller and the tracking controller of the core, plus the rules that
+decide whether the robot may move at all. A robot moves only when the mission
+has started, its estimate has settled once, it has at least one live edge, its
+vehicle state is fresh and its vehicle reports healthy; otherwise it commands a
+stop (SPEC.md sections 4 and 5).
+"""
+
+from __future__ import annotations
+
+import bisect
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from swarmshape.core.consensus import shape_estimate
+from swarmshape.core.control import robot_command
+from swarmshape.core.edges import RobotEstimator
+from swarmshape.core.vehicle import output
+from swarmshape.scenario import Scenario
+from swarmshape.trajectory import Trajectory
+
+
+@dataclass
+class TickOutput:
+    cmd: dict[str, Any]  # protocol "cmd" body (without v, t, seq, id)
+    consensus: dict[str, Any] | None  # protocol "consensus" body, None when the robot has no position yet
+    telemetry: dict[str, Any] | None
+    mode: str
+
+
+@dataclass
+class MissionPlan:
+    """The trajectory in force and those waiting for their start time (``swarm mission``)."""
+
+    current: Trajectory
+    pending: list[tuple[float, int, Trajectory]] = field(default_factory=list)
+    _n: int = 0
+
+    def add(self, traj: Trajectory) -> None:
+        self._n += 1
+        bisect.insort(self.pending, (traj.start, self._n, traj))
+
+    def at(self, t: float) -> Trajectory:
+        while self.pending and self.pending[0][0] <= t:
+            self.current = self.pending.pop(0)[2]
+        return self.current
+
+
+class RobotController:
+    def __init__(self, sc: Scenario, rid: int):
+        if rid not in sc.ids:
+            raise ValueError(f"robot {rid} is not in scenario {sc.name!r} (robots: {sc.ids})")
+        self.sc, self.rid = sc, rid
+        self.dt = 1.0 / sc.rate_hz
+        self.neighbours = sc.neighbours(rid)
+        timeout_ticks = max(1, int(round(sc.network.neighbour_timeout_s * sc.rate_hz)))
+        self.estimator = RobotEstimator(rid, self.neighbours, sc.estimator, self.dt, timeout_ticks)
+        self.mission = MissionPlan(sc.trajectory)
+        self.kbar = np.array(sc.kbar)
+        self.q_ref: np.ndarray | None = None
+        self.last_x: np.ndarray | None = None
+        self.settled_once = False
+        self.single = len(sc.ids) == 1
+
+    def step(self, k: int, x: np.ndarray | None, vehicle_ok: bool = True) -> TickOutput:
+        """One tick; ``x`` is the fresh vehicle state (X, Y, heading, steering) or None if stale."""
+        t = k * self.dt
+        fresh = x is not None
+        if fresh:
+            self.last_x = np.asarray(x, dtype=float)
+        traj = self.mission.at(max(t, 0.0))
+        zeta, zeta_dot = traj.evaluate(max(t, 0.0))
+        if self.last_x is None:  # never had a position: nothing to estimate with, nothing to say
+            return TickOutput(self.stop_command("no vehicle state"), None, None, "waiting_state")
+        xv = self.last_x
+        q = output(xv, self.sc.vehicle)
+        out = self.estimator.step(k, q)
+        estimate = shape_estimate(out.gamma)
+        settled = out.message["settled"] or self.single
+        self.settled_once |= settled
+        has_edges = out.degree > 0 or self.single
+        if t < 0:
+            mode = "warmup"
+        elif not fresh:
+            mode = "stale_state"
+        elif not vehicle_ok:
+            mode = "vehicle_fault"
+        elif not self.settled_once:
+            mode = "settling"
+        elif not has_edges:
+            mode = "isolated"
+        else:
+            mode = "tracking"
+        moving = mode == "tracking"
+        if self.q_ref is None:
+            self.q_ref = q
+        u, q_ref_next, _, saturated = robot_command(xv, self.q_ref, estimate, zeta, zeta_dot, moving, self.kbar,
+                                                    self.sc.kchk, self.sc.estimator.spread_floor, self.sc.vehicle,
+                                                    self.dt)
+        q_ref_now, self.q_ref = self.q_ref, q_ref_next
+        speed, steer_rate = float(u[0]), float(u[1])
+        cmd = {"speed": speed, "steer_rate": steer_rate, "stop": not moving,
+               "steering": float(np.clip(xv[3] + steer_rate * self.dt, -self.sc.vehicle.max_steering,
+                                         self.sc.vehicle.max_steering)),
+               "reason": mode}
+        telemetry = {
+            "k": k, "estimate": estimate.tolist(), "gamma": out.gamma.tolist(), "z": out.z.tolist(),
+            "q": q.tolist(), "q_ref": np.asarray(q_ref_now).tolist(), "speed": speed, "steer_rate": steer_rate,
+            "heading": float(xv[2]), "steering": float(xv[3]), "mode": mode,
+            "neighbours": sorted(j for j in self.estimator.edge_states()), "mission_t": t,
+            "zeta": zeta.tolist(),
+            "disagreement": float(out.disagreement) if np.isfinite(out.disagreement) else None,
+            "stats": {"saturated": bool(saturated), "degree": out.degree},
+        }
+        return TickOutput(cmd, out.message, telemetry, mode)
+
+    def stop_command(self, reason: str) -> dict[str, Any]:
+        steering = float(self.last_x[3]) if self.last_x is not None else 0.0
+        return {"speed": 0.0, "steer_rate": 0.0, "stop": True, "steering": steering, "reason": reason}

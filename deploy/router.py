@@ -1,0 +1,31 @@
+"""``swarm router``: a zenoh router, one per host; the swarm's processes are its clients."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import threading
+
+from swarmshape.transport import install_stop_handlers, router_options
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("router", help="run a zenoh router (one per host)",
+                       description="A zenoh router with multicast scouting off. Agents, world, bridges and the "
+                                   "recorder on this host connect to it; --connect links it to other hosts' routers.")
+    p.add_argument("--listen", default="tcp/127.0.0.1:7447", help="endpoint to listen on")
+    p.add_argument("--connect", action="append", default=[], help="another router's endpoint (repeatable)")
+    p.add_argument("--lease-ms", type=int, default=1000, help="link lease: how soon a silent peer is declared gone")
+    p.set_defaults(func=main)
+
+
+def main(args: argparse.Namespace) -> int:
+    stop = threading.Event()
+    install_stop_handlers(stop)
+    opts = router_options(args.listen, args.connect)
+    opts.lease_ms = args.lease_ms
+    with opts.open():
+        print(f"router: listening on {args.listen}" + (f", linked to {args.connect}" if args.connect else ""),
+              file=sys.stderr, flush=True)
+        stop.wait()
+    return 0

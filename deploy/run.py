@@ -1,0 +1,379 @@
+"""``swarm run``: the whole swarm as separate OS processes on this host, supervised, recorded.
+
+Start order: a zenoh router, the recorder (waited for until it subscribes),
+one agent per robot (and one bridge per MAVLink robot), then the world, which
+waits for the agents' liveliness tokens before its clock starts. Every
+process logs to ``DIR/logs/<name>.log``. The supervisor prints progress from
+the swarm's own telemetry, reports any process that dies (exit code and last
+log lines), and stops everything on the world's end, on Ctrl-C or on SIGTERM:
+agents and bridges first (so vehicles get a stop command), then the recorder,
+then the router. Finally it turns the MCAP log into ``summary.json``, the time
+series and the figures, exactly as ``swarm sim`` writes them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import zenoh
+
+from swarmshape import protocol
+from swarmshape.protocol import Keys
+from swarmshape.report import format_summary, write_outputs
+from swarmshape.scenario import Radio, Scenario, load
+from swarmshape.transport import ZenohOptions, install_stop_handlers
+
+
+class DeployError(RuntimeError):
+    pass
+
+
+@dataclass
+class Proc:
+    name: str
+    argv: list[str]
+    log: Path
+    critical: bool  # the run cannot go on without it
+    popen: subprocess.Popen | None = None
+    reported: bool = False
+
+    def tail(self, n: int = 8) -> str:
+        try:
+            lines = self.log.read_text(errors="replace").splitlines()
+        except OSError:
+            return "(no log)"
+        return "\n".join("    | " + ln for ln in lines[-n:])
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _endpoint_port(endpoint: str) -> tuple[str, int]:
+    host, _, port = endpoint.split("/", 1)[1].rpartition(":")
+    return host.strip("[]"), int(port)
+
+
+def wait_for_port(endpoint: str, timeout: float) -> bool:
+    host, port = _endpoint_port(endpoint)
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            with socket.create_connection((host, port), timeout=0.5):
+                return True
+        except OSError:
+            time.sleep(0.05)
+    return False
+
+
+def wait_for_line(path: Path, needle: str, timeout: float, proc: subprocess.Popen) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if path.exists() and needle in path.read_text(errors="replace"):
+            return True
+        if proc.poll() is not None:
+            return False
+        time.sleep(0.05)
+    return False
+
+
+@dataclass
+class Progress:
+    """What the supervisor sees of the swarm (from its own zenoh client)."""
+
+    t: float | None = None
+    modes: dict[int, str] = field(default_factory=dict)
+    alive: set[int] = field(default_factory=set)
+    events: list[str] = field(default_factory=list)
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+
+class Deployment:
+    def __init__(self, sc: Scenario, scenario_path: str | None, out: Path, speed: float = 1.0,
+                 port: int | None = None, python: str = sys.executable, quiet: bool = False):
+        self.sc, self.out, self.speed, self.quiet = sc, out, speed, quiet
+        self.port = port or free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.logs = out / "logs"
+        self.mcap = out / "swarm.mcap"
+        self.procs: list[Proc] = []
+        self.python = python
+        self.progress = Progress()
+        self.stop = threading.Event()
+        self.failures: list[str] = []
+        self._scenario_arg = scenario_path
+
+    def _cli(self, *args: str) -> list[str]:
+        return [self.python, "-m", "swarmshape.cli", *args]
+
+    def _spawn(self, name: str, argv: list[str], critical: bool) -> Proc:
+        p = Proc(name, argv, self.logs / f"{name}.log", critical)
+        env = dict(os.environ)
+        env["PYTHONUNBUFFERED"] = "1"
+        with open(p.log, "w") as f:
+            p.popen = subprocess.Popen(argv, stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                       env=env, start_new_session=True)
+        self.procs.append(p)
+        return p
+
+    def say(self, msg: str) -> None:
+        if not self.quiet:
+            print(msg, file=sys.stderr, flush=True)
+
+    # ------------------------------------------------------------------ start
+    def start(self) -> None:
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.logs.mkdir(exist_ok=True)
+        scen = self._scenario_arg or "paper"
+        router = self._spawn("router", self._cli("router", "--listen", self.endpoint,
+                                                 "--lease-ms", str(self.sc.network.lease_ms)), True)
+        if not wait_for_port(self.endpoint, 15.0):
+            raise DeployError(f"zenoh router did not come up on {self.endpoint}:\n{router.tail()}")
+        rec = self._spawn("recorder", self._cli("record", "--name", self.sc.name, "--out", str(self.mcap),
+                                                "--connect", self.endpoint), True)
+        if not wait_for_line(rec.log, "ready", 20.0, rec.popen):
+            raise DeployError(f"recorder did not get ready:\n{rec.tail()}")
+        for r in self.sc.robots:
+            self._spawn(f"agent{r.id}", self._cli("agent", scen, "--id", str(r.id), "--connect", self.endpoint,
+                                                  "--seed", str(self.sc.radio.seed)), False)
+            if r.mavlink is not None:
+                self._spawn(f"bridge{r.id}", self._cli("bridge", "--id", str(r.id), "--mavlink", r.mavlink,
+                                                       "--name", self.sc.name, "--connect", self.endpoint,
+                                                       "--arm"), False)
+        self._spawn("world", self._cli("world", scen, "--connect", self.endpoint, "--speed", str(self.speed)), True)
+        self.say(f"run: {len(self.sc.robots)} agents, world, recorder and router on {self.endpoint}; "
+                 f"logs in {self.logs}")
+
+    # ------------------------------------------------------------------ watch
+    def _watch(self, session: zenoh.Session) -> list:
+        keys = Keys(self.sc.name)
+        pr = self.progress
+
+        def on_clock(sample):
+            try:
+                m = protocol.decode("clock", sample.payload.to_bytes())
+            except protocol.ProtocolError:
+                return
+            with pr.lock:
+                pr.t = m["t"]
+
+        def on_tel(sample):
+            try:
+                rid = keys.robot_id(str(sample.key_expr))
+                m = protocol.decode("telemetry", sample.payload.to_bytes(), sender=rid)
+            except protocol.ProtocolError:
+                return
+            with pr.lock:
+                pr.modes[rid] = m["mode"]
+
+        def on_alive(sample):
+            try:
+                rid = keys.robot_id(str(sample.key_expr))
+            except protocol.ProtocolError:
+                return
+            with pr.lock:
+                (pr.alive.add if sample.kind == zenoh.SampleKind.PUT else pr.alive.discard)(rid)
+
+        def on_event(sample):
+            try:
+                m = protocol.decode("event", sample.payload.to_bytes())
+            except protocol.ProtocolError:
+                return
+            with pr.lock:
+                pr.events.append(f"t = {m['t']:.2f} s: {m['kind']} {m['detail']}")
+
+        return [session.declare_subscriber(keys.clock, on_clock),
+                session.declare_subscriber(f"{keys.prefix}/robot/*/telemetry", on_tel),
+                session.declare_subscriber(keys.events, on_event),
+                session.liveliness().declare_subscriber(f"{keys.prefix}/alive/*", on_alive, history=True)]
+
+    def supervise(self) -> int:
+        """Wait for the world to finish (or a stop), reporting progress and deaths; returns the world's code."""
+        world = next(p for p in self.procs if p.name == "world")
+        zopts = ZenohOptions(mode="client", connect=[self.endpoint])
+        wall0 = time.monotonic()
+        next_report = wall0 + 2.0
+        seen_events = 0
+        with zopts.open() as session:
+            subs = self._watch(session)
+            try:
+                while not self.stop.is_set():
+                    for p in self.procs:
+                        rc = p.popen.poll()
+                        if rc is not None and not p.reported and p is not world:
+                            p.reported = True
+                            msg = f"run: {p.name} exited unexpectedly with code {rc}; last lines:\n{p.tail()}"
+                            self.failures.append(f"{p.name} exited with code {rc}")
+                            self.say(msg)
+                            if p.critical:
+                                raise DeployError(msg)
+                    if world.popen.poll() is not None:
+                        break
+                    with self.progress.lock:
+                        new_events = self.progress.events[seen_events:]
+                        seen_events = len(self.progress.events)
+                    for e in new_events:
+                        self.say(f"run: event {e}")
+                    if time.monotonic() >= next_report:
+                        self._report(wall0)
+                        next_report = time.monotonic() + 5.0
+                    self.stop.wait(0.2)
+            finally:
+                for s in subs:
+                    s.undeclare()
+        return world.popen.returncode if world.popen.poll() is not None else -1
+
+    def _report(self, wall0: float) -> None:
+        pr = self.progress
+        with pr.lock:
+            t = pr.t
+            modes = Counter(pr.modes.values())
+            alive = len(pr.alive)
+        tt = "waiting for agents" if t is None else f"t = {t:6.1f} / {self.sc.duration_s:g} s"
+        self.say(f"run: {tt}  wall {time.monotonic() - wall0:5.1f} s  agents alive {alive}/{len(self.sc.robots)}  "
+                 + "  ".join(f"{k} {v}" for k, v in sorted(modes.items())))
+
+    # ------------------------------------------------------------------ stop
+    def shutdown(self, grace: float = 10.0) -> None:
+        order = [[p for p in self.procs if p.name.startswith(("agent", "bridge", "world"))],
+                 [p for p in self.procs if p.name == "recorder"],
+                 [p for p in self.procs if p.name == "router"]]
+        for group in order:
+            for p in group:
+                if p.popen.poll() is None:
+                    p.popen.send_signal(signal.SIGTERM)
+            deadline = time.monotonic() + grace
+            for p in group:
+                try:
+                    p.popen.wait(max(0.1, deadline - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    self.say(f"run: {p.name} ignored SIGTERM for {grace:g} s; killing it")
+                    p.popen.kill()
+                    p.popen.wait()
+
+    def exit_codes(self) -> dict[str, int | None]:
+        return {p.name: p.popen.returncode for p in self.procs}
+
+
+def run_deployment(sc: Scenario, scenario_path: str | None, out: Path, *, speed: float = 1.0, port: int | None = None,
+                   figures: bool = True, quiet: bool = False, stop: threading.Event | None = None) -> dict:
+    """Run, supervise, stop, summarise; returns the summary dict (also written to ``out/summary.json``)."""
+    from .log_series import series_from_log
+
+    dep = Deployment(sc, scenario_path, out, speed=speed, port=port, quiet=quiet)
+    if stop is not None:
+        dep.stop = stop
+    wall0 = time.monotonic()
+    interrupted = False
+    try:
+        dep.start()
+        code = dep.supervise()
+        interrupted = dep.stop.is_set()
+        if code not in (0, -1):
+            dep.failures.append(f"world exited with code {code}")
+    finally:
+        dep.shutdown()
+    wall = time.monotonic() - wall0
+    if not dep.mcap.exists():
+        raise DeployError(f"no log was written ({dep.mcap}); see {dep.logs}")
+    series, facts = series_from_log(dep.mcap, sc)
+    extra = {"mode": "processes", "speed": speed, "processes": dep.exit_codes(), "failures": dep.failures,
+             "interrupted": interrupted, "log": str(dep.mcap), **facts}
+    summary = write_outputs(series, sc, out, rate_hz=sc.rate_hz, wall_s=wall, figures=figures,
+                            title=f"{sc.name} (processes, {sc.rate_hz:g} Hz)", extra=extra)
+    return summary
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("run", help="run the swarm as real processes (router, recorder, agents, world)",
+                       description="Start a zenoh router, the recorder, one agent process per robot and the world "
+                                   "on this host, supervise them, and write summary.json, the time series and the "
+                                   "figures from the MCAP log.")
+    p.add_argument("scenario", nargs="?", default=None, help="scenario TOML (default: the paper's)")
+    p.add_argument("--out", type=Path, required=True, help="output folder (logs, swarm.mcap, summary, figures)")
+    p.add_argument("--speed", type=float, default=1.0, help="simulated seconds per wall second")
+    p.add_argument("--port", type=int, default=None, help="router port on 127.0.0.1 (default: a free one)")
+    p.add_argument("--duration", type=float, default=None, help="override duration_s")
+    p.add_argument("--loss", type=float, default=None, help="override radio.loss")
+    p.add_argument("--no-figures", action="store_true")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=main)
+
+
+def main(args: argparse.Namespace) -> int:
+    sc = load(args.scenario)
+    scenario_path = args.scenario
+    if args.duration is not None or args.loss is not None:
+        if args.duration is not None:
+            sc = sc.with_overrides(duration_s=args.duration)
+        if args.loss is not None:
+            sc = sc.with_overrides(radio=Radio(args.loss, sc.radio.delay_s, sc.radio.link_loss, sc.radio.seed))
+        scenario_path = str(write_scenario_override(args, sc))
+    if not args.speed > 0:
+        raise ValueError("--speed must be > 0")
+    stop = threading.Event()
+    install_stop_handlers(stop)
+    summary = run_deployment(sc, scenario_path, args.out, speed=args.speed, port=args.port,
+                             figures=not args.no_figures, quiet=args.quiet, stop=stop)
+    print(format_summary(summary))
+    print(f"wrote {args.out}/summary.json, swarm.mcap, series.npz, CSVs" + ("" if args.no_figures else ", figures"))
+    return 1 if summary["failures"] else 0
+
+
+def write_scenario_override(args: argparse.Namespace, sc: Scenario) -> Path:
+    """Agents and world read the scenario from a file: write the overridden one into the output folder."""
+    import tomllib
+
+    from swarmshape.scenario import PAPER_TOML
+
+    base = Path(args.scenario).read_text() if args.scenario else PAPER_TOML
+    d = tomllib.loads(base)
+    if args.duration is not None:
+        d["duration_s"] = args.duration
+    if args.loss is not None:
+        d.setdefault("radio", {})["loss"] = args.loss
+    args.out.mkdir(parents=True, exist_ok=True)
+    path = args.out / "scenario.toml"
+    path.write_text(dump_toml(d))
+    load(path)  # the file must say what we meant
+    return path
+
+
+def dump_toml(d: dict, prefix: str = "") -> str:
+    """A small TOML writer for scenario tables (scalars, lists, tables, arrays of tables)."""
+    def val(v):
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, str):
+            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        if isinstance(v, list):
+            return "[" + ", ".join(val(x) for x in v) + "]"
+        return repr(v)
+
+    lines, tables, arrays = [], [], []
+    for k, v in d.items():
+        if isinstance(v, dict):
+            tables.append((k, v))
+        elif isinstance(v, list) and v and all(isinstance(x, dict) for x in v):
+            arrays.append((k, v))
+        else:
+            lines.append(f"{k} = {val(v)}")
+    out = "\n".join(lines) + ("\n" if lines else "")
+    for k, v in tables:
+        out += f"\n[{prefix}{k}]\n" + dump_toml(v, f"{prefix}{k}.")
+    for k, v in arrays:
+        for item in v:
+            out += f"\n[[{prefix}{k}]]\n" + dump_toml(item, f"{prefix}{k}.")
+    return out

@@ -1,0 +1,231 @@
+"""``swarm world``: the simulated vehicles, the radio model and the simulation clock, as one process.
+
+It integrates each simulated vehicle from its agent's latest command (limits
+applied; a vehicle whose command is stale stops, as a real one would),
+publishes every vehicle's state and the clock, and executes the scenario's
+faults: a disabled robot stops and the radio cuts all its links; links are cut
+and restored; loss changes. The radio model goes out on its own key and every
+agent applies it on receive. Robots with a ``mavlink`` connection are not
+simulated here: their bridge publishes their state.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import threading
+import time
+from dataclasses import dataclass, replace
+
+import numpy as np
+import zenoh
+
+from swarmshape import protocol
+from swarmshape.core.vehicle import integrate, saturate
+from swarmshape.protocol import DropCounter, Keys, ProtocolError
+from swarmshape.radio import RadioModel
+from swarmshape.scenario import Scenario, load
+from swarmshape.transport import ZenohOptions, install_stop_handlers
+
+
+@dataclass
+class WorldStats:
+    steps: int = 0
+    late_steps: int = 0
+    stale_commands: int = 0
+
+
+class World:
+    def __init__(self, sc: Scenario, zopts: ZenohOptions, speed: float = 1.0, physics_hz: float | None = None,
+                 cmd_timeout_s: float = 0.25):
+        if not speed > 0:
+            raise ValueError("--speed must be > 0")
+        self.sc, self.zopts, self.speed = sc, zopts, speed
+        self.keys = Keys(sc.name)
+        self.physics_hz = physics_hz or 2.0 * sc.rate_hz
+        self.cmd_timeout_s = cmd_timeout_s
+        self.sim_ids = [r.id for r in sc.robots if r.mavlink is None]
+        self.x = {r.id: np.array(r.state, dtype=float) for r in sc.robots if r.mavlink is None}
+        self.speed_now = {rid: 0.0 for rid in self.sim_ids}
+        self._cmd: dict[int, tuple[dict, float]] = {}
+        self._lock = threading.Lock()
+        self.counter = DropCounter()
+        self.alive_tokens: set[int] = set()
+        self._alive_cv = threading.Condition()
+        self.stats = WorldStats()
+        self.radio = RadioModel(loss=sc.radio.loss, delay_s=sc.radio.delay_s,
+                                link_loss={(i, j): p for i, j, p in sc.radio.link_loss})
+        self.t = -sc.warmup_s
+
+    def _on_cmd(self, rid: int):
+        def cb(sample: zenoh.Sample) -> None:
+            try:
+                m = protocol.decode("cmd", sample.payload.to_bytes(), sender=rid)
+            except ProtocolError as exc:
+                self.counter.drop("cmd", exc)
+                return
+            except Exception as exc:  # noqa: BLE001 - nothing a peer sends may kill the world
+                self.counter.drop("cmd", ProtocolError("handler_error", str(exc)))
+                return
+            self.counter.ok("cmd")
+            with self._lock:
+                self._cmd[rid] = (m, self.t)
+        return cb
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        try:
+            rid = self.keys.robot_id(str(sample.key_expr))
+        except ProtocolError as exc:
+            self.counter.drop("alive", exc)
+            return
+        with self._alive_cv:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self.alive_tokens.add(rid)
+            else:
+                self.alive_tokens.discard(rid)
+            self._alive_cv.notify_all()
+
+    def wait_for_agents(self, ids: list[int], timeout: float, stop: threading.Event) -> list[int]:
+        """Wait until the agents of ``ids`` hold their liveliness tokens; returns those still missing."""
+        deadline = time.monotonic() + timeout
+        with self._alive_cv:
+            while not stop.is_set():
+                missing = sorted(set(ids) - self.alive_tokens)
+                left = deadline - time.monotonic()
+                if not missing or left <= 0:
+                    return missing
+                self._alive_cv.wait(min(left, 0.5))
+        return sorted(set(ids) - self.alive_tokens)
+
+    def _apply_faults(self, faults: list, pub_events, seq: list[int]) -> bool:
+        changed = False
+        while faults and faults[0].at <= self.t + 1e-9:
+            f = faults.pop(0)
+            r = self.radio
+            if f.kind == "disable":
+                self.radio = replace(r, disabled=r.disabled | {f.robot})
+                detail = {"robot": f.robot}
+            elif f.kind == "cut":
+                self.radio = replace(r, cut=r.cut | {f.link})
+                detail = {"link": list(f.link)}
+            elif f.kind == "restore":
+                self.radio = replace(r, cut=r.cut - {f.link})
+                detail = {"link": list(f.link)}
+            else:
+                self.radio = replace(r, loss=f.loss)
+                detail = {"loss": f.loss}
+            seq[0] += 1
+            pub_events.put(protocol.encode("event", {"t": self.t, "seq": seq[0], "kind": f.kind, "detail": detail}))
+            print(f"world: t = {self.t:6.2f} s: {f.kind} {detail}", file=sys.stderr, flush=True)
+            changed = True
+        return changed
+
+    def run(self, stop: threading.Event, wait_agents_s: float = 30.0) -> WorldStats:
+        sc = self.sc
+        dt = 1.0 / self.physics_hz
+        faults = list(sc.faults)
+        with self.zopts.open() as session:
+            subs = [session.declare_subscriber(self.keys.cmd(rid), self._on_cmd(rid)) for rid in self.sim_ids]
+            subs.append(session.liveliness().declare_subscriber(f"{self.keys.prefix}/alive/*", self._on_alive,
+                                                                history=True))
+            pubs = {rid: session.declare_publisher(self.keys.state(rid)) for rid in self.sim_ids}
+            pub_clock = session.declare_publisher(self.keys.clock)
+            pub_radio = session.declare_publisher(self.keys.radio)
+            pub_events = session.declare_publisher(self.keys.events)
+            seq = [0]
+            try:
+                starters = [r.id for r in sc.robots if r.join_at is None]
+                missing = self.wait_for_agents(starters, wait_agents_s, stop)
+                if missing:
+                    print(f"world: agents {missing} not up after {wait_agents_s:g} s; starting without them",
+                          file=sys.stderr, flush=True)
+                print(f"world: {len(self.sim_ids)} simulated vehicles, physics {self.physics_hz:g} Hz, "
+                      f"speed x{self.speed:g}, t = {self.t:g} .. {sc.duration_s:g} s", file=sys.stderr, flush=True)
+                wall0, t0 = time.monotonic(), self.t
+                last_radio = -1e9
+                steps_total = int(round((sc.duration_s - t0) / dt))
+                publish_every = max(1, int(round(self.physics_hz / sc.rate_hz)))
+                for step in range(steps_total + 1):
+                    if stop.is_set():
+                        break
+                    self.t = t0 + step * dt
+                    changed = self._apply_faults(faults, pub_events, seq)
+                    if changed or self.t - last_radio >= 1.0:
+                        seq[0] += 1
+                        pub_radio.put(protocol.encode("radio", {"t": self.t, "seq": seq[0],
+                                                                **self.radio.to_message()}))
+                        last_radio = self.t
+                    if step % publish_every == 0:  # state and clock at the control rate, physics finer
+                        self._publish_states(pubs, seq)
+                        seq[0] += 1
+                        pub_clock.put(protocol.encode("clock", {"t": self.t, "seq": seq[0], "speed": self.speed}))
+                    self._integrate(dt)
+                    self.stats.steps += 1
+                    wait = wall0 + (step + 1) * dt / self.speed - time.monotonic()
+                    if wait > 0:
+                        stop.wait(wait)
+                    elif wait < -dt / self.speed:
+                        self.stats.late_steps += 1
+                seq[0] += 1
+                pub_events.put(protocol.encode("event", {"t": self.t, "seq": seq[0], "kind": "end", "detail": {}}))
+            finally:
+                for s in subs:
+                    s.undeclare()
+        return self.stats
+
+    def _present(self, rid: int) -> bool:
+        j = self.sc.robot(rid).join_at
+        return j is None or self.t >= j - 1e-9
+
+    def _publish_states(self, pubs, seq: list[int]) -> None:
+        for rid in self.sim_ids:
+            if not self._present(rid):
+                continue
+            x = self.x[rid]
+            seq[0] += 1
+            pubs[rid].put(protocol.encode("state", {
+                "id": rid, "t": self.t, "seq": seq[0], "x": float(x[0]), "y": float(x[1]), "heading": float(x[2]),
+                "steering": float(x[3]), "speed": self.speed_now[rid], "source": "world"}))
+
+    def _integrate(self, dt: float) -> None:
+        vp = self.sc.vehicle
+        with self._lock:
+            cmds = dict(self._cmd)
+        for rid in self.sim_ids:
+            if not self._present(rid):
+                continue
+            u = np.zeros(2)
+            c = cmds.get(rid)
+            if rid in self.radio.disabled:
+                pass  # a failed robot stands where it stopped
+            elif c is None or self.t - c[1] > self.cmd_timeout_s:
+                self.stats.stale_commands += c is not None
+            elif not c[0]["stop"]:
+                u = np.array([c[0]["speed"], c[0]["steer_rate"]])
+            u, _ = saturate(u, self.x[rid], dt, vp)
+            self.speed_now[rid] = float(u[0])
+            self.x[rid] = integrate(self.x[rid], u, dt, vp)
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("world", help="run the simulated vehicles, radio model and clock",
+                       description="Simulated vehicles and radio for a scenario; publishes the simulation clock "
+                                   "the agents tick on.")
+    p.add_argument("scenario", nargs="?", default=None, help="scenario TOML (default: the paper's)")
+    p.add_argument("--connect", default=None, help="zenoh router endpoint (default: the scenario's network.router)")
+    p.add_argument("--speed", type=float, default=1.0, help="simulated seconds per wall second")
+    p.add_argument("--physics-hz", type=float, default=None, help="integration rate (default: 2 x control rate)")
+    p.add_argument("--wait-agents", type=float, default=30.0, help="seconds to wait for the agents' tokens")
+    p.set_defaults(func=main)
+
+
+def main(args: argparse.Namespace) -> int:
+    sc = load(args.scenario)
+    zopts = ZenohOptions(mode="client", connect=[args.connect or sc.network.router], lease_ms=sc.network.lease_ms)
+    stop = threading.Event()
+    install_stop_handlers(stop)
+    world = World(sc, zopts, speed=args.speed, physics_hz=args.physics_hz)
+    stats = world.run(stop, wait_agents_s=args.wait_agents)
+    print(f"world: done at t = {world.t:.2f} s; {stats.steps} steps, {stats.late_steps} late, "
+          f"commands {dict(world.counter.accepted)}, dropped {dict(world.counter.dropped)}", file=sys.stderr)
+    return 0
