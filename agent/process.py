@@ -6,13 +6,20 @@ simulation or wall clock (deadline-based: tick ``k`` runs at mission time
 (validation, the radio model, liveliness), and the publishers. It subscribes
 to its own vehicle's keys, the swarm-wide mission/clock/radio keys and, of
 other robots, only its graph neighbours' consensus keys and liveliness tokens.
+
+Received samples wait in zenoh ring channels and are drained at the start of
+each tick, in the loop's own thread: no callback thread per subscription
+contending for the interpreter (measured: that contention made agents miss
+ticks on a loaded 2-core machine), and no locks around the controller. Ring,
+not FIFO: a full FIFO channel blocks zenoh's receive path, so one slow agent
+would stop hearing even its clock. Only the simulation clock arrives by
+callback, since it is what wakes the loop.
 """
 
 from __future__ import annotations
 
 import argparse
 import math
-import queue
 import sys
 import threading
 import time
@@ -34,6 +41,8 @@ from swarmshape.transport import ZenohOptions, install_stop_handlers
 
 from .robot import RobotController
 
+FIFO_DEPTH = 256  # samples a subscription holds between two ticks (oldest dropped beyond): many ticks' worth
+
 
 @dataclass
 class LoopStats:
@@ -44,11 +53,17 @@ class LoopStats:
     compute_ms_max: float = 0.0
     published: int = 0
 
+    _cached: dict[str, float] = field(default_factory=dict)
+
     def window(self) -> dict[str, float]:
+        """Jitter percentiles over the last 500 ticks, recomputed every 50 ticks (it is not free)."""
+        if self._cached and self.ticks % 50:
+            return self._cached
         j = np.array(self.jitter_ms[-500:]) if self.jitter_ms else np.zeros(1)
-        return {"jitter_p50_ms": float(np.percentile(j, 50)), "jitter_p99_ms": float(np.percentile(j, 99)),
+        self._cached = {"jitter_p50_ms": float(np.percentile(j, 50)), "jitter_p99_ms": float(np.percentile(j, 99)),
                 "jitter_max_ms": float(j.max()), "overruns": self.overruns, "skipped": self.skipped,
                 "compute_max_ms": self.compute_ms_max}
+        return self._cached
 
 
 class Agent:
@@ -65,73 +80,77 @@ class Agent:
         self.declared_keys: list[str] = []
         self._state: tuple[dict, float] | None = None  # latest state and its arrival (mission time)
         self._vehicle_ok = True
-        self._events: queue.SimpleQueue = queue.SimpleQueue()  # (kind, payload) for the tick loop
-        self._lock = threading.Lock()
         self.seq = 0
 
     # ------------------------------------------------------------------ receive path (zenoh threads)
-    def _guard(self, kind: str, handler):
-        def callback(sample: zenoh.Sample) -> None:
-            try:
-                handler(sample)
-            except ProtocolError as exc:
-                self.counter.drop(kind, exc)
-            except Exception as exc:  # never let a peer's message kill a zenoh thread
-                self.counter.drop(kind, ProtocolError("handler_error", f"{type(exc).__name__}: {exc}"))
-        return callback
+    def _handle(self, kind: str, handler, sample: zenoh.Sample, now: float) -> None:
+        try:
+            handler(sample, now)
+        except ProtocolError as exc:
+            self.counter.drop(kind, exc)
+        except Exception as exc:  # never let a peer's message stop the loop
+            self.counter.drop(kind, ProtocolError("handler_error", f"{type(exc).__name__}: {exc}"))
 
     def _now(self) -> float:
         t = self.clock.now()
         return -math.inf if t is None else t
 
-    def _on_state(self, sample: zenoh.Sample) -> None:
+    def _on_state(self, sample: zenoh.Sample, now: float) -> None:
         m = protocol.decode("state", sample.payload.to_bytes(), sender=self.rid)
         self.counter.ok("state")
-        with self._lock:
-            self._state = (m, self._now())
+        self._state = (m, now)
 
-    def _on_vehicle(self, sample: zenoh.Sample) -> None:
+    def _on_vehicle(self, sample: zenoh.Sample, now: float) -> None:
         m = protocol.decode("vehicle", sample.payload.to_bytes(), sender=self.rid)
         self.counter.ok("vehicle")
         self._vehicle_ok = m["heartbeat_ok"]
 
     def _on_consensus(self, j: int):
-        def handler(sample: zenoh.Sample) -> None:
+        def handler(sample: zenoh.Sample, now: float) -> None:
             m = protocol.decode("consensus", sample.payload.to_bytes(), sender=j)
             self.counter.ok("consensus")
-            self.radio.offer(j, self._now(), m)
+            self.radio.offer(j, now, m)
         return handler
 
-    def _on_alive(self, sample: zenoh.Sample) -> None:
+    def _on_alive(self, sample: zenoh.Sample, now: float) -> None:
         j = self.keys.robot_id(str(sample.key_expr))
         if sample.kind == zenoh.SampleKind.DELETE and j in self.neighbours:
-            self._events.put(("forget", j))
+            self.controller.estimator.forget(j)
 
-    def _on_mission(self, sample: zenoh.Sample) -> None:
+    def _on_mission(self, sample: zenoh.Sample, now: float) -> None:
         m = protocol.decode("mission", sample.payload.to_bytes())
         try:
             traj = trajectory_from_dict(m["trajectory"], where="mission.trajectory")
         except TrajectoryError as exc:
             raise ProtocolError("bad_mission", str(exc)) from None
         self.counter.ok("mission")
-        self._events.put(("mission", traj))
+        self.controller.mission.add(traj)
 
-    def _on_radio(self, sample: zenoh.Sample) -> None:
+    def _on_radio(self, sample: zenoh.Sample, now: float) -> None:
         m = protocol.decode("radio", sample.payload.to_bytes())
         self.counter.ok("radio")
         self.radio.set_model(RadioModel.from_message(m))
 
     def _on_clock(self, sample: zenoh.Sample) -> None:
-        m = protocol.decode("clock", sample.payload.to_bytes())
+        """The one callback: it runs in a zenoh thread and wakes the loop."""
+        try:
+            m = protocol.decode("clock", sample.payload.to_bytes())
+        except ProtocolError as exc:
+            self.counter.drop("clock", exc)
+            return
         assert isinstance(self.clock, SimClock)
         self.clock.update(m["t"], m["speed"])
 
     # ------------------------------------------------------------------ the loop
     def _subscribe(self, session: zenoh.Session) -> list:
+        """Declare every subscription; returns [(subscriber, kind, handler)] for the tick-time drain."""
         subs = []
 
+        def fifo():
+            return zenoh.handlers.RingChannel(FIFO_DEPTH)
+
         def sub(key: str, kind: str, handler) -> None:
-            subs.append(session.declare_subscriber(key, self._guard(kind, handler)))
+            subs.append((session.declare_subscriber(key, fifo()), kind, handler))
             self.declared_keys.append(key)
 
         sub(self.keys.state(self.rid), "state", self._on_state)
@@ -139,13 +158,24 @@ class Agent:
         sub(self.keys.mission, "mission", self._on_mission)
         sub(self.keys.radio, "radio", self._on_radio)
         if isinstance(self.clock, SimClock):
-            sub(self.keys.clock, "clock", self._on_clock)
+            subs.append((session.declare_subscriber(self.keys.clock, self._on_clock), "clock", None))
+            self.declared_keys.append(self.keys.clock)
         for j in self.neighbours:
             sub(self.keys.consensus(j), "consensus", self._on_consensus(j))
-            subs.append(session.liveliness().declare_subscriber(self.keys.alive(j), self._guard("alive", self._on_alive),
-                                                                history=True))
+            live = session.liveliness().declare_subscriber(self.keys.alive(j), fifo(), history=True)
+            subs.append((live, "alive", self._on_alive))
             self.declared_keys.append(self.keys.alive(j))
         return subs
+
+    def _drain(self, subs: list, now: float) -> None:
+        for subscriber, kind, handler in subs:
+            if handler is None:
+                continue
+            for _ in range(FIFO_DEPTH):
+                sample = subscriber.try_recv()
+                if sample is None:
+                    break
+                self._handle(kind, handler, sample, now)
 
     def _publish(self, pub: zenoh.Publisher, kind: str, body: dict[str, Any], t: float) -> None:
         self.seq += 1
@@ -179,32 +209,33 @@ class Agent:
                         continue
                     last_clock_wall = time.monotonic()
                     now = self.clock.now()
-                    late = now - k * dt
-                    if late >= dt:  # missed whole ticks: run the latest one, count the rest
+                    if now - k * dt >= dt:  # missed whole ticks: run the latest one, count the rest
                         k_now = math.floor(now / dt + 1e-9)
                         self.stats.overruns += 1
                         self.stats.skipped += k_now - k
                         k = k_now
-                        late = now - k * dt
                     t = k * dt
                     if join_at is not None and t < join_at:
+                        self._drain(subs, t)
                         k += 1
                         continue
                     if token is None:
                         token = session.liveliness().declare_token(self.keys.alive(self.rid))
                     c0 = time.perf_counter()
+                    self._drain(subs, t)
                     out = self._tick(k, t)
                     self.stats.compute_ms_max = max(self.stats.compute_ms_max, (time.perf_counter() - c0) * 1e3)
                     self.stats.ticks += 1
-                    self.stats.jitter_ms.append(late * 1e3 / max(getattr(self.clock, "speed", 1.0), 1e-9))
+                    self.stats.jitter_ms.append(self.clock.lateness(t) * 1e3)
                     del self.stats.jitter_ms[:-1000]
                     self._publish(pub_cmd, "cmd", out.cmd, t)
                     if out.consensus is not None:
                         self._publish(pub_cons, "consensus", out.consensus, t)
                     if out.telemetry is not None:
                         tel = out.telemetry
-                        tel["stats"] = {**tel["stats"], **self.stats.window(), "rx": sum(self.counter.accepted.values()),
-                                        "dropped": self.counter.total_dropped, "radio_lost": self.radio.lost}
+                        tel["stats"] = {**tel["stats"], **self.stats.window(), "radio_lost": self.radio.lost,
+                                        "rx": sum(self.counter.accepted.values()),
+                                        "dropped": self.counter.total_dropped}
                         self._publish(pub_tel, "telemetry", tel, t)
                     if on_tick:
                         on_tick(k, out)
@@ -215,25 +246,15 @@ class Agent:
                 self._publish(pub_cmd, "cmd", stop_body, t_end if math.isfinite(t_end) else 0.0)
                 if token is not None:
                     token.undeclare()
-                for s in subs:
+                for s, _, _ in subs:
                     s.undeclare()
         return self.stats
 
     def _tick(self, k: int, t: float):
         est = self.controller.estimator
-        while True:
-            try:
-                kind, payload = self._events.get_nowait()
-            except queue.Empty:
-                break
-            if kind == "forget":
-                est.forget(payload)
-            elif kind == "mission":
-                self.controller.mission.add(payload)
         for m in self.radio.due(t):
             est.receive(m["id"], m["k"], m["gamma"], m["degree"], m["edges"], m["peers"])
-        with self._lock:
-            state = self._state
+        state = self._state
         x = None
         if state is not None and t - state[1] <= self.sc.network.state_timeout_s:
             m = state[0]

@@ -14,6 +14,7 @@ series and the figures, exactly as ``swarm sim`` writes them.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import signal
 import socket
@@ -22,6 +23,7 @@ import sys
 import threading
 import time
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -94,10 +96,23 @@ class Progress:
     """What the supervisor sees of the swarm (from its own zenoh client)."""
 
     t: float | None = None
+    first: tuple[float, float] | None = None  # (mission time, wall time) of the first clock seen
+    last: tuple[float, float] | None = None
     modes: dict[int, str] = field(default_factory=dict)
     alive: set[int] = field(default_factory=set)
     events: list[str] = field(default_factory=list)
-    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def saw_clock(self, t: float) -> None:
+        self.t = t
+        self.last = (t, time.monotonic())
+        if self.first is None:
+            self.first = self.last
+
+    def achieved_speed(self) -> float | None:
+        """Simulated seconds per wall second over the run, as the supervisor saw the clock."""
+        if self.first is None or self.last is None or self.last[1] - self.first[1] < 1.0:
+            return None
+        return round((self.last[0] - self.first[0]) / (self.last[1] - self.first[1]), 3)
 
 
 class Deployment:
@@ -158,46 +173,40 @@ class Deployment:
 
     # ------------------------------------------------------------------ watch
     def _watch(self, session: zenoh.Session) -> list:
+        """Subscriptions for progress, as ring channels drained by the supervisor loop (no callback threads)."""
+        keys = Keys(self.sc.name)
+
+        def fifo():
+            return zenoh.handlers.RingChannel(4096)
+
+        return [session.declare_subscriber(keys.clock, fifo()),
+                session.declare_subscriber(f"{keys.prefix}/robot/*/telemetry", fifo()),
+                session.declare_subscriber(keys.events, fifo()),
+                session.liveliness().declare_subscriber(f"{keys.prefix}/alive/*", fifo(), history=True)]
+
+    def _drain(self, subs: list) -> list[str]:
+        """Fold what arrived into the progress view; returns new event lines."""
         keys = Keys(self.sc.name)
         pr = self.progress
-
-        def on_clock(sample):
-            try:
-                m = protocol.decode("clock", sample.payload.to_bytes())
-            except protocol.ProtocolError:
-                return
-            with pr.lock:
-                pr.t = m["t"]
-
-        def on_tel(sample):
-            try:
-                rid = keys.robot_id(str(sample.key_expr))
-                m = protocol.decode("telemetry", sample.payload.to_bytes(), sender=rid)
-            except protocol.ProtocolError:
-                return
-            with pr.lock:
-                pr.modes[rid] = m["mode"]
-
-        def on_alive(sample):
-            try:
-                rid = keys.robot_id(str(sample.key_expr))
-            except protocol.ProtocolError:
-                return
-            with pr.lock:
-                (pr.alive.add if sample.kind == zenoh.SampleKind.PUT else pr.alive.discard)(rid)
-
-        def on_event(sample):
-            try:
-                m = protocol.decode("event", sample.payload.to_bytes())
-            except protocol.ProtocolError:
-                return
-            with pr.lock:
-                pr.events.append(f"t = {m['t']:.2f} s: {m['kind']} {m['detail']}")
-
-        return [session.declare_subscriber(keys.clock, on_clock),
-                session.declare_subscriber(f"{keys.prefix}/robot/*/telemetry", on_tel),
-                session.declare_subscriber(keys.events, on_event),
-                session.liveliness().declare_subscriber(f"{keys.prefix}/alive/*", on_alive, history=True)]
+        clock, tel, events, alive = subs
+        new_events = []
+        while (s := clock.try_recv()) is not None:
+            with contextlib.suppress(protocol.ProtocolError):
+                pr.saw_clock(protocol.decode("clock", s.payload.to_bytes())["t"])
+        while (s := tel.try_recv()) is not None:
+            with contextlib.suppress(protocol.ProtocolError):
+                rid = keys.robot_id(str(s.key_expr))
+                pr.modes[rid] = protocol.decode("telemetry", s.payload.to_bytes(), sender=rid)["mode"]
+        while (s := events.try_recv()) is not None:
+            with contextlib.suppress(protocol.ProtocolError):
+                m = protocol.decode("event", s.payload.to_bytes())
+                new_events.append(f"t = {m['t']:.2f} s: {m['kind']} {m['detail']}")
+        while (s := alive.try_recv()) is not None:
+            with contextlib.suppress(protocol.ProtocolError):
+                rid = keys.robot_id(str(s.key_expr))
+                (pr.alive.add if s.kind == zenoh.SampleKind.PUT else pr.alive.discard)(rid)
+        pr.events.extend(new_events)
+        return new_events
 
     def supervise(self) -> int:
         """Wait for the world to finish (or a stop), reporting progress and deaths; returns the world's code."""
@@ -205,7 +214,6 @@ class Deployment:
         zopts = ZenohOptions(mode="client", connect=[self.endpoint])
         wall0 = time.monotonic()
         next_report = wall0 + 2.0
-        seen_events = 0
         with zopts.open() as session:
             subs = self._watch(session)
             try:
@@ -221,10 +229,7 @@ class Deployment:
                                 raise DeployError(msg)
                     if world.popen.poll() is not None:
                         break
-                    with self.progress.lock:
-                        new_events = self.progress.events[seen_events:]
-                        seen_events = len(self.progress.events)
-                    for e in new_events:
+                    for e in self._drain(subs):
                         self.say(f"run: event {e}")
                     if time.monotonic() >= next_report:
                         self._report(wall0)
@@ -237,10 +242,7 @@ class Deployment:
 
     def _report(self, wall0: float) -> None:
         pr = self.progress
-        with pr.lock:
-            t = pr.t
-            modes = Counter(pr.modes.values())
-            alive = len(pr.alive)
+        t, modes, alive = pr.t, Counter(pr.modes.values()), len(pr.alive)
         tt = "waiting for agents" if t is None else f"t = {t:6.1f} / {self.sc.duration_s:g} s"
         self.say(f"run: {tt}  wall {time.monotonic() - wall0:5.1f} s  agents alive {alive}/{len(self.sc.robots)}  "
                  + "  ".join(f"{k} {v}" for k, v in sorted(modes.items())))
@@ -268,8 +270,13 @@ class Deployment:
 
 
 def run_deployment(sc: Scenario, scenario_path: str | None, out: Path, *, speed: float = 1.0, port: int | None = None,
-                   figures: bool = True, quiet: bool = False, stop: threading.Event | None = None) -> dict:
-    """Run, supervise, stop, summarise; returns the summary dict (also written to ``out/summary.json``)."""
+                   figures: bool = True, quiet: bool = False, stop: threading.Event | None = None,
+                   during: Callable[[Deployment], None] | None = None) -> dict:
+    """Run, supervise, stop, summarise; returns the summary dict (also written to ``out/summary.json``).
+
+    ``during(dep)``, if given, runs in a thread once everything is started (tests use it to inject
+    faults into a live run: kill an agent, publish garbage).
+    """
     from .log_series import series_from_log
 
     dep = Deployment(sc, scenario_path, out, speed=speed, port=port, quiet=quiet)
@@ -279,6 +286,8 @@ def run_deployment(sc: Scenario, scenario_path: str | None, out: Path, *, speed:
     interrupted = False
     try:
         dep.start()
+        if during is not None:
+            threading.Thread(target=during, args=(dep,), daemon=True).start()
         code = dep.supervise()
         interrupted = dep.stop.is_set()
         if code not in (0, -1):
@@ -289,7 +298,8 @@ def run_deployment(sc: Scenario, scenario_path: str | None, out: Path, *, speed:
     if not dep.mcap.exists():
         raise DeployError(f"no log was written ({dep.mcap}); see {dep.logs}")
     series, facts = series_from_log(dep.mcap, sc)
-    extra = {"mode": "processes", "speed": speed, "processes": dep.exit_codes(), "failures": dep.failures,
+    extra = {"mode": "processes", "speed": speed, "achieved_speed": dep.progress.achieved_speed(),
+             "processes": dep.exit_codes(), "failures": dep.failures,
              "interrupted": interrupted, "log": str(dep.mcap), **facts}
     summary = write_outputs(series, sc, out, rate_hz=sc.rate_hz, wall_s=wall, figures=figures,
                             title=f"{sc.name} (processes, {sc.rate_hz:g} Hz)", extra=extra)

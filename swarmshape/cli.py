@@ -11,33 +11,37 @@ import argparse
 import importlib
 import sys
 
-# module path of each subcommand's add_parser, in the order shown by --help
-SUBCOMMANDS = [
-    "world.sim_cli",
-    "deploy.run",
-    "agent.process",
-    "world.process",
-    "deploy.record",
-    "deploy.mission",
-    "deploy.router",
-    "bridge.cli",
-    "deploy.plot",
-    "world.bench",
-]
+# subcommand -> module with its add_parser, in the order shown by --help. Only the module of the command
+# being run is imported, so the nine agent processes of a run do not each import matplotlib and pymavlink.
+SUBCOMMANDS = {
+    "sim": "world.sim_cli",
+    "run": "deploy.run",
+    "agent": "agent.process",
+    "world": "world.process",
+    "record": "deploy.record",
+    "mission": "deploy.mission",
+    "router": "deploy.router",
+    "bridge": "bridge.cli",
+    "rover-emulator": "bridge.cli",
+    "plot": "deploy.plot",
+    "bench": "world.bench",
+}
 
 
 class UsageError(Exception):
     """A mistake in what the user asked for: printed without a traceback, exit code 2."""
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The parser; with ``command`` given, only that subcommand's module is imported."""
     parser = argparse.ArgumentParser(
         prog="swarm",
         description="Leaderless swarm formation control (swarmshape).",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
-    for mod in SUBCOMMANDS:
+    modules = [SUBCOMMANDS[command]] if command in SUBCOMMANDS else list(dict.fromkeys(SUBCOMMANDS.values()))
+    for mod in modules:
         try:
             module = importlib.import_module(mod)
         except ModuleNotFoundError as exc:
@@ -49,7 +53,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else argv
+    parser = build_parser(argv[0] if argv else None)
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)

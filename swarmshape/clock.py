@@ -19,6 +19,10 @@ class Clock:
         """Block until mission time ``t`` (True) or until ``stop`` or ``timeout`` wall seconds (False)."""
         raise NotImplementedError
 
+    def lateness(self, t: float) -> float:
+        """Wall seconds since mission time ``t`` came: a loop's tick jitter."""
+        raise NotImplementedError
+
 
 class WallClock(Clock):
     """Mission time = wall time - ``epoch`` (Unix seconds); processes share the epoch (NTP/GPS-synced hosts)."""
@@ -38,12 +42,16 @@ class WallClock(Clock):
             return False
         return not stop.is_set()
 
+    def lateness(self, t: float) -> float:
+        return self.now() - t
+
 
 class SimClock(Clock):
     """Mission time from the world's clock samples; ``update`` is called from the clock subscriber."""
 
     def __init__(self) -> None:
         self._t: float | None = None
+        self._arrived = 0.0  # monotonic wall time of the latest sample
         self._cv = threading.Condition()
         self.speed = 1.0
 
@@ -51,6 +59,7 @@ class SimClock(Clock):
         with self._cv:
             if self._t is None or t > self._t:
                 self._t = t
+                self._arrived = time.monotonic()
                 self.speed = speed
                 self._cv.notify_all()
 
@@ -66,3 +75,9 @@ class SimClock(Clock):
                     return False
                 self._cv.wait(min(left, 0.05))
         return not stop.is_set()
+
+    def lateness(self, t: float) -> float:
+        """Since the latest clock sample arrived (the one that released tick ``t``, unless the loop fell behind)."""
+        with self._cv:
+            behind = 0.0 if self._t is None else max(self._t - t, 0.0) / max(self.speed, 1e-9)
+            return time.monotonic() - self._arrived + behind

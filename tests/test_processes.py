@@ -1,0 +1,254 @@
+"""The swarm as real OS processes over real zenoh sessions: convergence, faults, joins, garbage, the log.
+
+Each run here is a real deployment (router, recorder, world and one agent
+process per robot on loopback, ports picked free). A module-scoped run carries
+several faults at once, so the suite pays for process start-up only a few times.
+"""
+
+import threading
+import time
+
+import msgpack
+import numpy as np
+import pytest
+
+from agent.process import Agent
+from deploy.log_series import series_from_log
+from deploy.mcap_log import load_log
+from deploy.run import dump_toml, free_port, run_deployment
+from swarmshape import protocol
+from swarmshape.clock import SimClock
+from swarmshape.core.shape import abstract_shape, shape_error
+from swarmshape.protocol import Keys
+from swarmshape.scenario import load
+from swarmshape.transport import ZenohOptions
+
+pytestmark = pytest.mark.slow
+
+
+def small_scenario(tmp_path, name, **over):
+    """Six robots on a 2 x 3 grid, a ring-plus-diagonals graph, a slow straight line."""
+    d = {
+        "name": name,
+        "duration_s": over.pop("duration_s", 16.0),
+        "metrics": {"window_start_s": over.pop("window_start_s", 10.0)},
+        "rates": {"control_hz": 50.0, "warmup_s": 2.0},
+        "gains": {"kbar": [2.5, 2.5, 3.0, 0.5, 0.5], "kchk": 0.0008},
+        "trajectory": {"kind": "line", "origin": [2.25, 0.75], "heading": 0.0, "speed": 0.4, "s2": 0.7, "s1": 2.0},
+        "graph": {"edges": [[1, 2], [2, 3], [3, 6], [6, 5], [5, 4], [4, 1], [2, 5], [1, 5], [3, 5]]},
+        "robots": [{"id": i + 1, "state": [1.5 * (i % 3), 1.5 * (i // 3), 0.0, 0.0]} for i in range(6)],
+        **({"radio": over.pop("radio")} if "radio" in over else {}),
+        "network": {"neighbour_timeout_s": 0.5},
+    }
+    for rid, at in over.pop("join", {}).items():
+        d["robots"][rid - 1]["join_at"] = at
+    d.update(over)
+    path = tmp_path / f"{name}.toml"
+    path.write_text(dump_toml(d))
+    return load(path), str(path)
+
+
+def wait_sim_time(dep, t, timeout=60.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if dep.progress.t is not None and dep.progress.t >= t:
+            return True
+        time.sleep(0.02)
+    raise TimeoutError(f"simulation did not reach t = {t}")
+
+
+def shape_errors_at(series, t0, t1):
+    """Max |centre error| of the true shape vs zeta and of every alive estimate vs the truth, in [t0, t1]."""
+    a = series.true_shape()
+    w = (series.t >= t0) & (series.t <= t1)
+    track = np.abs(shape_error(series.zeta[w], a[w]))
+    est = np.abs(shape_error(series.estimate[w], a[w][:, None, :]))
+    est = np.where(series.alive[w][..., None], est, np.nan)
+    return np.nanmax(track, axis=0), np.nanmax(est.reshape(-1, 5), axis=0)
+
+
+# ----------------------------------------------------------------------------- the big run
+GARBAGE = [
+    ("consensus", 2, b"\xc1\xc1 not msgpack"),
+    ("consensus", 2, msgpack.packb({"v": 1, "id": 5, "t": 0.0, "seq": 1})),  # id does not match the key
+    ("consensus", 4, msgpack.packb({"v": 99, "id": 4})),  # unknown schema version
+    ("state", 1, msgpack.packb({"v": 1, "id": 1, "t": 0.0, "seq": 1, "x": float("nan"), "y": 0.0,
+                                "heading": 0.0, "steering": 0.0})),
+    ("mission", None, msgpack.packb({"v": 1, "t": 0.0, "seq": 1, "trajectory": {"kind": "teleport"}})),
+    ("consensus", 2, b"\x00" * (protocol.MAX_PAYLOAD_BYTES + 10)),
+]
+
+
+@pytest.fixture(scope="module")
+def faulty_run(tmp_path_factory):
+    """Robot 6 joins at t = 4 s; garbage on the swarm's keys from t = 1 to 3 s; agent 3 SIGKILLed at t = 9 s."""
+    tmp = tmp_path_factory.mktemp("faulty")
+    sc, path = small_scenario(tmp, "faulty", duration_s=16.0, window_start_s=12.0, join={6: 4.0})
+    assert sc.robot(6).join_at == 4.0
+    facts = {}
+
+    def during(dep):
+        keys = Keys(sc.name)
+        with ZenohOptions(connect=[dep.endpoint]).open() as session:
+            wait_sim_time(dep, 1.0)
+            for _ in range(20):
+                for kind, rid, payload in GARBAGE:
+                    key = keys.mission if rid is None else getattr(keys, kind)(rid)
+                    session.put(key, payload)
+                time.sleep(0.05)
+            facts["garbage_sent"] = 20 * len(GARBAGE)
+        wait_sim_time(dep, 9.0)
+        victim = next(p for p in dep.procs if p.name == "agent3")
+        victim.popen.kill()
+        facts["killed_at"] = dep.progress.t
+
+    summary = run_deployment(sc, path, tmp / "out", speed=1.0, figures=False, quiet=True, during=during)
+    series, _ = series_from_log(tmp / "out" / "swarm.mcap", sc)
+    return {"sc": sc, "summary": summary, "series": series, "facts": facts, "out": tmp / "out",
+            "log": load_log(tmp / "out" / "swarm.mcap")}
+
+
+def test_swarm_of_processes_converges_and_tracks(faulty_run):
+    s = faulty_run["series"]
+    track, est = shape_errors_at(s, 6.0, 8.5)  # settled, robot 6 in, before the kill
+    assert track[0] < 0.15 and track[1] < 0.15, f"centre tracking error {track[:2]}"
+    assert est[0] < 0.25 and est[1] < 0.25, f"estimate centre error {est[:2]}"
+
+
+def test_late_agent_joins_and_the_swarm_converges_including_it(faulty_run):
+    s, log = faulty_run["series"], faulty_run["log"]
+    keys = Keys(faulty_run["sc"].name)
+    tel6 = log.messages[keys.telemetry(6)]
+    assert min(m["mission_t"] for m in tel6) >= 4.0 - 1e-6, "robot 6 must not act before it joins"
+    # its neighbours take it in, and it is part of the shape the swarm tracks
+    tel5 = [m for m in log.messages[keys.telemetry(5)] if 6.0 <= m["mission_t"] <= 8.5]
+    assert tel5 and all(6 in m["neighbours"] for m in tel5)
+    r6 = s.ids.index(6)
+    w = (s.t >= 6.0) & (s.t <= 8.5)
+    assert s.alive[w, r6].all()
+    est6 = s.estimate[w, r6]
+    truth = s.true_shape()[w]
+    assert np.max(np.abs(est6[:, :2] - truth[:, :2])) < 0.25
+
+
+def test_killed_agent_is_dropped_by_its_neighbours_and_the_rest_reconverge(faulty_run):
+    log, s = faulty_run["log"], faulty_run["series"]
+    keys = Keys(faulty_run["sc"].name)
+    killed_at = faulty_run["facts"]["killed_at"]
+    for j in (2, 5, 6):  # robot 3's neighbours
+        after = [m for m in log.messages[keys.telemetry(j)] if m["mission_t"] > killed_at + 1.0]
+        assert after and all(3 not in m["neighbours"] for m in after), f"robot {j} kept its edge to 3"
+    assert "agent3 exited with code -9" in faulty_run["summary"]["failures"]
+    # the shape of the five that remain, against their own estimates, at the end of the run
+    r3 = s.ids.index(3)
+    assert not s.running[-1, r3]
+    q_end = s.q[-1][s.alive[-1]]
+    truth = abstract_shape(q_end)
+    est_end = s.estimate[-1][s.alive[-1]]
+    assert np.max(np.abs(est_end[:, :2] - truth[:2])) < 0.3
+    track, _ = shape_errors_at(s, 14.0, 16.0)
+    assert track[0] < 0.3 and track[1] < 0.3
+
+
+def test_malformed_messages_are_counted_and_dropped(faulty_run):
+    log = faulty_run["log"]
+    keys = Keys(faulty_run["sc"].name)
+    last = {j: log.messages[keys.telemetry(j)][-1]["stats"] for j in (1, 2, 4, 5)}
+    # agents 1 and 5 listen to 2's and 4's consensus keys and 1 to its own state: they saw the garbage
+    assert last[1]["dropped"] >= 20 * 3, last[1]
+    assert last[5]["dropped"] >= 20 * 3, last[5]
+    # every agent survived it (only the one we killed is reported), and the recorder logged it as invalid
+    assert faulty_run["summary"]["failures"] == ["agent3 exited with code -9"]
+    assert len(log.messages.get("recorder/invalid", [])) >= faulty_run["facts"]["garbage_sent"] // 2
+
+
+def test_mcap_log_holds_every_channel_and_decodes(faulty_run):
+    log, sc = faulty_run["log"], faulty_run["sc"]
+    keys = Keys(sc.name)
+    assert log.complete
+    for rid in sc.ids:
+        for key in (keys.state(rid), keys.cmd(rid), keys.consensus(rid), keys.telemetry(rid)):
+            assert log.messages.get(key), f"no messages on {key}"
+    for key in (keys.clock, keys.radio, keys.events, f"{keys.prefix}/alive/*"):
+        assert log.messages.get(key), f"no messages on {key}"
+    tel = log.messages[keys.telemetry(1)][-1]
+    assert set(protocol.SCHEMAS["telemetry"]) - {"disagreement"} <= set(tel)
+
+
+def test_agent_subscribes_only_to_its_neighbours(tmp_path):
+    """An agent's declared keys name no robot it is not linked to, and a non-neighbour's traffic never reaches it."""
+    sc, _ = small_scenario(tmp_path, "subs")
+    from swarmshape.transport import router_options
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    with router_options(ep).open():
+        agent = Agent(sc, 4, ZenohOptions(connect=[ep]), SimClock())
+        stop = threading.Event()
+        th = threading.Thread(target=agent.run, args=(stop,), daemon=True)
+        th.start()
+        try:
+            deadline = time.monotonic() + 10
+            while len(agent.declared_keys) < 5 and time.monotonic() < deadline:
+                time.sleep(0.02)
+            keys = Keys(sc.name)
+            robots_named = {keys.robot_id(k) for k in agent.declared_keys if "/robot/" in k or "/alive/" in k}
+            assert robots_named == {4, *sc.neighbours(4)} == {1, 4, 5}
+            with ZenohOptions(connect=[ep]).open() as s:
+                s.put(keys.consensus(3), b"garbage from a robot 4 is not linked to")
+                s.put(keys.consensus(5), b"garbage from a neighbour")
+                deadline = time.monotonic() + 5
+                n = 0
+                while agent.stats.ticks < 5 and time.monotonic() < deadline:  # drive its clock: it drains per tick
+                    n += 1
+                    s.put(keys.clock, protocol.encode("clock", {"t": -1.0 + 0.02 * n, "seq": n, "speed": 1.0}))
+                    time.sleep(0.02)
+            assert agent.counter.dropped.get("consensus.undecodable") == 1  # only the neighbour's reached it
+        finally:
+            stop.set()
+            th.join(10)
+        assert not th.is_alive()
+
+
+# ----------------------------------------------------------------------------- loss and speed
+@pytest.fixture(scope="module")
+def lossy_runs(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("lossy")
+    out = {}
+    for speed in (1.0, 2.5):
+        sc, path = small_scenario(tmp, f"lossy{int(speed * 10)}", duration_s=20.0, window_start_s=8.0,
+                                  radio={"loss": 0.2, "seed": 3})
+        t0 = time.monotonic()
+        summary = run_deployment(sc, path, tmp / f"out{speed}", speed=speed, figures=False, quiet=True)
+        series, _ = series_from_log(tmp / f"out{speed}" / "swarm.mcap", sc)
+        out[speed] = {"summary": summary, "series": series, "wall": time.monotonic() - t0}
+    return out
+
+
+def invariant_by_tick(s):
+    out = np.full(len(s.t), np.nan)
+    for k in range(len(s.t)):
+        m = s.running[k]
+        if m.any() and np.all(np.isfinite(s.gamma[k, m])):
+            out[k] = np.max(np.abs(s.gamma[k, m].mean(0) - s.z[k, m].mean(0)))
+    return out
+
+
+def test_twenty_percent_loss_still_tracks_and_the_invariant_stays_bounded(lossy_runs):
+    run = lossy_runs[1.0]
+    summary, s = run["summary"], run["series"]
+    assert summary["tracking_rms"]["mu_x"] < 0.15 and summary["tracking_rms"]["mu_y"] < 0.15
+    inv = invariant_by_tick(s)
+    assert max(summary["invariant_max_abs"].values()) < 0.5
+    first, second = inv[(s.t > 1) & (s.t <= 10)], inv[s.t > 10]
+    # a lost message delays one mirror by a tick; it never accumulates: the second half is no worse
+    assert np.nanmax(second) < 2.0 * np.nanmax(first) + 0.02
+
+
+def test_speed_up_finishes_proportionally_faster_with_the_same_outcome(lossy_runs):
+    slow, fast = lossy_runs[1.0], lossy_runs[2.5]
+    s_slow, s_fast = slow["summary"]["achieved_speed"], fast["summary"]["achieved_speed"]
+    assert 0.85 < s_slow < 1.1, s_slow
+    assert 2.0 < s_fast < 2.7, s_fast
+    for k in ("mu_x", "mu_y"):
+        assert fast["summary"]["tracking_rms"][k] < 0.15
+        assert abs(fast["summary"]["tracking_rms"][k] - slow["summary"]["tracking_rms"][k]) < 0.08
