@@ -1,0 +1,71 @@
+"""The paper's scenario in the in-process simulator: the continuous-time reference and the 50 Hz version."""
+
+import numpy as np
+import pytest
+
+from swarmshape.core.shape import S1, S2, shape_error
+from swarmshape.metrics import summarize
+from swarmshape.scenario import paper
+from world.sim import SimOptions, simulate
+
+
+@pytest.fixture(scope="module")
+def runs():
+    sc = paper()
+    out = {}
+    for mode in ("reference", "rate"):
+        res = simulate(sc, SimOptions(mode=mode))
+        out[mode] = (res, summarize(res.series, scenario=sc.name, duration_s=sc.duration_s, rate_hz=res.rate_hz,
+                                    wall_s=res.wall_s, metric_start_s=sc.metric_start_s))
+    return out
+
+
+def window_error(series, t0, t1):
+    a = series.true_shape()
+    w = (series.t >= t0) & (series.t <= t1)
+    return np.abs(shape_error(series.zeta[w], a[w])), a[w], series.zeta[w]
+
+
+def test_reference_tracks_the_road(runs):
+    res, summary = runs["reference"]
+    rms = summary["tracking_rms"]
+    assert rms["mu_x"] < 0.01 and rms["mu_y"] < 0.01  # measured 0.3 mm, 0.2 mm
+    assert rms["theta"] < 0.01  # measured 1e-4 rad
+    est = summary["estimator_max_error"]
+    assert est["mu_x"] < 0.02 and est["mu_y"] < 0.02 and est["theta"] < 0.02  # measured 2.3 mm, 2.5 mrad
+    assert est["s1"] < 0.3 and est["s2"] < 0.3  # m^2, of 10-14; measured 0.09, 0.06
+    assert max(summary["invariant_max_abs"].values()) < 1e-9
+
+
+def test_reference_spreads_converge_at_the_papers_slow_gains(runs):
+    res, _ = runs["reference"]
+    err, a, zeta = window_error(res.series, 0.0, 60.0)
+    t = res.series.t[res.series.t <= 60.0]
+    at = {tt: np.argmin(np.abs(t - tt)) for tt in (30.0, 60.0)}
+    for c in (S1, S2):
+        assert err[at[60.0], c] < 0.7 * err[at[30.0], c], "spread error should keep shrinking"
+    assert err[at[60.0], S1] < 0.1 and err[at[60.0], S2] < 0.5
+
+
+def test_reference_reconverges_after_robot_2_fails(runs):
+    res, summary = runs["reference"]
+    s = res.series
+    assert summary["alive_at_end"] == [1, 3, 4, 5, 6, 7, 8, 9]
+    err, _, _ = window_error(s, 19.0, 20.5)
+    assert err[:, :2].max() > 0.3, "losing a robot moves the true centre: there is something to recover from"
+    err, _, _ = window_error(s, 25.0, 60.0)
+    assert err[:, 0].max() < 0.02 and err[:, 1].max() < 0.02 and err[:, 2].max() < 0.02
+
+
+def test_fifty_hertz_version_stays_stable_and_close(runs):
+    (ref, ref_sum), (rate, rate_sum) = runs["reference"], runs["rate"]
+    assert rate.rate_hz == 50.0 and ref.rate_hz == 1000.0
+    rms = rate_sum["tracking_rms"]
+    assert rms["mu_x"] < 0.05 and rms["mu_y"] < 0.05 and rms["theta"] < 0.03  # measured 8 mm, 8 mm, 4 mrad
+    est = rate_sum["estimator_max_error"]
+    assert est["mu_x"] < 0.3 and est["mu_y"] < 0.3 and est["theta"] < 0.3
+    # the shape the two produce stays close over the whole run (the 50 Hz estimator is slower, not wrong)
+    a_ref, a_rate = ref.series.true_shape(), rate.series.true_shape()
+    n = min(len(a_ref), len(a_rate))
+    late = ref.series.t[:n] >= 30.0
+    assert np.max(np.abs(a_ref[:n][late, :2] - a_rate[:n][late, :2])) < 0.15

@@ -1,0 +1,79 @@
+"""``swarm bench``: how fast the in-process simulator is. Prints numbers; asserts nothing."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+from swarmshape.scenario import ScenarioError, from_dict, paper
+
+from .sim import SimOptions, simulate
+
+
+def large_swarm(n: int, duration_s: float):
+    """``n`` robots scattered at random (density ~1 per 4 m^2), random geometric graph, the paper's road."""
+    side = 2.0 * n**0.5
+    for radius in (3.0, 3.5, 4.0, 5.0):
+        try:
+            return from_dict({
+                "name": f"bench{n}", "duration_s": duration_s, "metrics": {"window_start_s": duration_s / 2},
+                "layout": {"kind": "random", "count": n, "area": side, "seed": 1},
+                "graph": {"kind": "random_geometric", "radius": radius},
+                "trajectory": {"kind": "winding_road", "x0": side / 2},
+            })
+        except ScenarioError as exc:
+            if "not connected" not in str(exc):
+                raise
+    raise ScenarioError(f"could not build a connected random geometric graph of {n} robots")
+
+
+def bench(cases: list[str], duration_s: float) -> list[dict]:
+    out = []
+    for case in cases:
+        if case == "paper-reference":
+            sc, opts = paper().with_overrides(duration_s=duration_s, metric_start_s=duration_s / 2), \
+                SimOptions(mode="reference", record=False)
+        elif case == "paper-rate":
+            sc, opts = paper().with_overrides(duration_s=duration_s, metric_start_s=duration_s / 2), \
+                SimOptions(mode="rate", record=False)
+        elif case.startswith("rgg"):
+            n = int(case[3:])
+            t0 = time.perf_counter()
+            sc = large_swarm(n, duration_s)
+            build = time.perf_counter() - t0
+            opts = SimOptions(mode="rate", rate_hz=50.0, record=False)
+        else:
+            raise ValueError(f"unknown bench case {case!r}")
+        res = simulate(sc, opts)
+        row = {"case": case, "robots": len(sc.robots), "edges": len(sc.edges), "sim_s": sc.duration_s + sc.warmup_s,
+               "rate_hz": res.rate_hz, "ticks": res.ticks, "wall_s": round(res.wall_s, 2),
+               "us_per_tick": round(res.wall_s / res.ticks * 1e6, 1),
+               "realtime_factor": round((sc.duration_s + sc.warmup_s) / res.wall_s, 1)}
+        if case.startswith("rgg"):
+            row["graph_build_s"] = round(build, 2)
+        out.append(row)
+    return out
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("bench", help="benchmark the in-process simulator (prints numbers)",
+                       description="Times the paper's scenario at 1 kHz (reference) and at 50 Hz (rate), and a "
+                                   "large random-geometric swarm at 50 Hz.")
+    p.add_argument("--cases", default="paper-reference,paper-rate,rgg1000",
+                   help="comma-separated: paper-reference, paper-rate, rggN (N robots)")
+    p.add_argument("--duration", type=float, default=60.0, help="simulated mission seconds per case")
+    p.add_argument("--json", action="store_true", help="print JSON lines instead of a table")
+    p.set_defaults(func=main)
+
+
+def main(args: argparse.Namespace) -> int:
+    rows = bench([c.strip() for c in args.cases.split(",") if c.strip()], args.duration)
+    for r in rows:
+        if args.json:
+            print(json.dumps(r))
+        else:
+            print(f"{r['case']:>16}: {r['robots']:5d} robots {r['edges']:6d} edges  {r['ticks']:6d} ticks at "
+                  f"{r['rate_hz']:g} Hz  wall {r['wall_s']:7.2f} s  {r['us_per_tick']:8.1f} us/tick  "
+                  f"x{r['realtime_factor']} real time")
+    return 0
