@@ -78,12 +78,14 @@ def summarize(s: Series, *, scenario: str, duration_s: float, rate_hz: float, wa
         est_max = np.nanmax(est_err.reshape(-1, 5), axis=0)
     else:
         rms = est_max = np.full(5, np.nan)
-    inv = np.full(6, 0.0)
+    per_tick = []
     for k in range(len(s.t)):
         m = s.running[k]
         if not m.any() or not np.all(np.isfinite(s.gamma[k, m])):
             continue  # a running robot's sample is missing: the sum over robots is not defined here
-        inv = np.maximum(inv, np.abs(s.gamma[k, m].mean(axis=0) - s.z[k, m].mean(axis=0)))
+        per_tick.append(np.abs(s.gamma[k, m].mean(axis=0) - s.z[k, m].mean(axis=0)))
+    per_tick = np.array(per_tick).reshape(-1, 6)
+    inv = per_tick.max(axis=0) if len(per_tick) else np.zeros(6)
     alive_end = [i for i, al in zip(s.ids, s.alive[-1], strict=True) if al] if len(s.t) else []
     out = {
         "scenario": scenario,
@@ -96,6 +98,10 @@ def summarize(s: Series, *, scenario: str, duration_s: float, rate_hz: float, wa
         "tracking_rms": _per_shape(rms),
         "estimator_max_error": _per_shape(est_max),
         "invariant_max_abs": {name: float(v) for name, v in zip(CHANNEL_NAMES, inv, strict=True)},
+        # the same over all channels, as a distribution over ticks: transients (a robot's edges timing out
+        # one tick apart at its two ends) show in the max, steady behaviour in the p99
+        "invariant_p99": float(np.percentile(per_tick.max(axis=1), 99)) if len(per_tick) else 0.0,
+        "invariant_ticks": int(len(per_tick)),
     }
     if extra:
         out.update(extra)

@@ -60,5 +60,6 @@ def format_summary(summary: dict[str, Any]) -> str:
         f"{summary['rate_hz']:g} Hz, wall {summary['wall_s']:.1f} s; alive at end: {summary['alive_at_end']}",
         f"  tracking RMS (t >= {summary['metric_window_s'][0]:g} s): {row(summary['tracking_rms'])}",
         f"  estimator max error:      {row(summary['estimator_max_error'])}",
-        f"  invariant max |mean gamma - mean z|: {max(summary['invariant_max_abs'].values()):.3g}",
+        f"  invariant |mean gamma - mean z|: max {max(summary['invariant_max_abs'].values()):.3g}, "
+        f"p99 over ticks {summary['invariant_p99']:.3g}",
     ])

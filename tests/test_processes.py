@@ -15,12 +15,14 @@ import pytest
 from agent.process import Agent
 from deploy.log_series import series_from_log
 from deploy.mcap_log import load_log
+from deploy.mission import publish_mission
 from deploy.run import dump_toml, free_port, run_deployment
 from swarmshape import protocol
 from swarmshape.clock import SimClock
 from swarmshape.core.shape import abstract_shape, shape_error
 from swarmshape.protocol import Keys
 from swarmshape.scenario import load
+from swarmshape.trajectory import from_dict as trajectory_from_dict
 from swarmshape.transport import ZenohOptions
 
 pytestmark = pytest.mark.slow
@@ -79,9 +81,15 @@ GARBAGE = [
 ]
 
 
+# from t = 11 s: turn by 0.5 rad, starting where the first line is then
+NEW_MISSION = {"kind": "line", "start": 11.0, "origin": [2.25 + 0.4 * 11.0, 0.75], "heading": 0.5, "speed": 0.4,
+               "s2": 0.7, "s1": 2.0}
+
+
 @pytest.fixture(scope="module")
 def faulty_run(tmp_path_factory):
-    """Robot 6 joins at t = 4 s; garbage on the swarm's keys from t = 1 to 3 s; agent 3 SIGKILLed at t = 9 s."""
+    """Robot 6 joins at t = 4 s; garbage on the swarm's keys from t = 1 to 3 s; agent 3 SIGKILLed at t = 9 s;
+    a new mission sent just after, to start at t = 11 s."""
     tmp = tmp_path_factory.mktemp("faulty")
     sc, path = small_scenario(tmp, "faulty", duration_s=16.0, window_start_s=12.0, join={6: 4.0})
     assert sc.robot(6).join_at == 4.0
@@ -101,6 +109,8 @@ def faulty_run(tmp_path_factory):
         victim = next(p for p in dep.procs if p.name == "agent3")
         victim.popen.kill()
         facts["killed_at"] = dep.progress.t
+        publish_mission(sc.name, NEW_MISSION, ZenohOptions(connect=[dep.endpoint]))
+        facts["mission_sent_at"] = dep.progress.t
 
     summary = run_deployment(sc, path, tmp / "out", speed=1.0, figures=False, quiet=True, during=during)
     series, _ = series_from_log(tmp / "out" / "swarm.mcap", sc)
@@ -148,6 +158,22 @@ def test_killed_agent_is_dropped_by_its_neighbours_and_the_rest_reconverge(fault
     assert np.max(np.abs(est_end[:, :2] - truth[:2])) < 0.3
     track, _ = shape_errors_at(s, 14.0, 16.0)
     assert track[0] < 0.3 and track[1] < 0.3
+
+
+def test_every_agent_switches_to_a_new_mission_at_its_start_time(faulty_run):
+    log, sc = faulty_run["log"], faulty_run["sc"]
+    keys = Keys(sc.name)
+    assert faulty_run["facts"]["mission_sent_at"] < NEW_MISSION["start"]
+    new, old = trajectory_from_dict(NEW_MISSION), sc.trajectory
+    for rid in (1, 2, 4, 5, 6):
+        for m in log.messages[keys.telemetry(rid)]:
+            t = m["mission_t"]
+            want = (new if t >= NEW_MISSION["start"] - 1e-9 else old).evaluate(max(t, 0.0))[0]
+            np.testing.assert_allclose(m["zeta"], want, atol=1e-9, err_msg=f"robot {rid} at t = {t}")
+    s = faulty_run["series"]
+    late = s.t >= 14.0
+    heading = np.arctan2(np.diff(s.true_shape()[late, 1]), np.diff(s.true_shape()[late, 0]))
+    assert abs(np.median(heading) - 0.5) < 0.1, "the swarm did not turn onto the new line"
 
 
 def test_malformed_messages_are_counted_and_dropped(faulty_run):
