@@ -12,7 +12,7 @@ from swarmshape.core.consensus import (
     shape_estimate,
     step_rate,
 )
-from swarmshape.core.edges import IdealSwarmEstimator, RobotEstimator, SwarmEstimator
+from swarmshape.core.edges import AGE_WINDOW, IdealSwarmEstimator, RobotEstimator, SwarmEstimator
 from swarmshape.core.shape import abstract_shape, shape_error
 from swarmshape.scenario import paper
 
@@ -151,7 +151,8 @@ def test_invariant_stays_bounded_under_loss_while_the_naive_update_drifts():
     assert naive[-1] > 20 * ours.max()
 
 
-def test_per_robot_estimators_over_messages_equal_the_vectorised_one():
+@pytest.mark.parametrize("delay", [0, 2])
+def test_per_robot_estimators_over_messages_equal_the_vectorised_one(delay):
     """The agent's RobotEstimator, wired by message dicts, is the simulator's SwarmEstimator."""
     n, edges = paper_graph()
     dt, E = 0.02, len(edges)
@@ -159,6 +160,7 @@ def test_per_robot_estimators_over_messages_equal_the_vectorised_one():
     vec = SwarmEstimator(n, edges, P, dt, timeout_ticks=5)
     robots = [RobotEstimator(r, [int(b) if a == r else int(a) for a, b in edges if r in (a, b)], P, dt, 5)
               for r in range(n)]
+    in_flight = []  # (deliver after tick, to, from, message)
     for tick in range(400):
         q = moving_points(n, tick * dt)
         out = vec.step(tick, q)
@@ -168,9 +170,26 @@ def test_per_robot_estimators_over_messages_equal_the_vectorised_one():
         arrived = rng.random((E, 2)) >= 0.3
         if 150 <= tick < 170:
             arrived[0] = False  # a link outage long enough to time the edge out
-        vec.deliver(arrived)
+        vec.deliver(arrived, delay)
         for e, (a, b) in enumerate(edges):
             for d, (src, dst) in enumerate(((a, b), (b, a))):
                 if arrived[e, d]:
-                    m = msgs[src]
-                    robots[dst].receive(int(src), m["k"], m["gamma"], m["degree"], m["edges"], m["peers"])
+                    in_flight.append((tick + delay, dst, src, msgs[src]))
+        for item in [f for f in in_flight if f[0] <= tick]:
+            in_flight.remove(item)
+            _, dst, src, m = item
+            robots[dst].receive(int(src), m["k"], m["gamma"], m["degree"], m["edges"], m["peers"])
+
+
+@pytest.mark.parametrize("delay", [1, 3])
+def test_a_constant_delay_costs_the_invariant_nothing(delay):
+    """The owner counts the value it sent `lag` ticks ago, the value its mirror holds: exact under delay."""
+    n, edges = paper_graph()
+    est = SwarmEstimator(n, edges, P, 0.02, timeout_ticks=25)
+    worst = 0.0
+    for tick in range(600):
+        out = est.step(tick, moving_points(n, tick * 0.02))
+        est.deliver(np.ones((len(edges), 2), dtype=bool), delay)
+        if tick > 3 * AGE_WINDOW:
+            worst = max(worst, float(np.max(np.abs(out.gamma.sum(0) - out.z.sum(0)))))
+    assert worst < 1e-9

@@ -8,7 +8,7 @@ Two modes share one loop and the core's step functions:
 - ``rate``: what the agent processes do. Everything steps at the communication
   rate (``control_hz``); the estimator is the networked edge protocol
   (:class:`~swarmshape.core.edges.SwarmEstimator`), messages take one tick and
-  the radio model loses them at random.
+  the radio model loses them at random and delays them by whole ticks.
 
 Faults (robot disabled, links cut and restored, loss changes) and robots that
 join late are applied at their mission times.
@@ -72,6 +72,7 @@ def simulate(sc: Scenario, opts: SimOptions | None = None,
     index = {rid: k for k, rid in enumerate(ids)}
     vp, ep = sc.vehicle, sc.estimator
     timeout_ticks = max(1, int(round(sc.network.neighbour_timeout_s * rate)))
+    delay_ticks = int(round(sc.radio.delay_s * rate))
 
     if opts.mode == "reference":
         substeps = paper_substeps(ep, dt, laplacian_lambda_max(n, edges))
@@ -81,7 +82,7 @@ def simulate(sc: Scenario, opts: SimOptions | None = None,
         substeps = 1
         est = SwarmEstimator(n, edges, ep, dt, timeout_ticks)
         note = (f"networked edge protocol at {rate:g} Hz, slope min(2 rho c dt, {ep.beta}/(1+max deg)), "
-                f"loss {sc.radio.loss:g}")
+                f"loss {sc.radio.loss:g}, delay {sc.radio.delay_s:g} s")
     rng = np.random.default_rng(sc.radio.seed if opts.seed is None else opts.seed)
 
     x = np.array([sc.robot(i).state for i in ids], dtype=float)
@@ -147,7 +148,7 @@ def simulate(sc: Scenario, opts: SimOptions | None = None,
         if opts.mode == "rate" and E:
             loss = np.where(np.isnan(link_loss), loss_global, link_loss)
             arrived = (edge_ok[:, None] & (rng.random((E, 2)) >= loss[:, None]))
-            est.deliver(arrived)
+            est.deliver(arrived, delay_ticks)
         if progress and t >= next_progress:
             progress(t, sc.duration_s)
             next_progress += 1.0

@@ -56,10 +56,21 @@ def step_rate(params: EstimatorParams, dt: float) -> float:
     return 2.0 * params.rho * dt
 
 
-def step_slope(params: EstimatorParams, dt: float, deg_i, deg_j) -> np.ndarray:
-    """Slope at zero of one step: the paper's ``2 rho c dt``, capped by the Metropolis weight."""
+def delay_safe_beta(beta: float, lag) -> np.ndarray:
+    """The Metropolis cap for a neighbour sample ``lag`` ticks old (>= 1).
+
+    ``x(k+1) = x(k) - W x(k-d)`` is stable when the eigenvalues of ``W`` stay below
+    ``2 sin(pi / (2 (2d + 1)))``: 1 for d = 1 (so beta = 0.5), 0.62 for d = 2, 0.45 for d = 3.
+    Capping ``beta`` at half of that keeps a slow or delayed link stable too.
+    """
+    d = np.maximum(np.asarray(lag, dtype=float), 1.0)
+    return np.minimum(beta, np.sin(np.pi / (2.0 * (2.0 * d + 1.0))))
+
+
+def step_slope(params: EstimatorParams, dt: float, deg_i, deg_j, lag=1) -> np.ndarray:
+    """Slope at zero of one step: the paper's ``2 rho c dt``, capped by the (delay-safe) Metropolis weight."""
     paper = 2.0 * params.rho * params.c * dt
-    metropolis = params.beta / (1.0 + np.maximum(deg_i, deg_j))
+    metropolis = delay_safe_beta(params.beta, lag) / (1.0 + np.maximum(deg_i, deg_j))
     return np.minimum(paper, metropolis)
 
 

@@ -9,6 +9,13 @@ message; the other end uses ``xi_ji = -xi_ij`` as last received. The invariant
 and a loss only delays the mirror by the ticks missed: bounded, never
 accumulated.
 
+A late message is handled the same way: the owner counts, in its own estimate,
+the edge state it sent ``lag`` ticks ago, where ``lag`` is the smallest age of
+the neighbour's samples over the last half second (one tick on a fast link, one
+plus the delay on a slow one; a lost message does not raise the minimum). Both
+ends then use the same value at the same tick and a constant delay costs the
+invariant nothing; only changes in delay and losses leave a bounded residue.
+
 One tick ``k`` of robot ``i``:
 1. decide which edges are active: a neighbour heard within ``timeout`` ticks
    whose own latest message lists ``i`` as heard (a two-way check, so both ends
@@ -28,6 +35,7 @@ clocks, no sockets; ticks are integers.
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -43,8 +51,16 @@ from .consensus import (
     step_slope,
 )
 
-HISTORY_TICKS = 16  # own estimates kept for time pairing; older neighbour samples are not used
+HISTORY_TICKS = 64  # own estimates kept for time pairing; older neighbour samples are not used
+AGE_WINDOW = 25  # ticks over which the smallest neighbour-sample age estimates a link's delay
 NEVER = -(1 << 62)  # "no tick yet": ticks are mission time / dt and are negative during warm-up
+
+
+def loop_delay(age):
+    """Ticks from an edge update to its first effect on the next update, minus one, for a neighbour
+    sample ``age`` ticks old: the update shows in the other end's estimate ``age`` ticks later (the
+    owner counts the lagged value too), which comes back another ``age`` ticks later. 1 on a fast link."""
+    return 2 * np.maximum(age, 1) - 1
 
 
 @dataclass
@@ -58,11 +74,26 @@ class _Link:
     hears_me: bool = False
     used_k: int = NEVER
     active: bool = False
+    since: int = NEVER  # tick the edge became active
+    sent: dict[int, np.ndarray] = field(default_factory=dict)  # owned: the value sent at each recent tick
+    ages: deque = field(default_factory=lambda: deque(maxlen=AGE_WINDOW))
+    in_use: np.ndarray = field(default_factory=lambda: np.zeros(N_CHANNELS))  # xi_ij in this tick's gamma
 
     def reset(self) -> None:
         self.xi = np.zeros(N_CHANNELS)
+        self.in_use = np.zeros(N_CHANNELS)
         self.used_k = NEVER
         self.active = False
+        self.sent.clear()
+        self.ages.clear()
+
+    def value_mirrored(self, tick: int) -> np.ndarray:
+        """Owned edge: the value the other end uses now, i.e. what was sent ``lag`` ticks ago."""
+        lag = max(1, min(self.ages)) if self.ages else 1
+        m = tick - lag
+        if m < self.since:
+            return np.zeros(N_CHANNELS)
+        return self.sent.get(m, self.xi)
 
 
 @dataclass
@@ -121,11 +152,18 @@ class RobotEstimator:
             active = self._heard(link, tick) and link.hears_me
             if link.active and not active:
                 link.reset()
+            if active and not link.active:
+                link.since = tick
             link.active = active
         active = [(j, link) for j, link in self.links.items() if link.active]
         xi_sum = np.zeros(N_CHANNELS)
         for _, link in active:
-            xi_sum += link.xi if link.owned else -link.xi
+            if link.owned:
+                link.ages.append(tick - link.k)
+                link.in_use = link.value_mirrored(tick)
+            else:
+                link.in_use = -link.xi
+            xi_sum += link.in_use
         z, gamma = estimates(np.asarray(q, dtype=float), xi_sum)
         self._history[tick] = gamma
         self._history.pop(tick - HISTORY_TICKS, None)
@@ -138,9 +176,13 @@ class RobotEstimator:
                 continue
             worst = max(worst, float(disagreement(own, link.gamma)))
             if link.owned and link.k > link.used_k:
-                slope = step_slope(self.params, self.dt, degree, link.degree)
+                slope = step_slope(self.params, self.dt, degree, link.degree, lag=loop_delay(tick - link.k))
                 link.xi = link.xi + edge_increment(own, link.gamma, rate, slope)
                 link.used_k = link.k
+        for _, link in active:
+            if link.owned:
+                link.sent[tick] = link.xi
+                link.sent.pop(tick - HISTORY_TICKS, None)
         message = {
             "k": tick,
             "gamma": gamma.tolist(),
@@ -152,8 +194,8 @@ class RobotEstimator:
         return EstimatorOutput(z, gamma, worst, degree, message)
 
     def edge_states(self) -> dict[int, np.ndarray]:
-        """``xi_ij`` as this robot uses it, per active neighbour (for tests of the invariant)."""
-        return {j: (link.xi if link.owned else -link.xi) for j, link in self.links.items() if link.active}
+        """``xi_ij`` as this robot used it in its latest estimate, per active neighbour."""
+        return {j: link.in_use for j, link in self.links.items() if link.active}
 
 
 class SwarmEstimator:
@@ -183,9 +225,18 @@ class SwarmEstimator:
         self.history = np.zeros((HISTORY_TICKS, n, N_CHANNELS))
         self.history_tick = np.full(HISTORY_TICKS, NEVER)
         self._sent: dict | None = None
+        self._in_flight: list[tuple[int, dict, np.ndarray]] = []  # (release tick, what was sent, arrived)
+        self.sent_xi = np.zeros((HISTORY_TICKS, E, N_CHANNELS))  # owner: the edge value sent at each tick
+        self.sent_tick = np.full(HISTORY_TICKS, NEVER)
+        self.ages = np.full((AGE_WINDOW, E), 1 << 30)  # owner: ages of the neighbour's latest sample
+        self.since = np.full(E, NEVER)  # owner: tick the edge became active
+        self.in_use = np.zeros((E, N_CHANNELS))  # owner: xi_ij in this tick's gamma
         self._at_i, self._at_j = EdgeScatter(n, edges[:, 0]), EdgeScatter(n, edges[:, 1])
 
     def step(self, tick: int, q: np.ndarray) -> EstimatorOutput:
+        while self._in_flight and self._in_flight[0][0] <= tick:
+            at, sent, arrived = self._in_flight.pop(0)
+            self._apply(sent, arrived, at)
         i, j = self.edges[:, 0], self.edges[:, 1]
         heard = (self.heard_tick != NEVER) & (tick - self.heard_tick <= self.timeout_ticks)  # [:,0]: j heard i
         # the owner i listens on direction 1, the other end j on direction 0
@@ -193,8 +244,18 @@ class SwarmEstimator:
         lost_owner = self.active[:, 0] & ~active[:, 0]
         self.xi[lost_owner] = 0.0
         self.used_k[lost_owner] = NEVER
+        self.ages[:, lost_owner] = 1 << 30
+        self.since[active[:, 0] & ~self.active[:, 0]] = tick
         self.mirror[self.active[:, 1] & ~active[:, 1]] = 0.0
         self.active = active
+        # owner: count the value the other end holds now, the one sent `lag` ticks ago
+        self.ages[tick % AGE_WINDOW] = np.where(active[:, 0], tick - self.rx_k[:, 1], 1 << 30)
+        lag = np.clip(self.ages.min(axis=0), 1, HISTORY_TICKS - 1)
+        m = tick - lag
+        slot_m = m % HISTORY_TICKS
+        in_hist = self.sent_tick[slot_m] == m
+        self.in_use = np.where(in_hist[:, None], self.sent_xi[slot_m, np.arange(len(m))], self.xi)
+        self.in_use[m < self.since] = 0.0
         z, gamma = estimates(q, self.edge_sum())
         slot = tick % HISTORY_TICKS
         self.history[slot] = gamma
@@ -211,25 +272,34 @@ class SwarmEstimator:
             np.maximum.at(worst, me[usable], diff[usable])
             if end == 0:
                 upd = usable & (k_rx > self.used_k)
-                slope = step_slope(self.params, self.dt, degree[i[upd]], self.rx_degree[upd, 1])
+                slope = step_slope(self.params, self.dt, degree[i[upd]], self.rx_degree[upd, 1],
+                                   lag=loop_delay(tick - k_rx[upd]))
                 self.xi[upd] += edge_increment(own[upd], self.rx_gamma[upd, 1], step_rate(self.params, self.dt),
                                                slope)
                 self.used_k[upd] = k_rx[upd]
         worst[degree == 0] = np.inf
+        self.sent_xi[slot] = self.xi * active[:, :1]
+        self.sent_tick[slot] = tick
         # what each end would send this tick: gamma, degree, owned states, whom it hears
         self._sent = {"tick": tick, "gamma": gamma.copy(), "degree": degree, "xi": self.xi.copy(),
                       "hears": heard.copy()}
         return EstimatorOutput(z, gamma, worst, int(degree.sum()), {})
 
-    def deliver(self, arrived: np.ndarray) -> None:
-        """Apply this tick's messages that arrived: ``arrived`` (E, 2) by direction."""
-        sent = self._sent
-        if sent is None:
+    def deliver(self, arrived: np.ndarray, delay_ticks: int = 0) -> None:
+        """This tick's messages that arrive, ``arrived`` (E, 2) by direction, ``delay_ticks`` after the
+        next tick (0: in time for it, as on a fast link)."""
+        if self._sent is None:
             return
+        if delay_ticks <= 0:
+            self._apply(self._sent, arrived, self._sent["tick"] + 1)
+        else:
+            self._in_flight.append((self._sent["tick"] + 1 + delay_ticks, self._sent, arrived.copy()))
+
+    def _apply(self, sent: dict, arrived: np.ndarray, at_tick: int) -> None:
         i, j = self.edges[:, 0], self.edges[:, 1]
         for d, sender in enumerate((i, j)):
             a = arrived[:, d]
-            self.heard_tick[a, d] = sent["tick"] + 1  # received before the receiver's next tick
+            self.heard_tick[a, d] = at_tick
             self.rx_k[a, d] = sent["tick"]
             self.rx_gamma[a, d] = sent["gamma"][sender[a]]
             self.rx_degree[a, d] = sent["degree"][sender[a]]
@@ -239,7 +309,7 @@ class SwarmEstimator:
 
     def edge_sum(self) -> np.ndarray:
         """Per robot, the sum of edge states it uses now (xi_ij, with its sign)."""
-        return (self._at_i(self.xi * self.active[:, :1]) - self._at_j(self.mirror * self.active[:, 1:]))
+        return (self._at_i(self.in_use * self.active[:, :1]) - self._at_j(self.mirror * self.active[:, 1:]))
 
 
 class IdealSwarmEstimator:
