@@ -164,9 +164,11 @@ class Deployment:
             self._spawn(f"agent{r.id}", self._cli("agent", scen, "--id", str(r.id), "--connect", self.endpoint,
                                                   "--seed", str(self.sc.radio.seed)), False)
             if r.mavlink is not None:
+                datum = ",".join(f"{v:.9f}" for v in self.sc.datum)
                 self._spawn(f"bridge{r.id}", self._cli("bridge", "--id", str(r.id), "--mavlink", r.mavlink,
                                                        "--name", self.sc.name, "--connect", self.endpoint,
-                                                       "--arm"), False)
+                                                       f"--datum={datum}", "--arm",
+                                                       "--wheelbase", str(self.sc.vehicle.wheelbase)), False)
         self._spawn("world", self._cli("world", scen, "--connect", self.endpoint, "--speed", str(self.speed)), True)
         self.say(f"run: {len(self.sc.robots)} agents, world, recorder and router on {self.endpoint}; "
                  f"logs in {self.logs}")

@@ -61,6 +61,9 @@ class Network:
     hosts: tuple[dict, ...] = ()  # other hosts (name, router endpoint, robots) for multi-host deploys
 
 
+SITL_HOME = (-35.363261, 149.165230, 584.0)  # ArduPilot SITL's default home (CMAC), a sane default datum
+
+
 @dataclass(frozen=True)
 class Scenario:
     name: str
@@ -79,6 +82,7 @@ class Scenario:
     faults: tuple[Fault, ...] = ()
     radio: Radio = field(default_factory=Radio)
     network: Network = field(default_factory=Network)
+    datum: tuple[float, float, float] = SITL_HOME  # lat, lon (deg), alt (m): origin of the swarm's east-north frame
     source: str = "built-in"
 
     @property
@@ -365,7 +369,7 @@ def _faults(raw: Any, ids: set[int], edges: set[tuple[int, int]]) -> list[Fault]
 
 # ----------------------------------------------------------------------------- top level
 TOP_KEYS = {"name", "duration_s", "metrics", "rates", "vehicle", "gains", "estimator", "trajectory", "graph",
-            "robots", "layout", "faults", "radio", "network"}
+            "robots", "layout", "faults", "radio", "network", "frame"}
 
 
 def from_dict(d: dict, source: str = "<dict>") -> Scenario:
@@ -452,8 +456,14 @@ def from_dict(d: dict, source: str = "<dict>") -> Scenario:
                       state_timeout_s=_num(nw, "state_timeout_s", "network", 0.25, positive=True),
                       hosts=tuple(hosts))
 
+    fr = _table(d, "frame")
+    _check_keys(fr, {"datum"}, "frame")
+    datum = _floats(fr.get("datum", list(SITL_HOME)), 3, "frame.datum")
+    if not (-90 <= datum[0] <= 90 and -180 <= datum[1] <= 180):
+        raise ScenarioError(f"frame.datum: latitude/longitude {datum[:2]} out of range")
+
     sc = Scenario(
-        name=name, robots=tuple(robots), edges=tuple(edges), trajectory=traj, kbar=kbar, kchk=kchk,
+        name=name, datum=datum, robots=tuple(robots), edges=tuple(edges), trajectory=traj, kbar=kbar, kchk=kchk,
         vehicle=vehicle, estimator=est,
         rate_hz=_num(rates, "control_hz", "rates", 50.0, positive=True, hi=2000.0),
         reference_hz=_num(rates, "reference_hz", "rates", 1000.0, positive=True, hi=100000.0),

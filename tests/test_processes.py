@@ -278,3 +278,64 @@ def test_speed_up_finishes_proportionally_faster_with_the_same_outcome(lossy_run
     for k in ("mu_x", "mu_y"):
         assert fast["summary"]["tracking_rms"][k] < 0.15
         assert abs(fast["summary"]["tracking_rms"][k] - slow["summary"]["tracking_rms"][k]) < 0.08
+
+
+def test_agent_on_the_wall_clock_ticks_at_its_rate_without_drift(tmp_path):
+    """The real-vehicle clock: tick k at epoch + k dt, counted, late ticks skipped not bunched."""
+    sc, _ = small_scenario(tmp_path, "wall")
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    from swarmshape.clock import WallClock
+    from swarmshape.transport import router_options
+
+    with router_options(ep).open():
+        epoch = time.time() + 0.5
+        agent = Agent(sc, 2, ZenohOptions(connect=[ep]), WallClock(epoch))
+        stop = threading.Event()
+        ticks = []
+        th = threading.Thread(target=agent.run, args=(stop,), kwargs={"on_tick": lambda k, out: ticks.append(k)})
+        th.start()
+        try:
+            deadline = time.time() + 10
+            while (not ticks or ticks[-1] < 100) and time.time() < deadline:
+                time.sleep(0.05)
+        finally:
+            stop.set()
+            th.join(10)
+    assert not th.is_alive()
+    assert ticks[-1] >= 100
+    # every tick index appears once, in order; the skipped ones are counted
+    assert ticks == sorted(set(ticks))
+    assert len(ticks) + agent.stats.skipped >= ticks[-1] - ticks[0] + 1
+    stats = agent.stats.window()
+    assert stats["jitter_p50_ms"] < 10.0  # median lateness against the deadline, a loaded 2-core machine
+
+
+def test_ctrl_c_stops_the_run_cleanly_and_still_writes_the_summary(tmp_path):
+    import json
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    _, path = small_scenario(tmp_path, "ctrlc", duration_s=60.0)
+    out = tmp_path / "out"
+    env = {**os.environ, "PYTHONPATH": os.getcwd()}
+    proc = subprocess.Popen([sys.executable, "-m", "swarmshape.cli", "run", path, "--out", str(out), "--no-figures"],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+    lines = []
+    try:
+        for line in proc.stdout:
+            lines.append(line)
+            if "run: t =" in line and float(line.split("t =")[1].split("/")[0]) >= 2.0:
+                break
+        proc.send_signal(signal.SIGINT)
+        rest, _ = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["interrupted"] is True
+    assert summary["failures"] == []
+    assert all(code is not None for code in summary["processes"].values())
+    assert summary["duration_s"] == 60.0 and summary["robots"] == 6
+    assert proc.returncode == 0, "".join(lines) + rest
