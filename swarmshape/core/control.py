@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from .arrays import pack
 from .shape import MU_X, MU_Y, S1, S2, THETA, shape_error
 from .vehicle import VehicleParams, output, saturate, tracking_input
 
@@ -34,8 +33,8 @@ def reference_velocity(q: np.ndarray, estimate: np.ndarray, w: np.ndarray, sprea
     s1 = np.maximum(estimate[..., S1], spread_floor)
     s2 = np.maximum(estimate[..., S2], spread_floor)
     c, s = np.cos(th), np.sin(th)
-    e1 = pack(c, s)
-    e2 = pack(-s, c)
+    e1 = np.stack([c, s], axis=-1)
+    e2 = np.stack([-s, c], axis=-1)
     d = q - estimate[..., [MU_X, MU_Y]]
     px = np.sum(d * e1, axis=-1)
     py = np.sum(d * e2, axis=-1)

@@ -9,8 +9,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from .arrays import pack
-
 MU_X, MU_Y, THETA, S2, S1 = range(5)
 SHAPE_NAMES = ("mu_x", "mu_y", "theta", "s2", "s1")
 
@@ -32,7 +30,7 @@ def shape_error(target: np.ndarray, actual: np.ndarray) -> np.ndarray:
 def rotation(theta: np.ndarray | float) -> np.ndarray:
     """``R(theta) = [e1 e2]``, shape (..., 2, 2)."""
     c, s = np.cos(theta), np.sin(theta)
-    return np.stack([pack(c, -s), pack(s, c)], axis=-2)
+    return np.stack([np.stack([c, -s], axis=-1), np.stack([s, c], axis=-1)], axis=-2)
 
 
 def abstract_shape(q: np.ndarray) -> np.ndarray:
@@ -70,4 +68,4 @@ def shape_curve(a: np.ndarray, p: float = 0.9, m: float = 2.0, n: float = 2.0, p
     px = sl * np.sign(ct) * np.abs(ct) ** (2.0 / m)
     py = sw * np.sign(st) * np.abs(st) ** (2.0 / n)
     R = rotation(a[THETA])
-    return pack(px, py) @ R.T + np.array([a[MU_X], a[MU_Y]])
+    return np.stack([px, py], axis=-1) @ R.T + np.array([a[MU_X], a[MU_Y]])

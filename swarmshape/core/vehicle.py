@@ -12,8 +12,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .arrays import pack
-
 
 @dataclass(frozen=True)
 class VehicleParams:
@@ -40,7 +38,7 @@ def state_derivative(x: np.ndarray, u: np.ndarray, params: VehicleParams) -> np.
     """``xdot = g(x) u`` of SPEC.md section 1."""
     th, ph = x[..., 2], x[..., 3]
     v, om = u[..., 0], u[..., 1]
-    return pack(v * np.cos(th), v * np.sin(th), v * np.tan(ph) / params.wheelbase, om)
+    return np.stack([v * np.cos(th), v * np.sin(th), v * np.tan(ph) / params.wheelbase, om], axis=-1)
 
 
 def integrate(x: np.ndarray, u: np.ndarray, dt: float, params: VehicleParams) -> np.ndarray:
@@ -59,7 +57,7 @@ def output(x: np.ndarray, params: VehicleParams) -> np.ndarray:
     """Virtual point ``q = P_v`` at distance ``D`` ahead of the front axle along the wheel."""
     X, Y, th, ph = x[..., 0], x[..., 1], x[..., 2], x[..., 3]
     L, D = params.wheelbase, params.lookahead
-    return pack(X + L * np.cos(th) + D * np.cos(th + ph), Y + L * np.sin(th) + D * np.sin(th + ph))
+    return np.stack([X + L * np.cos(th) + D * np.cos(th + ph), Y + L * np.sin(th) + D * np.sin(th + ph)], axis=-1)
 
 
 def rear_axle_from_output(q: np.ndarray, heading: np.ndarray, steering: np.ndarray,
@@ -76,8 +74,8 @@ def decoupling_matrix(x: np.ndarray, params: VehicleParams) -> np.ndarray:
     L, D = params.wheelbase, params.lookahead
     t = np.tan(ph) / L
     s, c, s2, c2 = np.sin(th), np.cos(th), np.sin(th + ph), np.cos(th + ph)
-    row0 = pack(c - (L * s + D * s2) * t, -D * s2)
-    row1 = pack(s + (L * c + D * c2) * t, D * c2)
+    row0 = np.stack([c - (L * s + D * s2) * t, -D * s2], axis=-1)
+    row1 = np.stack([s + (L * c + D * c2) * t, D * c2], axis=-1)
     return np.stack([row0, row1], axis=-2)
 
 
@@ -110,6 +108,6 @@ def saturate(u: np.ndarray, x: np.ndarray, dt: float, params: VehicleParams) -> 
     om = np.clip(u[..., 1], -params.max_steering_rate, params.max_steering_rate)
     ph = x[..., 3]
     om = np.clip(om, (-params.max_steering - ph) / dt, (params.max_steering - ph) / dt)
-    out = pack(v, om)
+    out = np.stack([v, om], axis=-1)
     flag = np.any(np.abs(out - u) > 1e-12, axis=-1)
     return out, flag
