@@ -32,7 +32,7 @@ import zenoh
 from swarmshape import protocol
 from swarmshape.protocol import Keys
 from swarmshape.report import format_summary, write_outputs
-from swarmshape.scenario import Radio, Scenario, load
+from swarmshape.scenario import Scenario, dump_toml, load, load_table, with_overrides
 from swarmshape.transport import ZenohOptions, install_stop_handlers
 
 
@@ -325,14 +325,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    sc = load(args.scenario)
+    sc = load(args.scenario, args.duration, args.loss)
     scenario_path = args.scenario
     if args.duration is not None or args.loss is not None:
-        if args.duration is not None:
-            sc = sc.with_overrides(duration_s=args.duration)
-        if args.loss is not None:
-            sc = sc.with_overrides(radio=Radio(args.loss, sc.radio.delay_s, sc.radio.link_loss, sc.radio.seed))
-        scenario_path = str(write_scenario_override(args, sc))
+        # agents and world read the scenario from a file: write the overridden one into the output folder
+        args.out.mkdir(parents=True, exist_ok=True)
+        path = args.out / "scenario.toml"
+        path.write_text(dump_toml(with_overrides(load_table(args.scenario), args.duration, args.loss)))
+        scenario_path = str(path)
     if not args.speed > 0:
         raise ValueError("--speed must be > 0")
     stop = threading.Event()
@@ -342,50 +342,3 @@ def main(args: argparse.Namespace) -> int:
     print(format_summary(summary))
     print(f"wrote {args.out}/summary.json, swarm.mcap, series.npz, CSVs" + ("" if args.no_figures else ", figures"))
     return 1 if summary["failures"] else 0
-
-
-def write_scenario_override(args: argparse.Namespace, sc: Scenario) -> Path:
-    """Agents and world read the scenario from a file: write the overridden one into the output folder."""
-    import tomllib
-
-    from swarmshape.scenario import PAPER_TOML
-
-    base = Path(args.scenario).read_text() if args.scenario else PAPER_TOML
-    d = tomllib.loads(base)
-    if args.duration is not None:
-        d["duration_s"] = args.duration
-    if args.loss is not None:
-        d.setdefault("radio", {})["loss"] = args.loss
-    args.out.mkdir(parents=True, exist_ok=True)
-    path = args.out / "scenario.toml"
-    path.write_text(dump_toml(d))
-    load(path)  # the file must say what we meant
-    return path
-
-
-def dump_toml(d: dict, prefix: str = "") -> str:
-    """A small TOML writer for scenario tables (scalars, lists, tables, arrays of tables)."""
-    def val(v):
-        if isinstance(v, bool):
-            return "true" if v else "false"
-        if isinstance(v, str):
-            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-        if isinstance(v, list):
-            return "[" + ", ".join(val(x) for x in v) + "]"
-        return repr(v)
-
-    lines, tables, arrays = [], [], []
-    for k, v in d.items():
-        if isinstance(v, dict):
-            tables.append((k, v))
-        elif isinstance(v, list) and v and all(isinstance(x, dict) for x in v):
-            arrays.append((k, v))
-        else:
-            lines.append(f"{k} = {val(v)}")
-    out = "\n".join(lines) + ("\n" if lines else "")
-    for k, v in tables:
-        out += f"\n[{prefix}{k}]\n" + dump_toml(v, f"{prefix}{k}.")
-    for k, v in arrays:
-        for item in v:
-            out += f"\n[[{prefix}{k}]]\n" + dump_toml(item, f"{prefix}{k}.")
-    return out

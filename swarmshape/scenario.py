@@ -484,18 +484,63 @@ def paper() -> Scenario:
     return from_dict(tomllib.loads(PAPER_TOML), source="built-in paper scenario")
 
 
-def load(path: str | Path | None) -> Scenario:
-    """Load a scenario file; ``None`` or ``"paper"`` gives the built-in paper scenario."""
+def load_table(path: str | Path | None) -> dict:
+    """The raw TOML table of a scenario file; ``None`` or ``"paper"`` gives the built-in paper scenario."""
     if path is None or str(path) == "paper":
-        return paper()
+        return tomllib.loads(PAPER_TOML)
     p = Path(path)
     if not p.is_file():
         raise ScenarioError(f"scenario file {p} does not exist")
     try:
-        d = tomllib.loads(p.read_text())
+        return tomllib.loads(p.read_text())
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"{p}: not valid TOML: {exc}") from None
+
+
+def with_overrides(d: dict, duration: float | None = None, loss: float | None = None) -> dict:
+    """The command lines' ``--duration`` and ``--loss``, applied to the table (validated with the rest)."""
+    d = dict(d)
+    if duration is not None:
+        d["duration_s"] = duration
+    if loss is not None:
+        d["radio"] = {**d.get("radio", {}), "loss": loss}
+    return d
+
+
+def load(path: str | Path | None, duration: float | None = None, loss: float | None = None) -> Scenario:
+    """Load a scenario file (``None``/``"paper"``: the built-in one), with optional overrides."""
+    source = "built-in paper scenario" if path is None or str(path) == "paper" else str(path)
     try:
-        return from_dict(d, source=str(p))
+        return from_dict(with_overrides(load_table(path), duration, loss), source=source)
     except ScenarioError as exc:
-        raise ScenarioError(f"{p}: {exc}") from None
+        if source.startswith("built-in"):
+            raise
+        raise ScenarioError(f"{path}: {exc}") from None
+
+
+def dump_toml(d: dict, prefix: str = "") -> str:
+    """A small TOML writer for scenario tables (scalars, lists, tables, arrays of tables)."""
+    def val(v):
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, str):
+            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        if isinstance(v, (list, tuple)):
+            return "[" + ", ".join(val(x) for x in v) + "]"
+        return repr(v)
+
+    lines, tables, arrays = [], [], []
+    for k, v in d.items():
+        if isinstance(v, dict):
+            tables.append((k, v))
+        elif isinstance(v, list) and v and all(isinstance(x, dict) for x in v):
+            arrays.append((k, v))
+        else:
+            lines.append(f"{k} = {val(v)}")
+    out = "\n".join(lines) + ("\n" if lines else "")
+    for k, v in tables:
+        out += f"\n[{prefix}{k}]\n" + dump_toml(v, f"{prefix}{k}.")
+    for k, v in arrays:
+        for item in v:
+            out += f"\n[[{prefix}{k}]]\n" + dump_toml(item, f"{prefix}{k}.")
+    return out

@@ -16,12 +16,12 @@ from agent.process import Agent
 from deploy.log_series import series_from_log
 from deploy.mcap_log import load_log
 from deploy.mission import publish_mission
-from deploy.run import dump_toml, free_port, run_deployment
+from deploy.run import free_port, run_deployment
 from swarmshape import protocol
 from swarmshape.clock import SimClock
 from swarmshape.core.shape import abstract_shape, shape_error
 from swarmshape.protocol import Keys
-from swarmshape.scenario import load
+from swarmshape.scenario import dump_toml, load
 from swarmshape.trajectory import from_dict as trajectory_from_dict
 from swarmshape.transport import ZenohOptions
 

@@ -3,8 +3,7 @@
 import numpy as np
 import pytest
 
-from deploy.run import dump_toml
-from swarmshape.scenario import PAPER_TOML, ScenarioError, from_dict, load, paper
+from swarmshape.scenario import PAPER_TOML, ScenarioError, dump_toml, from_dict, load, paper
 from swarmshape.trajectory import TRAJECTORIES, Circle, Hold, Line, TrajectoryError, Waypoints, WindingRoad
 from swarmshape.trajectory import from_dict as trajectory_from_dict
 
@@ -20,8 +19,8 @@ def test_paper_scenario_is_the_spec():
     zeta, rate = sc.trajectory.evaluate(np.array([0.0, 7.3]))
     t = 7.3
     np.testing.assert_allclose(zeta[1], [t + 4, 10 * np.sin(0.2 * t), np.arctan(2 * np.cos(0.2 * t)), 10.513, 13.57])
-    np.testing.assert_allclose(rate[1], [1, 2 * np.cos(0.2 * t), -0.4 * np.sin(0.2 * t) / (4 * np.cos(0.2 * t) ** 2 + 1),
-                                         0, 0])
+    th_dot = -0.4 * np.sin(0.2 * t) / (4 * np.cos(0.2 * t) ** 2 + 1)
+    np.testing.assert_allclose(rate[1], [1, 2 * np.cos(0.2 * t), th_dot, 0, 0])
 
 
 @pytest.mark.parametrize("traj", [

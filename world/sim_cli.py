@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 from swarmshape.report import format_summary, write_outputs
-from swarmshape.scenario import Radio, load
+from swarmshape.scenario import load
 
 from .sim import MODES, SimOptions, simulate
 
@@ -31,15 +31,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    sc = load(args.scenario)
-    if args.duration is not None:
-        if args.duration <= sc.metric_start_s:
-            raise ValueError(f"--duration {args.duration} must exceed the metric window start {sc.metric_start_s}")
-        sc = sc.with_overrides(duration_s=args.duration)
-    if args.loss is not None:
-        if not 0 <= args.loss <= 1:
-            raise ValueError("--loss must be in [0, 1]")
-        sc = sc.with_overrides(radio=Radio(args.loss, sc.radio.delay_s, sc.radio.link_loss, sc.radio.seed))
+    sc = load(args.scenario, args.duration, args.loss)
     if args.rate is not None and not 0 < args.rate <= 100000:
         raise ValueError("--rate must be in (0, 100000] Hz")
 
