@@ -1,0 +1,187 @@
+"""``swarm bridge`` and ``swarm rover-emulator``: the command lines of the MAVLink bridge and its test vehicle."""
+
+from __future__ import annotations
+
+import argparse
+import math
+import signal
+import sys
+import threading
+from collections.abc import Callable
+
+import zenoh
+
+from bridge.ardurover import read_key_file
+from bridge.geodesy import Datum
+from bridge.mavlink_bridge import Bridge, BridgeConfig, BridgeError
+from bridge.rover_emulator import RoverConfig, RoverEmulator
+from swarmshape.cli import UsageError
+from swarmshape.transport import ZenohOptions, options_from_env
+
+
+def _stop_on_signals() -> threading.Event:
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    return stop
+
+
+def _say(prog: str) -> Callable[[str], None]:
+    def log(line: str) -> None:
+        print(f"{prog}: {line}", file=sys.stderr, flush=True)
+    return log
+
+
+def _key(path: str | None) -> bytes | None:
+    if path is None:
+        return None
+    try:
+        return read_key_file(path)
+    except OSError as exc:
+        raise UsageError(f"cannot read signing key {path}: {exc.strerror or exc}") from None
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+
+
+def _datum(text: str | None) -> Datum | None:
+    if text is None:
+        return None
+    try:
+        return Datum.parse(text)
+    except ValueError as exc:
+        raise UsageError(f"--datum: {exc}") from None
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> None:
+    b = subparsers.add_parser(
+        "bridge", help="drive one ArduPilot Rover (SITL or real) from the swarm over MAVLink",
+        description="Connect one robot's agent (zenoh keys swarm/NAME/robot/ID/...) to an ArduPilot Rover: "
+                    "turn its commands into GUIDED setpoints, publish the measured state in the swarm's "
+                    "frame and the link's health. See docs/bridge.md.")
+    b.add_argument("--id", type=int, required=True, help="robot id (the agent's id)")
+    b.add_argument("--mavlink", required=True, metavar="CONNECTION",
+                   help="pymavlink connection: tcp:127.0.0.1:5760, udpin:0.0.0.0:14550, udpout:HOST:PORT, "
+                        "/dev/ttyUSB0,57600")
+    b.add_argument("--name", required=True, help="swarm name (keys under swarm/NAME)")
+    b.add_argument("--connect", action="append", metavar="ENDPOINT",
+                   help="zenoh router, repeatable (default: $SWARM_ZENOH_CONNECT or tcp/127.0.0.1:7447)")
+    b.add_argument("--datum", metavar="LAT,LON[,ALT]",
+                   help="the swarm's shared geodetic origin (degrees, degrees, m AMSL); give every bridge the "
+                        "same one, as --datum=-35.36,149.16,584 when it starts with a minus (default: this "
+                        "vehicle's first fix, good for one vehicle only)")
+    b.add_argument("--sysid", type=int, help="MAVLink system id of the vehicle (default: the first rover heard)")
+    b.add_argument("--arm", action="store_true", help="arm the vehicle (retrying until its checks pass)")
+    b.add_argument("--signing-key", metavar="FILE", help="MAVLink 2 signing key: 32 raw bytes or 64 hex digits")
+    b.add_argument("--require-signed", action="store_true",
+                   help="drop unsigned or wrongly signed MAVLink from the vehicle (needs --signing-key)")
+    b.add_argument("--setup-signing", action="store_true",
+                   help="first store the key on the vehicle with SETUP_SIGNING (only over a trusted link)")
+    b.add_argument("--rate", type=float, default=20.0, metavar="HZ",
+                   help="setpoint and state rate, also the telemetry rate asked for (default 20)")
+    b.add_argument("--cmd-timeout", type=float, default=0.5, metavar="S",
+                   help="a command older than this is stale: stop, then HOLD (default 0.5)")
+    b.add_argument("--hold-after", type=float, default=1.0, metavar="S",
+                   help="seconds of zero setpoints after a stale command before HOLD (default 1)")
+    b.add_argument("--heartbeat-timeout", type=float, default=3.0, metavar="S",
+                   help="autopilot heartbeat silence that counts as a lost vehicle (default 3)")
+    b.add_argument("--connect-timeout", type=float, default=30.0, metavar="S",
+                   help="how long to wait for the vehicle's first heartbeat and boot (default 30)")
+    b.add_argument("--mode-timeout", type=float, default=30.0, metavar="S",
+                   help="how long to wait for GUIDED (default 30)")
+    b.add_argument("--arm-timeout", type=float, default=90.0, metavar="S",
+                   help="how long to keep trying to arm (default 90; SITL needs ~40 s after boot)")
+    b.add_argument("--wheelbase", type=float, default=0.63, metavar="L",
+                   help="wheelbase L of the agent's car-like model in m (default 0.63, SITL's rover)")
+    b.add_argument("--max-steer", type=float, default=35.0, metavar="DEG",
+                   help="steering angle limit in degrees, < 90 (default 35)")
+    b.add_argument("--max-steer-rate", type=float, default=90.0, metavar="DEG_S",
+                   help="steering rate limit in degrees/s (default 90)")
+    b.add_argument("--max-speed", type=float, default=2.0, metavar="M_S",
+                   help="speed limit in m/s; commands beyond are clipped (default 2)")
+    b.add_argument("--axle-offset", type=float, default=0.0, metavar="M",
+                   help="body-x coordinate of the rear axle relative to the position the autopilot reports, "
+                        "in m, negative when behind (default 0, right for SITL)")
+    b.add_argument("--baud", type=int, default=57600, help="serial baud rate if not given as DEVICE,BAUD")
+    b.add_argument("--gcs-sysid", type=int, default=255,
+                   help="the bridge's own MAVLink system id (default 255, Rover's MAV_GCS_SYSID default)")
+    b.set_defaults(func=_bridge)
+
+    e = subparsers.add_parser(
+        "rover-emulator", help="a MAVLink endpoint that behaves as ArduPilot Rover in GUIDED (for tests)",
+        description="Emulate an ArduPilot Rover 4.x autopilot and its vehicle on MAVLink 2, following "
+                    "ArduPilot's source: boot, modes, arming checks, SET_MESSAGE_INTERVAL, GUIDED setpoints "
+                    "and their 3 s timeout, signing. Each --listen is one serial port, SERIAL0 first.")
+    e.add_argument("--listen", action="append", metavar="ENDPOINT",
+                   help="tcp:HOST:PORT or udp:HOST:PORT, repeatable (default tcp:127.0.0.1:5760)")
+    e.add_argument("--lat", type=float, default=RoverConfig.lat, help="start latitude, degrees")
+    e.add_argument("--lon", type=float, default=RoverConfig.lon, help="start longitude, degrees")
+    e.add_argument("--alt", type=float, default=RoverConfig.alt, help="altitude, m AMSL")
+    e.add_argument("--heading", type=float, default=0.0, metavar="DEG",
+                   help="start heading, compass degrees (from north, clockwise), like SITL's --home")
+    e.add_argument("--origin", metavar="LAT,LON[,ALT]",
+                   help="EKF origin, as --origin=LAT,LON when LAT is negative (default: where the vehicle is "
+                        "when its EKF starts)")
+    e.add_argument("--sysid", type=int, default=1, help="MAVLink system id (default 1)")
+    e.add_argument("--init-s", type=float, default=2.0, metavar="S", help="time in INITIALISING (default 2)")
+    e.add_argument("--ekf-s", type=float, default=5.0, metavar="S",
+                   help="time from boot until the EKF has an origin and arming passes (default 5)")
+    e.add_argument("--model", choices=("car", "skid"), default="car", help="steering model (default car)")
+    e.add_argument("--wheelbase", type=float, default=RoverConfig.wheelbase, metavar="M")
+    e.add_argument("--max-steer", type=float, default=RoverConfig.max_steer_deg, metavar="DEG")
+    e.add_argument("--speed-max", type=float, default=RoverConfig.speed_max, metavar="M_S",
+                   help="WP_SPEED: cap of velocity targets (default 5)")
+    e.add_argument("--signing-key", metavar="FILE", help="a signing key already stored on the vehicle")
+    e.set_defaults(func=_emulate)
+
+
+def _bridge(args: argparse.Namespace) -> int:
+    try:
+        cfg = BridgeConfig(
+            robot_id=args.id, swarm=args.name, mavlink=args.mavlink,
+            zenoh=ZenohOptions(connect=args.connect) if args.connect else options_from_env(),
+            datum=_datum(args.datum), sysid=args.sysid, arm=args.arm, signing_key=_key(args.signing_key),
+            require_signed=args.require_signed, setup_signing=args.setup_signing, rate_hz=args.rate,
+            cmd_timeout_s=args.cmd_timeout, hold_after_s=args.hold_after,
+            heartbeat_timeout_s=args.heartbeat_timeout, connect_timeout_s=args.connect_timeout,
+            mode_timeout_s=args.mode_timeout, arm_timeout_s=args.arm_timeout, wheelbase=args.wheelbase,
+            max_steer=math.radians(args.max_steer), max_steer_rate=math.radians(args.max_steer_rate),
+            max_speed=args.max_speed, axle_offset=args.axle_offset, baud=args.baud, gcs_sysid=args.gcs_sysid)
+        cfg.zenoh.config()  # a bad endpoint is a usage error, not a run-time one
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    stop = _stop_on_signals()
+    log = _say(f"swarm bridge[{args.id}]")
+    try:
+        Bridge(cfg, log=log).run(stop)
+    except BridgeError as exc:
+        print(f"swarm bridge: error: {exc}", file=sys.stderr)
+        return 1
+    except zenoh.ZError as exc:
+        print(f"swarm bridge: error: zenoh: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _emulate(args: argparse.Namespace) -> int:
+    try:
+        origin = Datum.parse(args.origin) if args.origin else None
+        cfg = RoverConfig(lat=args.lat, lon=args.lon, alt=args.alt, heading_deg=args.heading,
+                          origin=(origin.lat, origin.lon, origin.alt) if origin else None, sysid=args.sysid,
+                          init_s=args.init_s, ekf_ready_s=args.ekf_s, model=args.model, wheelbase=args.wheelbase,
+                          max_steer_deg=args.max_steer, speed_max=args.speed_max,
+                          signing_key=_key(args.signing_key))
+        emulator = RoverEmulator(cfg, args.listen or ["tcp:127.0.0.1:5760"])
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    except OSError as exc:
+        print(f"swarm rover-emulator: error: {exc}", file=sys.stderr)
+        return 1
+    stop = _stop_on_signals()
+    ports = ", ".join(f"SERIAL{link.index}={link.kind}:{link.port}" for link in emulator.links)
+    print(f"swarm rover-emulator: system {cfg.sysid} at {cfg.lat:.7f},{cfg.lon:.7f} on {ports}",
+          file=sys.stderr, flush=True)
+    try:
+        emulator.run(stop)
+    finally:
+        emulator.stop()
+    return 0

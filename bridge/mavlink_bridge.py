@@ -1,0 +1,847 @@
+"""The MAVLink bridge: one ArduPilot Rover, in SITL or in the field, driven from the swarm.
+
+The bridge takes the simulated world's place for one robot. It turns the agent's command (kind
+"cmd": forward speed v and steering rate omega of the car-like model x' = v cos th, y' = v sin th,
+th' = v tan(phi) / L, phi' = omega) into GUIDED-mode setpoints, and publishes the measured vehicle
+(kind "state", source "bridge") and the health of the link (kind "vehicle") under the robot's keys.
+
+Why it works the way it does (ArduPilot facts from Rover/GCS_MAVLink_Rover.cpp and
+Rover/mode_guided.cpp, ArduRover 4.7.0-dev; see docs/bridge.md):
+
+- Setpoints are SET_POSITION_TARGET_LOCAL_NED with type_mask 0x05C7 (velocity + yaw rate) in
+  MAV_FRAME_BODY_NED, vx = v, vy = 0, yaw_rate = -v tan(phi) / L. In this mode Rover takes the speed
+  as sign(vx) |(vx, vy)| and the turn rate from yaw_rate; the frame only rotates position and yaw
+  targets, which this mask ignores, so the body frame just makes "vx is forward speed" literal.
+- The steering angle phi is the bridge's own state, integrated from omega and limited in angle
+  (|phi| <= max_steer < pi/2) and rate: Rover has no steering-angle telemetry, and the agent's model
+  needs phi to be exactly what its commands made it. The state message reports this phi.
+- Position comes from GLOBAL_POSITION_INT (WGS84) through the swarm's shared datum, never from
+  LOCAL_POSITION_NED, which is relative to each vehicle's own EKF origin. Heading comes from
+  ATTITUDE.yaw (local north, clockwise), turned into the datum frame's ENU heading.
+- ArduPilot reports the position of the vehicle's body origin. The state's x, y are those of the rear
+  axle: origin + axle_offset * (cos th, sin th), axle_offset being the rear axle's body-x coordinate
+  (negative when it is behind the origin). SITL's rover moves its origin without side slip, i.e. like a
+  rear axle, so 0 is right there; on a real car measure it.
+
+Safety: a command older than ``cmd_timeout_s`` (or none yet) makes the bridge send zero-velocity
+setpoints and, ``hold_after_s`` later, select HOLD; a fresh command selects GUIDED again. A mode
+someone else selects (an RC pilot, a ground station) is respected: the bridge stops commanding until
+GUIDED is selected again. A lost autopilot heartbeat is reported (heartbeat_ok False) and state
+publishing stops, so the agent treats its vehicle as gone. On stop (SIGTERM, Ctrl-C) the bridge
+sends zero setpoints and selects HOLD before it returns. Nothing received on either side raises:
+swarm messages go through protocol.decode with drops counted, MAVLink through pymavlink's robust
+parser with bad frames, bad CRCs and rejected signatures counted.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import os
+import re
+import threading
+import time
+from collections import Counter, deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+from bridge import ardurover as ar
+from bridge.geodesy import Datum, wrap_pi, yaw_ned_to_heading_enu
+from swarmshape.protocol import DropCounter, Keys, ProtocolError, decode, encode
+from swarmshape.transport import ZenohOptions
+
+MAV = mavlink2
+_TELEMETRY_MIN_INTERVAL_US = 25_000  # Rover caps rates at 0.8 x its 50 Hz loop (cap_message_interval)
+_HEARTBEAT_INTERVAL_US = 250_000  # 4 Hz instead of 1: mode changes confirmed and losses seen sooner
+_MIN_HEARTBEAT_TIMEOUT_S = 1.2  # must outlast the default 1 Hz heartbeat if the 4 Hz request is refused
+_STATUS_PERIOD_S = 0.5
+_GCS_HEARTBEAT_PERIOD_S = 1.0
+_MODE_RESEND_S = 1.0
+_ARM_RESEND_S = 1.0
+_GUIDED_SETTLE_S = 1.0  # GUIDED must hold this long (4 heartbeats) before start-up counts it as reached
+_FIX_STALE_S = 1.0
+_RECONNECT_S = 1.0
+_MAX_MSGS_PER_POLL = 2000
+
+
+class BridgeError(RuntimeError):
+    """The bridge cannot do its job (no vehicle, wrong vehicle, refused mode or arming)."""
+
+
+class _StopRequestedError(Exception):
+    """Stop was requested while the bridge was still starting."""
+
+
+@dataclass
+class BridgeConfig:
+    """Everything one bridge needs; the CLI builds it from flags. Angles in radians, SI units."""
+
+    robot_id: int
+    swarm: str
+    mavlink: str  # any pymavlink connection string: tcp:, udp:, udpin:, udpout:, /dev/ttyUSB0[,BAUD]
+    zenoh: ZenohOptions = field(default_factory=ZenohOptions)
+    datum: Datum | None = None  # None: this vehicle's first fix (fine alone, wrong for a swarm)
+    sysid: int | None = None  # None: the first ArduPilot rover heard
+    arm: bool = False
+    signing_key: bytes | None = None
+    require_signed: bool = False
+    setup_signing: bool = False  # send SETUP_SIGNING with the key first (only over a trusted link)
+    rate_hz: float = 20.0
+    cmd_timeout_s: float = 0.5
+    heartbeat_timeout_s: float = 3.0
+    connect_timeout_s: float = 30.0
+    mode_timeout_s: float = 30.0
+    arm_timeout_s: float = 90.0  # SITL needs ~40 s after boot before the EKF lets it arm
+    hold_after_s: float = 1.0
+    wheelbase: float = 0.63
+    max_steer: float = math.radians(35.0)
+    max_steer_rate: float = math.radians(90.0)
+    max_speed: float = 2.0
+    axle_offset: float = 0.0
+    baud: int = 57600
+    gcs_sysid: int = 255
+    gcs_compid: int = MAV.MAV_COMP_ID_MISSIONPLANNER
+
+    def __post_init__(self) -> None:
+        Keys(self.swarm)  # validates the name
+        if self.robot_id < 0:
+            raise ValueError(f"robot id {self.robot_id} must be >= 0")
+        check_connection(self.mavlink)
+        if self.sysid is not None and not 1 <= self.sysid <= 255:
+            raise ValueError(f"sysid {self.sysid} must be 1..255")
+        if not 0 < self.rate_hz <= 50:
+            raise ValueError(f"rate {self.rate_hz} Hz must be in (0, 50]")
+        for name in ("cmd_timeout_s", "heartbeat_timeout_s", "connect_timeout_s", "mode_timeout_s",
+                     "arm_timeout_s", "wheelbase", "max_steer_rate", "max_speed"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a positive number, got {value}")
+        if self.heartbeat_timeout_s < _MIN_HEARTBEAT_TIMEOUT_S:
+            raise ValueError(f"heartbeat timeout {self.heartbeat_timeout_s:g} s is shorter than "
+                             f"{_MIN_HEARTBEAT_TIMEOUT_S:g} s; a vehicle may send HEARTBEAT at only 1 Hz")
+        if not (math.isfinite(self.hold_after_s) and self.hold_after_s >= 0):
+            raise ValueError("hold_after_s must be >= 0")
+        if not 0 < self.max_steer < math.pi / 2:
+            raise ValueError(f"max steering angle {math.degrees(self.max_steer):.1f} deg must be in (0, 90)")
+        if not math.isfinite(self.axle_offset):
+            raise ValueError("axle_offset must be finite")
+        if self.signing_key is not None and len(self.signing_key) != 32:
+            raise ValueError("a MAVLink 2 signing key is 32 bytes")
+        if (self.require_signed or self.setup_signing) and self.signing_key is None:
+            raise ValueError("--require-signed and --setup-signing need --signing-key")
+
+
+_LOG_SUFFIXES = (".tlog", ".bin", ".log", ".mavlink", ".raw", ".csv")
+
+
+def check_connection(text: str) -> tuple[str, int | None]:
+    """Split ``DEVICE[,BAUD]`` and refuse what is not a live link; returns (device, baud or None)."""
+    text = str(text).strip()
+    if not text:
+        raise ValueError("the MAVLink connection string is empty")
+    baud: int | None = None
+    m = re.fullmatch(r"(.+),(\d+)", text)
+    if m and not text.startswith(("tcp:", "udp", "tcpin:")):
+        text, baud = m.group(1), int(m.group(2))
+    if text.lower().endswith(_LOG_SUFFIXES) or text.startswith(("csv:", "ws", "mcast:")):
+        raise ValueError(f"{text!r} is not a live MAVLink link (use tcp:, udp:, udpin:, udpout: or a serial device)")
+    m = re.fullmatch(r"(tcp|tcpin|udp|udpin|udpout|udpbcast):([^:]+):(\d+)", text)
+    if text.startswith(("tcp", "udp")) and not m:
+        raise ValueError(f"MAVLink connection {text!r} must look like tcp:HOST:PORT or udpin:HOST:PORT")
+    if m and not 0 < int(m.group(3)) < 65536:
+        raise ValueError(f"port in {text!r} is out of range")
+    return text, baud
+
+
+# ----------------------------------------------------------------------------- the pure core
+def integrate_steering(phi: float, omega: float, dt: float, max_steer: float, max_steer_rate: float) -> float:
+    """The steering angle after ``dt`` at rate ``omega``, both limited; always |phi| < pi/2."""
+    omega = max(-max_steer_rate, min(max_steer_rate, omega))
+    return max(-max_steer, min(max_steer, phi + omega * dt))
+
+
+def turn_rate(speed: float, phi: float, wheelbase: float) -> float:
+    """Yaw rate of the car-like model (ENU, counter-clockwise positive)."""
+    return speed * math.tan(phi) / wheelbase
+
+
+@dataclass(frozen=True)
+class Fix:
+    """One GLOBAL_POSITION_INT: degrees, metres AMSL, local north/east velocity (m/s), receive times."""
+
+    lat: float
+    lon: float
+    alt: float
+    vn: float
+    ve: float
+    hdg: float | None  # yaw from north, clockwise (rad), None when the autopilot says unknown
+    t: float  # monotonic
+    wall: float  # time.time()
+
+
+def swarm_state(datum: Datum, fix: Fix, yaw_ned: float, axle_offset: float) -> tuple[float, float, float, float]:
+    """(x, y, heading, speed) of the rear axle in the swarm frame from one fix and a yaw."""
+    local = yaw_ned_to_heading_enu(yaw_ned)
+    heading = datum.heading_from_local(fix.lat, fix.lon, local)
+    e, n, _ = datum.to_enu(fix.lat, fix.lon, fix.alt)
+    speed = fix.ve * math.cos(local) + fix.vn * math.sin(local)
+    return e + axle_offset * math.cos(heading), n + axle_offset * math.sin(heading), heading, speed
+
+
+class ModeSupervisor:
+    """Which mode the bridge wants, and whether it may drive; time is passed in, so this is testable.
+
+    ``want`` is GUIDED while commands are fresh, HOLD once they have been stale for ``hold_after_s``,
+    and None ("hands off") once someone else selected a mode; selecting GUIDED hands control back.
+    """
+
+    def __init__(self, hold_after_s: float):
+        self.hold_after_s = hold_after_s
+        self.want: int | None = ar.GUIDED
+        self.confirmed = False
+        self.mode_at_request: int | None = None
+        self.last_request = -math.inf
+        self.stale_since: float | None = None
+        self.events: list[str] = []
+
+    def update(self, now: float, mode: int, fresh: bool) -> tuple[str, int | None]:
+        """Returns (drive, request): drive is "cmd", "zero" or "none"; request a mode to ask for now."""
+        external = self.want is not None and mode != self.want and (
+            self.confirmed or (self.mode_at_request is not None and mode != self.mode_at_request))
+        if external:
+            self.events.append(f"mode {ar.mode_name(mode)} was selected outside the bridge: hands off "
+                               "until GUIDED is selected again")
+            self.want = None
+        if self.want is None:
+            if mode != ar.GUIDED:
+                return "none", None
+            self.events.append("GUIDED selected: the bridge drives again")
+            self.want, self.confirmed, self.mode_at_request = ar.GUIDED, True, None
+        if fresh:
+            self.stale_since = None
+            target = ar.GUIDED
+        else:
+            self.stale_since = now if self.stale_since is None else self.stale_since
+            target = ar.HOLD if now - self.stale_since >= self.hold_after_s else self.want
+        if target != self.want:
+            self.want, self.confirmed, self.last_request = target, False, -math.inf
+        request = None
+        if mode == self.want:
+            self.confirmed, self.mode_at_request = True, None
+        elif not self.confirmed and now - self.last_request >= _MODE_RESEND_S:
+            if self.mode_at_request is None:
+                self.mode_at_request = mode
+            request, self.last_request = self.want, now
+        if mode != ar.GUIDED:
+            return "none", request
+        return ("cmd" if fresh and self.want == ar.GUIDED else "zero"), request
+
+
+def _text_of(msg: Any) -> str:
+    text = msg.text
+    return text.decode("utf-8", "replace") if isinstance(text, (bytes, bytearray)) else str(text)
+
+
+# ----------------------------------------------------------------------------- the MAVLink side
+class MavlinkLink:
+    """A pymavlink connection that never blocks the control loop and never raises on what it receives.
+
+    (Re)connecting runs in a daemon thread: a TCP connect to a dead remote host can block for minutes.
+    pymavlink's own TCP EOF handler prints and reconnects synchronously, so the link replaces it.
+    """
+
+    def __init__(self, connection: str, *, baud: int, source_system: int, source_component: int,
+                 signing_key: bytes | None, accept_unsigned: bool):
+        self.device, baud_in_string = check_connection(connection)
+        self.baud = baud_in_string or baud
+        self._source = (source_system, source_component)
+        self._key = signing_key
+        self._accept_unsigned = accept_unsigned
+        self._timestamp = 0
+        self._conn: Any = None
+        self._connecting: threading.Thread | None = None
+        self._result: Any = None
+        self._retry_at = 0.0
+        self._down = False
+        self._closed = False
+        self.counters: Counter[str] = Counter()
+        self.last_error = ""
+
+    # -- connection
+    def _open(self) -> None:
+        try:
+            os.environ["MAVLINK20"] = "1"  # pymavlink picks its wire version from the environment
+            conn = mavutil.mavlink_connection(
+                self.device, baud=self.baud, source_system=self._source[0], source_component=self._source[1],
+                dialect="ardupilotmega", autoreconnect=False, retries=0)
+            if hasattr(conn, "handle_eof"):
+                conn.handle_eof = self._mark_down
+                conn.handle_disconnect = self._mark_down
+            self._apply_signing(conn)
+            self._result = conn
+        except ImportError as exc:
+            self._result = BridgeError(f"{self.device}: {exc} (serial links need pyserial)")
+        except Exception as exc:  # whatever the OS or pymavlink raise: report it, retry later
+            self._result = exc
+        if self._closed and not isinstance(self._result, BaseException):
+            self._result.close()
+
+    def _apply_signing(self, conn: Any) -> None:
+        if self._key is None:
+            return
+        self._timestamp = max(ar.signing_timestamp(time.time()), self._timestamp + 1)
+        conn.setup_signing(self._key, sign_outgoing=True, initial_timestamp=self._timestamp, link_id=1,
+                           allow_unsigned_callback=(lambda _mav, _msgid: True) if self._accept_unsigned else None)
+
+    def set_accept_unsigned(self, accept: bool) -> None:
+        """Whether unsigned or wrongly signed frames from the vehicle are taken (no key: all are)."""
+        self._accept_unsigned = accept
+        if self._conn is not None and self._key is not None:
+            self._conn.mav.signing.allow_unsigned_callback = (lambda _m, _i: True) if accept else None
+
+    def _mark_down(self) -> None:
+        self._down = True
+
+    def _lost(self, why: str) -> None:
+        self.last_error = why
+        self.counters["disconnects"] += 1
+        if self._conn is not None:
+            self._timestamp = max(self._timestamp, int(self._conn.mav.signing.timestamp))
+            with contextlib.suppress(OSError):
+                self._conn.close()
+        self._conn, self._down, self._retry_at = None, False, time.monotonic() + _RECONNECT_S
+
+    def _progress_connect(self, now: float) -> None:
+        if self._connecting is None:
+            if now >= self._retry_at and not self._closed:
+                self._result = None
+                self._connecting = threading.Thread(target=self._open, name="mavlink-connect", daemon=True)
+                self._connecting.start()
+            return
+        if self._connecting.is_alive():
+            return
+        self._connecting, result = None, self._result
+        if isinstance(result, BridgeError):
+            raise result
+        if isinstance(result, BaseException):
+            self.last_error = f"{type(result).__name__}: {result}"
+            self._retry_at = now + _RECONNECT_S
+            return
+        self._conn = result
+        self.counters["connects"] += 1
+
+    @property
+    def connected(self) -> bool:
+        return self._conn is not None
+
+    def close(self) -> None:
+        self._closed = True
+        if self._conn is not None:
+            with contextlib.suppress(OSError):
+                self._conn.close()
+            self._conn = None
+
+    # -- traffic
+    def poll(self, now: float) -> list[Any]:
+        """Every good message that arrived (possibly none); bad frames are counted, never raised."""
+        if self._conn is None:
+            self._progress_connect(now)
+            return []
+        out: list[Any] = []
+        try:
+            for _ in range(_MAX_MSGS_PER_POLL):
+                msg = self._conn.recv_msg()
+                if msg is None:
+                    break
+                if msg.get_type() == "BAD_DATA":
+                    reason = str(getattr(msg, "reason", ""))
+                    self.counters["rejected_signature" if "signature" in reason else "bad_frames"] += 1
+                    continue
+                self.counters["received"] += 1
+                out.append(msg)
+        except OSError as exc:
+            self._lost(f"{type(exc).__name__}: {exc}")
+        except Exception:  # garbage that gets past pymavlink's robust parser: count it, keep the link
+            self.counters["parse_errors"] += 1
+        if self._down:
+            self._lost("the vehicle side closed the connection")
+        return out
+
+    def send(self, msg: Any) -> bool:
+        if self._conn is None:
+            return False
+        try:
+            self._conn.mav.send(msg)
+        except OSError as exc:
+            self._lost(f"{type(exc).__name__}: {exc}")
+            return False
+        if self._down:
+            self._lost("the vehicle side closed the connection")
+            return False
+        self.counters["sent"] += 1
+        return True
+
+
+@dataclass
+class VehicleView:
+    """What the bridge has heard from its autopilot."""
+
+    sysid: int | None = None
+    compid: int | None = None
+    heartbeat_at: float | None = None
+    mode: int | None = None
+    armed: bool = False
+    signed: bool = False
+    fix: Fix | None = None
+    fixes: int = 0
+    yaw: float | None = None
+    yaw_at: float = -math.inf
+    texts: deque[str] = field(default_factory=lambda: deque(maxlen=20))
+    acks: dict[int, int] = field(default_factory=dict)
+    seen: dict[int, tuple[int, int]] = field(default_factory=dict)
+
+
+# ----------------------------------------------------------------------------- the bridge
+class Bridge:
+    """One robot's bridge between its agent (zenoh) and its autopilot (MAVLink).
+
+    ``run(stop)`` does everything and returns when ``stop`` is set, after stopping the vehicle; it
+    raises BridgeError when there is no usable vehicle. ``log`` receives one line per notable event.
+    """
+
+    def __init__(self, cfg: BridgeConfig, log: Callable[[str], None] | None = None):
+        self.cfg = cfg
+        self.keys = Keys(cfg.swarm)
+        self.drops = DropCounter()
+        self.counters: Counter[str] = Counter()
+        self.vehicle = VehicleView()
+        self.phase = "starting"
+        self.note = ""
+        self._log = log or (lambda _line: None)
+        self._lock = threading.Lock()
+        self._cmd: tuple[float, dict[str, Any]] | None = None
+        self._phi = 0.0
+        self._datum = cfg.datum
+        self._supervisor = ModeSupervisor(cfg.hold_after_s)
+        self._touched = False  # the bridge asked the vehicle for something: stop it on exit
+        self._hb_ok = False
+        self._published_fix = 0
+        self._seq = Counter()
+        self._next_gcs_heartbeat = 0.0
+        self._next_status = 0.0
+        self._last_status: tuple[Any, ...] = ()
+        self._last_logged_text = ""
+        self._chunks: dict[int, list[str]] = {}
+        self._guided_since: float | None = None
+        self._next_mode_request = 0.0
+        self._t0 = time.monotonic()
+        self._cmd_sub: Any = None
+        self._state_pub: Any = None
+        self._status_pub: Any = None
+        self.link = MavlinkLink(cfg.mavlink, baud=cfg.baud, source_system=cfg.gcs_sysid,
+                                source_component=cfg.gcs_compid, signing_key=cfg.signing_key,
+                                accept_unsigned=not cfg.require_signed or cfg.setup_signing)
+
+    @property
+    def steering(self) -> float:
+        return self._phi
+
+    # ------------------------------------------------------------------ entry point
+    def run(self, stop: threading.Event) -> None:
+        rid = self.cfg.robot_id
+        with self.cfg.zenoh.open() as session:
+            self._cmd_sub = session.declare_subscriber(self.keys.cmd(rid), self._on_cmd)
+            self._state_pub = session.declare_publisher(self.keys.state(rid))
+            self._status_pub = session.declare_publisher(self.keys.vehicle_status(rid))
+            try:
+                self._startup(stop)
+                self._drive(stop)
+                self.note = ""
+            except _StopRequestedError:
+                self.note = ""
+            except BridgeError as exc:
+                self.note = f"error: {exc}"
+                raise
+            finally:
+                try:
+                    self._stop_vehicle()
+                finally:
+                    self.phase = "stopped"
+                    self._publish_status(time.monotonic(), force=True)
+                    self.link.close()
+
+    # ------------------------------------------------------------------ zenoh side
+    def _on_cmd(self, sample: Any) -> None:
+        try:
+            msg = decode("cmd", sample.payload.to_bytes(), sender=self.cfg.robot_id)
+        except ProtocolError as err:
+            self.drops.drop("cmd", err)
+            return
+        self.drops.ok("cmd")
+        with self._lock:
+            self._cmd = (time.monotonic(), msg)
+
+    def _put(self, pub: Any, kind: str, body: dict[str, Any], t: float | None = None) -> None:
+        self._seq[kind] += 1
+        pub.put(encode(kind, {"t": time.time() if t is None else t, "seq": self._seq[kind],
+                              "id": self.cfg.robot_id, **body}))
+        self.counters[f"published_{kind}"] += 1
+
+    def _publish_status(self, now: float, force: bool = False) -> None:
+        v = self.vehicle
+        mode = ar.mode_name(v.mode) if v.mode is not None else "UNKNOWN"
+        key = (self._hb_ok, mode, v.armed, self.phase, self.note)
+        if not force and key == self._last_status and now < self._next_status:
+            return
+        self._last_status, self._next_status = key, now + _STATUS_PERIOD_S
+        parts = [self.phase] + ([self.note] if self.note else [])
+        lc = self.link.counters
+        parts.append(f"cmd_drops={self.drops.total_dropped} bad_mavlink={lc['bad_frames'] + lc['parse_errors']} "
+                     f"rejected_signature={lc['rejected_signature']}")
+        if v.texts:
+            parts.append(f"last: {v.texts[-1]}")
+        self._put(self._status_pub, "vehicle", {"heartbeat_ok": self._hb_ok, "mode": mode, "armed": v.armed,
+                                                "detail": "; ".join(parts)[:256]})
+
+    def _publish_state(self, now: float) -> None:
+        v, fix = self.vehicle, self.vehicle.fix
+        if not self._hb_ok or fix is None or v.fixes == self._published_fix or now - fix.t > _FIX_STALE_S:
+            return
+        yaw = v.yaw if now - v.yaw_at <= _FIX_STALE_S else fix.hdg
+        if yaw is None:
+            return
+        if self._datum is None:
+            self._datum = Datum(fix.lat, fix.lon, fix.alt)
+            self._log(f"no datum given: using this vehicle's first fix {self._datum.lat:.7f},"
+                      f"{self._datum.lon:.7f},{self._datum.alt:.1f}; other bridges will not share this frame")
+        x, y, heading, speed = swarm_state(self._datum, fix, yaw, self.cfg.axle_offset)
+        self._published_fix = v.fixes
+        self._put(self._state_pub, "state", {"x": x, "y": y, "heading": wrap_pi(heading), "steering": self._phi,
+                                             "speed": speed, "source": "bridge"}, t=fix.wall)
+
+    # ------------------------------------------------------------------ MAVLink side
+    def _on_mavlink(self, msg: Any, now: float) -> None:
+        v, mtype = self.vehicle, msg.get_type()
+        src, comp = msg.get_srcSystem(), msg.get_srcComponent()
+        if mtype == "HEARTBEAT":
+            if msg.autopilot == MAV.MAV_AUTOPILOT_INVALID:
+                return  # ground stations, gimbals, companions
+            v.seen[src] = (msg.type, msg.autopilot)
+            if v.sysid is None and (self.cfg.sysid is None or src == self.cfg.sysid):
+                self._identify(msg)
+                v.sysid, v.compid = src, comp
+            if (src, comp) != (v.sysid, v.compid):
+                return
+            v.heartbeat_at, v.mode = now, int(msg.custom_mode)
+            v.armed = bool(msg.base_mode & MAV.MAV_MODE_FLAG_SAFETY_ARMED)
+            v.signed = bool(msg.get_signed())
+            return
+        if src != v.sysid:
+            return
+        if mtype == "GLOBAL_POSITION_INT":
+            if msg.lat == 0 and msg.lon == 0:
+                return  # no fix yet
+            hdg = None if msg.hdg == 65535 else math.radians(msg.hdg / 100.0)
+            v.fix = Fix(msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3, msg.vx * 0.01, msg.vy * 0.01, hdg,
+                        now, time.time())
+            v.fixes += 1
+        elif mtype == "ATTITUDE":
+            if math.isfinite(msg.yaw):
+                v.yaw, v.yaw_at = float(msg.yaw), now
+        elif mtype == "STATUSTEXT":
+            text = self._statustext(msg)
+            if text is None:
+                return
+            v.texts.append(text)
+            if text != self._last_logged_text:
+                self._last_logged_text = text
+                self._log(f"vehicle: {text}")
+        elif mtype == "COMMAND_ACK":
+            v.acks[int(msg.command)] = int(msg.result)
+
+    def _statustext(self, msg: Any) -> str | None:
+        """The whole text once complete: texts over 50 bytes come in chunks sharing a non-zero id, the
+        last one shorter than 50 bytes (GCS::send_textv in libraries/GCS_MAVLink/GCS_Common.cpp)."""
+        text = _text_of(msg)
+        if not msg.id:
+            return text
+        parts = self._chunks.setdefault(int(msg.id), [])
+        parts.append(text)
+        if len(text.encode()) >= 50 and len(parts) < 8:
+            return None
+        while len(self._chunks) > 4:  # ids whose last chunk was lost
+            self._chunks.pop(next(iter(self._chunks)))
+        return "".join(self._chunks.pop(int(msg.id)))
+
+    def _identify(self, hb: Any) -> None:
+        """Refuse anything but an ArduPilot ground rover before sending it a single command."""
+        src = hb.get_srcSystem()
+        if hb.autopilot != MAV.MAV_AUTOPILOT_ARDUPILOTMEGA:
+            name = MAV.enums["MAV_AUTOPILOT"].get(hb.autopilot)
+            raise BridgeError(f"system {src} runs autopilot {name.name if name else hb.autopilot} "
+                              f"({hb.autopilot}), not ArduPilot: refusing to drive it")
+        if hb.type != MAV.MAV_TYPE_GROUND_ROVER:
+            name = MAV.enums["MAV_TYPE"].get(hb.type)
+            raise BridgeError(f"system {src} is a {name.name if name else 'type'} ({hb.type}), not a ground "
+                              f"rover (MAV_TYPE_GROUND_ROVER, 10): refusing to drive it")
+
+    def _target(self) -> tuple[int, int]:
+        return self.vehicle.sysid or 0, self.vehicle.compid or 0
+
+    def _command(self, command: int, *params: float) -> None:
+        p = [*params, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0][:7]
+        self.vehicle.acks.pop(command, None)
+        self.link.send(MAV.MAVLink_command_long_message(*self._target(), command, 0, *p))
+
+    def _request_mode(self, mode: int) -> None:
+        self._touched = True
+        self._command(MAV.MAV_CMD_DO_SET_MODE, MAV.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mode)
+        self.counters["mode_requests"] += 1
+
+    def _setpoint(self, speed: float, rate_enu: float) -> None:
+        """Velocity + yaw-rate target (0x05C7) in the body frame: vx forward, yaw_rate clockwise."""
+        self._touched = True
+        boot_ms = int((time.monotonic() - self._t0) * 1000) & 0xFFFFFFFF
+        self.link.send(MAV.MAVLink_set_position_target_local_ned_message(
+            boot_ms, *self._target(), MAV.MAV_FRAME_BODY_NED, ar.MASK_VELOCITY_YAW_RATE,
+            0.0, 0.0, 0.0, speed, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -rate_enu))
+        self.counters["setpoints"] += 1
+
+    def _streams(self) -> list[tuple[int, str, int]]:
+        """(message id, name, interval in us) of what the bridge asks the vehicle to stream."""
+        interval = max(int(1e6 / self.cfg.rate_hz), _TELEMETRY_MIN_INTERVAL_US)
+        return [(MAV.MAVLINK_MSG_ID_HEARTBEAT, "HEARTBEAT", _HEARTBEAT_INTERVAL_US),
+                (MAV.MAVLINK_MSG_ID_ATTITUDE, "ATTITUDE", interval),
+                (MAV.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, "GLOBAL_POSITION_INT", interval)]
+
+    def _request_streams(self) -> None:
+        for msg_id, _, interval in self._streams():
+            self._command(MAV.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, interval)
+
+    def _heartbeat_ok(self, now: float) -> bool:
+        at = self.vehicle.heartbeat_at
+        return at is not None and now - at <= self.cfg.heartbeat_timeout_s
+
+    def _tick_io(self, now: float) -> None:
+        for msg in self.link.poll(now):
+            self._on_mavlink(msg, now)
+            self._hb_ok = self._heartbeat_ok(now)
+            if msg.get_type() == "GLOBAL_POSITION_INT":
+                self._publish_state(now)  # every fix, not once per tick: fixes and ticks are not in step
+        self._hb_ok = self._heartbeat_ok(now)
+        if now >= self._next_gcs_heartbeat:
+            self._next_gcs_heartbeat = now + _GCS_HEARTBEAT_PERIOD_S
+            self.link.send(MAV.MAVLink_heartbeat_message(MAV.MAV_TYPE_GCS, MAV.MAV_AUTOPILOT_INVALID, 0, 0,
+                                                     MAV.MAV_STATE_ACTIVE, 3))
+        self._publish_status(now)
+
+    def _pump(self, stop: threading.Event, done: Callable[[], bool], timeout: float,
+              each: Callable[[float], None] | None = None) -> bool:
+        """Service both sides until ``done()`` (True) or ``timeout`` (False); raises on a stop request."""
+        end = time.monotonic() + timeout
+        period = 1.0 / self.cfg.rate_hz
+        while True:
+            now = time.monotonic()
+            self._tick_io(now)
+            if each is not None:
+                each(now)
+            if done():
+                return True
+            if now >= end:
+                return False
+            if stop.wait(period):
+                raise _StopRequestedError
+
+    def _last_reason(self) -> str:
+        for text in reversed(self.vehicle.texts):
+            if text.startswith(("PreArm", "Arm", "Flight mode", "No such mode", "ERROR")):
+                return text
+        return self.vehicle.texts[-1] if self.vehicle.texts else "none reported"
+
+    # ------------------------------------------------------------------ start-up
+    def _startup(self, stop: threading.Event) -> None:
+        cfg, v = self.cfg, self.vehicle
+        self.phase = "waiting for heartbeat"
+        if not self._pump(stop, lambda: v.sysid is not None, cfg.connect_timeout_s):
+            raise BridgeError(self._no_heartbeat_error())
+        self._log(f"vehicle: system {v.sysid} component {v.compid}, ArduPilot rover, mode {ar.mode_name(v.mode)}")
+        if cfg.setup_signing:
+            self._setup_signing(stop)
+        self.phase = "requesting telemetry"
+        self._configure_streams(stop)  # first: 4 Hz heartbeats show the end of INITIALISING sooner
+        self.phase = "waiting for the vehicle to initialise"
+        if not self._pump(stop, lambda: v.mode is not None and v.mode != ar.INITIALISING, cfg.connect_timeout_s):
+            raise BridgeError(f"the vehicle is still INITIALISING after {cfg.connect_timeout_s:g} s")
+        self.phase = "selecting GUIDED"
+        if not self._pump(stop, self._guided_settled, cfg.mode_timeout_s, each=self._insist_on_guided):
+            raise BridgeError(f"the vehicle did not stay in GUIDED within {cfg.mode_timeout_s:g} s (mode "
+                              f"{ar.mode_name(v.mode or 0)}); last vehicle message: {self._last_reason()}")
+        self._log("vehicle in GUIDED")
+        if cfg.arm and not v.armed:
+            self.phase = "arming"
+            next_try = [0.0]
+
+            def arm_tick(now: float) -> None:
+                self._insist_on_guided(now)
+                if not v.armed and now >= next_try[0]:
+                    next_try[0] = now + _ARM_RESEND_S
+                    self._command(MAV.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
+                    self.counters["arm_requests"] += 1
+                self.note = f"last: {self._last_reason()}" if v.texts else ""
+
+            if not self._pump(stop, lambda: v.armed and self._guided_settled(), cfg.arm_timeout_s, each=arm_tick):
+                raise BridgeError(f"the vehicle did not arm and stay in GUIDED within {cfg.arm_timeout_s:g} s "
+                                  f"(mode {ar.mode_name(v.mode or 0)}, {'' if v.armed else 'not '}armed); "
+                                  f"last reason: {self._last_reason()}")
+            self.note = ""
+            self._log("vehicle armed")
+        self._supervisor.want, self._supervisor.confirmed = ar.GUIDED, True
+
+    def _insist_on_guided(self, now: float) -> None:
+        """Start-up only: select GUIDED until it holds. Right after boot the RC mode switch is read once
+        (RC_Channel::read_mode_switch, debounced 200 ms) and an armed vehicle whose EKF is not yet using
+        GPS falls back to HOLD (Rover::failsafe_ekf_event): neither is an operator's decision yet."""
+        v = self.vehicle
+        if v.mode == ar.GUIDED:
+            self._guided_since = now if self._guided_since is None else self._guided_since
+            return
+        if self._guided_since is not None:
+            self._log(f"vehicle left GUIDED for {ar.mode_name(v.mode or 0)} during start-up "
+                      f"(last: {self._last_reason()}); selecting GUIDED again")
+        self._guided_since = None
+        if now >= self._next_mode_request:
+            self._next_mode_request = now + _MODE_RESEND_S
+            self._request_mode(ar.GUIDED)
+
+    def _guided_settled(self) -> bool:
+        return self._guided_since is not None and time.monotonic() - self._guided_since >= _GUIDED_SETTLE_S
+
+    def _no_heartbeat_error(self) -> str:
+        cfg, v, lc = self.cfg, self.vehicle, self.link.counters
+        who = f"system {cfg.sysid}" if cfg.sysid is not None else "an ArduPilot rover"
+        parts = [f"no heartbeat from {who} on {cfg.mavlink} within {cfg.connect_timeout_s:g} s"]
+        others = sorted(s for s in v.seen if s != cfg.sysid)
+        if others:
+            parts.append(f"heard vehicle(s) with system id {', '.join(map(str, others))} (check --sysid)")
+        if lc["rejected_signature"]:
+            parts.append(f"{lc['rejected_signature']} frames rejected for missing or wrong signatures "
+                         "(is the vehicle's signing key set up?)")
+        if lc["bad_frames"] or lc["parse_errors"]:
+            parts.append(f"{lc['bad_frames'] + lc['parse_errors']} unreadable frames (wrong baud rate?)")
+        if not self.link.connected and self.link.last_error:
+            parts.append(f"link: {self.link.last_error}")
+        return "; ".join(parts)
+
+    def _setup_signing(self, stop: threading.Event) -> None:
+        cfg, v = self.cfg, self.vehicle
+        assert cfg.signing_key is not None  # checked by BridgeConfig
+        self.phase = "setting up signing"
+        v.signed = False
+        stamp = ar.signing_timestamp(time.time())
+        self.link.send(MAV.MAVLink_setup_signing_message(*self._target(), list(cfg.signing_key), stamp))
+        if not self._pump(stop, lambda: v.signed, 5.0):
+            raise BridgeError(f"the vehicle did not sign its heartbeats within 5 s of SETUP_SIGNING; last "
+                              f"vehicle message: {self._last_reason()}")
+        self.link.set_accept_unsigned(not cfg.require_signed)
+        self._log("signing set up: the vehicle signs its messages")
+
+    def _configure_streams(self, stop: threading.Event) -> None:
+        for msg_id, name, interval in self._streams():
+            result = None
+            for _ in range(3):
+                self._command(MAV.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, interval)
+                cmd = MAV.MAV_CMD_SET_MESSAGE_INTERVAL
+                if self._pump(stop, lambda c=cmd: c in self.vehicle.acks, 1.0):
+                    result = self.vehicle.acks[cmd]
+                    break
+            if result != MAV.MAV_RESULT_ACCEPTED:
+                self._log(f"warning: {name} at {1e6 / interval:.0f} Hz not granted "
+                          f"({'no answer' if result is None else f'result {result}'}); using the default rate")
+
+    # ------------------------------------------------------------------ driving
+    def _mode_tick(self, now: float, fresh: bool) -> str:
+        v = self.vehicle
+        if v.mode is None:
+            return "none"
+        drive, request = self._supervisor.update(now, v.mode, fresh)
+        for event in self._supervisor.events:
+            self._log(event)
+        self._supervisor.events.clear()
+        if request is not None:
+            self._request_mode(request)
+        return drive
+
+    def _drive(self, stop: threading.Event) -> None:
+        self.phase = "running"
+        period = 1.0 / self.cfg.rate_hz
+        last = next_tick = time.monotonic()
+        while not stop.is_set():
+            now = time.monotonic()
+            was_ok = self._hb_ok
+            self._tick_io(now)
+            if self._hb_ok != was_ok:
+                self._heartbeat_changed()
+            self._control(now, min(now - last, 2 * period))
+            last = now
+            next_tick = max(next_tick + period, now)
+            stop.wait(max(0.0, next_tick - time.monotonic()))
+
+    def _heartbeat_changed(self) -> None:
+        if self._hb_ok:
+            self._log("autopilot heartbeat back")
+            self._request_streams()  # a rebooted autopilot forgot them (not saved across reboots)
+        else:
+            self._log(f"autopilot heartbeat lost (none for {self.cfg.heartbeat_timeout_s:g} s)")
+
+    def _control(self, now: float, dt: float) -> None:
+        cfg = self.cfg
+        if not self._hb_ok:
+            self.note = "autopilot heartbeat lost"
+            self._setpoint(0.0, 0.0)  # the uplink may still work: ask for a stop anyway
+            return
+        with self._lock:
+            cmd = self._cmd
+        fresh = cmd is not None and now - cmd[0] <= cfg.cmd_timeout_s
+        drive = self._mode_tick(now, fresh)
+        if drive == "cmd" and cmd is not None:
+            msg = cmd[1]
+            speed = 0.0 if msg["stop"] else max(-cfg.max_speed, min(cfg.max_speed, msg["speed"]))
+            omega = 0.0 if msg["stop"] else msg["steer_rate"]
+            self._phi = integrate_steering(self._phi, omega, dt, cfg.max_steer, cfg.max_steer_rate)
+            self._setpoint(speed, turn_rate(speed, self._phi, cfg.wheelbase))
+            self.note = "stopped by the agent" if msg["stop"] else "driving"
+        elif drive == "zero":
+            self._setpoint(0.0, 0.0)
+            self.note = "no fresh command: stopping"
+        elif self._supervisor.want is None:
+            self.note = f"hands off: {ar.mode_name(self.vehicle.mode or 0)} selected outside the bridge"
+        else:
+            self.note = "no fresh command: HOLD" if self._supervisor.want == ar.HOLD else "selecting GUIDED"
+
+    def _stop_vehicle(self) -> None:
+        """Zero setpoints and HOLD, if the bridge has been commanding a vehicle that still answers."""
+        v = self.vehicle
+        if not self._touched or not self._hb_ok or v.mode is None:
+            return
+        if v.mode != ar.GUIDED and self._supervisor.want is None:
+            return  # someone else has the vehicle; leave it to them
+        self.phase = "stopping: zero setpoint, then HOLD"
+        next_request = [0.0]
+
+        def tick(now: float) -> None:
+            if v.mode == ar.GUIDED:
+                self._setpoint(0.0, 0.0)
+            if now >= next_request[0]:
+                next_request[0] = now + 0.5
+                self._request_mode(ar.HOLD)
+
+        note = self.note
+        if self._pump(threading.Event(), lambda: v.mode == ar.HOLD, 3.0, each=tick):
+            self._log("vehicle stopped in HOLD")
+        else:
+            self._log(f"warning: the vehicle did not confirm HOLD (mode {ar.mode_name(v.mode or 0)})")
+        self.note = note
