@@ -362,6 +362,8 @@ class MavlinkLink:
                     self.counters["rejected_signature" if "signature" in reason else "bad_frames"] += 1
                     continue
                 self.counters["received"] += 1
+                if msg.get_signed():
+                    self.counters["signed"] += 1  # verified against our key (pymavlink marks no others)
                 out.append(msg)
         except OSError as exc:
             self._lost(f"{type(exc).__name__}: {exc}")

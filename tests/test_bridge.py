@@ -413,7 +413,7 @@ def test_signing_setup_then_unsigned_and_forged_traffic_is_rejected(
     rb = bridges(emu, arm=True, signing_key=KEY, setup_signing=True, require_signed=True)
     start_driving(swarm, emu, rb)
     assert emu.counters["setup_signing"] == 1 and rb.bridge.vehicle.signed
-    assert rb.bridge.link._conn.mav.signing.goodsig_count > 20, "the vehicle signs what it sends"
+    assert rb.bridge.link.counters["signed"] > 20, "the vehicle signs what it sends"
 
     # SERIAL1 is not SERIAL0: unsigned or wrongly signed commands are ignored
     with socket.create_connection(("127.0.0.1", emu.ports[1]), timeout=2) as attacker:
