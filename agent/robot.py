@@ -100,7 +100,7 @@ class RobotController:
             self.q_ref = q
         u, q_ref_next, _, saturated = robot_command(xv, self.q_ref, estimate, zeta, zeta_dot, moving, self.kbar,
                                                     self.sc.kchk, self.sc.estimator.spread_floor, self.sc.vehicle,
-                                                    self.dt)
+                                                    self.dt, q)
         q_ref_now, self.q_ref = self.q_ref, q_ref_next
         speed, steer_rate = float(u[0]), float(u[1])
         cmd = {"speed": speed, "steer_rate": steer_rate, "stop": not moving,

@@ -102,6 +102,8 @@ def simulate(sc: Scenario, opts: SimOptions | None = None,
 
     start_tick = -int(round(sc.warmup_s * rate))
     end_tick = int(round(sc.duration_s * rate))
+    # the desired trajectory of every tick at once (one vectorised call instead of one per tick)
+    zeta_all, zeta_dot_all = sc.trajectory.evaluate(np.maximum(np.arange(start_tick, end_tick + 1) * dt, 0.0))
     record_every = max(1, int(round(rate / opts.record_hz))) if opts.record else 0
     rec: dict[str, list] = {k: [] for k in ("t", "x", "u", "q", "est", "gamma", "z", "alive", "running",
                                             "moving", "zeta")}
@@ -128,14 +130,14 @@ def simulate(sc: Scenario, opts: SimOptions | None = None,
         q = output(x, vp)
         if opts.mode == "reference":
             est.set_active(edge_ok)
-        zeta, zeta_dot = sc.trajectory.evaluate(max(t, 0.0))
+        zeta, zeta_dot = zeta_all[tick - start_tick], zeta_dot_all[tick - start_tick]
         out = est.step(tick, q)
         estimate = shape_estimate(out.gamma)
         settled_once |= alive & (out.disagreement <= ep.settle_tol)
         deg_ok = out.disagreement < np.inf if n > 1 else np.ones(n, dtype=bool)
         moving = alive & settled_once & deg_ok & (t >= 0)
         u, q_ref, _, sat = robot_command(x, q_ref, estimate, zeta, zeta_dot, moving, kbar, sc.kchk,
-                                         ep.spread_floor, vp, dt)
+                                         ep.spread_floor, vp, dt, q)
         saturated_ticks += int(sat.any())
 
         if record_every and tick >= 0 and tick % record_every == 0:

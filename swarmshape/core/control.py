@@ -47,17 +47,18 @@ def reference_velocity(q: np.ndarray, estimate: np.ndarray, w: np.ndarray, sprea
 
 def robot_command(x: np.ndarray, q_ref: np.ndarray, estimate: np.ndarray, zeta: np.ndarray, zeta_dot: np.ndarray,
                   moving: np.ndarray, kbar, kchk: float, spread_floor: float, params: VehicleParams,
-                  dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+                  dt: float, q: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """One control tick of one robot or many: swarm controller, then tracking controller.
 
     Returns ``(u, q_ref_next, v_ref, saturated)``. A robot that is not ``moving`` (warm-up,
     unsettled estimate, no neighbours, stale inputs) is commanded to stand still and its
     reference is reset to its own point, so it starts from ``q_d = q`` when it may move.
+    ``q`` is ``output(x)`` when the caller has it already.
     """
-    q = output(x, params)
+    q = output(x, params) if q is None else q
     w = shape_rate_command(zeta, zeta_dot, estimate, kbar)
     v_ref = reference_velocity(q, estimate, w, spread_floor)
-    u_raw = tracking_input(x, q_ref, v_ref, kchk, params)
+    u_raw = tracking_input(x, q_ref, v_ref, kchk, params, q)
     u, saturated = saturate(u_raw, x, dt, params)
     moving = np.asarray(moving, dtype=bool)
     u = np.where(moving[..., None], u, 0.0)

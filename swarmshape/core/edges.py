@@ -324,22 +324,29 @@ class IdealSwarmEstimator:
         self.n, self.edges, self.params = n, np.asarray(edges, dtype=int).reshape(-1, 2), params
         self.h = dt / substeps
         self.substeps = substeps
-        self.xi = np.zeros((len(self.edges), N_CHANNELS))
+        self.xi = np.zeros((len(self.edges), N_CHANNELS))  # zero on every inactive edge
         self.active = np.zeros(len(self.edges), dtype=bool)
         self._scatter = EdgeScatter(n, self.edges[:, 0]), EdgeScatter(n, self.edges[:, 1])
+        self._mask = np.zeros((len(self.edges), 1))
+        self._live = self.edges[:0]
+        self._degree = np.zeros(n, dtype=int)
 
     def set_active(self, active: np.ndarray) -> None:
         """Edges that exist now; an edge that goes loses its state at both ends, one that comes starts at 0."""
+        if np.array_equal(active, self.active):
+            return
         self.xi[self.active & ~active] = 0.0
         self.active = active.copy()
+        self._mask = active[:, None].astype(float)
+        self._live = self.edges[active]
+        self._degree = np.bincount(self._live[:, 0], minlength=self.n) + np.bincount(self._live[:, 1],
+                                                                                     minlength=self.n)
 
     def edge_sum(self) -> np.ndarray:
-        xi = self.xi * self.active[:, None]
-        return self._scatter[0](xi) - self._scatter[1](xi)
+        return self._scatter[0](self.xi) - self._scatter[1](self.xi)
 
     def step(self, tick: int, q: np.ndarray) -> EstimatorOutput:
-        i, j = self.edges[self.active, 0], self.edges[self.active, 1]
-        degree = np.bincount(i, minlength=self.n) + np.bincount(j, minlength=self.n)
+        i, j = self.edges[:, 0], self.edges[:, 1]
         rate = step_rate(self.params, self.h)
         slope = 2.0 * self.params.rho * self.params.c * self.h  # the paper's law, exactly
         z, gamma = estimates(q, self.edge_sum())
@@ -347,9 +354,10 @@ class IdealSwarmEstimator:
         for s in range(self.substeps):
             if s:
                 _, gamma = estimates(q, self.edge_sum())
-            self.xi[self.active] += edge_increment(gamma[i], gamma[j], rate, slope)
+            self.xi += edge_increment(gamma[i], gamma[j], rate, slope) * self._mask
+        li, lj = self._live[:, 0], self._live[:, 1]
         worst = np.zeros(self.n)
-        np.maximum.at(worst, i, disagreement(out_gamma[i], out_gamma[j]))
-        np.maximum.at(worst, j, disagreement(out_gamma[j], out_gamma[i]))
-        worst[degree == 0] = np.inf
-        return EstimatorOutput(z, out_gamma, worst, int(degree.sum()), {})
+        np.maximum.at(worst, li, disagreement(out_gamma[li], out_gamma[lj]))
+        np.maximum.at(worst, lj, disagreement(out_gamma[lj], out_gamma[li]))
+        worst[self._degree == 0] = np.inf
+        return EstimatorOutput(z, out_gamma, worst, int(self._degree.sum()), {})

@@ -92,9 +92,10 @@ def decoupling_inverse(x: np.ndarray, params: VehicleParams) -> np.ndarray:
 
 
 def tracking_input(x: np.ndarray, q_ref: np.ndarray, qdot_ref: np.ndarray, gain: float,
-                   params: VehicleParams) -> np.ndarray:
-    """Input-output linearising law ``u = Delta^-1 (qdot_d + Kchk (q_d - q))`` (unsaturated)."""
-    vbar = qdot_ref + gain * (q_ref - output(x, params))
+                   params: VehicleParams, q: np.ndarray | None = None) -> np.ndarray:
+    """Input-output linearising law ``u = Delta^-1 (qdot_d + Kchk (q_d - q))`` (unsaturated);
+    ``q`` is ``output(x)`` when the caller has it already."""
+    vbar = qdot_ref + gain * (q_ref - (output(x, params) if q is None else q))
     return np.einsum("...ij,...j->...i", decoupling_inverse(x, params), vbar)
 
 
