@@ -277,9 +277,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=main)
 
 
-def make_clock(kind: str, epoch: float | None, warmup_s: float) -> Clock:
+def make_clock(kind: str, epoch: float | None, warmup_s: float, sc: Scenario | None = None) -> Clock:
     if kind == "sim":
-        return SimClock()
+        # cut off from the world's clock for as long as a vehicle state may be old, run on: the loop keeps
+        # ticking, sees its state go stale and commands stops (the clock stops at the scenario's end)
+        if sc is None:
+            return SimClock()
+        return SimClock(holdover_s=sc.network.state_timeout_s, end=sc.duration_s)
     return WallClock(epoch if epoch is not None else time.time() + warmup_s)
 
 
@@ -291,7 +295,7 @@ def main(args: argparse.Namespace) -> int:
     zopts = ZenohOptions(mode="client", connect=[endpoint], lease_ms=sc.network.lease_ms)
     stop = threading.Event()
     install_stop_handlers(stop)
-    agent = Agent(sc, args.id, zopts, make_clock(args.clock, args.epoch, sc.warmup_s), seed=args.seed)
+    agent = Agent(sc, args.id, zopts, make_clock(args.clock, args.epoch, sc.warmup_s, sc), seed=args.seed)
     print(f"agent {args.id}: neighbours {agent.neighbours}, {sc.rate_hz:g} Hz, {args.clock} clock, "
           f"router {endpoint}", file=sys.stderr, flush=True)
     stats = agent.run(stop)

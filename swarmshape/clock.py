@@ -47,13 +47,33 @@ class WallClock(Clock):
 
 
 class SimClock(Clock):
-    """Mission time from the world's clock samples; ``update`` is called from the clock subscriber."""
+    """Mission time from the world's clock samples; ``update`` is called from the clock subscriber.
 
-    def __init__(self) -> None:
+    Holdover: when no sample has come for ``holdover_s`` mission seconds (the world is cut off by the
+    network, or stalled), the clock runs on from the last sample at the last speed, up to ``end``, so
+    the loop keeps ticking: its vehicle state goes stale and it commands stops, its neighbours time
+    out, liveliness changes are handled. The next sample sets the clock again, also back: a loop that
+    ticked ahead then waits for the world to reach its next tick (ticks never repeat). A world that is
+    slow but keeps publishing never triggers it. ``holdover_s=None`` (the default): the clock stops
+    while no sample comes.
+    """
+
+    def __init__(self, holdover_s: float | None = None, end: float | None = None) -> None:
         self._t: float | None = None
         self._arrived = 0.0  # monotonic wall time of the latest sample
         self._cv = threading.Condition()
         self.speed = 1.0
+        self.holdover_s = holdover_s
+        self.end = end
+
+    def _now(self, wall: float) -> float | None:
+        if self._t is None or self.holdover_s is None:
+            return self._t
+        run_on = (wall - self._arrived) * self.speed - self.holdover_s
+        if run_on <= 0:
+            return self._t
+        t = self._t + run_on
+        return t if self.end is None else max(self._t, min(t, self.end))
 
     def update(self, t: float, speed: float) -> None:
         with self._cv:
@@ -64,20 +84,35 @@ class SimClock(Clock):
                 self._cv.notify_all()
 
     def now(self) -> float | None:
-        return self._t
+        with self._cv:
+            return self._now(time.monotonic())
 
     def wait_until(self, t: float, stop: threading.Event, timeout: float = 1.0) -> bool:
         deadline = time.monotonic() + timeout
         with self._cv:
-            while self._t is None or self._t < t - 1e-9:
-                left = deadline - time.monotonic()
+            while True:
+                wall = time.monotonic()
+                now = self._now(wall)
+                if now is not None and now >= t - 1e-9:
+                    break
+                left = deadline - wall
                 if left <= 0 or stop.is_set():
                     return False
-                self._cv.wait(min(left, 0.05))
+                wait = min(left, 0.05)
+                if now is not None and self.holdover_s is not None and (self.end is None or t <= self.end):
+                    # holdover may reach t before a sample comes: wake then
+                    due = self._arrived + (self.holdover_s + t - self._t) / max(self.speed, 1e-9) - wall
+                    wait = min(wait, max(due, 0.0005))
+                self._cv.wait(wait)
         return not stop.is_set()
 
     def lateness(self, t: float) -> float:
-        """Since the latest clock sample arrived (the one that released tick ``t``, unless the loop fell behind)."""
+        """Since the latest clock sample arrived (the one that released tick ``t``, unless the loop fell behind);
+        in holdover, since the clock ran past ``t``."""
         with self._cv:
+            wall = time.monotonic()
+            now = self._now(wall)
+            if now is not None and self._t is not None and now > self._t:
+                return max(now - t, 0.0) / max(self.speed, 1e-9)
             behind = 0.0 if self._t is None else max(self._t - t, 0.0) / max(self.speed, 1e-9)
-            return time.monotonic() - self._arrived + behind
+            return wall - self._arrived + behind

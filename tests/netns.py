@@ -1,0 +1,384 @@
+"""Hosts on this machine for network fault-injection tests: Linux network namespaces, veth links, nftables.
+
+:class:`NetnsLab` is a context manager that builds ``N`` "hosts", each a network
+namespace with loopback up and one interface ``veth0`` holding ``SUBNET.<i+1>/24``
+(default ``10.231.0.0/24``). Two hosts get one point-to-point veth pair between
+them; three or more are joined by a Linux bridge in a namespace of its own. The
+veth ends are created directly inside the namespaces (``ip link add ... netns``),
+so nothing of the lab ever exists in the machine's own namespace: the private
+addresses exist only inside the lab and no traffic can leave it (the namespaces
+have no route anywhere else). On exit, also after a failure, every process the
+lab started gets SIGTERM, then SIGKILL, anything still inside a namespace is
+killed, and the namespaces (with their links and nftables rules) are deleted.
+On entry, namespaces left by a crashed earlier run (same prefix, owner process
+gone) are removed the same way.
+
+Faults are nftables rules in one table, ``inet swarmtest``, of a host's namespace,
+on its ``veth0`` in both directions: :meth:`NetnsLab.set_loss` drops a random
+``P`` percent of packets (``numgen random mod 100 < P drop``),
+:meth:`NetnsLab.partition` drops all, :meth:`NetnsLab.clear` removes the table
+(the link is whole again). Counters of what passed and what was dropped are
+read back with :meth:`NetnsLab.counters`.
+
+Needs root, ``ip`` with netns support and ``nft``; :func:`require` skips a test
+(pytest.skip) with the reason when they are missing.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import itertools
+import json
+import os
+import re
+import shutil
+import signal
+import subprocess
+import time
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+PREFIX = "swarmtest"  # namespaces are named PREFIX-<pid>-<lab number>-<host label>
+IFNAME = "veth0"  # every host's interface towards the others
+NFT_TABLE = "swarmtest"  # the nftables table (family inet) the fault rules live in
+_NS_RE = re.compile(rf"^{PREFIX}-(\d+)-(\d+)-[a-z0-9]+$")
+_lab_numbers = itertools.count(1)
+_live_labs: set[int] = set()  # lab numbers of this process that are open
+_unavailable: list[str | None] = []  # cached result of unavailable_reason()
+
+
+class NetnsError(RuntimeError):
+    """A command of the lab failed; the message has the command and its stderr."""
+
+
+def _cmd(argv: Sequence[str], check: bool = True, timeout: float = 15.0, input: str | None = None) -> str:
+    r = subprocess.run(list(argv), capture_output=True, text=True, timeout=timeout, input=input)
+    if check and r.returncode != 0:
+        raise NetnsError(f"{' '.join(argv)}: exit {r.returncode}: {r.stderr.strip() or r.stdout.strip()}")
+    return r.stdout
+
+
+def unavailable_reason() -> str | None:
+    """Why network-namespace tests cannot run here, or None if they can (probed once per process)."""
+    if _unavailable:
+        return _unavailable[0]
+    reason = None
+    if os.geteuid() != 0:
+        reason = "network namespace tests need root (ip netns, veth, nftables)"
+    elif shutil.which("ip") is None:
+        reason = "the 'ip' command (iproute2) is not installed"
+    elif shutil.which("nft") is None:
+        reason = "the 'nft' command is not installed (apt-get install nftables)"
+    else:
+        probe = f"{PREFIX}-{os.getpid()}-0-probe"
+        try:
+            _cmd(["ip", "netns", "add", probe])
+            _cmd(["ip", "netns", "exec", probe, "nft", "-f", "-"], input=f"add table inet {NFT_TABLE}\n")
+        except (NetnsError, OSError, subprocess.TimeoutExpired) as exc:
+            reason = f"ip netns / nftables do not work here: {exc}"
+        finally:
+            _cmd(["ip", "netns", "delete", probe], check=False)
+    _unavailable.append(reason)
+    return reason
+
+
+def require() -> None:
+    """pytest.skip the calling test, with the reason, if the lab cannot be built here."""
+    reason = unavailable_reason()
+    if reason is not None:
+        import pytest
+
+        pytest.skip(reason)
+
+
+def list_namespaces() -> list[str]:
+    out = _cmd(["ip", "netns", "list"], check=False)
+    return [line.split()[0] for line in out.splitlines() if line.strip()]
+
+
+def namespace_pids(ns: str) -> list[int]:
+    """Processes whose network namespace is ``ns``."""
+    out = _cmd(["ip", "netns", "pids", ns], check=False)
+    return [int(p) for p in out.split() if p.isdigit()]
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _kill_and_delete(ns: str) -> None:
+    """SIGKILL whatever still runs in ``ns`` (only the lab's own processes can be there), then delete it."""
+    for _ in range(50):
+        pids = namespace_pids(ns)
+        if not pids:
+            break
+        for pid in pids:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+        time.sleep(0.05)
+    _cmd(["ip", "netns", "delete", ns], check=False)
+
+
+def cleanup_stale() -> list[str]:
+    """Remove namespaces of crashed earlier runs: our prefix, and the owning process gone; returns their names."""
+    removed = []
+    for ns in list_namespaces():
+        m = _NS_RE.match(ns)
+        if not m:
+            continue
+        pid, lab = int(m.group(1)), int(m.group(2))
+        mine = pid == os.getpid()
+        if (mine and lab not in _live_labs) or (not mine and not _pid_alive(pid)):
+            _kill_and_delete(ns)
+            removed.append(ns)
+    return removed
+
+
+@dataclass
+class Host:
+    label: str  # "a", "b", ...
+    ns: str  # the network namespace
+    addr: str  # its address on IFNAME
+    ifname: str = IFNAME
+
+    def endpoint(self, port: int, proto: str = "tcp") -> str:
+        return f"{proto}/{self.addr}:{port}"
+
+
+@dataclass
+class NsProc:
+    """A process the lab started inside a host's namespace; stdout and stderr go to ``log``."""
+
+    name: str
+    host: Host
+    argv: list[str]
+    log: Path
+    popen: subprocess.Popen
+    started: float = field(default_factory=time.monotonic)
+
+    @property
+    def pid(self) -> int:
+        return self.popen.pid
+
+    def running(self) -> bool:
+        return self.popen.poll() is None
+
+    def text(self) -> str:
+        try:
+            return self.log.read_text(errors="replace")
+        except OSError:
+            return ""
+
+    def tail(self, n: int = 12) -> str:
+        return "\n".join(f"    {self.name} | {ln}" for ln in self.text().splitlines()[-n:])
+
+    def wait_for_line(self, needle: str, timeout: float) -> None:
+        """Block until ``needle`` appears in the log; raises TimeoutError (or NetnsError if the process died)."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if needle in self.text():
+                return
+            if not self.running():
+                raise NetnsError(f"{self.name} exited with {self.popen.returncode} before {needle!r}:\n{self.tail()}")
+            time.sleep(0.05)
+        raise TimeoutError(f"{self.name}: no {needle!r} in its log after {timeout:g} s:\n{self.tail()}")
+
+
+class NetnsLab:
+    """``with NetnsLab(["a", "b"], logdir) as lab:`` — see the module docstring."""
+
+    def __init__(self, labels: Sequence[str] = ("a", "b"), logdir: str | os.PathLike[str] | None = None,
+                 subnet: str = "10.231.0", bridge: bool | None = None):
+        if len(labels) < 2 or len(set(labels)) != len(labels):
+            raise ValueError("a lab needs at least two distinct host labels")
+        if not all(re.fullmatch(r"[a-z0-9]+", lb) for lb in labels):
+            raise ValueError("host labels must be lower-case letters and digits")
+        if not re.fullmatch(r"10\.\d{1,3}\.\d{1,3}", subnet):
+            raise ValueError("subnet must be the first three octets of a 10.x.y.0/24 private range")
+        self.number = next(_lab_numbers)
+        self.base = f"{PREFIX}-{os.getpid()}-{self.number}"
+        self.hosts = [Host(lb, f"{self.base}-{lb}", f"{subnet}.{i + 1}") for i, lb in enumerate(labels)]
+        self.bridge = len(labels) > 2 if bridge is None else bridge
+        self.bridge_ns = f"{self.base}-br" if self.bridge else None
+        self.logdir = Path(logdir) if logdir is not None else None
+        self.procs: list[NsProc] = []
+        self.namespaces: list[str] = []
+        self.stale_removed: list[str] = []
+
+    def __getitem__(self, label: str) -> Host:
+        return next(h for h in self.hosts if h.label == label)
+
+    # ------------------------------------------------------------------ build and tear down
+    def __enter__(self) -> NetnsLab:
+        require()
+        self.stale_removed = cleanup_stale()
+        _live_labs.add(self.number)
+        try:
+            self._build()
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def _add_ns(self, ns: str) -> None:
+        _cmd(["ip", "netns", "add", ns])
+        self.namespaces.append(ns)
+        _cmd(["ip", "-n", ns, "link", "set", "lo", "up"])
+
+    def _build(self) -> None:
+        for h in self.hosts:
+            self._add_ns(h.ns)
+        if self.bridge:
+            br = self.bridge_ns
+            self._add_ns(br)
+            _cmd(["ip", "-n", br, "link", "add", "br0", "type", "bridge"])
+            _cmd(["ip", "-n", br, "link", "set", "br0", "up"])
+            for i, h in enumerate(self.hosts):
+                port = f"p{i}"
+                _cmd(["ip", "link", "add", "name", IFNAME, "netns", h.ns, "type", "veth",
+                      "peer", "name", port, "netns", br])
+                _cmd(["ip", "-n", br, "link", "set", port, "master", "br0"])
+                _cmd(["ip", "-n", br, "link", "set", port, "up"])
+        else:
+            a, b = self.hosts
+            _cmd(["ip", "link", "add", "name", IFNAME, "netns", a.ns, "type", "veth",
+                  "peer", "name", IFNAME, "netns", b.ns])
+        for h in self.hosts:
+            _cmd(["ip", "-n", h.ns, "addr", "add", f"{h.addr}/24", "dev", IFNAME])
+            _cmd(["ip", "-n", h.ns, "link", "set", IFNAME, "up"])
+        for h in self.hosts:  # the link is usable once every end has carrier
+            deadline = time.monotonic() + 10.0
+            while "LOWER_UP" not in _cmd(["ip", "-n", h.ns, "link", "show", IFNAME]):
+                if time.monotonic() > deadline:
+                    raise NetnsError(f"{h.ns}: {IFNAME} did not come up")
+                time.sleep(0.05)
+
+    def stop(self, proc: NsProc, grace: float = 8.0) -> int:
+        """SIGTERM the process (its process group), SIGKILL after ``grace`` s; returns its exit code."""
+        return self.stop_all([proc], grace)[proc.name]
+
+    def stop_all(self, procs: Sequence[NsProc] | None = None, grace: float = 8.0) -> dict[str, int]:
+        """Stop ``procs`` (default: all the lab started) together: SIGTERM, wait, SIGKILL; returns exit codes."""
+        procs = list(self.procs if procs is None else procs)
+        for p in procs:
+            if p.popen.poll() is None:  # not reaped yet, so the id is still this process's
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(p.pid, signal.SIGTERM)
+        deadline = time.monotonic() + grace
+        for p in procs:
+            try:
+                p.popen.wait(max(0.05, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(p.pid, signal.SIGKILL)
+                p.popen.wait()
+        return {p.name: p.popen.returncode for p in procs}
+
+    def close(self) -> None:
+        """Stop every process, kill anything left in the namespaces, delete them; raises if one survives."""
+        try:
+            self.stop_all(grace=5.0)
+        finally:
+            for ns in reversed(self.namespaces):
+                _kill_and_delete(ns)
+            _live_labs.discard(self.number)
+        left = [ns for ns in list_namespaces() if ns.startswith(self.base + "-")]
+        self.namespaces = left
+        if left:
+            raise NetnsError(f"namespaces left behind: {left}")
+
+    # ------------------------------------------------------------------ processes
+    def spawn(self, host: Host | str, name: str, argv: Sequence[str], env: dict[str, str] | None = None) -> NsProc:
+        """Start ``argv`` inside ``host``'s namespace, in its own session; output to ``logdir/name.log``."""
+        host = self[host] if isinstance(host, str) else host
+        if self.logdir is None:
+            raise ValueError("NetnsLab(logdir=...) is needed to start processes")
+        self.logdir.mkdir(parents=True, exist_ok=True)
+        log = self.logdir / f"{name}.log"
+        full_env = {**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}
+        with open(log, "w") as f:
+            popen = subprocess.Popen(["ip", "netns", "exec", host.ns, *argv], stdout=f, stderr=subprocess.STDOUT,
+                                     stdin=subprocess.DEVNULL, env=full_env, start_new_session=True)
+        proc = NsProc(name, host, list(argv), log, popen)
+        self.procs.append(proc)
+        return proc
+
+    def run(self, host: Host | str, argv: Sequence[str], timeout: float = 15.0, check: bool = True,
+            input: str | None = None) -> str:
+        """Run a short command inside ``host``'s namespace and return its stdout."""
+        host = self[host] if isinstance(host, str) else host
+        return _cmd(["ip", "netns", "exec", host.ns, *argv], check=check, timeout=timeout, input=input)
+
+    def pids(self, host: Host | str) -> list[int]:
+        host = self[host] if isinstance(host, str) else host
+        return namespace_pids(host.ns)
+
+    # ------------------------------------------------------------------ faults (nftables)
+    def _rules(self, host: Host | str, match: str) -> None:
+        host = self[host] if isinstance(host, str) else host
+        i, o = f'iifname "{host.ifname}"', f'oifname "{host.ifname}"'
+        script = (f"add table inet {NFT_TABLE}\ndelete table inet {NFT_TABLE}\n"  # replace, atomically
+                  f"table inet {NFT_TABLE} {{\n"
+                  f"  chain input {{ type filter hook input priority 0; policy accept;\n"
+                  f"    {i} counter; {i} {match} counter drop; }}\n"
+                  f"  chain output {{ type filter hook output priority 0; policy accept;\n"
+                  f"    {o} counter; {o} {match} counter drop; }}\n"
+                  f"}}\n")
+        self.run(host, ["nft", "-f", "-"], input=script)
+
+    def set_loss(self, host: Host | str, percent: int) -> None:
+        """Drop a random ``percent`` % of the packets in and out of ``host``'s veth (each direction)."""
+        if not (isinstance(percent, int) and 0 <= percent <= 100):
+            raise ValueError("percent must be an integer in 0..100")
+        self._rules(host, f"numgen random mod 100 < {percent}")
+
+    def partition(self, host: Host | str) -> None:
+        """Drop every packet in and out of ``host``'s veth: it is cut off from the other hosts."""
+        self._rules(host, "")
+
+    def clear(self, host: Host | str) -> None:
+        """Remove the fault rules of ``host`` (nothing dropped any more)."""
+        self.run(host, ["nft", "-f", "-"], input=f"add table inet {NFT_TABLE}\ndelete table inet {NFT_TABLE}\n")
+
+    def counters(self, host: Host | str) -> dict[str, int]:
+        """Packets seen and dropped on ``host``'s veth since the rules went in: {in, in_dropped, out, out_dropped}."""
+        out = self.run(host, ["nft", "-j", "list", "table", "inet", NFT_TABLE], check=False)
+        res = {"in": 0, "in_dropped": 0, "out": 0, "out_dropped": 0}
+        if not out.strip():
+            return res
+        for item in json.loads(out)["nftables"]:
+            rule = item.get("rule")
+            if not rule:
+                continue
+            exprs = rule["expr"]
+            packets = next((e["counter"]["packets"] for e in exprs if "counter" in e), 0)
+            side = "in" if rule["chain"] == "input" else "out"
+            dropped = any("drop" in e for e in exprs)
+            res[f"{side}_dropped" if dropped else side] += packets
+        return res
+
+    @contextlib.contextmanager
+    def lossy(self, host: Host | str, percent: int) -> Iterator[None]:
+        self.set_loss(host, percent)
+        try:
+            yield
+        finally:
+            self.clear(host)
+
+    @contextlib.contextmanager
+    def partitioned(self, host: Host | str) -> Iterator[None]:
+        self.partition(host)
+        try:
+            yield
+        finally:
+            self.clear(host)

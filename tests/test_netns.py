@@ -1,0 +1,679 @@
+"""The swarm across two hosts over a real network, with faults injected below zenoh.
+
+Two "hosts" are network namespaces joined by a veth pair (tests/netns.py):
+host A (10.231.0.1) runs a zenoh router, agents 1-3, the world and the
+recorder; host B (10.231.0.2) runs a router linked to A's and agents 4-6.
+Every agent is a client of its own host's router, so all traffic between the
+halves of the swarm crosses the one inter-host link: consensus on the five
+cross edges (1-4, 1-5, 2-5, 3-5, 3-6), the world's clock and the vehicle
+states of robots 4-6, their commands back, and liveliness.
+
+One small observer process per host (``python tests/test_netns.py observe``,
+a zenoh client of that host's router) writes what its host sees, with receive
+wall times, to a JSON-lines file: the clock, every agent's telemetry (mode and
+neighbours) and liveliness. The tests wait on it (simulated time reached), and
+the two files side by side give the one-way latency across the link of the
+same sample. The recorder's MCAP (host A) gives the time series.
+
+Faults (nftables in host B's namespace, on its veth, both directions): a
+random fraction of packets dropped (5 % then 20 % in one run), and a full
+partition for 6 s. ``SWARMTEST_LIGHT_LOSS`` / ``SWARMTEST_HEAVY_LOSS`` (percent)
+change the loss levels; ``two_host_run`` also takes the routers' lease and the
+link protocol, for measurements beyond the tests.
+
+Wall time: three runs of 20-30 s simulated at speed 1 plus start-up, 105-120 s
+on a loaded 2-core machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import netns
+import numpy as np
+import pytest
+from test_processes import invariant_by_tick, shape_errors_at, small_scenario
+
+REPO = Path(__file__).resolve().parents[1]
+PORT = 7447  # each host has its own network stack, so every router can use the standard port
+LEASE_MS = 1000  # zenoh link lease: a silent link is declared dead after this (ZENOH-NOTES.md)
+NEIGHBOUR_TIMEOUT_S = 0.5
+HOST_OF = {1: "a", 2: "a", 3: "a", 4: "b", 5: "b", 6: "b"}
+SIDE = {"a": {1, 2, 3}, "b": {4, 5, 6}}
+
+pytestmark = [pytest.mark.netns, pytest.mark.slow]
+
+
+# ----------------------------------------------------------------------------- the observer process
+def observe_main(argv: list[str]) -> int:
+    """``observe --connect EP --name N --out F``: clock, telemetry and liveliness of swarm N, as JSON lines."""
+    import zenoh
+
+    from swarmshape import protocol
+    from swarmshape.protocol import Keys
+    from swarmshape.transport import ZenohOptions, install_stop_handlers
+
+    ap = argparse.ArgumentParser(prog="observe")
+    ap.add_argument("--connect", required=True)
+    ap.add_argument("--name", required=True)
+    ap.add_argument("--out", required=True)
+    args = ap.parse_args(argv)
+    keys = Keys(args.name)
+    stop = threading.Event()
+    install_stop_handlers(stop)
+    lock = threading.Lock()
+    errors = [0]
+    with open(args.out, "w", buffering=1) as f, \
+            ZenohOptions(mode="client", connect=[args.connect], lease_ms=LEASE_MS).open() as session:
+        def write(d: dict) -> None:
+            with lock:
+                f.write(json.dumps(d, separators=(",", ":")) + "\n")
+
+        def guarded(fn):
+            def cb(sample) -> None:
+                w = time.time_ns()
+                try:
+                    fn(sample, w)
+                except Exception:  # noqa: BLE001 - an observer never stops on a bad sample
+                    errors[0] += 1
+            return cb
+
+        def on_clock(sample, w: int) -> None:
+            m = protocol.decode("clock", sample.payload.to_bytes())
+            write({"c": m["t"], "s": m["seq"], "w": w})
+
+        def on_telemetry(sample, w: int) -> None:
+            rid = keys.robot_id(str(sample.key_expr))
+            m = protocol.decode("telemetry", sample.payload.to_bytes(), sender=rid)
+            write({"r": rid, "k": m["k"], "t": m["mission_t"], "m": m["mode"], "n": m["neighbours"],
+                   "s": m["seq"], "w": w})
+
+        def on_alive(sample, w: int) -> None:
+            write({"a": keys.robot_id(str(sample.key_expr)), "up": sample.kind == zenoh.SampleKind.PUT, "w": w})
+
+        subs = [session.declare_subscriber(keys.clock, guarded(on_clock)),
+                session.declare_subscriber(f"{keys.prefix}/robot/*/telemetry", guarded(on_telemetry)),
+                session.liveliness().declare_subscriber(f"{keys.prefix}/alive/*", guarded(on_alive), history=True)]
+        print("observer: ready", file=sys.stderr, flush=True)
+        stop.wait()
+        for s in subs:
+            s.undeclare()
+    print(f"observer: stopped; {errors[0]} samples failed to decode", file=sys.stderr, flush=True)
+    return 0
+
+
+class Observed:
+    """An observer's file, read incrementally while it grows."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self._pos = 0
+        self._partial = ""
+        self.clock: list[tuple[float, int, int]] = []  # (t, seq, wall ns)
+        self.telemetry: list[dict] = []
+        self.alive: list[tuple[int, bool, int]] = []  # (robot, up, wall ns)
+
+    def poll(self) -> None:
+        if not self.path.exists():
+            return
+        with open(self.path) as f:
+            f.seek(self._pos)
+            chunk = f.read()
+            self._pos = f.tell()
+        lines = (self._partial + chunk).split("\n")
+        self._partial = lines.pop()
+        for line in lines:
+            d = json.loads(line)
+            if "c" in d:
+                self.clock.append((d["c"], d["s"], d["w"]))
+            elif "r" in d:
+                self.telemetry.append(d)
+            else:
+                self.alive.append((d["a"], d["up"], d["w"]))
+
+    @property
+    def t(self) -> float | None:
+        return self.clock[-1][0] if self.clock else None
+
+    def wait_sim_time(self, t: float, timeout: float) -> float:
+        """Block until this host's observer has seen the simulation clock reach ``t``; returns the time seen."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            self.poll()
+            if self.t is not None and self.t >= t - 1e-9:
+                return self.t
+            time.sleep(0.02)
+        raise TimeoutError(f"{self.path.name}: simulation clock did not reach t = {t} in {timeout:g} s (at {self.t})")
+
+    def wait_for(self, cond, what: str, timeout: float):
+        """Block until ``cond(self)`` is truthy; returns its value."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            self.poll()
+            v = cond(self)
+            if v:
+                return v
+            time.sleep(0.02)
+        raise TimeoutError(f"{self.path.name}: {what} not seen in {timeout:g} s")
+
+    def alive_set(self, upto_ns: int | None = None) -> set[int]:
+        up: set[int] = set()
+        for rid, is_up, w in self.alive:
+            if upto_ns is not None and w > upto_ns:
+                break
+            (up.add if is_up else up.discard)(rid)
+        return up
+
+
+# ----------------------------------------------------------------------------- a two-host deployment
+def cli(*args: str) -> list[str]:
+    return [sys.executable, "-m", "swarmshape.cli", *args]
+
+
+@dataclass
+class TwoHostRun:
+    """What a run left behind: the scenario, the processes' exit codes and logs, the observers, the series."""
+
+    sc: object
+    out: Path
+    marks: dict = field(default_factory=dict)  # what `during` noted: fault times (sim and wall), counters
+    codes: dict = field(default_factory=dict)  # exit code of every process
+    running_at_end: dict = field(default_factory=dict)  # was it still running when the world finished?
+    logs: dict = field(default_factory=dict)  # process name -> log text
+    obs: dict = field(default_factory=dict)  # host label -> Observed
+    series: object = None
+    log: object = None  # the recorder's MCAP, loaded
+    leftover_namespaces: list = field(default_factory=list)
+    wall_s: float = 0.0
+
+
+def two_host_run(tmp: Path, name: str, duration_s: float, window_start_s: float, during=None,
+                 router_lease_ms: int = LEASE_MS, proto: str = "tcp") -> TwoHostRun:
+    """Build the two hosts, run the swarm to the end of its scenario, tear everything down, load the log.
+
+    ``during(lab, obs, marks)`` runs in this thread once the world's clock is running (inject faults there).
+    """
+    from deploy.log_series import series_from_log
+    from deploy.mcap_log import load_log
+
+    out = tmp / name
+    out.mkdir(parents=True)
+    run = TwoHostRun(sc=None, out=out)
+    wall0 = time.monotonic()
+    with netns.NetnsLab(["a", "b"], logdir=out / "logs") as lab:
+        ea, eb = lab["a"].endpoint(PORT, proto), lab["b"].endpoint(PORT, proto)
+        sc, path = small_scenario(out, name, duration_s=duration_s, window_start_s=window_start_s,
+                                  network={"router": ea, "lease_ms": LEASE_MS,
+                                           "neighbour_timeout_s": NEIGHBOUR_TIMEOUT_S})
+        run.sc = sc
+        mcap = out / "swarm.mcap"
+        env = {"PYTHONPATH": str(REPO)}
+        procs = {}
+        try:
+            lease = ["--lease-ms", str(router_lease_ms)]
+            procs["router_a"] = lab.spawn("a", "router_a", cli("router", "--listen", ea, *lease), env)
+            procs["router_a"].wait_for_line("router: listening", 30)
+            procs["router_b"] = lab.spawn("b", "router_b", cli("router", "--listen", eb, "--connect", ea, *lease), env)
+            procs["router_b"].wait_for_line("router: listening", 30)
+            procs["recorder"] = lab.spawn("a", "recorder", cli("record", "--name", sc.name, "--out", str(mcap),
+                                                               "--connect", ea), env)
+            for h, ep in (("a", ea), ("b", eb)):
+                procs[f"observer_{h}"] = lab.spawn(h, f"observer_{h}", [
+                    sys.executable, str(Path(__file__).resolve()), "observe", "--connect", ep, "--name", sc.name,
+                    "--out", str(out / f"observed_{h}.jsonl")], env)
+                run.obs[h] = Observed(out / f"observed_{h}.jsonl")
+            procs["recorder"].wait_for_line("ready", 30)
+            procs["observer_a"].wait_for_line("ready", 30)
+            procs["observer_b"].wait_for_line("ready", 30)
+            for rid in sc.ids:
+                h = HOST_OF[rid]
+                procs[f"agent{rid}"] = lab.spawn(h, f"agent{rid}", cli(
+                    "agent", path, "--id", str(rid), "--connect", lab[h].endpoint(PORT, proto), "--clock", "sim"),
+                    env)
+            procs["world"] = lab.spawn("a", "world", cli("world", path, "--connect", ea, "--wait-agents", "60"), env)
+            # the world starts its clock once it holds all six liveliness tokens, three of them from host B
+            run.obs["a"].wait_sim_time(-sc.warmup_s, 90)
+            run.marks["clock_started_wall"] = time.monotonic() - wall0
+            if during is not None:
+                during(lab, run.obs, run.marks)
+            world = procs["world"]
+            deadline = time.monotonic() + duration_s + 60
+            while world.running() and time.monotonic() < deadline:
+                time.sleep(0.1)
+            run.running_at_end = {n: p.running() for n, p in procs.items()}
+        finally:
+            # agents (and a world that overran) first, so the vehicles get a stop command; then the
+            # observers and the recorder, which close their files; the routers last
+            groups = [[p for n, p in procs.items() if n.startswith(("agent", "world"))],
+                      [p for n, p in procs.items() if n.startswith(("observer", "recorder"))],
+                      [p for n, p in procs.items() if n.startswith("router")]]
+            for g in groups:
+                run.codes.update(lab.stop_all(g, grace=10.0))
+            run.logs = {n: p.text() for n, p in procs.items()}
+    run.leftover_namespaces = [ns for ns in netns.list_namespaces() if ns.startswith(lab.base + "-")]
+    run.wall_s = time.monotonic() - wall0
+    for o in run.obs.values():
+        o.poll()
+    run.series, _ = series_from_log(mcap, run.sc)
+    run.log = load_log(mcap)
+    return run
+
+
+# ----------------------------------------------------------------------------- measurements
+def crossing_latency_ms(src: Observed, dst: Observed) -> np.ndarray:
+    """One-way delay across the link of each clock sample seen on both hosts (dst receive - src receive), ms."""
+    w_src = {seq: w for _, seq, w in src.clock}
+    return np.array([(w - w_src[seq]) / 1e6 for _, seq, w in dst.clock if seq in w_src])
+
+
+def telemetry_latency_ms(src: Observed, dst: Observed, robots: set[int], t0_ns: int = 0,
+                         t1_ns: int = 2**63) -> np.ndarray:
+    """The same for the telemetry of ``robots`` (published on src's host) that src received in [t0_ns, t1_ns)."""
+    w_src = {(d["r"], d["s"]): d["w"] for d in src.telemetry if d["r"] in robots and t0_ns <= d["w"] < t1_ns}
+    return np.array([(d["w"] - w_src[(d["r"], d["s"])]) / 1e6 for d in dst.telemetry
+                     if (d["r"], d["s"]) in w_src])
+
+
+def pct(a: np.ndarray, q: float) -> float:
+    return float(np.percentile(a, q)) if len(a) else float("nan")
+
+
+# ----------------------------------------------------------------------------- the lab itself
+def test_lab_links_hosts_injects_faults_and_leaves_nothing_behind(tmp_path):
+    """tests/netns.py: three hosts on a bridge, private addresses only inside, loss, partition, full clean-up."""
+    netns.require()
+    # a namespace left by a crashed run (its owner process is gone) is removed on entry
+    dead = subprocess.Popen(["true"])
+    dead.wait()
+    stale = f"{netns.PREFIX}-{dead.pid}-1-a"
+    subprocess.run(["ip", "netns", "add", stale], check=True)
+    server = ("import socket, sys\n"
+              "s = socket.socket(); s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)\n"
+              "s.bind((sys.argv[1], 9000)); s.listen(64); print('listening', flush=True)\n"
+              "while True:\n    c, _ = s.accept(); c.close()\n")
+    client = ("import socket, sys\n"
+              "try:\n    socket.create_connection((sys.argv[1], 9000), timeout=1.0).close(); print('ok')\n"
+              "except OSError as e:\n    print('fail', e)\n")
+    with netns.NetnsLab(["a", "b", "c"], logdir=tmp_path) as lab:
+        assert stale in lab.stale_removed and stale not in netns.list_namespaces()
+        a = lab["a"]
+        lab.spawn("a", "server", [sys.executable, "-c", server, a.addr]).wait_for_line("listening", 10)
+
+        def connects(host: str) -> bool:
+            return lab.run(host, [sys.executable, "-c", client, a.addr]).startswith("ok")
+
+        assert connects("b") and connects("c")
+        # the lab's addresses exist only inside its namespaces
+        assert "10.231." not in subprocess.run(["ip", "-o", "addr"], capture_output=True, text=True).stdout
+        assert a.addr in lab.run("a", ["ip", "-o", "addr", "show", netns.IFNAME])
+        lab.partition("c")
+        assert not connects("c") and connects("b")
+        cut = lab.counters("c")
+        assert cut["out"] > 0 and cut["out_dropped"] == cut["out"]
+        lab.clear("c")
+        assert connects("c")
+        lab.set_loss("c", 50)
+        lab.run("c", [sys.executable, "-c", "import socket, contextlib\ns = socket.socket(socket.AF_INET, "
+                      "socket.SOCK_DGRAM)\nfor _ in range(2000):\n    with contextlib.suppress(OSError): "
+                      f"s.sendto(b'x', ('{a.addr}', 9001))\n"])
+        c = lab.counters("c")
+        assert c["out"] >= 2000 and 0.4 < c["out_dropped"] / c["out"] < 0.6, c
+        lab.clear("c")
+        base = lab.base
+        pids = [p.pid for p in lab.procs]
+    assert not [ns for ns in netns.list_namespaces() if ns.startswith(base + "-")]
+    assert not [pid for pid in pids if netns._pid_alive(pid)]
+
+
+# ----------------------------------------------------------------------------- the three runs
+def _ok_processes(run: TwoHostRun) -> None:
+    """Nothing crashed: every process ran to the world's end and left cleanly; nothing is left behind."""
+    assert not run.leftover_namespaces
+    died = [n for n, up in run.running_at_end.items() if n != "world" and not up]
+    assert not died, f"died during the run: {died}\n" + "\n".join(run.logs[n][-1500:] for n in died)
+    assert run.codes == {n: 0 for n in run.codes}, run.codes
+    assert "not up after" not in run.logs["world"], run.logs["world"]
+
+
+def _neighbours_ok(run: TwoHostRun, t0: float, t1: float) -> float:
+    """Fraction of the agents' telemetry in [t0, t1] (recorder, host A) whose neighbours are all graph neighbours."""
+    from swarmshape.protocol import Keys
+
+    keys = Keys(run.sc.name)
+    good = total = 0
+    for rid in run.sc.ids:
+        want = sorted(run.sc.neighbours(rid))
+        for m in run.log.messages[keys.telemetry(rid)]:
+            if t0 <= m["mission_t"] <= t1:
+                total += 1
+                good += m["neighbours"] == want
+    return good / max(total, 1)
+
+
+def _say(what: str, **numbers) -> None:
+    print(f"\nMEASURED {what}: " + ", ".join(f"{k} = {v:.4g}" if isinstance(v, float) else f"{k} = {v}"
+                                          for k, v in numbers.items()))
+
+
+BASE_S, PART_S = 20.0, 30.0
+WINDOW_S = 8.0  # from here the swarm has converged in the loopback process tests (same scenario)
+
+
+@pytest.fixture(scope="module")
+def baseline_run(tmp_path_factory):
+    netns.require()
+    return two_host_run(tmp_path_factory.mktemp("netns"), "nsbase", BASE_S, WINDOW_S)
+
+
+def test_baseline_liveliness_crosses_hosts_and_swarm_converges(baseline_run):
+    run, s = baseline_run, baseline_run.series
+    _ok_processes(run)
+    # the world (host A) started its clock only when it held all six tokens, B's included; and each host's
+    # observer had seen all six by then (callbacks of different subscriptions may run in either order: 0.5 s)
+    for h in "ab":
+        assert run.obs[h].alive_set(run.obs[h].clock[0][2] + 500_000_000) == set(run.sc.ids), h
+    # every cross-host edge is up (the recorder on A saw B's telemetry listing A's robots and vice versa)
+    assert _neighbours_ok(run, WINDOW_S, BASE_S) > 0.99
+    # same bounds as the loopback process tests: the network between the halves must not matter
+    track, est = shape_errors_at(s, WINDOW_S, BASE_S)
+    assert track[0] < 0.15 and track[1] < 0.15, f"centre tracking error {track[:2]}"
+    assert est[0] < 0.25 and est[1] < 0.25, f"estimate centre error {est[:2]}"
+    # orientation within 0.1 rad, spreads within 10 % of s1 + s2 = 2.7 m^2 (the estimator settles to 5 %)
+    assert est[2] < 0.1 and est[3] < 0.27 and est[4] < 0.27, f"estimate error (theta, s2, s1) {est[2:]}"
+    inv = invariant_by_tick(s)[s.t >= WINDOW_S]
+    # no loss: an owner's edge state reaches its mirror one tick later, so the invariant is only the last step
+    assert np.nanmax(inv) < 0.05, np.nanmax(inv)
+    lat = crossing_latency_ms(run.obs["a"], run.obs["b"])
+    assert len(lat) >= 0.99 * len(run.obs["a"].clock) and pct(lat, 50) < 20.0, pct(lat, 50)
+    summ = _summary(run, BASE_S)
+    _say("baseline", track_rms_mu_x=summ["tracking_rms"]["mu_x"], track_rms_mu_y=summ["tracking_rms"]["mu_y"],
+         track_max_centre=float(max(track[:2])), est_max_centre=float(max(est[:2])),
+         invariant_max=float(np.nanmax(inv)), clock_a_to_b_p50_ms=pct(lat, 50), p99_ms=pct(lat, 99),
+         wall_s=run.wall_s)
+
+
+def _summary(run: TwoHostRun, duration_s: float) -> dict:
+    from swarmshape.metrics import summarize
+
+    return summarize(run.series, scenario=run.sc.name, duration_s=duration_s, rate_hz=run.sc.rate_hz,
+                     wall_s=run.wall_s, metric_start_s=WINDOW_S)
+
+
+# ----------------------------------------------------------------------------- (b) random loss
+# Packets dropped on host B's veth, in each direction, in three phases of one run (simulation time):
+# light loss from the start of the mission, heavy loss in the middle, none at the end. Measured here, with
+# TCP links and a 1 s lease: at 5 % the swarm tracks as on a clean network; from 10 % up TCP's retransmission
+# back-off stalls the link for 0.4-3 s several times a run, stalls longer than the lease tear the link down
+# and re-opening it under loss takes 0.1-15 s, so the halves are partitioned for seconds at random; at 20 %
+# the centre tracking RMS was 0.12-0.74 m over five runs, not the 0.15 m of a clean network. So the heavy
+# phase asserts graceful degradation and recovery, and reports the tracking error (see the report).
+LIGHT_LOSS = int(os.environ.get("SWARMTEST_LIGHT_LOSS", "5"))
+HEAVY_LOSS = int(os.environ.get("SWARMTEST_HEAVY_LOSS", "20"))
+HEAVY_AT, CLEAN_AT, LOSS_S = 10.0, 18.0, 28.0
+
+
+@pytest.fixture(scope="module")
+def lossy_run(tmp_path_factory):
+    netns.require()
+
+    def during(lab, obs, marks):
+        marks["light_t"] = obs["a"].wait_sim_time(-1.0, 60)  # converged in warm-up; the mission starts lossy
+        lab.set_loss("b", LIGHT_LOSS)
+        marks["light_ns"] = time.time_ns()
+        marks["heavy_t"] = obs["a"].wait_sim_time(HEAVY_AT, LOSS_S + 60)
+        marks["counters_light"] = lab.counters("b")
+        lab.set_loss("b", HEAVY_LOSS)  # replaces the table: counters start again
+        marks["heavy_ns"] = time.time_ns()
+        marks["clean_t"] = obs["a"].wait_sim_time(CLEAN_AT, LOSS_S + 60)
+        marks["counters_heavy"] = lab.counters("b")
+        lab.clear("b")
+        marks["clean_ns"] = time.time_ns()
+
+    return two_host_run(tmp_path_factory.mktemp("netns"), "nsloss", LOSS_S, WINDOW_S, during)
+
+
+def _check_dropped(c: dict, percent: int) -> None:
+    """The loss was real: the dropped fraction of each direction is binomial around ``percent``; 5 sigma."""
+    p = percent / 100
+    for side in ("in", "out"):
+        n = c[side]
+        assert n > 100 and abs(c[f"{side}_dropped"] / n - p) < 5 * (p * (1 - p) / n) ** 0.5 + 0.01, c
+
+
+def _phase_latency(run: TwoHostRun, t0_ns: int, t1_ns: int) -> np.ndarray:
+    """Clock A -> B delay (ms) of the samples host A received in [t0_ns, t1_ns)."""
+    src = {seq: w for _, seq, w in run.obs["a"].clock if t0_ns <= w < t1_ns}
+    return np.array([(w - src[seq]) / 1e6 for _, seq, w in run.obs["b"].clock if seq in src])
+
+
+def _invariant_in(s, t0: float, t1: float) -> np.ndarray:
+    inv = invariant_by_tick(s)[(s.t >= t0) & (s.t < t1)]
+    return inv[np.isfinite(inv)]
+
+
+def _centre_errors(s, t0: float, t1: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per tick in [t0, t1): |centre of the true shape - zeta| and the largest |estimated - true centre|."""
+    from swarmshape.core.shape import shape_error
+
+    a = s.true_shape()
+    w = (s.t >= t0) & (s.t < t1) & np.all(np.isfinite(a), axis=1)
+    track = np.abs(shape_error(s.zeta[w], a[w])[:, :2]).max(axis=1)
+    est = np.abs(s.estimate[w][..., :2] - a[w][:, None, :2]).max(axis=2)
+    est = np.where(s.alive[w], est, np.nan)
+    return track, np.nanmax(est, axis=1)
+
+
+def _invariant_bounded(inv: np.ndarray) -> None:
+    """The invariant. Each edge has one owner and the other end mirrors the owner's last value, so sum gamma =
+    sum z holds whenever both ends agree on the edge; it is off only while an edge that timed out (a stall
+    longer than the 0.5 s neighbour timeout) has been reset at one end and not yet at the other, for up to
+    the link's delay. So it comes back to ~0 after every such transient (median below 0.01, 90th percentile
+    below 0.1: it does not accumulate), and a transient can not exceed the edge states a robot holds
+    (|gamma - z| <= 2.9 on the baseline: max below 3)."""
+    assert len(inv) > 20, "too few ticks where every robot reported"
+    assert np.median(inv) < 0.01 and np.percentile(inv, 90) < 0.1, (np.median(inv), np.percentile(inv, 90))
+    assert inv.max() < 3.0, inv.max()
+
+
+def test_light_loss_between_hosts_the_swarm_tracks_as_on_a_clean_network(lossy_run, baseline_run):
+    run, s, m = lossy_run, lossy_run.series, lossy_run.marks
+    _ok_processes(run)
+    _check_dropped(m["counters_light"], LIGHT_LOSS)
+    # TCP retransmits what the wire loses: every sample arrives, some late (ZENOH-NOTES.md: p99 138 ms at 5 %)
+    lat = _phase_latency(run, m["light_ns"], m["heavy_ns"])
+    # Over the light phase once converged (t >= 5 s; 4 s on the baseline). TCP stalls at 5 % are mostly below
+    # 0.3 s but reach ~0.65 s (measured); during one B's vehicles stop (0.25 s command timeout) and the centre
+    # falls behind at most half the 0.4 m/s, ~0.13 m, and a stall past the 0.5 s neighbour timeout restarts
+    # the cross edges: both halves' estimates jump to their own half's shape (up to 1.7 m measured) for about
+    # a second, then agree again (reported, not asserted). So: the tracking RMS of a clean network (0.15 m in
+    # the loopback tests; ~0 here) and the maximum within 0.3 m.
+    err, est_err = _centre_errors(s, 5.0, m["heavy_t"])
+    assert np.sqrt(np.mean(err**2)) < 0.15 and err.max() < 0.3, (np.sqrt(np.mean(err**2)), err.max())
+    inv = _invariant_in(s, 5.0, m["heavy_t"])
+    _invariant_bounded(inv)
+    base_track, _ = shape_errors_at(baseline_run.series, 5.0, m["heavy_t"])
+    _say(f"{LIGHT_LOSS}% loss (t = 0..{m['heavy_t']:g} s)", clock_a_to_b_p50_ms=pct(lat, 50),
+         p90_ms=pct(lat, 90), p99_ms=pct(lat, 99), max_ms=float(lat.max()),
+         clock_samples_lost=int(sum(m["light_ns"] <= w < m["heavy_ns"] for _, _, w in run.obs["a"].clock) - len(lat)),
+         track_rms_centre=float(np.sqrt(np.mean(err**2))), track_max_centre=float(err.max()),
+         extra_max_vs_baseline=float(err.max() - max(base_track[:2])), est_p90_centre=pct(est_err, 90),
+         est_max_centre=float(est_err.max()), invariant_p50=float(np.median(inv)), invariant_p90=pct(inv, 90),
+         invariant_max=float(inv.max()))
+
+
+def test_heavy_loss_between_hosts_degrades_gracefully_and_the_swarm_recovers(lossy_run, baseline_run):
+    run, s, m = lossy_run, lossy_run.series, lossy_run.marks
+    _ok_processes(run)  # nothing crashed, and everything left cleanly
+    _check_dropped(m["counters_heavy"], HEAVY_LOSS)
+    # host A's own traffic is not held up by the lossy link: its observer saw every clock sample on time
+    wall = np.array([w for _, _, w in run.obs["a"].clock]) / 1e9
+    assert np.diff(wall).max() < 0.5, f"host A's clock stalled {np.diff(wall).max():.2f} s"
+    inv = _invariant_in(s, m["heavy_t"], m["clean_t"])
+    _invariant_bounded(inv)
+    # once the loss is lifted the link is whole again by itself (zenoh retries every <= 4 s) and the whole swarm
+    # converges again (< 1 s after a 6 s cut in the partition test): the baseline's bounds over the last 5 s
+    track_end, est_end = shape_errors_at(s, LOSS_S - 5.0, LOSS_S)
+    assert s.alive[s.t >= LOSS_S - 5.0].all()
+    assert track_end[0] < 0.15 and track_end[1] < 0.15, f"centre tracking error at the end {track_end[:2]}"
+    assert est_end[0] < 0.25 and est_end[1] < 0.25, f"estimate centre error at the end {est_end[:2]}"
+    assert _neighbours_ok(run, LOSS_S - 5.0, LOSS_S) > 0.99
+    # measured, not asserted: how far the swarm is from its mission under heavy loss, and why
+    err, est_err = _centre_errors(s, m["heavy_t"], m["clean_t"])
+    lat = _phase_latency(run, m["heavy_ns"], m["clean_ns"])
+    back = telemetry_latency_ms(run.obs["b"], run.obs["a"], SIDE["b"], m["heavy_ns"], m["clean_ns"])
+    b_wall = np.array([wb for _, _, wb in run.obs["b"].clock if m["heavy_ns"] <= wb < m["clean_ns"] + 5e9]) / 1e9
+    resets = sum(1 for rid, up, wa in run.obs["b"].alive if rid == 1 and not up and m["heavy_ns"] <= wa < m["clean_ns"])
+    stale = sum(d["m"] == "stale_state" for d in run.obs["b"].telemetry if d["r"] in SIDE["b"])
+    base = _summary(baseline_run, BASE_S)["tracking_rms"]
+    _say(f"{HEAVY_LOSS}% loss (t = {m['heavy_t']:g}..{m['clean_t']:g} s)", clock_a_to_b_p50_ms=pct(lat, 50),
+         p90_ms=pct(lat, 90), p99_ms=pct(lat, 99), max_ms=float(lat.max()) if len(lat) else float("nan"),
+         clock_samples_lost=int(sum(m["heavy_ns"] <= wa < m["clean_ns"] for _, _, wa in run.obs["a"].clock)
+                                - len(lat)),
+         longest_clock_gap_at_b_s=float(np.diff(b_wall).max()) if len(b_wall) > 1 else float("nan"),
+         telemetry_b_to_a_p50_ms=pct(back, 50), telemetry_b_to_a_p99_ms=pct(back, 99), link_resets=resets,
+         track_rms_centre=float(np.sqrt(np.mean(err**2))), track_p50_centre=pct(err, 50),
+         track_max_centre=float(err.max()), baseline_rms_centre=max(base["mu_x"], base["mu_y"]),
+         est_p50_centre=pct(est_err, 50), est_p90_centre=pct(est_err, 90), est_max_centre=float(est_err.max()),
+         invariant_p50=float(np.median(inv)), invariant_p90=float(np.percentile(inv, 90)),
+         invariant_max=float(inv.max()), b_stale_state_ticks=stale, wall_s=run.wall_s)
+
+
+# ----------------------------------------------------------------------------- (c) partition
+CUT_AT, HEAL_AT = 8.0, 14.0  # simulation time, as host A's observer sees the clock
+
+
+@pytest.fixture(scope="module")
+def partition_run(tmp_path_factory):
+    netns.require()
+
+    def during(lab, obs, marks):
+        marks["cut_t"] = obs["a"].wait_sim_time(CUT_AT, 60)
+        lab.partition("b")
+        marks["cut_ns"] = time.time_ns()
+        marks["heal_t"] = obs["a"].wait_sim_time(HEAL_AT, 60)
+        marks["counters"] = lab.counters("b")
+        lab.clear("b")
+        marks["heal_ns"] = time.time_ns()
+
+    return two_host_run(tmp_path_factory.mktemp("netns"), "nspart", PART_S, WINDOW_S, during)
+
+
+def _edge_drop(obs: Observed, robots: set[int], others: set[int], cut_t: float, heal_t: float):
+    """Per robot of ``robots``: the mission time after the cut of its first telemetry without an edge to
+    ``others`` (None if there was none before the heal), and whether it kept none from then to the heal."""
+    out = {}
+    for rid in robots:
+        tel = [d for d in obs.telemetry if d["r"] == rid and cut_t <= d["t"] < heal_t]
+        first = next((d["t"] for d in tel if not set(d["n"]) & others), None)
+        kept_off = first is not None and all(not set(d["n"]) & others for d in tel if d["t"] >= first)
+        out[rid] = (None if first is None else first - cut_t, kept_off)
+    return out
+
+
+def test_partition_host_a_drops_host_b_within_the_timeout_and_keeps_going(partition_run):
+    run = partition_run
+    _ok_processes(run)
+    m, obs = run.marks, run.obs["a"]
+    assert m["counters"]["out_dropped"] > 0 and m["counters"]["in"] == m["counters"]["in_dropped"], m["counters"]
+    # the edges to B go once B has been silent a neighbour timeout (0.5 s), at the latest when the lease
+    # (1 s) removes B's liveliness tokens: 1.5 s of simulated (= wall, speed 1) time is "about" that
+    drops = _edge_drop(obs, SIDE["a"], SIDE["b"], m["cut_t"], m["heal_t"])
+    for rid, (after, kept_off) in drops.items():
+        assert after is not None and after <= 1.5 and kept_off, f"robot {rid}: {drops}"
+    # A's own edges (1-2, 2-3) stay, and A's agents ticked right through the partition
+    for rid in SIDE["a"]:
+        tel = [d for d in obs.telemetry if d["r"] == rid and m["cut_t"] + 1.5 <= d["t"] < m["heal_t"]]
+        assert len(tel) > 0.9 * (m["heal_t"] - m["cut_t"] - 1.5) * run.sc.rate_hz, f"robot {rid} stopped ticking"
+        assert all(d["n"] == sorted(set(run.sc.neighbours(rid)) & SIDE["a"]) for d in tel), rid
+    gone = [w for rid, up, w in obs.alive if rid in SIDE["b"] and not up and m["cut_ns"] < w < m["heal_ns"]]
+    assert len(gone) == 3 and (max(gone) - m["cut_ns"]) / 1e9 < 1.0 + 1.5, "B's tokens did not go within the lease"
+    # the world stopped B's vehicles: their commands no longer arrive (0.25 s command timeout)
+    from swarmshape.protocol import Keys
+
+    keys = Keys(run.sc.name)
+    for rid in SIDE["b"]:
+        v = [abs(x["speed"]) for x in run.log.messages[keys.state(rid)] if m["cut_t"] + 0.5 <= x["t"] < m["heal_t"]]
+        assert v and max(v) == 0.0, f"vehicle {rid} kept moving while cut off from its agent"
+    _say("partition, host A", edge_drop_after_s={r: round(d[0], 3) for r, d in drops.items()},
+         tokens_gone_after_s=round((max(gone) - m["cut_ns"]) / 1e9, 3))
+
+
+def test_partition_host_b_keeps_ticking_drops_host_a_and_commands_stops(partition_run):
+    """Host B's agents lose the world (clock and vehicle states) with the link. Required: they keep running,
+    drop the edges to A within about the timeout, keep their own (4-5, 5-6), and command stops
+    (mode "stale_state") until their vehicle state comes back."""
+    run = partition_run
+    m, obs = run.marks, run.obs["b"]
+    rate = run.sc.rate_hz
+    window = (m["cut_t"] + 1.5, m["heal_t"] - 0.5)
+    for rid in SIDE["b"]:
+        tel = [d for d in obs.telemetry if d["r"] == rid and window[0] <= d["t"] < window[1]]
+        assert len(tel) > 0.5 * (window[1] - window[0]) * rate, (
+            f"robot {rid}: {len(tel)} telemetry samples at host B in t = {window[0]:.1f}..{window[1]:.1f} s: "
+            f"its agent stopped ticking when the world's clock stopped coming")
+        assert all(d["m"] == "stale_state" for d in tel), {d["m"] for d in tel}
+        own = sorted(set(run.sc.neighbours(rid)) & SIDE["b"])
+        assert all(d["n"] == own for d in tel), f"robot {rid} neighbours {sorted({tuple(d['n']) for d in tel})}"
+    drops = _edge_drop(obs, SIDE["b"], SIDE["a"], m["cut_t"], m["heal_t"])
+    for rid, (after, kept_off) in drops.items():
+        assert after is not None and after <= 1.5 and kept_off, f"robot {rid}: {drops}"
+    # their own edges never dropped, not during the cut nor when it was lifted
+    for rid in SIDE["b"]:
+        own = set(run.sc.neighbours(rid)) & SIDE["b"]
+        lost = [d["t"] for d in obs.telemetry if d["r"] == rid and d["t"] > 1.0 and not own <= set(d["n"])]
+        assert not lost, f"robot {rid} dropped an edge inside host B at t = {lost[:5]}"
+    gone = [w for rid, up, w in obs.alive if rid in SIDE["a"] and not up and m["cut_ns"] < w < m["heal_ns"]]
+    assert len(gone) == 3 and (max(gone) - m["cut_ns"]) / 1e9 < 2.5, "A's tokens did not go within the lease"
+    stale_from = {rid: min(d["t"] for d in obs.telemetry if d["r"] == rid and d["t"] >= m["cut_t"]
+                           and d["m"] == "stale_state") - m["cut_t"] for rid in SIDE["b"]}
+    _say("partition, host B", edge_drop_after_s={r: round(d[0], 3) for r, d in drops.items()},
+         stale_state_after_s={r: round(v, 3) for r, v in stale_from.items()},
+         tokens_gone_after_s=round((max(gone) - m["cut_ns"]) / 1e9, 3))
+
+
+def test_partition_heals_by_itself_and_the_whole_swarm_reconverges(partition_run):
+    run, s = partition_run, partition_run.series
+    _ok_processes(run)
+    m = run.marks
+    # the routers' link comes back by itself: host B hears the clock again, liveliness crosses again
+    back_b = next(w for _, _, w in run.obs["b"].clock if w > m["heal_ns"])
+    reconnect_s = (back_b - m["heal_ns"]) / 1e9
+    assert reconnect_s < 5.0, f"link back only {reconnect_s:.2f} s after the cut was lifted"
+    for h, other in (("a", "b"), ("b", "a")):
+        up = {rid for rid, is_up, w in run.obs[h].alive if is_up and w > m["heal_ns"]}
+        assert up == SIDE[other], f"host {h} saw tokens {up} come back"
+    # all edges back, for all robots, within a few seconds of the heal, and they stay
+    assert _neighbours_ok(run, m["heal_t"] + 3.0, PART_S) > 0.99
+    # the whole swarm converges again: the baseline's bounds, over the last 8 s
+    track, est = shape_errors_at(s, PART_S - 8.0, PART_S)
+    assert s.alive[s.t >= PART_S - 8.0].all()
+    assert track[0] < 0.15 and track[1] < 0.15, f"centre tracking error {track[:2]}"
+    assert est[0] < 0.25 and est[1] < 0.25, f"estimate centre error {est[:2]}"
+    assert est[2] < 0.1 and est[3] < 0.27 and est[4] < 0.27, f"estimate error (theta, s2, s1) {est[2:]}"
+    # when every estimate's centre came within 10 cm of the truth again, and stayed there
+    a = s.true_shape()
+    err = np.abs(s.estimate[..., :2] - a[:, None, :2]).max(axis=(1, 2))
+    after = np.nonzero((s.t >= m["heal_t"]) & (err >= 0.1))[0]
+    reconverged_t = s.t[after[-1] + 1] if len(after) and after[-1] + 1 < len(s.t) else m["heal_t"]
+    tel_back = min(d["w"] for d in run.obs["a"].telemetry
+                   if d["r"] in SIDE["b"] and d["w"] > m["heal_ns"] and set(d["n"]) & SIDE["a"])
+    _say("partition, heal", cut_s=m["heal_t"] - m["cut_t"], clock_back_at_b_after_s=reconnect_s,
+         cross_edges_back_after_s=(tel_back - m["heal_ns"]) / 1e9,
+         estimates_within_10cm_after_s=float(reconverged_t - m["heal_t"]),
+         track_max_centre_last8s=float(max(track[:2])), est_max_centre_last8s=float(max(est[:2])),
+         wall_s=run.wall_s)
+
+
+
+if __name__ == "__main__":
+    if len(sys.argv) > 1 and sys.argv[1] == "observe":
+        sys.exit(observe_main(sys.argv[2:]))
+    sys.exit(f"usage: {sys.argv[0]} observe --connect EP --name N --out FILE")
