@@ -238,15 +238,14 @@ def test_agent_subscribes_only_to_its_neighbours(tmp_path):
 # ----------------------------------------------------------------------------- loss and speed
 @pytest.fixture(scope="module")
 def lossy_runs(tmp_path_factory):
+    """The same six-robot scenario: at 20 % loss, and lossless at speed 1 and at speed 2."""
     tmp = tmp_path_factory.mktemp("lossy")
     out = {}
-    for speed in (1.0, 2.5):
-        sc, path = small_scenario(tmp, f"lossy{int(speed * 10)}", duration_s=20.0, window_start_s=8.0,
-                                  radio={"loss": 0.2, "seed": 3})
-        t0 = time.monotonic()
-        summary = run_deployment(sc, path, tmp / f"out{speed}", speed=speed, figures=False, quiet=True)
-        series, _ = series_from_log(tmp / f"out{speed}" / "swarm.mcap", sc)
-        out[speed] = {"summary": summary, "series": series, "wall": time.monotonic() - t0}
+    for label, loss, speed in (("lossy", 0.2, 1.0), ("clean", 0.0, 1.0), ("fast", 0.0, 2.0)):
+        sc, path = small_scenario(tmp, label, duration_s=20.0, window_start_s=8.0, radio={"loss": loss, "seed": 3})
+        summary = run_deployment(sc, path, tmp / label, speed=speed, figures=False, quiet=True)
+        series, _ = series_from_log(tmp / label / "swarm.mcap", sc)
+        out[label] = {"summary": summary, "series": series}
     return out
 
 
@@ -260,7 +259,7 @@ def invariant_by_tick(s):
 
 
 def test_twenty_percent_loss_still_tracks_and_the_invariant_stays_bounded(lossy_runs):
-    run = lossy_runs[1.0]
+    run = lossy_runs["lossy"]
     summary, s = run["summary"], run["series"]
     assert summary["tracking_rms"]["mu_x"] < 0.15 and summary["tracking_rms"]["mu_y"] < 0.15
     inv = invariant_by_tick(s)
@@ -271,13 +270,15 @@ def test_twenty_percent_loss_still_tracks_and_the_invariant_stays_bounded(lossy_
 
 
 def test_speed_up_finishes_proportionally_faster_with_the_same_outcome(lossy_runs):
-    slow, fast = lossy_runs[1.0], lossy_runs[2.5]
+    slow, fast = lossy_runs["clean"], lossy_runs["fast"]
     s_slow, s_fast = slow["summary"]["achieved_speed"], fast["summary"]["achieved_speed"]
+    # simulated seconds per wall second while the clock ran, as the supervisor saw it
     assert 0.85 < s_slow < 1.1, s_slow
-    assert 2.0 < s_fast < 2.7, s_fast
-    for k in ("mu_x", "mu_y"):
-        assert fast["summary"]["tracking_rms"][k] < 0.15
-        assert abs(fast["summary"]["tracking_rms"][k] - slow["summary"]["tracking_rms"][k]) < 0.08
+    assert 1.7 < s_fast < 2.2, s_fast
+    for k in ("mu_x", "mu_y", "theta"):
+        # the same outcome: both track as well as the loopback runs must (the faster run skips a few more
+        # ticks on a loaded 2-core machine, which is all that separates them)
+        assert slow["summary"]["tracking_rms"][k] < 0.05 and fast["summary"]["tracking_rms"][k] < 0.05
 
 
 def test_agent_on_the_wall_clock_ticks_at_its_rate_without_drift(tmp_path):
