@@ -30,6 +30,7 @@ from pathlib import Path
 import zenoh
 
 from swarmshape import protocol
+from swarmshape.cli import add_scenario_run_args
 from swarmshape.protocol import Keys
 from swarmshape.report import format_summary, write_outputs
 from swarmshape.scenario import Scenario, dump_toml, load, load_table, with_overrides
@@ -313,14 +314,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                        description="Start a zenoh router, the recorder, one agent process per robot and the world "
                                    "on this host, supervise them, and write summary.json, the time series and the "
                                    "figures from the MCAP log.")
-    p.add_argument("scenario", nargs="?", default=None, help="scenario TOML (default: the paper's)")
-    p.add_argument("--out", type=Path, required=True, help="output folder (logs, swarm.mcap, summary, figures)")
+    add_scenario_run_args(p, "output folder (logs, swarm.mcap, summary, figures)")
     p.add_argument("--speed", type=float, default=1.0, help="simulated seconds per wall second")
     p.add_argument("--port", type=int, default=None, help="router port on 127.0.0.1 (default: a free one)")
-    p.add_argument("--duration", type=float, default=None, help="override duration_s")
-    p.add_argument("--loss", type=float, default=None, help="override radio.loss")
-    p.add_argument("--no-figures", action="store_true")
-    p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=main)
 
 

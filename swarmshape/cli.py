@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
+from pathlib import Path
 
 # subcommand -> module with its add_parser, in the order shown by --help. Only the module of the command
 # being run is imported, so the nine agent processes of a run do not each import matplotlib and pymavlink.
@@ -26,6 +27,16 @@ SUBCOMMANDS = {
     "plot": "deploy.plot",
     "bench": "world.bench",
 }
+
+
+def add_scenario_run_args(p: argparse.ArgumentParser, out_help: str) -> None:
+    """The arguments every command that runs a scenario takes (``swarm sim`` and ``swarm run``)."""
+    p.add_argument("scenario", nargs="?", default=None, help="scenario TOML (default: the paper's scenario)")
+    p.add_argument("--out", type=Path, required=True, help=out_help)
+    p.add_argument("--duration", type=float, default=None, help="override duration_s")
+    p.add_argument("--loss", type=float, default=None, help="override radio.loss")
+    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.add_argument("--quiet", action="store_true", help="no progress output")
 
 
 class UsageError(Exception):

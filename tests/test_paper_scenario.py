@@ -58,7 +58,7 @@ def test_reference_reconverges_after_robot_2_fails(runs):
 
 
 def test_fifty_hertz_version_stays_stable_and_close(runs):
-    (ref, ref_sum), (rate, rate_sum) = runs["reference"], runs["rate"]
+    (ref, _), (rate, rate_sum) = runs["reference"], runs["rate"]
     assert rate.rate_hz == 50.0 and ref.rate_hz == 1000.0
     rms = rate_sum["tracking_rms"]
     assert rms["mu_x"] < 0.05 and rms["mu_y"] < 0.05 and rms["theta"] < 0.03  # measured 8 mm, 8 mm, 4 mrad

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 
+from swarmshape.cli import add_scenario_run_args
 from swarmshape.report import format_summary, write_outputs
 from swarmshape.scenario import load
 
@@ -18,15 +18,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                                    "paper gains at reference_hz) or what the agent processes do at their "
                                    "communication rate (--mode rate). Writes summary.json, series.npz, CSVs and "
                                    "figures to --out.")
-    p.add_argument("scenario", nargs="?", default=None, help="scenario TOML (default: the paper's scenario)")
-    p.add_argument("--out", type=Path, required=True, help="output folder")
+    add_scenario_run_args(p, "output folder (summary, series, CSVs, figures)")
     p.add_argument("--mode", choices=MODES, default="reference")
     p.add_argument("--rate", type=float, default=None, help="step rate in Hz (default: by mode, from the scenario)")
-    p.add_argument("--duration", type=float, default=None, help="override duration_s")
-    p.add_argument("--loss", type=float, default=None, help="override radio.loss (rate mode)")
-    p.add_argument("--seed", type=int, default=None, help="radio random seed")
-    p.add_argument("--no-figures", action="store_true")
-    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--seed", type=int, default=None, help="radio random seed (rate mode)")
     p.set_defaults(func=run)
 
 
