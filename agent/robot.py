@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from swarmshape.core.consensus import shape_estimate
-from swarmshape.core.control import robot_command
+from swarmshape.core.control import motion_mode, robot_command
 from swarmshape.core.edges import RobotEstimator
 from swarmshape.core.vehicle import output
 from swarmshape.scenario import Scenario
@@ -83,18 +83,7 @@ class RobotController:
         settled = out.message["settled"] or self.single
         self.settled_once |= settled
         has_edges = out.degree > 0 or self.single
-        if t < 0:
-            mode = "warmup"
-        elif not fresh:
-            mode = "stale_state"
-        elif not vehicle_ok:
-            mode = "vehicle_fault"
-        elif not self.settled_once:
-            mode = "settling"
-        elif not has_edges:
-            mode = "isolated"
-        else:
-            mode = "tracking"
+        mode = str(motion_mode(t, fresh, vehicle_ok, self.settled_once, has_edges))
         moving = mode == "tracking"
         if self.q_ref is None:
             self.q_ref = q

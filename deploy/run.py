@@ -33,7 +33,7 @@ from swarmshape import protocol
 from swarmshape.cli import add_scenario_run_args
 from swarmshape.protocol import Keys
 from swarmshape.report import format_summary, write_outputs
-from swarmshape.scenario import Scenario, dump_toml, load, load_table, with_overrides
+from swarmshape.scenario import Scenario, dump_toml, load, load_table, override_table
 from swarmshape.transport import ZenohOptions, install_stop_handlers
 
 
@@ -101,7 +101,6 @@ class Progress:
     last: tuple[float, float] | None = None
     modes: dict[int, str] = field(default_factory=dict)
     alive: set[int] = field(default_factory=set)
-    events: list[str] = field(default_factory=list)
 
     def saw_clock(self, t: float) -> None:
         self.t = t
@@ -208,7 +207,6 @@ class Deployment:
             with contextlib.suppress(protocol.ProtocolError):
                 rid = keys.robot_id(str(s.key_expr))
                 (pr.alive.add if s.kind == zenoh.SampleKind.PUT else pr.alive.discard)(rid)
-        pr.events.extend(new_events)
         return new_events
 
     def supervise(self) -> int:
@@ -327,7 +325,7 @@ def main(args: argparse.Namespace) -> int:
         # agents and world read the scenario from a file: write the overridden one into the output folder
         args.out.mkdir(parents=True, exist_ok=True)
         path = args.out / "scenario.toml"
-        path.write_text(dump_toml(with_overrides(load_table(args.scenario), args.duration, args.loss)))
+        path.write_text(dump_toml(override_table(load_table(args.scenario), args.duration, args.loss)))
         scenario_path = str(path)
     if not args.speed > 0:
         raise ValueError("--speed must be > 0")

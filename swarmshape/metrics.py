@@ -15,7 +15,6 @@ from typing import Any
 import numpy as np
 
 from .core.shape import SHAPE_NAMES, abstract_shape, shape_error
-from .trajectory import Trajectory
 
 CHANNEL_NAMES = ("q_x", "q_y", "2dxdy", "dx2-dy2", "px2", "py2")
 
@@ -106,10 +105,6 @@ def summarize(s: Series, *, scenario: str, duration_s: float, rate_hz: float, wa
     if extra:
         out.update(extra)
     return out
-
-
-def zeta_series(traj: Trajectory, t: np.ndarray) -> np.ndarray:
-    return traj.evaluate(t)[0]
 
 
 def write_summary(summary: dict[str, Any], path: Path) -> None:

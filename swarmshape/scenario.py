@@ -497,7 +497,7 @@ def load_table(path: str | Path | None) -> dict:
         raise ScenarioError(f"{p}: not valid TOML: {exc}") from None
 
 
-def with_overrides(d: dict, duration: float | None = None, loss: float | None = None) -> dict:
+def override_table(d: dict, duration: float | None = None, loss: float | None = None) -> dict:
     """The command lines' ``--duration`` and ``--loss``, applied to the table (validated with the rest)."""
     d = dict(d)
     if duration is not None:
@@ -511,7 +511,7 @@ def load(path: str | Path | None, duration: float | None = None, loss: float | N
     """Load a scenario file (``None``/``"paper"``: the built-in one), with optional overrides."""
     source = "built-in paper scenario" if path is None or str(path) == "paper" else str(path)
     try:
-        return from_dict(with_overrides(load_table(path), duration, loss), source=source)
+        return from_dict(override_table(load_table(path), duration, loss), source=source)
     except ScenarioError as exc:
         if source.startswith("built-in"):
             raise

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from swarmshape.core.consensus import laplacian_lambda_max, paper_substeps, shape_estimate
-from swarmshape.core.control import robot_command
+from swarmshape.core.control import motion_mode, robot_command
 from swarmshape.core.edges import IdealSwarmEstimator, SwarmEstimator
 from swarmshape.core.vehicle import integrate, output
 from swarmshape.metrics import Series
@@ -135,7 +135,7 @@ def simulate(sc: Scenario, opts: SimOptions | None = None,
         estimate = shape_estimate(out.gamma)
         settled_once |= alive & (out.disagreement <= ep.settle_tol)
         deg_ok = out.disagreement < np.inf if n > 1 else np.ones(n, dtype=bool)
-        moving = alive & settled_once & deg_ok & (t >= 0)
+        moving = alive & (motion_mode(t, True, True, settled_once, deg_ok) == "tracking")
         u, q_ref, _, sat = robot_command(x, q_ref, estimate, zeta, zeta_dot, moving, kbar, sc.kchk,
                                          ep.spread_floor, vp, dt, q)
         saturated_ticks += int(sat.any())

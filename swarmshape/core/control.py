@@ -45,6 +45,17 @@ def reference_velocity(q: np.ndarray, estimate: np.ndarray, w: np.ndarray, sprea
             + (px * w[..., S1] / (2 * s1))[..., None] * e1)
 
 
+def motion_mode(t, fresh, vehicle_ok, settled_once, has_edges) -> np.ndarray:
+    """Why a robot may not move, as a label per robot ("tracking" when it may): SPEC.md sections 4-5.
+
+    The mission has started, its vehicle state is fresh, its vehicle is healthy, its estimate has
+    settled once, and it has a live edge. Works on scalars (an agent) and arrays (the simulator).
+    """
+    return np.select([np.asarray(t) < 0, ~np.asarray(fresh), ~np.asarray(vehicle_ok), ~np.asarray(settled_once),
+                      ~np.asarray(has_edges)],
+                     ["warmup", "stale_state", "vehicle_fault", "settling", "isolated"], "tracking")
+
+
 def robot_command(x: np.ndarray, q_ref: np.ndarray, estimate: np.ndarray, zeta: np.ndarray, zeta_dot: np.ndarray,
                   moving: np.ndarray, kbar, kchk: float, spread_floor: float, params: VehicleParams,
                   dt: float, q: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
