@@ -4,7 +4,7 @@ Samples are aligned on the agents' tick index ``k`` (they all tick on one
 clock). The vehicles' states (the world's, or a bridge's: the ground truth)
 give positions; each agent's telemetry gives what it believed and did
 (estimate, gamma, z, inputs, the zeta it tracked). A robot is *running* from its
-first to its last telemetry and *alive* (part of the swarm's shape) while
+first telemetry (warm-up included) to its last and *alive* (part of the swarm's shape) while
 running and not disabled. A tick an agent skipped has no estimate from it: the
 invariant is judged only on ticks where every running robot reported.
 """
@@ -63,7 +63,10 @@ def series_from_log(path: Path, sc: Scenario, every: int = 1) -> tuple[Series, d
             zeta[i] = m["zeta"]
         rows = np.nonzero(reported[:, r])[0]
         if len(rows):
-            running[rows[0]:rows[-1] + 1, r] = True
+            # from its first telemetry, warm-up included: a robot that skipped the mission's first ticks under
+            # load was running all the same, and its edges are in its neighbours' estimates
+            first = 0 if min(m["k"] for m in tel[rid]) < k0 else rows[0]
+            running[first:rows[-1] + 1, r] = True
         # ground truth: the vehicle's own state stream, where there is one
         for m in log.messages.get(keys.state(rid), []):
             k = int(round(m["t"] / dt))
