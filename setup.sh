@@ -22,9 +22,10 @@ if [ ! -x .venv/bin/python ]; then
   echo "setup: creating .venv with $($PY --version)"
   "$PY" -m venv .venv
 fi
-if ! .venv/bin/python -c "import swarmshape, zenoh, pymavlink, mcap, pytest" >/dev/null 2>&1; then
+if [ ! -x .venv/bin/swarm ] || ! .venv/bin/python -c "import swarmshape, zenoh, pymavlink, mcap, pytest" >/dev/null 2>&1; then
   echo "setup: installing swarmshape and its dependencies into .venv"
   .venv/bin/python -m pip install -q --upgrade pip >/dev/null
   .venv/bin/python -m pip install -q -e ".[test]"
 fi
-echo "setup: ready ($(.venv/bin/swarm --help >/dev/null && echo 'swarm command OK'))"
+.venv/bin/swarm --help >/dev/null || { echo "setup: the swarm command does not run (see above)" >&2; exit 1; }
+echo "setup: ready (swarm command OK)"

@@ -81,6 +81,7 @@ def _field_schema(spec: Any) -> dict[str, Any]:
         "pairs": {"type": "array", "items": {**ids, "minItems": 2, "maxItems": 2}},
         "pairloss": {"type": "array", "items": {"type": "array", "minItems": 3, "maxItems": 3}},
         "edges": {"type": "object", "additionalProperties": _field_schema(("floats", N_CHANNELS))},
+        "ticks": {"type": "object", "additionalProperties": {"type": "integer"}},
     }[spec]
 
 

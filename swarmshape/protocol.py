@@ -18,7 +18,7 @@ from typing import Any
 
 import msgpack
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: consensus.peers maps each neighbour heard to the tick of its message held
 MAX_PAYLOAD_BYTES = 64 * 1024
 N_CHANNELS = 6  # consensus channels: mu_x, mu_y, 2 dx dy, dx^2 - dy^2, p_x^2, p_y^2
 
@@ -104,6 +104,7 @@ class Keys:
 # ----------------------------------------------------------------------------- schemas
 # A field spec is one of: "float" (finite), "int", "bool", "str", ("floats", n) (list of n finite floats),
 # ("floats?", n) (same, or None), "ids" (list of non-negative ints), "edges" (map int -> n floats),
+# "ticks" (map non-negative int -> int),
 # "map" (any map; checked by the kind's own validator), plus optional fields marked with a trailing "?".
 _COMMON = {"v": "int", "t": "float", "seq": "int"}
 SCHEMAS: dict[str, dict[str, Any]] = {
@@ -115,10 +116,11 @@ SCHEMAS: dict[str, dict[str, Any]] = {
     "cmd": {**_COMMON, "id": "int", "speed": "float", "steer_rate": "float", "stop": "bool",
             "steering": "float?", "reason": "str?"},
     # agent -> neighbours: tick index k, estimates gamma (6 channels), degree (active edges), the edge
-    # states this robot owns (to neighbours with a larger id), the neighbours it hears (for the two-way
-    # link check), and whether its estimate has settled.
+    # states this robot owns (to neighbours with a larger id), the neighbours it hears, each with the tick k
+    # of its message this tick used (the two-way link check, and the echo an owner measures its link's
+    # delay by), and whether its estimate has settled.
     "consensus": {**_COMMON, "id": "int", "k": "int", "gamma": ("floats", N_CHANNELS), "degree": "int",
-                  "edges": "edges", "peers": "ids", "settled": "bool"},
+                  "edges": "edges", "peers": "ticks", "settled": "bool"},
     # agent -> recorder: what the agent believes and does, and its loop statistics.
     "telemetry": {**_COMMON, "id": "int", "k": "int", "estimate": ("floats", 5), "gamma": ("floats", N_CHANNELS),
                   "z": ("floats", N_CHANNELS), "q": ("floats", 2), "q_ref": ("floats", 2),
@@ -174,6 +176,15 @@ def _check_field(kind: str, name: str, spec: Any, value: Any) -> Any:
         if not all(isinstance(i, int) and not isinstance(i, bool) and i >= 0 for i in value):
             raise bad("robot ids must be non-negative integers")
         return [int(i) for i in value]
+    if spec == "ticks":
+        if not isinstance(value, dict) or len(value) > 10000:
+            raise bad("expected a map of robot id -> tick")
+        for j, k in value.items():
+            if not isinstance(j, int) or isinstance(j, bool) or j < 0:
+                raise bad("keys must be non-negative integer robot ids")
+            if not isinstance(k, int) or isinstance(k, bool):
+                raise bad(f"[{j}]: expected an integer tick")
+        return {int(j): int(k) for j, k in value.items()}
     if spec == "pairs":
         if not isinstance(value, (list, tuple)) or len(value) > 100000:
             raise bad("expected a list of [i, j] pairs")

@@ -29,6 +29,7 @@ from bridge import ardurover as ar
 from bridge.geodesy import Datum
 from bridge.mavlink_bridge import Bridge, BridgeConfig, BridgeError
 from bridge.rover_emulator import RoverConfig, RoverEmulator
+from swarmshape import protocol
 from swarmshape.cli import main as swarm_main
 from swarmshape.protocol import Keys, decode, encode
 from swarmshape.transport import ZenohOptions, client_options, router_options
@@ -452,7 +453,8 @@ def test_malformed_mavlink_and_swarm_messages_are_counted_and_ignored(
     wait_for(lambda: rb.bridge.link.counters["bad_frames"] >= 3, 2, "bad frames counted")
     # swarm garbage on the command key
     pub = swarm.session.declare_publisher(swarm.keys.cmd(0))
-    base = {"v": 1, "t": time.time(), "seq": 1, "id": 0, "speed": 1.0, "steer_rate": 0.0, "stop": False}
+    base = {"v": protocol.SCHEMA_VERSION, "t": time.time(), "seq": 1, "id": 0, "speed": 1.0, "steer_rate": 0.0,
+            "stop": False}
     bad_payloads = [b"\xc1\xff garbage", msgpack.packb([1, 2, 3]), msgpack.packb({**base, "id": 7}),
                     msgpack.packb({**base, "speed": float("nan")}), msgpack.packb({**base, "speed": True}),
                     msgpack.packb({**base, "v": 99}), msgpack.packb({k: v for k, v in base.items() if k != "stop"}),

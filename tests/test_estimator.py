@@ -170,6 +170,8 @@ def test_per_robot_estimators_over_messages_equal_the_vectorised_one(delay):
         arrived = rng.random((E, 2)) >= 0.3
         if 150 <= tick < 170:
             arrived[0] = False  # a link outage long enough to time the edge out
+        if 250 <= tick < 265:
+            arrived[1, 0] = False  # a one-way stall: the owner stops stepping the edge
         vec.deliver(arrived, delay)
         for e, (a, b) in enumerate(edges):
             for d, (src, dst) in enumerate(((a, b), (b, a))):
@@ -193,3 +195,31 @@ def test_a_constant_delay_costs_the_invariant_nothing(delay):
         if tick > 3 * AGE_WINDOW:
             worst = max(worst, float(np.max(np.abs(out.gamma.sum(0) - out.z.sum(0)))))
     assert worst < 1e-9
+
+
+def one_way_stall_invariant(stall_ticks: int) -> tuple[np.ndarray, int, int]:
+    """Per tick, the invariant's error when every owner -> other-end message is held back for ``stall_ticks``
+    (shorter than the timeout) while the other way keeps flowing: what TCP does on a lossy link."""
+    n, edges = paper_graph()
+    est = SwarmEstimator(n, edges, P, 0.02, timeout_ticks=25)
+    err, start, end = [], 200, 200 + stall_ticks
+    for tick in range(end + 60):
+        out = est.step(tick, moving_points(n, tick * 0.02))
+        arrived = np.ones((len(edges), 2), dtype=bool)
+        arrived[:, 0] = not start <= tick < end
+        est.deliver(arrived)
+        err.append(float(np.max(np.abs(out.gamma.sum(0) - out.z.sum(0)))))
+    return np.array(err), start, end
+
+
+def test_a_one_way_stall_costs_the_invariant_only_the_steps_before_it_was_noticed():
+    """The other end echoes which of the owner's messages it holds, so in a stall the owner counts that value and
+    stops stepping the edge (the old protocol counted the fresh value: the error grew every tick of the stall,
+    to 14.5 after 20 ticks here). What is left is the steps taken before the stall was noticed, on the ticks
+    before the first stale echo came back (two here) and once more on the tick after it ends."""
+    err, start, end = one_way_stall_invariant(20)
+    assert err[start - 50:start].max() < 1e-9  # a clean link: exact
+    assert err[start + 3:end].max() < 1e-9, err[start:end]  # noticed: exact for the rest of the stall
+    assert err[end + 2:].max() < 1e-9, err[end:end + 5]  # the fresh value's echo is back: exact again
+    before_noticed = err[start:start + 3].max()  # one and two steps' worth
+    assert 0 < err[end:end + 2].max() <= 2 * before_noticed  # the three steps, once, not the stall's twenty

@@ -473,11 +473,13 @@ def _centre_errors(s, t0: float, t1: float) -> tuple[np.ndarray, np.ndarray]:
 
 def _invariant_bounded(inv: np.ndarray) -> None:
     """The invariant. Each edge has one owner and the other end mirrors the owner's last value, so sum gamma =
-    sum z holds whenever both ends agree on the edge; it is off only while an edge that timed out (a stall
-    longer than the 0.5 s neighbour timeout) has been reset at one end and not yet at the other, for up to
-    the link's delay. So it comes back to ~0 after every such transient (median below 0.01, 90th percentile
-    below 0.1: it does not accumulate), and a transient can not exceed the edge states a robot holds
-    (|gamma - z| <= 2.9 on the baseline: max below 3)."""
+    sum z holds whenever both ends agree on the edge. In a TCP stall the other end's echo tells the owner which
+    value it holds, and the owner counts that one and stops stepping; what is left is the steps taken before a
+    stall was noticed (a few ticks), and an edge that timed out (a stall longer than the 0.5 s neighbour
+    timeout) reset at one end and not yet at the other, for up to the link's delay. So it comes back to ~0
+    after every transient (median below 0.01, 90th percentile below 0.1: it does not accumulate; measured
+    below 0.001 with the echo, 0.009-0.13 without), and a transient can not exceed the edge states a robot
+    holds (|gamma - z| <= 2.9 on the baseline: max below 3)."""
     assert len(inv) > 20, "too few ticks where every robot reported"
     assert np.median(inv) < 0.01 and np.percentile(inv, 90) < 0.1, (np.median(inv), np.percentile(inv, 90))
     assert inv.max() < 3.0, inv.max()
@@ -525,6 +527,9 @@ def test_heavy_loss_between_hosts_degrades_gracefully_and_the_swarm_recovers(los
     assert track_end[0] < 0.15 and track_end[1] < 0.15, f"centre tracking error at the end {track_end[:2]}"
     assert est_end[0] < 0.25 and est_end[1] < 0.25, f"estimate centre error at the end {est_end[:2]}"
     assert _neighbours_ok(run, LOSS_S - 5.0, LOSS_S) > 0.99
+    # nothing of the loss is left in the estimator: the invariant is back to the baseline's bound
+    end = _invariant_in(s, LOSS_S - 5.0, LOSS_S)
+    assert len(end) > 20 and end.max() < 0.05, end.max()
     # measured, not asserted: how far the swarm is from its mission under heavy loss, and why
     err, est_err = _centre_errors(s, m["heavy_t"], m["clean_t"])
     lat = _phase_latency(run, m["heavy_ns"], m["clean_ns"])

@@ -70,13 +70,14 @@ def shape_errors_at(series, t0, t1):
 
 
 # ----------------------------------------------------------------------------- the big run
+V = protocol.SCHEMA_VERSION
 GARBAGE = [
     ("consensus", 2, b"\xc1\xc1 not msgpack"),
-    ("consensus", 2, msgpack.packb({"v": 1, "id": 5, "t": 0.0, "seq": 1})),  # id does not match the key
+    ("consensus", 2, msgpack.packb({"v": V, "id": 5, "t": 0.0, "seq": 1})),  # id does not match the key
     ("consensus", 4, msgpack.packb({"v": 99, "id": 4})),  # unknown schema version
-    ("state", 1, msgpack.packb({"v": 1, "id": 1, "t": 0.0, "seq": 1, "x": float("nan"), "y": 0.0,
+    ("state", 1, msgpack.packb({"v": V, "id": 1, "t": 0.0, "seq": 1, "x": float("nan"), "y": 0.0,
                                 "heading": 0.0, "steering": 0.0})),
-    ("mission", None, msgpack.packb({"v": 1, "t": 0.0, "seq": 1, "trajectory": {"kind": "teleport"}})),
+    ("mission", None, msgpack.packb({"v": V, "t": 0.0, "seq": 1, "trajectory": {"kind": "teleport"}})),
     ("consensus", 2, b"\x00" * (protocol.MAX_PAYLOAD_BYTES + 10)),
 ]
 

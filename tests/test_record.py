@@ -25,7 +25,7 @@ from mcap.reader import make_reader
 
 from deploy.mcap_log import load_log, new_writer, read_messages, recover
 from deploy.record import json_schema
-from swarmshape.protocol import SCHEMAS, Keys, encode, validate
+from swarmshape.protocol import SCHEMA_VERSION, SCHEMAS, Keys, encode, validate
 from swarmshape.transport import client_options, router_options
 
 REPO = Path(__file__).resolve().parents[1]
@@ -142,7 +142,7 @@ def valid_messages(keys: Keys, n: int) -> list[tuple[str, str, dict[str, Any]]]:
                                         "stop": False}),
                 (keys.consensus(rid), "consensus", {**common, "id": rid, "k": seq, "gamma": floats6,
                                                     "degree": 1, "edges": {rid + 1: floats6},
-                                                    "peers": [3 - rid], "settled": seq > 5}),
+                                                    "peers": {3 - rid: seq - 1}, "settled": seq > 5}),
                 (keys.telemetry(rid), "telemetry", {
                     **common, "id": rid, "k": seq, "estimate": [1.0, 2.0, 3.0, 4.0, 5.0], "gamma": floats6,
                     "z": floats6, "q": [0.0, 1.0], "q_ref": [0.5, 1.5], "speed": 0.4, "steer_rate": 0.0,
@@ -164,7 +164,7 @@ def valid_messages(keys: Keys, n: int) -> list[tuple[str, str, dict[str, Any]]]:
 
 def as_recorded(kind: str, msg: dict[str, Any]) -> dict[str, Any]:
     """What the log should hold for a message: the validated message as plain JSON."""
-    return json.loads(json.dumps(validate(kind, {"v": 1, **msg})))
+    return json.loads(json.dumps(validate(kind, {"v": SCHEMA_VERSION, **msg})))
 
 
 def test_records_every_kind_and_refuses_malformed(client: zenoh.Session, start_recorder: StartRecorder,
@@ -182,9 +182,9 @@ def test_records_every_kind_and_refuses_malformed(client: zenoh.Session, start_r
     malformed = [  # (key, payload or None for a DELETE, the drop counter label)
         (keys.state(1), b"\xc1\xc1 not msgpack", "state.undecodable"),
         (keys.state(2), encode("state", {**ok_state, "id": 3}), "state.id_mismatch"),
-        (keys.cmd(1), msgpack.packb({"v": 1, "t": 1.0, "seq": 0, "id": 1, "speed": math.nan,
+        (keys.cmd(1), msgpack.packb({"v": SCHEMA_VERSION, "t": 1.0, "seq": 0, "id": 1, "speed": math.nan,
                                      "steer_rate": 0.0, "stop": False}), "cmd.bad_field"),
-        (keys.clock, msgpack.packb({"v": 2, "t": 1.0, "seq": 0, "speed": 1.0}), "clock.bad_version"),
+        (keys.clock, msgpack.packb({"v": SCHEMA_VERSION + 1, "t": 1.0, "seq": 0, "speed": 1.0}), "clock.bad_version"),
         (f"{keys.prefix}/robot/1/bogus", encode("state", ok_state), "key.unknown_key"),
         (f"{keys.prefix}/robot/x/state", encode("state", ok_state), "key.bad_key"),
         (keys.state(1), None, "state.delete"),

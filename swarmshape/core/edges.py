@@ -10,11 +10,20 @@ and a loss only delays the mirror by the ticks missed: bounded, never
 accumulated.
 
 A late message is handled the same way: the owner counts, in its own estimate,
-the edge state it sent ``lag`` ticks ago, where ``lag`` is the smallest age of
-the neighbour's samples over the last half second (one tick on a fast link, one
-plus the delay on a slow one; a lost message does not raise the minimum). Both
-ends then use the same value at the same tick and a constant delay costs the
-invariant nothing; only changes in delay and losses leave a bounded residue.
+the edge state it sent ``lag`` ticks ago, the value the other end holds now.
+Every message echoes, per neighbour heard, the tick of that neighbour's message
+it holds, so the owner measures the delay *towards* the other end (links are
+not symmetric: a TCP stream stalls one way while the other flows). ``lag`` is
+the smallest such forward age over the last ``age_window`` ticks (one tick on
+a fast link, one plus the delay on a slow one; a lost message does not raise
+the minimum). When the latest echo shows the other end stuck on an older
+message (a stall, more than one tick beyond ``lag``), the owner counts that
+older value, the one the other end holds until the stall ends, and stops
+stepping the edge: a step that neither end's estimate shows would only wind
+the edge up and land on the other end all at once when the stall ends. Both
+ends then use the same value at the same tick: a constant delay costs the
+invariant nothing, a stall only the few steps taken before it was noticed (and
+those only until the echo comes back), and losses a residue of a tick or two.
 
 One tick ``k`` of robot ``i``:
 1. decide which edges are active: a neighbour heard within ``timeout`` ticks
@@ -25,7 +34,8 @@ One tick ``k`` of robot ``i``:
 3. for each owned active edge with a neighbour sample ``gamma_j(k')`` not used
    yet, step the edge with the time-paired difference ``gamma_i(k') -
    gamma_j(k')`` (a consistent snapshot: moving robots do not bias it);
-4. send ``gamma_i(k)``, the degree, the owned edge states and the heard list.
+4. send ``gamma_i(k)``, the degree, the owned edge states and, per neighbour heard, the tick of its
+   message this tick used (the heard list, and the owner's echo).
 
 :class:`RobotEstimator` is what an agent process runs; :class:`SwarmEstimator`
 is the same protocol vectorised over every edge for the in-process simulator,
@@ -51,16 +61,25 @@ from .consensus import (
     step_slope,
 )
 
-HISTORY_TICKS = 64  # own estimates kept for time pairing; older neighbour samples are not used
-AGE_WINDOW = 25  # ticks over which the smallest neighbour-sample age estimates a link's delay
+HISTORY_TICKS = 64  # own estimates and sent edge states kept; older neighbour samples are not used
+AGE_WINDOW = 25  # fewest ticks over which the smallest forward age estimates a link's delay
+STALL_SLACK = 1  # ticks an echo may lag beyond the link's delay (one lost message) before it counts as a stall
 NEVER = -(1 << 62)  # "no tick yet": ticks are mission time / dt and are negative during warm-up
+_NO_AGE = 1 << 30  # an empty slot of the vectorised age window
 
 
-def loop_delay(age):
+def age_window(timeout_ticks: int) -> int:
+    """Ticks of forward ages kept: longer than a neighbour timeout, so that a stall ends (the edge times out)
+    before its growing ages become the link's delay estimate."""
+    return max(AGE_WINDOW, 2 * timeout_ticks)
+
+
+def loop_delay(age_back, age_out):
     """Ticks from an edge update to its first effect on the next update, minus one, for a neighbour
-    sample ``age`` ticks old: the update shows in the other end's estimate ``age`` ticks later (the
-    owner counts the lagged value too), which comes back another ``age`` ticks later. 1 on a fast link."""
-    return 2 * np.maximum(age, 1) - 1
+    sample ``age_back`` ticks old on a link whose other end holds our value ``age_out`` ticks old: the
+    update shows in both ends' estimates ``age_out`` ticks later (the owner counts the lagged value
+    too), and comes back another ``age_back`` ticks later. 1 on a fast link."""
+    return np.maximum(age_back, 1) + np.maximum(age_out, 1) - 1
 
 
 @dataclass
@@ -76,8 +95,11 @@ class _Link:
     active: bool = False
     since: int = NEVER  # tick the edge became active
     sent: dict[int, np.ndarray] = field(default_factory=dict)  # owned: the value sent at each recent tick
-    ages: deque = field(default_factory=lambda: deque(maxlen=AGE_WINDOW))
+    echo_k: int = NEVER  # owned: the other end's tick of its latest message ...
+    echo_m: int = NEVER  # ... and the tick of our message it held then
+    ages: deque = field(default_factory=deque)  # owned: forward age of the latest echo, one per tick
     in_use: np.ndarray = field(default_factory=lambda: np.zeros(N_CHANNELS))  # xi_ij in this tick's gamma
+    stalled: bool = False  # owned: the other end is stuck on an older value of ours (the edge is not stepped)
 
     def reset(self) -> None:
         self.xi = np.zeros(N_CHANNELS)
@@ -86,11 +108,21 @@ class _Link:
         self.active = False
         self.sent.clear()
         self.ages.clear()
+        self.echo_k = self.echo_m = NEVER
+        self.stalled = False
+
+    def forward_lag(self) -> int:
+        """Owned edge: ticks from our message to its use at the other end (>= 1), over the age window."""
+        return max(1, min(self.ages)) if self.ages else 1
 
     def value_mirrored(self, tick: int) -> np.ndarray:
-        """Owned edge: the value the other end uses now, i.e. what was sent ``lag`` ticks ago."""
-        lag = max(1, min(self.ages)) if self.ages else 1
+        """Owned edge: the value the other end uses now: what was sent ``lag`` ticks ago, or during a stall
+        the older one its latest echo says it holds (a value older than the history: the current one)."""
+        lag = self.forward_lag()
         m = tick - lag
+        self.stalled = self.echo_k != NEVER and self.echo_k - self.echo_m > lag + STALL_SLACK
+        if self.stalled:
+            m = min(m, self.echo_m)
         if m < self.since:
             return np.zeros(N_CHANNELS)
         return self.sent.get(m, self.xi)
@@ -115,12 +147,15 @@ class RobotEstimator:
         self.params = params
         self.dt = dt
         self.timeout_ticks = timeout_ticks
-        self.links: dict[int, _Link] = {j: _Link(owned=rid < j) for j in neighbours if j != rid}
+        window = age_window(timeout_ticks)
+        self.links: dict[int, _Link] = {j: _Link(owned=rid < j, ages=deque(maxlen=window))
+                                        for j in neighbours if j != rid}
         self._history: dict[int, np.ndarray] = {}
         self._tick = 0
 
-    def receive(self, j: int, k: int, gamma, degree: int, edges: dict, peers) -> bool:
-        """Take a validated consensus message of neighbour ``j``; False if ``j`` is not a neighbour."""
+    def receive(self, j: int, k: int, gamma, degree: int, edges: dict, peers: dict) -> bool:
+        """Take a validated consensus message of neighbour ``j`` (``peers``: robot id -> tick of its message
+        ``j`` held); False if ``j`` is not a neighbour or the message is not newer than the last."""
         link = self.links.get(j)
         if link is None or k <= link.k:
             return False  # not a neighbour, or an old/duplicate sample
@@ -129,6 +164,8 @@ class RobotEstimator:
         link.gamma = np.asarray(gamma, dtype=float)
         link.degree = int(degree)
         link.hears_me = self.rid in peers
+        if link.owned and link.hears_me:
+            link.echo_k, link.echo_m = k, int(peers[self.rid])
         if not link.owned:
             xi = edges.get(self.rid)
             link.xi = np.zeros(N_CHANNELS) if xi is None else np.asarray(xi, dtype=float)
@@ -159,7 +196,8 @@ class RobotEstimator:
         xi_sum = np.zeros(N_CHANNELS)
         for _, link in active:
             if link.owned:
-                link.ages.append(tick - link.k)
+                if link.echo_k != NEVER:
+                    link.ages.append(link.echo_k - link.echo_m)
                 link.in_use = link.value_mirrored(tick)
             else:
                 link.in_use = -link.xi
@@ -175,8 +213,9 @@ class RobotEstimator:
             if own is None:
                 continue
             worst = max(worst, float(disagreement(own, link.gamma)))
-            if link.owned and link.k > link.used_k:
-                slope = step_slope(self.params, self.dt, degree, link.degree, lag=loop_delay(tick - link.k))
+            if link.owned and link.k > link.used_k and not link.stalled:
+                slope = step_slope(self.params, self.dt, degree, link.degree,
+                                   lag=loop_delay(tick - link.k, link.forward_lag()))
                 link.xi = link.xi + edge_increment(own, link.gamma, rate, slope)
                 link.used_k = link.k
         for _, link in active:
@@ -188,7 +227,7 @@ class RobotEstimator:
             "gamma": gamma.tolist(),
             "degree": degree,
             "edges": {j: link.xi.tolist() for j, link in active if link.owned},
-            "peers": sorted(j for j, link in self.links.items() if self._heard(link, tick)),
+            "peers": {j: link.k for j, link in self.links.items() if self._heard(link, tick)},
             "settled": bool(worst <= self.params.settle_tol),
         }
         return EstimatorOutput(z, gamma, worst, degree, message)
@@ -228,7 +267,9 @@ class SwarmEstimator:
         self._in_flight: list[tuple[int, dict, np.ndarray]] = []  # (release tick, what was sent, arrived)
         self.sent_xi = np.zeros((HISTORY_TICKS, E, N_CHANNELS))  # owner: the edge value sent at each tick
         self.sent_tick = np.full(HISTORY_TICKS, NEVER)
-        self.ages = np.full((AGE_WINDOW, E), 1 << 30)  # owner: ages of the neighbour's latest sample
+        self.echo_k = np.full(E, NEVER)  # owner: the other end's tick of its latest echo ...
+        self.echo_m = np.full(E, NEVER)  # ... and the tick of the owner's message it held then
+        self.ages = np.full((age_window(timeout_ticks), E), _NO_AGE)  # owner: forward age of the latest echo
         self.since = np.full(E, NEVER)  # owner: tick the edge became active
         self.in_use = np.zeros((E, N_CHANNELS))  # owner: xi_ij in this tick's gamma
         self._at_i, self._at_j = EdgeScatter(n, edges[:, 0]), EdgeScatter(n, edges[:, 1])
@@ -244,14 +285,20 @@ class SwarmEstimator:
         lost_owner = self.active[:, 0] & ~active[:, 0]
         self.xi[lost_owner] = 0.0
         self.used_k[lost_owner] = NEVER
-        self.ages[:, lost_owner] = 1 << 30
+        self.ages[:, lost_owner] = _NO_AGE
+        self.echo_k[lost_owner] = self.echo_m[lost_owner] = NEVER
         self.since[active[:, 0] & ~self.active[:, 0]] = tick
         self.mirror[self.active[:, 1] & ~active[:, 1]] = 0.0
         self.active = active
-        # owner: count the value the other end holds now, the one sent `lag` ticks ago
-        self.ages[tick % AGE_WINDOW] = np.where(active[:, 0], tick - self.rx_k[:, 1], 1 << 30)
-        lag = np.clip(self.ages.min(axis=0), 1, HISTORY_TICKS - 1)
+        # owner: count the value the other end holds now, the one sent `lag` ticks ago (or, in a stall, the
+        # older one the latest echo shows)
+        echoed = self.echo_k != NEVER
+        self.ages[tick % len(self.ages)] = np.where(active[:, 0] & echoed, self.echo_k - self.echo_m, _NO_AGE)
+        lag = self.ages.min(axis=0)
+        lag = np.where(lag == _NO_AGE, 1, np.maximum(lag, 1))
         m = tick - lag
+        stalled = echoed & (self.echo_k - self.echo_m > lag + STALL_SLACK)
+        m = np.where(stalled, np.minimum(m, self.echo_m), m)
         slot_m = m % HISTORY_TICKS
         in_hist = self.sent_tick[slot_m] == m
         self.in_use = np.where(in_hist[:, None], self.sent_xi[slot_m, np.arange(len(m))], self.xi)
@@ -271,9 +318,9 @@ class SwarmEstimator:
             diff = disagreement(own, self.rx_gamma[:, d])
             np.maximum.at(worst, me[usable], diff[usable])
             if end == 0:
-                upd = usable & (k_rx > self.used_k)
+                upd = usable & (k_rx > self.used_k) & ~stalled
                 slope = step_slope(self.params, self.dt, degree[i[upd]], self.rx_degree[upd, 1],
-                                   lag=loop_delay(tick - k_rx[upd]))
+                                   lag=loop_delay(tick - k_rx[upd], lag[upd]))
                 self.xi[upd] += edge_increment(own[upd], self.rx_gamma[upd, 1], step_rate(self.params, self.dt),
                                                slope)
                 self.used_k[upd] = k_rx[upd]
@@ -282,7 +329,7 @@ class SwarmEstimator:
         self.sent_tick[slot] = tick
         # what each end would send this tick: gamma, degree, owned states, whom it hears
         self._sent = {"tick": tick, "gamma": gamma.copy(), "degree": degree, "xi": self.xi.copy(),
-                      "hears": heard.copy()}
+                      "hears": heard.copy(), "held": self.rx_k.copy()}
         return EstimatorOutput(z, gamma, worst, int(degree.sum()), {})
 
     def deliver(self, arrived: np.ndarray, delay_ticks: int = 0) -> None:
@@ -306,6 +353,10 @@ class SwarmEstimator:
             # the sender lists the receiver if it heard the receiver (on the opposite direction)
             self.rx_hears[a, d] = sent["hears"][a, 1 - d]
         self.mirror[arrived[:, 0]] = sent["xi"][arrived[:, 0]]
+        # the other end's echo: the tick of the owner's message it held when it sent this one
+        echo = arrived[:, 1] & sent["hears"][:, 0]
+        self.echo_k[echo] = sent["tick"]
+        self.echo_m[echo] = sent["held"][echo, 0]
 
     def edge_sum(self) -> np.ndarray:
         """Per robot, the sum of edge states it uses now (xi_ij, with its sign)."""
