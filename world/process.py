@@ -188,23 +188,28 @@ class World:
                 "steering": float(x[3]), "speed": self.speed_now[rid], "source": "world"}))
 
     def _integrate(self, dt: float) -> None:
+        """One physics step of every present vehicle at once (the core is vectorised over robots)."""
         vp = self.sc.vehicle
         with self._lock:
             cmds = dict(self._cmd)
-        for rid in self.sim_ids:
-            if not self._present(rid):
-                continue
-            u = np.zeros(2)
+        ids = [rid for rid in self.sim_ids if self._present(rid)]
+        if not ids:
+            return
+        u = np.zeros((len(ids), 2))
+        for n, rid in enumerate(ids):
             c = cmds.get(rid)
             if rid in self.radio.disabled:
                 pass  # a failed robot stands where it stopped
             elif c is None or self.t - c[1] > self.cmd_timeout_s:
                 self.stats.stale_commands += c is not None
             elif not c[0]["stop"]:
-                u = np.array([c[0]["speed"], c[0]["steer_rate"]])
-            u, _ = saturate(u, self.x[rid], dt, vp)
-            self.speed_now[rid] = float(u[0])
-            self.x[rid] = integrate(self.x[rid], u, dt, vp)
+                u[n] = c[0]["speed"], c[0]["steer_rate"]
+        x = np.array([self.x[rid] for rid in ids])
+        u, _ = saturate(u, x, dt, vp)
+        x = integrate(x, u, dt, vp)
+        for n, rid in enumerate(ids):
+            self.speed_now[rid] = float(u[n, 0])
+            self.x[rid] = x[n]
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
