@@ -105,6 +105,10 @@ def json_schema(kind: str) -> dict[str, Any]:
     return {"title": f"swarmshape.{kind}", "type": "object", "properties": props, "required": required}
 
 
+_FREE_FORM = {kind: [name for name, spec in schema.items() if spec in ("map", "map?")]
+              for kind, schema in SCHEMAS.items()}  # the fields of each kind that need :func:`jsonable`
+
+
 def jsonable(x: Any) -> Any:
     """``x`` as plain JSON; only the free-form map fields need it (NaN -> null, bytes -> hex, keys -> str)."""
     if isinstance(x, dict):
@@ -238,7 +242,10 @@ class _Sink:
             channel = self._channels[topic] = self.writer.register_channel(
                 topic, "json", self._schema(kind), {"kind": kind})
             self.stats.channels = len(self._channels)
-        data = json.dumps(jsonable(msg), separators=(",", ":"), allow_nan=False).encode()
+        free_form = _FREE_FORM.get(kind)
+        if free_form:  # a validated message is plain JSON but for its free-form maps (integer keys json turns)
+            msg = {**msg, **{f: jsonable(msg[f]) for f in free_form if f in msg}}
+        data = json.dumps(msg, separators=(",", ":"), allow_nan=False).encode()
         self.writer.add_message(channel, log_time, data, publish_time, seq & 0xFFFFFFFF)
         if count:
             self.stats.counts.ok(kind)
