@@ -62,6 +62,8 @@ class RobotController:
         self.mission = MissionPlan(sc.trajectory)
         self.kbar = np.array(sc.kbar)
         self.q_ref: np.ndarray | None = None
+        self._v_ref = np.zeros(2)  # the reference's velocity at the last tick (zero while standing)
+        self._last_k: int | None = None
         self.last_x: np.ndarray | None = None
         self.settled_once = False
         self.single = len(sc.ids) == 1
@@ -87,10 +89,14 @@ class RobotController:
         moving = mode == "tracking"
         if self.q_ref is None:
             self.q_ref = q
-        u, q_ref_next, _, saturated = robot_command(xv, self.q_ref, estimate, zeta, zeta_dot, moving, self.kbar,
+        if self._last_k is not None and k - self._last_k > 1:
+            # a late loop skipped ticks: the vehicle went on with the last command meanwhile, so does the reference
+            self.q_ref = self.q_ref + self._v_ref * (k - self._last_k - 1) * self.dt
+        u, q_ref_next, v_ref, saturated = robot_command(xv, self.q_ref, estimate, zeta, zeta_dot, moving, self.kbar,
                                                     self.sc.kchk, self.sc.estimator.spread_floor, self.sc.vehicle,
                                                     self.dt, q)
         q_ref_now, self.q_ref = self.q_ref, q_ref_next
+        self._v_ref, self._last_k = v_ref, k
         speed, steer_rate = float(u[0]), float(u[1])
         cmd = {"speed": speed, "steer_rate": steer_rate, "stop": not moving,
                "steering": float(np.clip(xv[3] + steer_rate * self.dt, -self.sc.vehicle.max_steering,
