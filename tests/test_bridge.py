@@ -58,6 +58,13 @@ def wait_for(predicate: Callable[[], Any], timeout: float, what: str) -> Any:
     raise AssertionError(f"timed out after {timeout} s waiting for {what}")
 
 
+def held_still(read: Callable[[], float], span: float = 0.2) -> float | None:
+    """``read()`` if it gives the same value ``span`` seconds apart, else None."""
+    before = read()
+    time.sleep(span)
+    return before if read() == before else None
+
+
 def truth_enu(emu: RoverEmulator, datum: Datum = DATUM) -> tuple[float, float, float]:
     """(x, y, heading) of the emulated vehicle in the swarm frame."""
     t = emu.truth()
@@ -256,7 +263,8 @@ def test_happy_path_drives_and_reports_in_the_swarm_frame(swarm: Swarm, emulator
     agent.set(1.0, 0.5)  # steer left at 0.5 rad/s until phi ~ 0.3, then hold it
     wait_for(lambda: rb.bridge.steering > 0.3, 3, "steering angle up")
     agent.set(1.0, 0.0)
-    phi = rb.bridge.steering
+    # the bridge integrates the old rate until the new command arrives: read phi once it holds still
+    phi = wait_for(lambda: held_still(lambda: rb.bridge.steering), 3, "steering held")
     expected = 1.0 * math.tan(phi) / 0.63
     wait_for(lambda: abs(emu.truth().yaw_rate - expected) < 0.05, 3, f"yaw rate v tan(phi)/L = {expected:.2f}")
     wait_for(lambda: (s := swarm.last_state(0)) and abs(s["steering"] - phi) < 1e-9, 2, "steering in state")
