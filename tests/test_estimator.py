@@ -223,3 +223,30 @@ def test_a_one_way_stall_costs_the_invariant_only_the_steps_before_it_was_notice
     assert err[end + 2:].max() < 1e-9, err[end:end + 5]  # the fresh value's echo is back: exact again
     before_noticed = err[start:start + 3].max()  # one and two steps' worth
     assert 0 < err[end:end + 2].max() <= 2 * before_noticed  # the three steps, once, not the stall's twenty
+
+
+def test_agents_that_skip_ticks_keep_the_invariant_under_delay():
+    """A late agent loop runs the latest tick and skips the ones it missed: it sends nothing for those. An owner
+    counts the latest value it sent by the tick its neighbour's copy dates from, so on every tick all robots
+    ran the invariant is exact, with a two-tick delay and 5 % of every robot's ticks skipped."""
+    n, edges = paper_graph()
+    rng = np.random.default_rng(5)
+    robots = [RobotEstimator(r, [int(b) if a == r else int(a) for a, b in edges if r in (a, b)], P, 0.02, 25)
+              for r in range(n)]
+    in_flight, worst, checked = [], 0.0, 0
+    for tick in range(600):
+        q = moving_points(n, tick * 0.02)
+        ran = rng.random(n) >= 0.05
+        for item in [f for f in in_flight if f[0] <= tick]:
+            in_flight.remove(item)
+            _, dst, src, m = item
+            robots[dst].receive(src, m["k"], m["gamma"], m["degree"], m["edges"], m["peers"])
+        outs = {r: robots[r].step(tick, q[r]) for r in range(n) if ran[r]}
+        for src, out in outs.items():
+            for dst in robots[src].links:
+                in_flight.append((tick + 2, dst, src, out.message))
+        if tick > 100 and len(outs) == n:
+            err = sum(o.gamma for o in outs.values()) - sum(o.z for o in outs.values())
+            worst, checked = max(worst, float(np.max(np.abs(err)))), checked + 1
+    assert checked > 100
+    assert worst < 1e-9, worst

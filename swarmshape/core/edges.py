@@ -94,7 +94,7 @@ class _Link:
     used_k: int = NEVER
     active: bool = False
     since: int = NEVER  # tick the edge became active
-    sent: dict[int, np.ndarray] = field(default_factory=dict)  # owned: the value sent at each recent tick
+    sent: deque = field(default_factory=deque)  # owned: (tick, value sent) of the recent ticks, oldest first
     echo_k: int = NEVER  # owned: the other end's tick of its latest message ...
     echo_m: int = NEVER  # ... and the tick of our message it held then
     ages: deque = field(default_factory=deque)  # owned: forward age of the latest echo, one per tick
@@ -116,7 +116,7 @@ class _Link:
         return max(1, min(self.ages)) if self.ages else 1
 
     def value_mirrored(self, tick: int) -> np.ndarray:
-        """Owned edge: the value the other end uses now: what was sent ``lag`` ticks ago, or during a stall
+        """Owned edge: the value the other end uses now: the latest sent ``lag`` ticks ago, or during a stall
         the older one its latest echo says it holds (a value older than the history: the current one)."""
         lag = self.forward_lag()
         m = tick - lag
@@ -125,7 +125,11 @@ class _Link:
             m = min(m, self.echo_m)
         if m < self.since:
             return np.zeros(N_CHANNELS)
-        return self.sent.get(m, self.xi)
+        # the latest value sent by tick m: a tick this robot skipped (a late loop) sent nothing
+        for sent_tick, value in reversed(self.sent):
+            if sent_tick <= m:
+                return value
+        return self.xi
 
 
 @dataclass
@@ -203,8 +207,9 @@ class RobotEstimator:
                 link.in_use = -link.xi
             xi_sum += link.in_use
         z, gamma = estimates(np.asarray(q, dtype=float), xi_sum)
-        self._history[tick] = gamma
-        self._history.pop(tick - HISTORY_TICKS, None)
+        self._history[tick] = gamma  # ticks in order (dicts keep it); skipped ticks have no entry
+        while (oldest := next(iter(self._history))) <= tick - HISTORY_TICKS:
+            del self._history[oldest]
         degree = len(active)
         rate = step_rate(self.params, self.dt)
         worst = np.inf if not active else 0.0
@@ -220,8 +225,9 @@ class RobotEstimator:
                 link.used_k = link.k
         for _, link in active:
             if link.owned:
-                link.sent[tick] = link.xi
-                link.sent.pop(tick - HISTORY_TICKS, None)
+                link.sent.append((tick, link.xi))
+                while link.sent[0][0] <= tick - HISTORY_TICKS:
+                    link.sent.popleft()
         message = {
             "k": tick,
             "gamma": gamma.tolist(),
