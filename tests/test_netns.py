@@ -471,17 +471,85 @@ def _centre_errors(s, t0: float, t1: float) -> tuple[np.ndarray, np.ndarray]:
     return track, np.nanmax(est, axis=1)
 
 
+FLOW_AGE = 2  # ticks: how old a neighbour's message held may be on a link that flows (0-2 on a clean veth)
+
+
+def _flowing_ticks(run: TwoHostRun) -> set[int]:
+    """Ticks k at which every link flowed in both directions for the last 2 FLOW_AGE + 1 ticks: both ends'
+    consensus messages are in the log and each holds a message of the other at most FLOW_AGE ticks old
+    (the echo in ``peers``). Long enough for a stall's last effect, the reverse trip of its echo, to pass."""
+    from swarmshape.protocol import Keys
+
+    keys = Keys(run.sc.name)
+    held = {r: {m["k"]: {int(j): k for j, k in m["peers"].items()} for m in run.log.messages.get(keys.consensus(r), [])}
+            for r in run.sc.ids}  # JSON in the log: the ids are strings there
+    ticks = set.intersection(*(set(h) for h in held.values()))
+    fresh = {k for k in ticks
+             if all(0 <= k - held[a][k].get(b, -10**9) <= FLOW_AGE and 0 <= k - held[b][k].get(a, -10**9) <= FLOW_AGE
+                    for a, b in run.sc.edges)}
+    span = range(2 * FLOW_AGE + 1)
+    return {k for k in fresh if all(k - d in fresh for d in span)}
+
+
+def _last_steps(run: TwoHostRun) -> dict[int, np.ndarray]:
+    """Per tick k, per channel: the sum over edges of each edge's last two steps (from the owner's values sent
+    at k - 2, k - 1 and k, in its consensus messages), divided by the number of robots."""
+    from swarmshape.protocol import Keys
+
+    keys = Keys(run.sc.name)
+    sent = {r: {m["k"]: m["edges"] for m in run.log.messages.get(keys.consensus(r), [])} for r in run.sc.ids}
+    out = {}
+    for k in set.intersection(*(set(v) for v in sent.values())):
+        total = np.zeros(6)
+        for a, b in run.sc.edges:
+            owner, other = min(a, b), max(a, b)
+            vals = [sent[owner].get(kk, {}).get(str(other)) for kk in (k - 2, k - 1, k)]
+            if any(v is None for v in vals):
+                total = None
+                break
+            v = np.array(vals)
+            total += np.abs(np.diff(v, axis=0)).sum(axis=0)
+        if total is not None:
+            out[k] = total / len(run.sc.ids)
+    return out
+
+
+def _invariant_within_a_step_while_flowing(run: TwoHostRun, t0: float, t1: float) -> tuple[int, float]:
+    """The invariant's claim itself: whenever the latest messages got through, both ends of an edge use the
+    same value, whatever happened before, but for the jitter of asynchronous ticks: the other end may hold
+    the owner's value of this tick, where the owner (which computes its estimate before it sends) counts one
+    at least a tick old, or a value a tick older than the delay the owner estimated. With every age within
+    FLOW_AGE = 2 and the owner's estimate 1 or 2, that is at most each edge's last two steps, summed. Returns
+    the flowing ticks checked and the largest error on them as a fraction of that bound (measured: up to
+    0.75, also with two busy loops beside the run)."""
+    s = run.series
+    flowing, steps = _flowing_ticks(run), _last_steps(run)
+    inv_ch = np.full((len(s.t), 6), np.nan)
+    for n in range(len(s.t)):
+        m = s.running[n]
+        if m.any() and np.all(np.isfinite(s.gamma[n, m])):
+            inv_ch[n] = np.abs(s.gamma[n, m].mean(0) - s.z[n, m].mean(0))
+    k = np.round(s.t * run.sc.rate_hz).astype(int)
+    rows = [n for n in range(len(k)) if t0 <= s.t[n] < t1 and k[n] in flowing and k[n] in steps
+            and np.isfinite(inv_ch[n]).all()]
+    assert len(rows) >= 10, f"only {len(rows)} ticks in [{t0}, {t1}) where every link flowed"
+    ratio = max(float(np.max(inv_ch[n] / (steps[k[n]] + 1e-9))) for n in rows)
+    assert ratio <= 1.0, ratio
+    return len(rows), ratio
+
+
 def _invariant_bounded(inv: np.ndarray) -> None:
     """The invariant. Each edge has one owner and the other end mirrors the owner's last value, so sum gamma =
-    sum z holds whenever both ends agree on the edge. In a TCP stall the other end's echo tells the owner which
-    value it holds, and the owner counts that one and stops stepping; what is left is the steps taken before a
-    stall was noticed (a few ticks), and an edge that timed out (a stall longer than the 0.5 s neighbour
-    timeout) reset at one end and not yet at the other, for up to the link's delay. So it comes back to ~0
-    after every transient (median below 0.01, 90th percentile below 0.1: it does not accumulate; measured
-    below 0.001 with the echo, 0.009-0.13 without), and a transient can not exceed the edge states a robot
-    holds (|gamma - z| <= 2.9 on the baseline: max below 3)."""
+    sum z holds whenever both ends agree on the edge (checked on its own by _invariant_within_a_step_while_flowing).
+    In a stall the other end's echo tells the owner which value it holds, and the owner counts that one and
+    stops stepping; what is left is the steps taken before a stall was noticed, while both directions stall
+    at once (the owner hears no echo), and an edge that timed out (a stall longer than the 0.5 s neighbour
+    timeout) reset at one end and not yet at the other, for up to the link's delay. So it is ~0 on most ticks
+    (median below 0.01) and a transient can not exceed the edge states a robot holds (|gamma - z| <= 2.9 on
+    the baseline: max below 3). How many ticks a transient lasts depends on the stalls: with two busy loops
+    beside the run its 90th percentile over the 20 % loss phase reached 0.14; 0.0003-0.014 without."""
     assert len(inv) > 20, "too few ticks where every robot reported"
-    assert np.median(inv) < 0.01 and np.percentile(inv, 90) < 0.1, (np.median(inv), np.percentile(inv, 90))
+    assert np.median(inv) < 0.01, np.median(inv)
     assert inv.max() < 3.0, inv.max()
 
 
@@ -501,6 +569,7 @@ def test_light_loss_between_hosts_the_swarm_tracks_as_on_a_clean_network(lossy_r
     assert np.sqrt(np.mean(err**2)) < 0.15 and err.max() < 0.3, (np.sqrt(np.mean(err**2)), err.max())
     inv = _invariant_in(s, 5.0, m["heavy_t"])
     _invariant_bounded(inv)
+    flowing, flowing_max = _invariant_within_a_step_while_flowing(run, 5.0, m["heavy_t"])
     base_track, _ = shape_errors_at(baseline_run.series, 5.0, m["heavy_t"])
     _say(f"{LIGHT_LOSS}% loss (t = 0..{m['heavy_t']:g} s)", clock_a_to_b_p50_ms=pct(lat, 50),
          p90_ms=pct(lat, 90), p99_ms=pct(lat, 99), max_ms=float(lat.max()),
@@ -508,7 +577,7 @@ def test_light_loss_between_hosts_the_swarm_tracks_as_on_a_clean_network(lossy_r
          track_rms_centre=float(np.sqrt(np.mean(err**2))), track_max_centre=float(err.max()),
          extra_max_vs_baseline=float(err.max() - max(base_track[:2])), est_p90_centre=pct(est_err, 90),
          est_max_centre=float(est_err.max()), invariant_p50=float(np.median(inv)), invariant_p90=pct(inv, 90),
-         invariant_max=float(inv.max()))
+         invariant_max=float(inv.max()), flowing_ticks=flowing, flowing_error_per_step=flowing_max)
 
 
 def test_heavy_loss_between_hosts_degrades_gracefully_and_the_swarm_recovers(lossy_run, baseline_run):
@@ -520,6 +589,7 @@ def test_heavy_loss_between_hosts_degrades_gracefully_and_the_swarm_recovers(los
     assert np.diff(wall).max() < 0.5, f"host A's clock stalled {np.diff(wall).max():.2f} s"
     inv = _invariant_in(s, m["heavy_t"], m["clean_t"])
     _invariant_bounded(inv)
+    flowing, flowing_max = _invariant_within_a_step_while_flowing(run, m["heavy_t"], m["clean_t"])
     # once the loss is lifted the link is whole again by itself (zenoh retries every <= 4 s) and the whole swarm
     # converges again (< 1 s after a 6 s cut in the partition test): the baseline's bounds over the last 5 s
     track_end, est_end = shape_errors_at(s, LOSS_S - 5.0, LOSS_S)
@@ -548,7 +618,8 @@ def test_heavy_loss_between_hosts_degrades_gracefully_and_the_swarm_recovers(los
          track_max_centre=float(err.max()), baseline_rms_centre=max(base["mu_x"], base["mu_y"]),
          est_p50_centre=pct(est_err, 50), est_p90_centre=pct(est_err, 90), est_max_centre=float(est_err.max()),
          invariant_p50=float(np.median(inv)), invariant_p90=float(np.percentile(inv, 90)),
-         invariant_max=float(inv.max()), b_stale_state_ticks=stale, wall_s=run.wall_s)
+         invariant_max=float(inv.max()), flowing_ticks=flowing, flowing_error_per_step=flowing_max,
+         b_stale_state_ticks=stale, wall_s=run.wall_s)
 
 
 # ----------------------------------------------------------------------------- (c) partition
