@@ -243,7 +243,7 @@ class _Sink:
                 topic, "json", self._schema(kind), {"kind": kind})
             self.stats.channels = len(self._channels)
         free_form = _FREE_FORM.get(kind)
-        if free_form:  # a validated message is plain JSON but for its free-form maps (integer keys json turns)
+        if free_form:  # a validated message is plain JSON but for its free-form maps (json turns int keys to str)
             msg = {**msg, **{f: jsonable(msg[f]) for f in free_form if f in msg}}
         data = json.dumps(msg, separators=(",", ":"), allow_nan=False).encode()
         self.writer.add_message(channel, log_time, data, publish_time, seq & 0xFFFFFFFF)
