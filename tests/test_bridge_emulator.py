@@ -117,7 +117,8 @@ def guided_and_armed(emu: RoverEmulator, c: Client) -> None:
 
 
 def test_boot_mode_changes_and_arming_checks(emulator: Any) -> None:
-    emu = emulator(init_s=0.8, ekf_ready_s=1.5)
+    # boot phases long enough that the requests below all land in INITIALISING, even on a loaded machine
+    emu = emulator(init_s=3.0, ekf_ready_s=4.5)
     c = Client(emu.ports[0])
     hb = c.wait("HEARTBEAT")
     assert (hb.type, hb.autopilot, hb.custom_mode, hb.system_status) == (
@@ -129,7 +130,7 @@ def test_boot_mode_changes_and_arming_checks(emulator: Any) -> None:
     c.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
     assert c.ack(M.MAV_CMD_COMPONENT_ARM_DISARM) == M.MAV_RESULT_FAILED
     c.wait("STATUSTEXT", lambda m: m.text == "PreArm: System not initialised")
-    hb = c.wait("HEARTBEAT", lambda m: m.custom_mode != ar.INITIALISING)
+    hb = c.wait("HEARTBEAT", lambda m: m.custom_mode != ar.INITIALISING, timeout=6.0)
     assert hb.custom_mode == ar.MANUAL, "INITIAL_MODE wins over the request sent during boot"
     # before the EKF has an origin: no arming, no LOCAL_POSITION_NED
     c.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
@@ -140,7 +141,7 @@ def test_boot_mode_changes_and_arming_checks(emulator: Any) -> None:
     c.wait("STATUSTEXT", lambda m: m.text == "No such mode 2")
     c.send(M.MAVLink_set_mode_message(1, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, ar.GUIDED))
     c.wait("HEARTBEAT", lambda m: m.custom_mode == ar.GUIDED)
-    c.wait("STATUSTEXT", lambda m: m.text == "EKF3 IMU0 origin set")
+    c.wait("STATUSTEXT", lambda m: m.text == "EKF3 IMU0 origin set", timeout=6.0)
     c.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
     assert c.ack(M.MAV_CMD_COMPONENT_ARM_DISARM) == M.MAV_RESULT_ACCEPTED
     c.wait("HEARTBEAT", lambda m: m.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
