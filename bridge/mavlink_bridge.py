@@ -61,6 +61,7 @@ _MIN_HEARTBEAT_TIMEOUT_S = 1.2  # must outlast the default 1 Hz heartbeat if the
 _STATUS_PERIOD_S = 0.5
 _GCS_HEARTBEAT_PERIOD_S = 1.0
 _MODE_RESEND_S = 1.0
+_OWN_REQUEST_S = 2.0  # a mode change this soon after the bridge asked for that mode is the bridge's own
 _ARM_RESEND_S = 1.0
 _GUIDED_SETTLE_S = 1.0  # GUIDED must hold this long (4 heartbeats) before start-up counts it as reached
 _FIX_STALE_S = 1.0
@@ -196,7 +197,9 @@ class ModeSupervisor:
     """Which mode the bridge wants, and whether it may drive; time is passed in, so this is testable.
 
     ``want`` is GUIDED while commands are fresh, HOLD once they have been stale for ``hold_after_s``,
-    and None ("hands off") once someone else selected a mode; selecting GUIDED hands control back.
+    and None ("hands off") once someone else selected a mode; selecting GUIDED hands control back. A mode
+    the bridge itself asked for in the last ``_OWN_REQUEST_S`` is not taken for someone else's: a HOLD
+    requested just before fresh commands came back may still land after the bridge wants GUIDED again.
     """
 
     def __init__(self, hold_after_s: float):
@@ -206,11 +209,16 @@ class ModeSupervisor:
         self.mode_at_request: int | None = None
         self.last_request = -math.inf
         self.stale_since: float | None = None
+        self.requested: dict[int, float] = {}  # mode -> when the bridge last asked for it
         self.events: list[str] = []
 
     def update(self, now: float, mode: int, fresh: bool) -> tuple[str, int | None]:
         """Returns (drive, request): drive is "cmd", "zero" or "none"; request a mode to ask for now."""
-        external = self.want is not None and mode != self.want and (
+        ours = now - self.requested.get(mode, -math.inf) <= _OWN_REQUEST_S
+        if ours and self.want is not None and mode != self.want and self.confirmed:
+            # an earlier request of ours landed after we changed our mind: ask for what we want now
+            self.confirmed, self.last_request = False, -math.inf
+        external = self.want is not None and mode != self.want and not ours and (
             self.confirmed or (self.mode_at_request is not None and mode != self.mode_at_request))
         if external:
             self.events.append(f"mode {ar.mode_name(mode)} was selected outside the bridge: hands off "
@@ -236,6 +244,7 @@ class ModeSupervisor:
             if self.mode_at_request is None:
                 self.mode_at_request = mode
             request, self.last_request = self.want, now
+            self.requested[request] = now
         if mode != ar.GUIDED:
             return "none", request
         return ("cmd" if fresh and self.want == ar.GUIDED else "zero"), request

@@ -128,6 +128,21 @@ def test_mode_supervisor_hands_off_to_a_pilot_and_back() -> None:
     assert s.update(0.5, ar.HOLD, fresh=True) == ("none", None) and s.want is None
 
 
+def test_mode_supervisor_own_late_hold_is_not_a_pilot() -> None:
+    """The bridge asks for HOLD after stale commands; fresh ones come back before the vehicle has switched,
+    and the HOLD lands after the bridge wants GUIDED again. That HOLD is the bridge's own (seen in a mixed run
+    on a loaded machine, where it made the bridge hand off and the rover never moved)."""
+    s = ModeSupervisor(hold_after_s=1.0)
+    assert s.update(0.0, ar.GUIDED, fresh=True) == ("cmd", None)
+    assert s.update(1.0, ar.GUIDED, fresh=False) == ("zero", None)
+    assert s.update(2.0, ar.GUIDED, fresh=False) == ("zero", ar.HOLD)
+    assert s.update(2.1, ar.GUIDED, fresh=True) == ("cmd", None), "fresh again before HOLD landed"
+    assert s.update(2.2, ar.HOLD, fresh=True) == ("none", ar.GUIDED), "our HOLD lands late: GUIDED again"
+    assert s.want == ar.GUIDED and not s.events, "not taken for a pilot"
+    assert s.update(2.4, ar.GUIDED, fresh=True) == ("cmd", None)
+    assert s.update(5.0, ar.HOLD, fresh=True) == ("none", None) and s.want is None, "a later HOLD is a pilot's"
+
+
 @pytest.mark.parametrize(("text", "expected"), [
     ("tcp:127.0.0.1:5760", ("tcp:127.0.0.1:5760", None)),
     ("udpin:0.0.0.0:14550", ("udpin:0.0.0.0:14550", None)),
