@@ -521,7 +521,7 @@ def _invariant_within_a_step_while_flowing(run: TwoHostRun, t0: float, t1: float
     at least a tick old, or a value a tick older than the delay the owner estimated. With every age within
     FLOW_AGE = 2 and the owner's estimate 1 or 2, that is at most each edge's last two steps, summed. Returns
     the flowing ticks checked and the largest error on them as a fraction of that bound (measured: up to
-    0.75, also with two busy loops beside the run)."""
+    0.75, with three to five busy loops beside the run)."""
     s = run.series
     flowing, steps = _flowing_ticks(run), _last_steps(run)
     inv_ch = np.full((len(s.t), 6), np.nan)
@@ -546,8 +546,9 @@ def _invariant_bounded(inv: np.ndarray) -> None:
     at once (the owner hears no echo), and an edge that timed out (a stall longer than the 0.5 s neighbour
     timeout) reset at one end and not yet at the other, for up to the link's delay. So it is ~0 on most ticks
     (median below 0.01) and a transient can not exceed the edge states a robot holds (|gamma - z| <= 2.9 on
-    the baseline: max below 3). How many ticks a transient lasts depends on the stalls: with two busy loops
-    beside the run its 90th percentile over the 20 % loss phase reached 0.14; 0.0003-0.014 without."""
+    the baseline: max below 3). How many ticks a transient lasts depends on the stalls: with four busy loops
+    beside the run its 90th percentile over the 20 % loss phase reached 0.14; 0.0003-0.011 without, 0.003-0.014
+    with one."""
     assert len(inv) > 20, "too few ticks where every robot reported"
     assert np.median(inv) < 0.01, np.median(inv)
     assert inv.max() < 3.0, inv.max()
