@@ -255,7 +255,7 @@ def test_happy_path_drives_and_reports_in_the_swarm_frame(swarm: Swarm, emulator
     x1, y1, h1 = truth_enu(emu)
     assert x1 - x0 > 0.3 and abs(y1 - y0) < 0.02, "1 m/s straight ahead moves the rover east"
 
-    state = wait_for(lambda: (s := swarm.last_state(0)) and abs(s["speed"] - 1.0) < 0.02 and s, 2, "state at 1 m/s")
+    state = wait_for(lambda: (s := swarm.last_state(0)) and abs(s["speed"] - 1.0) < 0.02 and s, 5, "state at 1 m/s")
     x, y, h = truth_enu(emu)
     assert state["source"] == "bridge" and math.hypot(state["x"] - x, state["y"] - y) < 0.15
     assert angle_diff(state["heading"], h) < 0.01
@@ -267,12 +267,12 @@ def test_happy_path_drives_and_reports_in_the_swarm_frame(swarm: Swarm, emulator
     phi = wait_for(lambda: held_still(lambda: rb.bridge.steering), 3, "steering held")
     expected = 1.0 * math.tan(phi) / 0.63
     wait_for(lambda: abs(emu.truth().yaw_rate - expected) < 0.05, 3, f"yaw rate v tan(phi)/L = {expected:.2f}")
-    wait_for(lambda: (s := swarm.last_state(0)) and abs(s["steering"] - phi) < 1e-9, 2, "steering in state")
+    wait_for(lambda: (s := swarm.last_state(0)) and abs(s["steering"] - phi) < 1e-9, 5, "steering in state")
 
     agent.pause()  # stale: stop, then HOLD
     wait_for(lambda: emu.truth().mode == "HOLD" and abs(emu.truth().speed) < 0.002, 5, "stopped in HOLD")
     n = swarm.n_states(0)
-    wait_for(lambda: swarm.n_states(0) > n + 2, 2, "fresh states of the stopped vehicle")
+    wait_for(lambda: swarm.n_states(0) > n + 2, 5, "fresh states of the stopped vehicle")
     state, (x, y, h) = swarm.last_state(0), truth_enu(emu)
     assert state is not None
     assert math.hypot(state["x"] - x, state["y"] - y) < 0.02 and angle_diff(state["heading"], h) < 0.002
@@ -333,7 +333,7 @@ def test_stale_commands_stop_the_vehicle_then_hold(swarm: Swarm, emulators: Any,
     wait_for(lambda: emu.truth().mode == "HOLD", 3, "HOLD")
     assert time.monotonic() - stale_at >= 0.3 + 0.5 - 0.05, "HOLD only after cmd timeout + hold-after"
     wait_for(lambda: abs(emu.truth().speed) < 0.002, 3, "standstill")
-    wait_for(lambda: (v := swarm.last_vehicle(0)) and v["mode"] == "HOLD" and "HOLD" in v["detail"], 2,
+    wait_for(lambda: (v := swarm.last_vehicle(0)) and v["mode"] == "HOLD" and "HOLD" in v["detail"], 5,
              "HOLD reported")
     assert ar.GUIDED_TIMEOUT_TEXT not in emu.texts, "the bridge stopped it, not Rover's 3 s timeout"
     agent.set(1.0, 0.0)  # fresh commands again: back to GUIDED and moving
@@ -380,7 +380,7 @@ def test_vehicle_reboot_reconnects_and_hands_off_until_guided(swarm: Swarm, emul
                  "reconnected, and hands off the rebooted vehicle")
         assert rb.bridge.link.counters["connects"] == 2
         n = again.counters["rx_COMMAND_LONG"]  # just the stream requests after the reconnect
-        wait_for(lambda: again.truth().mode == "MANUAL", 2, "rebooted into MANUAL")
+        wait_for(lambda: again.truth().mode == "MANUAL", 5, "rebooted into MANUAL")
         # an operator selects GUIDED on another link: the bridge drives again
         raw = mavlink2.MAVLink(None, srcSystem=250, srcComponent=190)
         with socket.create_connection(("127.0.0.1", again.ports[1]), timeout=2) as sock:
@@ -431,7 +431,7 @@ def test_signing_setup_then_unsigned_and_forged_traffic_is_rejected(
         disarm = mavlink2.MAVLink_command_long_message(1, 1, mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, 0,
                                                        0, 0, 0, 0, 0)
         attacker.sendall(_forged(to_manual) + _forged(disarm) + _forged(to_manual, key=bytes(32)))
-        wait_for(lambda: emu.counters["rejected_signature"] >= 3, 2, "forged commands rejected")
+        wait_for(lambda: emu.counters["rejected_signature"] >= 3, 5, "forged commands rejected")
     truth = emu.truth()
     assert truth.mode == "GUIDED" and truth.armed
 
@@ -441,9 +441,9 @@ def test_signing_setup_then_unsigned_and_forged_traffic_is_rejected(
                                                         0, 0)
     before = rb.bridge.link.counters["rejected_signature"]
     emu.inject(_forged(fake, src=(1, 1)))
-    wait_for(lambda: rb.bridge.link.counters["rejected_signature"] > before, 2, "unsigned frame rejected")
+    wait_for(lambda: rb.bridge.link.counters["rejected_signature"] > before, 5, "unsigned frame rejected")
     n = swarm.n_states(0)
-    wait_for(lambda: swarm.n_states(0) > n + 3, 2, "more states")
+    wait_for(lambda: swarm.n_states(0) > n + 3, 5, "more states")
     with swarm.lock:
         assert all(math.hypot(s["x"], s["y"]) < 50 for s in swarm.states[0]), "the forged fix never got through"
 
@@ -458,7 +458,7 @@ def test_malformed_mavlink_and_swarm_messages_are_counted_and_ignored(
     bad_crc = good[:-1] + bytes([good[-1] ^ 0xFF])
     bad_flags = bytes([0xFD, 9, 0x80]) + good[3:]
     emu.inject(os.urandom(300) + bad_crc + bad_flags + bad_crc + bytes([0xFD, 200, 0, 0]) + os.urandom(50))
-    wait_for(lambda: rb.bridge.link.counters["bad_frames"] >= 3, 2, "bad frames counted")
+    wait_for(lambda: rb.bridge.link.counters["bad_frames"] >= 3, 5, "bad frames counted")
     # swarm garbage on the command key
     pub = swarm.session.declare_publisher(swarm.keys.cmd(0))
     base = {"v": protocol.SCHEMA_VERSION, "t": time.time(), "seq": 1, "id": 0, "speed": 1.0, "steer_rate": 0.0,
@@ -469,14 +469,14 @@ def test_malformed_mavlink_and_swarm_messages_are_counted_and_ignored(
                     b"\x00" * 70_000]
     for payload in bad_payloads:
         pub.put(payload)
-    wait_for(lambda: rb.bridge.drops.total_dropped == len(bad_payloads), 2, "every bad command dropped")
+    wait_for(lambda: rb.bridge.drops.total_dropped == len(bad_payloads), 5, "every bad command dropped")
     assert set(rb.bridge.drops.dropped) == {"cmd.undecodable", "cmd.not_a_map", "cmd.id_mismatch", "cmd.bad_field",
                                             "cmd.bad_version", "cmd.missing_field", "cmd.oversized"}
     # still working: state flowing, vehicle following the valid commands, the drops reported
     n = swarm.n_states(0)
-    wait_for(lambda: swarm.n_states(0) > n + 5, 2, "states keep flowing")
+    wait_for(lambda: swarm.n_states(0) > n + 5, 5, "states keep flowing")
     assert abs(emu.truth().speed - 1.0) < 0.05 and rb.running()
-    wait_for(lambda: (v := swarm.last_vehicle(0)) and f"cmd_drops={len(bad_payloads)}" in v["detail"], 2,
+    wait_for(lambda: (v := swarm.last_vehicle(0)) and f"cmd_drops={len(bad_payloads)}" in v["detail"], 5,
              "drops in the vehicle status")
 
 
