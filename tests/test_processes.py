@@ -279,7 +279,7 @@ def test_speed_up_finishes_proportionally_faster_with_the_same_outcome(lossy_run
     for k in ("mu_x", "mu_y", "theta"):
         # the same outcome: both track. Not equally well on this 2-core machine: at speed 2 the 13 processes
         # run twice as often and the CPU saturates, agents skip ticks and a late command stops a vehicle for a
-        # moment. Measured centre RMS at speed 2: 2-17 mm in seven runs, 51 mm once; at speed 1 <= 0.8 mm. So
+        # moment. Measured centre RMS at speed 2: 2.8-17 mm in five runs, 51 mm once; at speed 1 <= 0.8 mm. So
         # the bound is the lossy loopback run's 0.15 m for the fast run, and 0.05 m for the one at speed 1.
         assert slow["summary"]["tracking_rms"][k] < 0.05 and fast["summary"]["tracking_rms"][k] < 0.15
 
