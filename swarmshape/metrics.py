@@ -64,6 +64,17 @@ def _per_shape(values: np.ndarray) -> dict[str, float]:
     return {name: float(v) for name, v in zip(SHAPE_NAMES, values, strict=True)}
 
 
+def invariant_per_tick(s: Series) -> np.ndarray:
+    """``|mean(gamma) - mean(z)|`` per tick and channel over the running robots, (T, 6); NaN on a tick where a
+    running robot's sample is missing (the sum over robots is not defined there) or none runs."""
+    out = np.full((len(s.t), 6), np.nan)
+    for k in range(len(s.t)):
+        m = s.running[k]
+        if m.any() and np.all(np.isfinite(s.gamma[k, m])):
+            out[k] = np.abs(s.gamma[k, m].mean(axis=0) - s.z[k, m].mean(axis=0))
+    return out
+
+
 def summarize(s: Series, *, scenario: str, duration_s: float, rate_hz: float, wall_s: float,
               metric_start_s: float, extra: dict[str, Any] | None = None) -> dict[str, Any]:
     """The ``summary.json`` of a run (keys fixed by the issue; NaN becomes null)."""
@@ -77,13 +88,8 @@ def summarize(s: Series, *, scenario: str, duration_s: float, rate_hz: float, wa
         est_max = np.nanmax(est_err.reshape(-1, 5), axis=0)
     else:
         rms = est_max = np.full(5, np.nan)
-    per_tick = []
-    for k in range(len(s.t)):
-        m = s.running[k]
-        if not m.any() or not np.all(np.isfinite(s.gamma[k, m])):
-            continue  # a running robot's sample is missing: the sum over robots is not defined here
-        per_tick.append(np.abs(s.gamma[k, m].mean(axis=0) - s.z[k, m].mean(axis=0)))
-    per_tick = np.array(per_tick).reshape(-1, 6)
+    per_tick = invariant_per_tick(s)
+    per_tick = per_tick[np.isfinite(per_tick).all(axis=1)]
     inv = per_tick.max(axis=0) if len(per_tick) else np.zeros(6)
     alive_end = [i for i, al in zip(s.ids, s.alive[-1], strict=True) if al] if len(s.t) else []
     out = {

@@ -42,6 +42,8 @@ import numpy as np
 import pytest
 from test_processes import invariant_by_tick, shape_errors_at, small_scenario
 
+from swarmshape.metrics import invariant_per_tick
+
 REPO = Path(__file__).resolve().parents[1]
 PORT = 7447  # each host has its own network stack, so every router can use the standard port
 LEASE_MS = 1000  # zenoh link lease: a silent link is declared dead after this (ZENOH-NOTES.md)
@@ -524,11 +526,7 @@ def _invariant_within_a_step_while_flowing(run: TwoHostRun, t0: float, t1: float
     0.75, with three to five busy loops beside the run)."""
     s = run.series
     flowing, steps = _flowing_ticks(run), _last_steps(run)
-    inv_ch = np.full((len(s.t), 6), np.nan)
-    for n in range(len(s.t)):
-        m = s.running[n]
-        if m.any() and np.all(np.isfinite(s.gamma[n, m])):
-            inv_ch[n] = np.abs(s.gamma[n, m].mean(0) - s.z[n, m].mean(0))
+    inv_ch = invariant_per_tick(s)
     k = np.round(s.t * run.sc.rate_hz).astype(int)
     rows = [n for n in range(len(k)) if t0 <= s.t[n] < t1 and k[n] in flowing and k[n] in steps
             and np.isfinite(inv_ch[n]).all()]

@@ -20,6 +20,7 @@ from deploy.run import free_port, run_deployment
 from swarmshape import protocol
 from swarmshape.clock import SimClock
 from swarmshape.core.shape import abstract_shape, shape_error
+from swarmshape.metrics import invariant_per_tick
 from swarmshape.protocol import Keys
 from swarmshape.scenario import dump_toml, load
 from swarmshape.trajectory import from_dict as trajectory_from_dict
@@ -251,12 +252,8 @@ def lossy_runs(tmp_path_factory):
 
 
 def invariant_by_tick(s):
-    out = np.full(len(s.t), np.nan)
-    for k in range(len(s.t)):
-        m = s.running[k]
-        if m.any() and np.all(np.isfinite(s.gamma[k, m])):
-            out[k] = np.max(np.abs(s.gamma[k, m].mean(0) - s.z[k, m].mean(0)))
-    return out
+    """The invariant's largest channel per tick (NaN where a running robot did not report)."""
+    return invariant_per_tick(s).max(axis=1)
 
 
 def test_twenty_percent_loss_still_tracks_and_the_invariant_stays_bounded(lossy_runs):
