@@ -476,43 +476,43 @@ def _centre_errors(s, t0: float, t1: float) -> tuple[np.ndarray, np.ndarray]:
 FLOW_AGE = 2  # ticks: how old a neighbour's message held may be on a link that flows (0-2 on a clean veth)
 
 
-def _flowing_ticks(run: TwoHostRun) -> set[int]:
-    """Ticks k at which every link flowed in both directions for the last 2 FLOW_AGE + 1 ticks: both ends'
-    consensus messages are in the log and each holds a message of the other at most FLOW_AGE ticks old
-    (the echo in ``peers``). Long enough for a stall's last effect, the reverse trip of its echo, to pass."""
+def _consensus_by_tick(run: TwoHostRun) -> tuple[dict[int, dict[int, dict]], set[int]]:
+    """Every robot's recorded consensus messages by tick, and the ticks at which all robots sent one."""
     from swarmshape.protocol import Keys
 
     keys = Keys(run.sc.name)
-    held = {r: {m["k"]: {int(j): k for j, k in m["peers"].items()} for m in run.log.messages.get(keys.consensus(r), [])}
-            for r in run.sc.ids}  # JSON in the log: the ids are strings there
-    ticks = set.intersection(*(set(h) for h in held.values()))
+    by_tick = {r: {m["k"]: m for m in run.log.messages.get(keys.consensus(r), [])} for r in run.sc.ids}
+    return by_tick, set.intersection(*(set(v) for v in by_tick.values()))
+
+
+def _flowing_ticks(run: TwoHostRun) -> set[int]:
+    """Ticks k at which every link flowed in both directions for the last 2 FLOW_AGE + 1 ticks: both ends'
+    consensus messages are in the log and each holds a message of the other at most FLOW_AGE ticks old
+    (the echo in ``peers``; JSON in the log, so its ids are strings). Long enough for a stall's last effect,
+    the reverse trip of its echo, to pass."""
+    cons, ticks = _consensus_by_tick(run)
+
+    def age(me: int, other: int, k: int) -> int:
+        return k - cons[me][k]["peers"].get(str(other), -10**9)
+
     fresh = {k for k in ticks
-             if all(0 <= k - held[a][k].get(b, -10**9) <= FLOW_AGE and 0 <= k - held[b][k].get(a, -10**9) <= FLOW_AGE
-                    for a, b in run.sc.edges)}
-    span = range(2 * FLOW_AGE + 1)
-    return {k for k in fresh if all(k - d in fresh for d in span)}
+             if all(0 <= age(a, b, k) <= FLOW_AGE and 0 <= age(b, a, k) <= FLOW_AGE for a, b in run.sc.edges)}
+    return {k for k in fresh if all(k - d in fresh for d in range(2 * FLOW_AGE + 1))}
 
 
 def _last_steps(run: TwoHostRun) -> dict[int, np.ndarray]:
     """Per tick k, per channel: the sum over edges of each edge's last two steps (from the owner's values sent
-    at k - 2, k - 1 and k, in its consensus messages), divided by the number of robots."""
-    from swarmshape.protocol import Keys
-
-    keys = Keys(run.sc.name)
-    sent = {r: {m["k"]: m["edges"] for m in run.log.messages.get(keys.consensus(r), [])} for r in run.sc.ids}
+    at k - 2, k - 1 and k, in its consensus messages), divided by the number of robots; ticks where one of
+    those values is missing are left out."""
+    cons, ticks = _consensus_by_tick(run)
+    owned = [(min(a, b), str(max(a, b))) for a, b in run.sc.edges]
     out = {}
-    for k in set.intersection(*(set(v) for v in sent.values())):
-        total = np.zeros(6)
-        for a, b in run.sc.edges:
-            owner, other = min(a, b), max(a, b)
-            vals = [sent[owner].get(kk, {}).get(str(other)) for kk in (k - 2, k - 1, k)]
-            if any(v is None for v in vals):
-                total = None
-                break
-            v = np.array(vals)
-            total += np.abs(np.diff(v, axis=0)).sum(axis=0)
-        if total is not None:
-            out[k] = total / len(run.sc.ids)
+    for k in ticks:
+        vals = [[cons[owner].get(kk, {}).get("edges", {}).get(other) for kk in (k - 2, k - 1, k)]
+                for owner, other in owned]
+        if all(v is not None for edge in vals for v in edge):
+            steps = np.abs(np.diff(np.array(vals, dtype=float), axis=1)).sum(axis=(0, 1))
+            out[k] = steps / len(run.sc.ids)
     return out
 
 
