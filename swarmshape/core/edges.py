@@ -99,7 +99,6 @@ class _Link:
     echo_m: int = NEVER  # ... and the tick of our message it held then
     ages: deque = field(default_factory=deque)  # owned: forward age of the latest echo, one per tick
     in_use: np.ndarray = field(default_factory=lambda: np.zeros(N_CHANNELS))  # xi_ij in this tick's gamma
-    stalled: bool = False  # owned: the other end is stuck on an older value of ours (the edge is not stepped)
 
     def reset(self) -> None:
         self.xi = np.zeros(N_CHANNELS)
@@ -109,19 +108,20 @@ class _Link:
         self.sent.clear()
         self.ages.clear()
         self.echo_k = self.echo_m = NEVER
-        self.stalled = False
 
     def forward_lag(self) -> int:
         """Owned edge: ticks from our message to its use at the other end (>= 1), over the age window."""
         return max(1, min(self.ages)) if self.ages else 1
 
+    def stalled(self) -> bool:
+        """Owned edge: the latest echo shows the other end stuck on an older value of ours (not stepped then)."""
+        return self.echo_k != NEVER and self.echo_k - self.echo_m > self.forward_lag() + STALL_SLACK
+
     def value_mirrored(self, tick: int) -> np.ndarray:
         """Owned edge: the value the other end uses now: the latest sent ``lag`` ticks ago, or during a stall
         the older one its latest echo says it holds (a value older than the history: the current one)."""
-        lag = self.forward_lag()
-        m = tick - lag
-        self.stalled = self.echo_k != NEVER and self.echo_k - self.echo_m > lag + STALL_SLACK
-        if self.stalled:
+        m = tick - self.forward_lag()
+        if self.stalled():
             m = min(m, self.echo_m)
         if m < self.since:
             return np.zeros(N_CHANNELS)
@@ -218,7 +218,7 @@ class RobotEstimator:
             if own is None:
                 continue
             worst = max(worst, float(disagreement(own, link.gamma)))
-            if link.owned and link.k > link.used_k and not link.stalled:
+            if link.owned and link.k > link.used_k and not link.stalled():
                 slope = step_slope(self.params, self.dt, degree, link.degree,
                                    lag=loop_delay(tick - link.k, link.forward_lag()))
                 link.xi = link.xi + edge_increment(own, link.gamma, rate, slope)
