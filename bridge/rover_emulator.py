@@ -32,9 +32,8 @@ from dataclasses import dataclass
 from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
-
-from bridge import ardurover as ar
-from bridge.geodesy import (
+from swarmshape.bridge import ardurover as ar
+from swarmshape.bridge.geodesy import (
     Datum,
     heading_enu_to_yaw_ned,
     wrap_pi,

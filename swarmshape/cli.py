@@ -12,20 +12,22 @@ import importlib
 import sys
 from pathlib import Path
 
+from swarmshape import __version__
+
 # subcommand -> module with its add_parser, in the order shown by --help. Only the module of the command
 # being run is imported, so the nine agent processes of a run do not each import matplotlib and pymavlink.
 SUBCOMMANDS = {
-    "sim": "world.sim_cli",
-    "run": "deploy.run",
-    "agent": "agent.process",
-    "world": "world.process",
-    "record": "deploy.record",
-    "mission": "deploy.mission",
-    "router": "deploy.router",
-    "bridge": "bridge.cli",
-    "rover-emulator": "bridge.cli",
-    "plot": "deploy.plot",
-    "bench": "world.bench",
+    "sim": "swarmshape.world.sim_cli",
+    "run": "swarmshape.deploy.run",
+    "agent": "swarmshape.agent.process",
+    "world": "swarmshape.world.process",
+    "record": "swarmshape.deploy.record",
+    "mission": "swarmshape.deploy.mission",
+    "router": "swarmshape.deploy.router",
+    "bridge": "swarmshape.bridge.cli",
+    "rover-emulator": "swarmshape.bridge.cli",
+    "plot": "swarmshape.deploy.plot",
+    "bench": "swarmshape.world.bench",
 }
 
 
@@ -49,17 +51,12 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
         prog="swarm",
         description="Leaderless swarm formation control (swarmshape).",
     )
+    parser.add_argument("--version", action="version", version=f"swarmshape {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     modules = [SUBCOMMANDS[command]] if command in SUBCOMMANDS else list(dict.fromkeys(SUBCOMMANDS.values()))
     for mod in modules:
-        try:
-            module = importlib.import_module(mod)
-        except ModuleNotFoundError as exc:
-            if exc.name and mod.startswith(exc.name):
-                continue  # that part is not built yet
-            raise
-        module.add_parser(sub)
+        importlib.import_module(mod).add_parser(sub)
     return parser
 
 

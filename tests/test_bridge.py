@@ -24,11 +24,11 @@ from typing import Any
 import msgpack
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+from swarmshape.bridge import ardurover as ar
+from swarmshape.bridge.geodesy import Datum
+from swarmshape.bridge.mavlink_bridge import Bridge, BridgeConfig, BridgeError
+from swarmshape.bridge.rover_emulator import RoverConfig, RoverEmulator
 
-from bridge import ardurover as ar
-from bridge.geodesy import Datum
-from bridge.mavlink_bridge import Bridge, BridgeConfig, BridgeError
-from bridge.rover_emulator import RoverConfig, RoverEmulator
 from swarmshape import protocol
 from swarmshape.cli import main as swarm_main
 from swarmshape.protocol import Keys, decode, encode

@@ -7,9 +7,8 @@ import math
 from pathlib import Path
 
 import pytest
-
-from bridge import ardurover as ar
-from bridge.geodesy import (
+from swarmshape.bridge import ardurover as ar
+from swarmshape.bridge.geodesy import (
     Datum,
     ecef_to_geodetic,
     enu_to_ned,
@@ -20,7 +19,14 @@ from bridge.geodesy import (
     yaw_ned_to_heading_enu,
     yaw_rate_ned_to_enu,
 )
-from bridge.mavlink_bridge import Fix, ModeSupervisor, check_connection, integrate_steering, swarm_state, turn_rate
+from swarmshape.bridge.mavlink_bridge import (
+    Fix,
+    ModeSupervisor,
+    check_connection,
+    integrate_steering,
+    swarm_state,
+    turn_rate,
+)
 
 CMAC = Datum(-35.363261, 149.165230, 584.0)
 

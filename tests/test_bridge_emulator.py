@@ -12,9 +12,8 @@ from typing import Any
 
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
-
-from bridge import ardurover as ar
-from bridge.rover_emulator import RoverConfig, RoverEmulator, parse_endpoint
+from swarmshape.bridge import ardurover as ar
+from swarmshape.bridge.rover_emulator import RoverConfig, RoverEmulator, parse_endpoint
 
 M = mavlink2
 FAST = {"init_s": 0.3, "ekf_ready_s": 0.8}

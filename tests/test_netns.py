@@ -203,8 +203,8 @@ def two_host_run(tmp: Path, name: str, duration_s: float, window_start_s: float,
 
     ``during(lab, obs, marks)`` runs in this thread once the world's clock is running (inject faults there).
     """
-    from deploy.log_series import series_from_log
-    from deploy.mcap_log import load_log
+    from swarmshape.deploy.log_series import series_from_log
+    from swarmshape.deploy.mcap_log import load_log
 
     out = tmp / name
     out.mkdir(parents=True)

@@ -22,9 +22,9 @@ import msgpack
 import pytest
 import zenoh
 from mcap.reader import make_reader
+from swarmshape.deploy.mcap_log import load_log, new_writer, read_messages, recover
+from swarmshape.deploy.record import json_schema
 
-from deploy.mcap_log import load_log, new_writer, read_messages, recover
-from deploy.record import json_schema
 from swarmshape.protocol import SCHEMA_VERSION, SCHEMAS, Keys, encode, validate
 from swarmshape.transport import client_options, router_options
 
