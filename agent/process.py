@@ -124,7 +124,7 @@ class Agent:
         except TrajectoryError as exc:
             raise ProtocolError("bad_mission", str(exc)) from None
         self.counter.ok("mission")
-        self.controller.mission.add(traj)
+        self.controller.add_mission(traj)
 
     def _on_radio(self, sample: zenoh.Sample, now: float) -> None:
         m = protocol.decode("radio", sample.payload.to_bytes())
@@ -251,9 +251,8 @@ class Agent:
         return self.stats
 
     def _tick(self, k: int, t: float):
-        est = self.controller.estimator
         for m in self.radio.due(t):
-            est.receive(m["id"], m["k"], m["gamma"], m["degree"], m["edges"], m["peers"])
+            self.controller.receive(m)
         state = self._state
         x = None
         if state is not None and t - state[1] <= self.sc.network.state_timeout_s:

@@ -1,11 +1,12 @@
 """One robot's controller as a pure step: the agent process wraps it in a clock and zenoh I/O.
 
-Per tick ``k`` (mission time ``t = k dt``): the edge-protocol estimator, the
-swarm controller and the tracking controller of the core, plus the rules that
-decide whether the robot may move at all. A robot moves only when the mission
-has started, its estimate has settled once, it has at least one live edge, its
-vehicle state is fresh and its vehicle reports healthy; otherwise it commands a
-stop (SPEC.md sections 4 and 5).
+Per tick ``k`` (mission time ``t = k dt``): the edge-protocol estimator (fed in
+the formation frame, :mod:`swarmshape.core.frame`), the swarm controller and
+the tracking controller of the core, plus the rules that decide whether the
+robot may move at all. A robot moves only when the mission has started, it has
+started (its estimate settled, or a neighbour started: core.control.may_start),
+it has at least one live edge, its vehicle state is fresh and its vehicle
+reports healthy; otherwise it commands a stop (docs/method.md).
 """
 
 from __future__ import annotations
@@ -16,9 +17,10 @@ from typing import Any
 
 import numpy as np
 
-from swarmshape.core.consensus import shape_estimate
-from swarmshape.core.control import motion_mode, robot_command
+from swarmshape.core.control import may_start, motion_mode, robot_command
 from swarmshape.core.edges import RobotEstimator
+from swarmshape.core.frame import FormationFrame, shape_from_frame, to_frame
+from swarmshape.core.shape import abstract_shape
 from swarmshape.core.vehicle import output
 from swarmshape.scenario import Scenario
 from swarmshape.trajectory import Trajectory
@@ -49,6 +51,17 @@ class MissionPlan:
             self.current = self.pending.pop(0)[2]
         return self.current
 
+    def trajectory_at(self, t: float) -> Trajectory:
+        """The trajectory that will be in force at ``t`` (>= now), without switching to it."""
+        due = [traj for start, _, traj in self.pending if start <= t]
+        return due[-1] if due else self.current
+
+
+def initial_shape(sc: Scenario) -> np.ndarray:
+    """The shape of the robots that start the mission, from the scenario: every agent computes the same."""
+    x = np.array([sc.robot(i).state for i in sorted(sc.ids) if sc.robot(i).join_at is None], dtype=float)
+    return abstract_shape(output(x, sc.vehicle))
+
 
 class RobotController:
     def __init__(self, sc: Scenario, rid: int):
@@ -57,16 +70,33 @@ class RobotController:
         self.sc, self.rid = sc, rid
         self.dt = 1.0 / sc.rate_hz
         self.neighbours = sc.neighbours(rid)
-        timeout_ticks = max(1, int(round(sc.network.neighbour_timeout_s * sc.rate_hz)))
-        self.estimator = RobotEstimator(rid, self.neighbours, sc.estimator, self.dt, timeout_ticks)
+        self.timeout_ticks = max(1, int(round(sc.network.neighbour_timeout_s * sc.rate_hz)))
+        self.estimator = RobotEstimator(rid, self.neighbours, sc.estimator, self.dt, self.timeout_ticks)
         self.mission = MissionPlan(sc.trajectory)
+        self.frame = FormationFrame(self.dt, initial_shape(sc), sc.kbar) if sc.estimator.frame == "formation" else None
         self.kbar = np.array(sc.kbar)
         self.q_ref: np.ndarray | None = None
         self._v_ref = np.zeros(2)  # the reference's velocity at the last tick (zero while standing)
         self._last_k: int | None = None
         self.last_x: np.ndarray | None = None
-        self.settled_once = False
+        self.started = False
+        self.edge_ticks = 0  # ticks with a live edge, without a break
+        self._neighbour_started: dict[int, bool] = {}  # what each neighbour's latest message said
         self.single = len(sc.ids) == 1
+
+    def receive(self, m: dict[str, Any]) -> bool:
+        """A validated consensus message of a neighbour, due now; False if it was not taken (old or not a
+        neighbour's)."""
+        taken = self.estimator.receive(m["id"], m["k"], m["gamma"], m["degree"], m["edges"], m["peers"])
+        if taken:
+            self._neighbour_started[m["id"]] = m["started"]
+        return taken
+
+    def add_mission(self, traj: Trajectory) -> None:
+        self.mission.add(traj)
+        if self.frame is not None and self._last_k is not None:
+            # the frame integrated ahead under the old mission is void from the tick the new one takes over
+            self.frame.forget_after(max(int(np.floor(traj.start / self.dt)), self._last_k))
 
     def step(self, k: int, x: np.ndarray | None, vehicle_ok: bool = True) -> TickOutput:
         """One tick; ``x`` is the fresh vehicle state (X, Y, heading, steering) or None if stale."""
@@ -80,12 +110,21 @@ class RobotController:
             return TickOutput(self.stop_command("no vehicle state"), None, None, "waiting_state")
         xv = self.last_x
         q = output(xv, self.sc.vehicle)
-        out = self.estimator.step(k, q)
-        estimate = shape_estimate(out.gamma)
-        settled = out.message["settled"] or self.single
-        self.settled_once |= settled
+        if self.frame is not None:
+            T, centre = self.frame.matrix(k, self.mission.trajectory_at), zeta[:2]
+        else:
+            T, centre = np.eye(2), np.zeros(2)
+        out = self.estimator.step(k, to_frame(q, T, centre))
+        estimate = shape_from_frame(out.gamma, T, centre)
         has_edges = out.degree > 0 or self.single
-        mode = str(motion_mode(t, fresh, vehicle_ok, self.settled_once, has_edges))
+        elapsed = 1 if self._last_k is None else k - self._last_k
+        self.edge_ticks = self.edge_ticks + elapsed if has_edges else 0
+        if not self.started:
+            settled = self.single or out.disagreement <= self.sc.estimator.settle_tol
+            heard = any(self._neighbour_started.get(j, False) for j in self.estimator.edge_states())
+            self.started = bool(may_start(t, settled, heard, self.edge_ticks, self.timeout_ticks))
+        out.message["started"] = self.started
+        mode = str(motion_mode(t, fresh, vehicle_ok, self.started, has_edges))
         moving = mode == "tracking"
         if self.q_ref is None:
             self.q_ref = q

@@ -91,11 +91,15 @@ def summarize(s: Series, *, scenario: str, duration_s: float, rate_hz: float, wa
     per_tick = invariant_per_tick(s)
     per_tick = per_tick[np.isfinite(per_tick).all(axis=1)]
     inv = per_tick.max(axis=0) if len(per_tick) else np.zeros(6)
+    # robots that ran but never moved: a start that locked them out, or a fault before the start
+    never_moved = [i for i, ran, moved in zip(s.ids, s.running.any(axis=0), s.moving.any(axis=0), strict=True)
+                   if ran and not moved] if len(s.t) else []
     alive_end = [i for i, al in zip(s.ids, s.alive[-1], strict=True) if al] if len(s.t) else []
     out = {
         "scenario": scenario,
         "robots": len(s.ids),
         "alive_at_end": alive_end,
+        "never_moved": never_moved,
         "duration_s": duration_s,
         "rate_hz": rate_hz,
         "wall_s": round(wall_s, 3),

@@ -18,7 +18,7 @@ from typing import Any
 
 import msgpack
 
-SCHEMA_VERSION = 2  # 2: consensus.peers maps each neighbour heard to the tick of its message held
+SCHEMA_VERSION = 3  # 3: consensus.started (replaces settled), radio.jitter_s and radio.burst_length
 MAX_PAYLOAD_BYTES = 64 * 1024
 N_CHANNELS = 6  # consensus channels: mu_x, mu_y, 2 dx dy, dx^2 - dy^2, p_x^2, p_y^2
 
@@ -118,9 +118,9 @@ SCHEMAS: dict[str, dict[str, Any]] = {
     # agent -> neighbours: tick index k, estimates gamma (6 channels), degree (active edges), the edge
     # states this robot owns (to neighbours with a larger id), the neighbours it hears, each with the tick k
     # of its message this tick used (the two-way link check, and the echo an owner measures its link's
-    # delay by), and whether its estimate has settled.
+    # delay by), and whether it has started moving (a neighbour of a robot that started may start too).
     "consensus": {**_COMMON, "id": "int", "k": "int", "gamma": ("floats", N_CHANNELS), "degree": "int",
-                  "edges": "edges", "peers": "ticks", "settled": "bool"},
+                  "edges": "edges", "peers": "ticks", "started": "bool"},
     # agent -> recorder: what the agent believes and does, and its loop statistics.
     "telemetry": {**_COMMON, "id": "int", "k": "int", "estimate": ("floats", 5), "gamma": ("floats", N_CHANNELS),
                   "z": ("floats", N_CHANNELS), "q": ("floats", 2), "q_ref": ("floats", 2),
@@ -133,7 +133,8 @@ SCHEMAS: dict[str, dict[str, Any]] = {
     # world -> all: simulation clock (t is the simulation time), speed-up factor.
     "clock": {**_COMMON, "speed": "float"},
     # world -> agents: the radio model the agents' receive path honours.
-    "radio": {**_COMMON, "loss": "float", "delay_s": "float", "disabled": "ids", "cut": "pairs",
+    "radio": {**_COMMON, "loss": "float", "delay_s": "float", "jitter_s": "float", "burst_length": "float",
+              "disabled": "ids", "cut": "pairs",
               "link_loss": "pairloss"},
     # world -> all: a fault or mission event that took effect (for the log).
     "event": {**_COMMON, "kind": "str", "detail": "map"},

@@ -62,4 +62,6 @@ def format_summary(summary: dict[str, Any]) -> str:
         f"  estimator max error:      {row(summary['estimator_max_error'])}",
         f"  invariant |mean gamma - mean z|: max {max(summary['invariant_max_abs'].values()):.3g}, "
         f"p99 over ticks {summary['invariant_p99']:.3g}",
+        *([f"  robots that never moved: {summary['never_moved']} (see their telemetry's mode and disagreement)"]
+          if summary.get("never_moved") else []),
     ])

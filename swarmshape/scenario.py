@@ -48,6 +48,8 @@ class Fault:
 class Radio:
     loss: float = 0.0  # probability that one directed message is lost
     delay_s: float = 0.0  # added one-way delay
+    jitter_s: float = 0.0  # each message's delay is drawn from delay_s +- jitter_s (uniform, >= 0)
+    burst_length: float = 1.0  # mean run of lost messages (Gilbert-Elliott); 1: independent losses
     link_loss: tuple[tuple[int, int, float], ...] = ()  # per-link overrides (i, j, loss)
     seed: int = 1
 
@@ -131,6 +133,7 @@ c = 2.0
 beta = 0.5
 settle_tol = 0.05
 spread_floor = 0.05
+frame = "formation"   # the networked estimator's inputs in the desired formation's frame (docs/network.md)
 
 [trajectory]
 kind = "winding_road"
@@ -410,7 +413,7 @@ def from_dict(d: dict, source: str = "<dict>") -> Scenario:
     kchk = _num(g, "kchk", "gains", 0.0008, lo=0.0)
 
     e = _table(d, "estimator")
-    _check_keys(e, {"rho", "c", "beta", "settle_tol", "spread_floor"}, "estimator")
+    _check_keys(e, {"rho", "c", "beta", "settle_tol", "spread_floor", "frame"}, "estimator")
     try:
         est = EstimatorParams(
             rho=_num(e, "rho", "estimator", 79.0, positive=True),
@@ -418,6 +421,7 @@ def from_dict(d: dict, source: str = "<dict>") -> Scenario:
             beta=_num(e, "beta", "estimator", 0.5, positive=True, hi=1.0),
             settle_tol=_num(e, "settle_tol", "estimator", 0.05, positive=True),
             spread_floor=_num(e, "spread_floor", "estimator", 0.05, positive=True),
+            frame=str(e.get("frame", "formation")),
         )
     except ValueError as exc:
         raise ScenarioError(str(exc)) from None
@@ -428,7 +432,9 @@ def from_dict(d: dict, source: str = "<dict>") -> Scenario:
         raise ScenarioError(str(exc)) from None
 
     r = _table(d, "radio")
-    _check_keys(r, {"loss", "delay_s", "links", "seed"}, "radio")
+    _check_keys(r, {"loss", "delay_s", "jitter_s", "burst", "links", "seed"}, "radio")
+    burst = _table(r, "burst", "radio.")
+    _check_keys(burst, {"mean_length"}, "radio.burst")
     link_loss = []
     for n, ll in enumerate(r.get("links", [])):
         where = f"radio.links[{n}]"
@@ -441,6 +447,8 @@ def from_dict(d: dict, source: str = "<dict>") -> Scenario:
         link_loss.append((min(link), max(link), _num(ll, "loss", where, lo=0.0, hi=1.0)))
     radio = Radio(loss=_num(r, "loss", "radio", 0.0, lo=0.0, hi=1.0),
                   delay_s=_num(r, "delay_s", "radio", 0.0, lo=0.0, hi=5.0),
+                  jitter_s=_num(r, "jitter_s", "radio", 0.0, lo=0.0, hi=5.0),
+                  burst_length=_num(burst, "mean_length", "radio.burst", 1.0, lo=1.0, hi=1e6),
                   link_loss=tuple(link_loss), seed=_int(r, "seed", "radio", 1))
 
     nw = _table(d, "network")

@@ -53,7 +53,8 @@ class World:
         self.alive_tokens: set[int] = set()
         self._alive_cv = threading.Condition()
         self.stats = WorldStats()
-        self.radio = RadioModel(loss=sc.radio.loss, delay_s=sc.radio.delay_s,
+        self.radio = RadioModel(loss=sc.radio.loss, delay_s=sc.radio.delay_s, jitter_s=sc.radio.jitter_s,
+                                burst_length=sc.radio.burst_length,
                                 link_loss={(i, j): p for i, j, p in sc.radio.link_loss})
         self.t = -sc.warmup_s
 

@@ -23,10 +23,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from swarmshape.core.consensus import laplacian_lambda_max, paper_substeps, shape_estimate
-from swarmshape.core.control import motion_mode, robot_command
-from swarmshape.core.edges import IdealSwarmEstimator, SwarmEstimator
+from swarmshape.core.control import may_start, motion_mode, robot_command
+from swarmshape.core.edges import NEVER, IdealSwarmEstimator, SwarmEstimator
+from swarmshape.core.frame import frame_transforms, shape_from_frame, to_frame
+from swarmshape.core.shape import abstract_shape
 from swarmshape.core.vehicle import integrate, output
 from swarmshape.metrics import Series
+from swarmshape.radio import LinkChannels
 from swarmshape.scenario import Scenario
 
 MODES = ("reference", "rate")
@@ -59,6 +62,18 @@ def _edge_index(sc: Scenario) -> tuple[list[int], np.ndarray]:
     return ids, edges
 
 
+def neighbours_started(est: SwarmEstimator, started_at: np.ndarray, edges: np.ndarray, n: int) -> np.ndarray:
+    """Per robot: whether a neighbour whose message it holds on a live edge said, in that message, it had started."""
+    held = est.held_ticks()  # (E, 2): [:, 0] the tick of i's message held by j, [:, 1] of j's held by i
+    out = np.zeros(n, dtype=bool)
+    for end, (me, other) in enumerate(((edges[:, 0], edges[:, 1]), (edges[:, 1], edges[:, 0]))):
+        k = held[:, 1 - end]
+        ok = (k != NEVER) & est.active[:, end]
+        said = started_at[k % len(started_at), other] & ok
+        np.logical_or.at(out, me, said)
+    return out
+
+
 def simulate(sc: Scenario, opts: SimOptions | None = None,
              progress: Callable[[float, float], None] | None = None) -> SimResult:
     """Run a scenario in-process; ``progress(t, duration)`` is called about once per simulated second."""
@@ -72,7 +87,8 @@ def simulate(sc: Scenario, opts: SimOptions | None = None,
     index = {rid: k for k, rid in enumerate(ids)}
     vp, ep = sc.vehicle, sc.estimator
     timeout_ticks = max(1, int(round(sc.network.neighbour_timeout_s * rate)))
-    delay_ticks = int(round(sc.radio.delay_s * rate))
+    # a message sent in tick k is first used in tick k + 1 + floor(delay / dt), as the agents' receive path does
+    delay_ticks = int(np.floor(sc.radio.delay_s * rate + 1e-9))
 
     if opts.mode == "reference":
         substeps = paper_substeps(ep, dt, laplacian_lambda_max(n, edges))
@@ -83,7 +99,7 @@ def simulate(sc: Scenario, opts: SimOptions | None = None,
         est = SwarmEstimator(n, edges, ep, dt, timeout_ticks)
         note = (f"networked edge protocol at {rate:g} Hz, slope min(2 rho c dt, {ep.beta}/(1+max deg)), "
                 f"loss {sc.radio.loss:g}, delay {sc.radio.delay_s:g} s")
-    rng = np.random.default_rng(sc.radio.seed if opts.seed is None else opts.seed)
+    channels = LinkChannels(2 * E, np.random.default_rng(sc.radio.seed if opts.seed is None else opts.seed))
 
     x = np.array([sc.robot(i).state for i in ids], dtype=float)
     present = np.array([sc.robot(i).join_at is None for i in ids])
@@ -95,7 +111,11 @@ def simulate(sc: Scenario, opts: SimOptions | None = None,
     link_loss = np.full(E, np.nan)
     for i, j, p in sc.radio.link_loss:
         link_loss[edge_pos[(i, j)]] = p
-    settled_once = np.zeros(n, dtype=bool)
+    started = np.zeros(n, dtype=bool)
+    # what each robot's message of a recent tick said: as many ticks as a held message can be old on a live edge
+    ring = timeout_ticks + int(np.ceil((sc.radio.delay_s + sc.radio.jitter_s) * rate)) + 2
+    started_at = np.zeros((ring, n), dtype=bool)
+    edge_ticks = np.zeros(n, dtype=int)  # ticks each robot has had a live edge without a break
     q_ref = output(x, vp)
     faults = list(sc.faults)
     kbar = np.array(sc.kbar)
@@ -104,6 +124,10 @@ def simulate(sc: Scenario, opts: SimOptions | None = None,
     end_tick = int(round(sc.duration_s * rate))
     # the desired trajectory of every tick at once (one vectorised call instead of one per tick)
     zeta_all, zeta_dot_all = sc.trajectory.evaluate(np.maximum(np.arange(start_tick, end_tick + 1) * dt, 0.0))
+    # the networked estimator's frame at every tick (identity before the mission starts)
+    in_frame = opts.mode == "rate" and ep.frame == "formation"
+    a0 = abstract_shape(output(x[present], vp))  # the shape at the start, as every agent computes it from the scenario
+    frames = frame_transforms(sc.trajectory, dt, end_tick, a0, kbar) if in_frame else None
     record_every = max(1, int(round(rate / opts.record_hz))) if opts.record else 0
     rec: dict[str, list] = {k: [] for k in ("t", "x", "u", "q", "est", "gamma", "z", "alive", "running",
                                             "moving", "zeta")}
@@ -131,11 +155,20 @@ def simulate(sc: Scenario, opts: SimOptions | None = None,
         if opts.mode == "reference":
             est.set_active(edge_ok)
         zeta, zeta_dot = zeta_all[tick - start_tick], zeta_dot_all[tick - start_tick]
-        out = est.step(tick, q)
-        estimate = shape_estimate(out.gamma)
-        settled_once |= alive & (out.disagreement <= ep.settle_tol)
+        if opts.mode == "reference":
+            out = est.step(tick, q)
+            estimate = shape_estimate(out.gamma)
+        else:
+            T, centre = (frames[max(tick, 0)], zeta[:2]) if in_frame else (np.eye(2), np.zeros(2))
+            out = est.step(tick, to_frame(q, T, centre))
+            estimate = shape_from_frame(out.gamma, T, centre)
         deg_ok = out.disagreement < np.inf if n > 1 else np.ones(n, dtype=bool)
-        moving = alive & (motion_mode(t, True, True, settled_once, deg_ok) == "tracking")
+        edge_ticks = np.where(alive & deg_ok, edge_ticks + 1, 0)
+        settled = (out.disagreement <= ep.settle_tol) | (n == 1)
+        heard_started = neighbours_started(est, started_at, edges, n) if opts.mode == "rate" else started
+        started |= alive & may_start(t, settled, heard_started, edge_ticks, timeout_ticks)
+        started_at[tick % ring] = started
+        moving = alive & (motion_mode(t, True, True, started, deg_ok) == "tracking")
         u, q_ref, _, sat = robot_command(x, q_ref, estimate, zeta, zeta_dot, moving, kbar, sc.kchk,
                                          ep.spread_floor, vp, dt, q)
         saturated_ticks += int(sat.any())
@@ -149,8 +182,13 @@ def simulate(sc: Scenario, opts: SimOptions | None = None,
         x = np.where(alive[:, None], integrate(x, u, dt, vp), x)
         if opts.mode == "rate" and E:
             loss = np.where(np.isnan(link_loss), loss_global, link_loss)
-            arrived = (edge_ok[:, None] & (rng.random((E, 2)) >= loss[:, None]))
-            est.deliver(arrived, delay_ticks)
+            lost = channels.lost(np.repeat(loss, 2), sc.radio.burst_length).reshape(E, 2)
+            arrived = edge_ok[:, None] & ~lost
+            if sc.radio.jitter_s > 0:  # a delay per message: messages on a link may overtake each other
+                delay = channels.delays(sc.radio.delay_s, sc.radio.jitter_s, (E, 2))
+                est.deliver(arrived, np.floor(delay * rate + 1e-9).astype(int))
+            else:
+                est.deliver(arrived, delay_ticks)
         if progress and t >= next_progress:
             progress(t, sc.duration_s)
             next_progress += 1.0

@@ -32,6 +32,7 @@ import numpy as np
 from .shape import wrap_axis
 
 N_CHANNELS = 6
+FRAMES = ("formation", "world")
 
 
 @dataclass(frozen=True)
@@ -41,6 +42,7 @@ class EstimatorParams:
     beta: float = 0.5  # Metropolis cap on the per-step slope; <= 0.5 is stable with one tick of delay
     settle_tol: float = 0.05  # see disagreement(): m for the centre, fraction of the spread for the rest
     spread_floor: float = 0.05  # m^2, the smallest s1, s2 the controller divides by
+    frame: str = "formation"  # inputs in the formation frame (core.frame) or as they are ("world")
 
     def __post_init__(self) -> None:
         if not self.rho > 0 or not self.c > 0:
@@ -49,6 +51,8 @@ class EstimatorParams:
             raise ValueError(f"estimator.beta must be in (0, 1], got {self.beta}")
         if not self.settle_tol > 0 or not self.spread_floor > 0:
             raise ValueError("estimator.settle_tol and estimator.spread_floor must be > 0")
+        if self.frame not in FRAMES:
+            raise ValueError(f"estimator.frame must be one of {FRAMES}, got {self.frame!r}")
 
 
 def step_rate(params: EstimatorParams, dt: float) -> float:

@@ -45,13 +45,29 @@ def reference_velocity(q: np.ndarray, estimate: np.ndarray, w: np.ndarray, sprea
             + (px * w[..., S1] / (2 * s1))[..., None] * e1)
 
 
-def motion_mode(t, fresh, vehicle_ok, settled_once, has_edges) -> np.ndarray:
-    """Why a robot may not move, as a label per robot ("tracking" when it may): SPEC.md sections 4-5.
+def may_start(t, settled, neighbour_started, edge_ticks, patience_ticks: int) -> np.ndarray:
+    """Whether a robot that has not started yet starts now (it then stays started).
 
-    The mission has started, its vehicle state is fresh, its vehicle is healthy, its estimate has
-    settled once, and it has a live edge. Works on scalars (an agent) and arrays (the simulator).
+    The mission has started, the robot has had a live edge for ``edge_ticks`` ticks, and either its estimate has
+    settled (disagreement with every neighbour under the tolerance) or a neighbour it hears has started and its own
+    edges have been up for ``patience_ticks``. The second way out is what keeps a robot from being locked out: a
+    robot whose neighbours move can wait for ever for a disagreement that only its own standing still keeps up
+    (its input runs away from the formation's), while the swarm is stationary before anyone starts, so there the
+    estimates do settle. Since the graph is connected, once one robot starts every robot starts within a few
+    ticks per hop. Works on scalars (an agent) and arrays (the simulator).
     """
-    return np.select([np.asarray(t) < 0, ~np.asarray(fresh), ~np.asarray(vehicle_ok), ~np.asarray(settled_once),
+    edges_up = np.asarray(edge_ticks) > 0
+    waited = np.asarray(edge_ticks) >= patience_ticks
+    return (np.asarray(t) >= 0) & edges_up & (np.asarray(settled) | (np.asarray(neighbour_started) & waited))
+
+
+def motion_mode(t, fresh, vehicle_ok, started, has_edges) -> np.ndarray:
+    """Why a robot may not move, as a label per robot ("tracking" when it may): docs/method.md.
+
+    The mission has started, its vehicle state is fresh, its vehicle is healthy, it has started (see
+    :func:`may_start`), and it has a live edge. Works on scalars (an agent) and arrays (the simulator).
+    """
+    return np.select([np.asarray(t) < 0, ~np.asarray(fresh), ~np.asarray(vehicle_ok), ~np.asarray(started),
                       ~np.asarray(has_edges)],
                      ["warmup", "stale_state", "vehicle_fault", "settling", "isolated"], "tracking")
 

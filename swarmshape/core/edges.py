@@ -234,7 +234,6 @@ class RobotEstimator:
             "degree": degree,
             "edges": {j: link.xi.tolist() for j, link in active if link.owned},
             "peers": {j: link.k for j, link in self.links.items() if self._heard(link, tick)},
-            "settled": bool(worst <= self.params.settle_tol),
         }
         return EstimatorOutput(z, gamma, worst, degree, message)
 
@@ -363,6 +362,10 @@ class SwarmEstimator:
         echo = arrived[:, 1] & sent["hears"][:, 0]
         self.echo_k[echo] = sent["tick"]
         self.echo_m[echo] = sent["held"][echo, 0]
+
+    def held_ticks(self) -> np.ndarray:
+        """(E, 2): the tick of the latest message each end holds of the other ([:, 0] i's at j, [:, 1] j's at i)."""
+        return self.rx_k
 
     def edge_sum(self) -> np.ndarray:
         """Per robot, the sum of edge states it uses now (xi_ij, with its sign)."""

@@ -1,0 +1,154 @@
+"""The formation frame: coordinates in which a swarm that tracks its desired shape stands still.
+
+Dynamic average consensus lags signals that change, by about their rate of change
+over the consensus bandwidth, and the bandwidth shrinks with delay (the delay-safe
+gain). A common motion of all robots costs nothing: each edge steps on the
+difference of two estimates at the same tick, where a common term cancels. What
+lags is the *differential* motion: robots at different places in a turning or
+growing formation move at different velocities.
+
+That motion is known in advance. When every robot tracks the minimum-norm
+reference and the shape follows ``zeta``, each robot's offset ``d = q - mu`` moves
+by the flow ``d' = B(t) d`` with
+
+    B = k theta' R F R^T + R diag(s1' / (2 s1), s2' / (2 s2)) R^T,
+    k = (s1 - s2) / (s1 + s2),  F = [[0, 1], [1, 0]],  R = R(theta),
+
+from ``zeta`` and ``zetadot`` alone (``B`` is symmetric: the min-norm flow is a pure
+strain, it never rotates the points rigidly). Every robot knows ``zeta`` and runs
+tick ``k`` at mission time ``k dt``, so every robot can integrate the same
+``T' = B T``, ``T(0) = I``, and feed the estimator ``y = T^-1 (q - mu_d)`` instead of
+``q``: for a tracking swarm ``y`` is constant, and the consensus lags only what is
+left, the tracking error. The estimate maps back exactly: averages and second
+moments transform with the affine map (``mu = mu_d + T gamma_y``, ``C = T C_y T^T``).
+
+``B`` is unchanged by ``theta -> theta + pi``, so the orientation's wrap never shows.
+Before the mission starts (``t < 0``) the frame holds still (``T = I`` at ``zeta(0)``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .shape import S1, S2, THETA, shape_error, wrap_axis
+
+SPREAD_FLOOR = 1e-3  # m^2: the flow's spread terms divide by the desired spreads
+
+
+def flow_matrix(zeta: np.ndarray, zeta_dot: np.ndarray) -> np.ndarray:
+    """``B(t)`` of the minimum-norm flow for desired shapes ``zeta`` and rates ``zeta_dot`` (..., 5) -> (..., 2, 2)."""
+    th, th_dot = zeta[..., THETA], zeta_dot[..., THETA]
+    s1 = np.maximum(zeta[..., S1], SPREAD_FLOOR)
+    s2 = np.maximum(zeta[..., S2], SPREAD_FLOOR)
+    k = (s1 - s2) / (s1 + s2)
+    g1, g2 = zeta_dot[..., S1] / (2 * s1), zeta_dot[..., S2] / (2 * s2)
+    c2, s2t = np.cos(2 * th), np.sin(2 * th)
+    # R F R^T = [[-sin 2th, cos 2th], [cos 2th, sin 2th]];  R diag(g1, g2) R^T in closed form
+    mean, half = 0.5 * (g1 + g2), 0.5 * (g1 - g2)
+    b = np.empty(th.shape + (2, 2))
+    b[..., 0, 0] = -k * th_dot * s2t + mean + half * c2
+    b[..., 1, 1] = k * th_dot * s2t + mean - half * c2
+    b[..., 0, 1] = b[..., 1, 0] = k * th_dot * c2 + half * s2t
+    return b
+
+
+def frame_transforms(trajectory, dt: float, last_tick: int, a0: np.ndarray, kbar) -> np.ndarray:
+    """``T`` at ticks ``0 .. last_tick`` for one trajectory, shape (last_tick + 1, 2, 2) (the simulator's frames)."""
+    frame = FormationFrame(dt, a0, kbar)
+    frame.matrix(last_tick, lambda t: trajectory)
+    return frame.matrices[: max(int(last_tick), 0) + 1]
+
+
+class FormationFrame:
+    """The frame at the ticks of one rate, integrated forward (RK4 at the tick rate) and cached: an agent asks tick
+    by tick, one that starts late integrates the ticks it missed once.
+
+    The flow is that of the *nominal* closed loop: the shape ``a_nom`` that an exact estimator and exact tracking
+    would give, ``a_nom' = Kbar (zeta - a_nom) + zetadot`` from the initial shape ``a0``, so that the frame also
+    follows the spreads while they converge. Any frame that all robots share is correct; the closer its flow is to
+    the swarm's real motion, the less the consensus has to track. Deterministic: robots that hold the same
+    missions, initial shape and gains compute the same matrices.
+    """
+
+    CHUNK = 256  # ticks integrated ahead at a time
+
+    def __init__(self, dt: float, a0: np.ndarray, kbar):
+        self.dt, self.kbar = dt, np.asarray(kbar, dtype=float)
+        self.matrices = np.eye(2)[None]  # T at ticks 0, 1, ...
+        self._nominal = np.asarray(a0, dtype=float)[None].copy()  # a_nom at the same ticks
+
+    def matrix(self, tick: int, trajectory_at) -> np.ndarray:
+        """``T`` at ``tick`` (the identity before the mission starts); ``trajectory_at(t)`` is the trajectory in force
+        at mission time ``t``."""
+        if tick <= 0:
+            return self.matrices[0]
+        if tick >= len(self.matrices):
+            have = len(self.matrices) - 1
+            T, a = self._integrate(have, max(tick, have + self.CHUNK), trajectory_at)
+            self.matrices = np.concatenate([self.matrices, T])
+            self._nominal = np.concatenate([self._nominal, a])
+        return self.matrices[tick]
+
+    def forget_after(self, tick: int) -> None:
+        """Drop what was integrated beyond ``tick`` (a mission that takes over there changes the flow)."""
+        keep = max(int(tick), 0) + 1
+        self.matrices, self._nominal = self.matrices[:keep], self._nominal[:keep]
+
+    def _rates(self, zeta: np.ndarray, zeta_dot: np.ndarray, a: np.ndarray, T: np.ndarray):
+        a_dot = self.kbar * shape_error(zeta, a) + zeta_dot
+        return a_dot, flow_matrix(a, a_dot) @ T
+
+    def _integrate(self, have: int, upto: int, trajectory_at) -> tuple[np.ndarray, np.ndarray]:
+        """``(T, a_nom)`` at ticks ``have + 1 .. upto``; zeta at ticks and midpoints, from the trajectory in force at
+        the start of each step."""
+        dt, n = self.dt, upto - have
+        t = (have + np.arange(2 * n + 1) / 2) * dt
+        zeta, zeta_dot = np.empty((2 * n + 1, 5)), np.empty((2 * n + 1, 5))
+        first = 0
+        while first < n:  # one vectorised evaluation per run of ticks under one trajectory
+            traj = trajectory_at(t[2 * first])
+            last = first + 1
+            while last < n and trajectory_at(t[2 * last]) is traj:
+                last += 1
+            zeta[2 * first:2 * last + 1], zeta_dot[2 * first:2 * last + 1] = traj.evaluate(t[2 * first:2 * last + 1])
+            first = last
+        T_out, a_out = np.empty((n, 2, 2)), np.empty((n, 5))
+        T, a = self.matrices[-1], self._nominal[-1]
+        for m in range(n):
+            z0, zh, z1 = zeta[2 * m], zeta[2 * m + 1], zeta[2 * m + 2]
+            d0, dh, d1 = zeta_dot[2 * m], zeta_dot[2 * m + 1], zeta_dot[2 * m + 2]
+            ka1, kt1 = self._rates(z0, d0, a, T)
+            ka2, kt2 = self._rates(zh, dh, a + 0.5 * dt * ka1, T + 0.5 * dt * kt1)
+            ka3, kt3 = self._rates(zh, dh, a + 0.5 * dt * ka2, T + 0.5 * dt * kt2)
+            ka4, kt4 = self._rates(z1, d1, a + dt * ka3, T + dt * kt3)
+            a = a + (dt / 6.0) * (ka1 + 2 * ka2 + 2 * ka3 + ka4)
+            T = T + (dt / 6.0) * (kt1 + 2 * kt2 + 2 * kt3 + kt4)
+            T_out[m], a_out[m] = T, a
+        return T_out, a_out
+
+
+def to_frame(q: np.ndarray, T: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    """``y = T^-1 (q - mu_d)`` for points ``q`` (..., 2)."""
+    return (np.asarray(q, dtype=float) - centre) @ np.linalg.inv(T).T
+
+
+def shape_from_frame(gamma: np.ndarray, T: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    """The abstract shape ``(mu_x, mu_y, theta, s2, s1)`` from estimates ``gamma`` (..., 6) made in the frame.
+
+    The second moments are read without any robot's own axis: channels 2 and 3 are ``2 sxy`` and ``sxx - syy``,
+    and the sum of channels 4 and 5 is the trace ``sxx + syy`` whatever axis each robot projected on (``p_x^2 +
+    p_y^2 = |d|^2``), so the covariance is an average of the robots' inputs and nothing else. (Reading ``s1, s2``
+    from channels 4 and 5 alone, as the paper does, mixes variances along every robot's own axis estimate, which
+    is ill-conditioned whenever the shape is nearly round.) The covariance then maps back with ``C = T C_y T^T``.
+    """
+    trace = gamma[..., 4] + gamma[..., 5]
+    cxx, cyy, cxy = 0.5 * (trace + gamma[..., 3]), 0.5 * (trace - gamma[..., 3]), 0.5 * gamma[..., 2]
+    cov_y = np.stack([np.stack([cxx, cxy], -1), np.stack([cxy, cyy], -1)], -2)
+    cov = T @ cov_y @ T.T
+    sxx, syy, sxy = cov[..., 0, 0], cov[..., 1, 1], cov[..., 0, 1]
+    th = wrap_axis(0.5 * np.arctan2(2 * sxy, sxx - syy))
+    c, s = np.cos(th), np.sin(th)
+    s1 = c * c * sxx + 2 * c * s * sxy + s * s * syy
+    s2 = s * s * sxx - 2 * c * s * sxy + c * c * syy
+    mu = gamma[..., 0:2] @ T.T + centre
+    return np.stack([mu[..., 0], mu[..., 1], th, s2, s1], axis=-1)
