@@ -10,11 +10,11 @@ import threading
 from collections.abc import Callable
 
 import zenoh
+
 from swarmshape.bridge.ardurover import read_key_file
 from swarmshape.bridge.geodesy import Datum
 from swarmshape.bridge.mavlink_bridge import Bridge, BridgeConfig, BridgeError
 from swarmshape.bridge.rover_emulator import RoverConfig, RoverEmulator
-
 from swarmshape.cli import UsageError
 from swarmshape.transport import ZenohOptions, options_from_env
 

@@ -48,9 +48,9 @@ from typing import Any
 
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
 from swarmshape.bridge import ardurover as ar
 from swarmshape.bridge.geodesy import Datum, wrap_pi, yaw_ned_to_heading_enu
-
 from swarmshape.protocol import DropCounter, Keys, ProtocolError, decode, encode
 from swarmshape.transport import ZenohOptions
 

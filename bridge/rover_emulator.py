@@ -32,6 +32,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
 from swarmshape.bridge import ardurover as ar
 from swarmshape.bridge.geodesy import (
     Datum,

@@ -37,8 +37,8 @@ from typing import Any, NamedTuple
 
 import zenoh
 from mcap.writer import Writer
-from swarmshape.deploy.mcap_log import FLUSH_EVERY_S, new_writer
 
+from swarmshape.deploy.mcap_log import FLUSH_EVERY_S, new_writer
 from swarmshape.protocol import N_CHANNELS, SCHEMA_VERSION, SCHEMAS, DropCounter, Keys, ProtocolError, decode
 from swarmshape.transport import ZenohOptions, options_from_env
 

@@ -1,8 +1,8 @@
 """The agent's controller as a pure step (agent/robot.py), without processes."""
 
 import numpy as np
-from swarmshape.agent.robot import RobotController
 
+from swarmshape.agent.robot import RobotController
 from swarmshape.scenario import dump_toml, load
 
 

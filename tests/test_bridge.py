@@ -24,12 +24,12 @@ from typing import Any
 import msgpack
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+from swarmshape import protocol
 from swarmshape.bridge import ardurover as ar
 from swarmshape.bridge.geodesy import Datum
 from swarmshape.bridge.mavlink_bridge import Bridge, BridgeConfig, BridgeError
 from swarmshape.bridge.rover_emulator import RoverConfig, RoverEmulator
-
-from swarmshape import protocol
 from swarmshape.cli import main as swarm_main
 from swarmshape.protocol import Keys, decode, encode
 from swarmshape.transport import ZenohOptions, client_options, router_options

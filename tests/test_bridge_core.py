@@ -7,6 +7,7 @@ import math
 from pathlib import Path
 
 import pytest
+
 from swarmshape.bridge import ardurover as ar
 from swarmshape.bridge.geodesy import (
     Datum,

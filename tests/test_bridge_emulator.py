@@ -12,6 +12,7 @@ from typing import Any
 
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
 from swarmshape.bridge import ardurover as ar
 from swarmshape.bridge.rover_emulator import RoverConfig, RoverEmulator, parse_endpoint
 

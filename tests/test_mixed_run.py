@@ -11,12 +11,12 @@ import math
 
 import numpy as np
 import pytest
+
 from swarmshape.bridge.geodesy import Datum
 from swarmshape.bridge.rover_emulator import RoverConfig, RoverEmulator
 from swarmshape.deploy.log_series import series_from_log
 from swarmshape.deploy.mcap_log import load_log
 from swarmshape.deploy.run import free_port, run_deployment
-
 from swarmshape.protocol import Keys
 from swarmshape.scenario import SITL_HOME, dump_toml, load
 

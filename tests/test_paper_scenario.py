@@ -2,11 +2,11 @@
 
 import numpy as np
 import pytest
-from swarmshape.world.sim import SimOptions, simulate
 
 from swarmshape.core.shape import S1, S2, shape_error
 from swarmshape.metrics import summarize
 from swarmshape.scenario import paper
+from swarmshape.world.sim import SimOptions, simulate
 
 
 @pytest.fixture(scope="module")

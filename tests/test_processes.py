@@ -11,15 +11,15 @@ import time
 import msgpack
 import numpy as np
 import pytest
+
+from swarmshape import protocol
 from swarmshape.agent.process import Agent
+from swarmshape.clock import SimClock
+from swarmshape.core.shape import abstract_shape, shape_error
 from swarmshape.deploy.log_series import series_from_log
 from swarmshape.deploy.mcap_log import load_log
 from swarmshape.deploy.mission import publish_mission
 from swarmshape.deploy.run import free_port, run_deployment
-
-from swarmshape import protocol
-from swarmshape.clock import SimClock
-from swarmshape.core.shape import abstract_shape, shape_error
 from swarmshape.metrics import invariant_per_tick
 from swarmshape.protocol import Keys
 from swarmshape.scenario import dump_toml, load

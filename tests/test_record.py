@@ -22,9 +22,9 @@ import msgpack
 import pytest
 import zenoh
 from mcap.reader import make_reader
+
 from swarmshape.deploy.mcap_log import load_log, new_writer, read_messages, recover
 from swarmshape.deploy.record import json_schema
-
 from swarmshape.protocol import SCHEMA_VERSION, SCHEMAS, Keys, encode, validate
 from swarmshape.transport import client_options, router_options
 
@@ -142,7 +142,7 @@ def valid_messages(keys: Keys, n: int) -> list[tuple[str, str, dict[str, Any]]]:
                                         "stop": False}),
                 (keys.consensus(rid), "consensus", {**common, "id": rid, "k": seq, "gamma": floats6,
                                                     "degree": 1, "edges": {rid + 1: floats6},
-                                                    "peers": {3 - rid: seq - 1}, "settled": seq > 5}),
+                                                    "peers": {3 - rid: seq - 1}, "started": seq > 5}),
                 (keys.telemetry(rid), "telemetry", {
                     **common, "id": rid, "k": seq, "estimate": [1.0, 2.0, 3.0, 4.0, 5.0], "gamma": floats6,
                     "z": floats6, "q": [0.0, 1.0], "q_ref": [0.5, 1.5], "speed": 0.4, "steer_rate": 0.0,
@@ -154,8 +154,8 @@ def valid_messages(keys: Keys, n: int) -> list[tuple[str, str, dict[str, Any]]]:
             ]
         out += [
             (keys.clock, "clock", {**common, "speed": 2.0}),
-            (keys.radio, "radio", {**common, "loss": 0.1, "delay_s": 0.0, "disabled": [2], "cut": [[1, 2]],
-                                   "link_loss": [[1, 2, 0.5]]}),
+            (keys.radio, "radio", {**common, "loss": 0.1, "delay_s": 0.0, "jitter_s": 0.0, "burst_length": 1.0,
+                                   "disabled": [2], "cut": [[1, 2]], "link_loss": [[1, 2, 0.5]]}),
             (keys.events, "event", {**common, "kind": "disable", "detail": {"robot": 2}}),
             (keys.mission, "mission", {**common, "trajectory": {"type": "circle", "radius": 5.0}}),
         ]

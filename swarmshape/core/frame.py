@@ -103,20 +103,22 @@ class FormationFrame:
         the start of each step."""
         dt, n = self.dt, upto - have
         t = (have + np.arange(2 * n + 1) / 2) * dt
-        zeta, zeta_dot = np.empty((2 * n + 1, 5)), np.empty((2 * n + 1, 5))
+        # per step: zeta at its start, midpoint and end, from the trajectory in force at its start
+        zeta, zeta_dot = np.empty((n, 3, 5)), np.empty((n, 3, 5))
         first = 0
-        while first < n:  # one vectorised evaluation per run of ticks under one trajectory
+        while first < n:  # one vectorised evaluation per run of steps under one trajectory
             traj = trajectory_at(t[2 * first])
             last = first + 1
             while last < n and trajectory_at(t[2 * last]) is traj:
                 last += 1
-            zeta[2 * first:2 * last + 1], zeta_dot[2 * first:2 * last + 1] = traj.evaluate(t[2 * first:2 * last + 1])
+            z, zd = traj.evaluate(t[2 * first:2 * last + 1])
+            steps = 2 * np.arange(last - first)[:, None] + np.arange(3)
+            zeta[first:last], zeta_dot[first:last] = z[steps], zd[steps]
             first = last
         T_out, a_out = np.empty((n, 2, 2)), np.empty((n, 5))
         T, a = self.matrices[-1], self._nominal[-1]
         for m in range(n):
-            z0, zh, z1 = zeta[2 * m], zeta[2 * m + 1], zeta[2 * m + 2]
-            d0, dh, d1 = zeta_dot[2 * m], zeta_dot[2 * m + 1], zeta_dot[2 * m + 2]
+            (z0, zh, z1), (d0, dh, d1) = zeta[m], zeta_dot[m]
             ka1, kt1 = self._rates(z0, d0, a, T)
             ka2, kt2 = self._rates(zh, dh, a + 0.5 * dt * ka1, T + 0.5 * dt * kt1)
             ka3, kt3 = self._rates(zh, dh, a + 0.5 * dt * ka2, T + 0.5 * dt * kt2)

@@ -1,0 +1,109 @@
+"""The formation frame (core.frame): a swarm that tracks its shape stands still in it, the shape maps back exactly,
+and an agent integrating it tick by tick computes the simulator's matrices."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from swarmshape.core.control import reference_velocity
+from swarmshape.core.frame import FormationFrame, flow_matrix, frame_transforms, shape_from_frame, to_frame
+from swarmshape.core.shape import abstract_shape, rotation, shape_error
+from swarmshape.trajectory import Circle, Line, WindingRoad
+
+
+def points_of_shape(a: np.ndarray, n: int, seed: int) -> np.ndarray:
+    """``n`` random points whose abstract shape is exactly ``a``."""
+    p = np.random.default_rng(seed).normal(size=(n, 2))
+    p -= p.mean(axis=0)
+    p = p @ np.linalg.inv(np.linalg.cholesky(np.cov(p.T, bias=True))).T  # zero mean, identity covariance
+    return (p * np.sqrt([a[4], a[3]])) @ rotation(a[2]).T + a[:2]
+
+
+def exact_averages(y: np.ndarray) -> np.ndarray:
+    """What a converged estimator holds: the six channel averages of points ``y`` about their own centre."""
+    d = y - y.mean(axis=0)
+    th = 0.5 * np.arctan2(np.mean(2 * d[:, 0] * d[:, 1]), np.mean(d[:, 0] ** 2 - d[:, 1] ** 2))
+    px = np.cos(th) * d[:, 0] + np.sin(th) * d[:, 1]
+    py = -np.sin(th) * d[:, 0] + np.cos(th) * d[:, 1]
+    return np.array([*y.mean(axis=0), np.mean(2 * d[:, 0] * d[:, 1]), np.mean(d[:, 0] ** 2 - d[:, 1] ** 2),
+                     np.mean(px**2), np.mean(py**2)])
+
+
+@pytest.mark.parametrize("traj", [WindingRoad(), Circle(), Line(heading=0.7)], ids=lambda t: t.kind)
+def test_a_swarm_that_tracks_its_shape_stands_still_in_the_formation_frame(traj):
+    """Robots driven by the minimum-norm law with an exact estimate: in the frame their points do not move (the
+    frame's flow is that law's flow), although in the world they turn, travel and change spread."""
+    dt, n = 0.02, 9
+    zeta0, _ = traj.evaluate(0.0)
+    q = points_of_shape(zeta0, n, seed=3)
+    frame = FormationFrame(dt, zeta0, kbar=np.zeros(5))  # exact shape from the start: the nominal is zeta itself
+
+    def velocity(t, q):
+        zeta, zeta_dot = traj.evaluate(t)
+        return reference_velocity(q, np.broadcast_to(zeta, (n, 5)), np.broadcast_to(zeta_dot, (n, 5)), 0.05)
+
+    y0 = to_frame(q, frame.matrix(0, lambda t: traj), zeta0[:2])
+    offsets0, moved_in_world = q - zeta0[:2], 0.0
+    for k in range(1500):  # 30 s, RK4
+        t = k * dt
+        k1 = velocity(t, q)
+        k2 = velocity(t + dt / 2, q + dt / 2 * k1)
+        k3 = velocity(t + dt / 2, q + dt / 2 * k2)
+        k4 = velocity(t + dt, q + dt * k3)
+        q = q + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        zeta, _ = traj.evaluate((k + 1) * dt)
+        y = to_frame(q, frame.matrix(k + 1, lambda t: traj), zeta[:2])
+        assert np.abs(y - y0).max() < 1e-8
+        moved_in_world = max(moved_in_world, np.abs(q - zeta[:2] - offsets0).max())
+        # and the estimate read back from the frame is the true shape
+        a = shape_from_frame(exact_averages(y), frame.matrix(k + 1, lambda t: traj), zeta[:2])
+        assert np.abs(shape_error(a, abstract_shape(q))).max() < 1e-8
+    if traj.kind != "line":
+        assert moved_in_world > 0.5  # the test is not vacuous: relative to the centre the robots moved
+
+
+def test_shape_reads_back_exactly_through_any_frame():
+    rng = np.random.default_rng(1)
+    for _ in range(50):
+        q = rng.normal(scale=3.0, size=(7, 2)) + rng.normal(scale=20, size=2)
+        T = np.eye(2) + rng.normal(scale=0.4, size=(2, 2))
+        centre = rng.normal(scale=10, size=2)
+        a = shape_from_frame(exact_averages(to_frame(q, T, centre)), T, centre)
+        assert np.abs(shape_error(a, abstract_shape(q))).max() < 1e-9
+
+
+def test_the_flow_is_a_pure_strain_and_unchanged_by_a_half_turn():
+    """``B`` is symmetric (the minimum-norm law never turns the points rigidly) and the same for theta and
+    theta + pi, so the orientation's wrap never shows in the frame."""
+    rng = np.random.default_rng(2)
+    zeta = np.column_stack([rng.normal(size=(20, 2)), rng.uniform(-1.5, 1.5, 20), rng.uniform(1, 20, (20, 2))])
+    rate = rng.normal(size=(20, 5))
+    b = flow_matrix(zeta, rate)
+    assert np.allclose(b, np.swapaxes(b, -1, -2))
+    turned = zeta.copy()
+    turned[:, 2] += np.pi
+    assert np.allclose(flow_matrix(turned, rate), b)
+
+
+def test_an_agent_integrating_tick_by_tick_gets_the_simulators_matrices():
+    traj, dt = WindingRoad(), 0.02
+    a0 = np.array([1.0, 2.0, 0.0, 2.7, 2.7])
+    kbar = np.array([2.5, 2.5, 3.0, 0.06, 0.08])
+    at_once = frame_transforms(traj, dt, 700, a0, kbar)
+    frame = FormationFrame(dt, a0, kbar)
+    for k in (0, 1, 2, 5, 300, 299, 700, 650):  # forward, a jump (a late loop), and ticks already computed
+        assert np.abs(frame.matrix(k, lambda t: traj) - at_once[k]).max() < 1e-12
+
+
+def test_a_new_mission_takes_over_the_frame_from_its_start():
+    dt, a0, kbar = 0.02, np.array([0.0, 0.0, 0.0, 4.0, 9.0]), np.array([2.5, 2.5, 3.0, 0.06, 0.08])
+    road, circle = WindingRoad(), Circle(start=4.0)
+    frame = FormationFrame(dt, a0, kbar)
+    frame.matrix(100, lambda t: road)  # an agent at t = 2 s has integrated ahead under the road
+    frame.forget_after(100)
+    plan = lambda t: circle if t >= circle.start else road  # noqa: E731
+    T = frame.matrix(400, plan)
+    only_road = FormationFrame(dt, a0, kbar)
+    assert np.abs(frame.matrix(200, plan) - only_road.matrix(200, lambda t: road)).max() < 1e-12
+    assert np.abs(T - only_road.matrix(400, lambda t: road)).max() > 1e-3

@@ -1,0 +1,69 @@
+"""The simulated radio's jitter and bursty loss (swarmshape.radio), as the agents and the simulator draw them."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from swarmshape.radio import LinkChannels, RadioModel, RadioReceiver
+
+
+def test_jitter_is_uniform_around_the_delay_and_never_negative():
+    ch = LinkChannels(0, np.random.default_rng(1))
+    d = ch.delays(0.1, 0.02, 200_000)
+    assert d.min() >= 0.08 and d.max() <= 0.12
+    # uniform on [0.08, 0.12]: mean 0.1, standard deviation 0.04 / sqrt(12); 200k draws give ~3e-5 of noise
+    assert abs(d.mean() - 0.1) < 2e-4
+    assert abs(d.std() - 0.04 / np.sqrt(12)) < 2e-4
+    assert np.all(np.histogram(d, bins=8, range=(0.08, 0.12))[0] > 0.9 * 200_000 / 8)
+    assert ch.delays(0.01, 0.05, 10_000).min() == 0.0  # clipped at zero, not negative
+
+
+def test_a_receiver_with_jitter_reorders_messages():
+    rx = RadioReceiver(me=1, seed=3)
+    rx.set_model(RadioModel(delay_s=0.05, jitter_s=0.04))
+    for k in range(200):
+        rx.offer(2, now=k * 0.02, item=k)
+    got = rx.due(100.0)
+    assert sorted(got) == list(range(200))  # nothing lost
+    assert sum(b < a for a, b in zip(got, got[1:], strict=False)) > 20  # but many overtook an earlier one
+
+
+def burst_lengths(lost: np.ndarray) -> np.ndarray:
+    edges = np.diff(np.concatenate([[0], lost.astype(int), [0]]))
+    return np.flatnonzero(edges == -1) - np.flatnonzero(edges == 1)
+
+
+@pytest.mark.parametrize("loss, mean_length", [(0.2, 1.0), (0.2, 5.0), (0.3, 10.0), (0.05, 3.0)])
+def test_bursts_have_the_model_stationary_loss_and_mean_length(loss, mean_length):
+    """Gilbert-Elliott with a lossless good and a lossy bad state: the fraction lost is ``loss``; bursts are
+    geometric with mean ``mean_length`` (for independent loss, 1 / (1 - loss))."""
+    n_links, n_msgs = 50, 4000
+    ch = LinkChannels(n_links, np.random.default_rng(7))
+    lost = np.array([ch.lost(np.full(n_links, loss), mean_length) for _ in range(n_msgs)])  # (messages, links)
+    assert abs(lost.mean() - loss) < 0.01  # 200k draws, correlated in runs of ~10: a few 1e-3 of noise
+    lengths = np.concatenate([burst_lengths(lost[:, j]) for j in range(n_links)])
+    expected = mean_length if mean_length > 1 else 1.0 / (1.0 - loss)
+    assert abs(lengths.mean() - expected) < 0.05 * expected
+
+
+def test_a_receiver_loses_in_bursts_per_sender():
+    rx = RadioReceiver(me=1, seed=5)
+    rx.set_model(RadioModel(loss=0.25, burst_length=8.0))
+    kept = {2: [], 3: []}
+    for k in range(20_000):
+        for src in (2, 3):
+            rx.offer(src, now=0.0, item=(src, k))
+    for src, k in rx.due(0.0):
+        kept[src].append(k)
+    for src in (2, 3):
+        lost = np.ones(20_000, dtype=bool)
+        lost[kept[src]] = False
+        assert abs(lost.mean() - 0.25) < 0.03
+        assert abs(burst_lengths(lost).mean() - 8.0) < 1.2
+
+
+def test_the_radio_model_travels_whole_in_its_message():
+    m = RadioModel(loss=0.1, delay_s=0.05, jitter_s=0.01, burst_length=4.0, disabled=frozenset({3}),
+                   cut=frozenset({(1, 2)}), link_loss={(2, 5): 0.5})
+    assert RadioModel.from_message(m.to_message()) == m
