@@ -28,6 +28,7 @@ SUBCOMMANDS = {
     "rover-emulator": "swarmshape.bridge.cli",
     "plot": "swarmshape.deploy.plot",
     "bench": "swarmshape.world.bench",
+    "sweep": "swarmshape.world.sweep",
 }
 
 

@@ -9,7 +9,7 @@ from swarmshape.cli import add_scenario_run_args
 from swarmshape.report import format_summary, write_outputs
 from swarmshape.scenario import load
 
-from .sim import MODES, SimOptions, simulate
+from .sim import MODES, SimOptions, SimResult, simulate
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -25,6 +25,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+def summary_extra(mode: str, res: SimResult) -> dict:
+    """What a simulated run adds to its summary.json (shared with ``swarm sweep``)."""
+    return {"mode": mode, "estimator": res.estimator_note, "saturated_ticks": res.saturated_ticks}
+
+
 def run(args: argparse.Namespace) -> int:
     sc = load(args.scenario, args.duration, args.loss)
     if args.rate is not None and not 0 < args.rate <= 100000:
@@ -37,8 +42,7 @@ def run(args: argparse.Namespace) -> int:
     res = simulate(sc, SimOptions(mode=args.mode, rate_hz=args.rate, seed=args.seed), progress=progress)
     summary = write_outputs(res.series, sc, args.out, rate_hz=res.rate_hz, wall_s=res.wall_s,
                             figures=not args.no_figures, title=f"{sc.name} ({args.mode}, {res.rate_hz:g} Hz)",
-                            extra={"mode": args.mode, "estimator": res.estimator_note,
-                                   "saturated_ticks": res.saturated_ticks})
+                            extra=summary_extra(args.mode, res))
     if not args.quiet:
         print(f"sim: {res.estimator_note}", file=sys.stderr)
         print(format_summary(summary))
