@@ -15,6 +15,7 @@ case), ``DIR/cases/<n>/`` (summary.json and the case's scenario.toml, runnable w
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
 import csv
 import itertools
@@ -173,7 +174,18 @@ def build_cases(base: dict, axes: list[Axis], seeds: int, mode: str) -> list[Cas
             raise ScenarioError(f"{what}: {exc}") from None
 
     first = [(a, 0) for a in axes]
-    check(first, "the case " + ", ".join(f"{a.key}={a.texts[0]}" for a in axes) if axes else "the scenario")
+    try:
+        from_dict(_with(base, first))
+    except ScenarioError as exc:
+        # name the one --set without which the first case would be valid, if there is one
+        for i, axis in enumerate(axes):
+            try:
+                from_dict(_with(base, first[:i] + first[i + 1:]))
+            except ScenarioError:
+                continue
+            raise ScenarioError(f"--set {axis.key}={axis.texts[0]}: {exc}") from None
+        raise ScenarioError(("the case " + ", ".join(f"{a.key}={a.texts[0]}" for a in axes) if axes
+                             else "the scenario") + f": {exc}") from None
     # each value with the others at their first, so that a bad value is reported with its own key
     for i, axis in enumerate(axes):
         for k, text in enumerate(axis.texts[1:], start=1):
@@ -222,6 +234,7 @@ def divergence(flat: dict[str, Any]) -> list[str]:
 def run_case(conn: Connection, table: dict, mode: str, seed: int | None, out: Path) -> None:
     """Worker process: simulate one case, write its folder, send ``("ok", summary)`` or ``("error", text)``."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle: it terminates us
+    result: tuple[str, Any]
     try:
         sc = from_dict(table, source=str(out / "scenario.toml"))
         out.mkdir(parents=True, exist_ok=True)
@@ -231,14 +244,22 @@ def run_case(conn: Connection, table: dict, mode: str, seed: int | None, out: Pa
                             wall_s=res.wall_s, metric_start_s=sc.metric_start_s,
                             extra={**summary_extra(mode, res), "seed": seed})
         write_summary(summary, out / "summary.json")
-        conn.send(("ok", summary))
+        result = ("ok", summary)
     except Exception as exc:  # noqa: BLE001 - any failure of a case is that case's error row
-        conn.send(("error", f"{type(exc).__name__}: {exc}"))
-    finally:
-        conn.close()
+        result = ("error", f"{type(exc).__name__}: {exc}")
+    with contextlib.suppress(BrokenPipeError):  # the sweep has gone: nobody to tell
+        conn.send(result)
+    conn.close()
 
 
 # ----------------------------------------------------------------------------- the pool
+STOP_SIGNALS = {signal.SIGINT, signal.SIGTERM}
+
+
+def _stop(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt  # SIGTERM stops a sweep as Ctrl-C does
+
+
 @dataclass
 class Running:
     case: Case
@@ -252,7 +273,7 @@ class Progress:
     total: int
     quiet: bool
     t0: float = field(default_factory=time.monotonic)
-    last: float = 0.0
+    last: float = field(default_factory=time.monotonic)
 
     def show(self, done: int, running: int, force: bool = False) -> None:
         now = time.monotonic()
@@ -270,19 +291,30 @@ def run_cases(cases: list[Case], mode: str, out: Path, jobs: int, quiet: bool = 
     (``exc.rows``) before it propagates.
     """
     ctx = mp.get_context("forkserver")
-    ctx.set_forkserver_preload(["swarmshape.world.sweep"])
+    # the heavy imports, once; not this module, whose import of swarmshape.cli would make runpy warn in every
+    # case under `python -m swarmshape.cli` (multiprocessing re-runs the main module in each child)
+    ctx.set_forkserver_preload(["swarmshape.world.sim", "swarmshape.scenario", "swarmshape.metrics"])
     todo, running, rows = list(cases), [], {}
     progress = Progress(len(cases), quiet)
+    changed = False
     try:
         while todo or running:
             while todo and len(running) < jobs:
-                case = todo.pop(0)
-                recv, send = ctx.Pipe(duplex=False)
-                proc = ctx.Process(target=run_case, args=(send, case.table, mode, case.seed, out / "cases" /
-                                                          str(case.n)), name=f"sweep-case-{case.n}", daemon=True)
-                proc.start()
-                send.close()
-                running.append(Running(case, proc, recv))
+                # Ctrl-C waits until the new process is in `running`, so that it is terminated with the others
+                signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
+                try:
+                    case = todo.pop(0)
+                    recv, send = ctx.Pipe(duplex=False)
+                    proc = ctx.Process(target=run_case, args=(send, case.table, mode, case.seed,
+                                                              out / "cases" / str(case.n)),
+                                       name=f"sweep-case-{case.n}", daemon=True)
+                    proc.start()
+                    send.close()
+                    running.append(Running(case, proc, recv))
+                finally:
+                    signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)
+            progress.show(len(rows), len(running), force=changed)
+            changed = False
             wait([r.conn for r in running] + [r.proc.sentinel for r in running], timeout=1.0)
             for r in list(running):
                 alive = r.proc.is_alive()  # before the poll: a case that sends and exits in between is not lost
@@ -299,8 +331,8 @@ def run_cases(cases: list[Case], mode: str, out: Path, jobs: int, quiet: bool = 
                 r.conn.close()
                 running.remove(r)
                 rows[r.case.n] = make_row(r.case, *r.result)
-                progress.show(len(rows), len(running), force=True)
-            progress.show(len(rows), len(running))
+                changed = True
+        progress.show(len(rows), 0, force=True)
     except KeyboardInterrupt as exc:
         for r in running:
             r.proc.terminate()
@@ -406,10 +438,14 @@ def plot_sweep(rows: list[dict[str, Any]], axes: list[Axis], out: Path, title: s
     for stem, label, cols in METRICS:
         x = dims[0]
         if len(dims) == 1:
-            fig, ax = plt.subplots(figsize=(7, 4.5))
+            fig, ax = plt.subplots(figsize=(7, 4.5), constrained_layout=True)
             cells = [_cell(groups.get((t,), []), cols) for t in x.texts]
             numeric = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in x.values)
             xs = list(x.values) if numeric else list(range(len(x.texts)))
+            if folded:  # every case behind a point, the line is their worst
+                for xv, t in zip(xs, x.texts, strict=True):
+                    ys = [_metric(r, cols) for r in groups.get((t,), []) if not r["error"]]
+                    ax.plot([xv] * len(ys), ys, ".", color="0.6", ms=5)
             ax.plot(xs, [c[0] for c in cells], "o-", color="tab:blue")
             bad = [(xv, c[0]) for xv, c in zip(xs, cells, strict=True) if c[1] and math.isfinite(c[0])]
             if bad:
@@ -510,6 +546,8 @@ def run(args: argparse.Namespace) -> int:
     cases = build_cases(base, axes, args.seeds, args.mode)
     keys = [a.key for a in axes]
     out: Path = args.out
+    if (out / "sweep.json").exists():
+        raise UsageError(f"{out} already holds a sweep (sweep.json); choose another --out or remove it")
     out.mkdir(parents=True, exist_ok=True)
     (out / "sweep.json").write_text(json.dumps({
         "scenario": args.scenario or "paper", "mode": args.mode, "duration": args.duration, "seeds": args.seeds,
@@ -520,6 +558,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"sweep: {len(cases)} cases ({' x '.join(str(len(a.values)) for a in axes)}"
               f"{f' x {args.seeds} seeds' if args.seeds > 1 else ''}), {min(args.jobs, len(cases))} at a time",
               file=sys.stderr, flush=True)
+    previous = signal.signal(signal.SIGTERM, _stop)
     try:
         rows = run_cases(cases, args.mode, out, min(args.jobs, len(cases)), args.quiet)
     except KeyboardInterrupt as exc:
@@ -528,6 +567,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"sweep: stopped after {len(rows)}/{len(cases)} cases; wrote those to {out}/sweep.csv",
               file=sys.stderr, flush=True)
         raise
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     write_csv(rows, keys, out / "sweep.csv")
     pngs = [] if args.no_figures else plot_sweep(rows, axes, out, title=f"{args.scenario or 'paper'} ({args.mode})")
     failed = sum(bool(r["error"]) for r in rows)
@@ -535,7 +576,7 @@ def run(args: argparse.Namespace) -> int:
     if not args.quiet:
         print(f"sweep: {len(rows)} cases, {diverged} diverged, {failed} failed; wrote {out}/sweep.csv"
               + (f", {len(pngs)} PNGs" if pngs else ""), file=sys.stderr)
-        for r in rows:
-            if r["error"]:
-                print(f"sweep: case {r['case']} failed: {r['error']}", file=sys.stderr)
+    for r in rows:
+        if r["error"]:
+            print(f"sweep: case {r['case']} failed: {r['error']}", file=sys.stderr)
     return 1 if failed else 0
