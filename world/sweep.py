@@ -358,7 +358,7 @@ def make_row(case: Case, status: str, payload: Any) -> dict[str, Any]:
     return row
 
 
-def write_csv(rows: list[dict[str, Any]], keys: list[str], path: Path) -> list[str]:
+def write_csv(rows: list[dict[str, Any]], keys: list[str], path: Path) -> None:
     """``sweep.csv``: case, the swept keys, seed, the summary's numbers, diverged, diverged_by, error."""
     head = ["case", *keys] + (["seed"] if any("seed" in r for r in rows) else [])
     tail = ["diverged", "diverged_by", "error"]
@@ -375,7 +375,6 @@ def write_csv(rows: list[dict[str, Any]], keys: list[str], path: Path) -> list[s
         w.writerow(cols)
         for r in rows:
             w.writerow([cell(r.get(c, "")) for c in cols])
-    return cols
 
 
 # ----------------------------------------------------------------------------- figures
