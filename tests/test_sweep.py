@@ -15,13 +15,13 @@ import tomllib
 from pathlib import Path
 
 import pytest
-from swarmshape.world.sim import SimOptions, simulate
-from swarmshape.world.sweep import divergence, flatten, parse_set, set_path, split_values
 
 from swarmshape.cli import UsageError
 from swarmshape.cli import main as swarm_main
 from swarmshape.metrics import summarize
 from swarmshape.scenario import ScenarioError, from_dict, load_table
+from swarmshape.world.sim import SimOptions, simulate
+from swarmshape.world.sweep import divergence, flatten, parse_set, set_path, split_values
 
 REPO = Path(__file__).resolve().parents[1]
 SHORT = ["--duration", "3", "--set", "metrics.window_start_s=1.5"]  # 3 s of the paper's scenario, 2 s warm-up
