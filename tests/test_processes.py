@@ -20,11 +20,12 @@ from swarmshape.deploy.log_series import series_from_log
 from swarmshape.deploy.mcap_log import load_log
 from swarmshape.deploy.mission import publish_mission
 from swarmshape.deploy.run import free_port, run_deployment
-from swarmshape.metrics import invariant_per_tick
+from swarmshape.metrics import invariant_per_tick, summarize
 from swarmshape.protocol import Keys
 from swarmshape.scenario import dump_toml, load
 from swarmshape.trajectory import from_dict as trajectory_from_dict
 from swarmshape.transport import ZenohOptions
+from swarmshape.world.sim import SimOptions, simulate
 
 pytestmark = pytest.mark.slow
 
@@ -240,14 +241,16 @@ def test_agent_subscribes_only_to_its_neighbours(tmp_path):
 # ----------------------------------------------------------------------------- loss and speed
 @pytest.fixture(scope="module")
 def lossy_runs(tmp_path_factory):
-    """The same six-robot scenario: at 20 % loss, and lossless at speed 1 and at speed 2."""
+    """The same six-robot scenario: at 20 % loss, lossless at speed 1 and at speed 2, and with 100 ms of radio
+    delay."""
     tmp = tmp_path_factory.mktemp("lossy")
     out = {}
-    for label, loss, speed in (("lossy", 0.2, 1.0), ("clean", 0.0, 1.0), ("fast", 0.0, 2.0)):
-        sc, path = small_scenario(tmp, label, duration_s=20.0, window_start_s=8.0, radio={"loss": loss, "seed": 3})
+    for label, radio, speed in (("lossy", {"loss": 0.2}, 1.0), ("clean", {}, 1.0), ("fast", {}, 2.0),
+                                ("delayed", {"delay_s": 0.1}, 1.0)):
+        sc, path = small_scenario(tmp, label, duration_s=20.0, window_start_s=8.0, radio={**radio, "seed": 3})
         summary = run_deployment(sc, path, tmp / label, speed=speed, figures=False, quiet=True)
         series, _ = series_from_log(tmp / label / "swarm.mcap", sc)
-        out[label] = {"summary": summary, "series": series}
+        out[label] = {"summary": summary, "series": series, "scenario": sc}
     return out
 
 
@@ -279,6 +282,21 @@ def test_speed_up_finishes_proportionally_faster_with_the_same_outcome(lossy_run
         # moment. Measured centre RMS at speed 2: 2.8-17 mm in five runs, 51 mm once; at speed 1 <= 0.8 mm. So
         # the bound is the lossy loopback run's 0.15 m for the fast run, and 0.05 m for the one at speed 1.
         assert slow["summary"]["tracking_rms"][k] < 0.05 and fast["summary"]["tracking_rms"][k] < 0.15
+
+
+def test_real_processes_under_radio_delay_track_as_the_in_process_simulator(lossy_runs):
+    """100 ms of one-way delay on every link, as each receiver's radio model applies it: the processes track
+    within twice what ``swarm sim --mode rate`` gives for the same scenario (plus 2 mm, the lossless process run's
+    own error on this machine: measured <= 0.8 mm)."""
+    run = lossy_runs["delayed"]
+    sim = simulate(run["scenario"], SimOptions(mode="rate"))
+    expected = summarize(sim.series, scenario="delayed", duration_s=20.0, rate_hz=sim.rate_hz, wall_s=sim.wall_s,
+                         metric_start_s=8.0)
+    assert not run["summary"]["never_moved"]
+    for k in ("mu_x", "mu_y", "theta"):
+        got, want = run["summary"]["tracking_rms"][k], expected["tracking_rms"][k]
+        print(f"MEASURED delayed processes {k}: {got:.4g} against sim {want:.4g}")
+        assert got < 2.0 * want + 0.002, (k, got, want)
 
 
 def test_agent_on_the_wall_clock_ticks_at_its_rate_without_drift(tmp_path):
