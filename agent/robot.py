@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from swarmshape.core.control import may_start, motion_mode, robot_command
+from swarmshape.core.control import NOT_STARTED, may_start, motion_mode, robot_command, swarm_start
 from swarmshape.core.edges import RobotEstimator
 from swarmshape.core.frame import FormationFrame, shape_from_frame, to_frame
 from swarmshape.core.shape import abstract_shape
@@ -73,15 +73,17 @@ class RobotController:
         self.timeout_ticks = max(1, int(round(sc.network.neighbour_timeout_s * sc.rate_hz)))
         self.estimator = RobotEstimator(rid, self.neighbours, sc.estimator, self.dt, self.timeout_ticks)
         self.mission = MissionPlan(sc.trajectory)
-        self.frame = FormationFrame(self.dt, initial_shape(sc), sc.kbar) if sc.estimator.frame == "formation" else None
+        self.in_frame = sc.estimator.frame == "formation"
+        self.frame: FormationFrame | None = None  # anchored at the swarm's start tick, once there is one
+        self._a0 = initial_shape(sc)
         self.kbar = np.array(sc.kbar)
         self.q_ref: np.ndarray | None = None
         self._v_ref = np.zeros(2)  # the reference's velocity at the last tick (zero while standing)
         self._last_k: int | None = None
         self.last_x: np.ndarray | None = None
-        self.started = False
+        self.start_k = NOT_STARTED  # the tick the swarm started, as far as this robot knows
         self.edge_ticks = 0  # ticks with a live edge, without a break
-        self._neighbour_started: dict[int, bool] = {}  # what each neighbour's latest message said
+        self._neighbour_start: dict[int, int] = {}  # what each neighbour's latest message said
         self.single = len(sc.ids) == 1
 
     def receive(self, m: dict[str, Any]) -> bool:
@@ -89,7 +91,7 @@ class RobotController:
         neighbour's)."""
         taken = self.estimator.receive(m["id"], m["k"], m["gamma"], m["degree"], m["edges"], m["peers"])
         if taken:
-            self._neighbour_started[m["id"]] = m["started"]
+            self._neighbour_start[m["id"]] = NOT_STARTED if m.get("start_k") is None else m["start_k"]
         return taken
 
     def add_mission(self, traj: Trajectory) -> None:
@@ -110,8 +112,9 @@ class RobotController:
             return TickOutput(self.stop_command("no vehicle state"), None, None, "waiting_state")
         xv = self.last_x
         q = output(xv, self.sc.vehicle)
-        if self.frame is not None:
-            T, centre = self.frame.matrix(k, self.mission.trajectory_at), zeta[:2]
+        if self.in_frame:
+            T = np.eye(2) if self.frame is None else self.frame.matrix(k, self.mission.trajectory_at)
+            centre = zeta[:2]
         else:
             T, centre = np.eye(2), np.zeros(2)
         out = self.estimator.step(k, to_frame(q, T, centre))
@@ -119,12 +122,18 @@ class RobotController:
         has_edges = out.degree > 0 or self.single
         elapsed = 1 if self._last_k is None else k - self._last_k
         self.edge_ticks = self.edge_ticks + elapsed if has_edges else 0
-        if not self.started:
-            settled = self.single or out.disagreement <= self.sc.estimator.settle_tol
-            heard = any(self._neighbour_started.get(j, False) for j in self.estimator.edge_states())
-            self.started = bool(may_start(t, settled, heard, self.edge_ticks, self.timeout_ticks))
-        out.message["started"] = self.started
-        mode = str(motion_mode(t, fresh, vehicle_ok, self.started, has_edges))
+        settled = self.single or out.disagreement <= self.sc.estimator.settle_tol
+        heard = min((self._neighbour_start.get(j, NOT_STARTED) for j in self.estimator.edge_states()),
+                    default=NOT_STARTED)
+        starts = bool(may_start(t, settled, heard < NOT_STARTED, self.edge_ticks, self.timeout_ticks))
+        start_k = int(swarm_start(self.start_k, starts, heard, k))
+        if start_k != self.start_k:
+            self.start_k = start_k
+            if self.in_frame:
+                self.frame = FormationFrame(self.dt, self._a0, self.sc.kbar, origin=start_k)
+        started = self.start_k < NOT_STARTED
+        out.message["start_k"] = self.start_k if started else None
+        mode = str(motion_mode(t, fresh, vehicle_ok, started, has_edges))
         moving = mode == "tracking"
         if self.q_ref is None:
             self.q_ref = q

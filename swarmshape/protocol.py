@@ -18,7 +18,7 @@ from typing import Any
 
 import msgpack
 
-SCHEMA_VERSION = 3  # 3: consensus.started (replaces settled), radio.jitter_s and radio.burst_length
+SCHEMA_VERSION = 3  # 3: consensus.start_k (replaces settled), radio.jitter_s and radio.burst_length
 MAX_PAYLOAD_BYTES = 64 * 1024
 N_CHANNELS = 6  # consensus channels: mu_x, mu_y, 2 dx dy, dx^2 - dy^2, p_x^2, p_y^2
 
@@ -118,9 +118,9 @@ SCHEMAS: dict[str, dict[str, Any]] = {
     # agent -> neighbours: tick index k, estimates gamma (6 channels), degree (active edges), the edge
     # states this robot owns (to neighbours with a larger id), the neighbours it hears, each with the tick k
     # of its message this tick used (the two-way link check, and the echo an owner measures its link's
-    # delay by), and whether it has started moving (a neighbour of a robot that started may start too).
+    # delay by), and the tick the swarm started moving as far as the sender knows (None: not started).
     "consensus": {**_COMMON, "id": "int", "k": "int", "gamma": ("floats", N_CHANNELS), "degree": "int",
-                  "edges": "edges", "peers": "ticks", "started": "bool"},
+                  "edges": "edges", "peers": "ticks", "start_k": "int?"},
     # agent -> recorder: what the agent believes and does, and its loop statistics.
     "telemetry": {**_COMMON, "id": "int", "k": "int", "estimate": ("floats", 5), "gamma": ("floats", N_CHANNELS),
                   "z": ("floats", N_CHANNELS), "q": ("floats", 2), "q_ref": ("floats", 2),

@@ -142,7 +142,7 @@ def valid_messages(keys: Keys, n: int) -> list[tuple[str, str, dict[str, Any]]]:
                                         "stop": False}),
                 (keys.consensus(rid), "consensus", {**common, "id": rid, "k": seq, "gamma": floats6,
                                                     "degree": 1, "edges": {rid + 1: floats6},
-                                                    "peers": {3 - rid: seq - 1}, "started": seq > 5}),
+                                                    "peers": {3 - rid: seq - 1}, "start_k": 3}),
                 (keys.telemetry(rid), "telemetry", {
                     **common, "id": rid, "k": seq, "estimate": [1.0, 2.0, 3.0, 4.0, 5.0], "gamma": floats6,
                     "z": floats6, "q": [0.0, 1.0], "q_ref": [0.5, 1.5], "speed": 0.4, "steer_rate": 0.0,

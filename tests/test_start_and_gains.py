@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from swarmshape.core.consensus import EstimatorParams, delay_safe_beta, step_slope
+from swarmshape.core.consensus import EstimatorParams, closed_loop_margin, delay_safe_beta, step_slope
 from swarmshape.core.control import may_start
 from swarmshape.scenario import from_dict, load_table
 from swarmshape.world.sim import SimOptions, simulate
@@ -73,9 +73,10 @@ def companion(W: np.ndarray, d: int) -> np.ndarray:
 @pytest.mark.parametrize("d", [1, 2, 3, 5, 8, 12])
 def test_the_delay_bound_is_the_exact_stability_limit_of_a_delayed_step(d):
     """A mode of gain ``lam`` stepped on values ``d`` ticks old is stable exactly below ``2 sin(pi / (2 (2d+1)))``;
-    ``delay_safe_beta`` is half of it, and the Metropolis weights keep every mode below ``2 beta``."""
+    ``delay_safe_beta`` is half of it (times the closed loop's margin), and the Metropolis weights keep every mode
+    below ``2 beta``."""
     limit = 2 * np.sin(np.pi / (2 * (2 * d + 1)))
-    assert np.isclose(delay_safe_beta(1.0, d), limit / 2)
+    assert np.isclose(delay_safe_beta(1.0, d), closed_loop_margin(d) * limit / 2)
     radius = [np.abs(np.linalg.eigvals(companion(np.array([[lam]]), d))).max() for lam in (0.98 * limit,
                                                                                            1.02 * limit)]
     assert radius[0] < 1.0 < radius[1]
@@ -84,8 +85,9 @@ def test_the_delay_bound_is_the_exact_stability_limit_of_a_delayed_step(d):
 @pytest.mark.parametrize("d", [1, 2, 4, 8])
 @pytest.mark.parametrize("seed", [0, 1])
 def test_the_gain_rule_keeps_a_delayed_swarm_stable(d, seed):
-    """Per-edge slopes from ``step_slope`` (degrees and loop delay) on a random graph: every mode but the
-    average decays; with the slopes doubled some mode does not (the rule is not loose by a factor of two)."""
+    """Per-edge slopes from ``step_slope`` (degrees and loop delay) on a random graph: every mode but the average
+    decays, and the largest weighted mode stays under the closed loop's share of the delay limit. The limit is
+    tight: the same weights scaled so that mode passes it by 5 % do not decay."""
     rng = np.random.default_rng(seed)
     n = 12
     edges = {(i, i + 1) for i in range(n - 1)} | {tuple(sorted(rng.choice(n, 2, replace=False))) for _ in range(14)}
@@ -94,19 +96,19 @@ def test_the_gain_rule_keeps_a_delayed_swarm_stable(d, seed):
         deg[i] += 1
         deg[j] += 1
     params, dt = EstimatorParams(), 0.02
-
-    def laplacian(scale: float) -> np.ndarray:
-        W = np.zeros((n, n))
-        for i, j in edges:
-            w = scale * float(step_slope(params, dt, deg[i], deg[j], lag=d))
-            W[i, j] = W[j, i] = -w
-            W[i, i] += w
-            W[j, j] += w
-        return W
+    W = np.zeros((n, n))
+    for i, j in edges:
+        w = float(step_slope(params, dt, deg[i], deg[j], lag=d))
+        W[i, j] = W[j, i] = -w
+        W[i, i] += w
+        W[j, j] += w
 
     def decays(W: np.ndarray) -> bool:
         radius = np.sort(np.abs(np.linalg.eigvals(companion(W, d))))[::-1]
         return np.isclose(radius[0], 1.0) and radius[1] < 1.0  # the average is kept, all else decays
 
-    assert decays(laplacian(1.0))
-    assert not decays(laplacian(2.0 * (1 + deg.max()) / deg.max()))  # the largest weighted mode at the limit
+    limit = 2 * np.sin(np.pi / (2 * (2 * d + 1)))
+    top = np.linalg.eigvalsh(W).max()
+    assert top <= closed_loop_margin(d) * limit
+    assert decays(W)
+    assert not decays(W * 1.05 * limit / top)

@@ -23,9 +23,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from swarmshape.core.consensus import laplacian_lambda_max, paper_substeps, shape_estimate
-from swarmshape.core.control import may_start, motion_mode, robot_command
+from swarmshape.core.control import NOT_STARTED, may_start, motion_mode, robot_command, swarm_start
 from swarmshape.core.edges import NEVER, IdealSwarmEstimator, SwarmEstimator
-from swarmshape.core.frame import frame_transforms, shape_from_frame, to_frame
+from swarmshape.core.frame import FormationFrame, shape_from_frame, to_frame
 from swarmshape.core.shape import abstract_shape
 from swarmshape.core.vehicle import integrate, output
 from swarmshape.metrics import Series
@@ -62,15 +62,15 @@ def _edge_index(sc: Scenario) -> tuple[list[int], np.ndarray]:
     return ids, edges
 
 
-def neighbours_started(est: SwarmEstimator, started_at: np.ndarray, edges: np.ndarray, n: int) -> np.ndarray:
-    """Per robot: whether a neighbour whose message it holds on a live edge said, in that message, it had started."""
+def neighbours_start(est: SwarmEstimator, start_at: np.ndarray, edges: np.ndarray, n: int) -> np.ndarray:
+    """Per robot: the earliest swarm start tick its neighbours' messages held on live edges said (NOT_STARTED if
+    none had started)."""
     held = est.held_ticks()  # (E, 2): [:, 0] the tick of i's message held by j, [:, 1] of j's held by i
-    out = np.zeros(n, dtype=bool)
+    out = np.full(n, NOT_STARTED)
     for end, (me, other) in enumerate(((edges[:, 0], edges[:, 1]), (edges[:, 1], edges[:, 0]))):
         k = held[:, 1 - end]
         ok = (k != NEVER) & est.active[:, end]
-        said = started_at[k % len(started_at), other] & ok
-        np.logical_or.at(out, me, said)
+        np.minimum.at(out, me[ok], start_at[k[ok] % len(start_at), other[ok]])
     return out
 
 
@@ -111,10 +111,10 @@ def simulate(sc: Scenario, opts: SimOptions | None = None,
     link_loss = np.full(E, np.nan)
     for i, j, p in sc.radio.link_loss:
         link_loss[edge_pos[(i, j)]] = p
-    started = np.zeros(n, dtype=bool)
+    start_k = np.full(n, NOT_STARTED)  # per robot: the tick the swarm started, as far as it knows
     # what each robot's message of a recent tick said: as many ticks as a held message can be old on a live edge
     ring = timeout_ticks + int(np.ceil((sc.radio.delay_s + sc.radio.jitter_s) * rate)) + 2
-    started_at = np.zeros((ring, n), dtype=bool)
+    start_at = np.full((ring, n), NOT_STARTED)
     edge_ticks = np.zeros(n, dtype=int)  # ticks each robot has had a live edge without a break
     q_ref = output(x, vp)
     faults = list(sc.faults)
@@ -127,7 +127,14 @@ def simulate(sc: Scenario, opts: SimOptions | None = None,
     # the networked estimator's frame at every tick (identity before the mission starts)
     in_frame = opts.mode == "rate" and ep.frame == "formation"
     a0 = abstract_shape(output(x[present], vp))  # the shape at the start, as every agent computes it from the scenario
-    frames = frame_transforms(sc.trajectory, dt, end_tick, a0, kbar) if in_frame else None
+    frames: dict[int, FormationFrame] = {}  # by the swarm's start tick: T = I until it
+
+    def frame_of(start: int, tick: int) -> np.ndarray:
+        if start == NOT_STARTED:
+            return np.eye(2)
+        if start not in frames:
+            frames[start] = FormationFrame(dt, a0, kbar, origin=start)
+        return frames[start].matrix(tick, lambda _t: sc.trajectory)
     record_every = max(1, int(round(rate / opts.record_hz))) if opts.record else 0
     rec: dict[str, list] = {k: [] for k in ("t", "x", "u", "q", "est", "gamma", "z", "alive", "running",
                                             "moving", "zeta")}
@@ -159,15 +166,20 @@ def simulate(sc: Scenario, opts: SimOptions | None = None,
             out = est.step(tick, q)
             estimate = shape_estimate(out.gamma)
         else:
-            T, centre = (frames[max(tick, 0)], zeta[:2]) if in_frame else (np.eye(2), np.zeros(2))
+            if in_frame:
+                T, centre = np.stack([frame_of(int(k0), tick) for k0 in start_k]), zeta[:2]
+            else:
+                T, centre = np.eye(2), np.zeros(2)
             out = est.step(tick, to_frame(q, T, centre))
             estimate = shape_from_frame(out.gamma, T, centre)
         deg_ok = out.disagreement < np.inf if n > 1 else np.ones(n, dtype=bool)
         edge_ticks = np.where(alive & deg_ok, edge_ticks + 1, 0)
         settled = (out.disagreement <= ep.settle_tol) | (n == 1)
-        heard_started = neighbours_started(est, started_at, edges, n) if opts.mode == "rate" else started
-        started |= alive & may_start(t, settled, heard_started, edge_ticks, timeout_ticks)
-        started_at[tick % ring] = started
+        heard = neighbours_start(est, start_at, edges, n) if opts.mode == "rate" else start_k
+        start_k = swarm_start(start_k, alive & may_start(t, settled, heard < NOT_STARTED, edge_ticks, timeout_ticks),
+                              heard, tick)
+        start_at[tick % ring] = start_k
+        started = start_k < NOT_STARTED
         moving = alive & (motion_mode(t, True, True, started, deg_ok) == "tracking")
         u, q_ref, _, sat = robot_command(x, q_ref, estimate, zeta, zeta_dot, moving, kbar, sc.kchk,
                                          ep.spread_floor, vp, dt, q)

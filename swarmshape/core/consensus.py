@@ -65,10 +65,24 @@ def delay_safe_beta(beta: float, lag) -> np.ndarray:
 
     ``x(k+1) = x(k) - W x(k-d)`` is stable when the eigenvalues of ``W`` stay below
     ``2 sin(pi / (2 (2d + 1)))``: 1 for d = 1 (so beta = 0.5), 0.62 for d = 2, 0.45 for d = 3.
-    Capping ``beta`` at half of that keeps a slow or delayed link stable too.
+    Capping ``beta`` at half of that keeps a slow or delayed link stable too: that is the estimator's own
+    stability limit. The closed loop adds a path the bound does not see (the controller moves the robots, and so
+    the estimator's inputs, within the loop delay), and on long delays it needs a margin: the cap is scaled by
+    :func:`closed_loop_margin`, 1 on a fast link, 0.7 on a slow one.
     """
     d = np.maximum(np.asarray(lag, dtype=float), 1.0)
-    return np.minimum(beta, np.sin(np.pi / (2.0 * (2.0 * d + 1.0))))
+    return np.minimum(beta, closed_loop_margin(d) * np.sin(np.pi / (2.0 * (2.0 * d + 1.0))))
+
+
+def closed_loop_margin(d) -> np.ndarray:
+    """The fraction of the estimator's delay limit the closed loop uses at loop delay ``d`` ticks (>= 1).
+
+    Measured on the paper's scenario (docs/network.md): with the full limit the swarm is stable to 100 ms of
+    delay but diverges after the robot failure at 150-250 ms; at 0.7 of it, it holds at 200 and 250 ms and
+    estimates better at 100 ms, while on a fast link (d = 1) 0.7 would cost accuracy (estimator error 0.026 ->
+    0.044 m) for nothing. So the margin goes smoothly from 1 at d = 1 to 0.7 for long delays.
+    """
+    return 0.7 + 0.3 * np.exp(-(np.asarray(d, dtype=float) - 1.0) / 4.0)
 
 
 def step_slope(params: EstimatorParams, dt: float, deg_i, deg_j, lag=1) -> np.ndarray:

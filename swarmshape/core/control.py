@@ -61,6 +61,17 @@ def may_start(t, settled, neighbour_started, edge_ticks, patience_ticks: int) ->
     return (np.asarray(t) >= 0) & edges_up & (np.asarray(settled) | (np.asarray(neighbour_started) & waited))
 
 
+NOT_STARTED = 1 << 62  # "the swarm has not started", as a start tick (every real tick is smaller)
+
+
+def swarm_start(start_k, starts_now, heard_start, tick: int):
+    """The tick the swarm started, as a robot knows it: its own start tick, or the earliest one a neighbour's message
+    said, once it has started itself. Every robot of a connected swarm ends up with the first robot's start tick,
+    which anchors the formation frame (core.frame) for all of them alike. Scalars or arrays."""
+    start_k = np.where(starts_now & (np.asarray(start_k) == NOT_STARTED), tick, start_k)
+    return np.where(start_k != NOT_STARTED, np.minimum(start_k, heard_start), start_k)
+
+
 def motion_mode(t, fresh, vehicle_ok, started, has_edges) -> np.ndarray:
     """Why a robot may not move, as a label per robot ("tracking" when it may): docs/method.md.
 

@@ -17,13 +17,15 @@ by the flow ``d' = B(t) d`` with
 from ``zeta`` and ``zetadot`` alone (``B`` is symmetric: the min-norm flow is a pure
 strain, it never rotates the points rigidly). Every robot knows ``zeta`` and runs
 tick ``k`` at mission time ``k dt``, so every robot can integrate the same
-``T' = B T``, ``T(0) = I``, and feed the estimator ``y = T^-1 (q - mu_d)`` instead of
+``T' = B T``, ``T = I`` until the swarm starts (the earliest start tick any robot
+heard of, carried in the consensus messages), and feed the estimator ``y = T^-1 (q - mu_d)`` instead of
 ``q``: for a tracking swarm ``y`` is constant, and the consensus lags only what is
 left, the tracking error. The estimate maps back exactly: averages and second
 moments transform with the affine map (``mu = mu_d + T gamma_y``, ``C = T C_y T^T``).
 
 ``B`` is unchanged by ``theta -> theta + pi``, so the orientation's wrap never shows.
-Before the mission starts (``t < 0``) the frame holds still (``T = I`` at ``zeta(0)``).
+Until the swarm starts the frame holds still (``T = I``; its centre ``mu_d(t)`` moves with ``zeta``, a
+common motion, which costs the consensus nothing).
 """
 
 from __future__ import annotations
@@ -52,11 +54,10 @@ def flow_matrix(zeta: np.ndarray, zeta_dot: np.ndarray) -> np.ndarray:
     return b
 
 
-def frame_transforms(trajectory, dt: float, last_tick: int, a0: np.ndarray, kbar) -> np.ndarray:
+def frame_transforms(trajectory, dt: float, last_tick: int, a0: np.ndarray, kbar, origin: int = 0) -> np.ndarray:
     """``T`` at ticks ``0 .. last_tick`` for one trajectory, shape (last_tick + 1, 2, 2) (the simulator's frames)."""
-    frame = FormationFrame(dt, a0, kbar)
-    frame.matrix(last_tick, lambda t: trajectory)
-    return frame.matrices[: max(int(last_tick), 0) + 1]
+    frame = FormationFrame(dt, a0, kbar, origin)
+    return np.stack([frame.matrix(k, lambda t: trajectory) for k in range(max(int(last_tick), 0) + 1)])
 
 
 class FormationFrame:
@@ -72,26 +73,27 @@ class FormationFrame:
 
     CHUNK = 256  # ticks integrated ahead at a time
 
-    def __init__(self, dt: float, a0: np.ndarray, kbar):
-        self.dt, self.kbar = dt, np.asarray(kbar, dtype=float)
-        self.matrices = np.eye(2)[None]  # T at ticks 0, 1, ...
+    def __init__(self, dt: float, a0: np.ndarray, kbar, origin: int = 0):
+        self.dt, self.kbar, self.origin = dt, np.asarray(kbar, dtype=float), max(int(origin), 0)
+        self.matrices = np.eye(2)[None]  # T at ticks origin, origin + 1, ...
         self._nominal = np.asarray(a0, dtype=float)[None].copy()  # a_nom at the same ticks
 
     def matrix(self, tick: int, trajectory_at) -> np.ndarray:
-        """``T`` at ``tick`` (the identity before the mission starts); ``trajectory_at(t)`` is the trajectory in force
-        at mission time ``t``."""
-        if tick <= 0:
+        """``T`` at ``tick`` (the identity up to the origin: the tick the swarm started moving, 0 at the earliest);
+        ``trajectory_at(t)`` is the trajectory in force at mission time ``t``."""
+        m = tick - self.origin
+        if m <= 0:
             return self.matrices[0]
-        if tick >= len(self.matrices):
+        if m >= len(self.matrices):
             have = len(self.matrices) - 1
-            T, a = self._integrate(have, max(tick, have + self.CHUNK), trajectory_at)
+            T, a = self._integrate(have, max(m, have + self.CHUNK), trajectory_at)
             self.matrices = np.concatenate([self.matrices, T])
             self._nominal = np.concatenate([self._nominal, a])
-        return self.matrices[tick]
+        return self.matrices[m]
 
     def forget_after(self, tick: int) -> None:
         """Drop what was integrated beyond ``tick`` (a mission that takes over there changes the flow)."""
-        keep = max(int(tick), 0) + 1
+        keep = max(int(tick) - self.origin, 0) + 1
         self.matrices, self._nominal = self.matrices[:keep], self._nominal[:keep]
 
     def _rates(self, zeta: np.ndarray, zeta_dot: np.ndarray, a: np.ndarray, T: np.ndarray):
@@ -99,10 +101,10 @@ class FormationFrame:
         return a_dot, flow_matrix(a, a_dot) @ T
 
     def _integrate(self, have: int, upto: int, trajectory_at) -> tuple[np.ndarray, np.ndarray]:
-        """``(T, a_nom)`` at ticks ``have + 1 .. upto``; zeta at ticks and midpoints, from the trajectory in force at
-        the start of each step."""
+        """``(T, a_nom)`` at ticks ``origin + have + 1 .. origin + upto``; zeta at ticks and midpoints, from the
+        trajectory in force at the start of each step."""
         dt, n = self.dt, upto - have
-        t = (have + np.arange(2 * n + 1) / 2) * dt
+        t = (self.origin + have + np.arange(2 * n + 1) / 2) * dt
         # per step: zeta at its start, midpoint and end, from the trajectory in force at its start
         zeta, zeta_dot = np.empty((n, 3, 5)), np.empty((n, 3, 5))
         first = 0
@@ -130,8 +132,8 @@ class FormationFrame:
 
 
 def to_frame(q: np.ndarray, T: np.ndarray, centre: np.ndarray) -> np.ndarray:
-    """``y = T^-1 (q - mu_d)`` for points ``q`` (..., 2)."""
-    return (np.asarray(q, dtype=float) - centre) @ np.linalg.inv(T).T
+    """``y = T^-1 (q - mu_d)`` for points ``q`` (..., 2); ``T`` (2, 2) for all, or (..., 2, 2) one per point."""
+    return np.einsum("...ij,...j->...i", np.linalg.inv(T), np.asarray(q, dtype=float) - centre)
 
 
 def shape_from_frame(gamma: np.ndarray, T: np.ndarray, centre: np.ndarray) -> np.ndarray:
@@ -146,11 +148,11 @@ def shape_from_frame(gamma: np.ndarray, T: np.ndarray, centre: np.ndarray) -> np
     trace = gamma[..., 4] + gamma[..., 5]
     cxx, cyy, cxy = 0.5 * (trace + gamma[..., 3]), 0.5 * (trace - gamma[..., 3]), 0.5 * gamma[..., 2]
     cov_y = np.stack([np.stack([cxx, cxy], -1), np.stack([cxy, cyy], -1)], -2)
-    cov = T @ cov_y @ T.T
+    cov = T @ cov_y @ np.swapaxes(T, -1, -2)
     sxx, syy, sxy = cov[..., 0, 0], cov[..., 1, 1], cov[..., 0, 1]
     th = wrap_axis(0.5 * np.arctan2(2 * sxy, sxx - syy))
     c, s = np.cos(th), np.sin(th)
     s1 = c * c * sxx + 2 * c * s * sxy + s * s * syy
     s2 = s * s * sxx - 2 * c * s * sxy + c * c * syy
-    mu = gamma[..., 0:2] @ T.T + centre
+    mu = np.einsum("...ij,...j->...i", T, gamma[..., 0:2]) + centre
     return np.stack([mu[..., 0], mu[..., 1], th, s2, s1], axis=-1)
