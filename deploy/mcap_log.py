@@ -7,7 +7,9 @@ fails on it. Here the file is read front to back with mcap's ``StreamReader`` (w
 ``NonSeekingReader(...).iter_messages(log_time_order=False)`` runs on; used directly because it
 also hands over the metadata records in the same single pass), chunk CRCs checked, and the first
 truncated record ends the read: every message of every complete chunk is yielded, nothing of the
-partial one. :func:`recover` rewrites that into a valid file.
+partial one. :func:`recover` rewrites that into a valid file. The readers here return the JSON
+channels (the raw keys, ``/scene/metrics``); the scene's protobuf channels are left to Foxglove and
+``deploy/scene_plot.py``.
 """
 
 from __future__ import annotations
@@ -60,12 +62,13 @@ class _Scan:
 
 
 def read_messages(path: str | os.PathLike[str]) -> Iterator[tuple[str, int, dict[str, Any]]]:
-    """Yield ``(topic, log_time_ns, message)`` in file order, from a complete or a truncated log."""
+    """Yield ``(topic, log_time_ns, message)`` of the JSON channels in file order, from a complete or a
+    truncated log."""
     channels: dict[int, Channel] = {}
     for rec in _Scan(path):
         if isinstance(rec, Channel):
             channels[rec.id] = rec
-        elif isinstance(rec, Message):
+        elif isinstance(rec, Message) and channels[rec.channel_id].message_encoding == "json":
             yield channels[rec.channel_id].topic, rec.log_time, json.loads(rec.data)
 
 
@@ -80,14 +83,14 @@ class Log:
 
 
 def load_log(path: str | os.PathLike[str]) -> Log:
-    """Load every readable message and metadata record of a log."""
+    """Load every readable JSON message and metadata record of a log."""
     log = Log()
     channels: dict[int, Channel] = {}
     scan = _Scan(path)
     for rec in scan:
         if isinstance(rec, Channel):
             channels[rec.id] = rec
-        elif isinstance(rec, Message):
+        elif isinstance(rec, Message) and channels[rec.channel_id].message_encoding == "json":
             topic = channels[rec.channel_id].topic
             log.messages.setdefault(topic, []).append(json.loads(rec.data))
             log.log_times.setdefault(topic, []).append(rec.log_time)

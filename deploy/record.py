@@ -9,6 +9,10 @@ re-encoded from the msgpack wire format to JSON with a JSON Schema derived from
 - ``recorder/invalid``: one record ``{key, kind, reason, detail, size}`` per sample that failed
   ``protocol.decode`` (or had no message key of the swarm); the payload itself is not written.
 
+Beside the raw keys, the swarm as a Foxglove scene (``deploy/scene.py``: ``/scene/*`` and ``/tf``,
+Foxglove's well-known protobuf schemas, at ``scene.SCENE_HZ``), built in the writer thread from the
+messages it records; ``--no-scene`` leaves it out.
+
 Times: ``log_time`` is the recorder's receive wall time (ns); ``publish_time`` is the message's own
 ``t`` (its sender's clock, which is the simulation clock in a simulated run) in ns, or 0 when that
 does not fit an unsigned 64-bit ns count. The MCAP ``sequence`` is the message's ``seq``.
@@ -38,6 +42,8 @@ from typing import Any, NamedTuple
 import zenoh
 from mcap.writer import Writer
 from swarmshape.deploy.mcap_log import FLUSH_EVERY_S, new_writer
+from swarmshape.deploy.scene import CHANNELS as SCENE_CHANNELS
+from swarmshape.deploy.scene import SwarmScene
 
 from swarmshape.protocol import N_CHANNELS, SCHEMA_VERSION, SCHEMAS, DropCounter, Keys, ProtocolError, decode
 from swarmshape.transport import ZenohOptions, options_from_env
@@ -164,6 +170,7 @@ class RecordStats:
     counts: DropCounter = field(default_factory=DropCounter)
     queue_drops: int = 0  # samples lost because the writer fell QUEUE_MAX behind
     channels: int = 0
+    scene_messages: int = 0  # written on the scene's channels (not in ``counts``)
     started_ns: int = 0
     stopped_ns: int = 0
 
@@ -184,6 +191,7 @@ class RecordStats:
         return {
             "swarm": self.swarm, "written": str(self.written), "invalid": str(self.invalid),
             "queue_drops": str(self.queue_drops), "channels": str(self.channels),
+            "scene_messages": str(self.scene_messages),
             "accepted_by_kind": json.dumps(dict(self.counts.accepted)),
             "invalid_by_reason": json.dumps(dict(self.counts.dropped)),
             "last_error": self.counts.last_error,
@@ -194,10 +202,11 @@ class RecordStats:
 class _Sink:
     """Turns samples into MCAP records: validates, picks or creates the channel, writes JSON."""
 
-    def __init__(self, writer: Writer, keys: Keys, stats: RecordStats):
+    def __init__(self, writer: Writer, keys: Keys, stats: RecordStats, scene: SwarmScene | None = None):
         self.writer = writer
         self.keys = keys
         self.stats = stats
+        self.scene = scene
         self.alive_topic = f"{keys.prefix}/alive/*"
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
@@ -217,6 +226,13 @@ class _Sink:
             return
         t_ns = msg["t"] * 1e9
         self._emit(s.key, kind, s.log_time, int(t_ns) if 0 <= t_ns < 2**64 else 0, msg["seq"], msg)
+        if self.scene is not None:
+            if kind == "telemetry":
+                self.scene.telemetry(rid, msg, s.log_time)
+            elif kind == "event":
+                self.scene.event(msg, s.log_time)
+            elif kind == "radio":
+                self.scene.radio(msg)
 
     def _alive(self, s: _Sample) -> None:
         try:
@@ -228,6 +244,25 @@ class _Sink:
             return
         msg = {"key": s.key, "id": rid, "alive": s.kind == zenoh.SampleKind.PUT}
         self._emit(self.alive_topic, "alive", s.log_time, s.log_time, 0, msg)
+        if self.scene is not None:
+            self.scene.alive(rid, msg["alive"], s.log_time)
+
+    def write_scene(self, now_ns: int) -> None:
+        """The scene's messages for now, if one is due."""
+        if self.scene is None or not self.scene.due(now_ns):
+            return
+        for f in self.scene.frame(now_ns):
+            channel = self._channels.get(f.topic)
+            if channel is None:
+                c = SCENE_CHANNELS[f.topic]
+                if c.schema.name not in self._schemas:
+                    self._schemas[c.schema.name] = self.writer.register_schema(c.schema.name, c.schema.encoding,
+                                                                               c.schema.data)
+                channel = self._channels[f.topic] = self.writer.register_channel(
+                    f.topic, c.encoding, self._schemas[c.schema.name], {"kind": "scene"})
+                self.stats.channels = len(self._channels)
+            self.writer.add_message(channel, f.log_time, f.data, f.log_time, 0)
+            self.stats.scene_messages += 1
 
     def _invalid(self, s: _Sample, kind: str, err: ProtocolError) -> None:
         """Count the sample and note it on INVALID_TOPIC; its payload is not kept."""
@@ -260,11 +295,12 @@ class _Sink:
 def record(name: str, out_path: str | os.PathLike[str], options: ZenohOptions, stop: threading.Event,
            duration: float | None = None, *, on_ready: Callable[[], None] | None = None,
            on_progress: Callable[[RecordStats], None] | None = None,
-           progress_every: float = 2.0) -> RecordStats:
+           progress_every: float = 2.0, scene: bool = True) -> RecordStats:
     """Record swarm ``name`` into ``out_path`` until ``stop`` is set or ``duration`` seconds pass.
 
     ``on_ready`` runs once the subscriptions are declared; ``on_progress`` every ``progress_every``
-    seconds. Both run in this thread, which is also the only one that writes the file.
+    seconds. Both run in this thread, which is also the only one that writes the file. ``scene``
+    adds the Foxglove scene channels.
     """
     if duration is not None and not duration > 0:
         raise ValueError(f"record duration must be positive, got {duration}")
@@ -275,7 +311,7 @@ def record(name: str, out_path: str | os.PathLike[str], options: ZenohOptions, s
         writer = new_writer(f, library=f"swarmshape record (wire schema v{SCHEMA_VERSION})")
         writer.add_metadata("swarmshape", {"swarm": name, "prefix": keys.prefix,
                                            "schema_version": str(SCHEMA_VERSION)})
-        sink = _Sink(writer, keys, stats)
+        sink = _Sink(writer, keys, stats, SwarmScene() if scene else None)
         subscribers = [
             session.liveliness().declare_subscriber(f"{keys.prefix}/alive/*", inbox.on_alive, history=True),
             session.declare_subscriber(keys.all, inbox.on_data),
@@ -309,6 +345,7 @@ def _drain_until_stopped(inbox: _Inbox, sink: _Sink, stop: threading.Event, dura
             pass
         else:
             sink.write(sample)
+        sink.write_scene(time.time_ns())
         now = time.monotonic()
         if now >= next_flush:
             sink.writer.flush()  # close the chunk and hand it to the OS: what a SIGKILL cannot take
@@ -333,6 +370,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
     p.add_argument("--progress-every", type=float, default=2.0, metavar="S",
                    help="seconds between progress lines on stderr (default 2)")
+    p.add_argument("--no-scene", action="store_true",
+                   help="record only the raw keys, not the Foxglove scene channels (/scene/*, /tf)")
     p.set_defaults(func=_main)
 
 
@@ -353,12 +392,12 @@ def _main(args: argparse.Namespace) -> int:
     try:
         stats = record(args.name, args.out, options, stop, args.duration,
                        on_ready=lambda: _say(f"ready: recording {Keys(args.name).all} to {args.out}"),
-                       on_progress=progress, progress_every=args.progress_every)
+                       on_progress=progress, progress_every=args.progress_every, scene=not args.no_scene)
     except zenoh.ZError as exc:
         _say(f"error: zenoh: {exc}")
         return 1
-    _say(f"done: {stats.written} messages on {stats.channels} channels, {stats.invalid} invalid, "
-         f"{stats.queue_drops} dropped -> {args.out}")
+    _say(f"done: {stats.written} messages and {stats.scene_messages} scene messages on {stats.channels} channels, "
+         f"{stats.invalid} invalid, {stats.queue_drops} dropped -> {args.out}")
     return 0
 
 

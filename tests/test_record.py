@@ -24,6 +24,7 @@ import zenoh
 from mcap.reader import make_reader
 from swarmshape.deploy.mcap_log import load_log, new_writer, read_messages, recover
 from swarmshape.deploy.record import json_schema
+from swarmshape.deploy.scene import CHANNELS as SCENE_CHANNELS
 
 from swarmshape.protocol import SCHEMA_VERSION, SCHEMAS, Keys, encode, validate
 from swarmshape.transport import client_options, router_options
@@ -217,9 +218,16 @@ def test_records_every_kind_and_refuses_malformed(client: zenoh.Session, start_r
         summary = make_reader(f).get_summary()
     assert summary is not None and summary.statistics is not None
     counts = {summary.channels[c].topic: n for c, n in summary.statistics.channel_message_counts.items()}
-    assert counts == dict(expected_counts)
+    scene_counts = {topic: n for topic, n in counts.items() if topic in SCENE_CHANNELS}
+    assert {t: n for t, n in counts.items() if t not in scene_counts} == dict(expected_counts)
+    # the telemetry made a scene: its channels carry the SDK's schemas (tests/test_scene.py decodes them)
+    assert {"/scene/robots", "/scene/shapes", "/tf", "/scene/metrics"} <= set(scene_counts)
     for channel in summary.channels.values():
         schema = summary.schemas[channel.schema_id]
+        if channel.topic in scene_counts:
+            c = SCENE_CHANNELS[channel.topic]
+            assert (channel.message_encoding, schema.name, schema.data) == (c.encoding, c.schema.name, c.schema.data)
+            continue
         assert channel.message_encoding == "json" and schema.encoding == "jsonschema"
         assert json.loads(schema.data)["type"] == "object"
     with open(out, "rb") as f:  # publish_time and sequence come from the message's t and seq
