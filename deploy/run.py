@@ -117,7 +117,8 @@ class Progress:
 
 class Deployment:
     def __init__(self, sc: Scenario, scenario_path: str | None, out: Path, speed: float = 1.0,
-                 port: int | None = None, python: str = sys.executable, quiet: bool = False):
+                 port: int | None = None, python: str = sys.executable, quiet: bool = False,
+                 live_port: int | None = None):
         self.sc, self.out, self.speed, self.quiet = sc, out, speed, quiet
         self.port = port or free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
@@ -129,6 +130,7 @@ class Deployment:
         self.stop = threading.Event()
         self.failures: list[str] = []
         self._scenario_arg = scenario_path
+        self.live_port = live_port  # serve the scene live over Foxglove's WebSocket protocol (swarm view)
 
     def _cli(self, *args: str) -> list[str]:
         return [self.python, "-m", "swarmshape.cli", *args]
@@ -160,6 +162,13 @@ class Deployment:
                                                 "--connect", self.endpoint), True)
         if not wait_for_line(rec.log, "ready", 20.0, rec.popen):
             raise DeployError(f"recorder did not get ready:\n{rec.tail()}")
+        if self.live_port is not None:
+            view = self._spawn("view", self._cli("view", "--name", self.sc.name, "--connect", self.endpoint,
+                                                 "--port", str(self.live_port)), False)
+            if not wait_for_line(view.log, "swarm view: ready", 20.0, view.popen):
+                raise DeployError(f"swarm view did not get ready:\n{view.tail()}")
+            self.say(f"run: live scene on ws://127.0.0.1:{self.live_port} (Foxglove: Open connection -> "
+                     "Foxglove WebSocket; layout docs/foxglove-layout.json)")
         for r in self.sc.robots:
             self._spawn(f"agent{r.id}", self._cli("agent", scen, "--id", str(r.id), "--connect", self.endpoint,
                                                   "--seed", str(self.sc.radio.seed)), False)
@@ -251,7 +260,7 @@ class Deployment:
     # ------------------------------------------------------------------ stop
     def shutdown(self, grace: float = 10.0) -> None:
         order = [[p for p in self.procs if p.name.startswith(("agent", "bridge", "world"))],
-                 [p for p in self.procs if p.name == "recorder"],
+                 [p for p in self.procs if p.name in ("recorder", "view")],
                  [p for p in self.procs if p.name == "router"]]
         for group in order:
             for p in group:
@@ -272,7 +281,7 @@ class Deployment:
 
 def run_deployment(sc: Scenario, scenario_path: str | None, out: Path, *, speed: float = 1.0, port: int | None = None,
                    figures: bool = True, quiet: bool = False, stop: threading.Event | None = None,
-                   during: Callable[[Deployment], None] | None = None) -> dict:
+                   during: Callable[[Deployment], None] | None = None, live_port: int | None = None) -> dict:
     """Run, supervise, stop, summarise; returns the summary dict (also written to ``out/summary.json``).
 
     ``during(dep)``, if given, runs in a thread once everything is started (tests use it to inject
@@ -280,7 +289,7 @@ def run_deployment(sc: Scenario, scenario_path: str | None, out: Path, *, speed:
     """
     from .log_series import series_from_log
 
-    dep = Deployment(sc, scenario_path, out, speed=speed, port=port, quiet=quiet)
+    dep = Deployment(sc, scenario_path, out, speed=speed, port=port, quiet=quiet, live_port=live_port)
     if stop is not None:
         dep.stop = stop
     wall0 = time.monotonic()
@@ -315,6 +324,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     add_scenario_run_args(p, "output folder (logs, swarm.mcap, summary, figures)")
     p.add_argument("--speed", type=float, default=1.0, help="simulated seconds per wall second")
     p.add_argument("--port", type=int, default=None, help="router port on 127.0.0.1 (default: a free one)")
+    p.add_argument("--live", type=int, nargs="?", const=8765, default=None, metavar="PORT",
+                   help="also serve the scene live over Foxglove's WebSocket protocol on 127.0.0.1:PORT "
+                        "(default 8765), through a `swarm view` process")
     p.set_defaults(func=main)
 
 
@@ -331,8 +343,10 @@ def main(args: argparse.Namespace) -> int:
         raise ValueError("--speed must be > 0")
     stop = threading.Event()
     install_stop_handlers(stop)
+    if args.live is not None and not 0 < args.live <= 65535:
+        raise ValueError(f"--live PORT must be in [1, 65535], got {args.live}")
     summary = run_deployment(sc, scenario_path, args.out, speed=args.speed, port=args.port,
-                             figures=not args.no_figures, quiet=args.quiet, stop=stop)
+                             figures=not args.no_figures, quiet=args.quiet, stop=stop, live_port=args.live)
     print(format_summary(summary))
     print(f"wrote {args.out}/summary.json, swarm.mcap, series.npz, CSVs" + ("" if args.no_figures else ", figures"))
     return 1 if summary["failures"] else 0

@@ -278,9 +278,15 @@ class SwarmScene:
     def due(self, now_ns: int) -> bool:
         return self._next_ns is None or now_ns >= self._next_ns
 
+    def seconds_to_next(self, now_ns: int) -> float:
+        """How long until the next frame is due (0 if it is)."""
+        return 0.0 if self._next_ns is None else max(0.0, (self._next_ns - now_ns) / 1e9)
+
     def frame(self, now_ns: int) -> list[Frame]:
         """Every scene message for now; call when :meth:`due` (the log messages are also flushed here)."""
-        self._next_ns = now_ns + self.period_ns
+        # deadline-based: frames stay on a steady grid; after a stall longer than a period, restart it from now
+        late = self._next_ns is None or now_ns - self._next_ns >= self.period_ns
+        self._next_ns = now_ns + self.period_ns if late else self._next_ns + self.period_ns
         self.frames += 1
         for rid, r in self.robots.items():
             status = self._status(rid, r, now_ns)

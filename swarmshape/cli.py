@@ -22,11 +22,13 @@ SUBCOMMANDS = {
     "agent": "swarmshape.agent.process",
     "world": "swarmshape.world.process",
     "record": "swarmshape.deploy.record",
+    "view": "swarmshape.deploy.view",
     "mission": "swarmshape.deploy.mission",
     "router": "swarmshape.deploy.router",
     "bridge": "swarmshape.bridge.cli",
     "rover-emulator": "swarmshape.bridge.cli",
     "plot": "swarmshape.deploy.plot",
+    "scene-plot": "swarmshape.deploy.scene_plot",
     "bench": "swarmshape.world.bench",
 }
 
