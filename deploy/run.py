@@ -1,13 +1,14 @@
 """``swarm run``: the whole swarm as separate OS processes on this host, supervised, recorded.
 
 Start order: a zenoh router, the recorder (waited for until it subscribes),
+with ``--live`` a ``swarm view`` serving the scene to Foxglove (waited for until it listens),
 one agent per robot (and one bridge per MAVLink robot), then the world, which
 waits for the agents' liveliness tokens before its clock starts. Every
 process logs to ``DIR/logs/<name>.log``. The supervisor prints progress from
 the swarm's own telemetry, reports any process that dies (exit code and last
 log lines), and stops everything on the world's end, on Ctrl-C or on SIGTERM:
-agents and bridges first (so vehicles get a stop command), then the recorder,
-then the router. Finally it turns the MCAP log into ``summary.json``, the time
+agents and bridges first (so vehicles get a stop command), then the recorder
+and the view, then the router. Finally it turns the MCAP log into ``summary.json``, the time
 series and the figures, exactly as ``swarm sim`` writes them.
 """
 
