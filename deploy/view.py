@@ -14,7 +14,6 @@ threads; the newest samples win when it falls behind, which the scene does not n
 from __future__ import annotations
 
 import argparse
-import contextlib
 import sys
 import threading
 import time
@@ -44,22 +43,25 @@ class LiveView:
         self.published = 0
 
     def _drain(self, subs: list) -> None:
+        """Fold what arrived into the scene; a sample that fails validation is counted and skipped."""
         tel, events, radio, alive = subs
         now = time.time_ns()
-        while (s := tel.try_recv()) is not None:
-            with contextlib.suppress(protocol.ProtocolError):
-                rid = self.keys.robot_id(str(s.key_expr))
-                self.scene.telemetry(rid, protocol.decode("telemetry", s.payload.to_bytes(), sender=rid), now)
-                self.counter.ok("telemetry")
-        while (s := events.try_recv()) is not None:
-            with contextlib.suppress(protocol.ProtocolError):
-                self.scene.event(protocol.decode("event", s.payload.to_bytes()), now)
-        while (s := radio.try_recv()) is not None:
-            with contextlib.suppress(protocol.ProtocolError):
-                self.scene.radio(protocol.decode("radio", s.payload.to_bytes()))
-        while (s := alive.try_recv()) is not None:
-            with contextlib.suppress(protocol.ProtocolError):
-                self.scene.alive(self.keys.robot_id(str(s.key_expr)), s.kind == zenoh.SampleKind.PUT, now)
+        for sub, kind in ((tel, "telemetry"), (events, "event"), (radio, "radio"), (alive, "alive")):
+            while (s := sub.try_recv()) is not None:
+                try:
+                    if kind == "alive":
+                        self.scene.alive(self.keys.robot_id(str(s.key_expr)), s.kind == zenoh.SampleKind.PUT, now)
+                    elif kind == "telemetry":
+                        rid = self.keys.robot_id(str(s.key_expr))
+                        self.scene.telemetry(rid, protocol.decode(kind, s.payload.to_bytes(), sender=rid), now)
+                    elif kind == "event":
+                        self.scene.event(protocol.decode(kind, s.payload.to_bytes()), now)
+                    else:
+                        self.scene.radio(protocol.decode(kind, s.payload.to_bytes()))
+                except protocol.ProtocolError as err:
+                    self.counter.drop(kind, err)
+                else:
+                    self.counter.ok(kind)
 
     def run(self, stop: threading.Event, on_ready=None) -> None:
         """Serve until ``stop`` is set; ``on_ready(port)`` runs once the server listens and zenoh is subscribed."""
@@ -131,7 +133,8 @@ def _main(args: argparse.Namespace) -> int:
     except RuntimeError as exc:  # the SDK's server (e.g. the port is taken)
         _say(f"error: {exc}")
         return 1
-    _say(f"done: {view.scene.frames} frames, {view.published} messages published")
+    _say(f"done: {view.scene.frames} frames, {view.published} messages published; "
+         f"received {dict(view.counter.accepted)}, invalid {dict(view.counter.dropped)}")
     return 0
 
 
