@@ -190,10 +190,12 @@ class SwarmScene:
         self._next_ns: int | None = None
         self._logs: list[tuple[int, LogLevel, str, str]] = []
         self.frames = 0
+        self._input_ns = 0  # receive time of the newest telemetry taken: a frame is never older than its inputs
 
     # ------------------------------------------------------------------ input
     def telemetry(self, rid: int, m: dict[str, Any], wall_ns: int) -> None:
         """A decoded agent telemetry message."""
+        self._input_ns = max(self._input_ns, wall_ns)
         r = self.robots.get(rid)
         q, est = np.asarray(m["q"], dtype=float), np.asarray(m["estimate"], dtype=float)
         if r is None:
@@ -284,6 +286,7 @@ class SwarmScene:
 
     def frame(self, now_ns: int) -> list[Frame]:
         """Every scene message for now; call when :meth:`due` (the log messages are also flushed here)."""
+        now_ns = max(now_ns, self._input_ns)
         # deadline-based: frames stay on a steady grid; after a stall longer than a period, restart it from now
         late = self._next_ns is None or now_ns - self._next_ns >= self.period_ns
         self._next_ns = now_ns + self.period_ns if late else self._next_ns + self.period_ns

@@ -18,14 +18,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 from mcap.reader import make_reader
+from websockets.sync.client import connect
+
+from swarmshape.core.shape import abstract_shape
 from swarmshape.deploy.layout import layout_json
 from swarmshape.deploy.mcap_log import load_log
 from swarmshape.deploy.run import free_port, run_deployment
 from swarmshape.deploy.scene import CHANNELS, METRICS_SCHEMA, SCENE_HZ
 from swarmshape.deploy.scene_plot import decoder, plot_scene, read_scene
-from websockets.sync.client import connect
-
-from swarmshape.core.shape import abstract_shape
 from swarmshape.protocol import Keys
 from swarmshape.scenario import dump_toml, load
 
