@@ -243,7 +243,7 @@ def test_agents_that_skip_ticks_keep_the_invariant_under_delay():
             robots[dst].receive(src, m["k"], m["gamma"], m["degree"], m["edges"], m["peers"])
         outs = {r: robots[r].step(tick, q[r]) for r in range(n) if ran[r]}
         for src, out in outs.items():
-            for dst in robots[src].links:
+            for dst in robots[src].neighbours:
                 in_flight.append((tick + 2, dst, src, out.message))
         if tick > 100 and len(outs) == n:
             err = sum(o.gamma for o in outs.values()) - sum(o.z for o in outs.values())

@@ -45,8 +45,7 @@ clocks, no sockets; ticks are integers.
 
 from __future__ import annotations
 
-from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -83,56 +82,6 @@ def loop_delay(age_back, age_out):
 
 
 @dataclass
-class _Link:
-    owned: bool
-    xi: np.ndarray = field(default_factory=lambda: np.zeros(N_CHANNELS))  # owner's xi_(min,max)
-    heard_tick: int = NEVER  # own tick that first uses the latest message
-    k: int = NEVER  # the neighbour's tick of that message
-    gamma: np.ndarray = field(default_factory=lambda: np.zeros(N_CHANNELS))
-    degree: int = 0
-    hears_me: bool = False
-    used_k: int = NEVER
-    active: bool = False
-    since: int = NEVER  # tick the edge became active
-    sent: deque = field(default_factory=deque)  # owned: (tick, value sent) of the recent ticks, oldest first
-    echo_k: int = NEVER  # owned: the other end's tick of its latest message ...
-    echo_m: int = NEVER  # ... and the tick of our message it held then
-    ages: deque = field(default_factory=deque)  # owned: forward age of the latest echo, one per tick
-    in_use: np.ndarray = field(default_factory=lambda: np.zeros(N_CHANNELS))  # xi_ij in this tick's gamma
-
-    def reset(self) -> None:
-        self.xi = np.zeros(N_CHANNELS)
-        self.in_use = np.zeros(N_CHANNELS)
-        self.used_k = NEVER
-        self.active = False
-        self.sent.clear()
-        self.ages.clear()
-        self.echo_k = self.echo_m = NEVER
-
-    def forward_lag(self) -> int:
-        """Owned edge: ticks from our message to its use at the other end (>= 1), over the age window."""
-        return max(1, min(self.ages)) if self.ages else 1
-
-    def stalled(self) -> bool:
-        """Owned edge: the latest echo shows the other end stuck on an older value of ours (not stepped then)."""
-        return self.echo_k != NEVER and self.echo_k - self.echo_m > self.forward_lag() + STALL_SLACK
-
-    def value_mirrored(self, tick: int) -> np.ndarray:
-        """Owned edge: the value the other end uses now: the latest sent ``lag`` ticks ago, or during a stall
-        the older one its latest echo says it holds (a value older than the history: the current one)."""
-        m = tick - self.forward_lag()
-        if self.stalled():
-            m = min(m, self.echo_m)
-        if m < self.since:
-            return np.zeros(N_CHANNELS)
-        # the latest value sent by tick m: a tick this robot skipped (a late loop) sent nothing
-        for sent_tick, value in reversed(self.sent):
-            if sent_tick <= m:
-                return value
-        return self.xi
-
-
-@dataclass
 class EstimatorOutput:
     z: np.ndarray
     gamma: np.ndarray
@@ -141,232 +90,302 @@ class EstimatorOutput:
     message: dict  # the consensus message body (protocol kind "consensus" minus v, t, seq, id)
 
 
-class RobotEstimator:
-    """Robot ``rid``'s side of the edge protocol, for an agent process."""
+@dataclass(slots=True)
+class Tick:
+    """One tick of an :class:`EdgeEnds`: per robot its estimates, and the consensus message each then sends, as
+    arrays (a row's fields are what its robot says about that neighbour)."""
 
-    def __init__(self, rid: int, neighbours, params: EstimatorParams, dt: float, timeout_ticks: int):
+    tick: int
+    z: np.ndarray  # (robots, 6)
+    gamma: np.ndarray  # (robots, 6), sent
+    disagreement: np.ndarray  # (robots,) largest time-paired disagreement over active edges (inf if none)
+    degree: np.ndarray  # (robots,) active edges, sent
+    xi: np.ndarray  # (rows, 6) the owner's edge state, sent; 0 where the row does not own an active edge
+    heard: np.ndarray  # (rows,) the neighbour was heard within the timeout: listed in the peers ...
+    held: np.ndarray  # (rows,) ... with the tick of its latest message held (the echo)
+
+
+class EdgeEnds:
+    """The edge protocol over a set of edge ends: one row per (robot, neighbour) pair of the robots held.
+
+    An agent holds the rows of its own edges (one robot), the simulator all ``2 E`` rows (every robot).
+    ``robot[r]`` is the index into ``ids`` of row ``r``'s robot and ``other[r]`` the id of its neighbour;
+    the row owns its edge when the robot's id is the smaller. Owning rows come first (``[:n_owned]``) so that
+    what only an owner keeps (its edge state, the values it sent, its delay estimate) is kept for those only.
+
+    A row knows of the other end only the latest message it took (:meth:`receive`): from it come the mirror
+    ``xi_ji = -xi_ij`` and the echo (an edge is active only while that message lists this robot, so the echo
+    is always that message's). :meth:`step` runs one tick of every robot held.
+    """
+
+    def __init__(self, ids, robot, other, params: EstimatorParams, dt: float, timeout_ticks: int):
+        ids, robot, other = (np.asarray(a, dtype=int).reshape(-1) for a in (ids, robot, other))
         if timeout_ticks < 1:
             raise ValueError("timeout_ticks must be >= 1")
-        self.rid = rid
-        self.params = params
-        self.dt = dt
-        self.timeout_ticks = timeout_ticks
-        window = age_window(timeout_ticks)
-        self.links: dict[int, _Link] = {j: _Link(owned=rid < j, ages=deque(maxlen=window))
-                                        for j in neighbours if j != rid}
-        self._history: dict[int, np.ndarray] = {}
-        self._tick = 0
+        if robot.shape != other.shape:
+            raise ValueError(f"robot and other must have one entry per row, got {robot.shape} and {other.shape}")
+        if len(robot) and (robot.min() < 0 or robot.max() >= len(ids)):
+            raise ValueError(f"robot indices must be in [0, {len(ids)})")
+        me = ids[robot]
+        if np.any(me == other):
+            raise ValueError("an edge end must lead to another robot")
+        owned = me < other
+        self.n_owned = O = int(owned.sum())
+        if not owned[:O].all():
+            raise ValueError("rows that own their edge (robot id < neighbour id) must come first")
+        self.n, self.robot, self.other = len(ids), robot, other
+        self.params, self.dt, self.timeout_ticks = params, dt, timeout_ticks
+        self._rate = step_rate(params, dt)
+        R = len(robot)
+        # every row: the latest message of its neighbour ...
+        self.heard_tick = np.full(R, NEVER)  # own tick that first uses it
+        self.rx_k = np.full(R, NEVER)  # the neighbour's tick of it
+        self.rx_gamma = np.zeros((R, N_CHANNELS))
+        self.rx_degree = np.zeros(R, dtype=int)
+        self.rx_xi = np.zeros((R, N_CHANNELS))  # the owner's edge state in it (0 from the other end)
+        self.rx_hears = np.zeros(R, dtype=bool)  # it lists this robot as heard ...
+        self.rx_held = np.full(R, NEVER)  # ... holding this robot's message of that tick
+        # ... and the edge
+        self.active = np.zeros(R, dtype=bool)
+        self.in_use = np.zeros((R, N_CHANNELS))  # xi_ij (with its sign) in this tick's gamma; 0 when inactive
+        # owning rows only
+        self.xi = np.zeros((O, N_CHANNELS))  # the owner's xi_ij
+        self.used_k = np.full(O, NEVER)  # the neighbour tick last stepped with
+        self.since = np.full(O, NEVER)  # tick the edge became active
+        self.ages = np.full((age_window(timeout_ticks), O), _NO_AGE)  # forward age of the echo, one per step
+        # the edge value sent by each of the last HISTORY_TICKS ticks (at the latest tick: the current value),
+        # and a last slot of zeros
+        self.sent_xi = np.zeros((HISTORY_TICKS + 1, O, N_CHANNELS))
+        self.sent_tick = np.full(HISTORY_TICKS, NEVER)
+        # per robot: its own estimates of the last HISTORY_TICKS ticks (a skipped tick has none)
+        self.history = np.zeros((HISTORY_TICKS, self.n, N_CHANNELS))
+        self.history_tick = np.full(HISTORY_TICKS, NEVER)
+        # owning rows and the others summed apart, then added: the same rounding as the owner's and the mirror's
+        # sums kept apart (a run's numbers do not depend on how rows are laid out)
+        self._scatter = EdgeScatter(self.n, robot[:O]), EdgeScatter(self.n, robot[O:])
+        self._owned_rows = np.arange(O)
+        self._robot_owned = robot[:O]
+        self._tick = 0  # the latest tick stepped (a message received now is first used by the next)
+        self._steps = 0
+
+    def receive(self, rows, k, gamma, degree, xi, hears, held):
+        """Messages from the neighbours of ``rows``: the sender's tick ``k``, its ``gamma`` and ``degree``, its
+        state ``xi`` of the edge (0 if it sent none), whether it ``hears`` this robot and the tick of this robot's
+        message it ``held`` then. Either arrays along ``rows``, or one row (an int) and one message's values.
+        A message not newer than the one a row holds is dropped (late, reordered or duplicate). Returns which
+        were taken."""
+        new = k > self.rx_k[rows]
+        if new.ndim == 0:  # one row
+            if not new:
+                return new
+        elif not new.all():
+            rows, k, gamma, degree, xi, hears, held = (a[new] for a in (rows, k, gamma, degree, xi, hears, held))
+        self.heard_tick[rows] = self._tick + 1
+        self.rx_k[rows] = k
+        self.rx_gamma[rows] = gamma
+        self.rx_degree[rows] = degree
+        self.rx_xi[rows] = xi
+        self.rx_hears[rows] = hears
+        self.rx_held[rows] = held
+        return new
+
+    def forget(self, rows) -> None:
+        """Drop the edges of ``rows`` now, and what they heard (the neighbour is gone or the link was cut)."""
+        mask = np.zeros(len(self.robot), dtype=bool)
+        mask[rows] = True
+        self._reset(mask[:self.n_owned])
+        self.heard_tick[mask] = self.rx_k[mask] = NEVER
+        self.rx_hears[mask] = self.active[mask] = False
+        self.in_use[mask] = 0.0
+
+    def _reset(self, owned: np.ndarray) -> None:
+        """An owned edge that goes loses its state; it starts again at zero (``owned``: a mask over owning rows)."""
+        self.xi[owned] = 0.0
+        self.used_k[owned] = NEVER
+        self.ages[:, owned] = _NO_AGE
+
+    def step(self, tick: int, q: np.ndarray) -> Tick:
+        """One tick of every robot held, ``q`` (robots, 2) their points."""
+        if self._steps and tick <= self._tick:
+            raise ValueError(f"tick {tick} after tick {self._tick}: ticks must increase")
+        O, H = self.n_owned, HISTORY_TICKS
+        # 1. active edges: heard within the timeout, and the neighbour's latest message lists this robot
+        heard = tick - self.heard_tick <= self.timeout_ticks  # never heard: NEVER is older than any timeout
+        active = heard & self.rx_hears
+        mine, was = active[:O], self.active[:O]
+        if np.count_nonzero(mine ^ was):
+            self._reset(was & ~mine)
+            self.since[mine & ~was] = tick
+        self.active = active
+        # the owner counts the value the other end holds now: the one sent `lag` ticks ago (the smallest
+        # forward age of the echoes over the age window), or in a stall the older one the latest echo shows
+        k_rx, k_o, held_o = self.rx_k, self.rx_k[:O], self.rx_held[:O]
+        age = k_o - held_o
+        self.ages[self._steps % len(self.ages)] = np.where(mine, np.maximum(age, 1), _NO_AGE)
+        lag = self.ages.min(axis=0)
+        lag[lag == _NO_AGE] = 1
+        stalled = mine & (age > lag + STALL_SLACK)
+        m = np.where(stalled, np.minimum(tick - lag, held_o), tick - lag)
+        if self._steps and tick - self._tick > 1:
+            # skipped ticks sent nothing: the latest value sent by each of them is the one of the tick before
+            skipped = np.arange(max(self._tick + 1, tick - H), tick)
+            self.sent_xi[skipped % H] = self.sent_xi[self._tick % H].copy()
+            self.sent_tick[skipped % H] = skipped
+        slot_m = m % H
+        # older than the history: the latest value sent (the current one); before the edge came up: zero
+        slot_m = np.where(self.sent_tick[slot_m] == m, slot_m, self._tick % H)
+        slot_m[~mine | (m < self.since)] = H
+        in_use = np.empty((len(self.robot), N_CHANNELS))
+        in_use[:O] = self.sent_xi[slot_m, self._owned_rows]
+        in_use[O:] = np.negative(self.rx_xi[O:]) * active[O:, None]  # the other end: xi_ji = -xi_ij as received
+        self.in_use = in_use
+        # 2. the estimates
+        z, gamma = estimates(q, self.edge_sum())
+        slot = tick % H
+        self.history[slot] = gamma
+        self.history_tick[slot] = tick
+        degree = np.bincount(self.robot[active], minlength=self.n)
+        # 3. time-paired own estimate for each active row with a sample of a tick this robot ran (an active
+        # row has heard, so rx_k is a tick); owners step their edges with it, once per sample
+        hslot = k_rx % H
+        usable = active & (self.history_tick[hslot] == k_rx)
+        own = self.history[hslot, self.robot]
+        diff = disagreement(own, self.rx_gamma)
+        worst = np.zeros(self.n)
+        np.maximum.at(worst, self.robot[usable], diff[usable])
+        worst[degree == 0] = np.inf
+        upd = usable[:O] & (k_o > self.used_k) & ~stalled
+        slope = step_slope(self.params, self.dt, degree[self._robot_owned], self.rx_degree[:O],
+                           lag=loop_delay(tick - k_o, lag))
+        self.xi += edge_increment(own[:O], self.rx_gamma[:O], self._rate, slope) * upd[:, None]
+        self.used_k = np.where(upd, k_o, self.used_k)
+        # 4. the message: gamma, degree, owned edge states and, per neighbour heard, the tick of its message held
+        xi_sent = np.zeros(in_use.shape)
+        xi_sent[:O] = self.sent_xi[slot] = self.xi * mine[:, None]
+        self.sent_tick[slot] = tick
+        self._tick, self._steps = tick, self._steps + 1
+        return Tick(tick, z, gamma, worst, degree, xi_sent, heard, k_rx.copy())
+
+    def edge_sum(self) -> np.ndarray:
+        """Per robot, the sum of edge states it uses now (xi_ij, with its sign)."""
+        return self._scatter[0](self.in_use[:self.n_owned]) + self._scatter[1](self.in_use[self.n_owned:])
+
+
+class RobotEstimator:
+    """Robot ``rid``'s side of the edge protocol, for an agent process: the rows of its own edges, filled from
+    decoded consensus messages."""
+
+    def __init__(self, rid: int, neighbours, params: EstimatorParams, dt: float, timeout_ticks: int):
+        self.rid = int(rid)
+        self.neighbours = tuple(dict.fromkeys(int(j) for j in neighbours if j != rid))
+        rows = sorted(self.neighbours, key=lambda j: j < self.rid)  # owned edges first, each kept in order
+        self.ends = EdgeEnds([self.rid], np.zeros(len(rows), dtype=int), rows, params, dt, timeout_ticks)
+        self._row = {j: r for r, j in enumerate(rows)}
+        self._order = [self._row[j] for j in self.neighbours]  # rows in the order the neighbours were given
+        self._other = rows
+        self._zero = np.zeros(N_CHANNELS)
 
     def receive(self, j: int, k: int, gamma, degree: int, edges: dict, peers: dict) -> bool:
         """Take a validated consensus message of neighbour ``j`` (``peers``: robot id -> tick of its message
         ``j`` held); False if ``j`` is not a neighbour or the message is not newer than the last."""
-        link = self.links.get(j)
-        if link is None or k <= link.k:
-            return False  # not a neighbour, or an old/duplicate sample
-        link.heard_tick = self._tick + 1  # the tick that will first use it
-        link.k = k
-        link.gamma = np.asarray(gamma, dtype=float)
-        link.degree = int(degree)
-        link.hears_me = self.rid in peers
-        if link.owned and link.hears_me:
-            link.echo_k, link.echo_m = k, int(peers[self.rid])
-        if not link.owned:
-            xi = edges.get(self.rid)
-            link.xi = np.zeros(N_CHANNELS) if xi is None else np.asarray(xi, dtype=float)
-        return True
+        row = self._row.get(j)
+        if row is None:
+            return False
+        xi = edges.get(self.rid)
+        held = peers.get(self.rid)
+        return bool(self.ends.receive(row, k, gamma, degree, self._zero if xi is None else xi, held is not None,
+                                      NEVER if held is None else held))
 
     def forget(self, j: int) -> None:
         """Drop the edge to ``j`` now (its liveliness token vanished or the link was cut)."""
-        link = self.links.get(j)
-        if link is not None:
-            link.reset()
-            link.heard_tick = NEVER
-            link.k = NEVER
-            link.hears_me = False
-
-    def _heard(self, link: _Link, tick: int) -> bool:
-        return link.heard_tick != NEVER and tick - link.heard_tick <= self.timeout_ticks
+        row = self._row.get(j)
+        if row is not None:
+            self.ends.forget(row)
 
     def step(self, tick: int, q) -> EstimatorOutput:
-        self._tick = tick
-        for link in self.links.values():
-            active = self._heard(link, tick) and link.hears_me
-            if link.active and not active:
-                link.reset()
-            if active and not link.active:
-                link.since = tick
-            link.active = active
-        active = [(j, link) for j, link in self.links.items() if link.active]
-        xi_sum = np.zeros(N_CHANNELS)
-        for _, link in active:
-            if link.owned:
-                if link.echo_k != NEVER:
-                    link.ages.append(link.echo_k - link.echo_m)
-                link.in_use = link.value_mirrored(tick)
-            else:
-                link.in_use = -link.xi
-            xi_sum += link.in_use
-        z, gamma = estimates(np.asarray(q, dtype=float), xi_sum)
-        self._history[tick] = gamma  # ticks in order (dicts keep it); skipped ticks have no entry
-        while (oldest := next(iter(self._history))) <= tick - HISTORY_TICKS:
-            del self._history[oldest]
-        degree = len(active)
-        rate = step_rate(self.params, self.dt)
-        worst = np.inf if not active else 0.0
-        for _, link in active:
-            own = self._history.get(link.k)
-            if own is None:
-                continue
-            worst = max(worst, float(disagreement(own, link.gamma)))
-            if link.owned and link.k > link.used_k and not link.stalled():
-                slope = step_slope(self.params, self.dt, degree, link.degree,
-                                   lag=loop_delay(tick - link.k, link.forward_lag()))
-                link.xi = link.xi + edge_increment(own, link.gamma, rate, slope)
-                link.used_k = link.k
-        for _, link in active:
-            if link.owned:
-                link.sent.append((tick, link.xi))
-                while link.sent[0][0] <= tick - HISTORY_TICKS:
-                    link.sent.popleft()
+        out = self.ends.step(tick, np.asarray(q, dtype=float).reshape(1, 2))
+        active, heard, xi, held = self.ends.active.tolist(), out.heard.tolist(), out.xi.tolist(), out.held.tolist()
+        worst = float(out.disagreement[0])
+        other, owned = self._other, self.ends.n_owned
         message = {
             "k": tick,
-            "gamma": gamma.tolist(),
-            "degree": degree,
-            "edges": {j: link.xi.tolist() for j, link in active if link.owned},
-            "peers": {j: link.k for j, link in self.links.items() if self._heard(link, tick)},
-            "settled": bool(worst <= self.params.settle_tol),
+            "gamma": out.gamma[0].tolist(),
+            "degree": int(out.degree[0]),
+            "edges": {other[r]: xi[r] for r in self._order if r < owned and active[r]},
+            "peers": {other[r]: held[r] for r in self._order if heard[r]},
+            "settled": worst <= self.ends.params.settle_tol,
         }
-        return EstimatorOutput(z, gamma, worst, degree, message)
+        return EstimatorOutput(out.z[0], out.gamma[0], worst, message["degree"], message)
 
     def edge_states(self) -> dict[int, np.ndarray]:
         """``xi_ij`` as this robot used it in its latest estimate, per active neighbour."""
-        return {j: link.in_use for j, link in self.links.items() if link.active}
+        e = self.ends
+        return {self._other[r]: e.in_use[r] for r in self._order if e.active[r]}
 
 
 class SwarmEstimator:
-    """The same protocol for all robots at once, vectorised over edges (the simulator's estimator).
+    """The protocol for all robots at once (the simulator's estimator): an :class:`EdgeEnds` of all ``2 E`` rows,
+    filled from the radio's decisions.
 
     Edges are given as index pairs ``(i, j)`` with ``i < j`` into the robot arrays; ``i`` owns the
     edge. Direction 0 carries messages ``i -> j``, direction 1 ``j -> i``. The caller decides with
-    :meth:`deliver` which directed messages of this tick arrive (the radio model).
+    :meth:`deliver` which directed messages of this tick arrive, and when.
     """
 
     def __init__(self, n: int, edges: np.ndarray, params: EstimatorParams, dt: float, timeout_ticks: int):
         edges = np.asarray(edges, dtype=int).reshape(-1, 2)
         if np.any(edges[:, 0] >= edges[:, 1]):
             raise ValueError("SwarmEstimator edges must be (i, j) with i < j")
-        self.n, self.edges, self.params, self.dt = n, edges, params, dt
-        self.timeout_ticks = timeout_ticks
+        if len(edges) and (edges.min() < 0 or edges.max() >= n):
+            raise ValueError(f"SwarmEstimator edges must index robots 0 .. {n - 1}")
+        self.n, self.edges = n, edges
         E = len(edges)
-        self.xi = np.zeros((E, N_CHANNELS))  # owner's value
-        self.mirror = np.zeros((E, N_CHANNELS))  # non-owner's copy
-        self.heard_tick = np.full((E, 2), NEVER)
-        self.rx_k = np.full((E, 2), NEVER)
-        self.rx_gamma = np.zeros((E, 2, N_CHANNELS))
-        self.rx_degree = np.zeros((E, 2), dtype=int)
-        self.rx_hears = np.zeros((E, 2), dtype=bool)
-        self.used_k = np.full(E, NEVER)
-        self.active = np.zeros((E, 2), dtype=bool)  # [:, 0] at the owner, [:, 1] at the other end
-        self.history = np.zeros((HISTORY_TICKS, n, N_CHANNELS))
-        self.history_tick = np.full(HISTORY_TICKS, NEVER)
-        self._sent: dict | None = None
-        self._in_flight: list[tuple[int, dict, np.ndarray]] = []  # (release tick, what was sent, arrived)
-        self.sent_xi = np.zeros((HISTORY_TICKS, E, N_CHANNELS))  # owner: the edge value sent at each tick
-        self.sent_tick = np.full(HISTORY_TICKS, NEVER)
-        self.echo_k = np.full(E, NEVER)  # owner: the other end's tick of its latest echo ...
-        self.echo_m = np.full(E, NEVER)  # ... and the tick of the owner's message it held then
-        self.ages = np.full((age_window(timeout_ticks), E), _NO_AGE)  # owner: forward age of the latest echo
-        self.since = np.full(E, NEVER)  # owner: tick the edge became active
-        self.in_use = np.zeros((E, N_CHANNELS))  # owner: xi_ij in this tick's gamma
-        self._at_i, self._at_j = EdgeScatter(n, edges[:, 0]), EdgeScatter(n, edges[:, 1])
+        # row e is edge e at its owner i, row E + e the same edge at j
+        self.ends = EdgeEnds(np.arange(n), np.concatenate([edges[:, 0], edges[:, 1]]),
+                             np.concatenate([edges[:, 1], edges[:, 0]]), params, dt, timeout_ticks)
+        self._to = np.concatenate([np.arange(E, 2 * E), np.arange(E)])  # a row's message goes to the other end
+        self._sent: Tick | None = None
+        self._in_flight: dict[int, list[tuple[Tick, np.ndarray]]] = {}  # release tick -> (sent, sending rows)
 
     def step(self, tick: int, q: np.ndarray) -> EstimatorOutput:
-        while self._in_flight and self._in_flight[0][0] <= tick:
-            at, sent, arrived = self._in_flight.pop(0)
-            self._apply(sent, arrived, at)
-        i, j = self.edges[:, 0], self.edges[:, 1]
-        heard = (self.heard_tick != NEVER) & (tick - self.heard_tick <= self.timeout_ticks)  # [:,0]: j heard i
-        # the owner i listens on direction 1, the other end j on direction 0
-        active = np.stack([heard[:, 1] & self.rx_hears[:, 1], heard[:, 0] & self.rx_hears[:, 0]], axis=1)
-        lost_owner = self.active[:, 0] & ~active[:, 0]
-        self.xi[lost_owner] = 0.0
-        self.used_k[lost_owner] = NEVER
-        self.ages[:, lost_owner] = _NO_AGE
-        self.echo_k[lost_owner] = self.echo_m[lost_owner] = NEVER
-        self.since[active[:, 0] & ~self.active[:, 0]] = tick
-        self.mirror[self.active[:, 1] & ~active[:, 1]] = 0.0
-        self.active = active
-        # owner: count the value the other end holds now, the one sent `lag` ticks ago (or, in a stall, the
-        # older one the latest echo shows)
-        echoed = self.echo_k != NEVER
-        self.ages[tick % len(self.ages)] = np.where(active[:, 0] & echoed, self.echo_k - self.echo_m, _NO_AGE)
-        lag = self.ages.min(axis=0)
-        lag = np.where(lag == _NO_AGE, 1, np.maximum(lag, 1))
-        m = tick - lag
-        stalled = echoed & (self.echo_k - self.echo_m > lag + STALL_SLACK)
-        m = np.where(stalled, np.minimum(m, self.echo_m), m)
-        slot_m = m % HISTORY_TICKS
-        in_hist = self.sent_tick[slot_m] == m
-        self.in_use = np.where(in_hist[:, None], self.sent_xi[slot_m, np.arange(len(m))], self.xi)
-        self.in_use[m < self.since] = 0.0
-        z, gamma = estimates(q, self.edge_sum())
-        slot = tick % HISTORY_TICKS
-        self.history[slot] = gamma
-        self.history_tick[slot] = tick
-        degree = np.bincount(i[active[:, 0]], minlength=self.n) + np.bincount(j[active[:, 1]], minlength=self.n)
+        for at in sorted(at for at in self._in_flight if at <= tick):
+            for sent, rows in self._in_flight.pop(at):
+                self._receive(sent, rows)
+        out = self.ends.step(tick, q)
+        self._sent = out
+        return EstimatorOutput(out.z, out.gamma, out.disagreement, int(out.degree.sum()), {})
 
-        # time-paired own estimates for each active end that has a usable sample
-        worst = np.zeros(self.n)
-        for end, (me, d) in enumerate(((i, 1), (j, 0))):
-            k_rx = self.rx_k[:, d]
-            usable = active[:, end] & (k_rx != NEVER) & (self.history_tick[k_rx % HISTORY_TICKS] == k_rx)
-            own = self.history[k_rx % HISTORY_TICKS, me]
-            diff = disagreement(own, self.rx_gamma[:, d])
-            np.maximum.at(worst, me[usable], diff[usable])
-            if end == 0:
-                upd = usable & (k_rx > self.used_k) & ~stalled
-                slope = step_slope(self.params, self.dt, degree[i[upd]], self.rx_degree[upd, 1],
-                                   lag=loop_delay(tick - k_rx[upd], lag[upd]))
-                self.xi[upd] += edge_increment(own[upd], self.rx_gamma[upd, 1], step_rate(self.params, self.dt),
-                                               slope)
-                self.used_k[upd] = k_rx[upd]
-        worst[degree == 0] = np.inf
-        self.sent_xi[slot] = self.xi * active[:, :1]
-        self.sent_tick[slot] = tick
-        # what each end would send this tick: gamma, degree, owned states, whom it hears
-        self._sent = {"tick": tick, "gamma": gamma.copy(), "degree": degree, "xi": self.xi.copy(),
-                      "hears": heard.copy(), "held": self.rx_k.copy()}
-        return EstimatorOutput(z, gamma, worst, int(degree.sum()), {})
-
-    def deliver(self, arrived: np.ndarray, delay_ticks: int = 0) -> None:
-        """This tick's messages that arrive, ``arrived`` (E, 2) by direction, ``delay_ticks`` after the
-        next tick (0: in time for it, as on a fast link)."""
+    def deliver(self, arrived: np.ndarray, delay_ticks: int | np.ndarray = 0) -> None:
+        """This tick's messages that arrive, ``arrived`` (E, 2) by direction, ``delay_ticks`` (an int, or an
+        (E, 2) int array: one per message) after the next tick (0: in time for it, as on a fast link).
+        Messages delayed differently can overtake each other: a receiver drops one older than what it holds."""
         if self._sent is None:
             return
-        if delay_ticks <= 0:
-            self._apply(self._sent, arrived, self._sent["tick"] + 1)
-        else:
-            self._in_flight.append((self._sent["tick"] + 1 + delay_ticks, self._sent, arrived.copy()))
+        E = len(self.edges)
+        arrived = np.asarray(arrived)
+        if arrived.shape != (E, 2) or arrived.dtype != bool:
+            raise ValueError(f"arrived must be a bool array of shape ({E}, 2), got {arrived.dtype} {arrived.shape}")
+        delay = np.asarray(delay_ticks)
+        if delay.shape not in ((), (E, 2)) or not np.issubdtype(delay.dtype, np.integer):
+            raise ValueError(f"delay_ticks must be an int or an int array of shape ({E}, 2), "
+                             f"got {delay.dtype} {delay.shape}")
+        if np.any(delay < 0):
+            raise ValueError("delay_ticks must be >= 0")
+        rows = np.flatnonzero(arrived.T)  # direction 0 is sent by rows [0, E), direction 1 by rows [E, 2E)
+        at = self._sent.tick + 1 + (delay if delay.ndim == 0 else delay.T.reshape(-1)[rows])
+        for release in np.unique(at):
+            batch = rows if delay.ndim == 0 else rows[at == release]
+            self._in_flight.setdefault(int(release), []).append((self._sent, batch))
 
-    def _apply(self, sent: dict, arrived: np.ndarray, at_tick: int) -> None:
-        i, j = self.edges[:, 0], self.edges[:, 1]
-        for d, sender in enumerate((i, j)):
-            a = arrived[:, d]
-            self.heard_tick[a, d] = at_tick
-            self.rx_k[a, d] = sent["tick"]
-            self.rx_gamma[a, d] = sent["gamma"][sender[a]]
-            self.rx_degree[a, d] = sent["degree"][sender[a]]
-            # the sender lists the receiver if it heard the receiver (on the opposite direction)
-            self.rx_hears[a, d] = sent["hears"][a, 1 - d]
-        self.mirror[arrived[:, 0]] = sent["xi"][arrived[:, 0]]
-        # the other end's echo: the tick of the owner's message it held when it sent this one
-        echo = arrived[:, 1] & sent["hears"][:, 0]
-        self.echo_k[echo] = sent["tick"]
-        self.echo_m[echo] = sent["held"][echo, 0]
+    def _receive(self, sent: Tick, rows: np.ndarray) -> None:
+        """Messages sent by ``rows`` arrive at the other ends."""
+        sender = self.ends.robot[rows]
+        self.ends.receive(self._to[rows], np.full(len(rows), sent.tick), sent.gamma[sender], sent.degree[sender],
+                          sent.xi[rows], sent.heard[rows], sent.held[rows])
 
     def edge_sum(self) -> np.ndarray:
         """Per robot, the sum of edge states it uses now (xi_ij, with its sign)."""
-        return (self._at_i(self.in_use * self.active[:, :1]) - self._at_j(self.mirror * self.active[:, 1:]))
+        return self.ends.edge_sum()
 
 
 class IdealSwarmEstimator:
