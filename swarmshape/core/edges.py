@@ -100,7 +100,7 @@ class Tick:
     gamma: np.ndarray  # (robots, 6), sent
     disagreement: np.ndarray  # (robots,) largest time-paired disagreement over active edges (inf if none)
     degree: np.ndarray  # (robots,) active edges, sent
-    xi: np.ndarray  # (rows, 6) the owner's edge state, sent; 0 where the row does not own an active edge
+    xi: np.ndarray  # (owning rows, 6) the owner's edge state, sent (0 on an inactive edge: not sent)
     heard: np.ndarray  # (rows,) the neighbour was heard within the timeout: listed in the peers ...
     held: np.ndarray  # (rows,) ... with the tick of its latest message held (the echo)
 
@@ -149,7 +149,7 @@ class EdgeEnds:
         self.active = np.zeros(R, dtype=bool)
         self.in_use = np.zeros((R, N_CHANNELS))  # xi_ij (with its sign) in this tick's gamma; 0 when inactive
         # owning rows only
-        self.xi = np.zeros((O, N_CHANNELS))  # the owner's xi_ij
+        self.xi = np.zeros((O, N_CHANNELS))  # the owner's xi_ij: 0 while inactive; replaced, never changed in place
         self.used_k = np.full(O, NEVER)  # the neighbour tick last stepped with
         self.since = np.full(O, NEVER)  # tick the edge became active
         self.ages = np.full((age_window(timeout_ticks), O), _NO_AGE)  # forward age of the echo, one per step
@@ -200,7 +200,7 @@ class EdgeEnds:
 
     def _reset(self, owned: np.ndarray) -> None:
         """An owned edge that goes loses its state; it starts again at zero (``owned``: a mask over owning rows)."""
-        self.xi[owned] = 0.0
+        self.xi = np.where(owned[:, None], 0.0, self.xi)
         self.used_k[owned] = NEVER
         self.ages[:, owned] = _NO_AGE
 
@@ -222,10 +222,10 @@ class EdgeEnds:
         k_rx, k_o, held_o = self.rx_k, self.rx_k[:O], self.rx_held[:O]
         age = k_o - held_o
         self.ages[self._steps % len(self.ages)] = np.where(mine, np.maximum(age, 1), _NO_AGE)
-        lag = self.ages.min(axis=0)
-        lag[lag == _NO_AGE] = 1
+        lag = self.ages.min(axis=0)  # an active row has this step's age (its neighbour lists it); others: unused
         stalled = mine & (age > lag + STALL_SLACK)
-        m = np.where(stalled, np.minimum(tick - lag, held_o), tick - lag)
+        m = tick - lag
+        np.minimum(m, held_o, out=m, where=stalled)
         if self._steps and tick - self._tick > 1:
             # skipped ticks sent nothing: the latest value sent by each of them is the one of the tick before
             skipped = np.arange(max(self._tick + 1, tick - H), tick)
@@ -251,20 +251,18 @@ class EdgeEnds:
         usable = active & (self.history_tick[hslot] == k_rx)
         own = self.history[hslot, self.robot]
         diff = disagreement(own, self.rx_gamma)
-        worst = np.zeros(self.n)
+        worst = np.where(degree > 0, 0.0, np.inf)
         np.maximum.at(worst, self.robot[usable], diff[usable])
-        worst[degree == 0] = np.inf
         upd = usable[:O] & (k_o > self.used_k) & ~stalled
         slope = step_slope(self.params, self.dt, degree[self._robot_owned], self.rx_degree[:O],
                            lag=loop_delay(tick - k_o, lag))
-        self.xi += edge_increment(own[:O], self.rx_gamma[:O], self._rate, slope) * upd[:, None]
-        self.used_k = np.where(upd, k_o, self.used_k)
+        self.xi = self.xi + edge_increment(own[:O], self.rx_gamma[:O], self._rate, slope) * upd[:, None]
+        np.copyto(self.used_k, k_o, where=upd)
         # 4. the message: gamma, degree, owned edge states and, per neighbour heard, the tick of its message held
-        xi_sent = np.zeros(in_use.shape)
-        xi_sent[:O] = self.sent_xi[slot] = self.xi * mine[:, None]
+        self.sent_xi[slot] = self.xi  # an inactive edge's is 0: it was reset when it went and is not stepped
         self.sent_tick[slot] = tick
         self._tick, self._steps = tick, self._steps + 1
-        return Tick(tick, z, gamma, worst, degree, xi_sent, heard, k_rx.copy())
+        return Tick(tick, z, gamma, worst, degree, self.xi, heard, k_rx.copy())
 
     def edge_sum(self) -> np.ndarray:
         """Per robot, the sum of edge states it uses now (xi_ij, with its sign)."""
@@ -305,12 +303,12 @@ class RobotEstimator:
     def step(self, tick: int, q) -> EstimatorOutput:
         out = self.ends.step(tick, np.asarray(q, dtype=float).reshape(1, 2))
         active, heard, xi, held = self.ends.active.tolist(), out.heard.tolist(), out.xi.tolist(), out.held.tolist()
-        worst = float(out.disagreement[0])
+        worst = out.disagreement.item()
         other, owned = self._other, self.ends.n_owned
         message = {
             "k": tick,
             "gamma": out.gamma[0].tolist(),
-            "degree": int(out.degree[0]),
+            "degree": out.degree.item(),
             "edges": {other[r]: xi[r] for r in self._order if r < owned and active[r]},
             "peers": {other[r]: held[r] for r in self._order if heard[r]},
             "settled": worst <= self.ends.params.settle_tol,
@@ -379,9 +377,12 @@ class SwarmEstimator:
 
     def _receive(self, sent: Tick, rows: np.ndarray) -> None:
         """Messages sent by ``rows`` arrive at the other ends."""
-        sender = self.ends.robot[rows]
+        sender, E = self.ends.robot[rows], len(self.edges)
+        xi = np.zeros((len(rows), N_CHANNELS))
+        owner = rows < E
+        xi[owner] = sent.xi[rows[owner]]  # the owner's edge state, to the other end (none the other way)
         self.ends.receive(self._to[rows], np.full(len(rows), sent.tick), sent.gamma[sender], sent.degree[sender],
-                          sent.xi[rows], sent.heard[rows], sent.held[rows])
+                          xi, sent.heard[rows], sent.held[rows])
 
     def edge_sum(self) -> np.ndarray:
         """Per robot, the sum of edge states it uses now (xi_ij, with its sign)."""
