@@ -250,3 +250,68 @@ def test_agents_that_skip_ticks_keep_the_invariant_under_delay():
             worst, checked = max(worst, float(np.max(np.abs(err)))), checked + 1
     assert checked > 100
     assert worst < 1e-9, worst
+
+
+def run_reordering(ticks: int, delays=(1, 2, 3), loss: float = 0.0, seed: int = 21):
+    """The paper's graph with every directed message delayed by a delay drawn from ``delays``, so that messages on
+    a link overtake each other; the simulator's estimator and one RobotEstimator per robot get the same arrivals
+    (the agents take each tick's messages newest first, the simulator oldest first). Returns per tick
+    the largest |gamma| difference between the two, the invariant's error, and the bound that error must respect;
+    and the number of messages the agents dropped as older than what they held."""
+    n, edges = paper_graph()
+    dt, E = 0.02, len(edges)
+    rng = np.random.default_rng(seed)
+    vec = SwarmEstimator(n, edges, P, dt, timeout_ticks=25)
+    robots = [RobotEstimator(r, [int(b) if a == r else int(a) for a, b in edges if r in (a, b)], P, dt, 25)
+              for r in range(n)]
+    window = 2 * (1 + max(delays)) + 1  # see test_reordered_messages_cost_the_invariant_only_a_bounded_residue
+    sent_xi, in_flight, dropped = [], [], 0  # in flight: (release tick, send tick, to, from, message)
+    apart, err, bound = [], [], []
+    for tick in range(ticks):
+        for item in sorted((f for f in in_flight if f[0] <= tick), key=lambda f: -f[1]):
+            in_flight.remove(item)
+            _, _, dst, src, m = item
+            dropped += not robots[dst].receive(src, m["k"], m["gamma"], m["degree"], m["edges"], m["peers"])
+        q = moving_points(n, tick * dt)
+        out = vec.step(tick, q)
+        outs = [robots[r].step(tick, q[r]) for r in range(n)]
+        apart.append(max(float(np.max(np.abs(o.gamma - out.gamma[r]))) for r, o in enumerate(outs)))
+        err.append(np.abs(out.gamma.sum(0) - out.z.sum(0)))
+        # the owners' edge states as sent at this tick, from the wire messages
+        sent_xi.append(np.array([outs[a].message["edges"].get(int(b), np.zeros(6)) for a, b in edges]))
+        recent = np.array(sent_xi[-window - 1:-1]) if tick else np.zeros((1, E, 6))
+        bound.append((recent.max(0) - recent.min(0)).sum(0))
+        arrived = rng.random((E, 2)) >= loss
+        delay = rng.choice(delays, size=(E, 2))
+        vec.deliver(arrived, delay)
+        for e, (a, b) in enumerate(edges):
+            for d, (src, dst) in enumerate(((a, b), (b, a))):
+                if arrived[e, d]:
+                    in_flight.append((tick + 1 + delay[e, d], tick, int(dst), int(src), outs[src].message))
+    return np.array(apart), np.array(err), np.array(bound), dropped
+
+
+def test_reordered_messages_reach_agents_and_simulator_alike():
+    """Per-message delays reorder messages on a link (and 10 % are lost); a receiver drops one older than the one
+    it holds, so what it holds is the newest message whatever the order they came in (the agents here take them
+    newest first, the simulator oldest first). The simulator's deliver() with an (E, 2) delay array and the agents'
+    receive() then hold the same state: the estimates agree to rounding at every tick."""
+    apart, _, _, dropped = run_reordering(600, loss=0.1)
+    assert dropped > 100  # reordering happened and the drop rule was exercised
+    assert apart.max() < 1e-9, apart.max()
+
+
+def test_reordered_messages_cost_the_invariant_only_a_bounded_residue():
+    """sum gamma - sum z is, per channel, the sum over edges of the owner's counted value minus the other end's
+    mirror. With delays of 1 .. D ticks and no loss, the other end holds the owner's value of a tick in [t - D - 1,
+    t - 1]; the owner counts the one `lag` <= D + 1 ticks ago, or in a stall the one the echo shows, which is at
+    most D + 1 + D + 1 ticks old. Both are values sent in the last 2 (D + 1) ticks, so the error is at most the
+    sum over edges of how far each edge state moved in that window: a residue of recent steps that a reordered
+    message cannot make accumulate."""
+    ticks = 3000
+    _, err, bound, _ = run_reordering(ticks)
+    late = slice(50, ticks)  # after start-up, when every edge is up
+    assert np.all(err[late] <= bound[late] + 1e-9), float(np.max(err[late] - bound[late]))
+    first, last = err[ticks // 10:ticks // 2].max(), err[ticks // 2:].max()
+    assert last < 1.5 * first  # bounded: no growth from the first half of the run to the second
+    assert err[late].max() > 1e-3  # the reordering costs something (else the bound above tests nothing)
