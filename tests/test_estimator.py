@@ -315,3 +315,17 @@ def test_reordered_messages_cost_the_invariant_only_a_bounded_residue():
     first, last = err[ticks // 10:ticks // 2].max(), err[ticks // 2:].max()
     assert last < 1.5 * first  # bounded: no growth from the first half of the run to the second
     assert err[late].max() > 1e-3  # the reordering costs something (else the bound above tests nothing)
+
+
+def test_deliver_rejects_bad_arrivals_and_delays():
+    n, edges = paper_graph()
+    est = SwarmEstimator(n, edges, P, 0.02, timeout_ticks=25)
+    est.step(0, moving_points(n, 0.0))
+    everything = np.ones((len(edges), 2), dtype=bool)
+    for arrived, delay, match in ((everything[:-1], 0, "arrived must be"), (everything, -1, ">= 0"),
+                                  (everything, np.ones(len(edges), dtype=int), "delay_ticks must be"),
+                                  (everything, 1.5, "delay_ticks must be")):
+        with pytest.raises(ValueError, match=match):
+            est.deliver(arrived, delay)
+    with pytest.raises(ValueError, match="ticks must increase"):
+        est.step(0, moving_points(n, 0.0))

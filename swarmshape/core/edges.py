@@ -1,4 +1,4 @@
-"""The consensus estimator over a lossy network: one robot's side, and all robots at once.
+"""The consensus estimator over a lossy network: one implementation for an agent and for the simulator.
 
 SPEC.md section 5: if both ends of an edge step their own copy from what each
 last heard, a lost or late packet makes ``xi_ij + xi_ji`` drift and the estimate
@@ -14,9 +14,9 @@ the edge state it sent ``lag`` ticks ago, the value the other end holds now.
 Every message echoes, per neighbour heard, the tick of that neighbour's message
 it holds, so the owner measures the delay *towards* the other end (links are
 not symmetric: a TCP stream stalls one way while the other flows). ``lag`` is
-the smallest such forward age over the last ``age_window`` ticks (one tick on
-a fast link, one plus the delay on a slow one; a lost message does not raise
-the minimum). When the latest echo shows the other end stuck on an older
+the smallest such forward age over the last ``age_window`` ticks the robot ran
+(one tick on a fast link, one plus the delay on a slow one; a lost message does
+not raise the minimum). When the latest echo shows the other end stuck on an older
 message (a stall, more than one tick beyond ``lag``), the owner counts that
 older value, the one the other end holds until the stall ends, and stops
 stepping the edge: a step that neither end's estimate shows would only wind
@@ -24,6 +24,10 @@ the edge up and land on the other end all at once when the stall ends. Both
 ends then use the same value at the same tick: a constant delay costs the
 invariant nothing, a stall only the few steps taken before it was noticed (and
 those only until the echo comes back), and losses a residue of a tick or two.
+Messages that overtake each other (delays that differ per message) are taken
+newest first: a message not newer than the one held is dropped, so what an end
+holds is the newest that arrived, whatever the order, and reordering costs a
+residue bounded by how far the edge moved over the delays.
 
 One tick ``k`` of robot ``i``:
 1. decide which edges are active: a neighbour heard within ``timeout`` ticks
@@ -37,10 +41,22 @@ One tick ``k`` of robot ``i``:
 4. send ``gamma_i(k)``, the degree, the owned edge states and, per neighbour heard, the tick of its
    message this tick used (the heard list, and the owner's echo).
 
-:class:`RobotEstimator` is what an agent process runs; :class:`SwarmEstimator`
-is the same protocol vectorised over every edge for the in-process simulator,
-with the radio deciding which directed messages arrive. Both are pure: no
-clocks, no sockets; ticks are integers.
+The protocol is written once, in :class:`EdgeEnds`, vectorised over *edge
+ends*: one row per (robot, neighbour) pair, its state the latest message taken
+from that neighbour and, at the owner, the edge state, the values it sent over
+the last ``HISTORY_TICKS`` ticks (a tick the robot skipped sent nothing: the
+latest value sent by then) and its forward ages; per robot, its estimates of
+those ticks. What one end knows of the other comes only through the message
+fields: gamma, degree, the owner's edge state, the heard list and its ticks.
+
+- :class:`RobotEstimator`, what an agent process runs, holds the rows of its
+  own edges and fills them from decoded zenoh messages (:meth:`~RobotEstimator.receive`);
+  its step returns the wire message.
+- :class:`SwarmEstimator`, the in-process simulator's, holds all ``2 E`` rows
+  and fills them from the radio's decisions (:meth:`~SwarmEstimator.deliver`:
+  which directed messages arrive, and how many ticks late, one delay per message).
+
+Both are pure: no clocks, no sockets; ticks are integers.
 """
 
 from __future__ import annotations
