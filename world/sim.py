@@ -69,7 +69,7 @@ def neighbours_start(est: SwarmEstimator, start_at: np.ndarray, edges: np.ndarra
     out = np.full(n, NOT_STARTED)
     for end, (me, other) in enumerate(((edges[:, 0], edges[:, 1]), (edges[:, 1], edges[:, 0]))):
         k = held[:, 1 - end]
-        ok = (k != NEVER) & est.active[:, end]
+        ok = (k != NEVER) & est.active_ends()[:, end]
         np.minimum.at(out, me[ok], start_at[k[ok] % len(start_at), other[ok]])
     return out
 
