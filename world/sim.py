@@ -97,8 +97,10 @@ def simulate(sc: Scenario, opts: SimOptions | None = None,
     else:
         substeps = 1
         est = SwarmEstimator(n, edges, ep, dt, timeout_ticks)
-        note = (f"networked edge protocol at {rate:g} Hz, slope min(2 rho c dt, {ep.beta}/(1+max deg)), "
-                f"loss {sc.radio.loss:g}, delay {sc.radio.delay_s:g} s")
+        note = (f"networked edge protocol at {rate:g} Hz in the {ep.frame} frame, slope min(2 rho c dt, "
+                f"beta_d/(1+max deg)) with beta_d <= {ep.beta} from each link's loop delay; radio loss "
+                f"{sc.radio.loss:g} (bursts of {sc.radio.burst_length:g}), delay {sc.radio.delay_s:g} "
+                f"+- {sc.radio.jitter_s:g} s")
     channels = LinkChannels(2 * E, np.random.default_rng(sc.radio.seed if opts.seed is None else opts.seed))
 
     x = np.array([sc.robot(i).state for i in ids], dtype=float)
@@ -167,7 +169,10 @@ def simulate(sc: Scenario, opts: SimOptions | None = None,
             estimate = shape_estimate(out.gamma)
         else:
             if in_frame:
-                T, centre = np.stack([frame_of(int(k0), tick) for k0 in start_k]), zeta[:2]
+                first = int(start_k[0])  # once the start has spread, one frame for all: no per-robot matrices
+                T = frame_of(first, tick) if np.all(start_k == first) else np.stack(
+                    [frame_of(int(k0), tick) for k0 in start_k])
+                centre = zeta[:2]
             else:
                 T, centre = np.eye(2), np.zeros(2)
             out = est.step(tick, to_frame(q, T, centre))
