@@ -34,6 +34,7 @@ import re
 import shutil
 import signal
 import subprocess
+import sys
 import time
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
@@ -211,6 +212,8 @@ class NetnsLab:
         self.procs: list[NsProc] = []
         self.namespaces: list[str] = []
         self.stale_removed: list[str] = []
+        self._faults: dict[str, dict] = {}  # host label -> {match, queue, delayer}: what its fault table holds
+        self._queues = itertools.count(1)  # netfilter queue numbers, one per delayer started
 
     def __getitem__(self, label: str) -> Host:
         return next(h for h in self.hosts if h.label == label)
@@ -324,31 +327,79 @@ class NetnsLab:
         return namespace_pids(host.ns)
 
     # ------------------------------------------------------------------ faults (nftables)
-    def _rules(self, host: Host | str, match: str) -> None:
-        host = self[host] if isinstance(host, str) else host
+    def _faults_of(self, host: Host) -> dict:
+        return self._faults.setdefault(host.label, {"match": None, "queue": None, "delayer": None})
+
+    def _apply(self, host: Host) -> None:
+        """Write ``host``'s fault rules from its state: count and drop (nftables), queue to its delayer."""
+        f = self._faults_of(host)
         i, o = f'iifname "{host.ifname}"', f'oifname "{host.ifname}"'
-        script = (f"add table inet {NFT_TABLE}\ndelete table inet {NFT_TABLE}\n"  # replace, atomically
-                  f"table inet {NFT_TABLE} {{\n"
-                  f"  chain input {{ type filter hook input priority 0; policy accept;\n"
-                  f"    {i} counter; {i} {match} counter drop; }}\n"
-                  f"  chain output {{ type filter hook output priority 0; policy accept;\n"
-                  f"    {o} counter; {o} {match} counter drop; }}\n"
-                  f"}}\n")
-        self.run(host, ["nft", "-f", "-"], input=script)
+        drop = f"{{m}} {f['match']} counter drop; " if f["match"] is not None else ""
+        chains = "".join(f"  chain {name} {{ type filter hook {name} priority 0; policy accept;\n"
+                         f"    {m} counter; {drop.format(m=m)}}}\n" for name, m in (("input", i), ("output", o)))
+        self.run(host, ["nft", "-f", "-"], input=f"add table inet {NFT_TABLE}\ndelete table inet {NFT_TABLE}\n"
+                                                  f"table inet {NFT_TABLE} {{\n{chains}}}\n")  # replaced atomically
+        # the queue: this kernel's nftables has no native queue expression (CONFIG_NFT_QUEUE), but its xtables
+        # NFQUEUE target through nft_compat, which iptables-nft writes; restore replaces the table atomically
+        q = f["queue"]
+        rules = (f"-A INPUT -i {host.ifname} -j NFQUEUE --queue-num {q}\n"
+                 f"-A OUTPUT -o {host.ifname} -j NFQUEUE --queue-num {q}\n") if q is not None else ""
+        self.run(host, ["iptables-nft-restore"], input=f"*mangle\n:INPUT ACCEPT [0:0]\n:OUTPUT ACCEPT [0:0]\n"
+                                                        f"{rules}COMMIT\n")
+
+    def _host(self, host: Host | str) -> Host:
+        return self[host] if isinstance(host, str) else host
 
     def set_loss(self, host: Host | str, percent: int) -> None:
         """Drop a random ``percent`` % of the packets in and out of ``host``'s veth (each direction)."""
         if not (isinstance(percent, int) and 0 <= percent <= 100):
             raise ValueError("percent must be an integer in 0..100")
-        self._rules(host, f"numgen random mod 100 < {percent}")
+        host = self._host(host)
+        self._faults_of(host)["match"] = f"numgen random mod 100 < {percent}"
+        self._apply(host)
 
     def partition(self, host: Host | str) -> None:
         """Drop every packet in and out of ``host``'s veth: it is cut off from the other hosts."""
-        self._rules(host, "")
+        host = self._host(host)
+        self._faults_of(host)["match"] = ""
+        self._apply(host)
+
+    def set_delay(self, host: Host | str, delay_s: float, jitter_s: float = 0.0, seed: int = 0) -> None:
+        """Hold every packet in and out of ``host``'s veth for ``delay_s`` +- ``jitter_s`` (uniform, per packet)
+        before it goes on, so a round trip through ``host`` takes ``2 delay_s`` on average. Loss (dropped
+        first) and delay combine. A userspace delayer (tests/netdelay.py) in the host's namespace takes the
+        packets from an nftables ``queue`` rule; a new call starts a new one on a fresh queue number, switches
+        the rules over atomically and only then stops the old one, so no packet is lost in the change."""
+        if not (delay_s >= 0 and jitter_s >= 0) or jitter_s > delay_s:
+            raise ValueError("need delay_s >= 0 and 0 <= jitter_s <= delay_s")
+        host = self._host(host)
+        f = self._faults_of(host)
+        old = f["delayer"]
+        queue = next(self._queues)
+        proc = self.spawn(host, f"netdelay_{host.label}_{queue}", [
+            sys.executable, str(Path(__file__).with_name("netdelay.py")), "--queue", str(queue),
+            "--delay", repr(float(delay_s)), "--jitter", repr(float(jitter_s)), "--seed", str(seed)])
+        try:
+            proc.wait_for_line("delay: ready", 20)
+        except BaseException:
+            self.stop(proc)
+            raise
+        f["queue"], f["delayer"] = queue, proc
+        self._apply(host)
+        if old is not None:
+            self.stop(old)
 
     def clear(self, host: Host | str) -> None:
-        """Remove the fault rules of ``host`` (nothing dropped any more)."""
+        """Remove the fault rules of ``host`` and stop its delayer (nothing dropped or delayed any more)."""
+        host = self._host(host)
+        f = self._faults_of(host)
         self.run(host, ["nft", "-f", "-"], input=f"add table inet {NFT_TABLE}\ndelete table inet {NFT_TABLE}\n")
+        if f["queue"] is not None:
+            self.run(host, ["iptables-nft-restore"], input="*mangle\n:INPUT ACCEPT [0:0]\n:OUTPUT ACCEPT [0:0]\n"
+                                                            "COMMIT\n")
+        if f["delayer"] is not None:
+            self.stop(f["delayer"])  # it lets go of what it still holds
+        f.update(match=None, queue=None, delayer=None)
 
     def counters(self, host: Host | str) -> dict[str, int]:
         """Packets seen and dropped on ``host``'s veth since the rules went in: {in, in_dropped, out, out_dropped}."""

@@ -335,6 +335,71 @@ def test_lab_links_hosts_injects_faults_and_leaves_nothing_behind(tmp_path):
     assert not [pid for pid in pids if netns._pid_alive(pid)]
 
 
+_ECHO_SERVER = ("import socket, sys\ns = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)\n"
+                "s.bind((sys.argv[1], 9100))\nprint('listening', flush=True)\n"
+                "while True:\n    d, a = s.recvfrom(64)\n    s.sendto(d, a)\n")
+_ECHO_CLIENT = ("import json, socket, struct, sys, time\ns = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)\n"
+                "s.settimeout(0.002)\nn, gap = int(sys.argv[2]), float(sys.argv[3])\nsent, rtt = {}, {}\n"
+                "t_end = time.monotonic() + n * gap + 1.0\ni, next_t = 0, time.monotonic()\n"
+                "while time.monotonic() < t_end:\n"
+                "    if i < n and time.monotonic() >= next_t:\n"
+                "        sent[i] = time.monotonic()\n        s.sendto(struct.pack('!I', i), (sys.argv[1], 9100))\n"
+                "        i, next_t = i + 1, next_t + gap\n"
+                "    try:\n        d = s.recv(64)\n    except TimeoutError:\n        continue\n"
+                "    k = struct.unpack('!I', d)[0]\n    rtt[k] = time.monotonic() - sent[k]\n"
+                "print(json.dumps([rtt.get(k) for k in range(n)]))\n")
+
+
+def test_lab_delay_and_jitter_show_in_the_round_trip_time(tmp_path):
+    """set_delay holds each packet through host B's veth delay +- jitter (uniform), each direction: a UDP echo
+    from B to A then takes 2 delay, never less, and its spread is that of the sum of two uniforms."""
+    netns.require()
+    n, d, j = 400, 0.030, 0.010
+    with netns.NetnsLab(["a", "b"], logdir=tmp_path) as lab:
+        a = lab["a"]
+        lab.spawn("a", "echo", [sys.executable, "-c", _ECHO_SERVER, a.addr]).wait_for_line("listening", 10)
+
+        def probe() -> tuple[int, np.ndarray]:
+            r = json.loads(lab.run("b", [sys.executable, "-c", _ECHO_CLIENT, a.addr, str(n), "0.005"], timeout=30))
+            return sum(v is None for v in r), np.array([v for v in r if v is not None]) * 1e3
+
+        lost, clean = probe()
+        assert lost == 0 and pct(clean, 50) < 1.0, pct(clean, 50)
+        lab.set_delay("b", d, 0.0)
+        lost, fixed = probe()
+        # the delayer never lets a packet go early; it lets it go late by its scheduling (measured p50 0.2 ms,
+        # p99 3.3 ms on a loaded 2-core machine), twice per round trip: the median within 5 ms of 2 d
+        assert lost == 0 and fixed.min() >= 2e3 * d - 0.05 and pct(fixed, 50) < 2e3 * d + 5.0, (fixed.min(),
+                                                                                              pct(fixed, 50))
+        lab.set_delay("b", d, j)  # a new delayer takes over; no packet is lost in the change
+        lost, jit = probe()
+        # the sum of two U(-j, j) lies in [-2j, 2j], median 0, and its 10-90 % spread is (4 - 4 sqrt(0.2)) j
+        # = 2.21 j: 22 ms here (measured 19.8-22.4); without jitter the spread is the scheduling only (measured
+        # 1.7-4 ms on a loaded machine), which adds to it
+        spread, fixed_spread = pct(jit, 90) - pct(jit, 10), pct(fixed, 90) - pct(fixed, 10)
+        assert lost == 0 and jit.min() >= 2e3 * (d - j) - 0.05, jit.min()
+        # its median from 400 probes: +- 0.5 ms (1 sigma), so 2 ms early at most; late by scheduling, up to 6 ms
+        assert -2.0 < pct(jit, 50) - 2e3 * d < 6.0, pct(jit, 50)
+        assert fixed_spread < 0.5 * 2.21e3 * j, fixed_spread
+        assert 0.75 * 2.21e3 * j < spread < 1.3 * 2.21e3 * j + fixed_spread, (spread, fixed_spread)
+        # loss (nftables) and delay together: a probe survives two 20 % draws, 64 %; 5 sigma
+        lab.set_loss("b", 20)
+        lossy_lost, lossy = probe()
+        p = 1 - 0.8**2
+        assert abs(lossy_lost / n - p) < 5 * (p * (1 - p) / n) ** 0.5, lossy_lost
+        assert lossy.min() >= 2e3 * (d - j) - 0.05 and -2.5 < pct(lossy, 50) - 2e3 * d < 6.0, pct(lossy, 50)
+        delayer = lab.procs[-1]
+        lab.clear("b")  # the delayer stops, the rules go
+        assert delayer.name.startswith("netdelay") and not delayer.running() and delayer.popen.returncode == 0
+        assert "NFQUEUE" not in lab.run("b", ["iptables-nft-save"])
+        lost, after = probe()
+        assert lost == 0 and pct(after, 50) < 1.0, pct(after, 50)
+    _say("lab delay", clean_rtt_p50_ms=pct(clean, 50), delay_30ms_rtt_min_ms=float(fixed.min()),
+         p50_ms=pct(fixed, 50), p99_ms=pct(fixed, 99), jitter_10ms_rtt_min_ms=float(jit.min()),
+         jitter_p50_ms=pct(jit, 50), jitter_p10_p90_spread_ms=spread, no_jitter_spread_ms=fixed_spread,
+         probes_lost_at_20pct=lossy_lost / n, delayer=delayer.text().strip().splitlines()[-1])
+
+
 # ----------------------------------------------------------------------------- the three runs
 def _ok_processes(run: TwoHostRun) -> None:
     """Nothing crashed: every process ran to the world's end and left cleanly; nothing is left behind."""
