@@ -187,8 +187,11 @@ class Agent:
         join_at = sc.robot(self.rid).join_at
         with self.zopts.open() as session:
             subs = self._subscribe(session)
-            pub_cmd = session.declare_publisher(self.keys.cmd(self.rid))
-            pub_cons = session.declare_publisher(self.keys.consensus(self.rid))
+            # only the latest command and consensus message count: best-effort, so a router link of TCP and
+            # UDP (swarmshape/transport.py) carries them on UDP, where a lost one does not hold up the next
+            be = zenoh.Reliability.BEST_EFFORT
+            pub_cmd = session.declare_publisher(self.keys.cmd(self.rid), reliability=be)
+            pub_cons = session.declare_publisher(self.keys.consensus(self.rid), reliability=be)
             pub_tel = session.declare_publisher(self.keys.telemetry(self.rid))
             # a robot that joins later shows itself only when it joins
             token = None if join_at is not None else session.liveliness().declare_token(self.keys.alive(self.rid))

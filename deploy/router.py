@@ -6,7 +6,9 @@ import argparse
 import sys
 import threading
 
-from swarmshape.transport import install_stop_handlers, router_options
+import zenoh
+
+from swarmshape.transport import LINKS, install_stop_handlers, router_options
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -16,16 +18,21 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--listen", default="tcp/127.0.0.1:7447", help="endpoint to listen on")
     p.add_argument("--connect", action="append", default=[], help="another router's endpoint (repeatable)")
     p.add_argument("--lease-ms", type=int, default=1000, help="link lease: how soon a silent peer is declared gone")
+    p.add_argument("--link", choices=LINKS, default="tcp",
+                   help="to other routers: one TCP link, or TCP for reliable and UDP for best-effort samples "
+                        "(consensus, state, commands), free of TCP's head-of-line blocking under loss; "
+                        "both ends need the same")
     p.set_defaults(func=main)
 
 
 def main(args: argparse.Namespace) -> int:
+    zenoh.init_log_from_env_or("warn")  # a router's link failures and closed transports go to its log (RUST_LOG)
     stop = threading.Event()
     install_stop_handlers(stop)
-    opts = router_options(args.listen, args.connect)
+    opts = router_options(args.listen, args.connect, args.link)
     opts.lease_ms = args.lease_ms
     with opts.open():
-        print(f"router: listening on {args.listen}" + (f", linked to {args.connect}" if args.connect else ""),
-              file=sys.stderr, flush=True)
+        print(f"router: listening on {args.listen}" + (f", linked to {args.connect}" if args.connect else "")
+              + f" ({args.link})", file=sys.stderr, flush=True)
         stop.wait()
     return 0

@@ -3,6 +3,17 @@
 One topology everywhere: a zenoh router per host, every swarm process a client
 of its host's router, routers connected to each other across hosts. Multicast
 scouting is always off (endpoints are explicit), as ZENOH-NOTES.md advises.
+
+Between routers the link may be ``tcp`` (one TCP link) or ``tcp+udp``: every TCP
+endpoint gets a UDP twin on the same address and port, and the two routers keep
+both links in one transport (``transport/unicast/max_links`` 2). Zenoh sends each
+message on the link whose reliability matches the message's, hop by hop, so the
+samples that are only worth their latest value (consensus, vehicle state and
+commands, published best-effort) cross on UDP, where a lost datagram costs that
+sample alone, not the head-of-line blocking of a TCP stream; everything reliable
+(declarations, liveliness, mission, events, telemetry) stays on TCP. If one link
+goes, zenoh uses the other for both. On one TCP link best-effort samples travel
+like reliable ones, so the publishers' choice changes nothing there.
 """
 
 from __future__ import annotations
@@ -15,6 +26,12 @@ from dataclasses import dataclass, field
 import zenoh
 
 _ENDPOINT_RE = re.compile(r"^(tcp|udp|tls|quic|ws|unixsock-stream)/.+$")
+LINKS = ("tcp", "tcp+udp")  # how routers link to each other (module docstring)
+# With a UDP link, one batch is one datagram: zenoh's default (65535, capped at 65487 for UDP) lets a backlog
+# go out as datagrams of up to 45 IP fragments, and one lost fragment loses all of it (at 20 % loss nearly
+# every such datagram: measured, the UDP link then expired and took the transport with it). 1400 bytes fit
+# an Ethernet or Wi-Fi MTU of 1500 with the IP and UDP headers; larger messages are split by zenoh.
+UDP_BATCH_SIZE = 1400
 
 
 class TransportError(ValueError):
@@ -35,20 +52,32 @@ class ZenohOptions:
     connect: list[str] = field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
     listen: list[str] = field(default_factory=list)
     lease_ms: int = 3000  # how soon a silent peer's liveliness token is dropped (ZENOH-NOTES.md)
+    link: str = "tcp"  # routers only: "tcp" or "tcp+udp" (module docstring)
     extra_json5: dict[str, str] = field(default_factory=dict)
 
     def config(self) -> zenoh.Config:
         if self.mode not in ("client", "peer", "router"):
             raise TransportError(f"zenoh mode {self.mode!r} must be client, peer or router")
+        if self.link not in LINKS:
+            raise TransportError(f"zenoh link {self.link!r} must be one of {', '.join(LINKS)}")
+        if self.link != "tcp" and self.mode != "router":
+            # a client holds one link to one router: its host's, over loopback, where nothing is lost
+            raise TransportError(f"link {self.link!r} is for routers; a {self.mode} uses its endpoints as given")
         for e in [*self.connect, *self.listen]:
             check_endpoint(e)
+        connect, listen = self.connect, self.listen
+        if self.link == "tcp+udp":
+            connect, listen = with_udp_twins(connect), with_udp_twins(listen)
         conf = zenoh.Config()
         conf.insert_json5("mode", json.dumps(self.mode))
         conf.insert_json5("scouting/multicast/enabled", "false")
         conf.insert_json5("scouting/gossip/enabled", "true" if self.mode != "client" else "false")
-        conf.insert_json5("connect/endpoints", json.dumps(self.connect))
-        conf.insert_json5("listen/endpoints", json.dumps(self.listen))
+        conf.insert_json5("connect/endpoints", json.dumps(connect))
+        conf.insert_json5("listen/endpoints", json.dumps(listen))
         conf.insert_json5("transport/link/tx/lease", str(int(self.lease_ms)))
+        if self.link == "tcp+udp":
+            conf.insert_json5("transport/unicast/max_links", "2")  # both ends: the TCP and the UDP link
+            conf.insert_json5("transport/link/tx/batch_size", str(UDP_BATCH_SIZE))
         if self.mode == "client":
             # keep retrying the router rather than failing the open if it is a moment late
             conf.insert_json5("connect/timeout_ms", "10000")
@@ -60,8 +89,18 @@ class ZenohOptions:
         return zenoh.open(self.config())
 
 
-def router_options(listen: str, connect: list[str] | None = None) -> ZenohOptions:
-    return ZenohOptions(mode="router", listen=[listen], connect=list(connect or []))
+def with_udp_twins(endpoints: list[str]) -> list[str]:
+    """``endpoints`` and, after each ``tcp/...`` one, the same address and port over UDP (once each)."""
+    out: list[str] = []
+    for e in endpoints:
+        for x in (e, "udp/" + e[4:]) if e.startswith("tcp/") else (e,):
+            if x not in out:
+                out.append(x)
+    return out
+
+
+def router_options(listen: str, connect: list[str] | None = None, link: str = "tcp") -> ZenohOptions:
+    return ZenohOptions(mode="router", listen=[listen], connect=list(connect or []), link=link)
 
 
 def client_options(router: str) -> ZenohOptions:

@@ -1,17 +1,20 @@
 """A packet delayer below every socket: nftables ``queue`` rules feed it, it holds each packet, then accepts it.
 
-``python tests/netdelay.py --queue N --delay S --jitter S [--seed K]`` runs inside a host's network
-namespace (tests/netns.py starts it with :meth:`NetnsLab.set_delay`). It binds netfilter queue ``N``
+``python tests/netdelay.py --queue N --params FILE [--seed K]`` runs inside a host's network namespace
+(tests/netns.py starts it with :meth:`NetnsLab.set_delay`). FILE holds ``GENERATION DELAY_S JITTER_S``;
+it is read at the start and again on SIGHUP, and each reading is acknowledged with
+``delay: GENERATION ready`` (packets already held keep their due times). It binds netfilter queue ``N``
 over a plain netlink socket (no libnetfilter_queue, no pip package: the messages are a few structs),
 asks for the packets' metadata only (the payload stays in the kernel), and gives each packet the
 verdict ``accept`` ``delay + U(-jitter, jitter)`` seconds after it arrived, never earlier (clamped
 at zero). Verdicts go out in due order, which is not arrival order when there is jitter: the kernel
 finds a queued packet by its id, so reordering is what a real jittery path does to the packets too.
 
-It prints ``delay: ready`` once bound. On SIGTERM it accepts everything it still holds and prints how
+On SIGTERM it accepts everything it still holds and prints how
 many packets it delayed and how late (beyond their due time) it released them: a loaded machine makes
 the delay longer, never shorter. If it dies, the queue has no listener and the rules' packets are
-dropped (no ``bypass``): a broken delayer shows as a dead link, not as a silently undelayed one.
+passed on undelayed (the rules use ``--queue-bypass``, so that starting and stopping it loses nothing);
+the lab checks that it is still running when the delay is changed or cleared.
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ import socket
 import struct
 import sys
 import time
+from pathlib import Path
 
 NETLINK_NETFILTER = 12
 SO_RCVBUFFORCE = 33
@@ -56,8 +60,9 @@ def _verdict(queue: int, packet_id: int) -> bytes:
     return _msg(NFQNL_MSG_VERDICT, queue, _attr(NFQA_VERDICT_HDR, struct.pack("!II", NF_ACCEPT, packet_id)))
 
 
-def _packet_ids(data: bytes) -> list[int]:
-    """The ids of the queued packets announced in one netlink read (other messages are ignored)."""
+def _packet_ids(data: bytes, errors: list[int] | None = None) -> list[int]:
+    """The ids of the queued packets announced in one netlink read. An error the kernel reports is raised,
+    or, with ``errors``, appended to it (a verdict for a packet the kernel no longer holds: ENOENT)."""
     ids, off = [], 0
     while off + 16 <= len(data):
         length, kind = struct.unpack_from("=IH", data, off)
@@ -75,8 +80,10 @@ def _packet_ids(data: bytes) -> list[int]:
                 a += (alen + 3) & ~3
         elif kind == NLMSG_ERROR:
             code = -struct.unpack_from("=i", data, off + 16)[0]
-            if code:
+            if code and errors is None:
                 raise OSError(code, f"netfilter queue: {errno.errorcode.get(code, code)}")
+            if code:
+                errors.append(code)
         off += (length + 3) & ~3
     return ids
 
@@ -102,18 +109,32 @@ def _send(sock: socket.socket, verdicts: list[bytes]) -> None:
         sock.send(b"".join(verdicts[i:i + 1000]))
 
 
-def run(queue: int, delay_s: float, jitter_s: float, seed: int) -> int:
+def _read_params(path: str) -> tuple[int, float, float]:
+    gen, delay_s, jitter_s = Path(path).read_text().split()
+    if not (float(delay_s) >= 0 and 0 <= float(jitter_s) <= float(delay_s)):
+        raise ValueError(f"{path}: need delay >= jitter >= 0, got {delay_s} {jitter_s}")
+    return int(gen), float(delay_s), float(jitter_s)
+
+
+def run(queue: int, params: str, seed: int) -> int:
     rng = random.Random(seed)
-    stopping = []
+    stopping, reload = [], [True]
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stopping.append(True))
+    signal.signal(signal.SIGHUP, lambda *_: reload.append(True))
     sock = bind(queue)
     sock.setblocking(False)
     held: list[tuple[float, int, int]] = []  # (due, arrival order, packet id)
     n = 0
     late: list[float] = []
-    print(f"delay: ready, queue {queue}, {delay_s * 1e3:g} ms +- {jitter_s * 1e3:g} ms", file=sys.stderr, flush=True)
+    errors: list[int] = []
+    delay_s = jitter_s = 0.0
     while not stopping:
+        if reload:
+            reload.clear()
+            gen, delay_s, jitter_s = _read_params(params)
+            print(f"delay: {gen} ready, queue {queue}, {delay_s * 1e3:g} ms +- {jitter_s * 1e3:g} ms",
+                  file=sys.stderr, flush=True)
         wait = min(0.2, max(0.0, held[0][0] - time.monotonic())) if held else 0.2
         with contextlib.suppress(InterruptedError):
             select.select([sock], [], [], wait)
@@ -123,7 +144,7 @@ def run(queue: int, delay_s: float, jitter_s: float, seed: int) -> int:
             except BlockingIOError:
                 break
             now = time.monotonic()
-            for pid in _packet_ids(data):
+            for pid in _packet_ids(data, errors):
                 n += 1
                 heapq.heappush(held, (now + max(0.0, delay_s + rng.uniform(-jitter_s, jitter_s)), n, pid))
         now = time.monotonic()
@@ -138,22 +159,20 @@ def run(queue: int, delay_s: float, jitter_s: float, seed: int) -> int:
     late.sort()
     q = (lambda p: late[min(len(late) - 1, int(p * len(late)))] * 1e3) if late else (lambda p: float("nan"))
     print(f"delay: stopped; {n} packets delayed, released late by p50 {q(0.5):.2f} ms, p99 {q(0.99):.2f} ms, "
-          f"max {q(1.0):.2f} ms", file=sys.stderr, flush=True)
+          f"max {q(1.0):.2f} ms; {len(errors)} verdicts refused", file=sys.stderr, flush=True)
     return 0
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="netdelay", description=__doc__.splitlines()[0])
     ap.add_argument("--queue", type=int, required=True, help="netfilter queue number (0..65535)")
-    ap.add_argument("--delay", type=float, required=True, help="seconds each packet is held")
-    ap.add_argument("--jitter", type=float, default=0.0, help="half-width of the uniform spread around --delay, s")
+    ap.add_argument("--params", required=True, help="file with GENERATION DELAY_S JITTER_S (re-read on SIGHUP)")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
     if not 0 <= args.queue <= 65535:
         ap.error("--queue must be in 0..65535")
-    if not (args.delay >= 0 and args.jitter >= 0):
-        ap.error("--delay and --jitter must be >= 0")
-    return run(args.queue, args.delay, args.jitter, args.seed)
+    _read_params(args.params)  # a bad file is an error before anything is bound
+    return run(args.queue, args.params, args.seed)
 
 
 if __name__ == "__main__":

@@ -42,7 +42,8 @@ from pathlib import Path
 
 PREFIX = "swarmtest"  # namespaces are named PREFIX-<pid>-<lab number>-<host label>
 IFNAME = "veth0"  # every host's interface towards the others
-NFT_TABLE = "swarmtest"  # the nftables table (family inet) the fault rules live in
+NFT_TABLE = "swarmtest"  # the nftables table (family netdev, on the host's veth) the drop rules live in
+DELAY_QUEUE = 7  # the netfilter queue of a host's delayer (queues are per network namespace)
 _NS_RE = re.compile(rf"^{PREFIX}-(\d+)-(\d+)-[a-z0-9]+$")
 _lab_numbers = itertools.count(1)
 _live_labs: set[int] = set()  # lab numbers of this process that are open
@@ -212,8 +213,7 @@ class NetnsLab:
         self.procs: list[NsProc] = []
         self.namespaces: list[str] = []
         self.stale_removed: list[str] = []
-        self._faults: dict[str, dict] = {}  # host label -> {match, queue, delayer}: what its fault table holds
-        self._queues = itertools.count(1)  # netfilter queue numbers, one per delayer started
+        self._faults: dict[str, dict] = {}  # host label -> {match, delayer, generation}: its faults now
 
     def __getitem__(self, label: str) -> Host:
         return next(h for h in self.hosts if h.label == label)
@@ -328,24 +328,21 @@ class NetnsLab:
 
     # ------------------------------------------------------------------ faults (nftables)
     def _faults_of(self, host: Host) -> dict:
-        return self._faults.setdefault(host.label, {"match": None, "queue": None, "delayer": None})
+        return self._faults.setdefault(host.label, {"match": None, "delayer": None, "generation": 0})
 
     def _apply(self, host: Host) -> None:
-        """Write ``host``'s fault rules from its state: count and drop (nftables), queue to its delayer."""
+        """Write ``host``'s drop rules from its state, in one nftables transaction. The chains stay and only
+        their rules are replaced: unregistering a netfilter hook (deleting a chain or its table) makes the
+        kernel flush every netfilter queue of the namespace, which would drop what the delayer holds."""
         f = self._faults_of(host)
-        i, o = f'iifname "{host.ifname}"', f'oifname "{host.ifname}"'
-        drop = f"{{m}} {f['match']} counter drop; " if f["match"] is not None else ""
-        chains = "".join(f"  chain {name} {{ type filter hook {name} priority 0; policy accept;\n"
-                         f"    {m} counter; {drop.format(m=m)}}}\n" for name, m in (("input", i), ("output", o)))
-        self.run(host, ["nft", "-f", "-"], input=f"add table inet {NFT_TABLE}\ndelete table inet {NFT_TABLE}\n"
-                                                  f"table inet {NFT_TABLE} {{\n{chains}}}\n")  # replaced atomically
-        # the queue: this kernel's nftables has no native queue expression (CONFIG_NFT_QUEUE), but its xtables
-        # NFQUEUE target through nft_compat, which iptables-nft writes; restore replaces the table atomically
-        q = f["queue"]
-        rules = (f"-A INPUT -i {host.ifname} -j NFQUEUE --queue-num {q}\n"
-                 f"-A OUTPUT -o {host.ifname} -j NFQUEUE --queue-num {q}\n") if q is not None else ""
-        self.run(host, ["iptables-nft-restore"], input=f"*mangle\n:INPUT ACCEPT [0:0]\n:OUTPUT ACCEPT [0:0]\n"
-                                                        f"{rules}COMMIT\n")
+        t = f"netdev {NFT_TABLE}"
+        lines = [f"add table {t}"]
+        for hook in ("ingress", "egress"):
+            lines += [f"add chain {t} {hook} {{ type filter hook {hook} device \"{host.ifname}\" priority 0; "
+                      f"policy accept; }}", f"flush chain {t} {hook}", f"add rule {t} {hook} counter"]
+            if f["match"] is not None:
+                lines.append(f"add rule {t} {hook} {f['match']} counter drop")
+        self.run(host, ["nft", "-f", "-"], input="\n".join(lines) + "\n")
 
     def _host(self, host: Host | str) -> Host:
         return self[host] if isinstance(host, str) else host
@@ -365,45 +362,59 @@ class NetnsLab:
         self._apply(host)
 
     def set_delay(self, host: Host | str, delay_s: float, jitter_s: float = 0.0, seed: int = 0) -> None:
-        """Hold every packet in and out of ``host``'s veth for ``delay_s`` +- ``jitter_s`` (uniform, per packet)
-        before it goes on, so a round trip through ``host`` takes ``2 delay_s`` on average. Loss (dropped
-        first) and delay combine. A userspace delayer (tests/netdelay.py) in the host's namespace takes the
-        packets from an nftables ``queue`` rule; a new call starts a new one on a fresh queue number, switches
-        the rules over atomically and only then stops the old one, so no packet is lost in the change."""
+        """Hold every IPv4 packet in and out of ``host``'s veth for ``delay_s`` +- ``jitter_s`` (uniform, per
+        packet) before it goes on, so a round trip through ``host`` takes ``2 delay_s`` on average. Loss and
+        delay combine (the drop rules sit at the device, below the delay). A delayer (tests/netdelay.py) in
+        the host's namespace takes the packets from a netfilter queue; a later call hands it the new values
+        (packets it holds keep theirs), so the rules, and with them the packets in flight, stay."""
         if not (delay_s >= 0 and jitter_s >= 0) or jitter_s > delay_s:
             raise ValueError("need delay_s >= 0 and 0 <= jitter_s <= delay_s")
         host = self._host(host)
         f = self._faults_of(host)
-        old = f["delayer"]
-        queue = next(self._queues)
-        proc = self.spawn(host, f"netdelay_{host.label}_{queue}", [
-            sys.executable, str(Path(__file__).with_name("netdelay.py")), "--queue", str(queue),
-            "--delay", repr(float(delay_s)), "--jitter", repr(float(jitter_s)), "--seed", str(seed)])
-        try:
-            proc.wait_for_line("delay: ready", 20)
-        except BaseException:
-            self.stop(proc)
-            raise
-        f["queue"], f["delayer"] = queue, proc
-        self._apply(host)
-        if old is not None:
-            self.stop(old)
+        f["generation"] += 1
+        params = self.logdir / f"netdelay_{host.label}.params" if self.logdir else None
+        if params is None:
+            raise ValueError("NetnsLab(logdir=...) is needed to start the delayer")
+        params.write_text(f"{f['generation']} {float(delay_s)!r} {float(jitter_s)!r}\n")
+        d = f["delayer"]
+        if d is None:
+            d = self.spawn(host, f"netdelay_{host.label}", [
+                sys.executable, str(Path(__file__).with_name("netdelay.py")), "--queue", str(DELAY_QUEUE),
+                "--params", str(params), "--seed", str(seed)])
+            f["delayer"] = d
+            d.wait_for_line(f"delay: {f['generation']} ready", 20)
+            # this kernel's nftables has no native queue expression (no CONFIG_NFT_QUEUE) but the xtables
+            # NFQUEUE target through nft_compat, which iptables-nft writes. --queue-bypass: while no delayer
+            # listens (before it binds, after it stopped) packets pass; clear() checks that it did not die
+            rules = "".join(f"-A {chain} -{flag} {host.ifname} -j NFQUEUE --queue-num {DELAY_QUEUE} --queue-bypass\n"
+                            for chain, flag in (("INPUT", "i"), ("OUTPUT", "o")))
+            self.run(host, ["iptables-nft-restore"], input=f"*mangle\n:INPUT ACCEPT [0:0]\n:OUTPUT ACCEPT [0:0]\n"
+                                                            f"{rules}COMMIT\n")
+        else:
+            if not d.running():
+                raise NetnsError(f"the delayer of host {host.label} died:\n{d.tail()}")
+            os.kill(d.pid, signal.SIGHUP)
+            d.wait_for_line(f"delay: {f['generation']} ready", 20)
 
     def clear(self, host: Host | str) -> None:
-        """Remove the fault rules of ``host`` and stop its delayer (nothing dropped or delayed any more)."""
+        """Remove the fault rules of ``host`` and stop its delayer (nothing dropped or delayed any more).
+        Raises NetnsError if the delayer had died (its packets then passed undelayed)."""
         host = self._host(host)
         f = self._faults_of(host)
-        self.run(host, ["nft", "-f", "-"], input=f"add table inet {NFT_TABLE}\ndelete table inet {NFT_TABLE}\n")
-        if f["queue"] is not None:
+        d = f["delayer"]
+        died = d is not None and not d.running()
+        if d is not None:
+            self.stop(d)  # it lets go of what it holds; from then on packets bypass the queue
             self.run(host, ["iptables-nft-restore"], input="*mangle\n:INPUT ACCEPT [0:0]\n:OUTPUT ACCEPT [0:0]\n"
                                                             "COMMIT\n")
-        if f["delayer"] is not None:
-            self.stop(f["delayer"])  # it lets go of what it still holds
-        f.update(match=None, queue=None, delayer=None)
+        self.run(host, ["nft", "-f", "-"], input=f"add table netdev {NFT_TABLE}\ndelete table netdev {NFT_TABLE}\n")
+        f.update(match=None, delayer=None)
+        if died:
+            raise NetnsError(f"the delayer of host {host.label} had died:\n{d.tail()}")
 
     def counters(self, host: Host | str) -> dict[str, int]:
         """Packets seen and dropped on ``host``'s veth since the rules went in: {in, in_dropped, out, out_dropped}."""
-        out = self.run(host, ["nft", "-j", "list", "table", "inet", NFT_TABLE], check=False)
+        out = self.run(host, ["nft", "-j", "list", "table", "netdev", NFT_TABLE], check=False)
         res = {"in": 0, "in_dropped": 0, "out": 0, "out_dropped": 0}
         if not out.strip():
             return res
@@ -413,7 +424,7 @@ class NetnsLab:
                 continue
             exprs = rule["expr"]
             packets = next((e["counter"]["packets"] for e in exprs if "counter" in e), 0)
-            side = "in" if rule["chain"] == "input" else "out"
+            side = "in" if rule["chain"] == "ingress" else "out"
             dropped = any("drop" in e for e in exprs)
             res[f"{side}_dropped" if dropped else side] += packets
         return res

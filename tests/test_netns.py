@@ -198,7 +198,7 @@ class TwoHostRun:
 
 
 def two_host_run(tmp: Path, name: str, duration_s: float, window_start_s: float, during=None,
-                 router_lease_ms: int = LEASE_MS, proto: str = "tcp") -> TwoHostRun:
+                 router_lease_ms: int = LEASE_MS, proto: str = "tcp", link: str = "tcp") -> TwoHostRun:
     """Build the two hosts, run the swarm to the end of its scenario, tear everything down, load the log.
 
     ``during(lab, obs, marks)`` runs in this thread once the world's clock is running (inject faults there).
@@ -220,7 +220,7 @@ def two_host_run(tmp: Path, name: str, duration_s: float, window_start_s: float,
         env = {"PYTHONPATH": str(REPO)}
         procs = {}
         try:
-            lease = ["--lease-ms", str(router_lease_ms)]
+            lease = ["--lease-ms", str(router_lease_ms), "--link", link]
             procs["router_a"] = lab.spawn("a", "router_a", cli("router", "--listen", ea, *lease), env)
             procs["router_a"].wait_for_line("router: listening", 30)
             procs["router_b"] = lab.spawn("b", "router_b", cli("router", "--listen", eb, "--connect", ea, *lease), env)
@@ -371,7 +371,7 @@ def test_lab_delay_and_jitter_show_in_the_round_trip_time(tmp_path):
         # p99 3.3 ms on a loaded 2-core machine), twice per round trip: the median within 5 ms of 2 d
         assert lost == 0 and fixed.min() >= 2e3 * d - 0.05 and pct(fixed, 50) < 2e3 * d + 5.0, (fixed.min(),
                                                                                               pct(fixed, 50))
-        lab.set_delay("b", d, j)  # a new delayer takes over; no packet is lost in the change
+        lab.set_delay("b", d, j)  # the delayer takes the new values; the packets it holds stay
         lost, jit = probe()
         # the sum of two U(-j, j) lies in [-2j, 2j], median 0, and its 10-90 % spread is (4 - 4 sqrt(0.2)) j
         # = 2.21 j: 22 ms here (measured 19.8-22.4); without jitter the spread is the scheduling only (measured
@@ -388,9 +388,18 @@ def test_lab_delay_and_jitter_show_in_the_round_trip_time(tmp_path):
         p = 1 - 0.8**2
         assert abs(lossy_lost / n - p) < 5 * (p * (1 - p) / n) ** 0.5, lossy_lost
         assert lossy.min() >= 2e3 * (d - j) - 0.05 and -2.5 < pct(lossy, 50) - 2e3 * d < 6.0, pct(lossy, 50)
-        delayer = lab.procs[-1]
+        # changing the faults while packets are held loses none of them: the rules change, the hooks stay
+        # (deleting a hook would make the kernel flush the queue)
+        lab.set_loss("b", 0)
+        changes = threading.Thread(target=lambda: [(time.sleep(0.2), lab.set_loss("b", 0), lab.set_delay("b", d, j))
+                                                   for _ in range(4)])
+        changes.start()
+        lost_in_changes, _ = probe()
+        changes.join()
+        assert lost_in_changes == 0, lost_in_changes
+        delayer = next(p for p in lab.procs if p.name == "netdelay_b")
         lab.clear("b")  # the delayer stops, the rules go
-        assert delayer.name.startswith("netdelay") and not delayer.running() and delayer.popen.returncode == 0
+        assert not delayer.running() and delayer.popen.returncode == 0, delayer.tail()
         assert "NFQUEUE" not in lab.run("b", ["iptables-nft-save"])
         lost, after = probe()
         assert lost == 0 and pct(after, 50) < 1.0, pct(after, 50)

@@ -128,8 +128,13 @@ class World:
             subs = [session.declare_subscriber(self.keys.cmd(rid), self._on_cmd(rid)) for rid in self.sim_ids]
             subs.append(session.liveliness().declare_subscriber(f"{self.keys.prefix}/alive/*", self._on_alive,
                                                                 history=True))
-            pubs = {rid: session.declare_publisher(self.keys.state(rid)) for rid in self.sim_ids}
-            pub_clock = session.declare_publisher(self.keys.clock)
+            # a vehicle state and the clock are only worth their latest value: best-effort, so a router link of
+            # TCP and UDP (swarmshape/transport.py) carries them on UDP, where a lost sample does not hold up the
+            # next (an agent whose clock sample is lost runs the next tick when the next one comes; over TCP the
+            # agents across a lossy link stalled for up to 0.66 s and their neighbours saw them 20 ticks old)
+            be = zenoh.Reliability.BEST_EFFORT
+            pubs = {rid: session.declare_publisher(self.keys.state(rid), reliability=be) for rid in self.sim_ids}
+            pub_clock = session.declare_publisher(self.keys.clock, reliability=be)
             pub_radio = session.declare_publisher(self.keys.radio)
             pub_events = session.declare_publisher(self.keys.events)
             seq = [0]
