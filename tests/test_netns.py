@@ -30,6 +30,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import subprocess
 import sys
 import threading
@@ -820,6 +821,101 @@ def test_partition_heals_by_itself_and_the_whole_swarm_reconverges(partition_run
          track_max_centre_last8s=float(max(track[:2])), est_max_centre_last8s=float(max(est[:2])),
          wall_s=run.wall_s)
 
+
+
+# ----------------------------------------------------------------------------- (d) a best-effort datagram path
+# The routers linked by TCP and UDP (swarm router --link tcp+udp): consensus, vehicle states, commands and the
+# clock are published best-effort and cross on the UDP link, everything else on TCP (swarmshape/transport.py).
+# One run, phases in simulation time: 20 % loss, then delay + jitter + the same loss, then a clean link.
+UDP_LOSS = 20
+UDP_DELAY_S, UDP_JITTER_S = 0.020, 0.005  # one tick of delay each way, +- a quarter tick
+UDP_LOSS_AT, UDP_DELAY_AT, UDP_CLEAN_AT, UDP_S = 1.0, 11.0, 19.0, 26.0
+
+
+@pytest.fixture(scope="module")
+def udp_run(tmp_path_factory):
+    netns.require()
+    if not shutil.which("iptables-nft-restore"):
+        pytest.skip("the delay needs iptables-nft (apt-get install iptables; setup.sh does)")
+
+    def during(lab, obs, marks):
+        marks["loss_t"] = obs["a"].wait_sim_time(UDP_LOSS_AT, 60)
+        lab.set_loss("b", UDP_LOSS)
+        marks["loss_ns"] = time.time_ns()
+        marks["delay_t"] = obs["a"].wait_sim_time(UDP_DELAY_AT, UDP_S + 60)
+        marks["counters_loss"] = lab.counters("b")
+        lab.set_delay("b", UDP_DELAY_S, UDP_JITTER_S)
+        marks["delay_ns"] = time.time_ns()
+        marks["clean_t"] = obs["a"].wait_sim_time(UDP_CLEAN_AT, UDP_S + 60)
+        marks["delayer"] = next(p for p in lab.procs if p.name == "netdelay_b")
+        lab.clear("b")
+        marks["delayer_log"] = marks.pop("delayer").text()
+        marks["clean_ns"] = time.time_ns()
+
+    return two_host_run(tmp_path_factory.mktemp("netns"), "nsudp", UDP_S, WINDOW_S, during, link="tcp+udp")
+
+
+def cross_ages(run: TwoHostRun, t0: float, t1: float) -> dict[str, np.ndarray]:
+    """Age in ticks of the newest consensus message from across the link that each agent held, on its ticks in
+    [t0, t1): its tick minus the tick of the message of that neighbour it echoes in ``peers`` (the recorder's
+    log; a neighbour it no longer lists counts as 10**6). Per direction: "a_sees_b" and "b_sees_a"."""
+    cons, _ = _consensus_by_tick(run)
+    out: dict[str, list[int]] = {"a_sees_b": [], "b_sees_a": []}
+    dt = 1.0 / run.sc.rate_hz
+    for i in run.sc.ids:
+        for j in run.sc.neighbours(i):
+            if HOST_OF[i] != HOST_OF[j]:
+                side = "a_sees_b" if HOST_OF[i] == "a" else "b_sees_a"
+                out[side] += [k - m["peers"].get(str(j), k - 10**6) for k, m in cons[i].items() if t0 <= k * dt < t1]
+    return {side: np.array(v) for side, v in out.items()}
+
+
+def test_best_effort_link_keeps_the_newest_sample_fresh_under_loss(udp_run):
+    """At 20 % loss each way, TCP's head-of-line blocking held the cross edges' samples back (measured with
+    one TCP link: age p50 3 ticks, p99 25-31, the clock at host B stalled 3 s, edges dropped, tracking RMS
+    0.25 m). On the UDP link a lost datagram costs only its sample. With independent losses the newest
+    message is k ticks old with P(age >= 1 + m) = 0.2^m from A to B (p99: 3 ticks) and 0.36^m from B to A,
+    where B's agents also skip the tick whose clock sample was lost (p99: 5): measured p99 4-8 over four
+    runs on a machine with load 5-11, p90 2-3. Asserted: p90 <= 3 and p99 <= 8, and nothing timed out."""
+    run, m = udp_run, udp_run.marks
+    _ok_processes(run)
+    _check_dropped(m["counters_loss"], UDP_LOSS)
+    ages = cross_ages(run, m["loss_t"] + 0.5, m["delay_t"])
+    both = np.concatenate(list(ages.values()))
+    assert len(both) > 1000 and both.max() < 10**6, "a cross edge timed out under loss"
+    assert pct(both, 90) <= 3 and pct(both, 99) <= 8, (pct(both, 90), pct(both, 99))
+    err, est = _centre_errors(run.series, m["loss_t"] + 0.5, m["delay_t"])
+    # as on a clean network (0.15 m in the loopback tests)
+    assert np.sqrt(np.mean(err**2)) < 0.15 and err.max() < 0.3, (np.sqrt(np.mean(err**2)), err.max())
+    _say(f"tcp+udp link, {UDP_LOSS}% loss", age_p50=pct(both, 50), age_p90=pct(both, 90), age_p99=pct(both, 99),
+         age_max=float(both.max()), a_sees_b_p99=pct(ages["a_sees_b"], 99), b_sees_a_p99=pct(ages["b_sees_a"], 99),
+         track_rms_centre=float(np.sqrt(np.mean(err**2))), track_max_centre=float(err.max()),
+         est_p90_centre=pct(est, 90), est_max_centre=float(np.nanmax(est)))
+
+
+def test_best_effort_link_the_swarm_tracks_through_delay_jitter_and_loss(udp_run):
+    """20 ms +- 5 ms each way (a tick, 50 Hz) and 20 % loss: the newest sample from host B is about a round
+    trip plus a tick old (B's agents tick on a clock that is itself 20 ms late), and the swarm keeps tracking.
+    Once the link is clean again the whole swarm is within the baseline's bounds."""
+    run, m, s = udp_run, udp_run.marks, udp_run.series
+    _ok_processes(run)
+    assert "0 verdicts refused" in m["delayer_log"], m["delayer_log"]
+    ages = cross_ages(run, m["delay_t"] + 0.5, m["clean_t"])
+    both = np.concatenate(list(ages.values()))
+    assert len(both) > 500 and both.max() < 10**6, "a cross edge timed out under delay and loss"
+    err, est = _centre_errors(s, m["delay_t"] + 0.5, m["clean_t"])
+    assert np.sqrt(np.mean(err**2)) < 0.15 and err.max() < 0.3, (np.sqrt(np.mean(err**2)), err.max())
+    track_end, est_end = shape_errors_at(s, UDP_S - 5.0, UDP_S)
+    assert s.alive[s.t >= UDP_S - 5.0].all()
+    assert track_end[0] < 0.15 and track_end[1] < 0.15, f"centre tracking error at the end {track_end[:2]}"
+    assert est_end[0] < 0.25 and est_end[1] < 0.25, f"estimate centre error at the end {est_end[:2]}"
+    assert _neighbours_ok(run, UDP_S - 5.0, UDP_S) > 0.99
+    _say(f"tcp+udp link, {UDP_DELAY_S * 1e3:g} +- {UDP_JITTER_S * 1e3:g} ms and {UDP_LOSS}% loss",
+         age_p50=pct(both, 50), age_p90=pct(both, 90), age_p99=pct(both, 99),
+         a_sees_b_p50=pct(ages["a_sees_b"], 50), b_sees_a_p50=pct(ages["b_sees_a"], 50),
+         track_rms_centre=float(np.sqrt(np.mean(err**2))), track_max_centre=float(err.max()),
+         est_p90_centre=pct(est, 90), est_max_centre=float(np.nanmax(est)),
+         delayer=m["delayer_log"].strip().splitlines()[-1], wall_s=run.wall_s)
 
 
 if __name__ == "__main__":
