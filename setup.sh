@@ -7,6 +7,8 @@ cd "$(dirname "$0")"
 need_apt=()
 command -v ip >/dev/null 2>&1 || need_apt+=(iproute2)
 command -v nft >/dev/null 2>&1 || need_apt+=(nftables)
+# the delay of the netns tests: an NFQUEUE rule, written by iptables-nft (this kernel's nft has no queue)
+command -v iptables-nft-restore >/dev/null 2>&1 || need_apt+=(iptables)
 if [ ${#need_apt[@]} -gt 0 ]; then
   if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
     echo "setup: installing ${need_apt[*]} (for the network fault-injection tests)"

@@ -13,15 +13,21 @@ killed, and the namespaces (with their links and nftables rules) are deleted.
 On entry, namespaces left by a crashed earlier run (same prefix, owner process
 gone) are removed the same way.
 
-Faults are nftables rules in one table, ``inet swarmtest``, of a host's namespace,
-on its ``veth0`` in both directions: :meth:`NetnsLab.set_loss` drops a random
-``P`` percent of packets (``numgen random mod 100 < P drop``),
-:meth:`NetnsLab.partition` drops all, :meth:`NetnsLab.clear` removes the table
-(the link is whole again). Counters of what passed and what was dropped are
-read back with :meth:`NetnsLab.counters`.
+Faults sit below every socket of a host, on its ``veth0``, in both directions.
+Loss is nftables rules in one table, ``netdev swarmtest``, on the device's ingress
+and egress hooks (a drop there looks like a drop on the wire; a drop in the IP
+output hook instead fails the sender's ``sendto`` with EPERM, which made zenoh
+close its UDP link): :meth:`NetnsLab.set_loss` drops a random ``P`` percent of
+packets (``numgen random mod 100 < P drop``), :meth:`NetnsLab.partition` drops
+all. :meth:`NetnsLab.set_delay` holds each IPv4 packet for ``delay +- jitter``
+(uniform): an NFQUEUE rule hands it to a delayer process in the namespace
+(tests/netdelay.py), which lets it go when it is due. :meth:`NetnsLab.clear`
+removes all of it (the link is whole again). Counters of what passed and what
+was dropped are read back with :meth:`NetnsLab.counters`.
 
 Needs root, ``ip`` with netns support and ``nft``; :func:`require` skips a test
-(pytest.skip) with the reason when they are missing.
+(pytest.skip) with the reason when they are missing. The delay also needs
+``iptables-nft-restore`` (package iptables).
 """
 
 from __future__ import annotations
@@ -76,7 +82,7 @@ def unavailable_reason() -> str | None:
         probe = f"{PREFIX}-{os.getpid()}-0-probe"
         try:
             _cmd(["ip", "netns", "add", probe])
-            _cmd(["ip", "netns", "exec", probe, "nft", "-f", "-"], input=f"add table inet {NFT_TABLE}\n")
+            _cmd(["ip", "netns", "exec", probe, "nft", "-f", "-"], input=f"add table netdev {NFT_TABLE}\n")
         except (NetnsError, OSError, subprocess.TimeoutExpired) as exc:
             reason = f"ip netns / nftables do not work here: {exc}"
         finally:

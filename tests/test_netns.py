@@ -15,14 +15,15 @@ neighbours) and liveliness. The tests wait on it (simulated time reached), and
 the two files side by side give the one-way latency across the link of the
 same sample. The recorder's MCAP (host A) gives the time series.
 
-Faults (nftables in host B's namespace, on its veth, both directions): a
-random fraction of packets dropped (5 % then 20 % in one run), and a full
-partition for 6 s. ``SWARMTEST_LIGHT_LOSS`` / ``SWARMTEST_HEAVY_LOSS`` (percent)
+Faults (host B's veth, both directions; tests/netns.py): a random fraction of
+packets dropped (5 % then 20 % in one run), a full partition for 6 s, and, with
+the routers linked by TCP and UDP (best-effort samples on UDP), 20 % loss then
+20 ms +- 5 ms of delay with the same loss. ``SWARMTEST_LIGHT_LOSS`` / ``SWARMTEST_HEAVY_LOSS`` (percent)
 change the loss levels; ``two_host_run`` also takes the routers' lease and the
 link protocol, for measurements beyond the tests.
 
-Wall time: three runs of 20-30 s simulated at speed 1 plus start-up, 105-120 s
-on a loaded 2-core machine.
+Wall time: four runs of 20-30 s simulated at speed 1 plus start-up, and the lab's
+own checks: 150-200 s on a loaded 2-core machine.
 """
 
 from __future__ import annotations
