@@ -856,6 +856,27 @@ def udp_run(tmp_path_factory):
     return two_host_run(tmp_path_factory.mktemp("netns"), "nsudp", UDP_S, WINDOW_S, during, link="tcp+udp")
 
 
+def test_tcp_udp_link_option_configures_twins_and_rejects_bad_input():
+    """The router option alone (no root needed): UDP twins of the TCP endpoints, two links, datagram-sized
+    batches; an unknown link, or a link choice on a client, is a clear error."""
+    from swarmshape.transport import UDP_BATCH_SIZE, TransportError, ZenohOptions, router_options, with_udp_twins
+
+    assert with_udp_twins(["tcp/10.0.0.1:7447", "udp/10.0.0.1:7447", "tls/h:1"]) == [
+        "tcp/10.0.0.1:7447", "udp/10.0.0.1:7447", "tls/h:1"]
+    conf = router_options("tcp/10.0.0.1:7447", ["tcp/10.0.0.2:7447"], link="tcp+udp").config()
+    assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/10.0.0.1:7447", "udp/10.0.0.1:7447"]
+    assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/10.0.0.2:7447", "udp/10.0.0.2:7447"]
+    assert json.loads(conf.get_json("transport/unicast/max_links")) == 2
+    assert json.loads(conf.get_json("transport/link/tx/batch_size")) == UDP_BATCH_SIZE <= 1500 - 20 - 8
+    plain = router_options("tcp/10.0.0.1:7447").config()  # the default is one TCP link, zenoh's defaults
+    assert json.loads(plain.get_json("listen/endpoints")) == ["tcp/10.0.0.1:7447"]
+    assert json.loads(plain.get_json("transport/unicast/max_links")) == 1
+    with pytest.raises(TransportError, match="must be one of"):
+        router_options("tcp/10.0.0.1:7447", link="udp").config()
+    with pytest.raises(TransportError, match="for routers"):
+        ZenohOptions(mode="client", link="tcp+udp").config()
+
+
 def cross_ages(run: TwoHostRun, t0: float, t1: float) -> dict[str, np.ndarray]:
     """Age in ticks of the newest consensus message from across the link that each agent held, on its ticks in
     [t0, t1): its tick minus the tick of the message of that neighbour it echoes in ``peers`` (the recorder's
