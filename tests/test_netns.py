@@ -375,15 +375,17 @@ def test_lab_delay_and_jitter_show_in_the_round_trip_time(tmp_path):
                                                                                               pct(fixed, 50))
         lab.set_delay("b", d, j)  # the delayer takes the new values; the packets it holds stay
         lost, jit = probe()
-        # the sum of two U(-j, j) lies in [-2j, 2j], median 0, and its 10-90 % spread is (4 - 4 sqrt(0.2)) j
-        # = 2.21 j: 22 ms here (measured 19.8-22.4); without jitter the spread is the scheduling only (measured
-        # 1.7-4 ms on a loaded machine), which adds to it
+        # the sum of two U(-j, j) lies in [-2j, 2j], median 0; it is below -j/2 with probability
+        # (1.5 j)^2 / (2 (2 j)^2) = 28 %, where a fixed delay never goes (the delayer is never early, and its
+        # lateness only moves a probe up): so the jitter shows as probes faster than 2 d - j/2. Its 10-90 %
+        # spread, (4 - 4 sqrt(0.2)) j = 22 ms, is reported, not asserted: the machine's scheduling adds to it
+        # (the spread without jitter: 0.4-4 ms measured, 19 ms once with a load average of 14 on 2 cores)
         spread, fixed_spread = pct(jit, 90) - pct(jit, 10), pct(fixed, 90) - pct(fixed, 10)
-        assert lost == 0 and jit.min() >= 2e3 * (d - j) - 0.05, jit.min()
+        early = float(np.mean(jit < 2e3 * d - 0.5e3 * j))
+        assert lost == 0 and jit.min() >= 2e3 * (d - j) - 0.05 and jit.max() > 2e3 * d + 0.5e3 * j, jit.min()
+        assert 0.14 < early < 0.42 and not np.any(fixed < 2e3 * d - 0.05), early
         # its median from 400 probes: +- 0.5 ms (1 sigma), so 2 ms early at most; late by scheduling, up to 6 ms
         assert -2.0 < pct(jit, 50) - 2e3 * d < 6.0, pct(jit, 50)
-        assert fixed_spread < 0.5 * 2.21e3 * j, fixed_spread
-        assert 0.75 * 2.21e3 * j < spread < 1.3 * 2.21e3 * j + fixed_spread, (spread, fixed_spread)
         # loss (nftables) and delay together: a probe survives two 20 % draws, 64 %; 5 sigma
         lab.set_loss("b", 20)
         lossy_lost, lossy = probe()
@@ -408,6 +410,7 @@ def test_lab_delay_and_jitter_show_in_the_round_trip_time(tmp_path):
     _say("lab delay", clean_rtt_p50_ms=pct(clean, 50), delay_30ms_rtt_min_ms=float(fixed.min()),
          p50_ms=pct(fixed, 50), p99_ms=pct(fixed, 99), jitter_10ms_rtt_min_ms=float(jit.min()),
          jitter_p50_ms=pct(jit, 50), jitter_p10_p90_spread_ms=spread, no_jitter_spread_ms=fixed_spread,
+         jitter_below_2d_minus_half_j=early,
          probes_lost_at_20pct=lossy_lost / n, delayer=delayer.text().strip().splitlines()[-1])
 
 
