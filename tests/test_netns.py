@@ -943,7 +943,51 @@ def test_best_effort_link_the_swarm_tracks_through_delay_jitter_and_loss(udp_run
          delayer=m["delayer_log"].strip().splitlines()[-1], wall_s=run.wall_s)
 
 
+def measure_main(argv: list[str]) -> int:
+    """``measure --link tcp|tcp+udp [--out DIR]``: one two-host run in three phases of simulation time, a clean
+    link (t = 1..9 s), 20 % loss (9..19 s), 50 ms +- 10 ms of delay with the same loss (19..28 s); prints per
+    phase the age of the newest cross-link consensus sample (ticks) and the tracking and estimate errors, as
+    JSON lines. For the README's table; the tests assert a shorter version (udp_run)."""
+    import tempfile
+
+    ap = argparse.ArgumentParser(prog="measure")
+    ap.add_argument("--link", choices=("tcp", "tcp+udp"), required=True)
+    ap.add_argument("--out", default=None, help="keep the run here (default: a temporary directory)")
+    args = ap.parse_args(argv)
+    netns.require()
+    phases = [("clean", 1.0, None), ("loss 20 %", 9.0, (20, 0.0, 0.0)), ("50 +- 10 ms, loss 20 %", 19.0,
+                                                                           (20, 0.050, 0.010))]
+    end = 28.0
+
+    def during(lab, obs, marks):
+        for name, t, fault in phases:
+            marks[name] = obs["a"].wait_sim_time(t, end + 60)
+            if fault is not None:
+                loss, d, j = fault
+                if d:
+                    lab.set_delay("b", d, j)
+                lab.set_loss("b", loss)
+
+    with tempfile.TemporaryDirectory() as tmp:
+        run = two_host_run(Path(args.out or tmp), "nsmeasure", end, WINDOW_S, during, link=args.link)
+        _ok_processes(run)
+        for n, (name, _, _) in enumerate(phases):
+            t0, t1 = run.marks[name] + 0.5, run.marks[phases[n + 1][0]] if n + 1 < len(phases) else end
+            ages = cross_ages(run, t0, t1)
+            both = np.concatenate(list(ages.values()))
+            err, est = _centre_errors(run.series, t0, t1)
+            print(json.dumps({"link": args.link, "phase": name, "t": [round(t0, 2), t1],
+                              "age_p50": pct(both, 50), "age_p90": pct(both, 90), "age_p99": pct(both, 99),
+                              "age_max": float(both.max()), "timed_out": int(np.sum(both >= 10**6)),
+                              "a_sees_b_p99": pct(ages["a_sees_b"], 99), "b_sees_a_p99": pct(ages["b_sees_a"], 99),
+                              "track_rms_m": float(np.sqrt(np.mean(err**2))), "track_max_m": float(err.max()),
+                              "est_p90_m": pct(est, 90), "est_max_m": float(np.nanmax(est))}), flush=True)
+    return 0
+
+
 if __name__ == "__main__":
     if len(sys.argv) > 1 and sys.argv[1] == "observe":
         sys.exit(observe_main(sys.argv[2:]))
-    sys.exit(f"usage: {sys.argv[0]} observe --connect EP --name N --out FILE")
+    if len(sys.argv) > 1 and sys.argv[1] == "measure":
+        sys.exit(measure_main(sys.argv[2:]))
+    sys.exit(f"usage: {sys.argv[0]} observe --connect EP --name N --out FILE | measure --link tcp|tcp+udp")
