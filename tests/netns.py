@@ -13,15 +13,21 @@ killed, and the namespaces (with their links and nftables rules) are deleted.
 On entry, namespaces left by a crashed earlier run (same prefix, owner process
 gone) are removed the same way.
 
-Faults are nftables rules in one table, ``inet swarmtest``, of a host's namespace,
-on its ``veth0`` in both directions: :meth:`NetnsLab.set_loss` drops a random
-``P`` percent of packets (``numgen random mod 100 < P drop``),
-:meth:`NetnsLab.partition` drops all, :meth:`NetnsLab.clear` removes the table
-(the link is whole again). Counters of what passed and what was dropped are
-read back with :meth:`NetnsLab.counters`.
+Faults sit below every socket of a host, on its ``veth0``, in both directions.
+Loss is nftables rules in one table, ``netdev swarmtest``, on the device's ingress
+and egress hooks (a drop there looks like a drop on the wire; a drop in the IP
+output hook instead fails the sender's ``sendto`` with EPERM, which made zenoh
+close its UDP link): :meth:`NetnsLab.set_loss` drops a random ``P`` percent of
+packets (``numgen random mod 100 < P drop``), :meth:`NetnsLab.partition` drops
+all. :meth:`NetnsLab.set_delay` holds each IPv4 packet for ``delay +- jitter``
+(uniform): an NFQUEUE rule hands it to a delayer process in the namespace
+(tests/netdelay.py), which lets it go when it is due. :meth:`NetnsLab.clear`
+removes all of it (the link is whole again). Counters of what passed and what
+was dropped are read back with :meth:`NetnsLab.counters`.
 
 Needs root, ``ip`` with netns support and ``nft``; :func:`require` skips a test
-(pytest.skip) with the reason when they are missing.
+(pytest.skip) with the reason when they are missing. The delay also needs
+``iptables-nft-restore`` (package iptables).
 """
 
 from __future__ import annotations
@@ -34,6 +40,7 @@ import re
 import shutil
 import signal
 import subprocess
+import sys
 import time
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
@@ -41,7 +48,8 @@ from pathlib import Path
 
 PREFIX = "swarmtest"  # namespaces are named PREFIX-<pid>-<lab number>-<host label>
 IFNAME = "veth0"  # every host's interface towards the others
-NFT_TABLE = "swarmtest"  # the nftables table (family inet) the fault rules live in
+NFT_TABLE = "swarmtest"  # the nftables table (family netdev, on the host's veth) the drop rules live in
+DELAY_QUEUE = 7  # the netfilter queue of a host's delayer (queues are per network namespace)
 _NS_RE = re.compile(rf"^{PREFIX}-(\d+)-(\d+)-[a-z0-9]+$")
 _lab_numbers = itertools.count(1)
 _live_labs: set[int] = set()  # lab numbers of this process that are open
@@ -74,7 +82,7 @@ def unavailable_reason() -> str | None:
         probe = f"{PREFIX}-{os.getpid()}-0-probe"
         try:
             _cmd(["ip", "netns", "add", probe])
-            _cmd(["ip", "netns", "exec", probe, "nft", "-f", "-"], input=f"add table inet {NFT_TABLE}\n")
+            _cmd(["ip", "netns", "exec", probe, "nft", "-f", "-"], input=f"add table netdev {NFT_TABLE}\n")
         except (NetnsError, OSError, subprocess.TimeoutExpired) as exc:
             reason = f"ip netns / nftables do not work here: {exc}"
         finally:
@@ -211,6 +219,7 @@ class NetnsLab:
         self.procs: list[NsProc] = []
         self.namespaces: list[str] = []
         self.stale_removed: list[str] = []
+        self._faults: dict[str, dict] = {}  # host label -> {match, delayer, generation}: its faults now
 
     def __getitem__(self, label: str) -> Host:
         return next(h for h in self.hosts if h.label == label)
@@ -324,35 +333,94 @@ class NetnsLab:
         return namespace_pids(host.ns)
 
     # ------------------------------------------------------------------ faults (nftables)
-    def _rules(self, host: Host | str, match: str) -> None:
-        host = self[host] if isinstance(host, str) else host
-        i, o = f'iifname "{host.ifname}"', f'oifname "{host.ifname}"'
-        script = (f"add table inet {NFT_TABLE}\ndelete table inet {NFT_TABLE}\n"  # replace, atomically
-                  f"table inet {NFT_TABLE} {{\n"
-                  f"  chain input {{ type filter hook input priority 0; policy accept;\n"
-                  f"    {i} counter; {i} {match} counter drop; }}\n"
-                  f"  chain output {{ type filter hook output priority 0; policy accept;\n"
-                  f"    {o} counter; {o} {match} counter drop; }}\n"
-                  f"}}\n")
-        self.run(host, ["nft", "-f", "-"], input=script)
+    def _faults_of(self, host: Host) -> dict:
+        return self._faults.setdefault(host.label, {"match": None, "delayer": None, "generation": 0})
+
+    def _apply(self, host: Host) -> None:
+        """Write ``host``'s drop rules from its state, in one nftables transaction. The chains stay and only
+        their rules are replaced: unregistering a netfilter hook (deleting a chain or its table) makes the
+        kernel flush every netfilter queue of the namespace, which would drop what the delayer holds."""
+        f = self._faults_of(host)
+        t = f"netdev {NFT_TABLE}"
+        lines = [f"add table {t}"]
+        for hook in ("ingress", "egress"):
+            lines += [f"add chain {t} {hook} {{ type filter hook {hook} device \"{host.ifname}\" priority 0; "
+                      f"policy accept; }}", f"flush chain {t} {hook}", f"add rule {t} {hook} counter"]
+            if f["match"] is not None:
+                lines.append(f"add rule {t} {hook} {f['match']} counter drop")
+        self.run(host, ["nft", "-f", "-"], input="\n".join(lines) + "\n")
+
+    def _host(self, host: Host | str) -> Host:
+        return self[host] if isinstance(host, str) else host
 
     def set_loss(self, host: Host | str, percent: int) -> None:
         """Drop a random ``percent`` % of the packets in and out of ``host``'s veth (each direction)."""
         if not (isinstance(percent, int) and 0 <= percent <= 100):
             raise ValueError("percent must be an integer in 0..100")
-        self._rules(host, f"numgen random mod 100 < {percent}")
+        host = self._host(host)
+        self._faults_of(host)["match"] = f"numgen random mod 100 < {percent}"
+        self._apply(host)
 
     def partition(self, host: Host | str) -> None:
         """Drop every packet in and out of ``host``'s veth: it is cut off from the other hosts."""
-        self._rules(host, "")
+        host = self._host(host)
+        self._faults_of(host)["match"] = ""
+        self._apply(host)
+
+    def set_delay(self, host: Host | str, delay_s: float, jitter_s: float = 0.0, seed: int = 0) -> None:
+        """Hold every IPv4 packet in and out of ``host``'s veth for ``delay_s`` +- ``jitter_s`` (uniform, per
+        packet) before it goes on, so a round trip through ``host`` takes ``2 delay_s`` on average. Loss and
+        delay combine (the drop rules sit at the device, below the delay). A delayer (tests/netdelay.py) in
+        the host's namespace takes the packets from a netfilter queue; a later call hands it the new values
+        (packets it holds keep theirs), so the rules, and with them the packets in flight, stay."""
+        if not (delay_s >= 0 and jitter_s >= 0) or jitter_s > delay_s:
+            raise ValueError("need delay_s >= 0 and 0 <= jitter_s <= delay_s")
+        host = self._host(host)
+        f = self._faults_of(host)
+        f["generation"] += 1
+        params = self.logdir / f"netdelay_{host.label}.params" if self.logdir else None
+        if params is None:
+            raise ValueError("NetnsLab(logdir=...) is needed to start the delayer")
+        params.write_text(f"{f['generation']} {float(delay_s)!r} {float(jitter_s)!r}\n")
+        d = f["delayer"]
+        if d is None:
+            d = self.spawn(host, f"netdelay_{host.label}", [
+                sys.executable, str(Path(__file__).with_name("netdelay.py")), "--queue", str(DELAY_QUEUE),
+                "--params", str(params), "--seed", str(seed)])
+            f["delayer"] = d
+            d.wait_for_line(f"delay: {f['generation']} ready", 20)
+            # this kernel's nftables has no native queue expression (no CONFIG_NFT_QUEUE) but the xtables
+            # NFQUEUE target through nft_compat, which iptables-nft writes. --queue-bypass: while no delayer
+            # listens (before it binds, after it stopped) packets pass; clear() checks that it did not die
+            rules = "".join(f"-A {chain} -{flag} {host.ifname} -j NFQUEUE --queue-num {DELAY_QUEUE} --queue-bypass\n"
+                            for chain, flag in (("INPUT", "i"), ("OUTPUT", "o")))
+            self.run(host, ["iptables-nft-restore"], input=f"*mangle\n:INPUT ACCEPT [0:0]\n:OUTPUT ACCEPT [0:0]\n"
+                                                            f"{rules}COMMIT\n")
+        else:
+            if not d.running():
+                raise NetnsError(f"the delayer of host {host.label} died:\n{d.tail()}")
+            os.kill(d.pid, signal.SIGHUP)
+            d.wait_for_line(f"delay: {f['generation']} ready", 20)
 
     def clear(self, host: Host | str) -> None:
-        """Remove the fault rules of ``host`` (nothing dropped any more)."""
-        self.run(host, ["nft", "-f", "-"], input=f"add table inet {NFT_TABLE}\ndelete table inet {NFT_TABLE}\n")
+        """Remove the fault rules of ``host`` and stop its delayer (nothing dropped or delayed any more).
+        Raises NetnsError if the delayer had died (its packets then passed undelayed)."""
+        host = self._host(host)
+        f = self._faults_of(host)
+        d = f["delayer"]
+        died = d is not None and not d.running()
+        if d is not None:
+            self.stop(d)  # it lets go of what it holds; from then on packets bypass the queue
+            self.run(host, ["iptables-nft-restore"], input="*mangle\n:INPUT ACCEPT [0:0]\n:OUTPUT ACCEPT [0:0]\n"
+                                                            "COMMIT\n")
+        self.run(host, ["nft", "-f", "-"], input=f"add table netdev {NFT_TABLE}\ndelete table netdev {NFT_TABLE}\n")
+        f.update(match=None, delayer=None)
+        if died:
+            raise NetnsError(f"the delayer of host {host.label} had died:\n{d.tail()}")
 
     def counters(self, host: Host | str) -> dict[str, int]:
         """Packets seen and dropped on ``host``'s veth since the rules went in: {in, in_dropped, out, out_dropped}."""
-        out = self.run(host, ["nft", "-j", "list", "table", "inet", NFT_TABLE], check=False)
+        out = self.run(host, ["nft", "-j", "list", "table", "netdev", NFT_TABLE], check=False)
         res = {"in": 0, "in_dropped": 0, "out": 0, "out_dropped": 0}
         if not out.strip():
             return res
@@ -362,7 +430,7 @@ class NetnsLab:
                 continue
             exprs = rule["expr"]
             packets = next((e["counter"]["packets"] for e in exprs if "counter" in e), 0)
-            side = "in" if rule["chain"] == "input" else "out"
+            side = "in" if rule["chain"] == "ingress" else "out"
             dropped = any("drop" in e for e in exprs)
             res[f"{side}_dropped" if dropped else side] += packets
         return res

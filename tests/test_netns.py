@@ -15,14 +15,15 @@ neighbours) and liveliness. The tests wait on it (simulated time reached), and
 the two files side by side give the one-way latency across the link of the
 same sample. The recorder's MCAP (host A) gives the time series.
 
-Faults (nftables in host B's namespace, on its veth, both directions): a
-random fraction of packets dropped (5 % then 20 % in one run), and a full
-partition for 6 s. ``SWARMTEST_LIGHT_LOSS`` / ``SWARMTEST_HEAVY_LOSS`` (percent)
+Faults (host B's veth, both directions; tests/netns.py): a random fraction of
+packets dropped (5 % then 20 % in one run), a full partition for 6 s, and, with
+the routers linked by TCP and UDP (best-effort samples on UDP), 20 % loss then
+20 ms +- 5 ms of delay with the same loss. ``SWARMTEST_LIGHT_LOSS`` / ``SWARMTEST_HEAVY_LOSS`` (percent)
 change the loss levels; ``two_host_run`` also takes the routers' lease and the
 link protocol, for measurements beyond the tests.
 
-Wall time: three runs of 20-30 s simulated at speed 1 plus start-up, 105-120 s
-on a loaded 2-core machine.
+Wall time: four runs of 20-30 s simulated at speed 1 plus start-up, and the lab's
+own checks: 150-200 s on a loaded 2-core machine.
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import subprocess
 import sys
 import threading
@@ -198,7 +200,7 @@ class TwoHostRun:
 
 
 def two_host_run(tmp: Path, name: str, duration_s: float, window_start_s: float, during=None,
-                 router_lease_ms: int = LEASE_MS, proto: str = "tcp") -> TwoHostRun:
+                 router_lease_ms: int = LEASE_MS, proto: str = "tcp", link: str = "tcp") -> TwoHostRun:
     """Build the two hosts, run the swarm to the end of its scenario, tear everything down, load the log.
 
     ``during(lab, obs, marks)`` runs in this thread once the world's clock is running (inject faults there).
@@ -220,7 +222,7 @@ def two_host_run(tmp: Path, name: str, duration_s: float, window_start_s: float,
         env = {"PYTHONPATH": str(REPO)}
         procs = {}
         try:
-            lease = ["--lease-ms", str(router_lease_ms)]
+            lease = ["--lease-ms", str(router_lease_ms), "--link", link]
             procs["router_a"] = lab.spawn("a", "router_a", cli("router", "--listen", ea, *lease), env)
             procs["router_a"].wait_for_line("router: listening", 30)
             procs["router_b"] = lab.spawn("b", "router_b", cli("router", "--listen", eb, "--connect", ea, *lease), env)
@@ -333,6 +335,83 @@ def test_lab_links_hosts_injects_faults_and_leaves_nothing_behind(tmp_path):
         pids = [p.pid for p in lab.procs]
     assert not [ns for ns in netns.list_namespaces() if ns.startswith(base + "-")]
     assert not [pid for pid in pids if netns._pid_alive(pid)]
+
+
+_ECHO_SERVER = ("import socket, sys\ns = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)\n"
+                "s.bind((sys.argv[1], 9100))\nprint('listening', flush=True)\n"
+                "while True:\n    d, a = s.recvfrom(64)\n    s.sendto(d, a)\n")
+_ECHO_CLIENT = ("import json, socket, struct, sys, time\ns = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)\n"
+                "s.settimeout(0.002)\nn, gap = int(sys.argv[2]), float(sys.argv[3])\nsent, rtt = {}, {}\n"
+                "t_end = time.monotonic() + n * gap + 1.0\ni, next_t = 0, time.monotonic()\n"
+                "while time.monotonic() < t_end:\n"
+                "    if i < n and time.monotonic() >= next_t:\n"
+                "        sent[i] = time.monotonic()\n        s.sendto(struct.pack('!I', i), (sys.argv[1], 9100))\n"
+                "        i, next_t = i + 1, next_t + gap\n"
+                "    try:\n        d = s.recv(64)\n    except TimeoutError:\n        continue\n"
+                "    k = struct.unpack('!I', d)[0]\n    rtt[k] = time.monotonic() - sent[k]\n"
+                "print(json.dumps([rtt.get(k) for k in range(n)]))\n")
+
+
+def test_lab_delay_and_jitter_show_in_the_round_trip_time(tmp_path):
+    """set_delay holds each packet through host B's veth delay +- jitter (uniform), each direction: a UDP echo
+    from B to A then takes 2 delay, never less, and its spread is that of the sum of two uniforms."""
+    netns.require()
+    n, d, j = 400, 0.030, 0.010
+    with netns.NetnsLab(["a", "b"], logdir=tmp_path) as lab:
+        a = lab["a"]
+        lab.spawn("a", "echo", [sys.executable, "-c", _ECHO_SERVER, a.addr]).wait_for_line("listening", 10)
+
+        def probe() -> tuple[int, np.ndarray]:
+            r = json.loads(lab.run("b", [sys.executable, "-c", _ECHO_CLIENT, a.addr, str(n), "0.005"], timeout=30))
+            return sum(v is None for v in r), np.array([v for v in r if v is not None]) * 1e3
+
+        lost, clean = probe()
+        assert lost == 0 and pct(clean, 50) < 1.0, pct(clean, 50)
+        lab.set_delay("b", d, 0.0)
+        lost, fixed = probe()
+        # the delayer never lets a packet go early; it lets it go late by its scheduling (measured p50 0.2 ms,
+        # p99 3.3 ms on a loaded 2-core machine), twice per round trip: the median within 5 ms of 2 d
+        assert lost == 0 and fixed.min() >= 2e3 * d - 0.05 and pct(fixed, 50) < 2e3 * d + 5.0, (fixed.min(),
+                                                                                              pct(fixed, 50))
+        lab.set_delay("b", d, j)  # the delayer takes the new values; the packets it holds stay
+        lost, jit = probe()
+        # the sum of two U(-j, j) lies in [-2j, 2j], median 0; it is below -j/2 with probability
+        # (1.5 j)^2 / (2 (2 j)^2) = 28 %, where a fixed delay never goes (the delayer is never early, and its
+        # lateness only moves a probe up): so the jitter shows as probes faster than 2 d - j/2. Its 10-90 %
+        # spread, (4 - 4 sqrt(0.2)) j = 22 ms, is reported, not asserted: the machine's scheduling adds to it
+        # (the spread without jitter: 0.4-4 ms measured, 19 ms once with a load average of 14 on 2 cores)
+        spread, fixed_spread = pct(jit, 90) - pct(jit, 10), pct(fixed, 90) - pct(fixed, 10)
+        early = float(np.mean(jit < 2e3 * d - 0.5e3 * j))
+        assert lost == 0 and jit.min() >= 2e3 * (d - j) - 0.05 and jit.max() > 2e3 * d + 0.5e3 * j, jit.min()
+        assert 0.14 < early < 0.42 and not np.any(fixed < 2e3 * d - 0.05), early
+        # its median from 400 probes: +- 0.5 ms (1 sigma), so 2 ms early at most; late by scheduling, up to 6 ms
+        assert -2.0 < pct(jit, 50) - 2e3 * d < 6.0, pct(jit, 50)
+        # loss (nftables) and delay together: a probe survives two 20 % draws, 64 %; 5 sigma
+        lab.set_loss("b", 20)
+        lossy_lost, lossy = probe()
+        p = 1 - 0.8**2
+        assert abs(lossy_lost / n - p) < 5 * (p * (1 - p) / n) ** 0.5, lossy_lost
+        assert lossy.min() >= 2e3 * (d - j) - 0.05 and -2.5 < pct(lossy, 50) - 2e3 * d < 6.0, pct(lossy, 50)
+        # changing the faults while packets are held loses none of them: the rules change, the hooks stay
+        # (deleting a hook would make the kernel flush the queue)
+        lab.set_loss("b", 0)
+        changes = threading.Thread(target=lambda: [(time.sleep(0.2), lab.set_loss("b", 0), lab.set_delay("b", d, j))
+                                                   for _ in range(4)])
+        changes.start()
+        lost_in_changes, _ = probe()
+        changes.join()
+        assert lost_in_changes == 0, lost_in_changes
+        delayer = next(p for p in lab.procs if p.name == "netdelay_b")
+        lab.clear("b")  # the delayer stops, the rules go
+        assert not delayer.running() and delayer.popen.returncode == 0, delayer.tail()
+        assert "NFQUEUE" not in lab.run("b", ["iptables-nft-save"])
+        lost, after = probe()
+        assert lost == 0 and pct(after, 50) < 1.0, pct(after, 50)
+    _say("lab delay", clean_rtt_p50_ms=pct(clean, 50), delay_30ms_rtt_min_ms=float(fixed.min()),
+         p50_ms=pct(fixed, 50), p99_ms=pct(fixed, 99), jitter_10ms_rtt_min_ms=float(jit.min()),
+         jitter_p50_ms=pct(jit, 50), jitter_p10_p90_spread_ms=spread, no_jitter_spread_ms=fixed_spread,
+         jitter_below_2d_minus_half_j=early,
+         probes_lost_at_20pct=lossy_lost / n, delayer=delayer.text().strip().splitlines()[-1])
 
 
 # ----------------------------------------------------------------------------- the three runs
@@ -748,7 +827,173 @@ def test_partition_heals_by_itself_and_the_whole_swarm_reconverges(partition_run
 
 
 
+# ----------------------------------------------------------------------------- (d) a best-effort datagram path
+# The routers linked by TCP and UDP (swarm router --link tcp+udp): consensus, vehicle states, commands and the
+# clock are published best-effort and cross on the UDP link, everything else on TCP (swarmshape/transport.py).
+# One run, phases in simulation time: 20 % loss, then delay + jitter + the same loss, then a clean link.
+UDP_LOSS = 20
+UDP_DELAY_S, UDP_JITTER_S = 0.020, 0.005  # one tick of delay each way, +- a quarter tick
+UDP_LOSS_AT, UDP_DELAY_AT, UDP_CLEAN_AT, UDP_S = 1.0, 11.0, 19.0, 26.0
+
+
+@pytest.fixture(scope="module")
+def udp_run(tmp_path_factory):
+    netns.require()
+    if not shutil.which("iptables-nft-restore"):
+        pytest.skip("the delay needs iptables-nft (apt-get install iptables; setup.sh does)")
+
+    def during(lab, obs, marks):
+        marks["loss_t"] = obs["a"].wait_sim_time(UDP_LOSS_AT, 60)
+        lab.set_loss("b", UDP_LOSS)
+        marks["loss_ns"] = time.time_ns()
+        marks["delay_t"] = obs["a"].wait_sim_time(UDP_DELAY_AT, UDP_S + 60)
+        marks["counters_loss"] = lab.counters("b")
+        lab.set_delay("b", UDP_DELAY_S, UDP_JITTER_S)
+        marks["delay_ns"] = time.time_ns()
+        marks["clean_t"] = obs["a"].wait_sim_time(UDP_CLEAN_AT, UDP_S + 60)
+        marks["delayer"] = next(p for p in lab.procs if p.name == "netdelay_b")
+        lab.clear("b")
+        marks["delayer_log"] = marks.pop("delayer").text()
+        marks["clean_ns"] = time.time_ns()
+
+    return two_host_run(tmp_path_factory.mktemp("netns"), "nsudp", UDP_S, WINDOW_S, during, link="tcp+udp")
+
+
+def test_tcp_udp_link_option_configures_twins_and_rejects_bad_input():
+    """The router option alone (no root needed): UDP twins of the TCP endpoints, two links, datagram-sized
+    batches; an unknown link, or a link choice on a client, is a clear error."""
+    from swarmshape.transport import UDP_BATCH_SIZE, TransportError, ZenohOptions, router_options, with_udp_twins
+
+    assert with_udp_twins(["tcp/10.0.0.1:7447", "udp/10.0.0.1:7447", "tls/h:1"]) == [
+        "tcp/10.0.0.1:7447", "udp/10.0.0.1:7447", "tls/h:1"]
+    conf = router_options("tcp/10.0.0.1:7447", ["tcp/10.0.0.2:7447"], link="tcp+udp").config()
+    assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/10.0.0.1:7447", "udp/10.0.0.1:7447"]
+    assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/10.0.0.2:7447", "udp/10.0.0.2:7447"]
+    assert json.loads(conf.get_json("transport/unicast/max_links")) == 2
+    assert json.loads(conf.get_json("transport/link/tx/batch_size")) == UDP_BATCH_SIZE <= 1500 - 20 - 8
+    plain = router_options("tcp/10.0.0.1:7447").config()  # the default is one TCP link, zenoh's defaults
+    assert json.loads(plain.get_json("listen/endpoints")) == ["tcp/10.0.0.1:7447"]
+    assert json.loads(plain.get_json("transport/unicast/max_links")) == 1
+    with pytest.raises(TransportError, match="must be one of"):
+        router_options("tcp/10.0.0.1:7447", link="udp").config()
+    with pytest.raises(TransportError, match="for routers"):
+        ZenohOptions(mode="client", link="tcp+udp").config()
+
+
+def cross_ages(run: TwoHostRun, t0: float, t1: float) -> dict[str, np.ndarray]:
+    """Age in ticks of the newest consensus message from across the link that each agent held, on its ticks in
+    [t0, t1): its tick minus the tick of the message of that neighbour it echoes in ``peers`` (the recorder's
+    log; a neighbour it no longer lists counts as 10**6). Per direction: "a_sees_b" and "b_sees_a"."""
+    cons, _ = _consensus_by_tick(run)
+    out: dict[str, list[int]] = {"a_sees_b": [], "b_sees_a": []}
+    dt = 1.0 / run.sc.rate_hz
+    for i in run.sc.ids:
+        for j in run.sc.neighbours(i):
+            if HOST_OF[i] != HOST_OF[j]:
+                side = "a_sees_b" if HOST_OF[i] == "a" else "b_sees_a"
+                out[side] += [k - m["peers"].get(str(j), k - 10**6) for k, m in cons[i].items() if t0 <= k * dt < t1]
+    return {side: np.array(v) for side, v in out.items()}
+
+
+def test_best_effort_link_keeps_the_newest_sample_fresh_under_loss(udp_run):
+    """At 20 % loss each way, TCP's head-of-line blocking held the cross edges' samples back (measured with
+    one TCP link: age p50 3 ticks, p99 25-31, the clock at host B stalled 3 s, edges dropped, tracking RMS
+    0.25 m). On the UDP link a lost datagram costs only its sample. With independent losses the newest
+    message is k ticks old with P(age >= 1 + m) = 0.2^m from A to B (p99: 3 ticks) and 0.36^m from B to A,
+    where B's agents also skip the tick whose clock sample was lost (p99: 5): measured p99 4-8 over four
+    runs on a machine with load 5-11, p90 2-3. Asserted: p90 <= 3 and p99 <= 8, and (almost) nothing timed
+    out."""
+    run, m = udp_run, udp_run.marks
+    _ok_processes(run)
+    _check_dropped(m["counters_loss"], UDP_LOSS)
+    ages = cross_ages(run, m["loss_t"] + 0.5, m["delay_t"])
+    both = np.concatenate(list(ages.values()))
+    # a cross edge times out only after 0.5 s without its neighbour: 25 lost datagrams in a row (0.2^25), or a
+    # process starved that long on a loaded machine (seen once in 13 runs, for one tick of one edge)
+    timed_out = int(np.sum(both >= 10**6))
+    assert len(both) > 1000 and timed_out <= 0.002 * len(both), f"{timed_out} cross-edge ticks timed out"
+    assert pct(both, 90) <= 3 and pct(both, 99) <= 8, (pct(both, 90), pct(both, 99))
+    err, est = _centre_errors(run.series, m["loss_t"] + 0.5, m["delay_t"])
+    # as on a clean network (0.15 m in the loopback tests)
+    assert np.sqrt(np.mean(err**2)) < 0.15 and err.max() < 0.3, (np.sqrt(np.mean(err**2)), err.max())
+    _say(f"tcp+udp link, {UDP_LOSS}% loss", timed_out=timed_out, age_p50=pct(both, 50), age_p90=pct(both, 90),
+         age_p99=pct(both, 99), age_max_heard=float(both[both < 10**6].max()),
+         a_sees_b_p99=pct(ages["a_sees_b"], 99), b_sees_a_p99=pct(ages["b_sees_a"], 99),
+         track_rms_centre=float(np.sqrt(np.mean(err**2))), track_max_centre=float(err.max()),
+         est_p90_centre=pct(est, 90), est_max_centre=float(np.nanmax(est)))
+
+
+def test_best_effort_link_the_swarm_tracks_through_delay_jitter_and_loss(udp_run):
+    """20 ms +- 5 ms each way (a tick, 50 Hz) and 20 % loss: the newest sample from host B is about a round
+    trip plus a tick old (B's agents tick on a clock that is itself 20 ms late), and the swarm keeps tracking.
+    Once the link is clean again the whole swarm is within the baseline's bounds."""
+    run, m, s = udp_run, udp_run.marks, udp_run.series
+    _ok_processes(run)
+    assert "0 verdicts refused" in m["delayer_log"], m["delayer_log"]
+    ages = cross_ages(run, m["delay_t"] + 0.5, m["clean_t"])
+    both = np.concatenate(list(ages.values()))
+    timed_out = int(np.sum(both >= 10**6))  # as under loss alone: rare, from a starved process
+    assert len(both) > 500 and timed_out <= 0.002 * len(both), f"{timed_out} cross-edge ticks timed out"
+    err, est = _centre_errors(s, m["delay_t"] + 0.5, m["clean_t"])
+    assert np.sqrt(np.mean(err**2)) < 0.15 and err.max() < 0.3, (np.sqrt(np.mean(err**2)), err.max())
+    track_end, est_end = shape_errors_at(s, UDP_S - 5.0, UDP_S)
+    assert s.alive[s.t >= UDP_S - 5.0].all()
+    assert track_end[0] < 0.15 and track_end[1] < 0.15, f"centre tracking error at the end {track_end[:2]}"
+    assert est_end[0] < 0.25 and est_end[1] < 0.25, f"estimate centre error at the end {est_end[:2]}"
+    assert _neighbours_ok(run, UDP_S - 5.0, UDP_S) > 0.99
+    _say(f"tcp+udp link, {UDP_DELAY_S * 1e3:g} +- {UDP_JITTER_S * 1e3:g} ms and {UDP_LOSS}% loss",
+         timed_out=timed_out, age_p50=pct(both, 50), age_p90=pct(both, 90), age_p99=pct(both, 99),
+         a_sees_b_p50=pct(ages["a_sees_b"], 50), b_sees_a_p50=pct(ages["b_sees_a"], 50),
+         track_rms_centre=float(np.sqrt(np.mean(err**2))), track_max_centre=float(err.max()),
+         est_p90_centre=pct(est, 90), est_max_centre=float(np.nanmax(est)),
+         delayer=m["delayer_log"].strip().splitlines()[-1], wall_s=run.wall_s)
+
+
+def measure_main(argv: list[str]) -> int:
+    """``measure --link tcp|tcp+udp [--out DIR]``: one two-host run in three phases of simulation time, a clean
+    link (t = 1..9 s), 20 % loss (9..19 s), 50 ms +- 10 ms of delay with the same loss (19..28 s); prints per
+    phase the age of the newest cross-link consensus sample (ticks) and the tracking and estimate errors, as
+    JSON lines. For the README's table; the tests assert a shorter version (udp_run)."""
+    import tempfile
+
+    ap = argparse.ArgumentParser(prog="measure")
+    ap.add_argument("--link", choices=("tcp", "tcp+udp"), required=True)
+    ap.add_argument("--out", default=None, help="keep the run here (default: a temporary directory)")
+    args = ap.parse_args(argv)
+    netns.require()
+    phases = [("clean", 1.0, None), ("loss 20 %", 9.0, (20, 0.0, 0.0)), ("50 +- 10 ms, loss 20 %", 19.0,
+                                                                           (20, 0.050, 0.010))]
+    end = 28.0
+
+    def during(lab, obs, marks):
+        for name, t, fault in phases:
+            marks[name] = obs["a"].wait_sim_time(t, end + 60)
+            if fault is not None:
+                loss, d, j = fault
+                if d:
+                    lab.set_delay("b", d, j)
+                lab.set_loss("b", loss)
+
+    with tempfile.TemporaryDirectory() as tmp:
+        run = two_host_run(Path(args.out or tmp), "nsmeasure", end, WINDOW_S, during, link=args.link)
+        _ok_processes(run)
+        for n, (name, _, _) in enumerate(phases):
+            t0, t1 = run.marks[name] + 0.5, run.marks[phases[n + 1][0]] if n + 1 < len(phases) else end
+            ages = cross_ages(run, t0, t1)
+            both = np.concatenate(list(ages.values()))
+            err, est = _centre_errors(run.series, t0, t1)
+            print(json.dumps({"link": args.link, "phase": name, "t": [round(t0, 2), t1],
+                              "age_p50": pct(both, 50), "age_p90": pct(both, 90), "age_p99": pct(both, 99),
+                              "age_max": float(both.max()), "timed_out": int(np.sum(both >= 10**6)),
+                              "a_sees_b_p99": pct(ages["a_sees_b"], 99), "b_sees_a_p99": pct(ages["b_sees_a"], 99),
+                              "track_rms_m": float(np.sqrt(np.mean(err**2))), "track_max_m": float(err.max()),
+                              "est_p90_m": pct(est, 90), "est_max_m": float(np.nanmax(est))}), flush=True)
+    return 0
+
+
 if __name__ == "__main__":
     if len(sys.argv) > 1 and sys.argv[1] == "observe":
         sys.exit(observe_main(sys.argv[2:]))
-    sys.exit(f"usage: {sys.argv[0]} observe --connect EP --name N --out FILE")
+    if len(sys.argv) > 1 and sys.argv[1] == "measure":
+        sys.exit(measure_main(sys.argv[2:]))
+    sys.exit(f"usage: {sys.argv[0]} observe --connect EP --name N --out FILE | measure --link tcp|tcp+udp")
