@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from swarmshape.core.control import reference_velocity
-from swarmshape.core.frame import FormationFrame, flow_matrix, frame_transforms, shape_from_frame, to_frame
+from swarmshape.core.frame import FormationFrame, flow_matrix, shape_from_frame, to_frame
 from swarmshape.core.shape import abstract_shape, rotation, shape_error
 from swarmshape.trajectory import Circle, Line, WindingRoad
 
@@ -86,14 +86,17 @@ def test_the_flow_is_a_pure_strain_and_unchanged_by_a_half_turn():
     assert np.allclose(flow_matrix(turned, rate), b)
 
 
-def test_an_agent_integrating_tick_by_tick_gets_the_simulators_matrices():
+def test_a_frame_asked_tick_by_tick_equals_one_that_jumps_ahead():
+    """An agent asks tick by tick; one that starts late (or skipped ticks) jumps ahead: the same matrices."""
     traj, dt = WindingRoad(), 0.02
     a0 = np.array([1.0, 2.0, 0.0, 2.7, 2.7])
     kbar = np.array([2.5, 2.5, 3.0, 0.06, 0.08])
-    at_once = frame_transforms(traj, dt, 700, a0, kbar)
-    frame = FormationFrame(dt, a0, kbar)
-    for k in (0, 1, 2, 5, 300, 299, 700, 650):  # forward, a jump (a late loop), and ticks already computed
-        assert np.abs(frame.matrix(k, lambda t: traj) - at_once[k]).max() < 1e-12
+    stepwise = FormationFrame(dt, a0, kbar, origin=40)
+    every = [stepwise.matrix(k, lambda t: traj).copy() for k in range(701)]
+    jumping = FormationFrame(dt, a0, kbar, origin=40)
+    for k in (700, 0, 1, 40, 41, 45, 300, 299, 650):  # ahead first, then ticks already computed
+        assert np.abs(jumping.matrix(k, lambda t: traj) - every[k]).max() < 1e-12
+    assert np.array_equal(every[40], np.eye(2)) and not np.allclose(every[700], np.eye(2))  # T = I to the origin
 
 
 def test_a_new_mission_takes_over_the_frame_from_its_start():

@@ -18,8 +18,8 @@ from ``zeta`` and ``zetadot`` alone (``B`` is symmetric: the min-norm flow is a 
 strain, it never rotates the points rigidly). Every robot knows ``zeta`` and runs
 tick ``k`` at mission time ``k dt``, so every robot can integrate the same
 ``T' = B T``, ``T = I`` until the swarm starts (the earliest start tick any robot
-heard of, carried in the consensus messages), and feed the estimator ``y = T^-1 (q - mu_d)`` instead of
-``q``: for a tracking swarm ``y`` is constant, and the consensus lags only what is
+heard of, carried in the consensus messages), and feed the estimator
+``y = T^-1 (q - mu_d)`` instead of ``q``: for a tracking swarm ``y`` is constant, and the consensus lags only what is
 left, the tracking error. The estimate maps back exactly: averages and second
 moments transform with the affine map (``mu = mu_d + T gamma_y``, ``C = T C_y T^T``).
 
@@ -52,12 +52,6 @@ def flow_matrix(zeta: np.ndarray, zeta_dot: np.ndarray) -> np.ndarray:
     b[..., 1, 1] = k * th_dot * s2t + mean - half * c2
     b[..., 0, 1] = b[..., 1, 0] = k * th_dot * c2 + half * s2t
     return b
-
-
-def frame_transforms(trajectory, dt: float, last_tick: int, a0: np.ndarray, kbar, origin: int = 0) -> np.ndarray:
-    """``T`` at ticks ``0 .. last_tick`` for one trajectory, shape (last_tick + 1, 2, 2) (the simulator's frames)."""
-    frame = FormationFrame(dt, a0, kbar, origin)
-    return np.stack([frame.matrix(k, lambda t: trajectory) for k in range(max(int(last_tick), 0) + 1)])
 
 
 class FormationFrame:
