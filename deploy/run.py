@@ -32,7 +32,7 @@ import zenoh
 
 from swarmshape import protocol
 from swarmshape.cli import add_scenario_run_args
-from swarmshape.protocol import Keys
+from swarmshape.protocol import Keys, printable
 from swarmshape.report import format_summary, write_outputs
 from swarmshape.scenario import Scenario, dump_toml, load, load_table, override_table
 from swarmshape.transport import ZenohOptions, install_stop_handlers
@@ -201,6 +201,7 @@ class Deployment:
         keys = Keys(self.sc.name)
         pr = self.progress
         clock, tel, events, alive = subs
+        configured = set(self.sc.ids)
         new_events = []
         while (s := clock.try_recv()) is not None:
             with contextlib.suppress(protocol.ProtocolError):
@@ -208,15 +209,17 @@ class Deployment:
         while (s := tel.try_recv()) is not None:
             with contextlib.suppress(protocol.ProtocolError):
                 rid = keys.robot_id(str(s.key_expr))
-                pr.modes[rid] = protocol.decode("telemetry", s.payload.to_bytes(), sender=rid)["mode"]
+                if rid in configured:
+                    pr.modes[rid] = protocol.decode("telemetry", s.payload.to_bytes(), sender=rid)["mode"]
         while (s := events.try_recv()) is not None:
             with contextlib.suppress(protocol.ProtocolError):
                 m = protocol.decode("event", s.payload.to_bytes())
-                new_events.append(f"t = {m['t']:.2f} s: {m['kind']} {m['detail']}")
+                new_events.append(printable(f"t = {m['t']:.2f} s: {m['kind']} {m['detail']}"))
         while (s := alive.try_recv()) is not None:
             with contextlib.suppress(protocol.ProtocolError):
                 rid = keys.robot_id(str(s.key_expr))
-                (pr.alive.add if s.kind == zenoh.SampleKind.PUT else pr.alive.discard)(rid)
+                if rid in configured:  # a token for a robot the scenario does not have is no agent of this run
+                    (pr.alive.add if s.kind == zenoh.SampleKind.PUT else pr.alive.discard)(rid)
         return new_events
 
     def supervise(self) -> int:
@@ -256,7 +259,7 @@ class Deployment:
         t, modes, alive = pr.t, Counter(pr.modes.values()), len(pr.alive)
         tt = "waiting for agents" if t is None else f"t = {t:6.1f} / {self.sc.duration_s:g} s"
         self.say(f"run: {tt}  wall {time.monotonic() - wall0:5.1f} s  agents alive {alive}/{len(self.sc.robots)}  "
-                 + "  ".join(f"{k} {v}" for k, v in sorted(modes.items())))
+                 + "  ".join(f"{printable(k)} {v}" for k, v in sorted(modes.items())))
 
     # ------------------------------------------------------------------ stop
     def shutdown(self, grace: float = 10.0) -> None:

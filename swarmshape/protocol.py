@@ -91,13 +91,11 @@ class Keys:
         """The robot id in ``swarm/<name>/robot/<id>/...`` or ``swarm/<name>/alive/<id>``."""
         parts = str(key).split("/")
         if len(parts) >= 4 and parts[0] == "swarm" and parts[1] == self.name and parts[2] in ("robot", "alive"):
-            try:
-                rid = int(parts[3])
-            except ValueError:
-                raise ProtocolError("bad_key", f"robot id in {key!r} is not an integer") from None
-            if rid < 0:
-                raise ProtocolError("bad_key", f"robot id in {key!r} is negative")
-            return rid
+            digits = parts[3]
+            # ASCII digits only: int() also reads other scripts' digits ("٣" is 3) and signs and spaces
+            if not (digits.isascii() and digits.isdigit() and len(digits) <= MAX_ID_DIGITS):
+                raise ProtocolError("bad_key", f"robot id in {printable(key[:80])!r} is not a decimal robot id")
+            return int(digits)
         raise ProtocolError("bad_key", f"{key!r} is not a robot key of swarm {self.name!r}")
 
 
@@ -143,6 +141,33 @@ SCHEMAS: dict[str, dict[str, Any]] = {
 }
 
 
+MAX_ID_DIGITS = 9  # robot ids below 10**9
+MAP_DEPTH, MAP_ITEMS = 6, 256  # a free-form map field nests at most this deep and holds at most this many entries
+
+
+def printable(text: Any) -> str:
+    """``text`` with control characters escaped: what came from the network never drives the user's terminal."""
+    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in str(text))
+
+
+def _bounded_map(value: dict) -> bool:
+    """Whether a map nests at most MAP_DEPTH deep and holds at most MAP_ITEMS entries in all (iteratively: a map
+    nested a thousand deep must not exhaust the stack of whoever checks it)."""
+    todo, items = [(value, 1)], 0
+    while todo:
+        v, depth = todo.pop()
+        if depth > MAP_DEPTH:
+            return False
+        children = v.values() if isinstance(v, dict) else v
+        for c in children:
+            items += 1
+            if items > MAP_ITEMS:
+                return False
+            if isinstance(c, (dict, list, tuple)):
+                todo.append((c, depth + 1))
+    return True
+
+
 def _is_finite_number(x: Any) -> bool:
     return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
 
@@ -170,6 +195,8 @@ def _check_field(kind: str, name: str, spec: Any, value: Any) -> Any:
     if spec == "map":
         if not isinstance(value, dict):
             raise bad("expected a map")
+        if not _bounded_map(value):
+            raise bad(f"map nested deeper than {MAP_DEPTH} or with more than {MAP_ITEMS} entries")
         return value
     if spec == "ids":
         if not isinstance(value, (list, tuple)) or len(value) > 10000:
