@@ -126,7 +126,7 @@ def simulate(sc: Scenario, opts: SimOptions | None = None,
     end_tick = int(round(sc.duration_s * rate))
     # the desired trajectory of every tick at once (one vectorised call instead of one per tick)
     zeta_all, zeta_dot_all = sc.trajectory.evaluate(np.maximum(np.arange(start_tick, end_tick + 1) * dt, 0.0))
-    # the networked estimator's frame at every tick (identity before the mission starts)
+    # the networked estimator's frame: the identity until the swarm starts, then integrated from its start tick
     in_frame = opts.mode == "rate" and ep.frame == "formation"
     a0 = abstract_shape(output(x[present], vp))  # the shape at the start, as every agent computes it from the scenario
     frames: dict[int, FormationFrame] = {}  # by the swarm's start tick: T = I until it
