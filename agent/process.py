@@ -255,7 +255,10 @@ class Agent:
 
     def _tick(self, k: int, t: float):
         for m in self.radio.due(t):
-            self.controller.receive(m)
+            try:
+                self.controller.receive(m, k)
+            except ProtocolError as exc:
+                self.counter.drop("consensus", exc)
         state = self._state
         x = None
         if state is not None and t - state[1] <= self.sc.network.state_timeout_s:

@@ -22,6 +22,7 @@ from swarmshape.core.edges import RobotEstimator
 from swarmshape.core.frame import FormationFrame, shape_from_frame, to_frame
 from swarmshape.core.shape import abstract_shape
 from swarmshape.core.vehicle import output
+from swarmshape.protocol import ProtocolError
 from swarmshape.scenario import Scenario
 from swarmshape.trajectory import Trajectory
 
@@ -86,9 +87,17 @@ class RobotController:
         self._neighbour_start: dict[int, int] = {}  # what each neighbour's latest message said
         self.single = len(sc.ids) == 1
 
-    def receive(self, m: dict[str, Any]) -> bool:
-        """A validated consensus message of a neighbour, due now; False if it was not taken (old or not a
-        neighbour's)."""
+    def receive(self, m: dict[str, Any], k_now: int) -> bool:
+        """A validated consensus message of a neighbour, due at tick ``k_now``; False if it was not taken (old or
+        not a neighbour's). Raises ProtocolError for ticks no honest neighbour can send: from further ahead than
+        the neighbour timeout (one such message would make every later, real one look old: the edge is lost for
+        good), or a swarm start before the mission's or after the message itself (it would move every robot's
+        frame)."""
+        k, start = m["k"], m.get("start_k")
+        if k > k_now + self.timeout_ticks:
+            raise ProtocolError("implausible_tick", f"consensus k = {k} at tick {k_now}")
+        if start is not None and not 0 <= start <= k:
+            raise ProtocolError("implausible_tick", f"consensus start_k = {start} in the message of tick {k}")
         taken = self.estimator.receive(m["id"], m["k"], m["gamma"], m["degree"], m["edges"], m["peers"])
         if taken:
             self._neighbour_start[m["id"]] = NOT_STARTED if m.get("start_k") is None else m["start_k"]
