@@ -247,9 +247,10 @@ class _Sink:
         if self.scene is not None:
             self.scene.alive(rid, msg["alive"], s.log_time)
 
-    def write_scene(self, now_ns: int) -> None:
-        """The scene's messages for now, if one is due."""
-        if self.scene is None or not self.scene.due(now_ns):
+    def write_scene(self, now_ns: int, backlog: bool = False) -> None:
+        """The scene's messages for now, if one is due. With a ``backlog`` of received samples not yet written, a
+        frame waits for them (it would miss what arrived before it), unless it is a whole period late."""
+        if self.scene is None or not self.scene.due(now_ns - (self.scene.period_ns if backlog else 0)):
             return
         for f in self.scene.frame(now_ns):
             channel = self._channels.get(f.topic)
@@ -345,7 +346,8 @@ def _drain_until_stopped(inbox: _Inbox, sink: _Sink, stop: threading.Event, dura
             pass
         else:
             sink.write(sample)
-        sink.write_scene(time.time_ns())
+        now_ns = time.time_ns()  # before looking at the queue: whatever arrived by now is in it
+        sink.write_scene(now_ns, backlog=not inbox.queue.empty())
         now = time.monotonic()
         if now >= next_flush:
             sink.writer.flush()  # close the chunk and hand it to the OS: what a SIGKILL cannot take
