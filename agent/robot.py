@@ -20,7 +20,6 @@ import numpy as np
 from swarmshape.core.control import NOT_STARTED, may_start, motion_mode, robot_command, swarm_start
 from swarmshape.core.edges import RobotEstimator
 from swarmshape.core.frame import FormationFrame, shape_from_frame, to_frame
-from swarmshape.core.shape import abstract_shape
 from swarmshape.core.vehicle import output
 from swarmshape.protocol import ProtocolError
 from swarmshape.scenario import Scenario
@@ -58,12 +57,6 @@ class MissionPlan:
         return due[-1] if due else self.current
 
 
-def initial_shape(sc: Scenario) -> np.ndarray:
-    """The shape of the robots that start the mission, from the scenario: every agent computes the same."""
-    x = np.array([sc.robot(i).state for i in sorted(sc.ids) if sc.robot(i).join_at is None], dtype=float)
-    return abstract_shape(output(x, sc.vehicle))
-
-
 class RobotController:
     def __init__(self, sc: Scenario, rid: int):
         if rid not in sc.ids:
@@ -76,7 +69,7 @@ class RobotController:
         self.mission = MissionPlan(sc.trajectory)
         self.in_frame = sc.estimator.frame == "formation"
         self.frame: FormationFrame | None = None  # anchored at the swarm's start tick, once there is one
-        self._a0 = initial_shape(sc)
+        self._a0 = sc.initial_shape()
         self.kbar = np.array(sc.kbar)
         self.q_ref: np.ndarray | None = None
         self._v_ref = np.zeros(2)  # the reference's velocity at the last tick (zero while standing)
@@ -100,7 +93,7 @@ class RobotController:
             raise ProtocolError("implausible_tick", f"consensus start_k = {start} in the message of tick {k}")
         taken = self.estimator.receive(m["id"], m["k"], m["gamma"], m["degree"], m["edges"], m["peers"])
         if taken:
-            self._neighbour_start[m["id"]] = NOT_STARTED if m.get("start_k") is None else m["start_k"]
+            self._neighbour_start[m["id"]] = NOT_STARTED if start is None else start
         return taken
 
     def add_mission(self, traj: Trajectory) -> None:

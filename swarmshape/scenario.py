@@ -18,7 +18,8 @@ from typing import Any
 import numpy as np
 
 from .core.consensus import EstimatorParams
-from .core.vehicle import VehicleParams
+from .core.shape import abstract_shape
+from .core.vehicle import VehicleParams, output
 from .trajectory import Trajectory, TrajectoryError
 from .trajectory import from_dict as trajectory_from_dict
 
@@ -99,6 +100,13 @@ class Scenario:
             if r.id == rid:
                 return r
         raise ScenarioError(f"no robot with id {rid}")
+
+    def initial_shape(self) -> np.ndarray:
+        """The abstract shape of the robots that start the mission (in id order): every agent and the simulator
+        compute the same one, the formation frame's starting point (core.frame)."""
+        x = np.array([self.robot(i).state for i in sorted(self.ids) if self.robot(i).join_at is None],
+                     dtype=float)
+        return abstract_shape(output(x, self.vehicle))
 
     def with_overrides(self, **kw) -> Scenario:
         return replace(self, **kw)

@@ -26,7 +26,6 @@ from swarmshape.core.consensus import laplacian_lambda_max, paper_substeps, shap
 from swarmshape.core.control import NOT_STARTED, may_start, motion_mode, robot_command, swarm_start
 from swarmshape.core.edges import NEVER, IdealSwarmEstimator, SwarmEstimator
 from swarmshape.core.frame import FormationFrame, shape_from_frame, to_frame
-from swarmshape.core.shape import abstract_shape
 from swarmshape.core.vehicle import integrate, output
 from swarmshape.metrics import Series
 from swarmshape.radio import LinkChannels
@@ -128,7 +127,7 @@ def simulate(sc: Scenario, opts: SimOptions | None = None,
     zeta_all, zeta_dot_all = sc.trajectory.evaluate(np.maximum(np.arange(start_tick, end_tick + 1) * dt, 0.0))
     # the networked estimator's frame: the identity until the swarm starts, then integrated from its start tick
     in_frame = opts.mode == "rate" and ep.frame == "formation"
-    a0 = abstract_shape(output(x[present], vp))  # the shape at the start, as every agent computes it from the scenario
+    a0 = sc.initial_shape()
     frames: dict[int, FormationFrame] = {}  # by the swarm's start tick: T = I until it
 
     def frame_of(start: int, tick: int) -> np.ndarray:
