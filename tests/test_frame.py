@@ -97,6 +97,9 @@ def test_a_frame_asked_tick_by_tick_equals_one_that_jumps_ahead():
     for k in (700, 0, 1, 40, 41, 45, 300, 299, 650):  # ahead first, then ticks already computed
         assert np.abs(jumping.matrix(k, lambda t: traj) - every[k]).max() < 1e-12
     assert np.array_equal(every[40], np.eye(2)) and not np.allclose(every[700], np.eye(2))  # T = I to the origin
+    for k in range(701, 20_000):  # a long mission keeps a bounded window, not every tick since the start
+        stepwise.matrix(k, lambda t: traj)
+    assert len(stepwise.matrices) <= 2 * FormationFrame.CHUNK + 1
 
 
 def test_a_new_mission_takes_over_the_frame_from_its_start():

@@ -65,30 +65,43 @@ class FormationFrame:
     missions, initial shape and gains compute the same matrices.
     """
 
-    CHUNK = 256  # ticks integrated ahead at a time
+    CHUNK = 256  # ticks integrated ahead at a time; as many behind are kept, older ones are dropped
 
     def __init__(self, dt: float, a0: np.ndarray, kbar, origin: int = 0):
         self.dt, self.kbar, self.origin = dt, np.asarray(kbar, dtype=float), max(int(origin), 0)
-        self.matrices = np.eye(2)[None]  # T at ticks origin, origin + 1, ...
-        self._nominal = np.asarray(a0, dtype=float)[None].copy()  # a_nom at the same ticks
+        self._a0 = np.asarray(a0, dtype=float).copy()
+        self._restart()
+
+    def _restart(self) -> None:
+        self._first = 0  # steps since the origin of matrices[0]
+        self.matrices = np.eye(2)[None]  # T at steps _first, _first + 1, ...
+        self._nominal = self._a0[None].copy()  # a_nom at the same steps
 
     def matrix(self, tick: int, trajectory_at) -> np.ndarray:
         """``T`` at ``tick`` (the identity up to the origin: the tick the swarm started moving, 0 at the earliest);
-        ``trajectory_at(t)`` is the trajectory in force at mission time ``t``."""
+        ``trajectory_at(t)`` is the trajectory in force at mission time ``t``. Memory stays bounded on a mission
+        of any length: a tick older than the kept window is integrated again from the origin."""
         m = tick - self.origin
         if m <= 0:
-            return self.matrices[0]
-        if m >= len(self.matrices):
-            have = len(self.matrices) - 1
+            return np.eye(2)
+        if m < self._first:
+            self._restart()
+        if m >= self._first + len(self.matrices):
+            have = self._first + len(self.matrices) - 1
             T, a = self._integrate(have, max(m, have + self.CHUNK), trajectory_at)
-            self.matrices = np.concatenate([self.matrices, T])
-            self._nominal = np.concatenate([self._nominal, a])
-        return self.matrices[m]
+            drop = max(0, m - self.CHUNK - self._first)  # keep CHUNK steps behind the one asked for
+            self.matrices = np.concatenate([self.matrices, T])[drop:]
+            self._nominal = np.concatenate([self._nominal, a])[drop:]
+            self._first += drop
+        return self.matrices[m - self._first]
 
     def forget_after(self, tick: int) -> None:
         """Drop what was integrated beyond ``tick`` (a mission that takes over there changes the flow)."""
-        keep = max(int(tick) - self.origin, 0) + 1
-        self.matrices, self._nominal = self.matrices[:keep], self._nominal[:keep]
+        keep = max(int(tick) - self.origin, 0) + 1 - self._first
+        if keep <= 0:
+            self._restart()
+        else:
+            self.matrices, self._nominal = self.matrices[:keep], self._nominal[:keep]
 
     def _rates(self, zeta: np.ndarray, zeta_dot: np.ndarray, a: np.ndarray, T: np.ndarray):
         a_dot = self.kbar * shape_error(zeta, a) + zeta_dot
