@@ -35,7 +35,7 @@ YAW_RATE_IGNORE = 1 << 11
 ATT_YAW_RATE_IGNORE = 1 << 2
 ATT_THROTTLE_IGNORE = 1 << 6
 
-# the type masks of ARDUPILOT-ROVER.md: all ignore x, y, z and the three accelerations
+# SET_POSITION_TARGET_LOCAL_NED type masks (docs/bridge.md): all ignore x, y, z and the three accelerations
 MASK_VELOCITY = 0x0DC7  # speed |(vx, vy)|, heading atan2(vy, vx)
 MASK_VELOCITY_YAW_RATE = 0x05C7  # speed sign(vx) |(vx, vy)|, turn rate yaw_rate
 MASK_VELOCITY_YAW = 0x09C7  # speed sign(vx) |(vx, vy)|, heading yaw

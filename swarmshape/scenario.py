@@ -1,7 +1,7 @@
 """The scenario format (TOML): robots, graph, trajectory, gains, rates, limits, faults, network.
 
-:func:`load` reads a file, :func:`paper` is the built-in default (SPEC.md
-section 6), :func:`from_dict` validates a table. Every mistake raises
+:func:`load` reads a file, :func:`paper` is the built-in default (docs/scenario.md),
+:func:`from_dict` validates a table. Every mistake raises
 :class:`ScenarioError` naming the key and the problem. Times are mission time
 (s): the mission starts at 0, after ``rates.warmup_s`` of estimator warm-up
 during which the robots hold still.
@@ -496,7 +496,7 @@ def from_dict(d: dict, source: str = "<dict>") -> Scenario:
 
 
 def paper() -> Scenario:
-    """The paper's scenario (SPEC.md section 6)."""
+    """The paper's scenario, built in (docs/scenario.md)."""
     return from_dict(tomllib.loads(PAPER_TOML), source="built-in paper scenario")
 
 

@@ -2,7 +2,7 @@
 
 One topology everywhere: a zenoh router per host, every swarm process a client
 of its host's router, routers connected to each other across hosts. Multicast
-scouting is always off (endpoints are explicit), as ZENOH-NOTES.md advises.
+scouting is always off: endpoints are explicit.
 
 Between routers the link may be ``tcp`` (one TCP link) or ``tcp+udp``: every TCP
 endpoint gets a UDP twin on the same address and port, and the two routers keep
@@ -51,7 +51,7 @@ class ZenohOptions:
     mode: str = "client"  # client | peer | router
     connect: list[str] = field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
     listen: list[str] = field(default_factory=list)
-    lease_ms: int = 3000  # how soon a silent peer's liveliness token is dropped (ZENOH-NOTES.md)
+    lease_ms: int = 3000  # how soon a silent peer's liveliness token is dropped
     link: str = "tcp"  # routers only: "tcp" or "tcp+udp" (module docstring)
     extra_json5: dict[str, str] = field(default_factory=dict)
 

@@ -1,4 +1,4 @@
-"""The core checked against its definitions (SPEC.md sections 1-3), not against itself."""
+"""The core checked against its definitions (docs/method.md sections 1-3), not against itself."""
 
 import numpy as np
 import pytest

@@ -8,7 +8,8 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 # a sibling folder of the checkout, or an absolute path of a development machine
-OUTSIDE = re.compile(r"\.\./shared|(?<![\w.])/(?:work|home|root|tmp|opt|mnt|Users)/")
+OUTSIDE = re.compile(r"\.\./shared|(?<![\w.])/(?:work|home|root|tmp|opt|mnt|Users)/"
+                     r"|\b(?:SPEC|DESIGN|ZENOH-NOTES|ARDUPILOT-ROVER)\.md\b")  # notes a clone does not have
 
 
 def tracked_text_files() -> list[Path]:

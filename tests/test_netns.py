@@ -48,7 +48,7 @@ from swarmshape.metrics import invariant_per_tick
 
 REPO = Path(__file__).resolve().parents[1]
 PORT = 7447  # each host has its own network stack, so every router can use the standard port
-LEASE_MS = 1000  # zenoh link lease: a silent link is declared dead after this (ZENOH-NOTES.md)
+LEASE_MS = 1000  # zenoh link lease: a silent link is declared dead after this
 NEIGHBOUR_TIMEOUT_S = 0.5
 HOST_OF = {1: "a", 2: "a", 3: "a", 4: "b", 5: "b", 6: "b"}
 SIDE = {"a": {1, 2, 3}, "b": {4, 5, 6}}
@@ -635,7 +635,7 @@ def test_light_loss_between_hosts_the_swarm_tracks_as_on_a_clean_network(lossy_r
     run, s, m = lossy_run, lossy_run.series, lossy_run.marks
     _ok_processes(run)
     _check_dropped(m["counters_light"], LIGHT_LOSS)
-    # TCP retransmits what the wire loses: every sample arrives, some late (ZENOH-NOTES.md: p99 138 ms at 5 %)
+    # TCP retransmits what the wire loses: every sample arrives, some late
     lat = _phase_latency(run, m["light_ns"], m["heavy_ns"])
     # Over the light phase once converged (t >= 5 s; 4 s on the baseline). TCP stalls at 5 % are mostly below
     # 0.3 s but reach ~0.65 s (measured); during one B's vehicles stop (0.25 s command timeout) and the centre

@@ -4,7 +4,7 @@ Two modes share one loop and the core's step functions:
 
 - ``reference``: the continuous-time reference. Control and vehicles step at
   ``reference_hz`` (1 kHz by default) on a perfect network; the estimator runs
-  the paper's law with enough sub-steps to be stable (SPEC.md section 5).
+  the paper's law with enough sub-steps to be stable (docs/method.md section 6).
 - ``rate``: what the agent processes do. Everything steps at the communication
   rate (``control_hz``); the estimator is the networked edge protocol
   (:class:`~swarmshape.core.edges.SwarmEstimator`), messages take one tick and

@@ -1,4 +1,4 @@
-"""Three-stage edge-based dynamic average consensus of the shape (SPEC.md section 4).
+"""Three-stage edge-based dynamic average consensus of the shape (docs/method.md section 4).
 
 Robot ``i`` feeds six signals ``z_i`` and estimates their swarm averages as
 ``gamma_i = z_i + sum_j xi_ij``. Stage 1 averages the points (the centre),

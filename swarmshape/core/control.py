@@ -1,4 +1,4 @@
-"""Swarm controller: from the shape error to each robot's reference velocity (SPEC.md section 3).
+"""Swarm controller: from the shape error to each robot's reference velocity (docs/method.md section 3).
 
 ``w = Kbar (zeta - abar) + zetadot`` is the rate the shape should move at; each
 robot takes its block of the minimum-norm solution ``pinv(J) w`` of

@@ -1,6 +1,6 @@
 """The consensus estimator over a lossy network: one implementation for an agent and for the simulator.
 
-SPEC.md section 5: if both ends of an edge step their own copy from what each
+docs/method.md section 6: if both ends of an edge step their own copy from what each
 last heard, a lost or late packet makes ``xi_ij + xi_ji`` drift and the estimate
 carries a bias forever. Here each edge state has **one owner**, the end with the
 smaller id; it alone integrates ``xi_ij`` and sends the value with every

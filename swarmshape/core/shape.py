@@ -1,4 +1,4 @@
-"""The abstract shape ``a = (mu_x, mu_y, theta, s2, s1)`` of a set of points (SPEC.md section 2).
+"""The abstract shape ``a = (mu_x, mu_y, theta, s2, s1)`` of a set of points (docs/method.md section 2).
 
 ``theta`` is the angle of the major axis (an axis, not a direction: defined
 modulo pi, wrapped to (-pi/2, pi/2]); ``s1 >= s2`` are the variances along the

@@ -3,7 +3,7 @@
 State ``x = (X, Y, theta, phi)`` (rear axle, heading, steering angle), input
 ``u = (v, omega)`` (forward speed, steering rate). Every function takes arrays
 whose last axis is the state or input, so one robot and a whole swarm use the
-same code (SPEC.md section 1).
+same code (docs/method.md section 1).
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import numpy as np
 class VehicleParams:
     """Geometry and actuator limits of one robot; every robot of a swarm shares them."""
 
-    wheelbase: float = 0.2  # L (m); the paper gives none, SPEC.md fixes 0.2
+    wheelbase: float = 0.2  # L (m); the paper gives none; 0.2 is this project's default
     lookahead: float = 0.05  # D (m), the virtual point ahead of the front axle
     max_speed: float = 5.0  # |v| (m/s)
     max_steering: float = 1.2  # |phi| (rad); must stay below pi/2 where Delta is singular
@@ -35,7 +35,7 @@ class VehicleParams:
 
 
 def state_derivative(x: np.ndarray, u: np.ndarray, params: VehicleParams) -> np.ndarray:
-    """``xdot = g(x) u`` of SPEC.md section 1."""
+    """``xdot = g(x) u`` of docs/method.md section 1."""
     th, ph = x[..., 2], x[..., 3]
     v, om = u[..., 0], u[..., 1]
     return np.stack([v * np.cos(th), v * np.sin(th), v * np.tan(ph) / params.wheelbase, om], axis=-1)
