@@ -19,7 +19,15 @@ import numpy as np
 
 from swarmshape.core.control import NOT_STARTED, may_start, motion_mode, robot_command, swarm_start
 from swarmshape.core.edges import RobotEstimator
-from swarmshape.core.frame import FormationFrame, shape_from_frame, to_frame
+from swarmshape.core.frame import (
+    Anchor,
+    FrameBook,
+    anchor_age_limit,
+    anchor_due,
+    anchor_problem,
+    shape_from_frame,
+    to_frame,
+)
 from swarmshape.core.vehicle import output
 from swarmshape.protocol import ProtocolError
 from swarmshape.scenario import Scenario
@@ -68,8 +76,12 @@ class RobotController:
         self.estimator = RobotEstimator(rid, self.neighbours, sc.estimator, self.dt, self.timeout_ticks)
         self.mission = MissionPlan(sc.trajectory)
         self.in_frame = sc.estimator.frame == "formation"
-        self.frame: FormationFrame | None = None  # anchored at the swarm's start tick, once there is one
-        self._a0 = sc.initial_shape()
+        self.frames = FrameBook(self.dt, sc.initial_shape(), sc.kbar)
+        self.anchor: Anchor | None = None  # the newest frame anchor this robot knows (None: the start's frame)
+        self._frame_since = NOT_STARTED  # the tick this robot's frame was last anchored (or it started)
+        ei = sc.estimator
+        self.anchor_ticks = int(round(ei.anchor_interval_s * sc.rate_hz)) if ei.anchor_interval_s > 0 else 0
+        self.max_anchor_age = anchor_age_limit(sc.rate_hz, self.anchor_ticks)
         self.kbar = np.array(sc.kbar)
         self.q_ref: np.ndarray | None = None
         self._v_ref = np.zeros(2)  # the reference's velocity at the last tick (zero while standing)
@@ -78,6 +90,7 @@ class RobotController:
         self.start_k = NOT_STARTED  # the tick the swarm started, as far as this robot knows
         self.edge_ticks = 0  # ticks with a live edge, without a break
         self._neighbour_start: dict[int, int] = {}  # what each neighbour's latest message said
+        self._neighbour_anchor: dict[int, Anchor | None] = {}
         self.single = len(sc.ids) == 1
 
     def receive(self, m: dict[str, Any], k_now: int) -> bool:
@@ -85,22 +98,37 @@ class RobotController:
         not a neighbour's). Raises ProtocolError for ticks no honest neighbour can send: from further ahead than
         the neighbour timeout (one such message would make every later, real one look old: the edge is lost for
         good), or a swarm start before the mission's or after the message itself (it would move every robot's
-        frame)."""
+        frame), or a frame anchor no honest robot proposes (core.frame.anchor_problem)."""
         k, start = m["k"], m.get("start_k")
         if k > k_now + self.timeout_ticks:
             raise ProtocolError("implausible_tick", f"consensus k = {k} at tick {k_now}")
         if start is not None and not 0 <= start <= k:
             raise ProtocolError("implausible_tick", f"consensus start_k = {start} in the message of tick {k}")
+        anchor = self._anchor_of(m, k_now)
         taken = self.estimator.receive(m["id"], m["k"], m["gamma"], m["degree"], m["edges"], m["peers"])
         if taken:
             self._neighbour_start[m["id"]] = NOT_STARTED if start is None else start
+            self._neighbour_anchor[m["id"]] = anchor
         return taken
+
+    def _anchor_of(self, m: dict[str, Any], k_now: int) -> Anchor | None:
+        """The anchor a message carries, checked once: a neighbour repeats the same one in every message."""
+        wire = m.get("anchor")
+        if wire is None:
+            return None
+        held = self._neighbour_anchor.get(m["id"])
+        if held is not None and held.to_wire() == wire:
+            return held
+        anchor = Anchor.from_wire(wire)
+        if problem := anchor_problem(anchor, m["k"], k_now):
+            raise ProtocolError("implausible_anchor", problem)
+        return anchor
 
     def add_mission(self, traj: Trajectory) -> None:
         self.mission.add(traj)
-        if self.frame is not None and self._last_k is not None:
+        if self._last_k is not None:
             # the frame integrated ahead under the old mission is void from the tick the new one takes over
-            self.frame.forget_after(max(int(np.floor(traj.start / self.dt)), self._last_k))
+            self.frames.forget_after(max(int(np.floor(traj.start / self.dt)), self._last_k))
 
     def step(self, k: int, x: np.ndarray | None, vehicle_ok: bool = True) -> TickOutput:
         """One tick; ``x`` is the fresh vehicle state (X, Y, heading, steering) or None if stale."""
@@ -115,7 +143,8 @@ class RobotController:
         xv = self.last_x
         q = output(xv, self.sc.vehicle)
         if self.in_frame:
-            T = np.eye(2) if self.frame is None else self.frame.matrix(k, self.mission.trajectory_at)
+            frame = self._frame()
+            T = np.eye(2) if frame is None else frame.matrix(k, self.mission.trajectory_at)
             centre = zeta[:2]
         else:
             T, centre = np.eye(2), np.zeros(2)
@@ -129,12 +158,19 @@ class RobotController:
                     default=NOT_STARTED)
         starts = bool(may_start(t, settled, heard < NOT_STARTED, self.edge_ticks, self.timeout_ticks))
         start_k = int(swarm_start(self.start_k, starts, heard, k))
-        if start_k != self.start_k:
-            self.start_k = start_k
-            if self.in_frame:
-                self.frame = FormationFrame(self.dt, self._a0, self.sc.kbar, origin=start_k)
+        self.start_k = start_k
         started = self.start_k < NOT_STARTED
+        if self.in_frame:  # the frame of the next tick: the newest anchor heard, or this robot's own
+            if started:
+                self._frame_since = min(self._frame_since, k)
+            heard = max((a for j in self.estimator.edge_states() if (a := self._neighbour_anchor.get(j))),
+                        key=lambda a: a.key, default=None)
+            if _newer(heard, self.anchor) and k - heard.k <= self.max_anchor_age:
+                self.anchor, self._frame_since = heard, k
+            if started:
+                self._propose_anchor(k, T, estimate, settled)
         out.message["start_k"] = self.start_k if started else None
+        out.message["anchor"] = None if self.anchor is None else self.anchor.to_wire()
         mode = str(motion_mode(t, fresh, vehicle_ok, started, has_edges))
         moving = mode == "tracking"
         if self.q_ref is None:
@@ -159,10 +195,29 @@ class RobotController:
             "neighbours": sorted(j for j in self.estimator.edge_states()), "mission_t": t,
             "zeta": zeta.tolist(),
             "disagreement": float(out.disagreement) if np.isfinite(out.disagreement) else None,
-            "stats": {"saturated": bool(saturated), "degree": out.degree},
+            "stats": {"saturated": bool(saturated), "degree": out.degree,
+                      "frame_anchor": None if self.anchor is None else list(self.anchor.key)},
         }
         return TickOutput(cmd, out.message, telemetry, mode)
+
+    def _frame(self):
+        """The frame this robot is in: its anchor's, else the swarm start's (None before the start: ``T = I``)."""
+        if self.anchor is None and self.start_k == NOT_STARTED:
+            return None
+        return self.frames.frame(self.start_k, self.anchor)
+
+    def _propose_anchor(self, k: int, T: np.ndarray, estimate: np.ndarray, settled: bool) -> None:
+        """Anchor the frame on this robot's estimate when it has settled away from the frame's nominal shape
+        (core.frame.anchor_due), at most once per anchor interval of the frame's last anchor."""
+        if not (self.anchor_ticks and settled and k - self._frame_since >= self.anchor_ticks):
+            return
+        if anchor_due(estimate, self._frame().nominal(k, self.mission.trajectory_at), self.sc.estimator.anchor_tol):
+            self.anchor, self._frame_since = Anchor.make(k, self.rid, T, estimate), k
 
     def stop_command(self, reason: str) -> dict[str, Any]:
         steering = float(self.last_x[3]) if self.last_x is not None else 0.0
         return {"speed": 0.0, "steer_rate": 0.0, "stop": True, "steering": steering, "reason": reason}
+
+
+def _newer(anchor: Anchor | None, than: Anchor | None) -> bool:
+    return anchor is not None and (than is None or anchor.key > than.key)

@@ -18,7 +18,7 @@ from typing import Any
 
 import msgpack
 
-SCHEMA_VERSION = 3  # 3: consensus.start_k (replaces settled), radio.jitter_s and radio.burst_length
+SCHEMA_VERSION = 4  # 3: consensus.start_k (replaces settled), radio.jitter_s and radio.burst_length; 4: anchor
 MAX_PAYLOAD_BYTES = 64 * 1024
 N_CHANNELS = 6  # consensus channels: mu_x, mu_y, 2 dx dy, dx^2 - dy^2, p_x^2, p_y^2
 
@@ -102,7 +102,7 @@ class Keys:
 # ----------------------------------------------------------------------------- schemas
 # A field spec is one of: "float" (finite), "int", "bool", "str", ("floats", n) (list of n finite floats),
 # ("floats?", n) (same, or None), "ids" (list of non-negative ints), "edges" (map int -> n floats),
-# "ticks" (map non-negative int -> int),
+# "ticks" (map non-negative int -> int), "anchor" ([tick, robot id, 9 finite floats]),
 # "map" (any map; checked by the kind's own validator), plus optional fields marked with a trailing "?".
 _COMMON = {"v": "int", "t": "float", "seq": "int"}
 SCHEMAS: dict[str, dict[str, Any]] = {
@@ -116,9 +116,10 @@ SCHEMAS: dict[str, dict[str, Any]] = {
     # agent -> neighbours: tick index k, estimates gamma (6 channels), degree (active edges), the edge
     # states this robot owns (to neighbours with a larger id), the neighbours it hears, each with the tick k
     # of its message this tick used (the two-way link check, and the echo an owner measures its link's
-    # delay by), and the tick the swarm started moving as far as the sender knows (None: not started).
+    # delay by), the tick the swarm started moving as far as the sender knows (None: not started), and the
+    # newest anchor of the formation frame it knows (core.frame.Anchor.to_wire; None: none yet).
     "consensus": {**_COMMON, "id": "int", "k": "int", "gamma": ("floats", N_CHANNELS), "degree": "int",
-                  "edges": "edges", "peers": "ticks", "start_k": "int?"},
+                  "edges": "edges", "peers": "ticks", "start_k": "int?", "anchor": "anchor?"},
     # agent -> recorder: what the agent believes and does, and its loop statistics.
     "telemetry": {**_COMMON, "id": "int", "k": "int", "estimate": ("floats", 5), "gamma": ("floats", N_CHANNELS),
                   "z": ("floats", N_CHANNELS), "q": ("floats", 2), "q_ref": ("floats", 2),
@@ -142,6 +143,7 @@ SCHEMAS: dict[str, dict[str, Any]] = {
 
 
 MAX_ID_DIGITS = 9  # robot ids below 10**9
+ANCHOR_LENGTH = 11  # a frame anchor on the wire: tick, proposer, T (2 x 2, row-major), nominal shape (5)
 MAP_DEPTH, MAP_ITEMS = 6, 256  # a free-form map field nests at most this deep and holds at most this many entries
 
 
@@ -213,6 +215,12 @@ def _check_field(kind: str, name: str, spec: Any, value: Any) -> Any:
             if not isinstance(k, int) or isinstance(k, bool):
                 raise bad(f"[{j}]: expected an integer tick")
         return {int(j): int(k) for j, k in value.items()}
+    if spec == "anchor":
+        if not (isinstance(value, (list, tuple)) and len(value) == ANCHOR_LENGTH
+                and all(isinstance(i, int) and not isinstance(i, bool) and i >= 0 for i in value[:2])
+                and all(_is_finite_number(x) for x in value[2:])):
+            raise bad(f"expected [tick, robot id, {ANCHOR_LENGTH - 2} finite numbers]")
+        return [int(value[0]), int(value[1]), *(float(x) for x in value[2:])]
     if spec == "pairs":
         if not isinstance(value, (list, tuple)) or len(value) > 100000:
             raise bad("expected a list of [i, j] pairs")

@@ -142,6 +142,8 @@ beta = 0.5
 settle_tol = 0.05
 spread_floor = 0.05
 frame = "formation"   # the networked estimator's inputs in the desired formation's frame (docs/network.md)
+anchor_interval_s = 2.0   # re-anchor the frame at most this often (0: never) ...
+anchor_tol = 0.02         # ... when an estimate's spreads differ from the frame's nominal by this fraction
 
 [trajectory]
 kind = "winding_road"
@@ -421,7 +423,8 @@ def from_dict(d: dict, source: str = "<dict>") -> Scenario:
     kchk = _num(g, "kchk", "gains", 0.0008, lo=0.0)
 
     e = _table(d, "estimator")
-    _check_keys(e, {"rho", "c", "beta", "settle_tol", "spread_floor", "frame"}, "estimator")
+    _check_keys(e, {"rho", "c", "beta", "settle_tol", "spread_floor", "frame", "anchor_interval_s", "anchor_tol"},
+                "estimator")
     try:
         est = EstimatorParams(
             rho=_num(e, "rho", "estimator", 79.0, positive=True),
@@ -430,6 +433,8 @@ def from_dict(d: dict, source: str = "<dict>") -> Scenario:
             settle_tol=_num(e, "settle_tol", "estimator", 0.05, positive=True),
             spread_floor=_num(e, "spread_floor", "estimator", 0.05, positive=True),
             frame=str(e.get("frame", "formation")),
+            anchor_interval_s=_num(e, "anchor_interval_s", "estimator", 2.0, lo=0.0),
+            anchor_tol=_num(e, "anchor_tol", "estimator", 0.02, positive=True),
         )
     except ValueError as exc:
         raise ScenarioError(str(exc)) from None

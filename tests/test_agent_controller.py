@@ -4,8 +4,10 @@ import numpy as np
 import pytest
 
 from swarmshape.agent.robot import RobotController
+from swarmshape.core.vehicle import integrate
 from swarmshape.protocol import ProtocolError
-from swarmshape.scenario import dump_toml, load
+from swarmshape.scenario import dump_toml, from_dict, load, load_table
+from swarmshape.world.sim import SimOptions, simulate
 
 
 def single_robot(tmp_path, kchk: float):
@@ -66,3 +68,38 @@ def test_a_message_from_the_far_future_is_refused_and_costs_nothing(tmp_path):
             with pytest.raises(ProtocolError, match="implausible_tick"):
                 one.receive({**out2.consensus, "id": 2, "start_k": -5}, k + 1)
     assert out1.telemetry["neighbours"] == [2] and out1.mode == "tracking"
+
+
+def test_agents_stepped_in_process_are_the_simulator_exactly():
+    """The agent's controller and the simulator's vectorised loop are two shells around one core: nine
+    RobotControllers exchanging their consensus messages tick by tick (one tick of delay, no loss, robot 2 failing)
+    produce the simulator's estimates and vehicle states bit for bit, anchors of the formation frame included."""
+    sc = from_dict({**load_table(None), "duration_s": 12.0, "metrics": {"window_start_s": 1.0},
+                    "faults": [{"kind": "disable", "at": 6.0, "robot": 2}]})
+    s = simulate(sc, SimOptions(mode="rate")).series
+    dt, ids = 1.0 / sc.rate_hz, sorted(sc.ids)
+    robots = {i: RobotController(sc, i) for i in ids}
+    x = {i: np.array(sc.robot(i).state, dtype=float) for i in ids}
+    sent: dict[int, dict] = {}
+    anchors = set()
+    for k in range(-int(round(sc.warmup_s * sc.rate_hz)), int(round(sc.duration_s * sc.rate_hz)) + 1):
+        live = [i for i in ids if not (i == 2 and k * dt >= 6.0 - 1e-9)]
+        out = {}
+        for i in live:
+            for j in robots[i].neighbours:
+                if j in sent:
+                    robots[i].receive({"id": j, **sent[j]}, k)
+            out[i] = robots[i].step(k, x[i])
+        if k >= 0:
+            row = int(np.argmin(np.abs(s.t - k * dt)))
+            for i in live:
+                c = ids.index(i)
+                assert np.array_equal(s.x[row, c], x[i]), (k, i)
+                assert np.array_equal(s.estimate[row, c], np.array(out[i].telemetry["estimate"])), (k, i)
+        for i in live:
+            x[i] = integrate(x[i], np.array([out[i].cmd["speed"], out[i].cmd["steer_rate"]]), dt, sc.vehicle)
+            anchors.add(None if robots[i].anchor is None else robots[i].anchor.key)
+        sent = {i: out[i].consensus for i in live}
+    final = {robots[i].anchor.key for i in live}
+    assert len(final) == 1 and next(iter(final))[0] * dt > 6.0  # one frame again, anchored after the failure
+    assert len(anchors) >= 3  # the start's frame, an anchor at the start, one after the failure

@@ -1,5 +1,5 @@
 """The formation frame (core.frame): a swarm that tracks its shape stands still in it, the shape maps back exactly,
-and an agent integrating it tick by tick computes the simulator's matrices."""
+an agent integrating it tick by tick computes the simulator's matrices, and anchors continue it."""
 
 from __future__ import annotations
 
@@ -7,7 +7,16 @@ import numpy as np
 import pytest
 
 from swarmshape.core.control import reference_velocity
-from swarmshape.core.frame import FormationFrame, flow_matrix, shape_from_frame, to_frame
+from swarmshape.core.frame import (
+    Anchor,
+    FormationFrame,
+    FrameBook,
+    anchor_due,
+    anchor_problem,
+    flow_matrix,
+    shape_from_frame,
+    to_frame,
+)
 from swarmshape.core.shape import abstract_shape, rotation, shape_error
 from swarmshape.trajectory import Circle, Line, WindingRoad
 
@@ -113,3 +122,57 @@ def test_a_new_mission_takes_over_the_frame_from_its_start():
     only_road = FormationFrame(dt, a0, kbar)
     assert np.abs(frame.matrix(200, plan) - only_road.matrix(200, lambda t: road)).max() < 1e-12
     assert np.abs(T - only_road.matrix(400, lambda t: road)).max() > 1e-3
+
+
+DT, A0, KBAR = 0.02, np.array([1.0, 2.0, 0.3, 2.0, 5.0]), np.array([2.5, 2.5, 3.0, 0.06, 0.08])
+
+
+def test_an_anchor_on_the_frames_own_state_continues_it_exactly():
+    """An anchor says "from tick k the frame is T with nominal shape a"; anchored on the frame's own T and a_nom it
+    is the same frame, so a robot that adopts it (or joins late and starts from it) computes the others' matrices
+    without their history."""
+    road = WindingRoad()
+    start = FormationFrame(DT, A0, KBAR, origin=40)
+    k = 333
+    anchor = Anchor.make(k, 7, start.matrix(k, lambda t: road), start.nominal(k, lambda t: road))
+    assert Anchor.from_wire(anchor.to_wire()) == anchor
+    joined = FrameBook(DT, A0, KBAR).frame(40, anchor)
+    for tick in (k, k + 1, k + 250, k + 1200):
+        assert np.abs(joined.matrix(tick, lambda t: road) - start.matrix(tick, lambda t: road)).max() < 1e-12
+    moved = Anchor.make(k, 7, anchor.T, np.array(anchor.a) * [1, 1, 1, 1.3, 1.0])  # spreads the nominal misses
+    other = FrameBook(DT, A0, KBAR).frame(40, moved)
+    assert np.abs(other.matrix(k + 500, lambda t: road) - start.matrix(k + 500, lambda t: road)).max() > 1e-3
+
+
+def test_a_robot_anchors_only_when_its_estimate_left_the_nominal():
+    nominal = np.array([[5.0, 5.0, 0.2, 4.0, 9.0]] * 5)
+    est = nominal.copy()
+    est[1, 4] *= 1.03  # s1 3 % off
+    est[2, 3] *= 0.99  # s2 1 % off: within 2 %
+    est[3, 2] += 0.03  # 0.03 rad turned
+    est[4, 3] = -0.1  # no shape
+    est[0, :2] += 3.0  # the centre does not enter the frame's flow
+    assert anchor_due(est, nominal, 0.02).tolist() == [False, True, False, True, False]
+
+
+@pytest.mark.parametrize("bad", [
+    dict(k=120), dict(k=-1), dict(by=-3), dict(T=(0.0, 0.0, 0.0, 0.0)), dict(T=(1e4, 0.0, 0.0, 1.0)),
+    dict(T=(float("nan"), 0.0, 0.0, 1.0)), dict(a=(0.0, 0.0, 0.0, -1.0, 2.0)), dict(a=(0.0, 0.0, 0.0, 1.0, 1e9)),
+], ids=lambda d: next(iter(d)))
+def test_an_anchor_no_honest_robot_sends_is_refused(bad):
+    """From the future of its message, a singular or absurd frame, a shape that is none: refused, so one forged
+    message cannot move every robot's frame."""
+    good = Anchor(100, 3, (1.1, 0.1, 0.0, 0.9), (1.0, 2.0, 0.3, 2.0, 5.0))
+    assert anchor_problem(good, 110, 110) is None
+    fields = {**good.__dict__, **bad}
+    assert anchor_problem(Anchor(**fields), 110, 115) is not None
+
+
+def test_a_frame_book_shares_frames_and_keeps_a_few():
+    book = FrameBook(DT, A0, KBAR)
+    a = Anchor(50, 1, (1.0, 0.0, 0.0, 1.0), tuple(A0))
+    assert book.frame(10, a) is book.frame(3, a)  # the anchor decides, not the start tick
+    assert book.frame(10, None) is not book.frame(11, None)
+    for k in range(100, 100 + 3 * FrameBook.KEEP):
+        book.frame(0, Anchor(k, 2, (1.0, 0.0, 0.0, 1.0), tuple(A0)))
+    assert len(book._frames) == FrameBook.KEEP

@@ -5,7 +5,7 @@ import pytest
 
 from swarmshape.core.shape import S1, S2, shape_error
 from swarmshape.metrics import summarize
-from swarmshape.scenario import paper
+from swarmshape.scenario import from_dict, load_table, paper
 from swarmshape.world.sim import SimOptions, simulate
 
 
@@ -61,11 +61,29 @@ def test_fifty_hertz_version_stays_stable_and_close(runs):
     (ref, _), (rate, rate_sum) = runs["reference"], runs["rate"]
     assert rate.rate_hz == 50.0 and ref.rate_hz == 1000.0
     rms = rate_sum["tracking_rms"]
-    assert rms["mu_x"] < 0.05 and rms["mu_y"] < 0.05 and rms["theta"] < 0.03  # measured 8 mm, 8 mm, 4 mrad
+    assert rms["mu_x"] < 0.005 and rms["mu_y"] < 0.005 and rms["theta"] < 0.005  # measured 0.5, 0.5 mm, 0.1 mrad
+    # robot 2 failed at 20 s; the frame's anchors follow the remaining swarm (measured 0.4 mm, 0.4 mm, 0.5 mrad;
+    # 26-28 mm without anchors, 0.13 m before the formation frame)
     est = rate_sum["estimator_max_error"]
-    assert est["mu_x"] < 0.3 and est["mu_y"] < 0.3 and est["theta"] < 0.3
+    assert est["mu_x"] < 0.02 and est["mu_y"] < 0.02 and est["theta"] < 0.02
     # the shape the two produce stays close over the whole run (the 50 Hz estimator is slower, not wrong)
     a_ref, a_rate = ref.series.true_shape(), rate.series.true_shape()
     n = min(len(a_ref), len(a_rate))
     late = ref.series.t[:n] >= 30.0
     assert np.max(np.abs(a_ref[:n][late, :2] - a_rate[:n][late, :2])) < 0.15
+
+
+@pytest.mark.slow
+def test_on_a_radio_of_100_ms_with_jitter_and_20_percent_loss_the_swarm_tracks_and_estimates():
+    """The radio the project is built for: 100 +- 20 ms one way, messages reordered, a fifth lost, and robot 2
+    failing at 20 s. Tracking within 5 cm and 0.03 rad, every estimate within 0.1 m of the centre, and the
+    consensus invariant held (measured: RMS 8.3, 6.3 mm, 0.4 mrad; estimate 14, 19 mm; invariant p99 0.033)."""
+    sc = from_dict({**load_table(None), "radio": {"delay_s": 0.1, "jitter_s": 0.02, "loss": 0.2}})
+    res = simulate(sc, SimOptions(mode="rate"))
+    summary = summarize(res.series, scenario=sc.name, duration_s=sc.duration_s, rate_hz=res.rate_hz,
+                        wall_s=res.wall_s, metric_start_s=sc.metric_start_s)
+    rms, est = summary["tracking_rms"], summary["estimator_max_error"]
+    assert rms["mu_x"] <= 0.05 and rms["mu_y"] <= 0.05 and rms["theta"] <= 0.03
+    assert est["mu_x"] <= 0.10 and est["mu_y"] <= 0.10
+    assert summary["invariant_p99"] <= 0.05
+    assert not summary["never_moved"]

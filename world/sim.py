@@ -25,7 +25,7 @@ import numpy as np
 from swarmshape.core.consensus import laplacian_lambda_max, paper_substeps, shape_estimate
 from swarmshape.core.control import NOT_STARTED, may_start, motion_mode, robot_command, swarm_start
 from swarmshape.core.edges import NEVER, IdealSwarmEstimator, SwarmEstimator
-from swarmshape.core.frame import FormationFrame, shape_from_frame, to_frame
+from swarmshape.core.frame import Anchor, FrameBook, anchor_age_limit, anchor_due, shape_from_frame, to_frame
 from swarmshape.core.vehicle import integrate, output
 from swarmshape.metrics import Series
 from swarmshape.radio import LinkChannels
@@ -61,15 +61,16 @@ def _edge_index(sc: Scenario) -> tuple[list[int], np.ndarray]:
     return ids, edges
 
 
-def neighbours_start(est: SwarmEstimator, start_at: np.ndarray, edges: np.ndarray, n: int) -> np.ndarray:
-    """Per robot: the earliest swarm start tick its neighbours' messages held on live edges said (NOT_STARTED if
-    none had started)."""
+def neighbours_said(est: SwarmEstimator, said_at: np.ndarray, edges: np.ndarray, n: int, reduce: np.ufunc,
+                    none: int) -> np.ndarray:
+    """Per robot: ``reduce`` over what its neighbours' messages held on live edges said, from ``said_at`` (a ring
+    of ticks by robots); ``none`` where it holds none. The earliest start tick, the newest anchor."""
     held = est.held_ticks()  # (E, 2): [:, 0] the tick of i's message held by j, [:, 1] of j's held by i
-    out = np.full(n, NOT_STARTED)
+    out = np.full(n, none)
     for end, (me, other) in enumerate(((edges[:, 0], edges[:, 1]), (edges[:, 1], edges[:, 0]))):
         k = held[:, 1 - end]
         ok = (k != NEVER) & est.active_ends()[:, end]
-        np.minimum.at(out, me[ok], start_at[k[ok] % len(start_at), other[ok]])
+        reduce.at(out, me[ok], said_at[k[ok] % len(said_at), other[ok]])
     return out
 
 
@@ -127,15 +128,32 @@ def simulate(sc: Scenario, opts: SimOptions | None = None,
     zeta_all, zeta_dot_all = sc.trajectory.evaluate(np.maximum(np.arange(start_tick, end_tick + 1) * dt, 0.0))
     # the networked estimator's frame: the identity until the swarm starts, then integrated from its start tick
     in_frame = opts.mode == "rate" and ep.frame == "formation"
-    a0 = sc.initial_shape()
-    frames: dict[int, FormationFrame] = {}  # by the swarm's start tick: T = I until it
+    book = FrameBook(dt, sc.initial_shape(), kbar)
+    anchors: list[Anchor] = []  # every anchor proposed, in (k, by) order: robots hold an index into it
+    anchor_k = np.zeros(0, dtype=int)  # their ticks
+    anchor_of = np.full(n, -1)  # per robot: the anchor it is in (-1: none, the start's frame)
+    anchor_at = np.full((ring, n), -1)  # the anchor each robot's message of a recent tick carried
+    frame_since = np.full(n, NOT_STARTED)  # per robot: the tick its frame was last anchored (or it started)
+    interval_ticks = int(round(ep.anchor_interval_s * rate)) if ep.anchor_interval_s > 0 else 0
+    max_anchor_age = anchor_age_limit(rate, interval_ticks)
 
-    def frame_of(start: int, tick: int) -> np.ndarray:
-        if start == NOT_STARTED:
-            return np.eye(2)
-        if start not in frames:
-            frames[start] = FormationFrame(dt, a0, kbar, origin=start)
-        return frames[start].matrix(tick, lambda _t: sc.trajectory)
+    def frames_of(robots: np.ndarray) -> tuple[list, np.ndarray]:
+        """The frames the given robots are in (None: not started, ``T = I``), and each robot's index into them."""
+        pairs, inverse = np.unique(np.stack([start_k[robots], anchor_of[robots]], axis=1), axis=0,
+                                   return_inverse=True)
+        frames = [None if a < 0 and k0 == NOT_STARTED else book.frame(int(k0), anchors[a] if a >= 0 else None)
+                  for k0, a in pairs]
+        return frames, inverse.ravel()
+
+    def frame_matrices(tick: int) -> np.ndarray:
+        """``T`` for all robots: (2, 2) when the live ones share a frame (the dead keep the identity)."""
+        frames, inverse = frames_of(np.flatnonzero(alive))
+        mats = [np.eye(2) if f is None else f.matrix(tick, lambda _t: sc.trajectory) for f in frames]
+        if len(mats) == 1:
+            return mats[0]
+        T = np.tile(np.eye(2), (n, 1, 1))
+        T[alive] = np.stack(mats)[inverse]
+        return T
     record_every = max(1, int(round(rate / opts.record_hz))) if opts.record else 0
     rec: dict[str, list] = {k: [] for k in ("t", "x", "u", "q", "est", "gamma", "z", "alive", "running",
                                             "moving", "zeta")}
@@ -168,9 +186,7 @@ def simulate(sc: Scenario, opts: SimOptions | None = None,
             estimate = shape_estimate(out.gamma)
         else:
             if in_frame:
-                first = int(start_k[0])  # once the start has spread, one frame for all: no per-robot matrices
-                T = frame_of(first, tick) if np.all(start_k == first) else np.stack(
-                    [frame_of(int(k0), tick) for k0 in start_k])
+                T = frame_matrices(tick)
                 centre = zeta[:2]
             else:
                 T, centre = np.eye(2), np.zeros(2)
@@ -179,11 +195,29 @@ def simulate(sc: Scenario, opts: SimOptions | None = None,
         deg_ok = out.disagreement < np.inf if n > 1 else np.ones(n, dtype=bool)
         edge_ticks = np.where(alive & deg_ok, edge_ticks + 1, 0)
         settled = (out.disagreement <= ep.settle_tol) | (n == 1)
-        heard = neighbours_start(est, start_at, edges, n) if opts.mode == "rate" else start_k
+        heard = (neighbours_said(est, start_at, edges, n, np.minimum, NOT_STARTED) if opts.mode == "rate"
+                 else start_k)
         start_k = swarm_start(start_k, alive & may_start(t, settled, heard < NOT_STARTED, edge_ticks, timeout_ticks),
                               heard, tick)
         start_at[tick % ring] = start_k
         started = start_k < NOT_STARTED
+        if in_frame:
+            frame_since = np.where(started & (frame_since == NOT_STARTED), tick, frame_since)
+            heard_anchor = neighbours_said(est, anchor_at, edges, n, np.maximum, -1)
+            heard_k = np.where(heard_anchor >= 0, anchor_k[heard_anchor] if len(anchors) else 0, NOT_STARTED)
+            newer = alive & (heard_anchor > anchor_of) & (tick - heard_k <= max_anchor_age)
+            anchor_of = np.where(newer, heard_anchor, anchor_of)
+            frame_since = np.where(newer, tick, frame_since)
+            if interval_ticks:
+                due = np.flatnonzero(alive & started & settled & (tick - frame_since >= interval_ticks))
+                if len(due):
+                    frames, inverse = frames_of(due)
+                    nominal = np.stack([f.nominal(tick, lambda _t: sc.trajectory) for f in frames])[inverse]
+                    for i in due[anchor_due(estimate[due], nominal, ep.anchor_tol)]:
+                        anchors.append(Anchor.make(tick, ids[i], T if T.ndim == 2 else T[i], estimate[i]))
+                        anchor_k = np.append(anchor_k, tick)
+                        anchor_of[i], frame_since[i] = len(anchors) - 1, tick
+            anchor_at[tick % ring] = anchor_of
         moving = alive & (motion_mode(t, True, True, started, deg_ok) == "tracking")
         u, q_ref, _, sat = robot_command(x, q_ref, estimate, zeta, zeta_dot, moving, kbar, sc.kchk,
                                          ep.spread_floor, vp, dt, q)

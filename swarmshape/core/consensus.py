@@ -43,6 +43,8 @@ class EstimatorParams:
     settle_tol: float = 0.05  # see disagreement(): m for the centre, fraction of the spread for the rest
     spread_floor: float = 0.05  # m^2, the smallest s1, s2 the controller divides by
     frame: str = "formation"  # inputs in the formation frame (core.frame) or as they are ("world")
+    anchor_interval_s: float = 2.0  # the least time between anchors of the formation frame (0: never anchor)
+    anchor_tol: float = 0.02  # estimate vs the frame's nominal shape: spreads (fraction) or orientation (rad)
 
     def __post_init__(self) -> None:
         if not self.rho > 0 or not self.c > 0:
@@ -51,6 +53,8 @@ class EstimatorParams:
             raise ValueError(f"estimator.beta must be in (0, 1], got {self.beta}")
         if not self.settle_tol > 0 or not self.spread_floor > 0:
             raise ValueError("estimator.settle_tol and estimator.spread_floor must be > 0")
+        if not self.anchor_interval_s >= 0 or not self.anchor_tol > 0:
+            raise ValueError("estimator.anchor_interval_s must be >= 0 and estimator.anchor_tol > 0")
         if self.frame not in FRAMES:
             raise ValueError(f"estimator.frame must be one of {FRAMES}, got {self.frame!r}")
 

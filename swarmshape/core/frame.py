@@ -26,9 +26,19 @@ moments transform with the affine map (``mu = mu_d + T gamma_y``, ``C = T C_y T^
 ``B`` is unchanged by ``theta -> theta + pi``, so the orientation's wrap never shows.
 Until the swarm starts the frame holds still (``T = I``; its centre ``mu_d(t)`` moves with ``zeta``, a
 common motion, which costs the consensus nothing).
+
+**Anchors.** The nominal closed loop cannot know of what the missions do not say: a robot that fails or joins
+changes the swarm's spreads, and the robots then move in the frame until the spreads re-converge, at the shape
+gains' slow pace. A started robot whose estimate has drifted from the frame's nominal shape proposes an
+:class:`Anchor`: "from tick ``k`` on, the frame is ``T`` and the nominal shape is my estimate". The anchor
+travels in the consensus messages; every robot adopts the newest it hears, so the swarm ends up in one frame
+again, and since the anchor carries ``T`` itself, a robot that joins late adopts the very frame of the others.
 """
 
 from __future__ import annotations
+
+from collections import OrderedDict
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -67,23 +77,34 @@ class FormationFrame:
 
     CHUNK = 256  # ticks integrated ahead at a time; as many behind are kept, older ones are dropped
 
-    def __init__(self, dt: float, a0: np.ndarray, kbar, origin: int = 0):
+    def __init__(self, dt: float, a0: np.ndarray, kbar, origin: int = 0, T0: np.ndarray | None = None):
         self.dt, self.kbar, self.origin = dt, np.asarray(kbar, dtype=float), max(int(origin), 0)
         self._a0 = np.asarray(a0, dtype=float).copy()
+        self._T0 = np.eye(2) if T0 is None else np.asarray(T0, dtype=float).copy()
         self._restart()
 
     def _restart(self) -> None:
         self._first = 0  # steps since the origin of matrices[0]
-        self.matrices = np.eye(2)[None]  # T at steps _first, _first + 1, ...
+        self.matrices = self._T0[None].copy()  # T at steps _first, _first + 1, ...
         self._nominal = self._a0[None].copy()  # a_nom at the same steps
 
     def matrix(self, tick: int, trajectory_at) -> np.ndarray:
-        """``T`` at ``tick`` (the identity up to the origin: the tick the swarm started moving, 0 at the earliest);
+        """``T`` at ``tick`` (``T0`` up to the origin: the tick the swarm started moving, or an anchor's tick);
         ``trajectory_at(t)`` is the trajectory in force at mission time ``t``. Memory stays bounded on a mission
         of any length: a tick older than the kept window is integrated again from the origin."""
+        i = self._step(tick, trajectory_at)  # first: it may replace the arrays
+        return self.matrices[i]
+
+    def nominal(self, tick: int, trajectory_at) -> np.ndarray:
+        """The nominal closed loop's shape ``a_nom`` at ``tick`` (the initial shape up to the origin)."""
+        i = self._step(tick, trajectory_at)
+        return self._nominal[i]
+
+    def _step(self, tick: int, trajectory_at) -> int:
+        """The index of ``tick`` in the kept window, integrating up to it first."""
         m = tick - self.origin
         if m <= 0:
-            return np.eye(2)
+            m = 0
         if m < self._first:
             self._restart()
         if m >= self._first + len(self.matrices):
@@ -93,7 +114,7 @@ class FormationFrame:
             self.matrices = np.concatenate([self.matrices, T])[drop:]
             self._nominal = np.concatenate([self._nominal, a])[drop:]
             self._first += drop
-        return self.matrices[m - self._first]
+        return m - self._first
 
     def forget_after(self, tick: int) -> None:
         """Drop what was integrated beyond ``tick`` (a mission that takes over there changes the flow)."""
@@ -136,6 +157,102 @@ class FormationFrame:
             T = T + (dt / 6.0) * (kt1 + 2 * kt2 + 2 * kt3 + kt4)
             T_out[m], a_out[m] = T, a
         return T_out, a_out
+
+
+@dataclass(frozen=True)
+class Anchor:
+    """From tick ``k`` on the frame is integrated from ``T`` with the nominal shape ``a`` (proposed by robot
+    ``by``). Anchors are ordered by ``(k, by)``: every robot adopts the newest it hears."""
+
+    k: int
+    by: int
+    T: tuple[float, float, float, float]  # row-major
+    a: tuple[float, float, float, float, float]
+
+    @property
+    def key(self) -> tuple[int, int]:
+        return (self.k, self.by)
+
+    @classmethod
+    def make(cls, k: int, by: int, T: np.ndarray, a: np.ndarray) -> Anchor:
+        return cls(int(k), int(by), tuple(float(v) for v in np.ravel(T)), tuple(float(v) for v in a))
+
+    def to_wire(self) -> list[float]:
+        return [self.k, self.by, *self.T, *self.a]
+
+    @classmethod
+    def from_wire(cls, v: list) -> Anchor:
+        return cls(int(v[0]), int(v[1]), tuple(float(x) for x in v[2:6]), tuple(float(x) for x in v[6:11]))
+
+
+MAX_CONDITION = 1e3  # a frame more anisotropic than this is no frame a tracking swarm can reach
+MAX_SPREAD = 1e8  # m^2
+
+
+def anchor_problem(anchor: Anchor, k_msg: int, k_now: int) -> str | None:
+    """Why a received anchor is implausible (None if it is not): from the future of its message or of the
+    receiver, a singular or wildly anisotropic ``T``, or a shape with spreads outside ``(0, MAX_SPREAD]``."""
+    if not 0 <= anchor.k <= min(k_msg, k_now) or anchor.by < 0:
+        return f"anchor of tick {anchor.k} by {anchor.by} in a message of tick {k_msg} at tick {k_now}"
+    T = np.reshape(anchor.T, (2, 2))
+    sv = np.linalg.svd(T, compute_uv=False) if np.all(np.isfinite(T)) else np.zeros(2)
+    if not (sv[-1] > 0 and sv[0] / sv[-1] <= MAX_CONDITION and sv[0] <= MAX_CONDITION):
+        return "anchor frame singular or too anisotropic"
+    spreads = np.array([anchor.a[S2], anchor.a[S1]])
+    if not (np.all(np.isfinite(anchor.a)) and np.all((spreads > 0) & (spreads <= MAX_SPREAD))):
+        return "anchor shape outside its bounds"
+    return None
+
+
+def anchor_age_limit(rate_hz: float, interval_ticks: int) -> int:
+    """The oldest anchor a robot adopts, in ticks: adopting one integrates the frame over its age. Anchors that
+    honest robots propose reach everyone within a few hops' delay; an old one is either a partitioned part of
+    the swarm rejoining (the next anchor unifies the frames) or a peer's forgery."""
+    return max(int(round(30.0 * rate_hz)), 4 * interval_ticks)
+
+
+def anchor_due(estimate: np.ndarray, nominal: np.ndarray, tol: float) -> np.ndarray:
+    """Whether a robot proposes an anchor, given its estimate and its frame's nominal shape (..., 5); the caller
+    asks only for started robots whose estimate has settled and whose frame is at least the anchor interval old.
+    True when the estimate's spreads differ from the nominal's by more than the fraction ``tol``, or its
+    orientation by more than ``tol`` rad: those are what the frame's flow depends on, the centre does not enter
+    it. An estimate with a spread <= 0 is no shape to anchor on."""
+    estimate, nominal = np.asarray(estimate), np.asarray(nominal)
+    nominal_s = np.maximum(nominal[..., [S2, S1]], SPREAD_FLOOR)
+    off = np.max(np.abs(estimate[..., [S2, S1]] - nominal_s) / nominal_s, axis=-1)
+    turn = np.abs(shape_error(estimate, nominal)[..., THETA])
+    return np.all(estimate[..., [S2, S1]] > 0, axis=-1) & ((off > tol) | (turn > tol))
+
+
+class FrameBook:
+    """The frames a robot (or the simulator, for every robot) is in, by what anchors them: the swarm's start tick
+    (``T = I``, the scenario's initial shape) or an :class:`Anchor`. Robots with the same anchor share one frame;
+    a few recent frames are kept so that robots adopting a newer anchor one after the other cost one integration
+    each, and memory stays bounded."""
+
+    KEEP = 4
+
+    def __init__(self, dt: float, a0: np.ndarray, kbar):
+        self.dt, self.a0, self.kbar = dt, np.asarray(a0, dtype=float), np.asarray(kbar, dtype=float)
+        self._frames: OrderedDict[tuple, FormationFrame] = OrderedDict()
+
+    def frame(self, start_k: int, anchor: Anchor | None) -> FormationFrame:
+        key = ("start", int(start_k)) if anchor is None else ("anchor", *anchor.key)
+        f = self._frames.get(key)
+        if f is None:
+            f = (FormationFrame(self.dt, self.a0, self.kbar, origin=start_k) if anchor is None else
+                 FormationFrame(self.dt, np.array(anchor.a), self.kbar, origin=anchor.k,
+                                T0=np.reshape(anchor.T, (2, 2))))
+            self._frames[key] = f
+            while len(self._frames) > self.KEEP:
+                self._frames.popitem(last=False)
+        self._frames.move_to_end(key)
+        return f
+
+    def forget_after(self, tick: int) -> None:
+        """A mission that takes over at ``tick`` changes the flow of every frame from there on."""
+        for f in self._frames.values():
+            f.forget_after(tick)
 
 
 def to_frame(q: np.ndarray, T: np.ndarray, centre: np.ndarray) -> np.ndarray:
