@@ -42,6 +42,10 @@ from swarmshape.transport import ZenohOptions, install_stop_handlers
 from .robot import RobotController
 
 FIFO_DEPTH = 256  # samples a subscription holds between two ticks (oldest dropped beyond): many ticks' worth
+# On the world's clock a tick can come late only because its clock sample was lost on the way: the loop then runs
+# the ticks it missed one after the other, up to this many, instead of skipping them (a skipped tick sends nothing,
+# which to the neighbours is one more lost message). On the wall clock a late tick is a slow loop: it skips.
+CATCH_UP_TICKS = 2
 
 
 @dataclass
@@ -49,6 +53,7 @@ class LoopStats:
     ticks: int = 0
     overruns: int = 0
     skipped: int = 0
+    caught_up: int = 0  # ticks run late, right after the one before (a lost clock sample)
     jitter_ms: list[float] = field(default_factory=list)  # lateness of each tick in the last window
     compute_ms_max: float = 0.0
     published: int = 0
@@ -62,6 +67,7 @@ class LoopStats:
         j = np.array(self.jitter_ms[-500:]) if self.jitter_ms else np.zeros(1)
         self._cached = {"jitter_p50_ms": float(np.percentile(j, 50)), "jitter_p99_ms": float(np.percentile(j, 99)),
                 "jitter_max_ms": float(j.max()), "overruns": self.overruns, "skipped": self.skipped,
+                "caught_up": self.caught_up,
                 "compute_max_ms": self.compute_ms_max}
         return self._cached
 
@@ -197,6 +203,7 @@ class Agent:
             token = None if join_at is not None else session.liveliness().declare_token(self.keys.alive(self.rid))
             k: int | None = None
             last_clock_wall = time.monotonic()
+            catch_up = CATCH_UP_TICKS if isinstance(self.clock, SimClock) else 0
             try:
                 while not stop.is_set():
                     now = self.clock.now()
@@ -212,11 +219,13 @@ class Agent:
                         continue
                     last_clock_wall = time.monotonic()
                     now = self.clock.now()
-                    if now - k * dt >= dt:  # missed whole ticks: run the latest one, count the rest
-                        k_now = math.floor(now / dt + 1e-9)
+                    behind = math.floor(now / dt + 1e-9) - k  # whole ticks late
+                    if behind > catch_up:  # missed too many: run the latest one, count the rest
                         self.stats.overruns += 1
-                        self.stats.skipped += k_now - k
-                        k = k_now
+                        self.stats.skipped += behind
+                        k += behind
+                    elif behind > 0:
+                        self.stats.caught_up += 1
                     t = k * dt
                     if join_at is not None and t < join_at:
                         self._drain(subs, t)
