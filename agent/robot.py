@@ -104,14 +104,14 @@ class RobotController:
             raise ProtocolError("implausible_tick", f"consensus k = {k} at tick {k_now}")
         if start is not None and not 0 <= start <= k:
             raise ProtocolError("implausible_tick", f"consensus start_k = {start} in the message of tick {k}")
-        anchor = self._anchor_of(m, k_now)
+        anchor = self._anchor_of(m)
         taken = self.estimator.receive(m["id"], m["k"], m["gamma"], m["degree"], m["edges"], m["peers"])
         if taken:
             self._neighbour_start[m["id"]] = NOT_STARTED if start is None else start
             self._neighbour_anchor[m["id"]] = anchor
         return taken
 
-    def _anchor_of(self, m: dict[str, Any], k_now: int) -> Anchor | None:
+    def _anchor_of(self, m: dict[str, Any]) -> Anchor | None:
         """The anchor a message carries, checked once: a neighbour repeats the same one in every message."""
         wire = m.get("anchor")
         if wire is None:
@@ -120,7 +120,7 @@ class RobotController:
         if held is not None and held.to_wire() == wire:
             return held
         anchor = Anchor.from_wire(wire)
-        if problem := anchor_problem(anchor, m["k"], k_now):
+        if problem := anchor_problem(anchor, m["k"]):
             raise ProtocolError("implausible_anchor", problem)
         return anchor
 
@@ -165,7 +165,7 @@ class RobotController:
                 self._frame_since = min(self._frame_since, k)
             heard = max((a for j in self.estimator.edge_states() if (a := self._neighbour_anchor.get(j))),
                         key=lambda a: a.key, default=None)
-            if _newer(heard, self.anchor) and k - heard.k <= self.max_anchor_age:
+            if _newer(heard, self.anchor) and 0 <= k - heard.k <= self.max_anchor_age:
                 self.anchor, self._frame_since = heard, k
             if started:
                 self._propose_anchor(k, T, estimate, settled)

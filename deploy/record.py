@@ -45,7 +45,16 @@ from mcap.writer import Writer
 from swarmshape.deploy.mcap_log import FLUSH_EVERY_S, new_writer
 from swarmshape.deploy.scene import CHANNELS as SCENE_CHANNELS
 from swarmshape.deploy.scene import SwarmScene
-from swarmshape.protocol import N_CHANNELS, SCHEMA_VERSION, SCHEMAS, DropCounter, Keys, ProtocolError, decode
+from swarmshape.protocol import (
+    ANCHOR_LENGTH,
+    N_CHANNELS,
+    SCHEMA_VERSION,
+    SCHEMAS,
+    DropCounter,
+    Keys,
+    ProtocolError,
+    decode,
+)
 from swarmshape.transport import ZenohOptions, options_from_env
 
 INVALID_TOPIC = "recorder/invalid"
@@ -88,6 +97,8 @@ def _field_schema(spec: Any) -> dict[str, Any]:
         "pairloss": {"type": "array", "items": {"type": "array", "minItems": 3, "maxItems": 3}},
         "edges": {"type": "object", "additionalProperties": _field_schema(("floats", N_CHANNELS))},
         "ticks": {"type": "object", "additionalProperties": {"type": "integer"}},
+        "anchor": {"type": "array", "items": {"type": "number"}, "minItems": ANCHOR_LENGTH,
+                   "maxItems": ANCHOR_LENGTH},
     }[spec]
 
 

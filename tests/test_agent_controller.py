@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from swarmshape.agent.robot import RobotController
+from swarmshape.core.frame import Anchor
 from swarmshape.core.vehicle import integrate
 from swarmshape.protocol import ProtocolError
 from swarmshape.scenario import dump_toml, from_dict, load, load_table
@@ -43,15 +44,19 @@ def test_skipped_ticks_do_not_hold_the_reference_back(tmp_path):
     assert err < 1e-9, (err, 4 * step)
 
 
-def test_a_message_from_the_far_future_is_refused_and_costs_nothing(tmp_path):
-    """One consensus message "of robot 2" with k = 2**62 used to make every real message of robot 2 look old:
-    the edge was lost for good. It is refused now, and so is a forged swarm start; the edge carries on."""
+def two_robots(tmp_path):
     d = {"name": "two", "duration_s": 5.0, "metrics": {"window_start_s": 1.0}, "rates": {"warmup_s": 0.0},
          "trajectory": {"kind": "hold", "shape": [1.0, 0.5, 0.0, 0.7, 2.0]}, "graph": {"edges": [[1, 2]]},
          "robots": [{"id": 1, "state": [0.0, 0.0, 0.0, 0.0]}, {"id": 2, "state": [2.0, 0.0, 0.0, 0.0]}]}
     path = tmp_path / "two.toml"
     path.write_text(dump_toml(d))
-    sc = load(path)
+    return load(path)
+
+
+def test_a_message_from_the_far_future_is_refused_and_costs_nothing(tmp_path):
+    """One consensus message "of robot 2" with k = 2**62 used to make every real message of robot 2 look old:
+    the edge was lost for good. It is refused now, and so is a forged swarm start; the edge carries on."""
+    sc = two_robots(tmp_path)
     one, two = RobotController(sc, 1), RobotController(sc, 2)
     x = {1: np.array([0.0, 0.0, 0.0, 0.0]), 2: np.array([2.0, 0.0, 0.0, 0.0])}
     msgs = {}
@@ -68,6 +73,30 @@ def test_a_message_from_the_far_future_is_refused_and_costs_nothing(tmp_path):
             with pytest.raises(ProtocolError, match="implausible_tick"):
                 one.receive({**out2.consensus, "id": 2, "start_k": -5}, k + 1)
     assert out1.telemetry["neighbours"] == [2] and out1.mode == "tracking"
+
+
+def test_an_anchor_from_a_neighbour_ahead_is_adopted_once_the_receiver_reaches_it(tmp_path):
+    """A late receiver hears a neighbour a few ticks ahead, anchor included: that is no forgery (the first
+    version of the check dropped such messages as implausible, 35 of them in one loaded run). The receiver
+    keeps its frame until it reaches the anchor's tick, then adopts it; an anchor later than its own message is
+    refused."""
+    sc = two_robots(tmp_path)
+    one, two = RobotController(sc, 1), RobotController(sc, 2)
+    x = {1: np.array([0.0, 0.0, 0.0, 0.0]), 2: np.array([2.0, 0.0, 0.0, 0.0])}
+    for k in range(20):
+        one.receive({"id": 2, **two.step(k, x[2]).consensus}, k + 1)
+        two.receive({"id": 1, **one.step(k, x[1]).consensus}, k + 1)
+    assert one.start_k < 20 and one.anchor is None
+    ahead = two.step(20, x[2]).consensus
+    anchor = Anchor.make(22, 2, np.eye(2), [1.0, 0.5, 0.0, 0.7, 2.0])
+    with pytest.raises(ProtocolError, match="implausible_anchor"):
+        one.receive({"id": 2, **ahead, "k": 21, "anchor": anchor.to_wire()}, 20)
+    assert one.receive({"id": 2, **ahead, "k": 23, "anchor": anchor.to_wire()}, 20)
+    for k in (20, 21):
+        one.step(k, x[1])
+        assert one.anchor is None
+    one.step(22, x[1])
+    assert one.anchor == anchor
 
 
 def test_agents_stepped_in_process_are_the_simulator_exactly():

@@ -156,16 +156,16 @@ def test_a_robot_anchors_only_when_its_estimate_left_the_nominal():
 
 
 @pytest.mark.parametrize("bad", [
-    dict(k=120), dict(k=-1), dict(by=-3), dict(T=(0.0, 0.0, 0.0, 0.0)), dict(T=(1e4, 0.0, 0.0, 1.0)),
+    dict(k=111), dict(k=-1), dict(by=-3), dict(T=(0.0, 0.0, 0.0, 0.0)), dict(T=(1e4, 0.0, 0.0, 1.0)),
     dict(T=(float("nan"), 0.0, 0.0, 1.0)), dict(a=(0.0, 0.0, 0.0, -1.0, 2.0)), dict(a=(0.0, 0.0, 0.0, 1.0, 1e9)),
 ], ids=lambda d: next(iter(d)))
 def test_an_anchor_no_honest_robot_sends_is_refused(bad):
     """From the future of its message, a singular or absurd frame, a shape that is none: refused, so one forged
     message cannot move every robot's frame."""
     good = Anchor(100, 3, (1.1, 0.1, 0.0, 0.9), (1.0, 2.0, 0.3, 2.0, 5.0))
-    assert anchor_problem(good, 110, 110) is None
+    assert anchor_problem(good, 110) is None
     fields = {**good.__dict__, **bad}
-    assert anchor_problem(Anchor(**fields), 110, 115) is not None
+    assert anchor_problem(Anchor(**fields), 110) is not None
 
 
 def test_a_frame_book_shares_frames_and_keeps_a_few():

@@ -189,11 +189,13 @@ MAX_CONDITION = 1e3  # a frame more anisotropic than this is no frame a tracking
 MAX_SPREAD = 1e8  # m^2
 
 
-def anchor_problem(anchor: Anchor, k_msg: int, k_now: int) -> str | None:
-    """Why a received anchor is implausible (None if it is not): from the future of its message or of the
-    receiver, a singular or wildly anisotropic ``T``, or a shape with spreads outside ``(0, MAX_SPREAD]``."""
-    if not 0 <= anchor.k <= min(k_msg, k_now) or anchor.by < 0:
-        return f"anchor of tick {anchor.k} by {anchor.by} in a message of tick {k_msg} at tick {k_now}"
+def anchor_problem(anchor: Anchor, k_msg: int) -> str | None:
+    """Why a received anchor is implausible (None if it is not): from the future of its message (which the
+    receiver bounds by its own tick), a singular or wildly anisotropic ``T``, or a shape with spreads outside
+    ``(0, MAX_SPREAD]``. A neighbour may be a few ticks ahead of a late receiver, and so may its anchor: the
+    receiver adopts it once it has reached that tick."""
+    if not 0 <= anchor.k <= k_msg or anchor.by < 0:
+        return f"anchor of tick {anchor.k} by {anchor.by} in a message of tick {k_msg}"
     T = np.reshape(anchor.T, (2, 2))
     sv = np.linalg.svd(T, compute_uv=False) if np.all(np.isfinite(T)) else np.zeros(2)
     if not (sv[-1] > 0 and sv[0] / sv[-1] <= MAX_CONDITION and sv[0] <= MAX_CONDITION):
