@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from swarmshape import protocol
+from swarmshape import plausible, protocol
 from swarmshape.clock import Clock, SimClock, WallClock
 from swarmshape.protocol import DropCounter, Keys, ProtocolError
 from swarmshape.radio import RadioModel, RadioReceiver
@@ -42,6 +42,10 @@ from swarmshape.transport import ZenohOptions, install_stop_handlers
 from .robot import RobotController
 
 FIFO_DEPTH = 256  # samples a subscription holds between two ticks (oldest dropped beyond): many ticks' worth
+# Samples of one subscription decoded per tick: honest senders send about one per tick. A flood on one key costs
+# that key: beyond the budget, samples are taken off the ring and counted as dropped ("flood") without decoding.
+DRAIN_BUDGET = 8
+VEHICLE_STATUS_TIMEOUT_S = 1.5  # a bridge repeats its vehicle status every 0.5 s: older than this, it says nothing
 
 
 @dataclass
@@ -52,6 +56,7 @@ class LoopStats:
     jitter_ms: list[float] = field(default_factory=list)  # lateness of each tick in the last window
     compute_ms_max: float = 0.0
     published: int = 0
+    tick_errors: int = 0  # ticks whose own work raised: the robot commanded a stop instead
 
     _cached: dict[str, float] = field(default_factory=dict)
 
@@ -62,7 +67,7 @@ class LoopStats:
         j = np.array(self.jitter_ms[-500:]) if self.jitter_ms else np.zeros(1)
         self._cached = {"jitter_p50_ms": float(np.percentile(j, 50)), "jitter_p99_ms": float(np.percentile(j, 99)),
                 "jitter_max_ms": float(j.max()), "overruns": self.overruns, "skipped": self.skipped,
-                "compute_max_ms": self.compute_ms_max}
+                "compute_max_ms": self.compute_ms_max, "tick_errors": self.tick_errors}
         return self._cached
 
 
@@ -79,7 +84,9 @@ class Agent:
         self.stats = LoopStats()
         self.declared_keys: list[str] = []
         self._state: tuple[dict, float] | None = None  # latest state and its arrival (mission time)
-        self._vehicle_ok = True
+        self._vehicle: tuple[bool, float] | None = None  # latest heartbeat_ok of the bridge and its arrival
+        self.limits = plausible.Limits.for_scenario(sc)
+        self.last_tick_error = ""
         self.seq = 0
 
     # ------------------------------------------------------------------ receive path (zenoh threads)
@@ -97,13 +104,20 @@ class Agent:
 
     def _on_state(self, sample: zenoh.Sample, now: float) -> None:
         m = protocol.decode("state", sample.payload.to_bytes(), sender=self.rid)
+        # a bridge stamps its states with Unix time, the world with mission time
+        plausible.check_time(m["t"], time.time() if m.get("source") == "bridge" else now, "state")
         self.counter.ok("state")
         self._state = (m, now)
 
     def _on_vehicle(self, sample: zenoh.Sample, now: float) -> None:
         m = protocol.decode("vehicle", sample.payload.to_bytes(), sender=self.rid)
         self.counter.ok("vehicle")
-        self._vehicle_ok = m["heartbeat_ok"]
+        self._vehicle = (m["heartbeat_ok"], now)
+
+    def _vehicle_ok(self, t: float) -> bool:
+        """The latest vehicle status, while fresh: one packet saying the vehicle failed cannot keep it failed."""
+        v = self._vehicle
+        return v is None or v[0] or t - v[1] > VEHICLE_STATUS_TIMEOUT_S
 
     def _on_consensus(self, j: int):
         def handler(sample: zenoh.Sample, now: float) -> None:
@@ -123,8 +137,8 @@ class Agent:
             traj = trajectory_from_dict(m["trajectory"], where="mission.trajectory")
         except TrajectoryError as exc:
             raise ProtocolError("bad_mission", str(exc)) from None
+        self.controller.add_mission(plausible.check_trajectory(traj, now, self.limits))
         self.counter.ok("mission")
-        self.controller.add_mission(traj)
 
     def _on_radio(self, sample: zenoh.Sample, now: float) -> None:
         m = protocol.decode("radio", sample.payload.to_bytes())
@@ -132,14 +146,15 @@ class Agent:
         self.radio.set_model(RadioModel.from_message(m))
 
     def _on_clock(self, sample: zenoh.Sample) -> None:
-        """The one callback: it runs in a zenoh thread and wakes the loop."""
+        """The one callback: it runs in a zenoh thread and wakes the loop. It decodes the one sample and hands it
+        to the clock, which keeps only the latest it takes (a flood costs a decode per sample, nothing more)."""
         try:
-            m = protocol.decode("clock", sample.payload.to_bytes())
+            m = plausible.check_clock(protocol.decode("clock", sample.payload.to_bytes()))
+            assert isinstance(self.clock, SimClock)
+            if not self.clock.update(m["t"], m["speed"]):
+                raise ProtocolError("implausible_jump", f"clock t = {m['t']:.6g} s")
         except ProtocolError as exc:
             self.counter.drop("clock", exc)
-            return
-        assert isinstance(self.clock, SimClock)
-        self.clock.update(m["t"], m["speed"])
 
     # ------------------------------------------------------------------ the loop
     def _subscribe(self, session: zenoh.Session) -> list:
@@ -168,14 +183,19 @@ class Agent:
         return subs
 
     def _drain(self, subs: list, now: float) -> None:
+        """Up to DRAIN_BUDGET samples of each subscription handled, the rest of its ring counted as a flood."""
+        flood = ProtocolError("flood", f"more than {DRAIN_BUDGET} samples on one key in a tick")
         for subscriber, kind, handler in subs:
             if handler is None:
                 continue
-            for _ in range(FIFO_DEPTH):
+            for n in range(FIFO_DEPTH):
                 sample = subscriber.try_recv()
                 if sample is None:
                     break
-                self._handle(kind, handler, sample, now)
+                if n < DRAIN_BUDGET:
+                    self._handle(kind, handler, sample, now)
+                else:
+                    self.counter.drop(kind, flood)
 
     def _publish(self, pub: zenoh.Publisher, kind: str, body: dict[str, Any], t: float) -> None:
         self.seq += 1
@@ -226,21 +246,18 @@ class Agent:
                         token = session.liveliness().declare_token(self.keys.alive(self.rid))
                     c0 = time.perf_counter()
                     self._drain(subs, t)
-                    out = self._tick(k, t)
-                    self.stats.compute_ms_max = max(self.stats.compute_ms_max, (time.perf_counter() - c0) * 1e3)
-                    self.stats.ticks += 1
-                    self.stats.jitter_ms.append(self.clock.lateness(t) * 1e3)
-                    del self.stats.jitter_ms[:-1000]
-                    self._publish(pub_cmd, "cmd", out.cmd, t)
-                    if out.consensus is not None:
-                        self._publish(pub_cons, "consensus", out.consensus, t)
-                    if out.telemetry is not None:
-                        tel = out.telemetry
-                        tel["stats"] = {**tel["stats"], **self.stats.window(), "radio_lost": self.radio.lost,
-                                        "rx": sum(self.counter.accepted.values()),
-                                        "dropped": self.counter.total_dropped}
-                        self._publish(pub_tel, "telemetry", tel, t)
-                    if on_tick:
+                    try:
+                        out = self._tick(k, t)
+                        self.stats.compute_ms_max = max(self.stats.compute_ms_max,
+                                                        (time.perf_counter() - c0) * 1e3)
+                        self.stats.ticks += 1
+                        self.stats.jitter_ms.append(self.clock.lateness(t) * 1e3)
+                        del self.stats.jitter_ms[:-1000]
+                        self._send_tick(out, t, pub_cmd, pub_cons, pub_tel)
+                    except Exception as exc:  # noqa: BLE001 - the loop's own error: stop the vehicle, go on ticking
+                        out = None
+                        self._tick_failed(k, t, exc, pub_cmd)
+                    if on_tick and out is not None:
                         on_tick(k, out)
                     k += 1
             finally:
@@ -253,6 +270,32 @@ class Agent:
                     s.undeclare()
         return self.stats
 
+    def _send_tick(self, out, t: float, pub_cmd, pub_cons, pub_tel) -> None:
+        """Encode everything first, then publish: a message that fails to encode sends none of the tick's."""
+        msgs = [(pub_cmd, "cmd", out.cmd)]
+        if out.consensus is not None:
+            msgs.append((pub_cons, "consensus", out.consensus))
+        if out.telemetry is not None:
+            tel = out.telemetry
+            tel["stats"] = {**tel["stats"], **self.stats.window(), "radio_lost": self.radio.lost,
+                            "rx": sum(self.counter.accepted.values()), "dropped": self.counter.total_dropped}
+            msgs.append((pub_tel, "telemetry", tel))
+        payloads = [(pub, protocol.encode(kind, {"id": self.rid, "t": t, "seq": self.seq + n + 1, **body}))
+                    for n, (pub, kind, body) in enumerate(msgs)]
+        for pub, data in payloads:
+            pub.put(data)
+        self.seq += len(payloads)
+        self.stats.published += len(payloads)
+
+    def _tick_failed(self, k: int, t: float, exc: Exception, pub_cmd) -> None:
+        """Command a stop that says why (the recorder logs it), and tell the operator once per kind of error."""
+        self.stats.tick_errors += 1
+        why = protocol.printable(f"tick_error: {type(exc).__name__}: {exc}")[:200]
+        if why != self.last_tick_error:
+            print(f"agent {self.rid}: tick {k}: {why}; commanding a stop", file=sys.stderr, flush=True)
+            self.last_tick_error = why
+        self._publish(pub_cmd, "cmd", self.controller.stop_command(why), t)
+
     def _tick(self, k: int, t: float):
         for m in self.radio.due(t):
             try:
@@ -264,7 +307,7 @@ class Agent:
         if state is not None and t - state[1] <= self.sc.network.state_timeout_s:
             m = state[0]
             x = np.array([m["x"], m["y"], m["heading"], m["steering"]])
-        return self.controller.step(k, x, self._vehicle_ok)
+        return self.controller.step(k, x, self._vehicle_ok(t))
 
 
 # ---------------------------------------------------------------------------- command line

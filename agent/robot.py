@@ -21,6 +21,7 @@ from swarmshape.core.control import NOT_STARTED, may_start, motion_mode, robot_c
 from swarmshape.core.edges import RobotEstimator
 from swarmshape.core.frame import FormationFrame, shape_from_frame, to_frame
 from swarmshape.core.vehicle import output
+from swarmshape.plausible import MAX_PENDING_MISSIONS
 from swarmshape.protocol import ProtocolError
 from swarmshape.scenario import Scenario
 from swarmshape.trajectory import Trajectory
@@ -43,6 +44,11 @@ class MissionPlan:
     _n: int = 0
 
     def add(self, traj: Trajectory) -> None:
+        """Plan ``traj`` from its start on: it replaces what was planned from then (so a resent mission, or a
+        correction, does not pile up); raises ProtocolError beyond MAX_PENDING_MISSIONS waiting."""
+        self.pending = [p for p in self.pending if p[0] < traj.start]
+        if len(self.pending) >= MAX_PENDING_MISSIONS:
+            raise ProtocolError("too_many_missions", f"{len(self.pending)} missions already wait for their start")
         self._n += 1
         bisect.insort(self.pending, (traj.start, self._n, traj))
 

@@ -7,91 +7,160 @@ give positions; each agent's telemetry gives what it believed and did
 first telemetry (warm-up included) to its last and *alive* (part of the swarm's shape) while
 running and not disabled. A tick an agent skipped has no estimate from it: the
 invariant is judged only on ticks where every running robot reported.
+
+A log may hold anything a peer sent that passed the recorder's checks, and a run whose recorder was
+restarted has several segments (``swarm.mcap``, ``swarm.1.mcap``, ...). So the segments are streamed,
+never loaded whole, into arrays sized by the scenario (its robots, its ticks from the warm-up to the
+end); a message of another robot, a tick or time outside the run, or one the reader cannot use is
+counted in the facts (``ignored``) and left out: memory and time are bounded by the scenario, not by
+what is in the log.
 """
 
 from __future__ import annotations
 
+import math
+from collections import Counter
+from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from swarmshape.core.vehicle import output, rear_axle_from_output
 from swarmshape.metrics import Series
-from swarmshape.protocol import Keys
+from swarmshape.protocol import Keys, ProtocolError
 from swarmshape.scenario import Scenario
 
-from .mcap_log import load_log
+from .mcap_log import read_messages
 
 
-def series_from_log(path: Path, sc: Scenario, every: int = 1) -> tuple[Series, dict]:
-    """Read the log at ``path``; ``every`` keeps one tick in ``every``. Returns the series and log facts."""
-    log = load_log(path)
+def segments(path: Path) -> list[Path]:
+    """``path`` and the segments a restarted recorder wrote after it (``swarm.1.mcap``, ...), in order."""
+    out, n = [path], 1
+    while (nxt := path.with_suffix(f".{n}{path.suffix}")).exists():
+        out.append(nxt)
+        n += 1
+    return [p for p in out if p.exists()]
+
+
+def series_from_log(path: Path | Sequence[Path], sc: Scenario, every: int = 1) -> tuple[Series, dict]:
+    """Read the log at ``path`` (and its later segments, or the given list of segments); ``every`` keeps one tick
+    in ``every``. Returns the series and log facts."""
+    paths = segments(Path(path)) if isinstance(path, (str, Path)) else [Path(p) for p in path]
     keys = Keys(sc.name)
     ids = sorted(sc.ids)
+    col = {rid: r for r, rid in enumerate(ids)}
     dt = 1.0 / sc.rate_hz
-    tel = {rid: log.messages.get(keys.telemetry(rid), []) for rid in ids}
-    ks = [m["k"] for msgs in tel.values() for m in msgs if m["k"] >= 0]
-    facts = {"log_complete": log.complete, "telemetry_messages": sum(len(v) for v in tel.values()),
-             "channels": len(log.messages)}
-    if not ks:
-        raise ValueError(f"{path}: no agent telemetry after mission start; did the agents run?")
-    k0, k1 = min(ks), max(ks)
-    grid = np.arange(k0, k1 + 1, every)
-    T, N = len(grid), len(ids)
+    k_lo, k_hi = math.floor(-sc.warmup_s / dt) - 1, math.ceil(sc.duration_s / dt) + 1  # ticks a run can have
+    T, N = k_hi + 1, len(ids)  # rows for k = 0 .. k_hi
     nan = np.nan
     x, u = np.full((T, N, 4), nan), np.full((T, N, 2), nan)
     q, est = np.full((T, N, 2), nan), np.full((T, N, 5), nan)
     gamma, z = np.full((T, N, 6), nan), np.full((T, N, 6), nan)
-    running = np.zeros((T, N), dtype=bool)
+    x_true = np.full((T, N, 4), nan)
     moving = np.zeros((T, N), dtype=bool)
     zeta = np.full((T, 5), nan)
     reported = np.zeros((T, N), dtype=bool)
-    for r, rid in enumerate(ids):
-        for m in tel[rid]:
-            k = m["k"]
-            if k < k0 or (k - k0) % every:
-                continue
-            i = (k - k0) // every
-            qq = np.array(m["q"])
-            rear = rear_axle_from_output(qq, np.array(m["heading"]), np.array(m["steering"]), sc.vehicle)
-            x[i, r] = [rear[0], rear[1], m["heading"], m["steering"]]
-            u[i, r] = [m["speed"], m["steer_rate"]]
-            q[i, r], est[i, r] = qq, m["estimate"]
-            gamma[i, r], z[i, r] = m["gamma"], m["z"]
-            reported[i, r] = True
-            moving[i, r] = m["mode"] == "tracking"
-            zeta[i] = m["zeta"]
-        rows = np.nonzero(reported[:, r])[0]
-        if len(rows):
+    first_k = np.full(N, np.iinfo(np.int64).max)  # each robot's first telemetry tick, warm-up included
+    disabled_at = np.full(N, np.inf)
+    ignored: Counter[str] = Counter()
+    spans: list[tuple[int, int] | None] = []  # each segment's telemetry ticks
+    facts: dict[str, Any] = {"log_complete": True, "telemetry_messages": 0, "channels": 0}
+
+    def robot_of(topic: str) -> int:
+        rid = keys.robot_id(topic)
+        if rid not in col:
+            raise ProtocolError("unknown_robot")
+        return col[rid]
+
+    def tick_of(t: Any) -> int:
+        if not (isinstance(t, (int, float)) and math.isfinite(t) and k_lo * dt <= t <= k_hi * dt):
+            raise ProtocolError("time_outside_run")
+        return int(round(t / dt))
+
+    for seg in paths:
+        seg_facts: dict[str, Any] = {}
+        lo = hi = None
+        for topic, _, m in read_messages(seg, seg_facts):
+            kind = topic.rsplit("/", 1)[-1]
+            try:
+                if kind == "telemetry" and topic.startswith(f"{keys.prefix}/robot/"):
+                    r = robot_of(topic)
+                    k = m["k"]
+                    if not (isinstance(k, int) and k_lo <= k <= k_hi):
+                        raise ProtocolError("tick_outside_run")
+                    first_k[r] = min(first_k[r], k)
+                    lo, hi = (k, k) if lo is None else (min(lo, k), max(hi, k))
+                    facts["telemetry_messages"] += 1
+                    if k < 0:
+                        continue
+                    qq = np.array(m["q"], dtype=float)
+                    rear = rear_axle_from_output(qq, np.array(m["heading"]), np.array(m["steering"]), sc.vehicle)
+                    x[k, r] = [rear[0], rear[1], m["heading"], m["steering"]]
+                    u[k, r] = [m["speed"], m["steer_rate"]]
+                    q[k, r], est[k, r] = qq, m["estimate"]
+                    gamma[k, r], z[k, r] = m["gamma"], m["z"]
+                    reported[k, r] = True
+                    moving[k, r] = m["mode"] == "tracking"
+                    zeta[k] = m["zeta"]
+                elif kind == "state" and topic.startswith(f"{keys.prefix}/robot/"):
+                    r, k = robot_of(topic), tick_of(m["t"])  # ground truth: the vehicle's own state stream
+                    if k >= 0:
+                        x_true[k, r] = [m["x"], m["y"], m["heading"], m["steering"]]
+                elif topic == keys.events and m["kind"] == "disable":
+                    rid = m["detail"]["robot"]
+                    if rid not in col:
+                        raise ProtocolError("unknown_robot")
+                    t = m["t"]
+                    tick_of(t)
+                    disabled_at[col[rid]] = min(disabled_at[col[rid]], t)
+            except ProtocolError as exc:
+                ignored[f"{kind}.{exc.reason}"] += 1
+            except (KeyError, TypeError, ValueError, IndexError):  # a message this reader cannot use
+                ignored[f"{kind}.unreadable"] += 1
+        facts["log_complete"] = facts["log_complete"] and seg_facts.get("complete", False)
+        facts["channels"] = max(facts["channels"], seg_facts.get("topics", 0))
+        spans.append(None if lo is None else (lo, hi))
+    have = np.nonzero(reported.any(axis=1))[0]
+    if not len(have):
+        raise ValueError(f"{paths[0]}: no agent telemetry after mission start; did the agents run?")
+    k0, k1 = int(have[0]), int(have[-1])
+    rows = np.arange(k0, k1 + 1, every)
+    x, u, q, est, gamma, z = (a[rows] for a in (x, u, q, est, gamma, z))
+    x_true, moving, zeta, reported = x_true[rows], moving[rows], zeta[rows], reported[rows]
+    truth = np.isfinite(x_true).all(axis=-1)
+    x[truth] = x_true[truth]
+    q[truth] = output(x_true[truth], sc.vehicle)
+    T = len(rows)
+    running = np.zeros((T, N), dtype=bool)
+    for r in range(N):
+        got = np.nonzero(reported[:, r])[0]
+        if len(got):
             # from its first telemetry, warm-up included: a robot that skipped the mission's first ticks under
             # load was running all the same, and its edges are in its neighbours' estimates
-            first = 0 if min(m["k"] for m in tel[rid]) < k0 else rows[0]
-            running[first:rows[-1] + 1, r] = True
-        # ground truth: the vehicle's own state stream, where there is one
-        for m in log.messages.get(keys.state(rid), []):
-            k = int(round(m["t"] / dt))
-            if k < k0 or k > k1 or (k - k0) % every:
-                continue
-            i = (k - k0) // every
-            x[i, r] = [m["x"], m["y"], m["heading"], m["steering"]]
-            q[i, r] = output(x[i, r], sc.vehicle)
-    disabled_at = {rid: np.inf for rid in ids}
-    for e in log.messages.get(keys.events, []):
-        if e["kind"] == "disable":
-            disabled_at[e["detail"]["robot"]] = min(disabled_at[e["detail"]["robot"]], e["t"])
-    t = grid * dt
+            first = 0 if first_k[r] < k0 else got[0]
+            running[first:got[-1] + 1, r] = True
+    t = rows * dt
     # ticks a running robot did not report: hold its last sample for the shape and the plots; gamma and z
     # stay missing so the invariant is judged on complete ticks only
     for i in range(1, T):
         for arr in (x, u, q, est):
             gap = running[i] & np.isnan(arr[i]).any(axis=-1)
             arr[i, gap] = arr[i - 1, gap]
-    alive = running & (t[:, None] < np.array([disabled_at[rid] for rid in ids])[None, :] - 1e-9)
+    alive = running & (t[:, None] < disabled_at[None, :] - 1e-9)
     for i in range(1, T):
         if np.isnan(zeta[i]).any():
             zeta[i] = zeta[i - 1]
     s = Series(ids=ids, t=t, x=x, u=u, q=q, estimate=est, gamma=gamma, z=z, alive=alive, running=running,
-               moving=moving, zeta=zeta, meta={"source": str(path)})
+               moving=moving, zeta=zeta, meta={"source": str(paths[0])})
     facts["missing_telemetry"] = int((running & ~reported).sum())
+    facts["segments"] = len(paths)
+    facts["log_gaps_s"] = log_gaps([sp for sp in spans if sp is not None], dt)
+    facts["ignored"] = dict(ignored)
     return s, facts
 
+
+def log_gaps(spans: list[tuple[int, int]], dt: float) -> list[list[float]]:
+    """The mission-time intervals between consecutive segments that no segment recorded (a recorder restart)."""
+    return [[round((a[1] + 1) * dt, 4), round(b[0] * dt, 4)] for a, b in zip(spans, spans[1:], strict=False)
+            if b[0] > a[1] + 1]

@@ -61,15 +61,21 @@ class _Scan:
             self.complete = True  # the reader stops only after the footer and the closing magic
 
 
-def read_messages(path: str | os.PathLike[str]) -> Iterator[tuple[str, int, dict[str, Any]]]:
+def read_messages(path: str | os.PathLike[str],
+                  facts: dict[str, Any] | None = None) -> Iterator[tuple[str, int, dict[str, Any]]]:
     """Yield ``(topic, log_time_ns, message)`` of the JSON channels in file order, from a complete or a
-    truncated log."""
+    truncated log. ``facts``, if given, gets ``complete`` (the file has its footer) and ``topics`` (how many
+    JSON channels) once the iteration is done."""
     channels: dict[int, Channel] = {}
-    for rec in _Scan(path):
+    scan = _Scan(path)
+    for rec in scan:
         if isinstance(rec, Channel):
             channels[rec.id] = rec
         elif isinstance(rec, Message) and channels[rec.channel_id].message_encoding == "json":
             yield channels[rec.channel_id].topic, rec.log_time, json.loads(rec.data)
+    if facts is not None:
+        facts["complete"] = scan.complete
+        facts["topics"] = len({c.topic for c in channels.values() if c.message_encoding == "json"})
 
 
 @dataclass

@@ -45,11 +45,25 @@ from mcap.writer import Writer
 from swarmshape.deploy.mcap_log import FLUSH_EVERY_S, new_writer
 from swarmshape.deploy.scene import CHANNELS as SCENE_CHANNELS
 from swarmshape.deploy.scene import SwarmScene
-from swarmshape.protocol import N_CHANNELS, SCHEMA_VERSION, SCHEMAS, DropCounter, Keys, ProtocolError, decode
+from swarmshape.protocol import (
+    MAX_PAYLOAD_BYTES,
+    N_CHANNELS,
+    SCHEMA_VERSION,
+    SCHEMAS,
+    DropCounter,
+    Keys,
+    ProtocolError,
+    decode,
+    printable,
+)
 from swarmshape.transport import ZenohOptions, options_from_env
 
 INVALID_TOPIC = "recorder/invalid"
 QUEUE_MAX = 50_000  # samples waiting for the writer; beyond this they are dropped and counted
+QUEUE_BYTES = 64 * 1024 * 1024  # payload bytes waiting for the writer; beyond this, likewise
+MAX_KEY_CHARS = 256  # a longer key is refused before it is queued (no key of a swarm is near this long)
+MAX_CHANNELS = 4096  # raw-key channels of one log; samples on further keys are refused
+INVALID_PER_S = 50  # recorder/invalid records written per second at most; the rest are counted only
 _POLL_S = 0.1  # how long the writer waits for a sample before checking stop, flush and progress
 
 _ROBOT_KEYS: dict[str, Callable[[Keys, int], str]] = {
@@ -140,26 +154,58 @@ class _Sample(NamedTuple):
 
 
 class _Inbox:
-    """Hands samples from zenoh's callback threads to the writer thread without ever blocking zenoh."""
+    """Hands samples from zenoh's callback threads to the writer thread without ever blocking zenoh. What could
+    not be a message (too large, a key too long) is counted here and never queued; the queue is bounded in
+    samples and in bytes."""
 
-    def __init__(self) -> None:
+    def __init__(self, refused: DropCounter) -> None:
         self.queue: queue.Queue[_Sample] = queue.Queue(QUEUE_MAX)
         self.dropped = 0
+        self.refused = refused  # counted as "inbox.<reason>" (the writer thread counts other labels in it)
+        self.queued_bytes = 0
         self._lock = threading.Lock()
 
     def on_data(self, sample: zenoh.Sample) -> None:
         now = time.time_ns()
-        self._put(_Sample(now, str(sample.key_expr), sample.kind, sample.payload.to_bytes(), False))
+        key = str(sample.key_expr)
+        if len(key) > MAX_KEY_CHARS:
+            self._refuse(ProtocolError("key_too_long", f"{len(key)} characters: {printable(key[:60])}..."))
+        elif len(sample.payload) > MAX_PAYLOAD_BYTES:
+            self._refuse(ProtocolError("oversized", f"{len(sample.payload)} bytes on {printable(key)}"))
+        else:
+            self._put(_Sample(now, key, sample.kind, sample.payload.to_bytes(), False))
 
     def on_alive(self, sample: zenoh.Sample) -> None:
-        self._put(_Sample(time.time_ns(), str(sample.key_expr), sample.kind, b"", True))
+        key = str(sample.key_expr)
+        if len(key) > MAX_KEY_CHARS:
+            self._refuse(ProtocolError("key_too_long", f"{len(key)} characters"))
+        else:
+            self._put(_Sample(time.time_ns(), key, sample.kind, b"", True))
+
+    def _refuse(self, err: ProtocolError) -> None:
+        with self._lock:
+            self.refused.drop("inbox", err)
 
     def _put(self, sample: _Sample) -> None:
+        size = len(sample.payload) + len(sample.key)
+        with self._lock:
+            if self.queued_bytes + size > QUEUE_BYTES:
+                self.dropped += 1
+                return
+            self.queued_bytes += size
         try:
             self.queue.put_nowait(sample)
         except queue.Full:
             with self._lock:
                 self.dropped += 1
+                self.queued_bytes -= size
+
+    def get(self, timeout: float | None = None) -> _Sample:
+        """The next sample (raises queue.Empty)."""
+        sample = self.queue.get(timeout=timeout) if timeout is not None else self.queue.get_nowait()
+        with self._lock:
+            self.queued_bytes -= len(sample.payload) + len(sample.key)
+        return sample
 
 
 @dataclass
@@ -168,7 +214,8 @@ class RecordStats:
 
     swarm: str
     counts: DropCounter = field(default_factory=DropCounter)
-    queue_drops: int = 0  # samples lost because the writer fell QUEUE_MAX behind
+    queue_drops: int = 0  # samples lost because the writer fell QUEUE_MAX (or QUEUE_BYTES) behind
+    refused: DropCounter = field(default_factory=DropCounter)  # never queued, or not written: caps (by reason)
     channels: int = 0
     scene_messages: int = 0  # written on the scene's channels (not in ``counts``)
     started_ns: int = 0
@@ -185,7 +232,7 @@ class RecordStats:
 
     @property
     def received(self) -> int:
-        return self.written + self.invalid + self.queue_drops
+        return self.written + self.invalid + self.queue_drops + self.refused.total_dropped
 
     def metadata(self) -> dict[str, str]:
         return {
@@ -194,6 +241,7 @@ class RecordStats:
             "scene_messages": str(self.scene_messages),
             "accepted_by_kind": json.dumps(dict(self.counts.accepted)),
             "invalid_by_reason": json.dumps(dict(self.counts.dropped)),
+            "refused_by_reason": json.dumps(dict(self.refused.dropped)),
             "last_error": self.counts.last_error,
             "started_ns": str(self.started_ns), "stopped_ns": str(self.stopped_ns),
         }
@@ -202,27 +250,42 @@ class RecordStats:
 class _Sink:
     """Turns samples into MCAP records: validates, picks or creates the channel, writes JSON."""
 
-    def __init__(self, writer: Writer, keys: Keys, stats: RecordStats, scene: SwarmScene | None = None):
+    def __init__(self, writer: Writer, keys: Keys, stats: RecordStats, scene: SwarmScene | None = None,
+                 ids: set[int] | None = None):
         self.writer = writer
         self.keys = keys
         self.stats = stats
         self.scene = scene
+        self.ids = ids  # the swarm's robots, when known: others' keys are refused (not a channel each)
         self.alive_topic = f"{keys.prefix}/alive/*"
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
+        self._invalid_budget = (0, 0)  # (second, records written in it)
 
     def write(self, s: _Sample) -> None:
+        """One sample into the log; an error of the writer's own is counted and the sample lost, never the log."""
+        try:
+            self._write(s)
+        except Exception as exc:  # noqa: BLE001 - no sample may end the recording
+            self.stats.refused.drop("write", ProtocolError("write_error", f"{type(exc).__name__}: {exc}"))
+
+    def _write(self, s: _Sample) -> None:
         if s.liveliness:
             self._alive(s)
             return
         kind = "key"  # the label of a sample whose key names no message kind
         try:
             kind, rid = classify(self.keys, s.key)
+            if rid is not None and self.ids is not None and rid not in self.ids:
+                raise ProtocolError("unknown_robot", f"robot {rid} is not one of the swarm's")
             if s.kind != zenoh.SampleKind.PUT:
                 raise ProtocolError("delete", "a DELETE sample carries no message")
             msg = decode(kind, s.payload, sender=rid)
         except ProtocolError as err:
             self._invalid(s, kind, err)
+            return
+        if s.key not in self._channels and len(self._channels) >= MAX_CHANNELS:
+            self.stats.refused.drop(kind, ProtocolError("channel_cap", f"{MAX_CHANNELS} channels"))
             return
         t_ns = msg["t"] * 1e9
         self._emit(s.key, kind, s.log_time, int(t_ns) if 0 <= t_ns < 2**64 else 0, msg["seq"], msg)
@@ -239,6 +302,8 @@ class _Sink:
             rid = self.keys.robot_id(s.key)
             if s.key != self.keys.alive(rid):
                 raise ProtocolError("bad_key", f"{s.key!r} is not the liveliness key of robot {rid}")
+            if self.ids is not None and rid not in self.ids:
+                raise ProtocolError("unknown_robot", f"robot {rid} is not one of the swarm's")
         except ProtocolError as err:
             self._invalid(s, "alive", err)
             return
@@ -266,9 +331,17 @@ class _Sink:
             self.stats.scene_messages += 1
 
     def _invalid(self, s: _Sample, kind: str, err: ProtocolError) -> None:
-        """Count the sample and note it on INVALID_TOPIC; its payload is not kept."""
+        """Count the sample and note it on INVALID_TOPIC, at most INVALID_PER_S a second (a flood of garbage must
+        not grow the log at its own rate); its payload is not kept."""
         self.stats.counts.drop(kind, err)
-        info = {"key": s.key, "kind": kind, "reason": err.reason, "detail": str(err), "size": len(s.payload)}
+        second, n = self._invalid_budget
+        now_s = s.log_time // 1_000_000_000
+        if now_s != second:
+            second, n = now_s, 0
+        self._invalid_budget = (second, n + 1)
+        if n >= INVALID_PER_S:
+            return
+        info = {"key": s.key, "kind": kind, "reason": err.reason, "detail": str(err)[:200], "size": len(s.payload)}
         self._emit(INVALID_TOPIC, "invalid", s.log_time, s.log_time, 0, info, count=False)
 
     def _emit(self, topic: str, kind: str, log_time: int, publish_time: int, seq: int, msg: dict[str, Any],
@@ -296,23 +369,23 @@ class _Sink:
 def record(name: str, out_path: str | os.PathLike[str], options: ZenohOptions, stop: threading.Event,
            duration: float | None = None, *, on_ready: Callable[[], None] | None = None,
            on_progress: Callable[[RecordStats], None] | None = None,
-           progress_every: float = 2.0, scene: bool = True) -> RecordStats:
+           progress_every: float = 2.0, scene: bool = True, ids: set[int] | None = None) -> RecordStats:
     """Record swarm ``name`` into ``out_path`` until ``stop`` is set or ``duration`` seconds pass.
 
     ``on_ready`` runs once the subscriptions are declared; ``on_progress`` every ``progress_every``
     seconds. Both run in this thread, which is also the only one that writes the file. ``scene``
-    adds the Foxglove scene channels.
+    adds the Foxglove scene channels. ``ids``: the swarm's robots; samples of others are refused.
     """
     if duration is not None and not duration > 0:
         raise ValueError(f"record duration must be positive, got {duration}")
     keys = Keys(name)
     stats = RecordStats(swarm=name, started_ns=time.time_ns())
-    inbox = _Inbox()
+    inbox = _Inbox(stats.refused)
     with options.open() as session, open(out_path, "wb") as f:
         writer = new_writer(f, library=f"swarmshape record (wire schema v{SCHEMA_VERSION})")
         writer.add_metadata("swarmshape", {"swarm": name, "prefix": keys.prefix,
                                            "schema_version": str(SCHEMA_VERSION)})
-        sink = _Sink(writer, keys, stats, SwarmScene() if scene else None)
+        sink = _Sink(writer, keys, stats, SwarmScene() if scene else None, ids)
         subscribers = [
             session.liveliness().declare_subscriber(f"{keys.prefix}/alive/*", inbox.on_alive, history=True),
             session.declare_subscriber(keys.all, inbox.on_data),
@@ -325,7 +398,7 @@ def record(name: str, out_path: str | os.PathLike[str], options: ZenohOptions, s
             for sub in subscribers:
                 sub.undeclare()
             while not inbox.queue.empty():  # what arrived before the undeclare
-                sink.write(inbox.queue.get_nowait())
+                sink.write(inbox.get())
             stats.queue_drops = inbox.dropped
             stats.stopped_ns = time.time_ns()
             writer.add_metadata("swarmshape.recorder", stats.metadata())
@@ -341,7 +414,7 @@ def _drain_until_stopped(inbox: _Inbox, sink: _Sink, stop: threading.Event, dura
     next_flush, next_progress = now + FLUSH_EVERY_S, now + progress_every
     while not stop.is_set() and (deadline is None or now < deadline):
         try:
-            sample = inbox.queue.get(timeout=_POLL_S)
+            sample = inbox.get(timeout=_POLL_S)
         except queue.Empty:
             pass
         else:
@@ -372,6 +445,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
     p.add_argument("--progress-every", type=float, default=2.0, metavar="S",
                    help="seconds between progress lines on stderr (default 2)")
+    p.add_argument("--ids", default=None, metavar="1,2,...",
+                   help="the swarm's robot ids: samples of other robots are refused and counted (default: any)")
     p.add_argument("--no-scene", action="store_true",
                    help="record only the raw keys, not the Foxglove scene channels (/scene/*, /tf)")
     p.set_defaults(func=_main)
@@ -389,17 +464,22 @@ def _main(args: argparse.Namespace) -> int:
         rate = (stats.received - last[1]) / (now - last[0])
         last[:] = [now, stats.received]
         _say(f"received={stats.received} written={stats.written} invalid={stats.invalid} "
-             f"dropped={stats.queue_drops} channels={stats.channels} rate={rate:.0f}/s")
+             f"dropped={stats.queue_drops} refused={stats.refused.total_dropped} channels={stats.channels} "
+             f"rate={rate:.0f}/s")
 
+    try:
+        ids = None if args.ids is None else {int(i) for i in args.ids.split(",") if i.strip()}
+    except ValueError:
+        raise ValueError(f"--ids {args.ids!r}: expected comma-separated robot ids, e.g. 1,2,3") from None
     try:
         stats = record(args.name, args.out, options, stop, args.duration,
                        on_ready=lambda: _say(f"ready: recording {Keys(args.name).all} to {args.out}"),
-                       on_progress=progress, progress_every=args.progress_every, scene=not args.no_scene)
+                       on_progress=progress, progress_every=args.progress_every, scene=not args.no_scene, ids=ids)
     except zenoh.ZError as exc:
         _say(f"error: zenoh: {exc}")
         return 1
     _say(f"done: {stats.written} messages and {stats.scene_messages} scene messages on {stats.channels} channels, "
-         f"{stats.invalid} invalid, {stats.queue_drops} dropped -> {args.out}")
+         f"{stats.invalid} invalid, {stats.queue_drops} dropped, refused {dict(stats.refused.dropped)} -> {args.out}")
     return 0
 
 

@@ -10,6 +10,11 @@ log lines), and stops everything on the world's end, on Ctrl-C or on SIGTERM:
 agents and bridges first (so vehicles get a stop command), then the recorder
 and the view, then the router. Finally it turns the MCAP log into ``summary.json``, the time
 series and the figures, exactly as ``swarm sim`` writes them.
+
+A dead router or recorder is restarted, not the end of the run (up to MAX_RESTARTS times each): the
+router on the same endpoint (zenoh clients reconnect by themselves), the recorder into a new log segment
+(``swarm.1.mcap``, ...; the summary reads every segment and reports the gap). Only the world's death
+ends a simulated run. However the run ends, the summary is written from what was recorded.
 """
 
 from __future__ import annotations
@@ -40,6 +45,10 @@ from swarmshape.transport import ZenohOptions, install_stop_handlers
 
 class DeployError(RuntimeError):
     pass
+
+
+MAX_RESTARTS = 5  # restarts of the router or the recorder in one run before its death ends the run
+RESTARTABLE = ("router", "recorder")
 
 
 @dataclass
@@ -130,6 +139,8 @@ class Deployment:
         self.progress = Progress()
         self.stop = threading.Event()
         self.failures: list[str] = []
+        self.restarts: list[dict] = []  # {process, exit_code, t}: each restart of the router or recorder
+        self.segments: list[Path] = []  # the recorder's log segments, in order
         self._scenario_arg = scenario_path
         self.live_port = live_port  # serve the scene live over Foxglove's WebSocket protocol (swarm view)
 
@@ -138,13 +149,38 @@ class Deployment:
 
     def _spawn(self, name: str, argv: list[str], critical: bool) -> Proc:
         p = Proc(name, argv, self.logs / f"{name}.log", critical)
-        env = dict(os.environ)
-        env["PYTHONUNBUFFERED"] = "1"
-        with open(p.log, "w") as f:
-            p.popen = subprocess.Popen(argv, stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                       env=env, start_new_session=True)
+        self._popen(p, "w")
         self.procs.append(p)
         return p
+
+    def _popen(self, p: Proc, mode: str) -> None:
+        env = dict(os.environ)
+        env["PYTHONUNBUFFERED"] = "1"
+        with open(p.log, mode) as f:
+            p.popen = subprocess.Popen(p.argv, stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                       env=env, start_new_session=True)
+
+    def _recorder_argv(self) -> list[str]:
+        """The recorder of the next log segment: ``swarm.mcap``, then ``swarm.1.mcap``, ..."""
+        n = len(self.segments)
+        path = self.mcap if n == 0 else self.mcap.with_suffix(f".{n}{self.mcap.suffix}")
+        self.segments.append(path)
+        return self._cli("record", "--name", self.sc.name, "--out", str(path), "--connect", self.endpoint,
+                         "--ids", ",".join(str(i) for i in self.sc.ids))
+
+    def _restart(self, p: Proc, rc: int) -> None:
+        """Start a dead router (same endpoint) or recorder (next segment) again, and say so."""
+        done = sum(1 for r in self.restarts if r["process"] == p.name)
+        if done >= MAX_RESTARTS:
+            raise DeployError(f"run: {p.name} died {done + 1} times (last exit code {rc}); giving up")
+        if p.name == "recorder":
+            p.argv = self._recorder_argv()
+        with open(p.log, "a") as f:
+            f.write(f"--- run: restarted after exit code {rc} ---\n")
+        self._popen(p, "a")
+        self.restarts.append({"process": p.name, "exit_code": rc, "t": self.progress.t})
+        where = f"log segment {self.segments[-1].name}" if p.name == "recorder" else self.endpoint
+        self.say(f"run: {p.name} exited with code {rc} at t = {self.progress.t} s; restarted ({where})")
 
     def say(self, msg: str) -> None:
         if not self.quiet:
@@ -159,8 +195,7 @@ class Deployment:
                                                  "--lease-ms", str(self.sc.network.lease_ms)), True)
         if not wait_for_port(self.endpoint, 15.0):
             raise DeployError(f"zenoh router did not come up on {self.endpoint}:\n{router.tail()}")
-        rec = self._spawn("recorder", self._cli("record", "--name", self.sc.name, "--out", str(self.mcap),
-                                                "--connect", self.endpoint), True)
+        rec = self._spawn("recorder", self._recorder_argv(), True)
         if not wait_for_line(rec.log, "ready", 20.0, rec.popen):
             raise DeployError(f"recorder did not get ready:\n{rec.tail()}")
         if self.live_port is not None:
@@ -234,7 +269,9 @@ class Deployment:
                 while not self.stop.is_set():
                     for p in self.procs:
                         rc = p.popen.poll()
-                        if rc is not None and not p.reported and p is not world:
+                        if rc is not None and p.name in RESTARTABLE and not self.stop.is_set():
+                            self._restart(p, rc)
+                        elif rc is not None and not p.reported and p is not world:
                             p.reported = True
                             msg = f"run: {p.name} exited unexpectedly with code {rc}; last lines:\n{p.tail()}"
                             self.failures.append(f"{p.name} exited with code {rc}")
@@ -306,14 +343,18 @@ def run_deployment(sc: Scenario, scenario_path: str | None, out: Path, *, speed:
         interrupted = dep.stop.is_set()
         if code not in (0, -1):
             dep.failures.append(f"world exited with code {code}")
+    except DeployError as exc:  # the run ends here, but what was recorded is still summarised
+        dep.failures.append(str(exc).splitlines()[0])
+        dep.say(str(exc))
     finally:
         dep.shutdown()
     wall = time.monotonic() - wall0
-    if not dep.mcap.exists():
-        raise DeployError(f"no log was written ({dep.mcap}); see {dep.logs}")
-    series, facts = series_from_log(dep.mcap, sc)
+    logs = [p for p in dep.segments if p.exists()]
+    if not logs:
+        raise DeployError(f"no log was written ({dep.mcap}); {'; '.join(dep.failures) or 'see ' + str(dep.logs)}")
+    series, facts = series_from_log(logs, sc)
     extra = {"mode": "processes", "speed": speed, "achieved_speed": dep.progress.achieved_speed(),
-             "processes": dep.exit_codes(), "failures": dep.failures,
+             "processes": dep.exit_codes(), "failures": dep.failures, "restarts": dep.restarts,
              "interrupted": interrupted, "log": str(dep.mcap), **facts}
     summary = write_outputs(series, sc, out, rate_hz=sc.rate_hz, wall_s=wall, figures=figures,
                             title=f"{sc.name} (processes, {sc.rate_hz:g} Hz)", extra=extra)
@@ -349,8 +390,12 @@ def main(args: argparse.Namespace) -> int:
     install_stop_handlers(stop)
     if args.live is not None and not 0 < args.live <= 65535:
         raise ValueError(f"--live PORT must be in [1, 65535], got {args.live}")
-    summary = run_deployment(sc, scenario_path, args.out, speed=args.speed, port=args.port,
-                             figures=not args.no_figures, quiet=args.quiet, stop=stop, live_port=args.live)
+    try:
+        summary = run_deployment(sc, scenario_path, args.out, speed=args.speed, port=args.port,
+                                 figures=not args.no_figures, quiet=args.quiet, stop=stop, live_port=args.live)
+    except (DeployError, ValueError) as exc:  # one line for the user; the processes' logs have the rest
+        print(f"swarm run: error: {str(exc).splitlines()[0]} (logs in {args.out / 'logs'})", file=sys.stderr)
+        return 1
     print(format_summary(summary))
     print(f"wrote {args.out}/summary.json, swarm.mcap, series.npz, CSVs" + ("" if args.no_figures else ", figures"))
     return 1 if summary["failures"] else 0

@@ -58,13 +58,16 @@ class SimClock(Clock):
     while no sample comes.
     """
 
-    def __init__(self, holdover_s: float | None = None, end: float | None = None) -> None:
+    def __init__(self, holdover_s: float | None = None, end: float | None = None, max_jump_s: float = 1.0,
+                 resync_s: float = 2.0) -> None:
         self._t: float | None = None
         self._arrived = 0.0  # monotonic wall time of the latest sample
         self._cv = threading.Condition()
         self.speed = 1.0
         self.holdover_s = holdover_s
         self.end = end
+        self.max_jump_s, self.resync_s = max_jump_s, resync_s
+        self.rejected = 0  # samples not taken: backwards, or jumping ahead
 
     def _now(self, wall: float) -> float | None:
         if self._t is None or self.holdover_s is None:
@@ -75,13 +78,22 @@ class SimClock(Clock):
         t = self._t + run_on
         return t if self.end is None else max(self._t, min(t, self.end))
 
-    def update(self, t: float, speed: float) -> None:
+    def update(self, t: float, speed: float) -> bool:
+        """Take a sample unless it goes back or jumps ahead of where the last one says the clock is now by more
+        than ``max_jump_s`` (a forged or stale world): a sample that is not taken changes nothing. Only when no
+        sample has been taken for ``resync_s`` wall seconds is the next one adopted whatever it says (the clock the
+        loop first heard was the odd one out, or the world restarted). Returns whether it was taken."""
         with self._cv:
-            if self._t is None or t > self._t:
-                self._t = t
-                self._arrived = time.monotonic()
-                self.speed = speed
-                self._cv.notify_all()
+            wall = time.monotonic()
+            if self._t is not None:
+                expected = self._t + (wall - self._arrived) * self.speed
+                if not self._t < t <= expected + self.max_jump_s:
+                    self.rejected += 1
+                    if wall - self._arrived < self.resync_s or t == self._t:
+                        return False
+            self._t, self._arrived, self.speed = t, wall, speed
+            self._cv.notify_all()
+            return True
 
     def now(self) -> float | None:
         with self._cv:

@@ -64,4 +64,8 @@ def format_summary(summary: dict[str, Any]) -> str:
         f"p99 over ticks {summary['invariant_p99']:.3g}",
         *([f"  robots that never moved: {summary['never_moved']} (see their telemetry's mode and disagreement)"]
           if summary.get("never_moved") else []),
+        *(["  restarted: " + ", ".join(f"{r['process']} (t = {r['t']})" for r in summary["restarts"])]
+          if summary.get("restarts") else []),
+        *([f"  not recorded (recorder restarts): {summary['log_gaps_s']} s"] if summary.get("log_gaps_s") else []),
+        *([f"  log messages left out: {summary['ignored']}"] if summary.get("ignored") else []),
     ])

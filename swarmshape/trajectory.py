@@ -21,6 +21,9 @@ class TrajectoryError(ValueError):
     pass
 
 
+MAX_WAYPOINTS = 512  # a waypoint path's spline tables grow with its points: a mission message must not size them
+
+
 @dataclass
 class Trajectory:
     kind: ClassVar[str] = ""
@@ -141,8 +144,9 @@ class Waypoints(Trajectory):
 
     def __post_init__(self) -> None:
         P = np.asarray(self.points, dtype=float)
-        if P.ndim != 2 or P.shape[1] != 2 or len(P) < 2:
-            raise TrajectoryError("waypoints.points must be a list of at least two [x, y] pairs")
+        if P.ndim != 2 or P.shape[1] != 2 or not 2 <= len(P) <= MAX_WAYPOINTS:
+            raise TrajectoryError(f"waypoints.points must be a list of at least two (at most {MAX_WAYPOINTS}) "
+                                  "[x, y] pairs")
         seg = np.linalg.norm(np.diff(P, axis=0), axis=1)
         if np.any(seg <= 1e-9):
             raise TrajectoryError("waypoints.points has two consecutive equal points")

@@ -33,6 +33,7 @@ class WorldStats:
     steps: int = 0
     late_steps: int = 0
     stale_commands: int = 0
+    step_errors: int = 0  # physics steps whose own work raised (reported, skipped)
 
 
 class World:
@@ -57,6 +58,7 @@ class World:
                                 burst_length=sc.radio.burst_length,
                                 link_loss={(i, j): p for i, j, p in sc.radio.link_loss})
         self.t = -sc.warmup_s
+        self.last_step_error = ""
 
     def _on_cmd(self, rid: int):
         def cb(sample: zenoh.Sample) -> None:
@@ -155,18 +157,22 @@ class World:
                     if stop.is_set():
                         break
                     self.t = t0 + step * dt
-                    changed = self._apply_faults(faults, pub_events, seq)
-                    if changed or self.t - last_radio >= 1.0:
-                        seq[0] += 1
-                        pub_radio.put(protocol.encode("radio", {"t": self.t, "seq": seq[0],
-                                                                **self.radio.to_message()}))
-                        last_radio = self.t
-                    if step % publish_every == 0:  # state and clock at the control rate, physics finer
-                        self._publish_states(pubs, seq)
-                        seq[0] += 1
-                        pub_clock.put(protocol.encode("clock", {"t": self.t, "seq": seq[0], "speed": self.speed}))
-                    self._integrate(dt)
-                    self.stats.steps += 1
+                    try:
+                        changed = self._apply_faults(faults, pub_events, seq)
+                        if changed or self.t - last_radio >= 1.0:
+                            seq[0] += 1
+                            pub_radio.put(protocol.encode("radio", {"t": self.t, "seq": seq[0],
+                                                                    **self.radio.to_message()}))
+                            last_radio = self.t
+                        if step % publish_every == 0:  # state and clock at the control rate, physics finer
+                            self._publish_states(pubs, seq)
+                            seq[0] += 1
+                            pub_clock.put(protocol.encode("clock", {"t": self.t, "seq": seq[0],
+                                                                    "speed": self.speed}))
+                        self._integrate(dt)
+                        self.stats.steps += 1
+                    except Exception as exc:  # noqa: BLE001 - the step's own error: report it, keep the clock going
+                        self._step_failed(exc)
                     wait = wall0 + (step + 1) * dt / self.speed - time.monotonic()
                     if wait > 0:
                         stop.wait(wait)
@@ -178,6 +184,13 @@ class World:
                 for s in subs:
                     s.undeclare()
         return self.stats
+
+    def _step_failed(self, exc: Exception) -> None:
+        self.stats.step_errors += 1
+        why = protocol.printable(f"{type(exc).__name__}: {exc}")[:200]
+        if why != self.last_step_error:
+            print(f"world: t = {self.t:6.2f} s: step failed: {why}; going on", file=sys.stderr, flush=True)
+            self.last_step_error = why
 
     def _present(self, rid: int) -> bool:
         j = self.sc.robot(rid).join_at
@@ -238,5 +251,6 @@ def main(args: argparse.Namespace) -> int:
     world = World(sc, zopts, speed=args.speed, physics_hz=args.physics_hz)
     stats = world.run(stop, wait_agents_s=args.wait_agents)
     print(f"world: done at t = {world.t:.2f} s; {stats.steps} steps, {stats.late_steps} late, "
+          f"{stats.step_errors} failed, "
           f"commands {dict(world.counter.accepted)}, dropped {dict(world.counter.dropped)}", file=sys.stderr)
     return 0
