@@ -43,8 +43,9 @@ from .robot import RobotController
 
 FIFO_DEPTH = 256  # samples a subscription holds between two ticks (oldest dropped beyond): many ticks' worth
 # Samples of one subscription decoded per tick: honest senders send about one per tick. A flood on one key costs
-# that key: beyond the budget, samples are taken off the ring and counted as dropped ("flood") without decoding.
+# that key: the latest ones are decoded, the older rest taken off the ring and counted as dropped ("flood").
 DRAIN_BUDGET = 8
+MISSION_BUDGET = 2  # a mission is checked over its whole span (about a millisecond): fewer per tick
 VEHICLE_STATUS_TIMEOUT_S = 1.5  # a bridge repeats its vehicle status every 0.5 s: older than this, it says nothing
 
 
@@ -183,19 +184,20 @@ class Agent:
         return subs
 
     def _drain(self, subs: list, now: float) -> None:
-        """Up to DRAIN_BUDGET samples of each subscription handled, the rest of its ring counted as a flood."""
-        flood = ProtocolError("flood", f"more than {DRAIN_BUDGET} samples on one key in a tick")
+        """The latest few samples of each subscription handled (its budget), the older rest counted as a flood."""
         for subscriber, kind, handler in subs:
             if handler is None:
                 continue
-            for n in range(FIFO_DEPTH):
-                sample = subscriber.try_recv()
-                if sample is None:
-                    break
-                if n < DRAIN_BUDGET:
-                    self._handle(kind, handler, sample, now)
-                else:
+            samples = []
+            while len(samples) < FIFO_DEPTH and (sample := subscriber.try_recv()) is not None:
+                samples.append(sample)
+            budget = MISSION_BUDGET if kind == "mission" else DRAIN_BUDGET
+            if len(samples) > budget:
+                flood = ProtocolError("flood", f"{len(samples)} samples on one key in a tick")
+                for _ in range(len(samples) - budget):
                     self.counter.drop(kind, flood)
+            for sample in samples[-budget:]:
+                self._handle(kind, handler, sample, now)
 
     def _publish(self, pub: zenoh.Publisher, kind: str, body: dict[str, Any], t: float) -> None:
         self.seq += 1

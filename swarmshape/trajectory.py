@@ -199,12 +199,31 @@ class Waypoints(Trajectory):
 TRAJECTORIES: dict[str, type[Trajectory]] = {c.kind: c for c in (WindingRoad, Hold, Line, Circle, Waypoints)}
 
 
+def _is_number(x: Any) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+
+def _parameter(f: Any, v: Any, where: str) -> Any:
+    """A parameter of the type its field declares: a number, or a fixed-length list of numbers (a mission from the
+    network must not reach numpy as something that broadcasts)."""
+    if f.type == "float":
+        if not _is_number(v):
+            raise TrajectoryError(f"{where} must be a number, got {str(v)[:40]}")
+        return float(v)
+    if f.type == "tuple":
+        n = len(f.default)
+        if not (isinstance(v, (list, tuple)) and len(v) == n and all(_is_number(x) for x in v)):
+            raise TrajectoryError(f"{where} must be a list of {n} numbers")
+        return tuple(float(x) for x in v)
+    return v  # waypoints' points and spreads: checked by Waypoints itself
+
+
 def from_dict(d: dict[str, Any], where: str = "trajectory") -> Trajectory:
     """Build a trajectory from a table ``{kind = ..., start = ..., <parameters>}``."""
     if not isinstance(d, dict):
         raise TrajectoryError(f"{where} must be a table")
     kind = d.get("kind", "winding_road")
-    cls = TRAJECTORIES.get(kind)
+    cls = TRAJECTORIES.get(kind) if isinstance(kind, str) else None
     if cls is None:
         raise TrajectoryError(f"{where}.kind = {kind!r}: expected one of {sorted(TRAJECTORIES)}")
     fields = {f for f in cls.__dataclass_fields__}
@@ -213,14 +232,13 @@ def from_dict(d: dict[str, Any], where: str = "trajectory") -> Trajectory:
     if unknown:
         raise TrajectoryError(f"{where}: unknown key(s) {unknown} for kind {kind!r}; known: {sorted(fields)}")
     for k, v in params.items():
-        if isinstance(v, list) and k in ("shape", "origin", "center"):
-            params[k] = tuple(float(x) for x in v)
+        params[k] = _parameter(cls.__dataclass_fields__[k], v, f"{where}.{k}")
     try:
         traj = cls(**params)
         zeta, rate = traj.evaluate(np.array([traj.start, traj.start + 1.0]))
     except TrajectoryError:
         raise
-    except (TypeError, ValueError) as exc:
+    except (TypeError, ValueError, ArithmeticError) as exc:
         raise TrajectoryError(f"{where}: {exc}") from None
     if not (np.all(np.isfinite(zeta)) and np.all(np.isfinite(rate))):
         raise TrajectoryError(f"{where}: parameters give a non-finite trajectory")

@@ -1,0 +1,252 @@
+"""Every decoder and every plausibility check on arbitrary well-formed messages (hypothesis), and the pure parts
+of the receivers that judge them: the clock, the mission plan, the recorder's inbox, the summary's reader.
+
+The properties: nothing raises but the protocol's own error, and nothing accepted lies outside the stated bounds.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from swarmshape import plausible, protocol
+from swarmshape.agent.robot import MissionPlan
+from swarmshape.clock import SimClock
+from swarmshape.protocol import MAP_DEPTH, MAP_ITEMS, MAX_PAYLOAD_BYTES, SCHEMAS, ProtocolError, decode
+from swarmshape.scenario import load
+from swarmshape.trajectory import TRAJECTORIES, TrajectoryError, from_dict
+
+SETTINGS = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+
+numbers = st.one_of(st.integers(-2**70, 2**70), st.floats(allow_nan=True, allow_infinity=True))
+ids = st.integers(-5, 2**64)
+texts = st.one_of(st.text(max_size=8), st.sampled_from(["x" * 256, "y" * 257, "\x1b[2J"]))
+leaves = st.one_of(st.none(), st.booleans(), numbers, texts, st.binary(max_size=20))
+free_form = st.recursive(leaves, lambda c: st.one_of(st.lists(c, max_size=6), st.dictionaries(
+    st.one_of(st.text(max_size=5), st.integers(-3, 3)), c, max_size=6)), max_leaves=40)
+
+
+def field_value(spec):
+    """Values of a schema field's type, in and out of its bounds (sizes, finiteness, signs)."""
+    if isinstance(spec, str) and spec.endswith("?"):
+        return st.one_of(st.none(), field_value(spec[:-1]))
+    if isinstance(spec, tuple):  # mostly the right length, finite: the checks past the length are reached
+        finite = st.floats(-1e300, 1e300)
+        return st.one_of(st.lists(finite, min_size=spec[1], max_size=spec[1]),
+                         st.lists(numbers, min_size=spec[1] - 1, max_size=spec[1] + 1))
+    return {
+        "float": numbers, "int": st.integers(-2**65, 2**65), "bool": st.booleans(),
+        "str": texts, "map": st.dictionaries(st.text(max_size=8), free_form, max_size=8),
+        "ids": st.lists(ids, max_size=8),
+        "ticks": st.dictionaries(ids, st.integers(-2**64, 2**64), max_size=8),
+        "edges": st.dictionaries(ids, st.lists(numbers, min_size=5, max_size=7), max_size=4),
+        "pairs": st.lists(st.lists(ids, min_size=1, max_size=3), max_size=4),
+        "pairloss": st.lists(st.tuples(ids, ids, numbers), max_size=4),
+    }[spec]
+
+
+@st.composite
+def message(draw, kind):
+    """A message of ``kind`` as a peer may pack it: every field of its type (some out of bounds), some missing,
+    some extra."""
+    out = {"v": draw(st.sampled_from([protocol.SCHEMA_VERSION] * 9 + [protocol.SCHEMA_VERSION + 1]))}
+    for name, spec in SCHEMAS[kind].items():
+        if name != "v" and draw(st.integers(0, 40)):
+            out[name] = draw(field_value(spec))
+    if draw(st.booleans()):
+        out[draw(st.text(max_size=6))] = draw(leaves)
+    return out
+
+
+def check_accepted(kind: str, m: dict) -> None:
+    """What decode hands on is within the schema's bounds."""
+    for name, spec in SCHEMAS[kind].items():
+        v = m.get(name)
+        base = spec[:-1] if isinstance(spec, str) and spec.endswith("?") else spec
+        if v is None:
+            assert base is not spec, f"{kind}.{name} is required"
+            continue
+        if base == "float":
+            assert isinstance(v, float) and math.isfinite(v)
+        elif isinstance(base, tuple):
+            assert len(v) == base[1] and all(isinstance(x, float) and math.isfinite(x) for x in v)
+        elif base == "str":
+            assert isinstance(v, str) and len(v) <= 256
+        elif base == "map":
+            assert protocol._bounded_map(v)
+        elif base in ("ids",):
+            assert all(isinstance(i, int) and i >= 0 for i in v)
+    assert m["v"] == protocol.SCHEMA_VERSION and m["seq"] >= 0
+
+
+@pytest.mark.parametrize("kind", sorted(SCHEMAS))
+def test_every_decoder_raises_only_protocol_errors_and_accepts_only_bounded_values(kind):
+    @SETTINGS
+    @given(m=message(kind), sender=st.one_of(st.none(), st.integers(0, 9)))
+    def prop(m, sender):
+        try:
+            payload = msgpack.packb(m, use_bin_type=True)
+        except (OverflowError, ValueError):  # msgpack itself cannot carry this (an int beyond 64 bits)
+            return
+        try:
+            out = decode(kind, payload, sender=sender)
+        except ProtocolError:
+            return
+        check_accepted(kind, out)
+        if sender is not None and "id" in out:
+            assert out["id"] == sender
+
+    prop()
+
+
+@SETTINGS
+@given(payload=st.binary(max_size=2000))
+def test_every_decoder_refuses_arbitrary_bytes_with_its_own_error(payload):
+    for kind in SCHEMAS:
+        with contextlib.suppress(ProtocolError):
+            check_accepted(kind, decode(kind, payload))
+
+
+def test_a_payload_beyond_the_size_limit_is_refused_before_unpacking():
+    with pytest.raises(ProtocolError) as exc:
+        decode("event", b"\x90" * (MAX_PAYLOAD_BYTES + 1))
+    assert exc.value.reason == "oversized"
+
+
+# ----------------------------------------------------------------------------- plausibility
+@SETTINGS
+@given(t=numbers, now=st.floats(-1e6, 1e6))
+def test_check_time_accepts_only_times_within_the_window(t, now):
+    try:
+        got = plausible.check_time(t, now, "state")
+    except ProtocolError as exc:
+        assert exc.reason == "implausible_time"
+        return
+    assert abs(got - now) <= plausible.TIME_WINDOW_S
+
+
+@SETTINGS
+@given(k=st.integers(-2**70, 2**70), k_now=st.integers(-10**6, 10**9), ahead=st.integers(0, 100),
+       behind=st.integers(0, 100))
+def test_check_tick_accepts_only_ticks_within_the_window(k, k_now, ahead, behind):
+    try:
+        got = plausible.check_tick(k, k_now, ahead, behind, "telemetry")
+    except ProtocolError as exc:
+        assert exc.reason == "implausible_tick"
+        return
+    assert k_now - behind <= got <= k_now + ahead
+
+
+@SETTINGS
+@given(m=message("clock"))
+def test_clock_samples_are_decoded_and_judged_or_refused(m):
+    try:
+        payload = msgpack.packb(m)
+    except (OverflowError, ValueError):  # msgpack itself cannot carry this (an int beyond 64 bits)
+        return
+    try:
+        out = plausible.check_clock(decode("clock", payload))
+    except ProtocolError:
+        return
+    assert 0 < out["speed"] <= plausible.MAX_CLOCK_SPEED
+
+
+SC = load(None)
+LIMITS = plausible.Limits.for_scenario(SC)
+param = st.one_of(numbers, st.lists(numbers, min_size=2, max_size=5),
+                  st.lists(st.lists(st.floats(-1e7, 1e7), min_size=2, max_size=2), min_size=2, max_size=8))
+
+
+@st.composite
+def trajectory_table(draw):
+    kind = draw(st.sampled_from(sorted(TRAJECTORIES)))
+    fields = [f for f in TRAJECTORIES[kind].__dataclass_fields__]
+    return {"kind": kind, **{f: draw(param) for f in draw(st.lists(st.sampled_from(fields), max_size=4))}}
+
+
+@settings(max_examples=200, deadline=None)
+@given(d=trajectory_table(), now=st.floats(-10.0, 100.0), probe=st.lists(st.floats(0.0, 1.0), min_size=5,
+                                                                       max_size=5))
+def test_an_accepted_mission_stays_within_the_limits_over_its_span(d, now, probe):
+    """Arbitrary parameters (huge, tiny, non-finite): only TrajectoryError or ProtocolError, and what is accepted
+    starts within the horizon and stays within the limits wherever it is looked at in its span."""
+    try:
+        traj = plausible.check_trajectory(from_dict(d, where="mission"), now, LIMITS)
+    except (TrajectoryError, ProtocolError):
+        return
+    assert traj.start <= now + plausible.MISSION_HORIZON_S
+    t0 = max(traj.start, now)
+    t = t0 + np.array(probe) * (max(LIMITS.end_s, t0 + 1.0) - t0)
+    zeta, rate = traj.evaluate(t)
+    assert np.isfinite(zeta).all() and np.isfinite(rate).all()
+    assert np.abs(zeta[:, :2]).max() <= plausible.MAX_POSITION_M
+    assert np.hypot(rate[:, 0], rate[:, 1]).max() <= LIMITS.max_speed * (1 + 1e-9)
+
+
+@pytest.mark.parametrize("table, why", [
+    ({"kind": "line", "speed": 1e308}, "not finite"),
+    ({"kind": "line", "speed": 30.0}, "faster"),
+    ({"kind": "circle", "speed": 1e308}, "not finite"),
+    ({"kind": "line", "start": 1e9}, "more than"),
+    ({"kind": "hold", "shape": [1e9, 0, 0, 1, 1]}, "centre leaves"),
+    ({"kind": "hold", "shape": [0, 0, 0, 1, 1e9]}, "spread leaves"),
+    ({"kind": "line", "origin": [999_990.0, 0.0], "speed": 1.0}, "centre leaves"),  # leaves later in its span
+])
+def test_hostile_missions_of_the_issue_are_refused_by_reason(table, why):
+    with pytest.raises(ProtocolError, match=why) as exc:
+        plausible.check_trajectory(from_dict(table), 0.0, LIMITS)
+    assert exc.value.reason == "implausible_mission"
+
+
+def test_the_scenarios_own_trajectories_and_the_shipped_examples_are_plausible():
+    plausible.check_trajectory(SC.trajectory, 0.0, LIMITS)
+    plausible.check_trajectory(from_dict({"kind": "waypoints", "points": [[0, 0], [20, 0], [40, 20]]}), 0.0, LIMITS)
+
+
+# ----------------------------------------------------------------------------- receivers' state
+@SETTINGS
+@given(samples=st.lists(st.floats(-1e3, 1e12), min_size=1, max_size=50))
+def test_the_clock_never_takes_a_jump_ahead_of_what_its_last_sample_says(samples):
+    """Whatever a stream of samples says, the clock moves only forward, and by at most max_jump_s more than the
+    wall time since its last sample (times its speed; well below a second here), unless nothing was taken for
+    resync_s (never, here)."""
+    clock = SimClock(max_jump_s=1.0, resync_s=1e9)
+    clock.update(0.0, 1.0)
+    last = 0.0
+    for t in samples:
+        if clock.update(t, 1.0):
+            assert last < clock.now() <= last + 1.0 + 1.0
+            last = clock.now()
+        assert clock.now() == last
+
+
+def test_a_world_that_restarts_behind_the_clock_is_followed_after_resync():
+    clock = SimClock(max_jump_s=1.0, resync_s=0.0)
+    assert clock.update(1000.0, 1.0)
+    assert clock.update(5.0, 1.0)  # nothing taken for resync_s (0 here): the next sample is adopted
+    assert clock.now() == 5.0
+
+
+def test_pending_missions_are_bounded_and_a_later_plan_replaces_what_it_covers():
+    plan = MissionPlan(SC.trajectory)
+    for i in range(plausible.MAX_PENDING_MISSIONS):
+        plan.add(from_dict({"kind": "line", "start": 10.0 + i}))
+    with pytest.raises(ProtocolError) as exc:
+        plan.add(from_dict({"kind": "line", "start": 100.0}))
+    assert exc.value.reason == "too_many_missions"
+    plan.add(from_dict({"kind": "hold", "start": 5.0}))  # replaces every plan from t = 5 s on
+    assert len(plan.pending) == 1 and plan.at(20.0).kind == "hold"
+
+
+def test_bounded_maps_are_judged_without_recursion():
+    deep: dict = {"leaf": 1}
+    for _ in range(100_000):
+        deep = {"d": deep}
+    assert not protocol._bounded_map(deep)
+    assert protocol._bounded_map({"a": [1] * (MAP_ITEMS - 1)}) and MAP_DEPTH >= 2
