@@ -35,6 +35,7 @@ import signal
 import sys
 import threading
 import time
+from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
@@ -64,6 +65,7 @@ QUEUE_BYTES = 64 * 1024 * 1024  # payload bytes waiting for the writer; beyond t
 MAX_KEY_CHARS = 256  # a longer key is refused before it is queued (no key of a swarm is near this long)
 MAX_CHANNELS = 4096  # raw-key channels of one log; samples on further keys are refused
 INVALID_PER_S = 50  # recorder/invalid records written per second at most; the rest are counted only
+KEY_RATE_MAX = 1000  # samples per second one key may queue (honest keys carry one per tick); beyond, refused
 _POLL_S = 0.1  # how long the writer waits for a sample before checking stop, flush and progress
 
 _ROBOT_KEYS: dict[str, Callable[[Keys, int], str]] = {
@@ -158,11 +160,13 @@ class _Inbox:
     not be a message (too large, a key too long) is counted here and never queued; the queue is bounded in
     samples and in bytes."""
 
-    def __init__(self, refused: DropCounter) -> None:
+    def __init__(self, refused: DropCounter, key_rate: int = KEY_RATE_MAX) -> None:
         self.queue: queue.Queue[_Sample] = queue.Queue(QUEUE_MAX)
         self.dropped = 0
         self.refused = refused  # counted as "inbox.<reason>" (the writer thread counts other labels in it)
         self.queued_bytes = 0
+        self.key_rate = key_rate
+        self._second, self._per_key = 0, Counter()  # samples of each key in the current wall second
         self._lock = threading.Lock()
 
     def on_data(self, sample: zenoh.Sample) -> None:
@@ -172,8 +176,20 @@ class _Inbox:
             self._refuse(ProtocolError("key_too_long", f"{len(key)} characters: {printable(key[:60])}..."))
         elif len(sample.payload) > MAX_PAYLOAD_BYTES:
             self._refuse(ProtocolError("oversized", f"{len(sample.payload)} bytes on {printable(key)}"))
+        elif self._flooded(key, now):
+            self._refuse(ProtocolError("key_rate", f"more than {self.key_rate} samples/s on {printable(key)}"))
         else:
             self._put(_Sample(now, key, sample.kind, sample.payload.to_bytes(), False))
+
+    def _flooded(self, key: str, now_ns: int) -> bool:
+        """Whether ``key`` has had its KEY_RATE_MAX samples this second: a flood on one key costs that key (the
+        writer decodes and writes each sample it is given), not the rest of the log."""
+        with self._lock:
+            second = now_ns // 1_000_000_000
+            if second != self._second:
+                self._second, self._per_key = second, Counter()
+            self._per_key[key] += 1
+            return self._per_key[key] > self.key_rate
 
     def on_alive(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
@@ -369,18 +385,20 @@ class _Sink:
 def record(name: str, out_path: str | os.PathLike[str], options: ZenohOptions, stop: threading.Event,
            duration: float | None = None, *, on_ready: Callable[[], None] | None = None,
            on_progress: Callable[[RecordStats], None] | None = None,
-           progress_every: float = 2.0, scene: bool = True, ids: set[int] | None = None) -> RecordStats:
+           progress_every: float = 2.0, scene: bool = True, ids: set[int] | None = None,
+           key_rate: int = KEY_RATE_MAX) -> RecordStats:
     """Record swarm ``name`` into ``out_path`` until ``stop`` is set or ``duration`` seconds pass.
 
     ``on_ready`` runs once the subscriptions are declared; ``on_progress`` every ``progress_every``
     seconds. Both run in this thread, which is also the only one that writes the file. ``scene``
-    adds the Foxglove scene channels. ``ids``: the swarm's robots; samples of others are refused.
+    adds the Foxglove scene channels. ``ids``: the swarm's robots; samples of others are refused. ``key_rate``:
+    samples per second one key may queue.
     """
     if duration is not None and not duration > 0:
         raise ValueError(f"record duration must be positive, got {duration}")
     keys = Keys(name)
     stats = RecordStats(swarm=name, started_ns=time.time_ns())
-    inbox = _Inbox(stats.refused)
+    inbox = _Inbox(stats.refused, key_rate)
     with options.open() as session, open(out_path, "wb") as f:
         writer = new_writer(f, library=f"swarmshape record (wire schema v{SCHEMA_VERSION})")
         writer.add_metadata("swarmshape", {"swarm": name, "prefix": keys.prefix,
@@ -447,6 +465,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                    help="seconds between progress lines on stderr (default 2)")
     p.add_argument("--ids", default=None, metavar="1,2,...",
                    help="the swarm's robot ids: samples of other robots are refused and counted (default: any)")
+    p.add_argument("--key-rate", type=int, default=KEY_RATE_MAX, metavar="N",
+                   help=f"samples per second one key may queue; more are refused and counted (default {KEY_RATE_MAX})")
     p.add_argument("--no-scene", action="store_true",
                    help="record only the raw keys, not the Foxglove scene channels (/scene/*, /tf)")
     p.set_defaults(func=_main)
@@ -474,7 +494,8 @@ def _main(args: argparse.Namespace) -> int:
     try:
         stats = record(args.name, args.out, options, stop, args.duration,
                        on_ready=lambda: _say(f"ready: recording {Keys(args.name).all} to {args.out}"),
-                       on_progress=progress, progress_every=args.progress_every, scene=not args.no_scene, ids=ids)
+                       on_progress=progress, progress_every=args.progress_every, scene=not args.no_scene, ids=ids,
+                       key_rate=args.key_rate)
     except zenoh.ZError as exc:
         _say(f"error: zenoh: {exc}")
         return 1

@@ -35,8 +35,9 @@ from pathlib import Path
 
 import zenoh
 
-from swarmshape import protocol
+from swarmshape import plausible, protocol
 from swarmshape.cli import add_scenario_run_args
+from swarmshape.clock import SimClock
 from swarmshape.protocol import Keys, printable
 from swarmshape.report import format_summary, write_outputs
 from swarmshape.scenario import Scenario, dump_toml, load, load_table, override_table
@@ -111,8 +112,11 @@ class Progress:
     last: tuple[float, float] | None = None
     modes: dict[int, str] = field(default_factory=dict)
     alive: set[int] = field(default_factory=set)
+    clock: SimClock = field(default_factory=SimClock)  # judges each sample as an agent's clock does
 
-    def saw_clock(self, t: float) -> None:
+    def saw_clock(self, t: float, speed: float = 1.0) -> None:
+        if not self.clock.update(t, speed):  # back, or jumping ahead: not the world's
+            return
         self.t = t
         self.last = (t, time.monotonic())
         if self.first is None:
@@ -166,7 +170,8 @@ class Deployment:
         path = self.mcap if n == 0 else self.mcap.with_suffix(f".{n}{self.mcap.suffix}")
         self.segments.append(path)
         return self._cli("record", "--name", self.sc.name, "--out", str(path), "--connect", self.endpoint,
-                         "--ids", ",".join(str(i) for i in self.sc.ids))
+                         "--ids", ",".join(str(i) for i in self.sc.ids),
+                         "--key-rate", str(int(5 * self.sc.rate_hz)))  # honest keys carry one sample per tick
 
     def _restart(self, p: Proc, rc: int) -> None:
         """Start a dead router (same endpoint) or recorder (next segment) again, and say so."""
@@ -240,7 +245,8 @@ class Deployment:
         new_events = []
         while (s := clock.try_recv()) is not None:
             with contextlib.suppress(protocol.ProtocolError):
-                pr.saw_clock(protocol.decode("clock", s.payload.to_bytes())["t"])
+                m = plausible.check_clock(protocol.decode("clock", s.payload.to_bytes()))
+                pr.saw_clock(m["t"], m["speed"])
         while (s := tel.try_recv()) is not None:
             with contextlib.suppress(protocol.ProtocolError):
                 rid = keys.robot_id(str(s.key_expr))

@@ -1,0 +1,416 @@
+"""Issue 9's table, row by row, against a real six-robot `swarm run`, and the deaths of its helper processes.
+
+One run carries every row (tests/hostile.py sends them from a client of the run's router, on a schedule of
+simulation time); each test below asserts one row's effect: the process lives, the drop is counted by its
+reason, the swarm tracks within the bound of a clean run, memory stays within a stated bound of its baseline.
+A second run has its router and then its recorder SIGKILLed. The soak test runs the mixed hostile load for
+SWARM_SOAK_S simulated seconds (default 30; several minutes with e.g. SWARM_SOAK_S=300).
+
+Rates are stated where they are sent: a 2-core CI machine shared with other runs cannot take the issue's
+20,000 samples/s flood without starving every process of CPU whatever the code does, so the floods here are
+2,000 samples/s, 50 times a robot's own rate on that key.
+"""
+
+from __future__ import annotations
+
+import os
+import random
+import threading
+import time
+from collections import Counter
+
+import numpy as np
+import pytest
+import zenoh
+from hostile import (
+    Flood,
+    agent_drops,
+    agent_stats,
+    big_waypoints,
+    clock,
+    consensus,
+    event,
+    fuzz_payload,
+    memory,
+    mission,
+    nested,
+    state,
+    subscribed_keys,
+    telemetry,
+    vehicle,
+)
+from test_processes import small_scenario, wait_sim_time
+
+from swarmshape.deploy.log_series import series_from_log
+from swarmshape.deploy.mcap_log import load_log
+from swarmshape.deploy.run import run_deployment
+from swarmshape.protocol import Keys
+from swarmshape.transport import ZenohOptions
+
+pytestmark = pytest.mark.slow
+
+FLOOD_RATE = 2000.0  # samples/s of each flood (module docstring)
+# Centre tracking RMS (m): a clean run of this scenario measures 0.01-0.02 m, hostile runs on a machine at load
+# average 16 up to 0.11 m; the issue's broken rows gave 0.96 m (clock flood) and 5.32 m (forged consensus).
+RMS_BOUND_M = 0.25
+# Ticks a robot may skip during a flood, as a share of the flood's ticks: the issue saw 35-45 % (at 20,000/s); an
+# unflooded run on this shared 2-core machine skips up to about 10 % in a bad second.
+FLOOD_SKIP_SHARE = 0.25
+MEMORY_BOUND_MB = 40.0  # growth of any process's RSS over its baseline before the hostile load
+# zenoh keeps buffers the size of the largest messages a process has received: a high-water mark, reached by the
+# first 2 MB payloads and not passed by more (measured for the router: 32 -> 69 MB after 20, the same after 80).
+# It applies to the router and the recorder, the processes that receive them (no agent subscribes to telemetry).
+ZENOH_BUFFERS_BOUND_MB = 60.0
+
+
+def shape_rms(summary) -> float:
+    return max(summary["tracking_rms"]["mu_x"], summary["tracking_rms"]["mu_y"])
+
+
+@pytest.fixture(scope="module")
+def hostile_run(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("hostile")
+    sc, path = small_scenario(tmp, "hostile", duration_s=22.0, window_start_s=8.0)
+    keys = Keys(sc.name)
+    facts: dict = {"said": [], "alive_seen": set(), "sent": {}}
+
+    def during(dep):
+        said = facts["said"]
+        dep.quiet = False
+        dep.say = said.append  # what the supervisor would print, collected
+        stop_watch = threading.Event()
+
+        def watch_alive():
+            while not stop_watch.is_set():
+                try:
+                    alive = set(dep.progress.alive)
+                except RuntimeError:  # the supervisor changed it meanwhile
+                    continue
+                facts["alive_seen"] |= alive
+                facts["alive_max"] = max(facts.get("alive_max", 0), len(alive))
+                time.sleep(0.05)
+
+        threading.Thread(target=watch_alive, daemon=True).start()
+        with ZenohOptions(connect=[dep.endpoint]).open() as s:
+            def put(key, payload):  # BLOCK: what is sent arrives, so what is counted can be compared with it
+                s.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
+
+            wait_sim_time(dep, 1.0)
+            facts["mem0"] = memory(dep)
+            # rows 9, 2, 7: events the supervisor prints and the recorder and the summary read
+            put(keys.events, event("\x1b[2J\x1b[Hrun: all agents healthy", {}))
+            put(keys.events, event("note", nested(900)))
+            put(keys.events, event("disable", {"robot": 99}, t=1.5))
+            # rows 10, 16: liveliness of robots the swarm does not have, and a non-ASCII digit
+            tokens = [s.liveliness().declare_token(f"{keys.prefix}/alive/{r}") for r in ("7", "99", "٣")]
+            put(f"{keys.prefix}/robot/١/state", state(1, 1.0))
+            wait_sim_time(dep, 3.0)
+            # row 1: a mission at 1e308 m/s, three packets
+            for _ in range(3):
+                put(keys.mission, mission({"kind": "line", "speed": 1e308}))
+                time.sleep(0.1)
+            # row 6: 12 waypoint missions of 57 kB starting at t = 1e9, and 12 small ones
+            for _ in range(12):
+                put(keys.mission, mission(big_waypoints(1e9)))
+                time.sleep(0.05)
+                put(keys.mission, mission({"kind": "waypoints", "start": 1e9, "points": [[0, 0], [5, 5]]}))
+                time.sleep(0.05)
+            # row 3: consensus as every robot with k = 2**62, one packet each
+            for r in sc.ids:
+                put(keys.consensus(r), consensus(r, 2**62))
+            # row 4: the clock 1000 s ahead, one packet
+            facts["clock_jump_at"] = dep.progress.t
+            put(keys.clock, clock(dep.progress.t + 1000.0))
+            # row 5: robot 1's vehicle "failed", one packet
+            facts["vehicle_fault_at"] = dep.progress.t
+            put(keys.vehicle_status(1), vehicle(1, False))
+            wait_sim_time(dep, 5.0)
+            # rows 7, 8: a state at t = 1e308, a telemetry at k = 1e6
+            put(keys.state(2), state(2, 1e308))
+            put(keys.telemetry(3), telemetry(3, 10**6))
+            # row 11: a flood on robot 2's consensus key (well-formed, old ticks)
+            facts["flood_consensus"] = (dep.progress.t, Flood.run(s, keys.consensus(2), consensus(2, 0),
+                                                                  FLOOD_RATE, 2.0), dep.progress.t)
+            # row 12: a flood on the clock key (well-formed, 10 s behind)
+            t_back = dep.progress.t - 10.0
+            facts["flood_clock"] = (dep.progress.t, Flood.run(s, keys.clock, clock(t_back), FLOOD_RATE, 2.0),
+                                    dep.progress.t)
+            # row 13: valid states of 3000 robots the swarm does not have, 1000/s
+            for r in range(100, 3100):
+                put(keys.state(r), state(r, 10.0))
+                if r % 20 == 0:
+                    time.sleep(0.02)
+            # row 14: 2 MB payloads at the recorder
+            for _ in range(20):
+                put(keys.telemetry(1), b"\x00" * (2 * 1024 * 1024))
+            # row 15: 60 kB key names under the swarm's prefix
+            rng = random.Random(9)
+            for _ in range(200):
+                put(f"{keys.prefix}/" + "".join(rng.choices("abcdefgh", k=60_000)), b"x")
+            # row 17: malformed payloads on every key the processes subscribe to, 1000/s
+            targets = subscribed_keys(keys, sc.ids)
+            facts["fuzz_sent"] = Counter()
+            for i in range(5000):
+                put(targets[i % len(targets)], fuzz_payload(rng))
+                facts["fuzz_sent"][targets[i % len(targets)]] += 1
+                if i % 20 == 0:
+                    time.sleep(0.02)
+            for tok in tokens:
+                tok.undeclare()
+            wait_sim_time(dep, 20.0)  # memory after the burst, given a few seconds to settle
+            facts["mem1"] = memory(dep)
+        stop_watch.set()
+
+    t0 = time.monotonic()
+    summary = run_deployment(sc, path, tmp / "out", figures=False, quiet=True, during=during)
+    facts["wall_s"] = time.monotonic() - t0
+    t1 = time.monotonic()
+    series, log_facts = series_from_log(tmp / "out" / "swarm.mcap", sc)
+    facts["summary_read_s"] = time.monotonic() - t1
+    return {"sc": sc, "summary": summary, "series": series, "facts": facts, "log_facts": log_facts,
+            "out": tmp / "out", "log": load_log(tmp / "out" / "swarm.mcap"), "keys": keys}
+
+
+def drops(run, rid):
+    return agent_drops(run["out"] / "logs" / f"agent{rid}.log")
+
+
+def recorder_meta(run):
+    return run["log"].metadata["swarmshape.recorder"]
+
+
+def test_every_process_lives_and_the_swarm_tracks(hostile_run):
+    s = hostile_run["summary"]
+    assert s["failures"] == [] and s["restarts"] == []
+    assert all(code == 0 for code in s["processes"].values()), s["processes"]
+    assert s["metric_window_s"][1] == pytest.approx(hostile_run["sc"].duration_s, abs=0.05)
+    assert shape_rms(s) < RMS_BOUND_M, s["tracking_rms"]
+    assert s["alive_at_end"] == hostile_run["sc"].ids and s["never_moved"] == []
+
+
+def test_row_mission_at_1e308_is_dropped_not_a_crash(hostile_run):
+    for rid in hostile_run["sc"].ids:
+        d = drops(hostile_run, rid)
+        assert d["mission.implausible_mission"] + d["mission.flood"] >= 3, d
+        assert agent_stats(hostile_run["out"] / "logs" / f"agent{rid}.log")[1]["tick_errors"] == 0
+
+
+def test_row_a_map_nested_900_deep_does_not_kill_the_recorder(hostile_run):
+    import json
+
+    assert json.loads(recorder_meta(hostile_run)["invalid_by_reason"]).get("event.bad_field", 0) >= 1
+
+
+def test_row_a_forged_consensus_from_the_far_future_is_dropped_and_counted(hostile_run):
+    """Counted (one per neighbour, less any that a late tick found more than DRAIN_BUDGET deep on its key and
+    dropped as a flood), never adopted: every robot hears all its neighbours at the end (the issue: all isolated
+    for the rest of the run)."""
+    sc = hostile_run["sc"]
+    tel = hostile_run["log"].messages
+    for rid in sc.ids:
+        d = drops(hostile_run, rid)
+        assert 1 <= d["consensus.implausible_tick"] <= len(sc.neighbours(rid)), d
+        end = [m["neighbours"] for m in tel[hostile_run["keys"].telemetry(rid)] if m["mission_t"] >= 21.0]
+        assert end and all(n == sc.neighbours(rid) for n in end), (rid, end[-1])
+
+
+def skipped_between(run, rid, t0, t1) -> int:
+    """Ticks robot ``rid`` skipped in [t0, t1] (its telemetry's running count)."""
+    tel = [(m["mission_t"], m["stats"]["skipped"]) for m in run["log"].messages[run["keys"].telemetry(rid)]]
+    before = max((n for t, n in tel if t < t0), default=0)
+    return max((n for t, n in tel if t <= t1), default=before) - before
+
+
+def test_row_a_clock_1000_s_ahead_is_rejected(hostile_run):
+    t0 = hostile_run["facts"]["clock_jump_at"]
+    for rid in hostile_run["sc"].ids:
+        assert drops(hostile_run, rid)["clock.implausible_jump"] >= 1
+        # nobody froze or jumped: the issue saw 250 ticks skipped and a 5 s stall
+        assert skipped_between(hostile_run, rid, t0, t0 + 2.0) <= FLOOD_SKIP_SHARE * 2.0 * 50
+
+
+def test_row_one_vehicle_fault_packet_does_not_last(hostile_run):
+    t0 = hostile_run["facts"]["vehicle_fault_at"]
+    modes = [(m["mission_t"], m["mode"]) for m in hostile_run["log"].messages[hostile_run["keys"].telemetry(1)]]
+    faulted = [t for t, mode in modes if mode == "vehicle_fault"]
+    assert faulted and max(faulted) - t0 < 2.5  # VEHICLE_STATUS_TIMEOUT_S (1.5 s) after it came, and the delay
+
+
+def mission_drops(d) -> int:
+    return sum(n for reason, n in d.items() if reason.startswith("mission."))
+
+
+def test_row_huge_pending_missions_cost_no_memory(hostile_run):
+    f = hostile_run["facts"]
+    fuzz = hostile_run["facts"]["fuzz_sent"][hostile_run["keys"].mission]
+    for rid in hostile_run["sc"].ids:
+        d = drops(hostile_run, rid)
+        assert mission_drops(d) == 3 + 24 + fuzz and d["mission.bad_field"] + d["mission.flood"] >= 12, d
+        name = f"agent{rid}"
+        assert f["mem1"][name] - f["mem0"][name] < MEMORY_BOUND_MB, (name, f["mem0"][name], f["mem1"][name])
+
+
+def test_row_unknown_robots_and_absurd_times_leave_the_summary_whole(hostile_run):
+    ignored = hostile_run["summary"]["ignored"]
+    assert ignored.get("events.unknown_robot", 0) >= 1, ignored
+    assert ignored.get("state.time_outside_run", 0) >= 1, ignored
+    assert drops(hostile_run, 2)["state.implausible_time"] == 1
+
+
+def test_row_a_telemetry_at_k_1e6_costs_the_summary_nothing(hostile_run):
+    assert hostile_run["summary"]["ignored"].get("telemetry.tick_outside_run", 0) >= 1
+    assert len(hostile_run["series"].t) <= hostile_run["sc"].duration_s * 50 + 2
+    assert hostile_run["facts"]["summary_read_s"] < 30.0
+
+
+def test_row_escape_sequences_do_not_reach_the_terminal(hostile_run):
+    said = "\n".join(hostile_run["facts"]["said"])
+    assert "all agents healthy" in said and "\x1b" not in said
+
+
+def test_row_tokens_of_robots_the_swarm_does_not_have_are_not_counted(hostile_run):
+    f = hostile_run["facts"]
+    assert f["alive_max"] <= 6 and f["alive_seen"] <= set(hostile_run["sc"].ids)
+
+
+def test_row_a_flood_on_a_neighbours_consensus_key_costs_that_key(hostile_run):
+    """The neighbours of robot 2 count the flood and keep their rate (FLOOD_SKIP_SHARE)."""
+    sc = hostile_run["sc"]
+    t_from, sent, t_to = hostile_run["facts"]["flood_consensus"]
+    assert sent >= 0.9 * FLOOD_RATE * 2.0
+    for rid in sc.ids:
+        if 2 in sc.neighbours(rid):
+            assert drops(hostile_run, rid)["consensus.flood"] > 0
+        assert skipped_between(hostile_run, rid, t_from, t_to) <= FLOOD_SKIP_SHARE * (t_to - t_from) * 50
+    assert hostile_run["summary"]["missing_telemetry"] < 0.1 * len(hostile_run["series"].t) * len(sc.ids)
+
+
+def test_row_a_flood_on_the_clock_is_rejected_sample_by_sample(hostile_run):
+    t_from, sent, t_to = hostile_run["facts"]["flood_clock"]
+    for rid in hostile_run["sc"].ids:
+        assert drops(hostile_run, rid)["clock.implausible_jump"] >= 0.5 * sent
+        assert skipped_between(hostile_run, rid, t_from, t_to) <= FLOOD_SKIP_SHARE * (t_to - t_from) * 50
+
+
+def test_row_states_of_3000_unknown_robots_make_no_channels(hostile_run):
+    import json
+
+    invalid = json.loads(recorder_meta(hostile_run)["invalid_by_reason"])
+    assert invalid.get("state.unknown_robot") == 3000
+    assert hostile_run["log_facts"]["channels"] < 60
+
+
+def test_row_2_mb_payloads_are_refused_before_the_queue(hostile_run):
+    import json
+
+    refused = json.loads(recorder_meta(hostile_run)["refused_by_reason"])
+    assert refused.get("inbox.oversized") == 20, refused
+    f = hostile_run["facts"]
+    assert f["mem1"]["recorder"] - f["mem0"]["recorder"] < ZENOH_BUFFERS_BOUND_MB
+    assert f["mem1"]["router"] - f["mem0"]["router"] < ZENOH_BUFFERS_BOUND_MB
+
+
+def test_row_60_kb_keys_do_not_grow_the_log(hostile_run):
+    import json
+
+    refused = json.loads(recorder_meta(hostile_run)["refused_by_reason"])
+    assert refused.get("inbox.key_too_long") == 200, refused
+    assert (hostile_run["out"] / "swarm.mcap").stat().st_size < 20e6
+
+
+def test_row_non_ascii_digits_are_not_robot_ids(hostile_run):
+    assert 3 in hostile_run["facts"]["alive_seen"]  # the real robot 3, and no other
+    log = (hostile_run["out"] / "logs" / "world.log").read_text()
+    assert "'alive.bad_key'" in log
+
+
+def test_row_malformed_payloads_leave_memory_within_bounds(hostile_run):
+    f = hostile_run["facts"]
+    for name, before in f["mem0"].items():
+        bound = ZENOH_BUFFERS_BOUND_MB if name in ("router", "recorder") else MEMORY_BOUND_MB
+        assert f["mem1"][name] - before < bound, (name, before, f["mem1"][name])
+
+
+# ----------------------------------------------------------------------------- helper processes die
+def test_sigkill_of_router_and_recorder_mid_run(tmp_path):
+    """The router SIGKILLed at t = 4 s, the recorder at t = 9 s: both restarted, the run goes to its end, the swarm
+    tracks, and the summary covers the whole run and reports the recorder's gap."""
+    sc, path = small_scenario(tmp_path, "killed", duration_s=16.0, window_start_s=8.0)
+    killed = {}
+
+    def during(dep):
+        for name, at in (("router", 4.0), ("recorder", 9.0)):
+            wait_sim_time(dep, at)
+            next(p for p in dep.procs if p.name == name).popen.kill()
+            killed[name] = dep.progress.t
+
+    s = run_deployment(sc, path, tmp_path / "out", figures=False, quiet=True, during=during)
+    assert [r["process"] for r in s["restarts"]] == ["router", "recorder"]
+    assert s["failures"] == [] and s["segments"] == 2
+    assert s["metric_window_s"][1] == pytest.approx(sc.duration_s, abs=0.05)
+    assert shape_rms(s) < RMS_BOUND_M, s["tracking_rms"]
+    (gap,) = s["log_gaps_s"]
+    assert killed["recorder"] - 1.0 <= gap[0] <= killed["recorder"] + 0.5 and gap[1] - gap[0] < 5.0
+    series, _ = series_from_log(tmp_path / "out" / "swarm.mcap", sc)
+    after = series.t > gap[1] + 1.0
+    assert after.any() and series.running[after].all()
+
+
+# ----------------------------------------------------------------------------- soak
+SOAK_S = float(os.environ.get("SWARM_SOAK_S", "30"))
+
+
+def test_soak_under_mixed_hostile_load(tmp_path):
+    """SOAK_S simulated seconds of a mixed load from one client, at a stated rate: every 0.1 s a fuzz payload on
+    each of the 27 keys, a hostile mission, a clock 1000 s ahead and a forged far-future consensus; every 5 s a
+    1 s flood of 2000 samples/s on a neighbour's consensus key. Afterwards: the swarm tracks, memory is within
+    bounds, and the recorder's and agents' counters add up to what was sent."""
+    sc, path = small_scenario(tmp_path, "soak", duration_s=SOAK_S + 6.0, window_start_s=8.0)
+    keys = Keys(sc.name)
+    sent: dict = {"fuzz": 0, "mission": 0, "clock": 0, "consensus": 0, "flood": 0}
+    mem: dict = {}
+
+    def during(dep):
+        rng = random.Random(1)
+        targets = subscribed_keys(keys, sc.ids)
+        block = zenoh.CongestionControl.BLOCK  # counted exactly: nothing sent is dropped at the sender
+        with ZenohOptions(connect=[dep.endpoint]).open() as s:
+            wait_sim_time(dep, 2.0)
+            mem["before"] = memory(dep)
+            next_flood = dep.progress.t + 5.0
+            while dep.progress.t is not None and dep.progress.t < SOAK_S + 3.0:
+                for key in targets:
+                    s.put(key, fuzz_payload(rng), congestion_control=block)
+                sent["fuzz"] += len(targets)
+                s.put(keys.mission, mission({"kind": "line", "speed": 1e308}), congestion_control=block)
+                sent["mission"] += 1
+                s.put(keys.clock, clock(dep.progress.t + 1000.0), congestion_control=block)
+                sent["clock"] += 1
+                s.put(keys.consensus(5), consensus(5, 2**62), congestion_control=block)
+                sent["consensus"] += 1
+                if dep.progress.t >= next_flood:
+                    sent["flood"] += Flood.run(s, keys.consensus(2), consensus(2, 0), FLOOD_RATE, 1.0)
+                    next_flood = dep.progress.t + 5.0
+                time.sleep(0.1)
+            mem["after"] = memory(dep)
+
+    summary = run_deployment(sc, path, tmp_path / "out", figures=False, quiet=True, during=during)
+    assert summary["failures"] == [] and summary["restarts"] == []
+    assert shape_rms(summary) < RMS_BOUND_M, summary["tracking_rms"]
+    for name, before in mem["before"].items():
+        assert mem["after"][name] - before < MEMORY_BOUND_MB, (name, before, mem["after"][name])
+    import json
+
+    meta = load_log(tmp_path / "out" / "swarm.mcap").metadata["swarmshape.recorder"]
+    invalid = sum(json.loads(meta["invalid_by_reason"]).values())
+    accepted = json.loads(meta["accepted_by_kind"])
+    # every fuzz payload is invalid at the recorder; every hostile mission, clock and consensus is well-formed
+    assert invalid == sent["fuzz"]
+    assert accepted["mission"] == sent["mission"]
+    assert int(meta["queue_drops"]) == 0
+    rounds = sent["mission"]  # one fuzz payload and one hostile mission on the mission key per round
+    for rid in sc.ids:
+        d = agent_drops(tmp_path / "out" / "logs" / f"agent{rid}.log")
+        assert mission_drops(d) == 2 * rounds, d
+        assert d["consensus.implausible_tick"] == (rounds if 5 in sc.neighbours(rid) else 0), d
+    assert np.isfinite(summary["invariant_p99"])
