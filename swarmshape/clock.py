@@ -59,15 +59,16 @@ class SimClock(Clock):
     """
 
     def __init__(self, holdover_s: float | None = None, end: float | None = None, max_jump_s: float = 1.0,
-                 resync_s: float = 2.0) -> None:
+                 resync_after: int = 100) -> None:
         self._t: float | None = None
         self._arrived = 0.0  # monotonic wall time of the latest sample
         self._cv = threading.Condition()
         self.speed = 1.0
         self.holdover_s = holdover_s
         self.end = end
-        self.max_jump_s, self.resync_s = max_jump_s, resync_s
+        self.max_jump_s, self.resync_after = max_jump_s, resync_after
         self.rejected = 0  # samples not taken: backwards, or jumping ahead
+        self._behind = 0  # samples in a row behind the clock, none taken between
 
     def _now(self, wall: float) -> float | None:
         if self._t is None or self.holdover_s is None:
@@ -80,18 +81,21 @@ class SimClock(Clock):
 
     def update(self, t: float, speed: float) -> bool:
         """Take a sample unless it goes back or jumps ahead of where the last one says the clock is now by more
-        than ``max_jump_s`` (a forged or stale world): a sample that is not taken changes nothing. Only when no
-        sample has been taken for ``resync_s`` wall seconds is the next one adopted whatever it says (the clock the
-        loop first heard was the odd one out, or the world restarted). Returns whether it was taken."""
+        than ``max_jump_s`` (a forged or stale world): a sample that is not taken changes nothing. A world's own
+        samples never jump (it cannot run faster than its speed times the wall time), however late they come.
+        Only after ``resync_after`` samples in a row behind the clock, none taken between, is one taken: the
+        sample the clock started from was the forged one. A jump ahead is never taken. Returns whether it was."""
         with self._cv:
             wall = time.monotonic()
             if self._t is not None:
                 expected = self._t + (wall - self._arrived) * self.speed
                 if not self._t < t <= expected + self.max_jump_s:
                     self.rejected += 1
-                    if wall - self._arrived < self.resync_s or t == self._t:
+                    self._behind = self._behind + 1 if t < self._t else 0
+                    if self._behind < self.resync_after:
                         return False
             self._t, self._arrived, self.speed = t, wall, speed
+            self._behind = 0
             self._cv.notify_all()
             return True
 

@@ -342,6 +342,7 @@ def test_row_non_ascii_digits_are_not_robot_ids(hostile_run):
 
 def test_row_malformed_payloads_leave_memory_within_bounds(hostile_run):
     f = hostile_run["facts"]
+    assert set(f["mem1"]) == set(f["mem0"]), (f["mem0"], f["mem1"])  # every process still there
     for name, before in f["mem0"].items():
         bound = ZENOH_BUFFERS_BOUND_MB if name in ("router", "recorder") else MEMORY_BOUND_MB
         assert f["mem1"][name] - before < bound, (name, before, f["mem1"][name])

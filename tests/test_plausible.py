@@ -215,8 +215,8 @@ def test_the_scenarios_own_trajectories_and_the_shipped_examples_are_plausible()
 def test_the_clock_never_takes_a_jump_ahead_of_what_its_last_sample_says(samples):
     """Whatever a stream of samples says, the clock moves only forward, and by at most max_jump_s more than the
     wall time since its last sample (times its speed; well below a second here), unless nothing was taken for
-    resync_s (never, here)."""
-    clock = SimClock(max_jump_s=1.0, resync_s=1e9)
+    resync_after samples in a row went back (never, here)."""
+    clock = SimClock(max_jump_s=1.0, resync_after=10**9)
     clock.update(0.0, 1.0)
     last = 0.0
     for t in samples:
@@ -226,11 +226,14 @@ def test_the_clock_never_takes_a_jump_ahead_of_what_its_last_sample_says(samples
         assert clock.now() == last
 
 
-def test_a_world_that_restarts_behind_the_clock_is_followed_after_resync():
-    clock = SimClock(max_jump_s=1.0, resync_s=0.0)
-    assert clock.update(1000.0, 1.0)
-    assert clock.update(5.0, 1.0)  # nothing taken for resync_s (0 here): the next sample is adopted
-    assert clock.now() == 5.0
+def test_a_forged_first_sample_is_left_behind_but_a_forged_jump_is_never_taken():
+    clock = SimClock(max_jump_s=1.0, resync_after=100)
+    assert clock.update(1000.0, 1.0)  # forged, and the first: nothing to judge it by
+    took = [clock.update(5.0 + 0.02 * n, 1.0) for n in range(100)]  # the world's own, all behind it
+    assert took == [False] * 99 + [True] and clock.now() == pytest.approx(6.98)
+    for n in range(1000):  # a flood of jumps ahead, with no sample of the world between: none taken
+        assert not clock.update(2000.0 + n, 1.0)
+    assert clock.now() == pytest.approx(6.98)
 
 
 def test_pending_missions_are_bounded_and_a_later_plan_replaces_what_it_covers():
