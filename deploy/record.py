@@ -65,6 +65,7 @@ QUEUE_BYTES = 64 * 1024 * 1024  # payload bytes waiting for the writer; beyond t
 MAX_KEY_CHARS = 256  # a longer key is refused before it is queued (no key of a swarm is near this long)
 MAX_CHANNELS = 4096  # raw-key channels of one log; samples on further keys are refused
 INVALID_PER_S = 50  # recorder/invalid records written per second at most; the rest are counted only
+FINAL_DRAIN_S = 3.0  # at a stop, the backlog is written for this long at most; the rest counted as queue drops
 KEY_RATE_MAX = 1000  # samples per second one key may queue (honest keys carry one per tick); beyond, refused
 _POLL_S = 0.1  # how long the writer waits for a sample before checking stop, flush and progress
 
@@ -415,8 +416,14 @@ def record(name: str, out_path: str | os.PathLike[str], options: ZenohOptions, s
         finally:
             for sub in subscribers:
                 sub.undeclare()
-            while not inbox.queue.empty():  # what arrived before the undeclare
-                sink.write(inbox.get())
+            # what arrived before the undeclare, for FINAL_DRAIN_S at most (a supervisor waits for a clean stop)
+            deadline = time.monotonic() + FINAL_DRAIN_S
+            while not inbox.queue.empty():
+                sample = inbox.get()
+                if time.monotonic() < deadline:
+                    sink.write(sample)
+                else:
+                    inbox.dropped += 1
             stats.queue_drops = inbox.dropped
             stats.stopped_ns = time.time_ns()
             writer.add_metadata("swarmshape.recorder", stats.metadata())

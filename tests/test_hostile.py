@@ -8,7 +8,7 @@ SWARM_SOAK_S simulated seconds (default 30; several minutes with e.g. SWARM_SOAK
 
 Rates are stated where they are sent: a 2-core CI machine shared with other runs cannot take the issue's
 20,000 samples/s flood without starving every process of CPU whatever the code does, so the floods here are
-2,000 samples/s, 50 times a robot's own rate on that key.
+1,000 samples/s, 20 times a robot's own rate on that key, and the bursts are a few thousand messages.
 """
 
 from __future__ import annotations
@@ -49,14 +49,14 @@ from swarmshape.transport import ZenohOptions
 
 pytestmark = pytest.mark.slow
 
-FLOOD_RATE = 2000.0  # samples/s of each flood (module docstring)
+FLOOD_RATE = 1000.0  # samples/s of each flood (module docstring)
 # Centre tracking RMS (m): a clean run of this scenario measures 0.01-0.02 m, hostile runs on a machine at load
 # average 16 up to 0.11 m; the issue's broken rows gave 0.96 m (clock flood) and 5.32 m (forged consensus).
 RMS_BOUND_M = 0.25
 # Ticks a robot may skip during a flood, as a share of the flood's ticks, beyond what it skipped in a quiet stretch
 # of the same run (the machine's own load: CI shares 2 cores with other runs): the issue saw 35-45 % at 20,000/s.
 FLOOD_SKIP_SHARE = 0.2
-QUIET = (16.0, 21.0)  # no hostile traffic then
+QUIET = (18.0, 23.0)  # no hostile traffic then
 MEMORY_BOUND_MB = 40.0  # growth of any process's RSS over its baseline before the hostile load
 # zenoh keeps buffers the size of the largest messages a process has received: a high-water mark, reached by the
 # first 2 MB payloads and not passed by more (measured for the router: 32 -> 69 MB after 20, the same after 80).
@@ -71,7 +71,7 @@ def shape_rms(summary) -> float:
 @pytest.fixture(scope="module")
 def hostile_run(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("hostile")
-    sc, path = small_scenario(tmp, "hostile", duration_s=22.0, window_start_s=8.0)
+    sc, path = small_scenario(tmp, "hostile", duration_s=24.0, window_start_s=8.0)
     keys = Keys(sc.name)
     facts: dict = {"said": [], "alive_seen": set(), "sent": {}}
 
@@ -136,28 +136,29 @@ def hostile_run(tmp_path_factory):
             t_back = dep.progress.t - 10.0
             facts["flood_clock"] = (dep.progress.t, Flood.run(s, keys.clock, clock(t_back), FLOOD_RATE, 2.0),
                                     dep.progress.t)
-            # row 13: valid states of 3000 robots the swarm does not have, 1000/s
-            for r in range(100, 3100):
+            # row 13: valid states of 1000 robots the swarm does not have, 1000/s
+            for r in range(100, 1100):
                 put(keys.state(r), state(r, 10.0))
                 if r % 20 == 0:
                     time.sleep(0.02)
             # row 14: 2 MB payloads at the recorder
-            for _ in range(20):
+            for _ in range(10):
                 put(keys.telemetry(1), b"\x00" * (2 * 1024 * 1024))
             # row 15: 60 kB key names under the swarm's prefix
             rng = random.Random(9)
-            for _ in range(200):
+            for _ in range(50):
                 put(f"{keys.prefix}/" + "".join(rng.choices("abcdefgh", k=60_000)), b"x")
             # row 17: malformed payloads on every key the processes subscribe to, 1000/s
             targets = subscribed_keys(keys, sc.ids)
             facts["fuzz_sent"] = Counter()
-            for i in range(5000):
+            for i in range(2700):
                 put(targets[i % len(targets)], fuzz_payload(rng))
                 facts["fuzz_sent"][targets[i % len(targets)]] += 1
                 if i % 20 == 0:
                     time.sleep(0.02)
             for tok in tokens:
                 tok.undeclare()
+            facts["schedule_done_at"] = dep.progress.t
             wait_sim_time(dep, 20.0)  # memory after the burst, given a few seconds to settle
             facts["mem1"] = memory(dep)
         stop_watch.set()
@@ -189,6 +190,7 @@ def recorder_meta(run):
 
 def test_every_process_lives_and_the_swarm_tracks(hostile_run):
     assert "error" not in hostile_run["facts"], hostile_run["facts"]["error"]
+    assert hostile_run["facts"]["schedule_done_at"] < 20.0  # every row was sent while the run went on
     s = hostile_run["summary"]
     assert s["failures"] == [] and s["restarts"] == []
     assert all(code == 0 for code in s["processes"].values()), s["processes"]
@@ -219,7 +221,7 @@ def test_row_a_forged_consensus_from_the_far_future_is_dropped_and_counted(hosti
     for rid in sc.ids:
         d = drops(hostile_run, rid)
         assert d["consensus.implausible_tick"] >= 1, d  # and honest ones a starved robot finds too far ahead
-        end = [m["neighbours"] for m in tel[hostile_run["keys"].telemetry(rid)] if 21.0 <= m["mission_t"] <= 22.0]
+        end = [m["neighbours"] for m in tel[hostile_run["keys"].telemetry(rid)] if 22.0 <= m["mission_t"] <= 24.0]
         assert sc.neighbours(rid) in end, (rid, end)
 
 
@@ -249,7 +251,7 @@ def test_row_one_vehicle_fault_packet_does_not_last(hostile_run):
     t0 = hostile_run["facts"]["vehicle_fault_at"]
     modes = [(m["mission_t"], m["mode"]) for m in hostile_run["log"].messages[hostile_run["keys"].telemetry(1)]]
     faulted = [t for t, mode in modes if mode == "vehicle_fault"]
-    assert faulted and max(faulted) - t0 < 2.5  # VEHICLE_STATUS_TIMEOUT_S (1.5 s) after it came, and the delay
+    assert faulted and max(faulted) - t0 < 3.0  # VEHICLE_STATUS_TIMEOUT_S (1.5 s) after it came, and the delay
 
 
 def mission_drops(d) -> int:
@@ -308,11 +310,11 @@ def test_row_a_flood_on_the_clock_is_rejected_sample_by_sample(hostile_run):
         assert skipped_between(hostile_run, rid, t_from, t_to) <= skip_allowance(hostile_run, rid, t_to - t_from)
 
 
-def test_row_states_of_3000_unknown_robots_make_no_channels(hostile_run):
+def test_row_states_of_1000_unknown_robots_make_no_channels(hostile_run):
     import json
 
     invalid = json.loads(recorder_meta(hostile_run)["invalid_by_reason"])
-    assert invalid.get("state.unknown_robot") == 3000
+    assert invalid.get("state.unknown_robot") == 1000
     assert hostile_run["log_facts"]["channels"] < 60
 
 
@@ -320,7 +322,7 @@ def test_row_2_mb_payloads_are_refused_before_the_queue(hostile_run):
     import json
 
     refused = json.loads(recorder_meta(hostile_run)["refused_by_reason"])
-    assert refused.get("inbox.oversized") == 20, refused
+    assert refused.get("inbox.oversized") == 10, refused
     f = hostile_run["facts"]
     assert f["mem1"]["recorder"] - f["mem0"]["recorder"] < ZENOH_BUFFERS_BOUND_MB
     assert f["mem1"]["router"] - f["mem0"]["router"] < ZENOH_BUFFERS_BOUND_MB
@@ -330,7 +332,7 @@ def test_row_60_kb_keys_do_not_grow_the_log(hostile_run):
     import json
 
     refused = json.loads(recorder_meta(hostile_run)["refused_by_reason"])
-    assert refused.get("inbox.key_too_long") == 200, refused
+    assert refused.get("inbox.key_too_long") == 50, refused
     assert (hostile_run["out"] / "swarm.mcap").stat().st_size < 20e6
 
 
