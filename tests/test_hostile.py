@@ -443,3 +443,56 @@ def test_soak_under_mixed_hostile_load(tmp_path):
         if 5 in sc.neighbours(rid):
             assert 0.5 * rounds <= d["consensus.implausible_tick"] <= rounds, d
     assert np.isfinite(summary["invariant_p99"])
+
+
+# ----------------------------------------------------------------------------- the loop's own errors
+def test_an_error_in_the_tick_commands_a_stop_that_says_why_and_the_loop_goes_on(tmp_path):
+    """Agent 1 on a router of its own, its clock and vehicle state driven by the test; its controller raises on
+    ticks 20-29 (as a bad value would inside its own encode): it publishes stops saying why, then ticks on."""
+    from swarmshape import protocol
+    from swarmshape.agent.process import Agent
+    from swarmshape.clock import SimClock
+    from swarmshape.deploy.run import free_port
+    from swarmshape.transport import router_options
+
+    sc, _ = small_scenario(tmp_path, "tickerr")
+    keys = Keys(sc.name)
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    cmds: list[dict] = []
+    with router_options(ep).open():
+        agent = Agent(sc, 1, ZenohOptions(connect=[ep]), SimClock())
+        step = agent.controller.step
+
+        def failing(k, x, ok=True):
+            if 20 <= k < 30:
+                raise protocol.ProtocolError("bad_field", "telemetry.q_ref: all entries must be finite numbers")
+            return step(k, x, ok)
+
+        agent.controller.step = failing
+        stop = threading.Event()
+        th = threading.Thread(target=agent.run, args=(stop,), daemon=True)
+        th.start()
+        try:
+            with ZenohOptions(connect=[ep]).open() as s:
+                sub = s.declare_subscriber(
+                    keys.cmd(1), lambda x: cmds.append(protocol.decode("cmd", x.payload.to_bytes())))
+                time.sleep(0.5)
+                for n in range(60):  # 1.2 s of clock and vehicle state, tick by tick
+                    t = 0.02 * n
+                    s.put(keys.state(1), protocol.encode("state", {"id": 1, "t": t, "seq": n + 1, "x": 0.0, "y": 0.0,
+                                                                   "heading": 0.0, "steering": 0.0}))
+                    s.put(keys.clock, protocol.encode("clock", {"t": t, "seq": n + 1, "speed": 1.0}))
+                    time.sleep(0.02)
+                time.sleep(0.3)
+                sub.undeclare()
+        finally:
+            stop.set()
+            th.join(10)
+    assert not th.is_alive()
+    failed = [c for c in cmds if c.get("reason", "").startswith("tick_error")]
+    assert failed and all(c["stop"] and c["speed"] == 0.0 for c in failed)
+    assert "q_ref" in failed[0]["reason"]
+    assert agent.stats.tick_errors == len(failed) <= 10
+    assert agent.stats.ticks >= 20  # it went on ticking after the errors
+    last_failed = max(i for i, c in enumerate(cmds) if c["reason"].startswith("tick_error"))
+    assert any(not c["reason"].startswith("tick_error") for c in cmds[last_failed + 1:])  # ticking on, normally
