@@ -80,10 +80,11 @@ def _endpoint_port(endpoint: str) -> tuple[str, int]:
     return host.strip("[]"), int(port)
 
 
-def wait_for_port(endpoint: str, timeout: float) -> bool:
+def wait_for_port(endpoint: str, timeout: float, proc: subprocess.Popen | None = None) -> bool:
+    """Whether something listens on ``endpoint`` within ``timeout`` s (False at once if ``proc`` exits)."""
     host, port = _endpoint_port(endpoint)
     deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
+    while time.monotonic() < deadline and (proc is None or proc.poll() is None):
         try:
             with socket.create_connection((host, port), timeout=0.5):
                 return True
@@ -198,7 +199,7 @@ class Deployment:
         scen = self._scenario_arg or "paper"
         router = self._spawn("router", self._cli("router", "--listen", self.endpoint,
                                                  "--lease-ms", str(self.sc.network.lease_ms)), True)
-        if not wait_for_port(self.endpoint, 15.0):
+        if not wait_for_port(self.endpoint, 15.0, router.popen):
             raise DeployError(f"zenoh router did not come up on {self.endpoint}:\n{router.tail()}")
         rec = self._spawn("recorder", self._recorder_argv(), True)
         if not wait_for_line(rec.log, "ready", 20.0, rec.popen):
@@ -350,14 +351,14 @@ def run_deployment(sc: Scenario, scenario_path: str | None, out: Path, *, speed:
         if code not in (0, -1):
             dep.failures.append(f"world exited with code {code}")
     except DeployError as exc:  # the run ends here, but what was recorded is still summarised
-        dep.failures.append(str(exc).splitlines()[0])
+        dep.failures.append(str(exc).splitlines()[0].rstrip(":"))
         dep.say(str(exc))
     finally:
         dep.shutdown()
     wall = time.monotonic() - wall0
     logs = [p for p in dep.segments if p.exists()]
     if not logs:
-        raise DeployError(f"no log was written ({dep.mcap}); {'; '.join(dep.failures) or 'see ' + str(dep.logs)}")
+        raise DeployError(f"{'; '.join(dep.failures) or 'the recorder did not run'}; no log was written ({dep.mcap})")
     series, facts = series_from_log(logs, sc)
     extra = {"mode": "processes", "speed": speed, "achieved_speed": dep.progress.achieved_speed(),
              "processes": dep.exit_codes(), "failures": dep.failures, "restarts": dep.restarts,

@@ -496,3 +496,19 @@ def test_an_error_in_the_tick_commands_a_stop_that_says_why_and_the_loop_goes_on
     assert agent.stats.ticks >= 20  # it went on ticking after the errors
     last_failed = max(i for i, c in enumerate(cmds) if c["reason"].startswith("tick_error"))
     assert any(not c["reason"].startswith("tick_error") for c in cmds[last_failed + 1:])  # ticking on, normally
+
+
+def test_a_run_that_cannot_start_ends_with_one_line_not_a_traceback(tmp_path, capsys):
+    """The router's port is taken: `swarm run` says so in one line and exits 1."""
+    import socket
+
+    from swarmshape.cli import main
+
+    _, path = small_scenario(tmp_path, "noport")
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))  # bound, not listening: the router cannot have it, nothing answers on it
+        code = main(["run", path, "--out", str(tmp_path / "out"), "--port", str(busy.getsockname()[1]), "--quiet",
+                     "--no-figures"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 1 and err[-1].startswith("swarm run: error: zenoh router did not come up"), err
+    assert not any("Traceback" in line for line in err)
