@@ -45,7 +45,7 @@ FIFO_DEPTH = 256  # samples a subscription holds between two ticks (oldest dropp
 # Samples of one subscription decoded per tick: honest senders send about one per tick. A flood on one key costs
 # that key: the latest ones are decoded, the older rest taken off the ring and counted as dropped ("flood").
 DRAIN_BUDGET = 8
-MISSION_BUDGET = 2  # a mission is checked over its whole span (about a millisecond): fewer per tick
+MISSION_BUDGET = 3  # a mission is checked over its whole span (about a millisecond); `swarm mission` sends 3 copies
 VEHICLE_STATUS_TIMEOUT_S = 1.5  # a bridge repeats its vehicle status every 0.5 s: older than this, it says nothing
 
 
