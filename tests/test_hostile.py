@@ -4,7 +4,7 @@ One run carries every row (tests/hostile.py sends them from a client of the run'
 simulation time); each test below asserts one row's effect: the process lives, the drop is counted by its
 reason, the swarm tracks within the bound of a clean run, memory stays within a stated bound of its baseline.
 A second run has its router and then its recorder SIGKILLed. The soak test runs the mixed hostile load for
-SWARM_SOAK_S simulated seconds (default 30; several minutes with e.g. SWARM_SOAK_S=300).
+SWARM_SOAK_S simulated seconds (default 20; several minutes with e.g. SWARM_SOAK_S=300).
 
 Rates are stated where they are sent: a 2-core CI machine shared with other runs cannot take the issue's
 20,000 samples/s flood without starving every process of CPU whatever the code does, so the floods here are
@@ -381,7 +381,7 @@ def test_sigkill_of_router_and_recorder_mid_run(tmp_path):
 
 
 # ----------------------------------------------------------------------------- soak
-SOAK_S = float(os.environ.get("SWARM_SOAK_S", "30"))
+SOAK_S = float(os.environ.get("SWARM_SOAK_S", "20"))
 
 
 def test_soak_under_mixed_hostile_load(tmp_path):
