@@ -24,10 +24,13 @@ if [ ! -x .venv/bin/python ]; then
   echo "setup: creating .venv with $($PY --version)"
   "$PY" -m venv .venv
 fi
-if [ ! -x .venv/bin/swarm ] || ! .venv/bin/python -c "import swarmshape, zenoh, pymavlink, mcap, pytest, foxglove, google.protobuf, websockets" >/dev/null 2>&1; then
+# (re)install when the dependencies changed since the last install: pyproject.toml's hash is kept in the venv
+stamp=$(sha256sum pyproject.toml | cut -d' ' -f1)
+if [ ! -x .venv/bin/swarm ] || [ "$(cat .venv/.pyproject.sha256 2>/dev/null)" != "$stamp" ]; then
   echo "setup: installing swarmshape and its dependencies into .venv"
   .venv/bin/python -m pip install -q --upgrade pip >/dev/null
   .venv/bin/python -m pip install -q -e ".[test]"
+  echo "$stamp" > .venv/.pyproject.sha256
 fi
 .venv/bin/swarm --help >/dev/null || { echo "setup: the swarm command does not run (see above)" >&2; exit 1; }
 echo "setup: ready (swarm command OK)"

@@ -58,13 +58,17 @@ class SimClock(Clock):
     while no sample comes.
     """
 
-    def __init__(self, holdover_s: float | None = None, end: float | None = None) -> None:
+    def __init__(self, holdover_s: float | None = None, end: float | None = None, max_jump_s: float = 1.0,
+                 resync_after: int = 100) -> None:
         self._t: float | None = None
         self._arrived = 0.0  # monotonic wall time of the latest sample
         self._cv = threading.Condition()
         self.speed = 1.0
         self.holdover_s = holdover_s
         self.end = end
+        self.max_jump_s, self.resync_after = max_jump_s, resync_after
+        self.rejected = 0  # samples not taken: backwards, or jumping ahead
+        self._behind = 0  # samples in a row behind the clock, none taken between
 
     def _now(self, wall: float) -> float | None:
         if self._t is None or self.holdover_s is None:
@@ -75,13 +79,25 @@ class SimClock(Clock):
         t = self._t + run_on
         return t if self.end is None else max(self._t, min(t, self.end))
 
-    def update(self, t: float, speed: float) -> None:
+    def update(self, t: float, speed: float) -> bool:
+        """Take a sample unless it goes back or jumps ahead of where the last one says the clock is now by more
+        than ``max_jump_s`` (a forged or stale world): a sample that is not taken changes nothing. A world's own
+        samples never jump (it cannot run faster than its speed times the wall time), however late they come.
+        Only after ``resync_after`` samples in a row behind the clock, none taken between, is one taken: the
+        sample the clock started from was the forged one. A jump ahead is never taken. Returns whether it was."""
         with self._cv:
-            if self._t is None or t > self._t:
-                self._t = t
-                self._arrived = time.monotonic()
-                self.speed = speed
-                self._cv.notify_all()
+            wall = time.monotonic()
+            if self._t is not None:
+                expected = self._t + (wall - self._arrived) * self.speed
+                if not self._t < t <= expected + self.max_jump_s:
+                    self.rejected += 1
+                    self._behind = self._behind + 1 if t < self._t else 0
+                    if self._behind < self.resync_after:
+                        return False
+            self._t, self._arrived, self.speed = t, wall, speed
+            self._behind = 0
+            self._cv.notify_all()
+            return True
 
     def now(self) -> float | None:
         with self._cv:

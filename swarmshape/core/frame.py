@@ -198,7 +198,7 @@ def anchor_problem(anchor: Anchor, k_msg: int) -> str | None:
         return f"anchor of tick {anchor.k} by {anchor.by} in a message of tick {k_msg}"
     T = np.reshape(anchor.T, (2, 2))
     sv = np.linalg.svd(T, compute_uv=False) if np.all(np.isfinite(T)) else np.zeros(2)
-    if not (sv[-1] > 0 and sv[0] / sv[-1] <= MAX_CONDITION and sv[0] <= MAX_CONDITION):
+    if not (sv[-1] > 0 and sv[0] <= MAX_CONDITION * sv[-1] and sv[0] <= MAX_CONDITION):
         return "anchor frame singular or too anisotropic"
     spreads = np.array([anchor.a[S2], anchor.a[S1]])
     if not (np.all(np.isfinite(anchor.a)) and np.all((spreads > 0) & (spreads <= MAX_SPREAD))):
