@@ -30,28 +30,43 @@ common motion, which costs the consensus nothing).
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
-from .shape import S1, S2, THETA, shape_error, wrap_axis
+from .shape import S1, S2, THETA, wrap_axis
 
 SPREAD_FLOOR = 1e-3  # m^2: the flow's spread terms divide by the desired spreads
 
 
-def flow_matrix(zeta: np.ndarray, zeta_dot: np.ndarray) -> np.ndarray:
-    """``B(t)`` of the minimum-norm flow for desired shapes ``zeta`` and rates ``zeta_dot`` (..., 5) -> (..., 2, 2)."""
-    th, th_dot = zeta[..., THETA], zeta_dot[..., THETA]
-    s1 = np.maximum(zeta[..., S1], SPREAD_FLOOR)
-    s2 = np.maximum(zeta[..., S2], SPREAD_FLOOR)
+def _flow(th, th_dot, s1, s2, s1_dot, s2_dot, cos, sin):
+    """The entries ``(b00, b11, b01)`` of ``B`` from the shape's orientation and (floored) spreads and their rates:
+    plain arithmetic, so one definition serves arrays (``cos, sin`` numpy's) and one robot's floats (``math``'s,
+    for the frame's tick-by-tick integration, where numpy's per-call cost on 2x2 matrices dominated)."""
     k = (s1 - s2) / (s1 + s2)
-    g1, g2 = zeta_dot[..., S1] / (2 * s1), zeta_dot[..., S2] / (2 * s2)
-    c2, s2t = np.cos(2 * th), np.sin(2 * th)
+    g1, g2 = s1_dot / (2 * s1), s2_dot / (2 * s2)
+    c2, s2t = cos(2 * th), sin(2 * th)
     # R F R^T = [[-sin 2th, cos 2th], [cos 2th, sin 2th]];  R diag(g1, g2) R^T in closed form
     mean, half = 0.5 * (g1 + g2), 0.5 * (g1 - g2)
-    b = np.empty(th.shape + (2, 2))
-    b[..., 0, 0] = -k * th_dot * s2t + mean + half * c2
-    b[..., 1, 1] = k * th_dot * s2t + mean - half * c2
-    b[..., 0, 1] = b[..., 1, 0] = k * th_dot * c2 + half * s2t
+    return -k * th_dot * s2t + mean + half * c2, k * th_dot * s2t + mean - half * c2, k * th_dot * c2 + half * s2t
+
+
+def flow_matrix(zeta: np.ndarray, zeta_dot: np.ndarray) -> np.ndarray:
+    """``B(t)`` of the minimum-norm flow for desired shapes ``zeta`` and rates ``zeta_dot`` (..., 5) -> (..., 2, 2)."""
+    s1 = np.maximum(zeta[..., S1], SPREAD_FLOOR)
+    s2 = np.maximum(zeta[..., S2], SPREAD_FLOOR)
+    b00, b11, b01 = _flow(zeta[..., THETA], zeta_dot[..., THETA], s1, s2, zeta_dot[..., S1], zeta_dot[..., S2],
+                          np.cos, np.sin)
+    b = np.empty(np.shape(b00) + (2, 2))
+    b[..., 0, 0], b[..., 1, 1] = b00, b11
+    b[..., 0, 1] = b[..., 1, 0] = b01
     return b
+
+
+def _wrap_axis(a: float) -> float:
+    """:func:`~swarmshape.core.shape.wrap_axis` of one float (the same operations)."""
+    w = (a + math.pi / 2) % math.pi - math.pi / 2
+    return math.pi / 2 if w == -math.pi / 2 else w
 
 
 class FormationFrame:
@@ -69,6 +84,7 @@ class FormationFrame:
 
     def __init__(self, dt: float, a0: np.ndarray, kbar, origin: int = 0):
         self.dt, self.kbar, self.origin = dt, np.asarray(kbar, dtype=float), max(int(origin), 0)
+        self._kbar = self.kbar.tolist()
         self._a0 = np.asarray(a0, dtype=float).copy()
         self._restart()
 
@@ -103,9 +119,15 @@ class FormationFrame:
         else:
             self.matrices, self._nominal = self.matrices[:keep], self._nominal[:keep]
 
-    def _rates(self, zeta: np.ndarray, zeta_dot: np.ndarray, a: np.ndarray, T: np.ndarray):
-        a_dot = self.kbar * shape_error(zeta, a) + zeta_dot
-        return a_dot, flow_matrix(a, a_dot) @ T
+    def _rates(self, zeta, zeta_dot, a, T):
+        """``(a_nom', T')`` as tuples of floats (zeta, zeta_dot, a: 5; T: 2x2 row-major 4): one RK4 stage."""
+        kb = self._kbar
+        a_dot = [kb[i] * ((zeta[i] - a[i]) if i != THETA else _wrap_axis(zeta[i] - a[i])) + zeta_dot[i]
+                 for i in range(5)]
+        b00, b11, b01 = _flow(a[THETA], a_dot[THETA], max(a[S1], SPREAD_FLOOR), max(a[S2], SPREAD_FLOOR),
+                              a_dot[S1], a_dot[S2], math.cos, math.sin)
+        t00, t01, t10, t11 = T
+        return a_dot, (b00 * t00 + b01 * t10, b00 * t01 + b01 * t11, b01 * t00 + b11 * t10, b01 * t01 + b11 * t11)
 
     def _integrate(self, have: int, upto: int, trajectory_at) -> tuple[np.ndarray, np.ndarray]:
         """``(T, a_nom)`` at ticks ``origin + have + 1 .. origin + upto``; zeta at ticks and midpoints, from the
@@ -124,18 +146,24 @@ class FormationFrame:
             steps = 2 * np.arange(last - first)[:, None] + np.arange(3)
             zeta[first:last], zeta_dot[first:last] = z[steps], zd[steps]
             first = last
-        T_out, a_out = np.empty((n, 2, 2)), np.empty((n, 5))
-        T, a = self.matrices[-1], self._nominal[-1]
+        T_out, a_out = np.empty((n, 4)), np.empty((n, 5))
+        T, a = self.matrices[-1].reshape(4).tolist(), self._nominal[-1].tolist()
+        zeta, zeta_dot = zeta.tolist(), zeta_dot.tolist()
+        h, h2, h6, rates = dt, 0.5 * dt, dt / 6.0, self._rates
+
+        def ahead(x, step, k):
+            return [xi + step * ki for xi, ki in zip(x, k, strict=True)]
+
         for m in range(n):
             (z0, zh, z1), (d0, dh, d1) = zeta[m], zeta_dot[m]
-            ka1, kt1 = self._rates(z0, d0, a, T)
-            ka2, kt2 = self._rates(zh, dh, a + 0.5 * dt * ka1, T + 0.5 * dt * kt1)
-            ka3, kt3 = self._rates(zh, dh, a + 0.5 * dt * ka2, T + 0.5 * dt * kt2)
-            ka4, kt4 = self._rates(z1, d1, a + dt * ka3, T + dt * kt3)
-            a = a + (dt / 6.0) * (ka1 + 2 * ka2 + 2 * ka3 + ka4)
-            T = T + (dt / 6.0) * (kt1 + 2 * kt2 + 2 * kt3 + kt4)
+            ka1, kt1 = rates(z0, d0, a, T)
+            ka2, kt2 = rates(zh, dh, ahead(a, h2, ka1), ahead(T, h2, kt1))
+            ka3, kt3 = rates(zh, dh, ahead(a, h2, ka2), ahead(T, h2, kt2))
+            ka4, kt4 = rates(z1, d1, ahead(a, h, ka3), ahead(T, h, kt3))
+            a = [x + h6 * (k1 + 2 * k2 + 2 * k3 + k4) for x, k1, k2, k3, k4 in zip(a, ka1, ka2, ka3, ka4, strict=True)]
+            T = [x + h6 * (k1 + 2 * k2 + 2 * k3 + k4) for x, k1, k2, k3, k4 in zip(T, kt1, kt2, kt3, kt4, strict=True)]
             T_out[m], a_out[m] = T, a
-        return T_out, a_out
+        return T_out.reshape(n, 2, 2), a_out
 
 
 def to_frame(q: np.ndarray, T: np.ndarray, centre: np.ndarray) -> np.ndarray:
