@@ -6,6 +6,14 @@ call :func:`decode`, which validates type, shape, finiteness, sender id against
 the key, version and size, and raises :class:`ProtocolError` naming the problem;
 :class:`DropCounter` counts what was dropped, by reason. Nothing malformed gets
 past :func:`decode`, so nothing malformed reaches the control core.
+
+The schemas are written once, in :data:`SCHEMAS`; :func:`validate` checks a
+decoded map against them in Python and names what is wrong. Every process
+decodes tens of messages a tick, so :func:`decode` first reads the payload
+with a compiled msgspec decoder built from the same schemas (MessagePack read
+and checked in one call, about a tenth of the cost); only a payload that
+decoder rejects takes the Python path, which either names the problem or
+accepts the message (the fast path is never more lenient than the schema).
 """
 
 from __future__ import annotations
@@ -14,9 +22,10 @@ import math
 import re
 from collections import Counter
 from dataclasses import dataclass
-from typing import Any
+from typing import Annotated, Any
 
 import msgpack
+import msgspec
 
 SCHEMA_VERSION = 3  # 3: consensus.start_k (replaces settled), radio.jitter_s and radio.burst_length
 MAX_PAYLOAD_BYTES = 64 * 1024
@@ -276,10 +285,65 @@ def validate(kind: str, msg: Any) -> dict[str, Any]:
     return out
 
 
+# ----------------------------------------------------------------------------- the compiled fast path
+_FINITE = msgspec.Meta(ge=-1.7976931348623157e308, le=1.7976931348623157e308)  # rejects NaN and +-inf too
+_ID = Annotated[int, msgspec.Meta(ge=0)]
+
+
+def _floats(n: int) -> Any:
+    return Annotated[list[Annotated[float, _FINITE]], msgspec.Meta(min_length=n, max_length=n)]
+
+
+def _fast_type(spec: Any) -> Any:
+    """The msgspec type that accepts exactly what :func:`_check_field` accepts for ``spec`` (maps: their type
+    only; their bounds are checked after decoding)."""
+    if isinstance(spec, tuple):
+        return _floats(spec[1])
+    return {
+        "float": Annotated[float, _FINITE], "int": int, "bool": bool, "map": dict,
+        "str": Annotated[str, msgspec.Meta(max_length=256)],
+        "ids": Annotated[list[_ID], msgspec.Meta(max_length=10000)],
+        "ticks": Annotated[dict[_ID, int], msgspec.Meta(max_length=10000)],
+        "edges": Annotated[dict[_ID, _floats(N_CHANNELS)], msgspec.Meta(max_length=10000)],
+        "pairs": Annotated[list[tuple[_ID, _ID]], msgspec.Meta(max_length=100000)],
+        "pairloss": Annotated[list[tuple[_ID, _ID, Annotated[float, msgspec.Meta(ge=0.0, le=1.0)]]],
+                              msgspec.Meta(max_length=100000)],
+    }[spec]
+
+
+def _fast_decoder(kind: str) -> tuple[msgspec.msgpack.Decoder, type, tuple[str, ...], tuple[str, ...]]:
+    fields, maps = [], []
+    for name, spec in SCHEMAS[kind].items():
+        optional = isinstance(spec, str) and spec.endswith("?")
+        base = spec[:-1] if optional else spec
+        t = _fast_type(base)
+        fields.append((name, t | None, None) if optional else (name, t))
+        if base == "map":
+            maps.append(name)
+    struct = msgspec.defstruct(f"{kind.capitalize()}Message", fields)
+    return msgspec.msgpack.Decoder(struct), struct, tuple(SCHEMAS[kind]), tuple(maps)
+
+
+_FAST = {kind: _fast_decoder(kind) for kind in SCHEMAS}
+
+
+def _fast(kind: str, obj: Any) -> dict[str, Any] | None:
+    """The normalised message from a decoded struct, or None where it needs the full check (version, seq, maps)."""
+    _, _, names, maps = _FAST[kind]
+    if obj.v != SCHEMA_VERSION or obj.seq < 0 or not all(_bounded_map(getattr(obj, m)) for m in maps):
+        return None
+    return {name: value for name in names if (value := getattr(obj, name)) is not None}
+
+
 def encode(kind: str, msg: dict[str, Any]) -> bytes:
     """Validate and pack a message (``v`` is filled in); raises ProtocolError on a bad message."""
     full = {"v": SCHEMA_VERSION, **msg}
-    validate(kind, full)
+    try:
+        ok = _fast(kind, msgspec.convert(full, _FAST[kind][1])) is not None
+    except (msgspec.ValidationError, TypeError):
+        ok = False
+    if not ok:
+        validate(kind, full)
     data = msgpack.packb(full, use_bin_type=True)
     if len(data) > MAX_PAYLOAD_BYTES:
         raise ProtocolError("oversized", f"{kind} message is {len(data)} bytes")
@@ -288,14 +352,18 @@ def encode(kind: str, msg: dict[str, Any]) -> bytes:
 
 def decode(kind: str, payload: bytes | bytearray | memoryview, *, sender: int | None = None) -> dict[str, Any]:
     """Unpack and validate one received payload; ``sender`` is the robot id taken from the key."""
-    raw = bytes(payload)
-    if len(raw) > MAX_PAYLOAD_BYTES:
-        raise ProtocolError("oversized", f"{len(raw)} bytes > {MAX_PAYLOAD_BYTES}")
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        raise ProtocolError("oversized", f"{len(payload)} bytes > {MAX_PAYLOAD_BYTES}")
     try:
-        msg = msgpack.unpackb(raw, raw=False, strict_map_key=False)
-    except Exception as exc:  # msgpack raises several unrelated types on garbage
-        raise ProtocolError("undecodable", f"{type(exc).__name__}: {exc}") from None
-    out = validate(kind, msg)
+        out = _fast(kind, _FAST[kind][0].decode(payload))
+    except (msgspec.DecodeError, RecursionError, TypeError, ValueError):  # ValidationError is a DecodeError
+        out = None
+    if out is None:  # not a valid message: the Python path says why (or, if the schema allows it, accepts it)
+        try:
+            msg = msgpack.unpackb(bytes(payload), raw=False, strict_map_key=False)
+        except Exception as exc:  # msgpack raises several unrelated types on garbage
+            raise ProtocolError("undecodable", f"{type(exc).__name__}: {exc}") from None
+        out = validate(kind, msg)
     if sender is not None and "id" in out and out["id"] != sender:
         raise ProtocolError("id_mismatch", f"{kind} from key of robot {sender} says id {out['id']}")
     return out
