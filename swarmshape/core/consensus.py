@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .shape import wrap_axis
+from .shape import stack_last, wrap_axis
 
 N_CHANNELS = 6
 FRAMES = ("formation", "world")
@@ -131,7 +131,7 @@ def estimates(q: np.ndarray, xi_sum: np.ndarray) -> tuple[np.ndarray, np.ndarray
 def shape_estimate(gamma: np.ndarray) -> np.ndarray:
     """``abar = (mu_x, mu_y, theta, s2, s1)`` from a robot's six estimates (unfloored)."""
     th = wrap_axis(0.5 * np.arctan2(gamma[..., 2], gamma[..., 3]))
-    return np.stack([gamma[..., 0], gamma[..., 1], th, gamma[..., 5], gamma[..., 4]], axis=-1)
+    return stack_last(gamma[..., 0], gamma[..., 1], th, gamma[..., 5], gamma[..., 4])
 
 
 class EdgeScatter:

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .shape import MU_X, MU_Y, S1, S2, THETA, shape_error
+from .shape import MU_X, MU_Y, S1, S2, THETA, shape_error, stack_last
 from .vehicle import VehicleParams, output, saturate, tracking_input
 
 
@@ -33,8 +33,8 @@ def reference_velocity(q: np.ndarray, estimate: np.ndarray, w: np.ndarray, sprea
     s1 = np.maximum(estimate[..., S1], spread_floor)
     s2 = np.maximum(estimate[..., S2], spread_floor)
     c, s = np.cos(th), np.sin(th)
-    e1 = np.stack([c, s], axis=-1)
-    e2 = np.stack([-s, c], axis=-1)
+    e1 = stack_last(c, s)
+    e2 = stack_last(-s, c)
     d = q - estimate[..., [MU_X, MU_Y]]
     px = np.sum(d * e1, axis=-1)
     py = np.sum(d * e2, axis=-1)
@@ -72,15 +72,21 @@ def swarm_start(start_k, starts_now, heard_start, tick: int):
     return np.where(start_k != NOT_STARTED, np.minimum(start_k, heard_start), start_k)
 
 
+MOTION_MODES = ("warmup", "stale_state", "vehicle_fault", "settling", "isolated", "tracking")
+_MODE_LABELS = np.array(MOTION_MODES)
+
+
 def motion_mode(t, fresh, vehicle_ok, started, has_edges) -> np.ndarray:
     """Why a robot may not move, as a label per robot ("tracking" when it may): docs/method.md.
 
     The mission has started, its vehicle state is fresh, its vehicle is healthy, it has started (see
-    :func:`may_start`), and it has a live edge. Works on scalars (an agent) and arrays (the simulator).
+    :func:`may_start`), and it has a live edge; the first of these that fails names the mode. Works on scalars
+    (an agent) and arrays (the simulator).
     """
-    return np.select([np.asarray(t) < 0, ~np.asarray(fresh), ~np.asarray(vehicle_ok), ~np.asarray(started),
-                      ~np.asarray(has_edges)],
-                     ["warmup", "stale_state", "vehicle_fault", "settling", "isolated"], "tracking")
+    code = np.where(np.asarray(has_edges), 5, 4)  # np.select on strings cost ~100 us a call: a chain of wheres
+    for i, ok in ((3, started), (2, vehicle_ok), (1, fresh)):
+        code = np.where(np.asarray(ok), code, i)
+    return _MODE_LABELS[np.where(np.asarray(t) < 0, 0, code)]
 
 
 def robot_command(x: np.ndarray, q_ref: np.ndarray, estimate: np.ndarray, zeta: np.ndarray, zeta_dot: np.ndarray,

@@ -34,7 +34,7 @@ import math
 
 import numpy as np
 
-from .shape import S1, S2, THETA, wrap_axis
+from .shape import S1, S2, THETA, stack_last, wrap_axis
 
 SPREAD_FLOOR = 1e-3  # m^2: the flow's spread terms divide by the desired spreads
 
@@ -168,7 +168,10 @@ class FormationFrame:
 
 def to_frame(q: np.ndarray, T: np.ndarray, centre: np.ndarray) -> np.ndarray:
     """``y = T^-1 (q - mu_d)`` for points ``q`` (..., 2); ``T`` (2, 2) for all, or (..., 2, 2) one per point."""
-    return np.einsum("...ij,...j->...i", np.linalg.inv(T), np.asarray(q, dtype=float) - centre)
+    d = np.asarray(q, dtype=float) - centre
+    a, b, c, e = T[..., 0, 0], T[..., 0, 1], T[..., 1, 0], T[..., 1, 1]  # T^-1 in closed form (2x2)
+    det = a * e - b * c
+    return stack_last((e * d[..., 0] - b * d[..., 1]) / det, (a * d[..., 1] - c * d[..., 0]) / det)
 
 
 def shape_from_frame(gamma: np.ndarray, T: np.ndarray, centre: np.ndarray) -> np.ndarray:
@@ -182,7 +185,8 @@ def shape_from_frame(gamma: np.ndarray, T: np.ndarray, centre: np.ndarray) -> np
     """
     trace = gamma[..., 4] + gamma[..., 5]
     cxx, cyy, cxy = 0.5 * (trace + gamma[..., 3]), 0.5 * (trace - gamma[..., 3]), 0.5 * gamma[..., 2]
-    cov_y = np.stack([np.stack([cxx, cxy], -1), np.stack([cxy, cyy], -1)], -2)
+    cov_y = np.empty(np.shape(cxx) + (2, 2))
+    cov_y[..., 0, 0], cov_y[..., 0, 1], cov_y[..., 1, 0], cov_y[..., 1, 1] = cxx, cxy, cxy, cyy
     cov = T @ cov_y @ np.swapaxes(T, -1, -2)
     sxx, syy, sxy = cov[..., 0, 0], cov[..., 1, 1], cov[..., 0, 1]
     th = wrap_axis(0.5 * np.arctan2(2 * sxy, sxx - syy))
@@ -190,4 +194,4 @@ def shape_from_frame(gamma: np.ndarray, T: np.ndarray, centre: np.ndarray) -> np
     s1 = c * c * sxx + 2 * c * s * sxy + s * s * syy
     s2 = s * s * sxx - 2 * c * s * sxy + c * c * syy
     mu = np.einsum("...ij,...j->...i", T, gamma[..., 0:2]) + centre
-    return np.stack([mu[..., 0], mu[..., 1], th, s2, s1], axis=-1)
+    return stack_last(mu[..., 0], mu[..., 1], th, s2, s1)

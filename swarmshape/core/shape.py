@@ -13,6 +13,15 @@ MU_X, MU_Y, THETA, S2, S1 = range(5)
 SHAPE_NAMES = ("mu_x", "mu_y", "theta", "s2", "s1")
 
 
+def stack_last(*cols) -> np.ndarray:
+    """``np.stack(cols, axis=-1)`` for columns of one shape (or scalars, broadcast to the first's): the same
+    values at a third of the cost, which matters on the 2- to 9-element arrays the controller works on."""
+    out = np.empty(np.shape(cols[0]) + (len(cols),))
+    for i, c in enumerate(cols):
+        out[..., i] = c
+    return out
+
+
 def wrap_axis(angle: np.ndarray | float) -> np.ndarray:
     """Wrap an orientation of an axis into (-pi/2, pi/2]."""
     a = np.asarray(angle, dtype=float)
@@ -46,7 +55,7 @@ def abstract_shape(q: np.ndarray) -> np.ndarray:
     # variances along e1 = (c, s) and e2 = (-s, c): closed forms of (1/N) sum p_x^2, p_y^2
     s1 = c * c * sxx + 2 * c * s * sxy + s * s * syy
     s2 = s * s * sxx - 2 * c * s * sxy + c * c * syy
-    return np.stack([mu[..., 0], mu[..., 1], theta, s2, s1], axis=-1)
+    return stack_last(mu[..., 0], mu[..., 1], theta, s2, s1)
 
 
 def coverage_constant(p: float) -> float:

@@ -12,6 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .shape import stack_last
+
 
 @dataclass(frozen=True)
 class VehicleParams:
@@ -38,7 +40,7 @@ def state_derivative(x: np.ndarray, u: np.ndarray, params: VehicleParams) -> np.
     """``xdot = g(x) u`` of docs/method.md section 1."""
     th, ph = x[..., 2], x[..., 3]
     v, om = u[..., 0], u[..., 1]
-    return np.stack([v * np.cos(th), v * np.sin(th), v * np.tan(ph) / params.wheelbase, om], axis=-1)
+    return stack_last(v * np.cos(th), v * np.sin(th), v * np.tan(ph) / params.wheelbase, om)
 
 
 def integrate(x: np.ndarray, u: np.ndarray, dt: float, params: VehicleParams) -> np.ndarray:
@@ -57,7 +59,7 @@ def output(x: np.ndarray, params: VehicleParams) -> np.ndarray:
     """Virtual point ``q = P_v`` at distance ``D`` ahead of the front axle along the wheel."""
     X, Y, th, ph = x[..., 0], x[..., 1], x[..., 2], x[..., 3]
     L, D = params.wheelbase, params.lookahead
-    return np.stack([X + L * np.cos(th) + D * np.cos(th + ph), Y + L * np.sin(th) + D * np.sin(th + ph)], axis=-1)
+    return stack_last(X + L * np.cos(th) + D * np.cos(th + ph), Y + L * np.sin(th) + D * np.sin(th + ph))
 
 
 def rear_axle_from_output(q: np.ndarray, heading: np.ndarray, steering: np.ndarray,
@@ -74,9 +76,10 @@ def decoupling_matrix(x: np.ndarray, params: VehicleParams) -> np.ndarray:
     L, D = params.wheelbase, params.lookahead
     t = np.tan(ph) / L
     s, c, s2, c2 = np.sin(th), np.cos(th), np.sin(th + ph), np.cos(th + ph)
-    row0 = np.stack([c - (L * s + D * s2) * t, -D * s2], axis=-1)
-    row1 = np.stack([s + (L * c + D * c2) * t, D * c2], axis=-1)
-    return np.stack([row0, row1], axis=-2)
+    M = np.empty(np.shape(th) + (2, 2))
+    M[..., 0, 0], M[..., 0, 1] = c - (L * s + D * s2) * t, -D * s2
+    M[..., 1, 0], M[..., 1, 1] = s + (L * c + D * c2) * t, D * c2
+    return M
 
 
 def decoupling_inverse(x: np.ndarray, params: VehicleParams) -> np.ndarray:
@@ -109,6 +112,6 @@ def saturate(u: np.ndarray, x: np.ndarray, dt: float, params: VehicleParams) -> 
     om = np.clip(u[..., 1], -params.max_steering_rate, params.max_steering_rate)
     ph = x[..., 3]
     om = np.clip(om, (-params.max_steering - ph) / dt, (params.max_steering - ph) / dt)
-    out = np.stack([v, om], axis=-1)
+    out = stack_last(v, om)
     flag = np.any(np.abs(out - u) > 1e-12, axis=-1)
     return out, flag
