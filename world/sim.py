@@ -41,6 +41,7 @@ class SimOptions:
     record_hz: float = 50.0
     record: bool = True
     seed: int | None = None
+    compiled: bool = True  # reference mode: the compiled ticks of world/reference_kernel.py (False: this loop)
 
 
 @dataclass
@@ -59,6 +60,15 @@ def _edge_index(sc: Scenario) -> tuple[list[int], np.ndarray]:
     index = {rid: k for k, rid in enumerate(ids)}
     edges = np.array([(index[i], index[j]) for i, j in sc.edges], dtype=int).reshape(-1, 2)
     return ids, edges
+
+
+def _first_tick(at: float, dt: float, after: int) -> int:
+    """The first tick after ``after`` at which an event of mission time ``at`` applies (``at <= tick dt + 1e-9``,
+    the loop's own test)."""
+    k = max(after + 1, int(np.floor((at - 1e-9) / dt)) - 1)
+    while at > k * dt + 1e-9:
+        k += 1
+    return k
 
 
 def neighbours_start(est: SwarmEstimator, start_at: np.ndarray, edges: np.ndarray, n: int) -> np.ndarray:
@@ -137,12 +147,30 @@ def simulate(sc: Scenario, opts: SimOptions | None = None,
             frames[start] = FormationFrame(dt, a0, kbar, origin=start)
         return frames[start].matrix(tick, lambda _t: sc.trajectory)
     record_every = max(1, int(round(rate / opts.record_hz))) if opts.record else 0
-    rec: dict[str, list] = {k: [] for k in ("t", "x", "u", "q", "est", "gamma", "z", "alive", "running",
-                                            "moving", "zeta")}
+    rows = end_tick // record_every + 1 if record_every and end_tick >= 0 else 0
+    rec = {"t": np.zeros(rows), "x": np.zeros((rows, n, 4)), "u": np.zeros((rows, n, 2)), "q": np.zeros((rows, n, 2)),
+           "est": np.zeros((rows, n, 5)), "gamma": np.zeros((rows, n, 6)), "z": np.zeros((rows, n, 6)),
+           "alive": np.zeros((rows, n), dtype=bool), "running": np.zeros((rows, n), dtype=bool),
+           "moving": np.zeros((rows, n), dtype=bool), "zeta": np.zeros((rows, 5))}
+    rec_n = [0]  # rows recorded (a list: the compiled path's record callback adds to it too)
+    compiled = opts.mode == "reference" and opts.compiled
+    if compiled:  # imported here: numba costs its import only where it is used
+        from .reference_kernel import ReferenceTicks
+        kernel = ReferenceTicks(sc, edges, dt, substeps, timeout_ticks)
+
+        def record(tick: int, k: ReferenceTicks) -> None:
+            if record_every and tick >= 0 and tick % record_every == 0:
+                r = rec_n[0]
+                for key, v in (("t", tick * dt), ("x", x), ("u", k.u), ("q", k.q), ("est", k.est), ("gamma", k.g),
+                               ("z", k.z), ("alive", alive), ("running", present), ("moving", k.moving),
+                               ("zeta", zeta_all[tick - start_tick])):
+                    rec[key][r] = v
+                rec_n[0] = r + 1
     saturated_ticks = 0
     wall0 = time.perf_counter()
     next_progress = 1.0
-    for tick in range(start_tick, end_tick + 1):
+    tick = start_tick
+    while tick <= end_tick:
         t = tick * dt
         while faults and faults[0].at <= t + 1e-9:
             f = faults.pop(0)
@@ -158,6 +186,19 @@ def simulate(sc: Scenario, opts: SimOptions | None = None,
             q_ref[joining] = output(x[joining], vp)
         alive = present & ~disabled
         edge_ok = link_up & alive[edges[:, 0]] & alive[edges[:, 1]] if E else np.zeros(0, dtype=bool)
+        if compiled:  # every tick up to the next fault, join or progress report at once
+            stop = min([end_tick + 1, _first_tick(next_progress, dt, tick)]
+                       + ([_first_tick(faults[0].at, dt, tick)] if faults else [])
+                       + [_first_tick(j, dt, tick) for j in join_at[~present]])
+            est.set_active(edge_ok)
+            saturated_ticks += kernel.run(tick, stop, x, q_ref, est.xi, est.active, alive, start_k, edge_ticks,
+                                          zeta_all, zeta_dot_all, start_tick, record)
+            tick = stop
+            t = (stop - 1) * dt
+            if progress and t >= next_progress:
+                progress(t, sc.duration_s)
+                next_progress += 1.0
+            continue
 
         q = output(x, vp)
         if opts.mode == "reference":
@@ -193,7 +234,8 @@ def simulate(sc: Scenario, opts: SimOptions | None = None,
             for k, v in (("t", t), ("x", x), ("u", u), ("q", q), ("est", estimate), ("gamma", out.gamma),
                          ("z", out.z), ("alive", alive), ("running", present), ("moving", moving),
                          ("zeta", zeta)):
-                rec[k].append(np.array(v, copy=True))
+                rec[k][rec_n[0]] = v
+            rec_n[0] += 1
 
         x = np.where(alive[:, None], integrate(x, u, dt, vp), x)
         if opts.mode == "rate" and E:
@@ -208,13 +250,13 @@ def simulate(sc: Scenario, opts: SimOptions | None = None,
         if progress and t >= next_progress:
             progress(t, sc.duration_s)
             next_progress += 1.0
+        tick += 1
     wall = time.perf_counter() - wall0
 
     series = None
     if opts.record:
-        series = Series(ids=ids, t=np.array(rec["t"]), x=np.array(rec["x"]), u=np.array(rec["u"]),
-                        q=np.array(rec["q"]), estimate=np.array(rec["est"]), gamma=np.array(rec["gamma"]),
-                        z=np.array(rec["z"]), alive=np.array(rec["alive"]), running=np.array(rec["running"]),
-                        moving=np.array(rec["moving"]), zeta=np.array(rec["zeta"]),
+        series = Series(ids=ids, t=rec["t"], x=rec["x"], u=rec["u"], q=rec["q"], estimate=rec["est"],
+                        gamma=rec["gamma"], z=rec["z"], alive=rec["alive"], running=rec["running"],
+                        moving=rec["moving"], zeta=rec["zeta"],
                         meta={"mode": opts.mode, "estimator": note})
     return SimResult(series, wall, end_tick - start_tick + 1, rate, substeps, saturated_ticks, note)
