@@ -229,6 +229,9 @@ class Agent:
                     out = self._tick(k, t)
                     self.stats.compute_ms_max = max(self.stats.compute_ms_max, (time.perf_counter() - c0) * 1e3)
                     self.stats.ticks += 1
+                    if self.stats.ticks == 1:  # what start-up cost (swarm bench reads it from the log)
+                        print(f"agent {self.rid}: first tick {k} after {time.process_time():.3f} s of CPU",
+                              file=sys.stderr, flush=True)
                     self.stats.jitter_ms.append(self.clock.lateness(t) * 1e3)
                     del self.stats.jitter_ms[:-1000]
                     self._publish(pub_cmd, "cmd", out.cmd, t)

@@ -1,10 +1,12 @@
-"""``swarm bench``: how fast the in-process simulator is. Prints numbers; asserts nothing."""
+"""``swarm bench``: how fast the in-process simulators are and, with ``--processes``, what a run of real
+processes costs (world/bench_processes.py). Prints a table, writes JSON; asserts nothing."""
 
 from __future__ import annotations
 
 import argparse
 import json
 import time
+from pathlib import Path
 
 from swarmshape.scenario import ScenarioError, from_dict, paper
 
@@ -45,11 +47,14 @@ def bench(cases: list[str], duration_s: float) -> list[dict]:
             opts = SimOptions(mode="rate", rate_hz=50.0, record=False)
         else:
             raise ValueError(f"unknown bench case {case!r}")
+        cpu0 = time.process_time()
         res = simulate(sc, opts)
+        cpu = time.process_time() - cpu0  # on a shared machine wall time says more about the others
         row = {"case": case, "robots": len(sc.robots), "edges": len(sc.edges), "sim_s": sc.duration_s + sc.warmup_s,
                "rate_hz": res.rate_hz, "ticks": res.ticks, "wall_s": round(res.wall_s, 2),
                "us_per_tick": round(res.wall_s / res.ticks * 1e6, 1),
-               "realtime_factor": round((sc.duration_s + sc.warmup_s) / res.wall_s, 1)}
+               "realtime_factor": round((sc.duration_s + sc.warmup_s) / res.wall_s, 1), "cpu_s": round(cpu, 2),
+               "cpu_us_per_tick": round(cpu / res.ticks * 1e6, 1)}
         if case.startswith("rgg"):
             row["graph_build_s"] = round(build, 2)
         out.append(row)
@@ -64,6 +69,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="comma-separated: paper-reference, paper-rate, rggN (N robots)")
     p.add_argument("--duration", type=float, default=60.0, help="simulated mission seconds per case")
     p.add_argument("--json", action="store_true", help="print JSON lines instead of a table")
+    p.add_argument("--json-out", type=Path, default=None, help="also write all rows to this JSON file")
+    p.add_argument("--processes", nargs="?", const="paper", default=None, metavar="SCENARIO",
+                   help="also run SCENARIO (default: the paper's) as real processes for --process-duration s and "
+                        "report CPU per agent tick, memory, start-up, skipped ticks, recorder cost, tracking")
+    p.add_argument("--process-duration", type=float, default=30.0, help="mission seconds of the process run")
+    p.add_argument("--process-out", type=Path, default=None, help="folder of the process run (default: a temp dir)")
     p.set_defaults(func=main)
 
 
@@ -75,5 +86,22 @@ def main(args: argparse.Namespace) -> int:
         else:
             print(f"{r['case']:>16}: {r['robots']:5d} robots {r['edges']:6d} edges  {r['ticks']:6d} ticks at "
                   f"{r['rate_hz']:g} Hz  wall {r['wall_s']:7.2f} s  {r['us_per_tick']:8.1f} us/tick  "
-                  f"x{r['realtime_factor']} real time")
+                  f"x{r['realtime_factor']} real time  CPU {r['cpu_s']:7.2f} s  {r['cpu_us_per_tick']:8.1f} us/tick")
+    if args.processes is not None:
+        from .bench_processes import bench_processes
+
+        scenario = None if args.processes == "paper" else args.processes
+        r = bench_processes(scenario, args.process_duration, args.process_out)
+        rows.append(r)
+        if args.json:
+            print(json.dumps(r))
+        else:
+            print(f"{r['case']:>16}: {r['robots']:5d} agents at {r['rate_hz']:g} Hz, load {r['load_avg']}: agent CPU "
+                  f"{r['agent_cpu_pct']} % of a core ({r['agent_cpu_ms_per_tick']} ms/tick, all threads), all "
+                  f"processes {r['all_processes_cores']} cores, agent RSS <= {r['agent_rss_mb_max']} MB, start-up "
+                  f"<= {r['agent_startup_cpu_s_max']} s CPU, skipped <= {r['skipped_pct_max']} %, recorder "
+                  f"{r['recorder_us_per_message']} us CPU/message, tracking mu RMS {r['tracking_mu_rms_m']} m "
+                  f"(sim rate {r['sim_rate_mu_rms_m']} m)")
+    if args.json_out is not None:
+        args.json_out.write_text(json.dumps(rows, indent=1) + "\n")
     return 0
