@@ -30,9 +30,59 @@ def large_swarm(n: int, duration_s: float):
     raise ScenarioError(f"could not build a connected random geometric graph of {n} robots")
 
 
+def controller_ticks(sc, ticks: int) -> dict:
+    """The agents' per-tick work without zenoh: every robot's controller in lock-step, each message encoded and
+    decoded as on the wire (vehicles integrated apart, not counted). Thread CPU per robot tick, in microseconds."""
+    import numpy as np
+
+    from swarmshape import protocol
+    from swarmshape.agent.robot import RobotController
+    from swarmshape.core.vehicle import integrate
+
+    dt = 1.0 / sc.rate_hz
+    ctl = {r.id: RobotController(sc, r.id) for r in sc.robots}
+    x = {r.id: np.array(r.state, dtype=float) for r in sc.robots}
+    inbox: dict[int, list] = {rid: [] for rid in ctl}
+    cpu = {"decode": 0.0, "step": 0.0, "encode": 0.0}
+    k0 = -int(round(sc.warmup_s * sc.rate_hz))
+    for k in range(k0, k0 + ticks):
+        sent = {}
+        for rid, c in ctl.items():
+            t0 = time.thread_time()
+            st = protocol.decode("state", protocol.encode("state", {
+                "id": rid, "t": k * dt, "seq": k - k0, "x": float(x[rid][0]), "y": float(x[rid][1]),
+                "heading": float(x[rid][2]), "steering": float(x[rid][3]), "speed": 0.0}), sender=rid)
+            for j, payload in inbox[rid]:
+                c.receive(protocol.decode("consensus", payload, sender=j), k)
+            t1 = time.thread_time()
+            out = c.step(k, np.array([st["x"], st["y"], st["heading"], st["steering"]]))
+            t2 = time.thread_time()
+            protocol.encode("cmd", {"id": rid, "t": k * dt, "seq": 1, **out.cmd})
+            if out.consensus is not None:
+                sent[rid] = protocol.encode("consensus", {"id": rid, "t": k * dt, "seq": 1, **out.consensus})
+            if out.telemetry is not None:
+                protocol.encode("telemetry", {"id": rid, "t": k * dt, "seq": 1, **out.telemetry})
+            t3 = time.thread_time()
+            cpu["decode"] += t1 - t0
+            cpu["step"] += t2 - t1
+            cpu["encode"] += t3 - t2
+            u = np.array([out.cmd["speed"], out.cmd["steer_rate"]]) * (not out.cmd["stop"])
+            x[rid] = integrate(x[rid], u, dt, sc.vehicle)
+        inbox = {rid: [(j, sent[j]) for j in ctl[rid].neighbours if j in sent] for rid in ctl}
+    n = ticks * len(ctl)
+    return {f"{k}_us": round(v / n * 1e6, 1) for k, v in cpu.items()} | {
+        "cpu_us_per_robot_tick": round(sum(cpu.values()) / n * 1e6, 1)}
+
+
 def bench(cases: list[str], duration_s: float) -> list[dict]:
     out = []
     for case in cases:
+        if case == "paper-controllers":
+            sc = paper()
+            ticks = int(round(min(duration_s, 30.0) * sc.rate_hz))
+            out.append({"case": case, "robots": len(sc.robots), "rate_hz": sc.rate_hz, "ticks": ticks,
+                        **controller_ticks(sc, ticks)})
+            continue
         if case == "paper-reference":
             sc, opts = paper().with_overrides(duration_s=duration_s, metric_start_s=duration_s / 2), \
                 SimOptions(mode="reference", record=False)
@@ -65,8 +115,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("bench", help="benchmark the in-process simulator (prints numbers)",
                        description="Times the paper's scenario at 1 kHz (reference) and at 50 Hz (rate), and a "
                                    "large random-geometric swarm at 50 Hz.")
-    p.add_argument("--cases", default="paper-reference,paper-rate,rgg1000",
-                   help="comma-separated: paper-reference, paper-rate, rggN (N robots)")
+    p.add_argument("--cases", default="paper-reference,paper-rate,paper-controllers,rgg1000",
+                   help="comma-separated: paper-reference, paper-rate, paper-controllers (the agents' per-tick work "
+                        "in-process, without zenoh), rggN (N robots)")
     p.add_argument("--duration", type=float, default=60.0, help="simulated mission seconds per case")
     p.add_argument("--json", action="store_true", help="print JSON lines instead of a table")
     p.add_argument("--json-out", type=Path, default=None, help="also write all rows to this JSON file")
@@ -83,6 +134,10 @@ def main(args: argparse.Namespace) -> int:
     for r in rows:
         if args.json:
             print(json.dumps(r))
+        elif "cpu_us_per_robot_tick" in r:
+            print(f"{r['case']:>16}: {r['robots']:5d} controllers in lock-step, {r['ticks']} ticks: "
+                  f"{r['cpu_us_per_robot_tick']} us CPU per robot tick (decode {r['decode_us']}, step {r['step_us']}, "
+                  f"encode {r['encode_us']})")
         else:
             print(f"{r['case']:>16}: {r['robots']:5d} robots {r['edges']:6d} edges  {r['ticks']:6d} ticks at "
                   f"{r['rate_hz']:g} Hz  wall {r['wall_s']:7.2f} s  {r['us_per_tick']:8.1f} us/tick  "
