@@ -21,9 +21,9 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from swarmshape.core.control import NOT_STARTED  # a global int: numba compiles it in as a constant
 from swarmshape.scenario import Scenario
 
-NOT_STARTED = 1 << 62  # core.control.NOT_STARTED (imported there would need numpy-free globals; the test checks)
 # indices into P
 L_, D_, VMAX, PHIMAX, OMMAX, RHO, C, SETTLE, FLOOR, KCHK, KBAR = range(11)
 
@@ -233,7 +233,7 @@ class ReferenceTicks:
 
     def run(self, tick0: int, tick1: int, x, q_ref, xi, active, alive, start_k, edge_ticks, zeta_all, zeta_dot_all,
             zeta_tick0: int, record) -> int:
-        """Ticks ``tick0 .. tick1 - 1``; ``record(tick, ticks)`` after each tick's command, before the vehicles move.
+        """Ticks ``tick0 .. tick1 - 1``; ``record(tick, self)`` after each tick's command, before the vehicles move.
         Returns the ticks with a saturated input."""
         P, dt, ei, ej, q, xs, z, g, targ = self.P, self.dt, self.ei, self.ej, self.q, self.xs, self.z, self.g, self.targ
         saturated = 0
