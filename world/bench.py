@@ -1,10 +1,12 @@
-"""``swarm bench``: how fast the in-process simulator is. Prints numbers; asserts nothing."""
+"""``swarm bench``: how fast the in-process simulators are and, with ``--processes``, what a run of real
+processes costs (world/bench_processes.py). Prints a table, writes JSON; asserts nothing."""
 
 from __future__ import annotations
 
 import argparse
 import json
 import time
+from pathlib import Path
 
 from swarmshape.scenario import ScenarioError, from_dict, paper
 
@@ -28,9 +30,59 @@ def large_swarm(n: int, duration_s: float):
     raise ScenarioError(f"could not build a connected random geometric graph of {n} robots")
 
 
+def controller_ticks(sc, ticks: int) -> dict:
+    """The agents' per-tick work without zenoh: every robot's controller in lock-step, each message encoded and
+    decoded as on the wire (vehicles integrated apart, not counted). Thread CPU per robot tick, in microseconds."""
+    import numpy as np
+
+    from swarmshape import protocol
+    from swarmshape.agent.robot import RobotController
+    from swarmshape.core.vehicle import integrate
+
+    dt = 1.0 / sc.rate_hz
+    ctl = {r.id: RobotController(sc, r.id) for r in sc.robots}
+    x = {r.id: np.array(r.state, dtype=float) for r in sc.robots}
+    inbox: dict[int, list] = {rid: [] for rid in ctl}
+    cpu = {"decode": 0.0, "step": 0.0, "encode": 0.0}
+    k0 = -int(round(sc.warmup_s * sc.rate_hz))
+    for k in range(k0, k0 + ticks):
+        sent = {}
+        for rid, c in ctl.items():
+            t0 = time.thread_time()
+            st = protocol.decode("state", protocol.encode("state", {
+                "id": rid, "t": k * dt, "seq": k - k0, "x": float(x[rid][0]), "y": float(x[rid][1]),
+                "heading": float(x[rid][2]), "steering": float(x[rid][3]), "speed": 0.0}), sender=rid)
+            for j, payload in inbox[rid]:
+                c.receive(protocol.decode("consensus", payload, sender=j), k)
+            t1 = time.thread_time()
+            out = c.step(k, np.array([st["x"], st["y"], st["heading"], st["steering"]]))
+            t2 = time.thread_time()
+            protocol.encode("cmd", {"id": rid, "t": k * dt, "seq": 1, **out.cmd})
+            if out.consensus is not None:
+                sent[rid] = protocol.encode("consensus", {"id": rid, "t": k * dt, "seq": 1, **out.consensus})
+            if out.telemetry is not None:
+                protocol.encode("telemetry", {"id": rid, "t": k * dt, "seq": 1, **out.telemetry})
+            t3 = time.thread_time()
+            cpu["decode"] += t1 - t0
+            cpu["step"] += t2 - t1
+            cpu["encode"] += t3 - t2
+            u = np.array([out.cmd["speed"], out.cmd["steer_rate"]]) * (not out.cmd["stop"])
+            x[rid] = integrate(x[rid], u, dt, sc.vehicle)
+        inbox = {rid: [(j, sent[j]) for j in ctl[rid].neighbours if j in sent] for rid in ctl}
+    n = ticks * len(ctl)
+    return {f"{k}_us": round(v / n * 1e6, 1) for k, v in cpu.items()} | {
+        "cpu_us_per_robot_tick": round(sum(cpu.values()) / n * 1e6, 1)}
+
+
 def bench(cases: list[str], duration_s: float) -> list[dict]:
     out = []
     for case in cases:
+        if case == "paper-controllers":
+            sc = paper()
+            ticks = int(round(min(duration_s, 30.0) * sc.rate_hz))
+            out.append({"case": case, "robots": len(sc.robots), "rate_hz": sc.rate_hz, "ticks": ticks,
+                        **controller_ticks(sc, ticks)})
+            continue
         if case == "paper-reference":
             sc, opts = paper().with_overrides(duration_s=duration_s, metric_start_s=duration_s / 2), \
                 SimOptions(mode="reference", record=False)
@@ -45,11 +97,14 @@ def bench(cases: list[str], duration_s: float) -> list[dict]:
             opts = SimOptions(mode="rate", rate_hz=50.0, record=False)
         else:
             raise ValueError(f"unknown bench case {case!r}")
+        cpu0 = time.process_time()
         res = simulate(sc, opts)
+        cpu = time.process_time() - cpu0  # on a shared machine wall time says more about the others
         row = {"case": case, "robots": len(sc.robots), "edges": len(sc.edges), "sim_s": sc.duration_s + sc.warmup_s,
                "rate_hz": res.rate_hz, "ticks": res.ticks, "wall_s": round(res.wall_s, 2),
                "us_per_tick": round(res.wall_s / res.ticks * 1e6, 1),
-               "realtime_factor": round((sc.duration_s + sc.warmup_s) / res.wall_s, 1)}
+               "realtime_factor": round((sc.duration_s + sc.warmup_s) / res.wall_s, 1), "cpu_s": round(cpu, 2),
+               "cpu_us_per_tick": round(cpu / res.ticks * 1e6, 1)}
         if case.startswith("rgg"):
             row["graph_build_s"] = round(build, 2)
         out.append(row)
@@ -60,10 +115,17 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("bench", help="benchmark the in-process simulator (prints numbers)",
                        description="Times the paper's scenario at 1 kHz (reference) and at 50 Hz (rate), and a "
                                    "large random-geometric swarm at 50 Hz.")
-    p.add_argument("--cases", default="paper-reference,paper-rate,rgg1000",
-                   help="comma-separated: paper-reference, paper-rate, rggN (N robots)")
+    p.add_argument("--cases", default="paper-reference,paper-rate,paper-controllers,rgg1000",
+                   help="comma-separated: paper-reference, paper-rate, paper-controllers (the agents' per-tick work "
+                        "in-process, without zenoh), rggN (N robots)")
     p.add_argument("--duration", type=float, default=60.0, help="simulated mission seconds per case")
     p.add_argument("--json", action="store_true", help="print JSON lines instead of a table")
+    p.add_argument("--json-out", type=Path, default=None, help="also write all rows to this JSON file")
+    p.add_argument("--processes", nargs="?", const="paper", default=None, metavar="SCENARIO",
+                   help="also run SCENARIO (default: the paper's) as real processes for --process-duration s and "
+                        "report CPU per agent tick, memory, start-up, skipped ticks, recorder cost, tracking")
+    p.add_argument("--process-duration", type=float, default=30.0, help="mission seconds of the process run")
+    p.add_argument("--process-out", type=Path, default=None, help="folder of the process run (default: a temp dir)")
     p.set_defaults(func=main)
 
 
@@ -72,8 +134,29 @@ def main(args: argparse.Namespace) -> int:
     for r in rows:
         if args.json:
             print(json.dumps(r))
+        elif "cpu_us_per_robot_tick" in r:
+            print(f"{r['case']:>16}: {r['robots']:5d} controllers in lock-step, {r['ticks']} ticks: "
+                  f"{r['cpu_us_per_robot_tick']} us CPU per robot tick (decode {r['decode_us']}, step {r['step_us']}, "
+                  f"encode {r['encode_us']})")
         else:
             print(f"{r['case']:>16}: {r['robots']:5d} robots {r['edges']:6d} edges  {r['ticks']:6d} ticks at "
                   f"{r['rate_hz']:g} Hz  wall {r['wall_s']:7.2f} s  {r['us_per_tick']:8.1f} us/tick  "
-                  f"x{r['realtime_factor']} real time")
+                  f"x{r['realtime_factor']} real time  CPU {r['cpu_s']:7.2f} s  {r['cpu_us_per_tick']:8.1f} us/tick")
+    if args.processes is not None:
+        from .bench_processes import bench_processes
+
+        scenario = None if args.processes == "paper" else args.processes
+        r = bench_processes(scenario, args.process_duration, args.process_out)
+        rows.append(r)
+        if args.json:
+            print(json.dumps(r))
+        else:
+            print(f"{r['case']:>16}: {r['robots']:5d} agents at {r['rate_hz']:g} Hz, load {r['load_avg']}: agent CPU "
+                  f"{r['agent_cpu_pct']} % of a core ({r['agent_cpu_ms_per_tick']} ms/tick, all threads), all "
+                  f"processes {r['all_processes_cores']} cores, agent RSS <= {r['agent_rss_mb_max']} MB, start-up "
+                  f"<= {r['agent_startup_cpu_s_max']} s CPU, skipped <= {r['skipped_pct_max']} %, recorder "
+                  f"{r['recorder_us_per_message']} us CPU/message, tracking mu RMS {r['tracking_mu_rms_m']} m "
+                  f"(sim rate {r['sim_rate_mu_rms_m']} m)")
+    if args.json_out is not None:
+        args.json_out.write_text(json.dumps(rows, indent=1) + "\n")
     return 0
