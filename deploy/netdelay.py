@@ -1,7 +1,7 @@
 """A packet delayer below every socket: nftables ``queue`` rules feed it, it holds each packet, then accepts it.
 
-``python tests/netdelay.py --queue N --params FILE [--seed K]`` runs inside a host's network namespace
-(tests/netns.py starts it with :meth:`NetnsLab.set_delay`). FILE holds ``GENERATION DELAY_S JITTER_S``;
+``python -m swarmshape.deploy.netdelay --queue N --params FILE [--seed K]`` runs inside a host's network
+namespace (deploy/netlab.py starts it with :meth:`NetnsLab.set_delay`). FILE holds ``GENERATION DELAY_S JITTER_S``;
 it is read at the start and again on SIGHUP, and each reading is acknowledged with
 ``delay: GENERATION ready`` (packets already held keep their due times). It binds netfilter queue ``N``
 over a plain netlink socket (no libnetfilter_queue, no pip package: the messages are a few structs),

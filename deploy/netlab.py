@@ -1,4 +1,4 @@
-"""Hosts on this machine for network fault-injection tests: Linux network namespaces, veth links, nftables.
+"""Hosts on this machine for network fault injection (swarm netlab and the tests): namespaces, veth, nftables.
 
 :class:`NetnsLab` is a context manager that builds ``N`` "hosts", each a network
 namespace with loopback up and one interface ``veth0`` holding ``SUBNET.<i+1>/24``
@@ -13,20 +13,25 @@ killed, and the namespaces (with their links and nftables rules) are deleted.
 On entry, namespaces left by a crashed earlier run (same prefix, owner process
 gone) are removed the same way.
 
+Why a bridge for three or more hosts, not a full mesh of veth pairs: each host then has one interface
+and one address, as on a LAN or a Wi-Fi network, and a fault on a link is a rule that matches the peer's
+address on one end, so per-host and per-link faults are the same mechanism.
+
 Faults sit below every socket of a host, on its ``veth0``, in both directions.
-Loss is nftables rules in one table, ``netdev swarmtest``, on the device's ingress
+Loss is nftables rules in one table, ``netdev swarmlab``, on the device's ingress
 and egress hooks (a drop there looks like a drop on the wire; a drop in the IP
 output hook instead fails the sender's ``sendto`` with EPERM, which made zenoh
 close its UDP link): :meth:`NetnsLab.set_loss` drops a random ``P`` percent of
 packets (``numgen random mod 100 < P drop``), :meth:`NetnsLab.partition` drops
-all. :meth:`NetnsLab.set_delay` holds each IPv4 packet for ``delay +- jitter``
+all; both take ``peers`` to act only on the packets to and from those hosts' addresses (one link of the
+bridge). :meth:`NetnsLab.set_delay` holds each IPv4 packet for ``delay +- jitter``
 (uniform): an NFQUEUE rule hands it to a delayer process in the namespace
-(tests/netdelay.py), which lets it go when it is due. :meth:`NetnsLab.clear`
+(deploy/netdelay.py), which lets it go when it is due. :meth:`NetnsLab.clear`
 removes all of it (the link is whole again). Counters of what passed and what
 was dropped are read back with :meth:`NetnsLab.counters`.
 
-Needs root, ``ip`` with netns support and ``nft``; :func:`require` skips a test
-(pytest.skip) with the reason when they are missing. The delay also needs
+Needs root, ``ip`` with netns support and ``nft``; :func:`unavailable_reason` says why not when they are
+missing (entering a lab then raises :class:`NetnsError` with it). The delay also needs
 ``iptables-nft-restore`` (package iptables).
 """
 
@@ -46,9 +51,9 @@ from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-PREFIX = "swarmtest"  # namespaces are named PREFIX-<pid>-<lab number>-<host label>
+PREFIX = "swlab"  # namespaces are named PREFIX-<pid>-<lab number>-<host label>
 IFNAME = "veth0"  # every host's interface towards the others
-NFT_TABLE = "swarmtest"  # the nftables table (family netdev, on the host's veth) the drop rules live in
+NFT_TABLE = "swarmlab"  # the nftables table (family netdev, on the host's veth) the drop rules live in
 DELAY_QUEUE = 7  # the netfilter queue of a host's delayer (queues are per network namespace)
 _NS_RE = re.compile(rf"^{PREFIX}-(\d+)-(\d+)-[a-z0-9]+$")
 _lab_numbers = itertools.count(1)
@@ -89,15 +94,6 @@ def unavailable_reason() -> str | None:
             _cmd(["ip", "netns", "delete", probe], check=False)
     _unavailable.append(reason)
     return reason
-
-
-def require() -> None:
-    """pytest.skip the calling test, with the reason, if the lab cannot be built here."""
-    reason = unavailable_reason()
-    if reason is not None:
-        import pytest
-
-        pytest.skip(reason)
 
 
 def list_namespaces() -> list[str]:
@@ -199,6 +195,11 @@ class NsProc:
         raise TimeoutError(f"{self.name}: no {needle!r} in its log after {timeout:g} s:\n{self.tail()}")
 
 
+def _peer(side: str, addr: str) -> str:
+    """The nftables match of the packets from (saddr) or to (daddr) ``addr``; ``*``: every packet."""
+    return "" if addr == "*" else f"ip {side} {addr} "
+
+
 class NetnsLab:
     """``with NetnsLab(["a", "b"], logdir) as lab:`` — see the module docstring."""
 
@@ -219,14 +220,16 @@ class NetnsLab:
         self.procs: list[NsProc] = []
         self.namespaces: list[str] = []
         self.stale_removed: list[str] = []
-        self._faults: dict[str, dict] = {}  # host label -> {match, delayer, generation}: its faults now
+        self._faults: dict[str, dict] = {}  # host label -> {cut, loss, delayer, generation}: its faults now
 
     def __getitem__(self, label: str) -> Host:
         return next(h for h in self.hosts if h.label == label)
 
     # ------------------------------------------------------------------ build and tear down
     def __enter__(self) -> NetnsLab:
-        require()
+        reason = unavailable_reason()
+        if reason is not None:
+            raise NetnsError(reason)
         self.stale_removed = cleanup_stale()
         _live_labs.add(self.number)
         try:
@@ -334,7 +337,8 @@ class NetnsLab:
 
     # ------------------------------------------------------------------ faults (nftables)
     def _faults_of(self, host: Host) -> dict:
-        return self._faults.setdefault(host.label, {"match": None, "delayer": None, "generation": 0})
+        # cut: addresses dropped entirely ("*": every packet); loss: address ("*": every packet) -> percent
+        return self._faults.setdefault(host.label, {"cut": set(), "loss": {}, "delayer": None, "generation": 0})
 
     def _apply(self, host: Host) -> None:
         """Write ``host``'s drop rules from its state, in one nftables transaction. The chains stay and only
@@ -343,34 +347,48 @@ class NetnsLab:
         f = self._faults_of(host)
         t = f"netdev {NFT_TABLE}"
         lines = [f"add table {t}"]
-        for hook in ("ingress", "egress"):
+        for hook, side in (("ingress", "saddr"), ("egress", "daddr")):
             lines += [f"add chain {t} {hook} {{ type filter hook {hook} device \"{host.ifname}\" priority 0; "
                       f"policy accept; }}", f"flush chain {t} {hook}", f"add rule {t} {hook} counter"]
-            if f["match"] is not None:
-                lines.append(f"add rule {t} {hook} {f['match']} counter drop")
+            lines += [f"add rule {t} {hook} {_peer(side, a)}counter drop" for a in sorted(f["cut"])]
+            lines += [f"add rule {t} {hook} {_peer(side, a)}numgen random mod 100 < {p} counter drop"
+                      for a, p in sorted(f["loss"].items()) if p > 0]
         self.run(host, ["nft", "-f", "-"], input="\n".join(lines) + "\n")
 
     def _host(self, host: Host | str) -> Host:
         return self[host] if isinstance(host, str) else host
 
-    def set_loss(self, host: Host | str, percent: int) -> None:
-        """Drop a random ``percent`` % of the packets in and out of ``host``'s veth (each direction)."""
+    def set_loss(self, host: Host | str, percent: int, peers: Sequence[Host | str] | None = None) -> None:
+        """Drop a random ``percent`` % of the packets in and out of ``host``'s veth (each direction); with
+        ``peers``, of those to and from these hosts only (the links host-peer)."""
         if not (isinstance(percent, int) and 0 <= percent <= 100):
             raise ValueError("percent must be an integer in 0..100")
         host = self._host(host)
-        self._faults_of(host)["match"] = f"numgen random mod 100 < {percent}"
+        loss = self._faults_of(host)["loss"]
+        if peers is None:
+            loss.clear()
+        for a in ["*"] if peers is None else [self._host(p).addr for p in peers]:
+            loss[a] = percent
         self._apply(host)
 
-    def partition(self, host: Host | str) -> None:
-        """Drop every packet in and out of ``host``'s veth: it is cut off from the other hosts."""
+    def partition(self, host: Host | str, peers: Sequence[Host | str] | None = None) -> None:
+        """Drop every packet in and out of ``host``'s veth: it is cut off from the other hosts (with ``peers``:
+        from these only)."""
         host = self._host(host)
-        self._faults_of(host)["match"] = ""
+        cut = self._faults_of(host)["cut"]
+        cut.update(["*"] if peers is None else [self._host(p).addr for p in peers])
+        self._apply(host)
+
+    def heal(self, host: Host | str) -> None:
+        """Undo :meth:`partition` on ``host`` (its loss and delay stay)."""
+        host = self._host(host)
+        self._faults_of(host)["cut"].clear()
         self._apply(host)
 
     def set_delay(self, host: Host | str, delay_s: float, jitter_s: float = 0.0, seed: int = 0) -> None:
         """Hold every IPv4 packet in and out of ``host``'s veth for ``delay_s`` +- ``jitter_s`` (uniform, per
         packet) before it goes on, so a round trip through ``host`` takes ``2 delay_s`` on average. Loss and
-        delay combine (the drop rules sit at the device, below the delay). A delayer (tests/netdelay.py) in
+        delay combine (the drop rules sit at the device, below the delay). A delayer (deploy/netdelay.py) in
         the host's namespace takes the packets from a netfilter queue; a later call hands it the new values
         (packets it holds keep theirs), so the rules, and with them the packets in flight, stay."""
         if not (delay_s >= 0 and jitter_s >= 0) or jitter_s > delay_s:
@@ -385,7 +403,7 @@ class NetnsLab:
         d = f["delayer"]
         if d is None:
             d = self.spawn(host, f"netdelay_{host.label}", [
-                sys.executable, str(Path(__file__).with_name("netdelay.py")), "--queue", str(DELAY_QUEUE),
+                sys.executable, "-m", "swarmshape.deploy.netdelay", "--queue", str(DELAY_QUEUE),
                 "--params", str(params), "--seed", str(seed)])
             f["delayer"] = d
             d.wait_for_line(f"delay: {f['generation']} ready", 20)
@@ -414,7 +432,7 @@ class NetnsLab:
             self.run(host, ["iptables-nft-restore"], input="*mangle\n:INPUT ACCEPT [0:0]\n:OUTPUT ACCEPT [0:0]\n"
                                                             "COMMIT\n")
         self.run(host, ["nft", "-f", "-"], input=f"add table netdev {NFT_TABLE}\ndelete table netdev {NFT_TABLE}\n")
-        f.update(match=None, delayer=None)
+        f.update(cut=set(), loss={}, delayer=None)
         if died:
             raise NetnsError(f"the delayer of host {host.label} had died:\n{d.tail()}")
 

@@ -1,5 +1,12 @@
 """``swarm run``: the whole swarm as separate OS processes on this host, supervised, recorded.
 
+With ``--host NAME`` (a scenario with ``[hosts.NAME]`` tables, swarmshape/hosts.py) it runs that host's
+share only: its router, listening on the host's address and linked to the other hosts' routers (zenoh
+retries them until they are up, so hosts start in any order), the agents and bridges of its robots, and
+the world and the recorder if they are on this host. A host without the world ends when the swarm's
+clock reaches the scenario's end; only the recorder's host writes the summary and figures. A router that
+dies is started again (its clients reconnect), so a host rides out a router restart.
+
 Start order: a zenoh router, the recorder (waited for until it subscribes),
 with ``--live`` a ``swarm view`` serving the scene to Foxglove (waited for until it listens),
 one agent per robot (and one bridge per MAVLink robot), then the world, which
@@ -32,6 +39,7 @@ import zenoh
 
 from swarmshape import protocol
 from swarmshape.cli import add_scenario_run_args
+from swarmshape.hosts import host_of, local_endpoint, router_endpoints
 from swarmshape.protocol import Keys, printable
 from swarmshape.report import format_summary, write_outputs
 from swarmshape.scenario import Scenario, dump_toml, load, load_table, override_table
@@ -119,10 +127,18 @@ class Progress:
 class Deployment:
     def __init__(self, sc: Scenario, scenario_path: str | None, out: Path, speed: float = 1.0,
                  port: int | None = None, python: str = sys.executable, quiet: bool = False,
-                 live_port: int | None = None):
+                 live_port: int | None = None, host: str | None = None, wait_agents_s: float = 30.0):
         self.sc, self.out, self.speed, self.quiet = sc, out, speed, quiet
-        self.port = port or free_port()
-        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.host = host_of(sc.hosts, host) if host is not None else None  # None: the whole swarm here
+        if self.host is None:
+            self.port = port or free_port()
+            self.endpoint = f"tcp/127.0.0.1:{self.port}"
+            self.listen, self.connect = self.endpoint, []
+        else:
+            self.endpoint = local_endpoint(self.host)
+            self.listen, self.connect = router_endpoints(sc.hosts, self.host.name)
+        self.wait_agents_s = wait_agents_s
+        self.router_restarts = 0
         self.logs = out / "logs"
         self.mcap = out / "swarm.mcap"
         self.procs: list[Proc] = []
@@ -136,11 +152,11 @@ class Deployment:
     def _cli(self, *args: str) -> list[str]:
         return [self.python, "-m", "swarmshape.cli", *args]
 
-    def _spawn(self, name: str, argv: list[str], critical: bool) -> Proc:
+    def _spawn(self, name: str, argv: list[str], critical: bool, append: bool = False) -> Proc:
         p = Proc(name, argv, self.logs / f"{name}.log", critical)
         env = dict(os.environ)
         env["PYTHONUNBUFFERED"] = "1"
-        with open(p.log, "w") as f:
+        with open(p.log, "a" if append else "w") as f:
             p.popen = subprocess.Popen(argv, stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                        env=env, start_new_session=True)
         self.procs.append(p)
@@ -155,14 +171,14 @@ class Deployment:
         self.out.mkdir(parents=True, exist_ok=True)
         self.logs.mkdir(exist_ok=True)
         scen = self._scenario_arg or "paper"
-        router = self._spawn("router", self._cli("router", "--listen", self.endpoint,
-                                                 "--lease-ms", str(self.sc.network.lease_ms)), True)
+        router = self._spawn("router", self._router_argv(), True)
         if not wait_for_port(self.endpoint, 15.0):
             raise DeployError(f"zenoh router did not come up on {self.endpoint}:\n{router.tail()}")
-        rec = self._spawn("recorder", self._cli("record", "--name", self.sc.name, "--out", str(self.mcap),
-                                                "--connect", self.endpoint), True)
-        if not wait_for_line(rec.log, "ready", 20.0, rec.popen):
-            raise DeployError(f"recorder did not get ready:\n{rec.tail()}")
+        if self.host is None or self.host.recorder:
+            rec = self._spawn("recorder", self._cli("record", "--name", self.sc.name, "--out", str(self.mcap),
+                                                    "--connect", self.endpoint), True)
+            if not wait_for_line(rec.log, "ready", 20.0, rec.popen):
+                raise DeployError(f"recorder did not get ready:\n{rec.tail()}")
         if self.live_port is not None:
             view = self._spawn("view", self._cli("view", "--name", self.sc.name, "--connect", self.endpoint,
                                                  "--port", str(self.live_port)), False)
@@ -170,7 +186,7 @@ class Deployment:
                 raise DeployError(f"swarm view did not get ready:\n{view.tail()}")
             self.say(f"run: live scene on ws://127.0.0.1:{self.live_port} (Foxglove: Open connection -> "
                      "Foxglove WebSocket; layout docs/foxglove-layout.json)")
-        for r in self.sc.robots:
+        for r in self.robots():
             self._spawn(f"agent{r.id}", self._cli("agent", scen, "--id", str(r.id), "--connect", self.endpoint,
                                                   "--seed", str(self.sc.radio.seed)), False)
             if r.mavlink is not None:
@@ -179,9 +195,39 @@ class Deployment:
                                                        "--name", self.sc.name, "--connect", self.endpoint,
                                                        f"--datum={datum}", "--arm",
                                                        "--wheelbase", str(self.sc.vehicle.wheelbase)), False)
-        self._spawn("world", self._cli("world", scen, "--connect", self.endpoint, "--speed", str(self.speed)), True)
-        self.say(f"run: {len(self.sc.robots)} agents, world, recorder and router on {self.endpoint}; "
-                 f"logs in {self.logs}")
+        if self.host is None:
+            self._spawn("world", self._cli("world", scen, "--connect", self.endpoint, "--speed", str(self.speed)),
+                        True)
+            self.say(f"run: {len(self.sc.robots)} agents, world, recorder and router on {self.endpoint}; "
+                     f"logs in {self.logs}")
+            return
+        if self.host.world:
+            self._spawn("world", self._cli("world", scen, "--connect", self.endpoint, "--speed", str(self.speed),
+                                           "--wait-agents", f"{self.wait_agents_s:g}"), True)
+        here = [f"{len(self.robots())} agents"] + [w for w, on in (("world", self.host.world),
+                                                                     ("recorder", self.host.recorder)) if on]
+        self.say(f"run: host {self.host.name}: {', '.join(here)} and router on {self.listen}, linked to "
+                 f"{', '.join(self.connect) or 'no other host'}; logs in {self.logs}")
+
+    def robots(self) -> list:
+        """The robots whose agents (and bridges) run here."""
+        return [r for r in self.sc.robots if self.host is None or r.id in self.host.robots]
+
+    def _router_argv(self) -> list[str]:
+        """The router's command line: the one place a host's router is configured."""
+        connect = [a for c in self.connect for a in ("--connect", c)]
+        return self._cli("router", "--listen", self.listen, *connect, "--lease-ms", str(self.sc.network.lease_ms))
+
+    def _restart_router(self, old: Proc) -> None:
+        """A host's router died: start it again on the same endpoints; its clients reconnect by themselves."""
+        self.procs.remove(old)
+        self.router_restarts += 1
+        new = self._spawn("router", self._router_argv(), True, append=True)
+        ok = wait_for_port(self.endpoint, 15.0)
+        self.say(f"run: router exited with code {old.popen.returncode}; restarted"
+                 + ("" if ok else f", but it is not listening on {self.endpoint}:\n{new.tail()}"))
+        if not ok:
+            raise DeployError(f"router did not come back on {self.endpoint}")
 
     # ------------------------------------------------------------------ watch
     def _watch(self, session: zenoh.Session) -> list:
@@ -224,7 +270,8 @@ class Deployment:
 
     def supervise(self) -> int:
         """Wait for the world to finish (or a stop), reporting progress and deaths; returns the world's code."""
-        world = next(p for p in self.procs if p.name == "world")
+        world = next((p for p in self.procs if p.name == "world"), None)  # None: on another host
+        end_t = self.sc.duration_s - 0.5 / self.sc.rate_hz  # the world's last clock sample, give or take a tick
         zopts = ZenohOptions(mode="client", connect=[self.endpoint])
         wall0 = time.monotonic()
         next_report = wall0 + 2.0
@@ -232,19 +279,23 @@ class Deployment:
             subs = self._watch(session)
             try:
                 while not self.stop.is_set():
-                    for p in self.procs:
+                    for p in list(self.procs):
                         rc = p.popen.poll()
-                        if rc is not None and not p.reported and p is not world:
+                        if rc is not None and p.name == "router" and self.host is not None and not self.stop.is_set():
+                            self._restart_router(p)
+                        elif rc is not None and not p.reported and p is not world:
                             p.reported = True
                             msg = f"run: {p.name} exited unexpectedly with code {rc}; last lines:\n{p.tail()}"
                             self.failures.append(f"{p.name} exited with code {rc}")
                             self.say(msg)
                             if p.critical:
                                 raise DeployError(msg)
-                    if world.popen.poll() is not None:
+                    if world is not None and world.popen.poll() is not None:
                         break
                     for e in self._drain(subs):
                         self.say(f"run: event {e}")
+                    if world is None and self.progress.t is not None and self.progress.t >= end_t:
+                        break
                     if time.monotonic() >= next_report:
                         self._report(wall0)
                         next_report = time.monotonic() + 5.0
@@ -252,12 +303,16 @@ class Deployment:
             finally:
                 for s in subs:
                     s.undeclare()
+        if world is None:
+            return 0 if self.progress.t is not None and self.progress.t >= end_t else -1
         return world.popen.returncode if world.popen.poll() is not None else -1
 
     def _report(self, wall0: float) -> None:
         pr = self.progress
         t, modes, alive = pr.t, Counter(pr.modes.values()), len(pr.alive)
         tt = "waiting for agents" if t is None else f"t = {t:6.1f} / {self.sc.duration_s:g} s"
+        if self.host is not None:
+            tt = f"host {self.host.name}: {tt}"
         self.say(f"run: {tt}  wall {time.monotonic() - wall0:5.1f} s  agents alive {alive}/{len(self.sc.robots)}  "
                  + "  ".join(f"{printable(k)} {v}" for k, v in sorted(modes.items())))
 
@@ -285,7 +340,8 @@ class Deployment:
 
 def run_deployment(sc: Scenario, scenario_path: str | None, out: Path, *, speed: float = 1.0, port: int | None = None,
                    figures: bool = True, quiet: bool = False, stop: threading.Event | None = None,
-                   during: Callable[[Deployment], None] | None = None, live_port: int | None = None) -> dict:
+                   during: Callable[[Deployment], None] | None = None, live_port: int | None = None,
+                   host: str | None = None, wait_agents_s: float = 30.0) -> dict:
     """Run, supervise, stop, summarise; returns the summary dict (also written to ``out/summary.json``).
 
     ``during(dep)``, if given, runs in a thread once everything is started (tests use it to inject
@@ -293,7 +349,8 @@ def run_deployment(sc: Scenario, scenario_path: str | None, out: Path, *, speed:
     """
     from .log_series import series_from_log
 
-    dep = Deployment(sc, scenario_path, out, speed=speed, port=port, quiet=quiet, live_port=live_port)
+    dep = Deployment(sc, scenario_path, out, speed=speed, port=port, quiet=quiet, live_port=live_port, host=host,
+                     wait_agents_s=wait_agents_s)
     if stop is not None:
         dep.stop = stop
     wall0 = time.monotonic()
@@ -309,12 +366,17 @@ def run_deployment(sc: Scenario, scenario_path: str | None, out: Path, *, speed:
     finally:
         dep.shutdown()
     wall = time.monotonic() - wall0
+    if dep.host is not None and not dep.host.recorder:  # the summary is the recorder's host's
+        return {"host": dep.host.name, "processes": dep.exit_codes(), "failures": dep.failures,
+                "interrupted": interrupted, "router_restarts": dep.router_restarts, "wall_s": round(wall, 3)}
     if not dep.mcap.exists():
         raise DeployError(f"no log was written ({dep.mcap}); see {dep.logs}")
     series, facts = series_from_log(dep.mcap, sc)
     extra = {"mode": "processes", "speed": speed, "achieved_speed": dep.progress.achieved_speed(),
              "processes": dep.exit_codes(), "failures": dep.failures,
              "interrupted": interrupted, "log": str(dep.mcap), **facts}
+    if dep.host is not None:
+        extra.update(host=dep.host.name, router_restarts=dep.router_restarts)
     summary = write_outputs(series, sc, out, rate_hz=sc.rate_hz, wall_s=wall, figures=figures,
                             title=f"{sc.name} (processes, {sc.rate_hz:g} Hz)", extra=extra)
     return summary
@@ -328,6 +390,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     add_scenario_run_args(p, "output folder (logs, swarm.mcap, summary, figures)")
     p.add_argument("--speed", type=float, default=1.0, help="simulated seconds per wall second")
     p.add_argument("--port", type=int, default=None, help="router port on 127.0.0.1 (default: a free one)")
+    p.add_argument("--host", default=None, metavar="NAME",
+                   help="run only host NAME's share of a scenario with [hosts.NAME] tables (docs/operations.md)")
+    p.add_argument("--wait-agents", type=float, default=600.0, metavar="S",
+                   help="with --host, on the world's host: how long the world waits for every agent's token "
+                        "(the other hosts may start later) before its clock starts without them")
     p.add_argument("--live", type=int, nargs="?", const=8765, default=None, metavar="PORT",
                    help="also serve the scene live over Foxglove's WebSocket protocol on 127.0.0.1:PORT "
                         "(default 8765), through a `swarm view` process")
@@ -349,8 +416,23 @@ def main(args: argparse.Namespace) -> int:
     install_stop_handlers(stop)
     if args.live is not None and not 0 < args.live <= 65535:
         raise ValueError(f"--live PORT must be in [1, 65535], got {args.live}")
+    if args.host is not None:
+        if not sc.hosts:
+            raise ValueError(f"--host {args.host}: the scenario has no [hosts.NAME] tables")
+        host_of(sc.hosts, args.host)  # an unknown name is an error before anything starts
+        if args.port is not None:
+            raise ValueError("--port is for a single-host run; with --host the port is in hosts.NAME.listen")
+    elif sc.net_faults:
+        print("run: the scenario's network faults (net_loss, partition, kill_host, ...) need swarm netlab; "
+              "ignored here", file=sys.stderr)
     summary = run_deployment(sc, scenario_path, args.out, speed=args.speed, port=args.port,
-                             figures=not args.no_figures, quiet=args.quiet, stop=stop, live_port=args.live)
+                             figures=not args.no_figures, quiet=args.quiet, stop=stop, live_port=args.live,
+                             host=args.host, wait_agents_s=args.wait_agents)
+    if "tracking_rms" not in summary:
+        rec = next((h.name for h in sc.hosts if h.recorder), None)
+        print(f"host {args.host}: done; processes {summary['processes']}"
+              + (f"; the summary is on host {rec}" if rec else "; no host records this swarm"))
+        return 1 if summary["failures"] else 0
     print(format_summary(summary))
     print(f"wrote {args.out}/summary.json, swarm.mcap, series.npz, CSVs" + ("" if args.no_figures else ", figures"))
     return 1 if summary["failures"] else 0

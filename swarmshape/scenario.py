@@ -20,6 +20,7 @@ import numpy as np
 from .core.consensus import EstimatorParams
 from .core.shape import abstract_shape
 from .core.vehicle import VehicleParams, output
+from .hosts import NET_FAULT_KINDS, HostsError, HostSpec, NetFault, parse_hosts, parse_net_fault
 from .trajectory import Trajectory, TrajectoryError
 from .trajectory import from_dict as trajectory_from_dict
 
@@ -87,6 +88,8 @@ class Scenario:
     network: Network = field(default_factory=Network)
     datum: tuple[float, float, float] = SITL_HOME  # lat, lon (deg), alt (m): origin of the swarm's east-north frame
     source: str = "built-in"
+    hosts: tuple[HostSpec, ...] = ()  # [hosts.NAME]: which machine runs what (swarmshape/hosts.py); (): all here
+    net_faults: tuple[NetFault, ...] = ()  # [[faults]] on hosts and links, executed by swarm netlab
 
     @property
     def ids(self) -> list[int]:
@@ -345,19 +348,27 @@ def _require_connected(ids: list[int], edges: list[tuple[int, int]]) -> None:
                             "(the estimator needs a connected graph)")
 
 
-def _faults(raw: Any, ids: set[int], edges: set[tuple[int, int]]) -> list[Fault]:
+def _faults(raw: Any, ids: set[int], edges: set[tuple[int, int]],
+            hosts: tuple[HostSpec, ...] = ()) -> tuple[list[Fault], list[NetFault]]:
+    """The robot faults (executed by the world) and the network faults (by swarm netlab), each in time order."""
     if raw is None:
-        return []
+        return [], []
     if not isinstance(raw, list):
         raise ScenarioError("faults: expected a list of [[faults]] tables")
-    out = []
+    out, net = [], []
     for n, f in enumerate(raw):
         where = f"faults[{n}]"
         if not isinstance(f, dict):
             raise ScenarioError(f"{where}: expected a table")
-        _check_keys(f, {"kind", "at", "robot", "link", "loss"}, where)
         kind = f.get("kind")
         at = _num(f, "at", where, lo=0.0)
+        if kind in NET_FAULT_KINDS:
+            try:
+                net.append(parse_net_fault(f, where, at, hosts))
+            except HostsError as exc:
+                raise ScenarioError(str(exc)) from None
+            continue
+        _check_keys(f, {"kind", "at", "robot", "link", "loss"}, where)
         if kind == "disable":
             rid = _int(f, "robot", where)
             if rid not in ids:
@@ -374,13 +385,14 @@ def _faults(raw: Any, ids: set[int], edges: set[tuple[int, int]]) -> list[Fault]
         elif kind == "loss":
             out.append(Fault(kind, at, loss=_num(f, "loss", where, lo=0.0, hi=1.0)))
         else:
-            raise ScenarioError(f"{where}.kind = {kind!r}: expected disable, cut, restore or loss")
-    return sorted(out, key=lambda x: x.at)
+            raise ScenarioError(f"{where}.kind = {kind!r}: expected disable, cut, restore or loss, or a network "
+                                f"fault ({', '.join(NET_FAULT_KINDS)})")
+    return sorted(out, key=lambda x: x.at), sorted(net, key=lambda x: x.at)
 
 
 # ----------------------------------------------------------------------------- top level
 TOP_KEYS = {"name", "duration_s", "metrics", "rates", "vehicle", "gains", "estimator", "trajectory", "graph",
-            "robots", "layout", "faults", "radio", "network", "frame"}
+            "robots", "layout", "faults", "radio", "network", "frame", "hosts"}
 
 
 def from_dict(d: dict, source: str = "<dict>") -> Scenario:
@@ -478,6 +490,12 @@ def from_dict(d: dict, source: str = "<dict>") -> Scenario:
     if not (-90 <= datum[0] <= 90 and -180 <= datum[1] <= 180):
         raise ScenarioError(f"frame.datum: latitude/longitude {datum[:2]} out of range")
 
+    try:
+        hosts = parse_hosts(d.get("hosts"), ids)
+    except HostsError as exc:
+        raise ScenarioError(str(exc)) from None
+    faults, net_faults = _faults(d.get("faults"), set(ids), set(edges), hosts)
+
     sc = Scenario(
         name=name, datum=datum, robots=tuple(robots), edges=tuple(edges), trajectory=traj, kbar=kbar, kchk=kchk,
         vehicle=vehicle, estimator=est,
@@ -486,8 +504,8 @@ def from_dict(d: dict, source: str = "<dict>") -> Scenario:
         warmup_s=_num(rates, "warmup_s", "rates", 2.0, lo=0.0),
         duration_s=_num(d, "duration_s", "scenario", 60.0, positive=True),
         metric_start_s=_num(metrics, "window_start_s", "metrics", 30.0, lo=0.0),
-        faults=tuple(_faults(d.get("faults"), set(ids), set(edges))),
-        radio=radio, network=network, source=source,
+        faults=tuple(faults), radio=radio, network=network, source=source, hosts=hosts,
+        net_faults=tuple(net_faults),
     )
     if sc.metric_start_s >= sc.duration_s:
         raise ScenarioError(f"metrics.window_start_s = {sc.metric_start_s} must be below duration_s = "

@@ -1,6 +1,6 @@
 """The swarm across two hosts over a real network, with faults injected below zenoh.
 
-Two "hosts" are network namespaces joined by a veth pair (tests/netns.py):
+Two "hosts" are network namespaces joined by a veth pair (deploy/netlab.py):
 host A (10.231.0.1) runs a zenoh router, agents 1-3, the world and the
 recorder; host B (10.231.0.2) runs a router linked to A's and agents 4-6.
 Every agent is a client of its own host's router, so all traffic between the
@@ -15,7 +15,7 @@ neighbours) and liveliness. The tests wait on it (simulated time reached), and
 the two files side by side give the one-way latency across the link of the
 same sample. The recorder's MCAP (host A) gives the time series.
 
-Faults (host B's veth, both directions; tests/netns.py): a random fraction of
+Faults (host B's veth, both directions; deploy/netlab.py): a random fraction of
 packets dropped (5 % then 20 % in one run), a full partition for 6 s, and, with
 the routers linked by TCP and UDP (best-effort samples on UDP), 20 % loss then
 20 ms +- 5 ms of delay with the same loss. ``SWARMTEST_LIGHT_LOSS`` / ``SWARMTEST_HEAVY_LOSS`` (percent)
@@ -39,11 +39,11 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import netns
 import numpy as np
 import pytest
 from test_processes import invariant_by_tick, shape_errors_at, small_scenario
 
+from swarmshape.deploy import netlab as netns
 from swarmshape.metrics import invariant_per_tick
 
 REPO = Path(__file__).resolve().parents[1]
@@ -54,6 +54,13 @@ HOST_OF = {1: "a", 2: "a", 3: "a", 4: "b", 5: "b", 6: "b"}
 SIDE = {"a": {1, 2, 3}, "b": {4, 5, 6}}
 
 pytestmark = [pytest.mark.netns, pytest.mark.slow]
+
+
+def require() -> None:
+    """Skip the calling test, with the reason, if the lab cannot be built here."""
+    reason = netns.unavailable_reason()
+    if reason is not None:
+        pytest.skip(reason)
 
 
 # ----------------------------------------------------------------------------- the observer process
@@ -292,8 +299,8 @@ def pct(a: np.ndarray, q: float) -> float:
 
 # ----------------------------------------------------------------------------- the lab itself
 def test_lab_links_hosts_injects_faults_and_leaves_nothing_behind(tmp_path):
-    """tests/netns.py: three hosts on a bridge, private addresses only inside, loss, partition, full clean-up."""
-    netns.require()
+    """deploy/netlab.py: three hosts on a bridge, private addresses only inside, loss, partition, full clean-up."""
+    require()
     # a namespace left by a crashed run (its owner process is gone) is removed on entry
     dead = subprocess.Popen(["true"])
     dead.wait()
@@ -355,7 +362,7 @@ _ECHO_CLIENT = ("import json, socket, struct, sys, time\ns = socket.socket(socke
 def test_lab_delay_and_jitter_show_in_the_round_trip_time(tmp_path):
     """set_delay holds each packet through host B's veth delay +- jitter (uniform), each direction: a UDP echo
     from B to A then takes 2 delay, never less, and its spread is that of the sum of two uniforms."""
-    netns.require()
+    require()
     n, d, j = 400, 0.030, 0.010
     with netns.NetnsLab(["a", "b"], logdir=tmp_path) as lab:
         a = lab["a"]
@@ -450,7 +457,7 @@ WINDOW_S = 8.0  # from here the swarm has converged in the loopback process test
 
 @pytest.fixture(scope="module")
 def baseline_run(tmp_path_factory):
-    netns.require()
+    require()
     return two_host_run(tmp_path_factory.mktemp("netns"), "nsbase", BASE_S, WINDOW_S)
 
 
@@ -503,7 +510,7 @@ HEAVY_AT, CLEAN_AT, LOSS_S = 10.0, 18.0, 28.0
 
 @pytest.fixture(scope="module")
 def lossy_run(tmp_path_factory):
-    netns.require()
+    require()
 
     def during(lab, obs, marks):
         marks["light_t"] = obs["a"].wait_sim_time(-1.0, 60)  # converged in warm-up; the mission starts lossy
@@ -706,7 +713,7 @@ CUT_AT, HEAL_AT = 8.0, 14.0  # simulation time, as host A's observer sees the cl
 
 @pytest.fixture(scope="module")
 def partition_run(tmp_path_factory):
-    netns.require()
+    require()
 
     def during(lab, obs, marks):
         marks["cut_t"] = obs["a"].wait_sim_time(CUT_AT, 60)
@@ -838,7 +845,7 @@ UDP_LOSS_AT, UDP_DELAY_AT, UDP_CLEAN_AT, UDP_S = 1.0, 11.0, 19.0, 26.0
 
 @pytest.fixture(scope="module")
 def udp_run(tmp_path_factory):
-    netns.require()
+    require()
     if not shutil.which("iptables-nft-restore"):
         pytest.skip("the delay needs iptables-nft (apt-get install iptables; setup.sh does)")
 
@@ -961,7 +968,7 @@ def measure_main(argv: list[str]) -> int:
     ap.add_argument("--link", choices=("tcp", "tcp+udp"), required=True)
     ap.add_argument("--out", default=None, help="keep the run here (default: a temporary directory)")
     args = ap.parse_args(argv)
-    netns.require()
+    require()
     phases = [("clean", 1.0, None), ("loss 20 %", 9.0, (20, 0.0, 0.0)), ("50 +- 10 ms, loss 20 %", 19.0,
                                                                            (20, 0.050, 0.010))]
     end = 28.0
