@@ -39,6 +39,7 @@ from swarmshape.trajectory import TrajectoryError
 from swarmshape.trajectory import from_dict as trajectory_from_dict
 from swarmshape.transport import ZenohOptions, install_stop_handlers
 
+from .clock_offset import OffsetMeter
 from .robot import RobotController
 
 FIFO_DEPTH = 256  # samples a subscription holds between two ticks (oldest dropped beyond): many ticks' worth
@@ -77,6 +78,7 @@ class Agent:
         self.radio = RadioReceiver(rid, seed=seed * 1000 + rid)
         self.counter = DropCounter()
         self.stats = LoopStats()
+        self.offsets = OffsetMeter(1.0 / sc.rate_hz)
         self.declared_keys: list[str] = []
         self._state: tuple[dict, float] | None = None  # latest state and its arrival (mission time)
         self._vehicle_ok = True
@@ -141,6 +143,20 @@ class Agent:
         assert isinstance(self.clock, SimClock)
         self.clock.update(m["t"], m["speed"])
 
+    def _timed(self, j: int):
+        """A callback timing the arrival of some of j's consensus messages (agent/clock_offset.py)."""
+        def cb(sample: zenoh.Sample) -> None:
+            if not self.offsets.due(j):
+                return
+            arrival = self.clock.now()
+            try:
+                sent = protocol.decode("consensus", sample.payload.to_bytes(), sender=j)["t"]
+            except ProtocolError:
+                return  # counted where the sample is used, in the drain
+            if arrival is not None:
+                self.offsets.offer(j, sent, arrival)
+        return cb
+
     # ------------------------------------------------------------------ the loop
     def _subscribe(self, session: zenoh.Session) -> list:
         """Declare every subscription; returns [(subscriber, kind, handler)] for the tick-time drain."""
@@ -162,6 +178,7 @@ class Agent:
             self.declared_keys.append(self.keys.clock)
         for j in self.neighbours:
             sub(self.keys.consensus(j), "consensus", self._on_consensus(j))
+            subs.append((session.declare_subscriber(self.keys.consensus(j), self._timed(j)), "clock_offset", None))
             live = session.liveliness().declare_subscriber(self.keys.alive(j), fifo(), history=True)
             subs.append((live, "alive", self._on_alive))
             self.declared_keys.append(self.keys.alive(j))
@@ -238,8 +255,12 @@ class Agent:
                         tel = out.telemetry
                         tel["stats"] = {**tel["stats"], **self.stats.window(), "radio_lost": self.radio.lost,
                                         "rx": sum(self.counter.accepted.values()),
-                                        "dropped": self.counter.total_dropped}
+                                        "dropped": self.counter.total_dropped,
+                                        "clock_offset_ms": self.offsets.offsets_ms()}
                         self._publish(pub_tel, "telemetry", tel, t)
+                    if k % 50 == 0:
+                        for w in self.offsets.warnings():
+                            print(f"agent {self.rid}: {w}", file=sys.stderr, flush=True)
                     if on_tick:
                         on_tick(k, out)
                     k += 1

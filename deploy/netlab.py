@@ -310,7 +310,8 @@ class NetnsLab:
             raise NetnsError(f"namespaces left behind: {left}")
 
     # ------------------------------------------------------------------ processes
-    def spawn(self, host: Host | str, name: str, argv: Sequence[str], env: dict[str, str] | None = None) -> NsProc:
+    def spawn(self, host: Host | str, name: str, argv: Sequence[str], env: dict[str, str] | None = None,
+              cwd: str | os.PathLike[str] | None = None) -> NsProc:
         """Start ``argv`` inside ``host``'s namespace, in its own session; output to ``logdir/name.log``."""
         host = self[host] if isinstance(host, str) else host
         if self.logdir is None:
@@ -320,7 +321,7 @@ class NetnsLab:
         full_env = {**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}
         with open(log, "w") as f:
             popen = subprocess.Popen(["ip", "netns", "exec", host.ns, *argv], stdout=f, stderr=subprocess.STDOUT,
-                                     stdin=subprocess.DEVNULL, env=full_env, start_new_session=True)
+                                     stdin=subprocess.DEVNULL, env=full_env, start_new_session=True, cwd=cwd)
         proc = NsProc(name, host, list(argv), log, popen)
         self.procs.append(proc)
         return proc

@@ -25,6 +25,8 @@ SUBCOMMANDS = {
     "view": "swarmshape.deploy.view",
     "mission": "swarmshape.deploy.mission",
     "router": "swarmshape.deploy.router",
+    "deploy": "swarmshape.deploy.systemd",
+    "netlab": "swarmshape.deploy.netrun",
     "bridge": "swarmshape.bridge.cli",
     "rover-emulator": "swarmshape.bridge.cli",
     "plot": "swarmshape.deploy.plot",

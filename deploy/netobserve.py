@@ -1,0 +1,100 @@
+"""What one host of a netlab sees of the swarm, as JSON lines with receive wall times (a lab instrument).
+
+``python -m swarmshape.deploy.netobserve --connect EP --name N --out F`` runs inside a host's namespace,
+a zenoh client of that host's router, and writes the clock (``c``: t, ``w``), every agent's telemetry
+(``r``: robot, ``t``: mission time, ``n``: neighbours, ``q``: its point, ``z``: the desired shape it
+tracks, ``s``: seq) and liveliness (``a``: robot, ``up``). swarm netlab schedules its faults on the
+clock it reads here and computes faults.csv from the files of all hosts (the recorder's host alone
+does not hear a partitioned host). Its samples are never taken for the swarm's own: it is not a host
+process and a ``kill_host`` leaves it running.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import threading
+import time
+from pathlib import Path
+
+import zenoh
+
+from swarmshape import protocol
+from swarmshape.protocol import Keys
+from swarmshape.transport import ZenohOptions, install_stop_handlers
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="netobserve", description=__doc__.splitlines()[0])
+    ap.add_argument("--connect", required=True)
+    ap.add_argument("--name", required=True)
+    ap.add_argument("--out", required=True)
+    args = ap.parse_args(argv)
+    keys = Keys(args.name)
+    stop = threading.Event()
+    install_stop_handlers(stop)
+    lock = threading.Lock()
+    errors = [0]
+    session = None
+    while session is None and not stop.is_set():  # its host's router may still be starting (a loaded machine)
+        try:
+            session = ZenohOptions(mode="client", connect=[args.connect]).open()
+        except zenoh.ZError:
+            print(f"netobserve: no router at {args.connect} yet", file=sys.stderr, flush=True)
+    if session is None:
+        return 0
+    with open(args.out, "w", buffering=1) as f, session as s:
+        def write(d: dict) -> None:
+            with lock:
+                f.write(json.dumps(d, separators=(",", ":")) + "\n")
+
+        def guarded(fn):
+            def cb(sample) -> None:
+                w = time.time()
+                try:
+                    fn(sample, w)
+                except Exception:  # noqa: BLE001 - an observer never stops on a bad sample
+                    errors[0] += 1
+            return cb
+
+        def on_clock(sample, w: float) -> None:
+            write({"c": protocol.decode("clock", sample.payload.to_bytes())["t"], "w": w})
+
+        def on_telemetry(sample, w: float) -> None:
+            rid = keys.robot_id(str(sample.key_expr))
+            m = protocol.decode("telemetry", sample.payload.to_bytes(), sender=rid)
+            write({"r": rid, "t": m["mission_t"], "n": m["neighbours"], "q": m["q"], "z": m["zeta"],
+                   "s": m["seq"], "m": m["mode"], "o": m["stats"].get("clock_offset_ms"), "w": w})
+
+        def on_alive(sample, w: float) -> None:
+            write({"a": keys.robot_id(str(sample.key_expr)), "up": sample.kind == zenoh.SampleKind.PUT, "w": w})
+
+        subs = [s.declare_subscriber(keys.clock, guarded(on_clock)),
+                s.declare_subscriber(f"{keys.prefix}/robot/*/telemetry", guarded(on_telemetry)),
+                s.liveliness().declare_subscriber(f"{keys.prefix}/alive/*", guarded(on_alive), history=True)]
+        print("netobserve: ready", file=sys.stderr, flush=True)
+        stop.wait()
+        for sub in subs:
+            sub.undeclare()
+    print(f"netobserve: stopped; {errors[0]} samples failed to decode", file=sys.stderr, flush=True)
+    return 0
+
+
+def read(path) -> list[dict]:
+    """The lines of an observer's file (a partial last line, from a killed writer, is skipped)."""
+    out = []
+    try:
+        text = Path(path).read_text()
+    except OSError:
+        return out
+    for line in text.splitlines():
+        try:
+            out.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue
+    return out
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,229 @@
+"""``swarm netlab``: a multi-host scenario deployed on this machine, one network namespace per host, with faults.
+
+It does what an operator does with ``swarm deploy``, on one machine: the scenario's hosts become
+namespaces of a :class:`~swarmshape.deploy.netlab.NetnsLab` (a bridge, one address each; the
+scenario's ``listen`` addresses are replaced by the lab's, ports kept, in ``DIR/scenario.toml``),
+``swarm deploy`` writes ``DIR/deploy/<host>/`` (the "copy" to each host), and each host's unit
+command (``ExecStart``, the unit's directory being that folder) runs in its namespace. An observer per
+host (deploy/netobserve.py) reads the clock; each network fault of the scenario is applied when the
+clock reaches its time (deploy/netfaults.py). At the end it copies the recorder host's summary and
+figures to ``DIR`` and writes ``DIR/faults.csv``.
+
+Every exit, an error or Ctrl-C included, leaves the lab: its processes are stopped and its namespaces
+with their links and rules deleted; a run killed with SIGKILL leaves namespaces that the next run
+removes on entry. Needs root.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import shutil
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+
+from swarmshape.scenario import Scenario, dump_toml, load, load_table, override_table
+
+from . import netfaults, netobserve
+from .netlab import NetnsLab, NsProc, namespace_pids, unavailable_reason
+from .systemd import default_swarm, exec_start, unit_name, write_deployment
+
+WORKDIR = "/opt/swarmshape/netlab"  # the units' directory, which each host's folder under DIR/deploy stands for
+
+
+class NetlabError(RuntimeError):
+    pass
+
+
+class Hosts:
+    """The hosts' shares in the lab: start one, kill one (every process in its namespace but the lab's
+    instruments), kill one's router. Implements netfaults.HostControl."""
+
+    def __init__(self, lab: NetnsLab, sc: Scenario, deploy: Path):
+        self.lab, self.sc, self.deploy = lab, sc, deploy
+        self.procs: dict[str, NsProc] = {}
+        self.instruments: set[int] = set()  # pids of observers and delayers: not part of any host
+        self.starts: dict[str, int] = {}
+        self.argv: dict[str, list[str]] = {}
+
+    def command(self, host: str) -> list[str]:
+        """The host's unit command, its directory being DIR/deploy/<host> (the folder copied to the host)."""
+        folder = str(self.deploy / host)
+        return [a.replace(WORKDIR, folder) for a in exec_start(self.deploy / host / unit_name(self.sc, host))]
+
+    def start(self, host: str) -> None:
+        n = self.starts[host] = self.starts.get(host, 0) + 1
+        self.argv[host] = self.command(host)
+        self.procs[host] = self.lab.spawn(host, f"host_{host}" + (f"_{n}" if n > 1 else ""), self.argv[host],
+                                          cwd=self.deploy / host)
+
+    def kill(self, host: str) -> None:
+        keep = self.instruments | {p.pid for p in self.lab.procs if p.name.startswith("netdelay_")}
+        for pid in namespace_pids(self.lab[host].ns):
+            if pid not in keep:
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(pid, signal.SIGKILL)
+        p = self.procs.get(host)
+        if p is not None:
+            p.popen.wait(10)
+
+    def kill_router(self, host: str) -> None:
+        for pid in namespace_pids(self.lab[host].ns):
+            with contextlib.suppress(OSError):
+                argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+                if b"router" in argv and b"--listen" in argv:
+                    os.kill(pid, signal.SIGKILL)
+                    return
+        raise NetlabError(f"host {host}: no router process to kill")
+
+
+def _check(sc: Scenario) -> None:
+    if not sc.hosts:
+        raise ValueError("swarm netlab needs a scenario with [hosts.NAME] tables (docs/scenario.md)")
+    if len(sc.hosts) < 2:
+        raise ValueError("swarm netlab needs at least two hosts")
+    keep = {h.name for h in sc.hosts if h.world or h.recorder}
+    for f in sc.net_faults:
+        if f.kind in ("kill_host", "restart_host") and f.hosts[0] in keep:
+            raise ValueError(f"faults: {f.kind} of host {f.hosts[0]!r}, which runs the world or the recorder: the "
+                             "mission or its log would end there; kill a host of robots only")
+
+
+def lab_scenario(table: dict, sc: Scenario, lab: NetnsLab) -> dict:
+    """The scenario's table with each host's listen address replaced by its lab address (port kept)."""
+    hosts = {name: dict(t) for name, t in table["hosts"].items()}
+    for h in sc.hosts:
+        hosts[h.name]["listen"] = f"tcp/{lab[h.name].addr}:{h.port}"
+    return {**table, "hosts": hosts}
+
+
+def run_netlab(scenario: str, out: Path, *, duration: float | None = None, stop: threading.Event | None = None,
+               quiet: bool = False, swarm: list[str] | None = None) -> dict:
+    """Deploy, run, inject, tear down; returns {"summary", "faults", "commands", "exit_codes"}."""
+    sc = load(scenario, duration)
+    _check(sc)
+    reason = unavailable_reason()
+    if reason is not None:
+        raise PermissionError(f"swarm netlab builds network namespaces: {reason}")
+    stop = stop or threading.Event()
+    say = (lambda m: None) if quiet else (lambda m: print(f"netlab: {m}", file=sys.stderr, flush=True))
+    out.mkdir(parents=True, exist_ok=True)
+    result: dict = {}
+    with NetnsLab([h.name for h in sc.hosts], logdir=out / "lab") as lab:
+        path = out / "scenario.toml"
+        path.write_text(dump_toml(lab_scenario(override_table(load_table(scenario), duration), sc, lab)))
+        sc = load(path)
+        deploy = out / "deploy"
+        write_deployment(sc, path, deploy, WORKDIR, swarm or default_swarm())
+        hosts = Hosts(lab, sc, deploy)
+        for h in sc.hosts:
+            hosts.start(h.name)
+        obs = {}
+        for h in sc.hosts:
+            p = lab.spawn(h.name, f"observer_{h.name}", [
+                sys.executable, "-m", "swarmshape.deploy.netobserve", "--connect", h.listen, "--name", sc.name,
+                "--out", str(out / "lab" / f"observed_{h.name}.jsonl")])
+            hosts.instruments.add(p.pid)
+            obs[h.name] = p
+        for p in obs.values():
+            p.wait_for_line("netobserve: ready", 60)
+        say(f"{len(sc.hosts)} hosts up ({', '.join(f'{h.name} {lab[h.name].addr}' for h in sc.hosts)}); "
+            f"logs in {out / 'lab'}, {deploy}/<host>/run/logs")
+        world_host = next(h.name for h in sc.hosts if h.world)
+        clock = _Clock(out / "lab" / f"observed_{world_host}.jsonl")
+        injected: list[netfaults.Injected] = []
+        try:
+            for f in sc.net_faults:
+                while not stop.is_set() and (clock.t() is None or clock.t() < f.at) and \
+                        hosts.procs[world_host].running():
+                    time.sleep(0.02)
+                if stop.is_set() or not hosts.procs[world_host].running():
+                    break
+                if injected:
+                    injected[-1].dropped += netfaults.dropped_total(lab)
+                netfaults.apply(lab, sc, f, hosts)
+                injected.append(netfaults.Injected(f, clock.t(), time.time(), -netfaults.dropped_total(lab)))
+                say(f"t = {injected[-1].t:.2f} s: {f.kind} {','.join(f.hosts) or (f.link and '-'.join(f.link)) or ''}")
+            deadline = time.monotonic() + sc.duration_s + sc.warmup_s + 120
+            while not stop.is_set() and hosts.procs[world_host].running() and time.monotonic() < deadline:
+                time.sleep(0.1)
+            if injected:
+                injected[-1].dropped += netfaults.dropped_total(lab)
+        finally:
+            # the world's host has finished (or we stop): the others end on the clock's end; SIGTERM the rest
+            others = [p for n, p in hosts.procs.items() if n != world_host]
+            codes = lab.stop_all([hosts.procs[world_host]], grace=60.0)
+            codes.update(lab.stop_all(others, grace=30.0))
+            lab.stop_all(list(obs.values()), grace=10.0)
+        records = [netobserve.read(out / "lab" / f"observed_{h.name}.jsonl") for h in sc.hosts]
+        result["commands"] = dict(hosts.argv)
+        result["exit_codes"] = codes
+    rows = netfaults.analyse(sc, injected, records, sc.duration_s)
+    netfaults.write_csv(rows, out / "faults.csv")
+    result["faults"] = rows
+    rec = next((h.name for h in sc.hosts if h.recorder), None)
+    if rec is not None and (deploy / rec / "run" / "summary.json").exists():
+        for f in (deploy / rec / "run").iterdir():
+            if f.suffix in (".json", ".png", ".csv", ".npz"):
+                shutil.copyfile(f, out / f.name)
+        summary = json.loads((out / "summary.json").read_text())
+        summary["netlab"] = {"faults": rows, "exit_codes": codes, "interrupted": stop.is_set()}
+        (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        result["summary"] = summary
+    return result
+
+
+class _Clock:
+    """The simulation clock as the world's host's observer last wrote it."""
+
+    def __init__(self, path: Path):
+        self.path, self.pos, self.last, self.partial = path, 0, None, ""
+
+    def t(self) -> float | None:
+        if self.path.exists():
+            with open(self.path) as f:
+                f.seek(self.pos)
+                chunk = f.read()
+                self.pos = f.tell()
+            lines = (self.partial + chunk).split("\n")
+            self.partial = lines.pop()
+            for line in reversed(lines):
+                if line.startswith('{"c"'):
+                    self.last = json.loads(line)["c"]
+                    break
+        return self.last
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("netlab", help="run a multi-host scenario on this machine in network namespaces, with faults",
+                       description="One network namespace per [hosts.NAME], joined by a bridge; each host's share "
+                                   "started by its swarm deploy unit command; the scenario's network faults "
+                                   "(net_loss, net_delay, partition, heal, kill_host, restart_host, restart_router) "
+                                   "applied below zenoh at their mission times. Writes the summary, figures and "
+                                   "faults.csv. Needs root.")
+    p.add_argument("scenario", help="scenario TOML with [hosts.NAME] tables")
+    p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument("--duration", type=float, default=None, help="override duration_s")
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+    p.set_defaults(func=main)
+
+
+def main(args: argparse.Namespace) -> int:
+    stop = threading.Event()
+    from swarmshape.transport import install_stop_handlers
+
+    install_stop_handlers(stop)
+    res = run_netlab(args.scenario, args.out, duration=args.duration, stop=stop, quiet=args.quiet)
+    for r in res["faults"]:
+        print(", ".join(f"{k} {v}" for k, v in r.items() if v not in (None, "")))
+    bad = {n: c for n, c in res["exit_codes"].items() if c != 0}
+    print(f"wrote {args.out}/faults.csv" + (", summary.json, figures" if "summary" in res else
+                                             " (no summary: see the recorder host's logs)"))
+    if bad:
+        print(f"hosts that did not end cleanly: {bad}", file=sys.stderr)
+    return 1 if bad or "summary" not in res else 0

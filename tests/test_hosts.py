@@ -1,0 +1,183 @@
+"""[hosts.NAME] in the scenario, swarm deploy's units, swarm run --host's command line, the clock offset meter."""
+
+from __future__ import annotations
+
+import math
+import shutil
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from swarmshape.agent.clock_offset import OffsetMeter
+from swarmshape.deploy import netrun
+from swarmshape.deploy.systemd import exec_start, write_deployment
+from swarmshape.hosts import router_endpoints
+from swarmshape.scenario import ScenarioError, dump_toml, from_dict, load
+
+REPO = Path(__file__).resolve().parents[1]
+SHIPPED = REPO / "scenarios" / "paper-3hosts.toml"
+
+
+def table() -> dict:
+    return tomllib.loads(SHIPPED.read_text())
+
+
+def with_hosts(hosts: dict, faults: list | None = None) -> dict:
+    d = table()
+    d["hosts"] = hosts
+    if faults is not None:
+        d["faults"] = faults
+    return d
+
+
+def test_shipped_scenario_splits_the_paper_graph_with_edges_between_every_pair_of_hosts():
+    sc = load(SHIPPED)
+    on = {r: h.name for h in sc.hosts for r in h.robots}
+    assert sorted(on) == sc.ids and [len(h.robots) for h in sc.hosts] == [3, 3, 3]
+    pairs = {tuple(sorted((on[i], on[j]))) for i, j in sc.edges if on[i] != on[j]}
+    assert pairs == {("a", "b"), ("a", "c"), ("b", "c")}
+    for h in sc.hosts:  # without any one host the other two still form one connected swarm
+        rest = [r for r in sc.ids if r not in h.robots]
+        edges = [[i, j] for i, j in sc.edges if i in rest and j in rest]
+        from_dict({**table(), "robots": [r for r in table()["robots"] if r["id"] in rest], "graph": {"edges": edges},
+                   "hosts": {}})
+    assert router_endpoints(sc.hosts, "b") == ("tcp/10.0.0.2:7447", ["tcp/10.0.0.1:7447", "tcp/10.0.0.3:7447"])
+    assert [h.name for h in sc.hosts if h.world] == ["a"] and [h.name for h in sc.hosts if h.recorder] == ["a"]
+
+
+@pytest.mark.parametrize("hosts, faults, message", [
+    ({"a": {"listen": "tcp/10.0.0.1:7447", "robots": [1, 2, 3, 4, 5, 6, 7, 8, 9], "world": True},
+      "b": {"listen": "tcp/10.0.0.2:7447", "robots": [9]}}, None, "hosts.b.robots: robot 9 is also on host 'a'"),
+    ({"a": {"listen": "tcp/10.0.0.1:7447", "robots": [1, 2, 3, 4, 5, 6, 7, 8], "world": True}}, None,
+     "robot(s) [9] are on no host"),
+    ({"a": {"listen": "tcp/10.0.0.1:7447", "robots": [1, 2, 3, 4], "world": True},
+      "b": {"listen": "tcp/10.0.0.2:7447", "robots": [5, 6, 7, 8, 9], "world": True}}, None,
+     "exactly one host runs the world"),
+    ({"a": {"listen": "tcp/10.0.0.1:7447", "robots": [1, 2, 3, 4], "world": True, "connect": ["z"]},
+      "b": {"listen": "tcp/10.0.0.2:7447", "robots": [5, 6, 7, 8, 9]}}, None, "hosts.a.connect: unknown host 'z'"),
+    ({"a": {"listen": "tcp/10.0.0.1:7447", "robots": [1, 2, 3, 4, 5, 6, 7, 8, 9], "world": True, "gpu": 1}}, None,
+     "hosts.a: unknown key(s) ['gpu']"),
+    ({"a": {"listen": "10.0.0.1", "robots": [1, 2, 3, 4, 5, 6, 7, 8, 9], "world": True}}, None,
+     "hosts.a.listen: '10.0.0.1' must be a zenoh TCP endpoint"),
+    ({"a": {"listen": "tcp/10.0.0.1:7447", "robots": [1, 2, 3, 4, 5, 6, 7, 8, 42], "world": True}}, None,
+     "hosts.a.robots: robot 42 is not in [[robots]]"),
+    ({"a": {"listen": "tcp/10.0.0.1:7447", "robots": [1, 2, 3, 4], "world": True, "recorder": True},
+      "b": {"listen": "tcp/10.0.0.1:7447", "robots": [5, 6, 7, 8, 9], "recorder": True}}, None,
+     "at most one host runs the recorder"),
+    ({"a": {"listen": "tcp/10.0.0.1:7447", "robots": [1, 2, 3, 4], "world": True, "connect": []},
+      "b": {"listen": "tcp/10.0.0.2:7447", "robots": [5, 6, 7, 8, 9], "connect": []}}, None,
+     "the connect links leave host(s) ['b'] apart"),
+    ({"A": {"listen": "tcp/10.0.0.1:7447", "robots": [1, 2, 3, 4, 5, 6, 7, 8, 9], "world": True}}, None,
+     "hosts.A: a host name is a lower-case letter"),
+    (None, [{"kind": "kill_host", "at": 5.0, "host": "d"}], "faults[0].host: expected one of the hosts"),
+    (None, [{"kind": "partition", "at": 5.0, "hosts": ["a", "b", "c"]}], "faults[0].hosts: a partition cuts some"),
+    (None, [{"kind": "net_loss", "at": 5.0, "loss": 1.5}], "faults[0].loss: expected a number in [0, 1]"),
+    (None, [{"kind": "net_delay", "at": 5.0, "delay_s": 0.01, "jitter_s": 0.02}], "faults[0].jitter_s: must be <="),
+    (None, [{"kind": "net_loss", "at": 5.0, "loss": 0.1, "host": "a", "link": ["a", "b"]}], "give host or link"),
+    ({}, [{"kind": "kill_host", "at": 5.0, "host": "a"}], "network faults need [hosts.NAME] tables"),
+])
+def test_bad_hosts_and_network_faults_name_the_key(hosts, faults, message):
+    d = table() if hosts is None else with_hosts(hosts)
+    if faults is not None:
+        d["faults"] = faults
+    with pytest.raises(ScenarioError) as exc:
+        from_dict(d)
+    assert message in str(exc.value)
+
+
+def test_network_faults_are_kept_apart_from_the_worlds_robot_faults():
+    sc = from_dict({**table(), "faults": [{"kind": "restart_router", "at": 9.0, "host": "b"},
+                                          {"kind": "disable", "at": 4.0, "robot": 2},
+                                          {"kind": "net_loss", "at": 3.0, "loss": 0.1, "link": ["a", "c"]},
+                                          {"kind": "partition", "at": 6.0, "hosts": ["b"]},
+                                          {"kind": "heal", "at": 7.0}]})
+    assert [f.kind for f in sc.faults] == ["disable"]
+    assert [(f.kind, f.at) for f in sc.net_faults] == [("net_loss", 3.0), ("partition", 6.0), ("heal", 7.0),
+                                                       ("restart_router", 9.0)]
+    assert sc.net_faults[0].link == ("a", "c") and sc.net_faults[1].hosts == ("b",)
+    with pytest.raises(ValueError, match="kill_host of host 'a', which runs the world"):
+        netrun._check(from_dict({**table(), "faults": [{"kind": "kill_host", "at": 1.0, "host": "a"}]}))
+
+
+def test_deploy_writes_one_unit_per_host_that_runs_its_share(tmp_path):
+    out = tmp_path / "deploy"
+    r = subprocess.run([sys.executable, "-m", "swarmshape.cli", "deploy", str(SHIPPED), "--out", str(out),
+                        "--dir", "/opt/swarm/paper3", "--swarm", "/usr/local/bin/swarm"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    for h in "abc":
+        unit = out / h / f"swarmshape-paper3hosts-{h}.service"
+        assert (out / h / "scenario.toml").read_text() == SHIPPED.read_text()
+        assert exec_start(unit) == ["/usr/local/bin/swarm", "run", "/opt/swarm/paper3/scenario.toml", "--host", h,
+                                    "--out", "/opt/swarm/paper3/run"]
+        text = unit.read_text()
+        assert "WorkingDirectory=/opt/swarm/paper3" in text and "KillMode=mixed" in text
+        assert "Restart=on-failure" in text and "WantedBy=multi-user.target" in text
+    readme = (out / "README.md").read_text()
+    assert "| a | tcp/10.0.0.1:7447 | agents 1, 2, 4, world, recorder |" in readme
+    assert "| c | tcp/10.0.0.3:7447 | agents 7, 8, 9 |" in readme
+    # a path systemd would split, and a scenario without hosts, are errors that say so
+    bad = subprocess.run([sys.executable, "-m", "swarmshape.cli", "deploy", str(SHIPPED), "--out", str(out),
+                          "--dir", "/opt/my swarm"], capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 1 and "no spaces" in bad.stderr
+    none = subprocess.run([sys.executable, "-m", "swarmshape.cli", "deploy", "paper", "--out", str(out)],
+                          capture_output=True, text=True, timeout=60)
+    assert none.returncode == 1 and "no [hosts.NAME] tables" in none.stderr
+
+
+def test_systemd_accepts_the_generated_units(tmp_path):
+    if shutil.which("systemd-analyze") is None:
+        pytest.skip("systemd-analyze is not installed (package systemd)")
+    swarm = Path(sys.executable).with_name("swarm")
+    units = write_deployment(load(SHIPPED), SHIPPED, tmp_path, str(tmp_path), [str(swarm)])
+    r = subprocess.run(["systemd-analyze", "verify", *map(str, units)], capture_output=True, text=True, timeout=60)
+    if "Failed to" in r.stderr and "bus" in r.stderr.lower():
+        pytest.skip(f"systemd-analyze cannot run here: {r.stderr.strip()[:200]}")
+    assert r.returncode == 0 and "swarmshape" not in r.stderr, r.stderr
+
+
+def test_run_host_refuses_what_it_cannot_do(tmp_path):
+    def run(*args: str) -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, "-m", "swarmshape.cli", "run", *args, "--out", str(tmp_path)],
+                              capture_output=True, text=True, timeout=60)
+
+    r = run(str(SHIPPED), "--host", "d")
+    assert r.returncode == 1 and "no host 'd' in the scenario; hosts are ['a', 'b', 'c']" in r.stderr
+    r = run("paper", "--host", "a")
+    assert r.returncode == 1 and "the scenario has no [hosts.NAME] tables" in r.stderr
+    r = run(str(SHIPPED), "--host", "a", "--port", "7000")
+    assert r.returncode == 1 and "--port is for a single-host run" in r.stderr
+
+
+def test_netlab_without_root_says_it_needs_root(tmp_path, monkeypatch):
+    from swarmshape.deploy import netlab
+
+    monkeypatch.setattr(netlab, "_unavailable", ["network namespace tests need root (ip netns, veth, nftables)"])
+    with pytest.raises(PermissionError, match="swarm netlab builds network namespaces: .*need root"):
+        netrun.run_netlab(str(SHIPPED), tmp_path)
+    p = tmp_path / "nohosts.toml"
+    p.write_text(dump_toml({k: v for k, v in table().items() if k != "hosts"}))
+    with pytest.raises(ValueError, match="needs a scenario with"):
+        netrun.run_netlab(str(p), tmp_path)
+
+
+def test_offset_meter_keeps_the_minimum_age_over_its_window_and_warns_once():
+    m = OffsetMeter(dt=0.02)
+    # robot 4's clock is 30 ms behind ours, the path 2-8 ms; robot 5 shares our clock
+    for n in range(200):
+        t = n * 0.05
+        m.offer(4, t - 0.030, t + 0.002 + 0.006 * ((n * 7) % 11) / 10)
+        m.offer(5, t, t + 0.002 + 0.006 * ((n * 3) % 7) / 6)
+    off = m.offsets_ms()
+    assert math.isclose(off["4"], 32.0, abs_tol=0.01) and math.isclose(off["5"], 2.0, abs_tol=0.01)
+    w = m.warnings()
+    assert len(w) == 1 and "robot 4" in w[0] and "half a tick (10 ms)" in w[0] and m.warnings() == []
+    # the window forgets: once the clocks agree, 10 s later the minimum is the path's again
+    for n in range(200, 500):
+        t = n * 0.05
+        m.offer(4, t, t + 0.003)
+    assert math.isclose(m.offsets_ms()["4"], 3.0, abs_tol=0.01)
+    assert [m.due(7) for _ in range(21)].count(True) == 3  # one arrival in ten is timed
