@@ -33,7 +33,7 @@ from . import netfaults, netobserve
 from .netlab import NetnsLab, NsProc, namespace_pids, unavailable_reason
 from .systemd import default_swarm, exec_start, unit_name, write_deployment
 
-WORKDIR = "/opt/swarmshape/netlab"  # the units' directory, which each host's folder under DIR/deploy stands for
+WORKDIR = "/srv/swarmshape/netlab"  # the units' directory, which each host's folder under DIR/deploy stands for
 
 
 class NetlabError(RuntimeError):

@@ -142,7 +142,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("scenario", help="scenario TOML with [hosts.NAME] tables")
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--dir", default=None, metavar="PATH",
-                   help="where each host keeps its folder (default /opt/swarmshape/<swarm name>)")
+                   help="where each host keeps its folder (default /srv/swarmshape/<swarm name>)")
     p.add_argument("--swarm", default=None, metavar="PATH",
                    help="the swarm command on the hosts, absolute (default: this installation's)")
     p.add_argument("--user", default=None, help="run the unit as this user (default: systemd's, root)")
@@ -151,7 +151,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def main(args: argparse.Namespace) -> int:
     sc = load(args.scenario)
-    workdir = args.dir or f"/opt/swarmshape/{sc.name}"
+    workdir = args.dir or f"/srv/swarmshape/{sc.name}"
     if not workdir.startswith("/"):
         raise ValueError(f"--dir {workdir}: must be an absolute path")
     units = write_deployment(sc, Path(args.scenario), args.out, workdir.rstrip("/"),

@@ -105,23 +105,23 @@ def test_network_faults_are_kept_apart_from_the_worlds_robot_faults():
 def test_deploy_writes_one_unit_per_host_that_runs_its_share(tmp_path):
     out = tmp_path / "deploy"
     r = subprocess.run([sys.executable, "-m", "swarmshape.cli", "deploy", str(SHIPPED), "--out", str(out),
-                        "--dir", "/opt/swarm/paper3", "--swarm", "/usr/local/bin/swarm"],
+                        "--dir", "/srv/swarm/paper3", "--swarm", "/usr/local/bin/swarm"],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
     for h in "abc":
         unit = out / h / f"swarmshape-paper3hosts-{h}.service"
         assert (out / h / "scenario.toml").read_text() == SHIPPED.read_text()
-        assert exec_start(unit) == ["/usr/local/bin/swarm", "run", "/opt/swarm/paper3/scenario.toml", "--host", h,
-                                    "--out", "/opt/swarm/paper3/run"]
+        assert exec_start(unit) == ["/usr/local/bin/swarm", "run", "/srv/swarm/paper3/scenario.toml", "--host", h,
+                                    "--out", "/srv/swarm/paper3/run"]
         text = unit.read_text()
-        assert "WorkingDirectory=/opt/swarm/paper3" in text and "KillMode=mixed" in text
+        assert "WorkingDirectory=/srv/swarm/paper3" in text and "KillMode=mixed" in text
         assert "Restart=on-failure" in text and "WantedBy=multi-user.target" in text
     readme = (out / "README.md").read_text()
     assert "| a | tcp/10.0.0.1:7447 | agents 1, 2, 4, world, recorder |" in readme
     assert "| c | tcp/10.0.0.3:7447 | agents 7, 8, 9 |" in readme
     # a path systemd would split, and a scenario without hosts, are errors that say so
     bad = subprocess.run([sys.executable, "-m", "swarmshape.cli", "deploy", str(SHIPPED), "--out", str(out),
-                          "--dir", "/opt/my swarm"], capture_output=True, text=True, timeout=60)
+                          "--dir", "/srv/my swarm"], capture_output=True, text=True, timeout=60)
     assert bad.returncode == 1 and "no spaces" in bad.stderr
     none = subprocess.run([sys.executable, "-m", "swarmshape.cli", "deploy", "paper", "--out", str(out)],
                           capture_output=True, text=True, timeout=60)

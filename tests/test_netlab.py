@@ -1,0 +1,217 @@
+"""swarm netlab on the shipped three-host scenario: one swarm across namespaces, and faults below zenoh.
+
+Two runs of scenarios/paper-3hosts.toml (hosts a, b, c of three robots each; a also runs the world and
+the recorder), each with a fault schedule, at speed 1:
+
+- *network*: lossless until 10 s, 10 % loss on every link from 10 s, 30 % from 18 s, clean at 26 s, host
+  b partitioned from the rest at 30 s and healed at 36 s; 46 s.
+- *hosts*: host c killed (SIGKILL of every process) at 10 s, started again at 18 s, host b's router
+  killed at 34 s (its supervisor starts it again); 52 s.
+
+Every host's share is started by the command of its unit from swarm deploy, in its namespace. The
+tests read faults.csv (deploy/netfaults.py says how each column is measured) and the recorder's series.
+The bounds are stated per test; the times are those of a loaded 2-core machine, where starting a
+host's Python processes alone takes several seconds.
+
+Wall time: about 75 s per run plus start and stop, 3 minutes in all.
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+import signal
+import subprocess
+import sys
+import time
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from swarmshape.deploy import netlab, netrun
+from swarmshape.metrics import Series, invariant_per_tick
+from swarmshape.scenario import dump_toml
+
+REPO = Path(__file__).resolve().parents[1]
+SHIPPED = REPO / "scenarios" / "paper-3hosts.toml"
+
+pytestmark = [pytest.mark.netns, pytest.mark.slow]
+
+
+def require() -> None:
+    reason = netlab.unavailable_reason()
+    if reason is not None:
+        pytest.skip(reason)
+
+
+def scenario(tmp: Path, name: str, duration: float, faults: list[dict]) -> Path:
+    d = tomllib.loads(SHIPPED.read_text())
+    d.update(duration_s=duration, faults=faults)
+    d["metrics"] = {"window_start_s": 6.0}
+    p = tmp / f"{name}.toml"
+    p.write_text(dump_toml(d))
+    return p
+
+
+def rows(out: Path) -> list[dict]:
+    with open(out / "faults.csv") as f:
+        return list(csv.DictReader(f))
+
+
+def num(row: dict, key: str) -> float | None:
+    return float(row[key]) if row[key] != "" else None
+
+
+def centre_error(s: Series) -> np.ndarray:
+    a = s.true_shape()
+    return np.hypot(a[:, 0] - s.zeta[:, 0], a[:, 1] - s.zeta[:, 1])
+
+
+def window(s: Series, v: np.ndarray, t0: float, t1: float) -> np.ndarray:
+    m = (s.t >= t0) & (s.t < t1) & np.isfinite(v if v.ndim == 1 else v.max(axis=1))
+    return v[m]
+
+
+def _say(what: str, **numbers) -> None:
+    print(f"\nMEASURED {what}: " + ", ".join(f"{k} = {v:.4g}" if isinstance(v, float) else f"{k} = {v}"
+                                          for k, v in numbers.items()))
+
+
+@pytest.fixture(scope="module")
+def network_run(tmp_path_factory):
+    require()
+    tmp = tmp_path_factory.mktemp("netlab")
+    path = scenario(tmp, "network", 46.0, [
+        {"kind": "net_loss", "at": 10.0, "loss": 0.1}, {"kind": "net_loss", "at": 18.0, "loss": 0.3},
+        {"kind": "net_loss", "at": 26.0, "loss": 0.0}, {"kind": "partition", "at": 30.0, "hosts": ["b"]},
+        {"kind": "heal", "at": 36.0}])
+    out = tmp / "network"
+    res = netrun.run_netlab(str(path), out, quiet=True)
+    return res, out
+
+
+@pytest.fixture(scope="module")
+def hosts_run(tmp_path_factory):
+    require()
+    tmp = tmp_path_factory.mktemp("netlab")
+    path = scenario(tmp, "hosts", 52.0, [
+        {"kind": "kill_host", "at": 10.0, "host": "c"}, {"kind": "restart_host", "at": 18.0, "host": "c"},
+        {"kind": "restart_router", "at": 34.0, "host": "b"}])
+    out = tmp / "hosts"
+    res = netrun.run_netlab(str(path), out, quiet=True)
+    return res, out
+
+
+def test_the_units_commands_make_one_swarm_across_three_namespaces(network_run):
+    res, out = network_run
+    assert res["exit_codes"] == {"host_a": 0, "host_b": 0, "host_c": 0}, res["exit_codes"]
+    for h in "abc":  # what ran in each namespace is the ExecStart of that host's unit, in the host's folder
+        unit = (out / "deploy" / h / f"swarmshape-paper3hosts-{h}.service").read_text()
+        line = next(ln for ln in unit.splitlines() if ln.startswith("ExecStart="))[len("ExecStart="):]
+        assert res["commands"][h] == line.replace(netrun.WORKDIR, str(out / "deploy" / h)).split()
+        assert f"--host {h} " in line
+    s = Series.load_npz(out / "series.npz")
+    summary = res["summary"]
+    assert summary["alive_at_end"] == list(range(1, 10)) and summary["never_moved"] == []
+    # before any fault the nine robots, on three hosts, are one swarm: the centre within 5 cm of the desired one
+    err = window(s, centre_error(s), 6.0, 10.0)
+    assert len(err) > 150 and err.max() < 0.05, err.max()
+    assert not [ns for ns in netlab.list_namespaces() if ns.startswith(netlab.PREFIX + f"-{os.getpid()}-")]
+
+
+def test_loss_on_every_link_the_swarm_tracks_and_the_invariant_stays_bounded(network_run):
+    res, out = network_run
+    s = Series.load_npz(out / "series.npz")
+    err, inv = centre_error(s), invariant_per_tick(s)
+    clean, l10, l30 = (window(s, err, *w) for w in ((6.0, 10.0), (12.0, 18.0), (20.0, 26.0)))
+    inv_clean, inv10, inv30 = (window(s, inv, *w) for w in ((6.0, 10.0), (12.0, 18.0), (20.0, 26.0)))
+    rms = [float(np.sqrt(np.mean(e**2))) for e in (clean, l10, l30)]
+    r = {row["value"]: row for row in rows(out) if row["kind"] == "net_loss"}
+    # the rules dropped about what they should: each direction of each pair crosses one 10 % / 30 % rule
+    assert int(r["0.1"]["packets_dropped"]) > 100 and int(r["0.3"]["packets_dropped"]) > 3 * 100
+    # tracking as a ratio to the lossless window: at 10 % within 5 cm and 3x, at 30 % within 20 cm
+    assert rms[1] < max(3 * rms[0], 0.05) and rms[2] < max(3 * rms[0], 0.20), rms
+    # the invariant (the mean of gamma minus that of z) does not drift: its worst tick stays within 0.5
+    for v in (inv10, inv30):
+        assert len(v) and float(v.max()) < 0.5, float(v.max())
+    _say("netlab loss", rms_clean_m=rms[0], rms_10pct_m=rms[1], rms_30pct_m=rms[2],
+         ratio_10=rms[1] / rms[0], ratio_30=rms[2] / rms[0], inv_clean_max=float(inv_clean.max()),
+         inv_10_max=float(inv10.max()), inv_30_max=float(inv30.max()),
+         dropped_10=r["0.1"]["packets_dropped"], dropped_30=r["0.3"]["packets_dropped"])
+
+
+def test_partition_of_one_host_is_noticed_and_healed(network_run):
+    res, out = network_run
+    part = next(r for r in rows(out) if r["kind"] == "partition")
+    heal = next(r for r in rows(out) if r["kind"] == "heal")
+    # the rest drop b's robots once their messages stop: the neighbour timeout (0.5 s) plus a tick or two;
+    # 2 s allows for a loaded machine
+    assert num(part, "detect_s") is not None and num(part, "detect_s") < 2.0, part
+    assert int(part["packets_dropped"]) > 0
+    # after the heal the routers link again (zenoh retries within 1-4 s), every robot hears its neighbours and
+    # the centre is back within tolerance: in 12 s
+    assert num(heal, "detect_s") is not None and num(heal, "reconverge_s") is not None, heal
+    assert num(heal, "reconverge_s") < 12.0, heal
+    _say("netlab partition", detect_s=part["detect_s"], rejoin_s=heal["detect_s"], reconverge_s=heal["reconverge_s"],
+         worst_m=part["worst_error_m"])
+
+
+def test_kill_restart_host_and_restart_router(hosts_run):
+    res, out = hosts_run
+    by = {r["kind"]: r for r in rows(out)}
+    kill, back, router = by["kill_host"], by["restart_host"], by["restart_router"]
+    # a SIGKILLed host's TCP links close at once: the others drop its robots within the neighbour timeout, and
+    # the six left re-converge within 8 s
+    assert num(kill, "detect_s") is not None and num(kill, "detect_s") < 2.0, kill
+    assert num(kill, "reconverge_s") is not None and num(kill, "reconverge_s") < 8.0, kill
+    # started again, c's Python processes take seconds to come up here; its robots are back in the swarm
+    # (every neighbour of theirs lists them) within 25 s, and the nine re-converge before the next fault
+    assert num(back, "detect_s") is not None and num(back, "detect_s") < 25.0, back
+    assert num(back, "reconverge_s") is not None, back
+    # b's router killed: its agents and the rest notice within 2 s; the supervisor starts it again, the agents
+    # reconnect (zenoh's client retry: 1-4 s), the swarm is whole and re-converged within 15 s
+    assert num(router, "detect_s") is not None and num(router, "detect_s") < 2.0, router
+    assert num(router, "reconverge_s") is not None and num(router, "reconverge_s") < 15.0, router
+    assert res["summary"]["alive_at_end"] == list(range(1, 10))
+    assert res["summary"]["netlab"]["exit_codes"] == {"host_a": 0, "host_b": 0, "host_c_2": 0} or \
+        all(c == 0 for n, c in res["exit_codes"].items() if n != "host_c"), res["exit_codes"]
+    _say("netlab hosts", kill_detect_s=kill["detect_s"], kill_reconverge_s=kill["reconverge_s"],
+         restart_rejoin_s=back["detect_s"], restart_reconverge_s=back["reconverge_s"],
+         router_detect_s=router["detect_s"], router_reconverge_s=router["reconverge_s"],
+         worst_router_m=router["worst_error_m"])
+
+
+def test_ctrl_c_and_a_killed_run_leave_nothing_behind(tmp_path):
+    """Ctrl-C: the lab is gone when swarm netlab exits. SIGKILL: its namespaces stay, and the next lab removes
+    them (and what runs in them) on entry."""
+    require()
+    path = scenario(tmp_path, "short", 30.0, [])
+
+    def start(out: Path) -> subprocess.Popen:
+        p = subprocess.Popen([sys.executable, "-m", "swarmshape.cli", "netlab", str(path), "--out", str(out)],
+                             stderr=subprocess.PIPE, text=True)
+        deadline = time.monotonic() + 90
+        for line in p.stderr:
+            if "hosts up" in line or time.monotonic() > deadline:
+                break
+        return p
+
+    def mine(pid: int) -> list[str]:
+        return [ns for ns in netlab.list_namespaces() if ns.startswith(f"{netlab.PREFIX}-{pid}-")]
+
+    p = start(tmp_path / "int")
+    assert len(mine(p.pid)) == 4  # three hosts and the bridge
+    p.send_signal(signal.SIGINT)
+    p.wait(60)
+    assert mine(p.pid) == []
+    k = start(tmp_path / "kill")
+    left = mine(k.pid)
+    assert len(left) == 4
+    k.kill()
+    k.wait()
+    assert mine(k.pid) == left and any(netlab.namespace_pids(ns) for ns in left)
+    with netlab.NetnsLab(["a", "b"]) as lab:
+        assert set(left) <= set(lab.stale_removed)
+    assert mine(k.pid) == []
