@@ -1,12 +1,12 @@
 """What one host of a netlab sees of the swarm, as JSON lines with receive wall times (a lab instrument).
 
 ``python -m swarmshape.deploy.netobserve --connect EP --name N --out F`` runs inside a host's namespace,
-a zenoh client of that host's router, and writes the clock (``c``: t, ``w``), every agent's telemetry
-(``r``: robot, ``t``: mission time, ``n``: neighbours, ``q``: its point, ``z``: the desired shape it
-tracks, ``s``: seq) and liveliness (``a``: robot, ``up``). swarm netlab schedules its faults on the
-clock it reads here and computes faults.csv from the files of all hosts (the recorder's host alone
-does not hear a partitioned host). Its samples are never taken for the swarm's own: it is not a host
-process and a ``kill_host`` leaves it running.
+a zenoh client of that host's router, and writes the clock (``c``: t, ``w``), the agents' telemetry (one
+sample in :data:`TELEMETRY_EVERY` per robot; ``r``: robot, ``t``: mission time, ``n``: neighbours,
+``q``: its point, ``z``: the desired shape it tracks, ``s``: seq, ``o``: its clock offsets) and
+liveliness (``a``: robot, ``up``). swarm netlab schedules its faults on the clock it reads here and
+computes faults.csv from the files of all hosts (the recorder's host alone does not hear a partitioned
+host). It is not a host process: a ``kill_host`` leaves it running, and it waits for its router.
 """
 
 from __future__ import annotations
@@ -24,6 +24,8 @@ from swarmshape import protocol
 from swarmshape.protocol import Keys
 from swarmshape.transport import ZenohOptions, install_stop_handlers
 
+TELEMETRY_EVERY = 5  # one telemetry sample in this many per robot is decoded and written: 10 Hz at 50 Hz, cheap
+
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="netobserve", description=__doc__.splitlines()[0])
@@ -36,6 +38,7 @@ def main(argv: list[str] | None = None) -> int:
     install_stop_handlers(stop)
     lock = threading.Lock()
     errors = [0]
+    seen: dict[str, int] = {}  # telemetry samples per key
     session = None
     while session is None and not stop.is_set():  # its host's router may still be starting (a loaded machine)
         try:
@@ -62,7 +65,11 @@ def main(argv: list[str] | None = None) -> int:
             write({"c": protocol.decode("clock", sample.payload.to_bytes())["t"], "w": w})
 
         def on_telemetry(sample, w: float) -> None:
-            rid = keys.robot_id(str(sample.key_expr))
+            key = str(sample.key_expr)
+            n = seen[key] = seen.get(key, -1) + 1
+            if n % TELEMETRY_EVERY:
+                return
+            rid = keys.robot_id(key)
             m = protocol.decode("telemetry", sample.payload.to_bytes(), sender=rid)
             write({"r": rid, "t": m["mission_t"], "n": m["neighbours"], "q": m["q"], "z": m["zeta"],
                    "s": m["seq"], "m": m["mode"], "o": m["stats"].get("clock_offset_ms"), "w": w})
