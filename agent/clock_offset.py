@@ -6,7 +6,9 @@ compute time, a millisecond or so) plus the offset of this clock from the sender
 window (:data:`WINDOW_S`) drops the variable part of the latency: what remains is the offset plus the
 fastest path, an upper bound on how far the sender's clock is behind this one (negative: ahead). The
 neighbour measures the same the other way round; half the difference of the two is the offset, their mean
-the latency. On one clock (the world's simulation clock, or synced hosts) it stays at the latency.
+the latency. On synced wall clocks it stays at the latency. On the world's simulation clock it is how far
+the two agents' views of that clock differ (each follows the world's samples, which take their own path),
+so the agent warns only on the wall clock.
 
 Why it matters: on the wall clock every agent runs tick k at mission time k dt of its own clock, so
 an offset of more than half a tick makes neighbours pair messages of different ticks (docs/operations.md,
@@ -68,7 +70,7 @@ class OffsetMeter:
         for j, ms in self.offsets_ms().items():
             if abs(ms) > 0.5e3 * self.dt and int(j) not in self._warned:
                 self._warned.add(int(j))
-                out.append(f"messages from robot {j} are at least {ms:.1f} ms old on arrival, more than half a "
-                           f"tick ({0.5e3 * self.dt:g} ms): the hosts' clocks disagree (sync them: chrony/NTP) "
-                           "or the path is that slow")
+                out.append(f"messages from robot {j} arrive {ms:+.1f} ms after their tick time at the least, "
+                           f"more than half a tick ({0.5e3 * self.dt:g} ms) from zero: the hosts' clocks disagree "
+                           "(sync them: chrony/NTP) or the path is that slow")
         return out

@@ -258,7 +258,7 @@ class Agent:
                                         "dropped": self.counter.total_dropped,
                                         "clock_offset_ms": self.offsets.offsets_ms()}
                         self._publish(pub_tel, "telemetry", tel, t)
-                    if k % 50 == 0:
+                    if k % 50 == 0 and isinstance(self.clock, WallClock):  # hosts' clocks matter on this one
                         for w in self.offsets.warnings():
                             print(f"agent {self.rid}: {w}", file=sys.stderr, flush=True)
                     if on_tick:

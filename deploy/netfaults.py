@@ -12,7 +12,7 @@ per fault:
   which nobody is meant to notice: the first tick any robot missed an edge (blank if none did).
 - ``reconverged_t``: the first time from which, for ``HOLD_S``, the swarm is whole again (every robot
   expected after the fault reports, each with all its graph neighbours among them) and its centre is
-  within ``tol_m`` of the desired one.
+  within ``tol_m`` (:data:`TOL_M`) of the desired one.
 - ``worst_error_m``: the largest centre error |mean of the robots' points - desired centre| between
   injection and re-convergence (or the next fault).
 - ``packets_dropped``: what the lab's rules dropped while this fault was the latest.
@@ -38,6 +38,7 @@ from .netlab import NetnsLab
 GRID_S = 0.1  # the analysis' time step
 HEARD_S = 0.5  # a robot counts as there if its telemetry (every tick) came this recently: the neighbour timeout
 HOLD_S = 1.0  # re-converged means: whole and within tolerance for this long
+TOL_M = 0.3  # ... the tolerance: the centre within 0.3 m of the desired one (the robots are 2 m apart)
 HOST_FAULTS = ("partition", "kill_host", "restart_router")  # the rest should notice these
 
 
@@ -157,10 +158,7 @@ def analyse(sc: Scenario, injected: list[Injected], records: list[list[dict]], e
     tl = Timeline.from_observers(records)
     if not injected:
         return []
-    t_first = injected[0].t
-    pre = [e for _, heard, _, e in tl.grid(sc, max(0.0, t_first - 4.0), t_first)
-           if np.isfinite(e) and heard == set(sc.ids)]
-    tol = max(0.1, 3.0 * float(np.percentile(pre, 95))) if pre else 0.1
+    tol = TOL_M
     rows = []
     everyone = set(sc.ids)
     expected = set(everyone)

@@ -252,9 +252,12 @@ class Deployment:
         while (s := clock.try_recv()) is not None:
             with contextlib.suppress(protocol.ProtocolError):
                 pr.saw_clock(protocol.decode("clock", s.payload.to_bytes())["t"])
+        latest = {}  # only each robot's newest sample is decoded: 450 decodes a second were a core's 10 %
         while (s := tel.try_recv()) is not None:
             with contextlib.suppress(protocol.ProtocolError):
-                rid = keys.robot_id(str(s.key_expr))
+                latest[keys.robot_id(str(s.key_expr))] = s
+        for rid, s in latest.items():
+            with contextlib.suppress(protocol.ProtocolError):
                 if rid in configured:
                     pr.modes[rid] = protocol.decode("telemetry", s.payload.to_bytes(), sender=rid)["mode"]
         while (s := events.try_recv()) is not None:

@@ -174,10 +174,81 @@ def test_offset_meter_keeps_the_minimum_age_over_its_window_and_warns_once():
     off = m.offsets_ms()
     assert math.isclose(off["4"], 32.0, abs_tol=0.01) and math.isclose(off["5"], 2.0, abs_tol=0.01)
     w = m.warnings()
-    assert len(w) == 1 and "robot 4" in w[0] and "half a tick (10 ms)" in w[0] and m.warnings() == []
+    assert len(w) == 1 and "robot 4 arrive +32.0 ms" in w[0] and "half a tick (10 ms)" in w[0] and m.warnings() == []
     # the window forgets: once the clocks agree, 10 s later the minimum is the path's again
     for n in range(200, 500):
         t = n * 0.05
         m.offer(4, t, t + 0.003)
     assert math.isclose(m.offsets_ms()["4"], 3.0, abs_tol=0.01)
     assert [m.due(7) for _ in range(21)].count(True) == 3  # one arrival in ten is timed
+
+
+def test_agents_on_skewed_wall_clocks_measure_the_offset_report_it_and_warn(tmp_path):
+    """Two agents on the wall clock, robot 2's epoch 40 ms earlier (its host's clock 40 ms fast): each reports
+    the minimum age of the other's messages in telemetry, and half their difference is the skew."""
+    import time
+
+    from swarmshape import protocol
+    from swarmshape.deploy.run import free_port, wait_for_line, wait_for_port
+    from swarmshape.protocol import Keys
+    from swarmshape.transport import ZenohOptions
+
+    d = {"name": "skew", "duration_s": 40.0, "metrics": {"window_start_s": 5.0},
+         "rates": {"control_hz": 50.0, "warmup_s": 1.0},
+         "trajectory": {"kind": "hold", "shape": [1.0, 0.0, 0.0, 0.5, 0.5]}, "graph": {"edges": [[1, 2]]},
+         "robots": [{"id": 1, "state": [0.0, 0.0, 0.0, 0.0]}, {"id": 2, "state": [2.0, 0.0, 0.0, 0.0]}]}
+    from_dict(d)
+    path = tmp_path / "skew.toml"
+    path.write_text(dump_toml(d))
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    cli = [sys.executable, "-m", "swarmshape.cli"]
+    procs, logs = [], {}
+
+    def spawn(name: str, *args: str) -> subprocess.Popen:
+        logs[name] = tmp_path / f"{name}.log"
+        p = subprocess.Popen([*cli, *args], stdout=open(logs[name], "w"), stderr=subprocess.STDOUT)  # noqa: SIM115
+        procs.append(p)
+        return p
+
+    epoch = time.time() + 3.0
+    latest: dict[int, dict] = {}
+    try:
+        spawn("router", "router", "--listen", ep)
+        assert wait_for_port(ep, 30)
+        a1 = spawn("agent1", "agent", str(path), "--id", "1", "--connect", ep, "--clock", "wall", "--epoch", f"{epoch}")
+        spawn("agent2", "agent", str(path), "--id", "2", "--connect", ep, "--clock", "wall", "--epoch",
+              f"{epoch - 0.040}")
+        spawn("world", "world", str(path), "--connect", ep, "--wait-agents", "60")
+        keys = Keys("skew")
+        with ZenohOptions(mode="client", connect=[ep]).open() as s:
+            def on_tel(sample) -> None:
+                rid = keys.robot_id(str(sample.key_expr))
+                latest[rid] = protocol.decode("telemetry", sample.payload.to_bytes(), sender=rid)["stats"]
+            sub = s.declare_subscriber(f"{keys.prefix}/robot/*/telemetry", on_tel)
+            deadline = time.monotonic() + 90
+            def both() -> bool:
+                return "2" in latest.get(1, {}).get("clock_offset_ms", {}) and \
+                    "1" in latest.get(2, {}).get("clock_offset_ms", {})
+
+            while time.monotonic() < deadline and all(p.poll() is None for p in procs) and not both():
+                time.sleep(0.1)
+            time.sleep(3.0)  # a few more timed arrivals into the window
+            got = {r: dict(latest[r]["clock_offset_ms"]) for r in (1, 2)}
+            sub.undeclare()
+        assert wait_for_line(logs["agent1"], "more than half a tick", 20, a1)
+    finally:
+        for p in procs:
+            p.terminate()
+        for p in procs:
+            try:
+                p.wait(15)
+            except subprocess.TimeoutExpired:
+                p.kill()
+    print(f"\nMEASURED clock offsets (ms, robot -> neighbour): {got}")
+    o12, o21 = got[1]["2"], got[2]["1"]  # agent 1's view of 2 (2 is ahead: negative), and 2's of 1
+    # each is the skew plus the fastest loopback path (well under a millisecond) and the sender's tick
+    # lateness (its minimum over 10 s: about a millisecond); a loaded machine adds a few ms at most
+    assert -40.0 <= o12 < -30.0 and 40.0 <= o21 < 50.0, got
+    assert abs((o21 - o12) / 2 - 40.0) < 3.0, got
+    text = logs["agent1"].read_text()
+    assert text.count("more than half a tick") == 1 and "robot 2 arrive -" in text, text[-2000:]
