@@ -5,7 +5,8 @@ process action through a :class:`HostControl` (kill a host's processes, start it
 router). :func:`analyse` reads what every host's observer saw (deploy/netobserve.py) and gives one row
 per fault:
 
-- ``injected_t``: mission time it was applied.
+- ``injected_t``: mission time it was applied; ``apply_s``: how long that took (each host's rules in turn, a
+  host's processes started), on a loaded machine up to seconds.
 - ``detected_t``: when the rest noticed. For a fault on hosts (partition, kill_host, restart_router):
   the last of the other hosts' robots with a graph neighbour there has dropped every such neighbour from
   its telemetry; for restart_host and heal: the last of them lists all of them again; for loss and delay,
@@ -51,8 +52,8 @@ class HostControl(Protocol):
 @dataclass
 class Injected:
     fault: NetFault
-    t: float  # mission time it was applied
-    wall: float
+    t: float  # mission time it was applied (from then on)
+    apply_s: float  # how long applying it took (rules on several hosts, a process started)
     dropped: int = 0  # packets dropped by the lab's rules while it was the latest fault
 
 
@@ -202,13 +203,14 @@ def analyse(sc: Scenario, injected: list[Injected], records: list[list[dict]], e
                      "detect_s": None if detected is None else round(detected - t_i, 2),
                      "reconverged_t": None if reconv is None else round(reconv, 2),
                      "reconverge_s": None if reconv is None else round(reconv - t_i, 2),
-                     "worst_error_m": round(worst, 3), "tol_m": round(tol, 3), "packets_dropped": inj.dropped})
+                     "worst_error_m": round(worst, 3), "tol_m": round(tol, 3), "packets_dropped": inj.dropped,
+                     "apply_s": round(inj.apply_s, 2)})
     return rows
 
 
 def write_csv(rows: list[dict], path: Path) -> None:
     cols = ["kind", "target", "value", "injected_t", "detected_t", "detect_s", "reconverged_t", "reconverge_s",
-            "worst_error_m", "tol_m", "packets_dropped"]
+            "worst_error_m", "tol_m", "packets_dropped", "apply_s"]
     with open(path, "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=cols)
         w.writeheader()

@@ -144,11 +144,13 @@ def run_netlab(scenario: str, out: Path, *, duration: float | None = None, stop:
                     time.sleep(0.02)
                 if stop.is_set() or not hosts.procs[world_host].running():
                     break
+                t0 = clock.t()
                 if injected:
                     injected[-1].dropped += netfaults.dropped_total(lab)
                 netfaults.apply(lab, sc, f, hosts)
-                injected.append(netfaults.Injected(f, clock.t(), time.time(), -netfaults.dropped_total(lab)))
-                say(f"t = {injected[-1].t:.2f} s: {f.kind} {','.join(f.hosts) or (f.link and '-'.join(f.link)) or ''}")
+                injected.append(netfaults.Injected(f, t0, clock.t() - t0, -netfaults.dropped_total(lab)))
+                say(f"t = {t0:.2f} s: {f.kind} {','.join(f.hosts) or (f.link and '-'.join(f.link)) or ''} "
+                    f"(in place {injected[-1].apply_s:.2f} s later)")
             deadline = time.monotonic() + sc.duration_s + sc.warmup_s + 120
             while not stop.is_set() and hosts.procs[world_host].running() and time.monotonic() < deadline:
                 time.sleep(0.1)

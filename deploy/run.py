@@ -216,7 +216,8 @@ class Deployment:
     def _router_argv(self) -> list[str]:
         """The router's command line: the one place a host's router is configured."""
         connect = [a for c in self.connect for a in ("--connect", c)]
-        return self._cli("router", "--listen", self.listen, *connect, "--lease-ms", str(self.sc.network.lease_ms))
+        return self._cli("router", "--listen", self.listen, *connect, "--lease-ms", str(self.sc.network.lease_ms),
+                         "--link", self.sc.network.link)
 
     def _restart_router(self, old: Proc) -> None:
         """A host's router died: start it again on the same endpoints; its clients reconnect by themselves."""

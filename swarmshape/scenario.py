@@ -63,6 +63,7 @@ class Network:
     neighbour_timeout_s: float = 0.5  # an edge whose neighbour is silent this long is dropped
     state_timeout_s: float = 0.25  # no vehicle state this long: stop
     hosts: tuple[dict, ...] = ()  # other hosts (name, router endpoint, robots) for multi-host deploys
+    link: str = "tcp"  # how the routers of [hosts] link: tcp or tcp+udp (swarmshape/transport.py)
 
 
 SITL_HOME = (-35.363261, 149.165230, 584.0)  # ArduPilot SITL's default home (CMAC), a sane default datum
@@ -472,7 +473,10 @@ def from_dict(d: dict, source: str = "<dict>") -> Scenario:
                   link_loss=tuple(link_loss), seed=_int(r, "seed", "radio", 1))
 
     nw = _table(d, "network")
-    _check_keys(nw, {"router", "lease_ms", "neighbour_timeout_s", "state_timeout_s", "hosts"}, "network")
+    _check_keys(nw, {"router", "lease_ms", "neighbour_timeout_s", "state_timeout_s", "hosts", "link"}, "network")
+    link = nw.get("link", "tcp")
+    if link not in ("tcp", "tcp+udp"):
+        raise ScenarioError(f"network.link = {link!r}: expected 'tcp' or 'tcp+udp'")
     router = nw.get("router", "tcp/127.0.0.1:7447")
     if not isinstance(router, str) or "/" not in router:
         raise ScenarioError(f"network.router: {router!r} must be a zenoh endpoint like tcp/127.0.0.1:7447")
@@ -482,7 +486,7 @@ def from_dict(d: dict, source: str = "<dict>") -> Scenario:
     network = Network(router=router, lease_ms=_int(nw, "lease_ms", "network", 1000, lo=100),
                       neighbour_timeout_s=_num(nw, "neighbour_timeout_s", "network", 0.5, positive=True),
                       state_timeout_s=_num(nw, "state_timeout_s", "network", 0.25, positive=True),
-                      hosts=tuple(hosts))
+                      hosts=tuple(hosts), link=link)
 
     fr = _table(d, "frame")
     _check_keys(fr, {"datum"}, "frame")

@@ -3,8 +3,8 @@
 Two runs of scenarios/paper-3hosts.toml (hosts a, b, c of three robots each; a also runs the world and
 the recorder), each with a fault schedule, at speed 1:
 
-- *network*: lossless until 10 s, 10 % loss on every link from 10 s, 30 % from 18 s, clean at 26 s, host
-  b partitioned from the rest at 30 s and healed at 36 s; 46 s.
+- *network*: lossless until 10 s, 10 % loss on every link from 10 s, 30 % from 16 s, clean at 22 s, host
+  b partitioned from the rest at 26 s and healed at 31 s; 48 s.
 - *hosts*: host c killed (SIGKILL of every process) at 10 s, started again at 16 s, host b's router
   killed at 40 s (its supervisor starts it again); 56 s.
 
@@ -88,10 +88,10 @@ def _say(what: str, **numbers) -> None:
 def network_run(tmp_path_factory):
     require()
     tmp = tmp_path_factory.mktemp("netlab")
-    path = scenario(tmp, "network", 46.0, [
-        {"kind": "net_loss", "at": 10.0, "loss": 0.1}, {"kind": "net_loss", "at": 18.0, "loss": 0.3},
-        {"kind": "net_loss", "at": 26.0, "loss": 0.0}, {"kind": "partition", "at": 30.0, "hosts": ["b"]},
-        {"kind": "heal", "at": 36.0}])
+    path = scenario(tmp, "network", 48.0, [
+        {"kind": "net_loss", "at": 10.0, "loss": 0.1}, {"kind": "net_loss", "at": 16.0, "loss": 0.3},
+        {"kind": "net_loss", "at": 22.0, "loss": 0.0}, {"kind": "partition", "at": 26.0, "hosts": ["b"]},
+        {"kind": "heal", "at": 31.0}])
     out = tmp / "network"
     res = netrun.run_netlab(str(path), out, quiet=True)
     return res, out
@@ -130,8 +130,8 @@ def test_loss_on_every_link_the_swarm_tracks_and_the_invariant_stays_bounded(net
     res, out = network_run
     s = Series.load_npz(out / "series.npz")
     err, inv = centre_error(s), invariant_per_tick(s)
-    clean, l10, l30 = (window(s, err, *w) for w in ((6.0, 10.0), (12.0, 18.0), (20.0, 26.0)))
-    inv_clean, inv10, inv30 = (window(s, inv, *w) for w in ((6.0, 10.0), (12.0, 18.0), (20.0, 26.0)))
+    clean, l10, l30 = (window(s, err, *w) for w in ((6.0, 10.0), (11.0, 16.0), (17.0, 22.0)))
+    inv_clean, inv10, inv30 = (window(s, inv, *w) for w in ((6.0, 10.0), (11.0, 16.0), (17.0, 22.0)))
     rms = [float(np.sqrt(np.mean(e**2))) for e in (clean, l10, l30)]
     r = {row["value"]: row for row in rows(out) if row["kind"] == "net_loss"}
     # the rules dropped about what they should: each direction of each pair crosses one 10 % / 30 % rule
@@ -157,9 +157,10 @@ def test_partition_of_one_host_is_noticed_and_healed(network_run):
     assert num(part, "detect_s") is not None and num(part, "detect_s") < 2.0, part
     assert int(part["packets_dropped"]) > 0
     # after the heal the routers link again (zenoh retries within 1-4 s), every robot hears its neighbours and
-    # the centre is back within tolerance: in 12 s
+    # the centre is back within tolerance: in 15 s (b's robots stood still while cut off from the world, the
+    # others drove on: the swarm gathers again at its gains)
     assert num(heal, "detect_s") is not None and num(heal, "reconverge_s") is not None, heal
-    assert num(heal, "reconverge_s") < 12.0, heal
+    assert num(heal, "reconverge_s") < 15.0, heal
     _say("netlab partition", detect_s=part["detect_s"], rejoin_s=heal["detect_s"], reconverge_s=heal["reconverge_s"],
          worst_m=part["worst_error_m"])
 
