@@ -12,7 +12,6 @@ from dataclasses import asdict, dataclass, field
 from typing import Any, ClassVar
 
 import numpy as np
-from scipy.interpolate import CubicSpline, PchipInterpolator
 
 from .core.shape import wrap_axis
 
@@ -140,6 +139,9 @@ class Waypoints(Trajectory):
     s1: Any = 9.0
 
     def __post_init__(self) -> None:
+        # imported here: scipy.interpolate is a second of CPU at start-up, which every agent paid for
+        from scipy.interpolate import CubicSpline, PchipInterpolator
+
         P = np.asarray(self.points, dtype=float)
         if P.ndim != 2 or P.shape[1] != 2 or len(P) < 2:
             raise TrajectoryError("waypoints.points must be a list of at least two [x, y] pairs")
