@@ -11,8 +11,10 @@ per fault:
   the last of the other hosts' robots with a graph neighbour there has dropped every such neighbour from
   its telemetry; for restart_host and heal: the last of them lists all of them again; for loss and delay,
   which nobody is meant to notice: the first tick any robot missed an edge (blank if none did).
-- ``reconverged_t``: the first time from which, for ``HOLD_S``, the swarm is whole again (every robot
-  expected after the fault reports, each with all its graph neighbours among them) and its centre is
+- ``whole_t``: the first time, from detection on (from injection where nothing is detected), from which
+  for ``HOLD_S`` the swarm is whole: every robot expected after the fault reports, each with all its graph
+  neighbours among them.
+- ``reconverged_t``: the first time from which, for ``HOLD_S``, the swarm is whole and its centre is
   within ``tol_m`` (:data:`TOL_M`) of the desired one.
 - ``worst_error_m``: the largest centre error |mean of the robots' points - desired centre| between
   injection and re-convergence (or the next fault).
@@ -184,23 +186,19 @@ def analyse(sc: Scenario, injected: list[Injected], records: list[list[dict]], e
             cells = tl.grid(sc, t_i, t_next)
             detected = next((g for g, heard, whole, _ in cells if heard == expected and whole != heard), None)
         cells = tl.grid(sc, t_i, t_next)
-        reconv, run_start, worst = None, None, 0.0
-        for g, heard, whole, err in cells:
-            ok = heard == expected and whole == heard and np.isfinite(err) and err <= tol
-            if heard == expected and np.isfinite(err):  # the centre of the swarm as a whole
-                worst = max(worst, err)
-            if ok:
-                run_start = g if run_start is None else run_start
-                if g - run_start >= HOLD_S - 1e-9:
-                    reconv = run_start
-                    break
-            else:
-                run_start = None
+        worst = max([e for _, heard, _, e in cells if heard == expected and np.isfinite(e)], default=0.0)
+        is_whole = [heard == expected and whole == heard for _, heard, whole, _ in cells]
+        after = detected if detected is not None and f.kind in (*HOST_FAULTS, "restart_host", "heal") else t_i
+        whole_t = _held(cells, [w and g >= after for (g, *_), w in zip(cells, is_whole, strict=True)])
+        reconv = _held(cells, [w and np.isfinite(e) and e <= tol
+                               for (_, _, _, e), w in zip(cells, is_whole, strict=True)])
         target = ",".join(f.hosts) if f.hosts else ("-".join(f.link) if f.link else "all")
         value = f.loss if f.kind == "net_loss" else (f"{f.delay_s}+-{f.jitter_s}" if f.kind == "net_delay" else "")
         rows.append({"kind": f.kind, "target": target, "value": value, "injected_t": round(t_i, 2),
                      "detected_t": None if detected is None else round(detected, 2),
                      "detect_s": None if detected is None else round(detected - t_i, 2),
+                     "whole_t": None if whole_t is None else round(whole_t, 2),
+                     "whole_s": None if whole_t is None else round(whole_t - t_i, 2),
                      "reconverged_t": None if reconv is None else round(reconv, 2),
                      "reconverge_s": None if reconv is None else round(reconv - t_i, 2),
                      "worst_error_m": round(worst, 3), "tol_m": round(tol, 3), "packets_dropped": inj.dropped,
@@ -208,8 +206,22 @@ def analyse(sc: Scenario, injected: list[Injected], records: list[list[dict]], e
     return rows
 
 
+def _held(cells: list, ok: list[bool]) -> float | None:
+    """The start of the first run of ``ok`` cells that lasts HOLD_S."""
+    start = None
+    for (g, *_), good in zip(cells, ok, strict=True):
+        if not good:
+            start = None
+            continue
+        start = g if start is None else start
+        if g - start >= HOLD_S - 1e-9:
+            return start
+    return None
+
+
 def write_csv(rows: list[dict], path: Path) -> None:
-    cols = ["kind", "target", "value", "injected_t", "detected_t", "detect_s", "reconverged_t", "reconverge_s",
+    cols = ["kind", "target", "value", "injected_t", "detected_t", "detect_s", "whole_t", "whole_s",
+            "reconverged_t", "reconverge_s",
             "worst_error_m", "tol_m", "packets_dropped", "apply_s"]
     with open(path, "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=cols)
