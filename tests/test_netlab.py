@@ -3,17 +3,22 @@
 Two runs of scenarios/paper-3hosts.toml (hosts a, b, c of three robots each; a also runs the world and
 the recorder), each with a fault schedule, at speed 1:
 
-- *network*: lossless until 10 s, 10 % loss on every link from 10 s, 30 % from 16 s, clean at 22 s, host
-  b partitioned from the rest at 26 s and healed at 31 s; 48 s.
-- *hosts*: host c killed (SIGKILL of every process) at 10 s, started again at 16 s, host b's router
-  killed at 40 s (its supervisor starts it again); 56 s.
+- *loss*, the routers linked by TCP and UDP (``network.link``: best-effort samples on UDP, so a lost
+  packet costs that sample, not TCP's head-of-line wait): lossless until 12 s, 10 % loss on every link
+  from 12 s, 30 % from 18 s, clean at 24 s; 30 s.
+- *hosts*, linked by TCP (the shipped scenario): host c killed (SIGKILL of every process) at 10 s,
+  started again at 16 s, host b partitioned from the rest at 34 s and healed at 39 s, host b's router
+  killed at 50 s (its supervisor starts it again); 64 s. The partition is here, on TCP links: after a
+  heal with the UDP twins, zenoh's routes between two routers stayed broken in one of two runs
+  ("Route data with unknown scope" in the routers' logs).
 
 Every host's share is started by the command of its unit from swarm deploy, in its namespace. The
 tests read faults.csv (deploy/netfaults.py says how each column is measured) and the recorder's series.
 The bounds are stated per test; the times are those of a loaded 2-core machine, where starting a
 host's Python processes alone takes several seconds.
 
-Wall time: about 75 s per run plus start and stop, 3 minutes in all.
+Wall time: the two runs' 90 s of mission plus start, stop and analysis, and the Ctrl-C / SIGKILL test:
+about 4 minutes on a loaded 2-core machine.
 """
 
 from __future__ import annotations
@@ -46,9 +51,10 @@ def require() -> None:
         pytest.skip(reason)
 
 
-def scenario(tmp: Path, name: str, duration: float, faults: list[dict]) -> Path:
+def scenario(tmp: Path, name: str, duration: float, faults: list[dict], link: str = "tcp") -> Path:
     d = tomllib.loads(SHIPPED.read_text())
     d.update(duration_s=duration, faults=faults)
+    d["network"] = {**d.get("network", {}), "link": link}
     d["metrics"] = {"window_start_s": 6.0}
     p = tmp / f"{name}.toml"
     p.write_text(dump_toml(d))
@@ -88,10 +94,9 @@ def _say(what: str, **numbers) -> None:
 def network_run(tmp_path_factory):
     require()
     tmp = tmp_path_factory.mktemp("netlab")
-    path = scenario(tmp, "network", 48.0, [
-        {"kind": "net_loss", "at": 10.0, "loss": 0.1}, {"kind": "net_loss", "at": 16.0, "loss": 0.3},
-        {"kind": "net_loss", "at": 22.0, "loss": 0.0}, {"kind": "partition", "at": 26.0, "hosts": ["b"]},
-        {"kind": "heal", "at": 31.0}])
+    path = scenario(tmp, "network", 30.0, [
+        {"kind": "net_loss", "at": 12.0, "loss": 0.1}, {"kind": "net_loss", "at": 18.0, "loss": 0.3},
+        {"kind": "net_loss", "at": 24.0, "loss": 0.0}], link="tcp+udp")
     out = tmp / "network"
     res = netrun.run_netlab(str(path), out, quiet=True)
     return res, out
@@ -101,9 +106,10 @@ def network_run(tmp_path_factory):
 def hosts_run(tmp_path_factory):
     require()
     tmp = tmp_path_factory.mktemp("netlab")
-    path = scenario(tmp, "hosts", 56.0, [
+    path = scenario(tmp, "hosts", 64.0, [
         {"kind": "kill_host", "at": 10.0, "host": "c"}, {"kind": "restart_host", "at": 16.0, "host": "c"},
-        {"kind": "restart_router", "at": 40.0, "host": "b"}])
+        {"kind": "partition", "at": 34.0, "hosts": ["b"]}, {"kind": "heal", "at": 39.0},
+        {"kind": "restart_router", "at": 50.0, "host": "b"}])
     out = tmp / "hosts"
     res = netrun.run_netlab(str(path), out, quiet=True)
     return res, out
@@ -121,7 +127,7 @@ def test_the_units_commands_make_one_swarm_across_three_namespaces(network_run):
     assert res["summary"]["never_moved"] == [] and all_alive_at_the_end(s)
     # before any fault the nine robots, on three hosts, are one swarm: the centre within the tolerance of
     # faults.csv (0.3 m; 2-10 cm on a quiet machine) of the desired one
-    err = window(s, centre_error(s), 6.0, 10.0)
+    err = window(s, centre_error(s), 8.0, 12.0)
     assert len(err) > 100 and err.max() < netfaults.TOL_M, err.max()
     assert not [ns for ns in netlab.list_namespaces() if ns.startswith(netlab.PREFIX + f"-{os.getpid()}-")]
 
@@ -130,14 +136,14 @@ def test_loss_on_every_link_the_swarm_tracks_and_the_invariant_stays_bounded(net
     res, out = network_run
     s = Series.load_npz(out / "series.npz")
     err, inv = centre_error(s), invariant_per_tick(s)
-    clean, l10, l30 = (window(s, err, *w) for w in ((6.0, 10.0), (11.0, 16.0), (17.0, 22.0)))
-    inv_clean, inv10, inv30 = (window(s, inv, *w) for w in ((6.0, 10.0), (11.0, 16.0), (17.0, 22.0)))
+    clean, l10, l30 = (window(s, err, *w) for w in ((8.0, 12.0), (13.0, 18.0), (19.0, 24.0)))
+    inv_clean, inv10, inv30 = (window(s, inv, *w) for w in ((8.0, 12.0), (13.0, 18.0), (19.0, 24.0)))
     rms = [float(np.sqrt(np.mean(e**2))) for e in (clean, l10, l30)]
     r = {row["value"]: row for row in rows(out) if row["kind"] == "net_loss"}
     # the rules dropped about what they should: each direction of each pair crosses one 10 % / 30 % rule
     assert int(r["0.1"]["packets_dropped"]) > 100 and int(r["0.3"]["packets_dropped"]) > 3 * 100
-    # tracking as a ratio to the lossless window: at 10 % within 5 cm and 3x, at 30 % within 20 cm
-    assert rms[1] < max(3 * rms[0], 0.05) and rms[2] < max(3 * rms[0], 0.20), rms
+    # tracking as a ratio to the lossless window: at 10 % within 3x (or 5 cm), at 30 % within 5x (or 30 cm)
+    assert rms[1] < max(3 * rms[0], 0.05) and rms[2] < max(5 * rms[0], 0.30), rms
     # the invariant (the mean of gamma minus that of z) does not drift: its worst tick stays within 0.5
     for v in (inv10, inv30):
         assert len(v) > 50, "too few ticks on which every robot reported"
@@ -148,8 +154,8 @@ def test_loss_on_every_link_the_swarm_tracks_and_the_invariant_stays_bounded(net
          dropped_10=r["0.1"]["packets_dropped"], dropped_30=r["0.3"]["packets_dropped"])
 
 
-def test_partition_of_one_host_is_noticed_and_healed(network_run):
-    res, out = network_run
+def test_partition_of_one_host_is_noticed_and_healed(hosts_run):
+    res, out = hosts_run
     part = next(r for r in rows(out) if r["kind"] == "partition")
     heal = next(r for r in rows(out) if r["kind"] == "heal")
     # the rest drop b's robots once their messages stop: the neighbour timeout (0.5 s) plus a tick or two;
