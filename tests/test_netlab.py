@@ -3,14 +3,15 @@
 Two runs of scenarios/paper-3hosts.toml (hosts a, b, c of three robots each; a also runs the world and
 the recorder), each with a fault schedule, at speed 1:
 
-- *loss*, the routers linked by TCP and UDP (``network.link``: best-effort samples on UDP, so a lost
-  packet costs that sample, not TCP's head-of-line wait): lossless until 12 s, 10 % loss on every link
-  from 12 s, 30 % from 18 s, clean at 24 s; 30 s.
-- *hosts*, linked by TCP (the shipped scenario): host c killed (SIGKILL of every process) at 10 s,
+- *loss*: lossless until 12 s, 10 % loss on every link from 12 s, 30 % from 18 s, clean at 24 s; 30 s.
+- *hosts*: host c killed (SIGKILL of every process) at 10 s,
   started again at 16 s, host b partitioned from the rest at 34 s and healed at 39 s, host b's router
-  killed at 50 s (its supervisor starts it again); 64 s. The partition is here, on TCP links: after a
-  heal with the UDP twins, zenoh's routes between two routers stayed broken in one of two runs
-  ("Route data with unknown scope" in the routers' logs).
+  killed at 50 s (its supervisor starts it again); 64 s.
+
+The routers link by TCP (the shipped scenario's ``network.link``). With ``tcp+udp`` between three routers,
+zenoh 1.10 logged routing errors ("Received router declaration with unknown routing context id 0", "Route
+data with unknown scope") and lost routes: once after a heal, once at start-up (the world's router never
+saw three agents' tokens).
 
 Every host's share is started by the command of its unit from swarm deploy, in its namespace. The
 tests read faults.csv (deploy/netfaults.py says how each column is measured) and the recorder's series.
@@ -51,10 +52,9 @@ def require() -> None:
         pytest.skip(reason)
 
 
-def scenario(tmp: Path, name: str, duration: float, faults: list[dict], link: str = "tcp") -> Path:
+def scenario(tmp: Path, name: str, duration: float, faults: list[dict]) -> Path:
     d = tomllib.loads(SHIPPED.read_text())
     d.update(duration_s=duration, faults=faults)
-    d["network"] = {**d.get("network", {}), "link": link}
     d["metrics"] = {"window_start_s": 6.0}
     p = tmp / f"{name}.toml"
     p.write_text(dump_toml(d))
@@ -96,7 +96,7 @@ def network_run(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("netlab")
     path = scenario(tmp, "network", 30.0, [
         {"kind": "net_loss", "at": 12.0, "loss": 0.1}, {"kind": "net_loss", "at": 18.0, "loss": 0.3},
-        {"kind": "net_loss", "at": 24.0, "loss": 0.0}], link="tcp+udp")
+        {"kind": "net_loss", "at": 24.0, "loss": 0.0}])
     out = tmp / "network"
     res = netrun.run_netlab(str(path), out, quiet=True)
     return res, out
@@ -142,8 +142,9 @@ def test_loss_on_every_link_the_swarm_tracks_and_the_invariant_stays_bounded(net
     r = {row["value"]: row for row in rows(out) if row["kind"] == "net_loss"}
     # the rules dropped about what they should: each direction of each pair crosses one 10 % / 30 % rule
     assert int(r["0.1"]["packets_dropped"]) > 100 and int(r["0.3"]["packets_dropped"]) > 3 * 100
-    # tracking as a ratio to the lossless window: at 10 % within 3x (or 5 cm), at 30 % within 5x (or 30 cm)
-    assert rms[1] < max(3 * rms[0], 0.05) and rms[2] < max(5 * rms[0], 0.30), rms
+    # tracking as a ratio to the lossless window: at 10 % within 3x (or 10 cm); at 30 %, where each TCP link
+    # stalls for its retransmissions, within 10x (or 1 m)
+    assert rms[1] < max(3 * rms[0], 0.10) and rms[2] < max(10 * rms[0], 1.0), rms
     # the invariant (the mean of gamma minus that of z) does not drift: its worst tick stays within 0.5
     for v in (inv10, inv30):
         assert len(v) > 50, "too few ticks on which every robot reported"
