@@ -33,6 +33,7 @@ from . import netfaults, netobserve
 from .netlab import NetnsLab, NsProc, namespace_pids, unavailable_reason
 from .systemd import default_swarm, exec_start, unit_name, write_deployment
 
+STARTUP_S = 180.0  # how long the hosts may take to come up and the world's clock to start
 WORKDIR = "/srv/swarmshape/netlab"  # the units' directory, which each host's folder under DIR/deploy stands for
 
 
@@ -137,10 +138,15 @@ def run_netlab(scenario: str, out: Path, *, duration: float | None = None, stop:
         world_host = next(h.name for h in sc.hosts if h.world)
         clock = _Clock(out / "lab" / f"observed_{world_host}.jsonl")
         injected: list[netfaults.Injected] = []
+        # the mission, a start-up of STARTUP_S (the world waits for every agent) and the end: beyond, give up
+        deadline = time.monotonic() + STARTUP_S + sc.warmup_s + sc.duration_s + 60.0
         try:
             for f in sc.net_faults:
                 while not stop.is_set() and (clock.t() is None or clock.t() < f.at) and \
                         hosts.procs[world_host].running():
+                    if time.monotonic() > deadline:
+                        raise NetlabError(f"the mission clock did not reach t = {f.at:g} s in time (at {clock.t()}); "
+                                          f"see {out / 'lab'} and {deploy}/<host>/run/logs")
                     time.sleep(0.02)
                 if stop.is_set() or not hosts.procs[world_host].running():
                     break
@@ -151,7 +157,6 @@ def run_netlab(scenario: str, out: Path, *, duration: float | None = None, stop:
                 injected.append(netfaults.Injected(f, t0, clock.t() - t0, -netfaults.dropped_total(lab)))
                 say(f"t = {t0:.2f} s: {f.kind} {','.join(f.hosts) or (f.link and '-'.join(f.link)) or ''} "
                     f"(in place {injected[-1].apply_s:.2f} s later)")
-            deadline = time.monotonic() + sc.duration_s + sc.warmup_s + 120
             while not stop.is_set() and hosts.procs[world_host].running() and time.monotonic() < deadline:
                 time.sleep(0.1)
             if injected:
