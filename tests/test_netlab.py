@@ -5,8 +5,8 @@ the recorder), each with a fault schedule, at speed 1:
 
 - *loss*: lossless until 12 s, 10 % loss on every link from 12 s, 30 % from 18 s, clean at 24 s; 30 s.
 - *hosts*: host c killed (SIGKILL of every process) at 10 s,
-  started again at 16 s, host b partitioned from the rest at 34 s and healed at 39 s, host b's router
-  killed at 50 s (its supervisor starts it again); 64 s.
+  started again at 16 s, host b partitioned from the rest at 40 s and healed at 45 s, host b's router
+  killed at 54 s (its supervisor starts it again); 68 s.
 
 The routers link by TCP (the shipped scenario's ``network.link``). With ``tcp+udp`` between three routers,
 zenoh 1.10 logged routing errors ("Received router declaration with unknown routing context id 0", "Route
@@ -106,10 +106,10 @@ def network_run(tmp_path_factory):
 def hosts_run(tmp_path_factory):
     require()
     tmp = tmp_path_factory.mktemp("netlab")
-    path = scenario(tmp, "hosts", 64.0, [
+    path = scenario(tmp, "hosts", 68.0, [
         {"kind": "kill_host", "at": 10.0, "host": "c"}, {"kind": "restart_host", "at": 16.0, "host": "c"},
-        {"kind": "partition", "at": 34.0, "hosts": ["b"]}, {"kind": "heal", "at": 39.0},
-        {"kind": "restart_router", "at": 50.0, "host": "b"}])
+        {"kind": "partition", "at": 40.0, "hosts": ["b"]}, {"kind": "heal", "at": 45.0},
+        {"kind": "restart_router", "at": 54.0, "host": "b"}])
     out = tmp / "hosts"
     res = netrun.run_netlab(str(path), out, quiet=True)
     return res, out
@@ -159,9 +159,9 @@ def test_partition_of_one_host_is_noticed_and_healed(hosts_run):
     res, out = hosts_run
     part = next(r for r in rows(out) if r["kind"] == "partition")
     heal = next(r for r in rows(out) if r["kind"] == "heal")
-    # the rest drop b's robots once their messages stop: the neighbour timeout (0.5 s) plus a tick or two;
-    # 2 s allows for a loaded machine
-    assert num(part, "detect_s") is not None and num(part, "detect_s") < 2.0, part
+    # the rest drop b's robots once their messages stop: the neighbour timeout (0.5 s of mission time) plus a
+    # tick or two; measured 0.5-2.3 s with agents skipping ticks on an overloaded machine: 3 s allowed
+    assert num(part, "detect_s") is not None and num(part, "detect_s") < 3.0, part
     assert int(part["packets_dropped"]) > 0
     # after the heal the routers link again (zenoh retries within 1-4 s) and every robot hears all its
     # neighbours: whole within 10 s. The centre's re-convergence is reported: b's robots stood still while cut
