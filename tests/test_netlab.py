@@ -125,10 +125,11 @@ def test_the_units_commands_make_one_swarm_across_three_namespaces(network_run):
         assert f"--host {h} " in line
     s = Series.load_npz(out / "series.npz")
     assert res["summary"]["never_moved"] == [] and all_alive_at_the_end(s)
-    # before any fault the nine robots, on three hosts, are one swarm: the centre within the tolerance of
-    # faults.csv (0.3 m; 2-10 cm on a quiet machine) of the desired one
-    err = window(s, centre_error(s), 8.0, 12.0)
-    assert len(err) > 100 and err.max() < netfaults.TOL_M, err.max()
+    # before any fault the nine robots, on three hosts, are one swarm: over the last 2 s before it the centre is
+    # within the tolerance of faults.csv (0.3 m; 2-10 cm measured; on an overloaded machine the swarm took until
+    # 8-10 s to get there)
+    err = window(s, centre_error(s), 10.0, 12.0)
+    assert len(err) > 50 and err.max() < netfaults.TOL_M, err.max()
     assert not [ns for ns in netlab.list_namespaces() if ns.startswith(netlab.PREFIX + f"-{os.getpid()}-")]
 
 
