@@ -39,6 +39,7 @@ from swarmshape.trajectory import TrajectoryError
 from swarmshape.trajectory import from_dict as trajectory_from_dict
 from swarmshape.transport import ZenohOptions, install_stop_handlers
 
+from .clock_offset import OffsetMeter
 from .robot import RobotController
 
 FIFO_DEPTH = 256  # samples a subscription holds between two ticks (oldest dropped beyond): many ticks' worth
@@ -88,6 +89,7 @@ class Agent:
         self.radio = RadioReceiver(rid, seed=seed * 1000 + rid)
         self.counter = DropCounter()
         self.stats = LoopStats()
+        self.offsets = OffsetMeter(1.0 / sc.rate_hz)
         self.declared_keys: list[str] = []
         self._state: tuple[dict, float] | None = None  # latest state and its arrival (mission time)
         self._vehicle: tuple[bool, float] | None = None  # latest heartbeat_ok of the bridge and its arrival
@@ -162,6 +164,20 @@ class Agent:
         except ProtocolError as exc:
             self.counter.drop("clock", exc)
 
+    def _timed(self, j: int):
+        """A callback timing the arrival of some of j's consensus messages (agent/clock_offset.py)."""
+        def cb(sample: zenoh.Sample) -> None:
+            if not self.offsets.due(j):
+                return
+            arrival = self.clock.now()
+            try:
+                sent = protocol.decode("consensus", sample.payload.to_bytes(), sender=j)["t"]
+            except ProtocolError:
+                return  # counted where the sample is used, in the drain
+            if arrival is not None:
+                self.offsets.offer(j, sent, arrival)
+        return cb
+
     # ------------------------------------------------------------------ the loop
     def _subscribe(self, session: zenoh.Session) -> list:
         """Declare every subscription; returns [(subscriber, kind, handler)] for the tick-time drain."""
@@ -183,6 +199,7 @@ class Agent:
             self.declared_keys.append(self.keys.clock)
         for j in self.neighbours:
             sub(self.keys.consensus(j), "consensus", self._on_consensus(j))
+            subs.append((session.declare_subscriber(self.keys.consensus(j), self._timed(j)), "clock_offset", None))
             live = session.liveliness().declare_subscriber(self.keys.alive(j), fifo(), history=True)
             subs.append((live, "alive", self._on_alive))
             self.declared_keys.append(self.keys.alive(j))
@@ -270,6 +287,9 @@ class Agent:
                     except Exception as exc:  # noqa: BLE001 - the loop's own error: stop the vehicle, go on ticking
                         out = None
                         self._tick_failed(k, t, exc, pub_cmd)
+                    if k % 50 == 0 and isinstance(self.clock, WallClock):  # hosts' clocks matter on this one
+                        for w in self.offsets.warnings():
+                            print(f"agent {self.rid}: {w}", file=sys.stderr, flush=True)
                     if on_tick and out is not None:
                         on_tick(k, out)
                     k += 1
@@ -291,7 +311,8 @@ class Agent:
         if out.telemetry is not None:
             tel = out.telemetry
             tel["stats"] = {**tel["stats"], **self.stats.window(), "radio_lost": self.radio.lost,
-                            "rx": sum(self.counter.accepted.values()), "dropped": self.counter.total_dropped}
+                            "rx": sum(self.counter.accepted.values()), "dropped": self.counter.total_dropped,
+                            "clock_offset_ms": self.offsets.offsets_ms()}
             msgs.append((pub_tel, "telemetry", tel))
         payloads = [(pub, protocol.encode(kind, {"id": self.rid, "t": t, "seq": self.seq + n + 1, **body}))
                     for n, (pub, kind, body) in enumerate(msgs)]

@@ -20,6 +20,7 @@ import numpy as np
 from .core.consensus import EstimatorParams
 from .core.shape import abstract_shape
 from .core.vehicle import VehicleParams, output
+from .hosts import NET_FAULT_KINDS, HostsError, HostSpec, NetFault, parse_hosts, parse_net_fault
 from .trajectory import Trajectory, TrajectoryError
 from .trajectory import from_dict as trajectory_from_dict
 
@@ -62,6 +63,7 @@ class Network:
     neighbour_timeout_s: float = 0.5  # an edge whose neighbour is silent this long is dropped
     state_timeout_s: float = 0.25  # no vehicle state this long: stop
     hosts: tuple[dict, ...] = ()  # other hosts (name, router endpoint, robots) for multi-host deploys
+    link: str = "tcp"  # how the routers of [hosts] link: tcp or tcp+udp (swarmshape/transport.py)
 
 
 SITL_HOME = (-35.363261, 149.165230, 584.0)  # ArduPilot SITL's default home (CMAC), a sane default datum
@@ -87,6 +89,8 @@ class Scenario:
     network: Network = field(default_factory=Network)
     datum: tuple[float, float, float] = SITL_HOME  # lat, lon (deg), alt (m): origin of the swarm's east-north frame
     source: str = "built-in"
+    hosts: tuple[HostSpec, ...] = ()  # [hosts.NAME]: which machine runs what (swarmshape/hosts.py); (): all here
+    net_faults: tuple[NetFault, ...] = ()  # [[faults]] on hosts and links, executed by swarm netlab
 
     @property
     def ids(self) -> list[int]:
@@ -347,19 +351,27 @@ def _require_connected(ids: list[int], edges: list[tuple[int, int]]) -> None:
                             "(the estimator needs a connected graph)")
 
 
-def _faults(raw: Any, ids: set[int], edges: set[tuple[int, int]]) -> list[Fault]:
+def _faults(raw: Any, ids: set[int], edges: set[tuple[int, int]],
+            hosts: tuple[HostSpec, ...] = ()) -> tuple[list[Fault], list[NetFault]]:
+    """The robot faults (executed by the world) and the network faults (by swarm netlab), each in time order."""
     if raw is None:
-        return []
+        return [], []
     if not isinstance(raw, list):
         raise ScenarioError("faults: expected a list of [[faults]] tables")
-    out = []
+    out, net = [], []
     for n, f in enumerate(raw):
         where = f"faults[{n}]"
         if not isinstance(f, dict):
             raise ScenarioError(f"{where}: expected a table")
-        _check_keys(f, {"kind", "at", "robot", "link", "loss"}, where)
         kind = f.get("kind")
         at = _num(f, "at", where, lo=0.0)
+        if kind in NET_FAULT_KINDS:
+            try:
+                net.append(parse_net_fault(f, where, at, hosts))
+            except HostsError as exc:
+                raise ScenarioError(str(exc)) from None
+            continue
+        _check_keys(f, {"kind", "at", "robot", "link", "loss"}, where)
         if kind == "disable":
             rid = _int(f, "robot", where)
             if rid not in ids:
@@ -376,13 +388,14 @@ def _faults(raw: Any, ids: set[int], edges: set[tuple[int, int]]) -> list[Fault]
         elif kind == "loss":
             out.append(Fault(kind, at, loss=_num(f, "loss", where, lo=0.0, hi=1.0)))
         else:
-            raise ScenarioError(f"{where}.kind = {kind!r}: expected disable, cut, restore or loss")
-    return sorted(out, key=lambda x: x.at)
+            raise ScenarioError(f"{where}.kind = {kind!r}: expected disable, cut, restore or loss, or a network "
+                                f"fault ({', '.join(NET_FAULT_KINDS)})")
+    return sorted(out, key=lambda x: x.at), sorted(net, key=lambda x: x.at)
 
 
 # ----------------------------------------------------------------------------- top level
 TOP_KEYS = {"name", "duration_s", "metrics", "rates", "vehicle", "gains", "estimator", "trajectory", "graph",
-            "robots", "layout", "faults", "radio", "network", "frame"}
+            "robots", "layout", "faults", "radio", "network", "frame", "hosts"}
 
 
 def from_dict(d: dict, source: str = "<dict>") -> Scenario:
@@ -465,7 +478,10 @@ def from_dict(d: dict, source: str = "<dict>") -> Scenario:
                   link_loss=tuple(link_loss), seed=_int(r, "seed", "radio", 1))
 
     nw = _table(d, "network")
-    _check_keys(nw, {"router", "lease_ms", "neighbour_timeout_s", "state_timeout_s", "hosts"}, "network")
+    _check_keys(nw, {"router", "lease_ms", "neighbour_timeout_s", "state_timeout_s", "hosts", "link"}, "network")
+    link = nw.get("link", "tcp")
+    if link not in ("tcp", "tcp+udp"):
+        raise ScenarioError(f"network.link = {link!r}: expected 'tcp' or 'tcp+udp'")
     router = nw.get("router", "tcp/127.0.0.1:7447")
     if not isinstance(router, str) or "/" not in router:
         raise ScenarioError(f"network.router: {router!r} must be a zenoh endpoint like tcp/127.0.0.1:7447")
@@ -475,13 +491,19 @@ def from_dict(d: dict, source: str = "<dict>") -> Scenario:
     network = Network(router=router, lease_ms=_int(nw, "lease_ms", "network", 1000, lo=100),
                       neighbour_timeout_s=_num(nw, "neighbour_timeout_s", "network", 0.5, positive=True),
                       state_timeout_s=_num(nw, "state_timeout_s", "network", 0.25, positive=True),
-                      hosts=tuple(hosts))
+                      hosts=tuple(hosts), link=link)
 
     fr = _table(d, "frame")
     _check_keys(fr, {"datum"}, "frame")
     datum = _floats(fr.get("datum", list(SITL_HOME)), 3, "frame.datum")
     if not (-90 <= datum[0] <= 90 and -180 <= datum[1] <= 180):
         raise ScenarioError(f"frame.datum: latitude/longitude {datum[:2]} out of range")
+
+    try:
+        hosts = parse_hosts(d.get("hosts"), ids)
+    except HostsError as exc:
+        raise ScenarioError(str(exc)) from None
+    faults, net_faults = _faults(d.get("faults"), set(ids), set(edges), hosts)
 
     sc = Scenario(
         name=name, datum=datum, robots=tuple(robots), edges=tuple(edges), trajectory=traj, kbar=kbar, kchk=kchk,
@@ -491,8 +513,8 @@ def from_dict(d: dict, source: str = "<dict>") -> Scenario:
         warmup_s=_num(rates, "warmup_s", "rates", 2.0, lo=0.0),
         duration_s=_num(d, "duration_s", "scenario", 60.0, positive=True),
         metric_start_s=_num(metrics, "window_start_s", "metrics", 30.0, lo=0.0),
-        faults=tuple(_faults(d.get("faults"), set(ids), set(edges))),
-        radio=radio, network=network, source=source,
+        faults=tuple(faults), radio=radio, network=network, source=source, hosts=hosts,
+        net_faults=tuple(net_faults),
     )
     if sc.metric_start_s >= sc.duration_s:
         raise ScenarioError(f"metrics.window_start_s = {sc.metric_start_s} must be below duration_s = "
