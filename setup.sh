@@ -24,7 +24,7 @@ if [ ! -x .venv/bin/python ]; then
   echo "setup: creating .venv with $($PY --version)"
   "$PY" -m venv .venv
 fi
-if [ ! -x .venv/bin/swarm ] || ! .venv/bin/python -c "import swarmshape, zenoh, pymavlink, mcap, pytest, foxglove, google.protobuf, websockets" >/dev/null 2>&1; then
+if [ ! -x .venv/bin/swarm ] || ! .venv/bin/python -c "import swarmshape, zenoh, pymavlink, mcap, pytest, foxglove, google.protobuf, websockets, cryptography" >/dev/null 2>&1; then
   echo "setup: installing swarmshape and its dependencies into .venv"
   .venv/bin/python -m pip install -q --upgrade pip >/dev/null
   .venv/bin/python -m pip install -q -e ".[test]"

@@ -32,9 +32,10 @@ import zenoh
 
 from swarmshape import protocol
 from swarmshape.clock import Clock, SimClock, WallClock
-from swarmshape.protocol import DropCounter, Keys, ProtocolError
+from swarmshape.protocol import DropCounter, Keys, Order, ProtocolError
 from swarmshape.radio import RadioModel, RadioReceiver
 from swarmshape.scenario import Scenario, load
+from swarmshape.security import add_keys_argument, secured
 from swarmshape.trajectory import TrajectoryError
 from swarmshape.trajectory import from_dict as trajectory_from_dict
 from swarmshape.transport import ZenohOptions, install_stop_handlers
@@ -76,6 +77,7 @@ class Agent:
         self.neighbours = self.controller.neighbours
         self.radio = RadioReceiver(rid, seed=seed * 1000 + rid)
         self.counter = DropCounter()
+        self.order = Order()  # per key: a replayed or overtaken state, vehicle report, mission or radio is dropped
         self.stats = LoopStats()
         self.declared_keys: list[str] = []
         self._state: tuple[dict, float] | None = None  # latest state and its arrival (mission time)
@@ -97,11 +99,13 @@ class Agent:
 
     def _on_state(self, sample: zenoh.Sample, now: float) -> None:
         m = protocol.decode("state", sample.payload.to_bytes(), sender=self.rid)
+        self.order.check("state", m)
         self.counter.ok("state")
         self._state = (m, now)
 
     def _on_vehicle(self, sample: zenoh.Sample, now: float) -> None:
         m = protocol.decode("vehicle", sample.payload.to_bytes(), sender=self.rid)
+        self.order.check("vehicle", m)
         self.counter.ok("vehicle")
         self._vehicle_ok = m["heartbeat_ok"]
 
@@ -119,6 +123,7 @@ class Agent:
 
     def _on_mission(self, sample: zenoh.Sample, now: float) -> None:
         m = protocol.decode("mission", sample.payload.to_bytes())
+        self.order.check("mission", m)
         try:
             traj = trajectory_from_dict(m["trajectory"], where="mission.trajectory")
         except TrajectoryError as exc:
@@ -128,6 +133,7 @@ class Agent:
 
     def _on_radio(self, sample: zenoh.Sample, now: float) -> None:
         m = protocol.decode("radio", sample.payload.to_bytes())
+        self.order.check("radio", m)
         self.counter.ok("radio")
         self.radio.set_model(RadioModel.from_message(m))
 
@@ -139,7 +145,8 @@ class Agent:
             self.counter.drop("clock", exc)
             return
         assert isinstance(self.clock, SimClock)
-        self.clock.update(m["t"], m["speed"])
+        if not self.clock.update(m["t"], m["speed"]):
+            self.counter.drop("clock", ProtocolError("not_newer", f"clock t = {m['t']}"))
 
     # ------------------------------------------------------------------ the loop
     def _subscribe(self, session: zenoh.Session) -> list:
@@ -256,7 +263,8 @@ class Agent:
     def _tick(self, k: int, t: float):
         for m in self.radio.due(t):
             try:
-                self.controller.receive(m, k)
+                if not self.controller.receive(m, k):  # not newer than the neighbour's last: replayed or overtaken
+                    self.counter.drop("consensus", ProtocolError("not_newer", f"k = {m['k']} from {m['id']}"))
             except ProtocolError as exc:
                 self.counter.drop("consensus", exc)
         state = self._state
@@ -279,6 +287,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="tick on the world's simulation clock or on the wall clock from --epoch")
     p.add_argument("--epoch", type=float, default=None, help="Unix time of mission t = 0 (wall clock)")
     p.add_argument("--seed", type=int, default=0, help="seed of this receiver's simulated radio losses")
+    add_keys_argument(p, "identity agent-ID; default: the scenario's security.keys")
     p.set_defaults(func=main)
 
 
@@ -297,7 +306,8 @@ def main(args: argparse.Namespace) -> int:
     if args.id not in sc.ids:
         raise ValueError(f"--id {args.id}: scenario {sc.name!r} has robots {sc.ids}")
     endpoint = args.connect or sc.network.router
-    zopts = ZenohOptions(mode="client", connect=[endpoint], lease_ms=sc.network.lease_ms)
+    zopts = secured(ZenohOptions(mode="client", connect=[endpoint], lease_ms=sc.network.lease_ms),
+                    args.keys or sc.security.keys, f"agent-{args.id}")
     stop = threading.Event()
     install_stop_handlers(stop)
     agent = Agent(sc, args.id, zopts, make_clock(args.clock, args.epoch, sc.warmup_s, sc), seed=args.seed)

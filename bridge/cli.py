@@ -16,6 +16,7 @@ from swarmshape.bridge.geodesy import Datum
 from swarmshape.bridge.mavlink_bridge import Bridge, BridgeConfig, BridgeError
 from swarmshape.bridge.rover_emulator import RoverConfig, RoverEmulator
 from swarmshape.cli import UsageError
+from swarmshape.security import add_keys_argument, secured
 from swarmshape.transport import ZenohOptions, options_from_env
 
 
@@ -84,6 +85,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                    help="seconds of zero setpoints after a stale command before HOLD (default 1)")
     b.add_argument("--heartbeat-timeout", type=float, default=3.0, metavar="S",
                    help="autopilot heartbeat silence that counts as a lost vehicle (default 3)")
+    add_keys_argument(b, "identity bridge-ID")
     b.add_argument("--connect-timeout", type=float, default=30.0, metavar="S",
                    help="how long to wait for the vehicle's first heartbeat and boot (default 30)")
     b.add_argument("--mode-timeout", type=float, default=30.0, metavar="S",
@@ -138,7 +140,8 @@ def _bridge(args: argparse.Namespace) -> int:
     try:
         cfg = BridgeConfig(
             robot_id=args.id, swarm=args.name, mavlink=args.mavlink,
-            zenoh=ZenohOptions(connect=args.connect) if args.connect else options_from_env(),
+            zenoh=secured(ZenohOptions(connect=args.connect) if args.connect else options_from_env(), args.keys,
+                          f"bridge-{args.id}"),
             datum=_datum(args.datum), sysid=args.sysid, arm=args.arm, signing_key=_key(args.signing_key),
             require_signed=args.require_signed, setup_signing=args.setup_signing, rate_hz=args.rate,
             cmd_timeout_s=args.cmd_timeout, hold_after_s=args.hold_after,

@@ -51,7 +51,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from swarmshape.bridge import ardurover as ar
 from swarmshape.bridge.geodesy import Datum, wrap_pi, yaw_ned_to_heading_enu
-from swarmshape.protocol import DropCounter, Keys, ProtocolError, decode, encode
+from swarmshape.protocol import DropCounter, Keys, Order, ProtocolError, decode, encode
 from swarmshape.transport import ZenohOptions
 
 MAV = mavlink2
@@ -442,6 +442,7 @@ class Bridge:
         self._hb_ok = False
         self._published_fix = 0
         self._seq = Counter()
+        self._order = Order()
         self._next_gcs_heartbeat = 0.0
         self._next_status = 0.0
         self._last_status: tuple[Any, ...] = ()
@@ -489,6 +490,7 @@ class Bridge:
     def _on_cmd(self, sample: Any) -> None:
         try:
             msg = decode("cmd", sample.payload.to_bytes(), sender=self.cfg.robot_id)
+            self._order.check("cmd", msg)  # a replayed or overtaken command never displaces a newer one
         except ProtocolError as err:
             self.drops.drop("cmd", err)
             return

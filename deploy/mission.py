@@ -13,6 +13,7 @@ import zenoh
 
 from swarmshape import protocol
 from swarmshape.protocol import Keys
+from swarmshape.security import add_keys_argument, secured
 from swarmshape.trajectory import TRAJECTORIES, from_dict
 from swarmshape.transport import ZenohOptions
 
@@ -63,6 +64,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--start", type=float, default=None, help="mission time (s) at which the swarm switches")
     p.add_argument("--param", action="append", default=[], help="trajectory parameter key=value (repeatable)")
     p.add_argument("--file", type=Path, help="TOML file with a [trajectory] table")
+    add_keys_argument(p, "identity operator: the only one that may send a mission")
     p.set_defaults(func=main)
 
 
@@ -77,7 +79,7 @@ def main(args: argparse.Namespace) -> int:
         d = {"kind": args.kind, **parse_params(args.param)}
     if args.start is not None:
         d["start"] = args.start
-    n = publish_mission(args.name, d, ZenohOptions(connect=[args.connect]))
+    n = publish_mission(args.name, d, secured(ZenohOptions(connect=[args.connect]), args.keys, "operator"))
     print(f"mission: sent {d.get('kind')} starting at t = {d.get('start', 0.0)} s to swarm {args.name!r} "
           f"({n} copies)", file=sys.stderr)
     return 0

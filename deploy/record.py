@@ -46,6 +46,7 @@ from swarmshape.deploy.mcap_log import FLUSH_EVERY_S, new_writer
 from swarmshape.deploy.scene import CHANNELS as SCENE_CHANNELS
 from swarmshape.deploy.scene import SwarmScene
 from swarmshape.protocol import N_CHANNELS, SCHEMA_VERSION, SCHEMAS, DropCounter, Keys, ProtocolError, decode
+from swarmshape.security import add_keys_argument, secured
 from swarmshape.transport import ZenohOptions, options_from_env
 
 INVALID_TOPIC = "recorder/invalid"
@@ -374,6 +375,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                    help="seconds between progress lines on stderr (default 2)")
     p.add_argument("--no-scene", action="store_true",
                    help="record only the raw keys, not the Foxglove scene channels (/scene/*, /tf)")
+    add_keys_argument(p, "identity recorder")
     p.set_defaults(func=_main)
 
 
@@ -381,7 +383,8 @@ def _main(args: argparse.Namespace) -> int:
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
-    options = ZenohOptions(connect=args.connect) if args.connect else options_from_env()
+    options = secured(ZenohOptions(connect=args.connect) if args.connect else options_from_env(), args.keys,
+                      "recorder")
     last = [time.monotonic(), 0]
 
     def progress(stats: RecordStats) -> None:

@@ -5,9 +5,12 @@ from __future__ import annotations
 import argparse
 import sys
 import threading
+from pathlib import Path
 
 import zenoh
 
+from swarmshape.scenario import load
+from swarmshape.security import LOCAL_ROUTER, Credentials, open_notice, router_config, secure
 from swarmshape.transport import LINKS, install_stop_handlers, router_options
 
 
@@ -22,6 +25,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="to other routers: one TCP link, or TCP for reliable and UDP for best-effort samples "
                         "(consensus, state, commands), free of TCP's head-of-line blocking under loss; "
                         "both ends need the same")
+    p.add_argument("--keys", type=Path, default=None, metavar="DIR",
+                   help="the swarm's keys folder: listen and link on TLS only, require every session's certificate "
+                        "and enforce the scenario's permissions (needs --scenario)")
+    p.add_argument("--scenario", default=None,
+                   help="the swarm's scenario, whose permissions it enforces (its security.keys is --keys' default)")
+    p.add_argument("--identity", default=LOCAL_ROUTER, help=f"this router's identity (default {LOCAL_ROUTER})")
+    p.add_argument("--trust-router", action="append", default=[], metavar="IDENTITY",
+                   help="another router of the swarm (router-HOST), given all rights on its links (repeatable)")
     p.set_defaults(func=main)
 
 
@@ -31,8 +42,18 @@ def main(args: argparse.Namespace) -> int:
     install_stop_handlers(stop)
     opts = router_options(args.listen, args.connect, args.link)
     opts.lease_ms = args.lease_ms
+    sc = None if args.scenario is None else load(args.scenario)
+    keys = args.keys or (sc.security.keys if sc is not None else None)
+    if keys is not None:
+        if sc is None:
+            raise ValueError("--keys needs --scenario: the router enforces that swarm's permissions")
+        routers = list(dict.fromkeys([args.identity, *args.trust_router]))
+        opts = secure(opts, router_config(sc, Credentials(keys, args.identity), routers))
+    else:
+        print(f"router: {open_notice(args.listen)}", file=sys.stderr, flush=True)
     with opts.open():
         print(f"router: listening on {args.listen}" + (f", linked to {args.connect}" if args.connect else "")
-              + f" ({args.link})", file=sys.stderr, flush=True)
+              + f" ({args.link}" + (f", TLS as {args.identity}" if keys else "") + ")",
+              file=sys.stderr, flush=True)
         stop.wait()
     return 0

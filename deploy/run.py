@@ -26,6 +26,7 @@ import time
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from datetime import UTC, datetime, timedelta
 from pathlib import Path
 
 import zenoh
@@ -35,6 +36,7 @@ from swarmshape.cli import add_scenario_run_args
 from swarmshape.protocol import Keys, printable
 from swarmshape.report import format_summary, write_outputs
 from swarmshape.scenario import Scenario, dump_toml, load, load_table, override_table
+from swarmshape.security import add_keys_argument, identities, open_notice, secured
 from swarmshape.transport import ZenohOptions, install_stop_handlers
 
 
@@ -119,10 +121,11 @@ class Progress:
 class Deployment:
     def __init__(self, sc: Scenario, scenario_path: str | None, out: Path, speed: float = 1.0,
                  port: int | None = None, python: str = sys.executable, quiet: bool = False,
-                 live_port: int | None = None):
+                 live_port: int | None = None, keys: Path | None = None):
         self.sc, self.out, self.speed, self.quiet = sc, out, speed, quiet
         self.port = port or free_port()
-        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.keys = keys  # the swarm's keys folder: every link TLS, every process its own identity (security.py)
+        self.endpoint = f"{'tls' if keys else 'tcp'}/127.0.0.1:{self.port}"
         self.logs = out / "logs"
         self.mcap = out / "swarm.mcap"
         self.procs: list[Proc] = []
@@ -134,7 +137,7 @@ class Deployment:
         self.live_port = live_port  # serve the scene live over Foxglove's WebSocket protocol (swarm view)
 
     def _cli(self, *args: str) -> list[str]:
-        return [self.python, "-m", "swarmshape.cli", *args]
+        return [self.python, "-m", "swarmshape.cli", *args, *(["--keys", str(self.keys)] if self.keys else [])]
 
     def _spawn(self, name: str, argv: list[str], critical: bool) -> Proc:
         p = Proc(name, argv, self.logs / f"{name}.log", critical)
@@ -155,9 +158,20 @@ class Deployment:
         self.out.mkdir(parents=True, exist_ok=True)
         self.logs.mkdir(exist_ok=True)
         scen = self._scenario_arg or "paper"
-        router = self._spawn("router", self._cli("router", "--listen", self.endpoint,
+        if self.keys:
+            from .keys import check_usable
+
+            run_s = (self.sc.duration_s + self.sc.warmup_s) / self.speed + 600.0  # and start-up and summary
+            check_usable(self.keys, identities(self.sc), until=datetime.now(UTC) + timedelta(seconds=run_s))
+            self.say(f"run: secured: TLS only, each process with its own certificate from {self.keys}")
+        else:
+            self.say(f"run: {open_notice(self.endpoint)}")
+        router = self._spawn("router", self._cli("router", "--listen", self.endpoint, "--scenario", scen,
                                                  "--lease-ms", str(self.sc.network.lease_ms)), True)
-        if not wait_for_port(self.endpoint, 15.0):
+        # over TLS its own word, not a probe connection: a TLS listener logs a probe that never shakes hands
+        up = (wait_for_line(router.log, "router: listening", 15.0, router.popen) if self.keys
+              else wait_for_port(self.endpoint, 15.0))
+        if not up:
             raise DeployError(f"zenoh router did not come up on {self.endpoint}:\n{router.tail()}")
         rec = self._spawn("recorder", self._cli("record", "--name", self.sc.name, "--out", str(self.mcap),
                                                 "--connect", self.endpoint), True)
@@ -225,7 +239,7 @@ class Deployment:
     def supervise(self) -> int:
         """Wait for the world to finish (or a stop), reporting progress and deaths; returns the world's code."""
         world = next(p for p in self.procs if p.name == "world")
-        zopts = ZenohOptions(mode="client", connect=[self.endpoint])
+        zopts = secured(ZenohOptions(mode="client", connect=[self.endpoint]), self.keys, "recorder")  # read-only
         wall0 = time.monotonic()
         next_report = wall0 + 2.0
         with zopts.open() as session:
@@ -285,7 +299,8 @@ class Deployment:
 
 def run_deployment(sc: Scenario, scenario_path: str | None, out: Path, *, speed: float = 1.0, port: int | None = None,
                    figures: bool = True, quiet: bool = False, stop: threading.Event | None = None,
-                   during: Callable[[Deployment], None] | None = None, live_port: int | None = None) -> dict:
+                   during: Callable[[Deployment], None] | None = None, live_port: int | None = None,
+                   keys: Path | None = None) -> dict:
     """Run, supervise, stop, summarise; returns the summary dict (also written to ``out/summary.json``).
 
     ``during(dep)``, if given, runs in a thread once everything is started (tests use it to inject
@@ -293,7 +308,8 @@ def run_deployment(sc: Scenario, scenario_path: str | None, out: Path, *, speed:
     """
     from .log_series import series_from_log
 
-    dep = Deployment(sc, scenario_path, out, speed=speed, port=port, quiet=quiet, live_port=live_port)
+    dep = Deployment(sc, scenario_path, out, speed=speed, port=port, quiet=quiet, live_port=live_port,
+                     keys=keys if keys is not None else sc.security.keys)
     if stop is not None:
         dep.stop = stop
     wall0 = time.monotonic()
@@ -312,8 +328,8 @@ def run_deployment(sc: Scenario, scenario_path: str | None, out: Path, *, speed:
     if not dep.mcap.exists():
         raise DeployError(f"no log was written ({dep.mcap}); see {dep.logs}")
     series, facts = series_from_log(dep.mcap, sc)
-    extra = {"mode": "processes", "speed": speed, "achieved_speed": dep.progress.achieved_speed(),
-             "processes": dep.exit_codes(), "failures": dep.failures,
+    extra = {"mode": "processes", "secured": dep.keys is not None, "speed": speed,
+             "achieved_speed": dep.progress.achieved_speed(), "processes": dep.exit_codes(), "failures": dep.failures,
              "interrupted": interrupted, "log": str(dep.mcap), **facts}
     summary = write_outputs(series, sc, out, rate_hz=sc.rate_hz, wall_s=wall, figures=figures,
                             title=f"{sc.name} (processes, {sc.rate_hz:g} Hz)", extra=extra)
@@ -331,6 +347,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--live", type=int, nargs="?", const=8765, default=None, metavar="PORT",
                    help="also serve the scene live over Foxglove's WebSocket protocol on 127.0.0.1:PORT "
                         "(default 8765), through a `swarm view` process")
+    add_keys_argument(p, "default: the scenario's security.keys; without keys the swarm is open on loopback")
     p.set_defaults(func=main)
 
 
@@ -341,7 +358,10 @@ def main(args: argparse.Namespace) -> int:
         # agents and world read the scenario from a file: write the overridden one into the output folder
         args.out.mkdir(parents=True, exist_ok=True)
         path = args.out / "scenario.toml"
-        path.write_text(dump_toml(override_table(load_table(args.scenario), args.duration, args.loss)))
+        table = override_table(load_table(args.scenario), args.duration, args.loss)
+        if sc.security.keys is not None:  # relative to the scenario it came from, not to this copy
+            table["security"] = {**table["security"], "keys": str(sc.security.keys.absolute())}
+        path.write_text(dump_toml(table))
         scenario_path = str(path)
     if not args.speed > 0:
         raise ValueError("--speed must be > 0")
@@ -350,7 +370,8 @@ def main(args: argparse.Namespace) -> int:
     if args.live is not None and not 0 < args.live <= 65535:
         raise ValueError(f"--live PORT must be in [1, 65535], got {args.live}")
     summary = run_deployment(sc, scenario_path, args.out, speed=args.speed, port=args.port,
-                             figures=not args.no_figures, quiet=args.quiet, stop=stop, live_port=args.live)
+                             figures=not args.no_figures, quiet=args.quiet, stop=stop, live_port=args.live,
+                             keys=args.keys)
     print(format_summary(summary))
     print(f"wrote {args.out}/summary.json, swarm.mcap, series.npz, CSVs" + ("" if args.no_figures else ", figures"))
     return 1 if summary["failures"] else 0

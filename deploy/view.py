@@ -23,6 +23,7 @@ import zenoh
 
 from swarmshape import protocol
 from swarmshape.protocol import Keys
+from swarmshape.security import add_keys_argument, secured
 from swarmshape.transport import ZenohOptions, install_stop_handlers, options_from_env
 
 from .scene import CHANNELS, SCENE_HZ, SwarmScene
@@ -111,6 +112,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                                                        "0.0.0.0 serves other hosts)")
     p.add_argument("--port", type=int, default=8765, help="WebSocket port (default 8765, Foxglove's; 0: a free one)")
     p.add_argument("--rate", type=float, default=SCENE_HZ, help=f"scene frames per second (default {SCENE_HZ:g})")
+    add_keys_argument(p, "identity recorder: a read-only observer")
     p.set_defaults(func=_main)
 
 
@@ -119,7 +121,8 @@ def _main(args: argparse.Namespace) -> int:
         raise ValueError(f"--port must be in [0, 65535], got {args.port}")
     stop = threading.Event()
     install_stop_handlers(stop)
-    options = ZenohOptions(connect=args.connect) if args.connect else options_from_env()
+    options = secured(ZenohOptions(connect=args.connect) if args.connect else options_from_env(), args.keys,
+                      "recorder")
     view = LiveView(args.name, options, args.host, args.port, args.rate)
 
     def ready(port: int) -> None:

@@ -25,6 +25,7 @@ SUBCOMMANDS = {
     "view": "swarmshape.deploy.view",
     "mission": "swarmshape.deploy.mission",
     "router": "swarmshape.deploy.router",
+    "keys": "swarmshape.deploy.keys",
     "bridge": "swarmshape.bridge.cli",
     "rover-emulator": "swarmshape.bridge.cli",
     "plot": "swarmshape.deploy.plot",

@@ -75,13 +75,16 @@ class SimClock(Clock):
         t = self._t + run_on
         return t if self.end is None else max(self._t, min(t, self.end))
 
-    def update(self, t: float, speed: float) -> None:
+    def update(self, t: float, speed: float) -> bool:
+        """Take a clock sample; False (ignored) if it is not newer than the last."""
         with self._cv:
             if self._t is None or t > self._t:
                 self._t = t
                 self._arrived = time.monotonic()
                 self.speed = speed
                 self._cv.notify_all()
+                return True
+            return False
 
     def now(self) -> float | None:
         with self._cv:

@@ -301,6 +301,24 @@ def decode(kind: str, payload: bytes | bytearray | memoryview, *, sender: int | 
     return out
 
 
+class Order:
+    """The newest ``(t, seq)`` taken from each sender: a message not newer than it was replayed, duplicated or
+    overtaken on the way (two links, a delaying radio) and is refused (reason ``not_newer``), so an old command,
+    state or mission can never displace a newer one. ``t`` first: a sender that restarts counts ``seq`` from 1
+    again, but its clock has moved on."""
+
+    def __init__(self) -> None:
+        self._last: dict[Any, tuple[float, int]] = {}
+
+    def check(self, sender: Any, m: dict[str, Any]) -> None:
+        """Take ``m`` (a validated message) from ``sender`` or raise ProtocolError."""
+        now, last = (m["t"], m["seq"]), self._last.get(sender)
+        if last is not None and now <= last:
+            raise ProtocolError("not_newer", f"t = {now[0]:.3f} s, seq {now[1]} from {sender} after t = "
+                                f"{last[0]:.3f} s, seq {last[1]}")
+        self._last[sender] = now
+
+
 class DropCounter:
     """Counts accepted and dropped messages by kind and reason; thread-safe enough for callbacks."""
 

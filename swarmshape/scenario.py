@@ -64,6 +64,11 @@ class Network:
     hosts: tuple[dict, ...] = ()  # other hosts (name, router endpoint, robots) for multi-host deploys
 
 
+@dataclass(frozen=True)
+class Security:
+    keys: Path | None = None  # the swarm's keys folder (swarm keys); None: an open swarm (docs/security.md)
+
+
 SITL_HOME = (-35.363261, 149.165230, 584.0)  # ArduPilot SITL's default home (CMAC), a sane default datum
 
 
@@ -85,6 +90,7 @@ class Scenario:
     faults: tuple[Fault, ...] = ()
     radio: Radio = field(default_factory=Radio)
     network: Network = field(default_factory=Network)
+    security: Security = field(default_factory=Security)
     datum: tuple[float, float, float] = SITL_HOME  # lat, lon (deg), alt (m): origin of the swarm's east-north frame
     source: str = "built-in"
 
@@ -380,10 +386,11 @@ def _faults(raw: Any, ids: set[int], edges: set[tuple[int, int]]) -> list[Fault]
 
 # ----------------------------------------------------------------------------- top level
 TOP_KEYS = {"name", "duration_s", "metrics", "rates", "vehicle", "gains", "estimator", "trajectory", "graph",
-            "robots", "layout", "faults", "radio", "network", "frame"}
+            "robots", "layout", "faults", "radio", "network", "frame", "security"}
 
 
-def from_dict(d: dict, source: str = "<dict>") -> Scenario:
+def from_dict(d: dict, source: str = "<dict>", base_dir: Path | None = None) -> Scenario:
+    """The scenario of table ``d``; a relative path in it (``security.keys``) is relative to ``base_dir``."""
     if not isinstance(d, dict):
         raise ScenarioError("scenario must be a TOML table")
     _check_keys(d, TOP_KEYS, "scenario")
@@ -472,6 +479,13 @@ def from_dict(d: dict, source: str = "<dict>") -> Scenario:
                       state_timeout_s=_num(nw, "state_timeout_s", "network", 0.25, positive=True),
                       hosts=tuple(hosts))
 
+    sec = _table(d, "security")
+    _check_keys(sec, {"keys"}, "security")
+    keys = sec.get("keys")
+    if keys is not None and (not isinstance(keys, str) or not keys.strip()):
+        raise ScenarioError(f"security.keys: {keys!r} must be the path of a keys folder (swarm keys init DIR)")
+    security = Security(keys=None if keys is None else (base_dir or Path()) / keys)
+
     fr = _table(d, "frame")
     _check_keys(fr, {"datum"}, "frame")
     datum = _floats(fr.get("datum", list(SITL_HOME)), 3, "frame.datum")
@@ -487,7 +501,7 @@ def from_dict(d: dict, source: str = "<dict>") -> Scenario:
         duration_s=_num(d, "duration_s", "scenario", 60.0, positive=True),
         metric_start_s=_num(metrics, "window_start_s", "metrics", 30.0, lo=0.0),
         faults=tuple(_faults(d.get("faults"), set(ids), set(edges))),
-        radio=radio, network=network, source=source,
+        radio=radio, network=network, security=security, source=source,
     )
     if sc.metric_start_s >= sc.duration_s:
         raise ScenarioError(f"metrics.window_start_s = {sc.metric_start_s} must be below duration_s = "
@@ -527,7 +541,8 @@ def load(path: str | Path | None, duration: float | None = None, loss: float | N
     """Load a scenario file (``None``/``"paper"``: the built-in one), with optional overrides."""
     source = "built-in paper scenario" if path is None or str(path) == "paper" else str(path)
     try:
-        return from_dict(override_table(load_table(path), duration, loss), source=source)
+        base = None if source.startswith("built-in") else Path(path).parent
+        return from_dict(override_table(load_table(path), duration, loss), source=source, base_dir=base)
     except ScenarioError as exc:
         if source.startswith("built-in"):
             raise

@@ -22,9 +22,10 @@ import zenoh
 
 from swarmshape import protocol
 from swarmshape.core.vehicle import integrate, saturate
-from swarmshape.protocol import DropCounter, Keys, ProtocolError
+from swarmshape.protocol import DropCounter, Keys, Order, ProtocolError
 from swarmshape.radio import RadioModel
 from swarmshape.scenario import Scenario, load
+from swarmshape.security import add_keys_argument, secured
 from swarmshape.transport import ZenohOptions, install_stop_handlers
 
 
@@ -50,6 +51,7 @@ class World:
         self._cmd: dict[int, tuple[dict, float]] = {}
         self._lock = threading.Lock()
         self.counter = DropCounter()
+        self._order = Order()  # per robot: a replayed or overtaken command never displaces a newer one
         self.alive_tokens: set[int] = set()
         self._alive_cv = threading.Condition()
         self.stats = WorldStats()
@@ -68,9 +70,14 @@ class World:
             except Exception as exc:  # noqa: BLE001 - nothing a peer sends may kill the world
                 self.counter.drop("cmd", ProtocolError("handler_error", str(exc)))
                 return
-            self.counter.ok("cmd")
             with self._lock:
+                try:
+                    self._order.check(rid, m)
+                except ProtocolError as exc:
+                    self.counter.drop("cmd", exc)
+                    return
                 self._cmd[rid] = (m, self.t)
+            self.counter.ok("cmd")
         return cb
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
@@ -227,12 +234,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--speed", type=float, default=1.0, help="simulated seconds per wall second")
     p.add_argument("--physics-hz", type=float, default=None, help="integration rate (default: 2 x control rate)")
     p.add_argument("--wait-agents", type=float, default=30.0, help="seconds to wait for the agents' tokens")
+    add_keys_argument(p, "identity world; default: the scenario's security.keys")
     p.set_defaults(func=main)
 
 
 def main(args: argparse.Namespace) -> int:
     sc = load(args.scenario)
-    zopts = ZenohOptions(mode="client", connect=[args.connect or sc.network.router], lease_ms=sc.network.lease_ms)
+    zopts = secured(ZenohOptions(mode="client", connect=[args.connect or sc.network.router],
+                                 lease_ms=sc.network.lease_ms), args.keys or sc.security.keys, "world")
     stop = threading.Event()
     install_stop_handlers(stop)
     world = World(sc, zopts, speed=args.speed, physics_hz=args.physics_hz)
