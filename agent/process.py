@@ -123,11 +123,11 @@ class Agent:
 
     def _on_mission(self, sample: zenoh.Sample, now: float) -> None:
         m = protocol.decode("mission", sample.payload.to_bytes())
-        self.order.check("mission", m)
         try:
             traj = trajectory_from_dict(m["trajectory"], where="mission.trajectory")
         except TrajectoryError as exc:
             raise ProtocolError("bad_mission", str(exc)) from None
+        self.order.check("mission", m)
         self.counter.ok("mission")
         self.controller.add_mission(traj)
 

@@ -164,8 +164,8 @@ class Deployment:
             run_s = (self.sc.duration_s + self.sc.warmup_s) / self.speed + 600.0  # and start-up and summary
             check_usable(self.keys, identities(self.sc), until=datetime.now(UTC) + timedelta(seconds=run_s))
             self.say(f"run: secured: TLS only, each process with its own certificate from {self.keys}")
-        else:
-            self.say(f"run: {open_notice(self.endpoint)}")
+        else:  # even when quiet
+            print(f"run: {open_notice(self.endpoint)}", file=sys.stderr, flush=True)
         router = self._spawn("router", self._cli("router", "--listen", self.endpoint, "--scenario", scen,
                                                  "--lease-ms", str(self.sc.network.lease_ms)), True)
         # over TLS its own word, not a probe connection: a TLS listener logs a probe that never shakes hands

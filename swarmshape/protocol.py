@@ -303,20 +303,28 @@ def decode(kind: str, payload: bytes | bytearray | memoryview, *, sender: int | 
 
 class Order:
     """The newest ``(t, seq)`` taken from each sender: a message not newer than it was replayed, duplicated or
-    overtaken on the way (two links, a delaying radio) and is refused (reason ``not_newer``), so an old command,
-    state or mission can never displace a newer one. ``t`` first: a sender that restarts counts ``seq`` from 1
-    again, but its clock has moved on."""
+    overtaken on the way (two paths, a router restart) and is refused (reason ``not_newer``), so an old command,
+    state or mission does not displace a newer one. ``t`` first: a sender that restarts counts ``seq`` from 1
+    again, but its clock has moved on.
 
-    def __init__(self) -> None:
+    After ``patience`` refusals in a row from one sender the next message is taken and the order restarts from it:
+    the newest may itself be the bad one (a sender whose clock stepped back, or on an open swarm a forged message
+    from the far future), and it must not silence the sender for good. Only who may publish on the sender's key
+    can make use of that, which in a secured swarm is the sender itself (swarmshape/security.py)."""
+
+    def __init__(self, patience: int = 5) -> None:
+        self.patience = patience
         self._last: dict[Any, tuple[float, int]] = {}
+        self._refused: Counter[Any] = Counter()
 
     def check(self, sender: Any, m: dict[str, Any]) -> None:
         """Take ``m`` (a validated message) from ``sender`` or raise ProtocolError."""
         now, last = (m["t"], m["seq"]), self._last.get(sender)
-        if last is not None and now <= last:
+        if last is not None and now <= last and self._refused[sender] < self.patience:
+            self._refused[sender] += 1
             raise ProtocolError("not_newer", f"t = {now[0]:.3f} s, seq {now[1]} from {sender} after t = "
                                 f"{last[0]:.3f} s, seq {last[1]}")
-        self._last[sender] = now
+        self._last[sender], self._refused[sender] = now, 0
 
 
 class DropCounter:

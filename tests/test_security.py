@@ -1,0 +1,423 @@
+"""Only the swarm gets in: certificates from `swarm keys`, TLS-only routers, per-identity permissions.
+
+Everything live here runs over real zenoh sessions with real certificates made
+by the `swarm keys` command line: a two-router lab (each router its own
+`swarm router` process, linked over TLS) on which every attack is tried from a
+client without a certificate, with another authority's and with robot 3's, and
+a secured six-robot `swarm run` that is attacked while it runs and still tracks.
+Refusals are read in the first router's own access-control log: the message went
+no further.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import os
+import shutil
+import stat
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+from test_processes import NEW_MISSION, shape_errors_at, small_scenario, wait_sim_time
+
+from swarmshape import protocol
+from swarmshape.cli import main as swarm
+from swarmshape.deploy.keys import check_usable, entries
+from swarmshape.deploy.log_series import series_from_log
+from swarmshape.deploy.mcap_log import load_log
+from swarmshape.deploy.mission import publish_mission
+from swarmshape.deploy.run import free_port, run_deployment, wait_for_line
+from swarmshape.protocol import Keys, Order, ProtocolError
+from swarmshape.scenario import ScenarioError, dump_toml, load
+from swarmshape.security import (
+    Credentials,
+    SecurityError,
+    access_control,
+    grants,
+    router_config,
+    secure,
+    secured,
+    session_config,
+)
+from swarmshape.trajectory import from_dict as trajectory_from_dict
+from swarmshape.transport import ZenohOptions, router_options
+from swarmshape.world.process import World
+
+ACL_TRACE = "warn,zenoh::net::routing::interceptor::access_control=trace"  # a router's refusals, one line each
+
+
+@pytest.fixture(scope="module")
+def keys(tmp_path_factory):
+    """The swarm's keys for the six-robot scenario and two routers, and a second authority with its own agent-3,
+    all made by the command line."""
+    tmp = tmp_path_factory.mktemp("keys")
+    sc, path = small_scenario(tmp, "sec")
+    d, other = tmp / "keys", tmp / "other"
+    assert swarm(["keys", "init", str(d)]) == 0
+    assert swarm(["keys", "issue", str(d), "--scenario", path]) == 0
+    assert swarm(["keys", "issue", str(d), "router-a", "router-b"]) == 0
+    assert swarm(["keys", "init", str(other)]) == 0
+    assert swarm(["keys", "issue", str(other), "agent-3"]) == 0
+    return {"dir": d, "other": other, "sc": sc, "path": path, "tmp": tmp}
+
+
+def _mode(p: Path) -> int:
+    return stat.S_IMODE(p.stat().st_mode)
+
+
+# ----------------------------------------------------------------------------- swarm keys
+def test_keys_are_private_listed_with_expiry_and_rotated_only_on_request(keys, capsys):
+    d = keys["dir"]
+    assert _mode(d) == 0o700
+    roles = ["agent-1", "agent-2", "agent-3", "agent-4", "agent-5", "agent-6", "world", "recorder", "operator",
+             "router-local", "router-a", "router-b"]
+    for role in ["ca", *roles]:
+        assert _mode(d / f"{role}.key") == 0o600, role
+    capsys.readouterr()
+    assert swarm(["keys", "list", str(d)]) == 0
+    listed = {ln.split()[0]: ln for ln in capsys.readouterr().out.splitlines()[1:]}
+    assert set(listed) == {"ca", *roles}
+    now = dt.datetime.now(dt.UTC)
+    found = {e.role: e for e in entries(d)}
+    assert all(not e.problem for e in found.values())
+    assert abs((found["agent-3"].not_after - now).days - 365) <= 1
+    assert abs((found["ca"].not_after - now).days - 3650) <= 1
+    # a year and a month on, every identity has expired, and a run that would outlast them refuses to start
+    later = {e.role: e.problem for e in entries(d, now + dt.timedelta(days=400))}
+    assert later["agent-3"] == "EXPIRED" and later["ca"] == ""
+    with pytest.raises(SecurityError, match="agent-3: expires .* before the run would end"):
+        check_usable(d, ["agent-3"], until=now + dt.timedelta(days=400))
+    # issuing over an existing identity needs --force, which rotates its key
+    old = (d / "operator.key").read_bytes()
+    assert swarm(["keys", "issue", str(d), "operator"]) == 1
+    assert (d / "operator.key").read_bytes() == old
+    assert swarm(["keys", "issue", str(d), "operator", "--force"]) == 0
+    assert (d / "operator.key").read_bytes() != old and _mode(d / "operator.key") == 0o600
+    assert not entries(d)[0].problem
+
+
+def test_keys_list_flags_a_foreign_certificate_and_a_key_others_can_read(keys, tmp_path, capsys):
+    d = tmp_path / "k"
+    shutil.copytree(keys["dir"], d)
+    for ext in ("crt", "key"):
+        shutil.copy(keys["other"] / f"agent-3.{ext}", d / f"agent-3.{ext}")
+    os.chmod(d / "agent-4.key", 0o644)
+    capsys.readouterr()
+    assert swarm(["keys", "list", str(d)]) == 1
+    out = {ln.split()[0]: ln for ln in capsys.readouterr().out.splitlines()[1:]}
+    assert "not signed by this authority" in out["agent-3"]
+    assert "key readable by others" in out["agent-4"]
+    assert out["agent-5"].endswith("ok")
+    assert swarm(["keys", "issue", str(d), "agent-x"]) == 1  # not an identity
+    assert swarm(["keys", "issue", str(tmp_path / "none"), "agent-1"]) == 1  # no authority there
+
+
+def test_scenario_security_table_is_validated_and_relative_to_the_scenario(tmp_path):
+    base = {"name": "v", "robots": [{"id": 1, "state": [0.0, 0.0, 0.0, 0.0]}, {"id": 2, "state": [1, 0, 0, 0]}],
+            "graph": {"edges": [[1, 2]]}}
+    p = tmp_path / "s.toml"
+    for bad, match in (({"keys": 3}, "security.keys"), ({"key": "k"}, r"security: unknown key\(s\) \['key'\]")):
+        p.write_text(dump_toml({**base, "security": bad}))
+        with pytest.raises(ScenarioError, match=match):
+            load(p)
+    p.write_text(dump_toml({**base, "security": {"keys": "keys"}}))
+    assert load(p).security.keys == tmp_path / "keys"
+    assert load(None).security.keys is None  # the built-in paper scenario is open
+
+
+def test_a_secured_session_refuses_plain_endpoints_and_udp_links(keys):
+    creds = Credentials(keys["dir"], "agent-1")
+    with pytest.raises(SecurityError, match="tls/HOST:PORT"):
+        secure(ZenohOptions(connect=["tcp/127.0.0.1:7447"]), session_config(creds))
+    with pytest.raises(SecurityError, match="in clear over UDP"):
+        secure(ZenohOptions(mode="router", listen=["tls/127.0.0.1:7447"], connect=[], link="tcp+udp"),
+               router_config(keys["sc"], Credentials(keys["dir"], "router-local")))
+    with pytest.raises(SecurityError, match="swarm keys init"):
+        session_config(Credentials(keys["tmp"], "agent-1"))  # no keys there: the message says how to make them
+    with pytest.raises(SecurityError, match="swarm keys issue .* agent-9"):
+        session_config(Credentials(keys["dir"], "agent-9"))
+
+
+def test_permissions_follow_the_design_and_deny_everything_else(keys):
+    sc = keys["sc"]
+    k = Keys(sc.name)
+    acl = access_control(sc)
+    assert acl["default_permission"] == "deny"
+    g = grants(sc, "agent-3")
+    assert set(g.put) == {k.cmd(3), k.consensus(3), k.telemetry(3)} and g.token == (k.alive(3),)
+    assert set(g.sub) == {k.state(3), k.vehicle_status(3), k.mission, k.clock, k.radio,
+                          *(k.consensus(j) for j in sc.neighbours(3))}
+    put_by = {}
+    for rule in acl["rules"]:
+        if rule["flows"] == ["ingress"] and "put" in rule["messages"]:
+            for key in rule["key_exprs"]:
+                put_by.setdefault(key, set()).add(rule["id"].split("/")[0])
+    assert put_by[k.mission] == {"operator"}
+    assert put_by[k.clock] == {"world"} and put_by[k.consensus(5)] == {"agent-5"}
+    assert not grants(sc, "recorder").put and grants(sc, "recorder").sub == (k.all,)
+
+
+def test_replayed_or_overtaken_messages_are_dropped_by_sender_order():
+    o = Order(patience=3)
+    o.check("w", {"t": 1.0, "seq": 5})
+    for m in ({"t": 1.0, "seq": 5}, {"t": 0.5, "seq": 9}, {"t": 1.0, "seq": 4}):  # duplicate, overtaken, replayed
+        with pytest.raises(ProtocolError, match="not_newer"):
+            o.check("w", m)
+    o.check("v", {"t": 0.0, "seq": 1})  # per sender
+    o.check("w", {"t": 0.9, "seq": 1})  # after `patience` refusals in a row: the newest was the odd one out
+    o.check("w", {"t": 1.0, "seq": 2})
+
+
+def test_world_drops_a_replayed_command_and_counts_it(keys):
+    """Over a real session: the world keeps the newest command of a robot whatever order its copies arrive in."""
+    sc = keys["sc"]
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    with router_options(ep).open():
+        world = World(sc, ZenohOptions(connect=[ep]))
+        stop = threading.Event()
+        th = threading.Thread(target=world.run, args=(stop, 60.0), daemon=True)  # waits for agents: no clock
+        th.start()
+        try:
+            with ZenohOptions(connect=[ep]).open() as s:
+                pub = s.declare_publisher(Keys(sc.name).cmd(2))
+                deadline = time.monotonic() + 10
+                while not pub.matching_status.matching and time.monotonic() < deadline:
+                    time.sleep(0.02)
+                for t, seq, speed in ((1.0, 10, 0.3), (0.5, 11, 9.0), (1.0, 10, 9.0)):
+                    pub.put(protocol.encode("cmd", {"id": 2, "t": t, "seq": seq, "speed": speed, "steer_rate": 0.0,
+                                                    "stop": False}))
+                deadline = time.monotonic() + 5
+                while world.counter.dropped["cmd.not_newer"] < 2 and time.monotonic() < deadline:
+                    time.sleep(0.02)
+        finally:
+            stop.set()
+            th.join(10)
+    assert world.counter.dropped["cmd.not_newer"] == 2 and world.counter.accepted["cmd"] == 1
+    assert world._cmd[2][0]["speed"] == 0.3
+
+
+# ----------------------------------------------------------------------------- the lab: two routers, attacks
+def _session(ep: str, keys_dir: Path | None, role: str | None, timeout_ms: int = 1500) -> zenoh.Session:
+    opts = ZenohOptions(connect=[ep], extra_json5={"connect/timeout_ms": str(timeout_ms)})
+    return (opts if role is None else secured(opts, keys_dir, role)).open()
+
+
+@pytest.fixture(scope="module")
+def lab(keys):
+    """Routers A and B, `swarm router --keys` processes linked over TLS, each logging its refusals."""
+    tmp, d = keys["tmp"], keys["dir"]
+    pa, pb = free_port(), free_port()
+    a, b = f"tls/127.0.0.1:{pa}", f"tls/127.0.0.1:{pb}"
+    env = {**os.environ, "RUST_LOG": ACL_TRACE}
+    procs, logs = [], {}
+    for name, listen, other, connect in (("a", a, "b", []), ("b", b, "a", ["--connect", a])):
+        logs[name] = tmp / f"router-{name}.log"
+        with open(logs[name], "w") as f:
+            procs.append(subprocess.Popen(
+                [sys.executable, "-m", "swarmshape.cli", "router", "--listen", listen, *connect, "--keys", str(d),
+                 "--scenario", keys["path"], "--identity", f"router-{name}", "--trust-router", f"router-{other}"],
+                stdout=f, stderr=subprocess.STDOUT, env=env))
+        assert wait_for_line(logs[name], "router: listening", 20, procs[-1]), logs[name].read_text()[-2000:]
+    try:
+        yield {"a": a, "b": b, "logs": logs, "keys": d, "other": keys["other"], "sc": keys["sc"]}
+    finally:
+        for p in procs:
+            p.terminate()
+            p.wait(10)
+
+
+def test_no_certificate_or_another_authoritys_cannot_connect(lab):
+    d, other = lab["keys"], lab["other"]
+    attempts = {
+        "plain TCP to the TLS port": ZenohOptions(connect=["tcp/" + lab["a"][4:]]),
+        "TLS without a certificate": ZenohOptions(connect=[lab["a"]], extra_json5={
+            "transport/link/tls/root_ca_certificate": f'"{d / "ca.crt"}"'}),
+        # robot 3's name, signed by another authority: the router does not know it (and it does not know the router)
+        "another authority's agent-3": secured(ZenohOptions(connect=[lab["a"]]), other, "agent-3"),
+        "another authority's agent-3, trusting ours": secure(ZenohOptions(connect=[lab["a"]]), {
+            **session_config(Credentials(other, "agent-3")),
+            "transport/link/tls/root_ca_certificate": f'"{d / "ca.crt"}"'}),
+    }
+    for what, opts in attempts.items():
+        opts.extra_json5["connect/timeout_ms"] = "1500"
+        with pytest.raises(zenoh.ZError):
+            opts.open().close()
+            pytest.fail(f"{what}: the session opened")
+    # so a passive reader without a certificate receives nothing, and no attack of issue 7 can even be sent
+
+
+class Inbox:
+    """Everything one session receives on a key expression, by key (data and liveliness)."""
+
+    def __init__(self, session: zenoh.Session, key: str, liveliness: bool = False):
+        self.got: list[tuple[str, bytes]] = []
+        if liveliness:
+            self.sub = session.liveliness().declare_subscriber(key, self._on, history=True)
+        else:
+            self.sub = session.declare_subscriber(key, self._on)
+
+    def _on(self, s: zenoh.Sample) -> None:
+        self.got.append((str(s.key_expr), s.payload.to_bytes()))
+
+    def seen(self) -> set[str]:
+        return {k for k, _ in self.got}
+
+
+def _wait(pred, timeout: float = 5.0) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if pred():
+            return True
+        time.sleep(0.02)
+    return pred()
+
+
+def test_each_attack_with_robot_3s_certificate_is_refused_at_the_first_router(lab):
+    """Robot 3's identity on router A tries every attack of issue 7; robot 5, the world, the recorder and an agent
+    listening on router B never see any of it, while what the identities may do crosses both routers."""
+    d, sc = lab["keys"], lab["sc"]
+    k = Keys(sc.name)
+    sessions = []
+
+    def session(ep, role):
+        sessions.append(_session(ep, d, role))
+        return sessions[-1]
+
+    try:
+        rec = session(lab["b"], "recorder")
+        everything, tokens = Inbox(rec, k.all), Inbox(rec, f"{k.prefix}/alive/*", liveliness=True)
+        a2 = session(lab["b"], "agent-2")  # robot 5's neighbour, as its agent subscribes
+        nb = {key: Inbox(a2, key) for key in (k.consensus(5), k.mission, k.clock, k.state(2))}
+        world = session(lab["b"], "world")
+        cmd5 = Inbox(world, k.cmd(5))
+        a5 = session(lab["b"], "agent-5")
+        a5.liveliness().declare_token(k.alive(5))
+        attacker = session(lab["a"], "agent-3")
+        passive = session(lab["a"], "agent-3")
+        read = Inbox(passive, f"{k.prefix}/**")
+        read_tokens = Inbox(passive, f"{k.prefix}/alive/*", liveliness=True)
+        operator, recorder_a = session(lab["a"], "operator"), session(lab["a"], "recorder")
+        assert _wait(lambda: k.alive(5) in tokens.seen())
+        time.sleep(0.5)  # the subscriptions reach router A
+
+        forged = b"forged"
+        attacks = {  # what robot 3's key tries, and the key it lands on
+            "consensus as robot 5 (isolating)": k.consensus(5), "robot 5's command": k.cmd(5),
+            "the world's clock": k.clock, "a mission": k.mission, "robot 2's state": k.state(2),
+        }
+        for key in attacks.values():
+            attacker.put(key, forged)
+        attacker.liveliness().declare_token(k.alive(4))  # a robot that is not there
+        listing = [r.ok for r in attacker.liveliness().get(f"{k.prefix}/alive/*", timeout=1.0) if r.ok]
+        recorder_a.put(k.mission, forged)  # the recorder publishes nothing
+        recorder_a.put(k.cmd(1), forged)
+        # what the identities may do still crosses both routers
+        for _ in range(3):
+            a5.put(k.consensus(5), b"robot 5")
+            operator.put(k.mission, b"operator")
+            time.sleep(0.1)
+        assert _wait(lambda: (k.consensus(5), b"robot 5") in nb[k.consensus(5)].got
+                     and (k.mission, b"operator") in nb[k.mission].got)
+        time.sleep(0.5)
+
+        assert not [g for g in everything.got if g[1] == forged], everything.got
+        assert all(p != forged for box in [*nb.values(), cmd5] for _, p in box.got)
+        assert tokens.seen() == {k.alive(5)}, "the forged token reached the recorder"
+        assert listing == [] and read.got == [] and read_tokens.got == [], "robot 3's key read the swarm"
+    finally:
+        for s in sessions:
+            s.close()
+    # refused by router A: router B, which trusts A fully, would have passed them on to its clients above
+    log_a = lab["logs"]["a"].read_text().splitlines()
+
+    def refused(who: str, what: str) -> bool:
+        """Router A's log has refused ``what`` (e.g. "Put (ingress) on KEY") to identity ``who``."""
+        return any(f"CertCommonName({who})+" in ln and ln.endswith(f"is unauthorized to {what}") for ln in log_a)
+
+    for what, key in attacks.items():
+        assert refused("agent-3", f"Put (ingress) on {key}"), what
+    assert refused("agent-3", f"Declare Subscriber (ingress) on {k.prefix}/**")  # passive read
+    assert refused("agent-3", f"Declare Liveliness Subscriber (ingress) on {k.prefix}/alive/*")
+    assert refused("agent-3", f"Liveliness Query (ingress) on {k.prefix}/alive/*")  # listing
+    assert refused("agent-3", f"Declare/Undeclare Liveliness Token (ingress) on {k.alive(4)}")
+    assert refused("recorder", f"Put (ingress) on {k.mission}") and refused("recorder", f"Put (ingress) on {k.cmd(1)}")
+
+
+# ----------------------------------------------------------------------------- a secured swarm, attacked
+@pytest.fixture(scope="module")
+def secured_run(keys):
+    """The six-robot swarm with [security] keys, attacked as it runs by robot 3's key and the recorder's; the
+    operator sends a new mission (from t = 11 s) on the way."""
+    tmp = keys["tmp"]
+    sc, path = small_scenario(tmp, "sec", duration_s=16.0, window_start_s=6.0, security={"keys": str(keys["dir"])})
+    assert sc.security.keys == keys["dir"]
+    k = Keys(sc.name)
+    facts = {}
+
+    def during(dep):
+        assert dep.endpoint.startswith("tls/")
+        with _session(dep.endpoint, keys["dir"], "agent-3") as attacker, \
+                _session(dep.endpoint, keys["dir"], "agent-3") as passive, \
+                _session(dep.endpoint, keys["dir"], "recorder") as rec:
+            read = Inbox(passive, f"{k.prefix}/robot/1/**")
+            wait_sim_time(dep, 3.0)
+            forged_cons = protocol.encode("consensus", {"id": 5, "t": 3.0, "seq": 1, "k": 2**40, "gamma": [0.0] * 6,
+                                                        "degree": 1, "edges": {}, "peers": {}})
+            forged_clock = protocol.encode("clock", {"t": 1003.0, "seq": 10**9, "speed": 1.0})
+            turn = {"kind": "line", "start": 4.0, "origin": [0.0, 0.0], "heading": 3.0, "speed": 0.4,
+                    "s2": 0.7, "s1": 2.0}
+            forged_mission = protocol.encode("mission", {"t": time.time(), "seq": 10**9, "trajectory": turn})
+            forged_state = protocol.encode("state", {"id": 5, "t": 3.0, "seq": 10**9, "x": 20.0, "y": 0.0,
+                                                     "heading": 0.0, "steering": 0.0})
+            for _ in range(10):
+                attacker.put(k.consensus(5), forged_cons)
+                attacker.put(k.clock, forged_clock)
+                attacker.put(k.mission, forged_mission)
+                attacker.put(k.state(5), forged_state)
+                rec.put(k.mission, forged_mission)
+                time.sleep(0.05)
+            wait_sim_time(dep, 6.0)
+            facts["passive_read"] = len(read.got)
+        publish_mission(sc.name, NEW_MISSION, secured(ZenohOptions(connect=[dep.endpoint]), keys["dir"], "operator"))
+        facts["mission_sent_at"] = dep.progress.t
+
+    summary = run_deployment(sc, path, tmp / "run", figures=False, quiet=True, during=during)
+    return {"sc": sc, "summary": summary, "facts": facts, "out": tmp / "run",
+            "series": series_from_log(tmp / "run" / "swarm.mcap", sc)[0], "log": load_log(tmp / "run" / "swarm.mcap")}
+
+
+def test_a_secured_swarm_tracks_and_nothing_forged_gets_in(secured_run):
+    sc, s, log = secured_run["sc"], secured_run["series"], secured_run["log"]
+    k = Keys(sc.name)
+    assert secured_run["summary"]["secured"] and not secured_run["summary"]["failures"]
+    # settled, before the new mission: the bounds test_processes.py holds the same swarm to when it is open
+    track, est = shape_errors_at(s, 6.0, 10.5)
+    print(f"MEASURED secured swarm: max centre tracking error {track[:2]}, estimate {est[:2]}")
+    assert track[0] < 0.15 and track[1] < 0.15, f"centre tracking error {track[:2]}"
+    assert est[0] < 0.25 and est[1] < 0.25, f"estimate centre error {est[:2]}"
+    # nothing forged reached the recorder, which may read everything: not the mission, clock, state or consensus
+    assert all(m["seq"] < 10**9 for key in (k.mission, k.clock, k.state(5)) for m in log.messages.get(key, []))
+    assert all(m["k"] < 2**40 for m in log.messages[k.consensus(5)])
+    assert len(log.messages[k.mission]) == 3  # the operator's three copies
+    assert secured_run["facts"]["passive_read"] == 0
+    # nor robot 5's neighbours: its forged consensus would have been counted as an implausible tick
+    for j in sc.neighbours(5):
+        text = (secured_run["out"] / "logs" / f"agent{j}.log").read_text()
+        assert "dropped {}" in text.splitlines()[-1], text.splitlines()[-1]
+
+
+def test_the_operator_changes_a_secured_swarms_mission(secured_run):
+    sc, log = secured_run["sc"], secured_run["log"]
+    assert secured_run["facts"]["mission_sent_at"] < NEW_MISSION["start"]
+    new, old = trajectory_from_dict(NEW_MISSION), sc.trajectory
+    for rid in sc.ids:
+        for m in log.messages[Keys(sc.name).telemetry(rid)]:
+            t = m["mission_t"]
+            want = (new if t >= NEW_MISSION["start"] - 1e-9 else old).evaluate(max(t, 0.0))[0]
+            np.testing.assert_allclose(m["zeta"], want, atol=1e-9, err_msg=f"robot {rid} at t = {t}")
