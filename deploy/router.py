@@ -9,7 +9,6 @@ from pathlib import Path
 
 import zenoh
 
-from swarmshape.scenario import load
 from swarmshape.security import LOCAL_ROUTER, Credentials, open_notice, router_config, secure
 from swarmshape.transport import LINKS, install_stop_handlers, router_options
 
@@ -42,7 +41,12 @@ def main(args: argparse.Namespace) -> int:
     install_stop_handlers(stop)
     opts = router_options(args.listen, args.connect, args.link)
     opts.lease_ms = args.lease_ms
-    sc = None if args.scenario is None else load(args.scenario)
+    if args.scenario is not None:
+        from swarmshape.scenario import load  # only here: an open router starts without numpy
+
+        sc = load(args.scenario)
+    else:
+        sc = None
     keys = args.keys or (sc.security.keys if sc is not None else None)
     if keys is not None:
         if sc is None:

@@ -166,7 +166,8 @@ class Deployment:
             self.say(f"run: secured: TLS only, each process with its own certificate from {self.keys}")
         else:  # even when quiet
             print(f"run: {open_notice(self.endpoint)}", file=sys.stderr, flush=True)
-        router = self._spawn("router", self._cli("router", "--listen", self.endpoint, "--scenario", scen,
+        secured_by = ["--scenario", scen] if self.keys else []  # whose permissions it enforces
+        router = self._spawn("router", self._cli("router", "--listen", self.endpoint, *secured_by,
                                                  "--lease-ms", str(self.sc.network.lease_ms)), True)
         # over TLS its own word, not a probe connection: a TLS listener logs a probe that never shakes hands
         up = (wait_for_line(router.log, "router: listening", 15.0, router.popen) if self.keys

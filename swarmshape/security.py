@@ -33,10 +33,13 @@ import re
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from swarmshape.protocol import Keys
-from swarmshape.scenario import Scenario
 from swarmshape.transport import ZenohOptions
+
+if TYPE_CHECKING:  # a router or tool that only checks its credentials need not import the scenario's numpy
+    from swarmshape.scenario import Scenario
 
 LOCAL_ROUTER = "router-local"  # the router of a swarm that runs on one host (`swarm run`)
 _ROLE_RE = re.compile(r"^(?:(agent|bridge)-(\d{1,9})|(world|recorder|operator)"
@@ -216,6 +219,14 @@ def router_config(sc: Scenario, creds: Credentials, routers: Sequence[str] = (LO
     if creds.role not in routers:
         raise SecurityError(f"{creds.role} is not one of the swarm's routers {list(routers)}")
     return {**_tls(creds, ["listen", "connect"]), "access_control": json.dumps(access_control(sc, routers))}
+
+
+def host_configs(sc: Scenario, keys_dir: Path, router: str, roles: Sequence[str],
+                 routers: Sequence[str]) -> dict[str, dict[str, str]]:
+    """The zenoh settings of one host of a secured swarm, by identity: its ``router``'s (``routers``: every router
+    of the swarm) and those of the processes it runs (``roles``), each to be applied with :func:`secure`."""
+    out = {router: router_config(sc, Credentials(keys_dir, router), routers)}
+    return out | {r: session_config(Credentials(keys_dir, r)) for r in roles}
 
 
 def secure(opts: ZenohOptions, inserts: dict[str, str]) -> ZenohOptions:

@@ -12,6 +12,7 @@ no further.
 from __future__ import annotations
 
 import datetime as dt
+import json
 import os
 import shutil
 import stat
@@ -40,6 +41,7 @@ from swarmshape.security import (
     SecurityError,
     access_control,
     grants,
+    host_configs,
     router_config,
     secure,
     secured,
@@ -161,6 +163,11 @@ def test_permissions_follow_the_design_and_deny_everything_else(keys):
     assert put_by[k.mission] == {"operator"}
     assert put_by[k.clock] == {"world"} and put_by[k.consensus(5)] == {"agent-5"}
     assert not grants(sc, "recorder").put and grants(sc, "recorder").sub == (k.all,)
+    # one host's share of a multi-host deployment: its router's settings and its processes'
+    conf = host_configs(sc, keys["dir"], "router-a", ["agent-1", "agent-2"], ["router-a", "router-b"])
+    assert set(conf) == {"router-a", "agent-1", "agent-2"}
+    assert json.loads(conf["router-a"]["access_control"])["policies"][-1]["subjects"] == ["router-a", "router-b"]
+    assert json.loads(conf["agent-2"]["transport/link/tls/connect_certificate"]) == str(keys["dir"] / "agent-2.crt")
 
 
 def test_replayed_or_overtaken_messages_are_dropped_by_sender_order():
