@@ -56,10 +56,12 @@ ACL_TRACE = "warn,zenoh::net::routing::interceptor::access_control=trace"  # a r
 
 @pytest.fixture(scope="module")
 def keys(tmp_path_factory):
-    """The swarm's keys for the six-robot scenario and two routers, and a second authority with its own agent-3,
-    all made by the command line."""
+    """The swarm's keys for the six-robot scenario with robot 5 behind a MAVLink bridge, and two routers; a second
+    authority with its own agent-3; all made by the command line."""
     tmp = tmp_path_factory.mktemp("keys")
-    sc, path = small_scenario(tmp, "sec")
+    sc, path = small_scenario(tmp, "lab", robots=[{"id": i + 1, "state": [1.5 * (i % 3), 1.5 * (i // 3), 0.0, 0.0],
+                                                   **({"mavlink": "tcp:127.0.0.1:5760"} if i == 4 else {})}
+                                                  for i in range(6)])
     d, other = tmp / "keys", tmp / "other"
     assert swarm(["keys", "init", str(d)]) == 0
     assert swarm(["keys", "issue", str(d), "--scenario", path]) == 0
@@ -77,8 +79,8 @@ def _mode(p: Path) -> int:
 def test_keys_are_private_listed_with_expiry_and_rotated_only_on_request(keys, capsys):
     d = keys["dir"]
     assert _mode(d) == 0o700
-    roles = ["agent-1", "agent-2", "agent-3", "agent-4", "agent-5", "agent-6", "world", "recorder", "operator",
-             "router-local", "router-a", "router-b"]
+    roles = ["agent-1", "agent-2", "agent-3", "agent-4", "agent-5", "agent-6", "bridge-5", "world", "recorder",
+             "operator", "router-local", "router-a", "router-b"]
     for role in ["ca", *roles]:
         assert _mode(d / f"{role}.key") == 0o600, role
     capsys.readouterr()
@@ -162,6 +164,7 @@ def test_permissions_follow_the_design_and_deny_everything_else(keys):
                 put_by.setdefault(key, set()).add(rule["id"].split("/")[0])
     assert put_by[k.mission] == {"operator"}
     assert put_by[k.clock] == {"world"} and put_by[k.consensus(5)] == {"agent-5"}
+    assert put_by[k.state(5)] == {"bridge-5"} and put_by[k.state(2)] == {"world"}  # robot 5 is bridged
     assert not grants(sc, "recorder").put and grants(sc, "recorder").sub == (k.all,)
     # one host's share of a multi-host deployment: its router's settings and its processes'
     conf = host_configs(sc, keys["dir"], "router-a", ["agent-1", "agent-2"], ["router-a", "router-b"])
@@ -305,11 +308,13 @@ def test_each_attack_with_robot_3s_certificate_is_refused_at_the_first_router(la
         cmd5 = Inbox(world, k.cmd(5))
         a5 = session(lab["b"], "agent-5")
         a5.liveliness().declare_token(k.alive(5))
+        state5 = Inbox(a5, k.state(5))
         attacker = session(lab["a"], "agent-3")
         passive = session(lab["a"], "agent-3")
         read = Inbox(passive, f"{k.prefix}/**")
         read_tokens = Inbox(passive, f"{k.prefix}/alive/*", liveliness=True)
         operator, recorder_a = session(lab["a"], "operator"), session(lab["a"], "recorder")
+        bridge5, world_a = session(lab["a"], "bridge-5"), session(lab["a"], "world")
         assert _wait(lambda: k.alive(5) in tokens.seen())
         time.sleep(0.5)  # the subscriptions reach router A
 
@@ -324,17 +329,22 @@ def test_each_attack_with_robot_3s_certificate_is_refused_at_the_first_router(la
         listing = [r.ok for r in attacker.liveliness().get(f"{k.prefix}/alive/*", timeout=1.0) if r.ok]
         recorder_a.put(k.mission, forged)  # the recorder publishes nothing
         recorder_a.put(k.cmd(1), forged)
+        bridge5.put(k.cmd(5), forged)  # a bridge reads its robot's commands
+        world_a.put(k.state(5), forged)  # robot 5's state is its bridge's
         # what the identities may do still crosses both routers
         for _ in range(3):
             a5.put(k.consensus(5), b"robot 5")
             operator.put(k.mission, b"operator")
+            bridge5.put(k.state(5), b"bridge 5")
+            world_a.put(k.clock, b"world")
             time.sleep(0.1)
         assert _wait(lambda: (k.consensus(5), b"robot 5") in nb[k.consensus(5)].got
-                     and (k.mission, b"operator") in nb[k.mission].got)
+                     and (k.mission, b"operator") in nb[k.mission].got and (k.clock, b"world") in nb[k.clock].got
+                     and (k.state(5), b"bridge 5") in state5.got)
         time.sleep(0.5)
 
         assert not [g for g in everything.got if g[1] == forged], everything.got
-        assert all(p != forged for box in [*nb.values(), cmd5] for _, p in box.got)
+        assert all(p != forged for box in [*nb.values(), cmd5, state5] for _, p in box.got)
         assert tokens.seen() == {k.alive(5)}, "the forged token reached the recorder"
         assert listing == [] and read.got == [] and read_tokens.got == [], "robot 3's key read the swarm"
     finally:
@@ -354,6 +364,7 @@ def test_each_attack_with_robot_3s_certificate_is_refused_at_the_first_router(la
     assert refused("agent-3", f"Liveliness Query (ingress) on {k.prefix}/alive/*")  # listing
     assert refused("agent-3", f"Declare/Undeclare Liveliness Token (ingress) on {k.alive(4)}")
     assert refused("recorder", f"Put (ingress) on {k.mission}") and refused("recorder", f"Put (ingress) on {k.cmd(1)}")
+    assert refused("bridge-5", f"Put (ingress) on {k.cmd(5)}") and refused("world", f"Put (ingress) on {k.state(5)}")
 
 
 # ----------------------------------------------------------------------------- a secured swarm, attacked
