@@ -20,6 +20,7 @@ import subprocess
 import sys
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -254,11 +255,17 @@ def test_no_certificate_or_another_authoritys_cannot_connect(lab):
             **session_config(Credentials(other, "agent-3")),
             "transport/link/tls/root_ca_certificate": f'"{d / "ca.crt"}"'}),
     }
-    for what, opts in attempts.items():
+    def opened(opts: ZenohOptions) -> bool:
         opts.extra_json5["connect/timeout_ms"] = "1500"
-        with pytest.raises(zenoh.ZError):
+        try:
             opts.open().close()
-            pytest.fail(f"{what}: the session opened")
+        except zenoh.ZError:
+            return False
+        return True
+
+    with ThreadPoolExecutor(len(attempts)) as pool:  # each waits out its connect timeout: together
+        results = dict(zip(attempts, pool.map(opened, attempts.values()), strict=True))
+    assert not any(results.values()), results
     # so a passive reader without a certificate receives nothing, and no attack of issue 7 can even be sent
 
 
