@@ -41,12 +41,11 @@ def main(args: argparse.Namespace) -> int:
     install_stop_handlers(stop)
     opts = router_options(args.listen, args.connect, args.link)
     opts.lease_ms = args.lease_ms
+    sc = None
     if args.scenario is not None:
         from swarmshape.scenario import load  # only here: an open router starts without numpy
 
         sc = load(args.scenario)
-    else:
-        sc = None
     keys = args.keys or (sc.security.keys if sc is not None else None)
     if keys is not None:
         if sc is None:
