@@ -170,8 +170,8 @@ class Deployment:
         router = self._spawn("router", self._cli("router", "--listen", self.endpoint, *secured_by,
                                                  "--lease-ms", str(self.sc.network.lease_ms)), True)
         # over TLS its own word, not a probe connection: a TLS listener logs a probe that never shakes hands
-        up = (wait_for_line(router.log, "router: listening", 15.0, router.popen) if self.keys
-              else wait_for_port(self.endpoint, 15.0))
+        up = (wait_for_line(router.log, "router: listening", 30.0, router.popen) if self.keys
+              else wait_for_port(self.endpoint, 15.0))  # a secured router reads the scenario first: numpy
         if not up:
             raise DeployError(f"zenoh router did not come up on {self.endpoint}:\n{router.tail()}")
         rec = self._spawn("recorder", self._cli("record", "--name", self.sc.name, "--out", str(self.mcap),

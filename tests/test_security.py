@@ -309,8 +309,8 @@ def test_each_attack_with_robot_3s_certificate_is_refused_at_the_first_router(la
     try:
         rec = session(lab["b"], "recorder")
         everything, tokens = Inbox(rec, k.all), Inbox(rec, f"{k.prefix}/alive/*", liveliness=True)
-        a2 = session(lab["b"], "agent-2")  # robot 5's neighbour, as its agent subscribes
-        nb = {key: Inbox(a2, key) for key in (k.consensus(5), k.mission, k.clock, k.state(2))}
+        a2 = session(lab["b"], "agent-2")  # robot 5's neighbour (and 3's), as its agent subscribes
+        nb = {key: Inbox(a2, key) for key in (k.consensus(5), k.consensus(3), k.mission, k.clock, k.state(2))}
         world = session(lab["b"], "world")
         cmd5 = Inbox(world, k.cmd(5))
         a5 = session(lab["b"], "agent-5")
@@ -323,8 +323,21 @@ def test_each_attack_with_robot_3s_certificate_is_refused_at_the_first_router(la
         operator, recorder_a = session(lab["a"], "operator"), session(lab["a"], "recorder")
         bridge5, world_a = session(lab["a"], "bridge-5"), session(lab["a"], "world")
         assert _wait(lambda: k.alive(5) in tokens.seen())
-        time.sleep(0.5)  # the subscriptions reach router A
 
+        def allowed(tag: bytes) -> None:
+            """What each identity may do, from both routers, until it has crossed: the routes are up."""
+            sent = {(attacker, k.consensus(3)): nb[k.consensus(3)], (a5, k.consensus(5)): nb[k.consensus(5)],
+                    (operator, k.mission): nb[k.mission], (world_a, k.clock): nb[k.clock],
+                    (bridge5, k.state(5)): state5}
+            deadline = time.monotonic() + 10
+            while not all((key, tag) in box.got for (_, key), box in sent.items()) and time.monotonic() < deadline:
+                for (sender, key), box in sent.items():
+                    if (key, tag) not in box.got:
+                        sender.put(key, tag)
+                time.sleep(0.1)
+            assert all((key, tag) in box.got for (_, key), box in sent.items()), tag
+
+        allowed(b"before")
         forged = b"forged"
         attacks = {  # what robot 3's key tries, and the key it lands on
             "consensus as robot 5 (isolating)": k.consensus(5), "robot 5's command": k.cmd(5),
@@ -338,18 +351,9 @@ def test_each_attack_with_robot_3s_certificate_is_refused_at_the_first_router(la
         recorder_a.put(k.cmd(1), forged)
         bridge5.put(k.cmd(5), forged)  # a bridge reads its robot's commands
         world_a.put(k.state(5), forged)  # robot 5's state is its bridge's
-        # what the identities may do still crosses both routers
-        for _ in range(3):
-            a5.put(k.consensus(5), b"robot 5")
-            operator.put(k.mission, b"operator")
-            bridge5.put(k.state(5), b"bridge 5")
-            world_a.put(k.clock, b"world")
-            time.sleep(0.1)
-        assert _wait(lambda: (k.consensus(5), b"robot 5") in nb[k.consensus(5)].got
-                     and (k.mission, b"operator") in nb[k.mission].got and (k.clock, b"world") in nb[k.clock].got
-                     and (k.state(5), b"bridge 5") in state5.got)
-        time.sleep(0.5)
-
+        # sent after the forged ones on the same sessions: once these are across, so would they be
+        allowed(b"after")
+        time.sleep(0.2)
         assert not [g for g in everything.got if g[1] == forged], everything.got
         assert all(p != forged for box in [*nb.values(), cmd5, state5] for _, p in box.got)
         assert tokens.seen() == {k.alive(5)}, "the forged token reached the recorder"
