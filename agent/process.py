@@ -32,9 +32,10 @@ import zenoh
 
 from swarmshape import plausible, protocol
 from swarmshape.clock import Clock, SimClock, WallClock
-from swarmshape.protocol import DropCounter, Keys, ProtocolError
+from swarmshape.protocol import DropCounter, Keys, Order, ProtocolError
 from swarmshape.radio import RadioModel, RadioReceiver
 from swarmshape.scenario import Scenario, load
+from swarmshape.security import add_keys_argument, secured
 from swarmshape.trajectory import TrajectoryError
 from swarmshape.trajectory import from_dict as trajectory_from_dict
 from swarmshape.transport import ZenohOptions, install_stop_handlers
@@ -88,6 +89,7 @@ class Agent:
         self.neighbours = self.controller.neighbours
         self.radio = RadioReceiver(rid, seed=seed * 1000 + rid)
         self.counter = DropCounter()
+        self.order = Order()  # per key: a replayed or overtaken state, vehicle report, mission or radio is dropped
         self.stats = LoopStats()
         self.offsets = OffsetMeter(1.0 / sc.rate_hz)
         self.declared_keys: list[str] = []
@@ -114,11 +116,13 @@ class Agent:
         m = protocol.decode("state", sample.payload.to_bytes(), sender=self.rid)
         # a bridge stamps its states with Unix time, the world with mission time
         plausible.check_time(m["t"], time.time() if m.get("source") == "bridge" else now, "state")
+        self.order.check("state", m)
         self.counter.ok("state")
         self._state = (m, now)
 
     def _on_vehicle(self, sample: zenoh.Sample, now: float) -> None:
         m = protocol.decode("vehicle", sample.payload.to_bytes(), sender=self.rid)
+        self.order.check("vehicle", m)
         self.counter.ok("vehicle")
         self._vehicle = (m["heartbeat_ok"], now)
 
@@ -145,11 +149,13 @@ class Agent:
             traj = trajectory_from_dict(m["trajectory"], where="mission.trajectory")
         except TrajectoryError as exc:
             raise ProtocolError("bad_mission", str(exc)) from None
+        self.order.check("mission", m)
         self.controller.add_mission(plausible.check_trajectory(traj, now, self.limits))
         self.counter.ok("mission")
 
     def _on_radio(self, sample: zenoh.Sample, now: float) -> None:
         m = protocol.decode("radio", sample.payload.to_bytes())
+        self.order.check("radio", m)
         self.counter.ok("radio")
         self.radio.set_model(RadioModel.from_message(m))
 
@@ -333,7 +339,8 @@ class Agent:
     def _tick(self, k: int, t: float):
         for m in self.radio.due(t):
             try:
-                self.controller.receive(m, k)
+                if not self.controller.receive(m, k):  # not newer than the neighbour's last: replayed or overtaken
+                    self.counter.drop("consensus", ProtocolError("not_newer", f"k = {m['k']} from {m['id']}"))
             except ProtocolError as exc:
                 self.counter.drop("consensus", exc)
         state = self._state
@@ -356,6 +363,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="tick on the world's simulation clock or on the wall clock from --epoch")
     p.add_argument("--epoch", type=float, default=None, help="Unix time of mission t = 0 (wall clock)")
     p.add_argument("--seed", type=int, default=0, help="seed of this receiver's simulated radio losses")
+    add_keys_argument(p, "identity agent-ID; default: the scenario's security.keys")
     p.set_defaults(func=main)
 
 
@@ -374,7 +382,8 @@ def main(args: argparse.Namespace) -> int:
     if args.id not in sc.ids:
         raise ValueError(f"--id {args.id}: scenario {sc.name!r} has robots {sc.ids}")
     endpoint = args.connect or sc.network.router
-    zopts = ZenohOptions(mode="client", connect=[endpoint], lease_ms=sc.network.lease_ms)
+    zopts = secured(ZenohOptions(mode="client", connect=[endpoint], lease_ms=sc.network.lease_ms),
+                    args.keys or sc.security.keys, f"agent-{args.id}")
     stop = threading.Event()
     install_stop_handlers(stop)
     agent = Agent(sc, args.id, zopts, make_clock(args.clock, args.epoch, sc.warmup_s, sc), seed=args.seed)

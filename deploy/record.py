@@ -58,6 +58,7 @@ from swarmshape.protocol import (
     decode,
     printable,
 )
+from swarmshape.security import add_keys_argument, secured
 from swarmshape.transport import ZenohOptions, options_from_env
 
 INVALID_TOPIC = "recorder/invalid"
@@ -479,6 +480,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                    help=f"samples per second one key may queue; more are refused and counted (default {KEY_RATE_MAX})")
     p.add_argument("--no-scene", action="store_true",
                    help="record only the raw keys, not the Foxglove scene channels (/scene/*, /tf)")
+    add_keys_argument(p, "identity recorder")
     p.set_defaults(func=_main)
 
 
@@ -486,7 +488,8 @@ def _main(args: argparse.Namespace) -> int:
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
-    options = ZenohOptions(connect=args.connect) if args.connect else options_from_env()
+    options = secured(ZenohOptions(connect=args.connect) if args.connect else options_from_env(), args.keys,
+                      "recorder")
     last = [time.monotonic(), 0]
 
     def progress(stats: RecordStats) -> None:

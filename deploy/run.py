@@ -38,6 +38,7 @@ import time
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from datetime import UTC, datetime, timedelta
 from pathlib import Path
 
 import zenoh
@@ -49,6 +50,7 @@ from swarmshape.hosts import host_of, local_endpoint, router_endpoints
 from swarmshape.protocol import Keys, printable
 from swarmshape.report import format_summary, write_outputs
 from swarmshape.scenario import Scenario, dump_toml, load, load_table, override_table
+from swarmshape.security import LOCAL_ROUTER, add_keys_argument, identities, open_notice, secured
 from swarmshape.transport import ZenohOptions, install_stop_handlers
 
 
@@ -138,12 +140,19 @@ class Progress:
         return round((self.last[0] - self.first[0]) / (self.last[1] - self.first[1]), 3)
 
 
+def _tls(endpoint: str) -> str:
+    """The same address over TLS."""
+    return "tls/" + endpoint.split("/", 1)[1]
+
+
 class Deployment:
     def __init__(self, sc: Scenario, scenario_path: str | None, out: Path, speed: float = 1.0,
                  port: int | None = None, python: str = sys.executable, quiet: bool = False,
-                 live_port: int | None = None, host: str | None = None, wait_agents_s: float = 30.0):
+                 live_port: int | None = None, host: str | None = None, wait_agents_s: float = 30.0,
+                 keys: Path | None = None):
         self.sc, self.out, self.speed, self.quiet = sc, out, speed, quiet
         self.host = host_of(sc.hosts, host) if host is not None else None  # None: the whole swarm here
+        self.keys = keys  # the swarm's keys folder: every link TLS, every process its own identity (security.py)
         if self.host is None:
             self.port = port or free_port()
             self.endpoint = f"tcp/127.0.0.1:{self.port}"
@@ -151,6 +160,9 @@ class Deployment:
         else:
             self.endpoint = local_endpoint(self.host)
             self.listen, self.connect = router_endpoints(sc.hosts, self.host.name)
+        if keys:  # TLS only, on every endpoint
+            self.endpoint, self.listen = _tls(self.endpoint), _tls(self.listen)
+            self.connect = [_tls(c) for c in self.connect]
         self.wait_agents_s = wait_agents_s
         self.logs = out / "logs"
         self.mcap = out / "swarm.mcap"
@@ -165,7 +177,7 @@ class Deployment:
         self.live_port = live_port  # serve the scene live over Foxglove's WebSocket protocol (swarm view)
 
     def _cli(self, *args: str) -> list[str]:
-        return [self.python, "-m", "swarmshape.cli", *args]
+        return [self.python, "-m", "swarmshape.cli", *args, *(["--keys", str(self.keys)] if self.keys else [])]
 
     def _spawn(self, name: str, argv: list[str], critical: bool) -> Proc:
         p = Proc(name, argv, self.logs / f"{name}.log", critical)
@@ -212,8 +224,19 @@ class Deployment:
         self.out.mkdir(parents=True, exist_ok=True)
         self.logs.mkdir(exist_ok=True)
         scen = self._scenario_arg or "paper"
+        if self.keys:
+            from .keys import check_usable
+
+            run_s = (self.sc.duration_s + self.sc.warmup_s) / self.speed + 600.0  # and start-up and summary
+            check_usable(self.keys, self.identities(), until=datetime.now(UTC) + timedelta(seconds=run_s))
+            self.say(f"run: secured: TLS only, each process with its own certificate from {self.keys}")
+        else:  # even when quiet
+            print(f"run: {open_notice(self.endpoint)}", file=sys.stderr, flush=True)
         router = self._spawn("router", self._router_argv(), True)
-        if not wait_for_port(self.endpoint, 15.0, router.popen):
+        # over TLS its own word, not a probe connection: a TLS listener logs a probe that never shakes hands
+        up = (wait_for_line(router.log, "router: listening", 30.0, router.popen) if self.keys
+              else wait_for_port(self.endpoint, 15.0, router.popen))  # a secured router reads the scenario first
+        if not up:
             raise DeployError(f"zenoh router did not come up on {self.endpoint}:\n{router.tail()}")
         if self.host is None or self.host.recorder:
             rec = self._spawn("recorder", self._recorder_argv(), True)
@@ -254,10 +277,30 @@ class Deployment:
         return [r for r in self.sc.robots if self.host is None or r.id in self.host.robots]
 
     def _router_argv(self) -> list[str]:
-        """The router's command line: the one place a host's router is configured."""
+        """The router's command line: the one place a host's router is configured. Secured, it enforces the
+        scenario's permissions as ``router-HOST`` (``router-local`` on one host) and trusts the other hosts'
+        routers; the link is TLS, which carries no best-effort UDP beside it."""
         connect = [a for c in self.connect for a in ("--connect", c)]
-        return self._cli("router", "--listen", self.listen, *connect, "--lease-ms", str(self.sc.network.lease_ms),
-                         "--link", self.sc.network.link)
+        argv = ["router", "--listen", self.listen, *connect, "--lease-ms", str(self.sc.network.lease_ms)]
+        if not self.keys:
+            return self._cli(*argv, "--link", self.sc.network.link)
+        trust = [a for r in self.routers() if r != self.router_identity() for a in ("--trust-router", r)]
+        return self._cli(*argv, "--scenario", self._scenario_arg or "paper", "--identity", self.router_identity(),
+                         *trust)
+
+    def router_identity(self) -> str:
+        return LOCAL_ROUTER if self.host is None else f"router-{self.host.name}"
+
+    def routers(self) -> list[str]:
+        return [LOCAL_ROUTER] if self.host is None else [f"router-{h.name}" for h in self.sc.hosts]
+
+    def identities(self) -> list[str]:
+        """The certificates this host's share needs: its router's, its agents' and bridges', the world's and the
+        recorder's where they run here, and the recorder's for the supervisor's read-only session."""
+        if self.host is None:
+            return identities(self.sc)
+        mine = [f"agent-{r.id}" for r in self.robots()] + [f"bridge-{r.id}" for r in self.robots() if r.mavlink]
+        return [*mine, *(["world"] if self.host.world else []), "recorder", self.router_identity()]
 
     # ------------------------------------------------------------------ watch
     def _watch(self, session: zenoh.Session) -> list:
@@ -306,7 +349,7 @@ class Deployment:
         """Wait for the world to finish (or a stop), reporting progress and deaths; returns the world's code."""
         world = next((p for p in self.procs if p.name == "world"), None)  # None: on another host
         end_t = self.sc.duration_s - 0.5 / self.sc.rate_hz  # the world's last clock sample, give or take a tick
-        zopts = ZenohOptions(mode="client", connect=[self.endpoint])
+        zopts = secured(ZenohOptions(mode="client", connect=[self.endpoint]), self.keys, "recorder")  # read-only
         wall0 = time.monotonic()
         next_report = wall0 + 2.0
         with zopts.open() as session:
@@ -375,7 +418,7 @@ class Deployment:
 def run_deployment(sc: Scenario, scenario_path: str | None, out: Path, *, speed: float = 1.0, port: int | None = None,
                    figures: bool = True, quiet: bool = False, stop: threading.Event | None = None,
                    during: Callable[[Deployment], None] | None = None, live_port: int | None = None,
-                   host: str | None = None, wait_agents_s: float = 30.0) -> dict:
+                   host: str | None = None, wait_agents_s: float = 30.0, keys: Path | None = None) -> dict:
     """Run, supervise, stop, summarise; returns the summary dict (also written to ``out/summary.json``).
 
     ``during(dep)``, if given, runs in a thread once everything is started (tests use it to inject
@@ -384,7 +427,7 @@ def run_deployment(sc: Scenario, scenario_path: str | None, out: Path, *, speed:
     from .log_series import series_from_log
 
     dep = Deployment(sc, scenario_path, out, speed=speed, port=port, quiet=quiet, live_port=live_port, host=host,
-                     wait_agents_s=wait_agents_s)
+                     wait_agents_s=wait_agents_s, keys=keys if keys is not None else sc.security.keys)
     if stop is not None:
         dep.stop = stop
     wall0 = time.monotonic()
@@ -410,7 +453,8 @@ def run_deployment(sc: Scenario, scenario_path: str | None, out: Path, *, speed:
     if not logs:
         raise DeployError(f"{'; '.join(dep.failures) or 'the recorder did not run'}; no log was written ({dep.mcap})")
     series, facts = series_from_log(logs, sc)
-    extra = {"mode": "processes", "speed": speed, "achieved_speed": dep.progress.achieved_speed(),
+    extra = {"mode": "processes", "secured": dep.keys is not None, "speed": speed,
+             "achieved_speed": dep.progress.achieved_speed(),
              "processes": dep.exit_codes(), "failures": dep.failures, "restarts": dep.restarts,
              "interrupted": interrupted, "log": str(dep.mcap), **facts}
     if dep.host is not None:
@@ -436,6 +480,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--live", type=int, nargs="?", const=8765, default=None, metavar="PORT",
                    help="also serve the scene live over Foxglove's WebSocket protocol on 127.0.0.1:PORT "
                         "(default 8765), through a `swarm view` process")
+    add_keys_argument(p, "default: the scenario's security.keys; without keys the swarm is open on loopback")
     p.set_defaults(func=main)
 
 
@@ -446,7 +491,10 @@ def main(args: argparse.Namespace) -> int:
         # agents and world read the scenario from a file: write the overridden one into the output folder
         args.out.mkdir(parents=True, exist_ok=True)
         path = args.out / "scenario.toml"
-        path.write_text(dump_toml(override_table(load_table(args.scenario), args.duration, args.loss)))
+        table = override_table(load_table(args.scenario), args.duration, args.loss)
+        if sc.security.keys is not None:  # relative to the scenario it came from, not to this copy
+            table["security"] = {**table["security"], "keys": str(sc.security.keys.absolute())}
+        path.write_text(dump_toml(table))
         scenario_path = str(path)
     if not args.speed > 0:
         raise ValueError("--speed must be > 0")
@@ -466,7 +514,7 @@ def main(args: argparse.Namespace) -> int:
     try:
         summary = run_deployment(sc, scenario_path, args.out, speed=args.speed, port=args.port,
                                  figures=not args.no_figures, quiet=args.quiet, stop=stop, live_port=args.live,
-                                 host=args.host, wait_agents_s=args.wait_agents)
+                                 host=args.host, wait_agents_s=args.wait_agents, keys=args.keys)
     except (DeployError, ValueError) as exc:  # one line for the user; the processes' logs have the rest
         print(f"swarm run: error: {str(exc).splitlines()[0]} (logs in {args.out / 'logs'})", file=sys.stderr)
         return 1

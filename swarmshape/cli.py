@@ -27,6 +27,7 @@ SUBCOMMANDS = {
     "router": "swarmshape.deploy.router",
     "deploy": "swarmshape.deploy.systemd",
     "netlab": "swarmshape.deploy.netrun",
+    "keys": "swarmshape.deploy.keys",
     "bridge": "swarmshape.bridge.cli",
     "rover-emulator": "swarmshape.bridge.cli",
     "plot": "swarmshape.deploy.plot",

@@ -66,6 +66,11 @@ class Network:
     link: str = "tcp"  # how the routers of [hosts] link: tcp or tcp+udp (swarmshape/transport.py)
 
 
+@dataclass(frozen=True)
+class Security:
+    keys: Path | None = None  # the swarm's keys folder (swarm keys); None: an open swarm (docs/security.md)
+
+
 SITL_HOME = (-35.363261, 149.165230, 584.0)  # ArduPilot SITL's default home (CMAC), a sane default datum
 
 
@@ -87,6 +92,7 @@ class Scenario:
     faults: tuple[Fault, ...] = ()
     radio: Radio = field(default_factory=Radio)
     network: Network = field(default_factory=Network)
+    security: Security = field(default_factory=Security)
     datum: tuple[float, float, float] = SITL_HOME  # lat, lon (deg), alt (m): origin of the swarm's east-north frame
     source: str = "built-in"
     hosts: tuple[HostSpec, ...] = ()  # [hosts.NAME]: which machine runs what (swarmshape/hosts.py); (): all here
@@ -395,10 +401,11 @@ def _faults(raw: Any, ids: set[int], edges: set[tuple[int, int]],
 
 # ----------------------------------------------------------------------------- top level
 TOP_KEYS = {"name", "duration_s", "metrics", "rates", "vehicle", "gains", "estimator", "trajectory", "graph",
-            "robots", "layout", "faults", "radio", "network", "frame", "hosts"}
+            "robots", "layout", "faults", "radio", "network", "frame", "hosts", "security"}
 
 
-def from_dict(d: dict, source: str = "<dict>") -> Scenario:
+def from_dict(d: dict, source: str = "<dict>", base_dir: Path | None = None) -> Scenario:
+    """The scenario of table ``d``; a relative path in it (``security.keys``) is relative to ``base_dir``."""
     if not isinstance(d, dict):
         raise ScenarioError("scenario must be a TOML table")
     _check_keys(d, TOP_KEYS, "scenario")
@@ -493,6 +500,13 @@ def from_dict(d: dict, source: str = "<dict>") -> Scenario:
                       state_timeout_s=_num(nw, "state_timeout_s", "network", 0.25, positive=True),
                       hosts=tuple(hosts), link=link)
 
+    sec = _table(d, "security")
+    _check_keys(sec, {"keys"}, "security")
+    keys = sec.get("keys")
+    if keys is not None and (not isinstance(keys, str) or not keys.strip()):
+        raise ScenarioError(f"security.keys: {keys!r} must be the path of a keys folder (swarm keys init DIR)")
+    security = Security(keys=None if keys is None else (base_dir or Path()) / keys)
+
     fr = _table(d, "frame")
     _check_keys(fr, {"datum"}, "frame")
     datum = _floats(fr.get("datum", list(SITL_HOME)), 3, "frame.datum")
@@ -513,7 +527,7 @@ def from_dict(d: dict, source: str = "<dict>") -> Scenario:
         warmup_s=_num(rates, "warmup_s", "rates", 2.0, lo=0.0),
         duration_s=_num(d, "duration_s", "scenario", 60.0, positive=True),
         metric_start_s=_num(metrics, "window_start_s", "metrics", 30.0, lo=0.0),
-        faults=tuple(faults), radio=radio, network=network, source=source, hosts=hosts,
+        faults=tuple(faults), radio=radio, network=network, security=security, source=source, hosts=hosts,
         net_faults=tuple(net_faults),
     )
     if sc.metric_start_s >= sc.duration_s:
@@ -554,7 +568,8 @@ def load(path: str | Path | None, duration: float | None = None, loss: float | N
     """Load a scenario file (``None``/``"paper"``: the built-in one), with optional overrides."""
     source = "built-in paper scenario" if path is None or str(path) == "paper" else str(path)
     try:
-        return from_dict(override_table(load_table(path), duration, loss), source=source)
+        base = None if source.startswith("built-in") else Path(path).parent
+        return from_dict(override_table(load_table(path), duration, loss), source=source, base_dir=base)
     except ScenarioError as exc:
         if source.startswith("built-in"):
             raise
