@@ -103,7 +103,8 @@ class Agent:
     def _on_vehicle(self, sample: zenoh.Sample, now: float) -> None:
         m = protocol.decode("vehicle", sample.payload.to_bytes(), sender=self.rid)
         self.counter.ok("vehicle")
-        self._vehicle_ok = m["heartbeat_ok"]
+        # a vehicle that cannot move (arming, handed off) is no healthy one: hold still, not counted as tracking
+        self._vehicle_ok = m["heartbeat_ok"] and m.get("ready", "ready") in protocol.VEHICLE_CAN_MOVE
 
     def _on_consensus(self, j: int):
         def handler(sample: zenoh.Sample, now: float) -> None:

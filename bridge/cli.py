@@ -80,8 +80,14 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                    help="setpoint and state rate, also the telemetry rate asked for (default 20)")
     b.add_argument("--cmd-timeout", type=float, default=0.5, metavar="S",
                    help="a command older than this is stale: stop, then HOLD (default 0.5)")
-    b.add_argument("--hold-after", type=float, default=1.0, metavar="S",
-                   help="seconds of zero setpoints after a stale command before HOLD (default 1)")
+    b.add_argument("--stop-speed", type=float, default=0.1, metavar="M_S",
+                   help="a stop brakes with zero-velocity setpoints until the vehicle is slower than this, "
+                        "then selects HOLD (default 0.1, ArduRover's ATC_STOP_SPEED)")
+    b.add_argument("--brake-timeout", type=float, default=4.0, metavar="S",
+                   help="HOLD after this much braking even if still moving; SIGTERM exits within this + 1.5 s "
+                        "(default 4)")
+    b.add_argument("--epoch", type=float, metavar="UNIX_S",
+                   help="Unix time of mission t = 0 for agents on the wall clock (default: the world's clock)")
     b.add_argument("--heartbeat-timeout", type=float, default=3.0, metavar="S",
                    help="autopilot heartbeat silence that counts as a lost vehicle (default 3)")
     b.add_argument("--connect-timeout", type=float, default=30.0, metavar="S",
@@ -97,7 +103,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     b.add_argument("--max-steer-rate", type=float, default=90.0, metavar="DEG_S",
                    help="steering rate limit in degrees/s (default 90)")
     b.add_argument("--max-speed", type=float, default=2.0, metavar="M_S",
-                   help="speed limit in m/s; commands beyond are clipped (default 2)")
+                   help="speed limit in m/s; commands beyond it are dropped (default 2)")
     b.add_argument("--axle-offset", type=float, default=0.0, metavar="M",
                    help="body-x coordinate of the rear axle relative to the position the autopilot reports, "
                         "in m, negative when behind (default 0, right for SITL)")
@@ -141,7 +147,8 @@ def _bridge(args: argparse.Namespace) -> int:
             zenoh=ZenohOptions(connect=args.connect) if args.connect else options_from_env(),
             datum=_datum(args.datum), sysid=args.sysid, arm=args.arm, signing_key=_key(args.signing_key),
             require_signed=args.require_signed, setup_signing=args.setup_signing, rate_hz=args.rate,
-            cmd_timeout_s=args.cmd_timeout, hold_after_s=args.hold_after,
+            cmd_timeout_s=args.cmd_timeout, stop_speed=args.stop_speed, brake_timeout_s=args.brake_timeout,
+            epoch=args.epoch,
             heartbeat_timeout_s=args.heartbeat_timeout, connect_timeout_s=args.connect_timeout,
             mode_timeout_s=args.mode_timeout, arm_timeout_s=args.arm_timeout, wheelbase=args.wheelbase,
             max_steer=math.radians(args.max_steer), max_steer_rate=math.radians(args.max_steer_rate),

@@ -23,12 +23,15 @@ Rover/mode_guided.cpp, ArduRover 4.7.0-dev; see docs/bridge.md):
   (negative when it is behind the origin). SITL's rover moves its origin without side slip, i.e. like a
   rear axle, so 0 is right there; on a real car measure it.
 
-Safety: a command older than ``cmd_timeout_s`` (or none yet) makes the bridge send zero-velocity
-setpoints and, ``hold_after_s`` later, select HOLD; a fresh command selects GUIDED again. A mode
-someone else selects (an RC pilot, a ground station) is respected: the bridge stops commanding until
-GUIDED is selected again. A lost autopilot heartbeat is reported (heartbeat_ok False) and state
-publishing stops, so the agent treats its vehicle as gone. On stop (SIGTERM, Ctrl-C) the bridge
-sends zero setpoints and selects HOLD before it returns. Nothing received on either side raises:
+Safety (the rules are bridge/core.py's, this module only does the I/O): commands are checked
+(seq, mission time against the bridge's clock, vehicle limits) and dropped, not clipped. A stale
+command, the agent's stop, a lost agent (its liveliness token gone) and SIGTERM/Ctrl-C all brake
+with zero-velocity GUIDED setpoints until the vehicle is slower than ``stop_speed`` (or
+``brake_timeout_s`` passed), then select HOLD; on SIGTERM the bridge returns after that, within
+``brake_timeout_s + 1.5`` s. A mode someone else selects (an RC pilot, a ground station) is respected:
+the bridge stops commanding until GUIDED is selected again. The vehicle status says what the vehicle
+can do (``ready``: connecting, arming, ready, driving, handed_off, lost) and the last refusal; an
+agent counts as tracking only when it is ready or driving. Nothing received on either side raises:
 swarm messages go through protocol.decode with drops counted, MAVLink through pymavlink's robust
 parser with bad frames, bad CRCs and rejected signatures counted.
 """
@@ -46,11 +49,24 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
+import zenoh
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from swarmshape.bridge import ardurover as ar
-from swarmshape.bridge.geodesy import Datum, wrap_pi, yaw_ned_to_heading_enu
+from swarmshape.bridge.core import (
+    MODE_RESEND_S,
+    BridgeCore,
+    CoreConfig,
+    Decision,
+    Fix,
+    Limits,
+    Observation,
+    limit_warnings,
+    swarm_state,
+)
+from swarmshape.bridge.geodesy import Datum, wrap_pi
+from swarmshape.clock import Clock, SimClock, WallClock
 from swarmshape.protocol import DropCounter, Keys, ProtocolError, decode, encode
 from swarmshape.transport import ZenohOptions
 
@@ -60,8 +76,8 @@ _HEARTBEAT_INTERVAL_US = 250_000  # 4 Hz instead of 1: mode changes confirmed an
 _MIN_HEARTBEAT_TIMEOUT_S = 1.2  # must outlast the default 1 Hz heartbeat if the 4 Hz request is refused
 _STATUS_PERIOD_S = 0.5
 _GCS_HEARTBEAT_PERIOD_S = 1.0
-_MODE_RESEND_S = 1.0
-_OWN_REQUEST_S = 2.0  # a mode change this soon after the bridge asked for that mode is the bridge's own
+_PARAM_WAIT_S = 2.0  # how long start-up waits for the autopilot's limit parameters
+_LIMIT_PARAMS = ("WP_SPEED", "ATC_STR_RAT_MAX")
 _ARM_RESEND_S = 1.0
 _GUIDED_SETTLE_S = 1.0  # GUIDED must hold this long (4 heartbeats) before start-up counts it as reached
 _FIX_STALE_S = 1.0
@@ -97,11 +113,13 @@ class BridgeConfig:
     connect_timeout_s: float = 30.0
     mode_timeout_s: float = 30.0
     arm_timeout_s: float = 90.0  # SITL needs ~40 s after boot before the EKF lets it arm
-    hold_after_s: float = 1.0
     wheelbase: float = 0.63
     max_steer: float = math.radians(35.0)
     max_steer_rate: float = math.radians(90.0)
     max_speed: float = 2.0
+    stop_speed: float = 0.1  # m/s: a braking vehicle slower than this is stopped (then HOLD); ATC_STOP_SPEED
+    brake_timeout_s: float = 4.0  # HOLD after this much braking even if still moving
+    epoch: float | None = None  # Unix time of mission t = 0 (wall-clock agents); None: the world's clock
     axle_offset: float = 0.0
     baud: int = 57600
     gcs_sysid: int = 255
@@ -117,23 +135,32 @@ class BridgeConfig:
         if not 0 < self.rate_hz <= 50:
             raise ValueError(f"rate {self.rate_hz} Hz must be in (0, 50]")
         for name in ("cmd_timeout_s", "heartbeat_timeout_s", "connect_timeout_s", "mode_timeout_s",
-                     "arm_timeout_s", "wheelbase", "max_steer_rate", "max_speed"):
+                     "arm_timeout_s"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be a positive number, got {value}")
         if self.heartbeat_timeout_s < _MIN_HEARTBEAT_TIMEOUT_S:
             raise ValueError(f"heartbeat timeout {self.heartbeat_timeout_s:g} s is shorter than "
                              f"{_MIN_HEARTBEAT_TIMEOUT_S:g} s; a vehicle may send HEARTBEAT at only 1 Hz")
-        if not (math.isfinite(self.hold_after_s) and self.hold_after_s >= 0):
-            raise ValueError("hold_after_s must be >= 0")
-        if not 0 < self.max_steer < math.pi / 2:
-            raise ValueError(f"max steering angle {math.degrees(self.max_steer):.1f} deg must be in (0, 90)")
+        self.core_config()  # validates the limits and the stop parameters
+        if self.epoch is not None and not math.isfinite(self.epoch):
+            raise ValueError("epoch must be finite")
         if not math.isfinite(self.axle_offset):
             raise ValueError("axle_offset must be finite")
         if self.signing_key is not None and len(self.signing_key) != 32:
             raise ValueError("a MAVLink 2 signing key is 32 bytes")
         if (self.require_signed or self.setup_signing) and self.signing_key is None:
             raise ValueError("--require-signed and --setup-signing need --signing-key")
+
+    @property
+    def limits(self) -> Limits:
+        return Limits(self.wheelbase, self.max_speed, self.max_steer, self.max_steer_rate)
+
+    def core_config(self) -> CoreConfig:
+        """The core's configuration: the command window is the command timeout (a command that old is stale
+        anyway; one from further ahead is not the agent's)."""
+        return CoreConfig(self.limits, cmd_timeout_s=self.cmd_timeout_s, cmd_window_s=self.cmd_timeout_s,
+                          stop_speed=self.stop_speed, brake_timeout_s=self.brake_timeout_s)
 
 
 _LOG_SUFFIXES = (".tlog", ".bin", ".log", ".mavlink", ".raw", ".csv")
@@ -156,98 +183,6 @@ def check_connection(text: str) -> tuple[str, int | None]:
     if m and not 0 < int(m.group(3)) < 65536:
         raise ValueError(f"port in {text!r} is out of range")
     return text, baud
-
-
-# ----------------------------------------------------------------------------- the pure core
-def integrate_steering(phi: float, omega: float, dt: float, max_steer: float, max_steer_rate: float) -> float:
-    """The steering angle after ``dt`` at rate ``omega``, both limited; always |phi| < pi/2."""
-    omega = max(-max_steer_rate, min(max_steer_rate, omega))
-    return max(-max_steer, min(max_steer, phi + omega * dt))
-
-
-def turn_rate(speed: float, phi: float, wheelbase: float) -> float:
-    """Yaw rate of the car-like model (ENU, counter-clockwise positive)."""
-    return speed * math.tan(phi) / wheelbase
-
-
-@dataclass(frozen=True)
-class Fix:
-    """One GLOBAL_POSITION_INT: degrees, metres AMSL, local north/east velocity (m/s), receive times."""
-
-    lat: float
-    lon: float
-    alt: float
-    vn: float
-    ve: float
-    hdg: float | None  # yaw from north, clockwise (rad), None when the autopilot says unknown
-    t: float  # monotonic
-    wall: float  # time.time()
-
-
-def swarm_state(datum: Datum, fix: Fix, yaw_ned: float, axle_offset: float) -> tuple[float, float, float, float]:
-    """(x, y, heading, speed) of the rear axle in the swarm frame from one fix and a yaw."""
-    local = yaw_ned_to_heading_enu(yaw_ned)
-    heading = datum.heading_from_local(fix.lat, fix.lon, local)
-    e, n, _ = datum.to_enu(fix.lat, fix.lon, fix.alt)
-    speed = fix.ve * math.cos(local) + fix.vn * math.sin(local)
-    return e + axle_offset * math.cos(heading), n + axle_offset * math.sin(heading), heading, speed
-
-
-class ModeSupervisor:
-    """Which mode the bridge wants, and whether it may drive; time is passed in, so this is testable.
-
-    ``want`` is GUIDED while commands are fresh, HOLD once they have been stale for ``hold_after_s``,
-    and None ("hands off") once someone else selected a mode; selecting GUIDED hands control back. A mode
-    the bridge itself asked for in the last ``_OWN_REQUEST_S`` is not taken for someone else's: a HOLD
-    requested just before fresh commands came back may still land after the bridge wants GUIDED again.
-    """
-
-    def __init__(self, hold_after_s: float):
-        self.hold_after_s = hold_after_s
-        self.want: int | None = ar.GUIDED
-        self.confirmed = False
-        self.mode_at_request: int | None = None
-        self.last_request = -math.inf
-        self.stale_since: float | None = None
-        self.requested: dict[int, float] = {}  # mode -> when the bridge last asked for it
-        self.events: list[str] = []
-
-    def update(self, now: float, mode: int, fresh: bool) -> tuple[str, int | None]:
-        """Returns (drive, request): drive is "cmd", "zero" or "none"; request a mode to ask for now."""
-        ours = now - self.requested.get(mode, -math.inf) <= _OWN_REQUEST_S
-        if ours and self.want is not None and mode != self.want and self.confirmed:
-            # an earlier request of ours landed after we changed our mind: ask for what we want now
-            self.confirmed, self.last_request = False, -math.inf
-        external = self.want is not None and mode != self.want and not ours and (
-            self.confirmed or (self.mode_at_request is not None and mode != self.mode_at_request))
-        if external:
-            self.events.append(f"mode {ar.mode_name(mode)} was selected outside the bridge: hands off "
-                               "until GUIDED is selected again")
-            self.want = None
-        if self.want is None:
-            if mode != ar.GUIDED:
-                return "none", None
-            self.events.append("GUIDED selected: the bridge drives again")
-            self.want, self.confirmed, self.mode_at_request = ar.GUIDED, True, None
-        if fresh:
-            self.stale_since = None
-            target = ar.GUIDED
-        else:
-            self.stale_since = now if self.stale_since is None else self.stale_since
-            target = ar.HOLD if now - self.stale_since >= self.hold_after_s else self.want
-        if target != self.want:
-            self.want, self.confirmed, self.last_request = target, False, -math.inf
-        request = None
-        if mode == self.want:
-            self.confirmed, self.mode_at_request = True, None
-        elif not self.confirmed and now - self.last_request >= _MODE_RESEND_S:
-            if self.mode_at_request is None:
-                self.mode_at_request = mode
-            request, self.last_request = self.want, now
-            self.requested[request] = now
-        if mode != ar.GUIDED:
-            return "none", request
-        return ("cmd" if fresh and self.want == ar.GUIDED else "zero"), request
 
 
 def _text_of(msg: Any) -> str:
@@ -413,6 +348,7 @@ class VehicleView:
     yaw_at: float = -math.inf
     texts: deque[str] = field(default_factory=lambda: deque(maxlen=20))
     acks: dict[int, int] = field(default_factory=dict)
+    params: dict[str, float] = field(default_factory=dict)  # the autopilot limits read at start-up
     seen: dict[int, tuple[int, int]] = field(default_factory=dict)
 
 
@@ -422,6 +358,7 @@ class Bridge:
 
     ``run(stop)`` does everything and returns when ``stop`` is set, after stopping the vehicle; it
     raises BridgeError when there is no usable vehicle. ``log`` receives one line per notable event.
+    Every decision is the core's (bridge/core.py); this class only talks.
     """
 
     def __init__(self, cfg: BridgeConfig, log: Callable[[str], None] | None = None):
@@ -430,22 +367,23 @@ class Bridge:
         self.drops = DropCounter()
         self.counters: Counter[str] = Counter()
         self.vehicle = VehicleView()
+        self.core = BridgeCore(cfg.core_config())
+        self.clock: Clock = SimClock() if cfg.epoch is None else WallClock(cfg.epoch)
         self.phase = "starting"
         self.note = ""
+        self.ready = "connecting"
+        self.limit_notes: list[str] = []
         self._log = log or (lambda _line: None)
         self._lock = threading.Lock()
-        self._cmd: tuple[float, dict[str, Any]] | None = None
-        self._phi = 0.0
         self._datum = cfg.datum
-        self._supervisor = ModeSupervisor(cfg.hold_after_s)
-        self._touched = False  # the bridge asked the vehicle for something: stop it on exit
         self._hb_ok = False
+        self._agent_seen = False
+        self._agent_alive = True
         self._published_fix = 0
         self._seq = Counter()
         self._next_gcs_heartbeat = 0.0
         self._next_status = 0.0
         self._last_status: tuple[Any, ...] = ()
-        self._last_logged_text = ""
         self._chunks: dict[int, list[str]] = {}
         self._guided_since: float | None = None
         self._next_mode_request = 0.0
@@ -459,13 +397,16 @@ class Bridge:
 
     @property
     def steering(self) -> float:
-        return self._phi
+        return self.core.phi
 
     # ------------------------------------------------------------------ entry point
     def run(self, stop: threading.Event) -> None:
         rid = self.cfg.robot_id
         with self.cfg.zenoh.open() as session:
-            self._cmd_sub = session.declare_subscriber(self.keys.cmd(rid), self._on_cmd)
+            subs = [session.declare_subscriber(self.keys.cmd(rid), self._on_cmd),
+                    session.liveliness().declare_subscriber(self.keys.alive(rid), self._on_alive, history=True)]
+            if isinstance(self.clock, SimClock):
+                subs.append(session.declare_subscriber(self.keys.clock, self._on_clock))
             self._state_pub = session.declare_publisher(self.keys.state(rid))
             self._status_pub = session.declare_publisher(self.keys.vehicle_status(rid))
             try:
@@ -484,6 +425,8 @@ class Bridge:
                     self.phase = "stopped"
                     self._publish_status(time.monotonic(), force=True)
                     self.link.close()
+                    for sub in subs:
+                        sub.undeclare()
 
     # ------------------------------------------------------------------ zenoh side
     def _on_cmd(self, sample: Any) -> None:
@@ -492,9 +435,26 @@ class Bridge:
         except ProtocolError as err:
             self.drops.drop("cmd", err)
             return
-        self.drops.ok("cmd")
         with self._lock:
-            self._cmd = (time.monotonic(), msg)
+            reason = self.core.offer(msg, time.monotonic(), self.clock.now())
+        if reason is None:
+            self.drops.ok("cmd")
+        else:
+            self.drops.drop("cmd", ProtocolError(reason, f"seq {msg['seq']} t {msg['t']:.3f}: {reason}"))
+
+    def _on_clock(self, sample: Any) -> None:
+        try:
+            m = decode("clock", sample.payload.to_bytes())
+        except ProtocolError as err:
+            self.drops.drop("clock", err)
+            return
+        assert isinstance(self.clock, SimClock)
+        self.clock.update(m["t"], m["speed"])
+
+    def _on_alive(self, sample: Any) -> None:
+        """The agent's liveliness token: gone (after having been there) is a lost agent."""
+        alive = sample.kind == zenoh.SampleKind.PUT
+        self._agent_alive, self._agent_seen = alive, self._agent_seen or alive
 
     def _put(self, pub: Any, kind: str, body: dict[str, Any], t: float | None = None) -> None:
         self._seq[kind] += 1
@@ -505,18 +465,20 @@ class Bridge:
     def _publish_status(self, now: float, force: bool = False) -> None:
         v = self.vehicle
         mode = ar.mode_name(v.mode) if v.mode is not None else "UNKNOWN"
-        key = (self._hb_ok, mode, v.armed, self.phase, self.note)
+        key = (self._hb_ok, mode, v.armed, self.phase, self.note, self.ready, self.core.refusal)
         if not force and key == self._last_status and now < self._next_status:
             return
         self._last_status, self._next_status = key, now + _STATUS_PERIOD_S
-        parts = [self.phase] + ([self.note] if self.note else [])
+        parts = [self.phase] + ([self.note] if self.note else []) + self.limit_notes
         lc = self.link.counters
         parts.append(f"cmd_drops={self.drops.total_dropped} bad_mavlink={lc['bad_frames'] + lc['parse_errors']} "
                      f"rejected_signature={lc['rejected_signature']}")
         if v.texts:
             parts.append(f"last: {v.texts[-1]}")
+        ready = self.ready if self.phase != "stopped" else "lost"
         self._put(self._status_pub, "vehicle", {"heartbeat_ok": self._hb_ok, "mode": mode, "armed": v.armed,
-                                                "detail": "; ".join(parts)[:256]})
+                                                "detail": "; ".join(parts)[:256], "ready": ready,
+                                                "refusal": self.core.refusal[:200]})
 
     def _publish_state(self, now: float) -> None:
         v, fix = self.vehicle, self.vehicle.fix
@@ -531,7 +493,7 @@ class Bridge:
                       f"{self._datum.lon:.7f},{self._datum.alt:.1f}; other bridges will not share this frame")
         x, y, heading, speed = swarm_state(self._datum, fix, yaw, self.cfg.axle_offset)
         self._published_fix = v.fixes
-        self._put(self._state_pub, "state", {"x": x, "y": y, "heading": wrap_pi(heading), "steering": self._phi,
+        self._put(self._state_pub, "state", {"x": x, "y": y, "heading": wrap_pi(heading), "steering": self.core.phi,
                                              "speed": speed, "source": "bridge"}, t=fix.wall)
 
     # ------------------------------------------------------------------ MAVLink side
@@ -568,9 +530,13 @@ class Bridge:
             if text is None:
                 return
             v.texts.append(text)
-            if text != self._last_logged_text:
-                self._last_logged_text = text
+            if self.core.vehicle_text(text, now):
                 self._log(f"vehicle: {text}")
+        elif mtype == "PARAM_VALUE":
+            name = msg.param_id.decode("ascii", "replace") if isinstance(msg.param_id, bytes) else str(msg.param_id)
+            name = name.rstrip("\x00")
+            if name in _LIMIT_PARAMS and math.isfinite(msg.param_value):
+                v.params[name] = float(msg.param_value)
         elif mtype == "COMMAND_ACK":
             v.acks[int(msg.command)] = int(msg.result)
 
@@ -609,13 +575,12 @@ class Bridge:
         self.link.send(MAV.MAVLink_command_long_message(*self._target(), command, 0, *p))
 
     def _request_mode(self, mode: int) -> None:
-        self._touched = True
+        self.core.touched = True
         self._command(MAV.MAV_CMD_DO_SET_MODE, MAV.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mode)
         self.counters["mode_requests"] += 1
 
     def _setpoint(self, speed: float, rate_enu: float) -> None:
         """Velocity + yaw-rate target (0x05C7) in the body frame: vx forward, yaw_rate clockwise."""
-        self._touched = True
         boot_ms = int((time.monotonic() - self._t0) * 1000) & 0xFFFFFFFF
         self.link.send(MAV.MAVLink_set_position_target_local_ned_message(
             boot_ms, *self._target(), MAV.MAV_FRAME_BODY_NED, ar.MASK_VELOCITY_YAW_RATE,
@@ -648,6 +613,9 @@ class Bridge:
             self._next_gcs_heartbeat = now + _GCS_HEARTBEAT_PERIOD_S
             self.link.send(MAV.MAVLink_heartbeat_message(MAV.MAV_TYPE_GCS, MAV.MAV_AUTOPILOT_INVALID, 0, 0,
                                                      MAV.MAV_STATE_ACTIVE, 3))
+        if self.phase != "running":
+            with self._lock:
+                self.ready = self.core.step(self._observe(now, started=False)).ready
         self._publish_status(now)
 
     def _pump(self, stop: threading.Event, done: Callable[[], bool], timeout: float,
@@ -668,10 +636,7 @@ class Bridge:
                 raise _StopRequestedError
 
     def _last_reason(self) -> str:
-        for text in reversed(self.vehicle.texts):
-            if text.startswith(("PreArm", "Arm", "Flight mode", "No such mode", "ERROR")):
-                return text
-        return self.vehicle.texts[-1] if self.vehicle.texts else "none reported"
+        return self.core.refusal or (self.vehicle.texts[-1] if self.vehicle.texts else "none reported")
 
     # ------------------------------------------------------------------ start-up
     def _startup(self, stop: threading.Event) -> None:
@@ -687,6 +652,7 @@ class Bridge:
         self.phase = "waiting for the vehicle to initialise"
         if not self._pump(stop, lambda: v.mode is not None and v.mode != ar.INITIALISING, cfg.connect_timeout_s):
             raise BridgeError(f"the vehicle is still INITIALISING after {cfg.connect_timeout_s:g} s")
+        self._check_limits(stop)
         self.phase = "selecting GUIDED"
         if not self._pump(stop, self._guided_settled, cfg.mode_timeout_s, each=self._insist_on_guided):
             raise BridgeError(f"the vehicle did not stay in GUIDED within {cfg.mode_timeout_s:g} s (mode "
@@ -702,7 +668,7 @@ class Bridge:
                     next_try[0] = now + _ARM_RESEND_S
                     self._command(MAV.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
                     self.counters["arm_requests"] += 1
-                self.note = f"last: {self._last_reason()}" if v.texts else ""
+                self.note = f"last refusal: {self.core.refusal}" if self.core.refusal else ""
 
             if not self._pump(stop, lambda: v.armed and self._guided_settled(), cfg.arm_timeout_s, each=arm_tick):
                 raise BridgeError(f"the vehicle did not arm and stay in GUIDED within {cfg.arm_timeout_s:g} s "
@@ -710,7 +676,24 @@ class Bridge:
                                   f"last reason: {self._last_reason()}")
             self.note = ""
             self._log("vehicle armed")
-        self._supervisor.want, self._supervisor.confirmed = ar.GUIDED, True
+        self.core.supervisor.take_control()
+
+    def _check_limits(self, stop: threading.Event) -> None:
+        """Read the autopilot's own speed and turn-rate limits; say where they are below the scenario's."""
+        self.phase = "reading the vehicle's limits"
+        for name in _LIMIT_PARAMS:
+            self.link.send(MAV.MAVLink_param_request_read_message(*self._target(), name.encode(), -1))
+        params = self.vehicle.params
+        if not self._pump(stop, lambda: all(n in params for n in _LIMIT_PARAMS), _PARAM_WAIT_S):
+            missing = [n for n in _LIMIT_PARAMS if n not in params]
+            self._log(f"warning: the vehicle did not report {', '.join(missing)}; its limits are not checked")
+        lim = self.cfg.limits
+        self._log(f"limits: max speed {lim.max_speed:g} m/s, steering {math.degrees(lim.max_steer):.1f} deg at "
+                  f"{math.degrees(lim.max_steer_rate):.0f} deg/s, wheelbase {lim.wheelbase:g} m; vehicle "
+                  + (", ".join(f"{k} {v:g}" for k, v in sorted(params.items())) or "parameters unknown"))
+        self.limit_notes = limit_warnings(lim, params)
+        for note in self.limit_notes:
+            self._log(f"warning: {note}")
 
     def _insist_on_guided(self, now: float) -> None:
         """Start-up only: select GUIDED until it holds. Right after boot the RC mode switch is read once
@@ -725,7 +708,7 @@ class Bridge:
                       f"(last: {self._last_reason()}); selecting GUIDED again")
         self._guided_since = None
         if now >= self._next_mode_request:
-            self._next_mode_request = now + _MODE_RESEND_S
+            self._next_mode_request = now + MODE_RESEND_S
             self._request_mode(ar.GUIDED)
 
     def _guided_settled(self) -> bool:
@@ -774,30 +757,36 @@ class Bridge:
                           f"({'no answer' if result is None else f'result {result}'}); using the default rate")
 
     # ------------------------------------------------------------------ driving
-    def _mode_tick(self, now: float, fresh: bool) -> str:
+    def _observe(self, now: float, started: bool = True, shutdown: bool = False) -> Observation:
         v = self.vehicle
-        if v.mode is None:
-            return "none"
-        drive, request = self._supervisor.update(now, v.mode, fresh)
-        for event in self._supervisor.events:
+        fix = v.fix
+        speed = math.hypot(fix.vn, fix.ve) if fix is not None and now - fix.t <= _FIX_STALE_S else None
+        alive = self._agent_alive or not self._agent_seen
+        return Observation(now, self._hb_ok, v.mode, v.armed, speed, started=started, agent_alive=alive,
+                           shutdown=shutdown)
+
+    def _act(self, d: Decision) -> None:
+        for event in d.events:
             self._log(event)
-        self._supervisor.events.clear()
-        if request is not None:
-            self._request_mode(request)
-        return drive
+        if d.request is not None:
+            self._request_mode(d.request)
+        if d.setpoint is not None:
+            self._setpoint(*d.setpoint)
+        self.ready, self.note = d.ready, d.note
 
     def _drive(self, stop: threading.Event) -> None:
         self.phase = "running"
         period = 1.0 / self.cfg.rate_hz
-        last = next_tick = time.monotonic()
+        next_tick = time.monotonic()
         while not stop.is_set():
             now = time.monotonic()
             was_ok = self._hb_ok
             self._tick_io(now)
             if self._hb_ok != was_ok:
                 self._heartbeat_changed()
-            self._control(now, min(now - last, 2 * period))
-            last = now
+            with self._lock:
+                decision = self.core.step(self._observe(now))
+            self._act(decision)
             next_tick = max(next_tick + period, now)
             stop.wait(max(0.0, next_tick - time.monotonic()))
 
@@ -808,51 +797,27 @@ class Bridge:
         else:
             self._log(f"autopilot heartbeat lost (none for {self.cfg.heartbeat_timeout_s:g} s)")
 
-    def _control(self, now: float, dt: float) -> None:
-        cfg = self.cfg
-        if not self._hb_ok:
-            self.note = "autopilot heartbeat lost"
-            self._setpoint(0.0, 0.0)  # the uplink may still work: ask for a stop anyway
-            return
-        with self._lock:
-            cmd = self._cmd
-        fresh = cmd is not None and now - cmd[0] <= cfg.cmd_timeout_s
-        drive = self._mode_tick(now, fresh)
-        if drive == "cmd" and cmd is not None:
-            msg = cmd[1]
-            speed = 0.0 if msg["stop"] else max(-cfg.max_speed, min(cfg.max_speed, msg["speed"]))
-            omega = 0.0 if msg["stop"] else msg["steer_rate"]
-            self._phi = integrate_steering(self._phi, omega, dt, cfg.max_steer, cfg.max_steer_rate)
-            self._setpoint(speed, turn_rate(speed, self._phi, cfg.wheelbase))
-            self.note = "stopped by the agent" if msg["stop"] else "driving"
-        elif drive == "zero":
-            self._setpoint(0.0, 0.0)
-            self.note = "no fresh command: stopping"
-        elif self._supervisor.want is None:
-            self.note = f"hands off: {ar.mode_name(self.vehicle.mode or 0)} selected outside the bridge"
-        else:
-            self.note = "no fresh command: HOLD" if self._supervisor.want == ar.HOLD else "selecting GUIDED"
-
     def _stop_vehicle(self) -> None:
-        """Zero setpoints and HOLD, if the bridge has been commanding a vehicle that still answers."""
-        v = self.vehicle
-        if not self._touched or not self._hb_ok or v.mode is None:
+        """The core's stop sequence until it says done: brake in GUIDED, then HOLD (bounded in time)."""
+        if not self.core.touched or self.vehicle.mode is None:
             return
-        if v.mode != ar.GUIDED and self._supervisor.want is None:
-            return  # someone else has the vehicle; leave it to them
-        self.phase = "stopping: zero setpoint, then HOLD"
-        next_request = [0.0]
-
-        def tick(now: float) -> None:
-            if v.mode == ar.GUIDED:
-                self._setpoint(0.0, 0.0)
-            if now >= next_request[0]:
-                next_request[0] = now + 0.5
-                self._request_mode(ar.HOLD)
-
-        note = self.note
-        if self._pump(threading.Event(), lambda: v.mode == ar.HOLD, 3.0, each=tick):
-            self._log("vehicle stopped in HOLD")
-        else:
-            self._log(f"warning: the vehicle did not confirm HOLD (mode {ar.mode_name(v.mode or 0)})")
-        self.note = note
+        self.phase = "stopping: braking, then HOLD"
+        period = 1.0 / self.cfg.rate_hz
+        end = time.monotonic() + self.cfg.core_config().exit_bound_s + 1.0  # the core ends first; a guard
+        t_stop = time.monotonic()
+        while True:
+            now = time.monotonic()
+            self._tick_io(now)
+            with self._lock:
+                decision = self.core.step(self._observe(now, shutdown=True))
+            self._act(decision)
+            if decision.finished or now >= end:
+                break
+            time.sleep(period)
+        v = self.vehicle
+        took = time.monotonic() - t_stop
+        if v.mode == ar.HOLD:
+            self._log(f"vehicle stopped in HOLD after {took:.1f} s")
+        elif self._hb_ok and self.core.supervisor.want is not None:
+            self._log(f"warning: the vehicle did not confirm HOLD within {took:.1f} s "
+                      f"(mode {ar.mode_name(v.mode or 0)})")

@@ -7,8 +7,18 @@ per behaviour below (ArduRover V4.7.0-dev, master of July 2025, paths relative t
 repository), and simulates its own vehicle in real time.
 
 What it is not: a flight stack. No EKF (position and heading are the simulated truth, no noise), no
-RC input (MANUAL and every other non-GUIDED mode just stop the vehicle), no missions, no parameters,
-and position targets in GUIDED are not driven (a STATUSTEXT says so). Messages it does not produce are
+RC input, no missions, only the few parameters the bridge reads (PARAM_REQUEST_READ of WP_SPEED,
+ATC_*), and position targets in GUIDED are not driven (a STATUSTEXT says so).
+
+Stopping, as ArduRover and SITL's vehicle do it: in GUIDED a zero-speed target (or none, or a timed
+out one: Mode::stop_vehicle, Rover/mode.cpp) is braked by the speed controller, its desired speed
+falling at ATC_DECEL_MAX (0: ATC_ACCEL_MAX, default 1 m/s^2), until the vehicle is slower than
+ATC_STOP_SPEED (0.1 m/s), after which the throttle is zero (AR_AttitudeControl::get_throttle_out_stop,
+libraries/APM_Control/AR_AttitudeControl.cpp). HOLD sets throttle and steering to zero
+(ModeHold::update, Rover/mode_hold.cpp), as do the manual modes without RC input and a disarmed vehicle:
+the vehicle coasts. SITL's rover coasts as dv/dt = max_accel (0 - v) / max_speed, max_accel 10 m/s^2 and
+max_speed 20 m/s (SimRover::update, libraries/SITL/SIM_Rover.cpp): a 2 s time constant, 2 m of coasting
+from 1 m/s. Messages it does not produce are
 refused by SET_MESSAGE_INTERVAL where ArduPilot would accept them.
 
 Links are numbered like ArduPilot's serial ports in the order given: the first ``--listen`` is
@@ -71,6 +81,8 @@ class RoverConfig:
     max_steer_deg: float = 35.0  # SIM_Rover max_wheel_turn
     speed_max: float = 5.0  # WP_SPEED in rover.parm: the cap of velocity targets and thrust scale
     accel_max: float = 1.0  # ATC_ACCEL_MAX default (libraries/APM_Control/AR_AttitudeControl.cpp)
+    stop_speed: float = 0.1  # ATC_STOP_SPEED default: below it a braking speed controller lets go
+    coast_tau_s: float = 2.0  # SIM_Rover max_speed / max_accel = 20 / 10: speed decay with zero throttle
     turn_rate_max_deg: float = 120.0  # ATC_STR_RAT_MAX default
     turn_accel_max_deg: float = 120.0  # ATC_STR_ACC_MAX default
     tau_s: float = 0.15  # first-order lag of the drive train after the rate limits
@@ -92,7 +104,7 @@ class RoverConfig:
         if not 1 <= self.sysid <= 255:
             raise ValueError(f"sysid {self.sysid} must be 1..255")
         positive = ("wheelbase", "speed_max", "accel_max", "turn_rate_max_deg", "turn_accel_max_deg",
-                    "loop_hz")
+                    "loop_hz", "stop_speed", "coast_tau_s")
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be positive")
@@ -282,6 +294,7 @@ class RoverEmulator:
         self._des_rate = 0.0
         self._target_time = 0.0
         self._have_target = False
+        self._stopped = False  # the speed controller let go after braking (get_throttle_out_stop)
         self._rc_mode = cfg.rc_mode
 
     # ------------------------------------------------------------------ lifecycle
@@ -426,6 +439,7 @@ class RoverEmulator:
             "SET_POSITION_TARGET_LOCAL_NED": self._on_position_target,
             "SET_ATTITUDE_TARGET": self._on_attitude_target,
             "SETUP_SIGNING": self._on_setup_signing,
+            "PARAM_REQUEST_READ": self._on_param_request,
         }.get(mtype)
         if handler is None:
             return
@@ -598,6 +612,24 @@ class RoverEmulator:
         self._submode, self._des_rate, self._des_speed = "rate", rate_ned, speed
         self._target_time, self._have_target = time.monotonic(), True
 
+    def _params(self) -> dict[str, float]:
+        c = self.cfg
+        return {"WP_SPEED": c.speed_max, "ATC_ACCEL_MAX": c.accel_max, "ATC_STOP_SPEED": c.stop_speed,
+                "ATC_STR_RAT_MAX": c.turn_rate_max_deg, "ATC_STR_ACC_MAX": c.turn_accel_max_deg}
+
+    def _on_param_request(self, link: _Link, msg: Any) -> None:
+        """GCS_MAVLINK::handle_param_request_read: PARAM_VALUE by name (index -1) or by index."""
+        params = self._params()
+        names = list(params)
+        name = msg.param_id.decode("ascii", "replace") if isinstance(msg.param_id, bytes) else str(msg.param_id)
+        name = name.rstrip("\x00")
+        if msg.param_index >= 0:
+            name = names[msg.param_index] if msg.param_index < len(names) else ""
+        if name not in params:
+            return  # ArduPilot does not answer an unknown parameter
+        self._send(link, MAV.MAVLink_param_value_message(name.encode(), params[name], MAV.MAV_PARAM_TYPE_REAL32,
+                                                         len(names), names.index(name)))
+
     def _on_setup_signing(self, link: _Link, msg: Any) -> None:
         """GCS_MAVLINK::handle_setup_signing (libraries/GCS_MAVLink/GCS_Signing.cpp)."""
         if self._armed:
@@ -632,21 +664,40 @@ class RoverEmulator:
             self._have_target = False
             self.counters["guided_timeouts"] += 1
 
-    def _demand(self) -> tuple[float, float]:
-        """Speed and ENU turn rate the controllers ask for now."""
-        if not (self._armed and self._mode == ar.GUIDED and self._have_target):
-            return 0.0, 0.0  # stop_vehicle(): every other mode here has no pilot input
+    def _demand(self) -> tuple[float | None, float]:
+        """Speed and ENU turn rate the controllers ask for now; speed None: zero throttle, the vehicle coasts."""
+        if not self._armed or self._mode not in _AUTOPILOT_MODES:
+            return None, 0.0  # disarmed, HOLD (ModeHold::update), manual modes without RC: throttle 0
+        if not (self._mode == ar.GUIDED and self._have_target):
+            return self._stop_demand(), 0.0  # Mode::stop_vehicle
         if self._submode == "rate":
-            return self._des_speed, -self._des_rate
-        err = wrap_pi(self._des_yaw - heading_enu_to_yaw_ned(self._local_heading()))
-        return self._des_speed, -_HEADING_GAIN * err
+            speed, rate = self._des_speed, -self._des_rate
+        else:
+            speed = self._des_speed
+            rate = -_HEADING_GAIN * wrap_pi(self._des_yaw - heading_enu_to_yaw_ned(self._local_heading()))
+        if speed == 0.0:
+            return self._stop_demand(), rate
+        self._stopped = False
+        return speed, rate
+
+    def _stop_demand(self) -> float | None:
+        """AR_AttitudeControl::get_throttle_out_stop: brake to zero, then let go below ATC_STOP_SPEED."""
+        if self._v_ref == 0.0 and abs(self._v) <= self.cfg.stop_speed:
+            self._stopped = True
+        return None if self._stopped else 0.0
 
     def _step(self, dt: float) -> None:
         c = self.cfg
         v_cmd, r_cmd = self._demand()
-        a = c.accel_max * dt
-        self._v_ref += max(-a, min(a, v_cmd - self._v_ref))
-        self._v += (self._v_ref - self._v) * dt / (c.tau_s + dt)
+        if v_cmd is None:  # SimRover::update with zero throttle
+            self._v -= self._v * dt / c.coast_tau_s
+            self._v_ref = self._v
+        else:
+            a = c.accel_max * dt
+            self._v_ref += max(-a, min(a, v_cmd - self._v_ref))
+            self._v += (self._v_ref - self._v) * dt / (c.tau_s + dt)
+        if v_cmd is None and self._mode != ar.GUIDED:
+            self._stopped = False  # a later GUIDED stop brakes again
         r_max = math.radians(c.turn_rate_max_deg)
         if c.model == "car":
             r_max = min(r_max, abs(self._v) * math.tan(math.radians(c.max_steer_deg)) / c.wheelbase)

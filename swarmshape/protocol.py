@@ -125,9 +125,10 @@ SCHEMAS: dict[str, dict[str, Any]] = {
                   "speed": "float", "steer_rate": "float", "heading": "float", "steering": "float",
                   "mode": "str", "neighbours": "ids", "stats": "map", "mission_t": "float",
                   "zeta": ("floats", 5), "disagreement": "float?"},
-    # bridge -> agent: the health of the real vehicle link.
+    # bridge -> agent: the health of the real vehicle link. ready: what the vehicle can do (connecting, arming,
+    # ready, driving, handed_off, lost; only ready and driving can move); refusal: the vehicle's last refusal.
     "vehicle": {**_COMMON, "id": "int", "heartbeat_ok": "bool", "mode": "str", "armed": "bool",
-                "detail": "str?"},
+                "detail": "str?", "ready": "str?", "refusal": "str?"},
     # world -> all: simulation clock (t is the simulation time), speed-up factor.
     "clock": {**_COMMON, "speed": "float"},
     # world -> agents: the radio model the agents' receive path honours.
@@ -140,6 +141,9 @@ SCHEMAS: dict[str, dict[str, Any]] = {
     "mission": {**_COMMON, "trajectory": "map"},
 }
 
+
+VEHICLE_READY = ("connecting", "arming", "ready", "driving", "handed_off", "lost")  # the vehicle kind's ready
+VEHICLE_CAN_MOVE = ("ready", "driving")  # the ready states in which an agent may count its vehicle as able to move
 
 MAX_ID_DIGITS = 9  # robot ids below 10**9
 MAP_DEPTH, MAP_ITEMS = 6, 256  # a free-form map field nests at most this deep and holds at most this many entries

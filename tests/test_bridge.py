@@ -218,7 +218,7 @@ def bridges(router: str) -> Iterator[Callable[..., RunningBridge]]:
     started: list[RunningBridge] = []
 
     def make(emu: RoverEmulator, rid: int = 0, link: int = 0, **kw: Any) -> RunningBridge:
-        options = {"datum": DATUM, "rate_hz": 20.0, "cmd_timeout_s": 0.3, "hold_after_s": 0.3,
+        options = {"datum": DATUM, "rate_hz": 20.0, "cmd_timeout_s": 0.3, "epoch": 0.0,
                    "heartbeat_timeout_s": 1.2, "connect_timeout_s": 5.0, "arm_timeout_s": 5.0,
                    "mode_timeout_s": 5.0, **kw}
         cfg = BridgeConfig(robot_id=rid, swarm=SWARM, mavlink=f"tcp:127.0.0.1:{emu.ports[link]}",
@@ -269,8 +269,8 @@ def test_happy_path_drives_and_reports_in_the_swarm_frame(swarm: Swarm, emulator
     wait_for(lambda: abs(emu.truth().yaw_rate - expected) < 0.05, 3, f"yaw rate v tan(phi)/L = {expected:.2f}")
     wait_for(lambda: (s := swarm.last_state(0)) and abs(s["steering"] - phi) < 1e-9, 5, "steering in state")
 
-    agent.pause()  # stale: stop, then HOLD
-    wait_for(lambda: emu.truth().mode == "HOLD" and abs(emu.truth().speed) < 0.002, 5, "stopped in HOLD")
+    agent.pause()  # stale: brake, then HOLD
+    wait_for(lambda: emu.truth().mode == "HOLD" and abs(emu.truth().speed) < 0.05, 5, "stopped in HOLD")
     n = swarm.n_states(0)
     wait_for(lambda: swarm.n_states(0) > n + 2, 5, "fresh states of the stopped vehicle")
     state, (x, y, h) = swarm.last_state(0), truth_enu(emu)
@@ -321,23 +321,69 @@ def test_two_vehicles_with_different_ekf_origins_agree_in_one_frame(
     assert math.hypot(*b_origin_offset[:2]) > 100, "vehicle B's LOCAL_POSITION_NED is relative to a far origin"
 
 
-def test_stale_commands_stop_the_vehicle_then_hold(swarm: Swarm, emulators: Any, bridges: Any) -> None:
+class Sampler:
+    """The emulated vehicle's truth (time, mode, speed, position) at 100 Hz from a thread."""
+
+    def __init__(self, emu: RoverEmulator):
+        self.emu, self.rows, self._stop = emu, [], threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.wait(0.01):
+            t = self.emu.truth()
+            x, y, _ = truth_enu(self.emu)
+            self.rows.append((time.monotonic(), t.mode, abs(t.speed), x, y))
+
+    def close(self) -> list[tuple[float, str, float, float, float]]:
+        self._stop.set()
+        self._thread.join(timeout=2)
+        return self.rows
+
+
+def check_braked_stop(rows: list[tuple[float, str, float, float, float]], since: float, bound_s: float) -> dict:
+    """The stop after ``since``: GUIDED (braking) until slow, then HOLD, within ``bound_s``; returns its numbers."""
+    after = [r for r in rows if r[0] >= since]
+    hold = next((r for r in after if r[1] == "HOLD"), None)
+    assert hold is not None, "never selected HOLD"
+    before = [r for r in after if r[0] < hold[0]]
+    assert before and all(r[1] == "GUIDED" for r in before), "braking happens in GUIDED, before HOLD"
+    assert hold[2] < 0.12, f"HOLD selected at {hold[2]:.3f} m/s: it would have coasted"
+    assert hold[0] - since < bound_s, f"HOLD {hold[0] - since:.2f} s after the trigger"
+    start = after[0]
+    return {"time_to_hold_s": hold[0] - since, "distance_m": math.hypot(hold[3] - start[3], hold[4] - start[4])}
+
+
+@pytest.mark.parametrize("trigger", ["stale", "agent_stop", "agent_lost"])
+def test_stops_brake_in_guided_then_hold(trigger: str, swarm: Swarm, emulators: Any, bridges: Any) -> None:
+    """Each stop trigger: zero-velocity GUIDED setpoints brake the rover (ATC_ACCEL_MAX 2 m/s^2 here) from
+    1 m/s to below the 0.1 m/s threshold, and only then HOLD, in which the emulator (like SITL) coasts."""
     emu = emulators()
-    rb = bridges(emu, arm=True, hold_after_s=0.5)
+    rb = bridges(emu, arm=True)
+    token = swarm.session.liveliness().declare_token(swarm.keys.alive(0))
+    wait_for(rb.running, 5, "bridge start-up")
     agent = start_driving(swarm, emu, rb)
-    agent.pause()
-    stale_at = time.monotonic()
-    # first a stop in GUIDED (zero-velocity setpoints), only then HOLD
-    wait_for(lambda: emu.truth().speed < 0.6, 2, "braking")
-    assert emu.truth().mode == "GUIDED"
-    wait_for(lambda: emu.truth().mode == "HOLD", 3, "HOLD")
-    assert time.monotonic() - stale_at >= 0.3 + 0.5 - 0.05, "HOLD only after cmd timeout + hold-after"
-    wait_for(lambda: abs(emu.truth().speed) < 0.002, 3, "standstill")
-    wait_for(lambda: (v := swarm.last_vehicle(0)) and v["mode"] == "HOLD" and "HOLD" in v["detail"], 5,
-             "HOLD reported")
+    sampler = Sampler(emu)
+    t0 = time.monotonic()
+    if trigger == "stale":
+        agent.pause()
+        t0 += 0.3  # the command timeout
+    elif trigger == "agent_stop":
+        agent.set(0.0, 0.0, stop=True)
+    else:
+        token.undeclare()  # the agent's session is gone; its commands still come (a hung publisher)
+    wait_for(lambda: sampler.rows and sampler.rows[-1][1] == "HOLD", 5, "HOLD")
+    stop = check_braked_stop(sampler.close(), t0, bound_s=2.0)
+    assert stop["distance_m"] < 0.6, f"braked stop took {stop['distance_m']:.2f} m from 1 m/s (coasting: 2 m)"
+    reason = {"stale": "stale command", "agent_stop": "stopped by the agent", "agent_lost": "agent lost"}[trigger]
+    wait_for(lambda: (v := swarm.last_vehicle(0)) and v["mode"] == "HOLD" and reason in v["detail"]
+             and v["ready"] == "ready", 5, "HOLD reported, the vehicle still ready")
     assert ar.GUIDED_TIMEOUT_TEXT not in emu.texts, "the bridge stopped it, not Rover's 3 s timeout"
-    agent.set(1.0, 0.0)  # fresh commands again: back to GUIDED and moving
+    if trigger == "agent_lost":
+        token = swarm.session.liveliness().declare_token(swarm.keys.alive(0))
+    agent.set(1.0, 0.0)  # fresh commands again (the agent back): GUIDED and moving
     wait_for(lambda: emu.truth().mode == "GUIDED" and emu.truth().speed > 0.5, 4, "driving again")
+    token.undeclare()
 
 
 def test_autopilot_heartbeat_loss_is_reported_and_state_stops(swarm: Swarm, emulators: Any, bridges: Any) -> None:
@@ -347,7 +393,7 @@ def test_autopilot_heartbeat_loss_is_reported_and_state_stops(swarm: Swarm, emul
     emu.silence(True)  # the downlink is cut; the uplink still carries the bridge's setpoints
     wait_for(lambda: (v := swarm.last_vehicle(0)) and not v["heartbeat_ok"], 3, "heartbeat_ok False")
     n = swarm.n_states(0)
-    wait_for(lambda: abs(emu.truth().speed) < 0.01, 3, "the bridge's zero setpoints stop the vehicle")
+    wait_for(lambda: abs(emu.truth().speed) <= 0.1, 3, "the bridge's zero setpoints brake the vehicle")
     assert swarm.n_states(0) == n, "no state while the vehicle is not heard"
     assert any("heartbeat lost" in line for line in rb.lines)
     emu.silence(False)
@@ -387,7 +433,12 @@ def test_vehicle_reboot_reconnects_and_hands_off_until_guided(swarm: Swarm, emul
             sock.sendall(raw.command_long_encode(1, 1, mavlink2.MAV_CMD_DO_SET_MODE, 0, 1, ar.GUIDED,
                                                  0, 0, 0, 0, 0).pack(raw))
             wait_for(lambda: again.counters["setpoints"] > 10, 5, "setpoints to the rebooted vehicle in GUIDED")
-        assert again.counters["rx_COMMAND_LONG"] == n + 1, "the bridge never changed the mode itself"
+            wait_for(lambda: (v := swarm.last_vehicle(0)) and v["ready"] == "arming", 3, "disarmed: not ready")
+            assert again.truth().speed == 0.0
+            sock.sendall(raw.command_long_encode(1, 1, mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0,
+                                                 0, 0, 0, 0, 0).pack(raw))
+            wait_for(lambda: again.truth().speed > 0.5, 5, "armed by the operator: the bridge drives")
+        assert again.counters["rx_COMMAND_LONG"] == n + 2, "the operator's mode and arm commands only"
 
 
 def test_wrong_vehicle_type_is_refused_before_any_command(router: str, emulators: Any) -> None:
@@ -480,22 +531,28 @@ def test_malformed_mavlink_and_swarm_messages_are_counted_and_ignored(
              "drops in the vehicle status")
 
 
-def test_sigterm_stops_the_vehicle_before_the_bridge_exits(router: str, swarm: Swarm, emulators: Any) -> None:
+def test_sigterm_brakes_then_holds_and_exits_within_the_bound(router: str, swarm: Swarm, emulators: Any) -> None:
     emu = emulators()
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     proc = subprocess.Popen(
         [sys.executable, "-m", "swarmshape.cli", "bridge", "--id", "0", "--name", SWARM, "--connect", router,
          "--mavlink", f"tcp:127.0.0.1:{emu.ports[0]}", "--datum={},{},{}".format(*HOME), "--arm",
-         "--cmd-timeout", "5"], env=env, cwd=REPO, stderr=subprocess.PIPE, text=True)
+         "--cmd-timeout", "5", "--epoch", "0", "--brake-timeout", "3"], env=env, cwd=REPO, stderr=subprocess.PIPE,
+        text=True)
     try:
         agent = swarm.agent(0)
         agent.set(1.0, 0.0)
-        wait_for(lambda: emu.truth().speed > 0.8, 10, "driving from the bridge process")
+        wait_for(lambda: emu.truth().speed > 0.95, 10, "driving from the bridge process")
+        sampler = Sampler(emu)
+        t0 = time.monotonic()
         proc.send_signal(signal.SIGTERM)
-        assert proc.wait(timeout=5) == 0
+        assert proc.wait(timeout=3 + 1.5 + 2.0) == 0, "exit within --brake-timeout + 1.5 s (+ zenoh close)"
+        exited = time.monotonic() - t0
         agent.pause()
+        wait_for(lambda: sampler.rows and sampler.rows[-1][1] == "HOLD", 2, "HOLD sampled")
+        stop = check_braked_stop(sampler.close(), t0, bound_s=2.0)
         assert emu.truth().mode == "HOLD", "HOLD selected before the process exited"
-        wait_for(lambda: abs(emu.truth().speed) < 0.01, 3, "standstill")
+        assert stop["distance_m"] < 0.6 and exited < 3.5, (stop, exited)
         assert "vehicle stopped in HOLD" in proc.stderr.read()
     finally:
         if proc.poll() is None:

@@ -1,5 +1,6 @@
-"""The bridge's pure parts: geodesy and frame conventions, the steering model, the mode supervisor,
-connection strings and key files. No sockets, no clocks."""
+"""The bridge's pure parts: geodesy and frame conventions, the steering model, the mode supervisor, the
+core's step (stops that brake, the ready state, command checks), connection strings and key files. No
+sockets, no clocks: time is an argument."""
 
 from __future__ import annotations
 
@@ -9,6 +10,18 @@ from pathlib import Path
 import pytest
 
 from swarmshape.bridge import ardurover as ar
+from swarmshape.bridge.core import (
+    BridgeCore,
+    CoreConfig,
+    Fix,
+    Limits,
+    ModeSupervisor,
+    Observation,
+    integrate_steering,
+    limit_warnings,
+    swarm_state,
+    turn_rate,
+)
 from swarmshape.bridge.geodesy import (
     Datum,
     ecef_to_geodetic,
@@ -20,14 +33,7 @@ from swarmshape.bridge.geodesy import (
     yaw_ned_to_heading_enu,
     yaw_rate_ned_to_enu,
 )
-from swarmshape.bridge.mavlink_bridge import (
-    Fix,
-    ModeSupervisor,
-    check_connection,
-    integrate_steering,
-    swarm_state,
-    turn_rate,
-)
+from swarmshape.bridge.mavlink_bridge import check_connection
 
 CMAC = Datum(-35.363261, 149.165230, 584.0)
 
@@ -106,48 +112,208 @@ def test_swarm_state_axle_offset_and_speed() -> None:
     assert speed == pytest.approx(1.5, abs=1e-6)
 
 
-def test_mode_supervisor_stale_stop_hold_and_resume() -> None:
-    s = ModeSupervisor(hold_after_s=1.0)
-    assert s.update(0.0, ar.MANUAL, fresh=True) == ("none", ar.GUIDED)
-    assert s.update(0.5, ar.MANUAL, fresh=True) == ("none", None), "resend only after 1 s"
-    assert s.update(1.0, ar.MANUAL, fresh=True) == ("none", ar.GUIDED)
-    assert s.update(1.2, ar.GUIDED, fresh=True) == ("cmd", None)
-    assert s.update(2.0, ar.GUIDED, fresh=False) == ("zero", None), "stale: stop first"
-    assert s.update(2.9, ar.GUIDED, fresh=False) == ("zero", None)
-    assert s.update(3.0, ar.GUIDED, fresh=False) == ("zero", ar.HOLD), "then HOLD"
-    assert s.update(3.2, ar.HOLD, fresh=False) == ("none", None)
-    assert s.update(4.0, ar.HOLD, fresh=True) == ("none", ar.GUIDED), "fresh again: GUIDED"
-    assert s.update(4.3, ar.GUIDED, fresh=True) == ("cmd", None)
-    assert not s.events
+def test_mode_supervisor_selects_the_target_and_resends() -> None:
+    s = ModeSupervisor()
+    assert s.update(0.0, ar.MANUAL, ar.GUIDED) == ar.GUIDED
+    assert s.update(0.5, ar.MANUAL, ar.GUIDED) is None, "resend only after 1 s"
+    assert s.update(1.0, ar.MANUAL, ar.GUIDED) == ar.GUIDED
+    assert s.update(1.2, ar.GUIDED, ar.GUIDED) is None and s.confirmed
+    assert s.update(2.0, ar.GUIDED, ar.HOLD) == ar.HOLD, "a new target is asked for at once"
+    assert s.update(2.2, ar.HOLD, ar.HOLD) is None and s.want == ar.HOLD
+    assert s.update(4.0, ar.HOLD, ar.GUIDED) == ar.GUIDED
+    assert s.update(4.3, ar.GUIDED, ar.GUIDED) is None and not s.events
 
 
 def test_mode_supervisor_hands_off_to_a_pilot_and_back() -> None:
-    s = ModeSupervisor(hold_after_s=1.0)
-    s.update(0.0, ar.MANUAL, fresh=True)
-    assert s.update(0.3, ar.GUIDED, fresh=True) == ("cmd", None)
-    assert s.update(1.0, ar.MANUAL, fresh=True) == ("none", None), "an RC pilot took over"
-    assert s.want is None and "outside the bridge" in s.events[-1]
-    assert s.update(5.0, ar.MANUAL, fresh=True) == ("none", None), "and is not fought"
-    assert s.update(6.0, ar.GUIDED, fresh=True) == ("cmd", None), "GUIDED selected again: drive"
-    # a change while our own request is pending also counts as someone else's
-    s = ModeSupervisor(hold_after_s=1.0)
-    s.update(0.0, ar.MANUAL, fresh=True)
-    assert s.update(0.5, ar.HOLD, fresh=True) == ("none", None) and s.want is None
+    s = ModeSupervisor()
+    s.update(0.0, ar.MANUAL, ar.GUIDED)
+    assert s.update(0.3, ar.GUIDED, ar.GUIDED) is None
+    assert s.update(1.0, ar.MANUAL, ar.GUIDED) is None and s.want is None, "an RC pilot took over"
+    assert "outside the bridge" in s.events[-1]
+    assert s.update(5.0, ar.MANUAL, ar.GUIDED) is None and s.want is None, "and is not fought"
+    assert s.update(6.0, ar.GUIDED, ar.GUIDED) is None and s.want == ar.GUIDED, "GUIDED selected again"
+    s = ModeSupervisor()  # a change while our own request is pending also counts as someone else's
+    s.update(0.0, ar.MANUAL, ar.GUIDED)
+    assert s.update(0.5, ar.HOLD, ar.GUIDED) is None and s.want is None
 
 
 def test_mode_supervisor_own_late_hold_is_not_a_pilot() -> None:
-    """The bridge asks for HOLD after stale commands; fresh ones come back before the vehicle has switched,
+    """The bridge asks for HOLD after a stop; fresh commands come back before the vehicle has switched,
     and the HOLD lands after the bridge wants GUIDED again. That HOLD is the bridge's own (seen in a mixed run
     on a loaded machine, where it made the bridge hand off and the rover never moved)."""
-    s = ModeSupervisor(hold_after_s=1.0)
-    assert s.update(0.0, ar.GUIDED, fresh=True) == ("cmd", None)
-    assert s.update(1.0, ar.GUIDED, fresh=False) == ("zero", None)
-    assert s.update(2.0, ar.GUIDED, fresh=False) == ("zero", ar.HOLD)
-    assert s.update(2.1, ar.GUIDED, fresh=True) == ("cmd", None), "fresh again before HOLD landed"
-    assert s.update(2.2, ar.HOLD, fresh=True) == ("none", ar.GUIDED), "our HOLD lands late: GUIDED again"
+    s = ModeSupervisor()
+    s.take_control()
+    assert s.update(2.0, ar.GUIDED, ar.HOLD) == ar.HOLD
+    assert s.update(2.1, ar.GUIDED, ar.GUIDED) is None, "fresh again before HOLD landed"
+    assert s.update(2.2, ar.HOLD, ar.GUIDED) == ar.GUIDED, "our HOLD lands late: GUIDED again"
     assert s.want == ar.GUIDED and not s.events, "not taken for a pilot"
-    assert s.update(2.4, ar.GUIDED, fresh=True) == ("cmd", None)
-    assert s.update(5.0, ar.HOLD, fresh=True) == ("none", None) and s.want is None, "a later HOLD is a pilot's"
+    assert s.update(2.4, ar.GUIDED, ar.GUIDED) is None
+    assert s.update(5.0, ar.HOLD, ar.GUIDED) is None and s.want is None, "a later HOLD is a pilot's"
+
+
+# ----------------------------------------------------------------------------- the core's step
+LIM = Limits(wheelbase=0.5, max_speed=2.0, max_steer=0.6, max_steer_rate=1.5)
+CFG = CoreConfig(LIM, cmd_timeout_s=0.5, cmd_window_s=0.5, stop_speed=0.05, brake_timeout_s=3.0)
+
+
+def cmd(seq: int, t: float, speed: float = 1.0, steer_rate: float = 0.0, stop: bool = False, **kw: float) -> dict:
+    return {"seq": seq, "t": t, "speed": speed, "steer_rate": steer_rate, "stop": stop, **kw}
+
+
+class Vehicle:
+    """A stand-in that follows the core's requests at once and brakes at 1 m/s^2 in GUIDED (coasts otherwise)."""
+
+    def __init__(self, core: BridgeCore, speed: float = 0.0, mode: int = ar.GUIDED):
+        self.core, self.speed, self.mode = core, speed, mode
+        self.log: list[tuple[float, int, float, tuple[float, float] | None]] = []
+
+    def step(self, now: float, dt: float = 0.05, **obs: bool) -> object:
+        d = self.core.step(Observation(now, True, self.mode, True, self.speed, **obs))
+        if d.request is not None:
+            self.mode = d.request
+        if self.mode == ar.GUIDED and d.setpoint is not None:
+            target = d.setpoint[0]
+            self.speed += max(-dt, min(dt, target - self.speed))
+        elif self.mode != ar.GUIDED:
+            self.speed *= 1 - dt / 2.0  # HOLD: coast
+        self.log.append((now, self.mode, self.speed, d.setpoint))
+        return d
+
+
+def driving_core(speed: float = 1.0) -> tuple[BridgeCore, Vehicle, float]:
+    """A core driving at ``speed`` with commands up to t = 1 s (arrival = mission time here)."""
+    core = BridgeCore(CFG)
+    core.supervisor.take_control()
+    v = Vehicle(core, speed)
+    t = 0.0
+    for i in range(21):
+        t = i * 0.05
+        assert core.offer(cmd(i + 1, t, speed), t, t) is None
+        d = v.step(t)
+    assert d.ready == "driving" and d.setpoint == (speed, 0.0)
+    return core, v, t
+
+
+def brake_then_hold(v: Vehicle, t0: float, **obs: bool) -> tuple[float, float]:
+    """Step until HOLD; returns (time of the HOLD request, speed then); zero setpoints until then."""
+    t = t0
+    while v.mode != ar.HOLD:
+        t += 0.05
+        assert t - t0 < 10, "never reached HOLD"
+        d = v.step(t, **obs)
+        if v.mode != ar.HOLD:
+            assert d.setpoint == (0.0, 0.0), "braking: zero-velocity setpoints in GUIDED"
+    return t, v.log[-2][2]
+
+
+@pytest.mark.parametrize("trigger", ["stale", "agent_stop", "agent_lost", "shutdown"])
+def test_every_stop_brakes_in_guided_until_slow_then_holds(trigger: str) -> None:
+    core, v, t = driving_core(2.0)
+    obs: dict[str, bool] = {}
+    if trigger == "agent_stop":
+        core.offer(cmd(100, t + 0.05, 0.0, stop=True), t + 0.05, t + 0.05)
+    elif trigger == "agent_lost":
+        obs = {"agent_alive": False}
+    elif trigger == "shutdown":
+        obs = {"shutdown": True}
+    if trigger == "stale":  # commands stop coming: fresh for cmd_timeout_s more, then braking
+        t_hold, speed = brake_then_hold(v, t + CFG.cmd_timeout_s)
+    else:
+        t_hold, speed = brake_then_hold(v, t, **obs)
+    assert speed < CFG.stop_speed, f"HOLD selected at {speed:.2f} m/s: it would coast"
+    assert t_hold - t < 2.0 / 1.0 + CFG.cmd_timeout_s + 0.3, "braked at 1 m/s^2 from 2 m/s"
+    d = v.step(t_hold + 0.05, **obs)
+    assert d.ready == "ready" and d.setpoint is None
+    assert d.finished == (trigger == "shutdown")
+
+
+def test_a_vehicle_that_does_not_slow_down_gets_hold_after_the_brake_timeout() -> None:
+    core, v, t = driving_core(1.0)
+    for i in range(200):
+        now = t + 0.05 * (i + 1)
+        d = core.step(Observation(now, True, ar.GUIDED, True, 1.0, shutdown=True))
+        if d.request == ar.HOLD:
+            break
+    assert now - t == pytest.approx(CFG.brake_timeout_s, abs=0.06)
+    assert not d.finished, "HOLD not confirmed yet"
+    later = core.step(Observation(t + 0.05 + CFG.exit_bound_s, True, ar.GUIDED, True, 1.0, shutdown=True))
+    assert later.finished, "shutdown ends within the stated bound even without HOLD"
+
+
+def test_fresh_commands_after_a_stop_drive_again() -> None:
+    core, v, t = driving_core(1.0)
+    t_hold, _ = brake_then_hold(v, t + CFG.cmd_timeout_s)
+    t = t_hold + 1.0
+    core.offer(cmd(500, t, 1.0), t, t)
+    assert v.step(t).request == ar.GUIDED
+    d = v.step(t + 0.05)
+    assert d.ready == "driving" and d.setpoint == (1.0, 0.0)
+
+
+def test_ready_state() -> None:
+    core = BridgeCore(CFG)
+    assert core.step(Observation(0.0, False, None, False, None, started=False)).ready == "connecting"
+    core.vehicle_text("PreArm: AHRS: waiting for home", 0.5)
+    d = core.step(Observation(1.0, True, ar.MANUAL, False, None, started=False))
+    assert d.ready == "arming" and "waiting for home" in d.note
+    core.supervisor.take_control()
+    d = core.step(Observation(2.0, True, ar.GUIDED, True, 0.0))
+    assert d.ready == "ready", "armed, in control, no command yet: ready to move, standing still"
+    assert core.step(Observation(2.1, True, ar.GUIDED, False, 0.0)).ready == "arming", "disarmed: cannot move"
+    assert core.refusal == "PreArm: AHRS: waiting for home"
+    d = core.step(Observation(9.0, True, ar.MANUAL, True, 0.0))
+    assert d.ready == "handed_off" and d.setpoint is None
+    assert core.step(Observation(10.0, False, ar.MANUAL, True, None)).ready == "lost"
+
+
+def test_command_checks_drop_and_count() -> None:
+    core = BridgeCore(CFG)
+    assert core.offer(cmd(5, 10.0), 100.0, 10.0) is None
+    cases = [
+        (cmd(5, 10.05), "seq_not_increasing"),
+        (cmd(4, 10.05), "seq_not_increasing"),
+        (cmd(6, 0.0), "time_off_clock"),
+        (cmd(6, 10.6), "time_off_clock"),
+        (cmd(6, 9.9), "time_backwards"),
+        (cmd(6, 10.05, speed=1e9), "speed_beyond_limit"),
+        (cmd(6, 10.05, speed=-2.1), "speed_beyond_limit"),
+        (cmd(6, 10.05, steer_rate=1.6), "steer_rate_beyond_limit"),
+        (cmd(6, 10.05, steering=0.7), "steering_beyond_limit"),
+    ]
+    for msg, reason in cases:
+        assert core.offer(msg, 100.05, 10.05) == reason, msg
+    assert core.cmd is not None and core.cmd.seq == 5 and core.cmd.speed == 1.0, "nothing was clipped in"
+    assert sum(core.drops.values()) == len(cases) and core.drops["time_off_clock"] == 2
+    assert core.offer(cmd(6, 10.05, speed=2.0, steer_rate=-1.5, steering=0.6), 100.05, 10.05) is None, "at the limit"
+    assert core.offer(cmd(1, 13.0), 103.0, 13.0) is None, "a restarted agent's seq starts over after a gap"
+    assert core.offer(cmd(2, 13.0), 103.0, None) == "no_clock"
+
+
+def test_steering_state_follows_accepted_commands_within_limits() -> None:
+    core = BridgeCore(CFG)
+    core.supervisor.take_control()
+    for i in range(40):  # 2 s at the full steering rate: phi reaches the limit, not beyond
+        now = i * 0.05
+        core.offer(cmd(i + 1, now, 1.0, steer_rate=1.5), now, now)
+        d = core.step(Observation(now, True, ar.GUIDED, True, 1.0))
+    assert core.phi == pytest.approx(LIM.max_steer)
+    assert d.setpoint == pytest.approx((1.0, turn_rate(1.0, LIM.max_steer, LIM.wheelbase)))
+
+
+def test_vehicle_texts_are_logged_once_per_change() -> None:
+    core = BridgeCore(CFG)
+    logged = [core.vehicle_text(text, float(i)) for i, text in
+              enumerate(["PreArm: GPS", "PreArm: GPS", "Arm: checks", "PreArm: GPS", "Arm: checks"])]
+    assert logged == [True, False, True, False, False]
+    assert core.vehicle_text("PreArm: GPS", 100.0), "again after a minute of silence"
+
+
+def test_limit_warnings_where_the_autopilot_is_lower() -> None:
+    assert limit_warnings(LIM, {"WP_SPEED": 5.0, "ATC_STR_RAT_MAX": 360.0}) == []
+    warnings = limit_warnings(LIM, {"WP_SPEED": 1.5, "ATC_STR_RAT_MAX": 60.0})
+    assert len(warnings) == 2 and "WP_SPEED 1.5" in warnings[0] and "ATC_STR_RAT_MAX 60" in warnings[1]
+    with pytest.raises(ValueError, match="steering"):
+        Limits(max_steer=1.6)
 
 
 @pytest.mark.parametrize(("text", "expected"), [

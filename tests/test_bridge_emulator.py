@@ -207,15 +207,61 @@ def test_guided_setpoint_rules(emulator: Any) -> None:
     t0 = time.monotonic()
     c.wait("STATUSTEXT", lambda m: m.text == ar.GUIDED_TIMEOUT_TEXT, timeout=4)
     assert time.monotonic() - t0 > 2.8
-    wait_until(lambda: abs(emu.truth().speed) < 0.01, 2, "stopped")
+    wait_until(lambda: abs(emu.truth().speed) <= 0.1, 2, "braked to ATC_STOP_SPEED")
     assert emu.truth().mode == "GUIDED" and emu.truth().armed, "stays armed in GUIDED"
     # SET_ATTITUDE_TARGET: thrust x WP_SPEED, throttle-ignore bit refused
     q = [1.0, 0.0, 0.0, 0.0]
+    before = abs(emu.truth().speed)
     c.send(M.MAVLink_set_attitude_target_message(0, 1, 1, 131 | ar.ATT_THROTTLE_IGNORE, q, 0, 0, 0.0, 0.5))
     c.collect(0.2)
-    assert abs(emu.truth().speed) < 0.01
+    assert abs(emu.truth().speed) <= before
     drive(M.MAVLink_set_attitude_target_message(0, 1, 1, 131, q, 0, 0, 0.0, 0.2),
           lambda: abs(emu.truth().speed - 0.4) < 0.01, "thrust 0.2 of WP_SPEED 2")
+    c.close()
+
+
+def run_at(c: Client, emu: RoverEmulator, speed: float) -> None:
+    end = time.monotonic() + 5
+    while abs(emu.truth().speed - speed) > 0.01:
+        assert time.monotonic() < end, f"not at {speed} m/s"
+        c.send(velocity_target(M.MAV_FRAME_BODY_NED, ar.MASK_VELOCITY_YAW_RATE, speed))
+        c.collect(0.05)
+
+
+def test_hold_coasts_and_guided_brakes(emulator: Any) -> None:
+    """ModeHold::update zeroes the throttle: SITL's rover coasts with a 2 s time constant (SIM_Rover: max_accel
+    10 m/s^2, max_speed 20 m/s), 2 m from 1 m/s. A zero-speed GUIDED target brakes at ATC_ACCEL_MAX down to
+    ATC_STOP_SPEED and lets go there (AR_AttitudeControl::get_throttle_out_stop)."""
+    emu = emulator(accel_max=1.0)
+    c = Client(emu.ports[0])
+    guided_and_armed(emu, c)
+    run_at(c, emu, 1.0)
+    t0 = time.monotonic()
+    c.command(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, ar.HOLD)
+    assert c.ack(M.MAV_CMD_DO_SET_MODE) == M.MAV_RESULT_ACCEPTED
+    wait_until(lambda: time.monotonic() - t0 >= 1.0, 2, "1 s in HOLD")
+    v = emu.truth().speed
+    assert v == pytest.approx(math.exp(-(time.monotonic() - t0) / 2.0), abs=0.06), "exponential coast"
+    c.command(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, ar.GUIDED)
+    assert c.ack(M.MAV_CMD_DO_SET_MODE) == M.MAV_RESULT_ACCEPTED
+    run_at(c, emu, 1.0)
+    t0 = time.monotonic()
+    c.send(velocity_target(M.MAV_FRAME_BODY_NED, ar.MASK_VELOCITY_YAW_RATE, 0.0))
+    wait_until(lambda: emu.truth().speed <= 0.1, 2, "braked")
+    took = time.monotonic() - t0
+    assert 0.8 < took < 1.3, f"braked from 1 m/s at 1 m/s^2 in {took:.2f} s"
+    assert emu.truth().mode == "GUIDED"
+    c.close()
+
+
+def test_limit_parameters_are_answered(emulator: Any) -> None:
+    emu = emulator(speed_max=1.5, turn_rate_max_deg=60.0)
+    c = Client(emu.ports[0])
+    c.wait("HEARTBEAT")
+    for name, value in (("WP_SPEED", 1.5), ("ATC_STR_RAT_MAX", 60.0)):
+        c.send(M.MAVLink_param_request_read_message(1, 1, name.encode(), -1))
+        got = c.wait("PARAM_VALUE", lambda m, n=name: m.param_id == n)
+        assert got.param_value == pytest.approx(value)
     c.close()
 
 

@@ -1,0 +1,382 @@
+"""The bridge's decisions as one step over explicit state: no sockets, no clocks, no threads.
+
+The shell (bridge/mavlink_bridge.py) feeds it what it heard, the time, and each command as it
+arrives; the core says which setpoint to send, which mode to ask for, and what the vehicle can do.
+Like the agent's controller, every rule lives here once and is tested without a vehicle
+(tests/test_bridge_core.py).
+
+- Command checks (:meth:`BridgeCore.offer`), as the agents check their neighbours' messages: a
+  command whose seq does not go forward, whose mission time ``t`` is off the bridge's clock by more
+  than the command window, or whose values exceed the vehicle's limits is dropped and counted, never
+  clipped into motion. A seq may start over only after a gap longer than the window (an agent that
+  restarted: its commands were stale meanwhile).
+- Stops brake (:meth:`BridgeCore.step`): on a stale command, the agent's stop, a lost agent or
+  shutdown, the bridge sends zero-velocity GUIDED setpoints until the measured speed is below
+  ``stop_speed`` or ``brake_timeout_s`` has passed, and only then selects HOLD. ArduRover's HOLD
+  releases the throttle and lets the vehicle coast (Rover/mode_hold.cpp); a zero-speed target in
+  GUIDED is braked by the speed controller (AR_AttitudeControl::get_throttle_out_stop).
+- Mode supervision: a mode someone else selects is respected ("handed_off") until GUIDED is
+  selected again; a mode the bridge asked for itself in the last ``OWN_REQUEST_S`` is its own.
+- Ready state: ``connecting``, ``arming``, ``ready``, ``driving``, ``handed_off``, ``lost``, with the
+  last refusal the vehicle gave (protocol.VEHICLE_READY). Only ``ready`` and ``driving`` let an agent
+  count as tracking (protocol.VEHICLE_CAN_MOVE).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import Any
+
+from swarmshape.bridge import ardurover as ar
+from swarmshape.bridge.geodesy import Datum, yaw_ned_to_heading_enu
+
+MODE_RESEND_S = 1.0
+OWN_REQUEST_S = 2.0  # a mode change this soon after the bridge asked for that mode is the bridge's own
+HOLD_CONFIRM_S = 1.5  # after braking, how long shutdown waits for the vehicle to confirm HOLD
+TEXT_REPEAT_S = 60.0  # a vehicle text is logged again only after it has been absent this long
+_REFUSAL_PREFIXES = ("PreArm", "Arm", "Flight mode", "No such mode", "ERROR", "Mode change")
+_TOL = 1e-6  # relative slack of the limit checks: the agent's own saturation rounds to the limit
+
+
+@dataclass(frozen=True)
+class Limits:
+    """The vehicle limits the agent's model uses and the bridge enforces (SI units, radians)."""
+
+    wheelbase: float = 0.63
+    max_speed: float = 2.0
+    max_steer: float = math.radians(35.0)
+    max_steer_rate: float = math.radians(90.0)
+
+    def __post_init__(self) -> None:
+        for name in ("wheelbase", "max_speed", "max_steer_rate"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a positive number, got {value}")
+        if not 0 < self.max_steer < math.pi / 2:
+            raise ValueError(f"max steering angle {math.degrees(self.max_steer):.1f} deg must be in (0, 90)")
+
+    @property
+    def max_turn_rate(self) -> float:
+        """The fastest turn the model can ask for (rad/s): at top speed and full steering."""
+        return turn_rate(self.max_speed, self.max_steer, self.wheelbase)
+
+
+@dataclass(frozen=True)
+class CoreConfig:
+    limits: Limits = field(default_factory=Limits)
+    cmd_timeout_s: float = 0.5  # a command older than this (arrival time) is stale
+    cmd_window_s: float = 0.5  # a command's mission time must be within this of the bridge's clock
+    # m/s: below this a braking vehicle counts as stopped. ArduRover's own ATC_STOP_SPEED (default 0.1): below it
+    # the GUIDED speed controller lets go and the vehicle coasts anyway, so braking on buys nothing
+    stop_speed: float = 0.1
+    brake_timeout_s: float = 4.0  # braking gives way to HOLD after this long even if still moving
+
+    def __post_init__(self) -> None:
+        for name in ("cmd_timeout_s", "cmd_window_s", "stop_speed", "brake_timeout_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a positive number, got {value}")
+
+    @property
+    def exit_bound_s(self) -> float:
+        """How long a stop takes at most once requested: braking, then HOLD confirmed."""
+        return self.brake_timeout_s + HOLD_CONFIRM_S
+
+
+@dataclass(frozen=True)
+class Command:
+    """One accepted agent command and when it arrived (monotonic)."""
+
+    speed: float
+    steer_rate: float
+    stop: bool
+    t: float
+    seq: int
+    arrival: float
+
+
+@dataclass(frozen=True)
+class Observation:
+    """What the shell knows at one step."""
+
+    now: float  # monotonic
+    heartbeat_ok: bool
+    mode: int | None
+    armed: bool
+    speed: float | None  # measured ground speed (m/s, magnitude); None: no fresh fix
+    started: bool = True  # the shell's start-up (GUIDED, arming) is done
+    agent_alive: bool = True  # the agent's liveliness token is there
+    shutdown: bool = False  # SIGTERM, Ctrl-C: stop the vehicle, then finish
+
+
+@dataclass
+class Decision:
+    """What to do now: a setpoint (speed, ENU turn rate) or None, a mode to ask for or None."""
+
+    setpoint: tuple[float, float] | None
+    request: int | None
+    ready: str
+    note: str
+    finished: bool = False  # shutdown is complete: the shell may exit
+    events: list[str] = field(default_factory=list)
+
+
+# ----------------------------------------------------------------------------- small pure functions
+def integrate_steering(phi: float, omega: float, dt: float, max_steer: float, max_steer_rate: float) -> float:
+    """The steering angle after ``dt`` at rate ``omega``, both limited; always |phi| < pi/2."""
+    omega = max(-max_steer_rate, min(max_steer_rate, omega))
+    return max(-max_steer, min(max_steer, phi + omega * dt))
+
+
+def turn_rate(speed: float, phi: float, wheelbase: float) -> float:
+    """Yaw rate of the car-like model (ENU, counter-clockwise positive)."""
+    return speed * math.tan(phi) / wheelbase
+
+
+@dataclass(frozen=True)
+class Fix:
+    """One GLOBAL_POSITION_INT: degrees, metres AMSL, local north/east velocity (m/s), receive times."""
+
+    lat: float
+    lon: float
+    alt: float
+    vn: float
+    ve: float
+    hdg: float | None  # yaw from north, clockwise (rad), None when the autopilot says unknown
+    t: float  # monotonic
+    wall: float  # time.time()
+
+
+def swarm_state(datum: Datum, fix: Fix, yaw_ned: float, axle_offset: float) -> tuple[float, float, float, float]:
+    """(x, y, heading, speed) of the rear axle in the swarm frame from one fix and a yaw."""
+    local = yaw_ned_to_heading_enu(yaw_ned)
+    heading = datum.heading_from_local(fix.lat, fix.lon, local)
+    e, n, _ = datum.to_enu(fix.lat, fix.lon, fix.alt)
+    speed = fix.ve * math.cos(local) + fix.vn * math.sin(local)
+    return e + axle_offset * math.cos(heading), n + axle_offset * math.sin(heading), heading, speed
+
+
+def is_refusal(text: str) -> bool:
+    """Whether a vehicle text says why it will not arm or change mode."""
+    return text.startswith(_REFUSAL_PREFIXES)
+
+
+def limit_warnings(limits: Limits, params: dict[str, float]) -> list[str]:
+    """Where the autopilot's own parameters are below the scenario's limits (the vehicle will not do what
+    the agent's model asks): WP_SPEED caps GUIDED speed, ATC_STR_RAT_MAX (deg/s) caps the turn rate."""
+    out = []
+    wp = params.get("WP_SPEED")
+    if wp is not None and 0 < wp < limits.max_speed:
+        out.append(f"the vehicle's WP_SPEED {wp:g} m/s is below the scenario's max speed {limits.max_speed:g} m/s: "
+                   "it will not go faster than WP_SPEED")
+    rat = params.get("ATC_STR_RAT_MAX")
+    if rat is not None and 0 < math.radians(rat) < limits.max_turn_rate:
+        out.append(f"the vehicle's ATC_STR_RAT_MAX {rat:g} deg/s is below the model's fastest turn "
+                   f"{math.degrees(limits.max_turn_rate):.0f} deg/s (max speed, max steering): sharp turns at speed "
+                   "will be wider than asked")
+    return out
+
+
+class ModeSupervisor:
+    """Which mode the bridge wants, and whether it is in control; time is passed in.
+
+    ``want`` is the target the core asks for (GUIDED or HOLD), or None ("hands off") once someone
+    else selected a mode; selecting GUIDED hands control back. A mode the bridge itself asked for in
+    the last ``OWN_REQUEST_S`` is not taken for someone else's: a HOLD requested just before fresh
+    commands came back may land after the bridge wants GUIDED again.
+    """
+
+    def __init__(self) -> None:
+        self.want: int | None = ar.GUIDED
+        self.confirmed = False
+        self.mode_at_request: int | None = None
+        self.last_request = -math.inf
+        self.requested: dict[int, float] = {}  # mode -> when the bridge last asked for it
+        self.events: list[str] = []
+
+    def take_control(self) -> None:
+        """Start-up selected GUIDED itself: the bridge is in control."""
+        self.want, self.confirmed, self.mode_at_request = ar.GUIDED, True, None
+
+    def update(self, now: float, mode: int, target: int) -> int | None:
+        """The mode to ask for now (or None); afterwards ``want`` is None when the bridge is hands off."""
+        ours = now - self.requested.get(mode, -math.inf) <= OWN_REQUEST_S
+        if ours and self.want is not None and mode != self.want and self.confirmed:
+            # an earlier request of ours landed after we changed our mind: ask for what we want now
+            self.confirmed, self.last_request = False, -math.inf
+        external = self.want is not None and mode != self.want and not ours and (
+            self.confirmed or (self.mode_at_request is not None and mode != self.mode_at_request))
+        if external:
+            self.events.append(f"mode {ar.mode_name(mode)} was selected outside the bridge: hands off "
+                               "until GUIDED is selected again")
+            self.want = None
+        if self.want is None:
+            if mode != ar.GUIDED:
+                return None
+            self.events.append("GUIDED selected: the bridge drives again")
+            self.take_control()
+        if target != self.want:
+            self.want, self.confirmed, self.last_request = target, False, -math.inf
+        if mode == self.want:
+            self.confirmed, self.mode_at_request = True, None
+            return None
+        if self.confirmed or now - self.last_request < MODE_RESEND_S:
+            return None
+        if self.mode_at_request is None:
+            self.mode_at_request = mode
+        self.last_request = now
+        self.requested[target] = now
+        return target
+
+
+# ----------------------------------------------------------------------------- the core
+class BridgeCore:
+    """Every decision of one bridge: :meth:`offer` each command, :meth:`step` once per tick."""
+
+    def __init__(self, cfg: CoreConfig):
+        self.cfg = cfg
+        self.supervisor = ModeSupervisor()
+        self.cmd: Command | None = None
+        self.phi = 0.0
+        self.drops: Counter[str] = Counter()
+        self.refusal = ""
+        self.ever_connected = False
+        self.touched = False  # the bridge has commanded the vehicle: stop it on shutdown
+        self.stop_reason: str | None = None  # why the vehicle is being stopped; None: driving allowed
+        self.brake_since: float | None = None
+        self.braked = False  # the current stop has finished braking: HOLD
+        self.shutdown_since: float | None = None
+        self._last_step: float | None = None
+        self._texts: dict[str, float] = {}
+
+    # -- commands
+    def offer(self, msg: dict[str, Any], arrival: float, mission_t: float | None) -> str | None:
+        """Check one decoded command; returns the drop reason (counted) or None when accepted."""
+        reason = self._check(msg, arrival, mission_t)
+        if reason is not None:
+            self.drops[reason] += 1
+            return reason
+        self.cmd = Command(float(msg["speed"]), float(msg["steer_rate"]), bool(msg["stop"]), float(msg["t"]),
+                           int(msg["seq"]), arrival)
+        return None
+
+    def _check(self, msg: dict[str, Any], arrival: float, mission_t: float | None) -> str | None:
+        lim, last = self.cfg.limits, self.cmd
+        if last is not None and msg["seq"] <= last.seq and arrival - last.arrival <= self.cfg.cmd_window_s:
+            return "seq_not_increasing"
+        if mission_t is None:
+            return "no_clock"
+        if abs(msg["t"] - mission_t) > self.cfg.cmd_window_s:
+            return "time_off_clock"
+        if last is not None and msg["t"] < last.t and arrival - last.arrival <= self.cfg.cmd_window_s:
+            return "time_backwards"
+        if abs(msg["speed"]) > lim.max_speed * (1 + _TOL):
+            return "speed_beyond_limit"
+        if abs(msg["steer_rate"]) > lim.max_steer_rate * (1 + _TOL):
+            return "steer_rate_beyond_limit"
+        steering = msg.get("steering")
+        if steering is not None and abs(steering) > lim.max_steer * (1 + _TOL):
+            return "steering_beyond_limit"
+        return None
+
+    def fresh(self, now: float) -> bool:
+        return self.cmd is not None and now - self.cmd.arrival <= self.cfg.cmd_timeout_s
+
+    # -- vehicle texts
+    def vehicle_text(self, text: str, now: float) -> bool:
+        """Note one STATUSTEXT; returns whether to log it (new, or absent for ``TEXT_REPEAT_S``)."""
+        if is_refusal(text):
+            self.refusal = text
+        seen = self._texts.get(text)
+        self._texts[text] = now
+        if len(self._texts) > 64:
+            self._texts = {t: at for t, at in self._texts.items() if now - at <= TEXT_REPEAT_S}
+        return seen is None or now - seen > TEXT_REPEAT_S
+
+    # -- the step
+    def step(self, obs: Observation) -> Decision:
+        """One tick: what to send, what to ask for, and the ready state."""
+        now, cfg = obs.now, self.cfg
+        dt = 0.0 if self._last_step is None else min(max(now - self._last_step, 0.0), 0.1)
+        self._last_step = now
+        if obs.shutdown and self.shutdown_since is None:
+            self.shutdown_since = now
+        self.ever_connected |= obs.heartbeat_ok
+        if not obs.heartbeat_ok:
+            ready = "lost" if self.ever_connected else "connecting"
+            finished = obs.shutdown  # nobody answers: nothing to wait for
+            return Decision((0.0, 0.0) if self.touched else None, None, ready, "autopilot heartbeat lost"
+                            if self.ever_connected else "waiting for the vehicle", finished)
+        if not obs.started or obs.mode is None:
+            note = f"starting (last refusal: {self.refusal})" if self.refusal else "starting"
+            return Decision(None, None, "arming", note, obs.shutdown)
+
+        if not obs.armed:  # cannot move: nothing to brake, no mode to change; zero setpoints keep it harmless
+            self.stop_reason, self.brake_since, self.braked = None, None, False
+            request = self.supervisor.update(now, obs.mode, self.supervisor.want or ar.GUIDED)
+            events, self.supervisor.events = self.supervisor.events, []
+            if self.supervisor.want is None:
+                return Decision(None, request, "handed_off", self._hands_off(obs.mode), obs.shutdown, events)
+            return Decision((0.0, 0.0) if obs.mode == ar.GUIDED else None, request, "arming",
+                            f"vehicle disarmed (last refusal: {self.refusal or 'none'})", obs.shutdown, events)
+        cmd = self.cmd
+        moving = cmd is not None and self.fresh(now) and not cmd.stop and obs.agent_alive and not obs.shutdown
+        reason = self._stop_reason(obs, moving)
+        if reason is None:
+            self.stop_reason, self.brake_since, self.braked = None, None, False
+        elif reason != self.stop_reason:
+            self.stop_reason, self.brake_since = reason, None
+        if reason is not None and not self.braked:
+            if obs.mode != ar.GUIDED:
+                self.braked = True  # HOLD, MANUAL, ...: no GUIDED brake to apply
+            else:
+                self.brake_since = now if self.brake_since is None else self.brake_since
+                slow = obs.speed is not None and obs.speed < cfg.stop_speed
+                self.braked = slow or now - self.brake_since >= cfg.brake_timeout_s
+        target = ar.HOLD if self.braked else ar.GUIDED
+        request = self.supervisor.update(now, obs.mode, target)
+        events, self.supervisor.events = self.supervisor.events, []
+        if request is not None:
+            self.touched = True
+        want = self.supervisor.want
+        setpoint: tuple[float, float] | None = None
+        if want is None:
+            ready, note = "handed_off", self._hands_off(obs.mode)
+        elif obs.mode == ar.GUIDED and moving and cmd is not None:
+            self.phi = integrate_steering(self.phi, cmd.steer_rate, dt, cfg.limits.max_steer,
+                                          cfg.limits.max_steer_rate)
+            setpoint = (cmd.speed, turn_rate(cmd.speed, self.phi, cfg.limits.wheelbase))
+            ready, note = "driving", "driving"
+        elif obs.mode == ar.GUIDED:
+            setpoint = (0.0, 0.0)
+            ready = "ready"
+            note = f"{reason}: braking" if not self.braked else f"{reason}: selecting HOLD"
+        else:
+            ready = "ready"
+            note = f"{reason}: HOLD" if obs.mode == ar.HOLD else f"selecting {ar.mode_name(target)}"
+        if setpoint is not None:
+            self.touched = True
+        finished = False
+        if self.shutdown_since is not None:
+            finished = (not self.touched or want is None or obs.mode == ar.HOLD
+                        or now - self.shutdown_since >= cfg.exit_bound_s)
+        return Decision(setpoint, request, ready, note, finished, events)
+
+    @staticmethod
+    def _hands_off(mode: int) -> str:
+        return f"hands off: {ar.mode_name(mode)} selected outside the bridge"
+
+    def _stop_reason(self, obs: Observation, moving: bool) -> str | None:
+        if moving:
+            return None
+        if obs.shutdown:
+            return "shutting down"
+        if not obs.agent_alive:
+            return "agent lost"
+        if self.cmd is None:
+            return "no command yet"
+        if not self.fresh(obs.now):
+            return "stale command"
+        return "stopped by the agent"
