@@ -297,6 +297,7 @@ def main(args: argparse.Namespace) -> int:
     sc = load(Path(args.scenario) if args.scenario else None)
     if args.id not in sc.ids:
         raise ValueError(f"--id {args.id}: scenario {sc.name!r} has robots {sc.ids}")
+    sc.require_swarm()
     endpoint = args.connect or sc.network.router
     zopts = ZenohOptions(mode="client", connect=[endpoint], lease_ms=sc.network.lease_ms)
     stop = threading.Event()

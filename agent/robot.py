@@ -62,6 +62,7 @@ class RobotController:
         if rid not in sc.ids:
             raise ValueError(f"robot {rid} is not in scenario {sc.name!r} (robots: {sc.ids})")
         self.sc, self.rid = sc, rid
+        self.vehicle = sc.vehicle_of(rid)  # a bridged robot's own wheelbase and limits
         self.dt = 1.0 / sc.rate_hz
         self.neighbours = sc.neighbours(rid)
         self.timeout_ticks = max(1, int(round(sc.network.neighbour_timeout_s * sc.rate_hz)))
@@ -113,7 +114,7 @@ class RobotController:
         if self.last_x is None:  # never had a position: nothing to estimate with, nothing to say
             return TickOutput(self.stop_command("no vehicle state"), None, None, "waiting_state")
         xv = self.last_x
-        q = output(xv, self.sc.vehicle)
+        q = output(xv, self.vehicle)
         if self.in_frame:
             T = np.eye(2) if self.frame is None else self.frame.matrix(k, self.mission.trajectory_at)
             centre = zeta[:2]
@@ -143,14 +144,14 @@ class RobotController:
             # a late loop skipped ticks: the vehicle went on with the last command meanwhile, so does the reference
             self.q_ref = self.q_ref + self._v_ref * (k - self._last_k - 1) * self.dt
         u, q_ref_next, v_ref, saturated = robot_command(xv, self.q_ref, estimate, zeta, zeta_dot, moving, self.kbar,
-                                                    self.sc.kchk, self.sc.estimator.spread_floor, self.sc.vehicle,
+                                                    self.sc.kchk, self.sc.estimator.spread_floor, self.vehicle,
                                                     self.dt, q)
         q_ref_now, self.q_ref = self.q_ref, q_ref_next
         self._v_ref, self._last_k = v_ref, k
         speed, steer_rate = float(u[0]), float(u[1])
         cmd = {"speed": speed, "steer_rate": steer_rate, "stop": not moving,
-               "steering": float(np.clip(xv[3] + steer_rate * self.dt, -self.sc.vehicle.max_steering,
-                                         self.sc.vehicle.max_steering)),
+               "steering": float(np.clip(xv[3] + steer_rate * self.dt, -self.vehicle.max_steering,
+                                         self.vehicle.max_steering)),
                "reason": mode}
         telemetry = {
             "k": k, "estimate": estimate.tolist(), "gamma": out.gamma.tolist(), "z": out.z.tolist(),

@@ -355,7 +355,8 @@ class BridgeCore:
             note = f"{reason}: braking" if not self.braked else f"{reason}: selecting HOLD"
         else:
             ready = "ready"
-            note = f"{reason}: HOLD" if obs.mode == ar.HOLD else f"selecting {ar.mode_name(target)}"
+            holding = reason is not None and obs.mode == ar.HOLD
+            note = f"{reason}: HOLD" if holding else f"selecting {ar.mode_name(target)}"
         if setpoint is not None:
             self.touched = True
         finished = False

@@ -1,14 +1,22 @@
-"""``swarm router``: a zenoh router, one per host; the swarm's processes are its clients."""
+"""``swarm router``: a zenoh router, one per host; the swarm's processes are its clients.
+
+On SIGTERM or Ctrl-C it ends within a second whatever its clients do: closing the session waits for every
+transport to close, and one whose client disconnects at that moment held it for more than 10 s; a router has
+nothing to flush, so after ``CLOSE_BOUND_S`` it exits without waiting.
+"""
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import threading
 
 import zenoh
 
 from swarmshape.transport import LINKS, install_stop_handlers, router_options
+
+CLOSE_BOUND_S = 0.8  # how long a stopping router waits for its session to close
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -31,8 +39,15 @@ def main(args: argparse.Namespace) -> int:
     install_stop_handlers(stop)
     opts = router_options(args.listen, args.connect, args.link)
     opts.lease_ms = args.lease_ms
-    with opts.open():
-        print(f"router: listening on {args.listen}" + (f", linked to {args.connect}" if args.connect else "")
-              + f" ({args.link})", file=sys.stderr, flush=True)
-        stop.wait()
+    session = opts.open()
+    print(f"router: listening on {args.listen}" + (f", linked to {args.connect}" if args.connect else "")
+          + f" ({args.link})", file=sys.stderr, flush=True)
+    stop.wait()
+    closer = threading.Thread(target=session.close, name="router-close", daemon=True)
+    closer.start()
+    closer.join(CLOSE_BOUND_S)
+    if closer.is_alive():
+        print(f"router: session not closed within {CLOSE_BOUND_S:g} s (a client link still closing); exiting",
+              file=sys.stderr, flush=True)
+        os._exit(0)
     return 0

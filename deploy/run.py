@@ -2,7 +2,8 @@
 
 Start order: a zenoh router, the recorder (waited for until it subscribes),
 with ``--live`` a ``swarm view`` serving the scene to Foxglove (waited for until it listens),
-one agent per robot (and one bridge per MAVLink robot), then the world, which
+one agent per robot (and one bridge per MAVLink robot; the world waits until every
+bridged vehicle is ready, deploy/vehicles.py), then the world, which
 waits for the agents' liveliness tokens before its clock starts. Every
 process logs to ``DIR/logs/<name>.log``. The supervisor prints progress from
 the swarm's own telemetry, reports any process that dies (exit code and last
@@ -32,6 +33,7 @@ import zenoh
 
 from swarmshape import protocol
 from swarmshape.cli import add_scenario_run_args
+from swarmshape.deploy.vehicles import READY_TIMEOUT_S, VehiclesNotReadyError, bridge_args, wait_until_ready
 from swarmshape.protocol import Keys, printable
 from swarmshape.report import format_summary, write_outputs
 from swarmshape.scenario import Scenario, dump_toml, load, load_table, override_table
@@ -132,6 +134,12 @@ class Deployment:
         self.failures: list[str] = []
         self._scenario_arg = scenario_path
         self.live_port = live_port  # serve the scene live over Foxglove's WebSocket protocol (swarm view)
+        self.ready_timeout_s = READY_TIMEOUT_S  # how long bridged vehicles may take to be ready
+
+    def _bridge_gone(self, rid: int) -> str | None:
+        p = next(p for p in self.procs if p.name == f"bridge{rid}")
+        rc = p.popen.poll()
+        return None if rc is None else f"exit code {rc}; last lines:\n{p.tail()}"
 
     def _cli(self, *args: str) -> list[str]:
         return [self.python, "-m", "swarmshape.cli", *args]
@@ -174,11 +182,11 @@ class Deployment:
             self._spawn(f"agent{r.id}", self._cli("agent", scen, "--id", str(r.id), "--connect", self.endpoint,
                                                   "--seed", str(self.sc.radio.seed)), False)
             if r.mavlink is not None:
-                datum = ",".join(f"{v:.9f}" for v in self.sc.datum)
-                self._spawn(f"bridge{r.id}", self._cli("bridge", "--id", str(r.id), "--mavlink", r.mavlink,
-                                                       "--name", self.sc.name, "--connect", self.endpoint,
-                                                       f"--datum={datum}", "--arm",
-                                                       "--wheelbase", str(self.sc.vehicle.wheelbase)), False)
+                self._spawn(f"bridge{r.id}", self._cli(*bridge_args(self.sc, r, self.endpoint)), False)
+        try:
+            wait_until_ready(self.sc, self.endpoint, self._bridge_gone, self.say, self.stop, self.ready_timeout_s)
+        except VehiclesNotReadyError as exc:
+            raise DeployError(str(exc)) from None
         self._spawn("world", self._cli("world", scen, "--connect", self.endpoint, "--speed", str(self.speed)), True)
         self.say(f"run: {len(self.sc.robots)} agents, world, recorder and router on {self.endpoint}; "
                  f"logs in {self.logs}")
@@ -285,7 +293,8 @@ class Deployment:
 
 def run_deployment(sc: Scenario, scenario_path: str | None, out: Path, *, speed: float = 1.0, port: int | None = None,
                    figures: bool = True, quiet: bool = False, stop: threading.Event | None = None,
-                   during: Callable[[Deployment], None] | None = None, live_port: int | None = None) -> dict:
+                   during: Callable[[Deployment], None] | None = None, live_port: int | None = None,
+                   ready_timeout_s: float = READY_TIMEOUT_S) -> dict:
     """Run, supervise, stop, summarise; returns the summary dict (also written to ``out/summary.json``).
 
     ``during(dep)``, if given, runs in a thread once everything is started (tests use it to inject
@@ -293,7 +302,11 @@ def run_deployment(sc: Scenario, scenario_path: str | None, out: Path, *, speed:
     """
     from .log_series import series_from_log
 
+    sc.require_swarm()
+    if speed != 1.0 and any(r.mavlink is not None for r in sc.robots):
+        raise ValueError(f"--speed {speed:g}: a bridged vehicle moves in real time; run with --speed 1")
     dep = Deployment(sc, scenario_path, out, speed=speed, port=port, quiet=quiet, live_port=live_port)
+    dep.ready_timeout_s = ready_timeout_s
     if stop is not None:
         dep.stop = stop
     wall0 = time.monotonic()
@@ -349,8 +362,12 @@ def main(args: argparse.Namespace) -> int:
     install_stop_handlers(stop)
     if args.live is not None and not 0 < args.live <= 65535:
         raise ValueError(f"--live PORT must be in [1, 65535], got {args.live}")
-    summary = run_deployment(sc, scenario_path, args.out, speed=args.speed, port=args.port,
-                             figures=not args.no_figures, quiet=args.quiet, stop=stop, live_port=args.live)
+    try:
+        summary = run_deployment(sc, scenario_path, args.out, speed=args.speed, port=args.port,
+                                 figures=not args.no_figures, quiet=args.quiet, stop=stop, live_port=args.live)
+    except DeployError as exc:
+        print(f"swarm run: error: {exc}", file=sys.stderr)
+        return 1
     print(format_summary(summary))
     print(f"wrote {args.out}/summary.json, swarm.mcap, series.npz, CSVs" + ("" if args.no_figures else ", figures"))
     return 1 if summary["failures"] else 0

@@ -34,6 +34,7 @@ class Robot:
     state: tuple[float, float, float, float]  # X, Y, theta, phi
     join_at: float | None = None  # mission time it joins; None: from the start
     mavlink: str | None = None  # pymavlink connection string: a bridged vehicle instead of a simulated one
+    vehicle: VehicleParams | None = None  # a bridged vehicle's own wheelbase and limits; None: the swarm's [vehicle]
 
 
 @dataclass(frozen=True)
@@ -100,6 +101,17 @@ class Scenario:
             if r.id == rid:
                 return r
         raise ScenarioError(f"no robot with id {rid}")
+
+    def vehicle_of(self, rid: int) -> VehicleParams:
+        """The vehicle robot ``rid`` drives: its own table where it has one, else the swarm's."""
+        return self.robot(rid).vehicle or self.vehicle
+
+    def require_swarm(self) -> None:
+        """Refuse to drive a one-robot swarm: a shape (centre, orientation, spread) needs at least two robots, and a
+        lone robot asked for a spread drives back and forth."""
+        if len(self.robots) < 2:
+            raise ScenarioError(f"scenario {self.name!r} has one robot ({self.ids[0]}): a shape needs at least two "
+                                "robots; add simulated robots to a bridged one (see scenarios/rover-one.toml)")
 
     def initial_shape(self) -> np.ndarray:
         """The abstract shape of the robots that start the mission (in id order): every agent and the simulator
@@ -251,7 +263,7 @@ def _robots(d: dict) -> list[Robot]:
         where = f"robots[{n}]"
         if not isinstance(r, dict):
             raise ScenarioError(f"{where}: expected a table")
-        _check_keys(r, {"id", "state", "join_at", "mavlink"}, where)
+        _check_keys(r, {"id", "state", "join_at", "mavlink", "vehicle"}, where)
         rid = _int(r, "id", where, lo=0)
         state = _floats(r.get("state"), 4, f"{where}.state")
         if abs(state[3]) >= math.pi / 2:
@@ -260,6 +272,9 @@ def _robots(d: dict) -> list[Robot]:
         mav = r.get("mavlink")
         if mav is not None and (not isinstance(mav, str) or not mav):
             raise ScenarioError(f"{where}.mavlink: expected a pymavlink connection string")
+        if "vehicle" in r and mav is None:
+            raise ScenarioError(f"{where}.vehicle: only a bridged robot (mavlink = ...) has its own vehicle; "
+                                "simulated robots share [vehicle]")
         out.append(Robot(rid, state, join if join >= 0 else None, mav))
     ids = [r.id for r in out]
     if len(set(ids)) != len(ids):
@@ -383,6 +398,23 @@ TOP_KEYS = {"name", "duration_s", "metrics", "rates", "vehicle", "gains", "estim
             "robots", "layout", "faults", "radio", "network", "frame"}
 
 
+def _vehicle(v: dict, where: str, base: VehicleParams, own: bool = False) -> VehicleParams:
+    """A vehicle table over ``base``. A robot's own table may not move the lookahead point: it is where the swarm's
+    model puts each robot's controlled point, shared by all."""
+    keys = {"wheelbase_m", "max_speed_mps", "max_steering_rad", "max_steering_rate_radps"}
+    _check_keys(v, keys if own else keys | {"lookahead_m"}, where)
+    try:
+        return VehicleParams(
+            wheelbase=_num(v, "wheelbase_m", where, base.wheelbase, positive=True),
+            lookahead=_num(v, "lookahead_m", where, base.lookahead),
+            max_speed=_num(v, "max_speed_mps", where, base.max_speed, positive=True),
+            max_steering=_num(v, "max_steering_rad", where, base.max_steering, positive=True),
+            max_steering_rate=_num(v, "max_steering_rate_radps", where, base.max_steering_rate, positive=True),
+        )
+    except ValueError as exc:
+        raise ScenarioError(f"{where}: {exc}" if own else str(exc)) from None
+
+
 def from_dict(d: dict, source: str = "<dict>") -> Scenario:
     if not isinstance(d, dict):
         raise ScenarioError("scenario must be a TOML table")
@@ -399,19 +431,11 @@ def from_dict(d: dict, source: str = "<dict>") -> Scenario:
     metrics = _table(d, "metrics")
     _check_keys(metrics, {"window_start_s"}, "metrics")
 
-    v = _table(d, "vehicle")
-    _check_keys(v, {"wheelbase_m", "lookahead_m", "max_speed_mps", "max_steering_rad", "max_steering_rate_radps"},
-                "vehicle")
-    try:
-        vehicle = VehicleParams(
-            wheelbase=_num(v, "wheelbase_m", "vehicle", 0.2, positive=True),
-            lookahead=_num(v, "lookahead_m", "vehicle", 0.05),
-            max_speed=_num(v, "max_speed_mps", "vehicle", 5.0, positive=True),
-            max_steering=_num(v, "max_steering_rad", "vehicle", 1.2, positive=True),
-            max_steering_rate=_num(v, "max_steering_rate_radps", "vehicle", 5.0, positive=True),
-        )
-    except ValueError as exc:
-        raise ScenarioError(str(exc)) from None
+    vehicle = _vehicle(_table(d, "vehicle"), "vehicle", VehicleParams())
+    for n, r in enumerate(d.get("robots") or []):
+        if "vehicle" in r:
+            own = _vehicle(_table(r, "vehicle", f"robots[{n}]."), f"robots[{n}].vehicle", vehicle, own=True)
+            robots[n] = replace(robots[n], vehicle=own)
 
     g = _table(d, "gains")
     _check_keys(g, {"kbar", "kchk"}, "gains")

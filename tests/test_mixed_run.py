@@ -2,9 +2,15 @@
 
 The emulated rover is the same stand-in the bridge tests use (bridge/rover_emulator.py, written from
 ArduPilot's source): real MAVLink bytes over TCP, GUIDED mode, arming, setpoint timeout. `swarm run`
-starts the bridge for the robot the scenario marks `mavlink = ...`; the swarm converges as one.
+starts the bridge for the robot the scenario marks `mavlink = ...` with that robot's vehicle limits, and
+starts the mission clock only once the bridge says its vehicle is ready; the swarm converges as one.
 The vehicle parameters are the emulated rover's (SIM_Rover: 0.63 m wheelbase, 35 degrees of wheel
 turn), so the car-like model the agents control is the vehicle they drive.
+
+Two runs: a rover ready within a second, and one that refuses to arm for as long as SITL does after boot
+(about 43 s: its EKF waits for GPS). Before the bridge reported readiness, the second one's agent counted
+as tracking while its rover stood still (RMS of the centre 0.80 m against 0.011 m); now its run must track
+as well as the first.
 """
 
 import math
@@ -17,20 +23,23 @@ from swarmshape.bridge.rover_emulator import RoverConfig, RoverEmulator
 from swarmshape.deploy.log_series import series_from_log
 from swarmshape.deploy.mcap_log import load_log
 from swarmshape.deploy.run import free_port, run_deployment
-from swarmshape.protocol import Keys
+from swarmshape.protocol import VEHICLE_CAN_MOVE, Keys
 from swarmshape.scenario import SITL_HOME, dump_toml, load
 
 pytestmark = pytest.mark.slow
 
+BRIDGED = 6
+SITL_ARM_S = 43.0  # ArduRover 4.7 SITL: boot to the first accepted arming (issue 10's measurement)
+WINDOW_S = 20.0
 
-def test_simulated_and_bridged_robots_converge_as_one_swarm(tmp_path):
+
+def mixed_run(tmp_path, arm_after_s: float) -> dict:
     port = free_port()
-    bridged = 6
     start = (6.0, 3.0)  # rear axle of robot 6 in the swarm frame
     d = {
-        "name": "mixed", "duration_s": 30.0, "metrics": {"window_start_s": 20.0},
+        "name": "mixed", "duration_s": 30.0, "metrics": {"window_start_s": WINDOW_S},
         "rates": {"control_hz": 50.0, "warmup_s": 2.0},
-        "vehicle": {"wheelbase_m": 0.63, "lookahead_m": 0.3, "max_speed_mps": 2.0, "max_steering_rad": 0.6,
+        "vehicle": {"wheelbase_m": 0.4, "lookahead_m": 0.3, "max_speed_mps": 2.0, "max_steering_rad": 0.6,
                     "max_steering_rate_radps": 1.5},
         "gains": {"kbar": [1.0, 1.0, 1.0, 0.3, 0.3], "kchk": 0.0008},
         "trajectory": {"kind": "line", "origin": [3.0, 1.5], "heading": 0.0, "speed": 0.3, "s2": 2.0, "s1": 6.0},
@@ -39,31 +48,67 @@ def test_simulated_and_bridged_robots_converge_as_one_swarm(tmp_path):
         "frame": {"datum": list(SITL_HOME)},
         "network": {"state_timeout_s": 0.5},
     }
-    d["robots"][bridged - 1]["mavlink"] = f"tcp:127.0.0.1:{port}"
+    # the rover's own geometry (the simulated robots' is 0.4 m): it reaches the bridge and the agent's model
+    d["robots"][BRIDGED - 1].update(mavlink=f"tcp:127.0.0.1:{port}", vehicle={"wheelbase_m": 0.63})
     path = tmp_path / "mixed.toml"
     path.write_text(dump_toml(d))
     sc = load(path)
-    assert sc.robot(bridged).state[:2] == start
+    assert sc.robot(BRIDGED).state[:2] == start and sc.vehicle_of(BRIDGED).wheelbase == 0.63
     lat, lon, _ = Datum(*SITL_HOME).to_geodetic(*start)
-    cfg = RoverConfig(lat=lat, lon=lon, alt=SITL_HOME[2], heading_deg=90.0, init_s=0.5, ekf_ready_s=1.0,
+    cfg = RoverConfig(lat=lat, lon=lon, alt=SITL_HOME[2], heading_deg=90.0, init_s=0.5, ekf_ready_s=arm_after_s,
                       wheelbase=0.63, max_steer_deg=math.degrees(0.6))
     with RoverEmulator(cfg, [f"tcp:127.0.0.1:{port}"]):
         summary = run_deployment(sc, str(path), tmp_path / "out", figures=False, quiet=True)
     assert summary["failures"] == [], summary["failures"]
     log = load_log(tmp_path / "out" / "swarm.mcap")
+    s, _ = series_from_log(tmp_path / "out" / "swarm.mcap", sc)
+    w = s.t >= WINDOW_S
+    err = s.zeta[w] - s.true_shape()[w]
+    bridge_log = (tmp_path / "out" / "logs" / f"bridge{BRIDGED}.log").read_text()
+    return {"sc": sc, "log": log, "series": s, "err": err, "rms": np.sqrt(np.mean(err**2, axis=0)),
+            "bridge_log": bridge_log}
+
+
+@pytest.fixture(scope="module")
+def ready_run(tmp_path_factory) -> dict:
+    return mixed_run(tmp_path_factory.mktemp("ready"), arm_after_s=1.0)
+
+
+def check_converged(run: dict) -> None:
+    sc, log, s = run["sc"], run["log"], run["series"]
     keys = Keys(sc.name)
-    states = log.messages[keys.state(bridged)]
+    states = log.messages[keys.state(BRIDGED)]
     assert states and all(m["source"] == "bridge" for m in states)
-    assert any(m["armed"] and m["mode"] == "GUIDED" for m in log.messages[keys.vehicle_status(bridged)])
-    tel = log.messages[keys.telemetry(bridged)]
+    assert any(m["armed"] and m["mode"] == "GUIDED" for m in log.messages[keys.vehicle_status(BRIDGED)])
+    tel = log.messages[keys.telemetry(BRIDGED)]
     assert sum(m["mode"] == "tracking" for m in tel) > 0.5 * len(tel)
     # the bridged robot moved with the swarm: it travelled along the line as the simulated ones did
-    first, last = states[0], states[-1]
-    assert last["x"] - first["x"] > 3.0
-    s, _ = series_from_log(tmp_path / "out" / "swarm.mcap", sc)
-    a = s.true_shape()
-    w = s.t >= 20.0
-    err = np.abs(s.zeta[w, :2] - a[w, :2])
-    assert err.max() < 0.5, f"centre error {err.max():.3f} m with the bridged robot in the swarm"
-    est = s.estimate[w][:, s.ids.index(bridged), :2]
-    assert np.abs(est - a[w, :2]).max() < 0.5
+    assert states[-1]["x"] - states[0]["x"] > 3.0
+    assert np.abs(run["err"][:, :2]).max() < 0.5, "centre error with the bridged robot in the swarm"
+    w = s.t >= WINDOW_S
+    est = s.estimate[w][:, s.ids.index(BRIDGED), :2]
+    assert np.abs(est - s.true_shape()[w][:, :2]).max() < 0.5
+    # the scenario's limits, the rover's own wheelbase among them, reached the bridge
+    assert "limits: max speed 2 m/s, steering 34.4 deg at 86 deg/s, wheelbase 0.63 m" in run["bridge_log"]
+
+
+def test_simulated_and_bridged_robots_converge_as_one_swarm(ready_run) -> None:
+    check_converged(ready_run)
+
+
+def test_the_mission_waits_for_a_rover_that_arms_as_late_as_sitl(ready_run, tmp_path) -> None:
+    run = mixed_run(tmp_path, arm_after_s=SITL_ARM_S)
+    check_converged(run)
+    log, keys = run["log"], Keys(run["sc"].name)
+    status, status_ns = log.messages[keys.vehicle_status(BRIDGED)], log.log_times[keys.vehicle_status(BRIDGED)]
+    ready_ns = next(t for m, t in zip(status, status_ns, strict=True) if m["ready"] in VEHICLE_CAN_MOVE)
+    arming = [m for m, t in zip(status, status_ns, strict=True) if t < ready_ns]
+    assert arming and all(m["ready"] in ("connecting", "arming") for m in arming)
+    assert any(m["refusal"].startswith("PreArm") for m in arming), "the refusals are shown while waiting"
+    assert (ready_ns - status_ns[0]) * 1e-9 > SITL_ARM_S - 5, "the rover was really unable to arm"
+    clock_ns = log.log_times[keys.clock][0]
+    assert clock_ns >= ready_ns, "the mission clock started only once the rover was ready"
+    # as well as with a rover ready from the start (measured 0.011 m / 0.025 m^2 on SITL booted in advance)
+    for ch, name in ((0, "mu_x"), (1, "mu_y"), (4, "s1")):
+        worse, ref = run["rms"][ch], ready_run["rms"][ch]
+        assert worse <= 1.5 * ref + 0.02, f"RMS {name} {worse:.3f} against {ref:.3f} with a rover ready at once"
