@@ -130,7 +130,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     e.add_argument("--sysid", type=int, default=1, help="MAVLink system id (default 1)")
     e.add_argument("--init-s", type=float, default=2.0, metavar="S", help="time in INITIALISING (default 2)")
     e.add_argument("--ekf-s", type=float, default=5.0, metavar="S",
-                   help="time from boot until the EKF has an origin and arming passes (default 5)")
+                   help="time from boot until the EKF has an origin and arming passes (default 5; ArduRover SITL "
+                        "takes about 43 s: use that to rehearse a swarm waiting for its rover)")
     e.add_argument("--model", choices=("car", "skid"), default="car", help="steering model (default car)")
     e.add_argument("--wheelbase", type=float, default=RoverConfig.wheelbase, metavar="M")
     e.add_argument("--max-steer", type=float, default=RoverConfig.max_steer_deg, metavar="DEG")
@@ -140,7 +141,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     e.set_defaults(func=_emulate)
 
 
-def _bridge(args: argparse.Namespace) -> int:
+def config_from_args(args: argparse.Namespace) -> BridgeConfig:
+    """The bridge's configuration from its command line; a bad value is a usage error."""
     try:
         cfg = BridgeConfig(
             robot_id=args.id, swarm=args.name, mavlink=args.mavlink,
@@ -156,6 +158,11 @@ def _bridge(args: argparse.Namespace) -> int:
         cfg.zenoh.config()  # a bad endpoint is a usage error, not a run-time one
     except ValueError as exc:
         raise UsageError(str(exc)) from None
+    return cfg
+
+
+def _bridge(args: argparse.Namespace) -> int:
+    cfg = config_from_args(args)
     stop = _stop_on_signals()
     log = _say(f"swarm bridge[{args.id}]")
     try:

@@ -8,8 +8,8 @@ Like the agent's controller, every rule lives here once and is tested without a 
 - Command checks (:meth:`BridgeCore.offer`), as the agents check their neighbours' messages: a
   command whose seq does not go forward, whose mission time ``t`` is off the bridge's clock by more
   than the command window, or whose values exceed the vehicle's limits is dropped and counted, never
-  clipped into motion. A seq may start over only after a gap longer than the window (an agent that
-  restarted: its commands were stale meanwhile).
+  clipped into motion. A seq may start over only with a new agent process (its liveliness token
+  appeared: :meth:`BridgeCore.new_agent`).
 - Stops brake (:meth:`BridgeCore.step`): on a stale command, the agent's stop, a lost agent or
   shutdown, the bridge sends zero-velocity GUIDED setpoints until the measured speed is below
   ``stop_speed`` or ``brake_timeout_s`` has passed, and only then selects HOLD. ArduRover's HOLD
@@ -264,7 +264,7 @@ class BridgeCore:
 
     def _check(self, msg: dict[str, Any], arrival: float, mission_t: float | None) -> str | None:
         lim, last = self.cfg.limits, self.cmd
-        if last is not None and msg["seq"] <= last.seq and arrival - last.arrival <= self.cfg.cmd_window_s:
+        if last is not None and msg["seq"] <= last.seq:
             return "seq_not_increasing"
         if mission_t is None:
             return "no_clock"
@@ -280,6 +280,10 @@ class BridgeCore:
         if steering is not None and abs(steering) > lim.max_steer * (1 + _TOL):
             return "steering_beyond_limit"
         return None
+
+    def new_agent(self) -> None:
+        """A new agent process (its liveliness token appeared): its seq starts over, its old command is void."""
+        self.cmd = None
 
     def fresh(self, now: float) -> bool:
         return self.cmd is not None and now - self.cmd.arrival <= self.cfg.cmd_timeout_s

@@ -454,7 +454,10 @@ class Bridge:
     def _on_alive(self, sample: Any) -> None:
         """The agent's liveliness token: gone (after having been there) is a lost agent."""
         alive = sample.kind == zenoh.SampleKind.PUT
-        self._agent_alive, self._agent_seen = alive, self._agent_seen or alive
+        with self._lock:
+            if alive:
+                self.core.new_agent()
+            self._agent_alive, self._agent_seen = alive, self._agent_seen or alive
 
     def _put(self, pub: Any, kind: str, body: dict[str, Any], t: float | None = None) -> None:
         self._seq[kind] += 1

@@ -386,6 +386,36 @@ def test_stops_brake_in_guided_then_hold(trigger: str, swarm: Swarm, emulators: 
     token.undeclare()
 
 
+def test_forged_and_out_of_limit_commands_are_dropped_not_clipped(swarm: Swarm, emulators: Any,
+                                                                   bridges: Any) -> None:
+    """Issue 10's: a command with t = 0, a constant seq and speed 1e9 drove the rover to 2.44 m/s against
+    --max-speed 2. Each kind is dropped and counted; the vehicle never moves on them."""
+    emu = emulators(speed_max=5.0)
+    rb = bridges(emu, arm=True, max_speed=2.0)
+    wait_for(rb.running, 5, "bridge start-up")
+    pub = swarm.session.declare_publisher(swarm.keys.cmd(0))
+
+    def put(t: float, seq: int, speed: float, steer_rate: float = 0.0) -> None:
+        pub.put(encode("cmd", {"t": t, "seq": seq, "id": 0, "speed": speed, "steer_rate": steer_rate,
+                               "stop": False}))
+
+    end = time.monotonic() + 1.5
+    seq, fastest = 0, 0.0
+    while time.monotonic() < end:
+        seq += 1
+        put(0.0, seq, 1.0)  # mission time far off the bridge's clock
+        put(time.time(), 7, 1.0)  # a constant seq (first accepted once at most)
+        put(time.time(), 10_000 + seq, 1e9)  # beyond the speed limit
+        put(time.time(), 20_000 + seq, 1.0, steer_rate=50.0)  # beyond the steering-rate limit
+        time.sleep(0.05)
+        fastest = max(fastest, abs(emu.truth().speed))
+    drops = rb.bridge.drops.dropped
+    assert drops["cmd.time_off_clock"] >= 20 and drops["cmd.speed_beyond_limit"] >= 20
+    assert drops["cmd.steer_rate_beyond_limit"] >= 1 and drops["cmd.seq_not_increasing"] >= 1
+    assert rb.bridge.drops.accepted["cmd"] == 1, "only the first command with seq 7 was good"
+    assert fastest < 1.0 + 1e-6, f"{fastest:.2f} m/s: only that 1 m/s command, for a command timeout, moved it"
+
+
 def test_autopilot_heartbeat_loss_is_reported_and_state_stops(swarm: Swarm, emulators: Any, bridges: Any) -> None:
     emu = emulators()
     rb = bridges(emu, arm=True)

@@ -285,7 +285,9 @@ def test_command_checks_drop_and_count() -> None:
     assert core.cmd is not None and core.cmd.seq == 5 and core.cmd.speed == 1.0, "nothing was clipped in"
     assert sum(core.drops.values()) == len(cases) and core.drops["time_off_clock"] == 2
     assert core.offer(cmd(6, 10.05, speed=2.0, steer_rate=-1.5, steering=0.6), 100.05, 10.05) is None, "at the limit"
-    assert core.offer(cmd(1, 13.0), 103.0, 13.0) is None, "a restarted agent's seq starts over after a gap"
+    assert core.offer(cmd(1, 13.0), 103.0, 13.0) == "seq_not_increasing", "however long the gap"
+    core.new_agent()
+    assert core.offer(cmd(1, 13.0), 103.0, 13.0) is None, "a new agent process's seq starts over"
     assert core.offer(cmd(2, 13.0), 103.0, None) == "no_clock"
 
 
