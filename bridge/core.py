@@ -109,6 +109,7 @@ class Observation:
     started: bool = True  # the shell's start-up (GUIDED, arming) is done
     agent_alive: bool = True  # the agent's liveliness token is there
     shutdown: bool = False  # SIGTERM, Ctrl-C: stop the vehicle, then finish
+    forward_speed: float | None = None  # measured speed along the heading (signed); None: not known
 
 
 @dataclass
@@ -149,12 +150,17 @@ class Fix:
     wall: float  # time.time()
 
 
+def forward_speed(fix: Fix, yaw_ned: float) -> float:
+    """The fix's ground velocity along the vehicle's heading (m/s, negative when reversing)."""
+    local = yaw_ned_to_heading_enu(yaw_ned)
+    return fix.ve * math.cos(local) + fix.vn * math.sin(local)
+
+
 def swarm_state(datum: Datum, fix: Fix, yaw_ned: float, axle_offset: float) -> tuple[float, float, float, float]:
     """(x, y, heading, speed) of the rear axle in the swarm frame from one fix and a yaw."""
-    local = yaw_ned_to_heading_enu(yaw_ned)
-    heading = datum.heading_from_local(fix.lat, fix.lon, local)
+    heading = datum.heading_from_local(fix.lat, fix.lon, yaw_ned_to_heading_enu(yaw_ned))
     e, n, _ = datum.to_enu(fix.lat, fix.lon, fix.alt)
-    speed = fix.ve * math.cos(local) + fix.vn * math.sin(local)
+    speed = forward_speed(fix, yaw_ned)
     return e + axle_offset * math.cos(heading), n + axle_offset * math.sin(heading), heading, speed
 
 
@@ -351,7 +357,10 @@ class BridgeCore:
         elif obs.mode == ar.GUIDED and moving and cmd is not None:
             self.phi = integrate_steering(self.phi, cmd.steer_rate, dt, cfg.limits.max_steer,
                                           cfg.limits.max_steer_rate)
-            setpoint = (cmd.speed, turn_rate(cmd.speed, self.phi, cfg.limits.wheelbase))
+            # the turn rate of a car whose wheels are at phi is v tan(phi) / L at the speed it really goes: asked
+            # at the commanded speed, a vehicle still short of it turns more sharply than the agent's model
+            v = cmd.speed if obs.forward_speed is None else obs.forward_speed
+            setpoint = (cmd.speed, turn_rate(v, self.phi, cfg.limits.wheelbase))
             ready, note = "driving", "driving"
         elif obs.mode == ar.GUIDED:
             setpoint = (0.0, 0.0)

@@ -62,6 +62,7 @@ from swarmshape.bridge.core import (
     Fix,
     Limits,
     Observation,
+    forward_speed,
     limit_warnings,
     swarm_state,
 )
@@ -761,12 +762,14 @@ class Bridge:
 
     # ------------------------------------------------------------------ driving
     def _observe(self, now: float, started: bool = True, shutdown: bool = False) -> Observation:
-        v = self.vehicle
-        fix = v.fix
-        speed = math.hypot(fix.vn, fix.ve) if fix is not None and now - fix.t <= _FIX_STALE_S else None
+        v, fix = self.vehicle, self.vehicle.fix
+        fresh = fix is not None and now - fix.t <= _FIX_STALE_S
+        speed = math.hypot(fix.vn, fix.ve) if fresh else None
+        yaw = v.yaw if now - v.yaw_at <= _FIX_STALE_S else (fix.hdg if fresh else None)
+        forward = forward_speed(fix, yaw) if fresh and yaw is not None else None
         alive = self._agent_alive or not self._agent_seen
         return Observation(now, self._hb_ok, v.mode, v.armed, speed, started=started, agent_alive=alive,
-                           shutdown=shutdown)
+                           shutdown=shutdown, forward_speed=forward)
 
     def _act(self, d: Decision) -> None:
         for event in d.events:

@@ -302,6 +302,23 @@ def test_steering_state_follows_accepted_commands_within_limits() -> None:
     assert d.setpoint == pytest.approx((1.0, turn_rate(1.0, LIM.max_steer, LIM.wheelbase)))
 
 
+def test_the_turn_rate_follows_the_measured_speed() -> None:
+    """A car with its wheels at phi turns at v tan(phi) / L at the speed it really goes: a vehicle still at
+    0.5 m/s of a commanded 1 m/s is asked half the turn rate (asked at 1 m/s it would turn twice as sharply per
+    metre as the agent's model), and a reversing one turns the other way."""
+    core = BridgeCore(CFG)
+    core.supervisor.take_control()
+    core.phi = 0.3
+    core.offer(cmd(1, 0.0, 1.0), 0.0, 0.0)
+    rate = turn_rate(1.0, 0.3, LIM.wheelbase)
+    d = core.step(Observation(0.0, True, ar.GUIDED, True, 0.5, forward_speed=0.5))
+    assert d.setpoint == pytest.approx((1.0, rate / 2))
+    d = core.step(Observation(0.01, True, ar.GUIDED, True, 0.2, forward_speed=-0.2))
+    assert d.setpoint == pytest.approx((1.0, -rate / 5))
+    d = core.step(Observation(0.02, True, ar.GUIDED, True, None))
+    assert d.setpoint == pytest.approx((1.0, rate)), "no measured speed: the commanded one"
+
+
 def test_vehicle_texts_are_logged_once_per_change() -> None:
     core = BridgeCore(CFG)
     logged = [core.vehicle_text(text, float(i)) for i, text in
