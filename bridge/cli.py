@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import signal
 import sys
 import threading
@@ -165,15 +166,21 @@ def _bridge(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
     stop = _stop_on_signals()
     log = _say(f"swarm bridge[{args.id}]")
+    bridge = Bridge(cfg, log=log)
     try:
-        Bridge(cfg, log=log).run(stop)
+        bridge.run(stop)
+        code = 0
     except BridgeError as exc:
         print(f"swarm bridge: error: {exc}", file=sys.stderr)
-        return 1
+        code = 1
     except zenoh.ZError as exc:
         print(f"swarm bridge: error: zenoh: {exc}", file=sys.stderr)
-        return 1
-    return 0
+        code = 1
+    if not bridge.closed_cleanly:  # the vehicle is stopped; a zenoh close still waiting must not hold the exit
+        log("zenoh session still closing; exiting anyway")
+        sys.stderr.flush()
+        os._exit(code)
+    return code
 
 
 def _emulate(args: argparse.Namespace) -> int:

@@ -28,8 +28,9 @@ Safety (the rules are bridge/core.py's, this module only does the I/O): commands
 command, the agent's stop, a lost agent (its liveliness token gone) and SIGTERM/Ctrl-C all brake
 with zero-velocity GUIDED setpoints until the vehicle is slower than ``stop_speed`` (or
 ``brake_timeout_s`` passed), then select HOLD; on SIGTERM the bridge returns after that, within
-``brake_timeout_s + 1.5`` s. A mode someone else selects (an RC pilot, a ground station) is respected:
-the bridge stops commanding until GUIDED is selected again. The vehicle status says what the vehicle
+``brake_timeout_s + 1.5`` s and at most ``ZENOH_CLOSE_S`` more for its zenoh session. A mode
+someone else selects (an RC pilot, a ground station) is respected: the bridge stops commanding until
+GUIDED is selected again. The vehicle status says what the vehicle
 can do (``ready``: connecting, arming, ready, driving, handed_off, lost) and the last refusal; an
 agent counts as tracking only when it is ready or driving. Nothing received on either side raises:
 swarm messages go through protocol.decode with drops counted, MAVLink through pymavlink's robust
@@ -69,7 +70,7 @@ from swarmshape.bridge.core import (
 from swarmshape.bridge.geodesy import Datum, wrap_pi
 from swarmshape.clock import Clock, SimClock, WallClock
 from swarmshape.protocol import DropCounter, Keys, ProtocolError, decode, encode
-from swarmshape.transport import ZenohOptions
+from swarmshape.transport import ZenohOptions, close_within
 
 MAV = mavlink2
 _TELEMETRY_MIN_INTERVAL_US = 25_000  # Rover caps rates at 0.8 x its 50 Hz loop (cap_message_interval)
@@ -84,6 +85,7 @@ _GUIDED_SETTLE_S = 1.0  # GUIDED must hold this long (4 heartbeats) before start
 _FIX_STALE_S = 1.0
 _RECONNECT_S = 1.0
 _MAX_MSGS_PER_POLL = 2000
+ZENOH_CLOSE_S = 1.0  # after the vehicle is stopped, how long the bridge waits for its zenoh session to close
 
 
 class BridgeError(RuntimeError):
@@ -392,6 +394,7 @@ class Bridge:
         self._cmd_sub: Any = None
         self._state_pub: Any = None
         self._status_pub: Any = None
+        self.closed_cleanly = True  # False: the zenoh session was still closing after ZENOH_CLOSE_S
         self.link = MavlinkLink(cfg.mavlink, baud=cfg.baud, source_system=cfg.gcs_sysid,
                                 source_component=cfg.gcs_compid, signing_key=cfg.signing_key,
                                 accept_unsigned=not cfg.require_signed or cfg.setup_signing)
@@ -403,7 +406,8 @@ class Bridge:
     # ------------------------------------------------------------------ entry point
     def run(self, stop: threading.Event) -> None:
         rid = self.cfg.robot_id
-        with self.cfg.zenoh.open() as session:
+        session = self.cfg.zenoh.open()
+        try:
             subs = [session.declare_subscriber(self.keys.cmd(rid), self._on_cmd),
                     session.liveliness().declare_subscriber(self.keys.alive(rid), self._on_alive, history=True)]
             if isinstance(self.clock, SimClock):
@@ -428,6 +432,8 @@ class Bridge:
                     self.link.close()
                     for sub in subs:
                         sub.undeclare()
+        finally:
+            self.closed_cleanly = close_within(session, ZENOH_CLOSE_S)
 
     # ------------------------------------------------------------------ zenoh side
     def _on_cmd(self, sample: Any) -> None:

@@ -14,7 +14,7 @@ import threading
 
 import zenoh
 
-from swarmshape.transport import LINKS, install_stop_handlers, router_options
+from swarmshape.transport import LINKS, close_within, install_stop_handlers, router_options
 
 CLOSE_BOUND_S = 0.8  # how long a stopping router waits for its session to close
 
@@ -43,10 +43,7 @@ def main(args: argparse.Namespace) -> int:
     print(f"router: listening on {args.listen}" + (f", linked to {args.connect}" if args.connect else "")
           + f" ({args.link})", file=sys.stderr, flush=True)
     stop.wait()
-    closer = threading.Thread(target=session.close, name="router-close", daemon=True)
-    closer.start()
-    closer.join(CLOSE_BOUND_S)
-    if closer.is_alive():
+    if not close_within(session, CLOSE_BOUND_S):
         print(f"router: session not closed within {CLOSE_BOUND_S:g} s (a client link still closing); exiting",
               file=sys.stderr, flush=True)
         os._exit(0)

@@ -104,4 +104,5 @@ def _state(sample: Any, rid: int) -> tuple[str, str] | None:
 
 def _describe(state: Sequence[str]) -> str:
     ready, refusal = state
-    return protocol.printable(ready + (f" (last refusal: {refusal})" if refusal else ""))
+    why = f" (last refusal: {refusal})" if refusal and ready not in protocol.VEHICLE_CAN_MOVE else ""
+    return protocol.printable(ready + why)

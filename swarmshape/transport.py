@@ -113,6 +113,17 @@ def options_from_env(default_router: str = "tcp/127.0.0.1:7447") -> ZenohOptions
     return ZenohOptions(mode="client", connect=eps)
 
 
+def close_within(session: zenoh.Session, seconds: float) -> bool:
+    """Close ``session``, waiting at most ``seconds``; False if it is still closing (a transport whose peer has
+    stopped reading can hold a close for more than 10 s). A process that must end on time then exits anyway."""
+    import threading
+
+    closer = threading.Thread(target=session.close, name="zenoh-close", daemon=True)
+    closer.start()
+    closer.join(seconds)
+    return not closer.is_alive()
+
+
 def install_stop_handlers(stop) -> None:
     """SIGTERM and SIGINT set ``stop`` so a process leaves its ``with session`` block and exits cleanly."""
     import signal
