@@ -338,16 +338,24 @@ class BridgeCore:
             self.stop_reason, self.brake_since, self.braked = None, None, False
         elif reason != self.stop_reason:
             self.stop_reason, self.brake_since = reason, None
+        stop_events = []
         if reason is not None and not self.braked:
             if obs.mode != ar.GUIDED:
                 self.braked = True  # HOLD, MANUAL, ...: no GUIDED brake to apply
             else:
-                self.brake_since = now if self.brake_since is None else self.brake_since
+                if self.brake_since is None:
+                    self.brake_since = now
+                    if obs.speed is not None and obs.speed >= cfg.stop_speed:
+                        stop_events.append(f"{reason}: braking from {obs.speed:.2f} m/s")
                 slow = obs.speed is not None and obs.speed < cfg.stop_speed
                 self.braked = slow or now - self.brake_since >= cfg.brake_timeout_s
+                if self.braked and now > self.brake_since:
+                    speed = "unknown" if obs.speed is None else f"{obs.speed:.2f} m/s"
+                    stop_events.append(f"{reason}: HOLD after {now - self.brake_since:.1f} s of braking "
+                                       f"(speed {speed})")
         target = ar.HOLD if self.braked else ar.GUIDED
         request = self.supervisor.update(now, obs.mode, target)
-        events, self.supervisor.events = self.supervisor.events, []
+        events, self.supervisor.events = stop_events + self.supervisor.events, []
         if request is not None:
             self.touched = True
         want = self.supervisor.want

@@ -229,12 +229,16 @@ def test_every_stop_brakes_in_guided_until_slow_then_holds(trigger: str) -> None
 
 def test_a_vehicle_that_does_not_slow_down_gets_hold_after_the_brake_timeout() -> None:
     core, v, t = driving_core(1.0)
+    events = []
     for i in range(200):
         now = t + 0.05 * (i + 1)
         d = core.step(Observation(now, True, ar.GUIDED, True, 1.0, shutdown=True))
+        events += d.events
         if d.request == ar.HOLD:
             break
     assert now - t == pytest.approx(CFG.brake_timeout_s, abs=0.06)
+    assert events == ["shutting down: braking from 1.00 m/s",
+                      "shutting down: HOLD after 3.0 s of braking (speed 1.00 m/s)"], "logged once each"
     assert not d.finished, "HOLD not confirmed yet"
     later = core.step(Observation(t + 0.05 + CFG.exit_bound_s, True, ar.GUIDED, True, 1.0, shutdown=True))
     assert later.finished, "shutdown ends within the stated bound even without HOLD"
