@@ -1,5 +1,6 @@
-"""One set of vehicle limits: the scenario's vehicle table (a bridged robot's own, where it has one) is what
-the agent's model saturates at and what `swarm run` tells the robot's bridge; a one-robot swarm is refused."""
+"""A bridged robot in the swarm: one set of vehicle limits (the scenario's vehicle table, a bridged robot's own
+where it has one, is what the agent's model saturates at and what `swarm run` tells the robot's bridge), the
+agent holding still while its vehicle cannot move, and the refusal of a one-robot swarm."""
 
 from __future__ import annotations
 
@@ -9,13 +10,17 @@ from dataclasses import astuple
 import numpy as np
 import pytest
 
+from swarmshape.agent.process import Agent
 from swarmshape.agent.robot import RobotController
 from swarmshape.bridge.cli import config_from_args
 from swarmshape.cli import build_parser
 from swarmshape.cli import main as swarm_main
+from swarmshape.clock import SimClock
 from swarmshape.deploy.run import run_deployment
 from swarmshape.deploy.vehicles import bridge_args
+from swarmshape.protocol import encode
 from swarmshape.scenario import ScenarioError, dump_toml, from_dict
+from swarmshape.transport import ZenohOptions
 
 VEHICLE = {"wheelbase_m": 0.3, "lookahead_m": 0.2, "max_speed_mps": 3.0, "max_steering_rad": 0.8,
            "max_steering_rate_radps": 2.0}
@@ -98,3 +103,36 @@ def test_a_one_robot_swarm_is_refused(tmp_path, capsys: pytest.CaptureFixture[st
     path.write_text(dump_toml(d))
     assert swarm_main(["agent", str(path), "--id", "1"]) == 1
     assert "a shape needs at least two robots" in capsys.readouterr().err
+
+
+class _Sample:
+    """What the agent's vehicle-status handler reads of a zenoh sample: its payload."""
+
+    def __init__(self, data: bytes):
+        self.payload = self
+        self._data = data
+
+    def to_bytes(self) -> bytes:
+        return self._data
+
+
+@pytest.mark.parametrize(("ready", "moves"), [("arming", False), ("handed_off", False), ("lost", False),
+                                              ("ready", True), ("driving", True), (None, True)])
+def test_an_agent_whose_vehicle_cannot_move_holds_still(ready: str | None, moves: bool) -> None:
+    """Issue 10: while SITL armed, the bridge said heartbeat_ok and the agent counted as tracking, commanding
+    2 m/s to a rover standing still. Now only `ready` and `driving` let it track (a status without `ready`, from
+    an older bridge, goes by heartbeat_ok as before); otherwise it commands a stop and says vehicle_fault."""
+    sc = from_dict({**scenario({"mavlink": "tcp:127.0.0.1:5760"}, robots=2), "rates": {"warmup_s": 0.0}})
+    agent = Agent(sc, 2, ZenohOptions(), SimClock())
+    body = {"t": 0.0, "seq": 1, "id": 2, "heartbeat_ok": True, "mode": "GUIDED", "armed": ready != "arming",
+            **({} if ready is None else {"ready": ready, "refusal": "PreArm: AHRS: waiting"})}
+    agent._on_vehicle(_Sample(encode("vehicle", body)), 0.0)
+    other = RobotController(sc, 1)
+    x = {1: np.array([2.0, 0.0, 0.0, 0.0]), 2: np.array([4.0, 0.0, 0.0, 0.0])}
+    for k in range(30):
+        a, b = other.step(k, x[1]), agent.controller.step(k, x[2], agent._vehicle_ok)
+        other.receive({"id": 2, **b.consensus}, k + 1)
+        agent.controller.receive({"id": 1, **a.consensus}, k + 1)
+    assert (b.mode == "tracking") == moves
+    if not moves:
+        assert b.mode == "vehicle_fault" and b.cmd["stop"] and b.cmd["speed"] == 0.0
