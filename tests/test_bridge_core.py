@@ -33,7 +33,7 @@ from swarmshape.bridge.geodesy import (
     yaw_ned_to_heading_enu,
     yaw_rate_ned_to_enu,
 )
-from swarmshape.bridge.mavlink_bridge import check_connection
+from swarmshape.bridge.link import check_connection
 
 CMAC = Datum(-35.363261, 149.165230, 584.0)
 

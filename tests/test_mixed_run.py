@@ -38,7 +38,7 @@ def mixed_run(tmp_path, arm_after_s: float) -> dict:
     start = (6.0, 3.0)  # rear axle of robot 6 in the swarm frame
     d = {
         "name": "mixed", "duration_s": 30.0, "metrics": {"window_start_s": WINDOW_S},
-        "rates": {"control_hz": 50.0, "warmup_s": 2.0},
+        "rates": {"control_hz": 20.0, "warmup_s": 2.0},
         "vehicle": {"wheelbase_m": 0.4, "lookahead_m": 0.3, "max_speed_mps": 2.0, "max_steering_rad": 0.6,
                     "max_steering_rate_radps": 1.5},
         "gains": {"kbar": [1.0, 1.0, 1.0, 0.3, 0.3], "kchk": 0.0008},
