@@ -108,7 +108,9 @@ def test_the_mission_waits_for_a_rover_that_arms_as_late_as_sitl(ready_run, tmp_
     assert (ready_ns - status_ns[0]) * 1e-9 > SITL_ARM_S - 5, "the rover was really unable to arm"
     clock_ns = log.log_times[keys.clock][0]
     assert clock_ns >= ready_ns, "the mission clock started only once the rover was ready"
-    # as well as with a rover ready from the start (measured 0.011 m / 0.025 m^2 on SITL booted in advance)
+    # as well as with a rover ready from the start. The failure this guards against was RMS mu_x 0.80 m against
+    # 0.011 m (issue 10, SITL); the two runs here differ by the machine's load only (measured 0.03-0.08 m for
+    # either at a load average of 20-30 on 2 cores), hence twice the reference plus 5 cm.
     for ch, name in ((0, "mu_x"), (1, "mu_y"), (4, "s1")):
         worse, ref = run["rms"][ch], ready_run["rms"][ch]
-        assert worse <= 1.5 * ref + 0.02, f"RMS {name} {worse:.3f} against {ref:.3f} with a rover ready at once"
+        assert worse <= 2 * ref + 0.05, f"RMS {name} {worse:.3f} against {ref:.3f} with a rover ready at once"
