@@ -109,8 +109,8 @@ def test_the_mission_waits_for_a_rover_that_arms_as_late_as_sitl(ready_run, tmp_
     clock_ns = log.log_times[keys.clock][0]
     assert clock_ns >= ready_ns, "the mission clock started only once the rover was ready"
     # as well as with a rover ready from the start. The failure this guards against was RMS mu_x 0.80 m against
-    # 0.011 m (issue 10, SITL); the two runs here differ by the machine's load only (measured 0.03-0.08 m for
-    # either at a load average of 20-30 on 2 cores), hence twice the reference plus 5 cm.
+    # 0.011 m (issue 10, SITL); the two runs here differ by the machine's load only (in one full-suite run at a
+    # load average of 20-30 on 2 cores: 0.026 m ready at once, 0.076 m arming late), hence twice it plus 5 cm.
     for ch, name in ((0, "mu_x"), (1, "mu_y"), (4, "s1")):
         worse, ref = run["rms"][ch], ready_run["rms"][ch]
         assert worse <= 2 * ref + 0.05, f"RMS {name} {worse:.3f} against {ref:.3f} with a rover ready at once"
