@@ -98,6 +98,7 @@ class Agent:
         self.limits = plausible.Limits.for_scenario(sc)
         self.last_tick_error = ""
         self.seq = 0
+        self._last_drain: float | None = None  # monotonic time of the last drain of the subscriptions
 
     # ------------------------------------------------------------------ receive path (zenoh threads)
     def _handle(self, kind: str, handler, sample: zenoh.Sample, now: float) -> None:
@@ -124,7 +125,8 @@ class Agent:
         m = protocol.decode("vehicle", sample.payload.to_bytes(), sender=self.rid)
         self.order.check("vehicle", m)
         self.counter.ok("vehicle")
-        self._vehicle = (m["heartbeat_ok"], now)
+        # a vehicle that cannot move (arming, handed off) is no healthy one: hold still, not counted as tracking
+        self._vehicle = (m["heartbeat_ok"] and m.get("ready", "ready") in protocol.VEHICLE_CAN_MOVE, now)
 
     def _vehicle_ok(self, t: float) -> bool:
         """The latest vehicle status, while fresh: one packet saying the vehicle failed cannot keep it failed."""
@@ -212,14 +214,19 @@ class Agent:
         return subs
 
     def _drain(self, subs: list, now: float) -> None:
-        """The latest few samples of each subscription handled (its budget), the older rest counted as a flood."""
+        """The latest few samples of each subscription handled (its budget), the older rest counted as a flood. The
+        budget grows with the wall time since the last drain: a loop that stalled finds one honest sample per tick
+        it missed on each key, which is a backlog, not a flood."""
+        wall = time.monotonic()
+        missed = 0 if self._last_drain is None else int((wall - self._last_drain) * self.sc.rate_hz)
+        self._last_drain = wall
         for subscriber, kind, handler in subs:
             if handler is None:
                 continue
             samples = []
             while len(samples) < FIFO_DEPTH and (sample := subscriber.try_recv()) is not None:
                 samples.append(sample)
-            budget = MISSION_BUDGET if kind == "mission" else DRAIN_BUDGET
+            budget = MISSION_BUDGET if kind == "mission" else DRAIN_BUDGET + min(missed, 3 * DRAIN_BUDGET)
             if len(samples) > budget:
                 flood = ProtocolError("flood", f"{len(samples)} samples on one key in a tick")
                 for _ in range(len(samples) - budget):
@@ -381,6 +388,7 @@ def main(args: argparse.Namespace) -> int:
     sc = load(Path(args.scenario) if args.scenario else None)
     if args.id not in sc.ids:
         raise ValueError(f"--id {args.id}: scenario {sc.name!r} has robots {sc.ids}")
+    sc.require_swarm()
     endpoint = args.connect or sc.network.router
     zopts = secured(ZenohOptions(mode="client", connect=[endpoint], lease_ms=sc.network.lease_ms),
                     args.keys or sc.security.keys, f"agent-{args.id}")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import signal
 import sys
 import threading
@@ -81,8 +82,14 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                    help="setpoint and state rate, also the telemetry rate asked for (default 20)")
     b.add_argument("--cmd-timeout", type=float, default=0.5, metavar="S",
                    help="a command older than this is stale: stop, then HOLD (default 0.5)")
-    b.add_argument("--hold-after", type=float, default=1.0, metavar="S",
-                   help="seconds of zero setpoints after a stale command before HOLD (default 1)")
+    b.add_argument("--stop-speed", type=float, default=0.1, metavar="M_S",
+                   help="a stop brakes with zero-velocity setpoints until the vehicle is slower than this, "
+                        "then selects HOLD (default 0.1, ArduRover's ATC_STOP_SPEED)")
+    b.add_argument("--brake-timeout", type=float, default=4.0, metavar="S",
+                   help="HOLD after this much braking even if still moving; SIGTERM exits within this + 1.5 s "
+                        "(default 4)")
+    b.add_argument("--epoch", type=float, metavar="UNIX_S",
+                   help="Unix time of mission t = 0 for agents on the wall clock (default: the world's clock)")
     b.add_argument("--heartbeat-timeout", type=float, default=3.0, metavar="S",
                    help="autopilot heartbeat silence that counts as a lost vehicle (default 3)")
     add_keys_argument(b, "identity bridge-ID")
@@ -99,7 +106,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     b.add_argument("--max-steer-rate", type=float, default=90.0, metavar="DEG_S",
                    help="steering rate limit in degrees/s (default 90)")
     b.add_argument("--max-speed", type=float, default=2.0, metavar="M_S",
-                   help="speed limit in m/s; commands beyond are clipped (default 2)")
+                   help="speed limit in m/s; commands beyond it are dropped (default 2)")
     b.add_argument("--axle-offset", type=float, default=0.0, metavar="M",
                    help="body-x coordinate of the rear axle relative to the position the autopilot reports, "
                         "in m, negative when behind (default 0, right for SITL)")
@@ -126,7 +133,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     e.add_argument("--sysid", type=int, default=1, help="MAVLink system id (default 1)")
     e.add_argument("--init-s", type=float, default=2.0, metavar="S", help="time in INITIALISING (default 2)")
     e.add_argument("--ekf-s", type=float, default=5.0, metavar="S",
-                   help="time from boot until the EKF has an origin and arming passes (default 5)")
+                   help="time from boot until the EKF has an origin and arming passes (default 5; ArduRover SITL "
+                        "takes about 43 s: use that to rehearse a swarm waiting for its rover)")
     e.add_argument("--model", choices=("car", "skid"), default="car", help="steering model (default car)")
     e.add_argument("--wheelbase", type=float, default=RoverConfig.wheelbase, metavar="M")
     e.add_argument("--max-steer", type=float, default=RoverConfig.max_steer_deg, metavar="DEG")
@@ -136,7 +144,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     e.set_defaults(func=_emulate)
 
 
-def _bridge(args: argparse.Namespace) -> int:
+def config_from_args(args: argparse.Namespace) -> BridgeConfig:
+    """The bridge's configuration from its command line; a bad value is a usage error."""
     try:
         cfg = BridgeConfig(
             robot_id=args.id, swarm=args.name, mavlink=args.mavlink,
@@ -144,7 +153,8 @@ def _bridge(args: argparse.Namespace) -> int:
                           f"bridge-{args.id}"),
             datum=_datum(args.datum), sysid=args.sysid, arm=args.arm, signing_key=_key(args.signing_key),
             require_signed=args.require_signed, setup_signing=args.setup_signing, rate_hz=args.rate,
-            cmd_timeout_s=args.cmd_timeout, hold_after_s=args.hold_after,
+            cmd_timeout_s=args.cmd_timeout, stop_speed=args.stop_speed, brake_timeout_s=args.brake_timeout,
+            epoch=args.epoch,
             heartbeat_timeout_s=args.heartbeat_timeout, connect_timeout_s=args.connect_timeout,
             mode_timeout_s=args.mode_timeout, arm_timeout_s=args.arm_timeout, wheelbase=args.wheelbase,
             max_steer=math.radians(args.max_steer), max_steer_rate=math.radians(args.max_steer_rate),
@@ -152,17 +162,28 @@ def _bridge(args: argparse.Namespace) -> int:
         cfg.zenoh.config()  # a bad endpoint is a usage error, not a run-time one
     except ValueError as exc:
         raise UsageError(str(exc)) from None
+    return cfg
+
+
+def _bridge(args: argparse.Namespace) -> int:
+    cfg = config_from_args(args)
     stop = _stop_on_signals()
     log = _say(f"swarm bridge[{args.id}]")
+    bridge = Bridge(cfg, log=log)
     try:
-        Bridge(cfg, log=log).run(stop)
+        bridge.run(stop)
+        code = 0
     except BridgeError as exc:
         print(f"swarm bridge: error: {exc}", file=sys.stderr)
-        return 1
+        code = 1
     except zenoh.ZError as exc:
         print(f"swarm bridge: error: zenoh: {exc}", file=sys.stderr)
-        return 1
-    return 0
+        code = 1
+    if not bridge.closed_cleanly:  # the vehicle is stopped; a zenoh close still waiting must not hold the exit
+        log("zenoh session still closing; exiting anyway")
+        sys.stderr.flush()
+        os._exit(code)
+    return code
 
 
 def _emulate(args: argparse.Namespace) -> int:

@@ -1,8 +1,14 @@
-"""``swarm router``: a zenoh router, one per host; the swarm's processes are its clients."""
+"""``swarm router``: a zenoh router, one per host; the swarm's processes are its clients.
+
+On SIGTERM or Ctrl-C it ends within a second whatever its clients do: closing the session waits for every
+transport to close, and one whose client disconnects at that moment held it for more than 10 s; a router has
+nothing to flush, so after ``CLOSE_BOUND_S`` it exits without waiting.
+"""
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import threading
 from pathlib import Path
@@ -10,7 +16,9 @@ from pathlib import Path
 import zenoh
 
 from swarmshape.security import LOCAL_ROUTER, Credentials, open_notice, router_config, secure
-from swarmshape.transport import LINKS, install_stop_handlers, router_options
+from swarmshape.transport import LINKS, close_within, install_stop_handlers, router_options
+
+CLOSE_BOUND_S = 0.8  # how long a stopping router waits for its session to close
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -54,9 +62,12 @@ def main(args: argparse.Namespace) -> int:
         opts = secure(opts, router_config(sc, Credentials(keys, args.identity), routers))
     else:
         print(f"router: {open_notice(args.listen)}", file=sys.stderr, flush=True)
-    with opts.open():
-        print(f"router: listening on {args.listen}" + (f", linked to {args.connect}" if args.connect else "")
-              + f" ({args.link}" + (f", TLS as {args.identity}" if keys else "") + ")",
+    session = opts.open()
+    print(f"router: listening on {args.listen}" + (f", linked to {args.connect}" if args.connect else "")
+          + f" ({args.link}" + (f", TLS as {args.identity}" if keys else "") + ")", file=sys.stderr, flush=True)
+    stop.wait()
+    if not close_within(session, CLOSE_BOUND_S):
+        print(f"router: session not closed within {CLOSE_BOUND_S:g} s (a client link still closing); exiting",
               file=sys.stderr, flush=True)
-        stop.wait()
+        os._exit(0)
     return 0
