@@ -147,6 +147,7 @@ class Agent:
 
     def _on_mission(self, sample: zenoh.Sample, now: float) -> None:
         m = protocol.decode("mission", sample.payload.to_bytes())
+        plausible.check_start(m["trajectory"].get("start", 0.0), now)
         try:
             traj = trajectory_from_dict(m["trajectory"], where="mission.trajectory")
         except TrajectoryError as exc:

@@ -174,7 +174,7 @@ class RobotController:
                         key=lambda a: a.key, default=None)
             if _newer(heard, self.anchor) and 0 <= k - heard.k <= self.max_anchor_age:
                 self.anchor, self._frame_since = heard, k
-            if started:
+            if started and bool(motion_mode(t, fresh, vehicle_ok, started, has_edges) == "tracking"):
                 self._propose_anchor(k, T, estimate, settled)
         out.message["start_k"] = self.start_k if started else None
         out.message["anchor"] = None if self.anchor is None else self.anchor.to_wire()
@@ -214,12 +214,17 @@ class RobotController:
         return self.frames.frame(self.start_k, self.anchor)
 
     def _propose_anchor(self, k: int, T: np.ndarray, estimate: np.ndarray, settled: bool) -> None:
-        """Anchor the frame on this robot's estimate when it has settled away from the frame's nominal shape
-        (core.frame.anchor_due), at most once per anchor interval of the frame's last anchor."""
+        """Anchor the frame on this robot's estimate when it tracks and has settled away from the frame's nominal
+        shape (core.frame.anchor_due), at most once per anchor interval of the frame's last anchor. A robot that
+        stands still (stale state, a vehicle fault, no edges) never anchors: cut off from the swarm, its few
+        neighbours agree on a shape that is not the swarm's (the first version re-anchored a partitioned host's
+        stopped robots on theirs, and the frame ran away)."""
         if not (self.anchor_ticks and settled and k - self._frame_since >= self.anchor_ticks):
             return
         if anchor_due(estimate, self._frame().nominal(k, self.mission.trajectory_at), self.sc.estimator.anchor_tol):
-            self.anchor, self._frame_since = Anchor.make(k, self.rid, T, estimate), k
+            anchor = Anchor.make(k, self.rid, T, estimate)
+            if anchor_problem(anchor, k) is None:  # what its neighbours would refuse, it does not propose
+                self.anchor, self._frame_since = anchor, k
 
     def stop_command(self, reason: str) -> dict[str, Any]:
         steering = float(self.last_x[3]) if self.last_x is not None else 0.0

@@ -69,12 +69,19 @@ def check_clock(m: dict[str, Any]) -> dict[str, Any]:
     return m
 
 
+def check_start(start: Any, now: float) -> None:
+    """A mission's start within MISSION_HORIZON_S of ``now``, checked on the received map before the trajectory is
+    built: building a waypoint path imports scipy.interpolate (some 50 MB), which a refused mission must not cost.
+    A start that is not a number is left to the trajectory's own checks."""
+    if isinstance(start, (int, float)) and not isinstance(start, bool) and not start <= now + MISSION_HORIZON_S:
+        raise _bad("mission", f"start {start:.6g} s is more than {MISSION_HORIZON_S:g} s after now ({now:.6g})")
+
+
 def check_trajectory(traj: Trajectory, now: float, limits: Limits) -> Trajectory:
     """A mission's trajectory: starts within MISSION_HORIZON_S of ``now`` and is finite and within the stated
     limits over its whole span (from its start, or now if later, to the receiver's end, and to the end of a
     waypoint path)."""
-    if not traj.start <= now + MISSION_HORIZON_S:
-        raise _bad("mission", f"start {traj.start:.6g} s is more than {MISSION_HORIZON_S:g} s after now ({now:.6g})")
+    check_start(traj.start, now)
     t0 = max(traj.start, now)
     t1 = max(limits.end_s, t0 + 1.0)
     t = np.linspace(t0, t1, SPAN_SAMPLES)

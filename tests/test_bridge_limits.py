@@ -130,7 +130,7 @@ def test_an_agent_whose_vehicle_cannot_move_holds_still(ready: str | None, moves
     other = RobotController(sc, 1)
     x = {1: np.array([2.0, 0.0, 0.0, 0.0]), 2: np.array([4.0, 0.0, 0.0, 0.0])}
     for k in range(30):
-        a, b = other.step(k, x[1]), agent.controller.step(k, x[2], agent._vehicle_ok)
+        a, b = other.step(k, x[1]), agent.controller.step(k, x[2], agent._vehicle_ok(k / sc.rate_hz))
         other.receive({"id": 2, **b.consensus}, k + 1)
         agent.controller.receive({"id": 1, **a.consensus}, k + 1)
     assert (b.mode == "tracking") == moves

@@ -19,6 +19,7 @@ from swarmshape.core.shape import abstract_shape, shape_error
 from swarmshape.deploy.log_series import series_from_log
 from swarmshape.deploy.mcap_log import load_log
 from swarmshape.deploy.mission import publish_mission
+from swarmshape.deploy.record import INVALID_PER_S
 from swarmshape.deploy.run import free_port, run_deployment
 from swarmshape.metrics import invariant_per_tick, summarize
 from swarmshape.protocol import Keys
@@ -186,9 +187,12 @@ def test_malformed_messages_are_counted_and_dropped(faulty_run):
     # agents 1 and 5 listen to 2's and 4's consensus keys and 1 to its own state: they saw the garbage
     assert last[1]["dropped"] >= 20 * 3, last[1]
     assert last[5]["dropped"] >= 20 * 3, last[5]
-    # every agent survived it (only the one we killed is reported), and the recorder logged it as invalid
+    # every agent survived it (only the one we killed is reported), and the recorder counted it as invalid, noting
+    # at most INVALID_PER_S of it a second in the log (a flood of garbage must not grow the log at its own rate)
     assert faulty_run["summary"]["failures"] == ["agent3 exited with code -9"]
-    assert len(log.messages.get("recorder/invalid", [])) >= faulty_run["facts"]["garbage_sent"] // 2
+    sent = faulty_run["facts"]["garbage_sent"]
+    assert int(log.metadata["swarmshape.recorder"]["invalid"]) >= sent // 2
+    assert len(log.messages.get("recorder/invalid", [])) >= min(sent // 2, INVALID_PER_S)
 
 
 def test_mcap_log_holds_every_channel_and_decodes(faulty_run):

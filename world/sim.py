@@ -25,7 +25,15 @@ import numpy as np
 from swarmshape.core.consensus import laplacian_lambda_max, paper_substeps, shape_estimate
 from swarmshape.core.control import NOT_STARTED, may_start, motion_mode, robot_command, swarm_start
 from swarmshape.core.edges import NEVER, IdealSwarmEstimator, SwarmEstimator
-from swarmshape.core.frame import Anchor, FrameBook, anchor_age_limit, anchor_due, shape_from_frame, to_frame
+from swarmshape.core.frame import (
+    Anchor,
+    FrameBook,
+    anchor_age_limit,
+    anchor_due,
+    anchor_problem,
+    shape_from_frame,
+    to_frame,
+)
 from swarmshape.core.vehicle import integrate, output
 from swarmshape.metrics import Series
 from swarmshape.radio import LinkChannels
@@ -242,6 +250,7 @@ def simulate(sc: Scenario, opts: SimOptions | None = None,
                               heard, tick)
         start_at[tick % ring] = start_k
         started = start_k < NOT_STARTED
+        moving = alive & (motion_mode(t, True, True, started, deg_ok) == "tracking")
         if in_frame:
             frame_since = np.where(started & (frame_since == NOT_STARTED), tick, frame_since)
             heard_anchor = neighbours_said(est, anchor_at, edges, n, np.maximum, -1)
@@ -250,16 +259,17 @@ def simulate(sc: Scenario, opts: SimOptions | None = None,
             anchor_of = np.where(newer, heard_anchor, anchor_of)
             frame_since = np.where(newer, tick, frame_since)
             if interval_ticks:
-                due = np.flatnonzero(alive & started & settled & (tick - frame_since >= interval_ticks))
+                due = np.flatnonzero(moving & settled & (tick - frame_since >= interval_ticks))
                 if len(due):
                     frames, inverse = frames_of(due)
                     nominal = np.stack([f.nominal(tick, lambda _t: sc.trajectory) for f in frames])[inverse]
                     for i in due[anchor_due(estimate[due], nominal, ep.anchor_tol)]:
-                        anchors.append(Anchor.make(tick, ids[i], T if T.ndim == 2 else T[i], estimate[i]))
-                        anchor_k = np.append(anchor_k, tick)
-                        anchor_of[i], frame_since[i] = len(anchors) - 1, tick
+                        anchor = Anchor.make(tick, ids[i], T if T.ndim == 2 else T[i], estimate[i])
+                        if anchor_problem(anchor, tick) is None:
+                            anchors.append(anchor)
+                            anchor_k = np.append(anchor_k, tick)
+                            anchor_of[i], frame_since[i] = len(anchors) - 1, tick
             anchor_at[tick % ring] = anchor_of
-        moving = alive & (motion_mode(t, True, True, started, deg_ok) == "tracking")
         u, q_ref, _, sat = robot_command(x, q_ref, estimate, zeta, zeta_dot, moving, kbar, sc.kchk,
                                          ep.spread_floor, vp, dt, q)
         saturated_ticks += int(sat.any())
