@@ -167,6 +167,7 @@ class RobotController:
         start_k = int(swarm_start(self.start_k, starts, heard, k))
         self.start_k = start_k
         started = self.start_k < NOT_STARTED
+        mode = str(motion_mode(t, fresh, vehicle_ok, started, has_edges))
         if self.in_frame:  # the frame of the next tick: the newest anchor heard, or this robot's own
             if started:
                 self._frame_since = min(self._frame_since, k)
@@ -174,11 +175,10 @@ class RobotController:
                         key=lambda a: a.key, default=None)
             if _newer(heard, self.anchor) and 0 <= k - heard.k <= self.max_anchor_age:
                 self.anchor, self._frame_since = heard, k
-            if started and bool(motion_mode(t, fresh, vehicle_ok, started, has_edges) == "tracking"):
+            if mode == "tracking":
                 self._propose_anchor(k, T, estimate, settled)
         out.message["start_k"] = self.start_k if started else None
         out.message["anchor"] = None if self.anchor is None else self.anchor.to_wire()
-        mode = str(motion_mode(t, fresh, vehicle_ok, started, has_edges))
         moving = mode == "tracking"
         if self.q_ref is None:
             self.q_ref = q
