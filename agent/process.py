@@ -7,13 +7,12 @@ simulation or wall clock (deadline-based: tick ``k`` runs at mission time
 to its own vehicle's keys, the swarm-wide mission/clock/radio keys and, of
 other robots, only its graph neighbours' consensus keys and liveliness tokens.
 
-Received samples wait in zenoh ring channels and are drained at the start of
-each tick, in the loop's own thread: no callback thread per subscription
-contending for the interpreter (measured: that contention made agents miss
-ticks on a loaded 2-core machine), and no locks around the controller. Ring,
-not FIFO: a full FIFO channel blocks zenoh's receive path, so one slow agent
-would stop hearing even its clock. Only the simulation clock arrives by
-callback, since it is what wakes the loop.
+Received samples wait in bounded rings (agent/ring.py: the callback appends, nothing more) and are decoded at the
+start of each tick, in the loop's own thread: no handling in zenoh's threads contending for the interpreter
+(measured: that contention made agents miss ticks on a loaded 2-core machine), and no locks around the
+controller. A ring, not a FIFO: a full FIFO channel blocks zenoh's receive path, so one slow agent would stop
+hearing even its clock; what the ring pushes out unread is counted ("overflow"). Only the simulation clock is
+handled in its callback, since it is what wakes the loop.
 """
 
 from __future__ import annotations
@@ -41,6 +40,7 @@ from swarmshape.trajectory import from_dict as trajectory_from_dict
 from swarmshape.transport import ZenohOptions, install_stop_handlers
 
 from .clock_offset import OffsetMeter
+from .ring import CountingRing
 from .robot import RobotController
 
 FIFO_DEPTH = 256  # samples a subscription holds between two ticks (oldest dropped beyond): many ticks' worth
@@ -189,14 +189,16 @@ class Agent:
 
     # ------------------------------------------------------------------ the loop
     def _subscribe(self, session: zenoh.Session) -> list:
-        """Declare every subscription; returns [(subscriber, kind, handler)] for the tick-time drain."""
+        """Declare every subscription; returns [(subscriber, ring, kind, handler)] for the tick-time drain."""
         subs = []
 
-        def fifo():
-            return zenoh.handlers.RingChannel(FIFO_DEPTH)
-
-        def sub(key: str, kind: str, handler) -> None:
-            subs.append((session.declare_subscriber(key, fifo()), kind, handler))
+        def sub(key: str, kind: str, handler, on_sample=None, liveliness: bool = False) -> None:
+            ring = CountingRing(FIFO_DEPTH, on_sample)
+            if liveliness:
+                subscriber = session.liveliness().declare_subscriber(key, ring, history=True)
+            else:
+                subscriber = session.declare_subscriber(key, ring)
+            subs.append((subscriber, ring, kind, handler))
             self.declared_keys.append(key)
 
         sub(self.keys.state(self.rid), "state", self._on_state)
@@ -204,34 +206,31 @@ class Agent:
         sub(self.keys.mission, "mission", self._on_mission)
         sub(self.keys.radio, "radio", self._on_radio)
         if isinstance(self.clock, SimClock):
-            subs.append((session.declare_subscriber(self.keys.clock, self._on_clock), "clock", None))
+            subs.append((session.declare_subscriber(self.keys.clock, self._on_clock), None, "clock", None))
             self.declared_keys.append(self.keys.clock)
         for j in self.neighbours:
-            sub(self.keys.consensus(j), "consensus", self._on_consensus(j))
-            subs.append((session.declare_subscriber(self.keys.consensus(j), self._timed(j)), "clock_offset", None))
-            live = session.liveliness().declare_subscriber(self.keys.alive(j), fifo(), history=True)
-            subs.append((live, "alive", self._on_alive))
-            self.declared_keys.append(self.keys.alive(j))
+            sub(self.keys.consensus(j), "consensus", self._on_consensus(j), on_sample=self._timed(j))
+            sub(self.keys.alive(j), "alive", self._on_alive, liveliness=True)
         return subs
 
     def _drain(self, subs: list, now: float) -> None:
-        """The latest few samples of each subscription handled (its budget), the older rest counted as a flood. The
-        budget grows with the wall time since the last drain: a loop that stalled finds one honest sample per tick
-        it missed on each key, which is a backlog, not a flood."""
+        """The latest few samples of each subscription handled (its budget), the older rest counted as a flood, and
+        what the ring pushed out unread as an overflow. The budget grows with the wall time since the last drain: a
+        loop that stalled finds one honest sample per tick it missed on each key, which is a backlog, not a flood."""
         wall = time.monotonic()
         missed = 0 if self._last_drain is None else int((wall - self._last_drain) * self.sc.rate_hz)
         self._last_drain = wall
-        for subscriber, kind, handler in subs:
-            if handler is None:
+        for _, ring, kind, handler in subs:
+            if ring is None:
                 continue
-            samples = []
-            while len(samples) < FIFO_DEPTH and (sample := subscriber.try_recv()) is not None:
-                samples.append(sample)
+            samples, overflowed = ring.take()
+            if overflowed:
+                self.counter.drop(kind, ProtocolError("overflow", f"{overflowed} samples pushed out of the ring"),
+                                  overflowed)
             budget = MISSION_BUDGET if kind == "mission" else DRAIN_BUDGET + min(missed, 3 * DRAIN_BUDGET)
             if len(samples) > budget:
-                flood = ProtocolError("flood", f"{len(samples)} samples on one key in a tick")
-                for _ in range(len(samples) - budget):
-                    self.counter.drop(kind, flood)
+                self.counter.drop(kind, ProtocolError("flood", f"{len(samples)} samples on one key in a tick"),
+                                  len(samples) - budget)
             for sample in samples[-budget:]:
                 self._handle(kind, handler, sample, now)
 
@@ -313,7 +312,7 @@ class Agent:
                 self._publish(pub_cmd, "cmd", stop_body, t_end if math.isfinite(t_end) else 0.0)
                 if token is not None:
                     token.undeclare()
-                for s, _, _ in subs:
+                for s, _, _, _ in subs:
                     s.undeclare()
         return self.stats
 

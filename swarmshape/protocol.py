@@ -422,8 +422,8 @@ class DropCounter:
     def ok(self, kind: str) -> None:
         self.accepted[kind] += 1
 
-    def drop(self, kind: str, err: ProtocolError) -> None:
-        self.dropped[f"{kind}.{err.reason}"] += 1
+    def drop(self, kind: str, err: ProtocolError, count: int = 1) -> None:
+        self.dropped[f"{kind}.{err.reason}"] += count
         self.last_error = f"{kind}: {err}"
 
     @property

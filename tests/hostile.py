@@ -94,7 +94,7 @@ class Flood:
 
     @staticmethod
     def run(session: zenoh.Session, key: str, payload, rate: float, seconds: float) -> int:
-        pub = session.declare_publisher(key)
+        pub = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)  # all put arrive
         n, t0 = 0, time.monotonic()
         try:
             while (el := time.monotonic() - t0) < seconds:
@@ -127,13 +127,23 @@ def memory(dep) -> dict[str, float]:
 
 
 _DROPPED = re.compile(r"dropped (\{[^}]*\})")
+_RECEIVED = re.compile(r"received (\{[^}]*\}), dropped")
+
+
+def _last_counter(pattern: re.Pattern, log: Path) -> Counter:
+    found = pattern.findall(log.read_text(errors="replace"))
+    assert found, f"{log}: the agent did not log its counters (did it stop cleanly?)"
+    return Counter(ast.literal_eval(found[-1]))
 
 
 def agent_drops(log: Path) -> Counter:
     """The drops an agent counted by reason, from the line it logs when it stops."""
-    found = _DROPPED.findall(log.read_text(errors="replace"))
-    assert found, f"{log}: the agent did not log its counters (did it stop cleanly?)"
-    return Counter(ast.literal_eval(found[-1]))
+    return _last_counter(_DROPPED, log)
+
+
+def agent_received(log: Path) -> Counter:
+    """The messages an agent accepted by kind, from the same line."""
+    return _last_counter(_RECEIVED, log)
 
 
 _STATS = re.compile(r"stopped after (\d+) ticks; (\{[^}]*\})")

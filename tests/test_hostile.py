@@ -25,6 +25,7 @@ import zenoh
 from hostile import (
     Flood,
     agent_drops,
+    agent_received,
     agent_stats,
     big_waypoints,
     clock,
@@ -303,7 +304,13 @@ def test_row_a_flood_on_a_neighbours_consensus_key_costs_that_key(hostile_run):
     assert sent >= 0.9 * FLOOD_RATE * 2.0
     for rid in sc.ids:
         if 2 in sc.neighbours(rid):
-            assert drops(hostile_run, rid)["consensus.flood"] > 0
+            d = drops(hostile_run, rid)
+            assert d["consensus.flood"] > 0
+            # every flood sample is accounted for: taken and accepted, or dropped by a counted reason (the ring's
+            # overflow among them); none vanishes unseen
+            accepted = agent_received(hostile_run["out"] / "logs" / f"agent{rid}.log")["consensus"]
+            counted = accepted + sum(n for reason, n in d.items() if reason.startswith("consensus."))
+            assert counted >= sent, (counted, sent, d)
         assert skipped_between(hostile_run, rid, t_from, t_to) <= skip_allowance(hostile_run, rid, t_to - t_from)
     assert hostile_run["summary"]["missing_telemetry"] < 0.1 * len(hostile_run["series"].t) * len(sc.ids)
 

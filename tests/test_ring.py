@@ -1,0 +1,38 @@
+"""The agent's receive ring: a flood longer than the ring is counted, not lost without a trace."""
+
+import threading
+
+from swarmshape.agent.ring import CountingRing
+
+
+def test_a_ring_keeps_the_latest_and_counts_what_it_pushed_out():
+    ring = CountingRing(4)
+    for i in range(10):
+        ring(i)
+    assert ring.take() == ([6, 7, 8, 9], 6)
+    assert ring.take() == ([], 0)  # counted once
+    ring(10)
+    assert ring.take() == ([10], 0)
+
+
+def test_concurrent_senders_are_counted_exactly():
+    """zenoh may call a subscription's callback from several threads: every sample is either taken or counted."""
+    ring, seen = CountingRing(64, on_sample=lambda s: None), []
+    taken = overflowed = 0
+
+    def send(base: int) -> None:
+        for i in range(5000):
+            ring(base + i)
+
+    threads = [threading.Thread(target=send, args=(n * 10_000,)) for n in range(4)]
+    for th in threads:
+        th.start()
+    while any(th.is_alive() for th in threads):
+        items, over = ring.take()
+        seen += items
+        taken, overflowed = taken + len(items), overflowed + over
+    items, over = ring.take()
+    seen += items
+    taken, overflowed = taken + len(items), overflowed + over
+    assert taken + overflowed == ring.arrived == 20_000
+    assert len(set(seen)) == taken  # nothing taken twice
