@@ -68,9 +68,11 @@ def _key_pem(key: ec.EllipticCurvePrivateKey) -> bytes:
                              serialization.NoEncryption())
 
 
-def _ca_dir(keys_dir: Path) -> Path:
+def _ca_dir(keys_dir: Path, need_key: bool = True) -> Path:
+    """``keys_dir`` if it holds the authority: its certificate, and its key where it is to issue (a host's folder
+    has the certificate only)."""
     keys_dir = Path(keys_dir)
-    if not ca_cert_path(keys_dir).is_file() or not (keys_dir / "ca.key").is_file():
+    if not ca_cert_path(keys_dir).is_file() or (need_key and not (keys_dir / "ca.key").is_file()):
         raise SecurityError(f"no certificate authority in {keys_dir} (create it: swarm keys init {keys_dir})")
     return keys_dir
 
@@ -165,7 +167,7 @@ class Entry:
 def entries(keys_dir: Path, now: dt.datetime | None = None) -> list[Entry]:
     """Every certificate in ``keys_dir``, the authority's first, each checked: signed by this authority, within its
     validity, its key present, matching and private to its owner."""
-    keys_dir = _ca_dir(keys_dir)
+    keys_dir = _ca_dir(keys_dir, need_key=False)
     now = now or _now()
     ca = x509.load_pem_x509_certificate(ca_cert_path(keys_dir).read_bytes())
     out = []
@@ -226,6 +228,20 @@ def check_usable(keys_dir: Path, roles: Sequence[str], until: dt.datetime) -> No
             bad.append(f"{role}: expires {e.not_after:%Y-%m-%d %H:%M} UTC, before the run would end")
     if bad:
         raise SecurityError(f"keys in {keys_dir} are not ready:\n  " + "\n  ".join(bad))
+
+
+def provide(keys_dir: Path, roles: Sequence[str], addresses: dict[str, Sequence[str]] | None = None) -> list[str]:
+    """Issue each identity of ``roles`` that ``keys_dir`` lacks (a router with its ``addresses``); returns the ones
+    issued. Then every one must be usable now; without the authority's key, a missing one is an error naming the
+    command that makes it."""
+    issued = []
+    if (keys_dir / "ca.key").is_file():
+        for role in roles:
+            if not (keys_dir / f"{role}.crt").exists():
+                issue(keys_dir, role, addresses=(addresses or {}).get(role, ()))
+                issued.append(role)
+    check_usable(keys_dir, roles, _now())
+    return issued
 
 
 # ----------------------------------------------------------------------------- command line

@@ -22,6 +22,7 @@ import zenoh
 
 from swarmshape import protocol
 from swarmshape.protocol import Keys
+from swarmshape.security import add_keys_argument, secured
 from swarmshape.transport import ZenohOptions, install_stop_handlers
 
 TELEMETRY_EVERY = 5  # one telemetry sample in this many per robot is decoded and written: 10 Hz at 50 Hz, cheap
@@ -32,6 +33,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--connect", required=True)
     ap.add_argument("--name", required=True)
     ap.add_argument("--out", required=True)
+    add_keys_argument(ap, "a secured lab's: the observer reads as the recorder")
     args = ap.parse_args(argv)
     keys = Keys(args.name)
     stop = threading.Event()
@@ -42,7 +44,7 @@ def main(argv: list[str] | None = None) -> int:
     session = None
     while session is None and not stop.is_set():  # its host's router may still be starting (a loaded machine)
         try:
-            session = ZenohOptions(mode="client", connect=[args.connect]).open()
+            session = secured(ZenohOptions(mode="client", connect=[args.connect]), args.keys, "recorder").open()
         except zenoh.ZError:
             print(f"netobserve: no router at {args.connect} yet", file=sys.stderr, flush=True)
     if session is None:

@@ -28,10 +28,11 @@ import time
 from pathlib import Path
 
 from swarmshape.scenario import Scenario, dump_toml, load, load_table, override_table
+from swarmshape.security import tls_endpoint
 
-from . import netfaults, netobserve
+from . import keys, netfaults, netobserve
 from .netlab import NetnsLab, NsProc, namespace_pids, unavailable_reason
-from .systemd import default_swarm, exec_start, unit_name, write_deployment
+from .systemd import default_swarm, exec_start, provide_keys, unit_name, write_deployment
 
 STARTUP_S = 180.0  # how long the hosts may take to come up and the world's clock to start
 WORKDIR = "/srv/swarmshape/netlab"  # the units' directory, which each host's folder under DIR/deploy stands for
@@ -96,16 +97,27 @@ def _check(sc: Scenario) -> None:
 
 
 def lab_scenario(table: dict, sc: Scenario, lab: NetnsLab) -> dict:
-    """The scenario's table with each host's listen address replaced by its lab address (port kept)."""
+    """The scenario's table with each host's listen address replaced by its lab address (port kept), and without
+    its ``[security]``: the field's keys are not the lab's (:func:`lab_keys`)."""
     hosts = {name: dict(t) for name, t in table["hosts"].items()}
     for h in sc.hosts:
         hosts[h.name]["listen"] = f"tcp/{lab[h.name].addr}:{h.port}"
-    return {**table, "hosts": hosts}
+    return {**{k: v for k, v in table.items() if k != "security"}, "hosts": hosts}
+
+
+def lab_keys(sc: Scenario, keys_dir: Path) -> Path:
+    """A new authority for this lab run, every identity of the deployment issued (its routers for the lab's
+    addresses): the lab is secured as ``swarm deploy`` secures the field, without the field's keys."""
+    shutil.rmtree(keys_dir, ignore_errors=True)
+    keys.init(keys_dir, name=f"{sc.name} netlab")
+    provide_keys(sc, keys_dir)
+    return keys_dir
 
 
 def run_netlab(scenario: str, out: Path, *, duration: float | None = None, stop: threading.Event | None = None,
-               quiet: bool = False, swarm: list[str] | None = None) -> dict:
-    """Deploy, run, inject, tear down; returns {"summary", "faults", "commands", "exit_codes"}."""
+               quiet: bool = False, swarm: list[str] | None = None, open_swarm: bool = False) -> dict:
+    """Deploy (secured, as ``swarm deploy`` is by default, unless ``open_swarm``), run, inject, tear down; returns
+    {"summary", "faults", "commands", "exit_codes"}."""
     sc = load(scenario, duration)
     _check(sc)
     reason = unavailable_reason()
@@ -119,16 +131,19 @@ def run_netlab(scenario: str, out: Path, *, duration: float | None = None, stop:
         path = out / "scenario.toml"
         path.write_text(dump_toml(lab_scenario(override_table(load_table(scenario), duration), sc, lab)))
         sc = load(path)
+        keys_dir = None if open_swarm else lab_keys(sc, out / "authority")
         deploy = out / "deploy"
-        write_deployment(sc, path, deploy, WORKDIR, swarm or default_swarm())
+        write_deployment(sc, path, deploy, WORKDIR, swarm or default_swarm(), keys_dir=keys_dir)
         hosts = Hosts(lab, sc, deploy)
         for h in sc.hosts:
             hosts.start(h.name)
         obs = {}
         for h in sc.hosts:
             p = lab.spawn(h.name, f"observer_{h.name}", [
-                sys.executable, "-m", "swarmshape.deploy.netobserve", "--connect", h.listen, "--name", sc.name,
-                "--out", str(out / "lab" / f"observed_{h.name}.jsonl")])
+                sys.executable, "-m", "swarmshape.deploy.netobserve", "--name", sc.name,
+                "--connect", tls_endpoint(h.listen) if keys_dir else h.listen,
+                "--out", str(out / "lab" / f"observed_{h.name}.jsonl"),
+                *(["--keys", str(keys_dir)] if keys_dir else [])])
             hosts.instruments.add(p.pid)
             obs[h.name] = p
         for p in obs.values():
@@ -217,6 +232,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--duration", type=float, default=None, help="override duration_s")
     p.add_argument("--quiet", action="store_true", help="no progress output")
+    p.add_argument("--open", action="store_true",
+                   help="an open lab swarm (no TLS); by default the lab makes its own authority in OUT/authority "
+                        "and runs secured, as swarm deploy does")
     p.set_defaults(func=main)
 
 
@@ -225,7 +243,8 @@ def main(args: argparse.Namespace) -> int:
     from swarmshape.transport import install_stop_handlers
 
     install_stop_handlers(stop)
-    res = run_netlab(args.scenario, args.out, duration=args.duration, stop=stop, quiet=args.quiet)
+    res = run_netlab(args.scenario, args.out, duration=args.duration, stop=stop, quiet=args.quiet,
+                     open_swarm=args.open)
     for r in res["faults"]:
         print(", ".join(f"{k} {v}" for k, v in r.items() if v not in (None, "")))
     bad = {n: c for n, c in res["exit_codes"].items() if c != 0}

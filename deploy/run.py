@@ -52,7 +52,15 @@ from swarmshape.hosts import host_of, local_endpoint, router_endpoints
 from swarmshape.protocol import Keys, printable
 from swarmshape.report import format_summary, write_outputs
 from swarmshape.scenario import Scenario, dump_toml, load, load_table, override_table
-from swarmshape.security import LOCAL_ROUTER, add_keys_argument, identities, open_notice, secured
+from swarmshape.security import (
+    LOCAL_ROUTER,
+    add_keys_argument,
+    host_identities,
+    identities,
+    open_notice,
+    secured,
+    tls_endpoint,
+)
 from swarmshape.transport import ZenohOptions, install_stop_handlers
 
 
@@ -126,11 +134,13 @@ class Progress:
     modes: dict[int, str] = field(default_factory=dict)
     alive: set[int] = field(default_factory=set)
     clock: SimClock = field(default_factory=SimClock)  # judges each sample as an agent's clock does
+    slowest: float | None = None  # the lowest speed the world's clock ran at (it paces to the agents)
 
     def saw_clock(self, t: float, speed: float = 1.0) -> None:
         if not self.clock.update(t, speed):  # back, or jumping ahead: not the world's
             return
         self.t = t
+        self.slowest = speed if self.slowest is None else min(self.slowest, speed)
         self.last = (t, time.monotonic())
         if self.first is None:
             self.first = self.last
@@ -142,17 +152,13 @@ class Progress:
         return round((self.last[0] - self.first[0]) / (self.last[1] - self.first[1]), 3)
 
 
-def _tls(endpoint: str) -> str:
-    """The same address over TLS."""
-    return "tls/" + endpoint.split("/", 1)[1]
-
-
 class Deployment:
     def __init__(self, sc: Scenario, scenario_path: str | None, out: Path, speed: float = 1.0,
                  port: int | None = None, python: str = sys.executable, quiet: bool = False,
                  live_port: int | None = None, host: str | None = None, wait_agents_s: float = 30.0,
-                 keys: Path | None = None):
+                 keys: Path | None = None, hold_speed: bool = False):
         self.sc, self.out, self.speed, self.quiet = sc, out, speed, quiet
+        self.hold_speed = hold_speed  # the world keeps --speed even when the agents skip ticks (swarmshape/pace.py)
         self.host = host_of(sc.hosts, host) if host is not None else None  # None: the whole swarm here
         self.keys = keys  # the swarm's keys folder: every link TLS, every process its own identity (security.py)
         if self.host is None:
@@ -163,8 +169,8 @@ class Deployment:
             self.endpoint = local_endpoint(self.host)
             self.listen, self.connect = router_endpoints(sc.hosts, self.host.name)
         if keys:  # TLS only, on every endpoint
-            self.endpoint, self.listen = _tls(self.endpoint), _tls(self.listen)
-            self.connect = [_tls(c) for c in self.connect]
+            self.endpoint, self.listen = tls_endpoint(self.endpoint), tls_endpoint(self.listen)
+            self.connect = [tls_endpoint(c) for c in self.connect]
         self.wait_agents_s = wait_agents_s
         self.logs = out / "logs"
         self.mcap = out / "swarm.mcap"
@@ -267,15 +273,15 @@ class Deployment:
                 wait_until_ready(self.sc, self.endpoint, self._bridge_gone, self.say, self.stop, self.ready_timeout_s)
             except VehiclesNotReadyError as exc:
                 raise DeployError(str(exc)) from None
+        world = ["world", scen, "--connect", self.endpoint, "--speed", str(self.speed),
+                 *(["--hold-speed"] if self.hold_speed else [])]
         if self.host is None:
-            self._spawn("world", self._cli("world", scen, "--connect", self.endpoint, "--speed", str(self.speed)),
-                        True)
+            self._spawn("world", self._cli(*world), True)
             self.say(f"run: {len(self.sc.robots)} agents, world, recorder and router on {self.endpoint}; "
                      f"logs in {self.logs}")
             return
         if self.host.world:
-            self._spawn("world", self._cli("world", scen, "--connect", self.endpoint, "--speed", str(self.speed),
-                                           "--wait-agents", f"{self.wait_agents_s:g}"), True)
+            self._spawn("world", self._cli(*world, "--wait-agents", f"{self.wait_agents_s:g}"), True)
         here = [f"{len(self.robots())} agents"] + [w for w, on in (("world", self.host.world),
                                                                      ("recorder", self.host.recorder)) if on]
         self.say(f"run: host {self.host.name}: {', '.join(here)} and router on {self.listen}, linked to "
@@ -304,12 +310,8 @@ class Deployment:
         return [LOCAL_ROUTER] if self.host is None else [f"router-{h.name}" for h in self.sc.hosts]
 
     def identities(self) -> list[str]:
-        """The certificates this host's share needs: its router's, its agents' and bridges', the world's and the
-        recorder's where they run here, and the recorder's for the supervisor's read-only session."""
-        if self.host is None:
-            return identities(self.sc)
-        mine = [f"agent-{r.id}" for r in self.robots()] + [f"bridge-{r.id}" for r in self.robots() if r.mavlink]
-        return [*mine, *(["world"] if self.host.world else []), "recorder", self.router_identity()]
+        """The certificates this run needs (security.host_identities on a host of several)."""
+        return identities(self.sc) if self.host is None else host_identities(self.sc, self.host)
 
     # ------------------------------------------------------------------ watch
     def _watch(self, session: zenoh.Session) -> list:
@@ -428,7 +430,7 @@ def run_deployment(sc: Scenario, scenario_path: str | None, out: Path, *, speed:
                    figures: bool = True, quiet: bool = False, stop: threading.Event | None = None,
                    during: Callable[[Deployment], None] | None = None, live_port: int | None = None,
                    host: str | None = None, wait_agents_s: float = 30.0, keys: Path | None = None,
-                   ready_timeout_s: float = READY_TIMEOUT_S) -> dict:
+                   ready_timeout_s: float = READY_TIMEOUT_S, hold_speed: bool = False) -> dict:
     """Run, supervise, stop, summarise; returns the summary dict (also written to ``out/summary.json``).
 
     ``during(dep)``, if given, runs in a thread once everything is started (tests use it to inject
@@ -440,7 +442,8 @@ def run_deployment(sc: Scenario, scenario_path: str | None, out: Path, *, speed:
     if speed != 1.0 and any(r.mavlink is not None for r in sc.robots):
         raise ValueError(f"--speed {speed:g}: a bridged vehicle moves in real time; run with --speed 1")
     dep = Deployment(sc, scenario_path, out, speed=speed, port=port, quiet=quiet, live_port=live_port, host=host,
-                     wait_agents_s=wait_agents_s, keys=keys if keys is not None else sc.security.keys)
+                     wait_agents_s=wait_agents_s, keys=keys if keys is not None else sc.security.keys,
+                     hold_speed=hold_speed)
     dep.ready_timeout_s = ready_timeout_s
     if stop is not None:
         dep.stop = stop
@@ -468,7 +471,7 @@ def run_deployment(sc: Scenario, scenario_path: str | None, out: Path, *, speed:
         raise DeployError(f"{'; '.join(dep.failures) or 'the recorder did not run'}; no log was written ({dep.mcap})")
     series, facts = series_from_log(logs, sc)
     extra = {"mode": "processes", "secured": dep.keys is not None, "speed": speed,
-             "achieved_speed": dep.progress.achieved_speed(),
+             "achieved_speed": dep.progress.achieved_speed(), "slowest_clock_speed": dep.progress.slowest,
              "processes": dep.exit_codes(), "failures": dep.failures, "restarts": dep.restarts,
              "interrupted": interrupted, "log": str(dep.mcap), **facts}
     if dep.host is not None:
@@ -484,7 +487,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                                    "on this host, supervise them, and write summary.json, the time series and the "
                                    "figures from the MCAP log.")
     add_scenario_run_args(p, "output folder (logs, swarm.mcap, summary, figures)")
-    p.add_argument("--speed", type=float, default=1.0, help="simulated seconds per wall second")
+    p.add_argument("--speed", type=float, default=1.0,
+                   help="simulated seconds per wall second; the world slows its clock to what the agents sustain "
+                        "(and says so), back up to this when they keep up")
+    p.add_argument("--hold-speed", action="store_true",
+                   help="keep --speed even when the agents skip ticks (benchmarks of the tick rate)")
     p.add_argument("--port", type=int, default=None, help="router port on 127.0.0.1 (default: a free one)")
     p.add_argument("--host", default=None, metavar="NAME",
                    help="run only host NAME's share of a scenario with [hosts.NAME] tables (docs/operations.md)")
@@ -528,7 +535,8 @@ def main(args: argparse.Namespace) -> int:
     try:
         summary = run_deployment(sc, scenario_path, args.out, speed=args.speed, port=args.port,
                                  figures=not args.no_figures, quiet=args.quiet, stop=stop, live_port=args.live,
-                                 host=args.host, wait_agents_s=args.wait_agents, keys=args.keys)
+                                 host=args.host, wait_agents_s=args.wait_agents, keys=args.keys,
+                                 hold_speed=args.hold_speed)
     except (DeployError, ValueError) as exc:  # one line for the user; the processes' logs have the rest
         print(f"swarm run: error: {str(exc).splitlines()[0]} (logs in {args.out / 'logs'})", file=sys.stderr)
         return 1

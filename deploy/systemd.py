@@ -20,7 +20,11 @@ import shutil
 import sys
 from pathlib import Path
 
-from swarmshape.scenario import Scenario, load
+from swarmshape.hosts import HostSpec
+from swarmshape.scenario import Scenario, dump_toml, load, load_table
+from swarmshape.security import ca_cert_path, host_identities
+
+from . import keys
 
 _SAFE = re.compile(r"^[A-Za-z0-9_./:=,@+-]+$")  # arguments systemd and a shell read the same way, unquoted
 
@@ -77,7 +81,7 @@ def unit_text(sc: Scenario, host: str, argv: list[str], workdir: str, user: str 
     return "\n".join(lines)
 
 
-def readme_text(sc: Scenario, workdir: str) -> str:
+def readme_text(sc: Scenario, workdir: str, secured: bool) -> str:
     rows = []
     for h in sc.hosts:
         what = [f"agents {', '.join(map(str, h.robots))}" if h.robots else "no agents"]
@@ -95,6 +99,11 @@ def readme_text(sc: Scenario, workdir: str) -> str:
         f"sudo systemctl enable --now swarmshape-{sc.name}-HOST.service",
         f"journalctl -u swarmshape-{sc.name}-HOST -f        # its progress; logs also in {workdir}/run/logs/",
         "```", "",
+        ("Each host's `keys/` holds the swarm authority's certificate and the certificates and keys of that "
+         "host's identities (mode 0600), never the authority's key: links are TLS with a certificate each, and "
+         "every router enforces the swarm's permissions (docs/security.md)." if secured else
+         "**This deployment is open**: anyone who can reach a router joins the swarm (made with --open)."),
+        "",
         "Hosts start in any order: each router keeps trying the others, and the world waits for every agent's "
         "liveliness token before its clock starts. Open the TCP port of each `listen` between the hosts. "
         "Keep the hosts' clocks in sync (chrony or NTP, the units wait for time-sync.target): "
@@ -107,9 +116,35 @@ def readme_text(sc: Scenario, workdir: str) -> str:
         "`swarm netlab scenario.toml --out DIR` (as root).", ""])
 
 
+def host_credentials(sc: Scenario, host: HostSpec) -> list[str]:
+    """The identities whose certificate and key go into a host's folder: its share's (security.host_identities)
+    and, on the recorder's host (the ground station, where missions are typed), the operator's."""
+    return [*host_identities(sc, host), *(["operator"] if host.recorder else [])]
+
+
+def provide_keys(sc: Scenario, keys_dir: Path) -> list[str]:
+    """Issue what a deployment of ``sc`` lacks in ``keys_dir`` (routers for their hosts' listen addresses)."""
+    roles = list(dict.fromkeys(r for h in sc.hosts for r in host_credentials(sc, h)))
+    return keys.provide(keys_dir, roles, {f"router-{h.name}": [h.address] for h in sc.hosts})
+
+
+def _copy_credentials(sc: Scenario, host: HostSpec, keys_dir: Path, dest: Path) -> None:
+    """The authority's certificate and the host's identities into ``dest`` (0700), keys 0600; never ``ca.key``."""
+    dest.mkdir(mode=0o700, exist_ok=True)
+    dest.chmod(0o700)
+    files = [(ca_cert_path(keys_dir), 0o644)]
+    for role in host_credentials(sc, host):
+        files += [(keys_dir / f"{role}.crt", 0o644), (keys_dir / f"{role}.key", 0o600)]
+    for src, mode in files:
+        shutil.copyfile(src, dest / src.name)
+        (dest / src.name).chmod(mode)
+
+
 def write_deployment(sc: Scenario, scenario_path: Path, out: Path, workdir: str, swarm: list[str],
-                     user: str | None = None) -> list[Path]:
-    """Write DIR/<host>/{scenario.toml, unit} and DIR/README.md; returns the unit files."""
+                     user: str | None = None, keys_dir: Path | None = None) -> list[Path]:
+    """Write DIR/<host>/{scenario.toml, unit} and DIR/README.md; returns the unit files. With ``keys_dir`` (the
+    swarm's keys, every identity of the deployment issued: :func:`provide_keys`), each host's folder also gets
+    ``keys/`` with its credentials, and its scenario says ``[security] keys = "keys"``."""
     if not sc.hosts:
         raise ValueError(f"{scenario_path}: the scenario has no [hosts.NAME] tables; swarm deploy needs them")
     out.mkdir(parents=True, exist_ok=True)
@@ -117,13 +152,38 @@ def write_deployment(sc: Scenario, scenario_path: Path, out: Path, workdir: str,
     for h in sc.hosts:
         d = out / h.name
         d.mkdir(exist_ok=True)
-        shutil.copyfile(scenario_path, d / "scenario.toml")
+        if keys_dir is None:
+            shutil.copyfile(scenario_path, d / "scenario.toml")
+        else:
+            _copy_credentials(sc, h, keys_dir, d / "keys")
+            table = load_table(str(scenario_path))
+            (d / "scenario.toml").write_text(dump_toml({**table, "security": {"keys": "keys"}}))
         argv = host_argv(swarm, f"{workdir}/scenario.toml", h.name, f"{workdir}/run")
         u = d / unit_name(sc, h.name)
         u.write_text(unit_text(sc, h.name, argv, workdir, user))
         units.append(u)
-    (out / "README.md").write_text(readme_text(sc, workdir))
+    (out / "README.md").write_text(readme_text(sc, workdir, secured=keys_dir is not None))
     return units
+
+
+def deployment_keys(sc: Scenario, out: Path, open_swarm: bool, say) -> Path | None:
+    """The keys a deployment runs with: the scenario's ``[security] keys``; without, a new authority made in
+    ``out/authority`` (secured is the default across hosts), or none when ``open_swarm`` is asked for."""
+    if sc.security.keys is not None:
+        keys_dir = sc.security.keys
+    elif open_swarm:
+        say("the deployment is OPEN (--open): anyone who can reach a host's router joins the swarm, reads "
+            "everything and commands its robots")
+        return None
+    else:
+        keys_dir = out / "authority"
+        if not ca_cert_path(keys_dir).exists():
+            keys.init(keys_dir, name=f"{sc.name} swarm")
+            say(f"made the swarm's certificate authority in {keys_dir} (its ca.key goes to no host: keep it safe, "
+                "it issues every identity; or give the scenario [security] keys)")
+    for role in provide_keys(sc, keys_dir):
+        say(f"issued {role} in {keys_dir}")
+    return keys_dir
 
 
 def exec_start(unit: Path) -> list[str]:
@@ -146,6 +206,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--swarm", default=None, metavar="PATH",
                    help="the swarm command on the hosts, absolute (default: this installation's)")
     p.add_argument("--user", default=None, help="run the unit as this user (default: systemd's, root)")
+    p.add_argument("--open", action="store_true",
+                   help="deploy an open swarm (no TLS, no permissions); without it and without the scenario's "
+                        "[security] keys, a new authority is made in OUT/authority and every identity issued")
     p.set_defaults(func=main)
 
 
@@ -154,8 +217,9 @@ def main(args: argparse.Namespace) -> int:
     workdir = args.dir or f"/srv/swarmshape/{sc.name}"
     if not workdir.startswith("/"):
         raise ValueError(f"--dir {workdir}: must be an absolute path")
+    keys_dir = deployment_keys(sc, args.out, args.open, lambda m: print(f"deploy: {m}", file=sys.stderr))
     units = write_deployment(sc, Path(args.scenario), args.out, workdir.rstrip("/"),
-                             [args.swarm] if args.swarm else default_swarm(), args.user)
+                             [args.swarm] if args.swarm else default_swarm(), args.user, keys_dir)
     for u in units:
         print(f"wrote {u}")
     print(f"wrote {args.out / 'README.md'} (what goes where)")

@@ -39,6 +39,7 @@ from swarmshape.protocol import Keys
 from swarmshape.transport import ZenohOptions
 
 if TYPE_CHECKING:  # a router or tool that only checks its credentials need not import the scenario's numpy
+    from swarmshape.hosts import HostSpec
     from swarmshape.scenario import Scenario
 
 LOCAL_ROUTER = "router-local"  # the router of a swarm that runs on one host (`swarm run`)
@@ -121,6 +122,15 @@ def identities(sc: Scenario, routers: Sequence[str] = (LOCAL_ROUTER,)) -> list[s
     return out + ["recorder", "operator", *(check_role(r) for r in routers)]
 
 
+def host_identities(sc: Scenario, host: HostSpec) -> list[str]:
+    """The certificates one host's share (``swarm run --host``) needs: its router's, its agents' and bridges', the
+    world's where it runs there, and the recorder's (the recorder itself, and every supervisor's read-only
+    session)."""
+    mine = [r for r in sc.robots if r.id in host.robots]
+    return [*(f"agent-{r.id}" for r in mine), *(f"bridge-{r.id}" for r in mine if r.mavlink is not None),
+            *(["world"] if host.world else []), "recorder", f"router-{host.name}"]
+
+
 def grants(sc: Scenario, role: str) -> Grants:
     """The permissions of ``role`` in swarm ``sc`` (the design's data flow, docs/operations.md's key table).
 
@@ -144,7 +154,7 @@ def grants(sc: Scenario, role: str) -> Grants:
     if kind == "world":
         sim = [r.id for r in sc.robots if r.mavlink is None]
         return Grants(put=(*(k.state(i) for i in sim), k.clock, k.radio, k.events),
-                      sub=tuple(k.cmd(i) for i in sim), watch=(f"{k.prefix}/alive/*",))
+                      sub=(*(k.cmd(i) for i in sim), *(k.telemetry(i) for i in sim)), watch=(f"{k.prefix}/alive/*",))
     if kind == "operator":
         return Grants(put=(k.mission,))
     if kind == "recorder":
@@ -238,6 +248,11 @@ def secure(opts: ZenohOptions, inserts: dict[str, str]) -> ZenohOptions:
         raise SecurityError(f"link {opts.link!r} would carry samples in clear over UDP; a secured swarm's routers "
                             "link over TLS only (link 'tcp')")
     return replace(opts, extra_json5={**opts.extra_json5, **inserts})
+
+
+def tls_endpoint(endpoint: str) -> str:
+    """The same address over TLS (``tcp/H:P`` -> ``tls/H:P``)."""
+    return "tls/" + endpoint.split("/", 1)[1]
 
 
 def secured(opts: ZenohOptions, keys_dir: Path | None, role: str) -> ZenohOptions:

@@ -102,15 +102,21 @@ def test_network_faults_are_kept_apart_from_the_worlds_robot_faults():
         netrun._check(from_dict({**table(), "faults": [{"kind": "kill_host", "at": 1.0, "host": "a"}]}))
 
 
+def _deploy(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "swarmshape.cli", "deploy", *args], capture_output=True, text=True,
+                          timeout=60)
+
+
 def test_deploy_writes_one_unit_per_host_that_runs_its_share(tmp_path):
     out = tmp_path / "deploy"
-    r = subprocess.run([sys.executable, "-m", "swarmshape.cli", "deploy", str(SHIPPED), "--out", str(out),
-                        "--dir", "/srv/swarm/paper3", "--swarm", "/usr/local/bin/swarm"],
-                       capture_output=True, text=True, timeout=60)
+    r = _deploy(str(SHIPPED), "--out", str(out), "--dir", "/srv/swarm/paper3", "--swarm", "/usr/local/bin/swarm",
+                "--open")
     assert r.returncode == 0, r.stderr
+    assert "the deployment is OPEN" in r.stderr
     for h in "abc":
         unit = out / h / f"swarmshape-paper3hosts-{h}.service"
         assert (out / h / "scenario.toml").read_text() == SHIPPED.read_text()
+        assert not (out / h / "keys").exists()
         assert exec_start(unit) == ["/usr/local/bin/swarm", "run", "/srv/swarm/paper3/scenario.toml", "--host", h,
                                     "--out", "/srv/swarm/paper3/run"]
         text = unit.read_text()
@@ -119,13 +125,53 @@ def test_deploy_writes_one_unit_per_host_that_runs_its_share(tmp_path):
     readme = (out / "README.md").read_text()
     assert "| a | tcp/10.0.0.1:7447 | agents 1, 2, 4, world, recorder |" in readme
     assert "| c | tcp/10.0.0.3:7447 | agents 7, 8, 9 |" in readme
+    assert "This deployment is open" in readme
     # a path systemd would split, and a scenario without hosts, are errors that say so
-    bad = subprocess.run([sys.executable, "-m", "swarmshape.cli", "deploy", str(SHIPPED), "--out", str(out),
-                          "--dir", "/srv/my swarm"], capture_output=True, text=True, timeout=60)
+    bad = _deploy(str(SHIPPED), "--out", str(out), "--dir", "/srv/my swarm")
     assert bad.returncode == 1 and "no spaces" in bad.stderr
-    none = subprocess.run([sys.executable, "-m", "swarmshape.cli", "deploy", "paper", "--out", str(out)],
-                          capture_output=True, text=True, timeout=60)
+    none = _deploy("paper", "--out", str(out))
     assert none.returncode == 1 and "no [hosts.NAME] tables" in none.stderr
+
+
+def test_deploy_is_secured_by_default_and_each_host_carries_only_its_credentials(tmp_path):
+    """No [security] keys, no --open: a new authority in OUT/authority, every identity issued, and each host's
+    folder has the authority's certificate and its own identities, never the authority's key."""
+    import stat
+
+    from swarmshape.deploy.systemd import host_credentials
+    from swarmshape.security import Credentials
+
+    out = tmp_path / "deploy"
+    r = _deploy(str(SHIPPED), "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    assert "made the swarm's certificate authority" in r.stderr and (out / "authority" / "ca.key").is_file()
+    for h in "abc":
+        d = out / h
+        sc = load(d / "scenario.toml")
+        assert sc.security.keys == d / "keys" and sc.hosts == load(SHIPPED).hosts
+        host = next(x for x in sc.hosts if x.name == h)
+        want = {"ca.crt", *(f"{role}.{ext}" for role in host_credentials(sc, host) for ext in ("crt", "key"))}
+        assert {p.name for p in (d / "keys").iterdir()} == want  # no ca.key, nobody else's
+        assert stat.S_IMODE((d / "keys").stat().st_mode) == 0o700
+        assert all(stat.S_IMODE(p.stat().st_mode) == 0o600 for p in (d / "keys").glob("*.key"))
+        for role in host_credentials(sc, host):
+            Credentials(d / "keys", role).check()
+        assert ("operator.key" in want) == host.recorder
+    assert "agent-7.key" in {p.name for p in (out / "c" / "keys").iterdir()}
+    assert "agent-7.key" not in {p.name for p in (out / "a" / "keys").iterdir()}
+    assert "never the authority's key" in (out / "README.md").read_text()
+    # a second deploy reuses the authority and issues nothing new
+    again = _deploy(str(SHIPPED), "--out", str(out))
+    assert again.returncode == 0 and "issued" not in again.stderr and "made the" not in again.stderr, again.stderr
+    # the scenario's own keys without the authority's key and an identity missing: an error naming the command
+    keys = tmp_path / "keys"
+    shutil.copytree(out / "authority", keys)
+    (keys / "ca.key").unlink()
+    (keys / "agent-9.crt").unlink()
+    sc_path = tmp_path / "mine.toml"
+    sc_path.write_text(dump_toml({**table(), "security": {"keys": "keys"}}))
+    missing = _deploy(str(sc_path), "--out", str(tmp_path / "d2"))
+    assert missing.returncode == 1 and "agent-9: missing (swarm keys issue" in missing.stderr, missing.stderr
 
 
 def test_systemd_accepts_the_generated_units(tmp_path):

@@ -8,10 +8,11 @@ the recorder), each with a fault schedule, at speed 1:
   started again at 16 s, host b partitioned from the rest at 40 s and healed at 45 s, host b's router
   killed at 54 s (its supervisor starts it again); 68 s.
 
-The routers link by TCP (the shipped scenario's ``network.link``). With ``tcp+udp`` between three routers,
-zenoh 1.10 logged routing errors ("Received router declaration with unknown routing context id 0", "Route
-data with unknown scope") and lost routes: once after a heal, once at start-up (the world's router never
-saw three agents' tokens).
+Both runs are secured, as swarm netlab and swarm deploy are by default: an authority of the lab's, each
+host's credentials in its folder, every router on TLS with the swarm's permissions. The routers link by TLS
+over TCP. Open, with ``tcp+udp`` between three routers, zenoh 1.10 logged routing errors ("Received router
+declaration with unknown routing context id 0", "Route data with unknown scope") and lost routes: once
+after a heal, once at start-up (the world's router never saw three agents' tokens).
 
 Every host's share is started by the command of its unit from swarm deploy, in its namespace. The
 tests read faults.csv (deploy/netfaults.py says how each column is measured) and the recorder's series.
@@ -115,7 +116,7 @@ def hosts_run(tmp_path_factory):
     return res, out
 
 
-def test_the_units_commands_make_one_swarm_across_three_namespaces(network_run):
+def test_the_units_commands_make_one_secured_swarm_across_three_namespaces(network_run):
     res, out = network_run
     assert res["exit_codes"] == {"host_a": 0, "host_b": 0, "host_c": 0}, res["exit_codes"]
     for h in "abc":  # what ran in each namespace is the ExecStart of that host's unit, in the host's folder
@@ -124,6 +125,7 @@ def test_the_units_commands_make_one_swarm_across_three_namespaces(network_run):
         assert res["commands"][h] == line.replace(netrun.WORKDIR, str(out / "deploy" / h)).split()
         assert f"--host {h} " in line
     s = Series.load_npz(out / "series.npz")
+    assert res["summary"]["secured"] and not (out / "deploy" / "a" / "keys" / "ca.key").exists()
     assert res["summary"]["never_moved"] == [] and all_alive_at_the_end(s)
     # before any fault the nine robots, on three hosts, are one swarm: over the last 2 s before it the centre is
     # within the tolerance of faults.csv (0.3 m; 2-10 cm measured; on an overloaded machine the swarm took until
