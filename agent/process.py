@@ -69,14 +69,14 @@ class LoopStats:
     _cached: dict[str, float] = field(default_factory=dict)
 
     def window(self) -> dict[str, float]:
-        """Jitter percentiles over the last 500 ticks, recomputed every 50 ticks (it is not free)."""
-        if self._cached and self.ticks % 50:
-            return self._cached
-        j = np.array(self.jitter_ms[-500:]) if self.jitter_ms else np.zeros(1)
-        self._cached = {"jitter_p50_ms": float(np.percentile(j, 50)), "jitter_p99_ms": float(np.percentile(j, 99)),
-                "jitter_max_ms": float(j.max()), "overruns": self.overruns, "skipped": self.skipped,
-                "caught_up": self.caught_up, "compute_max_ms": self.compute_ms_max, "tick_errors": self.tick_errors}
-        return self._cached
+        """The counters as they are, and jitter percentiles over the last 500 ticks, recomputed every 50 ticks (they
+        are not free; the counters are, and the world paces its clock on the skipped ones: swarmshape/pace.py)."""
+        if not self._cached or not self.ticks % 50:
+            j = np.array(self.jitter_ms[-500:]) if self.jitter_ms else np.zeros(1)
+            self._cached = {"jitter_p50_ms": float(np.percentile(j, 50)),
+                            "jitter_p99_ms": float(np.percentile(j, 99)), "jitter_max_ms": float(j.max())}
+        return {**self._cached, "overruns": self.overruns, "skipped": self.skipped, "caught_up": self.caught_up,
+                "compute_max_ms": self.compute_ms_max, "tick_errors": self.tick_errors}
 
 
 class Agent:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import math
 from pathlib import Path
 from typing import Any
 
@@ -67,5 +68,8 @@ def format_summary(summary: dict[str, Any]) -> str:
         *(["  restarted: " + ", ".join(f"{r['process']} (t = {r['t']})" for r in summary["restarts"])]
           if summary.get("restarts") else []),
         *([f"  not recorded (recorder restarts): {summary['log_gaps_s']} s"] if summary.get("log_gaps_s") else []),
+        *([f"  the agents could not keep up with x{summary['speed']:g}: the world slowed its clock to as low as "
+           f"x{summary['slowest_clock_speed']:.3g} (x{summary.get('achieved_speed') or 0:.3g} over the run)"]
+          if (summary.get("slowest_clock_speed") or math.inf) < summary.get("speed", 0) else []),
         *([f"  log messages left out: {summary['ignored']}"] if summary.get("ignored") else []),
     ])

@@ -90,7 +90,8 @@ def bench_processes(scenario: str | None, duration_s: float, out: Path | None = 
     sc = load(path)
     sampler = _Sampler()
     load0 = os.getloadavg()[0]
-    summary = run_deployment(sc, str(path), out, figures=False, quiet=True, during=sampler)
+    # the rate asked, held: the bench measures what the machine sustains, the clock must not slow to it
+    summary = run_deployment(sc, str(path), out, figures=False, quiet=True, during=sampler, hold_speed=True)
     span, cpu = sampler.rates()
     agents = {k: v for k, v in cpu.items() if k.startswith("agent")}
     first_tick_cpu, skipped, ticks = [], [], []

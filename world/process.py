@@ -22,11 +22,14 @@ import zenoh
 
 from swarmshape import protocol
 from swarmshape.core.vehicle import integrate, saturate
+from swarmshape.pace import Pace, SkipMeter
 from swarmshape.protocol import DropCounter, Keys, Order, ProtocolError
 from swarmshape.radio import RadioModel
 from swarmshape.scenario import Scenario, load
 from swarmshape.security import add_keys_argument, secured
 from swarmshape.transport import ZenohOptions, install_stop_handlers
+
+PACE_WINDOW_TICKS = 100  # control ticks of mission time between two looks at the agents' skipped ticks
 
 
 @dataclass
@@ -39,10 +42,13 @@ class WorldStats:
 
 class World:
     def __init__(self, sc: Scenario, zopts: ZenohOptions, speed: float = 1.0, physics_hz: float | None = None,
-                 cmd_timeout_s: float = 0.25):
+                 cmd_timeout_s: float = 0.25, pace: bool = True):
         if not speed > 0:
             raise ValueError("--speed must be > 0")
         self.sc, self.zopts, self.speed = sc, zopts, speed
+        # a bridged vehicle moves in real time: its swarm's clock keeps the speed asked (1)
+        self.pace = Pace(speed) if pace and all(r.mavlink is None for r in sc.robots) else None
+        self.skips = SkipMeter(sc.rate_hz)
         self.keys = Keys(sc.name)
         self.physics_hz = physics_hz or 2.0 * sc.rate_hz
         self.cmd_timeout_s = cmd_timeout_s
@@ -147,6 +153,11 @@ class World:
             pub_clock = session.declare_publisher(self.keys.clock, reliability=be)
             pub_radio = session.declare_publisher(self.keys.radio)
             pub_events = session.declare_publisher(self.keys.events)
+            # the agents' telemetry, for their skipped ticks (swarmshape/pace.py): a ring drained once a window,
+            # only each robot's newest sample decoded
+            tel = session.declare_subscriber(f"{self.keys.prefix}/robot/*/telemetry",
+                                             zenoh.handlers.RingChannel(4 * len(sc.robots) + 16))
+            subs.append(tel)
             seq = [0]
             try:
                 starters = [r.id for r in sc.robots if r.join_at is None]
@@ -157,6 +168,9 @@ class World:
                 print(f"world: {len(self.sim_ids)} simulated vehicles, physics {self.physics_hz:g} Hz, "
                       f"speed x{self.speed:g}, t = {self.t:g} .. {sc.duration_s:g} s", file=sys.stderr, flush=True)
                 wall0, t0 = time.monotonic(), self.t
+                anchor = (0, wall0)  # (step, wall time) the clock's pace is reckoned from: moved when it changes
+                pace_window = PACE_WINDOW_TICKS / sc.rate_hz  # mission seconds
+                next_pace = wall0 + pace_window / self.speed
                 last_radio = -1e9
                 steps_total = int(round((sc.duration_s - t0) / dt))
                 publish_every = max(1, int(round(self.physics_hz / sc.rate_hz)))
@@ -180,7 +194,12 @@ class World:
                         self.stats.steps += 1
                     except Exception as exc:  # noqa: BLE001 - the step's own error: report it, keep the clock going
                         self._step_failed(exc)
-                    wait = wall0 + (step + 1) * dt / self.speed - time.monotonic()
+                    now = time.monotonic()
+                    if self.pace is not None and now >= next_pace:
+                        if self._repace(tel, pub_events, seq):
+                            anchor = (step + 1, now)
+                        next_pace = now + pace_window / self.speed
+                    wait = anchor[1] + (step + 1 - anchor[0]) * dt / self.speed - time.monotonic()
                     if wait > 0:
                         stop.wait(wait)
                     elif wait < -dt / self.speed:
@@ -191,6 +210,42 @@ class World:
                 for s in subs:
                     s.undeclare()
         return self.stats
+
+    def _repace(self, tel: zenoh.Subscriber, pub_events, seq: list[int]) -> bool:
+        """One pace window: the worst agent's share of skipped ticks (each robot's newest telemetry) sets the
+        clock's speed; a change is announced as an event. Returns whether the speed changed."""
+        latest: dict[int, zenoh.Sample] = {}
+        while (sample := tel.try_recv()) is not None:
+            try:
+                latest[self.keys.robot_id(str(sample.key_expr))] = sample
+            except ProtocolError as exc:
+                self.counter.drop("telemetry", exc)
+        counts: dict[int, tuple[float, int]] = {}
+        for rid, sample in latest.items():
+            try:
+                m = protocol.decode("telemetry", sample.payload.to_bytes(), sender=rid)
+                t, skipped = float(m["mission_t"]), m["stats"]["skipped"]
+                if rid not in self.x or not -5.0 <= t - self.t <= 1.0 or not isinstance(skipped, int):
+                    raise ProtocolError("implausible_telemetry", f"robot {rid} at t = {t:.6g}")
+            except (ProtocolError, KeyError, TypeError, ValueError) as exc:
+                err = exc if isinstance(exc, ProtocolError) else ProtocolError("bad_field", str(exc))
+                self.counter.drop("telemetry", err)
+                continue
+            counts[rid] = (t, skipped)
+        share = self.skips.worst_share(counts)
+        if share is None or self.pace is None:
+            return False
+        old = self.speed
+        self.speed = self.pace.update(share)
+        if self.speed == old:
+            return False
+        seq[0] += 1
+        detail = {"speed": round(self.speed, 4), "asked": self.pace.asked, "skipped_share": round(share, 4)}
+        pub_events.put(protocol.encode("event", {"t": self.t, "seq": seq[0], "kind": "pace", "detail": detail}))
+        how = "slowed" if self.speed < old else "sped up"
+        print(f"world: t = {self.t:6.2f} s: the agents skipped {share:.1%} of their ticks: clock {how} to "
+              f"x{self.speed:.3g} (asked x{self.pace.asked:g})", file=sys.stderr, flush=True)
+        return True
 
     def _step_failed(self, exc: Exception) -> None:
         self.stats.step_errors += 1
@@ -247,6 +302,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--speed", type=float, default=1.0, help="simulated seconds per wall second")
     p.add_argument("--physics-hz", type=float, default=None, help="integration rate (default: 2 x control rate)")
     p.add_argument("--wait-agents", type=float, default=30.0, help="seconds to wait for the agents' tokens")
+    p.add_argument("--hold-speed", action="store_true",
+                   help="keep --speed even when the agents skip ticks (by default the clock slows to what they "
+                        "sustain: swarmshape/pace.py)")
     add_keys_argument(p, "identity world; default: the scenario's security.keys")
     p.set_defaults(func=main)
 
@@ -257,7 +315,7 @@ def main(args: argparse.Namespace) -> int:
                                  lease_ms=sc.network.lease_ms), args.keys or sc.security.keys, "world")
     stop = threading.Event()
     install_stop_handlers(stop)
-    world = World(sc, zopts, speed=args.speed, physics_hz=args.physics_hz)
+    world = World(sc, zopts, speed=args.speed, physics_hz=args.physics_hz, pace=not args.hold_speed)
     stats = world.run(stop, wait_agents_s=args.wait_agents)
     print(f"world: done at t = {world.t:.2f} s; {stats.steps} steps, {stats.late_steps} late, "
           f"{stats.step_errors} failed, "

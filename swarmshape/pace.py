@@ -1,0 +1,76 @@
+"""The simulation clock slowed to what the agents sustain, and sped up again when they keep up.
+
+A simulated run asks for a speed (``swarm run --speed``). When the machine cannot run every agent's tick in
+time at that speed, the agents skip ticks (a skipped tick sends no command and no consensus message: to the
+neighbours it looks like a lossy link, and at ``--speed 4`` on two cores the swarm flew apart). The world
+reads the agents' own counts of skipped ticks from their telemetry and paces its clock: :class:`Pace` is the
+rule, a pure step over explicit state, so that it is tested without processes.
+
+The rule is multiplicative decrease, slow increase: a window in which the worst agent skipped more than
+``SLOW_ABOVE`` of its ticks cuts the speed in proportion (by twice the share skipped, at most by half); after
+``QUIET_WINDOWS`` windows in a row below ``FAST_BELOW`` it grows by ``SPEED_UP`` towards the speed asked, never
+beyond. Between the two thresholds it holds, so that it does not hunt. The agents' timeouts are in mission
+time, so a slower clock gives a slow agent more wall time and no neighbour drops it for being slow.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+# Share of its ticks the worst agent skipped in a window that says "cannot keep up". Not every skip is overload:
+# on a loaded 2-core machine the paper's agents skip 1.5-6 % of their ticks at speed 1 (wake-ups collide), and that
+# share hardly falls with the speed; pacing on it only drove the clock down (x0.35 for a run asked x4).
+SLOW_ABOVE = 0.10
+FAST_BELOW = 0.01  # ... and that says "keeps up easily"
+QUIET_WINDOWS = 2
+SPEED_UP = 1.25
+MIN_SHARE = 0.05  # the clock never goes below this share of the speed asked
+
+
+@dataclass
+class Pace:
+    asked: float
+    speed: float = field(init=False)
+    quiet: int = field(default=0, init=False)
+
+    def __post_init__(self) -> None:
+        if not self.asked > 0:
+            raise ValueError(f"speed must be > 0, got {self.asked}")
+        self.speed = self.asked
+
+    def update(self, skip_share: float) -> float:
+        """The speed after a window whose worst agent skipped ``skip_share`` of its ticks."""
+        if skip_share > SLOW_ABOVE:
+            self.quiet = 0
+            self.speed = max(self.asked * MIN_SHARE, self.speed * max(0.5, 1.0 - 2.0 * skip_share))
+        elif skip_share < FAST_BELOW and self.speed < self.asked:
+            self.quiet += 1
+            if self.quiet >= QUIET_WINDOWS:
+                self.quiet = 0
+                self.speed = min(self.asked, self.speed * SPEED_UP)
+        else:
+            self.quiet = 0
+        return self.speed
+
+
+class SkipMeter:
+    """Each agent's skipped ticks between two reads, from the cumulative counts in its telemetry."""
+
+    def __init__(self, rate_hz: float):
+        self.rate_hz = rate_hz
+        self._last: dict[int, tuple[float, int]] = {}  # robot -> (mission time, skipped) at the last read
+
+    def worst_share(self, latest: dict[int, tuple[float, int]]) -> float | None:
+        """The largest share of ticks skipped by any robot since the last read; ``latest``: robot -> (mission time,
+        cumulative skipped) of its newest telemetry. None until some robot has two reads a tick or more apart."""
+        worst = None
+        for rid, (t, skipped) in latest.items():
+            prev = self._last.get(rid)
+            if prev is not None and t > prev[0] and skipped >= prev[1]:
+                ticks = (t - prev[0]) * self.rate_hz
+                if ticks >= 1.0:
+                    share = min(1.0, (skipped - prev[1]) / ticks)
+                    worst = share if worst is None else max(worst, share)
+            if prev is None or t > prev[0] or skipped < prev[1]:  # a restarted agent counts from 0 again
+                self._last[rid] = (t, skipped)
+        return worst

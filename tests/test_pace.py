@@ -1,0 +1,42 @@
+"""The world's pacing rule (swarmshape/pace.py): slow on skipped ticks, back up when the agents keep up."""
+
+import pytest
+
+from swarmshape.pace import FAST_BELOW, MIN_SHARE, QUIET_WINDOWS, SLOW_ABOVE, Pace, SkipMeter
+
+
+def test_a_window_of_skipped_ticks_cuts_the_speed_in_proportion_at_most_by_half():
+    p = Pace(4.0)
+    assert p.update(0.20) == pytest.approx(4.0 * 0.6)
+    assert p.update(0.60) == pytest.approx(4.0 * 0.6 * 0.5)  # by half at most per window
+    for _ in range(50):
+        p.update(1.0)
+    assert p.speed == pytest.approx(4.0 * MIN_SHARE)  # never below the floor
+
+
+def test_it_holds_between_the_thresholds_and_returns_to_the_speed_asked_never_beyond():
+    p = Pace(2.0)
+    p.update(0.25)
+    held = p.speed
+    assert p.update(SLOW_ABOVE) == held  # the threshold itself is not overload
+    for _ in range(10):
+        assert p.update((SLOW_ABOVE + FAST_BELOW) / 2) == held  # no hunting
+    for _ in range(QUIET_WINDOWS - 1):
+        assert p.update(0.0) == held
+    assert p.update(0.0) > held  # QUIET_WINDOWS quiet windows in a row: faster
+    for _ in range(100):
+        p.update(0.0)
+    assert p.speed == 2.0
+    with pytest.raises(ValueError):
+        Pace(0.0)
+
+
+def test_the_skip_meter_takes_the_worst_robot_over_the_interval():
+    m = SkipMeter(50.0)
+    assert m.worst_share({1: (1.0, 0), 2: (1.0, 5)}) is None  # one read each: no interval yet
+    # robot 1 skipped 5 of 50 ticks, robot 2 none
+    assert m.worst_share({1: (2.0, 5), 2: (2.0, 5)}) == pytest.approx(0.1)
+    assert m.worst_share({1: (2.0, 5)}) is None  # nothing newer
+    # robot 2 restarted (its count from 0): a new baseline, not a negative share
+    assert m.worst_share({2: (3.0, 0)}) is None
+    assert m.worst_share({2: (4.0, 50)}) == pytest.approx(1.0)
