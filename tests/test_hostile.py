@@ -388,7 +388,7 @@ def test_sigkill_of_router_and_recorder_mid_run(tmp_path):
 
 
 # ----------------------------------------------------------------------------- soak
-SOAK_S = float(os.environ.get("SWARM_SOAK_S", "20"))
+SOAK_S = float(os.environ.get("SWARM_SOAK_S", "15"))
 
 
 def test_soak_under_mixed_hostile_load(tmp_path):

@@ -14,6 +14,7 @@ as well as the first.
 """
 
 import math
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
@@ -70,8 +71,13 @@ def mixed_run(tmp_path, arm_after_s: float) -> dict:
 
 
 @pytest.fixture(scope="module")
-def ready_run(tmp_path_factory) -> dict:
-    return mixed_run(tmp_path_factory.mktemp("ready"), arm_after_s=1.0)
+def runs(tmp_path_factory) -> dict:
+    """Both runs at once: the late rover's first 43 s are spent refusing to arm while its mission clock waits,
+    and the ready run's whole mission fits in that wait, so neither mission shares the machine with the other's."""
+    with ThreadPoolExecutor(1) as pool:
+        late = pool.submit(mixed_run, tmp_path_factory.mktemp("late"), SITL_ARM_S)
+        ready = mixed_run(tmp_path_factory.mktemp("ready"), arm_after_s=1.0)
+        return {"ready": ready, "late": late.result()}
 
 
 def check_converged(run: dict) -> None:
@@ -92,12 +98,12 @@ def check_converged(run: dict) -> None:
     assert "limits: max speed 2 m/s, steering 34.4 deg at 86 deg/s, wheelbase 0.63 m" in run["bridge_log"]
 
 
-def test_simulated_and_bridged_robots_converge_as_one_swarm(ready_run) -> None:
-    check_converged(ready_run)
+def test_simulated_and_bridged_robots_converge_as_one_swarm(runs) -> None:
+    check_converged(runs["ready"])
 
 
-def test_the_mission_waits_for_a_rover_that_arms_as_late_as_sitl(ready_run, tmp_path) -> None:
-    run = mixed_run(tmp_path, arm_after_s=SITL_ARM_S)
+def test_the_mission_waits_for_a_rover_that_arms_as_late_as_sitl(runs) -> None:
+    run, ready_run = runs["late"], runs["ready"]
     check_converged(run)
     log, keys = run["log"], Keys(run["sc"].name)
     status, status_ns = log.messages[keys.vehicle_status(BRIDGED)], log.log_times[keys.vehicle_status(BRIDGED)]
