@@ -153,11 +153,11 @@ class World:
             pub_clock = session.declare_publisher(self.keys.clock, reliability=be)
             pub_radio = session.declare_publisher(self.keys.radio)
             pub_events = session.declare_publisher(self.keys.events)
-            # the agents' telemetry, for their skipped ticks (swarmshape/pace.py): a ring drained once a window,
-            # only each robot's newest sample decoded
-            tel = session.declare_subscriber(f"{self.keys.prefix}/robot/*/telemetry",
-                                             zenoh.handlers.RingChannel(4 * len(sc.robots) + 16))
-            subs.append(tel)
+            # the agents' telemetry, for their skipped ticks (swarmshape/pace.py): per robot (a secured swarm grants
+            # the world its robots' keys, not a wildcard) a ring of the newest few, drained once a window
+            tel = {rid: session.declare_subscriber(self.keys.telemetry(rid), zenoh.handlers.RingChannel(4))
+                   for rid in self.sim_ids}
+            subs += tel.values()
             seq = [0]
             try:
                 starters = [r.id for r in sc.robots if r.join_at is None]
@@ -211,21 +211,19 @@ class World:
                     s.undeclare()
         return self.stats
 
-    def _repace(self, tel: zenoh.Subscriber, pub_events, seq: list[int]) -> bool:
+    def _repace(self, tel: dict[int, zenoh.Subscriber], pub_events, seq: list[int]) -> bool:
         """One pace window: the worst agent's share of skipped ticks (each robot's newest telemetry) sets the
         clock's speed; a change is announced as an event. Returns whether the speed changed."""
         latest: dict[int, zenoh.Sample] = {}
-        while (sample := tel.try_recv()) is not None:
-            try:
-                latest[self.keys.robot_id(str(sample.key_expr))] = sample
-            except ProtocolError as exc:
-                self.counter.drop("telemetry", exc)
+        for rid, sub in tel.items():
+            while (sample := sub.try_recv()) is not None:
+                latest[rid] = sample
         counts: dict[int, tuple[float, int]] = {}
         for rid, sample in latest.items():
             try:
                 m = protocol.decode("telemetry", sample.payload.to_bytes(), sender=rid)
                 t, skipped = float(m["mission_t"]), m["stats"]["skipped"]
-                if rid not in self.x or not -5.0 <= t - self.t <= 1.0 or not isinstance(skipped, int):
+                if not -5.0 <= t - self.t <= 1.0 or not isinstance(skipped, int):
                     raise ProtocolError("implausible_telemetry", f"robot {rid} at t = {t:.6g}")
             except (ProtocolError, KeyError, TypeError, ValueError) as exc:
                 err = exc if isinstance(exc, ProtocolError) else ProtocolError("bad_field", str(exc))
