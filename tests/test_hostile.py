@@ -426,6 +426,8 @@ def test_soak_under_mixed_hostile_load(tmp_path):
             mem["after"] = memory(dep)
 
     summary = run_deployment(sc, path, tmp_path / "out", figures=False, quiet=True, during=during)
+    print(f"MEASURED soak {SOAK_S:g} s: sent {sent}, tracking RMS {summary['tracking_rms']}, memory before "
+          f"{mem['before']}, after {mem['after']} (MB)")
     assert summary["failures"] == [] and summary["restarts"] == []
     assert shape_rms(summary) < RMS_BOUND_M, summary["tracking_rms"]
     for name, before in mem["before"].items():
