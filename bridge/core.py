@@ -138,7 +138,8 @@ def turn_rate(speed: float, phi: float, wheelbase: float) -> float:
 
 @dataclass(frozen=True)
 class Fix:
-    """One GLOBAL_POSITION_INT: degrees, metres AMSL, local north/east velocity (m/s), receive times."""
+    """One GLOBAL_POSITION_INT: degrees, metres AMSL, local north/east velocity (m/s), and when the autopilot
+    made it (:class:`BootClock`) on the monotonic and the wall clock."""
 
     lat: float
     lon: float
@@ -148,6 +149,33 @@ class Fix:
     hdg: float | None  # yaw from north, clockwise (rad), None when the autopilot says unknown
     t: float  # monotonic
     wall: float  # time.time()
+
+
+class BootClock:
+    """When the autopilot stamped a message, on the host's monotonic clock, from its ``time_boot_ms``.
+
+    The shell reads the link once per tick, so a message's read time is up to a tick (50 ms at 20 Hz) after it
+    arrived: a state stamped with it is late, and while turning its heading looks that much behind the
+    vehicle's (1.3 rad/s x 25 ms = 2 degrees). The offset host - autopilot is the smallest one seen, that of
+    the least delayed message (read right after it arrived); it may rise by ``drift`` seconds per second so
+    an autopilot clock running slow is followed. A boot clock going backwards is a reboot: start over.
+    """
+
+    def __init__(self, drift: float = 2e-4) -> None:
+        self.drift = drift
+        self.offset: float | None = None
+        self._boot: float | None = None
+
+    def stamp(self, boot_ms: int, read: float) -> float:
+        """The host time (the ``read`` clock's) at which the autopilot's ``boot_ms`` was; never after ``read``."""
+        boot = boot_ms / 1000.0
+        sample = read - boot
+        if self.offset is None or self._boot is None or boot < self._boot:
+            self.offset = sample
+        else:
+            self.offset = min(self.offset + self.drift * (boot - self._boot), sample)
+        self._boot = boot
+        return boot + self.offset
 
 
 def forward_speed(fix: Fix, yaw_ned: float) -> float:

@@ -53,6 +53,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from swarmshape.bridge import ardurover as ar
 from swarmshape.bridge.core import (
     MODE_RESEND_S,
+    BootClock,
     BridgeCore,
     CoreConfig,
     Decision,
@@ -210,6 +211,8 @@ class Bridge:
         self._agent_seen = False
         self._agent_alive = True
         self._published_fix = 0
+        self._boot_clock = BootClock()  # fixes stamped when the autopilot made them, not when the tick read them
+        self._last_state_t = -math.inf
         self._seq = Counter()
         self._next_gcs_heartbeat = 0.0
         self._next_status = 0.0
@@ -330,8 +333,9 @@ class Bridge:
                       f"{self._datum.lon:.7f},{self._datum.alt:.1f}; other bridges will not share this frame")
         x, y, heading, speed = swarm_state(self._datum, fix, yaw, self.cfg.axle_offset)
         self._published_fix = v.fixes
+        self._last_state_t = max(fix.wall, self._last_state_t + 1e-6)  # a better offset must not step t back
         self._put(self._state_pub, "state", {"x": x, "y": y, "heading": wrap_pi(heading), "steering": self.core.phi,
-                                             "speed": speed, "source": "bridge"}, t=fix.wall)
+                                             "speed": speed, "source": "bridge"}, t=self._last_state_t)
 
     # ------------------------------------------------------------------ MAVLink side
     def _on_mavlink(self, msg: Any, now: float) -> None:
@@ -356,10 +360,12 @@ class Bridge:
             if msg.lat == 0 and msg.lon == 0:
                 return  # no fix yet
             hdg = None if msg.hdg == 65535 else math.radians(msg.hdg / 100.0)
+            made = self._boot_clock.stamp(msg.time_boot_ms, now)
             v.fix = Fix(msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3, msg.vx * 0.01, msg.vy * 0.01, hdg,
-                        now, time.time())
+                        made, time.time() - (now - made))
             v.fixes += 1
         elif mtype == "ATTITUDE":
+            self._boot_clock.stamp(msg.time_boot_ms, now)
             if math.isfinite(msg.yaw):
                 v.yaw, v.yaw_at = float(msg.yaw), now
         elif mtype == "STATUSTEXT":
