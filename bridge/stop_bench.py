@@ -103,6 +103,7 @@ class Agent:
         self.pub = session.declare_publisher(keys.cmd(rid))
         self.token = session.liveliness().declare_token(keys.alive(rid))
         self.rid, self.seq, self.cmd = rid, 0, None
+        self.steer_rate = 0.0
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
         self._thread.start()
@@ -113,7 +114,7 @@ class Agent:
             if cmd is not None:
                 self.seq += 1
                 self.pub.put(encode("cmd", {"t": time.time(), "seq": self.seq, "id": self.rid, "speed": cmd[0],
-                                            "steer_rate": 0.0, "stop": cmd[1]}))
+                                            "steer_rate": self.steer_rate, "stop": cmd[1]}))
 
     def close(self) -> None:
         self._stop.set()
@@ -144,9 +145,9 @@ def run_one(args: argparse.Namespace, router: str, session: Any, obs: Observer, 
         while steady_since is None or time.monotonic() - steady_since < 1.0:
             if time.monotonic() > end:
                 raise SystemExit(f"stop_bench: the vehicle did not reach {speed} m/s")
-            steady_since = steady_since if obs.speed() >= 0.97 * speed else None
-            if steady_since is None and obs.speed() >= 0.97 * speed:
-                steady_since = time.monotonic()
+            # steady: within 3 % for a second (SITL overshoots by a quarter before its speed controller settles)
+            near = abs(obs.speed() - speed) <= 0.03 * speed
+            steady_since = None if not near else steady_since if steady_since is not None else time.monotonic()
             time.sleep(0.02)
         v0, t0 = obs.speed(), time.monotonic()
         exited = None
