@@ -32,6 +32,7 @@ from typing import Any
 
 from pymavlink import mavutil
 
+from swarmshape.bridge.core import BootClock
 from swarmshape.bridge.geodesy import Datum, wrap_pi, yaw_ned_to_heading_enu
 from swarmshape.bridge.stop_bench import _NAME, Agent, Observer
 from swarmshape.protocol import Keys, decode
@@ -45,6 +46,7 @@ class Watch(Observer):
 
     def __init__(self, connection: str):
         self.series: dict[str, list[tuple[float, Any]]] = {"ATTITUDE": [], "PID_TUNING": [], "SIMSTATE": []}
+        self.clock, self._made = BootClock(), (-math.inf, 0.0)
         super().__init__(connection)
         self.conn.mav.param_set_send(*self.target, b"GCS_PID_MASK", 1, MAV.MAV_PARAM_TYPE_REAL32)
         for msg_id in (MAV.MAVLINK_MSG_ID_ATTITUDE, MAV.MAVLINK_MSG_ID_SIMSTATE, MAV.MAVLINK_MSG_ID_PID_TUNING):
@@ -56,10 +58,13 @@ class Watch(Observer):
             msg = self.conn.recv_match(blocking=True, timeout=0.1)
             if msg is None or msg.get_srcSystem() != self.target[0]:
                 continue
-            kind = msg.get_type()
-            if kind in self.series:
-                if kind != "PID_TUNING" or msg.axis == MAV.PID_TUNING_STEER:
-                    self.series[kind].append((time.time(), msg))
+            kind, read = msg.get_type(), time.time()
+            if kind == "ATTITUDE":  # stamped when made, as the bridge stamps its states (core.BootClock)
+                self._made = (read, self.clock.stamp(msg.time_boot_ms, read))
+            if kind in self.series and (kind != "PID_TUNING" or msg.axis == MAV.PID_TUNING_STEER):
+                # SIMSTATE has no time of its own: it comes in the same burst as ATTITUDE (same interval)
+                same_burst = kind != "ATTITUDE" and read - self._made[0] < 0.005
+                self.series[kind].append((self._made[1] if kind == "ATTITUDE" or same_burst else read, msg))
             elif kind == "HEARTBEAT" and msg.autopilot != MAV.MAV_AUTOPILOT_INVALID:
                 self.mode = int(msg.custom_mode)
 
