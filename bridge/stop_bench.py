@@ -45,6 +45,17 @@ class Sample:
     speed: float
 
 
+def wake(connection: str, timeout: float = 60.0) -> None:
+    """Connect to the bridge's link once and wait for a heartbeat: SITL does not boot until a client is on
+    its SERIAL0, so a watcher on SERIAL1 alone would hear nothing."""
+    conn = mavutil.mavlink_connection(connection, source_system=251, source_component=191)
+    try:
+        if conn.wait_heartbeat(timeout=timeout) is None:
+            raise SystemExit(f"stop_bench: no heartbeat on {connection}")
+    finally:
+        conn.close()
+
+
 class Observer:
     """The vehicle as a second ground station sees it: position, speed and mode at up to 40 Hz."""
 
@@ -207,6 +218,7 @@ def main(argv: list[str] | None = None) -> int:
     from swarmshape.deploy.run import free_port
 
     router = f"tcp/127.0.0.1:{args.port or free_port()}"
+    wake(args.bridge)
     obs = Observer(args.observe)
     cols = ("trigger", "from_mps", "hold_s", "speed_at_hold", "hold_m", "below_0.05_s", "below_0.05_m",
             "below_0.01_s", "below_0.01_m", "exit_s")

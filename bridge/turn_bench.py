@@ -34,7 +34,7 @@ from pymavlink import mavutil
 
 from swarmshape.bridge.core import BootClock
 from swarmshape.bridge.geodesy import Datum, wrap_pi, yaw_ned_to_heading_enu
-from swarmshape.bridge.stop_bench import _NAME, Agent, Observer
+from swarmshape.bridge.stop_bench import _NAME, Agent, Observer, wake
 from swarmshape.protocol import Keys, decode
 from swarmshape.transport import client_options, router_options
 
@@ -107,16 +107,11 @@ def analyse(watch: Watch, states: list[dict], datum: Datum, t0: float, t1: float
     truth_rate = _mean([-m.zgyro for _, m in sim])  # body z down, clockwise: ENU flips the sign
     truth_speed = None
     if len(sim) > 10:
-        (ta, a), (tb, b) = sim[0], sim[-1]
-        ea, na, _ = datum.to_enu(a.lat * 1e-7, a.lng * 1e-7, datum.alt)
-        eb, nb, _ = datum.to_enu(b.lat * 1e-7, b.lng * 1e-7, datum.alt)
-        # chord over the window understates the path on a circle: integrate from consecutive samples instead
-        path = 0.0
-        prev = (ea, na)
-        for _, m in sim[1:]:
-            e, n, _ = datum.to_enu(m.lat * 1e-7, m.lng * 1e-7, datum.alt)
-            path += math.hypot(e - prev[0], n - prev[1])
-            prev = (e, n)
+        # the chord of the whole window understates the path on a circle, 20 Hz steps add the 1e-7 degree
+        # (1 cm) quantisation as length: sum chords 0.5 s apart (0.5 % short at 0.67 rad/s)
+        pts = [(t, datum.to_enu(m.lat * 1e-7, m.lng * 1e-7, datum.alt)) for t, m in sim[::10]]
+        path = sum(math.hypot(b[0] - a[0], b[1] - a[1]) for (_, a), (_, b) in zip(pts, pts[1:], strict=False))
+        ta, tb = pts[0][0], pts[-1][0]
         truth_speed = path / (tb - ta) if tb > ta else None
     phi = _mean([s["steering"] for s in st])
     pub_vs_truth, ekf_vs_truth = [], []
@@ -165,6 +160,7 @@ def main(argv: list[str] | None = None) -> int:
 
     datum = Datum.parse(args.datum)
     router = f"tcp/127.0.0.1:{free_port()}"
+    wake(args.bridge)
     watch = Watch(args.observe)
     states: list[dict] = []
     ready: list[str] = []
