@@ -25,7 +25,7 @@ Like the agent's controller, every rule lives here once and is tested without a 
 from __future__ import annotations
 
 import math
-from collections import Counter
+from collections import Counter, deque
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -156,26 +156,29 @@ class BootClock:
 
     The shell reads the link once per tick, so a message's read time is up to a tick (50 ms at 20 Hz) after it
     arrived: a state stamped with it is late, and while turning its heading looks that much behind the
-    vehicle's (1.3 rad/s x 25 ms = 2 degrees). The offset host - autopilot is the smallest one seen, that of
-    the least delayed message (read right after it arrived); it may rise by ``drift`` seconds per second so
-    an autopilot clock running slow is followed. A boot clock going backwards is a reboot: start over.
+    vehicle's (1.3 rad/s x 25 ms = 2 degrees). The offset host - autopilot is the smallest one seen over the
+    last ``window_s`` of the autopilot's time, that of the least delayed message (read right after it arrived).
+    A window, not the smallest ever: SITL on a loaded machine runs slower than the wall clock, and an offset
+    that could not rise would date its fixes ever further back until they counted as stale. A boot clock
+    going backwards is a reboot: start over.
     """
 
-    def __init__(self, drift: float = 2e-4) -> None:
-        self.drift = drift
-        self.offset: float | None = None
-        self._boot: float | None = None
+    def __init__(self, window_s: float = 1.0) -> None:
+        self.window_s = window_s
+        self._window: deque[tuple[float, float]] = deque()  # (boot, offset), offsets increasing: the front is min
 
     def stamp(self, boot_ms: int, read: float) -> float:
         """The host time (the ``read`` clock's) at which the autopilot's ``boot_ms`` was; never after ``read``."""
-        boot = boot_ms / 1000.0
-        sample = read - boot
-        if self.offset is None or self._boot is None or boot < self._boot:
-            self.offset = sample
-        else:
-            self.offset = min(self.offset + self.drift * (boot - self._boot), sample)
-        self._boot = boot
-        return boot + self.offset
+        boot, w = boot_ms / 1000.0, self._window
+        offset = read - boot
+        if w and boot < w[-1][0]:
+            w.clear()
+        while w and w[-1][1] >= offset:
+            w.pop()
+        w.append((boot, offset))
+        while w[0][0] < boot - self.window_s:
+            w.popleft()
+        return boot + w[0][1]
 
 
 def forward_speed(fix: Fix, yaw_ned: float) -> float:

@@ -116,18 +116,17 @@ def test_swarm_state_axle_offset_and_speed() -> None:
 def test_boot_clock_stamps_fixes_when_made_not_when_read() -> None:
     # messages made every 50 ms, read at 20 Hz ticks that lag them by 0..45 ms (as the shell polls the link):
     # the stamp is the make time on the host clock (offset 100 s), as good as the least delayed message
-    clock, host_offset = BootClock(), 100.0
+    clock, host_offset = BootClock(window_s=1.0), 100.0
     lags = [0.030, 0.010, 0.045, 0.0, 0.020, 0.035, 0.005, 0.040]
-    stamps = [clock.stamp(int(k * 50), host_offset + k * 0.05 + lags[k % 8]) for k in range(40)]
-    late = [s - (host_offset + k * 0.05) for k, s in enumerate(stamps)]
-    assert all(abs(x) < 1e-4 for x in late[3:]), "after the undelayed message, exact up to the drift allowance"
-    assert all(x <= lag + 1e-9 for x, lag in zip(late, [lags[k % 8] for k in range(40)], strict=True))
-    assert clock.stamp(2050, host_offset + 2.05) == pytest.approx(host_offset + 2.05), "never after the read"
-    # an autopilot clock running 100 ppm slow is followed (the offset rises), a reboot starts over
-    slow = BootClock()
-    for k in range(2000):
+    late = [clock.stamp(k * 50, host_offset + k * 0.05 + lags[k % 8]) - (host_offset + k * 0.05) for k in range(80)]
+    assert all(abs(x) < 1e-9 for x in late[3:]), "once an undelayed message is in the window, every stamp is exact"
+    assert all(-1e-9 <= x <= lags[k % 8] + 1e-9 for k, x in enumerate(late)), "never after the read"
+    # SITL on a loaded machine: its clock runs 10 % slow; fresh fixes must not be dated back until they look stale
+    slow = BootClock(window_s=1.0)
+    for k in range(400):
         t = 5.0 + k * 0.05
-        assert abs(slow.stamp(int(round(k * 50 * (1 - 1e-4))), t + 0.002 * (k % 3)) - t) < 1e-3
+        made = slow.stamp(int(round(k * 50 * 0.9)), t + 0.02 * (k % 3))
+        assert t - 0.12 <= made <= t + 1e-3, "a slow clock: at most its drift over the window (1.1 s x 10 %)"
     assert slow.stamp(100, 500.0) == pytest.approx(500.0), "boot clock went backwards: a reboot"
 
 
