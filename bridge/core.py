@@ -138,8 +138,9 @@ def turn_rate(speed: float, phi: float, wheelbase: float) -> float:
 
 @dataclass(frozen=True)
 class Fix:
-    """One GLOBAL_POSITION_INT: degrees, metres AMSL, local north/east velocity (m/s), and when the autopilot
-    made it (:class:`BootClock`) on the monotonic and the wall clock."""
+    """One GLOBAL_POSITION_INT: degrees, metres AMSL, local north/east velocity (m/s), when it was read
+    (monotonic: how fresh it is) and when the autopilot made it (wall clock, :class:`BootClock`: the state's
+    stamp). Freshness goes by the read time: a stalled SITL's clock lags, its fixes are still new."""
 
     lat: float
     lon: float
@@ -147,8 +148,8 @@ class Fix:
     vn: float
     ve: float
     hdg: float | None  # yaw from north, clockwise (rad), None when the autopilot says unknown
-    t: float  # monotonic
-    wall: float  # time.time()
+    t: float  # monotonic, read
+    wall: float  # time.time(), made
 
 
 class BootClock:
@@ -158,9 +159,9 @@ class BootClock:
     arrived: a state stamped with it is late, and while turning its heading looks that much behind the
     vehicle's (1.3 rad/s x 25 ms = 2 degrees). The offset host - autopilot is the smallest one seen over the
     last ``window_s`` of the autopilot's time, that of the least delayed message (read right after it arrived).
-    A window, not the smallest ever: SITL on a loaded machine runs slower than the wall clock, and an offset
-    that could not rise would date its fixes ever further back until they counted as stale. A boot clock
-    going backwards is a reboot: start over.
+    A window, not the smallest ever: SITL on a loaded machine stalls and runs slower than the wall clock, and an
+    offset that could not rise would date every later fix back by the stall (1.1 s seen with three SITL
+    instances at a load average of 20). A boot clock going backwards is a reboot: start over.
     """
 
     def __init__(self, window_s: float = 1.0) -> None:

@@ -362,7 +362,7 @@ class Bridge:
             hdg = None if msg.hdg == 65535 else math.radians(msg.hdg / 100.0)
             made = self._boot_clock.stamp(msg.time_boot_ms, now)
             v.fix = Fix(msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3, msg.vx * 0.01, msg.vy * 0.01, hdg,
-                        made, time.time() - (now - made))
+                        now, time.time() - (now - made))
             v.fixes += 1
         elif mtype == "ATTITUDE":
             self._boot_clock.stamp(msg.time_boot_ms, now)
