@@ -161,10 +161,12 @@ class BootClock:
     last ``window_s`` of the autopilot's time, that of the least delayed message (read right after it arrived).
     A window, not the smallest ever: SITL on a loaded machine stalls and runs slower than the wall clock, and an
     offset that could not rise would date every later fix back by the stall (1.1 s seen with three SITL
-    instances at a load average of 20). A boot clock going backwards is a reboot: start over.
+    instances at a load average of 20); 5 s, not 1 s: on a loaded machine a second may hold no quick read
+    (against SITL at a load average of 11, 1 s left the heading 1.4 degrees behind at 1.3 rad/s, 5 s 0.2).
+    A boot clock going backwards is a reboot: start over.
     """
 
-    def __init__(self, window_s: float = 1.0) -> None:
+    def __init__(self, window_s: float = 5.0) -> None:
         self.window_s = window_s
         self._window: deque[tuple[float, float]] = deque()  # (boot, offset), offsets increasing: the front is min
 
