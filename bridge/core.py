@@ -25,7 +25,7 @@ Like the agent's controller, every rule lives here once and is tested without a 
 from __future__ import annotations
 
 import math
-from collections import Counter
+from collections import Counter, deque
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -138,7 +138,9 @@ def turn_rate(speed: float, phi: float, wheelbase: float) -> float:
 
 @dataclass(frozen=True)
 class Fix:
-    """One GLOBAL_POSITION_INT: degrees, metres AMSL, local north/east velocity (m/s), receive times."""
+    """One GLOBAL_POSITION_INT: degrees, metres AMSL, local north/east velocity (m/s), when it was read
+    (monotonic: how fresh it is) and when the autopilot made it (wall clock, :class:`BootClock`: the state's
+    stamp). Freshness goes by the read time: a stalled SITL's clock lags, its fixes are still new."""
 
     lat: float
     lon: float
@@ -146,8 +148,40 @@ class Fix:
     vn: float
     ve: float
     hdg: float | None  # yaw from north, clockwise (rad), None when the autopilot says unknown
-    t: float  # monotonic
-    wall: float  # time.time()
+    t: float  # monotonic, read
+    wall: float  # time.time(), made
+
+
+class BootClock:
+    """When the autopilot stamped a message, on the host's monotonic clock, from its ``time_boot_ms``.
+
+    The shell reads the link once per tick, so a message's read time is up to a tick (50 ms at 20 Hz) after it
+    arrived: a state stamped with it is late, and while turning its heading looks that much behind the
+    vehicle's (1.3 rad/s x 25 ms = 2 degrees). The offset host - autopilot is the smallest one seen over the
+    last ``window_s`` of the autopilot's time, that of the least delayed message (read right after it arrived).
+    A window, not the smallest ever: SITL on a loaded machine stalls and runs slower than the wall clock, and an
+    offset that could not rise would date every later fix back by the stall (1.1 s seen with three SITL
+    instances at a load average of 20); 5 s, not 1 s: on a loaded machine a second may hold no quick read
+    (against SITL at a load average of 11, 1 s left the heading 1.4 degrees behind at 1.3 rad/s, 5 s 0.2).
+    A boot clock going backwards is a reboot: start over.
+    """
+
+    def __init__(self, window_s: float = 5.0) -> None:
+        self.window_s = window_s
+        self._window: deque[tuple[float, float]] = deque()  # (boot, offset), offsets increasing: the front is min
+
+    def stamp(self, boot_ms: int, read: float) -> float:
+        """The host time (the ``read`` clock's) at which the autopilot's ``boot_ms`` was; never after ``read``."""
+        boot, w = boot_ms / 1000.0, self._window
+        offset = read - boot
+        if w and boot < w[-1][0]:
+            w.clear()
+        while w and w[-1][1] >= offset:
+            w.pop()
+        w.append((boot, offset))
+        while w[0][0] < boot - self.window_s:
+            w.popleft()
+        return boot + w[0][1]
 
 
 def forward_speed(fix: Fix, yaw_ned: float) -> float:

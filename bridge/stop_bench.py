@@ -45,6 +45,17 @@ class Sample:
     speed: float
 
 
+def wake(connection: str, timeout: float = 60.0) -> None:
+    """Connect to the bridge's link once and wait for a heartbeat: SITL does not boot until a client is on
+    its SERIAL0, so a watcher on SERIAL1 alone would hear nothing."""
+    conn = mavutil.mavlink_connection(connection, source_system=251, source_component=191)
+    try:
+        if conn.wait_heartbeat(timeout=timeout) is None:
+            raise SystemExit(f"stop_bench: no heartbeat on {connection}")
+    finally:
+        conn.close()
+
+
 class Observer:
     """The vehicle as a second ground station sees it: position, speed and mode at up to 40 Hz."""
 
@@ -103,6 +114,7 @@ class Agent:
         self.pub = session.declare_publisher(keys.cmd(rid))
         self.token = session.liveliness().declare_token(keys.alive(rid))
         self.rid, self.seq, self.cmd = rid, 0, None
+        self.steer_rate = 0.0
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
         self._thread.start()
@@ -113,7 +125,7 @@ class Agent:
             if cmd is not None:
                 self.seq += 1
                 self.pub.put(encode("cmd", {"t": time.time(), "seq": self.seq, "id": self.rid, "speed": cmd[0],
-                                            "steer_rate": 0.0, "stop": cmd[1]}))
+                                            "steer_rate": self.steer_rate, "stop": cmd[1]}))
 
     def close(self) -> None:
         self._stop.set()
@@ -144,9 +156,9 @@ def run_one(args: argparse.Namespace, router: str, session: Any, obs: Observer, 
         while steady_since is None or time.monotonic() - steady_since < 1.0:
             if time.monotonic() > end:
                 raise SystemExit(f"stop_bench: the vehicle did not reach {speed} m/s")
-            steady_since = steady_since if obs.speed() >= 0.97 * speed else None
-            if steady_since is None and obs.speed() >= 0.97 * speed:
-                steady_since = time.monotonic()
+            # steady: within 3 % for a second (SITL overshoots by a quarter before its speed controller settles)
+            near = abs(obs.speed() - speed) <= 0.03 * speed
+            steady_since = None if not near else steady_since if steady_since is not None else time.monotonic()
             time.sleep(0.02)
         v0, t0 = obs.speed(), time.monotonic()
         exited = None
@@ -206,6 +218,7 @@ def main(argv: list[str] | None = None) -> int:
     from swarmshape.deploy.run import free_port
 
     router = f"tcp/127.0.0.1:{args.port or free_port()}"
+    wake(args.bridge)
     obs = Observer(args.observe)
     cols = ("trigger", "from_mps", "hold_s", "speed_at_hold", "hold_m", "below_0.05_s", "below_0.05_m",
             "below_0.01_s", "below_0.01_m", "exit_s")

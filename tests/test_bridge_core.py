@@ -11,6 +11,7 @@ import pytest
 
 from swarmshape.bridge import ardurover as ar
 from swarmshape.bridge.core import (
+    BootClock,
     BridgeCore,
     CoreConfig,
     Fix,
@@ -110,6 +111,23 @@ def test_swarm_state_axle_offset_and_speed() -> None:
     assert heading == pytest.approx(math.pi, abs=1e-5) or heading == pytest.approx(-math.pi, abs=1e-5)
     assert x == pytest.approx(10.3, abs=1e-3) and y == pytest.approx(20.0, abs=1e-3), "axle 0.3 m behind, east"
     assert speed == pytest.approx(1.5, abs=1e-6)
+
+
+def test_boot_clock_stamps_fixes_when_made_not_when_read() -> None:
+    # messages made every 50 ms, read at 20 Hz ticks that lag them by 0..45 ms (as the shell polls the link):
+    # the stamp is the make time on the host clock (offset 100 s), as good as the least delayed message
+    clock, host_offset = BootClock(window_s=1.0), 100.0
+    lags = [0.030, 0.010, 0.045, 0.0, 0.020, 0.035, 0.005, 0.040]
+    late = [clock.stamp(k * 50, host_offset + k * 0.05 + lags[k % 8]) - (host_offset + k * 0.05) for k in range(80)]
+    assert all(abs(x) < 1e-9 for x in late[3:]), "once an undelayed message is in the window, every stamp is exact"
+    assert all(-1e-9 <= x <= lags[k % 8] + 1e-9 for k, x in enumerate(late)), "never after the read"
+    # SITL on a loaded machine: its clock runs 10 % slow; fresh fixes must not be dated back until they look stale
+    slow = BootClock(window_s=1.0)
+    for k in range(400):
+        t = 5.0 + k * 0.05
+        made = slow.stamp(int(round(k * 50 * 0.9)), t + 0.02 * (k % 3))
+        assert t - 0.12 <= made <= t + 1e-3, "a slow clock: at most its drift over the window (1.1 s x 10 %)"
+    assert slow.stamp(100, 500.0) == pytest.approx(500.0), "boot clock went backwards: a reboot"
 
 
 def test_mode_supervisor_selects_the_target_and_resends() -> None:
