@@ -7,7 +7,7 @@ reads the agents' own counts of skipped ticks from their telemetry and paces its
 rule, a pure step over explicit state, so that it is tested without processes.
 
 The rule is multiplicative decrease, slow increase: a window in which the worst agent skipped more than
-``SLOW_ABOVE`` of its ticks cuts the speed in proportion (by twice the share skipped, at most by half); after
+``SLOW_ABOVE`` of its ticks cuts the speed in proportion (by the share skipped, at most by half); after
 ``QUIET_WINDOWS`` windows in a row below ``FAST_BELOW`` it grows by ``SPEED_UP`` towards the speed asked, never
 beyond. Between the two thresholds it holds, so that it does not hunt. The agents' timeouts are in mission
 time, so a slower clock gives a slow agent more wall time and no neighbour drops it for being slow.
@@ -42,7 +42,7 @@ class Pace:
         """The speed after a window whose worst agent skipped ``skip_share`` of its ticks."""
         if skip_share > SLOW_ABOVE:
             self.quiet = 0
-            self.speed = max(self.asked * MIN_SHARE, self.speed * max(0.5, 1.0 - 2.0 * skip_share))
+            self.speed = max(self.asked * MIN_SHARE, self.speed * max(0.5, 1.0 - skip_share))
         elif skip_share < FAST_BELOW and self.speed < self.asked:
             self.quiet += 1
             if self.quiet >= QUIET_WINDOWS:

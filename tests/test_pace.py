@@ -7,8 +7,8 @@ from swarmshape.pace import FAST_BELOW, MIN_SHARE, QUIET_WINDOWS, SLOW_ABOVE, Pa
 
 def test_a_window_of_skipped_ticks_cuts_the_speed_in_proportion_at_most_by_half():
     p = Pace(4.0)
-    assert p.update(0.20) == pytest.approx(4.0 * 0.6)
-    assert p.update(0.60) == pytest.approx(4.0 * 0.6 * 0.5)  # by half at most per window
+    assert p.update(0.20) == pytest.approx(4.0 * 0.8)
+    assert p.update(0.60) == pytest.approx(4.0 * 0.8 * 0.5)  # by half at most per window
     for _ in range(50):
         p.update(1.0)
     assert p.speed == pytest.approx(4.0 * MIN_SHARE)  # never below the floor
