@@ -6,8 +6,9 @@ neighbours it looks like a lossy link, and at ``--speed 4`` on two cores the swa
 reads the agents' own counts of skipped ticks from their telemetry and paces its clock: :class:`Pace` is the
 rule, a pure step over explicit state, so that it is tested without processes.
 
-The rule is multiplicative decrease, slow increase: a window in which the worst agent skipped more than
-``SLOW_ABOVE`` of its ticks cuts the speed in proportion (by the share skipped, at most by half); after
+The rule is multiplicative decrease, slow increase: once the worst agent has skipped more than ``SLOW_ABOVE``
+of its ticks in ``OVER_WINDOWS`` windows in a row, each such window cuts the speed in proportion (by the share
+skipped, at most by half; a single window's spike, such as a host's processes starting, is no overload); after
 ``QUIET_WINDOWS`` windows in a row below ``FAST_BELOW`` it grows by ``SPEED_UP`` towards the speed asked, never
 beyond. Between the two thresholds it holds, so that it does not hunt. The agents' timeouts are in mission
 time, so a slower clock gives a slow agent more wall time and no neighbour drops it for being slow.
@@ -23,6 +24,7 @@ from dataclasses import dataclass, field
 SLOW_ABOVE = 0.10
 FAST_BELOW = 0.01  # ... and that says "keeps up easily"
 QUIET_WINDOWS = 2
+OVER_WINDOWS = 2  # windows in a row over SLOW_ABOVE before the clock slows (then each further one slows it)
 SPEED_UP = 1.25
 MIN_SHARE = 0.05  # the clock never goes below this share of the speed asked
 
@@ -32,6 +34,7 @@ class Pace:
     asked: float
     speed: float = field(init=False)
     quiet: int = field(default=0, init=False)
+    over: int = field(default=0, init=False)
 
     def __post_init__(self) -> None:
         if not self.asked > 0:
@@ -42,8 +45,12 @@ class Pace:
         """The speed after a window whose worst agent skipped ``skip_share`` of its ticks."""
         if skip_share > SLOW_ABOVE:
             self.quiet = 0
-            self.speed = max(self.asked * MIN_SHARE, self.speed * max(0.5, 1.0 - skip_share))
-        elif skip_share < FAST_BELOW and self.speed < self.asked:
+            self.over += 1
+            if self.over >= OVER_WINDOWS:  # sustained: one window's spike (start-up, a host restarting) is not
+                self.speed = max(self.asked * MIN_SHARE, self.speed * max(0.5, 1.0 - skip_share))
+            return self.speed
+        self.over = 0
+        if skip_share < FAST_BELOW and self.speed < self.asked:
             self.quiet += 1
             if self.quiet >= QUIET_WINDOWS:
                 self.quiet = 0

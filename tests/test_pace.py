@@ -5,8 +5,11 @@ import pytest
 from swarmshape.pace import FAST_BELOW, MIN_SHARE, QUIET_WINDOWS, SLOW_ABOVE, Pace, SkipMeter
 
 
-def test_a_window_of_skipped_ticks_cuts_the_speed_in_proportion_at_most_by_half():
+def test_sustained_skipping_cuts_the_speed_in_proportion_at_most_by_half():
     p = Pace(4.0)
+    assert p.update(0.90) == 4.0  # one window's spike is no overload
+    assert p.update(0.05) == 4.0  # and it does not count towards the next
+    assert p.update(0.20) == 4.0
     assert p.update(0.20) == pytest.approx(4.0 * 0.8)
     assert p.update(0.60) == pytest.approx(4.0 * 0.8 * 0.5)  # by half at most per window
     for _ in range(50):
@@ -17,7 +20,9 @@ def test_a_window_of_skipped_ticks_cuts_the_speed_in_proportion_at_most_by_half(
 def test_it_holds_between_the_thresholds_and_returns_to_the_speed_asked_never_beyond():
     p = Pace(2.0)
     p.update(0.25)
+    p.update(0.25)
     held = p.speed
+    assert held < 2.0
     assert p.update(SLOW_ABOVE) == held  # the threshold itself is not overload
     for _ in range(10):
         assert p.update((SLOW_ABOVE + FAST_BELOW) / 2) == held  # no hunting

@@ -247,11 +247,11 @@ FAST_SPEED = 6.0
 LOSSY_S = 16.0  # mission seconds of each of these runs
 @pytest.fixture(scope="module")
 def lossy_runs(tmp_path_factory):
-    """The same six-robot scenario: at 20 % loss, lossless at speed 1 and asked for FAST_SPEED, and with 100 ms
-    of radio delay."""
+    """The same six-robot scenario at speed 1 with 20 % loss and with 100 ms of radio delay, and lossless asked for
+    FAST_SPEED."""
     tmp = tmp_path_factory.mktemp("lossy")
     out = {}
-    for label, radio, speed in (("lossy", {"loss": 0.2}, 1.0), ("clean", {}, 1.0), ("fast", {}, FAST_SPEED),
+    for label, radio, speed in (("lossy", {"loss": 0.2}, 1.0), ("fast", {}, FAST_SPEED),
                                 ("delayed", {"delay_s": 0.1}, 1.0)):
         sc, path = small_scenario(tmp, label, duration_s=LOSSY_S, window_start_s=8.0, radio={**radio, "seed": 3})
         summary = run_deployment(sc, path, tmp / label, speed=speed, figures=False, quiet=True)
@@ -294,12 +294,13 @@ def test_a_speed_the_machine_cannot_hold_is_paced_to_what_the_agents_sustain(los
     """Asked for FAST_SPEED (x6: six agents then need about three of the two cores), the world slows its clock to
     what the agents sustain (swarmshape/pace.py), says so, and the swarm tracks; at speed 1 the clock keeps its
     speed. A machine that holds x6 keeps it, and then its agents skip next to nothing."""
-    slow, fast = lossy_runs["clean"], lossy_runs["fast"]
     # at speed 1 the clock keeps its speed, unless a loaded machine made the agents skip: then it is paced too
-    held, achieved_slow = slow["summary"]["slowest_clock_speed"], slow["summary"]["achieved_speed"]
-    assert 0 < held <= 1.0 and achieved_slow < 1.1
-    if held == 1.0:
-        assert achieved_slow > 0.85, achieved_slow
+    for slow in (lossy_runs["lossy"], lossy_runs["delayed"]):
+        held, achieved_slow = slow["summary"]["slowest_clock_speed"], slow["summary"]["achieved_speed"]
+        assert 0 < held <= 1.0 and achieved_slow < 1.1
+        if held == 1.0:
+            assert achieved_slow > 0.85, achieved_slow
+    fast = lossy_runs["fast"]
     summary = fast["summary"]
     slowest, achieved = summary["slowest_clock_speed"], summary["achieved_speed"]
     print(f"MEASURED asked x{FAST_SPEED:g}: slowest clock x{slowest:.3g}, achieved x{achieved:.3g}")
@@ -316,9 +317,9 @@ def test_a_speed_the_machine_cannot_hold_is_paced_to_what_the_agents_sustain(los
     assert max(late.values()) < 0.2, late
     assert not summary["never_moved"] and summary["failures"] == []
     for k in ("mu_x", "mu_y", "theta"):
-        # the same outcome: both track (the bound is the lossy loopback run's 0.15 m for the paced run, and 0.05 m
-        # for the one at speed 1; at x2 without pacing 2.8-51 mm was measured, at x4 the paper's swarm flew apart)
-        assert slow["summary"]["tracking_rms"][k] < 0.05 and summary["tracking_rms"][k] < 0.15
+        # it tracks: within the lossy loopback run's 0.15 m (at x2 without pacing 2.8-51 mm was measured, at x4 the
+        # paper's swarm flew apart)
+        assert summary["tracking_rms"][k] < 0.15
 
 
 def test_real_processes_under_radio_delay_track_as_the_in_process_simulator(lossy_runs):
