@@ -106,18 +106,23 @@ class Observer:
         self.conn.close()
 
 
-class Agent:
-    """Commands at 20 Hz with the agent's liveliness token, as an agent process would send them."""
+class CommandStream:
+    """One robot's command at 20 Hz on ``publisher`` from a thread, as an agent process sends it (the bridge tests
+    drive the bridge with it too); ``pause`` stops the stream, as a stalled agent would."""
 
-    def __init__(self, session: Any, rid: int):
-        keys = Keys(_NAME)
-        self.pub = session.declare_publisher(keys.cmd(rid))
-        self.token = session.liveliness().declare_token(keys.alive(rid))
-        self.rid, self.seq, self.cmd = rid, 0, None
-        self.steer_rate = 0.0
+    def __init__(self, publisher: Any, rid: int):
+        self.pub, self.rid = publisher, rid
+        self.cmd: tuple[float, float, bool] | None = None
+        self.seq = 0
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
         self._thread.start()
+
+    def set(self, speed: float, steer_rate: float = 0.0, stop: bool = False) -> None:
+        self.cmd = (speed, steer_rate, stop)
+
+    def pause(self) -> None:
+        self.cmd = None
 
     def _run(self) -> None:
         while not self._stop.wait(0.05):
@@ -125,11 +130,23 @@ class Agent:
             if cmd is not None:
                 self.seq += 1
                 self.pub.put(encode("cmd", {"t": time.time(), "seq": self.seq, "id": self.rid, "speed": cmd[0],
-                                            "steer_rate": self.steer_rate, "stop": cmd[1]}))
+                                            "steer_rate": cmd[1], "stop": cmd[2]}))
 
     def close(self) -> None:
         self._stop.set()
         self._thread.join(timeout=2)
+
+
+class Agent(CommandStream):
+    """A command stream with the agent's liveliness token, as an agent process holds it."""
+
+    def __init__(self, session: Any, rid: int):
+        keys = Keys(_NAME)
+        self.token = session.liveliness().declare_token(keys.alive(rid))
+        super().__init__(session.declare_publisher(keys.cmd(rid)), rid)
+
+    def close(self) -> None:
+        super().close()
         if self.token is not None:
             self.token.undeclare()
         self.pub.undeclare()
@@ -150,7 +167,7 @@ def run_one(args: argparse.Namespace, router: str, session: Any, obs: Observer, 
             if time.monotonic() > end or bridge.poll() is not None:
                 raise SystemExit(f"stop_bench: bridge not ready:\n{bridge.stderr.read() if bridge.stderr else ''}")
             time.sleep(0.1)
-        agent.cmd = (speed, False)
+        agent.set(speed)
         steady_since = None
         end = time.monotonic() + 30
         while steady_since is None or time.monotonic() - steady_since < 1.0:
@@ -163,18 +180,18 @@ def run_one(args: argparse.Namespace, router: str, session: Any, obs: Observer, 
         v0, t0 = obs.speed(), time.monotonic()
         exited = None
         if trigger == "stale":
-            agent.cmd = None
+            agent.pause()
         elif trigger == "agent_stop":
-            agent.cmd = (0.0, True)
+            agent.set(0.0, stop=True)
         elif trigger == "agent_lost":
-            agent.cmd = None
+            agent.pause()
             agent.token.undeclare()
             agent.token = None
         elif trigger == "sigterm":
             bridge.send_signal(signal.SIGTERM)
             bridge.wait(timeout=30)
             exited = time.monotonic() - t0
-            agent.cmd = None
+            agent.pause()
             said = [ln for ln in (bridge.stderr.read() if bridge.stderr else "").splitlines() if "HOLD" in ln]
             print(f"  bridge: {said[-1] if said else 'no HOLD line'}", file=sys.stderr, flush=True)
         else:

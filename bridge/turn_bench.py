@@ -190,19 +190,18 @@ def main(argv: list[str] | None = None) -> int:
             print("| " + " | ".join(cols) + " |\n|" + "---|" * len(cols), flush=True)
             for speed in args.speeds:
                 for phi in args.phis:
-                    agent.cmd = (speed, False)
                     t_end = time.monotonic() + args.settle
                     while time.monotonic() < t_end:  # the agent's steering rate brings the bridge's phi to phi
                         now_phi = states[-1]["steering"] if states else 0.0
-                        agent.steer_rate = max(-0.5, min(0.5, (phi - now_phi) / 0.1))
+                        agent.set(speed, max(-0.5, min(0.5, (phi - now_phi) / 0.1)))
                         time.sleep(0.05)
-                    agent.steer_rate = 0.0
+                    agent.set(speed)
                     t0 = time.time()
                     time.sleep(args.window)
                     r = {"speed_cmd": speed, **analyse(watch, states, datum, t0, time.time(), args.wheelbase)}
                     print("| " + " | ".join(r[c] if isinstance(r[c], str) else "-" if r[c] is None
                                             else f"{r[c]:.3f}" for c in cols) + " |", flush=True)
-            agent.cmd = (0.0, True)
+            agent.set(0.0, stop=True)
             time.sleep(4.0)
             still = analyse(watch, states, datum, time.time() - 2.0, time.time(), args.wheelbase)
             print(f"stopped after the circles: published - truth {still['pub_minus_truth_deg']} deg, "

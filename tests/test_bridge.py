@@ -30,6 +30,7 @@ from swarmshape.bridge import ardurover as ar
 from swarmshape.bridge.geodesy import Datum
 from swarmshape.bridge.mavlink_bridge import Bridge, BridgeConfig, BridgeError
 from swarmshape.bridge.rover_emulator import RoverConfig, RoverEmulator
+from swarmshape.bridge.stop_bench import CommandStream
 from swarmshape.cli import main as swarm_main
 from swarmshape.protocol import Keys, decode, encode
 from swarmshape.transport import ZenohOptions, client_options, router_options
@@ -85,7 +86,7 @@ class Swarm:
         self.lock = threading.Lock()
         self.states: dict[int, list[dict[str, Any]]] = {}
         self.vehicles: dict[int, list[dict[str, Any]]] = {}
-        self.agents: list[Agent] = []
+        self.agents: list[CommandStream] = []
         self.subscribers = [session.declare_subscriber(f"{self.keys.prefix}/robot/*/{kind}",
                                                        self._recorder(kind, store))
                             for kind, store in (("state", self.states), ("vehicle", self.vehicles))]
@@ -110,40 +111,10 @@ class Swarm:
         with self.lock:
             return self.vehicles[rid][-1] if self.vehicles.get(rid) else None
 
-    def agent(self, rid: int) -> Agent:
-        a = Agent(self.session.declare_publisher(self.keys.cmd(rid)), rid)
+    def agent(self, rid: int) -> CommandStream:
+        a = CommandStream(self.session.declare_publisher(self.keys.cmd(rid)), rid)
         self.agents.append(a)
         return a
-
-
-class Agent:
-    """Publishes one robot's command at 20 Hz from a thread, like an agent process."""
-
-    def __init__(self, publisher: Any, rid: int):
-        self.pub, self.rid = publisher, rid
-        self.cmd: tuple[float, float, bool] | None = None
-        self.seq = 0
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._thread.start()
-
-    def set(self, speed: float, steer_rate: float = 0.0, stop: bool = False) -> None:
-        self.cmd = (speed, steer_rate, stop)
-
-    def pause(self) -> None:
-        self.cmd = None
-
-    def _run(self) -> None:
-        while not self._stop.wait(0.05):
-            cmd = self.cmd
-            if cmd is not None:
-                self.seq += 1
-                self.pub.put(encode("cmd", {"t": time.time(), "seq": self.seq, "id": self.rid, "speed": cmd[0],
-                                            "steer_rate": cmd[1], "stop": cmd[2]}))
-
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join(timeout=2)
 
 
 class RunningBridge:
@@ -232,7 +203,7 @@ def bridges(router: str) -> Iterator[Callable[..., RunningBridge]]:
         rb.stop()
 
 
-def start_driving(swarm: Swarm, emu: RoverEmulator, rb: RunningBridge, rid: int = 0) -> Agent:
+def start_driving(swarm: Swarm, emu: RoverEmulator, rb: RunningBridge, rid: int = 0) -> CommandStream:
     """Arm-and-GUIDED start-up done, agent sending 1 m/s straight, vehicle up to speed."""
     wait_for(rb.running, 5, "bridge start-up")
     agent = swarm.agent(rid)
