@@ -40,6 +40,7 @@ from hostile import (
     telemetry,
     vehicle,
 )
+from test_processes import skipped_between as ticks_skipped
 from test_processes import small_scenario, wait_sim_time
 
 from swarmshape.deploy.log_series import series_from_log
@@ -231,11 +232,8 @@ def test_row_a_forged_consensus_from_the_far_future_is_dropped_and_counted(hosti
 
 
 def skipped_between(run, rid, t0, t1) -> int:
-    """Ticks robot ``rid`` skipped in [t0, t1] (its telemetry's running count)."""
-    tel = [(m["mission_t"], m["stats"]["skipped"]) for m in run["log"].messages[run["keys"].telemetry(rid)]
-           if "skipped" in m["stats"]]  # not the forged one at k = 1e6
-    before = max((n for t, n in tel if t < t0), default=0)
-    return max((n for t, n in tel if t <= t1), default=before) - before
+    """Ticks robot ``rid`` skipped in [t0, t1] (the forged telemetry at k = 1e6 has no count: passed over)."""
+    return ticks_skipped(run["log"].messages[run["keys"].telemetry(rid)], t0, t1)
 
 
 def skip_allowance(run, rid, seconds: float) -> float:

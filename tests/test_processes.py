@@ -279,15 +279,19 @@ def test_twenty_percent_loss_still_tracks_and_the_invariant_stays_bounded(lossy_
     assert p95[1] < 2.0 * p95[0] + 0.02, p95
 
 
+def skipped_between(telemetry: list[dict], t0: float, t1: float) -> int:
+    """Ticks a robot skipped in [t0, t1] of mission time, from its telemetry's running count (a sample without
+    the count, such as a forged one, is passed over)."""
+    tel = [(m["mission_t"], m["stats"]["skipped"]) for m in telemetry if "skipped" in m.get("stats", {})]
+    before = max((n for t, n in tel if t < t0), default=0)
+    return max((n for t, n in tel if t <= t1), default=before) - before
+
+
 def skip_shares(run, t0: float, t1: float) -> dict[int, float]:
-    """Each robot's share of its ticks skipped in [t0, t1] of mission time (its telemetry's running count)."""
+    """Each robot's share of its ticks skipped in [t0, t1] of mission time."""
     log, sc = load_log(run["out"] / "swarm.mcap"), run["scenario"]
-    out = {}
-    for rid in sc.ids:
-        tel = [(m["mission_t"], m["stats"]["skipped"]) for m in log.messages[Keys(sc.name).telemetry(rid)]
-               if t0 <= m["mission_t"] <= t1]
-        out[rid] = (tel[-1][1] - tel[0][1]) / ((tel[-1][0] - tel[0][0]) * sc.rate_hz)
-    return out
+    return {rid: skipped_between(log.messages[Keys(sc.name).telemetry(rid)], t0, t1) / ((t1 - t0) * sc.rate_hz)
+            for rid in sc.ids}
 
 
 def test_a_speed_the_machine_cannot_hold_is_paced_to_what_the_agents_sustain(lossy_runs):
