@@ -43,7 +43,6 @@ from .clock_offset import OffsetMeter
 from .ring import CountingRing
 from .robot import RobotController
 
-FIFO_DEPTH = 256  # samples a subscription holds between two ticks (oldest dropped beyond): many ticks' worth
 # On the world's clock a tick can come late only because its clock sample was lost on the way: the loop then runs
 # the ticks it missed one after the other, up to this many, instead of skipping them (a skipped tick sends nothing,
 # which to the neighbours is one more lost message). On the wall clock a late tick is a slow loop: it skips.
@@ -51,6 +50,7 @@ CATCH_UP_TICKS = 2
 # Samples of one subscription decoded per tick: honest senders send about one per tick. A flood on one key costs
 # that key: the latest ones are decoded, the older rest taken off the ring and counted as dropped ("flood").
 DRAIN_BUDGET = 8
+BACKLOG_BUDGET = 3 * DRAIN_BUDGET  # more after a stall: one honest sample per tick missed, up to this many
 MISSION_BUDGET = 3  # a mission is checked over its whole span (about a millisecond); `swarm mission` sends 3 copies
 VEHICLE_STATUS_TIMEOUT_S = 1.5  # a bridge repeats its vehicle status every 0.5 s: older than this, it says nothing
 
@@ -193,7 +193,9 @@ class Agent:
         subs = []
 
         def sub(key: str, kind: str, handler, on_sample=None, liveliness: bool = False) -> None:
-            ring = CountingRing(FIFO_DEPTH, on_sample)
+            # a ring as deep as the most the drain takes from it: older samples would be counted as a flood anyway,
+            # and a flood of large ones (57 kB missions) held 256 deep cost an agent 40 MB it did not give back
+            ring = CountingRing(MISSION_BUDGET if kind == "mission" else DRAIN_BUDGET + BACKLOG_BUDGET, on_sample)
             if liveliness:
                 subscriber = session.liveliness().declare_subscriber(key, ring, history=True)
             else:
@@ -227,7 +229,7 @@ class Agent:
             if overflowed:
                 self.counter.drop(kind, ProtocolError("overflow", f"{overflowed} samples pushed out of the ring"),
                                   overflowed)
-            budget = MISSION_BUDGET if kind == "mission" else DRAIN_BUDGET + min(missed, 3 * DRAIN_BUDGET)
+            budget = MISSION_BUDGET if kind == "mission" else DRAIN_BUDGET + min(missed, BACKLOG_BUDGET)
             if len(samples) > budget:
                 self.counter.drop(kind, ProtocolError("flood", f"{len(samples)} samples on one key in a tick"),
                                   len(samples) - budget)

@@ -207,7 +207,7 @@ def test_every_process_lives_and_the_swarm_tracks(hostile_run):
 def test_row_mission_at_1e308_is_dropped_not_a_crash(hostile_run):
     for rid in hostile_run["sc"].ids:
         d = drops(hostile_run, rid)
-        assert d["mission.implausible_mission"] + d["mission.flood"] >= 3, d
+        assert d["mission.implausible_mission"] + d["mission.flood"] + d["mission.overflow"] >= 3, d
         assert agent_stats(hostile_run["out"] / "logs" / f"agent{rid}.log")[1]["tick_errors"] == 0
 
 
@@ -266,7 +266,8 @@ def test_row_huge_pending_missions_cost_no_memory(hostile_run):
     fuzz = hostile_run["facts"]["fuzz_sent"][hostile_run["keys"].mission]
     for rid in hostile_run["sc"].ids:
         d = drops(hostile_run, rid)
-        assert mission_drops(d) == 3 + 24 + fuzz and d["mission.bad_field"] + d["mission.flood"] >= 12, d
+        assert mission_drops(d) == 3 + 24 + fuzz, d
+        assert d["mission.bad_field"] + d["mission.flood"] + d["mission.overflow"] >= 12, d
         name = f"agent{rid}"
         assert f["mem1"][name] - f["mem0"][name] < MEMORY_BOUND_MB, (name, f["mem0"][name], f["mem1"][name])
 
@@ -276,7 +277,7 @@ def test_row_unknown_robots_and_absurd_times_leave_the_summary_whole(hostile_run
     assert ignored.get("events.unknown_robot", 0) >= 1, ignored
     assert ignored.get("state.time_outside_run", 0) >= 1, ignored
     d = drops(hostile_run, 2)  # dropped as implausible, or with the older states of a late tick (DRAIN_BUDGET)
-    assert d["state.implausible_time"] + d["state.flood"] >= 1, d
+    assert d["state.implausible_time"] + d["state.flood"] + d["state.overflow"] >= 1, d
 
 
 def test_row_a_telemetry_at_k_1e6_costs_the_summary_nothing(hostile_run):
