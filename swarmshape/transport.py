@@ -1,11 +1,23 @@
 """Zenoh session configuration shared by every process.
 
-One topology everywhere: a zenoh router per host, every swarm process a client
-of its host's router, routers connected to each other across hosts. Multicast
+One topology everywhere: a hub per host (``swarm router``), every swarm process a
+client of its host's hub, the hubs linked to each other across hosts. Multicast
 scouting is always off: endpoints are explicit.
 
-Between routers the link may be ``tcp`` (one TCP link) or ``tcp+udp``: every TCP
-endpoint gets a UDP twin on the same address and port, and the two routers keep
+A hub is a zenoh *peer*, not a zenoh router. zenoh's routers compute routes with a
+link-state protocol, and three of them linked to each other (zenoh 1.10) did not
+always restore their routes after a partition healed or one restarted: measured in
+``swarm netlab``, the routers logged "Received router declaration with unknown
+routing context id", "Resource remapped" and "LinkStateList from unknown link",
+and in two runs of three the healed host stayed cut off until the run ended.
+zenoh's peers keep no link state: each hub forwards its
+clients' messages straight to the hubs it is linked to, so they must be linked
+pairwise (each hub connects to every other by default, and gossip makes up a link
+that a ``connect`` list leaves out), and a link that comes back carries
+everything again at once (1.2-5 s after a heal or a restart, measured).
+
+Between hubs the link may be ``tcp`` (one TCP link) or ``tcp+udp``: every TCP
+endpoint gets a UDP twin on the same address and port, and the two hubs keep
 both links in one transport (``transport/unicast/max_links`` 2). Zenoh sends each
 message on the link whose reliability matches the message's, hop by hop, so the
 samples that are only worth their latest value (consensus, vehicle state and
@@ -26,7 +38,7 @@ from dataclasses import dataclass, field
 import zenoh
 
 _ENDPOINT_RE = re.compile(r"^(tcp|udp|tls|quic|ws|unixsock-stream)/.+$")
-LINKS = ("tcp", "tcp+udp")  # how routers link to each other (module docstring)
+LINKS = ("tcp", "tcp+udp")  # how hubs link to each other (module docstring)
 # With a UDP link, one batch is one datagram: zenoh's default (65535, capped at 65487 for UDP) lets a backlog
 # go out as datagrams of up to 45 IP fragments, and one lost fragment loses all of it (at 20 % loss nearly
 # every such datagram: measured, the UDP link then expired and took the transport with it). 1400 bytes fit
@@ -48,11 +60,11 @@ def check_endpoint(endpoint: str) -> str:
 class ZenohOptions:
     """How a process joins the swarm's zenoh network."""
 
-    mode: str = "client"  # client | peer | router
+    mode: str = "client"  # client, or peer for a host's hub (module docstring); router is zenoh's own
     connect: list[str] = field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
     listen: list[str] = field(default_factory=list)
     lease_ms: int = 3000  # how soon a silent peer's liveliness token is dropped
-    link: str = "tcp"  # routers only: "tcp" or "tcp+udp" (module docstring)
+    link: str = "tcp"  # hubs only: "tcp" or "tcp+udp" (module docstring)
     extra_json5: dict[str, str] = field(default_factory=dict)
 
     def config(self) -> zenoh.Config:
@@ -60,9 +72,9 @@ class ZenohOptions:
             raise TransportError(f"zenoh mode {self.mode!r} must be client, peer or router")
         if self.link not in LINKS:
             raise TransportError(f"zenoh link {self.link!r} must be one of {', '.join(LINKS)}")
-        if self.link != "tcp" and self.mode != "router":
-            # a client holds one link to one router: its host's, over loopback, where nothing is lost
-            raise TransportError(f"link {self.link!r} is for routers; a {self.mode} uses its endpoints as given")
+        if self.link != "tcp" and self.mode == "client":
+            # a client holds one link to one hub: its host's, over loopback, where nothing is lost
+            raise TransportError(f"link {self.link!r} is for routers; a client uses its endpoints as given")
         for e in [*self.connect, *self.listen]:
             check_endpoint(e)
         connect, listen = self.connect, self.listen
@@ -100,7 +112,8 @@ def with_udp_twins(endpoints: list[str]) -> list[str]:
 
 
 def router_options(listen: str, connect: list[str] | None = None, link: str = "tcp") -> ZenohOptions:
-    return ZenohOptions(mode="router", listen=[listen], connect=list(connect or []), link=link)
+    """A host's hub (``swarm router``): a zenoh peer listening for its clients, linked to the other hosts' hubs."""
+    return ZenohOptions(mode="peer", listen=[listen], connect=list(connect or []), link=link)
 
 
 def client_options(router: str) -> ZenohOptions:

@@ -10,9 +10,8 @@ the recorder), each with a fault schedule, at speed 1:
 
 Both runs are secured, as swarm netlab and swarm deploy are by default: an authority of the lab's, each
 host's credentials in its folder, every router on TLS with the swarm's permissions. The routers link by TLS
-over TCP. Open, with ``tcp+udp`` between three routers, zenoh 1.10 logged routing errors ("Received router
-declaration with unknown routing context id 0", "Route data with unknown scope") and lost routes: once
-after a heal, once at start-up (the world's router never saw three agents' tokens).
+over TCP. Each host's hub is a zenoh peer: three zenoh routers linked to each other did not always restore
+their routes after a heal or a restart (swarmshape/transport.py).
 
 Every host's share is started by the command of its unit from swarm deploy, in its namespace. The
 tests read faults.csv (deploy/netfaults.py says how each column is measured) and the recorder's series.
@@ -164,9 +163,6 @@ def test_loss_on_every_link_keeps_one_swarm_and_the_invariant_bounded(network_ru
          dropped_10=r["0.1"]["packets_dropped"], dropped_30=r["0.3"]["packets_dropped"])
 
 
-@pytest.mark.xfail(strict=False, reason="open (issue 11): after a partition heals, three zenoh 1.10 routers linked to "
-                   "each other did not restore the partitioned host's routes within the run's 9 s in two runs of "
-                   "three (faults.csv: heal not detected); a router restart restores them within 1.5 s")
 def test_partition_of_one_host_is_noticed_and_healed(hosts_run):
     res, out = hosts_run
     part = next(r for r in rows(out) if r["kind"] == "partition")
@@ -175,8 +171,8 @@ def test_partition_of_one_host_is_noticed_and_healed(hosts_run):
     # tick or two; measured 0.5-2.3 s with agents skipping ticks on an overloaded machine: 3 s allowed
     assert num(part, "detect_s") is not None and num(part, "detect_s") < 3.0, part
     assert int(part["packets_dropped"]) > 0
-    # after the heal the routers link again (zenoh retries within 1-4 s) and every robot hears all its
-    # neighbours: whole within 10 s. The centre's re-convergence is reported: b's robots stood still while cut
+    # after the heal the hubs link again (zenoh retries within 1-4 s; 1.2-5.3 s measured) and every robot hears
+    # all its neighbours: whole within 10 s. The centre's re-convergence is reported: b's robots stood still while cut
     # off from the world and the others drove on, so the swarm gathers again at its gains
     assert num(heal, "detect_s") is not None and num(heal, "whole_s") is not None, heal
     assert num(heal, "whole_s") < 10.0, heal
@@ -203,9 +199,6 @@ def test_kill_and_restart_host(hosts_run):
          restart_rejoin_s=back["detect_s"], restart_whole_s=back["whole_s"], restart_reconverge_s=back["reconverge_s"])
 
 
-@pytest.mark.xfail(strict=False, reason="open (issue 11): like the heal, a restarted router's routes among three "
-                   "zenoh 1.10 routers were not whole again before the run's end in some runs (whole_s empty; 1.5 s "
-                   "in others)")
 def test_restart_router(hosts_run):
     _, out = hosts_run
     router = {r["kind"]: r for r in rows(out)}["restart_router"]
