@@ -83,7 +83,7 @@ class RobotController:
         self.estimator = RobotEstimator(rid, self.neighbours, sc.estimator, self.dt, self.timeout_ticks)
         self.mission = MissionPlan(sc.trajectory)
         self.in_frame = sc.estimator.frame == "formation"
-        self.frames = FrameBook(self.dt, sc.initial_shape(), sc.kbar)
+        self.frames = FrameBook(self.dt, sc.initial_shape(), sc.kbar, sc.vehicle.max_speed)
         self.anchor: Anchor | None = None  # the newest frame anchor this robot knows (None: the start's frame)
         self._frame_since = NOT_STARTED  # the tick this robot's frame was last anchored (or it started)
         ei = sc.estimator

@@ -176,3 +176,25 @@ def test_a_frame_book_shares_frames_and_keeps_a_few():
     for k in range(100, 100 + 3 * FrameBook.KEEP):
         book.frame(0, Anchor(k, 2, (1.0, 0.0, 0.0, 1.0), tuple(A0)))
     assert len(book._frames) == FrameBook.KEEP
+
+
+def test_far_from_the_desired_shape_the_frame_holds_still_rather_than_outrun_the_vehicles():
+    """A nominal anchored on an elongated shape turned 0.5 rad from zeta (robots that rejoined far behind): the
+    orientation gain asks for a strain that would move a robot at the RMS radius at over 10 m/s. The frame
+    holds still instead (its T does not compound over a long disturbance), and follows again once the nominal
+    asks for what the vehicles can do; near the desired shape (the paper's start) nothing changes, to the bit."""
+    road, speed = WindingRoad(), 5.0
+    zeta, _ = road.evaluate(20.0)
+    far = np.array([*zeta[:2], zeta[2] + 0.5, 5.0, 130.0])  # theta off by 0.5 rad, s1 130 m^2 against 13.6
+    T0 = np.array([[2.0, 0.3], [0.1, 1.8]])
+    free = FormationFrame(DT, far, KBAR, 1000, T0)
+    held = FormationFrame(DT, far, KBAR, 1000, T0, max_speed=speed)
+    k1 = 1000 + 50  # one second on: the free frame strained by a third, the held one hardly (it follows again
+    moved = [np.abs(f.matrix(k1, lambda t: road) - T0).max() for f in (free, held)]  # once theta has turned)
+    assert moved[0] > 0.3 and moved[1] < 0.2 * moved[0]
+    later = 1000 + 60 * 50  # a minute on the nominal has converged, and the frame follows it again
+    assert np.abs(held.matrix(later, lambda t: road) - held.matrix(later - 50, lambda t: road)).max() > 1e-3
+    grid = np.array([2.0, 2.0, 0.0, 8 / 3, 8 / 3])  # the paper's 3 x 3 grid, spreads growing to the road's
+    start_free, start_capped = FormationFrame(DT, grid, KBAR, 40), FormationFrame(DT, grid, KBAR, 40, None, speed)
+    for k in (100, 1000, 3000):
+        assert np.array_equal(start_free.matrix(k, lambda t: road), start_capped.matrix(k, lambda t: road))

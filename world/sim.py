@@ -146,7 +146,7 @@ def simulate(sc: Scenario, opts: SimOptions | None = None,
     zeta_all, zeta_dot_all = sc.trajectory.evaluate(np.maximum(np.arange(start_tick, end_tick + 1) * dt, 0.0))
     # the networked estimator's frame: the identity until the swarm starts, then integrated from its start tick
     in_frame = opts.mode == "rate" and ep.frame == "formation"
-    book = FrameBook(dt, sc.initial_shape(), kbar)
+    book = FrameBook(dt, sc.initial_shape(), kbar, sc.vehicle.max_speed)
     anchors: list[Anchor] = []  # every anchor proposed, in (k, by) order: robots hold an index into it
     anchor_k = np.zeros(0, dtype=int)  # their ticks
     anchor_of = np.full(n, -1)  # per robot: the anchor it is in (-1: none, the start's frame)

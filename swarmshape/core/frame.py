@@ -46,6 +46,7 @@ import numpy as np
 from .shape import S1, S2, THETA, shape_error, stack_last, wrap_axis
 
 SPREAD_FLOOR = 1e-3  # m^2: the flow's spread terms divide by the desired spreads
+FLOW_SPEED_SHARE = 0.5  # of the vehicles' top speed: the fastest nominal flow the frame follows
 
 
 def _flow(th, th_dot, s1, s2, s1_dot, s2_dot, cos, sin):
@@ -91,9 +92,11 @@ class FormationFrame:
 
     CHUNK = 256  # ticks integrated ahead at a time; as many behind are kept, older ones are dropped
 
-    def __init__(self, dt: float, a0: np.ndarray, kbar, origin: int = 0, T0: np.ndarray | None = None):
+    def __init__(self, dt: float, a0: np.ndarray, kbar, origin: int = 0, T0: np.ndarray | None = None,
+                 max_speed: float = math.inf):
         self.dt, self.kbar, self.origin = dt, np.asarray(kbar, dtype=float), max(int(origin), 0)
         self._kbar = self.kbar.tolist()
+        self._flow_speed = FLOW_SPEED_SHARE * float(max_speed)
         self._a0 = np.asarray(a0, dtype=float).copy()
         self._T0 = np.eye(2) if T0 is None else np.asarray(T0, dtype=float).copy()
         self._restart()
@@ -144,8 +147,21 @@ class FormationFrame:
         kb = self._kbar
         a_dot = [kb[i] * ((zeta[i] - a[i]) if i != THETA else _wrap_axis(zeta[i] - a[i])) + zeta_dot[i]
                  for i in range(5)]
-        b00, b11, b01 = _flow(a[THETA], a_dot[THETA], max(a[S1], SPREAD_FLOOR), max(a[S2], SPREAD_FLOOR),
-                              a_dot[S1], a_dot[S2], math.cos, math.sin)
+        s1, s2 = max(a[S1], SPREAD_FLOOR), max(a[S2], SPREAD_FLOOR)
+        b00, b11, b01 = _flow(a[THETA], a_dot[THETA], s1, s2, a_dot[S1], a_dot[S2], math.cos, math.sin)
+        # The nominal loop knows no actuator limit. Far from the desired shape (a swarm that gathers again after
+        # robots rejoined far behind) its flow asks for more than the vehicles can do: turning an elongated
+        # shape by 0.5 rad at the orientation gain is a strain that moves a robot 11 m from the centre at over
+        # 10 m/s. The robots then move in the frame as fast as the frame moves, and since every anchor taken
+        # during such a disturbance restarts the nominal far from zeta, the strain went on for as long as the
+        # disturbance and compounded in T (condition 17 and |T| 12 after 30 s); the consensus' lag, magnified
+        # by |T|^2 in the spreads, ran away (measured in swarm netlab: estimates of 10^4 m^2 after a host of
+        # three robots restarted, in two runs of three). So where the flow would move a robot at the RMS
+        # radius sqrt(s1 + s2) faster than a share of the top speed, the frame holds still: the estimator then
+        # works in a fixed frame, as in the world's, until the nominal is one the vehicles can follow again.
+        # Near the desired shape the flow asks far less (0.4 m/s at the paper's start).
+        if (abs(0.5 * (b00 + b11)) + math.hypot(0.5 * (b00 - b11), b01)) * math.sqrt(s1 + s2) > self._flow_speed:
+            b00 = b11 = b01 = 0.0
         t00, t01, t10, t11 = T
         return a_dot, (b00 * t00 + b01 * t10, b00 * t01 + b01 * t11, b01 * t00 + b11 * t10, b01 * t01 + b11 * t11)
 
@@ -261,17 +277,19 @@ class FrameBook:
 
     KEEP = 4
 
-    def __init__(self, dt: float, a0: np.ndarray, kbar):
+    def __init__(self, dt: float, a0: np.ndarray, kbar, max_speed: float = math.inf):
         self.dt, self.a0, self.kbar = dt, np.asarray(a0, dtype=float), np.asarray(kbar, dtype=float)
+        self.max_speed = max_speed
         self._frames: OrderedDict[tuple, FormationFrame] = OrderedDict()
 
     def frame(self, start_k: int, anchor: Anchor | None) -> FormationFrame:
         key = ("start", int(start_k)) if anchor is None else ("anchor", *anchor.key)
         f = self._frames.get(key)
         if f is None:
-            f = (FormationFrame(self.dt, self.a0, self.kbar, origin=start_k) if anchor is None else
+            f = (FormationFrame(self.dt, self.a0, self.kbar, origin=start_k, max_speed=self.max_speed)
+                 if anchor is None else
                  FormationFrame(self.dt, np.array(anchor.a), self.kbar, origin=anchor.k,
-                                T0=np.reshape(anchor.T, (2, 2))))
+                                T0=np.reshape(anchor.T, (2, 2)), max_speed=self.max_speed))
             self._frames[key] = f
             while len(self._frames) > self.KEEP:
                 self._frames.popitem(last=False)
