@@ -5,8 +5,8 @@ the recorder), each with a fault schedule, at speed 1:
 
 - *loss*: lossless until 12 s, 10 % loss on every link from 12 s, 30 % from 18 s, clean at 24 s; 30 s.
 - *hosts*: host c killed (SIGKILL of every process) at 10 s,
-  started again at 16 s, host b partitioned from the rest at 40 s and healed at 45 s, host b's router
-  killed at 54 s (its supervisor starts it again); 68 s.
+  started again at 16 s, host b partitioned from the rest at 34 s and healed at 39 s, host b's router
+  killed at 47 s (its supervisor starts it again); 60 s.
 
 Both runs are secured, as swarm netlab and swarm deploy are by default: an authority of the lab's, each
 host's credentials in its folder, every router on TLS with the swarm's permissions. The routers link by TLS
@@ -18,7 +18,7 @@ tests read faults.csv (deploy/netfaults.py says how each column is measured) and
 The bounds are stated per test; the times are those of a loaded 2-core machine, where starting a
 host's Python processes alone takes several seconds.
 
-Wall time: the two runs' 90 s of mission plus start, stop and analysis, and the Ctrl-C / SIGKILL test:
+Wall time: the two runs' 90 s of mission (30 + 60) plus start, stop and analysis, and the Ctrl-C / SIGKILL test:
 about 4 minutes on a loaded 2-core machine.
 """
 
@@ -106,10 +106,10 @@ def network_run(tmp_path_factory):
 def hosts_run(tmp_path_factory):
     require()
     tmp = tmp_path_factory.mktemp("netlab")
-    path = scenario(tmp, "hosts", 68.0, [
+    path = scenario(tmp, "hosts", 60.0, [
         {"kind": "kill_host", "at": 10.0, "host": "c"}, {"kind": "restart_host", "at": 16.0, "host": "c"},
-        {"kind": "partition", "at": 40.0, "hosts": ["b"]}, {"kind": "heal", "at": 45.0},
-        {"kind": "restart_router", "at": 54.0, "host": "b"}])
+        {"kind": "partition", "at": 34.0, "hosts": ["b"]}, {"kind": "heal", "at": 39.0},
+        {"kind": "restart_router", "at": 47.0, "host": "b"}])
     out = tmp / "hosts"
     res = netrun.run_netlab(str(path), out, quiet=True)
     return res, out
