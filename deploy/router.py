@@ -17,7 +17,7 @@ from pathlib import Path
 import zenoh
 
 from swarmshape.security import LOCAL_ROUTER, Credentials, open_notice, router_config, secure
-from swarmshape.transport import LINKS, close_within, install_stop_handlers, router_options
+from swarmshape.transport import HUB_LEASE_MS, LINKS, close_within, install_stop_handlers, router_options
 
 CLOSE_BOUND_S = 0.8  # how long a stopping router waits for its session to close
 
@@ -29,7 +29,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                                    "hosts' hubs.")
     p.add_argument("--listen", default="tcp/127.0.0.1:7447", help="endpoint to listen on")
     p.add_argument("--connect", action="append", default=[], help="another router's endpoint (repeatable)")
-    p.add_argument("--lease-ms", type=int, default=1000, help="link lease: how soon a silent peer is declared gone")
+    p.add_argument("--lease-ms", type=int, default=HUB_LEASE_MS,
+                   help="link lease: how soon a silent other hub or client is declared gone (a client's own "
+                        "lease also applies to it)")
     p.add_argument("--link", choices=LINKS, default="tcp",
                    help="to other routers: one TCP link, or TCP for reliable and UDP for best-effort samples "
                         "(consensus, state, commands), free of TCP's head-of-line blocking under loss; "

@@ -44,6 +44,14 @@ LINKS = ("tcp", "tcp+udp")  # how hubs link to each other (module docstring)
 # every such datagram: measured, the UDP link then expired and took the transport with it). 1400 bytes fit
 # an Ethernet or Wi-Fi MTU of 1500 with the IP and UDP headers; larger messages are split by zenoh.
 UDP_BATCH_SIZE = 1400
+# A hub's lease: how long its links to other hubs (and its clients' link to it) survive silence. On a lossy link
+# TCP's retransmission back-off stalls a stream for 1.4 s after three losses of one segment in a row (2.7 % of
+# segments at 30 % loss); with 1 s the links between hubs expired and reconnected under loss, and in one netlab run
+# of five the hub across the flap forgot the other's subscriptions ("Unknown subscriber id" in its log) and never
+# forwarded to it again. With 4 s: no flap, no routing error, in six runs. A hub's clients keep their own, shorter
+# lease (network.lease_ms), so a dead agent's token still goes within a second; the swarm notices a cut-off
+# neighbour by its own timeout (network.neighbour_timeout_s) either way.
+HUB_LEASE_MS = 4000
 
 
 class TransportError(ValueError):
