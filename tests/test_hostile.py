@@ -62,11 +62,14 @@ RMS_BOUND_M = 0.25
 # catches a loop the flood stops outright (the issue: a 5 s stall).
 FLOOD_SKIP_SHARE = 0.6
 QUIET = (18.0, 23.0)  # no hostile traffic then
-MEMORY_BOUND_MB = 40.0  # growth of any process's RSS over its baseline before the hostile load
-# zenoh keeps buffers the size of the largest messages a process has received: a high-water mark, reached by the
-# first 2 MB payloads and not passed by more (measured for the router: 32 -> 69 MB after 20, the same after 80).
-# It applies to the router and the recorder, the processes that receive them (no agent subscribes to telemetry).
-ZENOH_BUFFERS_BOUND_MB = 60.0
+MEMORY_BOUND_MB = 40.0  # growth of any process's RSS over the soak (a leak grows with it; measured 56 -> 58 MB)
+# After the one burst of every row a process holds more than before it, and not only by what it keeps: zenoh keeps
+# buffers the size of the largest messages it has received, a high-water mark reached by the first 2 MB payloads
+# and not passed by more (measured for the router: 32 -> 69 MB after 20, the same after 80), and the allocator
+# keeps the arenas its threads used. Measured after the burst: agents +21 MB on the development machine and +41 MB
+# (66 -> 107) on a fresh clone, the world +39 MB, the router +48 MB. Whether memory keeps growing is the soak's
+# to show; after the burst every process stays within this.
+BURST_BOUND_MB = 60.0
 
 
 def shape_rms(summary) -> float:
@@ -269,7 +272,7 @@ def test_row_huge_pending_missions_cost_no_memory(hostile_run):
         assert mission_drops(d) == 3 + 24 + fuzz, d
         assert d["mission.bad_field"] + d["mission.flood"] + d["mission.overflow"] >= 12, d
         name = f"agent{rid}"
-        assert f["mem1"][name] - f["mem0"][name] < MEMORY_BOUND_MB, (name, f["mem0"][name], f["mem1"][name])
+        assert f["mem1"][name] - f["mem0"][name] < BURST_BOUND_MB, (name, f["mem0"][name], f["mem1"][name])
 
 
 def test_row_unknown_robots_and_absurd_times_leave_the_summary_whole(hostile_run):
@@ -335,8 +338,8 @@ def test_row_2_mb_payloads_are_refused_before_the_queue(hostile_run):
     refused = json.loads(recorder_meta(hostile_run)["refused_by_reason"])
     assert refused.get("inbox.oversized") == 10, refused
     f = hostile_run["facts"]
-    assert f["mem1"]["recorder"] - f["mem0"]["recorder"] < ZENOH_BUFFERS_BOUND_MB
-    assert f["mem1"]["router"] - f["mem0"]["router"] < ZENOH_BUFFERS_BOUND_MB
+    assert f["mem1"]["recorder"] - f["mem0"]["recorder"] < BURST_BOUND_MB
+    assert f["mem1"]["router"] - f["mem0"]["router"] < BURST_BOUND_MB
 
 
 def test_row_60_kb_keys_do_not_grow_the_log(hostile_run):
@@ -357,8 +360,7 @@ def test_row_malformed_payloads_leave_memory_within_bounds(hostile_run):
     f = hostile_run["facts"]
     assert set(f["mem1"]) == set(f["mem0"]), (f["mem0"], f["mem1"])  # every process still there
     for name, before in f["mem0"].items():
-        bound = ZENOH_BUFFERS_BOUND_MB if name in ("router", "recorder") else MEMORY_BOUND_MB
-        assert f["mem1"][name] - before < bound, (name, before, f["mem1"][name])
+        assert f["mem1"][name] - before < BURST_BOUND_MB, (name, before, f["mem1"][name])
 
 
 # ----------------------------------------------------------------------------- helper processes die
