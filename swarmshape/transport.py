@@ -12,9 +12,9 @@ routing context id", "Resource remapped" and "LinkStateList from unknown link",
 and in two runs of three the healed host stayed cut off until the run ended.
 zenoh's peers keep no link state: each hub forwards its
 clients' messages straight to the hubs it is linked to, so they must be linked
-pairwise (each hub connects to every other by default, and gossip makes up a link
-that a ``connect`` list leaves out), and a link that comes back carries
-everything again at once (1.2-5 s after a heal or a restart, measured).
+pairwise (by default each hub dials every host listed before it, once per pair),
+and a link that comes back carries everything again at once (1.2-5 s after a heal
+or a restart, measured).
 
 Between hubs the link may be ``tcp`` (one TCP link) or ``tcp+udp``: every TCP
 endpoint gets a UDP twin on the same address and port, and the two hubs keep
@@ -48,7 +48,7 @@ UDP_BATCH_SIZE = 1400
 # TCP's retransmission back-off stalls a stream for 1.4 s after three losses of one segment in a row (2.7 % of
 # segments at 30 % loss); with 1 s the links between hubs expired and reconnected under loss, and in one netlab run
 # of five the hub across the flap forgot the other's subscriptions ("Unknown subscriber id" in its log) and never
-# forwarded to it again. With 4 s: no flap, no routing error, in six runs. A hub's clients keep their own, shorter
+# forwarded to it again. With 4 s: no flap, no routing error, in seven runs. A hub's clients keep their own, shorter
 # lease (network.lease_ms), so a dead agent's token still goes within a second; the swarm notices a cut-off
 # neighbour by its own timeout (network.neighbour_timeout_s) either way.
 HUB_LEASE_MS = 4000
@@ -91,7 +91,9 @@ class ZenohOptions:
         conf = zenoh.Config()
         conf.insert_json5("mode", json.dumps(self.mode))
         conf.insert_json5("scouting/multicast/enabled", "false")
-        conf.insert_json5("scouting/gossip/enabled", "true" if self.mode != "client" else "false")
+        # no gossip: a hub links to exactly the hubs its host's connect names (swarmshape/hosts.py), once per pair;
+        # links that gossip made up raced with those on every reconnect ("LinkStateList from unknown link")
+        conf.insert_json5("scouting/gossip/enabled", "true" if self.mode == "router" else "false")
         conf.insert_json5("connect/endpoints", json.dumps(connect))
         conf.insert_json5("listen/endpoints", json.dumps(listen))
         conf.insert_json5("transport/link/tx/lease", str(int(self.lease_ms)))

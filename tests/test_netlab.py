@@ -221,7 +221,7 @@ def test_the_estimates_stay_true_through_every_fault(hosts_run):
     estimate is still the swarm's shape: over the last 6 s its centre within 2 m of the true centre and its
     spreads' sum within a third of the true one (1.2 m and 10 % measured). Before the formation frame held still
     where its nominal flow outran the vehicles (core/frame.py), the estimates ran away to spreads of 10^4 m^2
-    after the rejoin in two runs of three and the robots scattered over 200 m."""
+    after the rejoin in two runs of four and the robots scattered over 200 m."""
     _, out = hosts_run
     s = Series.load_npz(out / "series.npz")
     a, m = s.true_shape(), s.t >= s.t[-1] - 6.0

@@ -156,7 +156,7 @@ class FormationFrame:
         # during such a disturbance restarts the nominal far from zeta, the strain went on for as long as the
         # disturbance and compounded in T (condition 17 and |T| 12 after 30 s); the consensus' lag, magnified
         # by |T|^2 in the spreads, ran away (measured in swarm netlab: estimates of 10^4 m^2 after a host of
-        # three robots restarted, in two runs of three). So where the flow would move a robot at the RMS
+        # three robots restarted, in two runs of four). So where the flow would move a robot at the RMS
         # radius sqrt(s1 + s2) faster than a share of the top speed, the frame holds still: the estimator then
         # works in a fixed frame, as in the world's, until the nominal is one the vehicles can follow again.
         # Near the desired shape the flow asks far less (0.4 m/s at the paper's start).
