@@ -168,11 +168,11 @@ def test_loss_on_every_link_keeps_one_swarm_and_the_invariant_bounded(network_ru
          dropped_10=r["0.1"]["packets_dropped"], dropped_30=r["0.3"]["packets_dropped"])
 
 
-@pytest.mark.xfail(strict=False, reason="open (issue 11): in the two fresh-clone CI runs of this release a hub lost "
-                   "routes across the heal (the first: both ends dialling each other, since fixed; the second: 'Resource "
-                   "remapped. Remapping unsupported!' in a zenoh 1.10 peer's log at the link's lease expiry), so the swarm "
-                   "was not whole before the router restart; whole 0.8-4.6 s after the heal in five runs on the "
-                   "development machine")
+@pytest.mark.xfail(strict=False, reason="open (issue 11): in the two fresh-clone CI runs of this release a hub "
+                   "lost routes across the heal (the first: both ends dialling each other, since fixed; the second: "
+                   "'Resource remapped. Remapping unsupported!' in a zenoh 1.10 peer's log at the link's lease "
+                   "expiry), so the swarm was not whole before the router restart; whole 0.8-4.6 s after the heal in "
+                   "five runs on the development machine")
 def test_partition_of_one_host_is_noticed_and_healed(hosts_run):
     res, out = hosts_run
     part = next(r for r in rows(out) if r["kind"] == "partition")
