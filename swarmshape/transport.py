@@ -13,8 +13,8 @@ and in two runs of three the healed host stayed cut off until the run ended.
 zenoh's peers keep no link state: each hub forwards its
 clients' messages straight to the hubs it is linked to, so they must be linked
 pairwise (by default each hub dials every host listed before it, once per pair),
-and a link that comes back carries everything again at once (1.2-5 s after a heal
-or a restart, measured).
+and a link that comes back carries everything again (1.2-5 s after a heal or a
+restart, measured; a heal is not yet reliable, docs/operations.md "Router links").
 
 Between hubs the link may be ``tcp`` (one TCP link) or ``tcp+udp``: every TCP
 endpoint gets a UDP twin on the same address and port, and the two hubs keep
