@@ -63,12 +63,12 @@ RMS_BOUND_M = 0.25
 FLOOD_SKIP_SHARE = 0.6
 QUIET = (18.0, 23.0)  # no hostile traffic then
 MEMORY_BOUND_MB = 40.0  # growth of any process's RSS over the soak (a leak grows with it; measured 56 -> 58 MB)
-# After the one burst of every row a process holds more than before it, and not only by what it keeps: zenoh keeps
-# buffers the size of the largest messages it has received, a high-water mark reached by the first 2 MB payloads
-# and not passed by more (measured for the router: 32 -> 69 MB after 20, the same after 80), and the allocator
-# keeps the arenas its threads used. Measured after the burst: agents +21 MB on the development machine and +41 MB
-# (66 -> 107) on a fresh clone, the world +39 MB, the router +48 MB. Whether memory keeps growing is the soak's
-# to show; after the burst every process stays within this.
+# After the one burst of every row a process holds more than before it. zenoh keeps buffers the size of the largest
+# messages it has received, a high-water mark reached by the first 2 MB payloads and not passed by more (measured
+# for the router: 32 -> 69 MB after 20, the same after 80). Every agent grows by about the same: +21 MB on the
+# development machine and +41 MB (66 -> 107) on a fresh clone; the world +39 MB, the router +48 MB. Which
+# allocation it is was not found (not the 2 MB telemetry, not scipy: no mission is built). Whether memory keeps
+# growing is the soak's to show; after the burst every process stays within this.
 BURST_BOUND_MB = 60.0
 
 
