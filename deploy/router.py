@@ -1,5 +1,4 @@
-"""``swarm router``: the host's hub, one per host; the swarm's processes are its clients. It is a zenoh peer in
-peer-to-peer mode, not a zenoh router (swarmshape/transport.py says why).
+"""``swarm router``: a zenoh router, one per host; the swarm's processes are its clients.
 
 On SIGTERM or Ctrl-C it ends within a second whatever its clients do: closing the session waits for every
 transport to close, and one whose client disconnects at that moment held it for more than 10 s; a router has
@@ -17,21 +16,18 @@ from pathlib import Path
 import zenoh
 
 from swarmshape.security import LOCAL_ROUTER, Credentials, open_notice, router_config, secure
-from swarmshape.transport import HUB_LEASE_MS, LINKS, close_within, install_stop_handlers, router_options
+from swarmshape.transport import LINKS, close_within, install_stop_handlers, router_options
 
 CLOSE_BOUND_S = 0.8  # how long a stopping router waits for its session to close
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("router", help="run the host's zenoh hub (one per host)",
-                       description="The host's zenoh hub (a zenoh peer, multicast scouting off). Agents, world, "
-                                   "bridges and the recorder on this host connect to it; --connect links it to other "
-                                   "hosts' hubs.")
+    p = sub.add_parser("router", help="run a zenoh router (one per host)",
+                       description="A zenoh router with multicast scouting off. Agents, world, bridges and the "
+                                   "recorder on this host connect to it; --connect links it to other hosts' routers.")
     p.add_argument("--listen", default="tcp/127.0.0.1:7447", help="endpoint to listen on")
     p.add_argument("--connect", action="append", default=[], help="another router's endpoint (repeatable)")
-    p.add_argument("--lease-ms", type=int, default=HUB_LEASE_MS,
-                   help="link lease: how soon a silent other hub or client is declared gone (a client's own "
-                        "lease also applies to it)")
+    p.add_argument("--lease-ms", type=int, default=1000, help="link lease: how soon a silent peer is declared gone")
     p.add_argument("--link", choices=LINKS, default="tcp",
                    help="to other routers: one TCP link, or TCP for reliable and UDP for best-effort samples "
                         "(consensus, state, commands), free of TCP's head-of-line blocking under loss; "

@@ -61,7 +61,7 @@ from swarmshape.security import (
     secured,
     tls_endpoint,
 )
-from swarmshape.transport import HUB_LEASE_MS, ZenohOptions, install_stop_handlers
+from swarmshape.transport import ZenohOptions, install_stop_handlers
 
 
 class DeployError(RuntimeError):
@@ -296,8 +296,7 @@ class Deployment:
         scenario's permissions as ``router-HOST`` (``router-local`` on one host) and trusts the other hosts'
         routers; the link is TLS, which carries no best-effort UDP beside it."""
         connect = [a for c in self.connect for a in ("--connect", c)]
-        lease = max(self.sc.network.lease_ms, HUB_LEASE_MS)  # the clients have network.lease_ms (transport.py)
-        argv = ["router", "--listen", self.listen, *connect, "--lease-ms", str(lease)]
+        argv = ["router", "--listen", self.listen, *connect, "--lease-ms", str(self.sc.network.lease_ms)]
         if not self.keys:
             return self._cli(*argv, "--link", self.sc.network.link)
         trust = [a for r in self.routers() if r != self.router_identity() for a in ("--trust-router", r)]

@@ -3,8 +3,7 @@
 ``[hosts.NAME]`` tables split one scenario over several machines (docs/scenario.md): each host has a
 router listening on ``listen``, runs the agents (and, for MAVLink robots, the bridges) of its
 ``robots``, maybe the ``world`` and the ``recorder``, and links its router to the routers of the hosts in
-``connect`` (default: every host listed before it, so that each pair is linked once, from one side).
-:func:`parse_hosts` validates the tables against the robots;
+``connect`` (default: every other host). :func:`parse_hosts` validates the tables against the robots;
 :func:`parse_net_faults` the ``[[faults]]`` entries that act on hosts and links rather than on robots.
 Both raise ``ValueError`` subclasses naming the key (scenario.py turns them into ScenarioError).
 
@@ -117,11 +116,8 @@ def parse_hosts(raw, robot_ids: list[int]) -> tuple[HostSpec, ...]:
             if r in where_robot:
                 raise HostsError(f"{where}.robots: robot {r} is also on host {where_robot[r]!r}")
             where_robot[r] = name
-        # once per pair, by the later host: two hubs that both dial each other race on every reconnect, and a
-        # transport of the pair closed after the other opened took its declarations with it (netlab: an edge
-        # across a healed partition lost again half a second after it came back, until the next restart)
         connect = _names(t["connect"], f"{where}.connect", names) if "connect" in t else \
-            tuple(n for n in raw if n != name)[:list(raw).index(name)]
+            tuple(n for n in raw if n != name)
         if name in connect:
             raise HostsError(f"{where}.connect: a host does not connect to itself")
         out.append(HostSpec(name, listen, tuple(robots), _bool(t, "world", where), _bool(t, "recorder", where),
@@ -144,15 +140,19 @@ def parse_hosts(raw, robot_ids: list[int]) -> tuple[HostSpec, ...]:
 
 
 def _require_linked(hosts: list[HostSpec]) -> None:
-    """Every pair of routers linked directly, by either one's ``connect``: the routers are zenoh peers, which
-    forward their own clients' messages to the peers they are linked to but do not relay for other peers
-    (swarmshape/transport.py)."""
-    linked = {frozenset((h.name, c)) for h in hosts for c in h.connect}
-    for n, h in enumerate(hosts):
-        for other in hosts[n + 1:]:
-            if frozenset((h.name, other.name)) not in linked:
-                raise HostsError(f"hosts: {h.name!r} and {other.name!r} are not linked: the routers do not relay "
-                                 f"for each other, so one of them must list the other in its connect")
+    """Every router reaches every other through the ``connect`` links (either direction of a link counts)."""
+    adj = {h.name: set(h.connect) for h in hosts}
+    for h in hosts:
+        for c in h.connect:
+            adj[c].add(h.name)
+    seen, todo = {hosts[0].name}, [hosts[0].name]
+    while todo:
+        for n in adj[todo.pop()] - seen:
+            seen.add(n)
+            todo.append(n)
+    if len(seen) != len(hosts):
+        raise HostsError(f"hosts: the connect links leave host(s) {sorted(set(adj) - seen)} apart from "
+                         f"{hosts[0].name!r}")
 
 
 def host_of(hosts: tuple[HostSpec, ...], name: str) -> HostSpec:

@@ -1,23 +1,11 @@
 """Zenoh session configuration shared by every process.
 
-One topology everywhere: a hub per host (``swarm router``), every swarm process a
-client of its host's hub, the hubs linked to each other across hosts. Multicast
+One topology everywhere: a zenoh router per host, every swarm process a client
+of its host's router, routers connected to each other across hosts. Multicast
 scouting is always off: endpoints are explicit.
 
-A hub is a zenoh *peer*, not a zenoh router. zenoh's routers compute routes with a
-link-state protocol, and three of them linked to each other (zenoh 1.10) did not
-always restore their routes after a partition healed or one restarted: measured in
-``swarm netlab``, the routers logged "Received router declaration with unknown
-routing context id", "Resource remapped" and "LinkStateList from unknown link",
-and in two runs of three the healed host stayed cut off until the run ended.
-zenoh's peers keep no link state: each hub forwards its
-clients' messages straight to the hubs it is linked to, so they must be linked
-pairwise (by default each hub dials every host listed before it, once per pair),
-and a link that comes back carries everything again (1.2-5 s after a heal or a
-restart, measured; a heal is not yet reliable, docs/operations.md "Router links").
-
-Between hubs the link may be ``tcp`` (one TCP link) or ``tcp+udp``: every TCP
-endpoint gets a UDP twin on the same address and port, and the two hubs keep
+Between routers the link may be ``tcp`` (one TCP link) or ``tcp+udp``: every TCP
+endpoint gets a UDP twin on the same address and port, and the two routers keep
 both links in one transport (``transport/unicast/max_links`` 2). Zenoh sends each
 message on the link whose reliability matches the message's, hop by hop, so the
 samples that are only worth their latest value (consensus, vehicle state and
@@ -38,20 +26,12 @@ from dataclasses import dataclass, field
 import zenoh
 
 _ENDPOINT_RE = re.compile(r"^(tcp|udp|tls|quic|ws|unixsock-stream)/.+$")
-LINKS = ("tcp", "tcp+udp")  # how hubs link to each other (module docstring)
+LINKS = ("tcp", "tcp+udp")  # how routers link to each other (module docstring)
 # With a UDP link, one batch is one datagram: zenoh's default (65535, capped at 65487 for UDP) lets a backlog
 # go out as datagrams of up to 45 IP fragments, and one lost fragment loses all of it (at 20 % loss nearly
 # every such datagram: measured, the UDP link then expired and took the transport with it). 1400 bytes fit
 # an Ethernet or Wi-Fi MTU of 1500 with the IP and UDP headers; larger messages are split by zenoh.
 UDP_BATCH_SIZE = 1400
-# A hub's lease: how long its links to other hubs (and its clients' link to it) survive silence. On a lossy link
-# TCP's retransmission back-off stalls a stream for 1.4 s after three losses of one segment in a row (2.7 % of
-# segments at 30 % loss); with 1 s the links between hubs expired and reconnected under loss, and in one netlab run
-# of five the hub across the flap forgot the other's subscriptions ("Unknown subscriber id" in its log) and never
-# forwarded to it again. With 4 s: no flap, no routing error, in seven runs. A hub's clients keep their own, shorter
-# lease (network.lease_ms), so a dead agent's token still goes within a second; the swarm notices a cut-off
-# neighbour by its own timeout (network.neighbour_timeout_s) either way.
-HUB_LEASE_MS = 4000
 
 
 class TransportError(ValueError):
@@ -68,11 +48,11 @@ def check_endpoint(endpoint: str) -> str:
 class ZenohOptions:
     """How a process joins the swarm's zenoh network."""
 
-    mode: str = "client"  # client, or peer for a host's hub (module docstring); router is zenoh's own
+    mode: str = "client"  # client | peer | router
     connect: list[str] = field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
     listen: list[str] = field(default_factory=list)
     lease_ms: int = 3000  # how soon a silent peer's liveliness token is dropped
-    link: str = "tcp"  # hubs only: "tcp" or "tcp+udp" (module docstring)
+    link: str = "tcp"  # routers only: "tcp" or "tcp+udp" (module docstring)
     extra_json5: dict[str, str] = field(default_factory=dict)
 
     def config(self) -> zenoh.Config:
@@ -80,9 +60,9 @@ class ZenohOptions:
             raise TransportError(f"zenoh mode {self.mode!r} must be client, peer or router")
         if self.link not in LINKS:
             raise TransportError(f"zenoh link {self.link!r} must be one of {', '.join(LINKS)}")
-        if self.link != "tcp" and self.mode == "client":
-            # a client holds one link to one hub: its host's, over loopback, where nothing is lost
-            raise TransportError(f"link {self.link!r} is for routers; a client uses its endpoints as given")
+        if self.link != "tcp" and self.mode != "router":
+            # a client holds one link to one router: its host's, over loopback, where nothing is lost
+            raise TransportError(f"link {self.link!r} is for routers; a {self.mode} uses its endpoints as given")
         for e in [*self.connect, *self.listen]:
             check_endpoint(e)
         connect, listen = self.connect, self.listen
@@ -91,9 +71,7 @@ class ZenohOptions:
         conf = zenoh.Config()
         conf.insert_json5("mode", json.dumps(self.mode))
         conf.insert_json5("scouting/multicast/enabled", "false")
-        # no gossip: a hub links to exactly the hubs its host's connect names (swarmshape/hosts.py), once per pair;
-        # links that gossip made up raced with those on every reconnect ("LinkStateList from unknown link")
-        conf.insert_json5("scouting/gossip/enabled", "true" if self.mode == "router" else "false")
+        conf.insert_json5("scouting/gossip/enabled", "true" if self.mode != "client" else "false")
         conf.insert_json5("connect/endpoints", json.dumps(connect))
         conf.insert_json5("listen/endpoints", json.dumps(listen))
         conf.insert_json5("transport/link/tx/lease", str(int(self.lease_ms)))
@@ -122,8 +100,7 @@ def with_udp_twins(endpoints: list[str]) -> list[str]:
 
 
 def router_options(listen: str, connect: list[str] | None = None, link: str = "tcp") -> ZenohOptions:
-    """A host's hub (``swarm router``): a zenoh peer listening for its clients, linked to the other hosts' hubs."""
-    return ZenohOptions(mode="peer", listen=[listen], connect=list(connect or []), link=link)
+    return ZenohOptions(mode="router", listen=[listen], connect=list(connect or []), link=link)
 
 
 def client_options(router: str) -> ZenohOptions:
