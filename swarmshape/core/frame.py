@@ -149,17 +149,10 @@ class FormationFrame:
                  for i in range(5)]
         s1, s2 = max(a[S1], SPREAD_FLOOR), max(a[S2], SPREAD_FLOOR)
         b00, b11, b01 = _flow(a[THETA], a_dot[THETA], s1, s2, a_dot[S1], a_dot[S2], math.cos, math.sin)
-        # The nominal loop knows no actuator limit. Far from the desired shape (a swarm that gathers again after
-        # robots rejoined far behind) its flow asks for more than the vehicles can do: turning an elongated
-        # shape by 0.5 rad at the orientation gain is a strain that moves a robot 11 m from the centre at over
-        # 10 m/s. The robots then move in the frame as fast as the frame moves, and since every anchor taken
-        # during such a disturbance restarts the nominal far from zeta, the strain went on for as long as the
-        # disturbance and compounded in T (condition 17 and |T| 12 after 30 s); the consensus' lag, magnified
-        # by |T|^2 in the spreads, ran away (measured in swarm netlab: estimates of 10^4 m^2 after a host of
-        # three robots restarted, in two runs of four). So where the flow would move a robot at the RMS
-        # radius sqrt(s1 + s2) faster than a share of the top speed, the frame holds still: the estimator then
-        # works in a fixed frame, as in the world's, until the nominal is one the vehicles can follow again.
-        # Near the desired shape the flow asks far less (0.4 m/s at the paper's start).
+        # The nominal loop knows no actuator limit. Where its flow would move a robot at the RMS radius
+        # sqrt(s1 + s2) faster than a share of the top speed (far from the desired shape, e.g. robots that
+        # rejoined far behind), following it compounded in T and the estimates ran away; the frame holds still
+        # there instead (docs/network.md, "Where the frame holds still"). |B| is its spectral radius.
         if (abs(0.5 * (b00 + b11)) + math.hypot(0.5 * (b00 - b11), b01)) * math.sqrt(s1 + s2) > self._flow_speed:
             b00 = b11 = b01 = 0.0
         t00, t01, t10, t11 = T
