@@ -32,12 +32,12 @@ import zenoh
 from swarmshape import plausible, protocol
 from swarmshape.clock import Clock, SimClock, WallClock
 from swarmshape.protocol import DropCounter, Keys, Order, ProtocolError
-from swarmshape.radio import RadioModel, RadioReceiver
+from swarmshape.radio import LockstepReceiver, RadioModel, RadioReceiver
 from swarmshape.scenario import Scenario, load
 from swarmshape.security import add_keys_argument, secured
 from swarmshape.trajectory import TrajectoryError
 from swarmshape.trajectory import from_dict as trajectory_from_dict
-from swarmshape.transport import ZenohOptions, install_stop_handlers
+from swarmshape.transport import LOCKSTEP_QOS, ZenohOptions, install_stop_handlers
 
 from .clock_offset import OffsetMeter
 from .ring import CountingRing
@@ -52,6 +52,7 @@ CATCH_UP_TICKS = 2
 DRAIN_BUDGET = 8
 BACKLOG_BUDGET = 3 * DRAIN_BUDGET  # more after a stall: one honest sample per tick missed, up to this many
 MISSION_BUDGET = 3  # a mission is checked over its whole span (about a millisecond); `swarm mission` sends 3 copies
+LOCKSTEP_WAIT_S = 2.0  # in a lock-step run, how long a tick waits for a neighbour's message the radio let through
 VEHICLE_STATUS_TIMEOUT_S = 1.5  # a bridge repeats its vehicle status every 0.5 s: older than this, it says nothing
 
 
@@ -65,6 +66,7 @@ class LoopStats:
     compute_ms_max: float = 0.0
     published: int = 0
     tick_errors: int = 0  # ticks whose own work raised: the robot commanded a stop instead
+    lockstep_timeouts: int = 0  # lock-step ticks computed without a message the world said would come
 
     _cached: dict[str, float] = field(default_factory=dict)
 
@@ -76,18 +78,27 @@ class LoopStats:
             self._cached = {"jitter_p50_ms": float(np.percentile(j, 50)),
                             "jitter_p99_ms": float(np.percentile(j, 99)), "jitter_max_ms": float(j.max())}
         return {**self._cached, "overruns": self.overruns, "skipped": self.skipped, "caught_up": self.caught_up,
-                "compute_max_ms": self.compute_ms_max, "tick_errors": self.tick_errors}
+                "compute_max_ms": self.compute_ms_max, "tick_errors": self.tick_errors,
+                "lockstep_timeouts": self.lockstep_timeouts}
 
 
 class Agent:
     """All the I/O of one robot; ``run`` blocks until ``stop`` is set or the clock stops."""
 
-    def __init__(self, sc: Scenario, rid: int, zopts: ZenohOptions, clock: Clock, seed: int = 0):
+    def __init__(self, sc: Scenario, rid: int, zopts: ZenohOptions, clock: Clock, seed: int = 0,
+                 lockstep: bool = False):
         self.sc, self.rid, self.zopts, self.clock = sc, rid, zopts, clock
         self.keys = Keys(sc.name)
         self.controller = RobotController(sc, rid)
         self.neighbours = self.controller.neighbours
-        self.radio = RadioReceiver(rid, seed=seed * 1000 + rid)
+        self.lockstep = lockstep
+        if lockstep:  # the world's radio decides (swarmshape/radio.py); held no longer than a message can be late
+            dt = 1.0 / sc.rate_hz
+            horizon = self.controller.timeout_ticks + math.ceil((sc.radio.delay_s + sc.radio.jitter_s) / dt) + 2
+            self.radio: RadioReceiver | LockstepReceiver = LockstepReceiver(dt, horizon)
+        else:
+            self.radio = RadioReceiver(rid, seed=seed * 1000 + rid)
+        self._woken = threading.Event()  # a sample arrived: a lock-step tick waiting for its inputs looks again
         self.counter = DropCounter()
         self.order = Order()  # per key: a replayed or overtaken state, vehicle report, mission or radio is dropped
         self.stats = LoopStats()
@@ -156,6 +167,13 @@ class Agent:
         self.controller.add_mission(plausible.check_trajectory(traj, now, self.limits))
         self.counter.ok("mission")
 
+    def _on_step(self, sample: zenoh.Sample, now: float) -> None:
+        m = protocol.decode("step", sample.payload.to_bytes(), sender=self.rid)
+        self.order.check("step", m)
+        self.counter.ok("step")
+        assert isinstance(self.radio, LockstepReceiver)
+        self.radio.decide(m["k"] - 1, {j: due for j, due in m["arrivals"].items() if j in self.neighbours})
+
     def _on_radio(self, sample: zenoh.Sample, now: float) -> None:
         m = protocol.decode("radio", sample.payload.to_bytes())
         self.order.check("radio", m)
@@ -195,6 +213,8 @@ class Agent:
         def sub(key: str, kind: str, handler, on_sample=None, liveliness: bool = False) -> None:
             # a ring as deep as the most the drain takes from it: older samples would be counted as a flood anyway,
             # and a flood of large ones (57 kB missions) held 256 deep cost an agent 40 MB it did not give back
+            if self.lockstep:
+                on_sample = self._waking(on_sample)
             ring = CountingRing(MISSION_BUDGET if kind == "mission" else DRAIN_BUDGET + BACKLOG_BUDGET, on_sample)
             if liveliness:
                 subscriber = session.liveliness().declare_subscriber(key, ring, history=True)
@@ -206,6 +226,8 @@ class Agent:
         sub(self.keys.state(self.rid), "state", self._on_state)
         sub(self.keys.vehicle_status(self.rid), "vehicle", self._on_vehicle)
         sub(self.keys.mission, "mission", self._on_mission)
+        if self.lockstep:
+            sub(self.keys.step(self.rid), "step", self._on_step)
         sub(self.keys.radio, "radio", self._on_radio)
         if isinstance(self.clock, SimClock):
             subs.append((session.declare_subscriber(self.keys.clock, self._on_clock), None, "clock", None))
@@ -214,6 +236,37 @@ class Agent:
             sub(self.keys.consensus(j), "consensus", self._on_consensus(j), on_sample=self._timed(j))
             sub(self.keys.alive(j), "alive", self._on_alive, liveliness=True)
         return subs
+
+    def _waking(self, on_sample):
+        def cb(sample: zenoh.Sample) -> None:
+            if on_sample is not None:
+                on_sample(sample)
+            self._woken.set()
+        return cb
+
+    def _gather(self, subs: list, k: int, t: float, stop: threading.Event) -> None:
+        """A lock-step tick's inputs: drain until the world's word on the tick before, every message it lets
+        through and the vehicle state of this tick are here, or LOCKSTEP_WAIT_S has passed (then the tick goes
+        on without what is missing, counted and said once)."""
+        deadline = time.monotonic() + LOCKSTEP_WAIT_S
+        assert isinstance(self.radio, LockstepReceiver)
+        while True:
+            self._woken.clear()
+            self._drain(subs, t)
+            state = self._state
+            if self.radio.ready(k) and state is not None and abs(state[0]["t"] - t) < 1e-6:
+                return
+            left = deadline - time.monotonic()
+            if left <= 0 or stop.is_set():
+                break
+            self._woken.wait(left)
+        self.stats.lockstep_timeouts += 1
+        if self.stats.lockstep_timeouts == 1 or self.stats.lockstep_timeouts % 100 == 0:
+            missing = ["the world's word" if j < 0 else f"robot {j}'s message" for j in self.radio.missing(k)]
+            if state is None or abs(state[0]["t"] - t) >= 1e-6:
+                missing.append("the vehicle state")
+            print(f"agent {self.rid}: tick {k}: no {', '.join(missing)} in {LOCKSTEP_WAIT_S:g} s; going on "
+                  f"without ({self.stats.lockstep_timeouts} such ticks)", file=sys.stderr, flush=True)
 
     def _drain(self, subs: list, now: float) -> None:
         """The latest few samples of each subscription handled (its budget), the older rest counted as a flood, and
@@ -248,10 +301,11 @@ class Agent:
             subs = self._subscribe(session)
             # only the latest command and consensus message count: best-effort, so a router link of TCP and
             # UDP (swarmshape/transport.py) carries them on UDP, where a lost one does not hold up the next
-            be = zenoh.Reliability.BEST_EFFORT
-            pub_cmd = session.declare_publisher(self.keys.cmd(self.rid), reliability=be)
-            pub_cons = session.declare_publisher(self.keys.consensus(self.rid), reliability=be)
-            pub_tel = session.declare_publisher(self.keys.telemetry(self.rid))
+            be = LOCKSTEP_QOS if self.lockstep else {"reliability": zenoh.Reliability.BEST_EFFORT}
+            pub_cmd = session.declare_publisher(self.keys.cmd(self.rid), **be)
+            pub_cons = session.declare_publisher(self.keys.consensus(self.rid), **be)
+            pub_tel = session.declare_publisher(self.keys.telemetry(self.rid), **(LOCKSTEP_QOS if self.lockstep
+                                                                                 else {}))
             # a robot that joins later shows itself only when it joins
             token = None if join_at is not None else session.liveliness().declare_token(self.keys.alive(self.rid))
             k: int | None = None
@@ -286,8 +340,11 @@ class Agent:
                         continue
                     if token is None:
                         token = session.liveliness().declare_token(self.keys.alive(self.rid))
+                    if self.lockstep:
+                        self._gather(subs, k, t, stop)
                     c0 = time.perf_counter()
-                    self._drain(subs, t)
+                    if not self.lockstep:
+                        self._drain(subs, t)
                     try:
                         out = self._tick(k, t)
                         self.stats.compute_ms_max = max(self.stats.compute_ms_max,
@@ -372,15 +429,19 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="tick on the world's simulation clock or on the wall clock from --epoch")
     p.add_argument("--epoch", type=float, default=None, help="Unix time of mission t = 0 (wall clock)")
     p.add_argument("--seed", type=int, default=0, help="seed of this receiver's simulated radio losses")
+    p.add_argument("--lockstep", action="store_true",
+                   help="compute tick k only with the neighbours' messages of tick k - 1 that the world's radio "
+                        "lets through (swarm world --lockstep decides which, and when they are used)")
     add_keys_argument(p, "identity agent-ID; default: the scenario's security.keys")
     p.set_defaults(func=main)
 
 
-def make_clock(kind: str, epoch: float | None, warmup_s: float, sc: Scenario | None = None) -> Clock:
+def make_clock(kind: str, epoch: float | None, warmup_s: float, sc: Scenario | None = None,
+               lockstep: bool = False) -> Clock:
     if kind == "sim":
         # cut off from the world's clock for as long as a vehicle state may be old, run on: the loop keeps
         # ticking, sees its state go stale and commands stops (the clock stops at the scenario's end)
-        if sc is None:
+        if sc is None or lockstep:  # a lock-step clock moves only when the world says
             return SimClock()
         return SimClock(holdover_s=sc.network.state_timeout_s, end=sc.duration_s)
     return WallClock(epoch if epoch is not None else time.time() + warmup_s)
@@ -396,7 +457,10 @@ def main(args: argparse.Namespace) -> int:
                     args.keys or sc.security.keys, f"agent-{args.id}")
     stop = threading.Event()
     install_stop_handlers(stop)
-    agent = Agent(sc, args.id, zopts, make_clock(args.clock, args.epoch, sc.warmup_s, sc), seed=args.seed)
+    if args.lockstep and args.clock != "sim":
+        raise ValueError("--lockstep ticks on the world's clock: leave --clock wall out")
+    agent = Agent(sc, args.id, zopts, make_clock(args.clock, args.epoch, sc.warmup_s, sc, args.lockstep),
+                  seed=args.seed, lockstep=args.lockstep)
     print(f"agent {args.id}: neighbours {agent.neighbours}, {sc.rate_hz:g} Hz, {args.clock} clock, "
           f"router {endpoint}", file=sys.stderr, flush=True)
     stats = agent.run(stop)

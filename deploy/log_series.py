@@ -64,6 +64,7 @@ def series_from_log(path: Path | Sequence[Path], sc: Scenario, every: int = 1) -
     first_k = np.full(N, np.iinfo(np.int64).max)  # each robot's first telemetry tick, warm-up included
     disabled_at = np.full(N, np.inf)
     ignored: Counter[str] = Counter()
+    silent: list[dict[str, Any]] = []  # robots a lock-step world stopped waiting for, and when
     spans: list[tuple[int, int] | None] = []  # each segment's telemetry ticks
     facts: dict[str, Any] = {"log_complete": True, "telemetry_messages": 0, "channels": 0}
 
@@ -114,6 +115,10 @@ def series_from_log(path: Path | Sequence[Path], sc: Scenario, every: int = 1) -
                     t = m["t"]
                     tick_of(t)
                     disabled_at[col[rid]] = min(disabled_at[col[rid]], t)
+                elif topic == keys.events and m["kind"] == "lockstep_silent":  # the world went on without them
+                    robots = [int(r) for r in m["detail"]["robots"]]
+                    tick_of(m["t"])
+                    silent.extend({"robot": r, "t": round(float(m["t"]), 4)} for r in robots[:len(ids)])
             except ProtocolError as exc:
                 ignored[f"{kind}.{exc.reason}"] += 1
             except (KeyError, TypeError, ValueError, IndexError):  # a message this reader cannot use
@@ -157,6 +162,8 @@ def series_from_log(path: Path | Sequence[Path], sc: Scenario, every: int = 1) -
     facts["segments"] = len(paths)
     facts["log_gaps_s"] = log_gaps([sp for sp in spans if sp is not None], dt)
     facts["ignored"] = dict(ignored)
+    if silent:
+        facts["lockstep_silent"] = silent[:1000]
     return s, facts
 
 

@@ -47,6 +47,7 @@ import zenoh
 from swarmshape import plausible, protocol
 from swarmshape.cli import add_scenario_run_args
 from swarmshape.clock import SimClock
+from swarmshape.deploy.record import KEY_RATE_MAX
 from swarmshape.deploy.vehicles import READY_TIMEOUT_S, VehiclesNotReadyError, bridge_args, wait_until_ready
 from swarmshape.hosts import host_of, local_endpoint, router_endpoints
 from swarmshape.protocol import Keys, printable
@@ -156,8 +157,9 @@ class Deployment:
     def __init__(self, sc: Scenario, scenario_path: str | None, out: Path, speed: float = 1.0,
                  port: int | None = None, python: str = sys.executable, quiet: bool = False,
                  live_port: int | None = None, host: str | None = None, wait_agents_s: float = 30.0,
-                 keys: Path | None = None, hold_speed: bool = False):
+                 keys: Path | None = None, hold_speed: bool = False, lockstep: bool = False):
         self.sc, self.out, self.speed, self.quiet = sc, out, speed, quiet
+        self.lockstep = lockstep  # tick by tick as the agents answer, the radio drawn as the simulator's
         self.hold_speed = hold_speed  # the world keeps --speed even when the agents skip ticks (swarmshape/pace.py)
         self.host = host_of(sc.hosts, host) if host is not None else None  # None: the whole swarm here
         self.keys = keys  # the swarm's keys folder: every link TLS, every process its own identity (security.py)
@@ -213,7 +215,8 @@ class Deployment:
         self.segments.append(path)
         return self._cli("record", "--name", self.sc.name, "--out", str(path), "--connect", self.endpoint,
                          "--ids", ",".join(str(i) for i in self.sc.ids),
-                         "--key-rate", str(int(5 * self.sc.rate_hz)))  # honest keys carry one sample per tick
+                         # honest keys carry one sample per tick; a lock-step run goes as fast as it can
+                         "--key-rate", str(KEY_RATE_MAX if self.lockstep else int(5 * self.sc.rate_hz)))
 
     def _restart(self, p: Proc, rc: int) -> None:
         """Start a dead router (same endpoint) or recorder (next segment) again, and say so."""
@@ -265,7 +268,7 @@ class Deployment:
                      "Foxglove WebSocket; layout docs/foxglove-layout.json)")
         for r in self.robots():
             self._spawn(f"agent{r.id}", self._cli("agent", scen, "--id", str(r.id), "--connect", self.endpoint,
-                                                  "--seed", str(self.sc.radio.seed)), False)
+                                                  "--seed", str(self.sc.radio.seed), *self._lockstep_arg()), False)
             if r.mavlink is not None:
                 self._spawn(f"bridge{r.id}", self._cli(*bridge_args(self.sc, r, self.endpoint)), False)
         if self.host is None or self.host.world:  # the mission clock starts once every bridged vehicle can move
@@ -274,7 +277,7 @@ class Deployment:
             except VehiclesNotReadyError as exc:
                 raise DeployError(str(exc)) from None
         world = ["world", scen, "--connect", self.endpoint, "--speed", str(self.speed),
-                 *(["--hold-speed"] if self.hold_speed else [])]
+                 *(["--hold-speed"] if self.hold_speed else []), *self._lockstep_arg()]
         if self.host is None:
             self._spawn("world", self._cli(*world), True)
             self.say(f"run: {len(self.sc.robots)} agents, world, recorder and router on {self.endpoint}; "
@@ -286,6 +289,9 @@ class Deployment:
                                                                      ("recorder", self.host.recorder)) if on]
         self.say(f"run: host {self.host.name}: {', '.join(here)} and router on {self.listen}, linked to "
                  f"{', '.join(self.connect) or 'no other host'}; logs in {self.logs}")
+
+    def _lockstep_arg(self) -> list[str]:
+        return ["--lockstep"] if self.lockstep else []
 
     def robots(self) -> list:
         """The robots whose agents (and bridges) run here."""
@@ -430,7 +436,8 @@ def run_deployment(sc: Scenario, scenario_path: str | None, out: Path, *, speed:
                    figures: bool = True, quiet: bool = False, stop: threading.Event | None = None,
                    during: Callable[[Deployment], None] | None = None, live_port: int | None = None,
                    host: str | None = None, wait_agents_s: float = 30.0, keys: Path | None = None,
-                   ready_timeout_s: float = READY_TIMEOUT_S, hold_speed: bool = False) -> dict:
+                   ready_timeout_s: float = READY_TIMEOUT_S, hold_speed: bool = False,
+                   lockstep: bool = False) -> dict:
     """Run, supervise, stop, summarise; returns the summary dict (also written to ``out/summary.json``).
 
     ``during(dep)``, if given, runs in a thread once everything is started (tests use it to inject
@@ -441,9 +448,13 @@ def run_deployment(sc: Scenario, scenario_path: str | None, out: Path, *, speed:
     sc.require_swarm()
     if speed != 1.0 and any(r.mavlink is not None for r in sc.robots):
         raise ValueError(f"--speed {speed:g}: a bridged vehicle moves in real time; run with --speed 1")
+    if lockstep and any(r.mavlink is not None for r in sc.robots):
+        raise ValueError("--lockstep: a bridged vehicle moves in real time; a lock-step run simulates every vehicle")
+    if lockstep and speed != 1.0:
+        raise ValueError("--lockstep runs as fast as the agents answer; leave --speed out")
     dep = Deployment(sc, scenario_path, out, speed=speed, port=port, quiet=quiet, live_port=live_port, host=host,
                      wait_agents_s=wait_agents_s, keys=keys if keys is not None else sc.security.keys,
-                     hold_speed=hold_speed)
+                     hold_speed=hold_speed, lockstep=lockstep)
     dep.ready_timeout_s = ready_timeout_s
     if stop is not None:
         dep.stop = stop
@@ -470,7 +481,7 @@ def run_deployment(sc: Scenario, scenario_path: str | None, out: Path, *, speed:
     if not logs:
         raise DeployError(f"{'; '.join(dep.failures) or 'the recorder did not run'}; no log was written ({dep.mcap})")
     series, facts = series_from_log(logs, sc)
-    extra = {"mode": "processes", "secured": dep.keys is not None, "speed": speed,
+    extra = {"mode": "processes", "lockstep": lockstep, "secured": dep.keys is not None, "speed": speed,
              "achieved_speed": dep.progress.achieved_speed(), "slowest_clock_speed": dep.progress.slowest,
              "processes": dep.exit_codes(), "failures": dep.failures, "restarts": dep.restarts,
              "interrupted": interrupted, "log": str(dep.mcap), **facts}
@@ -492,6 +503,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                         "(and says so), back up to this when they keep up")
     p.add_argument("--hold-speed", action="store_true",
                    help="keep --speed even when the agents skip ticks (benchmarks of the tick rate)")
+    p.add_argument("--lockstep", action="store_true",
+                   help="advance the swarm tick by tick as every agent answers, the radio's losses and delays drawn "
+                        "as swarm sim --mode rate draws them: deterministic, as fast as the machine allows, and on "
+                        "any scenario equal to swarm sim --mode rate (docs/operations.md)")
     p.add_argument("--port", type=int, default=None, help="router port on 127.0.0.1 (default: a free one)")
     p.add_argument("--host", default=None, metavar="NAME",
                    help="run only host NAME's share of a scenario with [hosts.NAME] tables (docs/operations.md)")
@@ -536,7 +551,7 @@ def main(args: argparse.Namespace) -> int:
         summary = run_deployment(sc, scenario_path, args.out, speed=args.speed, port=args.port,
                                  figures=not args.no_figures, quiet=args.quiet, stop=stop, live_port=args.live,
                                  host=args.host, wait_agents_s=args.wait_agents, keys=args.keys,
-                                 hold_speed=args.hold_speed)
+                                 hold_speed=args.hold_speed, lockstep=args.lockstep)
     except (DeployError, ValueError) as exc:  # one line for the user; the processes' logs have the rest
         print(f"swarm run: error: {str(exc).splitlines()[0]} (logs in {args.out / 'logs'})", file=sys.stderr)
         return 1

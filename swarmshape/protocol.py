@@ -73,6 +73,10 @@ class Keys:
     def telemetry(self, rid: int | str) -> str:
         return f"{self.prefix}/robot/{rid}/telemetry"
 
+    def step(self, rid: int | str) -> str:
+        """World -> agent, in a lock-step run: which of the robot's neighbours' messages its radio lets through."""
+        return f"{self.prefix}/robot/{rid}/step"
+
     def vehicle_status(self, rid: int | str) -> str:
         """Bridge -> agent: the link to the real vehicle (heartbeat, mode, armed)."""
         return f"{self.prefix}/robot/{rid}/vehicle"
@@ -139,6 +143,9 @@ SCHEMAS: dict[str, dict[str, Any]] = {
     # ready, driving, handed_off, lost; only ready and driving can move); refusal: the vehicle's last refusal.
     "vehicle": {**_COMMON, "id": "int", "heartbeat_ok": "bool", "mode": "str", "armed": "bool",
                 "detail": "str?", "ready": "str?", "refusal": "str?"},
+    # world -> agent, in a lock-step run (swarm run --lockstep), before the clock of tick k: which neighbours'
+    # consensus messages of tick k - 1 the radio lets through to this robot, each with the tick it is first used in.
+    "step": {**_COMMON, "id": "int", "k": "int", "arrivals": "ticks"},
     # world -> all: simulation clock (t is the simulation time), speed-up factor.
     "clock": {**_COMMON, "speed": "float"},
     # world -> agents: the radio model the agents' receive path honours.

@@ -14,6 +14,11 @@ probabilities chosen so that the stationary loss rate is the link's ``loss``
 (``P(bad) = loss``, ``P(bad -> good) = 1 / burst_length``). ``burst_length = 1``
 is independent loss. :class:`LinkChannels` is that model vectorised over links;
 the agents' receive path and the in-process simulator both draw from it.
+
+:class:`SwarmRadio` decides a whole swarm's messages of one tick from one random
+stream: the simulator's radio, and the world's in a lock-step run of the real
+processes (``swarm run --lockstep``), which tells each agent what its radio let
+through, so that run loses and delays exactly the messages the simulator does.
 """
 
 from __future__ import annotations
@@ -54,6 +59,43 @@ class LinkChannels:
         if jitter_s <= 0:
             return np.full(shape, float(delay_s))
         return np.maximum(delay_s + self.rng.uniform(-jitter_s, jitter_s, shape), 0.0)
+
+
+class SwarmRadio:
+    """One tick's messages of every directed link: which arrive and how many ticks after the next they are first
+    used. Links are the edges ``(i, j)`` of a swarm, direction 0 carrying ``i -> j`` and 1 ``j -> i`` (the layout
+    of core.edges.SwarmEstimator). Every link draws every tick, carrying a message or not, so the stream, and with
+    it a run's losses, does not depend on which robots are alive."""
+
+    def __init__(self, n_edges: int, rate_hz: float, burst_length: float, delay_s: float, jitter_s: float,
+                 seed: int):
+        self.n_edges, self.rate_hz = n_edges, rate_hz
+        self.burst_length, self.delay_s, self.jitter_s = burst_length, delay_s, jitter_s
+        self.channels = LinkChannels(2 * n_edges, np.random.default_rng(seed))
+        # a message sent in tick k is first used in tick k + 1 + floor(delay / dt), as the agents' receive path does
+        self.delay_ticks = int(np.floor(delay_s * rate_hz + 1e-9))
+
+    def draw(self, loss: np.ndarray, live: np.ndarray) -> tuple[np.ndarray, np.ndarray | int]:
+        """``loss`` per edge (E,), ``live`` (E,) whether both ends are alive and the link up. Returns ``arrived``
+        (E, 2) and the delay in ticks: one int for all, or (E, 2) when messages are delayed each its own."""
+        lost = self.channels.lost(np.repeat(loss, 2), self.burst_length).reshape(self.n_edges, 2)
+        arrived = np.asarray(live)[:, None] & ~lost
+        if self.jitter_s <= 0:
+            return arrived, self.delay_ticks
+        delay = self.channels.delays(self.delay_s, self.jitter_s, (self.n_edges, 2))
+        return arrived, np.floor(delay * self.rate_hz + 1e-9).astype(int)
+
+    @staticmethod
+    def arrivals(pairs: list[tuple[int, int]], arrived: np.ndarray, delay: np.ndarray | int, k: int,
+                 senders: set[int]) -> dict[int, dict[int, int]]:
+        """A draw as each receiver hears of it: robot id -> {sender: the tick its message of tick ``k`` is first
+        used in}, for the robots ``pairs`` (the edges as robot ids) join and the messages of ``senders`` only."""
+        out: dict[int, dict[int, int]] = {rid: {} for pair in pairs for rid in pair}
+        for e, (i, j) in enumerate(pairs):
+            for d, (src, dst) in enumerate(((i, j), (j, i))):
+                if arrived[e, d] and src in senders:
+                    out[dst][src] = k + 1 + int(delay if np.ndim(delay) == 0 else delay[e, d])
+        return out
 
 
 @dataclass
@@ -127,3 +169,79 @@ class RadioReceiver:
             while self._held and self._held[0][0] <= now + 1e-9:
                 out.append(heapq.heappop(self._held)[2])
         return out
+
+
+class LockstepReceiver:
+    """One robot's receive side in a lock-step run: the world's radio (:class:`SwarmRadio`) decides, the receiver
+    obeys. The world tells each robot, per tick, which of its neighbours' messages of the tick before arrive and
+    in which tick they are first used; messages are held until then, those the radio lost are dropped (counted in
+    ``lost``). The loop asks :meth:`ready` before it computes a tick: whether it holds the world's word on the
+    tick before and every message that word says arrives. Nothing is kept beyond ``horizon`` ticks."""
+
+    def __init__(self, dt: float, horizon: int):
+        self.dt, self.horizon = dt, horizon
+        self._msgs: dict[tuple[int, int], Any] = {}  # (sending tick, sender) -> message
+        self._word: dict[int, dict[int, int]] = {}  # sending tick -> {sender: tick it is first used in}
+        self.lost = 0
+        self.refused = 0  # messages or words outside the horizon: no honest world or neighbour sends them
+        self._tick: int | None = None  # the newest tick released
+        self._newest = -(2**62)  # the newest sending tick offered
+        self._prune_at = 4 * horizon  # held messages beyond which the old ones go
+
+    def _near(self, k: int) -> bool:
+        return self._tick is None or abs(k - self._tick) <= self.horizon
+
+    def set_model(self, model: RadioModel) -> None:
+        """The world's radio model is the world's to apply in a lock-step run."""
+
+    def decide(self, sent_k: int, arrivals: dict[int, int]) -> None:
+        """The world's word on the messages of tick ``sent_k``: sender -> the tick it is first used in."""
+        if not (self._near(sent_k) and all(sent_k < due <= sent_k + 1 + self.horizon for due in arrivals.values())):
+            self.refused += 1
+            return
+        self._word[sent_k] = dict(arrivals)
+        if len(self._word) > 2 * self.horizon + 1:  # only before the first tick: after it, _near bounds them
+            del self._word[min(self._word)]
+
+    def offer(self, src: int, now: float, item: Any) -> None:
+        k = item["k"]
+        if not self._near(k):
+            self.refused += 1
+            return
+        self._msgs[(k, src)] = item
+        self._newest = max(self._newest, k)
+        if len(self._msgs) > self._prune_at:  # before its first tick (a robot that joins later) nothing is released
+            ref = self._newest if self._tick is None else self._tick
+            self._msgs = {key: m for key, m in self._msgs.items() if key[0] >= ref - self.horizon}
+            self._prune_at = max(self._prune_at, 2 * len(self._msgs))
+
+    def ready(self, k: int) -> bool:
+        """Whether tick ``k`` may be computed: the world's word on tick ``k - 1`` and every message it lets through."""
+        word = self._word.get(k - 1)
+        return word is not None and all((k - 1, src) in self._msgs for src in word)
+
+    def missing(self, k: int) -> list[int]:
+        """The senders tick ``k`` still waits for (all of them if the world's word has not come: -1 stands for it)."""
+        word = self._word.get(k - 1)
+        return [-1] if word is None else sorted(src for src in word if (k - 1, src) not in self._msgs)
+
+    def due(self, now: float) -> list[Any]:
+        """The messages first used at mission time ``now``, in the order they are due, older first."""
+        tick = int(round(now / self.dt))
+        self._tick = tick
+        out = []
+        for key in sorted(self._msgs):
+            sent_k, src = key
+            word = self._word.get(sent_k)
+            if word is None:
+                if sent_k < tick - self.horizon:
+                    del self._msgs[key]
+                continue
+            if src not in word:
+                self.lost += 1
+                del self._msgs[key]
+            elif word[src] <= tick:
+                out.append((word[src], sent_k, self._msgs.pop(key)))
+        for sent_k in [s for s in self._word if s < tick - self.horizon]:
+            del self._word[sent_k]
+        return [m for _, _, m in sorted(out, key=lambda e: e[:2])]

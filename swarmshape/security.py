@@ -145,7 +145,7 @@ def grants(sc: Scenario, role: str) -> Grants:
         i = int(rid)
         nb = sc.neighbours(i)
         return Grants(put=(k.cmd(i), k.consensus(i), k.telemetry(i)),
-                      sub=(k.state(i), k.vehicle_status(i), k.mission, k.clock, k.radio,
+                      sub=(k.state(i), k.step(i), k.vehicle_status(i), k.mission, k.clock, k.radio,
                            *(k.consensus(j) for j in nb)),
                       token=(k.alive(i),), watch=tuple(k.alive(j) for j in nb))
     if kind == "bridge":
@@ -153,7 +153,7 @@ def grants(sc: Scenario, role: str) -> Grants:
         return Grants(put=(k.state(i), k.vehicle_status(i)), sub=(k.cmd(i),))
     if kind == "world":
         sim = [r.id for r in sc.robots if r.mavlink is None]
-        return Grants(put=(*(k.state(i) for i in sim), k.clock, k.radio, k.events),
+        return Grants(put=(*(k.state(i) for i in sim), *(k.step(i) for i in sim), k.clock, k.radio, k.events),
                       sub=(*(k.cmd(i) for i in sim), *(k.telemetry(i) for i in sim)), watch=(f"{k.prefix}/alive/*",))
     if kind == "operator":
         return Grants(put=(k.mission,))

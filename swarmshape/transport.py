@@ -34,6 +34,11 @@ LINKS = ("tcp", "tcp+udp")  # how routers link to each other (module docstring)
 UDP_BATCH_SIZE = 1400
 
 
+# A lock-step run (swarm run --lockstep) loses only what its radio model decides: every sample reliable, and a
+# full queue holds the publisher up rather than dropping (the run waits for every sample anyway).
+LOCKSTEP_QOS = {"reliability": zenoh.Reliability.RELIABLE, "congestion_control": zenoh.CongestionControl.BLOCK}
+
+
 class TransportError(ValueError):
     pass
 

@@ -7,8 +7,9 @@ from swarmshape.agent.robot import RobotController
 from swarmshape.core.frame import Anchor
 from swarmshape.core.vehicle import integrate
 from swarmshape.protocol import ProtocolError
+from swarmshape.radio import LockstepReceiver, SwarmRadio
 from swarmshape.scenario import dump_toml, from_dict, load, load_table
-from swarmshape.world.sim import SimOptions, simulate
+from swarmshape.world.sim import SimOptions, edge_index, simulate
 
 
 def single_robot(tmp_path, kchk: float):
@@ -99,25 +100,39 @@ def test_an_anchor_from_a_neighbour_ahead_is_adopted_once_the_receiver_reaches_i
     assert one.anchor == anchor
 
 
-def test_agents_stepped_in_process_are_the_simulator_exactly():
+@pytest.mark.parametrize("radio", [{}, {"loss": 0.2, "delay_s": 0.03, "jitter_s": 0.02, "burst": {"mean_length": 2}}],
+                         ids=["clean", "lossy"])
+def test_agents_stepped_in_process_are_the_simulator_exactly(radio):
     """The agent's controller and the simulator's vectorised loop are two shells around one core: nine
-    RobotControllers exchanging their consensus messages tick by tick (one tick of delay, no loss, robot 2 failing)
-    produce the simulator's estimates and vehicle states bit for bit, anchors of the formation frame included."""
-    sc = from_dict({**load_table(None), "duration_s": 12.0, "metrics": {"window_start_s": 1.0},
+    RobotControllers exchanging their consensus messages tick by tick through the receive path of a lock-step run
+    (radio.LockstepReceiver, told by radio.SwarmRadio what arrives and when, as `swarm world --lockstep` does),
+    robot 2 failing, produce the simulator's estimates and vehicle states bit for bit, anchors of the formation
+    frame included; with no loss and with 20 % loss in bursts and a jitter that reorders messages."""
+    sc = from_dict({**load_table(None), "duration_s": 12.0, "metrics": {"window_start_s": 1.0}, "radio": radio,
                     "faults": [{"kind": "disable", "at": 6.0, "robot": 2}]})
     s = simulate(sc, SimOptions(mode="rate")).series
-    dt, ids = 1.0 / sc.rate_hz, sorted(sc.ids)
+    dt, (ids, edges) = 1.0 / sc.rate_hz, edge_index(sc)
+    pairs = [(ids[a], ids[b]) for a, b in edges]
+    air = SwarmRadio(len(edges), sc.rate_hz, sc.radio.burst_length, sc.radio.delay_s, sc.radio.jitter_s,
+                     sc.radio.seed)
     robots = {i: RobotController(sc, i) for i in ids}
+    receivers = {i: LockstepReceiver(dt, horizon=50) for i in ids}
     x = {i: np.array(sc.robot(i).state, dtype=float) for i in ids}
     sent: dict[int, dict] = {}
+    heard: dict[int, dict[int, int]] = {i: {} for i in ids}
     anchors = set()
     for k in range(-int(round(sc.warmup_s * sc.rate_hz)), int(round(sc.duration_s * sc.rate_hz)) + 1):
         live = [i for i in ids if not (i == 2 and k * dt >= 6.0 - 1e-9)]
         out = {}
-        for i in live:
+        for i in ids:  # a failed robot's agent goes on; the radio carries nothing of it
+            rx = receivers[i]
+            rx.decide(k - 1, heard[i])
             for j in robots[i].neighbours:
                 if j in sent:
-                    robots[i].receive({"id": j, **sent[j]}, k)
+                    rx.offer(j, k * dt, {"id": j, **sent[j]})
+            assert rx.ready(k)
+            for m in rx.due(k * dt):
+                robots[i].receive(m, k)
             out[i] = robots[i].step(k, x[i])
         if k >= 0:
             row = int(np.argmin(np.abs(s.t - k * dt)))
@@ -128,7 +143,12 @@ def test_agents_stepped_in_process_are_the_simulator_exactly():
         for i in live:
             x[i] = integrate(x[i], np.array([out[i].cmd["speed"], out[i].cmd["steer_rate"]]), dt, sc.vehicle)
             anchors.add(None if robots[i].anchor is None else robots[i].anchor.key)
-        sent = {i: out[i].consensus for i in live}
+        sent = {i: out[i].consensus for i in ids}
+        arrived, delay = air.draw(np.full(len(edges), sc.radio.loss), np.array([a in live and b in live
+                                                                                for a, b in pairs]))
+        heard = air.arrivals(pairs, arrived, delay, k, set(ids))
     final = {robots[i].anchor.key for i in live}
     assert len(final) == 1 and next(iter(final))[0] * dt > 6.0  # one frame again, anchored after the failure
     assert len(anchors) >= 3  # the start's frame, an anchor at the start, one after the failure
+    if radio:
+        assert sum(rx.lost for rx in receivers.values()) > 0.15 * len(edges) * 2 * len(s.t)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from swarmshape.radio import LinkChannels, RadioModel, RadioReceiver
+from swarmshape.radio import LinkChannels, LockstepReceiver, RadioModel, RadioReceiver
 
 
 def test_jitter_is_uniform_around_the_delay_and_never_negative():
@@ -67,3 +67,35 @@ def test_the_radio_model_travels_whole_in_its_message():
     m = RadioModel(loss=0.1, delay_s=0.05, jitter_s=0.01, burst_length=4.0, disabled=frozenset({3}),
                    cut=frozenset({(1, 2)}), link_loss={(2, 5): 0.5})
     assert RadioModel.from_message(m.to_message()) == m
+
+
+def test_a_lockstep_receiver_holds_what_the_world_lets_through_until_it_is_due():
+    """The world's word on tick 9: robot 2's message is first used at tick 12, robot 3's is lost. Tick 10 waits
+    for both messages the word names, releases nothing before tick 12 and drops the lost one."""
+    dt = 0.02
+    rx = LockstepReceiver(dt, horizon=5)
+    rx.offer(2, 0.0, {"k": 9, "id": 2})
+    assert not rx.ready(10) and rx.missing(10) == [-1]  # no word yet
+    rx.decide(9, {2: 12, 4: 10})
+    assert not rx.ready(10) and rx.missing(10) == [4]
+    rx.offer(3, 0.0, {"k": 9, "id": 3})
+    rx.offer(4, 0.0, {"k": 9, "id": 4})
+    assert rx.ready(10)
+    assert [m["id"] for m in rx.due(10 * dt)] == [4] and rx.lost == 1
+    assert rx.due(11 * dt) == [] and [m["id"] for m in rx.due(12 * dt)] == [2]
+
+
+def test_a_lockstep_receiver_refuses_what_no_honest_world_or_neighbour_sends_and_stays_bounded():
+    dt = 0.02
+    rx = LockstepReceiver(dt, horizon=5)
+    rx.decide(-1, {})
+    rx.due(0.0)
+    rx.decide(1000, {})  # a word far from now
+    rx.decide(3, {2: 50})  # a message used beyond the horizon
+    rx.offer(2, 0.0, {"k": 10**9, "id": 2})
+    assert rx.refused == 3 and not rx.ready(1001)
+    joiner = LockstepReceiver(dt, horizon=5)  # a robot that joins later hears its neighbours long before
+    for k in range(10_000):
+        joiner.offer(2, k * dt, {"k": k, "id": 2})
+        joiner.decide(k, {2: k + 1})
+    assert len(joiner._msgs) <= 40 and len(joiner._word) <= 11

@@ -156,7 +156,7 @@ def test_permissions_follow_the_design_and_deny_everything_else(keys):
     assert acl["default_permission"] == "deny"
     g = grants(sc, "agent-3")
     assert set(g.put) == {k.cmd(3), k.consensus(3), k.telemetry(3)} and g.token == (k.alive(3),)
-    assert set(g.sub) == {k.state(3), k.vehicle_status(3), k.mission, k.clock, k.radio,
+    assert set(g.sub) == {k.state(3), k.step(3), k.vehicle_status(3), k.mission, k.clock, k.radio,
                           *(k.consensus(j) for j in sc.neighbours(3))}
     put_by = {}
     for rule in acl["rules"]:
@@ -166,6 +166,7 @@ def test_permissions_follow_the_design_and_deny_everything_else(keys):
     assert put_by[k.mission] == {"operator"}
     assert put_by[k.clock] == {"world"} and put_by[k.consensus(5)] == {"agent-5"}
     assert put_by[k.state(5)] == {"bridge-5"} and put_by[k.state(2)] == {"world"}  # robot 5 is bridged
+    assert put_by[k.step(2)] == {"world"} and k.step(5) not in put_by
     assert not grants(sc, "recorder").put and grants(sc, "recorder").sub == (k.all,)
     # one host's share of a multi-host deployment: its router's settings and its processes'
     conf = host_configs(sc, keys["dir"], "router-a", ["agent-1", "agent-2"], ["router-a", "router-b"])

@@ -24,11 +24,15 @@ from swarmshape import protocol
 from swarmshape.core.vehicle import integrate, saturate
 from swarmshape.pace import Pace, SkipMeter
 from swarmshape.protocol import DropCounter, Keys, Order, ProtocolError
-from swarmshape.radio import RadioModel
+from swarmshape.radio import RadioModel, SwarmRadio
 from swarmshape.scenario import Scenario, load
 from swarmshape.security import add_keys_argument, secured
-from swarmshape.transport import ZenohOptions, install_stop_handlers
+from swarmshape.transport import LOCKSTEP_QOS, ZenohOptions, install_stop_handlers
 
+from .sim import edge_index
+
+NO_TICK = -(2**62)  # the command tick of an agent that sent none yet
+LOCKSTEP_TIMEOUT_S = 2.0  # a lock-step world waits this long for an agent's command, then goes on without it
 PACE_WINDOW_TICKS = 100  # control ticks of mission time between two looks at the agents' skipped ticks
 
 
@@ -42,15 +46,24 @@ class WorldStats:
 
 class World:
     def __init__(self, sc: Scenario, zopts: ZenohOptions, speed: float = 1.0, physics_hz: float | None = None,
-                 cmd_timeout_s: float = 0.25, pace: bool = True):
+                 cmd_timeout_s: float = 0.25, pace: bool = True, lockstep: bool = False,
+                 lockstep_timeout_s: float = LOCKSTEP_TIMEOUT_S):
         if not speed > 0:
             raise ValueError("--speed must be > 0")
+        if lockstep and any(r.mavlink is not None for r in sc.robots):
+            raise ValueError("--lockstep: a bridged vehicle moves in real time; a lock-step run simulates every one")
+        if lockstep and physics_hz not in (None, sc.rate_hz):
+            raise ValueError("--lockstep integrates once per control tick, as swarm sim --mode rate; "
+                             "leave --physics-hz out")
+        self.lockstep, self.lockstep_timeout_s = lockstep, lockstep_timeout_s
+        self.silent: set[int] = set()  # robots a lock-step world no longer waits for (_await_commands)
+        self._cmd_tick: dict[int, int] = {}  # per robot: the tick of its newest command
         self.sc, self.zopts, self.speed = sc, zopts, speed
         # a bridged vehicle moves in real time: its swarm's clock keeps the speed asked (1)
-        self.pace = Pace(speed) if pace and all(r.mavlink is None for r in sc.robots) else None
+        self.pace = Pace(speed) if pace and not lockstep and all(r.mavlink is None for r in sc.robots) else None
         self.skips = SkipMeter(sc.rate_hz)
         self.keys = Keys(sc.name)
-        self.physics_hz = physics_hz or 2.0 * sc.rate_hz
+        self.physics_hz = physics_hz or (sc.rate_hz if lockstep else 2.0 * sc.rate_hz)
         self.cmd_timeout_s = cmd_timeout_s
         self.sim_ids = [r.id for r in sc.robots if r.mavlink is None]
         self.x = {r.id: np.array(r.state, dtype=float) for r in sc.robots if r.mavlink is None}
@@ -60,6 +73,7 @@ class World:
         self.counter = DropCounter()
         self._order = Order()  # per robot: a replayed or overtaken command never displaces a newer one
         self.alive_tokens: set[int] = set()
+        self._tokens_seen: set[int] = set()
         self._alive_cv = threading.Condition()
         self.stats = WorldStats()
         self.radio = RadioModel(loss=sc.radio.loss, delay_s=sc.radio.delay_s, jitter_s=sc.radio.jitter_s,
@@ -86,6 +100,10 @@ class World:
                     return
                 self._cmd[rid] = (m, self.t)
             self.counter.ok("cmd")
+            if self.lockstep:
+                with self._alive_cv:
+                    self._cmd_tick[rid] = max(self._cmd_tick.get(rid, NO_TICK), round(m["t"] * self.sc.rate_hz))
+                    self._alive_cv.notify_all()
         return cb
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
@@ -97,6 +115,7 @@ class World:
         with self._alive_cv:
             if sample.kind == zenoh.SampleKind.PUT:
                 self.alive_tokens.add(rid)
+                self._tokens_seen.add(rid)
             else:
                 self.alive_tokens.discard(rid)
             self._alive_cv.notify_all()
@@ -138,7 +157,6 @@ class World:
 
     def run(self, stop: threading.Event, wait_agents_s: float = 30.0) -> WorldStats:
         sc = self.sc
-        dt = 1.0 / self.physics_hz
         faults = list(sc.faults)
         with self.zopts.open() as session:
             subs = [session.declare_subscriber(self.keys.cmd(rid), self._on_cmd(rid)) for rid in self.sim_ids]
@@ -148,9 +166,13 @@ class World:
             # TCP and UDP (swarmshape/transport.py) carries them on UDP, where a lost sample does not hold up the
             # next (an agent whose clock sample is lost runs the next tick when the next one comes; over TCP the
             # agents across a lossy link stalled for up to 0.66 s and their neighbours saw them 20 ticks old)
-            be = zenoh.Reliability.BEST_EFFORT
-            pubs = {rid: session.declare_publisher(self.keys.state(rid), reliability=be) for rid in self.sim_ids}
-            pub_clock = session.declare_publisher(self.keys.clock, reliability=be)
+            # In a lock-step run nothing may be lost on the way (the radio model decides what is): reliable, and a
+            # full queue blocks rather than drops.
+            qos = LOCKSTEP_QOS if self.lockstep else {"reliability": zenoh.Reliability.BEST_EFFORT}
+            pubs = {rid: session.declare_publisher(self.keys.state(rid), **qos) for rid in self.sim_ids}
+            pub_step = ({rid: session.declare_publisher(self.keys.step(rid), **qos) for rid in self.sim_ids}
+                        if self.lockstep else {})
+            pub_clock = session.declare_publisher(self.keys.clock, **qos)
             pub_radio = session.declare_publisher(self.keys.radio)
             pub_events = session.declare_publisher(self.keys.events)
             # the agents' telemetry, for their skipped ticks (swarmshape/pace.py): per robot (a secured swarm grants
@@ -165,51 +187,152 @@ class World:
                 if missing:
                     print(f"world: agents {missing} not up after {wait_agents_s:g} s; starting without them",
                           file=sys.stderr, flush=True)
+                pace = "lock-step" if self.lockstep else f"speed x{self.speed:g}"
                 print(f"world: {len(self.sim_ids)} simulated vehicles, physics {self.physics_hz:g} Hz, "
-                      f"speed x{self.speed:g}, t = {self.t:g} .. {sc.duration_s:g} s", file=sys.stderr, flush=True)
-                wall0, t0 = time.monotonic(), self.t
-                anchor = (0, wall0)  # (step, wall time) the clock's pace is reckoned from: moved when it changes
-                pace_window = PACE_WINDOW_TICKS / sc.rate_hz  # mission seconds
-                next_pace = wall0 + pace_window / self.speed
-                last_radio = -1e9
-                steps_total = int(round((sc.duration_s - t0) / dt))
-                publish_every = max(1, int(round(self.physics_hz / sc.rate_hz)))
-                for step in range(steps_total + 1):
-                    if stop.is_set():
-                        break
-                    self.t = t0 + step * dt
-                    try:
-                        changed = self._apply_faults(faults, pub_events, seq)
-                        if changed or self.t - last_radio >= 1.0:
-                            seq[0] += 1
-                            pub_radio.put(protocol.encode("radio", {"t": self.t, "seq": seq[0],
-                                                                    **self.radio.to_message()}))
-                            last_radio = self.t
-                        if step % publish_every == 0:  # state and clock at the control rate, physics finer
-                            self._publish_states(pubs, seq)
-                            seq[0] += 1
-                            pub_clock.put(protocol.encode("clock", {"t": self.t, "seq": seq[0],
-                                                                    "speed": self.speed}))
-                        self._integrate(dt)
-                        self.stats.steps += 1
-                    except Exception as exc:  # noqa: BLE001 - the step's own error: report it, keep the clock going
-                        self._step_failed(exc)
-                    now = time.monotonic()
-                    if self.pace is not None and now >= next_pace:
-                        if self._repace(tel, pub_events, seq):
-                            anchor = (step + 1, now)
-                        next_pace = now + pace_window / self.speed
-                    wait = anchor[1] + (step + 1 - anchor[0]) * dt / self.speed - time.monotonic()
-                    if wait > 0:
-                        stop.wait(wait)
-                    elif wait < -dt / self.speed:
-                        self.stats.late_steps += 1
+                      f"{pace}, t = {self.t:g} .. {sc.duration_s:g} s", file=sys.stderr, flush=True)
+                if self.lockstep:
+                    self._run_lockstep(stop, faults, pubs, pub_clock, pub_radio, pub_events, pub_step, seq)
+                else:
+                    self._run_free(stop, faults, pubs, pub_clock, pub_radio, pub_events, tel, seq)
                 seq[0] += 1
                 pub_events.put(protocol.encode("event", {"t": self.t, "seq": seq[0], "kind": "end", "detail": {}}))
             finally:
                 for s in subs:
                     s.undeclare()
         return self.stats
+
+    def _tick_start(self, faults: list, last_radio: float, pub_radio, pub_events, seq: list[int]) -> float:
+        """The faults due now, and the radio model when it changed or once a second; returns when it last went."""
+        changed = self._apply_faults(faults, pub_events, seq)
+        if changed or self.t - last_radio >= 1.0:
+            seq[0] += 1
+            pub_radio.put(protocol.encode("radio", {"t": self.t, "seq": seq[0], **self.radio.to_message()}))
+            return self.t
+        return last_radio
+
+    def _publish_tick(self, pubs, pub_clock, seq: list[int]) -> None:
+        """The vehicles' states, then the clock that releases the agents' tick."""
+        self._publish_states(pubs, seq)
+        seq[0] += 1
+        pub_clock.put(protocol.encode("clock", {"t": self.t, "seq": seq[0], "speed": self.speed}))
+
+    def _run_free(self, stop: threading.Event, faults: list, pubs, pub_clock, pub_radio, pub_events, tel,
+                  seq: list[int]) -> None:
+        """The free-running clock: physics at ``physics_hz``, paced by the wall clock times the speed."""
+        sc = self.sc
+        dt = 1.0 / self.physics_hz
+        wall0, t0 = time.monotonic(), self.t
+        anchor = (0, wall0)  # (step, wall time) the clock's pace is reckoned from: moved when it changes
+        pace_window = PACE_WINDOW_TICKS / sc.rate_hz  # mission seconds
+        next_pace = wall0 + pace_window / self.speed
+        last_radio = -1e9
+        steps_total = int(round((sc.duration_s - t0) / dt))
+        publish_every = max(1, int(round(self.physics_hz / sc.rate_hz)))
+        for step in range(steps_total + 1):
+            if stop.is_set():
+                break
+            self.t = t0 + step * dt
+            try:
+                last_radio = self._tick_start(faults, last_radio, pub_radio, pub_events, seq)
+                if step % publish_every == 0:  # state and clock at the control rate, physics finer
+                    self._publish_tick(pubs, pub_clock, seq)
+                self._integrate(dt)
+                self.stats.steps += 1
+            except Exception as exc:  # noqa: BLE001 - the step's own error: report it, keep the clock going
+                self._step_failed(exc)
+            now = time.monotonic()
+            if self.pace is not None and now >= next_pace:
+                if self._repace(tel, pub_events, seq):
+                    anchor = (step + 1, now)
+                next_pace = now + pace_window / self.speed
+            wait = anchor[1] + (step + 1 - anchor[0]) * dt / self.speed - time.monotonic()
+            if wait > 0:
+                stop.wait(wait)
+            elif wait < -dt / self.speed:
+                self.stats.late_steps += 1
+
+    def _run_lockstep(self, stop: threading.Event, faults: list, pubs, pub_clock, pub_radio, pub_events, pub_step,
+                      seq: list[int]) -> None:
+        """Tick by tick, as ``swarm sim --mode rate`` steps: tell each agent what its radio lets through, publish
+        the states and the clock of tick k, wait for every live agent's command of tick k, integrate one tick,
+        then draw the radio for the messages of tick k from the simulator's random stream (radio.SwarmRadio)."""
+        sc = self.sc
+        dt = 1.0 / sc.rate_hz
+        ids, edges = edge_index(sc)
+        radio = SwarmRadio(len(edges), sc.rate_hz, sc.radio.burst_length, sc.radio.delay_s, sc.radio.jitter_s,
+                           sc.radio.seed)
+        arrivals: dict[int, dict[int, int]] = {rid: {} for rid in self.sim_ids}
+        last_radio = -1e9
+        for k in range(-int(round(sc.warmup_s * sc.rate_hz)), int(round(sc.duration_s * sc.rate_hz)) + 1):
+            if stop.is_set():
+                break
+            self.t = k * dt
+            try:
+                last_radio = self._tick_start(faults, last_radio, pub_radio, pub_events, seq)
+                for rid in filter(self._present, self.sim_ids):
+                    seq[0] += 1
+                    pub_step[rid].put(protocol.encode("step", {"id": rid, "t": self.t, "seq": seq[0], "k": k,
+                                                               "arrivals": arrivals[rid]}))
+                self._publish_tick(pubs, pub_clock, seq)
+            except Exception as exc:  # noqa: BLE001 - the step's own error: report it, keep the clock going
+                self._step_failed(exc)
+            answered = self._await_commands(k, stop, pub_events, seq)
+            try:
+                self._integrate(dt)
+                self.stats.steps += 1
+                arrivals = self._arrivals(radio, ids, edges, k, answered)
+            except Exception as exc:  # noqa: BLE001
+                self._step_failed(exc)
+
+    def _await_commands(self, k: int, stop: threading.Event, pub_events, seq: list[int]) -> set[int]:
+        """Wait until every present robot's agent has sent its command of tick ``k``, but for those gone silent:
+        an agent that sends none for ``lockstep_timeout_s`` (or whose token vanished) is no longer waited for,
+        and its vehicle goes on as in a free-running run (its last command, then a stop). It is waited for again
+        once it answers in time. Returns the robots whose command of tick ``k`` came."""
+        deadline = time.monotonic() + self.lockstep_timeout_s
+        with self._alive_cv:
+            for rid in sorted(self.silent):
+                if self._cmd_tick.get(rid, NO_TICK) >= k - 1:
+                    self.silent.discard(rid)
+                    print(f"world: t = {self.t:6.2f} s: robot {rid}'s agent answers again", file=sys.stderr,
+                          flush=True)
+            while not stop.is_set():
+                waiting = [rid for rid in self.sim_ids if self._present(rid) and rid not in self.silent
+                           and self._cmd_tick.get(rid, NO_TICK) < k]
+                gone = [rid for rid in waiting if rid in self._tokens_seen and rid not in self.alive_tokens]
+                if gone:
+                    self._go_silent(gone, "their agents' liveliness tokens are gone", pub_events, seq)
+                    continue
+                if not waiting:
+                    break
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    self._go_silent(waiting, f"no command of tick {k} in {self.lockstep_timeout_s:g} s",
+                                    pub_events, seq)
+                    break
+                self._alive_cv.wait(min(left, 0.5))
+            return {rid for rid in self.sim_ids if self._cmd_tick.get(rid, NO_TICK) >= k}
+
+    def _go_silent(self, robots: list[int], why: str, pub_events, seq: list[int]) -> None:
+        """No longer wait for ``robots``; said on the events key (the summary lists them) and to the operator."""
+        self.silent.update(robots)
+        seq[0] += 1
+        pub_events.put(protocol.encode("event", {"t": self.t, "seq": seq[0], "kind": "lockstep_silent",
+                                                 "detail": {"robots": robots, "why": why}}))
+        print(f"world: t = {self.t:6.2f} s: robots {robots}: {why}; going on without waiting for them",
+              file=sys.stderr, flush=True)
+
+    def _arrivals(self, radio: SwarmRadio, ids: list[int], edges: np.ndarray, k: int,
+                  answered: set[int]) -> dict[int, dict[int, int]]:
+        """Per receiver, the messages of tick ``k`` the radio lets through (sender -> the tick they are first
+        used in), of senders that answered: the simulator's draw, on the world's radio model of now."""
+        r = self.radio
+        alive = {rid: self._present(rid) and rid not in r.disabled for rid in ids}
+        pairs = [(ids[a], ids[b]) for a, b in edges]
+        live = np.array([alive[i] and alive[j] and (i, j) not in r.cut for i, j in pairs], dtype=bool)
+        loss = np.array([r.link_loss.get((i, j), r.loss) for i, j in pairs], dtype=float)
+        heard = radio.arrivals(pairs, *radio.draw(loss, live), k, answered)
+        return {rid: heard.get(rid, {}) for rid in self.sim_ids}
 
     def _repace(self, tel: dict[int, zenoh.Subscriber], pub_events, seq: list[int]) -> bool:
         """One pace window: the worst agent's share of skipped ticks (each robot's newest telemetry) sets the
@@ -303,6 +426,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--hold-speed", action="store_true",
                    help="keep --speed even when the agents skip ticks (by default the clock slows to what they "
                         "sustain: swarmshape/pace.py)")
+    p.add_argument("--lockstep", action="store_true",
+                   help="advance tick by tick as each agent answers, the radio drawn as swarm sim --mode rate draws "
+                        "it (the agents run with --lockstep too): deterministic, as fast as the machine allows")
     add_keys_argument(p, "identity world; default: the scenario's security.keys")
     p.set_defaults(func=main)
 
@@ -313,9 +439,11 @@ def main(args: argparse.Namespace) -> int:
                                  lease_ms=sc.network.lease_ms), args.keys or sc.security.keys, "world")
     stop = threading.Event()
     install_stop_handlers(stop)
-    world = World(sc, zopts, speed=args.speed, physics_hz=args.physics_hz, pace=not args.hold_speed)
+    world = World(sc, zopts, speed=args.speed, physics_hz=args.physics_hz, pace=not args.hold_speed,
+                  lockstep=args.lockstep)
     stats = world.run(stop, wait_agents_s=args.wait_agents)
-    print(f"world: done at t = {world.t:.2f} s; {stats.steps} steps, {stats.late_steps} late, "
+    silent = f", robots gone silent {sorted(world.silent)}" if world.silent else ""
+    print(f"world: done at t = {world.t:.2f} s; {stats.steps} steps, {stats.late_steps} late{silent}, "
           f"{stats.step_errors} failed, "
           f"commands {dict(world.counter.accepted)}, dropped {dict(world.counter.dropped)}", file=sys.stderr)
     return 0

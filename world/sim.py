@@ -36,7 +36,7 @@ from swarmshape.core.frame import (
 )
 from swarmshape.core.vehicle import integrate, output
 from swarmshape.metrics import Series
-from swarmshape.radio import LinkChannels
+from swarmshape.radio import SwarmRadio
 from swarmshape.scenario import Scenario
 
 MODES = ("reference", "rate")
@@ -63,7 +63,7 @@ class SimResult:
     estimator_note: str
 
 
-def _edge_index(sc: Scenario) -> tuple[list[int], np.ndarray]:
+def edge_index(sc: Scenario) -> tuple[list[int], np.ndarray]:
     ids = sorted(sc.ids)
     index = {rid: k for k, rid in enumerate(ids)}
     edges = np.array([(index[i], index[j]) for i, j in sc.edges], dtype=int).reshape(-1, 2)
@@ -100,13 +100,11 @@ def simulate(sc: Scenario, opts: SimOptions | None = None,
         raise ValueError(f"mode {opts.mode!r}: expected one of {MODES}")
     rate = opts.rate_hz or (sc.reference_hz if opts.mode == "reference" else sc.rate_hz)
     dt = 1.0 / rate
-    ids, edges = _edge_index(sc)
+    ids, edges = edge_index(sc)
     n, E = len(ids), len(edges)
     index = {rid: k for k, rid in enumerate(ids)}
     vp, ep = sc.vehicle, sc.estimator
     timeout_ticks = max(1, int(round(sc.network.neighbour_timeout_s * rate)))
-    # a message sent in tick k is first used in tick k + 1 + floor(delay / dt), as the agents' receive path does
-    delay_ticks = int(np.floor(sc.radio.delay_s * rate + 1e-9))
 
     if opts.mode == "reference":
         substeps = paper_substeps(ep, dt, laplacian_lambda_max(n, edges))
@@ -119,7 +117,8 @@ def simulate(sc: Scenario, opts: SimOptions | None = None,
                 f"beta_d/(1+max deg)) with beta_d <= {ep.beta} from each link's loop delay; radio loss "
                 f"{sc.radio.loss:g} (bursts of {sc.radio.burst_length:g}), delay {sc.radio.delay_s:g} "
                 f"+- {sc.radio.jitter_s:g} s")
-    channels = LinkChannels(2 * E, np.random.default_rng(sc.radio.seed if opts.seed is None else opts.seed))
+    radio = SwarmRadio(E, rate, sc.radio.burst_length, sc.radio.delay_s, sc.radio.jitter_s,
+                       sc.radio.seed if opts.seed is None else opts.seed)
 
     x = np.array([sc.robot(i).state for i in ids], dtype=float)
     present = np.array([sc.robot(i).join_at is None for i in ids])
@@ -283,14 +282,7 @@ def simulate(sc: Scenario, opts: SimOptions | None = None,
 
         x = np.where(alive[:, None], integrate(x, u, dt, vp), x)
         if opts.mode == "rate" and E:
-            loss = np.where(np.isnan(link_loss), loss_global, link_loss)
-            lost = channels.lost(np.repeat(loss, 2), sc.radio.burst_length).reshape(E, 2)
-            arrived = edge_ok[:, None] & ~lost
-            if sc.radio.jitter_s > 0:  # a delay per message: messages on a link may overtake each other
-                delay = channels.delays(sc.radio.delay_s, sc.radio.jitter_s, (E, 2))
-                est.deliver(arrived, np.floor(delay * rate + 1e-9).astype(int))
-            else:
-                est.deliver(arrived, delay_ticks)
+            est.deliver(*radio.draw(np.where(np.isnan(link_loss), loss_global, link_loss), edge_ok))
         if progress and t >= next_progress:
             progress(t, sc.duration_s)
             next_progress += 1.0
