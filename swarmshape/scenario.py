@@ -160,7 +160,7 @@ kchk = 0.0008
 [estimator]
 rho = 79.0
 c = 2.0
-beta = 0.5
+beta = 0.4
 settle_tol = 0.05
 spread_floor = 0.05
 frame = "formation"   # the networked estimator's inputs in the desired formation's frame (docs/network.md)
@@ -473,7 +473,7 @@ def from_dict(d: dict, source: str = "<dict>", base_dir: Path | None = None) -> 
         est = EstimatorParams(
             rho=_num(e, "rho", "estimator", 79.0, positive=True),
             c=_num(e, "c", "estimator", 2.0, positive=True),
-            beta=_num(e, "beta", "estimator", 0.5, positive=True, hi=1.0),
+            beta=_num(e, "beta", "estimator", EstimatorParams.beta, positive=True, hi=1.0),
             settle_tol=_num(e, "settle_tol", "estimator", 0.05, positive=True),
             spread_floor=_num(e, "spread_floor", "estimator", 0.05, positive=True),
             frame=str(e.get("frame", "formation")),

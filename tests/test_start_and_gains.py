@@ -3,12 +3,15 @@ condition (docs/network.md)."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 from swarmshape.core.consensus import EstimatorParams, closed_loop_margin, delay_safe_beta, step_slope
 from swarmshape.core.control import may_start
-from swarmshape.scenario import from_dict, load_table
+from swarmshape.metrics import summarize
+from swarmshape.scenario import from_dict, load, load_table
 from swarmshape.world.sim import SimOptions, simulate
 
 
@@ -58,6 +61,20 @@ def test_a_large_slow_swarm_starts_whole():
     assert s.moving.any(axis=0).all()
     first = s.moving.argmax(axis=0) * (s.t[1] - s.t[0])
     assert first.max() - first.min() < 1.0  # one robot's start reaches the rest within a second
+
+
+def test_the_default_margin_keeps_a_large_slow_swarm_accurate():
+    """49 robots on a 7 x 7 grid at 20 Hz on the winding road (scenarios/grid49-road.toml). At the one-tick
+    stability limit (beta = 0.5) the fastest consensus modes ring, the controller feeds on the ringing, and the
+    estimates were 0.26 m off; at the default 0.4 they are within 6 mm (docs/network.md). 0.05 m is far from
+    both, and a quarter of the issue's 0.2 m."""
+    sc = load(Path(__file__).parent.parent / "scenarios" / "grid49-road.toml")
+    assert sc.estimator.beta == EstimatorParams().beta == 0.4
+    r = simulate(sc, SimOptions(mode="rate", record_hz=20.0))
+    m = summarize(r.series, scenario=sc.name, duration_s=sc.duration_s, rate_hz=r.rate_hz, wall_s=r.wall_s,
+                  metric_start_s=sc.metric_start_s)
+    assert max(m["estimator_max_error"]["mu_x"], m["estimator_max_error"]["mu_y"]) < 0.05, m["estimator_max_error"]
+    assert max(m["tracking_rms"]["mu_x"], m["tracking_rms"]["mu_y"]) < 0.01 and not m["never_moved"]
 
 
 def companion(W: np.ndarray, d: int) -> np.ndarray:

@@ -18,9 +18,12 @@ every edge's effective gain lies in ``[0, kappa]``, so the weighted Laplacian
 ``W`` of one step has eigenvalues in ``[0, 2 beta d/(1+d)] < [0, 2 beta)``.
 Over a network a robot steps with what it heard one tick ago, ``x(k+1) = x(k)
 - W x(k-1)``, which is stable exactly when the eigenvalues of ``W`` are in
-``[0, 1)``: ``beta <= 0.5`` (the default) is stable by construction at any
-rate and any degree. (Measured on the paper's scenario at 50 Hz: 0.7 still
-converges, 0.8 diverges.)
+``[0, 1)``: ``beta <= 0.5`` is stable by construction at any rate and any
+degree. (Measured on the paper's scenario at 50 Hz: 0.7 still converges, 0.8
+diverges.) At the limit the fastest modes ring (a root of modulus
+``sqrt(lambda)`` per tick, up to 0.89 on a grid), and on large swarms at 20 Hz
+that ringing reaches the controller: the default ``beta = 0.4`` keeps a margin
+(docs/network.md, the gain rule).
 """
 
 from __future__ import annotations
@@ -39,7 +42,7 @@ FRAMES = ("formation", "world")
 class EstimatorParams:
     rho: float = 79.0
     c: float = 2.0
-    beta: float = 0.5  # Metropolis cap on the per-step slope; <= 0.5 is stable with one tick of delay
+    beta: float = 0.4  # Metropolis cap on the per-step slope: 0.5 is the limit at one tick of delay (docs/network.md)
     settle_tol: float = 0.05  # see disagreement(): m for the centre, fraction of the spread for the rest
     spread_floor: float = 0.05  # m^2, the smallest s1, s2 the controller divides by
     frame: str = "formation"  # inputs in the formation frame (core.frame) or as they are ("world")
