@@ -159,7 +159,8 @@ class RadioReceiver:
             if p > 0 and self._channels.lost(np.array([p]), self.model.burst_length, np.array([ch]))[0]:
                 self.lost += 1
                 return
-            delay = float(self._channels.delays(self.model.delay_s, self.model.jitter_s, 1)[0])
+            m = self.model  # a fixed delay draws nothing: no numpy call on the receive path of every message
+            delay = float(self._channels.delays(m.delay_s, m.jitter_s, 1)[0]) if m.jitter_s > 0 else m.delay_s
             heapq.heappush(self._held, (now + delay, next(self._order), item))
 
     def due(self, now: float) -> list[Any]:
