@@ -52,7 +52,7 @@ CATCH_UP_TICKS = 2
 DRAIN_BUDGET = 8
 BACKLOG_BUDGET = 3 * DRAIN_BUDGET  # more after a stall: one honest sample per tick missed, up to this many
 MISSION_BUDGET = 3  # a mission is checked over its whole span (about a millisecond); `swarm mission` sends 3 copies
-LOCKSTEP_WAIT_S = 2.0  # in a lock-step run, how long a tick waits for a neighbour's message the radio let through
+LOCKSTEP_WAIT_S = 5.0  # in a lock-step run, how long a tick waits for a neighbour's message the radio let through
 VEHICLE_STATUS_TIMEOUT_S = 1.5  # a bridge repeats its vehicle status every 0.5 s: older than this, it says nothing
 
 

@@ -32,7 +32,7 @@ from swarmshape.transport import LOCKSTEP_QOS, ZenohOptions, install_stop_handle
 from .sim import edge_index
 
 NO_TICK = -(2**62)  # the command tick of an agent that sent none yet
-LOCKSTEP_TIMEOUT_S = 2.0  # a lock-step world waits this long for an agent's command, then goes on without it
+LOCKSTEP_TIMEOUT_S = 5.0  # a lock-step world waits this long for a (hung) agent's command, then goes on without it
 PACE_WINDOW_TICKS = 100  # control ticks of mission time between two looks at the agents' skipped ticks
 
 
