@@ -7,6 +7,10 @@ faults: a disabled robot stops and the radio cuts all its links; links are cut
 and restored; loss changes. The radio model goes out on its own key and every
 agent applies it on receive. Robots with a ``mavlink`` connection are not
 simulated here: their bridge publishes their state.
+
+With ``--lockstep`` the clock does not run free: the world advances one control tick at a time, once every
+live agent has answered, and decides what the radio delivers as ``swarm sim --mode rate`` does
+(``_run_lockstep``; docs/operations.md, *Lock-step runs*).
 """
 
 from __future__ import annotations
@@ -102,7 +106,8 @@ class World:
             self.counter.ok("cmd")
             if self.lockstep:
                 with self._alive_cv:
-                    self._cmd_tick[rid] = max(self._cmd_tick.get(rid, NO_TICK), round(m["t"] * self.sc.rate_hz))
+                    tick = round(m["t"] * self.sc.rate_hz) if abs(m["t"]) < 1e9 else NO_TICK  # no overflow
+                    self._cmd_tick[rid] = max(self._cmd_tick.get(rid, NO_TICK), tick)
                     self._alive_cv.notify_all()
         return cb
 
