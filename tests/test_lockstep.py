@@ -8,14 +8,19 @@ link and a robot that joins late. A dead agent does not hang such a run.
 
 import os
 import signal
+import threading
+import time
 
 import numpy as np
 import pytest
 
+from swarmshape import protocol
 from swarmshape.deploy.log_series import series_from_log
 from swarmshape.deploy.run import run_deployment
 from swarmshape.metrics import summarize
 from swarmshape.scenario import dump_toml, load, load_table
+from swarmshape.transport import ZenohOptions
+from swarmshape.world.process import World
 from swarmshape.world.sim import SimOptions, simulate
 from tests.test_processes import wait_sim_time
 
@@ -74,3 +79,39 @@ def test_a_dead_agent_does_not_hang_a_lockstep_run(tmp_path):
     assert [s["robot"] for s in silent] == [4] and 2.0 <= silent[0]["t"] <= 3.0, silent
     assert summary["processes"]["world"] == 0 and summary["achieved_speed"] is not None
     assert set(summary["alive_at_end"]) >= set(sc.ids) - {4}
+
+
+class Events:
+    """What the world publishes on its events key, kept (the world's own publisher is a zenoh one)."""
+
+    def __init__(self):
+        self.sent = []
+
+    def put(self, payload: bytes) -> None:
+        self.sent.append(protocol.decode("event", payload))
+
+
+def test_the_world_stops_waiting_for_a_silent_agent_and_waits_again_once_it_answers():
+    """The lock-step world's wait, without processes: a hung agent (no command, token still held) is waited for
+    until the timeout, one whose token is gone not at all; both are named in an event; the hung one is waited for
+    again once its command of the tick before comes."""
+    sc = load(None)
+    world = World(sc, ZenohOptions(), lockstep=True, lockstep_timeout_s=0.3)
+    world.alive_tokens = set(sc.ids) - {5}
+    world._tokens_seen = set(sc.ids)
+    for rid in set(sc.ids) - {3, 5}:
+        world._cmd_tick[rid] = 10
+    events, seq, stop = Events(), [0], threading.Event()
+    t0 = time.monotonic()
+    answered = world._await_commands(10, stop, events, seq)
+    waited = time.monotonic() - t0
+    assert answered == set(sc.ids) - {3, 5} and world.silent == {3, 5}
+    assert 0.3 <= waited < 2.0, waited
+    assert [(e["kind"], e["detail"]["robots"]) for e in events.sent] == [("lockstep_silent", [5]),
+                                                                        ("lockstep_silent", [3])]
+    assert "token" in events.sent[0]["detail"]["why"] and "no command" in events.sent[1]["detail"]["why"]
+    for rid in set(sc.ids) - {5}:  # robot 3 answers again, in time for tick 11
+        world._cmd_tick[rid] = 11
+    t0 = time.monotonic()
+    assert world._await_commands(11, stop, events, seq) == set(sc.ids) - {5}
+    assert world.silent == {5} and time.monotonic() - t0 < 0.3
