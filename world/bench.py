@@ -126,6 +126,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                         "report CPU per agent tick, memory, start-up, skipped ticks, recorder cost, tracking")
     p.add_argument("--process-duration", type=float, default=30.0, help="mission seconds of the process run")
     p.add_argument("--process-out", type=Path, default=None, help="folder of the process run (default: a temp dir)")
+    p.add_argument("--latency", action="store_true",
+                   help="also measure the one-way latency of an agent's consensus message between two processes "
+                        "against bare zenoh-python, in the same run (world/bench_latency.py)")
     p.set_defaults(func=main)
 
 
@@ -157,6 +160,17 @@ def main(args: argparse.Namespace) -> int:
                   f"<= {r['agent_startup_cpu_s_max']} s CPU, skipped <= {r['skipped_pct_max']} %, recorder "
                   f"{r['recorder_us_per_message']} us CPU/message, tracking mu RMS {r['tracking_mu_rms_m']} m "
                   f"(sim rate {r['sim_rate_mu_rms_m']} m)")
+    if args.latency:
+        from .bench_latency import bench_latency
+
+        r = bench_latency()
+        rows.append(r)
+        if args.json:
+            print(json.dumps(r))
+        else:
+            print(f"{r['case']:>16}: one-way, {r['sent_per_path']} messages a path at {r['rate_hz']:g} Hz: bare zenoh "
+                  f"p50 {r['zenoh_p50_us']} us, p99 {r['zenoh_p99_us']} us; agent message p50 {r['agent_p50_us']} us, "
+                  f"p99 {r['agent_p99_us']} us; ratio p50 {r.get('ratio_p50')}, p99 {r.get('ratio_p99')}")
     if args.json_out is not None:
         args.json_out.write_text(json.dumps(rows, indent=1) + "\n")
     return 0
