@@ -145,16 +145,16 @@ def main(args: argparse.Namespace) -> int:
             print(f"{r['case']:>16}: {r['robots']:5d} robots {r['edges']:6d} edges  {r['ticks']:6d} ticks at "
                   f"{r['rate_hz']:g} Hz  wall {r['wall_s']:7.2f} s  {r['us_per_tick']:8.1f} us/tick  "
                   f"x{r['realtime_factor']} real time  CPU {r['cpu_s']:7.2f} s  {r['cpu_us_per_tick']:8.1f} us/tick")
+    def report(r: dict, line: str) -> None:
+        rows.append(r)
+        print(json.dumps(r) if args.json else f"{r['case']:>16}: {line}")
+
     if args.processes is not None:
         from .bench_processes import bench_processes
 
-        scenario = None if args.processes == "paper" else args.processes
-        r = bench_processes(scenario, args.process_duration, args.process_out)
-        rows.append(r)
-        if args.json:
-            print(json.dumps(r))
-        else:
-            print(f"{r['case']:>16}: {r['robots']:5d} agents at {r['rate_hz']:g} Hz, load {r['load_avg']}: agent CPU "
+        r = bench_processes(None if args.processes == "paper" else args.processes, args.process_duration,
+                            args.process_out)
+        report(r, f"{r['robots']:5d} agents at {r['rate_hz']:g} Hz, load {r['load_avg']}: agent CPU "
                   f"{r['agent_cpu_pct']} % of a core ({r['agent_cpu_ms_per_tick']} ms/tick, all threads), all "
                   f"processes {r['all_processes_cores']} cores, agent RSS <= {r['agent_rss_mb_max']} MB, start-up "
                   f"<= {r['agent_startup_cpu_s_max']} s CPU, skipped <= {r['skipped_pct_max']} %, recorder "
@@ -164,11 +164,7 @@ def main(args: argparse.Namespace) -> int:
         from .bench_latency import bench_latency
 
         r = bench_latency()
-        rows.append(r)
-        if args.json:
-            print(json.dumps(r))
-        else:
-            print(f"{r['case']:>16}: one-way, {r['sent_per_path']} messages a path at {r['rate_hz']:g} Hz: bare zenoh "
+        report(r, f"one-way, {r['sent_per_path']} messages a path at {r['rate_hz']:g} Hz: bare zenoh "
                   f"p50 {r['zenoh_p50_us']} us, p99 {r['zenoh_p99_us']} us; agent message p50 {r['agent_p50_us']} us, "
                   f"p99 {r['agent_p99_us']} us; ratio p50 {r.get('ratio_p50')}, p99 {r.get('ratio_p99')}")
     if args.json_out is not None:
