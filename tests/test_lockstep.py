@@ -110,8 +110,10 @@ def test_the_world_stops_waiting_for_a_silent_agent_and_waits_again_once_it_answ
     assert [(e["kind"], e["detail"]["robots"]) for e in events.sent] == [("lockstep_silent", [5]),
                                                                         ("lockstep_silent", [3])]
     assert "token" in events.sent[0]["detail"]["why"] and "no command" in events.sent[1]["detail"]["why"]
+    world._cmd_tick[5] = 10  # the dead one's last command came after its token went: it is not back
     for rid in set(sc.ids) - {5}:  # robot 3 answers again, in time for tick 11
         world._cmd_tick[rid] = 11
     t0 = time.monotonic()
     assert world._await_commands(11, stop, events, seq) == set(sc.ids) - {5}
     assert world.silent == {5} and time.monotonic() - t0 < 0.3
+    assert len(events.sent) == 2  # neither was named again

@@ -296,8 +296,9 @@ class World:
         once it answers in time. Returns the robots whose command of tick ``k`` came."""
         deadline = time.monotonic() + self.lockstep_timeout_s
         with self._alive_cv:
-            for rid in sorted(self.silent):
-                if self._cmd_tick.get(rid, NO_TICK) >= k - 1:
+            for rid in sorted(self.silent):  # back once it answers in time (a dead one's last command is no answer)
+                if self._cmd_tick.get(rid, NO_TICK) >= k - 1 and (rid in self.alive_tokens
+                                                                   or rid not in self._tokens_seen):
                     self.silent.discard(rid)
                     print(f"world: t = {self.t:6.2f} s: robot {rid}'s agent answers again", file=sys.stderr,
                           flush=True)
