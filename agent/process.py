@@ -32,7 +32,7 @@ import zenoh
 from swarmshape import plausible, protocol
 from swarmshape.clock import Clock, SimClock, WallClock
 from swarmshape.protocol import DropCounter, Keys, Order, ProtocolError
-from swarmshape.radio import LockstepReceiver, RadioModel, RadioReceiver
+from swarmshape.radio import LockstepReceiver, RadioModel, RadioReceiver, held_ticks
 from swarmshape.scenario import Scenario, load
 from swarmshape.security import add_keys_argument, secured
 from swarmshape.trajectory import TrajectoryError
@@ -93,9 +93,8 @@ class Agent:
         self.neighbours = self.controller.neighbours
         self.lockstep = lockstep
         if lockstep:  # the world's radio decides (swarmshape/radio.py); held no longer than a message can be late
-            dt = 1.0 / sc.rate_hz
-            horizon = self.controller.timeout_ticks + math.ceil((sc.radio.delay_s + sc.radio.jitter_s) / dt) + 2
-            self.radio: RadioReceiver | LockstepReceiver = LockstepReceiver(dt, horizon)
+            horizon = held_ticks(self.controller.timeout_ticks, sc.radio.delay_s, sc.radio.jitter_s, sc.rate_hz)
+            self.radio: RadioReceiver | LockstepReceiver = LockstepReceiver(1.0 / sc.rate_hz, horizon)
         else:
             self.radio = RadioReceiver(rid, seed=seed * 1000 + rid)
         self._woken = threading.Event()  # a sample arrived: a lock-step tick waiting for its inputs looks again
@@ -253,8 +252,8 @@ class Agent:
         while True:
             self._woken.clear()
             self._drain(subs, t)
-            state = self._state
-            if self.radio.ready(k) and state is not None and abs(state[0]["t"] - t) < 1e-6:
+            fresh = self._state is not None and abs(self._state[0]["t"] - t) < 1e-6  # the world's state of tick k
+            if self.radio.ready(k) and fresh:
                 return
             left = deadline - time.monotonic()
             if left <= 0 or stop.is_set():
@@ -263,7 +262,7 @@ class Agent:
         self.stats.lockstep_timeouts += 1
         if self.stats.lockstep_timeouts == 1 or self.stats.lockstep_timeouts % 100 == 0:
             missing = ["the world's word" if j < 0 else f"robot {j}'s message" for j in self.radio.missing(k)]
-            if state is None or abs(state[0]["t"] - t) >= 1e-6:
+            if not fresh:
                 missing.append("the vehicle state")
             print(f"agent {self.rid}: tick {k}: no {', '.join(missing)} in {LOCKSTEP_WAIT_S:g} s; going on "
                   f"without ({self.stats.lockstep_timeouts} such ticks)", file=sys.stderr, flush=True)
@@ -334,8 +333,9 @@ class Agent:
                     elif behind > 0:
                         self.stats.caught_up += 1
                     t = k * dt
-                    if join_at is not None and t < join_at:
+                    if join_at is not None and t < join_at:  # not joined: what the radio would deliver is let go
                         self._drain(subs, t)
+                        self.radio.due(t)
                         k += 1
                         continue
                     if token is None:

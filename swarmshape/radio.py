@@ -61,6 +61,13 @@ class LinkChannels:
         return np.maximum(delay_s + self.rng.uniform(-jitter_s, jitter_s, shape), 0.0)
 
 
+def held_ticks(timeout_ticks: int, delay_s: float, jitter_s: float, rate_hz: float) -> int:
+    """How many ticks a message can be old and still count on a live edge: the neighbour timeout, the radio's
+    longest delay and two ticks of slack. The simulator keeps that many ticks of what robots said; a lock-step
+    receiver holds messages no longer."""
+    return timeout_ticks + int(np.ceil((delay_s + jitter_s) * rate_hz)) + 2
+
+
 class SwarmRadio:
     """One tick's messages of every directed link: which arrive and how many ticks after the next they are first
     used. Links are the edges ``(i, j)`` of a swarm, direction 0 carrying ``i -> j`` and 1 ``j -> i`` (the layout
@@ -177,7 +184,8 @@ class LockstepReceiver:
     obeys. The world tells each robot, per tick, which of its neighbours' messages of the tick before arrive and
     in which tick they are first used; messages are held until then, those the radio lost are dropped (counted in
     ``lost``). The loop asks :meth:`ready` before it computes a tick: whether it holds the world's word on the
-    tick before and every message that word says arrives. Nothing is kept beyond ``horizon`` ticks."""
+    tick before and every message that word says arrives. Nothing is kept beyond ``horizon`` ticks of the last
+    :meth:`due`, which the agent calls every tick (before it joins too, discarding)."""
 
     def __init__(self, dt: float, horizon: int):
         self.dt, self.horizon = dt, horizon
@@ -186,8 +194,6 @@ class LockstepReceiver:
         self.lost = 0
         self.refused = 0  # messages or words outside the horizon: no honest world or neighbour sends them
         self._tick: int | None = None  # the newest tick released
-        self._newest = -(2**62)  # the newest sending tick offered
-        self._prune_at = 4 * horizon  # held messages beyond which the old ones go
 
     def _near(self, k: int) -> bool:
         return self._tick is None or abs(k - self._tick) <= self.horizon
@@ -201,20 +207,12 @@ class LockstepReceiver:
             self.refused += 1
             return
         self._word[sent_k] = dict(arrivals)
-        if len(self._word) > 2 * self.horizon + 1:  # only before the first tick: after it, _near bounds them
-            del self._word[min(self._word)]
 
     def offer(self, src: int, now: float, item: Any) -> None:
-        k = item["k"]
-        if not self._near(k):
+        if not self._near(item["k"]):
             self.refused += 1
             return
-        self._msgs[(k, src)] = item
-        self._newest = max(self._newest, k)
-        if len(self._msgs) > self._prune_at:  # before its first tick (a robot that joins later) nothing is released
-            ref = self._newest if self._tick is None else self._tick
-            self._msgs = {key: m for key, m in self._msgs.items() if key[0] >= ref - self.horizon}
-            self._prune_at = max(self._prune_at, 2 * len(self._msgs))
+        self._msgs[(item["k"], src)] = item
 
     def ready(self, k: int) -> bool:
         """Whether tick ``k`` may be computed: the world's word on tick ``k - 1`` and every message it lets through."""

@@ -94,8 +94,11 @@ def test_a_lockstep_receiver_refuses_what_no_honest_world_or_neighbour_sends_and
     rx.decide(3, {2: 50})  # a message used beyond the horizon
     rx.offer(2, 0.0, {"k": 10**9, "id": 2})
     assert rx.refused == 3 and not rx.ready(1001)
-    joiner = LockstepReceiver(dt, horizon=5)  # a robot that joins later hears its neighbours long before
+    # a robot that joins later hears its neighbours long before, and no word of the world: its agent lets go of
+    # what its radio would deliver every tick, as it does on the free-running clock
+    joiner, free = LockstepReceiver(dt, horizon=5), RadioReceiver(me=1, seed=5)
     for k in range(10_000):
-        joiner.offer(2, k * dt, {"k": k, "id": 2})
-        joiner.decide(k, {2: k + 1})
-    assert len(joiner._msgs) <= 40 and len(joiner._word) <= 11
+        for rx in (joiner, free):
+            rx.offer(2, k * dt, {"k": k, "id": 2})
+            rx.due(k * dt)
+    assert len(joiner._msgs) <= 40 and len(joiner._word) <= 11 and not free._held

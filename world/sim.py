@@ -36,7 +36,7 @@ from swarmshape.core.frame import (
 )
 from swarmshape.core.vehicle import integrate, output
 from swarmshape.metrics import Series
-from swarmshape.radio import SwarmRadio
+from swarmshape.radio import SwarmRadio, held_ticks
 from swarmshape.scenario import Scenario
 
 MODES = ("reference", "rate")
@@ -132,7 +132,7 @@ def simulate(sc: Scenario, opts: SimOptions | None = None,
         link_loss[edge_pos[(i, j)]] = p
     start_k = np.full(n, NOT_STARTED)  # per robot: the tick the swarm started, as far as it knows
     # what each robot's message of a recent tick said: as many ticks as a held message can be old on a live edge
-    ring = timeout_ticks + int(np.ceil((sc.radio.delay_s + sc.radio.jitter_s) * rate)) + 2
+    ring = held_ticks(timeout_ticks, sc.radio.delay_s, sc.radio.jitter_s, rate)
     start_at = np.full((ring, n), NOT_STARTED)
     edge_ticks = np.zeros(n, dtype=int)  # ticks each robot has had a live edge without a break
     q_ref = output(x, vp)
