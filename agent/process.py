@@ -37,7 +37,7 @@ from swarmshape.scenario import Scenario, load
 from swarmshape.security import add_keys_argument, secured
 from swarmshape.trajectory import TrajectoryError
 from swarmshape.trajectory import from_dict as trajectory_from_dict
-from swarmshape.transport import LOCKSTEP_QOS, ZenohOptions, install_stop_handlers
+from swarmshape.transport import LOCKSTEP_QOS, ZenohOptions, install_stop_handlers, latest_value_qos
 
 from .clock_offset import OffsetMeter
 from .ring import CountingRing
@@ -300,9 +300,9 @@ class Agent:
             subs = self._subscribe(session)
             # only the latest command and consensus message count: best-effort, so a router link of TCP and
             # UDP (swarmshape/transport.py) carries them on UDP, where a lost one does not hold up the next
-            be = LOCKSTEP_QOS if self.lockstep else {"reliability": zenoh.Reliability.BEST_EFFORT}
-            pub_cmd = session.declare_publisher(self.keys.cmd(self.rid), **be)
-            pub_cons = session.declare_publisher(self.keys.consensus(self.rid), **be)
+            latest = latest_value_qos(self.lockstep)
+            pub_cmd = session.declare_publisher(self.keys.cmd(self.rid), **latest)
+            pub_cons = session.declare_publisher(self.keys.consensus(self.rid), **latest)
             pub_tel = session.declare_publisher(self.keys.telemetry(self.rid), **(LOCKSTEP_QOS if self.lockstep
                                                                                  else {}))
             # a robot that joins later shows itself only when it joins

@@ -63,6 +63,7 @@ from swarmshape.security import (
     tls_endpoint,
 )
 from swarmshape.transport import ZenohOptions, install_stop_handlers
+from swarmshape.world.process import check_lockstep
 
 
 class DeployError(RuntimeError):
@@ -448,8 +449,8 @@ def run_deployment(sc: Scenario, scenario_path: str | None, out: Path, *, speed:
     sc.require_swarm()
     if speed != 1.0 and any(r.mavlink is not None for r in sc.robots):
         raise ValueError(f"--speed {speed:g}: a bridged vehicle moves in real time; run with --speed 1")
-    if lockstep and any(r.mavlink is not None for r in sc.robots):
-        raise ValueError("--lockstep: a bridged vehicle moves in real time; a lock-step run simulates every vehicle")
+    if lockstep:
+        check_lockstep(sc)
     if lockstep and speed != 1.0:
         raise ValueError("--lockstep runs as fast as the agents answer; leave --speed out")
     dep = Deployment(sc, scenario_path, out, speed=speed, port=port, quiet=quiet, live_port=live_port, host=host,

@@ -39,6 +39,13 @@ UDP_BATCH_SIZE = 1400
 LOCKSTEP_QOS = {"reliability": zenoh.Reliability.RELIABLE, "congestion_control": zenoh.CongestionControl.BLOCK}
 
 
+def latest_value_qos(lockstep: bool) -> dict:
+    """Publisher options of samples only worth their latest value (consensus, commands, states, the clock):
+    best-effort, so a router link of TCP and UDP carries them on UDP (module docstring); in a lock-step run
+    LOCKSTEP_QOS."""
+    return LOCKSTEP_QOS if lockstep else {"reliability": zenoh.Reliability.BEST_EFFORT}
+
+
 class TransportError(ValueError):
     pass
 

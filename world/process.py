@@ -31,7 +31,7 @@ from swarmshape.protocol import DropCounter, Keys, Order, ProtocolError
 from swarmshape.radio import RadioModel, SwarmRadio
 from swarmshape.scenario import Scenario, load
 from swarmshape.security import add_keys_argument, secured
-from swarmshape.transport import LOCKSTEP_QOS, ZenohOptions, install_stop_handlers
+from swarmshape.transport import ZenohOptions, install_stop_handlers, latest_value_qos
 
 from .sim import edge_index
 
@@ -48,17 +48,23 @@ class WorldStats:
     step_errors: int = 0  # physics steps whose own work raised (reported, skipped)
 
 
+def check_lockstep(sc: Scenario, physics_hz: float | None = None) -> None:
+    """Raise ValueError, saying why, for what a lock-step run cannot be."""
+    if any(r.mavlink is not None for r in sc.robots):
+        raise ValueError("--lockstep: a bridged vehicle moves in real time; a lock-step run simulates every vehicle")
+    if physics_hz not in (None, sc.rate_hz):
+        raise ValueError("--lockstep integrates once per control tick, as swarm sim --mode rate; "
+                         "leave --physics-hz out")
+
+
 class World:
     def __init__(self, sc: Scenario, zopts: ZenohOptions, speed: float = 1.0, physics_hz: float | None = None,
                  cmd_timeout_s: float = 0.25, pace: bool = True, lockstep: bool = False,
                  lockstep_timeout_s: float = LOCKSTEP_TIMEOUT_S):
         if not speed > 0:
             raise ValueError("--speed must be > 0")
-        if lockstep and any(r.mavlink is not None for r in sc.robots):
-            raise ValueError("--lockstep: a bridged vehicle moves in real time; a lock-step run simulates every one")
-        if lockstep and physics_hz not in (None, sc.rate_hz):
-            raise ValueError("--lockstep integrates once per control tick, as swarm sim --mode rate; "
-                             "leave --physics-hz out")
+        if lockstep:
+            check_lockstep(sc, physics_hz)
         self.lockstep, self.lockstep_timeout_s = lockstep, lockstep_timeout_s
         self.silent: set[int] = set()  # robots a lock-step world no longer waits for (_await_commands)
         self._cmd_tick: dict[int, int] = {}  # per robot: the tick of its newest command
@@ -171,9 +177,8 @@ class World:
             # TCP and UDP (swarmshape/transport.py) carries them on UDP, where a lost sample does not hold up the
             # next (an agent whose clock sample is lost runs the next tick when the next one comes; over TCP the
             # agents across a lossy link stalled for up to 0.66 s and their neighbours saw them 20 ticks old)
-            # In a lock-step run nothing may be lost on the way (the radio model decides what is): reliable, and a
-            # full queue blocks rather than drops.
-            qos = LOCKSTEP_QOS if self.lockstep else {"reliability": zenoh.Reliability.BEST_EFFORT}
+            # (in a lock-step run nothing may be lost on the way: the radio model decides what is)
+            qos = latest_value_qos(self.lockstep)
             pubs = {rid: session.declare_publisher(self.keys.state(rid), **qos) for rid in self.sim_ids}
             pub_step = ({rid: session.declare_publisher(self.keys.step(rid), **qos) for rid in self.sim_ids}
                         if self.lockstep else {})
