@@ -269,6 +269,7 @@ class World:
         sc = self.sc
         dt = 1.0 / sc.rate_hz
         ids, edges = edge_index(sc)
+        pairs = [(ids[a], ids[b]) for a, b in edges]  # the simulator's edges, as robot ids
         radio = SwarmRadio(len(edges), sc.rate_hz, sc.radio.burst_length, sc.radio.delay_s, sc.radio.jitter_s,
                            sc.radio.seed)
         arrivals: dict[int, dict[int, int]] = {rid: {} for rid in self.sim_ids}
@@ -290,7 +291,7 @@ class World:
             try:
                 self._integrate(dt)
                 self.stats.steps += 1
-                arrivals = self._arrivals(radio, ids, edges, k, answered)
+                arrivals = self._arrivals(radio, pairs, k, answered)
             except Exception as exc:  # noqa: BLE001
                 self._step_failed(exc)
 
@@ -333,13 +334,12 @@ class World:
         print(f"world: t = {self.t:6.2f} s: robots {robots}: {why}; going on without waiting for them",
               file=sys.stderr, flush=True)
 
-    def _arrivals(self, radio: SwarmRadio, ids: list[int], edges: np.ndarray, k: int,
+    def _arrivals(self, radio: SwarmRadio, pairs: list[tuple[int, int]], k: int,
                   answered: set[int]) -> dict[int, dict[int, int]]:
         """Per receiver, the messages of tick ``k`` the radio lets through (sender -> the tick they are first
         used in), of senders that answered: the simulator's draw, on the world's radio model of now."""
         r = self.radio
-        alive = {rid: self._present(rid) and rid not in r.disabled for rid in ids}
-        pairs = [(ids[a], ids[b]) for a, b in edges]
+        alive = {rid: self._present(rid) and rid not in r.disabled for rid in self.sim_ids}
         live = np.array([alive[i] and alive[j] and (i, j) not in r.cut for i, j in pairs], dtype=bool)
         loss = np.array([r.link_loss.get((i, j), r.loss) for i, j in pairs], dtype=float)
         heard = radio.arrivals(pairs, *radio.draw(loss, live), k, answered)
