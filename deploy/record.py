@@ -30,16 +30,16 @@ import argparse
 import json
 import math
 import os
-import queue
 import signal
 import sys
 import threading
 import time
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
+import msgspec
 import zenoh
 from mcap.writer import Writer
 
@@ -69,7 +69,9 @@ MAX_CHANNELS = 4096  # raw-key channels of one log; samples on further keys are 
 INVALID_PER_S = 50  # recorder/invalid records written per second at most; the rest are counted only
 FINAL_DRAIN_S = 3.0  # at a stop, the backlog is written for this long at most; the rest counted as queue drops
 KEY_RATE_MAX = 1000  # samples per second one key may queue (honest keys carry one per tick); beyond, refused
-_POLL_S = 0.1  # how long the writer waits for a sample before checking stop, flush and progress
+_BATCH_S = 0.02  # the writer takes what waits this often (one lock per batch, not a wake-up per sample)
+
+_JSON = msgspec.json.Encoder()  # compact JSON, several times faster than json.dumps on the recorder's messages
 
 _ROBOT_KEYS: dict[str, Callable[[Keys, int], str]] = {
     "state": Keys.state, "cmd": Keys.cmd, "consensus": Keys.consensus,
@@ -162,11 +164,12 @@ class _Sample(NamedTuple):
 
 class _Inbox:
     """Hands samples from zenoh's callback threads to the writer thread without ever blocking zenoh. What could
-    not be a message (too large, a key too long) is counted here and never queued; the queue is bounded in
-    samples and in bytes."""
+    not be a message (too large, a key too long, a flooded key) is counted here and never queued; the queue is
+    bounded in samples and in bytes. The writer takes everything waiting at once (:meth:`take`), so a sample
+    costs one lock on each side and no wake-up of its own."""
 
     def __init__(self, refused: DropCounter, key_rate: int = KEY_RATE_MAX) -> None:
-        self.queue: queue.Queue[_Sample] = queue.Queue(QUEUE_MAX)
+        self._items: deque[_Sample] = deque()
         self.dropped = 0
         self.refused = refused  # counted as "inbox.<reason>" (the writer thread counts other labels in it)
         self.queued_bytes = 0
@@ -181,20 +184,8 @@ class _Inbox:
             self._refuse(ProtocolError("key_too_long", f"{len(key)} characters: {printable(key[:60])}..."))
         elif len(sample.payload) > MAX_PAYLOAD_BYTES:
             self._refuse(ProtocolError("oversized", f"{len(sample.payload)} bytes on {printable(key)}"))
-        elif self._flooded(key, now):
-            self._refuse(ProtocolError("key_rate", f"more than {self.key_rate} samples/s on {printable(key)}"))
         else:
-            self._put(_Sample(now, key, sample.kind, sample.payload.to_bytes(), False))
-
-    def _flooded(self, key: str, now_ns: int) -> bool:
-        """Whether ``key`` has had its KEY_RATE_MAX samples this second: a flood on one key costs that key (the
-        writer decodes and writes each sample it is given), not the rest of the log."""
-        with self._lock:
-            second = now_ns // 1_000_000_000
-            if second != self._second:
-                self._second, self._per_key = second, Counter()
-            self._per_key[key] += 1
-            return self._per_key[key] > self.key_rate
+            self._put(_Sample(now, key, sample.kind, sample.payload.to_bytes(), False), rate_limited=True)
 
     def on_alive(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
@@ -207,26 +198,34 @@ class _Inbox:
         with self._lock:
             self.refused.drop("inbox", err)
 
-    def _put(self, sample: _Sample) -> None:
+    def _put(self, sample: _Sample, rate_limited: bool = False) -> None:
+        """Queue ``sample`` unless the queue is full, or (``rate_limited``) its key has had its ``key_rate``
+        samples this wall second: a flood on one key costs that key, not the rest of the log."""
         size = len(sample.payload) + len(sample.key)
         with self._lock:
-            if self.queued_bytes + size > QUEUE_BYTES:
+            if rate_limited:
+                second = sample.log_time // 1_000_000_000
+                if second != self._second:
+                    self._second, self._per_key = second, Counter()
+                self._per_key[sample.key] += 1
+                if self._per_key[sample.key] > self.key_rate:
+                    self.refused.drop("inbox", ProtocolError(
+                        "key_rate", f"more than {self.key_rate} samples/s on {printable(sample.key)}"))
+                    return
+            if len(self._items) >= QUEUE_MAX or self.queued_bytes + size > QUEUE_BYTES:
                 self.dropped += 1
                 return
             self.queued_bytes += size
-        try:
-            self.queue.put_nowait(sample)
-        except queue.Full:
-            with self._lock:
-                self.dropped += 1
-                self.queued_bytes -= size
+            self._items.append(sample)
 
-    def get(self, timeout: float | None = None) -> _Sample:
-        """The next sample (raises queue.Empty)."""
-        sample = self.queue.get(timeout=timeout) if timeout is not None else self.queue.get_nowait()
+    def take(self) -> deque[_Sample]:
+        """Every sample waiting, oldest first."""
         with self._lock:
-            self.queued_bytes -= len(sample.payload) + len(sample.key)
-        return sample
+            items, self._items, self.queued_bytes = self._items, deque(), 0
+        return items
+
+    def empty(self) -> bool:
+        return not self._items
 
 
 @dataclass
@@ -333,10 +332,10 @@ class _Sink:
         if self.scene is not None:
             self.scene.alive(rid, msg["alive"], s.log_time)
 
-    def write_scene(self, now_ns: int, backlog: bool = False) -> None:
-        """The scene's messages for now, if one is due. With a ``backlog`` of received samples not yet written, a
-        frame waits for them (it would miss what arrived before it), unless it is a whole period late."""
-        if self.scene is None or not self.scene.due(now_ns - (self.scene.period_ns if backlog else 0)):
+    def write_scene(self, now_ns: int) -> None:
+        """The scene's messages for ``now_ns``, if one is due: the caller has written every sample received by
+        then, so the frame misses none of them."""
+        if self.scene is None or not self.scene.due(now_ns):
             return
         for f in self.scene.frame(now_ns):
             channel = self._channels.get(f.topic)
@@ -375,7 +374,7 @@ class _Sink:
         free_form = _FREE_FORM.get(kind)
         if free_form:  # a validated message is plain JSON but for its free-form maps (json turns int keys to str)
             msg = {**msg, **{f: jsonable(msg[f]) for f in free_form if f in msg}}
-        data = json.dumps(msg, separators=(",", ":"), allow_nan=False).encode()
+        data = _JSON.encode(msg)
         self.writer.add_message(channel, log_time, data, publish_time, seq & 0xFFFFFFFF)
         if count:
             self.stats.counts.ok(kind)
@@ -422,8 +421,7 @@ def record(name: str, out_path: str | os.PathLike[str], options: ZenohOptions, s
                 sub.undeclare()
             # what arrived before the undeclare, for FINAL_DRAIN_S at most (a supervisor waits for a clean stop)
             deadline = time.monotonic() + FINAL_DRAIN_S
-            while not inbox.queue.empty():
-                sample = inbox.get()
+            for sample in inbox.take():
                 if time.monotonic() < deadline:
                     sink.write(sample)
                 else:
@@ -437,19 +435,17 @@ def record(name: str, out_path: str | os.PathLike[str], options: ZenohOptions, s
 
 def _drain_until_stopped(inbox: _Inbox, sink: _Sink, stop: threading.Event, duration: float | None,
                          on_progress: Callable[[RecordStats], None] | None, progress_every: float) -> None:
-    """The writer loop: write samples as they come, close a chunk every FLUSH_EVERY_S, report progress."""
+    """The writer loop: write what waits every _BATCH_S, close a chunk every FLUSH_EVERY_S, report progress."""
     now = time.monotonic()
     deadline = None if duration is None else now + duration
     next_flush, next_progress = now + FLUSH_EVERY_S, now + progress_every
     while not stop.is_set() and (deadline is None or now < deadline):
-        try:
-            sample = inbox.get(timeout=_POLL_S)
-        except queue.Empty:
-            pass
-        else:
+        now_ns = time.time_ns()  # before the take: whatever arrived by now is in the batch
+        for sample in inbox.take():
             sink.write(sample)
-        now_ns = time.time_ns()  # before looking at the queue: whatever arrived by now is in it
-        sink.write_scene(now_ns, backlog=not inbox.queue.empty())
+        sink.write_scene(now_ns)
+        if inbox.empty():
+            stop.wait(_BATCH_S if deadline is None else max(0.0, min(_BATCH_S, deadline - time.monotonic())))
         now = time.monotonic()
         if now >= next_flush:
             sink.writer.flush()  # close the chunk and hand it to the OS: what a SIGKILL cannot take

@@ -433,5 +433,5 @@ def _shape_entity(eid: str, a: np.ndarray, rgb: tuple[float, float, float], thic
         metadata=[KeyValuePair(key=k, value=v) for k, v in meta.items()]
         + [KeyValuePair(key="shape", value=json.dumps([round(float(v), 6) for v in a]))],
         lines=[LinePrimitive(type=LinePrimitiveLineType.LineStrip, thickness=thickness,
-                             points=[Point3(x=float(px), y=float(py), z=0.01) for px, py in pts],
+                             points=[Point3(x=px, y=py, z=0.01) for px, py in pts.tolist()],
                              color=_rgba(*rgb, alpha))])
