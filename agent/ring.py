@@ -33,6 +33,8 @@ class CountingRing:
 
     def take(self) -> tuple[list, int]:
         """Everything waiting, oldest first, and how many samples were pushed out unread since the last take."""
+        if not self._items and not self._overflowed:  # most rings, most ticks; one arriving now waits for the next
+            return [], 0
         with self._lock:
             items, self._items = list(self._items), deque(maxlen=self._items.maxlen)
             overflowed, self._overflowed = self._overflowed, 0

@@ -32,7 +32,7 @@ from swarmshape.core.vehicle import output
 from swarmshape.plausible import MAX_PENDING_MISSIONS
 from swarmshape.protocol import ProtocolError
 from swarmshape.scenario import Scenario
-from swarmshape.trajectory import Trajectory
+from swarmshape.trajectory import TickTable, Trajectory
 
 
 @dataclass
@@ -82,6 +82,7 @@ class RobotController:
         self.timeout_ticks = max(1, int(round(sc.network.neighbour_timeout_s * sc.rate_hz)))
         self.estimator = RobotEstimator(rid, self.neighbours, sc.estimator, self.dt, self.timeout_ticks)
         self.mission = MissionPlan(sc.trajectory)
+        self._zeta_table = TickTable(sc.trajectory, self.dt)  # zeta of the trajectory in force, by tick
         self.in_frame = sc.estimator.frame == "formation"
         self.frames = FrameBook(self.dt, sc.initial_shape(), sc.kbar, sc.vehicle.max_speed)
         self.anchor: Anchor | None = None  # the newest frame anchor this robot knows (None: the start's frame)
@@ -144,7 +145,9 @@ class RobotController:
         if fresh:
             self.last_x = np.asarray(x, dtype=float)
         traj = self.mission.at(max(t, 0.0))
-        zeta, zeta_dot = traj.evaluate(max(t, 0.0))
+        if self._zeta_table.traj is not traj:
+            self._zeta_table = TickTable(traj, self.dt)
+        zeta, zeta_dot = self._zeta_table.at(k)
         if self.last_x is None:  # never had a position: nothing to estimate with, nothing to say
             return TickOutput(self.stop_command("no vehicle state"), None, None, "waiting_state")
         xv = self.last_x
@@ -161,8 +164,8 @@ class RobotController:
         elapsed = 1 if self._last_k is None else k - self._last_k
         self.edge_ticks = self.edge_ticks + elapsed if has_edges else 0
         settled = self.single or out.disagreement <= self.sc.estimator.settle_tol
-        heard = min((self._neighbour_start.get(j, NOT_STARTED) for j in self.estimator.edge_states()),
-                    default=NOT_STARTED)
+        live = out.live
+        heard = min((self._neighbour_start.get(j, NOT_STARTED) for j in live), default=NOT_STARTED)
         starts = bool(may_start(t, settled, heard < NOT_STARTED, self.edge_ticks, self.timeout_ticks))
         start_k = int(swarm_start(self.start_k, starts, heard, k))
         self.start_k = start_k
@@ -171,7 +174,7 @@ class RobotController:
         if self.in_frame:  # the frame of the next tick: the newest anchor heard, or this robot's own
             if started:
                 self._frame_since = min(self._frame_since, k)
-            heard = max((a for j in self.estimator.edge_states() if (a := self._neighbour_anchor.get(j))),
+            heard = max((a for j in live if (a := self._neighbour_anchor.get(j))),
                         key=lambda a: a.key, default=None)
             if _newer(heard, self.anchor) and 0 <= k - heard.k <= self.max_anchor_age:
                 self.anchor, self._frame_since = heard, k
@@ -199,7 +202,7 @@ class RobotController:
             "k": k, "estimate": estimate.tolist(), "gamma": out.gamma.tolist(), "z": out.z.tolist(),
             "q": q.tolist(), "q_ref": np.asarray(q_ref_now).tolist(), "speed": speed, "steer_rate": steer_rate,
             "heading": float(xv[2]), "steering": float(xv[3]), "mode": mode,
-            "neighbours": sorted(j for j in self.estimator.edge_states()), "mission_t": t,
+            "neighbours": sorted(live), "mission_t": t,
             "zeta": zeta.tolist(),
             "disagreement": float(out.disagreement) if np.isfinite(out.disagreement) else None,
             "stats": {"saturated": bool(saturated), "degree": out.degree,

@@ -367,7 +367,7 @@ def encode(kind: str, msg: dict[str, Any]) -> bytes:
         ok = False
     if not ok:
         validate(kind, full)
-    data = msgpack.packb(full, use_bin_type=True)
+    data = msgspec.msgpack.encode(full)  # the bytes msgpack.packb(full, use_bin_type=True) gives, faster
     if len(data) > MAX_PAYLOAD_BYTES:
         raise ProtocolError("oversized", f"{kind} message is {len(data)} bytes")
     return data

@@ -46,6 +46,27 @@ class Trajectory:
         return {"kind": self.kind, **d}
 
 
+class TickTable:
+    """``traj.evaluate`` at the ticks ``k dt`` of one rate (mission time clamped at 0), a chunk of ticks at a time:
+    one vectorised call in place of a dozen numpy calls a tick, giving the numbers of the simulator, which
+    evaluates all its ticks at once the same way."""
+
+    CHUNK = 256
+
+    def __init__(self, traj: Trajectory, dt: float):
+        self.traj, self.dt = traj, dt
+        self._k0 = 0
+        self._zeta = self._rate = np.empty((0, 5))
+
+    def at(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """``(zeta, zetadot)`` at tick ``k`` (copies: the caller may keep them)."""
+        i = k - self._k0
+        if not 0 <= i < len(self._zeta):
+            self._k0, i = k, 0
+            self._zeta, self._rate = self.traj.evaluate(np.maximum(np.arange(k, k + self.CHUNK) * self.dt, 0.0))
+        return self._zeta[i].copy(), self._rate[i].copy()
+
+
 def _stack(*cols) -> np.ndarray:
     cols = np.broadcast_arrays(*[np.asarray(c, dtype=float) for c in cols])
     return np.stack(cols, axis=-1)

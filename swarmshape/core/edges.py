@@ -61,7 +61,7 @@ Both are pure: no clocks, no sockets; ticks are integers.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -104,6 +104,7 @@ class EstimatorOutput:
     disagreement: float  # largest time-paired consensus.disagreement over active edges (inf if none)
     degree: int
     message: dict  # the consensus message body (protocol kind "consensus" minus v, t, seq, id)
+    live: list[int] = field(default_factory=list)  # one robot's neighbours with an active edge, in their order
 
 
 @dataclass(slots=True)
@@ -328,12 +329,8 @@ class RobotEstimator:
             "edges": {other[r]: xi[r] for r in self._order if r < owned and active[r]},
             "peers": {other[r]: held[r] for r in self._order if heard[r]},
         }
-        return EstimatorOutput(out.z[0], out.gamma[0], worst, message["degree"], message)
-
-    def edge_states(self) -> dict[int, np.ndarray]:
-        """``xi_ij`` as this robot used it in its latest estimate, per active neighbour."""
-        e = self.ends
-        return {self._other[r]: e.in_use[r] for r in self._order if e.active[r]}
+        live = [other[r] for r in self._order if active[r]]
+        return EstimatorOutput(out.z[0], out.gamma[0], worst, message["degree"], message, live)
 
 
 class SwarmEstimator:
