@@ -22,7 +22,9 @@ series and the figures, exactly as ``swarm sim`` writes them.
 A dead router or recorder is restarted, not the end of the run (up to MAX_RESTARTS times each): the
 router on the same endpoint (zenoh clients reconnect by themselves), the recorder into a new log segment
 (``swarm.1.mcap``, ...; the summary reads every segment and reports the gap). Only the world's death
-ends a simulated run. However the run ends, the summary is written from what was recorded.
+ends a simulated run. However the run ends, the summary is written from what was recorded. On a host of
+several, a router whose routes to another host's robots are lost while the rest of the swarm hears them is
+restarted too (deploy/routewatch.py).
 """
 
 from __future__ import annotations
@@ -48,6 +50,7 @@ from swarmshape import plausible, protocol
 from swarmshape.cli import add_scenario_run_args
 from swarmshape.clock import SimClock
 from swarmshape.deploy.record import KEY_RATE_MAX
+from swarmshape.deploy.routewatch import RouteWatch
 from swarmshape.deploy.vehicles import READY_TIMEOUT_S, VehiclesNotReadyError, bridge_args, wait_until_ready
 from swarmshape.hosts import host_of, local_endpoint, router_endpoints
 from swarmshape.protocol import Keys, printable
@@ -182,7 +185,10 @@ class Deployment:
         self.progress = Progress()
         self.stop = threading.Event()
         self.failures: list[str] = []
-        self.restarts: list[dict] = []  # {process, exit_code, t}: each restart of the router or recorder
+        self.restarts: list[dict] = []  # {process, exit_code, t[, reason]}: each restart of the router or recorder
+        # on a host of several, the restart of a router that lost its routes to another host (deploy/routewatch.py)
+        self.route_watch = RouteWatch(set(sc.ids) - set(self.host.robots), time.monotonic()) \
+            if self.host is not None and len(sc.hosts) > 1 else None
         self.segments: list[Path] = []  # the recorder's log segments, in order
         self._scenario_arg = scenario_path
         self.live_port = live_port  # serve the scene live over Foxglove's WebSocket protocol (swarm view)
@@ -221,7 +227,7 @@ class Deployment:
 
     def _restart(self, p: Proc, rc: int) -> None:
         """Start a dead router (same endpoint) or recorder (next segment) again, and say so."""
-        done = sum(1 for r in self.restarts if r["process"] == p.name)
+        done = sum(1 for r in self.restarts if r["process"] == p.name and "reason" not in r)  # deaths only
         if done >= MAX_RESTARTS:
             raise DeployError(f"run: {p.name} died {done + 1} times (last exit code {rc}); giving up")
         if p.name == "recorder":
@@ -232,6 +238,24 @@ class Deployment:
         self.restarts.append({"process": p.name, "exit_code": rc, "t": self.progress.t})
         where = f"log segment {self.segments[-1].name}" if p.name == "recorder" else self.endpoint
         self.say(f"run: {p.name} exited with code {rc} at t = {self.progress.t} s; restarted ({where})")
+
+    def _restart_router_for(self, lost: list[int]) -> None:
+        """Restart this host's router: its routes to the robots ``lost`` are gone (deploy/routewatch.py)."""
+        p = next(p for p in self.procs if p.name == "router")
+        p.popen.terminate()
+        try:
+            p.popen.wait(5.0)
+        except subprocess.TimeoutExpired:
+            p.popen.kill()
+            p.popen.wait()
+        with open(p.log, "a") as f:
+            f.write(f"--- run: restarted: no routes to robots {lost}, which their neighbours hear ---\n")
+        self._popen(p, "a")
+        self.route_watch.restarted(time.monotonic())
+        self.restarts.append({"process": "router", "exit_code": None, "t": self.progress.t,
+                              "reason": f"routes lost to robots {lost}"})
+        self.say(f"run: t = {self.progress.t} s: robots {lost} are live to their neighbours but unheard here for "
+                 f"{self.route_watch.loss_s:g} s: this host's router lost its routes; restarted it")
 
     def say(self, msg: str) -> None:
         if not self.quiet:
@@ -348,10 +372,14 @@ class Deployment:
         while (s := tel.try_recv()) is not None:
             with contextlib.suppress(protocol.ProtocolError):
                 latest[keys.robot_id(str(s.key_expr))] = s
+        now = time.monotonic()
         for rid, s in latest.items():
             with contextlib.suppress(protocol.ProtocolError):
                 if rid in configured:
-                    pr.modes[rid] = protocol.decode("telemetry", s.payload.to_bytes(), sender=rid)["mode"]
+                    m = protocol.decode("telemetry", s.payload.to_bytes(), sender=rid)
+                    pr.modes[rid] = m["mode"]
+                    if self.route_watch is not None:
+                        self.route_watch.telemetry(rid, m["neighbours"], now)
         while (s := events.try_recv()) is not None:
             with contextlib.suppress(protocol.ProtocolError):
                 m = protocol.decode("event", s.payload.to_bytes())
@@ -389,6 +417,8 @@ class Deployment:
                         break
                     for e in self._drain(subs):
                         self.say(f"run: event {e}")
+                    if self.route_watch is not None and (lost := self.route_watch.lost(time.monotonic())):
+                        self._restart_router_for(lost)
                     if world is None and self.progress.t is not None and self.progress.t >= end_t:
                         break
                     if time.monotonic() >= next_report:

@@ -3,7 +3,8 @@
 ``[hosts.NAME]`` tables split one scenario over several machines (docs/scenario.md): each host has a
 router listening on ``listen``, runs the agents (and, for MAVLink robots, the bridges) of its
 ``robots``, maybe the ``world`` and the ``recorder``, and links its router to the routers of the hosts in
-``connect`` (default: every other host). :func:`parse_hosts` validates the tables against the robots;
+``connect`` (default: every host listed before it; each link is dialled from one end).
+:func:`parse_hosts` validates the tables against the robots;
 :func:`parse_net_faults` the ``[[faults]]`` entries that act on hosts and links rather than on robots.
 Both raise ``ValueError`` subclasses naming the key (scenario.py turns them into ScenarioError).
 
@@ -15,7 +16,7 @@ from __future__ import annotations
 
 import math
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 HOST_NAME_RE = re.compile(r"^[a-z][a-z0-9]{0,9}$")  # a netns label and a systemd unit name, as is
 HOST_KEYS = {"listen", "robots", "world", "recorder", "connect"}
@@ -35,7 +36,7 @@ class HostSpec:
     robots: tuple[int, ...] = ()
     world: bool = False
     recorder: bool = False
-    connect: tuple[str, ...] = ()  # names of the hosts whose routers this one's router connects to
+    connect: tuple[str, ...] = ()  # names of the hosts whose routers this one's router dials
 
     @property
     def address(self) -> str:
@@ -90,7 +91,7 @@ def parse_hosts(raw, robot_ids: list[int]) -> tuple[HostSpec, ...]:
     if not isinstance(raw, dict) or not all(isinstance(v, dict) for v in raw.values()):
         raise HostsError("hosts: expected [hosts.NAME] tables")
     names = set(raw)
-    out, where_robot = [], {}
+    out, where_robot, given = [], {}, {}  # given: the hosts whose connect the scenario names
     for name, t in raw.items():
         where = f"hosts.{name}"
         if not HOST_NAME_RE.match(name):
@@ -116,12 +117,13 @@ def parse_hosts(raw, robot_ids: list[int]) -> tuple[HostSpec, ...]:
             if r in where_robot:
                 raise HostsError(f"{where}.robots: robot {r} is also on host {where_robot[r]!r}")
             where_robot[r] = name
-        connect = _names(t["connect"], f"{where}.connect", names) if "connect" in t else \
-            tuple(n for n in raw if n != name)
-        if name in connect:
-            raise HostsError(f"{where}.connect: a host does not connect to itself")
+        if "connect" in t:
+            given[name] = _names(t["connect"], f"{where}.connect", names)
+            if name in given[name]:
+                raise HostsError(f"{where}.connect: a host does not connect to itself")
         out.append(HostSpec(name, listen, tuple(robots), _bool(t, "world", where), _bool(t, "recorder", where),
-                            connect))
+                            given.get(name, ())))
+    out = _one_dialer_per_link(out, given)
     missing = [r for r in robot_ids if r not in where_robot]
     if missing:
         raise HostsError(f"hosts: robot(s) {missing} are on no host (list each robot in one hosts.NAME.robots)")
@@ -137,6 +139,26 @@ def parse_hosts(raw, robot_ids: list[int]) -> tuple[HostSpec, ...]:
         raise HostsError(f"hosts: two hosts listen on {dup[0]}")
     _require_linked(out)
     return tuple(out)
+
+
+def _one_dialer_per_link(hosts: list[HostSpec], given: dict[str, tuple[str, ...]]) -> list[HostSpec]:
+    """Each link between two routers dialled from one end only. Two routers that dial each other share one
+    transport of two links, and when a partition ends their leases the two ends close it at different times:
+    zenoh 1.10 can then add the reconnect to the end's stale transport, which never declares its routes again,
+    and the link stays split until a router restarts (eclipse-zenoh/zenoh issue 2806; the netlab's heal lost
+    routes that way in two runs of three). A host without ``connect`` dials every host listed before it that does
+    not dial it; hosts whose ``connect`` lists name each other are refused."""
+    for a, targets in given.items():
+        for b in sorted(targets):
+            if a in given.get(b, ()) and a < b:
+                raise HostsError(f"hosts.{a}.connect and hosts.{b}.connect name each other: name the link on one "
+                                 f"side only (routers that dial each other can stay split after a partition heals)")
+    out = []
+    for i, h in enumerate(hosts):
+        if h.name not in given:
+            h = replace(h, connect=tuple(e.name for e in hosts[:i] if h.name not in given.get(e.name, ())))
+        out.append(h)
+    return out
 
 
 def _require_linked(hosts: list[HostSpec]) -> None:

@@ -56,6 +56,9 @@ def check_endpoint(endpoint: str) -> str:
     return endpoint
 
 
+CONNECT_RETRY = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}
+
+
 @dataclass
 class ZenohOptions:
     """How a process joins the swarm's zenoh network."""
@@ -87,6 +90,9 @@ class ZenohOptions:
         conf.insert_json5("connect/endpoints", json.dumps(connect))
         conf.insert_json5("listen/endpoints", json.dumps(listen))
         conf.insert_json5("transport/link/tx/lease", str(int(self.lease_ms)))
+        # a lost router, or another host's, is tried again every second at most (zenoh: 1 s backing off to 4 s):
+        # a healed link or a restarted router is back in about a second
+        conf.insert_json5("connect/retry", json.dumps(CONNECT_RETRY))
         if self.link == "tcp+udp":
             conf.insert_json5("transport/unicast/max_links", "2")  # both ends: the TCP and the UDP link
             conf.insert_json5("transport/link/tx/batch_size", str(UDP_BATCH_SIZE))

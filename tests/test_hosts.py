@@ -44,7 +44,9 @@ def test_shipped_scenario_splits_the_paper_graph_with_edges_between_every_pair_o
         edges = [[i, j] for i, j in sc.edges if i in rest and j in rest]
         from_dict({**table(), "robots": [r for r in table()["robots"] if r["id"] in rest], "graph": {"edges": edges},
                    "hosts": {}})
-    assert router_endpoints(sc.hosts, "b") == ("tcp/10.0.0.2:7447", ["tcp/10.0.0.1:7447", "tcp/10.0.0.3:7447"])
+    # each host dials the hosts listed before it: every pair linked, from one end only (hosts.py says why)
+    assert router_endpoints(sc.hosts, "b") == ("tcp/10.0.0.2:7447", ["tcp/10.0.0.1:7447"])
+    assert {h.name: h.connect for h in sc.hosts} == {"a": (), "b": ("a",), "c": ("a", "b")}
     assert [h.name for h in sc.hosts if h.world] == ["a"] and [h.name for h in sc.hosts if h.recorder] == ["a"]
 
 
@@ -70,6 +72,9 @@ def test_shipped_scenario_splits_the_paper_graph_with_edges_between_every_pair_o
     ({"a": {"listen": "tcp/10.0.0.1:7447", "robots": [1, 2, 3, 4], "world": True, "connect": []},
       "b": {"listen": "tcp/10.0.0.2:7447", "robots": [5, 6, 7, 8, 9], "connect": []}}, None,
      "the connect links leave host(s) ['b'] apart"),
+    ({"a": {"listen": "tcp/10.0.0.1:7447", "robots": [1, 2, 3, 4], "world": True, "connect": ["b"]},
+      "b": {"listen": "tcp/10.0.0.2:7447", "robots": [5, 6, 7, 8, 9], "connect": ["a"]}}, None,
+     "hosts.a.connect and hosts.b.connect name each other"),
     ({"A": {"listen": "tcp/10.0.0.1:7447", "robots": [1, 2, 3, 4, 5, 6, 7, 8, 9], "world": True}}, None,
      "hosts.A: a host name is a lower-case letter"),
     (None, [{"kind": "kill_host", "at": 5.0, "host": "d"}], "faults[0].host: expected one of the hosts"),

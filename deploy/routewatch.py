@@ -1,0 +1,60 @@
+"""When a host's router has lost its routes to another host, from what the host's supervisor hears.
+
+Three zenoh 1.10 routers linked to each other did not always restore their routes after a partition healed: in
+one netlab run of three, host b's router stayed without the routes to host c's robots for the 8 s up to the next
+fault, while b heard host a, a heard everyone and c heard b (docs/operations.md, *Router links*). Its robots
+kept their edges to c's dropped. A restart of b's router restored every route within 1.3 s.
+
+The sign is one no partition and no dead host gives: a robot of another host that its own neighbours have
+reported live for :data:`ROUTE_LOSS_S` (their telemetry, which reaches this host, lists it among their live
+edges) while its own telemetry has not reached this host in that time. Counting from the first report, not from
+the last telemetry heard, matters after a heal: the routes come back one by one, and a neighbour may hear a
+robot a moment before this host does (the first version restarted routers 2 s after heals that were healing).
+A cut-off host hears nobody who could vouch for it; a dead host's robots drop out of their neighbours' lists
+within the neighbour timeout. :class:`RouteWatch` says when to restart this host's router, at most once per
+:data:`COOLDOWN_S`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+
+ROUTE_LOSS_S = 3.0  # vouched for, yet unheard here this long: the routes are lost (reconnects take 1-4 s)
+VOUCH_S = 1.0  # a neighbour's report of a live edge counts this long
+COOLDOWN_S = 20.0  # after a restart, the routes and the agents' reconnects settle before the next is judged
+
+
+class RouteWatch:
+    """Fed each robot's newest telemetry as it arrives (wall seconds); :meth:`lost` names the robots of other
+    hosts whose routes are lost, and :meth:`restarted` holds the judgement for a cooldown."""
+
+    def __init__(self, remote: Iterable[int], now: float, loss_s: float = ROUTE_LOSS_S,
+                 cooldown_s: float = COOLDOWN_S):
+        self.remote = frozenset(remote)  # the robots of the other hosts
+        self.loss_s, self.cooldown_s = loss_s, cooldown_s
+        self._heard: dict[int, float] = {}  # robot -> when its telemetry last arrived
+        self._vouched: dict[int, float] = {}  # remote robot -> when a heard robot last listed it live
+        self._vouched_since: dict[int, float] = {}  # ... and since when without a break longer than VOUCH_S
+        self._judged_from = now  # nothing unheard counts from before this (the start, the last restart)
+
+    def telemetry(self, rid: int, live: Iterable[int], now: float) -> None:
+        self._heard[rid] = now
+        for j in live:
+            if j in self.remote and j != rid:
+                if now - self._vouched.get(j, -math.inf) > VOUCH_S:
+                    self._vouched_since[j] = now
+                self._vouched[j] = now
+
+    def lost(self, now: float) -> list[int]:
+        """The remote robots vouched for without a break for ``loss_s`` and unheard all that time (nothing while
+        held)."""
+        def lost(j: int) -> bool:
+            if now - self._vouched.get(j, -math.inf) > VOUCH_S:
+                return False
+            silent_since = max(self._vouched_since[j], self._heard.get(j, -math.inf), self._judged_from)
+            return now - silent_since >= self.loss_s
+        return sorted(j for j in self.remote if lost(j))
+
+    def restarted(self, now: float) -> None:
+        self._judged_from = now + self.cooldown_s - self.loss_s
