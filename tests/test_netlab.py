@@ -164,9 +164,6 @@ def test_loss_on_every_link_keeps_one_swarm_and_the_invariant_bounded(network_ru
          dropped_10=r["0.1"]["packets_dropped"], dropped_30=r["0.3"]["packets_dropped"])
 
 
-@pytest.mark.xfail(strict=False, reason="open (issue 11): after a partition heals, three zenoh 1.10 routers linked to "
-                   "each other did not restore the partitioned host's routes within the run's 9 s in two runs of "
-                   "three (faults.csv: heal not detected); a router restart restores them within 1.5 s")
 def test_partition_of_one_host_is_noticed_and_healed(hosts_run):
     res, out = hosts_run
     part = next(r for r in rows(out) if r["kind"] == "partition")
@@ -175,9 +172,11 @@ def test_partition_of_one_host_is_noticed_and_healed(hosts_run):
     # tick or two; measured 0.5-2.3 s with agents skipping ticks on an overloaded machine: 3 s allowed
     assert num(part, "detect_s") is not None and num(part, "detect_s") < 3.0, part
     assert int(part["packets_dropped"]) > 0
-    # after the heal the routers link again (zenoh retries within 1-4 s) and every robot hears all its
-    # neighbours: whole within 10 s. The centre's re-convergence is reported: b's robots stood still while cut
-    # off from the world and the others drove on, so the swarm gathers again at its gains
+    # after the heal the routers link again (each link dialled from one end, retried every second at most) and
+    # every robot hears all its neighbours: whole within 10 s (0.4-5.5 s in six runs). Where zenoh still loses a
+    # route, the host's route watch restarts its router after 3 s, which restores it in 1-2 s. The centre's
+    # re-convergence is reported: b's robots stood still while cut off from the world and the others drove on,
+    # so the swarm gathers again at its gains
     assert num(heal, "detect_s") is not None and num(heal, "whole_s") is not None, heal
     assert num(heal, "whole_s") < 10.0, heal
     _say("netlab partition", detect_s=part["detect_s"], rejoin_s=heal["detect_s"], whole_s=heal["whole_s"],
@@ -203,14 +202,11 @@ def test_kill_and_restart_host(hosts_run):
          restart_rejoin_s=back["detect_s"], restart_whole_s=back["whole_s"], restart_reconverge_s=back["reconverge_s"])
 
 
-@pytest.mark.xfail(strict=False, reason="open (issue 11): like the heal, a restarted router's routes among three "
-                   "zenoh 1.10 routers were not whole again before the run's end in some runs (whole_s empty; 1.5 s "
-                   "in others)")
 def test_restart_router(hosts_run):
     _, out = hosts_run
     router = {r["kind"]: r for r in rows(out)}["restart_router"]
     # b's router killed: the rest notice within 2 s; the supervisor starts it again, the agents reconnect
-    # (zenoh's client retry: 1-4 s) and the swarm is whole again within 10 s
+    # (retried every second at most) and the swarm is whole again within 10 s (1.1-2.3 s in six runs)
     assert num(router, "detect_s") is not None and num(router, "detect_s") < 2.0, router
     assert num(router, "whole_s") is not None and num(router, "whole_s") < 10.0, router
     assert all_alive_at_the_end(Series.load_npz(out / "series.npz"))
@@ -218,9 +214,6 @@ def test_restart_router(hosts_run):
          router_reconverge_s=router["reconverge_s"], worst_router_m=router["worst_error_m"])
 
 
-@pytest.mark.xfail(strict=False, reason="open (issue 11): when the heal or the router restart loses routes "
-                   "(above) the hosts' robots estimate apart: 10-14 m off in a fresh-clone run that lost them, "
-                   "without running away as they did before the frame held still")
 def test_the_estimates_stay_true_through_every_fault(hosts_run):
     """After a host's robots rejoined 10-15 m behind the others, a partition and a router restart, every robot's
     estimate is still the swarm's shape: over 6 s before the last second (in which the processes stop, and a
