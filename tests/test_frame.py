@@ -108,7 +108,24 @@ def test_a_frame_asked_tick_by_tick_equals_one_that_jumps_ahead():
     assert np.array_equal(every[40], np.eye(2)) and not np.allclose(every[700], np.eye(2))  # T = I to the origin
     for k in range(701, 20_000):  # a long mission keeps a bounded window, not every tick since the start
         stepwise.matrix(k, lambda t: traj)
-    assert len(stepwise.matrices) <= 2 * FormationFrame.CHUNK + 1
+    assert len(stepwise.matrices) <= FormationFrame.KEEP + FormationFrame.AHEAD + 1
+
+
+def test_a_frame_asked_tick_by_tick_integrates_a_few_ticks_at_a_time(monkeypatch):
+    """Every robot integrates the same ticks at the same moment: one that integrated 256 at once stalled every
+    agent of a 16-robot run on two cores for a tick of 300-450 ms. Tick by tick, no call integrates more than AHEAD."""
+    traj, dt = WindingRoad(), 0.02
+    frame = FormationFrame(dt, np.array([1.0, 2.0, 0.0, 2.7, 2.7]), np.array([2.5, 2.5, 3.0, 0.06, 0.08]), origin=40)
+    sizes, integrate = [], frame._integrate
+
+    def counted(have, upto, trajectory_at):
+        sizes.append(upto - have)
+        return integrate(have, upto, trajectory_at)
+
+    monkeypatch.setattr(frame, "_integrate", counted)
+    for k in range(2000):
+        frame.matrix(k, lambda t: traj)
+    assert max(sizes) == FormationFrame.AHEAD <= 16 and sum(sizes) >= 2000 - 40 - 1
 
 
 def test_a_new_mission_takes_over_the_frame_from_its_start():

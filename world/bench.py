@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -126,13 +127,28 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                         "report CPU per agent tick, memory, start-up, skipped ticks, recorder cost, tracking")
     p.add_argument("--process-duration", type=float, default=30.0, help="mission seconds of the process run")
     p.add_argument("--process-out", type=Path, default=None, help="folder of the process run (default: a temp dir)")
+    p.add_argument("--largest", default=None, metavar="RATES",
+                   help="also search, for each comma-separated rate (Hz), the largest grid swarm of real processes "
+                        "that holds it with < 1 %% skipped ticks (world/bench_largest.py; minutes per rate)")
+    p.add_argument("--largest-max", type=int, default=64, help="the largest swarm --largest tries")
     p.add_argument("--latency", action="store_true",
                    help="also measure the one-way latency of an agent's consensus message between two processes "
                         "against bare zenoh-python, in the same run (world/bench_latency.py)")
     p.set_defaults(func=main)
 
 
+def _rates(text: str) -> list[float]:
+    try:
+        rates = [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise ValueError(f"--largest {text!r}: expected comma-separated rates in Hz, e.g. 50,20") from None
+    if not rates or not all(0 < r <= 1000 for r in rates):
+        raise ValueError(f"--largest {text!r}: rates must be in (0, 1000] Hz")
+    return rates
+
+
 def main(args: argparse.Namespace) -> int:
+    largest = _rates(args.largest) if args.largest is not None else []  # a bad value fails before any case runs
     rows = bench([c.strip() for c in args.cases.split(",") if c.strip()], args.duration)
     for r in rows:
         if args.json:
@@ -160,6 +176,14 @@ def main(args: argparse.Namespace) -> int:
                   f"<= {r['agent_startup_cpu_s_max']} s CPU, skipped <= {r['skipped_pct_max']} %, recorder "
                   f"{r['recorder_us_per_message']} us CPU/message, tracking mu RMS {r['tracking_mu_rms_m']} m "
                   f"(sim rate {r['sim_rate_mu_rms_m']} m)")
+    for rate in largest:
+        from .bench_largest import bench_largest
+
+        r = bench_largest(rate, cap=args.largest_max, say=lambda line: print(line, file=sys.stderr, flush=True))
+        tried = ", ".join(f"{t['robots']}: {t['skipped_pct_max_steady']} %" for t in r["trials"])
+        held = f"{r['largest']} agents hold" if r["largest"] else "no size tried holds"
+        report(r, f"{held} {rate:g} Hz with < {r['hold_skipped_pct']:g} % skipped ticks once started (worst agent "
+                  f"over the second half, per size tried: {tried})")
     if args.latency:
         from .bench_latency import bench_latency
 

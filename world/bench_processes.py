@@ -3,7 +3,8 @@
 It runs a scenario as ``swarm run`` does (router, recorder, world, one agent per robot), samples every
 process's CPU time (all its threads) and memory from ``/proc`` while the world's clock runs, and reads the
 rest from the processes' own logs: the CPU each agent had used at its first tick (start-up: imports, the
-zenoh session), its skipped ticks, and the recorder's message count. The same scenario in
+zenoh session), its skipped ticks (over the whole run, and from its recorded telemetry over the second half of
+the mission, once started), and the recorder's message count. The same scenario in
 ``swarm sim --mode rate`` gives the tracking the networked run is compared with. Numbers of one run on a
 shared machine: read them as that run's, with the load it ran under (``load_avg`` is in the output).
 """
@@ -76,6 +77,27 @@ class _Sampler:
         return w1 - w0, {k: (b[k] - a[k]) / (w1 - w0) for k in b if k in a}
 
 
+def steady_skipped_pct(mcap: Path, from_t: float, rate_hz: float) -> float | None:
+    """The worst agent's share of ticks skipped from mission time ``from_t`` on (%), from the cumulative counts in
+    its recorded telemetry: what it sustains once started, without the start-up's transients (all agents' first
+    ticks at once, which on two cores stalled every agent of a 16-robot run for one 300-450 ms tick)."""
+    from swarmshape.deploy.mcap_log import read_messages
+
+    first: dict[str, tuple[float, int]] = {}
+    last: dict[str, tuple[float, int]] = {}
+    for topic, _, m in read_messages(mcap):
+        if not topic.endswith("/telemetry"):
+            continue
+        t, skipped = m.get("mission_t"), m.get("stats", {}).get("skipped")
+        if not isinstance(t, float | int) or not isinstance(skipped, int) or t < from_t:
+            continue
+        first.setdefault(topic, (t, skipped))
+        last[topic] = (t, skipped)
+    shares = [100.0 * (last[k][1] - s0) / ((last[k][0] - t0) * rate_hz + (last[k][1] - s0))
+              for k, (t0, s0) in first.items() if last[k][0] > t0]
+    return round(max(shares), 3) if shares else None
+
+
 def bench_processes(scenario: str | None, duration_s: float, out: Path | None = None) -> dict[str, Any]:
     """Run the scenario as processes for ``duration_s`` of mission time; returns one row of numbers."""
     from swarmshape.deploy.run import run_deployment
@@ -125,6 +147,8 @@ def bench_processes(scenario: str | None, duration_s: float, out: Path | None = 
         "agent_startup_cpu_s_max": max(first_tick_cpu, default=None),
         "skipped_pct_max": round(max((100 * s / max(1, s + t) for s, t in zip(skipped, ticks, strict=True)),
                                      default=0.0), 3),
+        # over the second half of the mission
+        "skipped_pct_max_steady": steady_skipped_pct(out / "swarm.mcap", sc.duration_s / 2, sc.rate_hz),
         "recorder_messages": int(rec[-1]) if rec else None,
         "recorder_us_per_message": round(1e6 * rec_cpu / int(rec[-1]), 1) if rec and rec_cpu else None,
         "tracking_mu_rms_m": round(mu(summary), 4), "sim_rate_mu_rms_m": round(mu(ref_summary), 4),

@@ -90,7 +90,11 @@ class FormationFrame:
     missions, initial shape and gains compute the same matrices.
     """
 
-    CHUNK = 256  # ticks integrated ahead at a time; as many behind are kept, older ones are dropped
+    # Ticks integrated at a time: a slice every few ticks, not a burst. Every robot integrates the same ticks at the
+    # same moment, and 256 at once (10-14 ms of CPU each) stalled all sixteen agents of a run on two cores for one
+    # 300-450 ms tick, every 256 ticks. The numbers do not depend on it (each step's times are exact half-ticks).
+    AHEAD = 16
+    KEEP = 256  # ticks kept behind the one asked for; older ones are dropped
 
     def __init__(self, dt: float, a0: np.ndarray, kbar, origin: int = 0, T0: np.ndarray | None = None,
                  max_speed: float = math.inf):
@@ -127,8 +131,8 @@ class FormationFrame:
             self._restart()
         if m >= self._first + len(self.matrices):
             have = self._first + len(self.matrices) - 1
-            T, a = self._integrate(have, max(m, have + self.CHUNK), trajectory_at)
-            drop = max(0, m - self.CHUNK - self._first)  # keep CHUNK steps behind the one asked for
+            T, a = self._integrate(have, max(m, have + self.AHEAD), trajectory_at)
+            drop = max(0, m - self.KEEP - self._first)
             self.matrices = np.concatenate([self.matrices, T])[drop:]
             self._nominal = np.concatenate([self._nominal, a])[drop:]
             self._first += drop
