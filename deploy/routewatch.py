@@ -11,8 +11,14 @@ edges) while its own telemetry has not reached this host in that time. Counting 
 the last telemetry heard, matters after a heal: the routes come back one by one, and a neighbour may hear a
 robot a moment before this host does (the first version restarted routers 2 s after heals that were healing).
 A cut-off host hears nobody who could vouch for it; a dead host's robots drop out of their neighbours' lists
-within the neighbour timeout. :class:`RouteWatch` says when to restart this host's router, at most once per
-:data:`COOLDOWN_S`.
+within the neighbour timeout.
+
+The routes can also go for some keys only. In a fresh-clone run after a heal, host b's agents heard their
+neighbours on a and c again, but neither the world's vehicle states (from host a) nor the other hosts'
+telemetry reached host b, and its robots stood with stale states until the next fault restarted its router. So
+the second sign: a robot of this host whose vehicle state has been stale for :data:`ROUTE_LOSS_S` while it hears
+a robot of the world's host all that time. A partition of the world's host cuts both. :class:`RouteWatch` says
+when to restart this host's router, at most once per :data:`COOLDOWN_S`.
 """
 
 from __future__ import annotations
@@ -30,16 +36,24 @@ class RouteWatch:
     hosts whose routes are lost, and :meth:`restarted` holds the judgement for a cooldown."""
 
     def __init__(self, remote: Iterable[int], now: float, loss_s: float = ROUTE_LOSS_S,
-                 cooldown_s: float = COOLDOWN_S):
+                 cooldown_s: float = COOLDOWN_S, world_host: Iterable[int] = ()):
         self.remote = frozenset(remote)  # the robots of the other hosts
+        self.world_host = frozenset(world_host) & self.remote  # ... of the world's host, if it is another
+        self._stale_since: dict[int, float] = {}  # robot of this host -> since when its vehicle state is stale
         self.loss_s, self.cooldown_s = loss_s, cooldown_s
         self._heard: dict[int, float] = {}  # robot -> when its telemetry last arrived
         self._vouched: dict[int, float] = {}  # remote robot -> when a heard robot last listed it live
         self._vouched_since: dict[int, float] = {}  # ... and since when without a break longer than VOUCH_S
         self._judged_from = now  # nothing unheard counts from before this (the start, the last restart)
 
-    def telemetry(self, rid: int, live: Iterable[int], now: float) -> None:
+    def telemetry(self, rid: int, live: Iterable[int], now: float, stale: bool = False) -> None:
+        """Robot ``rid``'s telemetry arrived: its live neighbours, and whether its vehicle state is stale."""
         self._heard[rid] = now
+        if rid not in self.remote:
+            if not stale:
+                self._stale_since.pop(rid, None)
+            else:
+                self._stale_since.setdefault(rid, now)
         for j in live:
             if j in self.remote and j != rid:
                 if now - self._vouched.get(j, -math.inf) > VOUCH_S:
@@ -55,6 +69,18 @@ class RouteWatch:
             silent_since = max(self._vouched_since[j], self._heard.get(j, -math.inf), self._judged_from)
             return now - silent_since >= self.loss_s
         return sorted(j for j in self.remote if lost(j))
+
+    def stale(self, now: float) -> list[int]:
+        """The robots of this host whose vehicle state has been stale for ``loss_s`` while robots of the world's host
+        were vouched for without a break all that time (nothing while held)."""
+        if now < self._judged_from + self.loss_s:
+            return []
+        heard_world = [self._vouched_since[j] for j in self.world_host
+                       if now - self._vouched.get(j, -math.inf) <= VOUCH_S]
+        if not heard_world or now - min(heard_world) < self.loss_s:
+            return []
+        return sorted(r for r, since in self._stale_since.items()
+                      if now - max(since, self._judged_from) >= self.loss_s and now - self._heard[r] <= VOUCH_S)
 
     def restarted(self, now: float) -> None:
         self._judged_from = now + self.cooldown_s - self.loss_s

@@ -187,7 +187,8 @@ class Deployment:
         self.failures: list[str] = []
         self.restarts: list[dict] = []  # {process, exit_code, t[, reason]}: each restart of the router or recorder
         # on a host of several, the restart of a router that lost its routes to another host (deploy/routewatch.py)
-        self.route_watch = RouteWatch(set(sc.ids) - set(self.host.robots), time.monotonic()) \
+        self.route_watch = RouteWatch(set(sc.ids) - set(self.host.robots), time.monotonic(),
+                                      world_host=next(h.robots for h in sc.hosts if h.world)) \
             if self.host is not None and len(sc.hosts) > 1 else None
         self.segments: list[Path] = []  # the recorder's log segments, in order
         self._scenario_arg = scenario_path
@@ -239,8 +240,8 @@ class Deployment:
         where = f"log segment {self.segments[-1].name}" if p.name == "recorder" else self.endpoint
         self.say(f"run: {p.name} exited with code {rc} at t = {self.progress.t} s; restarted ({where})")
 
-    def _restart_router_for(self, lost: list[int]) -> None:
-        """Restart this host's router: its routes to the robots ``lost`` are gone (deploy/routewatch.py)."""
+    def _restart_router_for(self, why: str) -> None:
+        """Restart this host's router: it has lost routes, as ``why`` says (deploy/routewatch.py)."""
         p = next(p for p in self.procs if p.name == "router")
         p.popen.terminate()
         try:
@@ -249,13 +250,13 @@ class Deployment:
             p.popen.kill()
             p.popen.wait()
         with open(p.log, "a") as f:
-            f.write(f"--- run: restarted: no routes to robots {lost}, which their neighbours hear ---\n")
+            f.write(f"--- run: restarted: routes lost ({why}) ---\n")
         self._popen(p, "a")
         self.route_watch.restarted(time.monotonic())
         self.restarts.append({"process": "router", "exit_code": None, "t": self.progress.t,
-                              "reason": f"routes lost to robots {lost}"})
-        self.say(f"run: t = {self.progress.t} s: robots {lost} are live to their neighbours but unheard here for "
-                 f"{self.route_watch.loss_s:g} s: this host's router lost its routes; restarted it")
+                              "reason": f"routes lost: {why}"})
+        self.say(f"run: t = {self.progress.t} s: {why}, for {self.route_watch.loss_s:g} s: this host's router lost "
+                 "its routes; restarted it")
 
     def say(self, msg: str) -> None:
         if not self.quiet:
@@ -379,7 +380,7 @@ class Deployment:
                     m = protocol.decode("telemetry", s.payload.to_bytes(), sender=rid)
                     pr.modes[rid] = m["mode"]
                     if self.route_watch is not None:
-                        self.route_watch.telemetry(rid, m["neighbours"], now)
+                        self.route_watch.telemetry(rid, m["neighbours"], now, m["mode"] == "stale_state")
         while (s := events.try_recv()) is not None:
             with contextlib.suppress(protocol.ProtocolError):
                 m = protocol.decode("event", s.payload.to_bytes())
@@ -417,8 +418,13 @@ class Deployment:
                         break
                     for e in self._drain(subs):
                         self.say(f"run: event {e}")
-                    if self.route_watch is not None and (lost := self.route_watch.lost(time.monotonic())):
-                        self._restart_router_for(lost)
+                    if self.route_watch is not None:
+                        now = time.monotonic()
+                        if lost := self.route_watch.lost(now):
+                            self._restart_router_for(f"robots {lost} are live to their neighbours but unheard here")
+                        elif stale := self.route_watch.stale(now):
+                            self._restart_router_for(f"robots {stale} of this host hear the world's host but get "
+                                                     "no vehicle state from it")
                     if world is None and self.progress.t is not None and self.progress.t >= end_t:
                         break
                     if time.monotonic() >= next_report:

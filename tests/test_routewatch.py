@@ -52,3 +52,41 @@ def test_a_partition_a_dead_host_and_the_start_are_no_lost_route():
     # this host's own robots are never remote, whatever their neighbours say
     w = RouteWatch(REMOTE, now=0.0)
     assert not any(feed(w, 0.0, 20.0, {2: [3, 5], 4: [5]}))
+
+
+WORLD_HOST = {1, 2, 4}  # host a runs the world
+
+
+def feed_stale(w: RouteWatch, t0: float, t1: float, local: dict[int, tuple[list[int], bool]]) -> list[list[int]]:
+    """Telemetry of this host's robots (robot -> (live neighbours, state stale)) every 0.2 s; what stale() said."""
+    said, t = [], t0
+    while t < t1:
+        for rid, (live, stale) in local.items():
+            w.telemetry(rid, live, t, stale)
+        said.append(w.stale(t))
+        t += 0.2
+    return said
+
+
+def test_robots_that_hear_the_worlds_host_but_get_no_state_from_it_are_a_lost_route():
+    w = RouteWatch(REMOTE, now=0.0, world_host=WORLD_HOST)
+    assert not any(feed_stale(w, 0.0, 10.0, {3: ([2, 4], False), 5: ([2, 4, 6, 8], False)}))
+    # after a heal: robot 5 hears 2 and 4 of the world's host again, but its vehicle state stays stale
+    said = feed_stale(w, 10.0, 10.0 + ROUTE_LOSS_S + 0.5, {3: ([2, 4], False), 5: ([2, 4, 6, 8], True)})
+    assert said[-1] == [5] and not any(said[:int(ROUTE_LOSS_S / 0.2) - 1])
+    w.restarted(14.0)
+    assert not any(feed_stale(w, 14.0, 14.0 + COOLDOWN_S - 0.01, {5: ([2, 4], True)}))
+
+
+def test_stale_states_are_no_lost_route_when_the_worlds_host_is_cut_off_or_here_or_the_heal_is_quick():
+    # the world's host cut off: the states stop, and so do its robots' messages
+    w = RouteWatch(REMOTE, now=0.0, world_host=WORLD_HOST)
+    assert not any(feed_stale(w, 0.0, 20.0, {3: ([], True), 5: ([6, 8], True)}))
+    # the world on this host: its states never cross a link
+    w = RouteWatch(REMOTE, now=0.0, world_host={3, 5, 6})
+    assert not any(feed_stale(w, 0.0, 20.0, {3: ([2, 4], True)}))
+    # a heal whose states come back within ROUTE_LOSS_S
+    w = RouteWatch(REMOTE, now=0.0, world_host=WORLD_HOST)
+    feed_stale(w, 0.0, 5.0, {5: ([], True)})
+    assert not any(feed_stale(w, 5.0, 5.0 + ROUTE_LOSS_S - 0.5, {5: ([2, 4], True)}))
+    assert not any(feed_stale(w, 5.0 + ROUTE_LOSS_S - 0.5, 20.0, {5: ([2, 4], False)}))
