@@ -60,24 +60,21 @@ class RouteWatch:
                     self._vouched_since[j] = now
                 self._vouched[j] = now
 
+    def _vouched_from(self, j: int, now: float) -> float:
+        """Since when ``j`` has been vouched for without a break (``inf``: it is not now)."""
+        return self._vouched_since[j] if now - self._vouched.get(j, -math.inf) <= VOUCH_S else math.inf
+
     def lost(self, now: float) -> list[int]:
         """The remote robots vouched for without a break for ``loss_s`` and unheard all that time (nothing while
         held)."""
-        def lost(j: int) -> bool:
-            if now - self._vouched.get(j, -math.inf) > VOUCH_S:
-                return False
-            silent_since = max(self._vouched_since[j], self._heard.get(j, -math.inf), self._judged_from)
-            return now - silent_since >= self.loss_s
-        return sorted(j for j in self.remote if lost(j))
+        return sorted(j for j in self.remote if now - max(self._vouched_from(j, now), self._heard.get(j, -math.inf),
+                                                            self._judged_from) >= self.loss_s)
 
     def stale(self, now: float) -> list[int]:
         """The robots of this host whose vehicle state has been stale for ``loss_s`` while robots of the world's host
         were vouched for without a break all that time (nothing while held)."""
-        if now < self._judged_from + self.loss_s:
-            return []
-        heard_world = [self._vouched_since[j] for j in self.world_host
-                       if now - self._vouched.get(j, -math.inf) <= VOUCH_S]
-        if not heard_world or now - min(heard_world) < self.loss_s:
+        world_heard = min((self._vouched_from(j, now) for j in self.world_host), default=math.inf)
+        if now - max(world_heard, self._judged_from) < self.loss_s:
             return []
         return sorted(r for r, since in self._stale_since.items()
                       if now - max(since, self._judged_from) >= self.loss_s and now - self._heard[r] <= VOUCH_S)
