@@ -12,16 +12,12 @@ Each size is tried once. On a shared machine, read the result as that run's, wit
 
 from __future__ import annotations
 
-import math
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
-from swarmshape.core.shape import abstract_shape
-from swarmshape.scenario import dump_toml
+from swarmshape.scenario import dump_toml, from_dict
 
 from .bench_processes import bench_processes
 
@@ -52,18 +48,17 @@ def largest_holding(holds: Callable[[int], bool], start: int = START, cap: int =
 
 def grid_table(n: int, rate_hz: float, duration_s: float) -> dict[str, Any]:
     """The scale scenario with ``n`` robots at ``rate_hz``: the line starts at the grid's own shape."""
-    cols = math.ceil(math.sqrt(n))
-    spacing = 2.0
-    pts = np.array([((k // cols) * spacing, (k % cols) * spacing) for k in range(n)])
-    shape = abstract_shape(pts) if n > 1 else np.array([*pts[0], 0.0, 1.0, 1.0])
-    return {
+    table = {
         "name": f"grid{n}", "duration_s": duration_s, "metrics": {"window_start_s": duration_s / 2},
         "rates": {"control_hz": rate_hz},
-        "layout": {"kind": "grid", "count": n, "spacing": spacing},
+        "layout": {"kind": "grid", "count": n, "spacing": 2.0},
         "graph": {"kind": "grid"},
-        "trajectory": {"kind": "line", "origin": [float(shape[0]), float(shape[1])], "heading": 0.0, "speed": 0.5,
-                       "s2": max(float(shape[3]), 1.0), "s1": max(float(shape[4]), 1.0)},
+        "trajectory": {"kind": "line", "speed": 0.5},
     }
+    shape = from_dict(table).initial_shape()
+    table["trajectory"] |= {"origin": [float(shape[0]), float(shape[1])], "heading": 0.0,
+                            "s2": max(float(shape[3]), 1.0), "s1": max(float(shape[4]), 1.0)}
+    return table
 
 
 def bench_largest(rate_hz: float, duration_s: float = 12.0, cap: int = 64, resolution: int = 2,
