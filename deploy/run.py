@@ -226,22 +226,27 @@ class Deployment:
                          # honest keys carry one sample per tick; a lock-step run goes as fast as it can
                          "--key-rate", str(KEY_RATE_MAX if self.lockstep else int(5 * self.sc.rate_hz)))
 
-    def _restart(self, p: Proc, rc: int) -> None:
-        """Start a dead router (same endpoint) or recorder (next segment) again, and say so."""
-        done = sum(1 for r in self.restarts if r["process"] == p.name and "reason" not in r)  # deaths only
-        if done >= MAX_RESTARTS:
-            raise DeployError(f"run: {p.name} died {done + 1} times (last exit code {rc}); giving up")
+    def _restart(self, p: Proc, rc: int | None, why: str | None = None) -> None:
+        """Start the router (same endpoint) or recorder (next segment) again, and say so: after it died with exit
+        code ``rc``, or after the route watch stopped the router because of ``why`` (not a death: it does not count
+        towards MAX_RESTARTS)."""
+        if why is None:
+            done = sum(1 for r in self.restarts if r["process"] == p.name and "reason" not in r)
+            if done >= MAX_RESTARTS:
+                raise DeployError(f"run: {p.name} died {done + 1} times (last exit code {rc}); giving up")
         if p.name == "recorder":
             p.argv = self._recorder_argv()
         with open(p.log, "a") as f:
-            f.write(f"--- run: restarted after exit code {rc} ---\n")
+            f.write(f"--- run: restarted after {f'exit code {rc}' if why is None else f'routes lost ({why})'} ---\n")
         self._popen(p, "a")
-        self.restarts.append({"process": p.name, "exit_code": rc, "t": self.progress.t})
+        self.restarts.append({"process": p.name, "exit_code": rc, "t": self.progress.t,
+                              **({} if why is None else {"reason": f"routes lost: {why}"})})
         where = f"log segment {self.segments[-1].name}" if p.name == "recorder" else self.endpoint
-        self.say(f"run: {p.name} exited with code {rc} at t = {self.progress.t} s; restarted ({where})")
+        what = f"{p.name} exited with code {rc}" if why is None else f"{why}: this host's router lost its routes"
+        self.say(f"run: t = {self.progress.t} s: {what}; restarted it ({where})")
 
     def _restart_router_for(self, why: str) -> None:
-        """Restart this host's router: it has lost routes, as ``why`` says (deploy/routewatch.py)."""
+        """Stop this host's router and start it again: it has lost routes, as ``why`` says (deploy/routewatch.py)."""
         p = next(p for p in self.procs if p.name == "router")
         p.popen.terminate()
         try:
@@ -249,14 +254,8 @@ class Deployment:
         except subprocess.TimeoutExpired:
             p.popen.kill()
             p.popen.wait()
-        with open(p.log, "a") as f:
-            f.write(f"--- run: restarted: routes lost ({why}) ---\n")
-        self._popen(p, "a")
+        self._restart(p, None, why)
         self.route_watch.restarted(time.monotonic())
-        self.restarts.append({"process": "router", "exit_code": None, "t": self.progress.t,
-                              "reason": f"routes lost: {why}"})
-        self.say(f"run: t = {self.progress.t} s: {why}, for {self.route_watch.loss_s:g} s: this host's router lost "
-                 "its routes; restarted it")
 
     def say(self, msg: str) -> None:
         if not self.quiet:
@@ -421,10 +420,11 @@ class Deployment:
                     if self.route_watch is not None:
                         now = time.monotonic()
                         if lost := self.route_watch.lost(now):
-                            self._restart_router_for(f"robots {lost} are live to their neighbours but unheard here")
+                            self._restart_router_for(f"robots {lost} are live to their neighbours but unheard here for "
+                                                     f"{self.route_watch.loss_s:g} s")
                         elif stale := self.route_watch.stale(now):
-                            self._restart_router_for(f"robots {stale} of this host hear the world's host but get "
-                                                     "no vehicle state from it")
+                            self._restart_router_for(f"robots {stale} of this host hear the world's host but got no "
+                                                     f"vehicle state from it for {self.route_watch.loss_s:g} s")
                     if world is None and self.progress.t is not None and self.progress.t >= end_t:
                         break
                     if time.monotonic() >= next_report:
