@@ -152,8 +152,13 @@ class Agent:
 
     def _on_alive(self, sample: zenoh.Sample, now: float) -> None:
         j = self.keys.robot_id(str(sample.key_expr))
-        if sample.kind == zenoh.SampleKind.DELETE and j in self.neighbours:
+        if j not in self.neighbours:
+            return
+        gone = sample.kind == zenoh.SampleKind.DELETE
+        if gone:
             self.controller.estimator.forget(j)
+        if isinstance(self.radio, LockstepReceiver):
+            self.radio.alive(j, not gone)
 
     def _on_mission(self, sample: zenoh.Sample, now: float) -> None:
         m = protocol.decode("mission", sample.payload.to_bytes())

@@ -194,6 +194,7 @@ class LockstepReceiver:
         self.lost = 0
         self.refused = 0  # messages or words outside the horizon: no honest world or neighbour sends them
         self._tick: int | None = None  # the newest tick released
+        self._gone: set[int] = set()  # senders whose agents' liveliness tokens are gone: their messages are not awaited
 
     def _near(self, k: int) -> bool:
         return self._tick is None or abs(k - self._tick) <= self.horizon
@@ -214,15 +215,22 @@ class LockstepReceiver:
             return
         self._msgs[(item["k"], src)] = item
 
+    def alive(self, src: int, alive: bool) -> None:
+        """A neighbour's liveliness token came or went. An agent killed after its command went out but before its
+        message did is in the world's word, and its message never comes: waiting for it would stall this agent
+        as long as the world waits for a silent one, and the world would then name this agent silent too."""
+        (self._gone.discard if alive else self._gone.add)(src)
+
     def ready(self, k: int) -> bool:
-        """Whether tick ``k`` may be computed: the world's word on tick ``k - 1`` and every message it lets through."""
-        word = self._word.get(k - 1)
-        return word is not None and all((k - 1, src) in self._msgs for src in word)
+        """Whether tick ``k`` may be computed: the world's word on tick ``k - 1`` and every message it lets through
+        (of the senders still alive)."""
+        return not self.missing(k)
 
     def missing(self, k: int) -> list[int]:
         """The senders tick ``k`` still waits for (all of them if the world's word has not come: -1 stands for it)."""
         word = self._word.get(k - 1)
-        return [-1] if word is None else sorted(src for src in word if (k - 1, src) not in self._msgs)
+        return [-1] if word is None else sorted(src for src in word
+                                                if (k - 1, src) not in self._msgs and src not in self._gone)
 
     def due(self, now: float) -> list[Any]:
         """The messages first used at mission time ``now``, in the order they are due, older first."""

@@ -85,6 +85,22 @@ def test_a_lockstep_receiver_holds_what_the_world_lets_through_until_it_is_due()
     assert rx.due(11 * dt) == [] and [m["id"] for m in rx.due(12 * dt)] == [2]
 
 
+def test_a_lockstep_receiver_does_not_wait_for_a_neighbour_whose_token_is_gone():
+    """Robot 4's agent was killed after its command of tick 9 went out and before its message did: the world's
+    word names the message, which never comes. Once 4's token is gone tick 10 waits for it no longer; a new
+    token (the agent restarted) makes its messages awaited again."""
+    dt = 0.02
+    rx = LockstepReceiver(dt, horizon=5)
+    rx.decide(9, {2: 10, 4: 10})
+    rx.offer(2, 0.0, {"k": 9, "id": 2})
+    assert rx.missing(10) == [4]
+    rx.alive(4, False)
+    assert rx.ready(10) and [m["id"] for m in rx.due(10 * dt)] == [2]
+    rx.alive(4, True)
+    rx.decide(10, {4: 11})
+    assert rx.missing(11) == [4]
+
+
 def test_a_lockstep_receiver_refuses_what_no_honest_world_or_neighbour_sends_and_stays_bounded():
     dt = 0.02
     rx = LockstepReceiver(dt, horizon=5)
