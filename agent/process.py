@@ -22,6 +22,7 @@ import math
 import sys
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -33,7 +34,7 @@ from swarmshape import plausible, protocol
 from swarmshape.clock import Clock, SimClock, WallClock
 from swarmshape.protocol import DropCounter, Keys, Order, ProtocolError
 from swarmshape.radio import LockstepReceiver, RadioModel, RadioReceiver, held_ticks
-from swarmshape.scenario import Scenario, load
+from swarmshape.scenario import MAX_CONSENSUS_COPIES, Scenario, load
 from swarmshape.security import add_keys_argument, secured
 from swarmshape.trajectory import TrajectoryError
 from swarmshape.trajectory import from_dict as trajectory_from_dict
@@ -47,6 +48,7 @@ from .robot import RobotController
 # the ticks it missed one after the other, up to this many, instead of skipping them (a skipped tick sends nothing,
 # which to the neighbours is one more lost message). On the wall clock a late tick is a slow loop: it skips.
 CATCH_UP_TICKS = 2
+HOLDOVER_TICKS = 0.25  # on the world's clock, a sample this late (in ticks) is taken as lost: the clock runs on
 # Samples of one subscription decoded per tick: honest senders send about one per tick. A flood on one key costs
 # that key: the latest ones are decoded, the older rest taken off the ring and counted as dropped ("flood").
 DRAIN_BUDGET = 8
@@ -54,6 +56,16 @@ BACKLOG_BUDGET = 3 * DRAIN_BUDGET  # more after a stall: one honest sample per t
 MISSION_BUDGET = 3  # a mission is checked over its whole span (about a millisecond); `swarm mission` sends 3 copies
 LOCKSTEP_WAIT_S = 5.0  # in a lock-step run, how long a tick waits for a neighbour's message the radio let through
 VEHICLE_STATUS_TIMEOUT_S = 1.5  # a bridge repeats its vehicle status every 0.5 s: older than this, it says nothing
+
+
+def neighbours_elsewhere(sc: Scenario, rid: int) -> set[int]:
+    """The neighbours of ``rid`` whose agents run on another host: all of them when the scenario lists no hosts
+    (agents started by hand, or a field swarm of one host per robot)."""
+    neighbours = set(sc.neighbours(rid))
+    if not sc.hosts:
+        return neighbours
+    here = next(h for h in sc.hosts if rid in h.robots)
+    return neighbours - set(here.robots)
 
 
 @dataclass
@@ -67,6 +79,7 @@ class LoopStats:
     published: int = 0
     tick_errors: int = 0  # ticks whose own work raised: the robot commanded a stop instead
     lockstep_timeouts: int = 0  # lock-step ticks computed without a message the world said would come
+    copies_redundant: int = 0  # consensus copies that came after the message they copy (network.consensus_copies)
 
     _cached: dict[str, float] = field(default_factory=dict)
 
@@ -97,6 +110,11 @@ class Agent:
             self.radio: RadioReceiver | LockstepReceiver = LockstepReceiver(1.0 / sc.rate_hz, horizon)
         else:
             self.radio = RadioReceiver(rid, seed=seed * 1000 + rid)
+        # copies of each consensus message (network.consensus_copies; none in a lock-step run, where the world's
+        # radio decides): sent on a key of their own, heard from the neighbours on other hosts
+        self.copies = 1 if lockstep else sc.network.consensus_copies
+        self.copied_from = neighbours_elsewhere(sc, rid) if self.copies > 1 else set()
+        self._taken: dict[int, deque[int]] = {j: deque(maxlen=2 * MAX_CONSENSUS_COPIES) for j in self.copied_from}
         self._woken = threading.Event()  # a sample arrived: a lock-step tick waiting for its inputs looks again
         self.counter = DropCounter()
         self.order = Order()  # per key: a replayed or overtaken state, vehicle report, mission or radio is dropped
@@ -143,10 +161,21 @@ class Agent:
         v = self._vehicle
         return v is None or v[0] or t - v[1] > VEHICLE_STATUS_TIMEOUT_S
 
-    def _on_consensus(self, j: int):
+    def _on_consensus(self, j: int, kind: str = "consensus"):
+        taken = self._taken.get(j)  # the ticks of j's latest messages taken, where j sends copies of them
+        copy = kind == "consensus_copy"
+
         def handler(sample: zenoh.Sample, now: float) -> None:
             m = protocol.decode("consensus", sample.payload.to_bytes(), sender=j)
-            self.counter.ok("consensus")
+            if taken is not None:
+                # a message taken already, or a copy overtaken by a newer message (jitter reorders them): no
+                # news, and the radio draws once per message. Only a copy is judged by the newest tick taken: a
+                # forged tick far ahead can make copies look old until it leaves ``taken``, never j's messages
+                if m["k"] in taken or (copy and taken and m["k"] < max(taken)):
+                    self.stats.copies_redundant += 1
+                    return
+                taken.append(m["k"])
+            self.counter.ok(kind)
             self.radio.offer(j, now, m)
         return handler
 
@@ -238,6 +267,8 @@ class Agent:
             self.declared_keys.append(self.keys.clock)
         for j in self.neighbours:
             sub(self.keys.consensus(j), "consensus", self._on_consensus(j), on_sample=self._timed(j))
+            if j in self.copied_from:
+                sub(self.keys.consensus_copy(j), "consensus_copy", self._on_consensus(j, "consensus_copy"))
             sub(self.keys.alive(j), "alive", self._on_alive, liveliness=True)
         return subs
 
@@ -308,6 +339,8 @@ class Agent:
             latest = latest_value_qos(self.lockstep)
             pub_cmd = session.declare_publisher(self.keys.cmd(self.rid), **latest)
             pub_cons = session.declare_publisher(self.keys.consensus(self.rid), **latest)
+            pub_copy = session.declare_publisher(self.keys.consensus_copy(self.rid), **latest) if self.copies > 1 \
+                else None
             pub_tel = session.declare_publisher(self.keys.telemetry(self.rid), **(LOCKSTEP_QOS if self.lockstep
                                                                                  else {}))
             # a robot that joins later shows itself only when it joins
@@ -328,7 +361,7 @@ class Agent:
                             print(f"agent {self.rid}: no clock for 5 s, still waiting", file=sys.stderr)
                             last_clock_wall = time.monotonic()
                         continue
-                    last_clock_wall = time.monotonic()
+                    last_clock_wall = released = time.monotonic()
                     now = self.clock.now()
                     behind = math.floor(now / dt + 1e-9) - k  # whole ticks late
                     if behind > catch_up:  # missed too many: run the latest one, count the rest
@@ -360,7 +393,9 @@ class Agent:
                                   file=sys.stderr, flush=True)
                         self.stats.jitter_ms.append(self.clock.lateness(t) * 1e3)
                         del self.stats.jitter_ms[:-1000]
-                        self._send_tick(out, t, pub_cmd, pub_cons, pub_tel)
+                        sent = self._send_tick(out, t, pub_cmd, pub_cons, pub_tel)
+                        if pub_copy is not None and sent is not None and behind <= 0:  # a late loop sends none
+                            self._send_copies(pub_copy, sent, released, dt, stop)
                     except Exception as exc:  # noqa: BLE001 - the loop's own error: stop the vehicle, go on ticking
                         out = None
                         self._tick_failed(k, t, exc, pub_cmd)
@@ -380,8 +415,9 @@ class Agent:
                     s.undeclare()
         return self.stats
 
-    def _send_tick(self, out, t: float, pub_cmd, pub_cons, pub_tel) -> None:
-        """Encode everything first, then publish: a message that fails to encode sends none of the tick's."""
+    def _send_tick(self, out, t: float, pub_cmd, pub_cons, pub_tel) -> bytes | None:
+        """Encode everything first, then publish: a message that fails to encode sends none of the tick's.
+        Returns the consensus message sent, if any."""
         msgs = [(pub_cmd, "cmd", out.cmd)]
         if out.consensus is not None:
             msgs.append((pub_cons, "consensus", out.consensus))
@@ -390,6 +426,9 @@ class Agent:
             tel["stats"] = {**tel["stats"], **self.stats.window(), "radio_lost": self.radio.lost,
                             "rx": sum(self.counter.accepted.values()), "dropped": self.counter.total_dropped,
                             "clock_offset_ms": self.offsets.offsets_ms()}
+            if self.copies > 1:  # how often a copy stood in for a lost message, and how often it was not needed
+                tel["stats"].update(copies_used=self.counter.accepted["consensus_copy"],
+                                    copies_redundant=self.stats.copies_redundant)
             msgs.append((pub_tel, "telemetry", tel))
         payloads = [(pub, protocol.encode(kind, {"id": self.rid, "t": t, "seq": self.seq + n + 1, **body}))
                     for n, (pub, kind, body) in enumerate(msgs)]
@@ -397,6 +436,20 @@ class Agent:
             pub.put(data)
         self.seq += len(payloads)
         self.stats.published += len(payloads)
+        return payloads[1][1] if out.consensus is not None else None
+
+    def _send_copies(self, pub: zenoh.Publisher, payload: bytes, released: float, dt: float,
+                     stop: threading.Event) -> None:
+        """The tick's consensus message again, ``copies - 1`` times, spread evenly over the tick from its release
+        (wall time): each one crosses a lossy link in a datagram of its own, so the newest sample a neighbour
+        holds is lost only when every copy is (docs/network.md, *Copies over lossy links*)."""
+        step = dt / max(getattr(self.clock, "speed", 1.0), 1e-9) / self.copies
+        for n in range(1, self.copies):
+            wait = released + n * step - time.monotonic()
+            if wait > 0 and stop.wait(wait):
+                return
+            pub.put(payload)
+            self.stats.published += 1
 
     def _tick_failed(self, k: int, t: float, exc: Exception, pub_cmd) -> None:
         """Command a stop that says why (the recorder logs it), and tell the operator once per kind of error."""
@@ -444,11 +497,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def make_clock(kind: str, epoch: float | None, warmup_s: float, sc: Scenario | None = None,
                lockstep: bool = False) -> Clock:
     if kind == "sim":
-        # cut off from the world's clock for as long as a vehicle state may be old, run on: the loop keeps
-        # ticking, sees its state go stale and commands stops (the clock stops at the scenario's end)
+        # a clock sample half a tick overdue was lost (or the world is cut off): run on at the world's speed. A
+        # lost sample then costs this tick half a tick of lateness, not a whole one (waiting for the next sample
+        # sent this robot's message a tick late, which to its neighbours is one more lost message); cut off, the
+        # loop keeps ticking, sees its state go stale and commands stops (the clock stops at the scenario's end)
         if sc is None or lockstep:  # a lock-step clock moves only when the world says
             return SimClock()
-        return SimClock(holdover_s=sc.network.state_timeout_s, end=sc.duration_s)
+        return SimClock(holdover_s=HOLDOVER_TICKS / sc.rate_hz, end=sc.duration_s)
     return WallClock(epoch if epoch is not None else time.time() + warmup_s)
 
 

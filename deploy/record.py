@@ -48,6 +48,7 @@ from swarmshape.deploy.scene import CHANNELS as SCENE_CHANNELS
 from swarmshape.deploy.scene import SwarmScene
 from swarmshape.protocol import (
     ANCHOR_LENGTH,
+    CONSENSUS_COPY,
     MAX_PAYLOAD_BYTES,
     N_CHANNELS,
     SCHEMA_VERSION,
@@ -73,6 +74,7 @@ _BATCH_S = 0.02  # the writer takes what waits this often (one lock per batch, n
 
 _JSON = msgspec.json.Encoder()  # compact JSON, several times faster than json.dumps on the recorder's messages
 
+_COPY_SUFFIX = f"/{CONSENSUS_COPY}"
 _ROBOT_KEYS: dict[str, Callable[[Keys, int], str]] = {
     "state": Keys.state, "cmd": Keys.cmd, "consensus": Keys.consensus,
     "telemetry": Keys.telemetry, "vehicle": Keys.vehicle_status,
@@ -180,6 +182,8 @@ class _Inbox:
     def on_data(self, sample: zenoh.Sample) -> None:
         now = time.time_ns()
         key = str(sample.key_expr)
+        if key.endswith(_COPY_SUFFIX):  # the bytes of a consensus message logged already (or lost on its way)
+            return
         if len(key) > MAX_KEY_CHARS:
             self._refuse(ProtocolError("key_too_long", f"{len(key)} characters: {printable(key[:60])}..."))
         elif len(sample.payload) > MAX_PAYLOAD_BYTES:

@@ -43,6 +43,9 @@ class ProtocolError(ValueError):
 
 
 # ----------------------------------------------------------------------------- keys
+CONSENSUS_COPY = "consensus_copy"  # the last part of the key of consensus copies (Keys.consensus_copy)
+
+
 @dataclass(frozen=True)
 class Keys:
     """Key expressions of one swarm, all under ``swarm/<name>``."""
@@ -69,6 +72,11 @@ class Keys:
 
     def consensus(self, rid: int | str) -> str:
         return f"{self.prefix}/robot/{rid}/consensus"
+
+    def consensus_copy(self, rid: int | str) -> str:
+        """The same consensus messages again, later in their tick (``network.consensus_copies``): a key of its own,
+        so that only the neighbours that gain from them, on other hosts, receive them."""
+        return f"{self.prefix}/robot/{rid}/{CONSENSUS_COPY}"
 
     def telemetry(self, rid: int | str) -> str:
         return f"{self.prefix}/robot/{rid}/telemetry"

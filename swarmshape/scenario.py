@@ -65,6 +65,8 @@ class Network:
     state_timeout_s: float = 0.25  # no vehicle state this long: stop
     hosts: tuple[dict, ...] = ()  # other hosts (name, router endpoint, robots) for multi-host deploys
     link: str = "tcp"  # how the routers of [hosts] link: tcp or tcp+udp (swarmshape/transport.py)
+    # each consensus message sent this many times, spread over its tick, to neighbours on other hosts (lossy links)
+    consensus_copies: int = 1
 
 
 @dataclass(frozen=True)
@@ -72,6 +74,7 @@ class Security:
     keys: Path | None = None  # the swarm's keys folder (swarm keys); None: an open swarm (docs/security.md)
 
 
+MAX_CONSENSUS_COPIES = 4  # more copies of a tick's message, sent closer together, share more of the link's losses
 SITL_HOME = (-35.363261, 149.165230, 584.0)  # ArduPilot SITL's default home (CMAC), a sane default datum
 
 
@@ -228,7 +231,7 @@ def _num(d: dict, key: str, where: str, default=None, *, lo=None, hi=None, posit
     return v
 
 
-def _int(d: dict, key: str, where: str, default=None, lo=None) -> int:
+def _int(d: dict, key: str, where: str, default=None, lo=None, hi=None) -> int:
     if key not in d:
         if default is None:
             raise ScenarioError(f"{where}.{key}: missing")
@@ -238,6 +241,8 @@ def _int(d: dict, key: str, where: str, default=None, lo=None) -> int:
         raise ScenarioError(f"{where}.{key}: expected an integer, got {v!r}")
     if lo is not None and v < lo:
         raise ScenarioError(f"{where}.{key}: must be >= {lo}, got {v}")
+    if hi is not None and v > hi:
+        raise ScenarioError(f"{where}.{key}: must be <= {hi}, got {v}")
     return v
 
 
@@ -509,7 +514,8 @@ def from_dict(d: dict, source: str = "<dict>", base_dir: Path | None = None) -> 
                   link_loss=tuple(link_loss), seed=_int(r, "seed", "radio", 1))
 
     nw = _table(d, "network")
-    _check_keys(nw, {"router", "lease_ms", "neighbour_timeout_s", "state_timeout_s", "hosts", "link"}, "network")
+    _check_keys(nw, {"router", "lease_ms", "neighbour_timeout_s", "state_timeout_s", "hosts", "link",
+                     "consensus_copies"}, "network")
     link = nw.get("link", "tcp")
     if link not in ("tcp", "tcp+udp"):
         raise ScenarioError(f"network.link = {link!r}: expected 'tcp' or 'tcp+udp'")
@@ -522,7 +528,8 @@ def from_dict(d: dict, source: str = "<dict>", base_dir: Path | None = None) -> 
     network = Network(router=router, lease_ms=_int(nw, "lease_ms", "network", 1000, lo=100),
                       neighbour_timeout_s=_num(nw, "neighbour_timeout_s", "network", 0.5, positive=True),
                       state_timeout_s=_num(nw, "state_timeout_s", "network", 0.25, positive=True),
-                      hosts=tuple(hosts), link=link)
+                      hosts=tuple(hosts), link=link,
+                      consensus_copies=_int(nw, "consensus_copies", "network", 1, lo=1, hi=MAX_CONSENSUS_COPIES))
 
     sec = _table(d, "security")
     _check_keys(sec, {"keys"}, "security")

@@ -144,9 +144,10 @@ def grants(sc: Scenario, role: str) -> Grants:
     if kind == "agent":
         i = int(rid)
         nb = sc.neighbours(i)
-        return Grants(put=(k.cmd(i), k.consensus(i), k.telemetry(i)),
+        copies = sc.network.consensus_copies > 1  # their key is granted only where they are sent
+        return Grants(put=(k.cmd(i), k.consensus(i), *((k.consensus_copy(i),) if copies else ()), k.telemetry(i)),
                       sub=(k.state(i), k.step(i), k.vehicle_status(i), k.mission, k.clock, k.radio,
-                           *(k.consensus(j) for j in nb)),
+                           *(k.consensus(j) for j in nb), *(k.consensus_copy(j) for j in nb if copies)),
                       token=(k.alive(i),), watch=tuple(k.alive(j) for j in nb))
     if kind == "bridge":
         i = int(rid)

@@ -31,6 +31,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -207,7 +208,8 @@ class TwoHostRun:
 
 
 def two_host_run(tmp: Path, name: str, duration_s: float, window_start_s: float, during=None,
-                 router_lease_ms: int = LEASE_MS, proto: str = "tcp", link: str = "tcp") -> TwoHostRun:
+                 router_lease_ms: int = LEASE_MS, proto: str = "tcp", link: str = "tcp",
+                 copies: int = 1) -> TwoHostRun:
     """Build the two hosts, run the swarm to the end of its scenario, tear everything down, load the log.
 
     ``during(lab, obs, marks)`` runs in this thread once the world's clock is running (inject faults there).
@@ -222,7 +224,7 @@ def two_host_run(tmp: Path, name: str, duration_s: float, window_start_s: float,
     with netns.NetnsLab(["a", "b"], logdir=out / "logs") as lab:
         ea, eb = lab["a"].endpoint(PORT, proto), lab["b"].endpoint(PORT, proto)
         sc, path = small_scenario(out, name, duration_s=duration_s, window_start_s=window_start_s,
-                                  network={"router": ea, "lease_ms": LEASE_MS,
+                                  network={"router": ea, "lease_ms": LEASE_MS, "consensus_copies": copies,
                                            "neighbour_timeout_s": NEIGHBOUR_TIMEOUT_S})
         run.sc = sc
         mcap = out / "swarm.mcap"
@@ -839,6 +841,7 @@ def test_partition_heals_by_itself_and_the_whole_swarm_reconverges(partition_run
 # clock are published best-effort and cross on the UDP link, everything else on TCP (swarmshape/transport.py).
 # One run, phases in simulation time: 20 % loss, then delay + jitter + the same loss, then a clean link.
 UDP_LOSS = 20
+UDP_COPIES = 2  # network.consensus_copies: each consensus message twice, half a tick apart
 UDP_DELAY_S, UDP_JITTER_S = 0.020, 0.005  # one tick of delay each way, +- a quarter tick
 UDP_LOSS_AT, UDP_DELAY_AT, UDP_CLEAN_AT, UDP_S = 1.0, 11.0, 19.0, 26.0
 
@@ -863,7 +866,8 @@ def udp_run(tmp_path_factory):
         marks["delayer_log"] = marks.pop("delayer").text()
         marks["clean_ns"] = time.time_ns()
 
-    return two_host_run(tmp_path_factory.mktemp("netns"), "nsudp", UDP_S, WINDOW_S, during, link="tcp+udp")
+    return two_host_run(tmp_path_factory.mktemp("netns"), "nsudp", UDP_S, WINDOW_S, during, link="tcp+udp",
+                        copies=UDP_COPIES)
 
 
 def test_tcp_udp_link_option_configures_twins_and_rejects_bad_input():
@@ -905,11 +909,12 @@ def cross_ages(run: TwoHostRun, t0: float, t1: float) -> dict[str, np.ndarray]:
 def test_best_effort_link_keeps_the_newest_sample_fresh_under_loss(udp_run):
     """At 20 % loss each way, TCP's head-of-line blocking held the cross edges' samples back (measured with
     one TCP link: age p50 3 ticks, p99 25-31, the clock at host B stalled 3 s, edges dropped, tracking RMS
-    0.25 m). On the UDP link a lost datagram costs only its sample. With independent losses the newest
-    message is k ticks old with P(age >= 1 + m) = 0.2^m from A to B (p99: 3 ticks) and 0.36^m from B to A,
-    where B's agents also skip the tick whose clock sample was lost (p99: 5): measured p99 4-8 over four
-    runs on a machine with load 5-11, p90 2-3. Asserted: p90 <= 3 and p99 <= 8, and (almost) nothing timed
-    out."""
+    0.25 m). On the UDP link a lost datagram costs only its sample, and with two copies of each message half a
+    tick apart the newest one is lost only when both are: with independent losses P(age >= 1 + m) = 0.04^m,
+    p90 1 tick and p99 2 (one copy: 0.2^m, p99 3-5 measured). B's agents tick on the world's clock from host A:
+    a lost clock sample costs them a quarter tick (the clock runs on, agent/process.py HOLDOVER_TICKS), not the
+    tick's message. Asserted: the issue's p99 <= 3 ticks (a tick above the model, for a loaded machine), p90 <= 2,
+    copies standing in for lost messages, and (almost) nothing timed out."""
     run, m = udp_run, udp_run.marks
     _ok_processes(run)
     _check_dropped(m["counters_loss"], UDP_LOSS)
@@ -919,12 +924,16 @@ def test_best_effort_link_keeps_the_newest_sample_fresh_under_loss(udp_run):
     # process starved that long on a loaded machine (seen once in 13 runs, for one tick of one edge)
     timed_out = int(np.sum(both >= 10**6))
     assert len(both) > 1000 and timed_out <= 0.002 * len(both), f"{timed_out} cross-edge ticks timed out"
-    assert pct(both, 90) <= 3 and pct(both, 99) <= 8, (pct(both, 90), pct(both, 99))
+    assert pct(both, 90) <= 2 and pct(both, 99) <= 3, (pct(both, 90), pct(both, 99))
+    used = {r: int(re.search(r"'consensus_copy': (\d+)", run.logs[f"agent{r}"]).group(1)) for r in run.sc.ids
+            if r in {j for i in run.sc.ids for j in run.sc.neighbours(i) if HOST_OF[i] != HOST_OF[j]}}
+    assert all(n > 0 for n in used.values()), f"copies taken per robot: {used}"
     err, est = _centre_errors(run.series, m["loss_t"] + 0.5, m["delay_t"])
     # as on a clean network (0.15 m in the loopback tests)
     assert np.sqrt(np.mean(err**2)) < 0.15 and err.max() < 0.3, (np.sqrt(np.mean(err**2)), err.max())
-    _say(f"tcp+udp link, {UDP_LOSS}% loss", timed_out=timed_out, age_p50=pct(both, 50), age_p90=pct(both, 90),
-         age_p99=pct(both, 99), age_max_heard=float(both[both < 10**6].max()),
+    _say(f"tcp+udp link, {UDP_COPIES} copies, {UDP_LOSS}% loss", copies_taken=sum(used.values()),
+         timed_out=timed_out, age_p50=pct(both, 50), age_p90=pct(both, 90), age_p99=pct(both, 99),
+         age_max_heard=float(both[both < 10**6].max()),
          a_sees_b_p99=pct(ages["a_sees_b"], 99), b_sees_a_p99=pct(ages["b_sees_a"], 99),
          track_rms_centre=float(np.sqrt(np.mean(err**2))), track_max_centre=float(err.max()),
          est_p90_centre=pct(est, 90), est_max_centre=float(np.nanmax(est)))
@@ -969,6 +978,7 @@ def measure_main(argv: list[str]) -> int:
 
     ap = argparse.ArgumentParser(prog="measure")
     ap.add_argument("--link", choices=("tcp", "tcp+udp"), required=True)
+    ap.add_argument("--copies", type=int, default=1, help="network.consensus_copies (default 1)")
     ap.add_argument("--out", default=None, help="keep the run here (default: a temporary directory)")
     args = ap.parse_args(argv)
     require()
@@ -986,14 +996,15 @@ def measure_main(argv: list[str]) -> int:
                 lab.set_loss("b", loss)
 
     with tempfile.TemporaryDirectory() as tmp:
-        run = two_host_run(Path(args.out or tmp), "nsmeasure", end, WINDOW_S, during, link=args.link)
+        run = two_host_run(Path(args.out or tmp), "nsmeasure", end, WINDOW_S, during, link=args.link,
+                           copies=args.copies)
         _ok_processes(run)
         for n, (name, _, _) in enumerate(phases):
             t0, t1 = run.marks[name] + 0.5, run.marks[phases[n + 1][0]] if n + 1 < len(phases) else end
             ages = cross_ages(run, t0, t1)
             both = np.concatenate(list(ages.values()))
             err, est = _centre_errors(run.series, t0, t1)
-            print(json.dumps({"link": args.link, "phase": name, "t": [round(t0, 2), t1],
+            print(json.dumps({"link": args.link, "copies": args.copies, "phase": name, "t": [round(t0, 2), t1],
                               "age_p50": pct(both, 50), "age_p90": pct(both, 90), "age_p99": pct(both, 99),
                               "age_max": float(both.max()), "timed_out": int(np.sum(both >= 10**6)),
                               "a_sees_b_p99": pct(ages["a_sees_b"], 99), "b_sees_a_p99": pct(ages["b_sees_a"], 99),

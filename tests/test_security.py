@@ -11,6 +11,7 @@ no further.
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as dt
 import json
 import os
@@ -167,6 +168,10 @@ def test_permissions_follow_the_design_and_deny_everything_else(keys):
     assert put_by[k.clock] == {"world"} and put_by[k.consensus(5)] == {"agent-5"}
     assert put_by[k.state(5)] == {"bridge-5"} and put_by[k.state(2)] == {"world"}  # robot 5 is bridged
     assert put_by[k.step(2)] == {"world"} and k.step(5) not in put_by
+    assert k.consensus_copy(5) not in put_by  # no copies in this scenario: their keys are nobody's
+    copying = grants(dataclasses.replace(sc, network=dataclasses.replace(sc.network, consensus_copies=2)), "agent-3")
+    assert set(copying.put) - set(g.put) == {k.consensus_copy(3)}
+    assert set(copying.sub) - set(g.sub) == {k.consensus_copy(j) for j in sc.neighbours(3)}
     assert not grants(sc, "recorder").put and grants(sc, "recorder").sub == (k.all,)
     # one host's share of a multi-host deployment: its router's settings and its processes'
     conf = host_configs(sc, keys["dir"], "router-a", ["agent-1", "agent-2"], ["router-a", "router-b"])
