@@ -49,13 +49,13 @@ class WallClock(Clock):
 class SimClock(Clock):
     """Mission time from the world's clock samples; ``update`` is called from the clock subscriber.
 
-    Holdover: when no sample has come for ``holdover_s`` mission seconds (the world is cut off by the
-    network, or stalled), the clock runs on from the last sample at the last speed, up to ``end``, so
-    the loop keeps ticking: its vehicle state goes stale and it commands stops, its neighbours time
-    out, liveliness changes are handled. The next sample sets the clock again, also back: a loop that
-    ticked ahead then waits for the world to reach its next tick (ticks never repeat). A world that is
-    slow but keeps publishing never triggers it. ``holdover_s=None`` (the default): the clock stops
-    while no sample comes.
+    Holdover: ``holdover_s`` mission seconds after a sample the clock runs on from it at its speed, up to
+    ``end``, so a tick whose sample does not come (lost, the world cut off by the network, or stalled) is
+    released ``holdover_s`` late: on a lost sample the loop ticks a little late instead of a tick late;
+    cut off, its vehicle state goes stale and it commands stops, its neighbours time out, liveliness
+    changes are handled. The next sample sets the clock again, also back: a loop that ticked ahead then
+    waits for the world to reach its next tick (ticks never repeat). ``holdover_s=None`` (the default):
+    the clock stops while no sample comes.
     """
 
     def __init__(self, holdover_s: float | None = None, end: float | None = None, max_jump_s: float = 1.0,
