@@ -12,8 +12,6 @@ import importlib
 import sys
 from pathlib import Path
 
-from swarmshape import __version__
-
 # subcommand -> module with its add_parser, in the order shown by --help. Only the module of the command
 # being run is imported, so the nine agent processes of a run do not each import matplotlib and pymavlink.
 SUBCOMMANDS = {
@@ -47,6 +45,19 @@ def add_scenario_run_args(p: argparse.ArgumentParser, out_help: str) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress output")
 
 
+class _Version(argparse.Action):
+    """``--version``: the version is looked up only when asked (swarmshape/__init__.py says why)."""
+
+    def __init__(self, option_strings, dest=argparse.SUPPRESS, default=argparse.SUPPRESS,
+                 help="show the version and exit"):  # noqa: A002 - argparse's own name
+        super().__init__(option_strings, dest, nargs=0, default=default, help=help)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        import swarmshape
+
+        parser.exit(message=f"swarmshape {swarmshape.__version__}\n")
+
+
 class UsageError(Exception):
     """A mistake in what the user asked for: printed without a traceback, exit code 2."""
 
@@ -57,7 +68,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
         prog="swarm",
         description="Leaderless swarm formation control (swarmshape).",
     )
-    parser.add_argument("--version", action="version", version=f"swarmshape {__version__}")
+    parser.add_argument("--version", action=_Version)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     modules = [SUBCOMMANDS[command]] if command in SUBCOMMANDS else list(dict.fromkeys(SUBCOMMANDS.values()))
