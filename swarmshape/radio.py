@@ -144,7 +144,8 @@ class RadioReceiver:
     def __init__(self, me: int, seed: int):
         self.me = me
         self.model = RadioModel()
-        self._channels = LinkChannels(0, np.random.default_rng(seed))
+        self._seed = seed
+        self._channels: LinkChannels | None = None  # made at the first draw (_draws)
         self._link: dict[int, int] = {}  # sender -> its channel
         self._held: list[tuple[float, int, Any]] = []
         self._order = itertools.count()
@@ -161,14 +162,22 @@ class RadioReceiver:
             ch = self._link.get(src)
             if ch is None:
                 ch = self._link[src] = len(self._link)
-                self._channels.bad = np.append(self._channels.bad, False)
+                if self._channels is not None:
+                    self._channels.bad = np.append(self._channels.bad, False)
             p = self.model.loss_of(src, self.me)
-            if p > 0 and self._channels.lost(np.array([p]), self.model.burst_length, np.array([ch]))[0]:
+            if p > 0 and self._draws().lost(np.array([p]), self.model.burst_length, np.array([ch]))[0]:
                 self.lost += 1
                 return
             m = self.model  # a fixed delay draws nothing: no numpy call on the receive path of every message
-            delay = float(self._channels.delays(m.delay_s, m.jitter_s, 1)[0]) if m.jitter_s > 0 else m.delay_s
+            delay = float(self._draws().delays(m.delay_s, m.jitter_s, 1)[0]) if m.jitter_s > 0 else m.delay_s
             heapq.heappush(self._held, (now + delay, next(self._order), item))
+
+    def _draws(self) -> LinkChannels:
+        """The random stream, made when the radio model first loses or jitters (the draws are the same as if it
+        had been made at the start): numpy.random costs an agent 6 MB of memory, which a clean radio does not need."""
+        if self._channels is None:
+            self._channels = LinkChannels(len(self._link), np.random.default_rng(self._seed))
+        return self._channels
 
     def due(self, now: float) -> list[Any]:
         """Messages whose delay has passed by mission time ``now``, oldest first."""
