@@ -4,8 +4,9 @@ Samples are aligned on the agents' tick index ``k`` (they all tick on one
 clock). The vehicles' states (the world's, or a bridge's: the ground truth)
 give positions; each agent's telemetry gives what it believed and did
 (estimate, gamma, z, inputs, the zeta it tracked). A robot is *running* from its
-first telemetry (warm-up included) to its last and *alive* (part of the swarm's shape) while
-running and not disabled. A tick an agent skipped has no estimate from it: the
+first telemetry (warm-up included) to its last (to the end of the log if that came within
+``END_GRACE_S`` of it: the shutdown, not the robot, ended it) and *alive* (part of the swarm's
+shape) while running and not disabled. A tick an agent skipped has no estimate from it: the
 invariant is judged only on ticks where every running robot reported.
 
 A log may hold anything a peer sent that passed the recorder's checks, and a run whose recorder was
@@ -32,6 +33,9 @@ from swarmshape.protocol import Keys, ProtocolError
 from swarmshape.scenario import Scenario
 
 from .mcap_log import read_messages
+
+# a robot whose last telemetry came this close to the log's last tick ran to the end of the run (log_series)
+END_GRACE_S = 0.1
 
 
 def segments(path: Path) -> list[Path]:
@@ -138,13 +142,17 @@ def series_from_log(path: Path | Sequence[Path], sc: Scenario, every: int = 1) -
     q[truth] = output(x_true[truth], sc.vehicle)
     T = len(rows)
     running = np.zeros((T, N), dtype=bool)
+    grace = math.ceil(END_GRACE_S / (every * dt))
     for r in range(N):
         got = np.nonzero(reported[:, r])[0]
         if len(got):
             # from its first telemetry, warm-up included: a robot that skipped the mission's first ticks under
             # load was running all the same, and its edges are in its neighbours' estimates
             first = 0 if first_k[r] < k0 else got[0]
-            running[first:got[-1] + 1, r] = True
+            # to the end if it reported until nearly then: its last telemetry was lost to the shutdown, and
+            # without it the last samples' true shape was that of the robots whose last telemetry came
+            last = T - 1 if got[-1] >= T - 1 - grace else got[-1]
+            running[first:last + 1, r] = True
     t = rows * dt
     # ticks a running robot did not report: hold its last sample for the shape and the plots; gamma and z
     # stay missing so the invariant is judged on complete ticks only

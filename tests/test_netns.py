@@ -939,13 +939,12 @@ def test_best_effort_link_keeps_the_newest_sample_fresh_under_loss(udp_run):
          est_p90_centre=pct(est, 90), est_max_centre=float(np.nanmax(est)))
 
 
-@pytest.mark.xfail(strict=False, reason="open (issue 7): on this release the two-host lab's delayed phase (50 +- 10 ms "
-                   "with 20 % loss) tracked at 0.28 m at the end in one of two fresh-clone runs, against 0.15 m; the "
-                   "world on host A runs B's vehicles across the delayed link (docs/results.md)")
 def test_best_effort_link_the_swarm_tracks_through_delay_jitter_and_loss(udp_run):
     """20 ms +- 5 ms each way (a tick, 50 Hz) and 20 % loss: the newest sample from host B is about a round
     trip plus a tick old (B's agents tick on a clock that is itself 20 ms late), and the swarm keeps tracking.
-    Once the link is clean again the whole swarm is within the baseline's bounds."""
+    Once the link is clean again the whole swarm is within the baseline's bounds. (It was marked as expected to
+    fail after fresh-clone runs failed at the run's very end: robots whose last telemetry was lost to the
+    shutdown were left out of the last sample's true shape. deploy/log_series.py now keeps them to the end.)"""
     run, m, s = udp_run, udp_run.marks, udp_run.series
     _ok_processes(run)
     assert "0 verdicts refused" in m["delayer_log"], m["delayer_log"]
