@@ -17,8 +17,13 @@ The routes can also go for some keys only. In a fresh-clone run after a heal, ho
 neighbours on a and c again, but neither the world's vehicle states (from host a) nor the other hosts'
 telemetry reached host b, and its robots stood with stale states until the next fault restarted its router. So
 the second sign: a robot of this host whose vehicle state has been stale for :data:`ROUTE_LOSS_S` while it hears
-a robot of the world's host all that time. A partition of the world's host cuts both. :class:`RouteWatch` says
-when to restart this host's router, at most once per :data:`COOLDOWN_S`.
+a robot of the world's host all that time. A partition of the world's host cuts both.
+
+In another fresh-clone run, after a heal host b's supervisor heard nothing through its own router, not even its
+own agents, which were running ("agents alive 0/9" until the run's end). So the third sign: every robot of this
+host whose agent runs, heard here before, unheard for :data:`ROUTE_LOSS_S`. Nothing outside this host can cause
+that: a cut-off host still hears itself, and its agents tick on through a partition (their clock runs on).
+:class:`RouteWatch` says when to restart this host's router, at most once per :data:`COOLDOWN_S`.
 """
 
 from __future__ import annotations
@@ -78,6 +83,15 @@ class RouteWatch:
             return []
         return sorted(r for r, since in self._stale_since.items()
                       if now - max(since, self._judged_from) >= self.loss_s and now - self._heard[r] <= VOUCH_S)
+
+    def deaf(self, now: float, running: Iterable[int]) -> list[int]:
+        """The robots of this host whose agents run (``running``), if every one of them was heard here before and
+        none has been for ``loss_s``: this host's router no longer carries even their telemetry (nothing while
+        held, or while an agent has not been heard yet: it may be starting)."""
+        mine = sorted(set(running) - self.remote)
+        if not mine or any(r not in self._heard for r in mine):
+            return []
+        return mine if all(now - max(self._heard[r], self._judged_from) >= self.loss_s for r in mine) else []
 
     def restarted(self, now: float) -> None:
         self._judged_from = now + self.cooldown_s - self.loss_s

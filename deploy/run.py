@@ -195,6 +195,11 @@ class Deployment:
         self.live_port = live_port  # serve the scene live over Foxglove's WebSocket protocol (swarm view)
         self.ready_timeout_s = READY_TIMEOUT_S  # how long bridged vehicles may take to be ready
 
+    def _agents_running(self) -> list[int]:
+        """The robots whose agent processes on this host are running."""
+        return [int(p.name[len("agent"):]) for p in self.procs
+                if p.name.startswith("agent") and p.name[len("agent"):].isdigit() and p.popen.poll() is None]
+
     def _bridge_gone(self, rid: int) -> str | None:
         p = next(p for p in self.procs if p.name == f"bridge{rid}")
         rc = p.popen.poll()
@@ -425,6 +430,9 @@ class Deployment:
                         elif stale := self.route_watch.stale(now):
                             self._restart_router_for(f"robots {stale} of this host hear the world's host but got no "
                                                      f"vehicle state from it for {self.route_watch.loss_s:g} s")
+                        elif deaf := self.route_watch.deaf(now, self._agents_running()):
+                            self._restart_router_for(f"the agents of robots {deaf} run, yet nothing of them came "
+                                                     f"through this host's router for {self.route_watch.loss_s:g} s")
                     if world is None and self.progress.t is not None and self.progress.t >= end_t:
                         break
                     if time.monotonic() >= next_report:

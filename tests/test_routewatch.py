@@ -90,3 +90,22 @@ def test_stale_states_are_no_lost_route_when_the_worlds_host_is_cut_off_or_here_
     feed_stale(w, 0.0, 5.0, {5: ([], True)})
     assert not any(feed_stale(w, 5.0, 5.0 + ROUTE_LOSS_S - 0.5, {5: ([2, 4], True)}))
     assert not any(feed_stale(w, 5.0 + ROUTE_LOSS_S - 0.5, 20.0, {5: ([2, 4], False)}))
+
+
+def test_a_host_that_hears_none_of_its_own_running_agents_has_lost_its_router():
+    """After a heal, host b's supervisor heard nothing through its own router, its own agents included, while they
+    ran. The third sign: every running agent of this host heard before, none for ROUTE_LOSS_S. Not while one of
+    them is still heard (that one agent is stuck, not the router), nor before one has ever been heard (start-up),
+    nor for agents that are not running."""
+    w = RouteWatch(REMOTE, now=0.0)
+    assert w.deaf(10.0, LOCAL) == []  # never heard: starting up
+    feed(w, 0.0, 5.0, {3: [2, 4], 5: [2, 4, 8], 6: [9]})
+    assert w.deaf(5.0 + ROUTE_LOSS_S - 0.3, LOCAL) == []
+    assert w.deaf(5.0 + ROUTE_LOSS_S, LOCAL) == [3, 5, 6]
+    assert w.deaf(5.0 + ROUTE_LOSS_S, {3, 5}) == [3, 5]  # robot 6's agent has exited: it is no sign
+    assert w.deaf(5.0 + ROUTE_LOSS_S, set()) == []
+    feed(w, 5.0, 10.0, {6: [9]})  # one agent still heard: the others are stuck, the router carries
+    assert w.deaf(10.0, LOCAL) == []
+    w.restarted(10.0)
+    assert w.deaf(10.0 + COOLDOWN_S - 0.01, LOCAL) == []
+    assert w.deaf(10.0 + COOLDOWN_S, LOCAL) == [3, 5, 6]

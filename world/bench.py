@@ -172,7 +172,8 @@ def main(args: argparse.Namespace) -> int:
                             args.process_out)
         report(r, f"{r['robots']:5d} agents at {r['rate_hz']:g} Hz, load {r['load_avg']}: agent CPU "
                   f"{r['agent_cpu_pct']} % of a core ({r['agent_cpu_ms_per_tick']} ms/tick, all threads), all "
-                  f"processes {r['all_processes_cores']} cores, agent RSS <= {r['agent_rss_mb_max']} MB, start-up "
+                  f"processes {r['all_processes_cores']} cores, agent RSS <= {r['agent_rss_mb_max']} MB (PSS "
+                  f"{r['agent_pss_mb_max']} MB), start-up "
                   f"<= {r['agent_startup_cpu_s_max']} s CPU, skipped <= {r['skipped_pct_max']} %, recorder "
                   f"{r['recorder_us_per_message']} us CPU/message, tracking mu RMS {r['tracking_mu_rms_m']} m "
                   f"(sim rate {r['sim_rate_mu_rms_m']} m)")

@@ -36,14 +36,15 @@ def _cpu_s(pid: int) -> float | None:
     return (int(fields[11]) + int(fields[12])) / _CLK
 
 
-def _rss_mb(pid: int) -> float | None:
+def _memory_mb(pid: int) -> tuple[float, float] | None:
+    """RSS and PSS of a process: PSS divides each page shared with other processes (the agents share zenoh's,
+    numpy's and Python's code) among them, so it is what one more agent costs a host that runs several."""
     try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024
-    except OSError:
+        fields = dict(line.split(":", 1) for line in Path(f"/proc/{pid}/smaps_rollup").read_text().splitlines()
+                      if ":" in line and not line[0].isdigit())
+        return int(fields["Rss"].split()[0]) / 1024, int(fields["Pss"].split()[0]) / 1024
+    except (OSError, KeyError, ValueError):
         return None
-    return None
 
 
 class _Sampler:
@@ -53,6 +54,7 @@ class _Sampler:
         self.period = period
         self.samples: list[tuple[float, dict[str, float]]] = []  # (wall, name -> CPU s)
         self.rss: dict[str, float] = {}
+        self.pss: dict[str, float] = {}
 
     def __call__(self, dep) -> None:
         while not dep.stop.is_set():
@@ -64,7 +66,9 @@ class _Sampler:
                 cpu = _cpu_s(p.popen.pid)
                 if cpu is not None:
                     snap[p.name] = cpu
-                    self.rss[p.name] = max(self.rss.get(p.name, 0.0), _rss_mb(p.popen.pid) or 0.0)
+                    rss, pss = _memory_mb(p.popen.pid) or (0.0, 0.0)
+                    self.rss[p.name] = max(self.rss.get(p.name, 0.0), rss)
+                    self.pss[p.name] = max(self.pss.get(p.name, 0.0), pss)
             self.samples.append((time.monotonic(), snap))
             dep.stop.wait(self.period)
 
@@ -144,6 +148,7 @@ def bench_processes(scenario: str | None, duration_s: float, out: Path | None = 
         "all_processes_cores": round(sum(cpu.values()), 3),
         "cores": {k: round(v, 3) for k, v in sorted(cpu.items())},
         "agent_rss_mb_max": round(max((v for k, v in sampler.rss.items() if k.startswith("agent")), default=0), 1),
+        "agent_pss_mb_max": round(max((v for k, v in sampler.pss.items() if k.startswith("agent")), default=0), 1),
         "agent_startup_cpu_s_max": max(first_tick_cpu, default=None),
         "skipped_pct_max": round(max((100 * s / max(1, s + t) for s, t in zip(skipped, ticks, strict=True)),
                                      default=0.0), 3),
