@@ -442,7 +442,7 @@ class Agent:
                      stop: threading.Event) -> None:
         """The tick's consensus message again, ``copies - 1`` times, spread evenly over the tick from its release
         (wall time): each one crosses a lossy link in a datagram of its own, so the newest sample a neighbour
-        holds is lost only when every copy is (docs/network.md, *Copies over lossy links*)."""
+        holds is lost only when every copy is (docs/network.md, *Over a real, lossy link*)."""
         step = dt / max(getattr(self.clock, "speed", 1.0), 1e-9) / self.copies
         for n in range(1, self.copies):
             wait = released + n * step - time.monotonic()
@@ -497,10 +497,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def make_clock(kind: str, epoch: float | None, warmup_s: float, sc: Scenario | None = None,
                lockstep: bool = False) -> Clock:
     if kind == "sim":
-        # a clock sample half a tick overdue was lost (or the world is cut off): run on at the world's speed. A
-        # lost sample then costs this tick half a tick of lateness, not a whole one (waiting for the next sample
-        # sent this robot's message a tick late, which to its neighbours is one more lost message); cut off, the
-        # loop keeps ticking, sees its state go stale and commands stops (the clock stops at the scenario's end)
+        # a clock sample HOLDOVER_TICKS overdue was lost (or the world is cut off): run on at the world's speed. A
+        # lost sample then costs this tick that much lateness, not a whole tick (waiting for the next sample sent
+        # this robot's message a tick late, which to its neighbours is one more lost message); cut off, the loop
+        # keeps ticking, sees its state go stale and commands stops (the clock stops at the scenario's end)
         if sc is None or lockstep:  # a lock-step clock moves only when the world says
             return SimClock()
         return SimClock(holdover_s=HOLDOVER_TICKS / sc.rate_hz, end=sc.duration_s)
