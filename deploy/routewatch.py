@@ -23,6 +23,16 @@ In another fresh-clone run, after a heal host b's supervisor heard nothing throu
 own agents, which were running ("agents alive 0/9" until the run's end). So the third sign: every robot of this
 host whose agent runs, heard here before, unheard for :data:`ROUTE_LOSS_S`. Nothing outside this host can cause
 that: a cut-off host still hears itself, and its agents tick on through a partition (their clock runs on).
+
+And in a full-suite run, after the heal host b got the other hosts' liveliness tokens back and a message or two
+of each of their robots, then nothing more from any of them until the next fault restarted its router; router a
+logged ``Cannot find link 0``. Nobody heard at b could vouch for them. So the fourth sign: robots of the other
+hosts whose tokens went and came back (a heal, a host restarted; at the start they only come) and which were
+heard here before, and nothing of the other hosts heard here for :data:`ROUTE_LOSS_S` since, but for what came
+within :data:`VOUCH_S` of the return. During a partition the tokens stay until the routers' lease ends or the
+heal (the netlab's came back at the heal), and a return that was followed by their messages was a good one (the
+first version restarted a router 3 s into a partition, 18 s after the other host's restart had brought its
+tokens back); one hung agent elsewhere leaves the others heard.
 :class:`RouteWatch` says when to restart this host's router, at most once per :data:`COOLDOWN_S`.
 """
 
@@ -50,6 +60,8 @@ class RouteWatch:
         self._vouched: dict[int, float] = {}  # remote robot -> when a heard robot last listed it live
         self._vouched_since: dict[int, float] = {}  # ... and since when without a break longer than VOUCH_S
         self._judged_from = now  # nothing unheard counts from before this (the start, the last restart)
+        self._token_went: set[int] = set()  # remote robots whose liveliness tokens went
+        self._token_back: dict[int, float] = {}  # ... and came back since: when
 
     def telemetry(self, rid: int, live: Iterable[int], now: float, stale: bool = False) -> None:
         """Robot ``rid``'s telemetry arrived: its live neighbours, and whether its vehicle state is stale."""
@@ -64,6 +76,17 @@ class RouteWatch:
                 if now - self._vouched.get(j, -math.inf) > VOUCH_S:
                     self._vouched_since[j] = now
                 self._vouched[j] = now
+
+    def token(self, rid: int, up: bool, now: float) -> None:
+        """Robot ``rid``'s liveliness token came (``up``) or went."""
+        if rid not in self.remote:
+            return
+        if not up:
+            self._token_went.add(rid)
+            self._token_back.pop(rid, None)
+        elif rid in self._token_went:
+            self._token_went.discard(rid)
+            self._token_back[rid] = now
 
     def _vouched_from(self, j: int, now: float) -> float:
         """Since when ``j`` has been vouched for without a break (``inf``: it is not now)."""
@@ -92,6 +115,18 @@ class RouteWatch:
         if not mine or any(r not in self._heard for r in mine):
             return []
         return mine if all(now - max(self._heard[r], self._judged_from) >= self.loss_s for r in mine) else []
+
+    def unheard_elsewhere(self, now: float) -> list[int]:
+        """The robots of the other hosts whose tokens came back and which were heard here before, if nothing of the
+        other hosts has been heard for ``loss_s`` since the last of them came back (nothing while held)."""
+        back = sorted(j for j in self._token_back if j in self._heard)
+        if not back:
+            return []
+        back_at = max(self._token_back[j] for j in back)
+        heard = max(self._heard.get(j, -math.inf) for j in self.remote)
+        if heard - back_at > VOUCH_S:  # heard after they came back: that return brought their routes
+            return []
+        return back if now - max(back_at, heard, self._judged_from) >= self.loss_s else []
 
     def restarted(self, now: float) -> None:
         self._judged_from = now + self.cooldown_s - self.loss_s

@@ -393,7 +393,10 @@ class Deployment:
             with contextlib.suppress(protocol.ProtocolError):
                 rid = keys.robot_id(str(s.key_expr))
                 if rid in configured:  # a token for a robot the scenario does not have is no agent of this run
-                    (pr.alive.add if s.kind == zenoh.SampleKind.PUT else pr.alive.discard)(rid)
+                    up = s.kind == zenoh.SampleKind.PUT
+                    (pr.alive.add if up else pr.alive.discard)(rid)
+                    if self.route_watch is not None:
+                        self.route_watch.token(rid, up, time.monotonic())
         return new_events
 
     def supervise(self) -> int:
@@ -433,6 +436,9 @@ class Deployment:
                         elif deaf := self.route_watch.deaf(now, self._agents_running()):
                             self._restart_router_for(f"the agents of robots {deaf} run, yet nothing of them came "
                                                      f"through this host's router for {self.route_watch.loss_s:g} s")
+                        elif unheard := self.route_watch.unheard_elsewhere(now):
+                            self._restart_router_for(f"robots {unheard} of the other hosts are present (their tokens "
+                                                     f"are up) but unheard here for {self.route_watch.loss_s:g} s")
                     if world is None and self.progress.t is not None and self.progress.t >= end_t:
                         break
                     if time.monotonic() >= next_report:

@@ -109,3 +109,39 @@ def test_a_host_that_hears_none_of_its_own_running_agents_has_lost_its_router():
     w.restarted(10.0)
     assert w.deaf(10.0 + COOLDOWN_S - 0.01, LOCAL) == []
     assert w.deaf(10.0 + COOLDOWN_S, LOCAL) == [3, 5, 6]
+
+
+def test_a_host_that_gets_the_others_tokens_back_but_none_of_their_messages_has_lost_its_routes():
+    """After a heal, host b got the other hosts' tokens back and then nothing of theirs. The fourth sign: tokens
+    that went and came back, of robots heard before, and nothing of the other hosts heard for ROUTE_LOSS_S since.
+    Not at start-up (tokens only come), not during a partition (the tokens stayed until the heal in the netlab),
+    not while any robot elsewhere is heard (one hung agent is no lost route)."""
+    w = RouteWatch(REMOTE, now=0.0)
+    for j in REMOTE | LOCAL:
+        w.token(j, True, 0.0)
+    everyone = {r: [] for r in REMOTE | LOCAL}
+    assert w.unheard_elsewhere(ROUTE_LOSS_S + 5.0) == []  # start-up, even with nothing heard yet
+    feed(w, 0.0, 5.0, everyone)
+    feed(w, 5.0, 12.0, {r: [] for r in LOCAL})  # a partition: the tokens stay, nothing of the others is heard
+    assert w.unheard_elsewhere(12.0) == []
+    for j in REMOTE:  # the heal: the tokens go and come back, a message of each, then nothing from the others
+        w.token(j, False, 12.0)
+    for j in REMOTE:
+        w.token(j, True, 12.2)
+    feed(w, 12.2, 12.4, everyone)
+    feed(w, 12.4, 12.4 + ROUTE_LOSS_S - 0.2, {r: [] for r in LOCAL})
+    assert w.unheard_elsewhere(12.4 + ROUTE_LOSS_S - 0.3) == []
+    assert w.unheard_elsewhere(12.4 + ROUTE_LOSS_S) == sorted(REMOTE)
+    w.restarted(16.0)
+    assert w.unheard_elsewhere(16.0 + COOLDOWN_S - 0.01) == []
+    # a heal that heals: the others are heard again after their tokens came back
+    w2 = RouteWatch(REMOTE, now=0.0)
+    feed(w2, 0.0, 5.0, everyone)
+    for j in REMOTE:
+        w2.token(j, False, 5.0)
+        w2.token(j, True, 6.0)
+    feed(w2, 6.0, 6.0 + ROUTE_LOSS_S + 2.0, {r: [] for r in everyone if r != 7})  # robot 7's agent hung
+    assert w2.unheard_elsewhere(6.0 + ROUTE_LOSS_S + 2.0) == []
+    # ... and a partition long after that good return: nothing of the others heard, but the return was good
+    feed(w2, 11.0, 11.0 + ROUTE_LOSS_S + 2.0, {r: [] for r in LOCAL})
+    assert w2.unheard_elsewhere(11.0 + ROUTE_LOSS_S + 2.0) == []
