@@ -164,10 +164,10 @@ def test_loss_on_every_link_keeps_one_swarm_and_the_invariant_bounded(network_ru
          dropped_10=r["0.1"]["packets_dropped"], dropped_30=r["0.3"]["packets_dropped"])
 
 
-@pytest.mark.xfail(strict=False, reason="open (issue 11): in two fresh-clone runs of four since one dialer per link, "
-                   "host b's agents got no vehicle state after the heal until the next fault restarted b's router; in "
-                   "one of them b's supervisor heard nothing of its own router either, so the route watch could not "
-                   "see it (whole in 0.4-5.5 s in the eight other runs)")
+@pytest.mark.xfail(strict=False, reason="open (issue 11): after heals zenoh 1.10 has lost routes that the route watch "
+                   "could not see (two fresh-clone runs of four, a full-suite run); its third and fourth signs are for "
+                   "those, and mended one heal in the four netlab runs since (whole 5.9 s after it): not yet shown "
+                   "in fresh-clone runs")
 def test_partition_of_one_host_is_noticed_and_healed(hosts_run):
     res, out = hosts_run
     part = next(r for r in rows(out) if r["kind"] == "partition")
