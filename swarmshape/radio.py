@@ -165,7 +165,8 @@ class RadioReceiver:
                 if self._channels is not None:
                     self._channels.bad = np.append(self._channels.bad, False)
             p = self.model.loss_of(src, self.me)
-            if p > 0 and self._draws().lost(np.array([p]), self.model.burst_length, np.array([ch]))[0]:
+            # a disabled robot or a cut link (p = 1) loses everything without a draw
+            if p >= 1.0 or (p > 0 and self._draws().lost(np.array([p]), self.model.burst_length, np.array([ch]))[0]):
                 self.lost += 1
                 return
             m = self.model  # a fixed delay draws nothing: no numpy call on the receive path of every message
