@@ -38,7 +38,7 @@ from swarmshape.scenario import MAX_CONSENSUS_COPIES, Scenario, load
 from swarmshape.security import add_keys_argument, secured
 from swarmshape.trajectory import TrajectoryError
 from swarmshape.trajectory import from_dict as trajectory_from_dict
-from swarmshape.transport import LOCKSTEP_QOS, ZenohOptions, install_stop_handlers, latest_value_qos
+from swarmshape.transport import LOCKSTEP_QOS, ZenohOptions, install_stop_handlers, latest_value_qos, lean_runtime
 
 from .clock_offset import OffsetMeter
 from .ring import CountingRing
@@ -519,6 +519,7 @@ def main(args: argparse.Namespace) -> int:
     install_stop_handlers(stop)
     if args.lockstep and args.clock != "sim":
         raise ValueError("--lockstep ticks on the world's clock: leave --clock wall out")
+    lean_runtime()
     agent = Agent(sc, args.id, zopts, make_clock(args.clock, args.epoch, sc.warmup_s, sc, args.lockstep),
                   seed=args.seed, lockstep=args.lockstep)
     print(f"agent {args.id}: neighbours {agent.neighbours}, {sc.rate_hz:g} Hz, {args.clock} clock, "

@@ -56,6 +56,20 @@ def check_endpoint(endpoint: str) -> str:
     return endpoint
 
 
+# zenoh's five runtimes (transmit, receive, accept, application, network) on one worker thread: a client that sends a
+# few small messages a tick gains nothing from a pool per runtime and pays for the hand-offs between them. In one
+# paper run with four agents on it and five without, each way round: 4-12 % less CPU per agent; p50 latency of
+# a consensus message between two such processes 0.99-1.03 ms against 1.16 ms (swarm bench --latency).
+LEAN_RUNTIME = ("(app: (worker_threads: 1), tx: (handover: app), rx: (handover: app), acc: (handover: app), "
+                "net: (handover: app))")
+
+
+def lean_runtime() -> None:
+    """Run this process's zenoh on :data:`LEAN_RUNTIME`, unless ``ZENOH_RUNTIME`` says otherwise. Call it before the
+    first session opens: zenoh reads the variable once, when it starts its runtimes."""
+    os.environ.setdefault("ZENOH_RUNTIME", LEAN_RUNTIME)
+
+
 CONNECT_RETRY = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}
 
 
