@@ -88,6 +88,10 @@ class RouteWatch:
             self._token_went.discard(rid)
             self._token_back[rid] = now
 
+    def _lasted(self, now: float, *since: float) -> bool:
+        """Whether ``loss_s`` has passed since the latest of ``since`` and of the last restart's hold."""
+        return now - max(*since, self._judged_from) >= self.loss_s
+
     def _vouched_from(self, j: int, now: float) -> float:
         """Since when ``j`` has been vouched for without a break (``inf``: it is not now)."""
         return self._vouched_since[j] if now - self._vouched.get(j, -math.inf) <= VOUCH_S else math.inf
@@ -95,17 +99,16 @@ class RouteWatch:
     def lost(self, now: float) -> list[int]:
         """The remote robots vouched for without a break for ``loss_s`` and unheard all that time (nothing while
         held)."""
-        return sorted(j for j in self.remote if now - max(self._vouched_from(j, now), self._heard.get(j, -math.inf),
-                                                            self._judged_from) >= self.loss_s)
+        return sorted(j for j in self.remote
+                      if self._lasted(now, self._vouched_from(j, now), self._heard.get(j, -math.inf)))
 
     def stale(self, now: float) -> list[int]:
         """The robots of this host whose vehicle state has been stale for ``loss_s`` while robots of the world's host
         were vouched for without a break all that time (nothing while held)."""
-        world_heard = min((self._vouched_from(j, now) for j in self.world_host), default=math.inf)
-        if now - max(world_heard, self._judged_from) < self.loss_s:
+        if not self._lasted(now, min((self._vouched_from(j, now) for j in self.world_host), default=math.inf)):
             return []
         return sorted(r for r, since in self._stale_since.items()
-                      if now - max(since, self._judged_from) >= self.loss_s and now - self._heard[r] <= VOUCH_S)
+                      if self._lasted(now, since) and now - self._heard[r] <= VOUCH_S)
 
     def deaf(self, now: float, running: Iterable[int]) -> list[int]:
         """The robots of this host whose agents run (``running``), if every one of them was heard here before and
@@ -114,7 +117,7 @@ class RouteWatch:
         mine = sorted(set(running) - self.remote)
         if not mine or any(r not in self._heard for r in mine):
             return []
-        return mine if all(now - max(self._heard[r], self._judged_from) >= self.loss_s for r in mine) else []
+        return mine if all(self._lasted(now, self._heard[r]) for r in mine) else []
 
     def unheard_elsewhere(self, now: float) -> list[int]:
         """The robots of the other hosts whose tokens came back and which were heard here before, if nothing of the
@@ -126,7 +129,21 @@ class RouteWatch:
         heard = max(self._heard.get(j, -math.inf) for j in self.remote)
         if heard - back_at > VOUCH_S:  # heard after they came back: that return brought their routes
             return []
-        return back if now - max(back_at, heard, self._judged_from) >= self.loss_s else []
+        return back if self._lasted(now, back_at, heard) else []
+
+    def verdict(self, now: float, running: Iterable[int]) -> str | None:
+        """Why this host's router has lost its routes, by the first of the four signs that shows (``running``: the
+        robots whose agents run on this host), or None."""
+        s = f"{self.loss_s:g} s"
+        if lost := self.lost(now):
+            return f"robots {lost} are live to their neighbours but unheard here for {s}"
+        if stale := self.stale(now):
+            return f"robots {stale} of this host hear the world's host but got no vehicle state from it for {s}"
+        if deaf := self.deaf(now, running):
+            return f"the agents of robots {deaf} run, yet nothing of them came through this host's router for {s}"
+        if unheard := self.unheard_elsewhere(now):
+            return f"robots {unheard} of the other hosts are present (their tokens are up) but unheard here for {s}"
+        return None
 
     def restarted(self, now: float) -> None:
         self._judged_from = now + self.cooldown_s - self.loss_s

@@ -197,8 +197,8 @@ class Deployment:
 
     def _agents_running(self) -> list[int]:
         """The robots whose agent processes on this host are running."""
-        return [int(p.name[len("agent"):]) for p in self.procs
-                if p.name.startswith("agent") and p.name[len("agent"):].isdigit() and p.popen.poll() is None]
+        return [int(p.name.removeprefix("agent")) for p in self.procs
+                if p.name.removeprefix("agent").isdigit() and p.popen.poll() is None]
 
     def _bridge_gone(self, rid: int) -> str | None:
         p = next(p for p in self.procs if p.name == f"bridge{rid}")
@@ -425,20 +425,9 @@ class Deployment:
                         break
                     for e in self._drain(subs):
                         self.say(f"run: event {e}")
-                    if self.route_watch is not None:
-                        now = time.monotonic()
-                        if lost := self.route_watch.lost(now):
-                            self._restart_router_for(f"robots {lost} are live to their neighbours but unheard here for "
-                                                     f"{self.route_watch.loss_s:g} s")
-                        elif stale := self.route_watch.stale(now):
-                            self._restart_router_for(f"robots {stale} of this host hear the world's host but got no "
-                                                     f"vehicle state from it for {self.route_watch.loss_s:g} s")
-                        elif deaf := self.route_watch.deaf(now, self._agents_running()):
-                            self._restart_router_for(f"the agents of robots {deaf} run, yet nothing of them came "
-                                                     f"through this host's router for {self.route_watch.loss_s:g} s")
-                        elif unheard := self.route_watch.unheard_elsewhere(now):
-                            self._restart_router_for(f"robots {unheard} of the other hosts are present (their tokens "
-                                                     f"are up) but unheard here for {self.route_watch.loss_s:g} s")
+                    if self.route_watch is not None and (
+                            why := self.route_watch.verdict(time.monotonic(), self._agents_running())):
+                        self._restart_router_for(why)
                     if world is None and self.progress.t is not None and self.progress.t >= end_t:
                         break
                     if time.monotonic() >= next_report:

@@ -145,3 +145,16 @@ def test_a_host_that_gets_the_others_tokens_back_but_none_of_their_messages_has_
     # ... and a partition long after that good return: nothing of the others heard, but the return was good
     feed(w2, 11.0, 11.0 + ROUTE_LOSS_S + 2.0, {r: [] for r in LOCAL})
     assert w2.unheard_elsewhere(11.0 + ROUTE_LOSS_S + 2.0) == []
+
+
+def test_the_verdict_names_the_first_sign_that_shows():
+    """What the supervisor restarts its router for: the first sign that shows, in words, or nothing."""
+    w = RouteWatch(REMOTE, now=0.0)
+    mine = {3: [2, 4], 5: [2, 4, 8], 6: [9]}
+    feed(w, 0.0, 5.0, {**mine, **{j: [] for j in REMOTE}})
+    assert w.verdict(5.0, LOCAL) is None
+    # the other hosts' robots go unheard while this host's robots still list them live: the first sign
+    feed(w, 5.0, 5.0 + ROUTE_LOSS_S + 0.2, mine)
+    assert "robots [2, 4, 8, 9] are live to their neighbours" in w.verdict(5.0 + ROUTE_LOSS_S + 0.2, LOCAL)
+    w.restarted(10.0)
+    assert w.verdict(10.0 + COOLDOWN_S - 0.01, LOCAL) is None  # held
