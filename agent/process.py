@@ -436,7 +436,7 @@ class Agent:
             pub.put(data)
         self.seq += len(payloads)
         self.stats.published += len(payloads)
-        return payloads[1][1] if out.consensus is not None else None
+        return next((data for pub, data in payloads if pub is pub_cons), None)
 
     def _send_copies(self, pub: zenoh.Publisher, payload: bytes, released: float, dt: float,
                      stop: threading.Event) -> None:

@@ -925,8 +925,8 @@ def test_best_effort_link_keeps_the_newest_sample_fresh_under_loss(udp_run):
     timed_out = int(np.sum(both >= 10**6))
     assert len(both) > 1000 and timed_out <= 0.002 * len(both), f"{timed_out} cross-edge ticks timed out"
     assert pct(both, 90) <= 2 and pct(both, 99) <= 3, (pct(both, 90), pct(both, 99))
-    used = {r: int(re.search(r"'consensus_copy': (\d+)", run.logs[f"agent{r}"]).group(1)) for r in run.sc.ids
-            if r in {j for i in run.sc.ids for j in run.sc.neighbours(i) if HOST_OF[i] != HOST_OF[j]}}
+    crossing = [i for i in run.sc.ids if any(HOST_OF[i] != HOST_OF[j] for j in run.sc.neighbours(i))]
+    used = {r: int(re.search(r"'consensus_copy': (\d+)", run.logs[f"agent{r}"]).group(1)) for r in crossing}
     assert all(n > 0 for n in used.values()), f"copies taken per robot: {used}"
     err, est = _centre_errors(run.series, m["loss_t"] + 0.5, m["delay_t"])
     # as on a clean network (0.15 m in the loopback tests)

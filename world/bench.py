@@ -177,9 +177,9 @@ def main(args: argparse.Namespace) -> int:
                   f"<= {r['agent_startup_cpu_s_max']} s CPU, skipped <= {r['skipped_pct_max']} %, recorder "
                   f"{r['recorder_us_per_message']} us CPU/message, tracking mu RMS {r['tracking_mu_rms_m']} m "
                   f"(sim rate {r['sim_rate_mu_rms_m']} m)")
-    for rate in largest:
+    if largest:
         from .bench_largest import bench_largest
-
+    for rate in largest:
         r = bench_largest(rate, cap=args.largest_max, say=lambda line: print(line, file=sys.stderr, flush=True))
         tried = ", ".join(f"{t['robots']}: {t['skipped_pct_max_steady']} %" for t in r["trials"])
         held = f"{r['largest']} agents hold" if r["largest"] else "no size tried holds"

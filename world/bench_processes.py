@@ -53,8 +53,7 @@ class _Sampler:
     def __init__(self, period: float = 0.5):
         self.period = period
         self.samples: list[tuple[float, dict[str, float]]] = []  # (wall, name -> CPU s)
-        self.rss: dict[str, float] = {}
-        self.pss: dict[str, float] = {}
+        self.memory: dict[str, tuple[float, float]] = {}  # name -> the largest RSS and PSS seen (MB)
 
     def __call__(self, dep) -> None:
         while not dep.stop.is_set():
@@ -66,9 +65,8 @@ class _Sampler:
                 cpu = _cpu_s(p.popen.pid)
                 if cpu is not None:
                     snap[p.name] = cpu
-                    rss, pss = _memory_mb(p.popen.pid) or (0.0, 0.0)
-                    self.rss[p.name] = max(self.rss.get(p.name, 0.0), rss)
-                    self.pss[p.name] = max(self.pss.get(p.name, 0.0), pss)
+                    now, held = _memory_mb(p.popen.pid) or (0.0, 0.0), self.memory.get(p.name, (0.0, 0.0))
+                    self.memory[p.name] = (max(held[0], now[0]), max(held[1], now[1]))
             self.samples.append((time.monotonic(), snap))
             dep.stop.wait(self.period)
 
@@ -140,6 +138,7 @@ def bench_processes(scenario: str | None, duration_s: float, out: Path | None = 
         return float(np.hypot(s["tracking_rms"]["mu_x"], s["tracking_rms"]["mu_y"]))
 
     per_agent = float(np.mean(list(agents.values()))) if agents else float("nan")
+    agent_memory = [m for name, m in sampler.memory.items() if name.startswith("agent")]
     return {
         "case": f"processes:{sc.name}", "robots": len(sc.robots), "rate_hz": sc.rate_hz, "sim_s": sc.duration_s,
         "load_avg": round(load0, 2), "cpu_window_s": round(span, 1),
@@ -147,8 +146,8 @@ def bench_processes(scenario: str | None, duration_s: float, out: Path | None = 
         "agent_cpu_ms_per_tick": round(1e3 * per_agent / sc.rate_hz, 3),
         "all_processes_cores": round(sum(cpu.values()), 3),
         "cores": {k: round(v, 3) for k, v in sorted(cpu.items())},
-        "agent_rss_mb_max": round(max((v for k, v in sampler.rss.items() if k.startswith("agent")), default=0), 1),
-        "agent_pss_mb_max": round(max((v for k, v in sampler.pss.items() if k.startswith("agent")), default=0), 1),
+        "agent_rss_mb_max": round(max((m[0] for m in agent_memory), default=0), 1),
+        "agent_pss_mb_max": round(max((m[1] for m in agent_memory), default=0), 1),
         "agent_startup_cpu_s_max": max(first_tick_cpu, default=None),
         "skipped_pct_max": round(max((100 * s / max(1, s + t) for s, t in zip(skipped, ticks, strict=True)),
                                      default=0.0), 3),
