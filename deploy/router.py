@@ -30,8 +30,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--lease-ms", type=int, default=1000, help="link lease: how soon a silent peer is declared gone")
     p.add_argument("--link", choices=LINKS, default="tcp",
                    help="to other routers: one TCP link, or TCP for reliable and UDP for best-effort samples "
-                        "(consensus, state, commands), free of TCP's head-of-line blocking under loss; "
-                        "both ends need the same")
+                        "(consensus, state, commands), free of TCP's head-of-line blocking under loss; with "
+                        "--keys, TLS and QUIC datagrams. Both ends need the same")
     p.add_argument("--keys", type=Path, default=None, metavar="DIR",
                    help="the swarm's keys folder: listen and link on TLS only, require every session's certificate "
                         "and enforce the scenario's permissions (needs --scenario)")

@@ -330,11 +330,12 @@ class Deployment:
     def _router_argv(self) -> list[str]:
         """The router's command line: the one place a host's router is configured. Secured, it enforces the
         scenario's permissions as ``router-HOST`` (``router-local`` on one host) and trusts the other hosts'
-        routers; the link is TLS, which carries no best-effort UDP beside it."""
+        routers; its ``tcp+udp`` link is then TLS and QUIC datagrams (swarmshape/transport.py)."""
         connect = [a for c in self.connect for a in ("--connect", c)]
-        argv = ["router", "--listen", self.listen, *connect, "--lease-ms", str(self.sc.network.lease_ms)]
+        argv = ["router", "--listen", self.listen, *connect, "--lease-ms", str(self.sc.network.lease_ms),
+                "--link", self.sc.network.link]
         if not self.keys:
-            return self._cli(*argv, "--link", self.sc.network.link)
+            return self._cli(*argv)
         trust = [a for r in self.routers() if r != self.router_identity() for a in ("--trust-router", r)]
         return self._cli(*argv, "--scenario", self._scenario_arg or "paper", "--identity", self.router_identity(),
                          *trust)

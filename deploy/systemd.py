@@ -105,7 +105,7 @@ def readme_text(sc: Scenario, workdir: str, secured: bool) -> str:
          "**This deployment is open**: anyone who can reach a router joins the swarm (made with --open)."),
         "",
         "Hosts start in any order: each router keeps trying the others, and the world waits for every agent's "
-        "liveliness token before its clock starts. Open the TCP port of each `listen` between the hosts. "
+        f"liveliness token before its clock starts. {ports_to_open(sc, secured)} "
         "Keep the hosts' clocks in sync (chrony or NTP, the units wait for time-sync.target): "
         "the agents measure their offsets to each other and warn past half a tick.",
         "",
@@ -114,6 +114,15 @@ def readme_text(sc: Scenario, workdir: str, secured: bool) -> str:
         "",
         "Try the same deployment on one machine first, with network faults: "
         "`swarm netlab scenario.toml --out DIR` (as root).", ""])
+
+
+def ports_to_open(sc: Scenario, secured: bool) -> str:
+    """What the firewalls between the hosts must let through: a ``tcp+udp`` link's datagrams use the UDP port of the
+    same number (swarmshape/transport.py)."""
+    if sc.network.link != "tcp+udp":
+        return "Open the TCP port of each `listen` between the hosts."
+    return ("Open the TCP port of each `listen` between the hosts, and the UDP port of the same number: with "
+            f"`network.link = \"tcp+udp\"` the best-effort samples cross as {'QUIC' if secured else 'UDP'} datagrams.")
 
 
 def host_credentials(sc: Scenario, host: HostSpec) -> list[str]:

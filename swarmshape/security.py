@@ -241,13 +241,11 @@ def host_configs(sc: Scenario, keys_dir: Path, router: str, roles: Sequence[str]
 
 
 def secure(opts: ZenohOptions, inserts: dict[str, str]) -> ZenohOptions:
-    """``opts`` with a secured configuration added; every endpoint must be TLS (plain TCP would bypass it all)."""
+    """``opts`` with a secured configuration added; every endpoint must be TLS (plain TCP would bypass it all). A
+    router's ``tcp+udp`` link twins each one with QUIC datagrams, under the same TLS (swarmshape/transport.py)."""
     plain = [e for e in [*opts.connect, *opts.listen] if not e.startswith("tls/")]
     if plain:
         raise SecurityError(f"a secured swarm talks TLS only: endpoint(s) {plain} must be tls/HOST:PORT")
-    if opts.link != "tcp":
-        raise SecurityError(f"link {opts.link!r} would carry samples in clear over UDP; a secured swarm's routers "
-                            "link over TLS only (link 'tcp')")
     return replace(opts, extra_json5={**opts.extra_json5, **inserts})
 
 

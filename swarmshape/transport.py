@@ -4,16 +4,20 @@ One topology everywhere: a zenoh router per host, every swarm process a client
 of its host's router, routers connected to each other across hosts. Multicast
 scouting is always off: endpoints are explicit.
 
-Between routers the link may be ``tcp`` (one TCP link) or ``tcp+udp``: every TCP
-endpoint gets a UDP twin on the same address and port, and the two routers keep
-both links in one transport (``transport/unicast/max_links`` 2). Zenoh sends each
-message on the link whose reliability matches the message's, hop by hop, so the
-samples that are only worth their latest value (consensus, vehicle state and
-commands, published best-effort) cross on UDP, where a lost datagram costs that
-sample alone, not the head-of-line blocking of a TCP stream; everything reliable
-(declarations, liveliness, mission, events, telemetry) stays on TCP. If one link
-goes, zenoh uses the other for both. On one TCP link best-effort samples travel
-like reliable ones, so the publishers' choice changes nothing there.
+Between routers the link may be ``tcp`` (one stream link) or ``tcp+udp``: every
+stream endpoint gets a datagram twin on the same address and port, and the two
+routers keep both links in one transport (``transport/unicast/max_links`` 2).
+The twin of ``tcp/H:P`` is ``udp/H:P``; in a secured swarm, whose routers link
+by ``tls/H:P``, it is ``quic/H:P?rel=0``: QUIC's unreliable datagrams, under the
+same mutual TLS 1.3 authentication and encryption as the TLS link. Zenoh sends
+each message on the link whose reliability matches the message's, hop by hop,
+so the samples that are only worth their latest value (consensus, vehicle state
+and commands, published best-effort) cross as datagrams, where a lost one costs
+that sample alone, not the head-of-line blocking of a stream; everything
+reliable (declarations, liveliness, mission, events, telemetry) stays on the
+stream. If one link goes, zenoh uses the other for both. On one stream link
+best-effort samples travel like reliable ones, so the publishers' choice changes
+nothing there.
 """
 
 from __future__ import annotations
@@ -27,10 +31,11 @@ import zenoh
 
 _ENDPOINT_RE = re.compile(r"^(tcp|udp|tls|quic|ws|unixsock-stream)/.+$")
 LINKS = ("tcp", "tcp+udp")  # how routers link to each other (module docstring)
-# With a UDP link, one batch is one datagram: zenoh's default (65535, capped at 65487 for UDP) lets a backlog
+# With a datagram link, one batch is one datagram: zenoh's default (65535, capped at 65487 for UDP) lets a backlog
 # go out as datagrams of up to 45 IP fragments, and one lost fragment loses all of it (at 20 % loss nearly
 # every such datagram: measured, the UDP link then expired and took the transport with it). 1400 bytes fit
-# an Ethernet or Wi-Fi MTU of 1500 with the IP and UDP headers; larger messages are split by zenoh.
+# an Ethernet or Wi-Fi MTU of 1500 with the IP and UDP headers; larger messages are split by zenoh. A QUIC
+# datagram link sets its own, lower limit (its MTU: 1162 bytes in zenoh 1.10's log).
 UDP_BATCH_SIZE = 1400
 
 
@@ -94,9 +99,13 @@ class ZenohOptions:
             raise TransportError(f"link {self.link!r} is for routers; a {self.mode} uses its endpoints as given")
         for e in [*self.connect, *self.listen]:
             check_endpoint(e)
-        connect, listen = self.connect, self.listen
+        connect: list[str | dict] = list(self.connect)
+        listen = self.listen
         if self.link == "tcp+udp":
-            connect, listen = with_udp_twins(connect), with_udp_twins(listen)
+            # each router dialled once for both links (zenoh's "allOf"): dialled apart, the two links raced into
+            # two transports to one router, and its routes were lost ("unknown routing context id 0")
+            connect = [{"strategy": "allOf", "locators": with_datagram_twins([e])} for e in connect]
+            listen = with_datagram_twins(listen)
         conf = zenoh.Config()
         conf.insert_json5("mode", json.dumps(self.mode))
         conf.insert_json5("scouting/multicast/enabled", "false")
@@ -108,7 +117,7 @@ class ZenohOptions:
         # a healed link or a restarted router is back in about a second
         conf.insert_json5("connect/retry", json.dumps(CONNECT_RETRY))
         if self.link == "tcp+udp":
-            conf.insert_json5("transport/unicast/max_links", "2")  # both ends: the TCP and the UDP link
+            conf.insert_json5("transport/unicast/max_links", "2")  # both ends: the stream and the datagram link
             conf.insert_json5("transport/link/tx/batch_size", str(UDP_BATCH_SIZE))
         if self.mode == "client":
             # keep retrying the router rather than failing the open if it is a moment late
@@ -121,11 +130,19 @@ class ZenohOptions:
         return zenoh.open(self.config())
 
 
-def with_udp_twins(endpoints: list[str]) -> list[str]:
-    """``endpoints`` and, after each ``tcp/...`` one, the same address and port over UDP (once each)."""
+DATAGRAM_TWINS = {"tcp/": "udp/", "tls/": "quic/"}  # a stream link's datagram twin (module docstring)
+QUIC_DATAGRAMS = "rel=0"  # a quic/ endpoint's option for QUIC's unreliable datagrams instead of a reliable stream
+
+
+def with_datagram_twins(endpoints: list[str]) -> list[str]:
+    """``endpoints`` and, after each ``tcp/...`` or ``tls/...`` one, its datagram twin on the same address and port
+    (``udp/...``, ``quic/...?rel=0``), once each."""
     out: list[str] = []
     for e in endpoints:
-        for x in (e, "udp/" + e[4:]) if e.startswith("tcp/") else (e,):
+        twin = next((DATAGRAM_TWINS[p] + e[len(p):] for p in DATAGRAM_TWINS if e.startswith(p)), None)
+        if twin is not None and twin.startswith("quic/"):
+            twin += ("&" if "?" in twin else "?") + QUIC_DATAGRAMS
+        for x in (e,) if twin is None else (e, twin):
             if x not in out:
                 out.append(x)
     return out

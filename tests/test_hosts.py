@@ -131,6 +131,7 @@ def test_deploy_writes_one_unit_per_host_that_runs_its_share(tmp_path):
     assert "| a | tcp/10.0.0.1:7447 | agents 1, 2, 4, world, recorder |" in readme
     assert "| c | tcp/10.0.0.3:7447 | agents 7, 8, 9 |" in readme
     assert "This deployment is open" in readme
+    assert "and the UDP port of the same number" in readme and "as UDP datagrams" in readme  # link tcp+udp
     # a path systemd would split, and a scenario without hosts, are errors that say so
     bad = _deploy(str(SHIPPED), "--out", str(out), "--dir", "/srv/my swarm")
     assert bad.returncode == 1 and "no spaces" in bad.stderr
@@ -164,7 +165,8 @@ def test_deploy_is_secured_by_default_and_each_host_carries_only_its_credentials
         assert ("operator.key" in want) == host.recorder
     assert "agent-7.key" in {p.name for p in (out / "c" / "keys").iterdir()}
     assert "agent-7.key" not in {p.name for p in (out / "a" / "keys").iterdir()}
-    assert "never the authority's key" in (out / "README.md").read_text()
+    readme = (out / "README.md").read_text()
+    assert "never the authority's key" in readme and "as QUIC datagrams" in readme
     # a second deploy reuses the authority and issues nothing new
     again = _deploy(str(SHIPPED), "--out", str(out))
     assert again.returncode == 0 and "issued" not in again.stderr and "made the" not in again.stderr, again.stderr

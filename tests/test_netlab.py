@@ -9,10 +9,9 @@ the recorder), each with a fault schedule, at speed 1:
   killed at 47 s (its supervisor starts it again); 60 s.
 
 Both runs are secured, as swarm netlab and swarm deploy are by default: an authority of the lab's, each
-host's credentials in its folder, every router on TLS with the swarm's permissions. The routers link by TLS
-over TCP. Open, with ``tcp+udp`` between three routers, zenoh 1.10 logged routing errors ("Received router
-declaration with unknown routing context id 0", "Route data with unknown scope") and lost routes: once
-after a heal, once at start-up (the world's router never saw three agents' tokens).
+host's credentials in its folder, every router on TLS with the swarm's permissions. The routers link as the
+shipped scenario says, ``tcp+udp``: TLS, and QUIC datagrams for the best-effort samples, each router dialled
+once for both (docs/operations.md, *Router links*).
 
 Every host's share is started by the command of its unit from swarm deploy, in its namespace. The
 tests read faults.csv (deploy/netfaults.py says how each column is measured) and the recorder's series.
@@ -135,8 +134,9 @@ def test_the_units_commands_make_one_secured_swarm_across_three_namespaces(netwo
     assert not [ns for ns in netlab.list_namespaces() if ns.startswith(netlab.PREFIX + f"-{os.getpid()}-")]
 
 
-@pytest.mark.xfail(strict=False, reason="open (issue 11): on TCP router links at 30 % loss the invariant's worst "
-                   "tick reached 0.51 against the 0.5 stated here, in one of three runs")
+@pytest.mark.xfail(strict=False, reason="open (issue 11): at 30 % loss QUIC's loss recovery still stalls the "
+                   "datagram link at times, and the invariant's worst tick reached 0.61 against the 0.5 stated here "
+                   "in one of four runs (0.01-0.30 in the others; 0.44-0.87 on TLS links alone)")
 def test_loss_on_every_link_keeps_one_swarm_and_the_invariant_bounded(network_run):
     res, out = network_run
     s = Series.load_npz(out / "series.npz")
@@ -147,10 +147,9 @@ def test_loss_on_every_link_keeps_one_swarm_and_the_invariant_bounded(network_ru
     r = {row["value"]: row for row in rows(out) if row["kind"] == "net_loss"}
     # the rules dropped about what they should: each direction of each pair crosses one 10 % / 30 % rule
     assert int(r["0.1"]["packets_dropped"]) > 100 and int(r["0.3"]["packets_dropped"]) > 3 * 100
-    # tracking as a ratio to the lossless window is measured and reported, not asserted: on TCP links a lost
-    # segment stalls everything behind it (the world's clock and states too) and the ratio was 26 at 10 % and
-    # 84 at 30 % (docs/operations.md); what holds is that the swarm stays one swarm and is whole again soon
-    # after the loss ends
+    # tracking as a ratio to the lossless window is measured and reported, not asserted: the lossless window is a
+    # few centimetres, so the ratio swings with it (docs/operations.md, *Router links*, has the runs' RMS); what
+    # holds is that the swarm stays one swarm and is whole again soon after the loss ends
     clean_end = next(row for row in rows(out) if row["kind"] == "net_loss" and row["value"] == "0.0")
     assert num(clean_end, "whole_s") is not None and num(clean_end, "whole_s") < 5.0, clean_end
     # the invariant (the mean of gamma minus that of z) does not drift: its worst tick stays within 0.5
@@ -164,10 +163,10 @@ def test_loss_on_every_link_keeps_one_swarm_and_the_invariant_bounded(network_ru
          dropped_10=r["0.1"]["packets_dropped"], dropped_30=r["0.3"]["packets_dropped"])
 
 
-@pytest.mark.xfail(strict=False, reason="open (issue 11): after heals zenoh 1.10 has lost routes that the route watch "
-                   "could not see (two fresh-clone runs of four, a full-suite run); its third and fourth signs are for "
-                   "those, and mended one heal in the four netlab runs since (whole 5.9 s after it): not yet shown "
-                   "in fresh-clone runs")
+@pytest.mark.xfail(strict=False, reason="open (issue 11): after heals on tcp router links zenoh 1.10 has lost routes "
+                   "that the route watch could not see (two fresh-clone runs of four, a full-suite run); its third and "
+                   "fourth signs are for those. On tcp+udp, the shipped link since, three heals of three were whole "
+                   "in 0.6-2.0 s: not yet shown in fresh-clone runs")
 def test_partition_of_one_host_is_noticed_and_healed(hosts_run):
     res, out = hosts_run
     part = next(r for r in rows(out) if r["kind"] == "partition")

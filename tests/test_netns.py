@@ -871,15 +871,23 @@ def udp_run(tmp_path_factory):
 
 
 def test_tcp_udp_link_option_configures_twins_and_rejects_bad_input():
-    """The router option alone (no root needed): UDP twins of the TCP endpoints, two links, datagram-sized
-    batches; an unknown link, or a link choice on a client, is a clear error."""
-    from swarmshape.transport import UDP_BATCH_SIZE, TransportError, ZenohOptions, router_options, with_udp_twins
+    """The router option alone (no root needed): UDP twins of the TCP endpoints (QUIC datagram twins of TLS ones),
+    two links, datagram-sized batches; an unknown link, or a link choice on a client, is a clear error."""
+    from swarmshape.transport import (
+        UDP_BATCH_SIZE,
+        TransportError,
+        ZenohOptions,
+        router_options,
+        with_datagram_twins,
+    )
 
-    assert with_udp_twins(["tcp/10.0.0.1:7447", "udp/10.0.0.1:7447", "tls/h:1"]) == [
-        "tcp/10.0.0.1:7447", "udp/10.0.0.1:7447", "tls/h:1"]
+    assert with_datagram_twins(["tcp/10.0.0.1:7447", "udp/10.0.0.1:7447", "tls/h:1", "ws/h:2"]) == [
+        "tcp/10.0.0.1:7447", "udp/10.0.0.1:7447", "tls/h:1", "quic/h:1?rel=0", "ws/h:2"]
     conf = router_options("tcp/10.0.0.1:7447", ["tcp/10.0.0.2:7447"], link="tcp+udp").config()
     assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/10.0.0.1:7447", "udp/10.0.0.1:7447"]
-    assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/10.0.0.2:7447", "udp/10.0.0.2:7447"]
+    # each router dialled once for both links (zenoh's allOf), so the two cannot race into two transports
+    assert json.loads(conf.get_json("connect/endpoints")) == [
+        {"strategy": "allOf", "locators": ["tcp/10.0.0.2:7447", "udp/10.0.0.2:7447"]}]
     assert json.loads(conf.get_json("transport/unicast/max_links")) == 2
     assert json.loads(conf.get_json("transport/link/tx/batch_size")) == UDP_BATCH_SIZE <= 1500 - 20 - 8
     plain = router_options("tcp/10.0.0.1:7447").config()  # the default is one TCP link, zenoh's defaults

@@ -137,13 +137,16 @@ def test_scenario_security_table_is_validated_and_relative_to_the_scenario(tmp_p
     assert load(None).security.keys is None  # the built-in paper scenario is open
 
 
-def test_a_secured_session_refuses_plain_endpoints_and_udp_links(keys):
+def test_a_secured_session_refuses_plain_endpoints_and_twins_tls_with_quic_datagrams(keys):
     creds = Credentials(keys["dir"], "agent-1")
     with pytest.raises(SecurityError, match="tls/HOST:PORT"):
         secure(ZenohOptions(connect=["tcp/127.0.0.1:7447"]), session_config(creds))
-    with pytest.raises(SecurityError, match="in clear over UDP"):
-        secure(ZenohOptions(mode="router", listen=["tls/127.0.0.1:7447"], connect=[], link="tcp+udp"),
-               router_config(keys["sc"], Credentials(keys["dir"], "router-local")))
+    # a secured router's tcp+udp link: TLS beside QUIC's datagrams, both under the swarm's TLS, never clear UDP
+    conf = secure(router_options("tls/127.0.0.1:7447", ["tls/10.0.0.2:7447"], link="tcp+udp"),
+                  router_config(keys["sc"], Credentials(keys["dir"], "router-local"))).config()
+    assert json.loads(conf.get_json("listen/endpoints")) == ["tls/127.0.0.1:7447", "quic/127.0.0.1:7447?rel=0"]
+    assert json.loads(conf.get_json("connect/endpoints")) == [
+        {"strategy": "allOf", "locators": ["tls/10.0.0.2:7447", "quic/10.0.0.2:7447?rel=0"]}]
     with pytest.raises(SecurityError, match="swarm keys init"):
         session_config(Credentials(keys["tmp"], "agent-1"))  # no keys there: the message says how to make them
     with pytest.raises(SecurityError, match="swarm keys issue .* agent-9"):
@@ -227,7 +230,8 @@ def _session(ep: str, keys_dir: Path | None, role: str | None, timeout_ms: int =
 
 @pytest.fixture(scope="module")
 def lab(keys):
-    """Routers A and B, `swarm router --keys` processes linked over TLS, each logging its refusals."""
+    """Routers A and B, `swarm router --keys` processes linked over TLS and QUIC datagrams (``--link tcp+udp``),
+    each logging its refusals."""
     tmp, d = keys["tmp"], keys["dir"]
     pa, pb = free_port(), free_port()
     a, b = f"tls/127.0.0.1:{pa}", f"tls/127.0.0.1:{pb}"
@@ -237,7 +241,8 @@ def lab(keys):
         logs[name] = tmp / f"router-{name}.log"
         with open(logs[name], "w") as f:
             procs.append(subprocess.Popen(
-                [sys.executable, "-m", "swarmshape.cli", "router", "--listen", listen, *connect, "--keys", str(d),
+                [sys.executable, "-m", "swarmshape.cli", "router", "--listen", listen, *connect, "--link", "tcp+udp",
+                 "--keys", str(d),
                  "--scenario", keys["path"], "--identity", f"router-{name}", "--trust-router", f"router-{other}"],
                 stdout=f, stderr=subprocess.STDOUT, env=env))
         assert wait_for_line(logs[name], "router: listening", 20, procs[-1]), logs[name].read_text()[-2000:]
@@ -251,15 +256,27 @@ def lab(keys):
 
 def test_no_certificate_or_another_authoritys_cannot_connect(lab):
     d, other = lab["keys"], lab["other"]
+    quic = "quic/" + lab["a"][4:] + "?rel=0"  # router A's QUIC datagram twin of its TLS listener
+    foreign = secure(ZenohOptions(connect=[lab["a"]]), {**session_config(Credentials(other, "agent-3")),
+                                                         "transport/link/tls/root_ca_certificate": f'"{d / "ca.crt"}"'})
+
+    def over_quic(opts: ZenohOptions) -> ZenohOptions:
+        return dataclasses.replace(opts, connect=[quic], extra_json5=dict(opts.extra_json5))
+
     attempts = {
         "plain TCP to the TLS port": ZenohOptions(connect=["tcp/" + lab["a"][4:]]),
         "TLS without a certificate": ZenohOptions(connect=[lab["a"]], extra_json5={
             "transport/link/tls/root_ca_certificate": f'"{d / "ca.crt"}"'}),
         # robot 3's name, signed by another authority: the router does not know it (and it does not know the router)
         "another authority's agent-3": secured(ZenohOptions(connect=[lab["a"]]), other, "agent-3"),
-        "another authority's agent-3, trusting ours": secure(ZenohOptions(connect=[lab["a"]]), {
-            **session_config(Credentials(other, "agent-3")),
+        "another authority's agent-3, trusting ours": foreign,
+        "plain UDP to the QUIC port": ZenohOptions(connect=["udp/" + lab["a"][4:]]),
+        "QUIC datagrams without a certificate": ZenohOptions(connect=[quic], extra_json5={
             "transport/link/tls/root_ca_certificate": f'"{d / "ca.crt"}"'}),
+        "another authority's agent-3 over QUIC datagrams, trusting ours": over_quic(foreign),
+        # the control: the swarm's own agent-3 opens a session on the QUIC datagrams alone, so the refusals above
+        # are the certificates' doing
+        "our agent-3 over QUIC datagrams": over_quic(secured(ZenohOptions(connect=[lab["a"]]), d, "agent-3")),
     }
     def opened(opts: ZenohOptions) -> bool:
         opts.extra_json5["connect/timeout_ms"] = "1500"
@@ -271,7 +288,7 @@ def test_no_certificate_or_another_authoritys_cannot_connect(lab):
 
     with ThreadPoolExecutor(len(attempts)) as pool:  # each waits out its connect timeout: together
         results = dict(zip(attempts, pool.map(opened, attempts.values()), strict=True))
-    assert not any(results.values()), results
+    assert [k for k, ok in results.items() if ok] == ["our agent-3 over QUIC datagrams"], results
     # so a passive reader without a certificate receives nothing, and no attack of issue 7 can even be sent
 
 
