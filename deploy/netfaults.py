@@ -9,7 +9,8 @@ per fault:
   host's processes started), on a loaded machine up to seconds.
 - ``detected_t``: when the rest noticed. For a fault on hosts (partition, kill_host, restart_router):
   the last of the other hosts' robots with a graph neighbour there has dropped every such neighbour from
-  its telemetry; for restart_host and heal: the last of them lists all of them again; for loss and delay,
+  its telemetry (blank if one never did: a router restarted within the neighbour timeout); for
+  restart_host and heal: the last of them lists all of them again; for loss and delay,
   which nobody is meant to notice: the first tick any robot missed an edge (blank if none did).
 - ``whole_t``: the first time, from detection on (from injection where nothing is detected), from which
   for ``HOLD_S`` the swarm is whole: every robot expected after the fault reports, each with all its graph

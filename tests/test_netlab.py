@@ -209,9 +209,12 @@ def test_restart_router(hosts_run):
     _, out = hosts_run
     router = {r["kind"]: r for r in rows(out)}["restart_router"]
     # b's router killed: the rest notice within 2 s; the supervisor starts it again, the agents reconnect
-    # (retried every second at most) and the swarm is whole again within 10 s (1.1-2.3 s in six runs)
-    assert num(router, "detect_s") is not None and num(router, "detect_s") < 2.0, router
-    assert num(router, "whole_s") is not None and num(router, "whole_s") < 10.0, router
+    # (retried every second at most) and the swarm is whole again within 10 s (1.1-2.3 s in six runs). On
+    # tcp+udp links b was once back within the neighbour timeout (b's telemetry gap 0.52 s, one edge of the rest
+    # dropped for 0.06 s): nobody noticed, which is a detection left blank and the swarm whole at once
+    detect, whole = num(router, "detect_s"), num(router, "whole_s")
+    assert whole is not None and whole < (10.0 if detect is not None else 2.0), router
+    assert detect is None or detect < 2.0, router
     assert all_alive_at_the_end(Series.load_npz(out / "series.npz"))
     _say("netlab router", router_detect_s=router["detect_s"], router_whole_s=router["whole_s"],
          router_reconverge_s=router["reconverge_s"], worst_router_m=router["worst_error_m"])
