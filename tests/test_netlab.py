@@ -135,8 +135,8 @@ def test_the_units_commands_make_one_secured_swarm_across_three_namespaces(netwo
 
 
 @pytest.mark.xfail(strict=False, reason="open (issue 11): at 30 % loss QUIC's loss recovery still stalls the "
-                   "datagram link at times, and the invariant's worst tick reached 0.61 against the 0.5 stated here "
-                   "in one of four runs (0.01-0.30 in the others; 0.44-0.87 on TLS links alone)")
+                   "datagram link at times, and the invariant's worst tick passed the 0.5 stated here in three of ten "
+                   "runs on tcp+udp (0.61, 0.57, 0.96; 0.01-0.42 in the others; 0.44-0.87 on TLS links alone)")
 def test_loss_on_every_link_keeps_one_swarm_and_the_invariant_bounded(network_run):
     res, out = network_run
     s = Series.load_npz(out / "series.npz")
@@ -165,8 +165,8 @@ def test_loss_on_every_link_keeps_one_swarm_and_the_invariant_bounded(network_ru
 
 @pytest.mark.xfail(strict=False, reason="open (issue 11): after heals on tcp router links zenoh 1.10 has lost routes "
                    "that the route watch could not see (two fresh-clone runs of four, a full-suite run); its third and "
-                   "fourth signs are for those. On tcp+udp, the shipped link since, three heals of three were whole "
-                   "in 0.6-2.0 s: not yet shown in fresh-clone runs")
+                   "fourth signs are for those. On tcp+udp, the shipped link since, six heals of seven were whole "
+                   "in 0.4-2.0 s; in the seventh, a fresh-clone run, b's robots were back only 7.4 s after it")
 def test_partition_of_one_host_is_noticed_and_healed(hosts_run):
     res, out = hosts_run
     part = next(r for r in rows(out) if r["kind"] == "partition")
