@@ -33,7 +33,7 @@ import zenoh
 from swarmshape import plausible, protocol
 from swarmshape.clock import Clock, SimClock, WallClock
 from swarmshape.protocol import DropCounter, Keys, Order, ProtocolError
-from swarmshape.radio import LockstepReceiver, RadioModel, RadioReceiver, held_ticks
+from swarmshape.radio import LOCKSTEP_WAIT_S, LockstepReceiver, RadioModel, RadioReceiver, held_ticks
 from swarmshape.scenario import MAX_CONSENSUS_COPIES, Scenario, load
 from swarmshape.security import add_keys_argument, secured
 from swarmshape.trajectory import TrajectoryError
@@ -54,7 +54,6 @@ HOLDOVER_TICKS = 0.25  # on the world's clock, a sample this late (in ticks) is 
 DRAIN_BUDGET = 8
 BACKLOG_BUDGET = 3 * DRAIN_BUDGET  # more after a stall: one honest sample per tick missed, up to this many
 MISSION_BUDGET = 3  # a mission is checked over its whole span (about a millisecond); `swarm mission` sends 3 copies
-LOCKSTEP_WAIT_S = 5.0  # in a lock-step run, how long a tick waits for a neighbour's message the radio let through
 VEHICLE_STATUS_TIMEOUT_S = 1.5  # a bridge repeats its vehicle status every 0.5 s: older than this, it says nothing
 
 
@@ -300,8 +299,8 @@ class Agent:
             missing = ["the world's word" if j < 0 else f"robot {j}'s message" for j in self.radio.missing(k)]
             if not fresh:
                 missing.append("the vehicle state")
-            print(f"agent {self.rid}: tick {k}: no {', '.join(missing)} in {LOCKSTEP_WAIT_S:g} s; going on "
-                  f"without ({self.stats.lockstep_timeouts} such ticks)", file=sys.stderr, flush=True)
+            print(f"agent {self.rid}: tick {k}: {', '.join(missing)} still missing after {LOCKSTEP_WAIT_S:g} s; "
+                  f"going on without ({self.stats.lockstep_timeouts} such ticks)", file=sys.stderr, flush=True)
 
     def _drain(self, subs: list, now: float) -> None:
         """The latest few samples of each subscription handled (its budget), the older rest counted as a flood, and

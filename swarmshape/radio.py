@@ -31,6 +31,12 @@ from typing import Any
 
 import numpy as np
 
+# How long the lock-step world waits for an agent's command of a tick before it goes on without that agent (a hung
+# or dead process), and how long an agent waits for a message the world said would come. The agent's wait is the
+# shorter: an agent short of a message still answers in time, counts it, and is not taken for a hung one.
+LOCKSTEP_TIMEOUT_S = 5.0
+LOCKSTEP_WAIT_S = LOCKSTEP_TIMEOUT_S / 2
+
 
 class LinkChannels:
     """Loss and delay draws for ``n`` directed links (one Gilbert-Elliott state each), from one random stream."""

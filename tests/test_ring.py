@@ -15,6 +15,16 @@ def test_a_ring_keeps_the_latest_and_counts_what_it_pushed_out():
     assert ring.take() == ([10], 0)
 
 
+def test_a_sample_is_in_the_ring_before_its_callback_wakes_anyone():
+    """A lock-step agent sleeps until a callback wakes it, then takes the ring. Woken before the sample was in
+    it, the loop found the ring empty and slept the full 5 s wait with the sample held (a CI run's robot 6
+    went silent that way)."""
+    found = []
+    ring = CountingRing(4, on_sample=lambda s: found.append(ring.take()))
+    ring("state of tick -14")
+    assert found == [(["state of tick -14"], 0)]
+
+
 def test_concurrent_senders_are_counted_exactly():
     """zenoh may call a subscription's callback from several threads: every sample is either taken or counted."""
     ring, seen = CountingRing(64, on_sample=lambda s: None), []

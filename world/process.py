@@ -28,7 +28,7 @@ from swarmshape import protocol
 from swarmshape.core.vehicle import integrate, saturate
 from swarmshape.pace import Pace, SkipMeter
 from swarmshape.protocol import DropCounter, Keys, Order, ProtocolError
-from swarmshape.radio import RadioModel, SwarmRadio
+from swarmshape.radio import LOCKSTEP_TIMEOUT_S, RadioModel, SwarmRadio
 from swarmshape.scenario import Scenario, load
 from swarmshape.security import add_keys_argument, secured
 from swarmshape.transport import ZenohOptions, install_stop_handlers, latest_value_qos
@@ -36,7 +36,6 @@ from swarmshape.transport import ZenohOptions, install_stop_handlers, latest_val
 from .sim import edge_index
 
 NO_TICK = -(2**62)  # the command tick of an agent that sent none yet
-LOCKSTEP_TIMEOUT_S = 5.0  # a lock-step world waits this long for a (hung) agent's command, then goes on without it
 PACE_WINDOW_TICKS = 100  # control ticks of mission time between two looks at the agents' skipped ticks
 
 
