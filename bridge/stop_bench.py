@@ -33,7 +33,7 @@ from swarmshape.protocol import Keys, decode, encode
 from swarmshape.transport import client_options, router_options
 
 TRIGGERS = ("stale", "agent_stop", "agent_lost", "sigterm", "hold")
-_NAME = "stopbench"
+BENCH_SWARM = "stopbench"  # the swarm name (key prefix) the bench runs its one robot under; the turn bench too
 
 
 @dataclass
@@ -141,7 +141,7 @@ class Agent(CommandStream):
     """A command stream with the agent's liveliness token, as an agent process holds it."""
 
     def __init__(self, session: Any, rid: int):
-        keys = Keys(_NAME)
+        keys = Keys(BENCH_SWARM)
         self.token = session.liveliness().declare_token(keys.alive(rid))
         super().__init__(session.declare_publisher(keys.cmd(rid)), rid)
 
@@ -154,11 +154,11 @@ class Agent(CommandStream):
 
 def run_one(args: argparse.Namespace, router: str, session: Any, obs: Observer, speed: float, trigger: str) -> dict:
     ready: list[str] = []
-    sub = session.declare_subscriber(Keys(_NAME).vehicle_status(args.id),
+    sub = session.declare_subscriber(Keys(BENCH_SWARM).vehicle_status(args.id),
                                      lambda s: ready.append(decode("vehicle", s.payload.to_bytes())["ready"]))
-    bridge = subprocess.Popen([sys.executable, "-m", "swarmshape.cli", "bridge", "--id", str(args.id), "--name", _NAME,
-                               "--connect", router, "--mavlink", args.bridge, "--arm", "--epoch", "0",
-                               "--max-speed", str(max(args.speeds)), "--arm-timeout", "120"],
+    bridge = subprocess.Popen([sys.executable, "-m", "swarmshape.cli", "bridge", "--id", str(args.id),
+                               "--name", BENCH_SWARM, "--connect", router, "--mavlink", args.bridge, "--arm",
+                               "--epoch", "0", "--max-speed", str(max(args.speeds)), "--arm-timeout", "120"],
                               stderr=subprocess.PIPE, text=True)
     agent = Agent(session, args.id)
     try:

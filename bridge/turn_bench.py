@@ -34,7 +34,7 @@ from pymavlink import mavutil
 
 from swarmshape.bridge.core import BootClock
 from swarmshape.bridge.geodesy import Datum, wrap_pi, yaw_ned_to_heading_enu
-from swarmshape.bridge.stop_bench import _NAME, Agent, Observer, wake
+from swarmshape.bridge.stop_bench import BENCH_SWARM, Agent, Observer, wake
 from swarmshape.protocol import Keys, decode
 from swarmshape.transport import client_options, router_options
 
@@ -167,13 +167,13 @@ def main(argv: list[str] | None = None) -> int:
     cols = ("speed_cmd", "phi", "speed", "truth_speed", "asked", "ap_desired", "ap_achieved", "ekf_rate", "truth",
             "heading_rate", "truth_curv", "model_curv", "pub_minus_truth_deg", "ekf_minus_truth_deg")
     with router_options(router).open(), client_options(router).open() as session:
-        keys = Keys(_NAME)
+        keys = Keys(BENCH_SWARM)
         subs = [session.declare_subscriber(keys.state(args.id),
                                            lambda s: states.append(decode("state", s.payload.to_bytes()))),
                 session.declare_subscriber(keys.vehicle_status(args.id),
                                            lambda s: ready.append(decode("vehicle", s.payload.to_bytes())["ready"]))]
         bridge = subprocess.Popen([sys.executable, "-m", "swarmshape.cli", "bridge", "--id", str(args.id), "--name",
-                                   _NAME, "--connect", router, "--mavlink", args.bridge, "--arm", "--epoch", "0",
+                                   BENCH_SWARM, "--connect", router, "--mavlink", args.bridge, "--arm", "--epoch", "0",
                                    f"--datum={args.datum}", "--wheelbase", str(args.wheelbase),
                                    "--max-speed", str(max(args.speeds)), "--arm-timeout", "120"])
         agent = Agent(session, args.id)
