@@ -31,9 +31,11 @@ def large_swarm(n: int, duration_s: float):
     raise ScenarioError(f"could not build a connected random geometric graph of {n} robots")
 
 
-def controller_ticks(sc, ticks: int) -> dict:
+def controller_ticks(sc, ticks: int, idle_s: float = 0.0) -> dict:
     """The agents' per-tick work without zenoh: every robot's controller in lock-step, each message encoded and
-    decoded as on the wire (vehicles integrated apart, not counted). Thread CPU per robot tick, in microseconds."""
+    decoded as on the wire (vehicles integrated apart, not counted). Thread CPU per robot tick, in microseconds.
+    ``idle_s`` > 0 sleeps that long before each robot's tick, as an agent sleeps between its ticks: on a virtual
+    machine the code then runs on cold caches, and the same work costs more."""
     import numpy as np
 
     from swarmshape import protocol
@@ -49,6 +51,8 @@ def controller_ticks(sc, ticks: int) -> dict:
     for k in range(k0, k0 + ticks):
         sent = {}
         for rid, c in ctl.items():
+            if idle_s > 0:
+                time.sleep(idle_s)
             t0 = time.thread_time()
             st = protocol.decode("state", protocol.encode("state", {
                 "id": rid, "t": k * dt, "seq": k - k0, "x": float(x[rid][0]), "y": float(x[rid][1]),
@@ -84,6 +88,15 @@ def bench(cases: list[str], duration_s: float) -> list[dict]:
             out.append({"case": case, "robots": len(sc.robots), "rate_hz": sc.rate_hz, "ticks": ticks,
                         **controller_ticks(sc, ticks)})
             continue
+        if case == "paper-controllers-idle":  # each robot's tick after a control period's sleep, as in an agent
+            sc = paper()
+            ticks = int(round(min(duration_s, 3.0) * sc.rate_hz))
+            hot, idle = controller_ticks(sc, ticks), controller_ticks(sc, ticks, idle_s=1.0 / sc.rate_hz)
+            out.append({"case": case, "robots": len(sc.robots), "rate_hz": sc.rate_hz, "ticks": ticks, **idle,
+                        "back_to_back_us_per_robot_tick": hot["cpu_us_per_robot_tick"],
+                        "idle_over_back_to_back": round(idle["cpu_us_per_robot_tick"] / hot["cpu_us_per_robot_tick"],
+                                                        2)})
+            continue
         if case == "paper-reference":
             sc, opts = paper().with_overrides(duration_s=duration_s, metric_start_s=duration_s / 2), \
                 SimOptions(mode="reference", record=False)
@@ -118,7 +131,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                                    "large random-geometric swarm at 50 Hz.")
     p.add_argument("--cases", default="paper-reference,paper-rate,paper-controllers,rgg1000",
                    help="comma-separated: paper-reference, paper-rate, paper-controllers (the agents' per-tick work "
-                        "in-process, without zenoh), rggN (N robots)")
+                        "in-process, without zenoh, tick after tick), paper-controllers-idle (the same with a control "
+                        "period's sleep before each robot's tick, as in an agent), rggN (N robots)")
     p.add_argument("--duration", type=float, default=60.0, help="simulated mission seconds per case")
     p.add_argument("--json", action="store_true", help="print JSON lines instead of a table")
     p.add_argument("--json-out", type=Path, default=None, help="also write all rows to this JSON file")
@@ -134,6 +148,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--latency", action="store_true",
                    help="also measure the one-way latency of an agent's consensus message between two processes "
                         "against bare zenoh-python, in the same run (world/bench_latency.py)")
+    p.add_argument("--floor", action="store_true",
+                   help="also run the transport floor of the --processes scenario (default: the paper's): skeleton "
+                        "processes with the agents' messages and sessions and no controller (world/bench_floor.py); "
+                        "with --processes, the agents' CPU as a multiple of it")
     p.set_defaults(func=main)
 
 
@@ -156,7 +174,9 @@ def main(args: argparse.Namespace) -> int:
         elif "cpu_us_per_robot_tick" in r:
             print(f"{r['case']:>16}: {r['robots']:5d} controllers in lock-step, {r['ticks']} ticks: "
                   f"{r['cpu_us_per_robot_tick']} us CPU per robot tick (decode {r['decode_us']}, step {r['step_us']}, "
-                  f"encode {r['encode_us']})")
+                  f"encode {r['encode_us']})" + (f"; {r['idle_over_back_to_back']}x the "
+                                                 f"{r['back_to_back_us_per_robot_tick']} us of ticks back to back"
+                                                 if "idle_over_back_to_back" in r else ""))
         else:
             print(f"{r['case']:>16}: {r['robots']:5d} robots {r['edges']:6d} edges  {r['ticks']:6d} ticks at "
                   f"{r['rate_hz']:g} Hz  wall {r['wall_s']:7.2f} s  {r['us_per_tick']:8.1f} us/tick  "
@@ -177,6 +197,18 @@ def main(args: argparse.Namespace) -> int:
                   f"<= {r['agent_startup_cpu_s_max']} s CPU, skipped <= {r['skipped_pct_max']} %, recorder "
                   f"{r['recorder_us_per_message']} us CPU/message, tracking mu RMS {r['tracking_mu_rms_m']} m "
                   f"(sim rate {r['sim_rate_mu_rms_m']} m)")
+    if args.floor:
+        from .bench_floor import bench_floor
+
+        r = bench_floor(None if args.processes in (None, "paper") else args.processes)
+        agents = next((a for a in rows if a["case"].startswith("processes:")), None)
+        if agents is not None:
+            r["agent_over_floor"] = round(agents["agent_cpu_ms_per_tick"] / r["agent_cpu_ms_per_tick"], 2)
+        over = f"; the agents of --processes {r['agent_over_floor']}x that" if agents is not None else ""
+        report(r, f"{r['robots']:5d} skeleton agents at {r['rate_hz']:g} Hz (the agents' messages and zenoh "
+                  f"sessions, no controller), load {r['load_avg']}: {r['agent_cpu_pct']} % of a core "
+                  f"({r['agent_cpu_ms_per_tick']} ms/tick, all threads), all processes {r['all_processes_cores']} "
+                  f"cores{over}")
     if largest:
         from .bench_largest import bench_largest
     for rate in largest:

@@ -27,7 +27,7 @@ from .sim import SimOptions, simulate
 _CLK = os.sysconf("SC_CLK_TCK")
 
 
-def _cpu_s(pid: int) -> float | None:
+def cpu_s(pid: int) -> float | None:
     """User + system CPU seconds of every thread of ``pid`` so far."""
     try:
         fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
@@ -62,7 +62,7 @@ class _Sampler:
                 return
             snap = {}
             for p in dep.procs:
-                cpu = _cpu_s(p.popen.pid)
+                cpu = cpu_s(p.popen.pid)
                 if cpu is not None:
                     snap[p.name] = cpu
                     now, held = _memory_mb(p.popen.pid) or (0.0, 0.0), self.memory.get(p.name, (0.0, 0.0))
