@@ -33,6 +33,15 @@ within :data:`VOUCH_S` of the return. During a partition the tokens stay until t
 heal (the netlab's came back at the heal), and a return that was followed by their messages was a good one (the
 first version restarted a router 3 s into a partition, 18 s after the other host's restart had brought its
 tokens back); one hung agent elsewhere leaves the others heard.
+
+The first four signs need telemetry, so none can show before the world's clock starts. In a full-suite netlab
+run, three routers linked at once at the start, and router a (the world's host) logged ``Received LinkState ...
+with unknown link mapping 0`` and ``Subscriber from unknown router``. It dropped host c's declarations. The world
+never saw c's agents and c never got the clock: the run never started. So the fifth sign, on a host without
+the world: every robot of this host whose agent runs has its token up here, and the clock has never been heard
+for :data:`NO_CLOCK_S` since the last of them came. A restart of this host's router links it afresh. That is also
+what happens while the world's host is simply not up yet: the router restarts once per cooldown until the clock
+comes, which costs its agents a reconnect before the mission, nothing more.
 :class:`RouteWatch` says when to restart this host's router, at most once per :data:`COOLDOWN_S`.
 """
 
@@ -44,6 +53,8 @@ from collections.abc import Iterable
 ROUTE_LOSS_S = 3.0  # vouched for, yet unheard here this long: the routes are lost (reconnects take 1-4 s)
 VOUCH_S = 1.0  # a neighbour's report of a live edge counts this long
 COOLDOWN_S = 20.0  # after a restart, the routes and the agents' reconnects settle before the next is judged
+NO_CLOCK_S = 15.0  # this host's agents all up, and no clock this long: the world's host cannot hear them, or it is
+# not up (its world waits for every agent, at most ``swarm run --wait-agents`` s, before the clock starts)
 
 
 class RouteWatch:
@@ -51,8 +62,11 @@ class RouteWatch:
     hosts whose routes are lost, and :meth:`restarted` holds the judgement for a cooldown."""
 
     def __init__(self, remote: Iterable[int], now: float, loss_s: float = ROUTE_LOSS_S,
-                 cooldown_s: float = COOLDOWN_S, world_host: Iterable[int] = ()):
+                 cooldown_s: float = COOLDOWN_S, world_host: Iterable[int] = (), world_elsewhere: bool = False):
         self.remote = frozenset(remote)  # the robots of the other hosts
+        self.world_elsewhere = world_elsewhere  # the world runs on another host
+        self._clock_heard = False
+        self._local_up: dict[int, float] = {}  # robot of this host -> since when its token is up here
         self.world_host = frozenset(world_host) & self.remote  # ... of the world's host, if it is another
         self._stale_since: dict[int, float] = {}  # robot of this host -> since when its vehicle state is stale
         self.loss_s, self.cooldown_s = loss_s, cooldown_s
@@ -77,9 +91,17 @@ class RouteWatch:
                     self._vouched_since[j] = now
                 self._vouched[j] = now
 
+    def clock(self) -> None:
+        """A sample of the world's clock arrived."""
+        self._clock_heard = True
+
     def token(self, rid: int, up: bool, now: float) -> None:
         """Robot ``rid``'s liveliness token came (``up``) or went."""
         if rid not in self.remote:
+            if up:
+                self._local_up.setdefault(rid, now)
+            else:
+                self._local_up.pop(rid, None)
             return
         if not up:
             self._token_went.add(rid)
@@ -131,8 +153,17 @@ class RouteWatch:
             return []
         return back if self._lasted(now, back_at, heard) else []
 
+    def unclocked(self, now: float, running: Iterable[int]) -> list[int]:
+        """On a host without the world, before any clock was heard: the robots of this host whose agents run, if
+        every one of them has had its token up here for :data:`NO_CLOCK_S` (nothing while held)."""
+        mine = sorted(set(running) - self.remote)
+        if not self.world_elsewhere or self._clock_heard or not mine or any(r not in self._local_up for r in mine):
+            return []
+        since = max(self._local_up[r] for r in mine)
+        return mine if now - max(since, self._judged_from + self.loss_s) >= NO_CLOCK_S else []
+
     def verdict(self, now: float, running: Iterable[int]) -> str | None:
-        """Why this host's router has lost its routes, by the first of the four signs that shows (``running``: the
+        """Why this host's router has lost its routes, by the first of the five signs that shows (``running``: the
         robots whose agents run on this host), or None."""
         s = f"{self.loss_s:g} s"
         if lost := self.lost(now):
@@ -143,6 +174,10 @@ class RouteWatch:
             return f"the agents of robots {deaf} run, yet nothing of them came through this host's router for {s}"
         if unheard := self.unheard_elsewhere(now):
             return f"robots {unheard} of the other hosts are present (their tokens are up) but unheard here for {s}"
+        if unclocked := self.unclocked(now, running):
+            return (f"the agents of robots {unclocked} are up, yet no clock came from the world's host in "
+                    f"{NO_CLOCK_S:g} s (its router may have dropped this one's declarations at the start, or it "
+                    f"is not up yet)")
         return None
 
     def restarted(self, now: float) -> None:

@@ -188,7 +188,8 @@ class Deployment:
         self.restarts: list[dict] = []  # {process, exit_code, t[, reason]}: each restart of the router or recorder
         # on a host of several, the restart of a router that lost its routes to another host (deploy/routewatch.py)
         self.route_watch = RouteWatch(set(sc.ids) - set(self.host.robots), time.monotonic(),
-                                      world_host=next(h.robots for h in sc.hosts if h.world)) \
+                                      world_host=next(h.robots for h in sc.hosts if h.world),
+                                      world_elsewhere=not self.host.world) \
             if self.host is not None and len(sc.hosts) > 1 else None
         self.segments: list[Path] = []  # the recorder's log segments, in order
         self._scenario_arg = scenario_path
@@ -374,6 +375,8 @@ class Deployment:
             with contextlib.suppress(protocol.ProtocolError):
                 m = plausible.check_clock(protocol.decode("clock", s.payload.to_bytes()))
                 pr.saw_clock(m["t"], m["speed"])
+                if self.route_watch is not None:
+                    self.route_watch.clock()
         latest = {}  # only each robot's newest sample is decoded: 450 decodes a second were a core's 10 %
         while (s := tel.try_recv()) is not None:
             with contextlib.suppress(protocol.ProtocolError):

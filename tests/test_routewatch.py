@@ -1,7 +1,7 @@
 """The route watch (deploy/routewatch.py): when a host's supervisor restarts its router for lost routes, and when
 it must not (a partition, a dead host, start-up, right after a restart)."""
 
-from swarmshape.deploy.routewatch import COOLDOWN_S, ROUTE_LOSS_S, VOUCH_S, RouteWatch
+from swarmshape.deploy.routewatch import COOLDOWN_S, NO_CLOCK_S, ROUTE_LOSS_S, VOUCH_S, RouteWatch
 
 LOCAL, REMOTE = {3, 5, 6}, {1, 2, 4, 7, 8, 9}  # host b of scenarios/paper-3hosts.toml
 
@@ -158,3 +158,30 @@ def test_the_verdict_names_the_first_sign_that_shows():
     assert "robots [2, 4, 8, 9] are live to their neighbours" in w.verdict(5.0 + ROUTE_LOSS_S + 0.2, LOCAL)
     w.restarted(10.0)
     assert w.verdict(10.0 + COOLDOWN_S - 0.01, LOCAL) is None  # held
+
+
+def test_a_host_whose_agents_are_up_but_never_get_the_clock_relinks_its_router():
+    """Three routers linked at once, and the world's dropped host c's declarations: the world never saw c's
+    agents, c never got the clock. The fifth sign, on a host without the world: every running agent's token up
+    here, and no clock ever, for NO_CLOCK_S after the last of them came. Not once a clock came, not on the world's
+    host (its world holds the clock back while it waits), not while an agent is not up yet, and once per cooldown."""
+    w = RouteWatch(REMOTE, now=0.0, world_elsewhere=True)
+    w.token(3, True, 1.0)
+    w.token(5, True, 2.0)
+    assert w.unclocked(40.0, LOCAL) == []  # robot 6's agent runs but is not up yet: it may be starting
+    w.token(6, True, 4.0)
+    assert w.unclocked(4.0 + NO_CLOCK_S - 0.1, LOCAL) == []
+    assert w.unclocked(4.0 + NO_CLOCK_S, LOCAL) == [3, 5, 6]
+    assert "no clock" in w.verdict(4.0 + NO_CLOCK_S, LOCAL)
+    w.restarted(19.0)  # the agents reconnect to the restarted router: their tokens go and come back
+    for r in LOCAL:
+        w.token(r, False, 19.5)
+        w.token(r, True, 20.5)
+    assert w.unclocked(19.0 + COOLDOWN_S + NO_CLOCK_S - 0.1, LOCAL) == []
+    assert w.unclocked(19.0 + COOLDOWN_S + NO_CLOCK_S, LOCAL) == [3, 5, 6]  # the world's host is still not up
+    w.clock()
+    assert w.unclocked(100.0, LOCAL) == []  # a clock came: a later silence is a partition or the world's end
+    here = RouteWatch(REMOTE, now=0.0, world_elsewhere=False)
+    for r in LOCAL:
+        here.token(r, True, 1.0)
+    assert here.unclocked(100.0, LOCAL) == []
