@@ -160,7 +160,8 @@ class RouteWatch:
         if not self.world_elsewhere or self._clock_heard or not mine or any(r not in self._local_up for r in mine):
             return []
         since = max(self._local_up[r] for r in mine)
-        return mine if now - max(since, self._judged_from + self.loss_s) >= NO_CLOCK_S else []
+        held = self._judged_from + self.loss_s  # the start, or the end of the last restart's cooldown
+        return mine if now - max(since, held) >= NO_CLOCK_S else []
 
     def verdict(self, now: float, running: Iterable[int]) -> str | None:
         """Why this host's router has lost its routes, by the first of the five signs that shows (``running``: the

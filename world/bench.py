@@ -34,8 +34,8 @@ def large_swarm(n: int, duration_s: float):
 def controller_ticks(sc, ticks: int, idle_s: float = 0.0) -> dict:
     """The agents' per-tick work without zenoh: every robot's controller in lock-step, each message encoded and
     decoded as on the wire (vehicles integrated apart, not counted). Thread CPU per robot tick, in microseconds.
-    ``idle_s`` > 0 sleeps that long before each robot's tick, as an agent sleeps between its ticks: on a virtual
-    machine the code then runs on cold caches, and the same work costs more."""
+    ``idle_s`` > 0 sleeps that long before each robot's tick, as an agent sleeps between its ticks: on the
+    development machine (a virtual one) the same work then cost 3-5 times as much (docs/results.md)."""
     import numpy as np
 
     from swarmshape import protocol
