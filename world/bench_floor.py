@@ -98,6 +98,16 @@ def _skeleton(role: str, endpoint: str, scenario: str | None, rid: int, epoch: f
     print(json.dumps({"ticks": k - count_from, "arrived": arrived}), flush=True)
 
 
+def _report(name: str, out: str) -> dict[str, Any]:
+    """A skeleton's last line: its ticks and arrivals (it prints them as it stops)."""
+    try:
+        said = json.loads(out.strip().splitlines()[-1])
+        return {"ticks": int(said["ticks"]), "arrived": [int(a) for a in said["arrived"]]}
+    except (IndexError, KeyError, TypeError, ValueError):
+        tail = out[-200:]
+        raise RuntimeError(f"bench: skeleton {name} did not report its counts as it stopped ({tail!r})") from None
+
+
 def bench_floor(scenario: str | None, duration_s: float = 20.0) -> dict[str, Any]:
     """The skeleton swarm of ``scenario`` for ``duration_s`` of CPU window; returns one row of numbers."""
     from swarmshape.deploy.run import free_port, wait_for_port
@@ -129,7 +139,7 @@ def bench_floor(scenario: str | None, duration_s: float = 20.0) -> dict[str, Any
         skeletons = {n: p for n, p in procs.items() if n != "router"}
         for p in skeletons.values():  # all at once: one that ticks on alone would count what the others no longer send
             p.send_signal(signal.SIGTERM)
-        said = {n: json.loads(p.communicate(timeout=20)[0].strip().splitlines()[-1]) for n, p in skeletons.items()}
+        said = {n: _report(n, p.communicate(timeout=20)[0]) for n, p in skeletons.items()}
     finally:
         for p in procs.values():
             p.kill()
