@@ -172,11 +172,11 @@ def main(args: argparse.Namespace) -> int:
         if args.json:
             print(json.dumps(r))
         elif "cpu_us_per_robot_tick" in r:
+            idle = (f"; {r['idle_over_back_to_back']}x the {r['back_to_back_us_per_robot_tick']} us of ticks back to "
+                    "back" if "idle_over_back_to_back" in r else "")
             print(f"{r['case']:>16}: {r['robots']:5d} controllers in lock-step, {r['ticks']} ticks: "
                   f"{r['cpu_us_per_robot_tick']} us CPU per robot tick (decode {r['decode_us']}, step {r['step_us']}, "
-                  f"encode {r['encode_us']})" + (f"; {r['idle_over_back_to_back']}x the "
-                                                 f"{r['back_to_back_us_per_robot_tick']} us of ticks back to back"
-                                                 if "idle_over_back_to_back" in r else ""))
+                  f"encode {r['encode_us']}){idle}")
         else:
             print(f"{r['case']:>16}: {r['robots']:5d} robots {r['edges']:6d} edges  {r['ticks']:6d} ticks at "
                   f"{r['rate_hz']:g} Hz  wall {r['wall_s']:7.2f} s  {r['us_per_tick']:8.1f} us/tick  "

@@ -27,7 +27,7 @@ import numpy as np
 
 from swarmshape.scenario import load
 
-from .bench_processes import cpu_s
+from .bench_processes import cpu_s, local_router
 
 SETTLE_S = 3.0  # after the epoch, before the CPU window: sessions open, routes declared, first ticks out
 
@@ -110,40 +110,35 @@ def _report(name: str, out: str) -> dict[str, Any]:
 
 def bench_floor(scenario: str | None, duration_s: float = 20.0) -> dict[str, Any]:
     """The skeleton swarm of ``scenario`` for ``duration_s`` of CPU window; returns one row of numbers."""
-    from swarmshape.deploy.run import free_port, wait_for_port
-
     sc = load(scenario)
     sizes = message_sizes(sc)
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    procs = {"router": subprocess.Popen([sys.executable, "-m", "swarmshape.cli", "router", "--listen", endpoint],
-                                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)}
-    try:
-        if not wait_for_port(endpoint, 15.0, procs["router"]):
-            raise RuntimeError(f"bench: the zenoh router did not come up on {endpoint}")
+    with local_router() as (endpoint, router):
         epoch = time.monotonic() + SETTLE_S
         common = ["--connect", endpoint, "--epoch", repr(epoch), "--sizes", json.dumps(sizes)]
         if scenario is not None:
             common += ["--scenario", scenario]
-        for name, role, rid in [("world", "world", 0), *((f"agent{r}", "agent", r) for r in sc.ids)]:
-            procs[name] = subprocess.Popen([sys.executable, "-m", "swarmshape.world.bench_floor", "--role", role,
-                                            "--id", str(rid), *common], stdout=subprocess.PIPE, text=True)
-        time.sleep(2 * SETTLE_S)  # the CPU window starts once every skeleton has ticked for a while
-        load0 = os.getloadavg()[0]
-        t0, c0 = time.monotonic(), {n: cpu_s(p.pid) for n, p in procs.items()}
-        time.sleep(duration_s)
-        t1, c1 = time.monotonic(), {n: cpu_s(p.pid) for n, p in procs.items()}
-        dead = [n for n, p in procs.items() if p.poll() is not None]
-        if dead:
-            raise RuntimeError(f"bench: skeleton processes {dead} exited early (exit codes "
-                               f"{[procs[n].returncode for n in dead]})")
-        skeletons = {n: p for n, p in procs.items() if n != "router"}
-        for p in skeletons.values():  # all at once: one that ticks on alone would count what the others no longer send
-            p.send_signal(signal.SIGTERM)
-        said = {n: _report(n, p.communicate(timeout=20)[0]) for n, p in skeletons.items()}
-    finally:
-        for p in procs.values():
-            p.kill()
-            p.wait(10)
+        skeletons: dict[str, subprocess.Popen] = {}
+        try:
+            for name, role, rid in [("world", "world", 0), *((f"agent{r}", "agent", r) for r in sc.ids)]:
+                skeletons[name] = subprocess.Popen([sys.executable, "-m", "swarmshape.world.bench_floor", "--role",
+                                                    role, "--id", str(rid), *common], stdout=subprocess.PIPE, text=True)
+            procs = {"router": router, **skeletons}
+            time.sleep(2 * SETTLE_S)  # the CPU window starts once every skeleton has ticked for a while
+            load0 = os.getloadavg()[0]
+            t0, c0 = time.monotonic(), {n: cpu_s(p.pid) for n, p in procs.items()}
+            time.sleep(duration_s)
+            t1, c1 = time.monotonic(), {n: cpu_s(p.pid) for n, p in procs.items()}
+            dead = [n for n, p in procs.items() if p.poll() is not None]
+            if dead:
+                raise RuntimeError(f"bench: skeleton processes {dead} exited early (exit codes "
+                                   f"{[procs[n].returncode for n in dead]})")
+            for p in skeletons.values():  # all at once: one ticking on alone would count what the others no longer send
+                p.send_signal(signal.SIGTERM)
+            said = {n: _report(n, p.communicate(timeout=20)[0]) for n, p in skeletons.items()}
+        finally:
+            for p in skeletons.values():
+                p.kill()
+                p.wait(10)
     # each subscription gets one sample per tick of its sender; the world's, one per agent
     heard = [min(a / max(1, s["ticks"] * (len(sc.ids) if n == "world" else 1)) for a in s["arrived"])
              for n, s in said.items()]

@@ -52,11 +52,8 @@ def send(mode: str, connect: str, count: int, rate_hz: float) -> None:
 
 def bench_latency(rounds: int = 3, count: int = 150, rate_hz: float = 50.0) -> dict[str, Any]:
     """``rounds`` rounds of each path, alternating, ``count`` messages each; returns one row of numbers (us)."""
-    from swarmshape.deploy.run import free_port, wait_for_port
+    from .bench_processes import local_router
 
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    router = subprocess.Popen([sys.executable, "-m", "swarmshape.cli", "router", "--listen", endpoint],
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     got: dict[str, list[float]] = {m: [] for m in MODES}
     mode = ["zenoh"]
     lock = threading.Lock()
@@ -71,21 +68,15 @@ def bench_latency(rounds: int = 3, count: int = 150, rate_hz: float = 50.0) -> d
         with lock:
             got[mode[0]].append(delay)
 
-    try:
-        if not wait_for_port(endpoint, 15.0, router):
-            raise RuntimeError(f"bench: the zenoh router did not come up on {endpoint}")
-        with ZenohOptions(mode="client", connect=[endpoint]).open() as session:
-            sub = session.declare_subscriber(KEY, on_sample)
-            for _ in range(rounds):
-                for m in MODES:
-                    mode[0] = m
-                    subprocess.run([sys.executable, "-m", "swarmshape.world.bench_latency", "--send", m,
-                                    "--connect", endpoint, "--count", str(count), "--rate", str(rate_hz)],
-                                   check=True, timeout=60)
-            sub.undeclare()
-    finally:
-        router.terminate()
-        router.wait(10)
+    with local_router() as (endpoint, _), ZenohOptions(mode="client", connect=[endpoint]).open() as session:
+        sub = session.declare_subscriber(KEY, on_sample)
+        for _ in range(rounds):
+            for m in MODES:
+                mode[0] = m
+                subprocess.run([sys.executable, "-m", "swarmshape.world.bench_latency", "--send", m,
+                                "--connect", endpoint, "--count", str(count), "--rate", str(rate_hz)],
+                               check=True, timeout=60)
+        sub.undeclare()
     row: dict[str, Any] = {"case": "latency", "rate_hz": rate_hz, "sent_per_path": rounds * count}
     for m in MODES:
         d = np.array(got[m]) * 1e6

@@ -13,8 +13,12 @@ from __future__ import annotations
 
 import os
 import re
+import subprocess
+import sys
 import tempfile
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +29,23 @@ from swarmshape.scenario import dump_toml, load, load_table, override_table
 from .sim import SimOptions, simulate
 
 _CLK = os.sysconf("SC_CLK_TCK")
+
+
+@contextmanager
+def local_router() -> Iterator[tuple[str, subprocess.Popen]]:
+    """A zenoh router of the benches' own on a free loopback port: its endpoint and process, stopped at the end."""
+    from swarmshape.deploy.run import free_port, wait_for_port
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = subprocess.Popen([sys.executable, "-m", "swarmshape.cli", "router", "--listen", endpoint],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        if not wait_for_port(endpoint, 15.0, router):
+            raise RuntimeError(f"bench: the zenoh router did not come up on {endpoint}")
+        yield endpoint, router
+    finally:
+        router.terminate()
+        router.wait(10)
 
 
 def cpu_s(pid: int) -> float | None:
