@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Callable
 
 
 class Clock:
@@ -55,13 +56,17 @@ class SimClock(Clock):
     cut off, its vehicle state goes stale and it commands stops, its neighbours time out, liveliness
     changes are handled. The next sample sets the clock again, also back: a loop that ticked ahead then
     waits for the world to reach its next tick (ticks never repeat). ``holdover_s=None`` (the default):
-    the clock stops while no sample comes.
+    the clock stops while no sample comes. ``wall`` is the monotonic wall clock it reckons with (a test's own).
     """
 
     def __init__(self, holdover_s: float | None = None, end: float | None = None, max_jump_s: float = 1.0,
-                 resync_after: int = 100) -> None:
+                 resync_after: int = 100, wall: Callable[[], float] = time.monotonic) -> None:
         self._t: float | None = None
         self._arrived = 0.0  # monotonic wall time of the latest sample
+        self._wall = wall
+        # the furthest any taken sample says the clock is, projected to _reach_wall: a sample that came late moves
+        # the clock (back, maybe) but not this, so the fresh samples behind it are not taken for a jump ahead
+        self._reach, self._reach_wall = 0.0, 0.0
         self._cv = threading.Condition()
         self.speed = 1.0
         self.holdover_s = holdover_s
@@ -80,34 +85,43 @@ class SimClock(Clock):
         return t if self.end is None else max(self._t, min(t, self.end))
 
     def update(self, t: float, speed: float) -> bool:
-        """Take a sample unless it goes back or jumps ahead of where the last one says the clock is now by more
-        than ``max_jump_s`` (a forged or stale world): a sample that is not taken changes nothing. A world's own
-        samples never jump (it cannot run faster than its speed times the wall time), however late they come.
-        Only after ``resync_after`` samples in a row behind the clock, none taken between, is one taken: the
-        sample the clock started from was the forged one. A jump ahead is never taken. Returns whether it was."""
+        """Take a sample unless it goes back, or jumps by more than ``max_jump_s`` ahead of where the samples
+        taken say the clock is now (a forged or stale world): a sample that is not taken changes nothing. A
+        world's own samples never jump (it cannot run faster than its speed times the wall time). Where the
+        clock is, is reckoned from the furthest sample taken, not the latest: after a stall the samples held up
+        on the way come in a burst, and the fresh ones right after them are seconds ahead of the late ones (the
+        first version reckoned from the latest, took a late one and then refused every fresh sample as a jump:
+        in a netlab run at 30 % loss an agent ticked 1.2-1.8 s behind its neighbours, which refused its messages,
+        for the rest of the run). Only after ``resync_after`` samples in a row behind the clock, none taken
+        between, is one taken: the sample the clock started from was the forged one. A jump ahead is never
+        taken. Returns whether it was."""
         with self._cv:
-            wall = time.monotonic()
+            wall = self._wall()
+            reach = t
             if self._t is not None:
-                expected = self._t + (wall - self._arrived) * self.speed
+                expected = self._reach + (wall - self._reach_wall) * self.speed
                 if not self._t < t <= expected + self.max_jump_s:
                     self.rejected += 1
                     self._behind = self._behind + 1 if t < self._t else 0
                     if self._behind < self.resync_after:
                         return False
+                else:
+                    reach = max(t, expected)
             self._t, self._arrived, self.speed = t, wall, speed
+            self._reach, self._reach_wall = reach, wall
             self._behind = 0
             self._cv.notify_all()
             return True
 
     def now(self) -> float | None:
         with self._cv:
-            return self._now(time.monotonic())
+            return self._now(self._wall())
 
     def wait_until(self, t: float, stop: threading.Event, timeout: float = 1.0) -> bool:
-        deadline = time.monotonic() + timeout
+        deadline = self._wall() + timeout
         with self._cv:
             while True:
-                wall = time.monotonic()
+                wall = self._wall()
                 now = self._now(wall)
                 if now is not None and now >= t - 1e-9:
                     break
@@ -126,7 +140,7 @@ class SimClock(Clock):
         """Since the latest clock sample arrived (the one that released tick ``t``, unless the loop fell behind);
         in holdover, since the clock ran past ``t``."""
         with self._cv:
-            wall = time.monotonic()
+            wall = self._wall()
             now = self._now(wall)
             if now is not None and self._t is not None and now > self._t:
                 return max(now - t, 0.0) / max(self.speed, 1e-9)

@@ -242,6 +242,25 @@ def test_a_forged_first_sample_is_left_behind_but_a_forged_jump_is_never_taken()
     assert clock.now() == pytest.approx(6.98)
 
 
+def test_a_clock_held_up_on_the_way_follows_the_fresh_samples_after_the_late_ones():
+    """A stall of 3 s (the netlab at 30 % loss): the samples held up come in a burst, then the fresh ones, seconds
+    ahead of the late ones, at once. Every one of them is taken, and the clock is the world's again; a jump beyond
+    where the world can be is still refused."""
+    wall = [0.0]
+    clock = SimClock(max_jump_s=1.0, wall=lambda: wall[0])
+    for n in range(501):  # t = 0 .. 10 s, on time
+        wall[0] = 0.02 * n
+        assert clock.update(0.02 * n, 1.0)
+    wall[0] = 13.0  # nothing for 3 s; then the held-up samples of t = 10.02 .. 10.5 and the fresh ones
+    assert all(clock.update(10.0 + 0.02 * n, 1.0) for n in range(1, 26))
+    assert clock.update(13.0, 1.0) and clock.now() == 13.0
+    for n in range(1, 50):
+        wall[0] = 13.0 + 0.02 * n
+        assert clock.update(13.0 + 0.02 * n, 1.0)
+    assert not clock.update(clock.now() + 1.5, 1.0)  # the world cannot be there yet
+    assert clock.now() == pytest.approx(13.98)
+
+
 def test_pending_missions_are_bounded_and_a_later_plan_replaces_what_it_covers():
     plan = MissionPlan(SC.trajectory)
     for i in range(plausible.MAX_PENDING_MISSIONS):
