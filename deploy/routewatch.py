@@ -11,7 +11,11 @@ edges) while its own telemetry has not reached this host in that time. Counting 
 the last telemetry heard, matters after a heal: the routes come back one by one, and a neighbour may hear a
 robot a moment before this host does (the first version restarted routers 2 s after heals that were healing).
 A cut-off host hears nobody who could vouch for it; a dead host's robots drop out of their neighbours' lists
-within the neighbour timeout.
+within the neighbour timeout. A robot that a robot of this host lists live is never lost: its consensus messages
+come through this host's router. Under heavy loss the telemetry, which crosses on the stream link, is held up for
+seconds by TCP's retransmission backoff while the consensus, sent best-effort, crosses as datagrams: in a netlab
+run at 30 % loss host b's supervisor restarted its router for robots 2 and 4 of host a, which b's own robots
+heard all along (the restart then cost b's robots their edges and their vehicle states for 2 s).
 
 The routes can also go for some keys only. In a fresh-clone run after a heal, host b's agents heard their
 neighbours on a and c again, but neither the world's vehicle states (from host a) nor the other hosts'
@@ -71,6 +75,7 @@ class RouteWatch:
         self._stale_since: dict[int, float] = {}  # robot of this host -> since when its vehicle state is stale
         self.loss_s, self.cooldown_s = loss_s, cooldown_s
         self._heard: dict[int, float] = {}  # robot -> when its telemetry last arrived
+        self._reached: dict[int, float] = {}  # remote robot -> when a robot of this host last listed it live
         self._vouched: dict[int, float] = {}  # remote robot -> when a heard robot last listed it live
         self._vouched_since: dict[int, float] = {}  # ... and since when without a break longer than VOUCH_S
         self._judged_from = now  # nothing unheard counts from before this (the start, the last restart)
@@ -90,6 +95,8 @@ class RouteWatch:
                 if now - self._vouched.get(j, -math.inf) > VOUCH_S:
                     self._vouched_since[j] = now
                 self._vouched[j] = now
+                if rid not in self.remote:
+                    self._reached[j] = now
 
     def clock(self) -> None:
         """A sample of the world's clock arrived."""
@@ -119,10 +126,12 @@ class RouteWatch:
         return self._vouched_since[j] if now - self._vouched.get(j, -math.inf) <= VOUCH_S else math.inf
 
     def lost(self, now: float) -> list[int]:
-        """The remote robots vouched for without a break for ``loss_s`` and unheard all that time (nothing while
-        held)."""
+        """The remote robots vouched for without a break for ``loss_s`` and unheard all that time, but for those a
+        robot of this host hears now: its consensus messages come through this host's router, so the routes to
+        it are there, and only its telemetry is held up (nothing while held)."""
         return sorted(j for j in self.remote
-                      if self._lasted(now, self._vouched_from(j, now), self._heard.get(j, -math.inf)))
+                      if now - self._reached.get(j, -math.inf) > VOUCH_S
+                      and self._lasted(now, self._vouched_from(j, now), self._heard.get(j, -math.inf)))
 
     def stale(self, now: float) -> list[int]:
         """The robots of this host whose vehicle state has been stale for ``loss_s`` while robots of the world's host

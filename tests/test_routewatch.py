@@ -32,6 +32,16 @@ def test_a_robot_vouched_for_but_unheard_is_a_lost_route_once_it_lasts():
     assert feed(w, 15.0 + COOLDOWN_S, 15.0 + COOLDOWN_S + 0.5, without_c)[-1] == [7]
 
 
+def test_a_robot_this_hosts_robots_hear_is_no_lost_route_when_only_its_telemetry_is_held_up():
+    """Heavy loss: the stream link that carries the telemetry stalls for seconds, the consensus datagrams still
+    cross. This host's robots hear robots 2 and 4 of host a, whose telemetry does not come: no lost route."""
+    w = RouteWatch(REMOTE, now=0.0)
+    everyone = {3: [2, 4], 5: [2, 4, 8], 6: [9], 1: [2], 2: [1, 3, 5], 4: [5, 7], 7: [4, 8], 8: [5, 7, 9], 9: [6, 8]}
+    assert not any(feed(w, 0.0, 10.0, everyone))
+    stalled = {r: v for r, v in everyone.items() if r not in (1, 2, 4)}
+    assert not any(feed(w, 10.0, 10.0 + 3 * ROUTE_LOSS_S, stalled))
+
+
 def test_a_partition_a_dead_host_and_the_start_are_no_lost_route():
     w = RouteWatch(REMOTE, now=0.0)
     # start-up: remote robots vouched for before their telemetry came: nothing before ROUTE_LOSS_S
@@ -150,12 +160,11 @@ def test_a_host_that_gets_the_others_tokens_back_but_none_of_their_messages_has_
 def test_the_verdict_names_the_first_sign_that_shows():
     """What the supervisor restarts its router for: the first sign that shows, in words, or nothing."""
     w = RouteWatch(REMOTE, now=0.0)
-    mine = {3: [2, 4], 5: [2, 4, 8], 6: [9]}
-    feed(w, 0.0, 5.0, {**mine, **{j: [] for j in REMOTE}})
+    feed(w, 0.0, 5.0, {3: [], 5: [], 6: [], 4: [7], **{j: [] for j in REMOTE - {4}}})
     assert w.verdict(5.0, LOCAL) is None
-    # the other hosts' robots go unheard while this host's robots still list them live: the first sign
-    feed(w, 5.0, 5.0 + ROUTE_LOSS_S + 0.2, mine)
-    assert "robots [2, 4, 8, 9] are live to their neighbours" in w.verdict(5.0 + ROUTE_LOSS_S + 0.2, LOCAL)
+    # host c's robots go unheard here while robot 4 of host a still lists robot 7 live: the first sign
+    feed(w, 5.0, 5.0 + ROUTE_LOSS_S + 0.2, {3: [], 5: [], 6: [], 1: [], 2: [], 4: [7]})
+    assert "robots [7] are live to their neighbours" in w.verdict(5.0 + ROUTE_LOSS_S + 0.2, LOCAL)
     w.restarted(10.0)
     assert w.verdict(10.0 + COOLDOWN_S - 0.01, LOCAL) is None  # held
 
