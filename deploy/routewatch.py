@@ -25,8 +25,13 @@ a robot of the world's host all that time. A partition of the world's host cuts 
 
 In another fresh-clone run, after a heal host b's supervisor heard nothing through its own router, not even its
 own agents, which were running ("agents alive 0/9" until the run's end). So the third sign: every robot of this
-host whose agent runs, heard here before, unheard for :data:`ROUTE_LOSS_S`. Nothing outside this host can cause
-that: a cut-off host still hears itself, and its agents tick on through a partition (their clock runs on).
+host whose agent runs, heard here before, unheard for :data:`ROUTE_LOSS_S`, with its token gone. Nothing outside
+this host can cause that: a cut-off host still hears itself, and its agents tick on through a partition (their
+clock runs on). The tokens count because a supervisor can miss its agents' telemetry with the router carrying
+it: in two netlab runs at 30 % loss (one with the agents' telemetry sent best-effort, an experiment) a
+supervisor heard none of its agents for 3 s while the lab's observer, a client of the same router, heard each
+of them within 1.4 s at most and saw every token of theirs stay up. In one of the two the restart then cost the
+host its routes to the end of the run ("agents alive 3/9").
 
 And in a full-suite run, after the heal host b got the other hosts' liveliness tokens back and a message or two
 of each of their robots, then nothing more from any of them until the next fault restarted its router; router a
@@ -143,10 +148,10 @@ class RouteWatch:
 
     def deaf(self, now: float, running: Iterable[int]) -> list[int]:
         """The robots of this host whose agents run (``running``), if every one of them was heard here before and
-        none has been for ``loss_s``: this host's router no longer carries even their telemetry (nothing while
-        held, or while an agent has not been heard yet: it may be starting)."""
+        none has been for ``loss_s``, and none has its token up here: this host's router no longer carries even
+        their telemetry (nothing while held, or while an agent has not been heard yet: it may be starting)."""
         mine = sorted(set(running) - self.remote)
-        if not mine or any(r not in self._heard for r in mine):
+        if not mine or any(r not in self._heard or r in self._local_up for r in mine):
             return []
         return mine if all(self._lasted(now, self._heard[r]) for r in mine) else []
 

@@ -106,11 +106,20 @@ def test_a_host_that_hears_none_of_its_own_running_agents_has_lost_its_router():
     """After a heal, host b's supervisor heard nothing through its own router, its own agents included, while they
     ran. The third sign: every running agent of this host heard before, none for ROUTE_LOSS_S. Not while one of
     them is still heard (that one agent is stuck, not the router), nor before one has ever been heard (start-up),
-    nor for agents that are not running."""
+    nor for agents that are not running, nor while one of their tokens is up here (the router still tells this
+    host about them: under heavy loss a supervisor missed its agents' telemetry for 3 s while a client of the same
+    router heard it)."""
     w = RouteWatch(REMOTE, now=0.0)
     assert w.deaf(10.0, LOCAL) == []  # never heard: starting up
+    for r in LOCAL:
+        w.token(r, True, 0.0)
     feed(w, 0.0, 5.0, {3: [2, 4], 5: [2, 4, 8], 6: [9]})
     assert w.deaf(5.0 + ROUTE_LOSS_S - 0.3, LOCAL) == []
+    assert w.deaf(5.0 + 3 * ROUTE_LOSS_S, LOCAL) == []  # unheard, but their tokens are up
+    w.token(3, False, 6.0)
+    w.token(5, False, 6.0)
+    assert w.deaf(5.0 + ROUTE_LOSS_S, LOCAL) == []  # robot 6's token is still up
+    w.token(6, False, 6.0)
     assert w.deaf(5.0 + ROUTE_LOSS_S, LOCAL) == [3, 5, 6]
     assert w.deaf(5.0 + ROUTE_LOSS_S, {3, 5}) == [3, 5]  # robot 6's agent has exited: it is no sign
     assert w.deaf(5.0 + ROUTE_LOSS_S, set()) == []
