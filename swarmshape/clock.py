@@ -92,9 +92,11 @@ class SimClock(Clock):
         on the way come in a burst, and the fresh ones right after them are seconds ahead of the late ones (the
         first version reckoned from the latest, took a late one and then refused every fresh sample as a jump:
         in a netlab run at 30 % loss an agent ticked 1.2-1.8 s behind its neighbours, which refused its messages,
-        for the rest of the run). Only after ``resync_after`` samples in a row behind the clock, none taken
-        between, is one taken: the sample the clock started from was the forged one. A jump ahead is never
-        taken. Returns whether it was."""
+        for the rest of the run). A world slower than the speed it announces (a lock-step run's waits for its
+        agents) leaves that reckoning ahead of its clock by what it lags, which loosens the check by as much and
+        admits no honest sample it refused before. Only after ``resync_after`` samples in a row behind the
+        clock, none taken between, is one taken: the sample the clock started from was the forged one. A jump
+        ahead is never taken. Returns whether it was."""
         with self._cv:
             wall = self._wall()
             reach = t
