@@ -15,7 +15,7 @@ within the neighbour timeout. A robot that a robot of this host lists live is ne
 come through this host's router. Under heavy loss the telemetry, which crosses on the stream link, is held up for
 seconds by TCP's retransmission backoff while the consensus, sent best-effort, crosses as datagrams: in a netlab
 run at 30 % loss host b's supervisor restarted its router for robots 2 and 4 of host a, which b's own robots
-heard all along (the restart then cost b's robots their edges and their vehicle states for 2 s).
+heard all along (the restart then cut host b off from the world's clock for 1.9 s).
 
 The routes can also go for some keys only. In a fresh-clone run after a heal, host b's agents heard their
 neighbours on a and c again, but neither the world's vehicle states (from host a) nor the other hosts'
