@@ -16,6 +16,7 @@ import json
 import sys
 import threading
 import time
+from collections import Counter
 from pathlib import Path
 
 import zenoh
@@ -39,7 +40,7 @@ def main(argv: list[str] | None = None) -> int:
     stop = threading.Event()
     install_stop_handlers(stop)
     lock = threading.Lock()
-    errors = [0]
+    errors: Counter[str] = Counter()  # samples that failed, by kind and why (the first of each kind is printed)
     seen: dict[str, int] = {}  # telemetry samples per key
     session = None
     while session is None and not stop.is_set():  # its host's router may still be starting (a loaded machine)
@@ -59,8 +60,13 @@ def main(argv: list[str] | None = None) -> int:
                 w = time.time()
                 try:
                     fn(sample, w)
-                except Exception:  # noqa: BLE001 - an observer never stops on a bad sample
-                    errors[0] += 1
+                except Exception as exc:  # noqa: BLE001 - an observer never stops on a bad sample
+                    why = f"{fn.__name__}: {getattr(exc, 'reason', type(exc).__name__)}"
+                    with lock:
+                        errors[why] += 1
+                        first = errors[why] == 1
+                    if first:
+                        print(f"netobserve: {why}: {protocol.printable(str(exc))[:200]}", file=sys.stderr, flush=True)
             return cb
 
         def on_clock(sample, w: float) -> None:
@@ -86,7 +92,8 @@ def main(argv: list[str] | None = None) -> int:
         stop.wait()
         for sub in subs:
             sub.undeclare()
-    print(f"netobserve: stopped; {errors[0]} samples failed to decode", file=sys.stderr, flush=True)
+    failed = ", ".join(f"{why} {n}" for why, n in sorted(errors.items())) or "none"
+    print(f"netobserve: stopped; samples that failed: {failed}", file=sys.stderr, flush=True)
     return 0
 
 
