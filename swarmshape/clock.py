@@ -47,6 +47,9 @@ class WallClock(Clock):
         return self.now() - t
 
 
+RESYNC_AHEAD_S = 1.0  # wall seconds a stream of samples ahead of the clock must run before the clock takes it
+
+
 class SimClock(Clock):
     """Mission time from the world's clock samples; ``update`` is called from the clock subscriber.
 
@@ -74,6 +77,7 @@ class SimClock(Clock):
         self.max_jump_s, self.resync_after = max_jump_s, resync_after
         self.rejected = 0  # samples not taken: backwards, or jumping ahead
         self._behind = 0  # samples in a row behind the clock, none taken between
+        self._ahead: tuple[int, float, float, float] | None = None  # a stream jumping ahead: (samples, since, t, wall)
 
     def _now(self, wall: float) -> float | None:
         if self._t is None or self.holdover_s is None:
@@ -96,7 +100,12 @@ class SimClock(Clock):
         agents) leaves that reckoning ahead of its clock by what it lags, which loosens the check by as much and
         admits no honest sample it refused before. Only after ``resync_after`` samples in a row behind the
         clock, none taken between, is one taken: the sample the clock started from was the forged one. A jump
-        ahead is never taken. Returns whether it was."""
+        ahead is taken only as a stream: ``resync_after`` samples in a row, none taken between, each within
+        ``max_jump_s`` of where the one before it says the clock is, over at least :data:`RESYNC_AHEAD_S` of wall
+        time. A world that sped up while this clock heard nothing of it (its pace rule restores the asked speed)
+        is ahead of any reckoning from before; the first version refused such a world for good, and a
+        partitioned host's agents ticked behind their neighbours to the end of a netlab run. A flood of jumps
+        at once is never taken. Returns whether it was."""
         with self._cv:
             wall = self._wall()
             reach = t
@@ -105,15 +114,26 @@ class SimClock(Clock):
                 if not self._t < t <= expected + self.max_jump_s:
                     self.rejected += 1
                     self._behind = self._behind + 1 if t < self._t else 0
-                    if self._behind < self.resync_after:
+                    ahead = t > self._t and self._ahead_stream(t, speed, wall)
+                    if self._behind < self.resync_after and not ahead:
                         return False
                 else:
                     reach = max(t, expected)
             self._t, self._arrived, self.speed = t, wall, speed
             self._reach, self._reach_wall = reach, wall
-            self._behind = 0
+            self._behind, self._ahead = 0, None
             self._cv.notify_all()
             return True
+
+    def _ahead_stream(self, t: float, speed: float, wall: float) -> bool:
+        """Count ``t``, ahead of the clock, into the stream of such samples; whether the stream is now taken."""
+        a = self._ahead
+        if a is not None and a[2] < t <= a[2] + (wall - a[3]) * speed + self.max_jump_s:
+            n, since = a[0] + 1, a[1]
+        else:
+            n, since = 1, wall
+        self._ahead = (n, since, t, wall)
+        return n >= self.resync_after and wall - since >= RESYNC_AHEAD_S
 
     def now(self) -> float | None:
         with self._cv:

@@ -17,7 +17,7 @@ from hypothesis import strategies as st
 
 from swarmshape import plausible, protocol
 from swarmshape.agent.robot import MissionPlan
-from swarmshape.clock import SimClock
+from swarmshape.clock import RESYNC_AHEAD_S, SimClock
 from swarmshape.core.frame import MAX_CONDITION, MAX_SPREAD, Anchor, anchor_problem
 from swarmshape.protocol import MAP_DEPTH, MAP_ITEMS, MAX_PAYLOAD_BYTES, SCHEMAS, ProtocolError, decode
 from swarmshape.scenario import load
@@ -259,6 +259,28 @@ def test_a_clock_held_up_on_the_way_follows_the_fresh_samples_after_the_late_one
         assert clock.update(13.0 + 0.02 * n, 1.0)
     assert not clock.update(clock.now() + 1.5, 1.0)  # the world cannot be there yet
     assert clock.now() == pytest.approx(13.98)
+
+
+def test_a_clock_cut_off_while_the_world_sped_up_takes_the_world_again_as_a_stream():
+    """A partition of 14 s during which the world's pace went from x0.74 back to x1: every sample after the heal is
+    ahead of where the clock reckons the world can be. The clock takes them once they have come as a stream for
+    RESYNC_AHEAD_S and resync_after samples, and not a flood of the same samples at one instant."""
+    wall = [0.0]
+    clock = SimClock(max_jump_s=1.0, resync_after=100, wall=lambda: wall[0])
+    for n in range(100):
+        wall[0] = 0.02 * n / 0.74
+        assert clock.update(0.02 * n, 0.74)
+    t0, w0 = 2.0 + 14.0, wall[0] + 14.0  # the heal: the world at x1 since
+    took = []
+    for n in range(200):
+        wall[0] = w0 + 0.02 * n
+        took.append(clock.update(t0 + 0.02 * n, 1.0))
+    first = took.index(True)
+    assert first + 1 == 100 and 0.02 * first >= RESYNC_AHEAD_S and all(took[first:])  # the 100th is taken
+    assert clock.now() == pytest.approx(t0 + 0.02 * 199)
+    flood = SimClock(max_jump_s=1.0, resync_after=100, wall=lambda: 0.0)
+    assert flood.update(0.0, 1.0)
+    assert not any(flood.update(5.0 + 0.5 * n, 1.0) for n in range(1000))
 
 
 def test_pending_missions_are_bounded_and_a_later_plan_replaces_what_it_covers():
