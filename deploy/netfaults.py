@@ -60,10 +60,6 @@ class Injected:
     dropped: int = 0  # packets dropped by the lab's rules while it was the latest fault
 
 
-def dropped_total(lab: NetnsLab) -> int:
-    return sum(c["in_dropped"] + c["out_dropped"] for c in (lab.counters(h) for h in lab.hosts))
-
-
 def apply(lab: NetnsLab, sc: Scenario, f: NetFault, ctl: HostControl) -> None:
     names = [h.name for h in sc.hosts]
     if f.kind == "net_loss":

@@ -17,14 +17,15 @@ Why a bridge for three or more hosts, not a full mesh of veth pairs: each host t
 and one address, as on a LAN or a Wi-Fi network, and a fault on a link is a rule that matches the peer's
 address on one end, so per-host and per-link faults are the same mechanism.
 
-Faults sit below every socket of a host, on its ``veth0``, in both directions.
-Loss is nftables rules in one table, ``netdev swarmlab``, on the device's ingress
-and egress hooks (a drop there looks like a drop on the wire; a drop in the IP
-output hook instead fails the sender's ``sendto`` with EPERM, which made zenoh
-close its UDP link): :meth:`NetnsLab.set_loss` drops a random ``P`` percent of
-packets (``numgen random mod 100 < P drop``), :meth:`NetnsLab.partition` drops
-all; both take ``peers`` to act only on the packets to and from those hosts' addresses (one link of the
-bridge). :meth:`NetnsLab.set_delay` holds each IPv4 packet for ``delay +- jitter``
+Faults sit below every socket of a host, on its ``veth0``. They are nftables rules in one table,
+``netdev swarmlab``, on the device's hooks (a drop in the IP output hook instead fails the sender's
+``sendto`` with EPERM, which made zenoh close its UDP link). :meth:`NetnsLab.set_loss` drops a random
+``P`` percent of the packets in and out of a host (``numgen random mod 100 < P drop``), each where it
+arrives: on the receiver's ingress, matched by its source address, as a radio loses a packet after the
+sender let it go (at the sender's egress its TCP would see the drop, and not back off as over a radio).
+:meth:`NetnsLab.partition` drops all of a host's packets at its own device, both ways. Both take
+``peers`` to act only on the packets to and from those hosts' addresses (one link of the bridge).
+:meth:`NetnsLab.set_delay` holds each IPv4 packet for ``delay +- jitter``
 (uniform): an NFQUEUE rule hands it to a delayer process in the namespace
 (deploy/netdelay.py), which lets it go when it is due. :meth:`NetnsLab.clear`
 removes all of it (the link is whole again). Counters of what passed and what
@@ -332,6 +333,10 @@ class NetnsLab:
         host = self[host] if isinstance(host, str) else host
         return _cmd(["ip", "netns", "exec", host.ns, *argv], check=check, timeout=timeout, input=input)
 
+    def set_sysctls(self, host: Host | str, settings: dict[str, str]) -> None:
+        """Set kernel settings of ``host``'s namespace (the network ones are its own); NetnsError if refused."""
+        self.run(host, ["sysctl", "-q", "-w", *(f"{k}={v}" for k, v in settings.items())])
+
     def pids(self, host: Host | str) -> list[int]:
         host = self[host] if isinstance(host, str) else host
         return namespace_pids(host.ns)
@@ -341,8 +346,24 @@ class NetnsLab:
         # cut: addresses dropped entirely ("*": every packet); loss: address ("*": every packet) -> percent
         return self._faults.setdefault(host.label, {"cut": set(), "loss": {}, "delayer": None, "generation": 0})
 
+    def _losses_into(self, host: Host) -> list[tuple[str, int]]:
+        """(source address, percent) of each loss rule on ``host``'s ingress: its own losses from its peers, and
+        the other hosts' losses towards it, each drawn where the packet arrives. A radio loses a packet in the
+        air, after the sender's stack let it go: dropped at the sender's device instead, the sender's TCP sees a
+        local drop, retries every 0.5 s without backing off and gives the connection up after 15 retries, where
+        over a radio it backs off exponentially (measured: back 0.03-0.09 s after an outage of 2-4 s with the
+        drop at the sender, 1.0-2.5 s with the drop at the receiver)."""
+        out = []
+        for peer in self.hosts:
+            if peer is host:
+                continue
+            for owner, towards in ((host, peer), (peer, host)):
+                loss = self._faults_of(owner)["loss"]
+                out += [(peer.addr, p) for a, p in sorted(loss.items()) if a in ("*", towards.addr) and p > 0]
+        return out
+
     def _apply(self, host: Host) -> None:
-        """Write ``host``'s drop rules from its state, in one nftables transaction. The chains stay and only
+        """Write ``host``'s drop rules from the lab's state, in one nftables transaction. The chains stay and only
         their rules are replaced: unregistering a netfilter hook (deleting a chain or its table) makes the
         kernel flush every netfilter queue of the namespace, which would drop what the delayer holds."""
         f = self._faults_of(host)
@@ -352,8 +373,8 @@ class NetnsLab:
             lines += [f"add chain {t} {hook} {{ type filter hook {hook} device \"{host.ifname}\" priority 0; "
                       f"policy accept; }}", f"flush chain {t} {hook}", f"add rule {t} {hook} counter"]
             lines += [f"add rule {t} {hook} {_peer(side, a)}counter drop" for a in sorted(f["cut"])]
-            lines += [f"add rule {t} {hook} {_peer(side, a)}numgen random mod 100 < {p} counter drop"
-                      for a, p in sorted(f["loss"].items()) if p > 0]
+        lines += [f"add rule {t} ingress ip saddr {a} {f'numgen random mod 100 < {p} ' if p < 100 else ''}counter drop "
+                  'comment "loss"' for a, p in self._losses_into(host)]
         self.run(host, ["nft", "-f", "-"], input="\n".join(lines) + "\n")
 
     def _host(self, host: Host | str) -> Host:
@@ -370,7 +391,8 @@ class NetnsLab:
             loss.clear()
         for a in ["*"] if peers is None else [self._host(p).addr for p in peers]:
             loss[a] = percent
-        self._apply(host)
+        for h in self.hosts:  # each packet is drawn at the host it arrives at
+            self._apply(h)
 
     def partition(self, host: Host | str, peers: Sequence[Host | str] | None = None) -> None:
         """Drop every packet in and out of ``host``'s veth: it is cut off from the other hosts (with ``peers``:
@@ -434,25 +456,42 @@ class NetnsLab:
                                                             "COMMIT\n")
         self.run(host, ["nft", "-f", "-"], input=f"add table netdev {NFT_TABLE}\ndelete table netdev {NFT_TABLE}\n")
         f.update(cut=set(), loss={}, delayer=None)
+        for h in self.hosts:  # its losses were drawn at the others' ingress, theirs towards it at its own
+            if h is not host or self._losses_into(h):
+                self._apply(h)
         if died:
             raise NetnsError(f"the delayer of host {host.label} had died:\n{d.tail()}")
 
-    def counters(self, host: Host | str) -> dict[str, int]:
-        """Packets seen and dropped on ``host``'s veth since the rules went in: {in, in_dropped, out, out_dropped}."""
+    def _rule_counts(self, host: Host) -> Iterator[tuple[str, str | None, str | None, int]]:
+        """(chain, source address matched or None, "loss", "cut" or None for a counter, packets) of each rule
+        on ``host``."""
         out = self.run(host, ["nft", "-j", "list", "table", "netdev", NFT_TABLE], check=False)
+        for item in json.loads(out)["nftables"] if out.strip() else []:
+            if rule := item.get("rule"):
+                exprs = rule["expr"]
+                saddr = next((e["match"]["right"] for e in exprs if "match" in e
+                              and e["match"]["left"].get("payload", {}).get("field") == "saddr"), None)
+                packets = next((e["counter"]["packets"] for e in exprs if "counter" in e), 0)
+                drop = any("drop" in e for e in exprs)
+                yield rule["chain"], saddr, (rule.get("comment") or "cut") if drop else None, packets
+
+    def counters(self, host: Host | str) -> dict[str, int]:
+        """Packets seen and dropped in and out of ``host``'s veth since the rules went in: {in, in_dropped, out,
+        out_dropped}; what it sent and the others' rules lost on arrival counts as ``out_dropped``."""
+        host = self._host(host)
         res = {"in": 0, "in_dropped": 0, "out": 0, "out_dropped": 0}
-        if not out.strip():
-            return res
-        for item in json.loads(out)["nftables"]:
-            rule = item.get("rule")
-            if not rule:
-                continue
-            exprs = rule["expr"]
-            packets = next((e["counter"]["packets"] for e in exprs if "counter" in e), 0)
-            side = "in" if rule["chain"] == "ingress" else "out"
-            dropped = any("drop" in e for e in exprs)
+        for chain, _, dropped, packets in self._rule_counts(host):
+            side = "in" if chain == "ingress" else "out"
             res[f"{side}_dropped" if dropped else side] += packets
+        for peer in self.hosts:
+            if peer is not host:
+                res["out_dropped"] += sum(n for chain, saddr, kind, n in self._rule_counts(peer)
+                                          if chain == "ingress" and kind == "loss" and saddr == host.addr)
         return res
+
+    def dropped(self) -> int:
+        """Every packet the lab's rules dropped since they went in, each once."""
+        return sum(n for h in self.hosts for _, _, kind, n in self._rule_counts(h) if kind)
 
     @contextlib.contextmanager
     def lossy(self, host: Host | str, percent: int) -> Iterator[None]:

@@ -27,11 +27,13 @@ import threading
 import time
 from pathlib import Path
 
+from swarmshape.hosts import host_sysctls
+from swarmshape.protocol import printable
 from swarmshape.scenario import Scenario, dump_toml, load, load_table, override_table
 from swarmshape.security import tls_endpoint
 
 from . import keys, netfaults, netobserve
-from .netlab import NetnsLab, NsProc, namespace_pids, unavailable_reason
+from .netlab import NetnsError, NetnsLab, NsProc, namespace_pids, unavailable_reason
 from .systemd import default_swarm, exec_start, provide_keys, unit_name, write_deployment
 
 STARTUP_S = 180.0  # how long the hosts may take to come up and the world's clock to start
@@ -134,6 +136,13 @@ def run_netlab(scenario: str, out: Path, *, duration: float | None = None, stop:
         keys_dir = None if open_swarm else lab_keys(sc, out / "authority")
         deploy = out / "deploy"
         write_deployment(sc, path, deploy, WORKDIR, swarm or default_swarm(), keys_dir=keys_dir)
+        sysctls = host_sysctls(sc.network.tcp_rto_max_ms)  # each namespace's kernel as the deployment's hosts'
+        try:
+            for h in sc.hosts:
+                lab.set_sysctls(h.name, sysctls)
+        except NetnsError as exc:
+            say(f"warning: the hosts run without {sysctls} ({printable(str(exc).splitlines()[-1])}); after an outage "
+                "their TCP links recover only as TCP's backoff allows (docs/operations.md, *The hosts' TCP*)")
         hosts = Hosts(lab, sc, deploy)
         for h in sc.hosts:
             hosts.start(h.name)
@@ -167,15 +176,15 @@ def run_netlab(scenario: str, out: Path, *, duration: float | None = None, stop:
                     break
                 t0 = clock.t()
                 if injected:
-                    injected[-1].dropped += netfaults.dropped_total(lab)
+                    injected[-1].dropped += lab.dropped()
                 netfaults.apply(lab, sc, f, hosts)
-                injected.append(netfaults.Injected(f, t0, clock.t() - t0, -netfaults.dropped_total(lab)))
+                injected.append(netfaults.Injected(f, t0, clock.t() - t0, -lab.dropped()))
                 say(f"t = {t0:.2f} s: {f.kind} {','.join(f.hosts) or (f.link and '-'.join(f.link)) or ''} "
                     f"(in place {injected[-1].apply_s:.2f} s later)")
             while not stop.is_set() and hosts.procs[world_host].running() and time.monotonic() < deadline:
                 time.sleep(0.1)
             if injected:
-                injected[-1].dropped += netfaults.dropped_total(lab)
+                injected[-1].dropped += lab.dropped()
         finally:
             # the world's host has finished (or we stop): the others end on the clock's end; SIGTERM the rest
             others = [p for n, p in hosts.procs.items() if n != world_host]

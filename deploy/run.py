@@ -52,7 +52,7 @@ from swarmshape.clock import SimClock
 from swarmshape.deploy.record import KEY_RATE_MAX
 from swarmshape.deploy.routewatch import RouteWatch
 from swarmshape.deploy.vehicles import READY_TIMEOUT_S, VehiclesNotReadyError, bridge_args, wait_until_ready
-from swarmshape.hosts import host_of, local_endpoint, router_endpoints
+from swarmshape.hosts import host_of, host_sysctls, local_endpoint, router_endpoints, sysctls_unlike
 from swarmshape.protocol import Keys, printable
 from swarmshape.report import format_summary, write_outputs
 from swarmshape.scenario import Scenario, dump_toml, load, load_table, override_table
@@ -185,6 +185,7 @@ class Deployment:
         self.progress = Progress()
         self.stop = threading.Event()
         self.failures: list[str] = []
+        self.drops = protocol.DropCounter()  # samples the supervisor could not read, by kind and reason
         self.restarts: list[dict] = []  # {process, exit_code, t[, reason]}: each restart of the router or recorder
         # on a host of several, the restart of a router that lost its routes to another host (deploy/routewatch.py)
         self.route_watch = RouteWatch(set(sc.ids) - set(self.host.robots), time.monotonic(),
@@ -280,6 +281,11 @@ class Deployment:
             self.say(f"run: secured: TLS only, each process with its own certificate from {self.keys}")
         else:  # even when quiet
             print(f"run: {open_notice(self.endpoint)}", file=sys.stderr, flush=True)
+        if self.host is not None:  # the settings swarm deploy writes for /etc/sysctl.d/
+            for why in sysctls_unlike(host_sysctls(self.sc.network.tcp_rto_max_ms)):
+                print(f"run: warning: {why}: after a radio outage this host's links to the others recover only as "
+                      "TCP's backoff allows, seconds later (docs/operations.md, *The hosts' TCP*)",
+                      file=sys.stderr, flush=True)
         router = self._spawn("router", self._router_argv(), True)
         # over TLS its own word, not a probe connection: a TLS listener logs a probe that never shakes hands
         up = (wait_for_line(router.log, "router: listening", 30.0, router.popen) if self.keys
@@ -364,6 +370,18 @@ class Deployment:
                 session.declare_subscriber(keys.events, fifo()),
                 session.liveliness().declare_subscriber(f"{keys.prefix}/alive/*", fifo(), history=True)]
 
+    @contextlib.contextmanager
+    def _dropping(self, kind: str):
+        """Count a sample that fails to decode, by kind and reason, and say the first of each: a bad sample
+        is no sign of life (the route watch must not take it for one), and is not silently lost either."""
+        try:
+            yield
+        except protocol.ProtocolError as err:
+            first = not self.drops.dropped[f"{kind}.{err.reason}"]
+            self.drops.drop(kind, err)
+            if first:
+                self.say(f"run: dropped a {kind} sample ({printable(str(err))[:200]}); counting the rest of its kind")
+
     def _drain(self, subs: list) -> list[str]:
         """Fold what arrived into the progress view; returns new event lines."""
         keys = Keys(self.sc.name)
@@ -372,29 +390,29 @@ class Deployment:
         configured = set(self.sc.ids)
         new_events = []
         while (s := clock.try_recv()) is not None:
-            with contextlib.suppress(protocol.ProtocolError):
+            with self._dropping("clock"):
                 m = plausible.check_clock(protocol.decode("clock", s.payload.to_bytes()))
                 pr.saw_clock(m["t"], m["speed"])
                 if self.route_watch is not None:
                     self.route_watch.clock()
         latest = {}  # only each robot's newest sample is decoded: 450 decodes a second were a core's 10 %
         while (s := tel.try_recv()) is not None:
-            with contextlib.suppress(protocol.ProtocolError):
+            with self._dropping("telemetry"):
                 latest[keys.robot_id(str(s.key_expr))] = s
         now = time.monotonic()
         for rid, s in latest.items():
-            with contextlib.suppress(protocol.ProtocolError):
+            with self._dropping("telemetry"):
                 if rid in configured:
                     m = protocol.decode("telemetry", s.payload.to_bytes(), sender=rid)
                     pr.modes[rid] = m["mode"]
                     if self.route_watch is not None:
                         self.route_watch.telemetry(rid, m["neighbours"], now, m["mode"] == "stale_state")
         while (s := events.try_recv()) is not None:
-            with contextlib.suppress(protocol.ProtocolError):
+            with self._dropping("event"):
                 m = protocol.decode("event", s.payload.to_bytes())
                 new_events.append(printable(f"t = {m['t']:.2f} s: {m['kind']} {m['detail']}"))
         while (s := alive.try_recv()) is not None:
-            with contextlib.suppress(protocol.ProtocolError):
+            with self._dropping("liveliness"):
                 rid = keys.robot_id(str(s.key_expr))
                 if rid in configured:  # a token for a robot the scenario does not have is no agent of this run
                     up = s.kind == zenoh.SampleKind.PUT
@@ -520,7 +538,8 @@ def run_deployment(sc: Scenario, scenario_path: str | None, out: Path, *, speed:
     wall = time.monotonic() - wall0
     if dep.host is not None and not dep.host.recorder:  # the summary is the recorder's host's
         return {"host": dep.host.name, "processes": dep.exit_codes(), "failures": dep.failures,
-                "interrupted": interrupted, "restarts": dep.restarts, "wall_s": round(wall, 3)}
+                "interrupted": interrupted, "restarts": dep.restarts, "supervisor_dropped": dict(dep.drops.dropped),
+                "wall_s": round(wall, 3)}
     logs = [p for p in dep.segments if p.exists()]
     if not logs:
         raise DeployError(f"{'; '.join(dep.failures) or 'the recorder did not run'}; no log was written ({dep.mcap})")
@@ -528,7 +547,7 @@ def run_deployment(sc: Scenario, scenario_path: str | None, out: Path, *, speed:
     extra = {"mode": "processes", "lockstep": lockstep, "secured": dep.keys is not None, "speed": speed,
              "achieved_speed": dep.progress.achieved_speed(), "slowest_clock_speed": dep.progress.slowest,
              "processes": dep.exit_codes(), "failures": dep.failures, "restarts": dep.restarts,
-             "interrupted": interrupted, "log": str(dep.mcap), **facts}
+             "supervisor_dropped": dict(dep.drops.dropped), "interrupted": interrupted, "log": str(dep.mcap), **facts}
     if dep.host is not None:
         extra.update(host=dep.host.name)
     summary = write_outputs(series, sc, out, rate_hz=sc.rate_hz, wall_s=wall, figures=figures,

@@ -7,7 +7,8 @@ it in the foreground (``Type=simple``), SIGTERM goes to it alone (``KillMode=mix
 its children, systemd kills what is left after ``TimeoutStopSec``), and ``Restart=on-failure`` starts the
 share again after a crash; its agents then join the running swarm.
 
-``DIR/<host>/`` holds the scenario and the unit ``swarmshape-<swarm>-<host>.service``; ``DIR/README.md``
+``DIR/<host>/`` holds the scenario, the unit ``swarmshape-<swarm>-<host>.service`` and the host's kernel
+settings for /etc/sysctl.d/ (TCP's retransmission backoff capped: docs/operations.md); ``DIR/README.md``
 says what goes where. :func:`host_argv` is the one command line of a host's share, used by the units
 and by ``swarm netlab``.
 """
@@ -20,7 +21,7 @@ import shutil
 import sys
 from pathlib import Path
 
-from swarmshape.hosts import HostSpec
+from swarmshape.hosts import HostSpec, sysctl_conf
 from swarmshape.scenario import Scenario, dump_toml, load, load_table
 from swarmshape.security import ca_cert_path, host_identities
 
@@ -54,6 +55,11 @@ def _exec_line(argv: list[str]) -> str:
     if not argv[0].startswith("/"):
         raise ValueError(f"{argv[0]!r}: systemd needs the swarm command as an absolute path (--swarm)")
     return " ".join(argv)
+
+
+def sysctl_name(sc: Scenario) -> str:
+    """The file name of the hosts' kernel settings (swarmshape.hosts.sysctl_conf), for /etc/sysctl.d/."""
+    return f"90-swarmshape-{sc.name}.conf"
 
 
 def unit_text(sc: Scenario, host: str, argv: list[str], workdir: str, user: str | None) -> str:
@@ -94,6 +100,7 @@ def readme_text(sc: Scenario, workdir: str, secured: bool) -> str:
         f"On each host: install swarmshape at the path in the unit's `ExecStart`, copy the host's folder to "
         f"`{workdir}`, then", "",
         "```bash",
+        f"sudo cp {workdir}/{sysctl_name(sc)} /etc/sysctl.d/ && sudo sysctl --system   # TCP's backoff capped",
         f"sudo cp {workdir}/swarmshape-{sc.name}-HOST.service /etc/systemd/system/",
         "sudo systemctl daemon-reload",
         f"sudo systemctl enable --now swarmshape-{sc.name}-HOST.service",
@@ -167,6 +174,7 @@ def write_deployment(sc: Scenario, scenario_path: Path, out: Path, workdir: str,
             _copy_credentials(sc, h, keys_dir, d / "keys")
             table = load_table(str(scenario_path))
             (d / "scenario.toml").write_text(dump_toml({**table, "security": {"keys": "keys"}}))
+        (d / sysctl_name(sc)).write_text(sysctl_conf(sc.name, sc.network.tcp_rto_max_ms))
         argv = host_argv(swarm, f"{workdir}/scenario.toml", h.name, f"{workdir}/run")
         u = d / unit_name(sc, h.name)
         u.write_text(unit_text(sc, h.name, argv, workdir, user))

@@ -110,7 +110,7 @@ class SimClock(Clock):
             wall = self._wall()
             reach = t
             if self._t is not None:
-                expected = self._reach + (wall - self._reach_wall) * self.speed
+                expected = self._reckon(self._reach, self._reach_wall, wall, self.speed)
                 if not self._t < t <= expected + self.max_jump_s:
                     self.rejected += 1
                     self._behind = self._behind + 1 if t < self._t else 0
@@ -125,10 +125,15 @@ class SimClock(Clock):
             self._cv.notify_all()
             return True
 
+    @staticmethod
+    def _reckon(t: float, since: float, wall: float, speed: float) -> float:
+        """Where a sample of ``t``, taken at wall time ``since``, says the clock is at ``wall``."""
+        return t + (wall - since) * speed
+
     def _ahead_stream(self, t: float, speed: float, wall: float) -> bool:
         """Count ``t``, ahead of the clock, into the stream of such samples; whether the stream is now taken."""
         a = self._ahead
-        if a is not None and a[2] < t <= a[2] + (wall - a[3]) * speed + self.max_jump_s:
+        if a is not None and a[2] < t <= self._reckon(a[2], a[3], wall, speed) + self.max_jump_s:
             n, since = a[0] + 1, a[1]
         else:
             n, since = 1, wall

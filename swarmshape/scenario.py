@@ -67,6 +67,9 @@ class Network:
     link: str = "tcp"  # how the routers of [hosts] link: tcp or tcp+udp (swarmshape/transport.py)
     # each consensus message sent this many times, spread over its tick, to neighbours on other hosts (lossy links)
     consensus_copies: int = 1
+    # the longest a host's TCP waits between retransmissions (Linux net.ipv4.tcp_rto_max_ms, 1000..120000; the
+    # kernel's default is 120000): the hosts of swarm deploy and swarm netlab are set to it (docs/operations.md)
+    tcp_rto_max_ms: int = 1000
 
 
 @dataclass(frozen=True)
@@ -515,7 +518,7 @@ def from_dict(d: dict, source: str = "<dict>", base_dir: Path | None = None) -> 
 
     nw = _table(d, "network")
     _check_keys(nw, {"router", "lease_ms", "neighbour_timeout_s", "state_timeout_s", "hosts", "link",
-                     "consensus_copies"}, "network")
+                     "consensus_copies", "tcp_rto_max_ms"}, "network")
     link = nw.get("link", "tcp")
     if link not in ("tcp", "tcp+udp"):
         raise ScenarioError(f"network.link = {link!r}: expected 'tcp' or 'tcp+udp'")
@@ -529,7 +532,8 @@ def from_dict(d: dict, source: str = "<dict>", base_dir: Path | None = None) -> 
                       neighbour_timeout_s=_num(nw, "neighbour_timeout_s", "network", 0.5, positive=True),
                       state_timeout_s=_num(nw, "state_timeout_s", "network", 0.25, positive=True),
                       hosts=tuple(hosts), link=link,
-                      consensus_copies=_int(nw, "consensus_copies", "network", 1, lo=1, hi=MAX_CONSENSUS_COPIES))
+                      consensus_copies=_int(nw, "consensus_copies", "network", 1, lo=1, hi=MAX_CONSENSUS_COPIES),
+                      tcp_rto_max_ms=_int(nw, "tcp_rto_max_ms", "network", 1000, lo=1000, hi=120000))
 
     sec = _table(d, "security")
     _check_keys(sec, {"keys"}, "security")

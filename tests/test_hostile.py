@@ -356,6 +356,19 @@ def test_row_non_ascii_digits_are_not_robot_ids(hostile_run):
     assert "'alive.bad_key'" in log
 
 
+def test_row_malformed_payloads_are_counted_by_the_supervisor_too(hostile_run):
+    """The supervisor reads the clock, events and liveliness it gets, and each robot's newest telemetry: what
+    fails to decode is counted by kind and reason, and the first of each is said once (it used to be dropped
+    unseen, and a route watch reading telemetry cannot tell a peer it never heard from one it could not read)."""
+    dropped, said = hostile_run["summary"]["supervisor_dropped"], hostile_run["facts"]["said"]
+    f = hostile_run["facts"]["fuzz_sent"]
+    for kind, key in (("clock", hostile_run["keys"].clock), ("event", hostile_run["keys"].events)):
+        n = sum(v for k, v in dropped.items() if k.startswith(kind + "."))
+        assert 0 < n <= f[key], (kind, dropped)  # none of the fuzz decodes; the 1000 s clock of row 4 is fine
+        assert sum(line.startswith(f"run: dropped a {kind} sample") for line in said) == \
+            len([k for k in dropped if k.startswith(kind + ".")]), said
+
+
 def test_row_malformed_payloads_leave_memory_within_bounds(hostile_run):
     f = hostile_run["facts"]
     assert set(f["mem1"]) == set(f["mem0"]), (f["mem0"], f["mem1"])  # every process still there

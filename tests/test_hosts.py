@@ -14,7 +14,7 @@ import pytest
 from swarmshape.agent.clock_offset import OffsetMeter
 from swarmshape.deploy import netrun
 from swarmshape.deploy.systemd import exec_start, write_deployment
-from swarmshape.hosts import router_endpoints
+from swarmshape.hosts import host_sysctls, router_endpoints, sysctls_unlike
 from swarmshape.scenario import ScenarioError, dump_toml, from_dict, load
 
 REPO = Path(__file__).resolve().parents[1]
@@ -93,6 +93,24 @@ def test_bad_hosts_and_network_faults_name_the_key(hosts, faults, message):
     assert message in str(exc.value)
 
 
+def test_the_hosts_tcp_backoff_cap_is_a_network_key_in_the_kernels_range():
+    assert from_dict(table()).network.tcp_rto_max_ms == 1000
+    assert from_dict({**table(), "network": {"tcp_rto_max_ms": 120000}}).network.tcp_rto_max_ms == 120000
+    for bad, message in ((999, "must be >= 1000"), (120001, "must be <= 120000"), ("1s", "expected an integer")):
+        with pytest.raises(ScenarioError, match=f"network.tcp_rto_max_ms: {message}"):
+            from_dict({**table(), "network": {"tcp_rto_max_ms": bad}})
+
+
+def test_a_host_says_which_kernel_settings_it_lacks(tmp_path):
+    (tmp_path / "net" / "ipv4").mkdir(parents=True)
+    want = host_sysctls(1000)
+    assert sysctls_unlike(want, str(tmp_path)) == ["net.ipv4.tcp_rto_max_ms is not on this kernel (Linux 6.15+)"]
+    (tmp_path / "net" / "ipv4" / "tcp_rto_max_ms").write_text("120000\n")
+    assert sysctls_unlike(want, str(tmp_path)) == ["net.ipv4.tcp_rto_max_ms is 120000, not 1000"]
+    (tmp_path / "net" / "ipv4" / "tcp_rto_max_ms").write_text("1000\n")
+    assert sysctls_unlike(want, str(tmp_path)) == []
+
+
 def test_network_faults_are_kept_apart_from_the_worlds_robot_faults():
     sc = from_dict({**table(), "faults": [{"kind": "restart_router", "at": 9.0, "host": "b"},
                                           {"kind": "disable", "at": 4.0, "robot": 2},
@@ -127,7 +145,10 @@ def test_deploy_writes_one_unit_per_host_that_runs_its_share(tmp_path):
         text = unit.read_text()
         assert "WorkingDirectory=/srv/swarm/paper3" in text and "KillMode=mixed" in text
         assert "Restart=on-failure" in text and "WantedBy=multi-user.target" in text
+        conf = (out / h / "90-swarmshape-paper3hosts.conf").read_text()  # the hosts' kernel settings
+        assert "\nnet.ipv4.tcp_rto_max_ms = 1000\n" in conf
     readme = (out / "README.md").read_text()
+    assert "sudo cp /srv/swarm/paper3/90-swarmshape-paper3hosts.conf /etc/sysctl.d/ && sudo sysctl --system" in readme
     assert "| a | tcp/10.0.0.1:7447 | agents 1, 2, 4, world, recorder |" in readme
     assert "| c | tcp/10.0.0.3:7447 | agents 7, 8, 9 |" in readme
     assert "This deployment is open" in readme

@@ -45,6 +45,7 @@ import pytest
 from test_processes import invariant_by_tick, shape_errors_at, small_scenario
 
 from swarmshape.deploy import netlab as netns
+from swarmshape.hosts import host_sysctls
 from swarmshape.metrics import invariant_per_tick
 
 REPO = Path(__file__).resolve().parents[1]
@@ -359,6 +360,62 @@ _ECHO_CLIENT = ("import json, socket, struct, sys, time\ns = socket.socket(socke
                 "    try:\n        d = s.recv(64)\n    except TimeoutError:\n        continue\n"
                 "    k = struct.unpack('!I', d)[0]\n    rtt[k] = time.monotonic() - sent[k]\n"
                 "print(json.dumps([rtt.get(k) for k in range(n)]))\n")
+
+
+STREAM_SERVER = """
+import selectors, socket, struct, sys, time
+s = socket.socket(); s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1); s.bind((sys.argv[1], 9100)); s.listen(4)
+sel = selectors.DefaultSelector(); sel.register(s, selectors.EVENT_READ); print("listening", flush=True)
+while True:
+    for key, _ in sel.select():
+        if key.fileobj is s:
+            sel.register(s.accept()[0], selectors.EVENT_READ)
+        elif data := key.fileobj.recv(65536):
+            print(data[:1].decode(), time.time(), flush=True)
+"""
+STREAM_CLIENT = """
+import socket, sys, time
+c = socket.create_connection((sys.argv[1], 9100)); c.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+print("connected", flush=True)
+while True:
+    c.sendall(sys.argv[2].encode() * 8); time.sleep(0.02)
+"""
+
+
+def test_after_an_outage_tcp_is_back_within_the_hosts_cap_on_its_backoff(tmp_path):
+    """A TCP stream at 50 Hz through an outage (every packet lost where it arrives, as over a radio), twice: one
+    connection opened with the kernel's backoff (up to 120 s between retransmissions), one with the cap the
+    hosts of swarm deploy and swarm netlab run with (network.tcp_rto_max_ms, 1 s). After each outage the capped
+    stream flows again within the cap (its next retransmission is at most 1 s away; 0.3 s allowed for a loaded
+    machine); the uncapped one waits for its next doubled retransmission: from a first retransmission at 0.2 s,
+    at 3.0 and 6.2 s into a 4 s outage, 6.2 and 12.6 s into an 8 s one (2.2 and 4.6 s late)."""
+    require()
+    with netns.NetnsLab(["a", "b"], logdir=tmp_path) as lab:
+        try:
+            lab.set_sysctls("a", {"net.ipv4.tcp_rto_max_ms": "120000"})
+        except netns.NetnsError:
+            pytest.skip("no net.ipv4.tcp_rto_max_ms on this kernel (Linux 6.15+)")
+        b = lab["b"].addr
+        server = lab.spawn("b", "server", [sys.executable, "-c", STREAM_SERVER, b])
+        server.wait_for_line("listening", 10)
+        lab.spawn("a", "uncapped", [sys.executable, "-c", STREAM_CLIENT, b, "u"]).wait_for_line("connected", 10)
+        lab.set_sysctls("a", host_sysctls(1000))
+        lab.spawn("a", "capped", [sys.executable, "-c", STREAM_CLIENT, b, "c"]).wait_for_line("connected", 10)
+        late: dict[str, list[float]] = {"u": [], "c": []}
+        for outage in (4.0, 8.0):
+            time.sleep(1.0)
+            lab.set_loss("a", 100)
+            time.sleep(outage)
+            lab.set_loss("a", 0)
+            healed = time.time()
+            time.sleep(5.5)
+            for side in late:
+                after = [float(t) for line in server.text().splitlines() if line.startswith(side + " ")
+                         for t in line.split()[1:] if float(t) > healed]
+                late[side].append(after[0] - healed if after else float("inf"))
+    print(f"\nMEASURED back after outages of 4 and 8 s: capped {late['c']}, uncapped {late['u']} s")
+    assert max(late["c"]) < 1.3, late
+    assert max(late["u"]) > 2.0, late  # the lab's loss makes a sender back off as a radio's would
 
 
 def test_lab_delay_and_jitter_show_in_the_round_trip_time(tmp_path):
