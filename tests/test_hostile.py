@@ -362,9 +362,11 @@ def test_row_malformed_payloads_are_counted_by_the_supervisor_too(hostile_run):
     unseen, and a route watch reading telemetry cannot tell a peer it never heard from one it could not read)."""
     dropped, said = hostile_run["summary"]["supervisor_dropped"], hostile_run["facts"]["said"]
     f = hostile_run["facts"]["fuzz_sent"]
-    for kind, key in (("clock", hostile_run["keys"].clock), ("event", hostile_run["keys"].events)):
+    # each fuzz sample on these keys fails (none decodes), and so does row 2's event nested 900 deep; the clock
+    # 1000 s ahead of row 4 is well-formed (the clock's jump is the agents' to judge)
+    for kind, key, more in (("clock", hostile_run["keys"].clock, 0), ("event", hostile_run["keys"].events, 1)):
         n = sum(v for k, v in dropped.items() if k.startswith(kind + "."))
-        assert 0 < n <= f[key], (kind, dropped)  # none of the fuzz decodes; the 1000 s clock of row 4 is fine
+        assert n == f[key] + more, (kind, dropped, f[key])
         assert sum(line.startswith(f"run: dropped a {kind} sample") for line in said) == \
             len([k for k in dropped if k.startswith(kind + ".")]), said
 
