@@ -1,6 +1,6 @@
 """Keys and wire messages of a swarm: the one module every process imports.
 
-Every message is a msgpack map with a schema version ``v``, SI units and an
+Every message is a msgpack map with a schema version ``v``, its kind ``msg``, SI units and an
 explicit timestamp ``t`` (seconds on the clock the sender runs on). Receivers
 call :func:`decode`, which validates type, shape, finiteness, sender id against
 the key, version and size, and raises :class:`ProtocolError` naming the problem;
@@ -126,6 +126,12 @@ class Keys:
 # "ticks" (map non-negative int -> int), "anchor" ([tick, robot id, 9 finite floats]),
 # "map" (any map; checked by the kind's own validator), plus optional fields marked with a trailing "?".
 _COMMON = {"v": "int", "t": "float", "seq": "int"}
+# Every message this build sends names its kind in KIND_FIELD, and a message that names another kind than its key's
+# is refused (reason wrong_kind). A message without it (an older build's, or packed by hand) is read as its key
+# says. Why: after router links re-established under heavy loss, zenoh 1.10 delivered samples under other keys
+# than they were put on (a vehicle state as a clock sample, of speed 0; radio and events as consensus), and a
+# schema that allows extra fields would have read some of them as the key's kind.
+KIND_FIELD = "msg"
 SCHEMAS: dict[str, dict[str, Any]] = {
     # vehicle -> agent. x, y east/north in the swarm's frame (m); heading from east, CCW (rad);
     # steering angle (rad); speed (m/s, signed, measured). source: "world" or "bridge".
@@ -298,6 +304,9 @@ def validate(kind: str, msg: Any) -> dict[str, Any]:
     if version != SCHEMA_VERSION:
         raise ProtocolError("bad_version", f"{kind} message has schema version {version!r}, "
                             f"this build speaks {SCHEMA_VERSION}")
+    tag = msg.get(KIND_FIELD)
+    if tag is not None and tag != kind:
+        raise ProtocolError("wrong_kind", f"a {printable(tag)[:40]} message on a {kind} key")
     out: dict[str, Any] = {}
     for name, spec in schema.items():
         optional = isinstance(spec, str) and spec.endswith("?")
@@ -348,6 +357,7 @@ def _fast_decoder(kind: str) -> tuple[msgspec.msgpack.Decoder, type, tuple[str, 
         fields.append((name, t | None, None) if optional else (name, t))
         if base == "map":
             maps.append(name)
+    fields.append((KIND_FIELD, str | None, None))
     struct = msgspec.defstruct(f"{kind.capitalize()}Message", fields)
     return msgspec.msgpack.Decoder(struct), struct, tuple(SCHEMAS[kind]), tuple(maps)
 
@@ -358,7 +368,8 @@ _FAST = {kind: _fast_decoder(kind) for kind in SCHEMAS}
 def _fast(kind: str, obj: Any) -> dict[str, Any] | None:
     """The normalised message from a decoded struct, or None where it needs the full check (version, seq, maps)."""
     _, _, names, maps = _FAST[kind]
-    if obj.v != SCHEMA_VERSION or obj.seq < 0 or not all(_bounded_map(getattr(obj, m)) for m in maps):
+    if obj.v != SCHEMA_VERSION or obj.seq < 0 or getattr(obj, KIND_FIELD) not in (None, kind) \
+            or not all(_bounded_map(getattr(obj, m)) for m in maps):
         return None
     out = {name: value for name in names if (value := getattr(obj, name)) is not None}
     if "anchor" in out:  # a list, as the Python path gives it
@@ -368,7 +379,7 @@ def _fast(kind: str, obj: Any) -> dict[str, Any] | None:
 
 def encode(kind: str, msg: dict[str, Any]) -> bytes:
     """Validate and pack a message (``v`` is filled in); raises ProtocolError on a bad message."""
-    full = {"v": SCHEMA_VERSION, **msg}
+    full = {"v": SCHEMA_VERSION, KIND_FIELD: kind, **msg}
     try:
         ok = _fast(kind, msgspec.convert(full, _FAST[kind][1])) is not None
     except (msgspec.ValidationError, TypeError):

@@ -65,6 +65,8 @@ def cases():
                 yield kind, {**base, name: value}
         yield kind, {**base, "seq": -1}
         yield kind, {**base, "v": SCHEMA_VERSION + 1}
+        for tag in (kind, "state" if kind != "state" else "clock", 5, None, "x" * 300):
+            yield kind, {**base, protocol.KIND_FIELD: tag}
 
 
 @pytest.mark.parametrize("kind", list(VALID))
@@ -104,3 +106,18 @@ def test_encode_still_refuses_what_the_schema_refuses():
     with pytest.raises(ProtocolError, match="missing_field"):
         protocol.encode("clock", {"t": 0.0, "seq": 1})
     assert decode("cmd", protocol.encode("cmd", {**VALID["cmd"], "t": 0.0, "seq": 1}))["speed"] == 1.0
+
+
+def test_a_message_on_the_key_of_another_kind_is_refused_as_that():
+    """Every message names its kind: one that arrives under another kind's key (zenoh delivered samples under the
+    wrong key after links re-established under loss) is refused as wrong_kind, not read as the key's kind where its
+    fields happen to fit, as a vehicle state fits a clock sample (t, seq, speed; extra fields are allowed)."""
+    sent = {kind: protocol.encode(kind, {"t": 1.0, "seq": 1, **body}) for kind, body in VALID.items()}
+    assert decode("state", sent["state"], sender=3)["speed"] == 0.5
+    for kind, payload in sent.items():
+        for other in VALID:
+            if other != kind:
+                with pytest.raises(ProtocolError, match=f"wrong_kind: a {kind} message on a {other} key"):
+                    decode(other, payload)
+    state_without_its_kind = msgpack.packb({"v": SCHEMA_VERSION, "t": 1.0, "seq": 1, **VALID["state"]})
+    assert decode("clock", state_without_its_kind)["speed"] == 0.5  # what an untagged one was taken for
