@@ -51,6 +51,14 @@ the world: every robot of this host whose agent runs has its token up here, and 
 for :data:`NO_CLOCK_S` since the last of them came. A restart of this host's router links it afresh. That is also
 what happens while the world's host is simply not up yet: the router restarts once per cooldown until the clock
 comes, which costs its agents a reconnect before the mission, nothing more.
+The sixth sign is zenoh delivering samples under keys they were not put on, which every message shows now that it
+names its kind (swarmshape/protocol.py, ``wrong_kind``). In a netlab run at 30 % loss, after router links had
+re-established, hosts b and c got the world's vehicle states on the clock key (a "clock" of speed 0) and no state
+on the state keys, while host a, whose router the world publishes through, did not: the mapping of keys on the
+links into b and c was off, and a restart of a host's router links it afresh. The sign is wrong kinds arriving
+for :data:`MISROUTED_S`, not one: a late sample at a link's teardown may be read with the next link's mapping
+once. It counts only in a secured swarm (the supervisor does not report it otherwise), where nobody may put on a
+key but its owner, so nobody else can make it show.
 :class:`RouteWatch` says when to restart this host's router, at most once per :data:`COOLDOWN_S`.
 """
 
@@ -62,6 +70,7 @@ from collections.abc import Iterable
 ROUTE_LOSS_S = 3.0  # vouched for, yet unheard here this long: the routes are lost (reconnects take 1-4 s)
 VOUCH_S = 1.0  # a neighbour's report of a live edge counts this long
 COOLDOWN_S = 20.0  # after a restart, the routes and the agents' reconnects settle before the next is judged
+MISROUTED_S = 1.0  # samples under keys of another kind, without a break longer than VOUCH_S, this long
 NO_CLOCK_S = 15.0  # this host's agents all up, and no clock this long: the world's host cannot hear them, or it is
 # not up (its world waits for every agent, at most ``swarm run --wait-agents`` s, before the clock starts)
 
@@ -86,6 +95,7 @@ class RouteWatch:
         self._judged_from = now  # nothing unheard counts from before this (the start, the last restart)
         self._token_went: set[int] = set()  # remote robots whose liveliness tokens went
         self._token_back: dict[int, float] = {}  # ... and came back since: when
+        self._misrouted = (-math.inf, -math.inf)  # samples under another kind's key: since, and the latest
 
     def telemetry(self, rid: int, live: Iterable[int], now: float, stale: bool = False) -> None:
         """Robot ``rid``'s telemetry arrived: its live neighbours, and whether its vehicle state is stale."""
@@ -102,6 +112,17 @@ class RouteWatch:
                 self._vouched[j] = now
                 if rid not in self.remote:
                     self._reached[j] = now
+
+    def misrouted(self, now: float) -> None:
+        """A sample arrived under the key of another kind than its own."""
+        since, latest = self._misrouted
+        self._misrouted = (now if now - latest > VOUCH_S else since, now)
+
+    def misrouting(self, now: float) -> bool:
+        """Whether samples have come under keys of other kinds for :data:`MISROUTED_S`, and still do (nothing
+        while held)."""
+        since, latest = self._misrouted
+        return now - latest <= VOUCH_S and now - max(since, self._judged_from) >= MISROUTED_S
 
     def clock(self) -> None:
         """A sample of the world's clock arrived."""
@@ -178,9 +199,12 @@ class RouteWatch:
         return mine if now - max(since, held) >= NO_CLOCK_S else []
 
     def verdict(self, now: float, running: Iterable[int]) -> str | None:
-        """Why this host's router has lost its routes, by the first of the five signs that shows (``running``: the
+        """Why this host's router has lost its routes, by the first of the six signs that shows (``running``: the
         robots whose agents run on this host), or None."""
         s = f"{self.loss_s:g} s"
+        if self.misrouting(now):
+            return (f"samples have come under keys they were not put on for {MISROUTED_S:g} s (zenoh's mapping of "
+                    "keys on a link of this router is off)")
         if lost := self.lost(now):
             return f"robots {lost} are live to their neighbours but unheard here for {s}"
         if stale := self.stale(now):

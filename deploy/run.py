@@ -379,6 +379,8 @@ class Deployment:
         except protocol.ProtocolError as err:
             first = not self.drops.dropped[f"{kind}.{err.reason}"]
             self.drops.drop(kind, err)
+            if err.reason == "wrong_kind" and self.keys and self.route_watch is not None:  # only its owner may put
+                self.route_watch.misrouted(time.monotonic())  # on a key of a secured swarm: zenoh misrouted it
             if first:
                 self.say(f"run: dropped a {kind} sample ({printable(str(err))[:200]}); counting the rest of its kind")
 

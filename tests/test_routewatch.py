@@ -1,7 +1,7 @@
 """The route watch (deploy/routewatch.py): when a host's supervisor restarts its router for lost routes, and when
 it must not (a partition, a dead host, start-up, right after a restart)."""
 
-from swarmshape.deploy.routewatch import COOLDOWN_S, NO_CLOCK_S, ROUTE_LOSS_S, VOUCH_S, RouteWatch
+from swarmshape.deploy.routewatch import COOLDOWN_S, MISROUTED_S, NO_CLOCK_S, ROUTE_LOSS_S, VOUCH_S, RouteWatch
 
 LOCAL, REMOTE = {3, 5, 6}, {1, 2, 4, 7, 8, 9}  # host b of scenarios/paper-3hosts.toml
 
@@ -203,3 +203,23 @@ def test_a_host_whose_agents_are_up_but_never_get_the_clock_relinks_its_router()
     for r in LOCAL:
         here.token(r, True, 1.0)
     assert here.unclocked(100.0, LOCAL) == []
+
+
+def test_samples_under_keys_of_another_kind_for_a_second_relink_the_router():
+    """Zenoh's mapping of keys on a link went off: the world's states came on the clock key. One such sample is a
+    late one at a link's teardown; a second of them, still coming, is the sign (and nothing within the hold)."""
+    w = RouteWatch(REMOTE, now=0.0)
+    w.misrouted(5.0)  # one, then nothing
+    assert not w.misrouting(5.0) and w.verdict(7.0, LOCAL) is None
+    t = 10.0
+    while t < 10.0 + MISROUTED_S:  # a stream of them, 20 a second
+        w.misrouted(t)
+        assert w.verdict(t, LOCAL) is None
+        t += 0.05
+    w.misrouted(t)
+    assert "keys they were not put on" in w.verdict(t, LOCAL)
+    assert w.verdict(t + VOUCH_S + 0.1, LOCAL) is None  # they stopped: the mapping is right again
+    w.restarted(20.0)
+    for dt in (0.0, 1.0, 2.0, COOLDOWN_S - 0.1):  # held through the cooldown while the restart settles
+        w.misrouted(20.0 + dt)
+        assert not w.misrouting(20.0 + dt)
