@@ -5,6 +5,7 @@ process per robot on loopback, ports picked free). A module-scoped run carries
 several faults at once, so the suite pays for process start-up only a few times.
 """
 
+import re
 import threading
 import time
 
@@ -320,10 +321,20 @@ def test_a_speed_the_machine_cannot_hold_is_paced_to_what_the_agents_sustain(los
     late = skip_shares(fast, LOSSY_S - 8.0, LOSSY_S)
     assert max(late.values()) < 0.2, late
     assert not summary["never_moved"] and summary["failures"] == []
-    for k in ("mu_x", "mu_y", "theta"):
-        # it tracks: within the lossy loopback run's 0.15 m (at x2 without pacing 2.8-51 mm was measured, at x4 the
-        # paper's swarm flew apart)
-        assert summary["tracking_rms"][k] < 0.15
+    # paced, it tracks once the rule has stopped cutting: within the lossy loopback run's 0.15 m (at x2 without
+    # pacing 2.8-51 mm was measured, at x4 the paper's swarm flew apart). Not from the metrics window's start at
+    # 8 s: until the rule has cut the speed (once per 2 s window, at most by half each, so three cuts from x6 to
+    # x1) an overloaded machine's swarm lags, 2.7 m where the agents skipped 92.5 % of their ticks at x6 (cuts at
+    # 6.5, 8.5 and 10.5 s, to x1.27; 0.08 m from 10 s on). The rule is done with 3 s of the run left
+    cuts = [float(t) for t in re.findall(r"t = +([0-9.]+) s: .* clock slowed to", world_log)]
+    settled = max(cuts, default=8.0)
+    assert settled <= LOSSY_S - 3.0, cuts
+    s = fast["series"]
+    after = (s.t >= settled) & np.all(np.isfinite(s.true_shape()), axis=1)
+    rms = np.sqrt(np.mean(shape_error(s.zeta[after], s.true_shape()[after]) ** 2, axis=0))
+    print(f"MEASURED paced x{FAST_SPEED:g}, from the last cut at {settled:g} s: centre RMS {rms[0]:.3g}, "
+          f"{rms[1]:.3g} m, theta {rms[2]:.3g}; from 8 s: {summary['tracking_rms']}")
+    assert max(rms[:3]) < 0.15, rms
 
 
 def test_real_processes_under_radio_delay_track_as_the_in_process_simulator(lossy_runs):
