@@ -260,9 +260,9 @@ TCP_RTO_MAX = "net.ipv4.tcp_rto_max_ms"  # Linux 6.15+: the longest wait between
 def host_sysctls(tcp_rto_max_ms: int) -> dict[str, str]:
     """The kernel settings a host of a multi-host swarm runs with (swarm deploy writes them, swarm netlab sets
     them in each namespace). TCP backs off exponentially while its segments are lost, up to 120 s by default:
-    after a radio outage a router link then stays silent for as long as the backoff has grown (in the netlab,
-    1.0, 2.5 and 5.1 s after outages of 2, 4 and 8 s). Capped at 1 s it is back within about a second of the
-    outage's end."""
+    after a radio outage a router link then stays silent for as long as the backoff has grown (a TCP stream
+    between two of the netlab's namespaces was back 1.0, 2.5 and 5.1 s after outages of 2, 4 and 8 s). Capped at
+    1 s it is back within about a second of the outage's end (0.47-0.63 s)."""
     return {TCP_RTO_MAX: str(tcp_rto_max_ms)}
 
 
