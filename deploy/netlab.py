@@ -23,8 +23,8 @@ Faults sit below every socket of a host, on its ``veth0``. They are nftables rul
 ``P`` percent of the packets in and out of a host (``numgen random mod 100 < P drop``), each where it
 arrives: on the receiver's ingress, matched by its source address, as a radio loses a packet after the
 sender let it go (at the sender's egress its TCP would see the drop, and not back off as over a radio).
-:meth:`NetnsLab.partition` drops all of a host's packets at its own device, both ways. Both take
-``peers`` to act only on the packets to and from those hosts' addresses (one link of the bridge).
+:meth:`NetnsLab.partition` drops all of them, the same way. Both take ``peers`` to act only on the
+packets to and from those hosts' addresses (one link of the bridge).
 :meth:`NetnsLab.set_delay` holds each IPv4 packet for ``delay +- jitter``
 (uniform): an NFQUEUE rule hands it to a delayer process in the namespace
 (deploy/netdelay.py), which lets it go when it is due. :meth:`NetnsLab.clear`
@@ -196,11 +196,6 @@ class NsProc:
         raise TimeoutError(f"{self.name}: no {needle!r} in its log after {timeout:g} s:\n{self.tail()}")
 
 
-def _peer(side: str, addr: str) -> str:
-    """The nftables match of the packets from (saddr) or to (daddr) ``addr``; ``*``: every packet."""
-    return "" if addr == "*" else f"ip {side} {addr} "
-
-
 class NetnsLab:
     """``with NetnsLab(["a", "b"], logdir) as lab:`` — see the module docstring."""
 
@@ -347,35 +342,39 @@ class NetnsLab:
         return self._faults.setdefault(host.label, {"cut": set(), "loss": {}, "delayer": None, "generation": 0})
 
     def _losses_into(self, host: Host) -> list[tuple[str, int]]:
-        """(source address, percent) of each loss rule on ``host``'s ingress: its own losses from its peers, and
-        the other hosts' losses towards it, each drawn where the packet arrives. A radio loses a packet in the
-        air, after the sender's stack let it go: dropped at the sender's device instead, the sender's TCP sees a
-        local drop, retries every 0.5 s without backing off and gives the connection up after 15 retries, where
-        over a radio it backs off exponentially (measured: back 0.03-0.09 s after an outage of 2-4 s with the
-        drop at the sender, 1.0-2.5 s with the drop at the receiver)."""
+        """(source address, percent) of each drop rule on ``host``'s ingress: its own losses and cuts from its
+        peers, and the other hosts' towards it, each drawn where the packet arrives (a cut is a loss of 100 %). A
+        radio loses a packet in the air, after the sender's stack let it go: dropped at the sender's device
+        instead, the sender's TCP sees a local drop, retries every 0.5 s without backing off and gives the
+        connection up after 15 retries, where over a radio it backs off exponentially (measured: back 0.03-0.09 s
+        after an outage of 2-4 s with the drop at the sender, 1.0-2.5 s with the drop at the receiver)."""
         out = []
         for peer in self.hosts:
             if peer is host:
                 continue
             for owner, towards in ((host, peer), (peer, host)):
-                loss = self._faults_of(owner)["loss"]
-                out += [(peer.addr, p) for a, p in sorted(loss.items()) if a in ("*", towards.addr) and p > 0]
+                f = self._faults_of(owner)
+                rules = {**f["loss"], **dict.fromkeys(f["cut"], 100)}
+                out += [(peer.addr, p) for a, p in sorted(rules.items()) if a in ("*", towards.addr) and p > 0]
         return out
 
     def _apply(self, host: Host) -> None:
         """Write ``host``'s drop rules from the lab's state, in one nftables transaction. The chains stay and only
         their rules are replaced: unregistering a netfilter hook (deleting a chain or its table) makes the
-        kernel flush every netfilter queue of the namespace, which would drop what the delayer holds."""
-        f = self._faults_of(host)
+        kernel flush every netfilter queue of the namespace, which would drop what the delayer holds. The
+        counters count IPv4 packets, which are what the rules drop (ARP passes, as it does not matter here)."""
         t = f"netdev {NFT_TABLE}"
         lines = [f"add table {t}"]
-        for hook, side in (("ingress", "saddr"), ("egress", "daddr")):
+        for hook in ("ingress", "egress"):
             lines += [f"add chain {t} {hook} {{ type filter hook {hook} device \"{host.ifname}\" priority 0; "
-                      f"policy accept; }}", f"flush chain {t} {hook}", f"add rule {t} {hook} counter"]
-            lines += [f"add rule {t} {hook} {_peer(side, a)}counter drop" for a in sorted(f["cut"])]
-        lines += [f"add rule {t} ingress ip saddr {a} {f'numgen random mod 100 < {p} ' if p < 100 else ''}counter drop "
-                  'comment "loss"' for a, p in self._losses_into(host)]
+                      f"policy accept; }}", f"flush chain {t} {hook}", f"add rule {t} {hook} meta protocol ip counter"]
+        lines += [f"add rule {t} ingress ip saddr {a} {f'numgen random mod 100 < {p} ' if p < 100 else ''}counter drop"
+                  for a, p in self._losses_into(host)]
         self.run(host, ["nft", "-f", "-"], input="\n".join(lines) + "\n")
+
+    def _apply_all(self) -> None:
+        for h in self.hosts:  # each packet is drawn at the host it arrives at
+            self._apply(h)
 
     def _host(self, host: Host | str) -> Host:
         return self[host] if isinstance(host, str) else host
@@ -391,22 +390,21 @@ class NetnsLab:
             loss.clear()
         for a in ["*"] if peers is None else [self._host(p).addr for p in peers]:
             loss[a] = percent
-        for h in self.hosts:  # each packet is drawn at the host it arrives at
-            self._apply(h)
+        self._apply_all()
 
     def partition(self, host: Host | str, peers: Sequence[Host | str] | None = None) -> None:
-        """Drop every packet in and out of ``host``'s veth: it is cut off from the other hosts (with ``peers``:
-        from these only)."""
+        """Drop every packet to and from ``host``, where it arrives: it is cut off from the other hosts (with
+        ``peers``: from these only), as a robot out of radio range."""
         host = self._host(host)
         cut = self._faults_of(host)["cut"]
         cut.update(["*"] if peers is None else [self._host(p).addr for p in peers])
-        self._apply(host)
+        self._apply_all()
 
     def heal(self, host: Host | str) -> None:
         """Undo :meth:`partition` on ``host`` (its loss and delay stay)."""
         host = self._host(host)
         self._faults_of(host)["cut"].clear()
-        self._apply(host)
+        self._apply_all()
 
     def set_delay(self, host: Host | str, delay_s: float, jitter_s: float = 0.0, seed: int = 0) -> None:
         """Hold every IPv4 packet in and out of ``host``'s veth for ``delay_s`` +- ``jitter_s`` (uniform, per
@@ -462,9 +460,8 @@ class NetnsLab:
         if died:
             raise NetnsError(f"the delayer of host {host.label} had died:\n{d.tail()}")
 
-    def _rule_counts(self, host: Host) -> Iterator[tuple[str, str | None, str | None, int]]:
-        """(chain, source address matched or None, "loss", "cut" or None for a counter, packets) of each rule
-        on ``host``."""
+    def _rule_counts(self, host: Host) -> Iterator[tuple[str, str | None, bool, int]]:
+        """(chain, source address matched or None, whether it drops, packets) of each rule on ``host``."""
         out = self.run(host, ["nft", "-j", "list", "table", "netdev", NFT_TABLE], check=False)
         for item in json.loads(out)["nftables"] if out.strip() else []:
             if rule := item.get("rule"):
@@ -472,8 +469,7 @@ class NetnsLab:
                 saddr = next((e["match"]["right"] for e in exprs if "match" in e
                               and e["match"]["left"].get("payload", {}).get("field") == "saddr"), None)
                 packets = next((e["counter"]["packets"] for e in exprs if "counter" in e), 0)
-                drop = any("drop" in e for e in exprs)
-                yield rule["chain"], saddr, (rule.get("comment") or "cut") if drop else None, packets
+                yield rule["chain"], saddr, any("drop" in e for e in exprs), packets
 
     def counters(self, host: Host | str) -> dict[str, int]:
         """Packets seen and dropped in and out of ``host``'s veth since the rules went in: {in, in_dropped, out,
@@ -481,17 +477,16 @@ class NetnsLab:
         host = self._host(host)
         res = {"in": 0, "in_dropped": 0, "out": 0, "out_dropped": 0}
         for chain, _, dropped, packets in self._rule_counts(host):
-            side = "in" if chain == "ingress" else "out"
-            res[f"{side}_dropped" if dropped else side] += packets
+            res[f"in{'_dropped' if dropped else ''}" if chain == "ingress" else "out"] += packets
         for peer in self.hosts:
             if peer is not host:
-                res["out_dropped"] += sum(n for chain, saddr, kind, n in self._rule_counts(peer)
-                                          if chain == "ingress" and kind == "loss" and saddr == host.addr)
+                res["out_dropped"] += sum(n for chain, saddr, dropped, n in self._rule_counts(peer)
+                                          if chain == "ingress" and dropped and saddr == host.addr)
         return res
 
     def dropped(self) -> int:
         """Every packet the lab's rules dropped since they went in, each once."""
-        return sum(n for h in self.hosts for _, _, kind, n in self._rule_counts(h) if kind)
+        return sum(n for h in self.hosts for _, _, dropped, n in self._rule_counts(h) if dropped)
 
     @contextlib.contextmanager
     def lossy(self, host: Host | str, percent: int) -> Iterator[None]:

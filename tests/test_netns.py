@@ -331,7 +331,8 @@ def test_lab_links_hosts_injects_faults_and_leaves_nothing_behind(tmp_path):
         lab.partition("c")
         assert not connects("c") and connects("b")
         cut = lab.counters("c")
-        assert cut["out"] > 0 and cut["out_dropped"] == cut["out"]
+        # every packet c sent was dropped where it arrived (one the bridge floods to both hosts, at both)
+        assert cut["out"] > 0 and cut["out_dropped"] >= cut["out"], cut
         lab.clear("c")
         assert connects("c")
         lab.set_loss("c", 50)
