@@ -137,7 +137,8 @@ def test_the_units_commands_make_one_secured_swarm_across_three_namespaces(netwo
 @pytest.mark.xfail(strict=False, reason="open (issue 11): at 30 % loss QUIC's own recovery can stall the datagram "
                    "link for seconds (host c heard no clock for 6.3 s in one of nine runs with TCP's backoff capped), "
                    "and the invariant's worst tick passed the 0.5 stated here in one of those nine (0.54) and in four "
-                   "of thirteen runs before (0.61, 0.57, 0.96, 0.64)")
+                   "of thirteen runs before (0.61, 0.57, 0.96, 0.64); in a fresh-clone run the route watch restarted "
+                   "the world's host's router during the 30 % loss, and host b got no clock from it to the end")
 def test_loss_on_every_link_keeps_one_swarm_and_the_invariant_bounded(network_run):
     res, out = network_run
     s = Series.load_npz(out / "series.npz")
