@@ -513,6 +513,9 @@ def test_malformed_mavlink_and_swarm_messages_are_counted_and_ignored(
     wait_for(lambda: rb.bridge.link.counters["bad_frames"] >= 3, 5, "bad frames counted")
     # swarm garbage on the command key
     pub = swarm.session.declare_publisher(swarm.keys.cmd(0))
+    # a publisher just declared drops what it puts until its session knows of a subscriber (zenoh's write filter):
+    # (the likely way one bad command of eight went missing in a fresh-clone run)
+    wait_for(lambda: pub.matching_status.matching, 5, "the bridge's subscription to its command key")
     base = {"v": protocol.SCHEMA_VERSION, "t": time.time(), "seq": 1, "id": 0, "speed": 1.0, "steer_rate": 0.0,
             "stop": False}
     bad_payloads = [b"\xc1\xff garbage", msgpack.packb([1, 2, 3]), msgpack.packb({**base, "id": 7}),
