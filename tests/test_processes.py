@@ -327,7 +327,7 @@ def test_a_speed_the_machine_cannot_hold_is_paced_to_what_the_agents_sustain(los
     # x1) an overloaded machine's swarm lags, 2.7 m where the agents skipped 92.5 % of their ticks at x6 (cuts at
     # 6.5, 8.5 and 10.5 s, to x1.27; 0.08 m from 10 s on). The rule is done with 3 s of the run left
     cuts = [float(t) for t in re.findall(r"t = +([0-9.]+) s: .* clock slowed to", world_log)]
-    settled = max(cuts, default=8.0)
+    settled = max([8.0, *cuts])  # and not before the metrics window: until then the swarm gathers from its start
     assert settled <= LOSSY_S - 3.0, cuts
     s = fast["series"]
     after = (s.t >= settled) & np.all(np.isfinite(s.true_shape()), axis=1)
