@@ -29,6 +29,7 @@ own checks: 150-200 s on a loaded 2-core machine.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import re
@@ -223,6 +224,9 @@ def two_host_run(tmp: Path, name: str, duration_s: float, window_start_s: float,
     run = TwoHostRun(sc=None, out=out)
     wall0 = time.monotonic()
     with netns.NetnsLab(["a", "b"], logdir=out / "logs") as lab:
+        for h in "ab":  # TCP's backoff capped, as on swarm deploy's hosts and in swarm netlab's namespaces
+            with contextlib.suppress(netns.NetnsError):  # a kernel before 6.15 backs off as it always did
+                lab.set_sysctls(h, host_sysctls(1000))
         ea, eb = lab["a"].endpoint(PORT, proto), lab["b"].endpoint(PORT, proto)
         sc, path = small_scenario(out, name, duration_s=duration_s, window_start_s=window_start_s,
                                   network={"router": ea, "lease_ms": LEASE_MS, "consensus_copies": copies,
