@@ -27,6 +27,7 @@ from swarmshape.protocol import Keys
 from swarmshape.scenario import dump_toml, load
 from swarmshape.trajectory import from_dict as trajectory_from_dict
 from swarmshape.transport import ZenohOptions
+from swarmshape.world.process import PACE_WINDOW_TICKS
 from swarmshape.world.sim import SimOptions, simulate
 
 pytestmark = pytest.mark.slow
@@ -325,14 +326,21 @@ def test_a_speed_the_machine_cannot_hold_is_paced_to_what_the_agents_sustain(los
     # pacing 2.8-51 mm was measured, at x4 the paper's swarm flew apart). Not from the metrics window's start at
     # 8 s: until the rule has cut the speed (once per 2 s window, at most by half each, so three cuts from x6 to
     # x1) an overloaded machine's swarm lags, 2.7 m where the agents skipped 92.5 % of their ticks at x6 (cuts at
-    # 6.5, 8.5 and 10.5 s, to x1.27; 0.08 m from 10 s on). The rule is done with 3 s of the run left
+    # 6.5, 8.5 and 10.5 s, to x1.27; 0.08 m from 10 s on). The descent is the cuts one window apart from the
+    # first; a later cut is the machine's load changing (one fresh-clone run cut at 1.7, 3.4, 5.5, 7.5 and then
+    # 15.5 s), and a slower clock never hurts tracking, so the window keeps it. The descent ends with 3 s left
     cuts = [float(t) for t in re.findall(r"t = +([0-9.]+) s: .* clock slowed to", world_log)]
-    settled = max([8.0, *cuts])  # and not before the metrics window: until then the swarm gathers from its start
+    descent_end = cuts[0] if cuts else 0.0
+    for cut in cuts[1:]:
+        if cut - descent_end > 1.5 * PACE_WINDOW_TICKS / fast["scenario"].rate_hz:
+            break
+        descent_end = cut
+    settled = max(8.0, descent_end)  # and not before the metrics window: until then the swarm gathers
     assert settled <= LOSSY_S - 3.0, cuts
     s = fast["series"]
     after = (s.t >= settled) & np.all(np.isfinite(s.true_shape()), axis=1)
     rms = np.sqrt(np.mean(shape_error(s.zeta[after], s.true_shape()[after]) ** 2, axis=0))
-    print(f"MEASURED paced x{FAST_SPEED:g}, from the last cut at {settled:g} s: centre RMS {rms[0]:.3g}, "
+    print(f"MEASURED paced x{FAST_SPEED:g}, from {settled:g} s (cuts {cuts}): centre RMS {rms[0]:.3g}, "
           f"{rms[1]:.3g} m, theta {rms[2]:.3g}; from 8 s: {summary['tracking_rms']}")
     assert max(rms[:3]) < 0.15, rms
 
