@@ -454,9 +454,7 @@ class NetnsLab:
                                                             "COMMIT\n")
         self.run(host, ["nft", "-f", "-"], input=f"add table netdev {NFT_TABLE}\ndelete table netdev {NFT_TABLE}\n")
         f.update(cut=set(), loss={}, delayer=None)
-        for h in self.hosts:  # its losses were drawn at the others' ingress, theirs towards it at its own
-            if h is not host or self._losses_into(h):
-                self._apply(h)
+        self._apply_all()  # its losses were drawn at the others' ingress, theirs towards it at its own
         if died:
             raise NetnsError(f"the delayer of host {host.label} had died:\n{d.tail()}")
 

@@ -30,7 +30,6 @@ restarted too (deploy/routewatch.py).
 from __future__ import annotations
 
 import argparse
-import contextlib
 import os
 import signal
 import socket
@@ -370,19 +369,15 @@ class Deployment:
                 session.declare_subscriber(keys.events, fifo()),
                 session.liveliness().declare_subscriber(f"{keys.prefix}/alive/*", fifo(), history=True)]
 
-    @contextlib.contextmanager
-    def _dropping(self, kind: str):
-        """Count a sample that fails to decode, by kind and reason, and say the first of each: a bad sample
+    def _refuse(self, kind: str, err: protocol.ProtocolError) -> None:
+        """Count a sample that failed to decode, by kind and reason, and say the first of each: a bad sample
         is no sign of life (the route watch must not take it for one), and is not silently lost either."""
-        try:
-            yield
-        except protocol.ProtocolError as err:
-            first = not self.drops.dropped[f"{kind}.{err.reason}"]
-            self.drops.drop(kind, err)
-            if err.reason == "wrong_kind" and self.keys and self.route_watch is not None:  # only its owner may put
-                self.route_watch.misrouted(time.monotonic())  # on a key of a secured swarm: zenoh misrouted it
-            if first:
-                self.say(f"run: dropped a {kind} sample ({printable(str(err))[:200]}); counting the rest of its kind")
+        first = not self.drops.dropped[f"{kind}.{err.reason}"]
+        self.drops.drop(kind, err)
+        if err.reason == "wrong_kind" and self.keys and self.route_watch is not None:  # only its owner may put
+            self.route_watch.misrouted(time.monotonic())  # on a key of a secured swarm: zenoh misrouted it
+        if first:
+            self.say(f"run: dropped a {kind} sample ({printable(str(err))[:200]}); counting the rest of its kind")
 
     def _drain(self, subs: list) -> list[str]:
         """Fold what arrived into the progress view; returns new event lines."""
@@ -391,36 +386,53 @@ class Deployment:
         clock, tel, events, alive = subs
         configured = set(self.sc.ids)
         new_events = []
+        clocked = False
         while (s := clock.try_recv()) is not None:
-            with self._dropping("clock"):
+            try:
                 m = plausible.check_clock(protocol.decode("clock", s.payload.to_bytes()))
-                pr.saw_clock(m["t"], m["speed"])
-                if self.route_watch is not None:
-                    self.route_watch.clock()
+            except protocol.ProtocolError as err:
+                self._refuse("clock", err)
+                continue
+            pr.saw_clock(m["t"], m["speed"])
+            clocked = True
+        if clocked and self.route_watch is not None:
+            self.route_watch.clock()
         latest = {}  # only each robot's newest sample is decoded: 450 decodes a second were a core's 10 %
         while (s := tel.try_recv()) is not None:
-            with self._dropping("telemetry"):
+            try:
                 latest[keys.robot_id(str(s.key_expr))] = s
+            except protocol.ProtocolError as err:
+                self._refuse("telemetry", err)
         now = time.monotonic()
         for rid, s in latest.items():
-            with self._dropping("telemetry"):
-                if rid in configured:
-                    m = protocol.decode("telemetry", s.payload.to_bytes(), sender=rid)
-                    pr.modes[rid] = m["mode"]
-                    if self.route_watch is not None:
-                        self.route_watch.telemetry(rid, m["neighbours"], now, m["mode"] == "stale_state")
+            if rid not in configured:
+                continue
+            try:
+                m = protocol.decode("telemetry", s.payload.to_bytes(), sender=rid)
+            except protocol.ProtocolError as err:
+                self._refuse("telemetry", err)
+                continue
+            pr.modes[rid] = m["mode"]
+            if self.route_watch is not None:
+                self.route_watch.telemetry(rid, m["neighbours"], now, m["mode"] == "stale_state")
         while (s := events.try_recv()) is not None:
-            with self._dropping("event"):
+            try:
                 m = protocol.decode("event", s.payload.to_bytes())
-                new_events.append(printable(f"t = {m['t']:.2f} s: {m['kind']} {m['detail']}"))
+            except protocol.ProtocolError as err:
+                self._refuse("event", err)
+                continue
+            new_events.append(printable(f"t = {m['t']:.2f} s: {m['kind']} {m['detail']}"))
         while (s := alive.try_recv()) is not None:
-            with self._dropping("liveliness"):
+            try:
                 rid = keys.robot_id(str(s.key_expr))
-                if rid in configured:  # a token for a robot the scenario does not have is no agent of this run
-                    up = s.kind == zenoh.SampleKind.PUT
-                    (pr.alive.add if up else pr.alive.discard)(rid)
-                    if self.route_watch is not None:
-                        self.route_watch.token(rid, up, time.monotonic())
+            except protocol.ProtocolError as err:
+                self._refuse("liveliness", err)
+                continue
+            if rid in configured:  # a token for a robot the scenario does not have is no agent of this run
+                up = s.kind == zenoh.SampleKind.PUT
+                (pr.alive.add if up else pr.alive.discard)(rid)
+                if self.route_watch is not None:
+                    self.route_watch.token(rid, up, time.monotonic())
         return new_events
 
     def supervise(self) -> int:

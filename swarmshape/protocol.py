@@ -128,10 +128,9 @@ class Keys:
 _COMMON = {"v": "int", "t": "float", "seq": "int"}
 # Every message this build sends names its kind in KIND_FIELD, and a message that names another kind than its key's
 # is refused (reason wrong_kind). A message without it (an older build's, or packed by hand) is read as its key
-# says. Why: after router links re-established under heavy loss, zenoh 1.10 delivered samples under other keys
-# than they were put on (on the clock key a "clock" of speed 0, which only a standing vehicle's state fits; on the
-# consensus and mission keys samples without their fields), and a schema that allows extra fields reads some of
-# them as the key's kind: a moving vehicle's state is a clock sample at its speed.
+# says. Why: zenoh 1.10 delivered samples under other keys than they were put on, after router links re-established
+# under heavy loss, and a schema that allows extra fields reads some of them as the key's kind: a moving vehicle's
+# state is a clock sample at its speed (docs/operations.md, the messages).
 KIND_FIELD = "msg"
 SCHEMAS: dict[str, dict[str, Any]] = {
     # vehicle -> agent. x, y east/north in the swarm's frame (m); heading from east, CCW (rad);

@@ -48,6 +48,7 @@ from test_processes import invariant_by_tick, shape_errors_at, small_scenario
 from swarmshape.deploy import netlab as netns
 from swarmshape.hosts import host_sysctls
 from swarmshape.metrics import invariant_per_tick
+from swarmshape.scenario import Network
 
 REPO = Path(__file__).resolve().parents[1]
 PORT = 7447  # each host has its own network stack, so every router can use the standard port
@@ -226,7 +227,7 @@ def two_host_run(tmp: Path, name: str, duration_s: float, window_start_s: float,
     with netns.NetnsLab(["a", "b"], logdir=out / "logs") as lab:
         for h in "ab":  # TCP's backoff capped, as on swarm deploy's hosts and in swarm netlab's namespaces
             with contextlib.suppress(netns.NetnsError):  # a kernel before 6.15 backs off as it always did
-                lab.set_sysctls(h, host_sysctls(1000))
+                lab.set_sysctls(h, host_sysctls(Network().tcp_rto_max_ms))
         ea, eb = lab["a"].endpoint(PORT, proto), lab["b"].endpoint(PORT, proto)
         sc, path = small_scenario(out, name, duration_s=duration_s, window_start_s=window_start_s,
                                   network={"router": ea, "lease_ms": LEASE_MS, "consensus_copies": copies,
