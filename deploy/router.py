@@ -27,7 +27,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                                    "recorder on this host connect to it; --connect links it to other hosts' routers.")
     p.add_argument("--listen", default="tcp/127.0.0.1:7447", help="endpoint to listen on")
     p.add_argument("--connect", action="append", default=[], help="another router's endpoint (repeatable)")
-    p.add_argument("--lease-ms", type=int, default=1000, help="link lease: how soon a silent peer is declared gone")
+    p.add_argument("--lease-ms", type=int, default=1000,
+                   help="this router's lease: how long its peers wait on a silent link from it before they close it "
+                        "(zenoh expires a link after the other end's lease)")
     p.add_argument("--link", choices=LINKS, default="tcp",
                    help="to other routers: one TCP link, or TCP for reliable and UDP for best-effort samples "
                         "(consensus, state, commands), free of TCP's head-of-line blocking under loss; with "

@@ -338,7 +338,7 @@ class Deployment:
         scenario's permissions as ``router-HOST`` (``router-local`` on one host) and trusts the other hosts'
         routers; its ``tcp+udp`` link is then TLS and QUIC datagrams (swarmshape/transport.py)."""
         connect = [a for c in self.connect for a in ("--connect", c)]
-        argv = ["router", "--listen", self.listen, *connect, "--lease-ms", str(self.sc.network.lease_ms),
+        argv = ["router", "--listen", self.listen, *connect, "--lease-ms", str(self.sc.network.router_lease_ms),
                 "--link", self.sc.network.link]
         if not self.keys:
             return self._cli(*argv)

@@ -60,7 +60,10 @@ class Radio:
 @dataclass(frozen=True)
 class Network:
     router: str = "tcp/127.0.0.1:7447"  # the local router's listen endpoint
-    lease_ms: int = 1000
+    lease_ms: int = 1000  # how long a router waits on a silent link from a process (an agent, the world) of its host
+    # how long the routers' peers wait on a silent link from them before they close it (docs/operations.md, *The
+    # routers' lease*: longer rides out a radio's silences, shorter re-opens QUIC's links fresh after an outage)
+    router_lease_ms: int = 1000
     neighbour_timeout_s: float = 0.5  # an edge whose neighbour is silent this long is dropped
     state_timeout_s: float = 0.25  # no vehicle state this long: stop
     hosts: tuple[dict, ...] = ()  # other hosts (name, router endpoint, robots) for multi-host deploys
@@ -517,8 +520,8 @@ def from_dict(d: dict, source: str = "<dict>", base_dir: Path | None = None) -> 
                   link_loss=tuple(link_loss), seed=_int(r, "seed", "radio", 1))
 
     nw = _table(d, "network")
-    _check_keys(nw, {"router", "lease_ms", "neighbour_timeout_s", "state_timeout_s", "hosts", "link",
-                     "consensus_copies", "tcp_rto_max_ms"}, "network")
+    _check_keys(nw, {"router", "lease_ms", "router_lease_ms", "neighbour_timeout_s", "state_timeout_s", "hosts",
+                     "link", "consensus_copies", "tcp_rto_max_ms"}, "network")
     link = nw.get("link", "tcp")
     if link not in ("tcp", "tcp+udp"):
         raise ScenarioError(f"network.link = {link!r}: expected 'tcp' or 'tcp+udp'")
@@ -529,6 +532,7 @@ def from_dict(d: dict, source: str = "<dict>", base_dir: Path | None = None) -> 
     if not isinstance(hosts, list) or not all(isinstance(h, dict) for h in hosts):
         raise ScenarioError("network.hosts: expected a list of tables")
     network = Network(router=router, lease_ms=_int(nw, "lease_ms", "network", 1000, lo=100),
+                      router_lease_ms=_int(nw, "router_lease_ms", "network", 1000, lo=100, hi=600000),
                       neighbour_timeout_s=_num(nw, "neighbour_timeout_s", "network", 0.5, positive=True),
                       state_timeout_s=_num(nw, "state_timeout_s", "network", 0.25, positive=True),
                       hosts=tuple(hosts), link=link,

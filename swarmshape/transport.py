@@ -85,7 +85,7 @@ class ZenohOptions:
     mode: str = "client"  # client | peer | router
     connect: list[str] = field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
     listen: list[str] = field(default_factory=list)
-    lease_ms: int = 3000  # how soon a silent peer's liveliness token is dropped
+    lease_ms: int = 3000  # how long the peers wait on a silent link from this session before they close it
     link: str = "tcp"  # routers only: "tcp" or "tcp+udp" (module docstring)
     extra_json5: dict[str, str] = field(default_factory=dict)
 

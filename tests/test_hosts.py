@@ -13,6 +13,7 @@ import pytest
 
 from swarmshape.agent.clock_offset import OffsetMeter
 from swarmshape.deploy import netrun
+from swarmshape.deploy.run import Deployment
 from swarmshape.deploy.systemd import exec_start, write_deployment
 from swarmshape.hosts import host_sysctls, router_endpoints, sysctls_unlike
 from swarmshape.scenario import ScenarioError, dump_toml, from_dict, load
@@ -99,6 +100,18 @@ def test_the_hosts_tcp_backoff_cap_is_a_network_key_in_the_kernels_range():
     for bad, message in ((999, "must be >= 1000"), (120001, "must be <= 120000"), ("1s", "expected an integer")):
         with pytest.raises(ScenarioError, match=f"network.tcp_rto_max_ms: {message}"):
             from_dict({**table(), "network": {"tcp_rto_max_ms": bad}})
+
+
+def test_the_routers_lease_is_its_own_network_key_and_reaches_the_routers_command_line(tmp_path):
+    """How long the routers' peers wait on a silent link from them is set apart from the agents' lease."""
+    sc = from_dict(table())
+    assert (sc.network.router_lease_ms, sc.network.lease_ms) == (1000, 1000)
+    for bad, message in ((99, "must be >= 100"), (600001, "must be <= 600000"), (2.5, "expected an integer")):
+        with pytest.raises(ScenarioError, match=f"network.router_lease_ms: {message}"):
+            from_dict({**table(), "network": {"router_lease_ms": bad}})
+    sc = from_dict({**table(), "network": {"router_lease_ms": 4000}})
+    argv = Deployment(sc, None, tmp_path)._router_argv()
+    assert argv[argv.index("--lease-ms") + 1] == "4000"
 
 
 def test_a_host_says_which_kernel_settings_it_lacks(tmp_path):
