@@ -5,7 +5,8 @@ clock). The vehicles' states (the world's, or a bridge's: the ground truth)
 give positions; each agent's telemetry gives what it believed and did
 (estimate, gamma, z, inputs, the zeta it tracked). A robot is *running* from its
 first telemetry (warm-up included) to its last (to the end of the log if that came within
-``END_GRACE_S`` of it: the shutdown, not the robot, ended it) and *alive* (part of the swarm's
+``END_GRACE_S`` of it: the shutdown, not the robot, ended it), and on every tick a neighbour's telemetry lists
+it among its live edges (its own may not reach the recorder), and *alive* (part of the swarm's
 shape) while running and not disabled. A tick an agent skipped has no estimate from it: the
 invariant is judged only on ticks where every running robot reported.
 
@@ -65,6 +66,7 @@ def series_from_log(path: Path | Sequence[Path], sc: Scenario, every: int = 1) -
     moving = np.zeros((T, N), dtype=bool)
     zeta = np.full((T, 5), nan)
     reported = np.zeros((T, N), dtype=bool)
+    listed = np.zeros((T, N), dtype=bool)  # a robot a reporting neighbour listed among its live edges at that tick
     first_k = np.full(N, np.iinfo(np.int64).max)  # each robot's first telemetry tick, warm-up included
     disabled_at = np.full(N, np.inf)
     ignored: Counter[str] = Counter()
@@ -106,6 +108,7 @@ def series_from_log(path: Path | Sequence[Path], sc: Scenario, every: int = 1) -
                     q[k, r], est[k, r] = qq, m["estimate"]
                     gamma[k, r], z[k, r] = m["gamma"], m["z"]
                     reported[k, r] = True
+                    listed[k, [col[j] for j in m.get("neighbours", ()) if j in col]] = True
                     moving[k, r] = m["mode"] == "tracking"
                     zeta[k] = m["zeta"]
                 elif kind == "state" and topic.startswith(f"{keys.prefix}/robot/"):
@@ -136,7 +139,7 @@ def series_from_log(path: Path | Sequence[Path], sc: Scenario, every: int = 1) -
     k0, k1 = int(have[0]), int(have[-1])
     rows = np.arange(k0, k1 + 1, every)
     x, u, q, est, gamma, z = (a[rows] for a in (x, u, q, est, gamma, z))
-    x_true, moving, zeta, reported = x_true[rows], moving[rows], zeta[rows], reported[rows]
+    x_true, moving, zeta, reported, listed = x_true[rows], moving[rows], zeta[rows], reported[rows], listed[rows]
     truth = np.isfinite(x_true).all(axis=-1)
     x[truth] = x_true[truth]
     q[truth] = output(x_true[truth], sc.vehicle)
@@ -153,6 +156,9 @@ def series_from_log(path: Path | Sequence[Path], sc: Scenario, every: int = 1) -
             # without it the last samples' true shape was that of the robots whose last telemetry came
             last = T - 1 if got[-1] >= T - 1 - grace else got[-1]
             running[first:last + 1, r] = True
+    # and wherever a neighbour listed it live: it ran, whether or not its telemetry reached the recorder (a host
+    # whose routes to the recorder's were lost), so a tick without its report is incomplete, not one of fewer robots
+    running |= listed
     t = rows * dt
     # ticks a running robot did not report: hold its last sample for the shape and the plots; gamma and z
     # stay missing so the invariant is judged on complete ticks only

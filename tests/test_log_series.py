@@ -1,0 +1,48 @@
+"""Reading a run's log into a series (deploy/log_series.py): which robots count as running, so that the invariant
+is judged on complete ticks only."""
+
+import json
+
+import numpy as np
+
+from swarmshape.deploy.log_series import series_from_log
+from swarmshape.deploy.mcap_log import new_writer
+from swarmshape.metrics import invariant_per_tick
+from swarmshape.protocol import Keys
+from swarmshape.scenario import from_dict
+
+EDGES = [[1, 2], [2, 3]]
+
+
+def telemetry(rid: int, k: int, dt: float, live: list[int]) -> dict:
+    """A telemetry sample whose gamma and z agree (the invariant holds over every robot)."""
+    return {"k": k, "mission_t": k * dt, "q": [float(rid), 0.0], "heading": 0.0, "steering": 0.0, "speed": 0.0,
+            "steer_rate": 0.0, "estimate": [1.0, 0.0, 0.0, 1.0, 1.0], "gamma": [float(rid)] * 6,
+            "z": [float(rid)] * 6, "mode": "tracking", "zeta": [1.0, 0.0, 0.0, 1.0, 1.0], "neighbours": live}
+
+
+def test_a_robot_its_neighbours_list_live_runs_though_the_recorder_no_longer_hears_it(tmp_path):
+    """Robot 3's telemetry stops reaching the recorder at tick 100 while robot 2 still lists it live (the routes
+    from its host to the recorder's were lost after a netlab loss): its ticks from then are incomplete, not ticks
+    of a swarm of two, whose "invariant" would be the mean of two robots' gamma and z (2.4-3.8 in such a run)."""
+    sc = from_dict({"name": "ls", "duration_s": 4.0, "metrics": {"window_start_s": 1.0},
+                    "rates": {"control_hz": 50.0, "warmup_s": 0.0}, "graph": {"edges": EDGES},
+                    "robots": [{"id": i, "state": [float(i), 0.0, 0.0, 0.0]} for i in (1, 2, 3)]})
+    dt, keys, path = 1.0 / sc.rate_hz, Keys(sc.name), tmp_path / "swarm.mcap"
+    with open(path, "wb") as f:
+        w = new_writer(f, "test")
+        ch = {rid: w.register_channel(keys.telemetry(rid), "json", 0) for rid in (1, 2, 3)}
+        for k in range(200):
+            lists = {1: [2], 2: [1, 3], 3: [2]}
+            for rid in (1, 2, 3):
+                if rid == 3 and k >= 100:
+                    continue  # lost on the way to the recorder; robot 2 still hears it
+                w.add_message(ch[rid], k, json.dumps(telemetry(rid, k, dt, lists[rid])).encode(), k, k)
+        w.finish()
+    s, facts = series_from_log(path, sc)
+    col = s.ids.index(3)
+    assert s.running[s.t < 100 * dt, col].all() and s.running[(s.t >= 100 * dt) & (s.t < 199 * dt), col].all()
+    inv = invariant_per_tick(s)
+    assert np.isfinite(inv[s.t < 100 * dt]).all() and np.nanmax(inv[s.t < 100 * dt]) < 1e-12
+    assert np.isnan(inv[(s.t >= 100 * dt) & (s.t < 199 * dt)]).all()  # incomplete: not judged
+    assert facts["missing_telemetry"] >= 99
