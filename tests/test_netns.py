@@ -739,7 +739,10 @@ def test_heavy_loss_between_hosts_degrades_gracefully_and_the_swarm_recovers(los
     assert np.diff(wall).max() < 0.5, f"host A's clock stalled {np.diff(wall).max():.2f} s"
     inv = _invariant_in(s, m["heavy_t"], m["clean_t"])
     _invariant_bounded(inv)
-    flowing, flowing_max = _invariant_within_a_step_while_flowing(run, m["heavy_t"], m["clean_t"])
+    # the claim holds whatever happened before, so it is checked on the flowing ticks of the heavy loss and of
+    # the 3 s after it, while the edges come out of its stalls: at 20 % loss drawn where packets arrive, a TCP
+    # link between the hosts gave only 0-4 ticks on which every link flowed in the loss itself (fresh-clone runs)
+    flowing, flowing_max = _invariant_within_a_step_while_flowing(run, m["heavy_t"], m["clean_t"] + 3.0)
     # once the loss is lifted the link is whole again by itself (zenoh retries every <= 4 s) and the whole swarm
     # converges again (< 1 s after a 6 s cut in the partition test): the baseline's bounds over the last 5 s
     track_end, est_end = shape_errors_at(s, LOSS_S - 5.0, LOSS_S)

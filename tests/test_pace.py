@@ -2,7 +2,11 @@
 
 import pytest
 
+from swarmshape import protocol
 from swarmshape.pace import FAST_BELOW, MIN_SHARE, QUIET_WINDOWS, SLOW_ABOVE, Pace, SkipMeter
+from swarmshape.scenario import from_dict
+from swarmshape.transport import ZenohOptions
+from swarmshape.world.process import World
 
 
 def test_sustained_skipping_cuts_the_speed_in_proportion_at_most_by_half():
@@ -45,3 +49,57 @@ def test_the_skip_meter_takes_the_worst_robot_over_the_interval():
     # robot 2 restarted (its count from 0): a new baseline, not a negative share
     assert m.worst_share({2: (3.0, 0)}) is None
     assert m.worst_share({2: (4.0, 50)}) == pytest.approx(1.0)
+
+
+class _Sample:
+    def __init__(self, data: bytes):
+        self.payload = self  # sample.payload.to_bytes(), as zenoh's
+        self._data = data
+
+    def to_bytes(self) -> bytes:
+        return self._data
+
+
+class _Sub:
+    """A subscriber ring holding the given payloads, as the world drains it (try_recv until None)."""
+
+    def __init__(self, *payloads: bytes):
+        self._left = [_Sample(p) for p in payloads]
+
+    def try_recv(self):
+        return self._left.pop(0) if self._left else None
+
+
+def _telemetry(rid: int, mission_t: float, skipped: int) -> bytes:
+    z6, z5 = [0.0] * 6, [0.0] * 5
+    return protocol.encode("telemetry", {
+        "t": mission_t, "seq": 1, "id": rid, "k": round(mission_t * 50), "estimate": z5, "gamma": z6, "z": z6,
+        "q": [0.0, 0.0], "q_ref": [0.0, 0.0], "speed": 0.0, "steer_rate": 0.0, "heading": 0.0, "steering": 0.0,
+        "mode": "tracking", "neighbours": [], "stats": {"skipped": skipped}, "mission_t": mission_t, "zeta": z5})
+
+
+def test_the_world_paces_on_an_agent_far_behind_its_clock():
+    """An agent starved at x6 ran 8 s behind the world's clock and skipped most of its ticks: the world used to
+    refuse its telemetry (more than 5 s behind was "implausible") and never slowed (a fresh-clone run: agents
+    skipped 30-86 % of their ticks, the clock held x6). Behind the clock is where an overloaded agent is; ahead of
+    the next tick is not, and is dropped and counted."""
+    sc = from_dict({"name": "pace", "duration_s": 20.0, "metrics": {"window_start_s": 1.0},
+                    "graph": {"edges": [[1, 2]]},
+                    "robots": [{"id": i, "state": [float(i), 0.0, 0.0, 0.0]} for i in (1, 2)]})
+    world = World(sc, ZenohOptions(), speed=6.0)
+    world.t = 12.0
+    seq = [0]
+    slowed = []
+    for window in range(4):  # the agents' newest telemetry in each pace window: 8 s behind, skipping 80 %
+        t = 4.0 + 2.0 * window
+        tel = {1: _Sub(_telemetry(1, t, 80 * window)), 2: _Sub(_telemetry(2, t, 80 * window))}
+        slowed.append(world._repace(tel, _Events(), seq))
+        world.t += 2.0
+    assert any(slowed) and world.speed < 6.0 and not world.counter.dropped
+    world._repace({1: _Sub(_telemetry(1, world.t + 2.0, 0))}, _Events(), seq)  # from the future: refused
+    assert world.counter.dropped["telemetry.implausible_telemetry"] == 1
+
+
+class _Events:
+    def put(self, payload: bytes) -> None:
+        protocol.decode("event", payload)

@@ -356,7 +356,10 @@ class World:
             try:
                 m = protocol.decode("telemetry", sample.payload.to_bytes(), sender=rid)
                 t, skipped = float(m["mission_t"]), m["stats"]["skipped"]
-                if not -5.0 <= t - self.t <= 1.0 or not isinstance(skipped, int):
+                # from the run's start: an agent far behind the clock is the one the clock must wait for (refused
+                # once more than 5 s behind, an agent skipping 86 % of its ticks at x6 went unseen and the clock
+                # never slowed); not from beyond the next tick
+                if not -self.sc.warmup_s - 1.0 <= t <= self.t + 1.0 or not isinstance(skipped, int):
                     raise ProtocolError("implausible_telemetry", f"robot {rid} at t = {t:.6g}")
             except (ProtocolError, KeyError, TypeError, ValueError) as exc:
                 err = exc if isinstance(exc, ProtocolError) else ProtocolError("bad_field", str(exc))
