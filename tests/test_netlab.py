@@ -134,11 +134,13 @@ def test_the_units_commands_make_one_secured_swarm_across_three_namespaces(netwo
     assert not [ns for ns in netlab.list_namespaces() if ns.startswith(netlab.PREFIX + f"-{os.getpid()}-")]
 
 
-@pytest.mark.xfail(strict=False, reason="open (issue 11): at 30 % loss QUIC's own recovery can stall the datagram "
-                   "link for seconds (host c heard no clock for 6.3 s in one of nine runs with TCP's backoff capped), "
-                   "and the invariant's worst tick passed the 0.5 stated here in one of those nine (0.54) and in four "
-                   "of thirteen runs before (0.61, 0.57, 0.96, 0.64); in a fresh-clone run the route watch restarted "
-                   "the world's host's router during the 30 % loss, and host b got no clock from it to the end")
+@pytest.mark.xfail(strict=False, reason="open (issue 11): at 30 % loss the routers' 1 s lease expires links, which "
+                   "zenoh re-opens with routing errors (docs/operations.md, the routers' lease), and QUIC's own "
+                   "recovery can stall the datagram link for seconds (host c heard no clock for 6.3 s in one run); "
+                   "the invariant's worst tick passed the 0.5 stated here in 1 of 4 runs this release (1.38, the "
+                   "others 0.004-0.34), "
+                   "and in a fresh-clone run the route watch restarted the world's host's router during the loss "
+                   "and host b got no clock from it to the end")
 def test_loss_on_every_link_keeps_one_swarm_and_the_invariant_bounded(network_run):
     res, out = network_run
     s = Series.load_npz(out / "series.npz")
