@@ -30,10 +30,11 @@ def consensus(rid: int, k: int, start_k: int | None = None) -> bytes:
     return pack(t=0.0, id=rid, k=k, gamma=[0.0] * N_CHANNELS, degree=1, edges={}, peers={}, start_k=start_k)
 
 
-def telemetry(rid: int, k: int) -> bytes:
+def telemetry(rid: int, k: int, stats: dict | None = None) -> bytes:
+    """Robot ``rid``'s telemetry of tick ``k`` at 50 Hz, with these ``stats`` (none by default)."""
     z6, z5 = [0.0] * 6, [0.0] * 5
     return pack(t=k / 50, id=rid, k=k, estimate=z5, gamma=z6, z=z6, q=[0.0, 0.0], q_ref=[0.0, 0.0], speed=0.0,
-                steer_rate=0.0, heading=0.0, steering=0.0, mode="tracking", neighbours=[], stats={},
+                steer_rate=0.0, heading=0.0, steering=0.0, mode="tracking", neighbours=[], stats=stats or {},
                 mission_t=k / 50, zeta=z5)
 
 

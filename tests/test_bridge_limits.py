@@ -9,6 +9,7 @@ from dataclasses import astuple
 
 import numpy as np
 import pytest
+from zenoh_fakes import Sample
 
 from swarmshape.agent.process import Agent
 from swarmshape.agent.robot import RobotController
@@ -105,17 +106,6 @@ def test_a_one_robot_swarm_is_refused(tmp_path, capsys: pytest.CaptureFixture[st
     assert "a shape needs at least two robots" in capsys.readouterr().err
 
 
-class _Sample:
-    """What the agent's vehicle-status handler reads of a zenoh sample: its payload."""
-
-    def __init__(self, data: bytes):
-        self.payload = self
-        self._data = data
-
-    def to_bytes(self) -> bytes:
-        return self._data
-
-
 @pytest.mark.parametrize(("ready", "moves"), [("arming", False), ("handed_off", False), ("lost", False),
                                               ("ready", True), ("driving", True), (None, True)])
 def test_an_agent_whose_vehicle_cannot_move_holds_still(ready: str | None, moves: bool) -> None:
@@ -126,7 +116,7 @@ def test_an_agent_whose_vehicle_cannot_move_holds_still(ready: str | None, moves
     agent = Agent(sc, 2, ZenohOptions(), SimClock())
     body = {"t": 0.0, "seq": 1, "id": 2, "heartbeat_ok": True, "mode": "GUIDED", "armed": ready != "arming",
             **({} if ready is None else {"ready": ready, "refusal": "PreArm: AHRS: waiting"})}
-    agent._on_vehicle(_Sample(encode("vehicle", body)), 0.0)
+    agent._on_vehicle(Sample(encode("vehicle", body)), 0.0)
     other = RobotController(sc, 1)
     x = {1: np.array([2.0, 0.0, 0.0, 0.0]), 2: np.array([4.0, 0.0, 0.0, 0.0])}
     for k in range(30):

@@ -1,6 +1,8 @@
 """The world's pacing rule (swarmshape/pace.py): slow on skipped ticks, back up when the agents keep up."""
 
 import pytest
+from hostile import telemetry
+from zenoh_fakes import Ring
 
 from swarmshape import protocol
 from swarmshape.pace import FAST_BELOW, MIN_SHARE, QUIET_WINDOWS, SLOW_ABOVE, Pace, SkipMeter
@@ -51,31 +53,11 @@ def test_the_skip_meter_takes_the_worst_robot_over_the_interval():
     assert m.worst_share({2: (4.0, 50)}) == pytest.approx(1.0)
 
 
-class _Sample:
-    def __init__(self, data: bytes):
-        self.payload = self  # sample.payload.to_bytes(), as zenoh's
-        self._data = data
+class _Events:
+    """The world's event publisher: what it announces must decode."""
 
-    def to_bytes(self) -> bytes:
-        return self._data
-
-
-class _Sub:
-    """A subscriber ring holding the given payloads, as the world drains it (try_recv until None)."""
-
-    def __init__(self, *payloads: bytes):
-        self._left = [_Sample(p) for p in payloads]
-
-    def try_recv(self):
-        return self._left.pop(0) if self._left else None
-
-
-def _telemetry(rid: int, mission_t: float, skipped: int) -> bytes:
-    z6, z5 = [0.0] * 6, [0.0] * 5
-    return protocol.encode("telemetry", {
-        "t": mission_t, "seq": 1, "id": rid, "k": round(mission_t * 50), "estimate": z5, "gamma": z6, "z": z6,
-        "q": [0.0, 0.0], "q_ref": [0.0, 0.0], "speed": 0.0, "steer_rate": 0.0, "heading": 0.0, "steering": 0.0,
-        "mode": "tracking", "neighbours": [], "stats": {"skipped": skipped}, "mission_t": mission_t, "zeta": z5})
+    def put(self, payload: bytes) -> None:
+        protocol.decode("event", payload)
 
 
 def test_the_world_paces_on_an_agent_far_behind_its_clock():
@@ -92,14 +74,10 @@ def test_the_world_paces_on_an_agent_far_behind_its_clock():
     slowed = []
     for window in range(4):  # the agents' newest telemetry in each pace window: 8 s behind, skipping 80 %
         t = 4.0 + 2.0 * window
-        tel = {1: _Sub(_telemetry(1, t, 80 * window)), 2: _Sub(_telemetry(2, t, 80 * window))}
+        tel = {rid: Ring(telemetry(rid, round(t * 50), stats={"skipped": 80 * window})) for rid in (1, 2)}
         slowed.append(world._repace(tel, _Events(), seq))
         world.t += 2.0
     assert any(slowed) and world.speed < 6.0 and not world.counter.dropped
-    world._repace({1: _Sub(_telemetry(1, world.t + 2.0, 0))}, _Events(), seq)  # from the future: refused
+    ahead = telemetry(1, round((world.t + 2.0) * 50), stats={"skipped": 0})  # from beyond the next tick: refused
+    world._repace({1: Ring(ahead)}, _Events(), seq)
     assert world.counter.dropped["telemetry.implausible_telemetry"] == 1
-
-
-class _Events:
-    def put(self, payload: bytes) -> None:
-        protocol.decode("event", payload)
