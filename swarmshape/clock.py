@@ -47,7 +47,7 @@ class WallClock(Clock):
         return self.now() - t
 
 
-RESYNC_AHEAD_S = 1.0  # wall seconds a stream of samples ahead of the clock must run before the clock takes it
+RESYNC_S = 1.0  # wall seconds a stream of samples the clock refuses must run before the clock takes it
 
 
 class SimClock(Clock):
@@ -76,8 +76,8 @@ class SimClock(Clock):
         self.end = end
         self.max_jump_s, self.resync_after = max_jump_s, resync_after
         self.rejected = 0  # samples not taken: backwards, or jumping ahead
-        self._behind = 0  # samples in a row behind the clock, none taken between
-        self._ahead: tuple[int, float, float, float] | None = None  # a stream jumping ahead: (samples, since, t, wall)
+        # the samples refused since the last one taken, as a running clock: (samples, since, t, wall)
+        self._stream: tuple[int, float, float, float] | None = None
 
     def _now(self, wall: float) -> float | None:
         if self._t is None or self.holdover_s is None:
@@ -98,14 +98,16 @@ class SimClock(Clock):
         in a netlab run at 30 % loss an agent ticked 1.2-1.8 s behind its neighbours, which refused its messages,
         for the rest of the run). A world slower than the speed it announces (a lock-step run's waits for its
         agents) leaves that reckoning ahead of its clock by what it lags, which loosens the check by as much and
-        admits no honest sample it refused before. Only after ``resync_after`` samples in a row behind the
-        clock, none taken between, is one taken: the sample the clock started from was the forged one. A jump
-        ahead is taken only as a stream: ``resync_after`` samples in a row, none taken between, each within
-        ``max_jump_s`` of where the one before it says the clock is, over at least :data:`RESYNC_AHEAD_S` of wall
-        time. A world that sped up while this clock heard nothing of it (its pace rule restores the asked speed)
-        is ahead of any reckoning from before; the first version refused such a world for good, and a
-        partitioned host's agents ticked behind their neighbours to the end of a netlab run. A flood of jumps
-        at once is never taken. Returns whether it was."""
+        admits no honest sample it refused before. Refused samples are taken only as a stream that runs as a
+        world's clock does: ``resync_after`` samples in a row, none taken between, each after the one before it
+        and within ``max_jump_s`` of where that one says the clock is, over at least :data:`RESYNC_S` of wall
+        time. Behind the clock, such a stream is the world when the sample the clock started from was a forged
+        one. Ahead of it, a world that sped up while this clock heard nothing of it (its pace rule restores the
+        asked speed) is ahead of any reckoning from before; the first version refused such a world for good,
+        and a partitioned host's agents ticked behind their neighbours to the end of a netlab run. A flood of
+        one forged time, or of jumps at once, is never taken. A stream behind was once taken on its count alone:
+        in a fresh-clone run of the hostile tests 100 samples of a forged flood of one time 10 s behind came in
+        a row, and the supervisor's clock went back 10 s. Returns whether it was."""
         with self._cv:
             wall = self._wall()
             reach = t
@@ -113,15 +115,13 @@ class SimClock(Clock):
                 expected = self._reckon(self._reach, self._reach_wall, wall, self.speed)
                 if not self._t < t <= expected + self.max_jump_s:
                     self.rejected += 1
-                    self._behind = self._behind + 1 if t < self._t else 0
-                    ahead = t > self._t and self._ahead_stream(t, speed, wall)
-                    if self._behind < self.resync_after and not ahead:
+                    if not self._in_stream(t, speed, wall):
                         return False
                 else:
                     reach = max(t, expected)
             self._t, self._arrived, self.speed = t, wall, speed
             self._reach, self._reach_wall = reach, wall
-            self._behind, self._ahead = 0, None
+            self._stream = None
             self._cv.notify_all()
             return True
 
@@ -130,15 +130,15 @@ class SimClock(Clock):
         """Where a sample of ``t``, taken at wall time ``since``, says the clock is at ``wall``."""
         return t + (wall - since) * speed
 
-    def _ahead_stream(self, t: float, speed: float, wall: float) -> bool:
-        """Count ``t``, ahead of the clock, into the stream of such samples; whether the stream is now taken."""
-        a = self._ahead
+    def _in_stream(self, t: float, speed: float, wall: float) -> bool:
+        """Count ``t``, refused, into the stream of such samples; whether the stream is now taken."""
+        a = self._stream
         if a is not None and a[2] < t <= self._reckon(a[2], a[3], wall, speed) + self.max_jump_s:
             n, since = a[0] + 1, a[1]
         else:
             n, since = 1, wall
-        self._ahead = (n, since, t, wall)
-        return n >= self.resync_after and wall - since >= RESYNC_AHEAD_S
+        self._stream = (n, since, t, wall)
+        return n >= self.resync_after and wall - since >= RESYNC_S
 
     def now(self) -> float | None:
         with self._cv:

@@ -17,7 +17,7 @@ from hypothesis import strategies as st
 
 from swarmshape import plausible, protocol
 from swarmshape.agent.robot import MissionPlan
-from swarmshape.clock import RESYNC_AHEAD_S, SimClock
+from swarmshape.clock import RESYNC_S, SimClock
 from swarmshape.core.frame import MAX_CONDITION, MAX_SPREAD, Anchor, anchor_problem
 from swarmshape.protocol import MAP_DEPTH, MAP_ITEMS, MAX_PAYLOAD_BYTES, SCHEMAS, ProtocolError, decode
 from swarmshape.scenario import load
@@ -233,9 +233,13 @@ def test_the_clock_never_takes_a_jump_ahead_of_what_its_last_sample_says(samples
 
 
 def test_a_forged_first_sample_is_left_behind_but_a_forged_jump_is_never_taken():
-    clock = SimClock(max_jump_s=1.0, resync_after=100)
+    wall = [0.0]
+    clock = SimClock(max_jump_s=1.0, resync_after=100, wall=lambda: wall[0])
     assert clock.update(1000.0, 1.0)  # forged, and the first: nothing to judge it by
-    took = [clock.update(5.0 + 0.02 * n, 1.0) for n in range(100)]  # the world's own, all behind it
+    took = []
+    for n in range(100):  # the world's own, all behind it, at 50 Hz
+        wall[0] = 0.02 * n
+        took.append(clock.update(5.0 + 0.02 * n, 1.0))
     assert took == [False] * 99 + [True] and clock.now() == pytest.approx(6.98)
     for n in range(1000):  # a flood of jumps ahead, with no sample of the world between: none taken
         assert not clock.update(2000.0 + n, 1.0)
@@ -264,7 +268,7 @@ def test_a_clock_held_up_on_the_way_follows_the_fresh_samples_after_the_late_one
 def test_a_clock_cut_off_while_the_world_sped_up_takes_the_world_again_as_a_stream():
     """A partition of 14 s during which the world's pace went from x0.74 back to x1: every sample after the heal is
     ahead of where the clock reckons the world can be. The clock takes them once they have come as a stream for
-    RESYNC_AHEAD_S and resync_after samples, and not a flood of the same samples at one instant."""
+    RESYNC_S and resync_after samples, and not a flood of the same samples at one instant."""
     wall = [0.0]
     clock = SimClock(max_jump_s=1.0, resync_after=100, wall=lambda: wall[0])
     for n in range(100):
@@ -276,11 +280,29 @@ def test_a_clock_cut_off_while_the_world_sped_up_takes_the_world_again_as_a_stre
         wall[0] = w0 + 0.02 * n
         took.append(clock.update(t0 + 0.02 * n, 1.0))
     first = took.index(True)
-    assert first + 1 == 100 and 0.02 * first >= RESYNC_AHEAD_S and all(took[first:])  # the 100th is taken
+    assert first + 1 == 100 and 0.02 * first >= RESYNC_S and all(took[first:])  # the 100th is taken
     assert clock.now() == pytest.approx(t0 + 0.02 * 199)
     flood = SimClock(max_jump_s=1.0, resync_after=100, wall=lambda: 0.0)
     assert flood.update(0.0, 1.0)
     assert not any(flood.update(5.0 + 0.5 * n, 1.0) for n in range(1000))
+
+
+def test_a_flood_of_one_time_behind_the_clock_is_never_taken_however_long_it_comes_alone():
+    """The hostile tests' clock flood: 1000 samples a second of one time 10 s behind, for 2 s, with the world's own
+    samples (50 Hz) held up for the first second of it. The clock stays the world's: those samples do not run as a
+    clock does. (It once took the 100th of them in a row, and a supervisor's clock went back 10 s.)"""
+    wall = [0.0]
+    clock = SimClock(max_jump_s=1.0, resync_after=100, wall=lambda: wall[0])
+    for n in range(500):
+        wall[0] = 0.02 * n
+        assert clock.update(0.02 * n, 1.0)
+    w0 = wall[0]
+    for n in range(2000):
+        wall[0] = w0 + 0.001 * n
+        assert not clock.update(0.0, 1.0)
+        if n >= 1000 and n % 20 == 0:  # the world again, between the forged ones
+            assert clock.update(w0 + 0.001 * n, 1.0)
+    assert clock.now() == pytest.approx(w0 + 1.98)
 
 
 def test_pending_missions_are_bounded_and_a_later_plan_replaces_what_it_covers():
