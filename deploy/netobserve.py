@@ -1,12 +1,14 @@
 """What one host of a netlab sees of the swarm, as JSON lines with receive wall times (a lab instrument).
 
 ``python -m swarmshape.deploy.netobserve --connect EP --name N --out F`` runs inside a host's namespace,
-a zenoh client of that host's router, and writes the clock (``c``: t, ``w``), the agents' telemetry (one
-sample in :data:`TELEMETRY_EVERY` per robot; ``r``: robot, ``t``: mission time, ``n``: neighbours,
-``q``: its point, ``z``: the desired shape it tracks, ``s``: seq, ``o``: its clock offsets) and
-liveliness (``a``: robot, ``up``). swarm netlab schedules its faults on the clock it reads here and
-computes faults.csv from the files of all hosts (the recorder's host alone does not hear a partitioned
-host). It is not a host process: a ``kill_host`` leaves it running, and it waits for its router.
+a zenoh client of that host's router, and writes the clock (``c``: t, ``s``: seq, ``w``), the agents'
+telemetry (one sample in ``--telemetry-every``, :data:`TELEMETRY_EVERY` by default, per robot; ``r``: robot,
+``t``: mission time, ``n``: neighbours, ``q``: its point, ``z``: the desired shape it tracks, ``s``: seq,
+``m``: mode, ``o``: its clock offsets) and liveliness (``a``: robot, ``up``); ``w`` is the receive wall time
+(s). swarm netlab schedules its faults on the clock it reads here and computes faults.csv from the files of all
+hosts (the recorder's host alone does not hear a partitioned host); the netns tests match samples across hosts
+by seq to time the link. It is not a host process: a ``kill_host`` leaves it running, and it waits for its
+router.
 """
 
 from __future__ import annotations
@@ -34,8 +36,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--connect", required=True)
     ap.add_argument("--name", required=True)
     ap.add_argument("--out", required=True)
+    ap.add_argument("--telemetry-every", type=int, default=TELEMETRY_EVERY, metavar="N",
+                    help=f"write one telemetry sample in N per robot (default {TELEMETRY_EVERY}; 1: all)")
     add_keys_argument(ap, "a secured lab's: the observer reads as the recorder")
     args = ap.parse_args(argv)
+    if args.telemetry_every < 1:
+        ap.error(f"--telemetry-every: {args.telemetry_every} is not a count of 1 or more")
     keys = Keys(args.name)
     stop = threading.Event()
     install_stop_handlers(stop)
@@ -70,12 +76,13 @@ def main(argv: list[str] | None = None) -> int:
             return cb
 
         def on_clock(sample, w: float) -> None:
-            write({"c": protocol.decode("clock", sample.payload.to_bytes())["t"], "w": w})
+            m = protocol.decode("clock", sample.payload.to_bytes())
+            write({"c": m["t"], "s": m["seq"], "w": w})
 
         def on_telemetry(sample, w: float) -> None:
             key = str(sample.key_expr)
             n = seen[key] = seen.get(key, -1) + 1
-            if n % TELEMETRY_EVERY:
+            if n % args.telemetry_every:
                 return
             rid = keys.robot_id(key)
             m = protocol.decode("telemetry", sample.payload.to_bytes(), sender=rid)

@@ -8,10 +8,10 @@ halves of the swarm crosses the one inter-host link: consensus on the five
 cross edges (1-4, 1-5, 2-5, 3-5, 3-6), the world's clock and the vehicle
 states of robots 4-6, their commands back, and liveliness.
 
-One small observer process per host (``python tests/test_netns.py observe``,
-a zenoh client of that host's router) writes what its host sees, with receive
-wall times, to a JSON-lines file: the clock, every agent's telemetry (mode and
-neighbours) and liveliness. The tests wait on it (simulated time reached), and
+One observer process per host (deploy/netobserve.py, swarm netlab's, writing
+every telemetry sample; a zenoh client of that host's router) writes what its
+host sees, with receive wall times, to a JSON-lines file: the clock, every
+agent's telemetry (mode and neighbours) and liveliness. The tests wait on it (simulated time reached), and
 the two files side by side give the one-way latency across the link of the
 same sample. The recorder's MCAP (host A) gives the time series.
 
@@ -67,66 +67,10 @@ def require() -> None:
         pytest.skip(reason)
 
 
-# ----------------------------------------------------------------------------- the observer process
-def observe_main(argv: list[str]) -> int:
-    """``observe --connect EP --name N --out F``: clock, telemetry and liveliness of swarm N, as JSON lines."""
-    import zenoh
-
-    from swarmshape import protocol
-    from swarmshape.protocol import Keys
-    from swarmshape.transport import ZenohOptions, install_stop_handlers
-
-    ap = argparse.ArgumentParser(prog="observe")
-    ap.add_argument("--connect", required=True)
-    ap.add_argument("--name", required=True)
-    ap.add_argument("--out", required=True)
-    args = ap.parse_args(argv)
-    keys = Keys(args.name)
-    stop = threading.Event()
-    install_stop_handlers(stop)
-    lock = threading.Lock()
-    errors = [0]
-    with open(args.out, "w", buffering=1) as f, \
-            ZenohOptions(mode="client", connect=[args.connect], lease_ms=LEASE_MS).open() as session:
-        def write(d: dict) -> None:
-            with lock:
-                f.write(json.dumps(d, separators=(",", ":")) + "\n")
-
-        def guarded(fn):
-            def cb(sample) -> None:
-                w = time.time_ns()
-                try:
-                    fn(sample, w)
-                except Exception:  # noqa: BLE001 - an observer never stops on a bad sample
-                    errors[0] += 1
-            return cb
-
-        def on_clock(sample, w: int) -> None:
-            m = protocol.decode("clock", sample.payload.to_bytes())
-            write({"c": m["t"], "s": m["seq"], "w": w})
-
-        def on_telemetry(sample, w: int) -> None:
-            rid = keys.robot_id(str(sample.key_expr))
-            m = protocol.decode("telemetry", sample.payload.to_bytes(), sender=rid)
-            write({"r": rid, "k": m["k"], "t": m["mission_t"], "m": m["mode"], "n": m["neighbours"],
-                   "s": m["seq"], "w": w})
-
-        def on_alive(sample, w: int) -> None:
-            write({"a": keys.robot_id(str(sample.key_expr)), "up": sample.kind == zenoh.SampleKind.PUT, "w": w})
-
-        subs = [session.declare_subscriber(keys.clock, guarded(on_clock)),
-                session.declare_subscriber(f"{keys.prefix}/robot/*/telemetry", guarded(on_telemetry)),
-                session.liveliness().declare_subscriber(f"{keys.prefix}/alive/*", guarded(on_alive), history=True)]
-        print("observer: ready", file=sys.stderr, flush=True)
-        stop.wait()
-        for s in subs:
-            s.undeclare()
-    print(f"observer: stopped; {errors[0]} samples failed to decode", file=sys.stderr, flush=True)
-    return 0
-
-
+# ----------------------------------------------------------------------------- the observer
 class Observed:
-    """An observer's file, read incrementally while it grows."""
+    """A host's observer's file (deploy/netobserve.py, every telemetry sample), read incrementally while it grows;
+    receive wall times as integer ns, to compare with ``time.time_ns()``."""
 
     def __init__(self, path: Path):
         self.path = path
@@ -147,6 +91,7 @@ class Observed:
         self._partial = lines.pop()
         for line in lines:
             d = json.loads(line)
+            d["w"] = round(d["w"] * 1e9)
             if "c" in d:
                 self.clock.append((d["c"], d["s"], d["w"]))
             elif "r" in d:
@@ -246,8 +191,8 @@ def two_host_run(tmp: Path, name: str, duration_s: float, window_start_s: float,
                                                                "--connect", ea), env)
             for h, ep in (("a", ea), ("b", eb)):
                 procs[f"observer_{h}"] = lab.spawn(h, f"observer_{h}", [
-                    sys.executable, str(Path(__file__).resolve()), "observe", "--connect", ep, "--name", sc.name,
-                    "--out", str(out / f"observed_{h}.jsonl")], env)
+                    sys.executable, "-m", "swarmshape.deploy.netobserve", "--connect", ep, "--name", sc.name,
+                    "--out", str(out / f"observed_{h}.jsonl"), "--telemetry-every", "1"], env)
                 run.obs[h] = Observed(out / f"observed_{h}.jsonl")
             procs["recorder"].wait_for_line("ready", 30)
             procs["observer_a"].wait_for_line("ready", 30)
@@ -1090,8 +1035,6 @@ def measure_main(argv: list[str]) -> int:
 
 
 if __name__ == "__main__":
-    if len(sys.argv) > 1 and sys.argv[1] == "observe":
-        sys.exit(observe_main(sys.argv[2:]))
     if len(sys.argv) > 1 and sys.argv[1] == "measure":
         sys.exit(measure_main(sys.argv[2:]))
-    sys.exit(f"usage: {sys.argv[0]} observe --connect EP --name N --out FILE | measure --link tcp|tcp+udp")
+    sys.exit(f"usage: {sys.argv[0]} measure --link tcp|tcp+udp [--copies C] [--out DIR]")
