@@ -11,9 +11,9 @@ states of robots 4-6, their commands back, and liveliness.
 One observer process per host (deploy/netobserve.py, swarm netlab's, writing
 every telemetry sample; a zenoh client of that host's router) writes what its
 host sees, with receive wall times, to a JSON-lines file: the clock, every
-agent's telemetry (mode and neighbours) and liveliness. The tests wait on it (simulated time reached), and
-the two files side by side give the one-way latency across the link of the
-same sample. The recorder's MCAP (host A) gives the time series.
+agent's telemetry (mode and neighbours) and liveliness. The tests wait on it
+(simulated time reached), and the two files side by side give the one-way
+latency across the link of the same sample. The recorder's MCAP (host A) gives the time series.
 
 Faults (host B's veth, both directions; deploy/netlab.py): a random fraction of
 packets dropped (5 % then 20 % in one run), a full partition for 6 s, and, with

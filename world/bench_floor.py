@@ -32,10 +32,10 @@ from .bench_processes import cpu_s, local_router
 SETTLE_S = 3.0  # after the epoch, before the CPU window: sessions open, routes declared, first ticks out
 
 
-def message_sizes(sc) -> dict[str, int]:
-    """Encoded sizes of one robot's messages of a tick, and of the world's, from the controller of the scenario's
-    first robot after its warm-up (its consensus message then holds its edges and peers)."""
-    from swarmshape import protocol
+def first_tick_messages(sc) -> dict[str, dict]:
+    """One robot's messages of a tick, and the world's, by kind: what the controller of the scenario's first robot
+    sends on its first tick after one message of each neighbour (its consensus message then holds its edges and
+    peers). The benches send messages of this size and shape."""
     from swarmshape.agent.robot import RobotController
 
     rid = sc.ids[0]
@@ -49,11 +49,15 @@ def message_sizes(sc) -> dict[str, int]:
     head = {"id": rid, "t": (k0 + 1) * dt, "seq": 1}
     state = {**head, **dict(zip(("x", "y", "heading", "steering"), x.tolist(), strict=True)), "speed": 0.0,
              "source": "world"}
-    return {"cmd": len(protocol.encode("cmd", {**head, **out.cmd})),
-            "consensus": len(protocol.encode("consensus", {**head, **out.consensus})),
-            "telemetry": len(protocol.encode("telemetry", {**head, **out.telemetry})),
-            "state": len(protocol.encode("state", state)),
-            "clock": len(protocol.encode("clock", {"t": 0.0, "seq": 1, "speed": 1.0}))}
+    return {"cmd": {**head, **out.cmd}, "consensus": {**head, **out.consensus},
+            "telemetry": {**head, **out.telemetry}, "state": state, "clock": {"t": 0.0, "seq": 1, "speed": 1.0}}
+
+
+def message_sizes(sc) -> dict[str, int]:
+    """Encoded sizes of :func:`first_tick_messages`, by kind."""
+    from swarmshape import protocol
+
+    return {kind: len(protocol.encode(kind, m)) for kind, m in first_tick_messages(sc).items()}
 
 
 def _skeleton(role: str, endpoint: str, scenario: str | None, rid: int, epoch: float, sizes: dict[str, int]) -> None:

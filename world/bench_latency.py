@@ -28,15 +28,14 @@ MODES = ("zenoh", "agent")
 KEY = "swarm/bench/robot/1/consensus"
 
 
-def consensus_body(n: int, stamp: float) -> dict[str, Any]:
-    """A consensus message as robot 1 of the paper's graph sends it (three neighbours, two edges it owns)."""
-    return {"id": 1, "t": stamp, "seq": n, "k": n, "gamma": [1.5, 2.5, 0.1, 0.2, 3.0, 4.0], "degree": 3,
-            "edges": {2: [0.01] * 6, 4: [0.02] * 6}, "peers": {2: n - 1, 4: n - 1, 5: n - 1}, "start_k": 0,
-            "anchor": None}
-
-
 def send(mode: str, connect: str, count: int, rate_hz: float) -> None:
-    """The sending process: ``count`` messages at ``rate_hz``, each stamped with CLOCK_MONOTONIC."""
+    """The sending process: ``count`` messages at ``rate_hz``, each stamped with CLOCK_MONOTONIC; on the agent's
+    path, robot 1's consensus message of the paper's scenario (three neighbours, the edges it owns)."""
+    from swarmshape.scenario import load
+
+    from .bench_floor import first_tick_messages
+
+    body = first_tick_messages(load(None))["consensus"]
     with ZenohOptions(mode="client", connect=[connect]).open() as session:
         pub = session.declare_publisher(KEY, reliability=zenoh.Reliability.BEST_EFFORT)
         time.sleep(0.5)  # the router's routes to the receiver, declared before this process started
@@ -44,7 +43,7 @@ def send(mode: str, connect: str, count: int, rate_hz: float) -> None:
         for n in range(1, count + 1):
             stamp = time.monotonic()
             bare = mode == "zenoh"
-            pub.put(struct.pack("<d", stamp) if bare else protocol.encode("consensus", consensus_body(n, stamp)))
+            pub.put(struct.pack("<d", stamp) if bare else protocol.encode("consensus", {**body, "t": stamp, "seq": n}))
             next_t += 1.0 / rate_hz
             time.sleep(max(0.0, next_t - time.monotonic()))
         time.sleep(0.2)  # the last ones on their way before the session closes
