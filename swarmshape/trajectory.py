@@ -31,11 +31,15 @@ class Trajectory:
     def evaluate(self, t) -> tuple[np.ndarray, np.ndarray]:
         """``(zeta, zetadot)`` at mission time(s) ``t``; shapes (..., 5)."""
         t = np.asarray(t, dtype=float)
-        tau = np.maximum(t - self.start, 0.0)
-        zeta, rate = self._local(tau)
-        rate = np.where((t < self.start)[..., None], 0.0, rate)
-        zeta = zeta.copy()
-        zeta[..., 2] = wrap_axis(zeta[..., 2])
+        # a peer's absurd parameters (a road at 5e-244 m/s, a start at inf) overflow on the way, and each receiver
+        # printed numpy's warnings; what comes out not finite is refused where a mission is judged (from_dict,
+        # plausible.check_trajectory)
+        with np.errstate(all="ignore"):
+            tau = np.maximum(t - self.start, 0.0)
+            zeta, rate = self._local(tau)
+            rate = np.where((t < self.start)[..., None], 0.0, rate)
+            zeta = zeta.copy()
+            zeta[..., 2] = wrap_axis(zeta[..., 2])
         return zeta, rate
 
     def _local(self, tau: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import warnings
 
 import msgpack
 import numpy as np
@@ -180,16 +181,19 @@ def trajectory_table(draw):
 @given(d=trajectory_table(), now=st.floats(-10.0, 100.0), probe=st.lists(st.floats(0.0, 1.0), min_size=5,
                                                                        max_size=5))
 def test_an_accepted_mission_stays_within_the_limits_over_its_span(d, now, probe):
-    """Arbitrary parameters (huge, tiny, non-finite): only TrajectoryError or ProtocolError, and what is accepted
+    """Arbitrary parameters (huge, tiny, non-finite): only TrajectoryError or ProtocolError, and no numpy warning
+    on a receiver's stderr (a winding road at 5e-244 m/s overflowed, judged and ticked on), and what is accepted
     starts within the horizon and stays within the limits wherever it is looked at in its span."""
-    try:
-        traj = plausible.check_trajectory(from_dict(d, where="mission"), now, LIMITS)
-    except (TrajectoryError, ProtocolError):
-        return
-    assert traj.start <= now + plausible.MISSION_HORIZON_S
-    t0 = max(traj.start, now)
-    t = t0 + np.array(probe) * (max(LIMITS.end_s, t0 + 1.0) - t0)
-    zeta, rate = traj.evaluate(t)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        try:
+            traj = plausible.check_trajectory(from_dict(d, where="mission"), now, LIMITS)
+        except (TrajectoryError, ProtocolError):
+            return
+        assert traj.start <= now + plausible.MISSION_HORIZON_S
+        t0 = max(traj.start, now)
+        t = t0 + np.array(probe) * (max(LIMITS.end_s, t0 + 1.0) - t0)
+        zeta, rate = traj.evaluate(t)
     assert np.isfinite(zeta).all() and np.isfinite(rate).all()
     assert np.abs(zeta[:, :2]).max() <= plausible.MAX_POSITION_M
     assert np.hypot(rate[:, 0], rate[:, 1]).max() <= LIMITS.max_speed * (1 + 1e-9)
