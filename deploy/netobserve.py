@@ -104,19 +104,35 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def read(path) -> list[dict]:
-    """The lines of an observer's file (a partial last line, from a killed writer, is skipped)."""
-    out = []
-    try:
-        text = Path(path).read_text()
-    except OSError:
-        return out
-    for line in text.splitlines():
+class Tail:
+    """An observer's file read while it grows: each :meth:`new` gives the lines completed since the last call (a
+    partial last line waits for its end; one a killed writer never ended is never given)."""
+
+    def __init__(self, path) -> None:
+        self.path, self._pos, self._partial = Path(path), 0, ""
+
+    def new(self) -> list[dict]:
         try:
-            out.append(json.loads(line))
-        except json.JSONDecodeError:
-            continue
-    return out
+            with open(self.path) as f:
+                f.seek(self._pos)
+                chunk = f.read()
+                self._pos = f.tell()
+        except OSError:  # not written yet
+            return []
+        lines = (self._partial + chunk).split("\n")
+        self._partial = lines.pop()
+        out = []
+        for line in lines:
+            try:
+                out.append(json.loads(line))
+            except json.JSONDecodeError:
+                continue
+        return out
+
+
+def read(path) -> list[dict]:
+    """The lines of an observer's file, whole."""
+    return Tail(path).new()
 
 
 if __name__ == "__main__":

@@ -213,20 +213,12 @@ class _Clock:
     """The simulation clock as the world's host's observer last wrote it."""
 
     def __init__(self, path: Path):
-        self.path, self.pos, self.last, self.partial = path, 0, None, ""
+        self._tail, self.last = netobserve.Tail(path), None
 
     def t(self) -> float | None:
-        if self.path.exists():
-            with open(self.path) as f:
-                f.seek(self.pos)
-                chunk = f.read()
-                self.pos = f.tell()
-            lines = (self.partial + chunk).split("\n")
-            self.partial = lines.pop()
-            for line in reversed(lines):
-                if line.startswith('{"c"'):
-                    self.last = json.loads(line)["c"]
-                    break
+        for d in self._tail.new():
+            if "c" in d:
+                self.last = d["c"]
         return self.last
 
 

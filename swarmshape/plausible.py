@@ -87,9 +87,8 @@ def check_trajectory(traj: Trajectory, now: float, limits: Limits) -> Trajectory
     t = np.linspace(t0, t1, SPAN_SAMPLES)
     if isinstance(traj, Waypoints):
         t = np.concatenate([t, traj.start + traj.length / traj.speed * np.linspace(0.0, 1.0, SPAN_SAMPLES)])
-    with np.errstate(all="ignore"):
-        zeta, rate = traj.evaluate(t)
-        speed = np.hypot(rate[:, 0], rate[:, 1])
+    zeta, rate = traj.evaluate(t)  # absurd parameters come out not finite, without numpy's warnings
+    speed = np.hypot(rate[:, 0], rate[:, 1])
     checks = [
         (np.isfinite(zeta).all() and np.isfinite(rate).all(), "it is not finite"),
         (np.abs(zeta[:, :2]).max() <= MAX_POSITION_M, f"its centre leaves |x|, |y| <= {MAX_POSITION_M:g} m"),

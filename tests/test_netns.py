@@ -46,6 +46,7 @@ import pytest
 from test_processes import invariant_by_tick, shape_errors_at, small_scenario
 
 from swarmshape.deploy import netlab as netns
+from swarmshape.deploy.netobserve import Tail
 from swarmshape.hosts import host_sysctls
 from swarmshape.metrics import invariant_per_tick
 from swarmshape.scenario import Network
@@ -74,23 +75,13 @@ class Observed:
 
     def __init__(self, path: Path):
         self.path = path
-        self._pos = 0
-        self._partial = ""
+        self._tail = Tail(path)
         self.clock: list[tuple[float, int, int]] = []  # (t, seq, wall ns)
         self.telemetry: list[dict] = []
         self.alive: list[tuple[int, bool, int]] = []  # (robot, up, wall ns)
 
     def poll(self) -> None:
-        if not self.path.exists():
-            return
-        with open(self.path) as f:
-            f.seek(self._pos)
-            chunk = f.read()
-            self._pos = f.tell()
-        lines = (self._partial + chunk).split("\n")
-        self._partial = lines.pop()
-        for line in lines:
-            d = json.loads(line)
+        for d in self._tail.new():
             d["w"] = round(d["w"] * 1e9)
             if "c" in d:
                 self.clock.append((d["c"], d["s"], d["w"]))
