@@ -12,7 +12,8 @@ so the agent warns only on the wall clock.
 
 Why it matters: on the wall clock every agent runs tick k at mission time k dt of its own clock, so
 an offset of more than half a tick makes neighbours pair messages of different ticks (docs/operations.md,
-"Clocks across hosts"). :meth:`OffsetMeter.warnings` says so once per neighbour.
+"Clocks across hosts"). :meth:`OffsetMeter.warnings` says so once per neighbour, and only once the window
+is full: the first seconds after a start, when a loaded host delivers late, are not a clock's offset.
 
 Arrivals are sampled, one message in :data:`SAMPLE_EVERY` per neighbour, by a subscriber callback (the
 drain at the start of a tick cannot tell when a sample arrived); the rest of the receive path is unchanged.
@@ -64,11 +65,17 @@ class OffsetMeter:
         with self._lock:
             return {str(j): round(min(a for _, a in b) * 1e3, 2) for j, b in self._buckets.items() if b}
 
+    def _full(self) -> set[str]:
+        """Neighbours whose kept buckets span the whole window (a neighbour back after a gap starts over)."""
+        with self._lock:
+            return {str(j) for j, b in self._buckets.items() if b and b[-1][0] - b[0][0] >= WINDOW_S - BUCKET_S}
+
     def warnings(self) -> list[str]:
-        """A line for each neighbour whose minimum age first passes half a tick (each one once)."""
+        """A line for each neighbour whose minimum age over a full window first passes half a tick (once each)."""
         out = []
+        full = self._full()
         for j, ms in self.offsets_ms().items():
-            if abs(ms) > 0.5e3 * self.dt and int(j) not in self._warned:
+            if j in full and abs(ms) > 0.5e3 * self.dt and int(j) not in self._warned:
                 self._warned.add(int(j))
                 out.append(f"messages from robot {j} arrive {ms:+.1f} ms after their tick time at the least, "
                            f"more than half a tick ({0.5e3 * self.dt:g} ms) from zero: the hosts' clocks disagree "

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from swarmshape.agent.clock_offset import OffsetMeter
+from swarmshape.agent.clock_offset import BUCKET_S, WINDOW_S, OffsetMeter
 from swarmshape.deploy import netrun
 from swarmshape.deploy.run import Deployment
 from swarmshape.deploy.systemd import exec_start, write_deployment
@@ -258,6 +258,8 @@ def test_offset_meter_keeps_the_minimum_age_over_its_window_and_warns_once():
         t = n * 0.05
         m.offer(4, t - 0.030, t + 0.002 + 0.006 * ((n * 7) % 11) / 10)
         m.offer(5, t, t + 0.002 + 0.006 * ((n * 3) % 7) / 6)
+        if t < WINDOW_S - BUCKET_S:  # reported from the start, but not warned of before the window is full
+            assert m.warnings() == [] and "4" in m.offsets_ms()
     off = m.offsets_ms()
     assert math.isclose(off["4"], 32.0, abs_tol=0.01) and math.isclose(off["5"], 2.0, abs_tol=0.01)
     w = m.warnings()
@@ -268,6 +270,14 @@ def test_offset_meter_keeps_the_minimum_age_over_its_window_and_warns_once():
         m.offer(4, t, t + 0.003)
     assert math.isclose(m.offsets_ms()["4"], 3.0, abs_tol=0.01)
     assert [m.due(7) for _ in range(21)].count(True) == 3  # one arrival in ten is timed
+    # a loaded start: robot 6's first 3 s arrive 60 ms late, then its true offset (its clock 40 ms ahead) shows;
+    # the one warning, once the window is full, names the offset, not the start's lateness
+    m, lines = OffsetMeter(dt=0.02), []
+    for n in range(300):
+        t = n * 0.05
+        m.offer(6, t + 0.040, t + (0.100 if t < 3.0 else 0.001))
+        lines += m.warnings()
+    assert len(lines) == 1 and "robot 6 arrive -39.0 ms" in lines[0], lines
 
 
 def test_agents_on_skewed_wall_clocks_measure_the_offset_report_it_and_warn(tmp_path):
