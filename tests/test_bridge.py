@@ -23,6 +23,7 @@ from typing import Any
 
 import msgpack
 import pytest
+import zenoh
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from swarmshape import protocol
@@ -49,14 +50,15 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def wait_for(predicate: Callable[[], Any], timeout: float, what: str) -> Any:
+def wait_for(predicate: Callable[[], Any], timeout: float, what: str | Callable[[], str]) -> Any:
+    """``predicate()`` once truthy; on timeout an error naming ``what`` (called then, if a function)."""
     end = time.monotonic() + timeout
     while time.monotonic() < end:
         value = predicate()
         if value:
             return value
         time.sleep(0.01)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+    raise AssertionError(f"timed out after {timeout} s waiting for {what() if callable(what) else what}")
 
 
 def held_still(read: Callable[[], float], span: float = 0.2) -> float | None:
@@ -364,7 +366,10 @@ def test_forged_and_out_of_limit_commands_are_dropped_not_clipped(swarm: Swarm, 
     emu = emulators(speed_max=5.0)
     rb = bridges(emu, arm=True, max_speed=2.0)
     wait_for(rb.running, 5, "bridge start-up")
-    pub = swarm.session.declare_publisher(swarm.keys.cmd(0))
+    # reliable and blocking: under a loaded machine a dropping publisher may shed one of the burst in its own
+    # queue (zenoh's default congestion control), which is zenoh's choice, not the bridge's drop under test
+    pub = swarm.session.declare_publisher(swarm.keys.cmd(0), congestion_control=zenoh.CongestionControl.BLOCK,
+                                          reliability=zenoh.Reliability.RELIABLE)
 
     def put(t: float, seq: int, speed: float, steer_rate: float = 0.0) -> None:
         pub.put(encode("cmd", {"t": t, "seq": seq, "id": 0, "speed": speed, "steer_rate": steer_rate,
@@ -512,7 +517,10 @@ def test_malformed_mavlink_and_swarm_messages_are_counted_and_ignored(
     emu.inject(os.urandom(300) + bad_crc + bad_flags + bad_crc + bytes([0xFD, 200, 0, 0]) + os.urandom(50))
     wait_for(lambda: rb.bridge.link.counters["bad_frames"] >= 3, 5, "bad frames counted")
     # swarm garbage on the command key
-    pub = swarm.session.declare_publisher(swarm.keys.cmd(0))
+    # reliable and blocking: under a loaded machine a dropping publisher may shed one of the burst in its own
+    # queue (zenoh's default congestion control), which is zenoh's choice, not the bridge's drop under test
+    pub = swarm.session.declare_publisher(swarm.keys.cmd(0), congestion_control=zenoh.CongestionControl.BLOCK,
+                                          reliability=zenoh.Reliability.RELIABLE)
     # a publisher just declared drops what it puts until its session knows of a subscriber (zenoh's write filter):
     # (the likely way one bad command of eight went missing in a fresh-clone run)
     wait_for(lambda: pub.matching_status.matching, 5, "the bridge's subscription to its command key")
@@ -524,7 +532,8 @@ def test_malformed_mavlink_and_swarm_messages_are_counted_and_ignored(
                     b"\x00" * 70_000]
     for payload in bad_payloads:
         pub.put(payload)
-    wait_for(lambda: rb.bridge.drops.total_dropped == len(bad_payloads), 5, "every bad command dropped")
+    wait_for(lambda: rb.bridge.drops.total_dropped == len(bad_payloads), 5,
+             lambda: f"every bad command dropped (dropped: {dict(rb.bridge.drops.dropped)})")
     assert set(rb.bridge.drops.dropped) == {"cmd.undecodable", "cmd.not_a_map", "cmd.id_mismatch", "cmd.bad_field",
                                             "cmd.bad_version", "cmd.missing_field", "cmd.oversized"}
     # still working: state flowing, vehicle following the valid commands, the drops reported
