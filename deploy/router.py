@@ -1,4 +1,8 @@
-"""``swarm router``: a zenoh router, one per host; the swarm's processes are its clients.
+"""``swarm router``: the host's router, one per host; the swarm's processes are its clients.
+
+It runs zenoh in peer mode, linked to every other host's router: it forwards its clients' samples to the
+routers it links to, and theirs to its clients, one hop, without zenoh routers' link-state graph
+(swarmshape/transport.py says why).
 
 On SIGTERM or Ctrl-C it ends within a second whatever its clients do: closing the session waits for every
 transport to close, and one whose client disconnects at that moment held it for more than 10 s; a router has
@@ -22,9 +26,11 @@ CLOSE_BOUND_S = 0.8  # how long a stopping router waits for its session to close
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("router", help="run a zenoh router (one per host)",
-                       description="A zenoh router with multicast scouting off. Agents, world, bridges and the "
-                                   "recorder on this host connect to it; --connect links it to other hosts' routers.")
+    p = sub.add_parser("router", help="run the host's router (one per host)",
+                       description="The host's router: a zenoh peer with scouting off that routes for its clients. "
+                                   "Agents, world, bridges and the recorder on this host connect to it; --connect "
+                                   "links it to another host's router, and every pair of hosts needs a link (it "
+                                   "forwards one hop only).")
     p.add_argument("--listen", default="tcp/127.0.0.1:7447", help="endpoint to listen on")
     p.add_argument("--connect", action="append", default=[], help="another router's endpoint (repeatable)")
     p.add_argument("--lease-ms", type=int, default=1000,

@@ -3,7 +3,8 @@
 ``[hosts.NAME]`` tables split one scenario over several machines (docs/scenario.md): each host has a
 router listening on ``listen``, runs the agents (and, for MAVLink robots, the bridges) of its
 ``robots``, maybe the ``world`` and the ``recorder``, and links its router to the routers of the hosts in
-``connect`` (default: every host listed before it; each link is dialled from one end).
+``connect`` (default: every host listed before it; each link is dialled from one end; every pair of hosts
+linked, since a router forwards one hop only).
 :func:`parse_hosts` validates the tables against the robots;
 :func:`parse_net_faults` the ``[[faults]]`` entries that act on hosts and links rather than on robots.
 Both raise ``ValueError`` subclasses naming the key (scenario.py turns them into ScenarioError).
@@ -138,7 +139,7 @@ def parse_hosts(raw, robot_ids: list[int]) -> tuple[HostSpec, ...]:
     dup = sorted({e for e in listens if listens.count(e) > 1})
     if dup:
         raise HostsError(f"hosts: two hosts listen on {dup[0]}")
-    _require_linked(out)
+    _require_full_mesh(out)
     return tuple(out)
 
 
@@ -162,20 +163,19 @@ def _one_dialer_per_link(hosts: list[HostSpec], given: dict[str, tuple[str, ...]
     return out
 
 
-def _require_linked(hosts: list[HostSpec]) -> None:
-    """Every router reaches every other through the ``connect`` links (either direction of a link counts)."""
-    adj = {h.name: set(h.connect) for h in hosts}
-    for h in hosts:
-        for c in h.connect:
-            adj[c].add(h.name)
-    seen, todo = {hosts[0].name}, [hosts[0].name]
-    while todo:
-        for n in adj[todo.pop()] - seen:
-            seen.add(n)
-            todo.append(n)
-    if len(seen) != len(hosts):
-        raise HostsError(f"hosts: the connect links leave host(s) {sorted(set(adj) - seen)} apart from "
-                         f"{hosts[0].name!r}")
+def _require_full_mesh(hosts: list[HostSpec]) -> None:
+    """Every pair of routers linked (either direction of a link counts): a host's router forwards only to the
+    routers it links to, one hop (zenoh peers, swarmshape/transport.py), so a pair without a link never hears
+    each other's robots."""
+    linked = {frozenset((h.name, c)) for h in hosts for c in h.connect}
+    missing = [(a.name, b.name) for i, a in enumerate(hosts) for b in hosts[i + 1:]
+               if frozenset((a.name, b.name)) not in linked]
+    if missing:
+        a, b = missing[0]
+        raise HostsError(f"hosts: no link between hosts {a!r} and {b!r} (and {len(missing) - 1} more pair(s)): each "
+                         f"router forwards only to the routers it links to, so every pair of hosts needs a link; name "
+                         f"it in one of the two connect lists, or leave connect out (default: every host listed "
+                         f"before it)")
 
 
 def host_of(hosts: tuple[HostSpec, ...], name: str) -> HostSpec:

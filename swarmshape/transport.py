@@ -1,8 +1,22 @@
 """Zenoh session configuration shared by every process.
 
-One topology everywhere: a zenoh router per host, every swarm process a client
-of its host's router, routers connected to each other across hosts. Multicast
+One topology everywhere: a router per host, every swarm process a client of
+its host's router, and the routers of all hosts linked in a full mesh. Multicast
 scouting is always off: endpoints are explicit.
+
+A host's router is a zenoh *peer*, not a zenoh router. Zenoh routers keep a
+link-state graph of each other and route over several hops; under the netlab's
+faults (a restarted router, a healed partition, links that a lease ended at
+30 % loss) zenoh 1.10's routers lost routes, logging thousands of ``unknown
+routing context`` errors in a run, and a host could stay deaf to the world's
+clock or to another host's robots until its router was restarted. Peers in
+zenoh's default peer-to-peer routing forward what their clients publish to
+every peer they are linked to, and what those send them to their clients: one
+hop, no graph to get wrong. A link that comes back declares its interests
+afresh. The price is that every pair of hosts needs its own link (hosts.py
+refuses a mesh with a pair missing), which on an IP network costs nothing but
+a connection. Gossip is off: a peer dials only the hosts its scenario names,
+so no two peers dial each other (docs/operations.md, *Router links*).
 
 Between routers the link may be ``tcp`` (one stream link) or ``tcp+udp``: every
 stream endpoint gets a datagram twin on the same address and port, and the two
@@ -86,7 +100,7 @@ class ZenohOptions:
     connect: list[str] = field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
     listen: list[str] = field(default_factory=list)
     lease_ms: int = 3000  # how long the peers wait on a silent link from this session before they close it
-    link: str = "tcp"  # routers only: "tcp" or "tcp+udp" (module docstring)
+    link: str = "tcp"  # the hosts' routers (peers) only: "tcp" or "tcp+udp" (module docstring)
     extra_json5: dict[str, str] = field(default_factory=dict)
 
     def config(self) -> zenoh.Config:
@@ -94,7 +108,7 @@ class ZenohOptions:
             raise TransportError(f"zenoh mode {self.mode!r} must be client, peer or router")
         if self.link not in LINKS:
             raise TransportError(f"zenoh link {self.link!r} must be one of {', '.join(LINKS)}")
-        if self.link != "tcp" and self.mode != "router":
+        if self.link != "tcp" and self.mode == "client":
             # a client holds one link to one router: its host's, over loopback, where nothing is lost
             raise TransportError(f"link {self.link!r} is for routers; a {self.mode} uses its endpoints as given")
         for e in [*self.connect, *self.listen]:
@@ -109,7 +123,7 @@ class ZenohOptions:
         conf = zenoh.Config()
         conf.insert_json5("mode", json.dumps(self.mode))
         conf.insert_json5("scouting/multicast/enabled", "false")
-        conf.insert_json5("scouting/gossip/enabled", "true" if self.mode != "client" else "false")
+        conf.insert_json5("scouting/gossip/enabled", "false")  # nobody dials what the scenario does not name
         conf.insert_json5("connect/endpoints", json.dumps(connect))
         conf.insert_json5("listen/endpoints", json.dumps(listen))
         conf.insert_json5("transport/link/tx/lease", str(int(self.lease_ms)))
@@ -149,7 +163,8 @@ def with_datagram_twins(endpoints: list[str]) -> list[str]:
 
 
 def router_options(listen: str, connect: list[str] | None = None, link: str = "tcp") -> ZenohOptions:
-    return ZenohOptions(mode="router", listen=[listen], connect=list(connect or []), link=link)
+    """A host's router: a zenoh peer that routes for its clients, linked to the other hosts' (module docstring)."""
+    return ZenohOptions(mode="peer", listen=[listen], connect=list(connect or []), link=link)
 
 
 def client_options(router: str) -> ZenohOptions:
