@@ -134,13 +134,6 @@ def test_the_units_commands_make_one_secured_swarm_across_three_namespaces(netwo
     assert not [ns for ns in netlab.list_namespaces() if ns.startswith(netlab.PREFIX + f"-{os.getpid()}-")]
 
 
-@pytest.mark.xfail(strict=False, reason="open (issue 11): at 30 % loss the routers' 1 s lease expires links, which "
-                   "zenoh re-opens with routing errors (docs/operations.md, the routers' lease), and QUIC's own "
-                   "recovery can stall the datagram link for seconds (host c heard no clock for 6.3 s in one run); "
-                   "the invariant's worst tick passed the 0.5 stated here in 1 of 4 runs this release (1.38, the "
-                   "others 0.004-0.34), "
-                   "and in a fresh-clone run the route watch restarted the world's host's router during the loss "
-                   "and host b got no clock from it to the end")
 def test_loss_on_every_link_keeps_one_swarm_and_the_invariant_bounded(network_run):
     res, out = network_run
     s = Series.load_npz(out / "series.npz")
@@ -149,28 +142,31 @@ def test_loss_on_every_link_keeps_one_swarm_and_the_invariant_bounded(network_ru
     inv_clean, inv10, inv30 = (window(s, inv, *w) for w in ((8.0, 12.0), (13.0, 18.0), (19.0, 24.0)))
     rms = [float(np.sqrt(np.mean(e**2))) for e in (clean, l10, l30)]
     r = {row["value"]: row for row in rows(out) if row["kind"] == "net_loss"}
+    _say("netlab loss", rms_clean_m=rms[0], rms_10pct_m=rms[1], rms_30pct_m=rms[2],
+         ratio_10=rms[1] / rms[0], ratio_30=rms[2] / rms[0], inv_ticks=(len(inv_clean), len(inv10), len(inv30)),
+         **{f"inv_{w}_max": max(v, default=float("nan"))
+            for w, v in (("clean", inv_clean), ("10", inv10), ("30", inv30))},
+         dropped_10=r["0.1"]["packets_dropped"], dropped_30=r["0.3"]["packets_dropped"])
     # the rules dropped about what they should: each direction of each pair crosses one 10 % / 30 % rule
     assert int(r["0.1"]["packets_dropped"]) > 100 and int(r["0.3"]["packets_dropped"]) > 3 * 100
-    # tracking as a ratio to the lossless window is measured and reported, not asserted: the lossless window is a
-    # few centimetres, so the ratio swings with it (docs/operations.md, *Router links*, has the runs' RMS); what
-    # holds is that the swarm stays one swarm and is whole again soon after the loss ends
+    # the swarm tracks: its centre's RMS error stays below the robots' 2 m spacing at 10 % and 30 % (0.07-0.31 m
+    # and 0.14-0.86 m in six runs on a loaded machine, since the routers are zenoh peers; 7.8 m in a run before,
+    # where a host's routes were lost). The ratio to the lossless window is reported, not asserted: that window
+    # is a few centimetres, so the ratio swings with it (docs/operations.md, *Peers, not zenoh routers*)
+    assert max(rms[1:]) < 2.0, rms
+    # and it is one swarm again soon after the loss ends
     clean_end = next(row for row in rows(out) if row["kind"] == "net_loss" and row["value"] == "0.0")
     assert num(clean_end, "whole_s") is not None and num(clean_end, "whole_s") < 5.0, clean_end
     # the invariant (the mean of gamma minus that of z) does not drift: its worst tick stays within 0.5
     for v in (inv10, inv30):
         assert len(v) > 0, "no tick on which every robot reported"  # 4-110 of the 250 under load
         assert float(v.max()) < 0.5, float(v.max())
-    _say("netlab loss", rms_clean_m=rms[0], rms_10pct_m=rms[1], rms_30pct_m=rms[2],
-         ratio_10=rms[1] / rms[0], ratio_30=rms[2] / rms[0], inv_ticks=(len(inv_clean), len(inv10), len(inv30)),
-         inv_clean_max=float(inv_clean.max()) if len(inv_clean) else float("nan"),
-         inv_10_max=float(inv10.max()), inv_30_max=float(inv30.max()),
-         dropped_10=r["0.1"]["packets_dropped"], dropped_30=r["0.3"]["packets_dropped"])
 
 
-@pytest.mark.xfail(strict=False, reason="open (issue 11): after heals on tcp router links zenoh 1.10 has lost routes "
-                   "that the route watch could not see (two fresh-clone runs of four, a full-suite run); its third and "
-                   "fourth signs are for those. On tcp+udp, the shipped link since, six heals of seven were whole "
-                   "in 0.4-2.0 s; in the seventh, a fresh-clone run, b's robots were back only 7.4 s after it")
+@pytest.mark.xfail(strict=False, reason="open (issue 11): with the routers as zenoh peers four heals of five were "
+                   "whole in 1.0-4.5 s; in the fifth the link between hosts b and c came back with zenoh's mapping "
+                   "of keys off (c got samples under keys of another kind, b none of robot 7's telemetry), which "
+                   "the route watch mended 4 s after the heal, and the swarm was not whole before the next fault")
 def test_partition_of_one_host_is_noticed_and_healed(hosts_run):
     res, out = hosts_run
     part = next(r for r in rows(out) if r["kind"] == "partition")
@@ -224,16 +220,14 @@ def test_restart_router(hosts_run):
          router_reconverge_s=router["reconverge_s"], worst_router_m=router["worst_error_m"])
 
 
-@pytest.mark.xfail(strict=False, reason="open (issue 11): on a loaded machine the swarm has not always re-converged "
-                   "by the last 6 s after the router restart: 2.3 m off in a fresh-clone run where every fault was "
-                   "whole again in time, against 0.06-0.64 m in seven quieter runs (docs/network.md)")
 def test_the_estimates_stay_true_through_every_fault(hosts_run):
     """After a host's robots rejoined 10-15 m behind the others, a partition and a router restart, every robot's
     estimate is still the swarm's shape: over 6 s before the last second (in which the processes stop, and a
     neighbour's stopping moves an estimate by metres) its centre within 2 m of the true centre and its spreads'
-    sum within a factor of 2 of the true one (0.5-1.5 m and 7-55 % measured). Before the formation frame held still
-    where its nominal flow outran the vehicles (core/frame.py), the estimates ran away to spreads of 10^4 m^2
-    after the rejoin in two runs of four and the robots scattered over 200 m."""
+    sum within a factor of 2 of the true one (0.14-1.34 m and 1-35 % in five runs with the routers as peers; 15 and
+    17 m in two runs as zenoh routers, whose restarted router took 7.6 s to be whole). Before the formation frame
+    held still where its nominal flow outran the vehicles (core/frame.py), the estimates ran away to spreads of
+    10^4 m^2 after the rejoin in two runs of four and the robots scattered over 200 m."""
     _, out = hosts_run
     s = Series.load_npz(out / "series.npz")
     a, m = s.true_shape(), (s.t >= s.t[-1] - 7.0) & (s.t < s.t[-1] - 1.0)
