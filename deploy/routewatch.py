@@ -1,9 +1,10 @@
 """When a host's router has lost its routes to another host, from what the host's supervisor hears.
 
 The signs below were found when the hosts' routers were zenoh routers, whose multi-hop link-state graph zenoh
-1.10 got wrong under faults. They are zenoh peers now, one hop each (swarmshape/transport.py), and in the netlab
-runs since only the first sign fired, once, for telemetry held up at 30 % loss; the watch stays as a safety
-net for whatever else can leave a link without its declarations.
+1.10 got wrong under faults. They are zenoh peers now, one hop each (swarmshape/transport.py). In eleven netlab
+runs since, the watch acted twice: once for telemetry that the stream held up at 30 % loss (a restart the routes
+did not need), and once after a heal whose link came back with zenoh's mapping of keys off (the sixth sign; a
+restart they did need). So it stays, for whatever else can leave a link without its declarations.
 
 Three zenoh 1.10 routers linked to each other did not always restore their routes after a partition healed: in
 one netlab run of three, host b's router stayed without the routes to host c's robots for the 8 s up to the next

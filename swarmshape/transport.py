@@ -13,10 +13,12 @@ clock or to another host's robots until its router was restarted. Peers in
 zenoh's default peer-to-peer routing forward what their clients publish to
 every peer they are linked to, and what those send them to their clients: one
 hop, no graph to get wrong. A link that comes back declares its interests
-afresh. The price is that every pair of hosts needs its own link (hosts.py
-refuses a mesh with a pair missing), which on an IP network costs nothing but
-a connection. Gossip is off: a peer dials only the hosts its scenario names,
-so no two peers dial each other (docs/operations.md, *Router links*).
+afresh (in one netlab heal of five it came back with its keys mismapped, which
+the route watch mends: deploy/routewatch.py). The price is that every pair of
+hosts needs its own link (hosts.py refuses a mesh with a pair missing), which
+on an IP network costs one connection. Gossip is off: a peer dials only the
+hosts its scenario names, so no two peers dial each other (docs/operations.md,
+*Peers, not zenoh routers*).
 
 Between routers the link may be ``tcp`` (one stream link) or ``tcp+udp``: every
 stream endpoint gets a datagram twin on the same address and port, and the two
