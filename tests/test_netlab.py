@@ -6,7 +6,8 @@ the recorder), each with a fault schedule, at speed 1:
 - *loss*: lossless until 12 s, 10 % loss on every link from 12 s, 30 % from 18 s, clean at 24 s; 30 s.
 - *hosts*: host c killed (SIGKILL of every process) at 10 s,
   started again at 16 s, host b partitioned from the rest at 34 s and healed at 39 s, host b's router
-  killed at 47 s (its supervisor starts it again); 60 s.
+  killed at 50 s (its supervisor starts it again); 63 s. The heal has 11 s before the next fault, so the 10 s
+  its test allows can be measured.
 
 Both runs are secured, as swarm netlab and swarm deploy are by default: an authority of the lab's, each
 host's credentials in its folder, every router on TLS with the swarm's permissions. The routers link as the
@@ -106,10 +107,10 @@ def network_run(tmp_path_factory):
 def hosts_run(tmp_path_factory):
     require()
     tmp = tmp_path_factory.mktemp("netlab")
-    path = scenario(tmp, "hosts", 60.0, [
+    path = scenario(tmp, "hosts", 63.0, [
         {"kind": "kill_host", "at": 10.0, "host": "c"}, {"kind": "restart_host", "at": 16.0, "host": "c"},
         {"kind": "partition", "at": 34.0, "hosts": ["b"]}, {"kind": "heal", "at": 39.0},
-        {"kind": "restart_router", "at": 47.0, "host": "b"}])
+        {"kind": "restart_router", "at": 50.0, "host": "b"}])
     out = tmp / "hosts"
     res = netrun.run_netlab(str(path), out, quiet=True)
     return res, out
@@ -163,10 +164,6 @@ def test_loss_on_every_link_keeps_one_swarm_and_the_invariant_bounded(network_ru
         assert float(v.max()) < 0.5, float(v.max())
 
 
-@pytest.mark.xfail(strict=False, reason="open (issue 11): with the routers as zenoh peers four heals of five were "
-                   "whole in 1.0-4.5 s; in the fifth the link between hosts b and c came back with zenoh's mapping "
-                   "of keys off (c got samples under keys of another kind, b none of robot 7's telemetry), which "
-                   "the route watch mended 4 s after the heal, and the swarm was not whole before the next fault")
 def test_partition_of_one_host_is_noticed_and_healed(hosts_run):
     res, out = hosts_run
     part = next(r for r in rows(out) if r["kind"] == "partition")
@@ -176,8 +173,9 @@ def test_partition_of_one_host_is_noticed_and_healed(hosts_run):
     assert num(part, "detect_s") is not None and num(part, "detect_s") < 3.0, part
     assert int(part["packets_dropped"]) > 0
     # after the heal the routers link again (each link dialled from one end, retried every second at most) and
-    # every robot hears all its neighbours: whole within 10 s (0.4-5.5 s in six runs). Where zenoh still loses a
-    # route, the host's route watch restarts its router after 3 s, which restores it in 1-2 s. The centre's
+    # every robot hears all its neighbours: whole within 10 s (1.0-4.5 s in four runs of five with the routers as
+    # peers). Where a link comes back with zenoh's mapping of its keys off (the fifth), the hosts' route watch
+    # restarts their routers 3-4 s after the heal: whole 7.2 s after it, by the observers. The centre's
     # re-convergence is reported: b's robots stood still while cut off from the world and the others drove on,
     # so the swarm gathers again at its gains
     assert num(heal, "detect_s") is not None and num(heal, "whole_s") is not None, heal
