@@ -4,7 +4,11 @@ The signs below were found when the hosts' routers were zenoh routers, whose mul
 1.10 got wrong under faults. They are zenoh peers now, one hop each (swarmshape/transport.py). In eleven netlab
 runs since, the watch acted twice: once for telemetry that the stream held up at 30 % loss (a restart the routes
 did not need), and once after a heal whose link came back with zenoh's mapping of keys off (the sixth sign; a
-restart they did need). So it stays, for whatever else can leave a link without its declarations.
+restart they did need). So it stays, for whatever else can leave a link without its declarations. In a later
+run at 30 % loss two hosts' routers were restarted for the first sign, the world's among them, and each restart
+silenced the restarted router's links for 2-7 s more. In each, nothing of the unheard robot's whole host had come
+(the observers' records): one link carries a host, and its silence is a stall far more often than lost routes.
+So a robot whose whole host is silent here counts as lost only after :data:`LINK_STALL_S`.
 
 Three zenoh 1.10 routers linked to each other did not always restore their routes after a partition healed: in
 one netlab run of three, host b's router stayed without the routes to host c's robots for the 8 s up to the next
@@ -74,6 +78,8 @@ import math
 from collections.abc import Iterable
 
 ROUTE_LOSS_S = 3.0  # vouched for, yet unheard here this long: the routes are lost (reconnects take 1-4 s)
+LINK_STALL_S = 10.0  # ... when nothing of the robot's whole host is heard here: its link is silent, which under
+# heavy loss lasted 5-7 s and recovered by itself (TCP's backoff is capped at 1 s, QUIC's is not)
 VOUCH_S = 1.0  # a neighbour's report of a live edge counts this long
 COOLDOWN_S = 20.0  # after a restart, the routes and the agents' reconnects settle before the next is judged
 MISROUTED_S = 1.0  # samples under keys of another kind, without a break longer than VOUCH_S, this long
@@ -86,8 +92,13 @@ class RouteWatch:
     hosts whose routes are lost, and :meth:`restarted` holds the judgement for a cooldown."""
 
     def __init__(self, remote: Iterable[int], now: float, loss_s: float = ROUTE_LOSS_S,
-                 cooldown_s: float = COOLDOWN_S, world_host: Iterable[int] = (), world_elsewhere: bool = False):
+                 cooldown_s: float = COOLDOWN_S, world_host: Iterable[int] = (), world_elsewhere: bool = False,
+                 remote_hosts: Iterable[Iterable[int]] = ()):
         self.remote = frozenset(remote)  # the robots of the other hosts
+        # remote robot -> the robots of its host (without the hosts given: all the other hosts' robots)
+        self._host_of = {j: self.remote for j in self.remote}
+        for robots in remote_hosts:
+            self._host_of.update({j: frozenset(robots) & self.remote for j in robots if j in self.remote})
         self.world_elsewhere = world_elsewhere  # the world runs on another host
         self._clock_heard = False
         self._local_up: dict[int, float] = {}  # robot of this host -> since when its token is up here
@@ -149,9 +160,14 @@ class RouteWatch:
             self._token_went.discard(rid)
             self._token_back[rid] = now
 
-    def _lasted(self, now: float, *since: float) -> bool:
-        """Whether ``loss_s`` has passed since the latest of ``since`` and of the last restart's hold."""
-        return now - max(*since, self._judged_from) >= self.loss_s
+    def _lasted(self, now: float, *since: float, wait: float | None = None) -> bool:
+        """Whether ``wait`` (default ``loss_s``) has passed since the latest of ``since`` and of the last restart's
+        hold."""
+        return now - max(*since, self._judged_from) >= (self.loss_s if wait is None else wait)
+
+    def _host_silent(self, j: int, now: float) -> bool:
+        """Nothing of remote robot ``j``'s host heard here within :data:`VOUCH_S`: the link to it is silent."""
+        return all(now - self._heard.get(k, -math.inf) > VOUCH_S for k in self._host_of[j])
 
     def _vouched_from(self, j: int, now: float) -> float:
         """Since when ``j`` has been vouched for without a break (``inf``: it is not now)."""
@@ -160,10 +176,14 @@ class RouteWatch:
     def lost(self, now: float) -> list[int]:
         """The remote robots vouched for without a break for ``loss_s`` and unheard all that time, but for those a
         robot of this host hears now: its consensus messages come through this host's router, so the routes to
-        it are there, and only its telemetry is held up (nothing while held)."""
+        it are there, and only its telemetry is held up (nothing while held). Where nothing of the robot's whole
+        host is heard here, :data:`LINK_STALL_S` instead: one link carries all of a host's robots (the routers
+        are peers), and its silence under loss was a stall that ended by itself, while lost routes left some of
+        that host heard."""
         return sorted(j for j in self.remote
                       if now - self._reached.get(j, -math.inf) > VOUCH_S
-                      and self._lasted(now, self._vouched_from(j, now), self._heard.get(j, -math.inf)))
+                      and self._lasted(now, self._vouched_from(j, now), self._heard.get(j, -math.inf),
+                                       wait=LINK_STALL_S if self._host_silent(j, now) else None))
 
     def stale(self, now: float) -> list[int]:
         """The robots of this host whose vehicle state has been stale for ``loss_s`` while robots of the world's host
@@ -212,7 +232,9 @@ class RouteWatch:
             return (f"samples have come under keys they were not put on for {MISROUTED_S:g} s (zenoh's mapping of "
                     "keys on a link of this router is off)")
         if lost := self.lost(now):
-            return f"robots {lost} are live to their neighbours but unheard here for {s}"
+            quiet = all(self._host_silent(j, now) for j in lost)
+            return (f"robots {lost} are live to their neighbours but unheard here for "
+                    + (f"{LINK_STALL_S:g} s, and nothing of their host either" if quiet else s))
         if stale := self.stale(now):
             return f"robots {stale} of this host hear the world's host but got no vehicle state from it for {s}"
         if deaf := self.deaf(now, running):

@@ -189,7 +189,8 @@ class Deployment:
         # on a host of several, the restart of a router that lost its routes to another host (deploy/routewatch.py)
         self.route_watch = RouteWatch(set(sc.ids) - set(self.host.robots), time.monotonic(),
                                       world_host=next(h.robots for h in sc.hosts if h.world),
-                                      world_elsewhere=not self.host.world) \
+                                      world_elsewhere=not self.host.world,
+                                      remote_hosts=[h.robots for h in sc.hosts if h.name != self.host.name]) \
             if self.host is not None and len(sc.hosts) > 1 else None
         self.segments: list[Path] = []  # the recorder's log segments, in order
         self._scenario_arg = scenario_path

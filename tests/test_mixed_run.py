@@ -23,7 +23,7 @@ from swarmshape.bridge.geodesy import Datum
 from swarmshape.bridge.rover_emulator import RoverConfig, RoverEmulator
 from swarmshape.deploy.log_series import series_from_log
 from swarmshape.deploy.mcap_log import load_log
-from swarmshape.deploy.run import free_port, run_deployment
+from swarmshape.deploy.run import run_deployment
 from swarmshape.protocol import VEHICLE_CAN_MOVE, Keys
 from swarmshape.scenario import SITL_HOME, dump_toml, load
 
@@ -35,30 +35,32 @@ WINDOW_S = 20.0
 
 
 def mixed_run(tmp_path, arm_after_s: float) -> dict:
-    port = free_port()
     start = (6.0, 3.0)  # rear axle of robot 6 in the swarm frame
-    d = {
-        "name": "mixed", "duration_s": 30.0, "metrics": {"window_start_s": WINDOW_S},
-        "rates": {"control_hz": 20.0, "warmup_s": 2.0},
-        "vehicle": {"wheelbase_m": 0.4, "lookahead_m": 0.3, "max_speed_mps": 2.0, "max_steering_rad": 0.6,
-                    "max_steering_rate_radps": 1.5},
-        "gains": {"kbar": [1.0, 1.0, 1.0, 0.3, 0.3], "kchk": 0.0008},
-        "trajectory": {"kind": "line", "origin": [3.0, 1.5], "heading": 0.0, "speed": 0.3, "s2": 2.0, "s1": 6.0},
-        "graph": {"edges": [[1, 2], [2, 3], [3, 6], [6, 5], [5, 4], [4, 1], [2, 5]]},
-        "robots": [{"id": i + 1, "state": [3.0 * (i % 3), 3.0 * (i // 3), 0.0, 0.0]} for i in range(6)],
-        "frame": {"datum": list(SITL_HOME)},
-        "network": {"state_timeout_s": 0.5},
-    }
-    # the rover's own geometry (the simulated robots' is 0.4 m): it reaches the bridge and the agent's model
-    d["robots"][BRIDGED - 1].update(mavlink=f"tcp:127.0.0.1:{port}", vehicle={"wheelbase_m": 0.63})
-    path = tmp_path / "mixed.toml"
-    path.write_text(dump_toml(d))
-    sc = load(path)
-    assert sc.robot(BRIDGED).state[:2] == start and sc.vehicle_of(BRIDGED).wheelbase == 0.63
     lat, lon, _ = Datum(*SITL_HOME).to_geodetic(*start)
     cfg = RoverConfig(lat=lat, lon=lon, alt=SITL_HOME[2], heading_deg=90.0, init_s=0.5, ekf_ready_s=arm_after_s,
                       wheelbase=0.63, max_steer_deg=math.degrees(0.6))
-    with RoverEmulator(cfg, [f"tcp:127.0.0.1:{port}"]):
+    # the emulator binds a port of its own choosing: a port picked free beforehand was taken before the emulator
+    # bound it in a fresh-clone run ("Address already in use"; both runs start at once, and the other's processes
+    # open connections from ports of the same range)
+    with RoverEmulator(cfg, ["tcp:127.0.0.1:0"]) as emu:
+        d = {
+            "name": "mixed", "duration_s": 30.0, "metrics": {"window_start_s": WINDOW_S},
+            "rates": {"control_hz": 20.0, "warmup_s": 2.0},
+            "vehicle": {"wheelbase_m": 0.4, "lookahead_m": 0.3, "max_speed_mps": 2.0, "max_steering_rad": 0.6,
+                        "max_steering_rate_radps": 1.5},
+            "gains": {"kbar": [1.0, 1.0, 1.0, 0.3, 0.3], "kchk": 0.0008},
+            "trajectory": {"kind": "line", "origin": [3.0, 1.5], "heading": 0.0, "speed": 0.3, "s2": 2.0, "s1": 6.0},
+            "graph": {"edges": [[1, 2], [2, 3], [3, 6], [6, 5], [5, 4], [4, 1], [2, 5]]},
+            "robots": [{"id": i + 1, "state": [3.0 * (i % 3), 3.0 * (i // 3), 0.0, 0.0]} for i in range(6)],
+            "frame": {"datum": list(SITL_HOME)},
+            "network": {"state_timeout_s": 0.5},
+        }
+        # the rover's own geometry (the simulated robots' is 0.4 m): it reaches the bridge and the agent's model
+        d["robots"][BRIDGED - 1].update(mavlink=f"tcp:127.0.0.1:{emu.ports[0]}", vehicle={"wheelbase_m": 0.63})
+        path = tmp_path / "mixed.toml"
+        path.write_text(dump_toml(d))
+        sc = load(path)
+        assert sc.robot(BRIDGED).state[:2] == start and sc.vehicle_of(BRIDGED).wheelbase == 0.63
         summary = run_deployment(sc, str(path), tmp_path / "out", figures=False, quiet=True)
     assert summary["failures"] == [], summary["failures"]
     log = load_log(tmp_path / "out" / "swarm.mcap")

@@ -145,7 +145,7 @@ def test_loss_on_every_link_keeps_one_swarm_and_the_invariant_bounded(network_ru
     r = {row["value"]: row for row in rows(out) if row["kind"] == "net_loss"}
     _say("netlab loss", rms_clean_m=rms[0], rms_10pct_m=rms[1], rms_30pct_m=rms[2],
          ratio_10=rms[1] / rms[0], ratio_30=rms[2] / rms[0], inv_ticks=(len(inv_clean), len(inv10), len(inv30)),
-         **{f"inv_{w}_max": max(v, default=float("nan"))
+         **{f"inv_{w}_max": float(v.max()) if len(v) else float("nan")
             for w, v in (("clean", inv_clean), ("10", inv10), ("30", inv30))},
          dropped_10=r["0.1"]["packets_dropped"], dropped_30=r["0.3"]["packets_dropped"])
     # the rules dropped about what they should: each direction of each pair crosses one 10 % / 30 % rule

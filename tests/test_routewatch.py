@@ -1,7 +1,15 @@
 """The route watch (deploy/routewatch.py): when a host's supervisor restarts its router for lost routes, and when
 it must not (a partition, a dead host, start-up, right after a restart)."""
 
-from swarmshape.deploy.routewatch import COOLDOWN_S, MISROUTED_S, NO_CLOCK_S, ROUTE_LOSS_S, VOUCH_S, RouteWatch
+from swarmshape.deploy.routewatch import (
+    COOLDOWN_S,
+    LINK_STALL_S,
+    MISROUTED_S,
+    NO_CLOCK_S,
+    ROUTE_LOSS_S,
+    VOUCH_S,
+    RouteWatch,
+)
 
 LOCAL, REMOTE = {3, 5, 6}, {1, 2, 4, 7, 8, 9}  # host b of scenarios/paper-3hosts.toml
 
@@ -40,6 +48,28 @@ def test_a_robot_this_hosts_robots_hear_is_no_lost_route_when_only_its_telemetry
     assert not any(feed(w, 0.0, 10.0, everyone))
     stalled = {r: v for r, v in everyone.items() if r not in (1, 2, 4)}
     assert not any(feed(w, 10.0, 10.0 + 3 * ROUTE_LOSS_S, stalled))
+
+
+def test_a_host_whose_whole_link_is_silent_waits_longer_than_one_with_some_of_its_robots_heard():
+    """With the hosts given, a silence of every robot of host c here (its link stalled under loss: 5-7 s in the
+    netlab, then it came back) counts only after LINK_STALL_S; one robot of c unheard while c's others are heard
+    (the link carries c, but not that robot's keys) after ROUTE_LOSS_S, as before."""
+    everyone = {3: [2, 4], 5: [2, 4, 8], 6: [9], 1: [2], 2: [1, 3, 5], 4: [5, 7], 7: [4, 8], 8: [5, 7, 9], 9: [6, 8]}
+    hosts = [{1, 2, 4}, {7, 8, 9}]
+    w = RouteWatch(REMOTE, now=0.0, remote_hosts=hosts)
+    assert not any(feed(w, 0.0, 10.0, everyone))
+    without_c = {r: [j for j in v if j not in (7, 8, 9) or r == 4] for r, v in everyone.items() if r not in (7, 8, 9)}
+    said = feed(w, 10.0, 10.0 + LINK_STALL_S + 1.0, without_c)
+    first = next(i for i, s in enumerate(said) if s)
+    assert said[first] == [7] and 10.0 + 0.2 * first > 10.0 + LINK_STALL_S
+    assert "nothing of their host either" in w.verdict(10.0 + LINK_STALL_S + 1.0, LOCAL)
+    w = RouteWatch(REMOTE, now=0.0, remote_hosts=hosts)
+    assert not any(feed(w, 0.0, 10.0, everyone))
+    without_7 = {r: v for r, v in everyone.items() if r != 7}
+    said = feed(w, 10.0, 10.0 + ROUTE_LOSS_S + 1.0, without_7)
+    first = next(i for i, s in enumerate(said) if s)
+    assert said[first] == [7] and 10.0 + ROUTE_LOSS_S < 10.0 + 0.2 * first < 10.0 + ROUTE_LOSS_S + 0.5
+    assert w.verdict(10.0 + ROUTE_LOSS_S + 1.0, LOCAL).endswith(f"unheard here for {ROUTE_LOSS_S:g} s")
 
 
 def test_a_partition_a_dead_host_and_the_start_are_no_lost_route():
