@@ -6,9 +6,11 @@ runs since, the watch acted twice: once for telemetry that the stream held up at
 did not need), and once after a heal whose link came back with zenoh's mapping of keys off (the sixth sign; a
 restart they did need). So it stays, for whatever else can leave a link without its declarations. In a later
 run at 30 % loss two hosts' routers were restarted for the first sign, the world's among them, and each restart
-silenced the restarted router's links for 2-7 s more. In each, nothing of the unheard robot's whole host had come
-(the observers' records): one link carries a host, and its silence is a stall far more often than lost routes.
-So a robot whose whole host is silent here counts as lost only after :data:`LINK_STALL_S`.
+silenced the restarted router's links for 2-7 s more. At the world's host nothing of the unheard robots' whole
+host had come for 5-6 s (the lab's observer, a client of the same router): one link carries a host, and its
+silence is a stall far more often than lost routes. So a robot whose whole host is silent here counts as lost
+only after :data:`LINK_STALL_S`. (At the other host the observer heard the robot all along: that supervisor
+missed telemetry its router delivered, as in the third sign's runs, which nothing here can tell.)
 
 Three zenoh 1.10 routers linked to each other did not always restore their routes after a partition healed: in
 one netlab run of three, host b's router stayed without the routes to host c's robots for the 8 s up to the next
