@@ -12,6 +12,8 @@ from swarmshape.deploy.routewatch import (
 )
 
 LOCAL, REMOTE = {3, 5, 6}, {1, 2, 4, 7, 8, 9}  # host b of scenarios/paper-3hosts.toml
+# every robot of the paper's graph with its live neighbours, as its telemetry lists them when all is well
+EVERYONE = {3: [2, 4], 5: [2, 4, 8], 6: [9], 1: [2], 2: [1, 3, 5], 4: [5, 7], 7: [4, 8], 8: [5, 7, 9], 9: [6, 8]}
 
 
 def feed(w: RouteWatch, t0: float, t1: float, heard: dict[int, list[int]], step: float = 0.2) -> list[list[int]]:
@@ -27,7 +29,7 @@ def feed(w: RouteWatch, t0: float, t1: float, heard: dict[int, list[int]], step:
 
 def test_a_robot_vouched_for_but_unheard_is_a_lost_route_once_it_lasts():
     w = RouteWatch(REMOTE, now=0.0)
-    everyone = {3: [2, 4], 5: [2, 4, 8], 6: [9], 1: [2], 2: [1, 3, 5], 4: [5, 7], 7: [4, 8], 8: [5, 7, 9], 9: [6, 8]}
+    everyone = EVERYONE
     assert not any(feed(w, 0.0, 10.0, everyone))
     # the routes from c's robots to this host go: a still hears them (robot 4 lists 7), this host does not, and
     # its own robots' edges to them time out
@@ -44,7 +46,7 @@ def test_a_robot_this_hosts_robots_hear_is_no_lost_route_when_only_its_telemetry
     """Heavy loss: the stream link that carries the telemetry stalls for seconds, the consensus datagrams still
     cross. This host's robots hear robots 2 and 4 of host a, whose telemetry does not come: no lost route."""
     w = RouteWatch(REMOTE, now=0.0)
-    everyone = {3: [2, 4], 5: [2, 4, 8], 6: [9], 1: [2], 2: [1, 3, 5], 4: [5, 7], 7: [4, 8], 8: [5, 7, 9], 9: [6, 8]}
+    everyone = EVERYONE
     assert not any(feed(w, 0.0, 10.0, everyone))
     stalled = {r: v for r, v in everyone.items() if r not in (1, 2, 4)}
     assert not any(feed(w, 10.0, 10.0 + 3 * ROUTE_LOSS_S, stalled))
@@ -54,7 +56,7 @@ def test_a_host_whose_whole_link_is_silent_waits_longer_than_one_with_some_of_it
     """With the hosts given, a silence of every robot of host c here (its link stalled under loss: 5-7 s in the
     netlab, then it came back) counts only after LINK_STALL_S; one robot of c unheard while c's others are heard
     (the link carries c, but not that robot's keys) after ROUTE_LOSS_S, as before."""
-    everyone = {3: [2, 4], 5: [2, 4, 8], 6: [9], 1: [2], 2: [1, 3, 5], 4: [5, 7], 7: [4, 8], 8: [5, 7, 9], 9: [6, 8]}
+    everyone = EVERYONE
     hosts = [{1, 2, 4}, {7, 8, 9}]
     w = RouteWatch(REMOTE, now=0.0, remote_hosts=hosts)
     assert not any(feed(w, 0.0, 10.0, everyone))
