@@ -29,11 +29,10 @@ def feed(w: RouteWatch, t0: float, t1: float, heard: dict[int, list[int]], step:
 
 def test_a_robot_vouched_for_but_unheard_is_a_lost_route_once_it_lasts():
     w = RouteWatch(REMOTE, now=0.0)
-    everyone = EVERYONE
-    assert not any(feed(w, 0.0, 10.0, everyone))
+    assert not any(feed(w, 0.0, 10.0, EVERYONE))
     # the routes from c's robots to this host go: a still hears them (robot 4 lists 7), this host does not, and
     # its own robots' edges to them time out
-    without_c = {r: [j for j in v if j not in (7, 8, 9) or r == 4] for r, v in everyone.items() if r not in (7, 8, 9)}
+    without_c = {r: [j for j in v if j not in (7, 8, 9) or r == 4] for r, v in EVERYONE.items() if r not in (7, 8, 9)}
     said = feed(w, 10.0, 10.0 + ROUTE_LOSS_S + 1.0, without_c)
     first = next(i for i, s in enumerate(said) if s)
     assert said[first] == [7] and 10.0 + 0.2 * first > 10.0 + ROUTE_LOSS_S  # 8 and 9: nobody heard here lists them
@@ -46,9 +45,8 @@ def test_a_robot_this_hosts_robots_hear_is_no_lost_route_when_only_its_telemetry
     """Heavy loss: the stream link that carries the telemetry stalls for seconds, the consensus datagrams still
     cross. This host's robots hear robots 2 and 4 of host a, whose telemetry does not come: no lost route."""
     w = RouteWatch(REMOTE, now=0.0)
-    everyone = EVERYONE
-    assert not any(feed(w, 0.0, 10.0, everyone))
-    stalled = {r: v for r, v in everyone.items() if r not in (1, 2, 4)}
+    assert not any(feed(w, 0.0, 10.0, EVERYONE))
+    stalled = {r: v for r, v in EVERYONE.items() if r not in (1, 2, 4)}
     assert not any(feed(w, 10.0, 10.0 + 3 * ROUTE_LOSS_S, stalled))
 
 
@@ -56,18 +54,17 @@ def test_a_host_whose_whole_link_is_silent_waits_longer_than_one_with_some_of_it
     """With the hosts given, a silence of every robot of host c here (its link stalled under loss: 5-7 s in the
     netlab, then it came back) counts only after LINK_STALL_S; one robot of c unheard while c's others are heard
     (the link carries c, but not that robot's keys) after ROUTE_LOSS_S, as before."""
-    everyone = EVERYONE
     hosts = [{1, 2, 4}, {7, 8, 9}]
     w = RouteWatch(REMOTE, now=0.0, remote_hosts=hosts)
-    assert not any(feed(w, 0.0, 10.0, everyone))
-    without_c = {r: [j for j in v if j not in (7, 8, 9) or r == 4] for r, v in everyone.items() if r not in (7, 8, 9)}
+    assert not any(feed(w, 0.0, 10.0, EVERYONE))
+    without_c = {r: [j for j in v if j not in (7, 8, 9) or r == 4] for r, v in EVERYONE.items() if r not in (7, 8, 9)}
     said = feed(w, 10.0, 10.0 + LINK_STALL_S + 1.0, without_c)
     first = next(i for i, s in enumerate(said) if s)
     assert said[first] == [7] and 10.0 + 0.2 * first > 10.0 + LINK_STALL_S
     assert "nothing of their host either" in w.verdict(10.0 + LINK_STALL_S + 1.0, LOCAL)
     w = RouteWatch(REMOTE, now=0.0, remote_hosts=hosts)
-    assert not any(feed(w, 0.0, 10.0, everyone))
-    without_7 = {r: v for r, v in everyone.items() if r != 7}
+    assert not any(feed(w, 0.0, 10.0, EVERYONE))
+    without_7 = {r: v for r, v in EVERYONE.items() if r != 7}
     said = feed(w, 10.0, 10.0 + ROUTE_LOSS_S + 1.0, without_7)
     first = next(i for i, s in enumerate(said) if s)
     assert said[first] == [7] and 10.0 + ROUTE_LOSS_S < 10.0 + 0.2 * first < 10.0 + ROUTE_LOSS_S + 0.5
