@@ -14,6 +14,8 @@ from swarmshape.deploy.routewatch import (
 LOCAL, REMOTE = {3, 5, 6}, {1, 2, 4, 7, 8, 9}  # host b of scenarios/paper-3hosts.toml
 # every robot of the paper's graph with its live neighbours, as its telemetry lists them when all is well
 EVERYONE = {3: [2, 4], 5: [2, 4, 8], 6: [9], 1: [2], 2: [1, 3, 5], 4: [5, 7], 7: [4, 8], 8: [5, 7, 9], 9: [6, 8]}
+# nothing of host c's robots comes here any more; robot 4 of host a still lists 7, so a still hears it
+WITHOUT_C = {r: [j for j in v if j not in (7, 8, 9) or r == 4] for r, v in EVERYONE.items() if r not in (7, 8, 9)}
 
 
 def feed(w: RouteWatch, t0: float, t1: float, heard: dict[int, list[int]], step: float = 0.2) -> list[list[int]]:
@@ -32,13 +34,12 @@ def test_a_robot_vouched_for_but_unheard_is_a_lost_route_once_it_lasts():
     assert not any(feed(w, 0.0, 10.0, EVERYONE))
     # the routes from c's robots to this host go: a still hears them (robot 4 lists 7), this host does not, and
     # its own robots' edges to them time out
-    without_c = {r: [j for j in v if j not in (7, 8, 9) or r == 4] for r, v in EVERYONE.items() if r not in (7, 8, 9)}
-    said = feed(w, 10.0, 10.0 + ROUTE_LOSS_S + 1.0, without_c)
+    said = feed(w, 10.0, 10.0 + ROUTE_LOSS_S + 1.0, WITHOUT_C)
     first = next(i for i, s in enumerate(said) if s)
     assert said[first] == [7] and 10.0 + 0.2 * first > 10.0 + ROUTE_LOSS_S  # 8 and 9: nobody heard here lists them
     w.restarted(15.0)  # held for the cooldown even though nothing changed
-    assert not any(feed(w, 15.0, 15.0 + COOLDOWN_S - 0.01, without_c))
-    assert feed(w, 15.0 + COOLDOWN_S, 15.0 + COOLDOWN_S + 0.5, without_c)[-1] == [7]
+    assert not any(feed(w, 15.0, 15.0 + COOLDOWN_S - 0.01, WITHOUT_C))
+    assert feed(w, 15.0 + COOLDOWN_S, 15.0 + COOLDOWN_S + 0.5, WITHOUT_C)[-1] == [7]
 
 
 def test_a_robot_this_hosts_robots_hear_is_no_lost_route_when_only_its_telemetry_is_held_up():
@@ -57,8 +58,7 @@ def test_a_host_whose_whole_link_is_silent_waits_longer_than_one_with_some_of_it
     hosts = [{1, 2, 4}, {7, 8, 9}]
     w = RouteWatch(REMOTE, now=0.0, remote_hosts=hosts)
     assert not any(feed(w, 0.0, 10.0, EVERYONE))
-    without_c = {r: [j for j in v if j not in (7, 8, 9) or r == 4] for r, v in EVERYONE.items() if r not in (7, 8, 9)}
-    said = feed(w, 10.0, 10.0 + LINK_STALL_S + 1.0, without_c)
+    said = feed(w, 10.0, 10.0 + LINK_STALL_S + 1.0, WITHOUT_C)
     first = next(i for i, s in enumerate(said) if s)
     assert said[first] == [7] and 10.0 + 0.2 * first > 10.0 + LINK_STALL_S
     assert "nothing of their host either" in w.verdict(10.0 + LINK_STALL_S + 1.0, LOCAL)
