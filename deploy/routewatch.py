@@ -250,4 +250,5 @@ class RouteWatch:
         return None
 
     def restarted(self, now: float) -> None:
+        """This host's router started again, whatever the cause: judge nothing for the cooldown."""
         self._judged_from = now + self.cooldown_s - self.loss_s

@@ -246,6 +246,11 @@ class Deployment:
         with open(p.log, "a") as f:
             f.write(f"--- run: restarted after {f'exit code {rc}' if why is None else f'routes lost ({why})'} ---\n")
         self._popen(p, "a")
+        if p.name == "router" and self.route_watch is not None:
+            # a new router, whatever the cause: its clients reconnect and the links re-form before the watch judges
+            # again (a router killed and restarted was once restarted again 0.06 s later, its agents not yet back,
+            # which cost the swarm 8 s instead of 1-2)
+            self.route_watch.restarted(time.monotonic())
         self.restarts.append({"process": p.name, "exit_code": rc, "t": self.progress.t,
                               **({} if why is None else {"reason": f"routes lost: {why}"})})
         where = f"log segment {self.segments[-1].name}" if p.name == "recorder" else self.endpoint
@@ -262,7 +267,6 @@ class Deployment:
             p.popen.kill()
             p.popen.wait()
         self._restart(p, None, why)
-        self.route_watch.restarted(time.monotonic())
 
     def say(self, msg: str) -> None:
         if not self.quiet:
