@@ -7,9 +7,9 @@ scouting is always off: endpoints are explicit.
 A host's router is a zenoh *peer*, not a zenoh router. Zenoh routers keep a
 link-state graph of each other and route over several hops; under the netlab's
 faults (a restarted router, a healed partition, links that a lease ended at
-30 % loss) zenoh 1.10's routers lost routes, logging thousands of ``unknown
-routing context`` errors in a run, and a host could stay deaf to the world's
-clock or to another host's robots until its router was restarted. Peers in
+30 % loss) zenoh 1.10's routers lost routes, logging up to thousands of
+``unknown routing context`` errors in a run, and a host could stay deaf to the
+world's clock or to another host's robots until its router was restarted. Peers in
 zenoh's default peer-to-peer routing forward what their clients publish to
 every peer they are linked to, and what those send them to their clients: one
 hop, no graph to get wrong. A link that comes back declares its interests
