@@ -232,9 +232,10 @@ def test_the_estimates_stay_true_through_every_fault(hosts_run):
     neighbour's stopping moves an estimate by metres) 95 % of the robot-ticks within 1 m of the true centre and
     none beyond 5 m, and the spreads' sum within a factor of 2 of the true one. Measured in nine runs with the
     routers as zenoh peers: the 95th percentile 0.04-0.59 m, the worst tick 0.14-2.2 m (one robot for a tick, an
-    edge of its in transition), the spreads 1-27 % off at worst. In three runs where the route watch stopped the
-    router again right after its supervisor had restarted it (fixed since), the swarm was whole only 7.6-8.0 s
-    after the kill, and the 95th percentile was 5.5-8.4 m, the worst 15-17 m. Before the formation frame held still
+    edge of its in transition), the spreads 1-27 % off at worst. In three runs where a route watch restarted a
+    router again soon after the kill (twice host b's own, 0.06 s after its supervisor's restart: fixed since),
+    the swarm was whole only 7.6-8.0 s after the kill, and the 95th percentile was 5.5-8.4 m, the worst 15-17 m.
+    Before the formation frame held still
     where its nominal flow outran the vehicles (core/frame.py), the estimates ran away to spreads of 10^4 m^2
     after the rejoin in two runs of four and the robots scattered over 200 m."""
     _, out = hosts_run
