@@ -152,8 +152,8 @@ def test_loss_on_every_link_keeps_one_swarm_and_the_invariant_bounded(network_ru
     assert int(r["0.1"]["packets_dropped"]) > 100 and int(r["0.3"]["packets_dropped"]) > 3 * 100
     # the swarm tracks: its centre stays within the formation, its RMS error at 10 % and 30 % below the desired
     # formation's half-length sqrt(s1) (3.7 m). Measured with the routers as zenoh peers on a loaded machine:
-    # 0.07-0.34 m at 10 % and 0.14-2.4 m at 30 % in eight runs (the two above 1 m at a load that slowed the world
-    # to x0.35-0.5, one with two route-watch restarts); 7.8 m as zenoh routers, where a host's routes were lost.
+    # 0.07-0.50 m at 10 % and 0.14-2.4 m at 30 % in twelve runs (above 2 m only at loads that slowed the world to
+    # x0.33-0.5); 7.8 m as zenoh routers, where a host's routes were lost at the start.
     # The ratio to the lossless window is reported, not asserted: that window is a few centimetres, so the ratio
     # swings with it (docs/operations.md, *Peers, not zenoh routers*)
     half_length = float(np.sqrt(np.median(window(s, s.zeta[:, 4], 19.0, 24.0))))
@@ -163,11 +163,11 @@ def test_loss_on_every_link_keeps_one_swarm_and_the_invariant_bounded(network_ru
     assert num(clean_end, "whole_s") is not None and num(clean_end, "whole_s") < 5.0, clean_end
     # the invariant (the mean of gamma minus that of z, per tick its worst channel) does not drift. Loss leaves
     # a residue of a tick or two on an edge (core/edges.py), so most ticks hold it to a few hundredths: median
-    # under 0.05 (0.000-0.018 in ten runs with the routers as peers). Single ticks go further where an edge's two
+    # under 0.05 (0.000-0.018 in twelve runs with the routers as peers). Single ticks go further where an edge's two
     # ends disagree for a moment on whether it is up: the worst under 1 (0.007-0.18, and 0.52 at a load that
     # slowed the world to x0.33)
     for v in (inv10, inv30):
-        assert len(v) > 0, "no tick on which every robot reported"  # 25-163 of the 250 in those runs
+        assert len(v) > 0, "no tick on which every robot reported"  # 11-163 of the 250 in those runs
         per_tick = v.max(axis=1)
         assert float(np.median(per_tick)) < 0.05 and float(per_tick.max()) < 1.0, per_tick
 
