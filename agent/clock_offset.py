@@ -65,19 +65,17 @@ class OffsetMeter:
         with self._lock:
             return {str(j): round(min(a for _, a in b) * 1e3, 2) for j, b in self._buckets.items() if b}
 
-    def _full(self) -> set[str]:
-        """Neighbours whose kept buckets span the whole window (a neighbour back after a gap starts over)."""
-        with self._lock:
-            return {str(j) for j, b in self._buckets.items() if b and b[-1][0] - b[0][0] >= WINDOW_S - BUCKET_S}
-
     def warnings(self) -> list[str]:
-        """A line for each neighbour whose minimum age over a full window first passes half a tick (once each)."""
+        """A line for each neighbour whose minimum age over a full window first passes half a tick (once each); a
+        neighbour back after a gap starts its window over."""
         out = []
-        full = self._full()
-        for j, ms in self.offsets_ms().items():
-            if j in full and abs(ms) > 0.5e3 * self.dt and int(j) not in self._warned:
-                self._warned.add(int(j))
-                out.append(f"messages from robot {j} arrive {ms:+.1f} ms after their tick time at the least, "
-                           f"more than half a tick ({0.5e3 * self.dt:g} ms) from zero: the hosts' clocks disagree "
-                           "(sync them: chrony/NTP) or the path is that slow")
+        with self._lock:
+            full = {j: min(a for _, a in b) * 1e3 for j, b in self._buckets.items()
+                    if b and b[-1][0] - b[0][0] >= WINDOW_S - BUCKET_S}
+        for j, ms in full.items():
+            if abs(ms) > 0.5e3 * self.dt and j not in self._warned:
+                self._warned.add(j)
+                out.append(f"messages from robot {j} arrive {round(ms, 2):+.1f} ms after their tick time at the "
+                           f"least, more than half a tick ({0.5e3 * self.dt:g} ms) from zero: the hosts' clocks "
+                           "disagree (sync them: chrony/NTP) or the path is that slow")
         return out
