@@ -4,8 +4,10 @@ The shell around :class:`agent.robot.RobotController`: a fixed-rate loop on the
 simulation or wall clock (deadline-based: tick ``k`` runs at mission time
 ``k dt``, late ticks are counted and skipped, never bunched), the receive path
 (validation, the radio model, liveliness), and the publishers. It subscribes
-to its own vehicle's keys, the swarm-wide mission/clock/radio keys and, of
-other robots, only its graph neighbours' consensus keys and liveliness tokens.
+to its own vehicle's keys (or, with ``[vehicle] simulated_by = "agent"``, integrates
+its vehicle itself and publishes the state: swarmshape/vehicle_sim.py), the
+swarm-wide mission/clock/radio keys and, of other robots, only its graph
+neighbours' consensus keys and liveliness tokens.
 
 Received samples wait in bounded rings (agent/ring.py: the callback appends, nothing more) and are decoded at the
 start of each tick, in the loop's own thread: no handling in zenoh's threads contending for the interpreter
@@ -39,6 +41,7 @@ from swarmshape.security import add_keys_argument, secured
 from swarmshape.trajectory import TrajectoryError
 from swarmshape.trajectory import from_dict as trajectory_from_dict
 from swarmshape.transport import LOCKSTEP_QOS, ZenohOptions, install_stop_handlers, latest_value_qos, lean_runtime
+from swarmshape.vehicle_sim import OnboardVehicle
 
 from .clock_offset import OffsetMeter
 from .ring import CountingRing
@@ -121,6 +124,12 @@ class Agent:
         self.offsets = OffsetMeter(1.0 / sc.rate_hz)
         self.declared_keys: list[str] = []
         self._state: tuple[dict, float] | None = None  # latest state and its arrival (mission time)
+        # [vehicle] simulated_by = "agent": this loop integrates its own vehicle, whose state it sends
+        self.onboard = OnboardVehicle(sc.robot(rid).state, sc.vehicle, 1.0 / sc.rate_hz) \
+            if sc.simulates_onboard(rid) else None
+        if self.onboard is not None and lockstep:
+            raise ValueError("--lockstep: the world integrates every vehicle tick by tick; set [vehicle] "
+                             "simulated_by = \"world\" (or leave it out)")
         self._vehicle: tuple[bool, float] | None = None  # latest heartbeat_ok of the bridge and its arrival
         self.limits = plausible.Limits.for_scenario(sc)
         self.last_tick_error = ""
@@ -255,8 +264,9 @@ class Agent:
             subs.append((subscriber, ring, kind, handler))
             self.declared_keys.append(key)
 
-        sub(self.keys.state(self.rid), "state", self._on_state)
-        sub(self.keys.vehicle_status(self.rid), "vehicle", self._on_vehicle)
+        if self.onboard is None:  # a vehicle of its own has no state or status to hear
+            sub(self.keys.state(self.rid), "state", self._on_state)
+            sub(self.keys.vehicle_status(self.rid), "vehicle", self._on_vehicle)
         sub(self.keys.mission, "mission", self._on_mission)
         if self.lockstep:
             sub(self.keys.step(self.rid), "step", self._on_step)
@@ -342,6 +352,7 @@ class Agent:
                 else None
             pub_tel = session.declare_publisher(self.keys.telemetry(self.rid), **(LOCKSTEP_QOS if self.lockstep
                                                                                  else {}))
+            pub_state = session.declare_publisher(self.keys.state(self.rid), **latest) if self.onboard else None
             # a robot that joins later shows itself only when it joins
             token = None if join_at is not None else session.liveliness().declare_token(self.keys.alive(self.rid))
             k: int | None = None
@@ -392,7 +403,7 @@ class Agent:
                                   file=sys.stderr, flush=True)
                         self.stats.jitter_ms.append(self.clock.lateness(t) * 1e3)
                         del self.stats.jitter_ms[:-1000]
-                        sent = self._send_tick(out, t, pub_cmd, pub_cons, pub_tel)
+                        sent = self._send_tick(out, t, pub_cmd, pub_cons, pub_tel, pub_state)
                         if pub_copy is not None and sent is not None and behind <= 0:  # a late loop sends none
                             self._send_copies(pub_copy, sent, released, dt, stop)
                     except Exception as exc:  # noqa: BLE001 - the loop's own error: stop the vehicle, go on ticking
@@ -414,10 +425,12 @@ class Agent:
                     s.undeclare()
         return self.stats
 
-    def _send_tick(self, out, t: float, pub_cmd, pub_cons, pub_tel) -> bytes | None:
+    def _send_tick(self, out, t: float, pub_cmd, pub_cons, pub_tel, pub_state) -> bytes | None:
         """Encode everything first, then publish: a message that fails to encode sends none of the tick's.
         Returns the consensus message sent, if any."""
         msgs = [(pub_cmd, "cmd", out.cmd)]
+        if pub_state is not None:  # its own vehicle's state of this tick, for the recorder and the world's view
+            msgs.insert(0, (pub_state, "state", self.onboard.state()))
         if out.consensus is not None:
             msgs.append((pub_cons, "consensus", out.consensus))
         if out.telemetry is not None:
@@ -457,7 +470,10 @@ class Agent:
         if why != self.last_tick_error:
             print(f"agent {self.rid}: tick {k}: {why}; commanding a stop", file=sys.stderr, flush=True)
             self.last_tick_error = why
-        self._publish(pub_cmd, "cmd", self.controller.stop_command(why), t)
+        stop = self.controller.stop_command(why)
+        if self.onboard is not None:
+            self.onboard.command(stop, t)
+        self._publish(pub_cmd, "cmd", stop, t)
 
     def _tick(self, k: int, t: float):
         for m in self.radio.due(t):
@@ -466,6 +482,11 @@ class Agent:
                     self.counter.drop("consensus", ProtocolError("not_newer", f"k = {m['k']} from {m['id']}"))
             except ProtocolError as exc:
                 self.counter.drop("consensus", exc)
+        if self.onboard is not None:
+            x = self.onboard.advance(t, disabled=self.rid in self.radio.model.disabled)
+            out = self.controller.step(k, x, True)
+            self.onboard.command(out.cmd, t)
+            return out
         state = self._state
         x = None
         if state is not None and t - state[1] <= self.sc.network.state_timeout_s:

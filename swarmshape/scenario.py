@@ -107,6 +107,21 @@ class Scenario:
     source: str = "built-in"
     hosts: tuple[HostSpec, ...] = ()  # [hosts.NAME]: which machine runs what (swarmshape/hosts.py); (): all here
     net_faults: tuple[NetFault, ...] = ()  # [[faults]] on hosts and links, executed by swarm netlab
+    vehicles_simulated_by: str = "world"  # [vehicle] simulated_by: who integrates the simulated vehicles
+
+    @property
+    def simulated(self) -> list[int]:
+        """The robots whose vehicle is simulated (not bridged to a real or SITL one): they tick on the world's clock."""
+        return [r.id for r in self.robots if r.mavlink is None]
+
+    @property
+    def world_vehicles(self) -> list[int]:
+        """The simulated vehicles the world integrates; with ``simulated_by = "agent"`` each agent has its own."""
+        return self.simulated if self.vehicles_simulated_by == "world" else []
+
+    def simulates_onboard(self, rid: int) -> bool:
+        """Whether robot ``rid``'s agent integrates its own vehicle (swarmshape/vehicle_sim.py)."""
+        return self.vehicles_simulated_by == "agent" and self.robot(rid).mavlink is None
 
     @property
     def ids(self) -> list[int]:
@@ -430,11 +445,14 @@ TOP_KEYS = {"name", "duration_s", "metrics", "rates", "vehicle", "gains", "estim
             "robots", "layout", "faults", "radio", "network", "frame", "hosts", "security"}
 
 
+SIMULATED_BY = ("world", "agent")  # [vehicle] simulated_by
+
+
 def _vehicle(v: dict, where: str, base: VehicleParams, own: bool = False) -> VehicleParams:
     """A vehicle table over ``base``. A robot's own table may not move the lookahead point: it is where the swarm's
     model puts each robot's controlled point, shared by all."""
     keys = {"wheelbase_m", "max_speed_mps", "max_steering_rad", "max_steering_rate_radps"}
-    _check_keys(v, keys if own else keys | {"lookahead_m"}, where)
+    _check_keys(v, keys if own else keys | {"lookahead_m", "simulated_by"}, where)
     try:
         return VehicleParams(
             wheelbase=_num(v, "wheelbase_m", where, base.wheelbase, positive=True),
@@ -464,6 +482,10 @@ def from_dict(d: dict, source: str = "<dict>", base_dir: Path | None = None) -> 
     metrics = _table(d, "metrics")
     _check_keys(metrics, {"window_start_s"}, "metrics")
 
+    simulated_by = _table(d, "vehicle").get("simulated_by", "world")
+    if simulated_by not in SIMULATED_BY:
+        raise ScenarioError(f"vehicle.simulated_by: {simulated_by!r} must be one of {list(SIMULATED_BY)} (who "
+                            "integrates a simulated vehicle: the world, or the robot's own agent)")
     vehicle = _vehicle(_table(d, "vehicle"), "vehicle", VehicleParams())
     for n, r in enumerate(d.get("robots") or []):
         if "vehicle" in r:
@@ -567,7 +589,7 @@ def from_dict(d: dict, source: str = "<dict>", base_dir: Path | None = None) -> 
         duration_s=_num(d, "duration_s", "scenario", 60.0, positive=True),
         metric_start_s=_num(metrics, "window_start_s", "metrics", 30.0, lo=0.0),
         faults=tuple(faults), radio=radio, network=network, security=security, source=source, hosts=hosts,
-        net_faults=tuple(net_faults),
+        net_faults=tuple(net_faults), vehicles_simulated_by=simulated_by,
     )
     if sc.metric_start_s >= sc.duration_s:
         raise ScenarioError(f"metrics.window_start_s = {sc.metric_start_s} must be below duration_s = "

@@ -118,7 +118,7 @@ def identities(sc: Scenario, routers: Sequence[str] = (LOCAL_ROUTER,)) -> list[s
     """Every identity a deployment of ``sc`` needs: its agents, the bridges of its MAVLink robots, the world (if any
     robot is simulated), the recorder, the operator and the given routers."""
     out = [f"agent-{r.id}" for r in sc.robots] + [f"bridge-{r.id}" for r in sc.robots if r.mavlink is not None]
-    if any(r.mavlink is None for r in sc.robots):
+    if sc.simulated:
         out.append("world")
     return out + ["recorder", "operator", *(check_role(r) for r in routers)]
 
@@ -146,17 +146,20 @@ def grants(sc: Scenario, role: str) -> Grants:
         i = int(rid)
         nb = sc.neighbours(i)
         copies = sc.network.consensus_copies > 1  # their key is granted only where they are sent
-        return Grants(put=(k.cmd(i), k.consensus(i), *((k.consensus_copy(i),) if copies else ()), k.telemetry(i)),
-                      sub=(k.state(i), k.step(i), k.vehicle_status(i), k.mission, k.clock, k.radio,
+        own = sc.simulates_onboard(i)  # it integrates its vehicle and sends the state, instead of hearing it
+        return Grants(put=(k.cmd(i), k.consensus(i), *((k.consensus_copy(i),) if copies else ()), k.telemetry(i),
+                           *((k.state(i),) if own else ())),
+                      sub=(*(() if own else (k.state(i), k.vehicle_status(i))), k.step(i), k.mission, k.clock, k.radio,
                            *(k.consensus(j) for j in nb), *(k.consensus_copy(j) for j in nb if copies)),
                       token=(k.alive(i),), watch=tuple(k.alive(j) for j in nb))
     if kind == "bridge":
         i = int(rid)
         return Grants(put=(k.state(i), k.vehicle_status(i)), sub=(k.cmd(i),))
     if kind == "world":
-        sim = [r.id for r in sc.robots if r.mavlink is None]
+        sim = sc.world_vehicles
         return Grants(put=(*(k.state(i) for i in sim), *(k.step(i) for i in sim), k.clock, k.radio, k.events),
-                      sub=(*(k.cmd(i) for i in sim), *(k.telemetry(i) for i in sim)), watch=(f"{k.prefix}/alive/*",))
+                      sub=(*(k.cmd(i) for i in sim), *(k.telemetry(i) for i in sc.simulated)),
+                      watch=(f"{k.prefix}/alive/*",))
     if kind == "operator":
         return Grants(put=(k.mission,))
     if kind == "recorder":

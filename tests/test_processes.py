@@ -360,6 +360,26 @@ def test_real_processes_under_radio_delay_track_as_the_in_process_simulator(loss
         assert got < 2.0 * want + 0.002, (k, got, want)
 
 
+def test_agents_that_simulate_their_own_vehicles_make_the_same_swarm(tmp_path):
+    """[vehicle] simulated_by = "agent": the world integrates no vehicle and every state comes from its robot's
+    agent; the swarm converges and tracks as with the world's vehicles (the first test's bounds), and a robot the
+    world disables stands where it stopped."""
+    sc, path = small_scenario(tmp_path, "onboard", duration_s=11.0, window_start_s=8.0,
+                              vehicle={"simulated_by": "agent"}, faults=[{"kind": "disable", "at": 9.0, "robot": 4}])
+    summary = run_deployment(sc, path, tmp_path / "out", speed=1.0, figures=False, quiet=True)
+    s, _ = series_from_log(tmp_path / "out" / "swarm.mcap", sc)
+    log = load_log(tmp_path / "out" / "swarm.mcap")
+    sources = {m.get("source") for topic, ms in log.messages.items() if topic.endswith("/state") for m in ms}
+    assert sources == {"agent"}, sources
+    assert "world: 6 vehicles simulated by their agents" in (tmp_path / "out" / "logs" / "world.log").read_text()
+    track, est = shape_errors_at(s, 6.0, 8.5)
+    assert track[0] < 0.15 and track[1] < 0.15, f"centre tracking error {track[:2]}"
+    assert est[0] < 0.15 and est[1] < 0.15, f"centre estimate error {est[:2]}"
+    after = (s.t > 9.1) & np.isfinite(s.x[:, 3, 0])  # robot 4, from a tick after it was disabled
+    assert after.sum() > 50 and np.ptp(s.x[after, 3, :2], axis=0).max() == 0.0
+    assert summary["never_moved"] == []
+
+
 def test_agent_on_the_wall_clock_ticks_at_its_rate_without_drift(tmp_path):
     """The real-vehicle clock: tick k at epoch + k dt, counted, late ticks skipped not bunched."""
     sc, _ = small_scenario(tmp_path, "wall")

@@ -6,7 +6,10 @@ publishes every vehicle's state and the clock, and executes the scenario's
 faults: a disabled robot stops and the radio cuts all its links; links are cut
 and restored; loss changes. The radio model goes out on its own key and every
 agent applies it on receive. Robots with a ``mavlink`` connection are not
-simulated here: their bridge publishes their state.
+simulated here: their bridge publishes their state; nor, with ``[vehicle]
+simulated_by = "agent"``, is any: each agent integrates its own by the same
+rule (swarmshape/vehicle_sim.py), and the world keeps the clock, the radio and
+the faults.
 
 With ``--lockstep`` the clock does not run free: the world advances one control tick at a time, once every
 live agent has answered, and decides what the radio delivers as ``swarm sim --mode rate`` does
@@ -25,13 +28,13 @@ import numpy as np
 import zenoh
 
 from swarmshape import protocol
-from swarmshape.core.vehicle import integrate, saturate
 from swarmshape.pace import Pace, SkipMeter
 from swarmshape.protocol import DropCounter, Keys, Order, ProtocolError
 from swarmshape.radio import LOCKSTEP_TIMEOUT_S, RadioModel, SwarmRadio
 from swarmshape.scenario import Scenario, load
 from swarmshape.security import add_keys_argument, secured
 from swarmshape.transport import ZenohOptions, install_stop_handlers, latest_value_qos
+from swarmshape.vehicle_sim import CMD_TIMEOUT_S, PHYSICS_PER_TICK, drive, held_inputs
 
 from .sim import edge_index
 
@@ -51,6 +54,9 @@ def check_lockstep(sc: Scenario, physics_hz: float | None = None) -> None:
     """Raise ValueError, saying why, for what a lock-step run cannot be."""
     if any(r.mavlink is not None for r in sc.robots):
         raise ValueError("--lockstep: a bridged vehicle moves in real time; a lock-step run simulates every vehicle")
+    if sc.vehicles_simulated_by != "world":
+        raise ValueError("--lockstep: the world integrates every vehicle tick by tick; set [vehicle] simulated_by = "
+                         "\"world\" (or leave it out)")
     if physics_hz not in (None, sc.rate_hz):
         raise ValueError("--lockstep integrates once per control tick, as swarm sim --mode rate; "
                          "leave --physics-hz out")
@@ -58,7 +64,7 @@ def check_lockstep(sc: Scenario, physics_hz: float | None = None) -> None:
 
 class World:
     def __init__(self, sc: Scenario, zopts: ZenohOptions, speed: float = 1.0, physics_hz: float | None = None,
-                 cmd_timeout_s: float = 0.25, pace: bool = True, lockstep: bool = False,
+                 cmd_timeout_s: float = CMD_TIMEOUT_S, pace: bool = True, lockstep: bool = False,
                  lockstep_timeout_s: float = LOCKSTEP_TIMEOUT_S):
         if not speed > 0:
             raise ValueError("--speed must be > 0")
@@ -72,10 +78,11 @@ class World:
         self.pace = Pace(speed) if pace and not lockstep and all(r.mavlink is None for r in sc.robots) else None
         self.skips = SkipMeter(sc.rate_hz)
         self.keys = Keys(sc.name)
-        self.physics_hz = physics_hz or (sc.rate_hz if lockstep else 2.0 * sc.rate_hz)
+        self.physics_hz = physics_hz or (sc.rate_hz if lockstep else PHYSICS_PER_TICK * sc.rate_hz)
         self.cmd_timeout_s = cmd_timeout_s
-        self.sim_ids = [r.id for r in sc.robots if r.mavlink is None]
-        self.x = {r.id: np.array(r.state, dtype=float) for r in sc.robots if r.mavlink is None}
+        self.sim_ids = sc.world_vehicles  # the vehicles it integrates (not the bridged ones, nor the agents' own)
+        self.clock_ids = sc.simulated  # the agents on its clock, whose skipped ticks pace it
+        self.x = {rid: np.array(sc.robot(rid).state, dtype=float) for rid in self.sim_ids}
         self.speed_now = {rid: 0.0 for rid in self.sim_ids}
         self._cmd: dict[int, tuple[dict, float]] = {}
         self._lock = threading.Lock()
@@ -187,7 +194,7 @@ class World:
             # the agents' telemetry, for their skipped ticks (swarmshape/pace.py): per robot (a secured swarm grants
             # the world its robots' keys, not a wildcard) a ring of the newest few, drained once a window
             tel = {rid: session.declare_subscriber(self.keys.telemetry(rid), zenoh.handlers.RingChannel(4))
-                   for rid in self.sim_ids}
+                   for rid in self.clock_ids}
             subs += tel.values()
             seq = [0]
             try:
@@ -197,7 +204,9 @@ class World:
                     print(f"world: agents {missing} not up after {wait_agents_s:g} s; starting without them",
                           file=sys.stderr, flush=True)
                 pace = "lock-step" if self.lockstep else f"speed x{self.speed:g}"
-                print(f"world: {len(self.sim_ids)} simulated vehicles, physics {self.physics_hz:g} Hz, "
+                what = (f"{len(self.sim_ids)} simulated vehicles" if self.sim_ids or not self.clock_ids
+                        else f"{len(self.clock_ids)} vehicles simulated by their agents")
+                print(f"world: {what}, physics {self.physics_hz:g} Hz, "
                       f"{pace}, t = {self.t:g} .. {sc.duration_s:g} s", file=sys.stderr, flush=True)
                 if self.lockstep:
                     self._run_lockstep(stop, faults, pubs, pub_clock, pub_radio, pub_events, pub_step, seq)
@@ -404,28 +413,18 @@ class World:
 
     def _integrate(self, dt: float) -> None:
         """One physics step of every present vehicle at once (the core is vectorised over robots)."""
-        vp = self.sc.vehicle
         with self._lock:
             cmds = dict(self._cmd)
         ids = [rid for rid in self.sim_ids if self._present(rid)]
         if not ids:
             return
-        u = np.zeros((len(ids), 2))
+        u, stale = held_inputs([cmds.get(rid) for rid in ids], self.t, self.cmd_timeout_s,
+                               [rid in self.radio.disabled for rid in ids])
+        self.stats.stale_commands += stale
+        x, speeds = drive(np.array([self.x[rid] for rid in ids]), u, dt, self.sc.vehicle)
         for n, rid in enumerate(ids):
-            c = cmds.get(rid)
-            if rid in self.radio.disabled:
-                pass  # a failed robot stands where it stopped
-            elif c is None or self.t - c[1] > self.cmd_timeout_s:
-                self.stats.stale_commands += c is not None
-            elif not c[0]["stop"]:
-                u[n] = c[0]["speed"], c[0]["steer_rate"]
-        x = np.array([self.x[rid] for rid in ids])
-        u, _ = saturate(u, x, dt, vp)
-        x = integrate(x, u, dt, vp)
-        for n, rid in enumerate(ids):
-            self.speed_now[rid] = float(u[n, 0])
+            self.speed_now[rid] = float(speeds[n])
             self.x[rid] = x[n]
-
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("world", help="run the simulated vehicles, radio model and clock",

@@ -1,0 +1,86 @@
+"""Simulated vehicles driven by their agents' commands: one rule for the world and for an agent's own vehicle.
+
+A simulated vehicle drives as a real one does: its latest command is held (a zero-order hold), clipped to the
+actuator limits, and integrated; a command older than ``CMD_TIMEOUT_S``, a stop, or a failed (disabled) robot
+leaves it standing. The world integrates every vehicle it simulates at once (:func:`held_inputs`, then
+:func:`drive`); with ``[vehicle] simulated_by = "agent"`` each agent integrates its own (:class:`OnboardVehicle`),
+so that a robot's state and commands never cross a network, as on a real robot (docs/scenario.md).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from .core.vehicle import VehicleParams, integrate, saturate
+
+CMD_TIMEOUT_S = 0.25  # a vehicle whose latest command is older than this stops
+PHYSICS_PER_TICK = 2  # integration steps per control tick, by default (the world's --physics-hz: 2 x control rate)
+
+Command = tuple[dict, float]  # a decoded command message and the mission time it came
+
+
+def held_inputs(commands: Sequence[Command | None], t: float, timeout_s: float,
+                standing: Sequence[bool]) -> tuple[np.ndarray, int]:
+    """The input (speed, steering rate) each vehicle holds at mission time ``t``: its latest command while fresh
+    and not a stop; zero where it has none, where that is stale, or where ``standing`` (a failed robot stands
+    where it stopped). Returns the inputs, shape (n, 2), and how many commands were stale."""
+    u = np.zeros((len(commands), 2))
+    stale = 0
+    for n, (c, still) in enumerate(zip(commands, standing, strict=True)):
+        if still or c is None:
+            continue
+        if t - c[1] > timeout_s:
+            stale += 1
+        elif not c[0]["stop"]:
+            u[n] = c[0]["speed"], c[0]["steer_rate"]
+    return u, stale
+
+
+def drive(x: np.ndarray, u: np.ndarray, dt: float, params: VehicleParams) -> tuple[np.ndarray, np.ndarray]:
+    """One physics step of length ``dt``: ``u`` clipped to the limits, then integrated. Returns (x, speeds)."""
+    u, _ = saturate(u, x, dt, params)
+    return integrate(x, u, dt, params), u[..., 0]
+
+
+class OnboardVehicle:
+    """An agent's own simulated vehicle, integrated in the agent's loop: at each tick it is advanced to the tick's
+    mission time on the command it holds, then given the tick's command. A loop that skipped ticks finds it where
+    it drove meanwhile (the held command, then standing once that went stale), as the world's would be."""
+
+    def __init__(self, state: Sequence[float], params: VehicleParams, tick_s: float,
+                 timeout_s: float = CMD_TIMEOUT_S, steps_per_tick: int = PHYSICS_PER_TICK):
+        self.x = np.array(state, dtype=float)
+        self.params, self.timeout_s = params, timeout_s
+        self.step_s = tick_s / steps_per_tick
+        self.t: float | None = None  # mission time the state is at; None until the first tick
+        self.speed = 0.0
+        self.stale_commands = 0
+        self._cmd: Command | None = None
+
+    def advance(self, t: float, disabled: bool) -> np.ndarray:
+        """The state at mission time ``t`` (never back in time), driven there on the held command."""
+        if self.t is None:
+            self.t = t
+        while self.t < t - 1e-9:
+            u, stale = held_inputs([self._cmd], self.t, self.timeout_s, [disabled])
+            self.stale_commands += stale
+            if stale:
+                self._cmd = None  # counted once; it stands from here on
+            if not u.any():  # standing: no input moves it, whatever the time
+                self.speed, self.t = 0.0, t
+                break
+            h = min(self.step_s, t - self.t)
+            x, speed = drive(self.x, u[0], h, self.params)
+            self.x, self.speed, self.t = x, float(speed), self.t + h
+        return self.x.copy()
+
+    def command(self, cmd: dict, t: float) -> None:
+        self._cmd = (cmd, t)
+
+    def state(self) -> dict:
+        """The body of its state message (what the world sends for the vehicles it simulates)."""
+        x = self.x
+        return {"x": float(x[0]), "y": float(x[1]), "heading": float(x[2]), "steering": float(x[3]),
+                "speed": self.speed, "source": "agent"}

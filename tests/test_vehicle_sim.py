@@ -1,0 +1,73 @@
+"""The simulated vehicle's rule (swarmshape/vehicle_sim.py), as the world and an agent's own vehicle apply it."""
+
+import tomllib
+
+import numpy as np
+import pytest
+
+from swarmshape.core.vehicle import VehicleParams, integrate
+from swarmshape.protocol import Keys
+from swarmshape.scenario import PAPER_TOML, ScenarioError, from_dict
+from swarmshape.security import grants
+from swarmshape.vehicle_sim import CMD_TIMEOUT_S, OnboardVehicle, held_inputs
+
+P = VehicleParams()
+TICK = 0.02
+
+
+def cmd(speed=1.0, steer_rate=0.0, stop=False):
+    return {"speed": speed, "steer_rate": steer_rate, "stop": stop}
+
+
+def test_held_inputs_move_only_on_a_fresh_command_that_is_no_stop():
+    commands = [(cmd(1.0, 0.5), 0.0), (cmd(1.0), -1.0), (cmd(stop=True), 0.0), None, (cmd(2.0), 0.0)]
+    u, stale = held_inputs(commands, 0.1, CMD_TIMEOUT_S, [False, False, False, False, True])
+    assert u.tolist() == [[1.0, 0.5], [0.0, 0.0], [0.0, 0.0], [0.0, 0.0], [0.0, 0.0]]
+    assert stale == 1  # the second: 1.1 s old; the disabled fifth stands without counting
+
+
+def test_onboard_vehicle_drives_the_held_command_in_the_worlds_steps():
+    v = OnboardVehicle([0.0, 0.0, 0.0, 0.0], P, TICK)
+    assert v.advance(0.0, disabled=False).tolist() == [0.0, 0.0, 0.0, 0.0]
+    v.command(cmd(1.0, 0.5), 0.0)
+    x = v.advance(TICK, disabled=False)
+    expected = np.zeros(4)
+    for _ in range(2):  # two physics steps per tick, as the world's default --physics-hz
+        expected = integrate(expected, np.array([1.0, 0.5]), TICK / 2, P)
+    assert np.allclose(x, expected) and v.speed == 1.0
+    assert v.state()["source"] == "agent" and v.state()["x"] == pytest.approx(expected[0])
+
+
+def test_onboard_vehicle_after_skipped_ticks_drove_until_its_command_went_stale_then_stood():
+    v = OnboardVehicle([0.0, 0.0, 0.0, 0.0], P, TICK)
+    v.advance(0.0, disabled=False)
+    v.command(cmd(1.0), 0.0)
+    x = v.advance(2.0, disabled=False)  # the loop stalled for 2 s
+    assert x[0] == pytest.approx(CMD_TIMEOUT_S, abs=TICK / 2)  # 1 m/s for the timeout, then a stop
+    assert v.speed == 0.0 and v.stale_commands == 1
+    assert v.advance(3.0, disabled=False)[0] == x[0] and v.stale_commands == 1  # standing: counted once
+    assert v.advance(1.0, disabled=False)[0] == x[0]  # never back in time
+
+
+def test_a_disabled_onboard_vehicle_stands_where_it_stopped():
+    v = OnboardVehicle([1.0, 2.0, 0.3, 0.1], P, TICK)
+    v.advance(0.0, disabled=False)
+    v.command(cmd(1.0, 1.0), 0.0)
+    assert v.advance(0.5, disabled=True).tolist() == [1.0, 2.0, 0.3, 0.1] and v.speed == 0.0
+
+
+def paper(simulated_by):
+    d = tomllib.loads(PAPER_TOML)
+    d["vehicle"]["simulated_by"] = simulated_by
+    return from_dict(d)
+
+
+def test_simulated_by_decides_who_integrates_and_who_may_send_the_state():
+    world, onboard = paper("world"), paper("agent")
+    assert world.world_vehicles == world.simulated == onboard.simulated == list(range(1, 10))
+    assert onboard.world_vehicles == [] and onboard.simulates_onboard(3) and not world.simulates_onboard(3)
+    state = Keys("paper").state(3)
+    assert state in grants(onboard, "agent-3").put and state not in grants(onboard, "agent-3").sub
+    assert state not in grants(onboard, "world").put and state in grants(world, "world").put
+    with pytest.raises(ScenarioError, match=r"vehicle.simulated_by: 'robot' must be one of \['world', 'agent'\]"):
+        paper("robot")
