@@ -53,6 +53,13 @@ LINKS = ("tcp", "tcp+udp")  # how routers link to each other (module docstring)
 # an Ethernet or Wi-Fi MTU of 1500 with the IP and UDP headers; larger messages are split by zenoh. A QUIC
 # datagram link sets its own, lower limit (its MTU: 1162 bytes in zenoh 1.10's log).
 UDP_BATCH_SIZE = 1400
+# ... and a router's queue per link of its data priority holds this many batches (zenoh's default: 4). Four
+# batches of 1400 bytes are 5.6 kB, less than what a host's robots publish in the instant of one tick (states,
+# consensus, commands, telemetry), so a router dropped samples of every tick, lossless links included. Measured in
+# the netlab's loss schedule, three runs each alternated (tests/test_netlab.py -k loss, two busy loops beside):
+# the lossless window had every robot's telemetry at the recorder on 135-161 of its 200 ticks with 4 batches and
+# on all 200 with 16, and the recorder's centre error there was 3.2-4.3 mm against 0.71 mm
+DATA_QUEUE_BATCHES = 16
 
 
 # A lock-step run (swarm run --lockstep) loses only what its radio model decides: every sample reliable, and a
@@ -135,6 +142,7 @@ class ZenohOptions:
         if self.link == "tcp+udp":
             conf.insert_json5("transport/unicast/max_links", "2")  # both ends: the stream and the datagram link
             conf.insert_json5("transport/link/tx/batch_size", str(UDP_BATCH_SIZE))
+            conf.insert_json5("transport/link/tx/queue/size/data", str(DATA_QUEUE_BATCHES))
         if self.mode == "client":
             # keep retrying the router rather than failing the open if it is a moment late
             conf.insert_json5("connect/timeout_ms", "10000")

@@ -874,8 +874,10 @@ def udp_run(tmp_path_factory):
 
 def test_tcp_udp_link_option_configures_twins_and_rejects_bad_input():
     """The router option alone (no root needed): UDP twins of the TCP endpoints (QUIC datagram twins of TLS ones),
-    two links, datagram-sized batches; an unknown link, or a link choice on a client, is a clear error."""
+    two links, datagram-sized batches and a queue deep enough in them; an unknown link, or a link choice on a
+    client, is a clear error."""
     from swarmshape.transport import (
+        DATA_QUEUE_BATCHES,
         UDP_BATCH_SIZE,
         TransportError,
         ZenohOptions,
@@ -892,6 +894,8 @@ def test_tcp_udp_link_option_configures_twins_and_rejects_bad_input():
         {"strategy": "allOf", "locators": ["tcp/10.0.0.2:7447", "udp/10.0.0.2:7447"]}]
     assert json.loads(conf.get_json("transport/unicast/max_links")) == 2
     assert json.loads(conf.get_json("transport/link/tx/batch_size")) == UDP_BATCH_SIZE <= 1500 - 20 - 8
+    # ... and room in them for a tick's burst of samples: 22 kB, where zenoh's default of 4 batches dropped some
+    assert json.loads(conf.get_json("transport/link/tx/queue/size/data")) == DATA_QUEUE_BATCHES == 16
     plain = router_options("tcp/10.0.0.1:7447").config()  # the default is one TCP link, zenoh's defaults
     assert json.loads(plain.get_json("listen/endpoints")) == ["tcp/10.0.0.1:7447"]
     assert json.loads(plain.get_json("transport/unicast/max_links")) == 1
