@@ -41,7 +41,7 @@ from swarmshape.security import add_keys_argument, secured
 from swarmshape.trajectory import TrajectoryError
 from swarmshape.trajectory import from_dict as trajectory_from_dict
 from swarmshape.transport import LOCKSTEP_QOS, ZenohOptions, install_stop_handlers, latest_value_qos, lean_runtime
-from swarmshape.vehicle_sim import OnboardVehicle
+from swarmshape.vehicle_sim import LOCKSTEP_NEEDS_WORLD, OnboardVehicle
 
 from .clock_offset import OffsetMeter
 from .ring import CountingRing
@@ -128,8 +128,7 @@ class Agent:
         self.onboard = OnboardVehicle(sc.robot(rid).state, sc.vehicle, 1.0 / sc.rate_hz) \
             if sc.simulates_onboard(rid) else None
         if self.onboard is not None and lockstep:
-            raise ValueError("--lockstep: the world integrates every vehicle tick by tick; set [vehicle] "
-                             "simulated_by = \"world\" (or leave it out)")
+            raise ValueError(LOCKSTEP_NEEDS_WORLD)
         self._vehicle: tuple[bool, float] | None = None  # latest heartbeat_ok of the bridge and its arrival
         self.limits = plausible.Limits.for_scenario(sc)
         self.last_tick_error = ""

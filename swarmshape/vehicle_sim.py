@@ -19,6 +19,14 @@ CMD_TIMEOUT_S = 0.25  # a vehicle whose latest command is older than this stops
 PHYSICS_PER_TICK = 2  # integration steps per control tick, by default (the world's --physics-hz: 2 x control rate)
 
 Command = tuple[dict, float]  # a decoded command message and the mission time it came
+LOCKSTEP_NEEDS_WORLD = ("--lockstep: the world integrates every vehicle tick by tick; set [vehicle] simulated_by = "
+                        "\"world\" (or leave it out)")
+
+
+def state_body(x: np.ndarray, speed: float, source: str) -> dict:
+    """The body of a simulated vehicle's state message (``source``: who integrated it, "world" or "agent")."""
+    return {"x": float(x[0]), "y": float(x[1]), "heading": float(x[2]), "steering": float(x[3]),
+            "speed": speed, "source": source}
 
 
 def held_inputs(commands: Sequence[Command | None], t: float, timeout_s: float,
@@ -80,7 +88,5 @@ class OnboardVehicle:
         self._cmd = (cmd, t)
 
     def state(self) -> dict:
-        """The body of its state message (what the world sends for the vehicles it simulates)."""
-        x = self.x
-        return {"x": float(x[0]), "y": float(x[1]), "heading": float(x[2]), "steering": float(x[3]),
-                "speed": self.speed, "source": "agent"}
+        """The body of its state message."""
+        return state_body(self.x, self.speed, "agent")

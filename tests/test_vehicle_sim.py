@@ -71,3 +71,11 @@ def test_simulated_by_decides_who_integrates_and_who_may_send_the_state():
     assert state not in grants(onboard, "world").put and state in grants(world, "world").put
     with pytest.raises(ScenarioError, match=r"vehicle.simulated_by: 'robot' must be one of \['world', 'agent'\]"):
         paper("robot")
+
+
+def test_a_lock_step_run_refuses_vehicles_simulated_by_their_agents():
+    from swarmshape.world.process import check_lockstep
+
+    check_lockstep(paper("world"))
+    with pytest.raises(ValueError, match=r'simulated_by = "world"'):
+        check_lockstep(paper("agent"))

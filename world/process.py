@@ -34,7 +34,14 @@ from swarmshape.radio import LOCKSTEP_TIMEOUT_S, RadioModel, SwarmRadio
 from swarmshape.scenario import Scenario, load
 from swarmshape.security import add_keys_argument, secured
 from swarmshape.transport import ZenohOptions, install_stop_handlers, latest_value_qos
-from swarmshape.vehicle_sim import CMD_TIMEOUT_S, PHYSICS_PER_TICK, drive, held_inputs
+from swarmshape.vehicle_sim import (
+    CMD_TIMEOUT_S,
+    LOCKSTEP_NEEDS_WORLD,
+    PHYSICS_PER_TICK,
+    drive,
+    held_inputs,
+    state_body,
+)
 
 from .sim import edge_index
 
@@ -55,8 +62,7 @@ def check_lockstep(sc: Scenario, physics_hz: float | None = None) -> None:
     if any(r.mavlink is not None for r in sc.robots):
         raise ValueError("--lockstep: a bridged vehicle moves in real time; a lock-step run simulates every vehicle")
     if sc.vehicles_simulated_by != "world":
-        raise ValueError("--lockstep: the world integrates every vehicle tick by tick; set [vehicle] simulated_by = "
-                         "\"world\" (or leave it out)")
+        raise ValueError(LOCKSTEP_NEEDS_WORLD)
     if physics_hz not in (None, sc.rate_hz):
         raise ValueError("--lockstep integrates once per control tick, as swarm sim --mode rate; "
                          "leave --physics-hz out")
@@ -405,11 +411,9 @@ class World:
         for rid in self.sim_ids:
             if not self._present(rid):
                 continue
-            x = self.x[rid]
             seq[0] += 1
-            pubs[rid].put(protocol.encode("state", {
-                "id": rid, "t": self.t, "seq": seq[0], "x": float(x[0]), "y": float(x[1]), "heading": float(x[2]),
-                "steering": float(x[3]), "speed": self.speed_now[rid], "source": "world"}))
+            pubs[rid].put(protocol.encode("state", {"id": rid, "t": self.t, "seq": seq[0],
+                                                    **state_body(self.x[rid], self.speed_now[rid], "world")}))
 
     def _integrate(self, dt: float) -> None:
         """One physics step of every present vehicle at once (the core is vectorised over robots)."""
