@@ -105,7 +105,7 @@ CONNECT_RETRY = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_
 class ZenohOptions:
     """How a process joins the swarm's zenoh network."""
 
-    mode: str = "client"  # client | peer | router
+    mode: str = "client"  # client (every process) | peer (a host's router: module docstring)
     connect: list[str] = field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
     listen: list[str] = field(default_factory=list)
     lease_ms: int = 3000  # how long the peers wait on a silent link from this session before they close it
@@ -113,8 +113,8 @@ class ZenohOptions:
     extra_json5: dict[str, str] = field(default_factory=dict)
 
     def config(self) -> zenoh.Config:
-        if self.mode not in ("client", "peer", "router"):
-            raise TransportError(f"zenoh mode {self.mode!r} must be client, peer or router")
+        if self.mode not in ("client", "peer"):
+            raise TransportError(f"zenoh mode {self.mode!r} must be client or peer (a host's router is a zenoh peer)")
         if self.link not in LINKS:
             raise TransportError(f"zenoh link {self.link!r} must be one of {', '.join(LINKS)}")
         if self.link != "tcp" and self.mode == "client":
