@@ -1,77 +1,37 @@
 """When a host's router has lost its routes to another host, from what the host's supervisor hears.
 
-The signs below were found when the hosts' routers were zenoh routers, whose multi-hop link-state graph zenoh
-1.10 got wrong under faults. They are zenoh peers now, one hop each (swarmshape/transport.py). In eleven netlab
-runs since, the watch acted twice: once for telemetry that the stream held up at 30 % loss (a restart the routes
-did not need), and once after a heal whose link came back with zenoh's mapping of keys off (the sixth sign; a
-restart they did need). So it stays, for whatever else can leave a link without its declarations. In a later
-run at 30 % loss two hosts' routers were restarted for the first sign, the world's among them, and each restart
-silenced the restarted router's links for 2-7 s more. At the world's host nothing of the unheard robots' whole
-host had come for 5-6 s (the lab's observer, a client of the same router): one link carries a host, and its
-silence is a stall far more often than lost routes. So a robot whose whole host is silent here counts as lost
-only after :data:`LINK_STALL_S`. (At the other host the observer heard the robot all along: that supervisor
-missed telemetry its router delivered, as in the third sign's runs, which nothing here can tell.)
+The hosts' routers are zenoh peers, one hop each (swarmshape/transport.py); the signs were found when they were
+zenoh routers, whose multi-hop graph zenoh 1.10 got wrong under the netlab's faults, and with peers a link can
+still come back without its declarations or with its keys mismapped. A restart of this host's router links it
+afresh. The runs that found each sign, and the false alarms that shaped its gates, are in docs/operations.md
+(*Router links*, *Heavy loss, and what it taught the watch*). The signs, in the order :meth:`RouteWatch.verdict`
+tries them:
 
-Three zenoh 1.10 routers linked to each other did not always restore their routes after a partition healed: in
-one netlab run of three, host b's router stayed without the routes to host c's robots for the 8 s up to the next
-fault, while b heard host a, a heard everyone and c heard b (docs/operations.md, *Router links*). Its robots
-kept their edges to c's dropped. A restart of b's router restored every route within 1.3 s.
+1. *Lost* (:meth:`~RouteWatch.lost`): a robot of another host that its neighbours have reported live for
+   :data:`ROUTE_LOSS_S`, counted from the first report (routes come back one by one after a heal), while its own
+   telemetry has not come here. Never for a robot one of this host's robots hears: its consensus comes through
+   this router, so only its telemetry is held up (on the stream, by TCP's backoff under loss). Where nothing of
+   its whole host is heard here, :data:`LINK_STALL_S`: one link carries a host, and under heavy loss its silence
+   was a stall that ended by itself far more often than lost routes.
+2. *Stale* (:meth:`~RouteWatch.stale`): a robot of this host whose vehicle state has been stale for
+   :data:`ROUTE_LOSS_S` while robots of the world's host are heard all that time (the world's states lost, its
+   other keys not). It cannot show where each agent simulates its own vehicle.
+3. *Deaf* (:meth:`~RouteWatch.deaf`): every running agent of this host heard before, none for
+   :data:`ROUTE_LOSS_S`, and none with its token up here: this router no longer carries even its own clients.
+   The tokens count because a supervisor can miss telemetry its router delivers.
+4. *Unheard elsewhere* (:meth:`~RouteWatch.unheard_elsewhere`): robots of other hosts whose tokens went and came
+   back, and nothing of the other hosts heard for :data:`ROUTE_LOSS_S` since but for what came within
+   :data:`VOUCH_S` of the return: a return that brought no routes.
+5. *Unclocked* (:meth:`~RouteWatch.unclocked`): on a host without the world, every running agent's token up
+   here and no clock for :data:`NO_CLOCK_S` since: the world's router dropped this one's declarations at the
+   start (or the world's host is not up yet, which costs its agents a reconnect before the mission).
+6. *Misrouted* (:meth:`~RouteWatch.misrouting`): samples under keys of another kind (protocol.py,
+   ``wrong_kind``) for :data:`MISROUTED_S`: zenoh's mapping of keys on a link is off. It counts only in a secured
+   swarm, where nobody but a key's owner may put on it.
 
-The sign is one no partition and no dead host gives: a robot of another host that its own neighbours have
-reported live for :data:`ROUTE_LOSS_S` (their telemetry, which reaches this host, lists it among their live
-edges) while its own telemetry has not reached this host in that time. Counting from the first report, not from
-the last telemetry heard, matters after a heal: the routes come back one by one, and a neighbour may hear a
-robot a moment before this host does (the first version restarted routers 2 s after heals that were healing).
-A cut-off host hears nobody who could vouch for it; a dead host's robots drop out of their neighbours' lists
-within the neighbour timeout. A robot that a robot of this host lists live is never lost: its consensus messages
-come through this host's router. Under heavy loss the telemetry, which crosses on the stream link, is held up for
-seconds by TCP's retransmission backoff while the consensus, sent best-effort, crosses as datagrams: in a netlab
-run at 30 % loss host b's supervisor restarted its router for robots 2 and 4 of host a, which b's own robots
-heard all along (the restart then cut host b off from the world's clock for 1.9 s).
-
-The routes can also go for some keys only. In a fresh-clone run after a heal, host b's agents heard their
-neighbours on a and c again, but neither the world's vehicle states (from host a) nor the other hosts'
-telemetry reached host b, and its robots stood with stale states until the next fault restarted its router. So
-the second sign: a robot of this host whose vehicle state has been stale for :data:`ROUTE_LOSS_S` while it hears
-a robot of the world's host all that time. A partition of the world's host cuts both.
-
-In another fresh-clone run, after a heal host b's supervisor heard nothing through its own router, not even its
-own agents, which were running ("agents alive 0/9" until the run's end). So the third sign: every robot of this
-host whose agent runs, heard here before, unheard for :data:`ROUTE_LOSS_S`, with its token gone. Nothing outside
-this host can cause that: a cut-off host still hears itself, and its agents tick on through a partition (their
-clock runs on). The tokens count because a supervisor can miss its agents' telemetry with the router carrying
-it: in two netlab runs at 30 % loss (one with the agents' telemetry sent best-effort, an experiment) a
-supervisor heard none of its agents for 3 s while the lab's observer, a client of the same router, heard each
-of them within 1.4 s at most and saw every token of theirs stay up. In one of the two the restart then cost the
-host its routes to the end of the run ("agents alive 3/9").
-
-And in a full-suite run, after the heal host b got the other hosts' liveliness tokens back and a message or two
-of each of their robots, then nothing more from any of them until the next fault restarted its router; router a
-logged ``Cannot find link 0``. Nobody heard at b could vouch for them. So the fourth sign: robots of the other
-hosts whose tokens went and came back (a heal, a host restarted; at the start they only come) and which were
-heard here before, and nothing of the other hosts heard here for :data:`ROUTE_LOSS_S` since, but for what came
-within :data:`VOUCH_S` of the return. During a partition the tokens stay until the routers' lease ends or the
-heal (the netlab's came back at the heal), and a return that was followed by their messages was a good one (the
-first version restarted a router 3 s into a partition, 18 s after the other host's restart had brought its
-tokens back); one hung agent elsewhere leaves the others heard.
-
-The first four signs need telemetry, so none can show before the world's clock starts. In a full-suite netlab
-run, three routers linked at once at the start, and router a (the world's host) logged ``Received LinkState ...
-with unknown link mapping 0`` and ``Subscriber from unknown router``. It dropped host c's declarations. The world
-never saw c's agents and c never got the clock: the run never started. So the fifth sign, on a host without
-the world: every robot of this host whose agent runs has its token up here, and the clock has never been heard
-for :data:`NO_CLOCK_S` since the last of them came. A restart of this host's router links it afresh. That is also
-what happens while the world's host is simply not up yet: the router restarts once per cooldown until the clock
-comes, which costs its agents a reconnect before the mission, nothing more.
-The sixth sign is zenoh delivering samples under keys they were not put on, which every message shows now that it
-names its kind (swarmshape/protocol.py, ``wrong_kind``). In a netlab run at 30 % loss, after router links had
-re-established, hosts b and c got the world's vehicle states on the clock key (a "clock" of speed 0) and no state
-on the state keys, while host a, whose router the world publishes through, did not: the mapping of keys on the
-links into b and c was off, and a restart of a host's router links it afresh. The sign is wrong kinds arriving
-for :data:`MISROUTED_S`, not one: a late sample at a link's teardown may be read with the next link's mapping
-once. It counts only in a secured swarm (the supervisor does not report it otherwise), where nobody may put on a
-key but its owner, so nobody else can make it show.
-:class:`RouteWatch` says when to restart this host's router, at most once per :data:`COOLDOWN_S`.
+The first four need telemetry, so none shows before the world's clock starts. :class:`RouteWatch` says when to
+restart this host's router, at most once per :data:`COOLDOWN_S`, and holds its judgement after every start of
+the router.
 """
 
 from __future__ import annotations
