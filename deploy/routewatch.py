@@ -19,8 +19,8 @@ tries them:
 3. *Deaf* (:meth:`~RouteWatch.deaf`): every running agent of this host heard before, none for
    :data:`ROUTE_LOSS_S`, and none with its token up here: this router no longer carries even its own clients.
    The tokens count because a supervisor can miss telemetry its router delivers.
-4. *Unheard elsewhere* (:meth:`~RouteWatch.unheard_elsewhere`): robots of other hosts whose tokens went and came
-   back, and nothing of the other hosts heard for :data:`ROUTE_LOSS_S` since but for what came within
+4. *Unheard elsewhere* (:meth:`~RouteWatch.unheard_elsewhere`): robots of another host whose tokens went and came
+   back, and nothing of their host heard for :data:`ROUTE_LOSS_S` since but for what came within
    :data:`VOUCH_S` of the return: a return that brought no routes.
 5. *Unclocked* (:meth:`~RouteWatch.unclocked`): on a host without the world, every running agent's token up
    here and no clock for :data:`NO_CLOCK_S` since: the world's router dropped this one's declarations at the
@@ -165,16 +165,19 @@ class RouteWatch:
         return mine if all(self._lasted(now, self._heard[r]) for r in mine) else []
 
     def unheard_elsewhere(self, now: float) -> list[int]:
-        """The robots of the other hosts whose tokens came back and which were heard here before, if nothing of the
-        other hosts has been heard for ``loss_s`` since the last of them came back (nothing while held)."""
+        """The robots of another host whose tokens came back and which were heard here before, if nothing of their
+        host has been heard for ``loss_s`` since the last of them came back (nothing while held). Per host where
+        the hosts are given: in a fresh-clone run a's link to b flapped after a heal, b's tokens came back, and then
+        nothing of b came while c was heard all along (with all the other hosts as one, c vouched for the return)."""
         back = sorted(j for j in self._token_back if j in self._heard)
-        if not back:
-            return []
-        back_at = max(self._token_back[j] for j in back)
-        heard = max(self._heard.get(j, -math.inf) for j in self.remote)
-        if heard - back_at > VOUCH_S:  # heard after they came back: that return brought their routes
-            return []
-        return back if self._lasted(now, back_at, heard) else []
+        out: list[int] = []
+        for host in {self._host_of[j] for j in back}:
+            returned = [j for j in back if j in host]
+            back_at = max(self._token_back[j] for j in returned)
+            heard = max(self._heard.get(j, -math.inf) for j in host)
+            if heard - back_at <= VOUCH_S and self._lasted(now, back_at, heard):  # else the return brought routes
+                out += returned
+        return sorted(out)
 
     def unclocked(self, now: float, running: Iterable[int]) -> list[int]:
         """On a host without the world, before any clock was heard: the robots of this host whose agents run, if

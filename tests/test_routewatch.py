@@ -195,6 +195,34 @@ def test_a_host_that_gets_the_others_tokens_back_but_none_of_their_messages_has_
     assert w2.unheard_elsewhere(11.0 + ROUTE_LOSS_S + 2.0) == []
 
 
+def test_a_return_that_brings_no_routes_to_its_host_counts_while_another_host_is_heard():
+    """In a fresh-clone run, after a heal a's link to b flapped: b's tokens went and came back at a, a heard b's
+    robots for 0.3 s more, then nothing of b for 10 s while c was heard all along; the first sign waited
+    LINK_STALL_S for a host silent as a whole. With the hosts given the fourth sign judges each host's return on
+    that host's robots, so it shows ROUTE_LOSS_S after the last of b's messages (here host b watches host a)."""
+    a, c = {1, 2, 4}, {7, 8, 9}
+    w = RouteWatch(REMOTE, now=0.0, remote_hosts=[a, c])
+    feed(w, 0.0, 5.0, EVERYONE)
+    for j in a:  # the flap: a's tokens go and come back, a's robots are heard a moment longer, then not at all
+        w.token(j, False, 5.0)
+        w.token(j, True, 5.05)
+    feed(w, 5.05, 5.35, EVERYONE)
+    without_a = {r: [j for j in v if j not in a] for r, v in EVERYONE.items() if r not in a}
+    feed(w, 5.35, 5.35 + ROUTE_LOSS_S + 0.2, without_a)
+    assert w.unheard_elsewhere(5.35 + ROUTE_LOSS_S - 0.3) == []
+    assert w.unheard_elsewhere(5.35 + ROUTE_LOSS_S + 0.2) == sorted(a)
+    assert "tokens are up" in w.verdict(5.35 + ROUTE_LOSS_S + 0.2, LOCAL)
+    assert not w.lost(5.35 + ROUTE_LOSS_S + 0.2)  # the first sign would still wait for LINK_STALL_S
+    # the same return followed by a's messages was a good one, c's or not
+    w2 = RouteWatch(REMOTE, now=0.0, remote_hosts=[a, c])
+    feed(w2, 0.0, 5.0, EVERYONE)
+    for j in a:
+        w2.token(j, False, 5.0)
+        w2.token(j, True, 5.05)
+    feed(w2, 5.05, 5.05 + ROUTE_LOSS_S + 2.0, EVERYONE)
+    assert w2.unheard_elsewhere(5.05 + ROUTE_LOSS_S + 2.0) == []
+
+
 def test_the_verdict_names_the_first_sign_that_shows():
     """What the supervisor restarts its router for: the first sign that shows, in words, or nothing."""
     w = RouteWatch(REMOTE, now=0.0)
