@@ -60,22 +60,27 @@ class OffsetMeter:
         while b and b[0][0] <= start - WINDOW_S:
             b.popleft()
 
+    @staticmethod
+    def _min_ms(bucket: deque) -> float:
+        """The minimum age over a neighbour's kept buckets, ms (to the hundredth, as telemetry carries it)."""
+        return round(min(a for _, a in bucket) * 1e3, 2)
+
     def offsets_ms(self) -> dict[str, float]:
         """Per neighbour (id as a string, as telemetry maps want): the minimum age over the window, ms."""
         with self._lock:
-            return {str(j): round(min(a for _, a in b) * 1e3, 2) for j, b in self._buckets.items() if b}
+            return {str(j): self._min_ms(b) for j, b in self._buckets.items() if b}
 
     def warnings(self) -> list[str]:
         """A line for each neighbour whose minimum age over a full window first passes half a tick (once each); a
         neighbour back after a gap starts its window over."""
         out = []
         with self._lock:
-            full = {j: min(a for _, a in b) * 1e3 for j, b in self._buckets.items()
+            full = {j: self._min_ms(b) for j, b in self._buckets.items()
                     if b and b[-1][0] - b[0][0] >= WINDOW_S - BUCKET_S}
         for j, ms in full.items():
             if abs(ms) > 0.5e3 * self.dt and j not in self._warned:
                 self._warned.add(j)
-                out.append(f"messages from robot {j} arrive {round(ms, 2):+.1f} ms after their tick time at the "
+                out.append(f"messages from robot {j} arrive {ms:+.1f} ms after their tick time at the "
                            f"least, more than half a tick ({0.5e3 * self.dt:g} ms) from zero: the hosts' clocks "
                            "disagree (sync them: chrony/NTP) or the path is that slow")
         return out

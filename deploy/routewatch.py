@@ -4,8 +4,8 @@ The hosts' routers are zenoh peers, one hop each (swarmshape/transport.py); the 
 zenoh routers, whose multi-hop graph zenoh 1.10 got wrong under the netlab's faults, and with peers a link can
 still come back without its declarations or with its keys mismapped. A restart of this host's router links it
 afresh. The runs that found each sign, and the false alarms that shaped its gates, are in docs/operations.md
-(*Router links*, *Heavy loss, and what it taught the watch*). The signs, in the order :meth:`RouteWatch.verdict`
-tries them:
+(*Router links*, *Heavy loss, and what it taught the watch*). The signs, numbered as the docs and the logs name
+them (:meth:`RouteWatch.verdict` tries the sixth first, then the others in order):
 
 1. *Lost* (:meth:`~RouteWatch.lost`): a robot of another host that its neighbours have reported live for
    :data:`ROUTE_LOSS_S`, counted from the first report (routes come back one by one after a heal), while its own
@@ -142,10 +142,18 @@ class RouteWatch:
         host is heard here, :data:`LINK_STALL_S` instead: one link carries all of a host's robots (the routers
         are peers), and its silence under loss was a stall that ended by itself, while lost routes left some of
         that host heard."""
-        return sorted(j for j in self.remote
-                      if now - self._reached.get(j, -math.inf) > VOUCH_S
-                      and self._lasted(now, self._vouched_from(j, now), self._heard.get(j, -math.inf),
-                                       wait=LINK_STALL_S if self._host_silent(j, now) else None))
+        return sorted(self._lost(now))
+
+    def _lost(self, now: float) -> dict[int, bool]:
+        """:meth:`lost`'s robots, each with whether its whole host is silent here (it waited LINK_STALL_S)."""
+        out = {}
+        for j in self.remote:
+            if now - self._reached.get(j, -math.inf) > VOUCH_S:
+                silent = self._host_silent(j, now)
+                if self._lasted(now, self._vouched_from(j, now), self._heard.get(j, -math.inf),
+                                wait=LINK_STALL_S if silent else None):
+                    out[j] = silent
+        return out
 
     def stale(self, now: float) -> list[int]:
         """The robots of this host whose vehicle state has been stale for ``loss_s`` while robots of the world's host
@@ -196,10 +204,9 @@ class RouteWatch:
         if self.misrouting(now):
             return (f"samples have come under keys they were not put on for {MISROUTED_S:g} s (zenoh's mapping of "
                     "keys on a link of this router is off)")
-        if lost := self.lost(now):
-            quiet = all(self._host_silent(j, now) for j in lost)
-            return (f"robots {lost} are live to their neighbours but unheard here for "
-                    + (f"{LINK_STALL_S:g} s, and nothing of their host either" if quiet else s))
+        if lost := self._lost(now):
+            return (f"robots {sorted(lost)} are live to their neighbours but unheard here for "
+                    + (f"{LINK_STALL_S:g} s, and nothing of their host either" if all(lost.values()) else s))
         if stale := self.stale(now):
             return f"robots {stale} of this host hear the world's host but got no vehicle state from it for {s}"
         if deaf := self.deaf(now, running):

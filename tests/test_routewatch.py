@@ -12,6 +12,7 @@ from swarmshape.deploy.routewatch import (
 )
 
 LOCAL, REMOTE = {3, 5, 6}, {1, 2, 4, 7, 8, 9}  # host b of scenarios/paper-3hosts.toml
+HOST_A, HOST_C = {1, 2, 4}, {7, 8, 9}  # the other two hosts' robots
 # every robot of the paper's graph with its live neighbours, as its telemetry lists them when all is well
 EVERYONE = {3: [2, 4], 5: [2, 4, 8], 6: [9], 1: [2], 2: [1, 3, 5], 4: [5, 7], 7: [4, 8], 8: [5, 7, 9], 9: [6, 8]}
 # nothing of host c's robots comes here any more; robot 4 of host a still lists 7, so a still hears it
@@ -55,14 +56,13 @@ def test_a_host_whose_whole_link_is_silent_waits_longer_than_one_with_some_of_it
     """With the hosts given, a silence of every robot of host c here (its link stalled under loss: 5-7 s in the
     netlab, then it came back) counts only after LINK_STALL_S; one robot of c unheard while c's others are heard
     (the link carries c, but not that robot's keys) after ROUTE_LOSS_S, as before."""
-    hosts = [{1, 2, 4}, {7, 8, 9}]
-    w = RouteWatch(REMOTE, now=0.0, remote_hosts=hosts)
+    w = RouteWatch(REMOTE, now=0.0, remote_hosts=[HOST_A, HOST_C])
     assert not any(feed(w, 0.0, 10.0, EVERYONE))
     said = feed(w, 10.0, 10.0 + LINK_STALL_S + 1.0, WITHOUT_C)
     first = next(i for i, s in enumerate(said) if s)
     assert said[first] == [7] and 10.0 + 0.2 * first > 10.0 + LINK_STALL_S
     assert "nothing of their host either" in w.verdict(10.0 + LINK_STALL_S + 1.0, LOCAL)
-    w = RouteWatch(REMOTE, now=0.0, remote_hosts=hosts)
+    w = RouteWatch(REMOTE, now=0.0, remote_hosts=[HOST_A, HOST_C])
     assert not any(feed(w, 0.0, 10.0, EVERYONE))
     without_7 = {r: v for r, v in EVERYONE.items() if r != 7}
     said = feed(w, 10.0, 10.0 + ROUTE_LOSS_S + 1.0, without_7)
@@ -195,30 +195,31 @@ def test_a_host_that_gets_the_others_tokens_back_but_none_of_their_messages_has_
     assert w2.unheard_elsewhere(11.0 + ROUTE_LOSS_S + 2.0) == []
 
 
+def flapped(at: float) -> RouteWatch:
+    """A watch on host b that heard everyone until ``at``, when host a's tokens went and came back 0.05 s later."""
+    w = RouteWatch(REMOTE, now=0.0, remote_hosts=[HOST_A, HOST_C])
+    feed(w, 0.0, at, EVERYONE)
+    for j in HOST_A:
+        w.token(j, False, at)
+        w.token(j, True, at + 0.05)
+    return w
+
+
 def test_a_return_that_brings_no_routes_to_its_host_counts_while_another_host_is_heard():
     """In a fresh-clone run, after a heal a's link to b flapped: b's tokens went and came back at a, a heard b's
     robots for 0.3 s more, then nothing of b for 10 s while c was heard all along; the first sign waited
     LINK_STALL_S for a host silent as a whole. With the hosts given the fourth sign judges each host's return on
     that host's robots, so it shows ROUTE_LOSS_S after the last of b's messages (here host b watches host a)."""
-    a, c = {1, 2, 4}, {7, 8, 9}
-    w = RouteWatch(REMOTE, now=0.0, remote_hosts=[a, c])
-    feed(w, 0.0, 5.0, EVERYONE)
-    for j in a:  # the flap: a's tokens go and come back, a's robots are heard a moment longer, then not at all
-        w.token(j, False, 5.0)
-        w.token(j, True, 5.05)
-    feed(w, 5.05, 5.35, EVERYONE)
-    without_a = {r: [j for j in v if j not in a] for r, v in EVERYONE.items() if r not in a}
+    w = flapped(5.0)
+    feed(w, 5.05, 5.35, EVERYONE)  # a's robots are heard a moment longer, then not at all
+    without_a = {r: [j for j in v if j not in HOST_A] for r, v in EVERYONE.items() if r not in HOST_A}
     feed(w, 5.35, 5.35 + ROUTE_LOSS_S + 0.2, without_a)
     assert w.unheard_elsewhere(5.35 + ROUTE_LOSS_S - 0.3) == []
-    assert w.unheard_elsewhere(5.35 + ROUTE_LOSS_S + 0.2) == sorted(a)
+    assert w.unheard_elsewhere(5.35 + ROUTE_LOSS_S + 0.2) == sorted(HOST_A)
     assert "tokens are up" in w.verdict(5.35 + ROUTE_LOSS_S + 0.2, LOCAL)
     assert not w.lost(5.35 + ROUTE_LOSS_S + 0.2)  # the first sign would still wait for LINK_STALL_S
     # the same return followed by a's messages was a good one, c's or not
-    w2 = RouteWatch(REMOTE, now=0.0, remote_hosts=[a, c])
-    feed(w2, 0.0, 5.0, EVERYONE)
-    for j in a:
-        w2.token(j, False, 5.0)
-        w2.token(j, True, 5.05)
+    w2 = flapped(5.0)
     feed(w2, 5.05, 5.05 + ROUTE_LOSS_S + 2.0, EVERYONE)
     assert w2.unheard_elsewhere(5.05 + ROUTE_LOSS_S + 2.0) == []
 
