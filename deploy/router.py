@@ -4,6 +4,12 @@ It runs zenoh in peer mode, linked to every other host's router: it forwards its
 routers it links to, and theirs to its clients, one hop, without zenoh routers' link-state graph
 (swarmshape/transport.py says why).
 
+It beats to the other hosts' routers and listens for theirs (deploy/beats.py). When their beats show that one
+of them no longer routes to this host, the router starts afresh: it closes its session and executes itself again,
+the same process with a new zenoh id, so every transport and declaration is made anew. Its clients reconnect by
+themselves, as after a restart. (A session opened again in the same process could not listen while the old one
+was still closing a stalled transport: measured, the port stayed taken for more than 5 s.)
+
 On SIGTERM or Ctrl-C it ends within a second whatever its clients do: closing the session waits for every
 transport to close, and one whose client disconnects at that moment held it for more than 10 s; a router has
 nothing to flush, so after ``CLOSE_BOUND_S`` it exits without waiting.
@@ -12,13 +18,17 @@ nothing to flush, so after ``CLOSE_BOUND_S`` it exits without waiting.
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 import threading
+import time
+from collections import Counter
 from pathlib import Path
 
 import zenoh
 
+from swarmshape.deploy.beats import BEAT_GAP_S, BEAT_KEY, BEAT_PERIOD_S, Beat, BeatWatch, decode_beat, encode_beat
 from swarmshape.security import LOCAL_ROUTER, Credentials, open_notice, router_config, secure
 from swarmshape.transport import LINKS, close_within, install_stop_handlers, router_options
 
@@ -73,9 +83,53 @@ def main(args: argparse.Namespace) -> int:
     session = opts.open()
     print(f"router: listening on {args.listen}" + (f", linked to {args.connect}" if args.connect else "")
           + f" ({args.link}" + (f", TLS as {args.identity}" if keys else "") + ")", file=sys.stderr, flush=True)
-    stop.wait()
-    if not close_within(session, CLOSE_BOUND_S):
+    why = _route(session, stop)
+    closed = close_within(session, CLOSE_BOUND_S)  # a session that closes tells the other routers at once
+    if why is not None and not stop.is_set():
+        print(f"router: {why}; starting afresh", file=sys.stderr, flush=True)
+        os.execv(sys.executable, [sys.executable, *sys.orig_argv[1:]])
+    if not closed:
         print(f"router: session not closed within {CLOSE_BOUND_S:g} s (a client link still closing); exiting",
               file=sys.stderr, flush=True)
         os._exit(0)
     return 0
+
+
+def _route(session: zenoh.Session, stop: threading.Event) -> str | None:
+    """Beat, and judge the other routers' beats, until ``stop`` (None) or until they show that one no longer
+    routes to this host (then why: deploy/beats.py). A new process has a new zenoh id, so no other router holds
+    a transport to it that either sign could judge before there is new evidence: no cooldown is needed."""
+    me = str(session.info.zid())
+    watch = BeatWatch()
+    # drained each beat, so zenoh never waits on this process (256 events in 0.1 s would be a storm of links)
+    transports = session.info.declare_transport_events_listener(zenoh.handlers.RingChannel(256), history=True)
+    beats = session.declare_subscriber(BEAT_KEY, zenoh.handlers.RingChannel(256))
+    # best-effort: on a tcp+udp link, a datagram, free of a stalled stream; its key is not declared to the links
+    # (no declare_keyexpr), so a link whose mapping of declared keys is off still carries it
+    beat = session.declare_publisher(BEAT_KEY, reliability=zenoh.Reliability.BEST_EFFORT,
+                                     priority=zenoh.Priority.INTERACTIVE_HIGH, express=True)
+    malformed, why = 0, None
+    while why is None and not stop.wait(BEAT_PERIOD_S):
+        now = time.monotonic()
+        while (event := transports.try_recv()) is not None:
+            if event.transport.whatami == zenoh.WhatAmI.PEER:  # another host's router; clients are not judged
+                zid = str(event.transport.zid)
+                if event.kind == zenoh.SampleKind.PUT:
+                    watch.opened(zid, now)
+                else:
+                    watch.closed(zid)
+        watch.links(Counter(str(link.zid) for link in session.info.links()), now)
+        beat.put(encode_beat(Beat(me, watch.ages(now))))
+        while (sample := beats.try_recv()) is not None:
+            heard = decode_beat(sample.payload.to_bytes())
+            if heard is None:
+                malformed += 1
+            elif heard.zid != me and (gap := watch.beat(heard, me, now)) is not None and gap >= BEAT_GAP_S:
+                again = "" if math.isinf(gap) else f" again after {gap:.1f} s"
+                print(f"router: beats from router {heard.zid}{again}", file=sys.stderr, flush=True)
+        lost = watch.lost(now)
+        if lost:
+            why = "; ".join(f"router {zid} no longer routes to this host: {reason}" for zid, reason in lost)
+    if malformed:
+        print(f"router: {malformed} malformed beats dropped", file=sys.stderr, flush=True)
+    return why
