@@ -2,23 +2,25 @@
 
 Every host's router puts a beat on :data:`BEAT_KEY` each :data:`BEAT_PERIOD_S`: its zenoh id and, for each
 router it has a transport to, how old that transport is. It listens for the others' beats. Two signs say that
-a transport to another router no longer carries this host's routes, and the router then opens its session
-afresh (deploy/router.py): a new zenoh id, new transports at both ends, every declaration made again.
+a transport to another router no longer carries this host's routes, and the router then starts afresh
+(deploy/router.py): a new zenoh id, new transports at both ends, every declaration made again.
 
 - *Replaced*: the other router's transport to this one is older than this one's to it by :data:`AGE_SKEW_S`.
-  Zenoh 1.10 gets there with two links per transport (``tcp+udp``) under loss: one end lost both links and
-  closed its transport, the other lost only its stream link and kept the transport on the datagram link; the
-  redial then joined the old transport at that end and made a new one at this end, and the end that kept its
-  transport never declared its subscriptions again. In a three-host lab cycling partitions and 30 % loss, one
-  such pair stayed deaf for three minutes (docs/operations.md, *The routers' beats*). The two ends of one
-  transport open it within a handshake; a beat that comes late only makes the other's age look younger.
+  Zenoh 1.10 gets there two ways: a partitioned host's router kept a transport whose links had all expired,
+  and under loss with two links per transport (``tcp+udp``) one end lost both links and closed its transport
+  while the other lost only its stream link and kept the transport on the datagram one. Either way the redial
+  joined the old transport at one end and made a new one at the other, and the end that kept its transport
+  never declared its subscriptions again. The two ends of one transport open it within a handshake, and a beat
+  that comes late only makes its sender's age look younger; so the end that made the new transport judges, on
+  the first beat it hears from the other.
 - *Silent*: a router that beat on its present transport, linked throughout, and not for :data:`SILENT_S`. Its
-  links' lease proves it reachable, so it has lost this router's subscriptions (both ends of a pair deaf
-  together, as in that lab's three minutes). Under 30 % loss beats stopped for up to 8.9 s and came back by
-  themselves, on links that stayed up; so this sign waits longer than that.
+  links' lease proves it reachable, so it has lost this router's subscriptions: a pair deaf both ways, as one
+  was for three minutes in a three-host lab cycling partitions and 30 % loss. Under that loss beats stopped for
+  up to 8.9 s and came back by themselves, on links that stayed up; so this sign waits longer than that.
 
 Only routers that beat are judged, so a peer that is not one of the swarm's routers (a user's zenoh tool) never
-counts, and a transport with no link left (zenoh closing it) is not judged silent.
+counts, and a transport with no link left (zenoh closing it) is not judged silent. The measurements are in
+docs/operations.md, *The routers' beats* (tests/router_links_lab.py).
 """
 
 from __future__ import annotations

@@ -70,7 +70,7 @@ def run(out: Path, cycles: int, link: str) -> list[tuple[float, str]]:
 
         def mark(what: str) -> None:
             events.append((time.time(), what))
-            print(time.strftime("%H:%M:%S"), what, flush=True)
+            print(time.strftime("%H:%M:%S", time.gmtime()), what, flush=True)
 
         for _ in range(cycles):
             mark("partition b")
@@ -105,7 +105,7 @@ def judge(out: Path, events: list[tuple[float, str]]) -> None:
                 ok = [r["t"] for r in rows[listener] if t_end < r["t"] < nxt and r["heard"].get(talker, 0) >= half]
                 never += not ok
                 cells.append(f"{talker}->{listener} " + (f"{ok[0] - t_end:4.1f}" if ok else "NEVER"))
-        print(f"{what:7s} {time.strftime('%H:%M:%S', time.localtime(t_end))}: " + "  ".join(cells))
+        print(f"{what:7s} {time.strftime('%H:%M:%S', time.gmtime(t_end))}: " + "  ".join(cells))
     windows = sum(w in ("heal b", "loss 0") for _, w in events)
     print(f"{never} of {6 * windows} pairs not heard again within 8 s")
     for h in HOSTS:

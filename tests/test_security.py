@@ -31,6 +31,7 @@ from test_processes import NEW_MISSION, shape_errors_at, small_scenario, wait_si
 
 from swarmshape import protocol
 from swarmshape.cli import main as swarm
+from swarmshape.deploy.beats import BEAT_KEY
 from swarmshape.deploy.keys import check_usable, entries
 from swarmshape.deploy.log_series import series_from_log
 from swarmshape.deploy.mcap_log import load_log
@@ -365,6 +366,7 @@ def test_each_attack_with_robot_3s_certificate_is_refused_at_the_first_router(la
         attacks = {  # what robot 3's key tries, and the key it lands on
             "consensus as robot 5 (isolating)": k.consensus(5), "robot 5's command": k.cmd(5),
             "the world's clock": k.clock, "a mission": k.mission, "robot 2's state": k.state(2),
+            "a router's beat (which could make a router start afresh)": BEAT_KEY,
         }
         for key in attacks.values():
             attacker.put(key, forged)
@@ -399,6 +401,10 @@ def test_each_attack_with_robot_3s_certificate_is_refused_at_the_first_router(la
     assert refused("agent-3", f"Declare/Undeclare Liveliness Token (ingress) on {k.alive(4)}")
     assert refused("recorder", f"Put (ingress) on {k.mission}") and refused("recorder", f"Put (ingress) on {k.cmd(1)}")
     assert refused("bridge-5", f"Put (ingress) on {k.cmd(5)}") and refused("world", f"Put (ingress) on {k.state(5)}")
+    # the routers' own beats cross between them, and neither started afresh
+    for name in ("a", "b"):
+        text = lab["logs"][name].read_text()
+        assert "router: beats from router" in text and "starting afresh" not in text, name
 
 
 # ----------------------------------------------------------------------------- a secured swarm, attacked
