@@ -135,11 +135,6 @@ def test_the_units_commands_make_one_secured_swarm_across_three_namespaces(netwo
     assert not [ns for ns in netlab.list_namespaces() if ns.startswith(netlab.PREFIX + f"-{os.getpid()}-")]
 
 
-@pytest.mark.xfail(strict=False, reason="open (issue 11): in one run of ten the a-b link came back from the 30 % loss "
-                   "without its declarations (zenoh 1.10: host b's router later logged 'Unknown subscriber id' for "
-                   "a's), b heard nothing of a to the run's end, and the route watch waits 10 s for a host silent "
-                   "as a whole. The routers' beats (deploy/beats.py) now restart such a pair's router at once, "
-                   "but have been through too few of these runs to call the test a plain one")
 def test_loss_on_every_link_keeps_one_swarm_and_the_invariant_bounded(network_run):
     res, out = network_run
     s = Series.load_npz(out / "series.npz")
