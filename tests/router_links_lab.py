@@ -66,7 +66,7 @@ def run(out: Path, cycles: int, link: str) -> list[tuple[float, str]]:
             lab.procs[-1].wait_for_line("router: listening", 20.0)
             lab.spawn(h, h, [sys.executable, "-c", CLIENT, h, eps[h], str(round(ROW_S / BURST_S)), str(BURST_S)],
                       env=env, cwd=REPO)
-        time.sleep(4.0)
+        _wait_whole(out, 30.0)
 
         def mark(what: str) -> None:
             events.append((time.time(), what))
@@ -90,9 +90,23 @@ def run(out: Path, cycles: int, link: str) -> list[tuple[float, str]]:
     return events
 
 
+def _rows(out: Path, host: str) -> list[dict]:
+    return [json.loads(ln) for ln in (out / f"{host}.log").read_text().splitlines() if ln.startswith("{")]
+
+
+def _wait_whole(out: Path, timeout: float) -> None:
+    """Until each host's client has just heard every other host's (the routers linked, the routes declared)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        latest = {h: (_rows(out, h) or [{"heard": {}}])[-1]["heard"] for h in HOSTS}
+        if all(set(HOSTS) <= set(heard) for heard in latest.values()):
+            return
+        time.sleep(0.2)
+    raise TimeoutError(f"the three hosts did not hear each other within {timeout:g} s (logs in {out})")
+
+
 def judge(out: Path, events: list[tuple[float, str]]) -> None:
-    rows = {h: [json.loads(ln) for ln in (out / f"{h}.log").read_text().splitlines() if ln.startswith("{")]
-            for h in HOSTS}
+    rows = {h: _rows(out, h) for h in HOSTS}
     half = 0.5 * 10 * ROW_S / BURST_S  # half the samples a talker sends in a row's time
     never = 0
     for t_end, what in events:

@@ -923,9 +923,10 @@ def cross_ages(run: TwoHostRun, t0: float, t1: float) -> dict[str, np.ndarray]:
     return {side: np.array(v) for side, v in out.items()}
 
 
-@pytest.mark.xfail(strict=False, reason="open (issue 11): since the routers dial both links as one (zenoh allOf), two "
-                   "fresh-clone runs of six stalled host A's side for 0.2-0.7 s at once, every cross edge together "
-                   "(52 edge-ticks timed out; age p99 7): bursts, not the independent losses this test bounds")
+@pytest.mark.xfail(strict=False, reason="a known limit: since the routers dial both links as one (zenoh allOf: "
+                   "two links no longer race into two transports to one router, issue 11), two fresh-clone runs "
+                   "of six stalled host A's side for 0.2-0.7 s at once, every cross edge together (52 edge-ticks "
+                   "timed out; age p99 7): bursts, not the independent losses this test bounds")
 def test_best_effort_link_keeps_the_newest_sample_fresh_under_loss(udp_run):
     """At 20 % loss each way, TCP's head-of-line blocking held the cross edges' samples back (measured with
     one TCP link: age p50 3 ticks, p99 25-31, the clock at host B stalled 3 s, edges dropped, tracking RMS
