@@ -64,7 +64,8 @@ class BeatWatch:
     """Fed the transports to other routers as zenoh opens and closes them, their links (each poll) and their
     beats; :meth:`lost` names the routers whose routes here are lost, and why."""
 
-    def __init__(self) -> None:
+    def __init__(self, me: str) -> None:
+        self.me = me  # this router's zenoh id, under which the others' beats give their transport's age
         self._opened: dict[str, float] = {}  # zid of a router with a transport here -> when that transport opened
         self._beat: dict[str, float] = {}  # ... the latest beat on that transport, once it has beaten
         self._linked_since: dict[str, float] = {}  # ... since when it has had a link without a break
@@ -92,13 +93,13 @@ class BeatWatch:
         """This router's transports and their ages, for its beat."""
         return {zid: round(now - t, 3) for zid, t in list(self._opened.items())[:MAX_PEERS]}
 
-    def beat(self, beat: Beat, me: str, now: float) -> float | None:
-        """Another router's beat arrived: how long since its last on this transport (inf for the first), or None
-        if no transport to it is open here."""
+    def beat(self, beat: Beat, now: float) -> float | None:
+        """A router's beat arrived: how long since its last on this transport (inf for the first), or None if no
+        transport to it is open here (this router's own beats among them)."""
         opened = self._opened.get(beat.zid)
         if opened is None:
             return None
-        theirs = beat.ages.get(me)
+        theirs = beat.ages.get(self.me)
         if theirs is not None and theirs - (now - opened) > AGE_SKEW_S:
             self._replaced.add(beat.zid)
         gap = now - self._beat.get(beat.zid, -math.inf)

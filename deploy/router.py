@@ -100,7 +100,7 @@ def _route(session: zenoh.Session, stop: threading.Event) -> str | None:
     routes to this host (then why: deploy/beats.py). A new process has a new zenoh id, so no other router holds
     a transport to it that either sign could judge before there is new evidence: no cooldown is needed."""
     me = str(session.info.zid())
-    watch = BeatWatch()
+    watch = BeatWatch(me)
     # drained each beat, so zenoh never waits on this process (256 events in 0.1 s would be a storm of links)
     transports = session.info.declare_transport_events_listener(zenoh.handlers.RingChannel(256), history=True)
     beats = session.declare_subscriber(BEAT_KEY, zenoh.handlers.RingChannel(256))
@@ -124,7 +124,7 @@ def _route(session: zenoh.Session, stop: threading.Event) -> str | None:
             heard = decode_beat(sample.payload.to_bytes())
             if heard is None:
                 malformed += 1
-            elif heard.zid != me and (gap := watch.beat(heard, me, now)) is not None and gap >= BEAT_GAP_S:
+            elif (gap := watch.beat(heard, now)) is not None and gap >= BEAT_GAP_S:
                 again = "" if math.isinf(gap) else f" again after {gap:.1f} s"
                 print(f"router: beats from router {heard.zid}{again}", file=sys.stderr, flush=True)
         lost = watch.lost(now)

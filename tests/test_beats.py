@@ -32,7 +32,7 @@ ME, OTHER = "a" * 32, "b" * 32
 
 
 def linked_watch(now: float = 0.0) -> BeatWatch:
-    w = BeatWatch()
+    w = BeatWatch(ME)
     w.opened(OTHER, now)
     w.links({OTHER: 2}, now)
     return w
@@ -42,7 +42,7 @@ def beats(w: BeatWatch, t0: float, t1: float, their_age=lambda t: t, step: float
     t = t0
     while t < t1:
         w.links({OTHER: 2}, t)
-        w.beat(Beat(OTHER, {ME: their_age(t)}), ME, t)
+        w.beat(Beat(OTHER, {ME: their_age(t)}), t)
         t += step
 
 
@@ -63,7 +63,7 @@ def test_silence_counts_only_while_linked_and_only_for_routers_that_beat():
     assert w.lost(12.0 + SILENT_S - 0.5) == []  # linked for less than SILENT_S since
     w.links({OTHER: 1}, 12.0 + SILENT_S)
     assert [z for z, _ in w.lost(12.0 + SILENT_S)] == [OTHER]
-    quiet = BeatWatch()  # a peer that is not one of the swarm's routers never beats
+    quiet = BeatWatch(ME)  # a peer that is not one of the swarm's routers never beats
     quiet.opened(OTHER, 0.0)
     quiet.links({OTHER: 1}, 0.0)
     quiet.links({OTHER: 1}, 100.0)
@@ -81,13 +81,13 @@ def test_a_new_transport_forgets_what_the_last_one_showed():
 
 
 def test_the_other_end_keeping_an_older_transport_is_a_replaced_one_at_once():
-    w = BeatWatch()
+    w = BeatWatch(ME)
     beats(w, 0.0, 0.1)  # no transport open: not judged
     assert w.lost(0.1) == []
     w.opened(OTHER, 40.0)
     w.links({OTHER: 1}, 40.0)
     # the other end answers on the transport it kept from the start of the run: 40 s old against 0.3 s here
-    w.beat(Beat(OTHER, {ME: 40.3}), ME, 40.3)
+    w.beat(Beat(OTHER, {ME: 40.3}), 40.3)
     assert [z for z, _ in w.lost(40.3)] == [OTHER]
 
 
@@ -96,12 +96,12 @@ def test_a_slow_handshake_or_a_late_beat_is_no_replaced_transport():
     # the other end opened its half up to a few seconds earlier (its last handshake message retransmitted) ...
     beats(w, 10.0, 20.0, their_age=lambda t: t - 10.0 + AGE_SKEW_S - 0.5)
     # ... and a beat held 4 s in a stalled queue says its transport was younger than it is
-    w.beat(Beat(OTHER, {ME: 12.0 - 10.0}), ME, 16.0)
+    w.beat(Beat(OTHER, {ME: 12.0 - 10.0}), 16.0)
     assert w.lost(16.0) == []
 
 
 def test_ages_list_the_open_transports_within_the_bound():
-    w = BeatWatch()
+    w = BeatWatch(ME)
     for i in range(MAX_PEERS + 5):
         w.opened(f"{i:x}", float(i))
     ages = w.ages(100.0)

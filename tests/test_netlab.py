@@ -255,8 +255,7 @@ def test_the_estimates_stay_true_through_every_fault(hosts_run):
     200 m."""
     _, out = hosts_run
     s = Series.load_npz(out / "series.npz")
-    with open(out / "faults.csv") as f:
-        settled = max(float(r["reconverged_t"] or r["injected_t"]) for r in csv.DictReader(f))
+    settled = max(num(r, "reconverged_t") or float(r["injected_t"]) for r in rows(out))
     judged = kept_up(s.t, out) & (s.t >= settled) & (s.t < s.t[-1] - 1.0)
     judged &= np.cumsum(judged[::-1])[::-1] * (s.t[1] - s.t[0]) <= 6.0  # the last 6 s of them
     span = judged.sum() * (s.t[1] - s.t[0])

@@ -430,6 +430,7 @@ class World:
             self.speed_now[rid] = float(speeds[n])
             self.x[rid] = x[n]
 
+
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("world", help="run the simulated vehicles, radio model and clock",
                        description="Simulated vehicles and radio for a scenario; publishes the simulation clock "
