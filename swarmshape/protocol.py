@@ -97,6 +97,28 @@ class Keys:
         return f"{self.prefix}/mission"
 
     @property
+    def stop(self) -> str:
+        """Operator -> every agent and bridge: stop every robot now and stay stopped, or resume (``swarm stop``)."""
+        return f"{self.prefix}/operator/stop"
+
+    def near(self, cell: tuple[int, int], rid: int | str) -> str:
+        """Agent -> every robot near it: where its body is (``core.safety``). The key names the robot's cell of the
+        swarm frame, so a robot subscribes only to the cells around it (:meth:`near_cell`)."""
+        return f"{self.prefix}/near/{cell[0]}/{cell[1]}/{rid}"
+
+    def near_cell(self, cell: tuple[int, int]) -> str:
+        """Every robot's announcements from one cell."""
+        return f"{self.prefix}/near/{cell[0]}/{cell[1]}/*"
+
+    def near_any_cell(self, rid: int | str) -> str:
+        """One robot's announcements from whichever cell it is in (its grant)."""
+        return f"{self.prefix}/near/*/*/{rid}"
+
+    @property
+    def near_all(self) -> str:
+        return f"{self.prefix}/near/**"
+
+    @property
     def clock(self) -> str:
         return f"{self.prefix}/world/clock"
 
@@ -170,6 +192,12 @@ SCHEMAS: dict[str, dict[str, Any]] = {
     "event": {**_COMMON, "kind": "str", "detail": "map"},
     # operator -> all: a new desired trajectory, switched to at mission time ``start``.
     "mission": {**_COMMON, "trajectory": "map"},
+    # operator -> agents and bridges: stop=True stops every robot and latches; stop=False (swarm resume) releases.
+    # t is the operator's wall clock (Unix seconds): the newest order wins, wherever it was heard first.
+    "stop": {**_COMMON, "stop": "bool", "reason": "str?"},
+    # agent -> robots near it: its look-ahead point (x, y, m, swarm frame), the velocity it commands that point to
+    # (m/s) and the radius of its body around the point (m); t on the swarm clock.
+    "near": {**_COMMON, "id": "int", "x": "float", "y": "float", "vx": "float", "vy": "float", "radius": "float"},
 }
 
 

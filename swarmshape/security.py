@@ -147,21 +147,22 @@ def grants(sc: Scenario, role: str) -> Grants:
         nb = sc.neighbours(i)
         copies = sc.network.consensus_copies > 1  # their key is granted only where they are sent
         own = sc.simulates_onboard(i)  # it integrates its vehicle and sends the state, instead of hearing it
-        return Grants(put=(k.cmd(i), k.consensus(i), *((k.consensus_copy(i),) if copies else ()), k.telemetry(i),
+        return Grants(put=(k.cmd(i), k.consensus(i), k.near_any_cell(i), *((k.consensus_copy(i),) if copies else ()), k.telemetry(i),
                            *((k.state(i),) if own else ())),
                       sub=(*(() if own else (k.state(i), k.vehicle_status(i))), k.step(i), k.mission, k.clock, k.radio,
+                           k.stop, k.near_all,
                            *(k.consensus(j) for j in nb), *(k.consensus_copy(j) for j in nb if copies)),
                       token=(k.alive(i),), watch=tuple(k.alive(j) for j in nb))
     if kind == "bridge":
         i = int(rid)
-        return Grants(put=(k.state(i), k.vehicle_status(i)), sub=(k.cmd(i),))
+        return Grants(put=(k.state(i), k.vehicle_status(i)), sub=(k.cmd(i), k.stop))
     if kind == "world":
         sim = sc.world_vehicles
         return Grants(put=(*(k.state(i) for i in sim), *(k.step(i) for i in sim), k.clock, k.radio, k.events),
                       sub=(*(k.cmd(i) for i in sim), *(k.telemetry(i) for i in sc.simulated)),
                       watch=(f"{k.prefix}/alive/*",))
     if kind == "operator":
-        return Grants(put=(k.mission,))
+        return Grants(put=(k.mission, k.stop))
     if kind == "recorder":
         return Grants(sub=(k.all,), watch=(f"{k.prefix}/alive/*",))
     raise SecurityError(f"identity {role}: a router's rights are all of them (access_control), not grants")
