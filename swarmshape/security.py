@@ -147,8 +147,8 @@ def grants(sc: Scenario, role: str) -> Grants:
         nb = sc.neighbours(i)
         copies = sc.network.consensus_copies > 1  # their key is granted only where they are sent
         own = sc.simulates_onboard(i)  # it integrates its vehicle and sends the state, instead of hearing it
-        return Grants(put=(k.cmd(i), k.consensus(i), k.near_any_cell(i), *((k.consensus_copy(i),) if copies else ()), k.telemetry(i),
-                           *((k.state(i),) if own else ())),
+        return Grants(put=(k.cmd(i), k.consensus(i), k.near_any_cell(i), *((k.consensus_copy(i),) if copies else ()),
+                           k.telemetry(i), *((k.state(i),) if own else ())),
                       sub=(*(() if own else (k.state(i), k.vehicle_status(i))), k.step(i), k.mission, k.clock, k.radio,
                            k.stop, k.near_all,
                            *(k.consensus(j) for j in nb), *(k.consensus_copy(j) for j in nb if copies)),
