@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from .core.safety import SafetyParams, contacts_at
 from .core.shape import SHAPE_NAMES, abstract_shape, shape_error
 
 CHANNEL_NAMES = ("q_x", "q_y", "2dxdy", "dx2-dy2", "px2", "py2")
@@ -36,6 +37,7 @@ class Series:
     moving: np.ndarray  # (T, N) bool
     zeta: np.ndarray  # (T, 5) the desired shape the robots were tracking
     meta: dict[str, Any] = field(default_factory=dict)
+    blocked: np.ndarray | None = None  # (T, N) bool: the safety filter held the robot back (core.safety.blocked)
 
     def true_shape(self) -> np.ndarray:
         """``Phi`` of the alive robots' points at each sample."""
@@ -50,14 +52,15 @@ class Series:
         np.savez_compressed(path, ids=np.array(self.ids), t=self.t, x=self.x, u=self.u, q=self.q,
                             estimate=self.estimate, gamma=self.gamma, z=self.z, alive=self.alive,
                             running=self.running, moving=self.moving, zeta=self.zeta,
-                            true_shape=self.true_shape())
+                            true_shape=self.true_shape(),
+                            **({} if self.blocked is None else {"blocked": self.blocked}))
 
     @classmethod
     def load_npz(cls, path: Path) -> Series:
         d = np.load(path)
         return cls(ids=[int(i) for i in d["ids"]], t=d["t"], x=d["x"], u=d["u"], q=d["q"],
                    estimate=d["estimate"], gamma=d["gamma"], z=d["z"], alive=d["alive"], running=d["running"],
-                   moving=d["moving"], zeta=d["zeta"])
+                   moving=d["moving"], zeta=d["zeta"], blocked=d.get("blocked"))
 
 
 def _per_shape(values: np.ndarray) -> dict[str, float]:
@@ -75,9 +78,43 @@ def invariant_per_tick(s: Series) -> np.ndarray:
     return out
 
 
+def on_field(s: Series) -> np.ndarray:
+    """(T, N): the robots whose body is on the field: from their first running sample on, failed ones included (a
+    failed robot stops where it is), and only where their position is known."""
+    return np.logical_or.accumulate(s.running, axis=0) & np.all(np.isfinite(s.q), axis=2)
+
+
+def safety_facts(s: Series, p: SafetyParams, radius: np.ndarray) -> dict[str, Any]:
+    """What the world judges of contact over a run (core.safety.contacts_at on every sample): the closest approach
+    of any two robots' points, and how many times two robots' discs came to overlap, one left the fence or touched
+    an obstacle (each counted once when it begins); and the robot-seconds the filter held robots back."""
+    field_ = on_field(s)
+    closest, before = np.inf, (set(), set(), set())
+    counts = [0, 0, 0]
+    for k in range(len(s.t)):
+        now = contacts_at(s.q[k], field_[k], radius, p)
+        closest = min(closest, now.closest)
+        for n, (was, new) in enumerate(zip(before, (now.touching, now.outside, now.hitting), strict=True)):
+            counts[n] += len(new - was)
+        before = (now.touching, now.outside, now.hitting)
+    dt = float(np.median(np.diff(s.t))) if len(s.t) > 1 else 0.0
+    blocked = s.blocked if s.blocked is not None else np.zeros_like(s.moving)
+    longest = 0
+    for col in blocked.T:  # the longest run of samples one robot was held back
+        run = 0
+        for b in col:
+            run = run + 1 if b else 0
+            longest = max(longest, run)
+    return {"min_separation_m": float(closest) if np.isfinite(closest) else None,
+            "collisions": counts[0], "fence_violations": counts[1], "obstacle_hits": counts[2],
+            "blocked_robot_s": round(float(blocked.sum()) * dt, 3), "blocked_longest_s": round(longest * dt, 3)}
+
+
 def summarize(s: Series, *, scenario: str, duration_s: float, rate_hz: float, wall_s: float,
-              metric_start_s: float, extra: dict[str, Any] | None = None) -> dict[str, Any]:
-    """The ``summary.json`` of a run (keys fixed by the issue; NaN becomes null)."""
+              metric_start_s: float, extra: dict[str, Any] | None = None,
+              safety: tuple[SafetyParams, np.ndarray] | None = None) -> dict[str, Any]:
+    """The ``summary.json`` of a run (keys fixed by the issue; NaN becomes null); ``safety``: the swarm's safety
+    parameters and each robot's radius, for the contact facts (:func:`safety_facts`)."""
     a = s.true_shape()
     win = (s.t >= metric_start_s) & np.all(np.isfinite(a), axis=1)
     if win.any():
@@ -112,6 +149,8 @@ def summarize(s: Series, *, scenario: str, duration_s: float, rate_hz: float, wa
         "invariant_p99": float(np.percentile(per_tick.max(axis=1), 99)) if len(per_tick) else 0.0,
         "invariant_ticks": int(len(per_tick)),
     }
+    if safety is not None:
+        out.update(safety_facts(s, *safety))
     if extra:
         out.update(extra)
     return out

@@ -268,3 +268,41 @@ class LockstepReceiver:
         for sent_k in [s for s in self._word if s < tick - self.horizon]:
             del self._word[sent_k]
         return [m for _, _, m in sorted(out, key=lambda e: e[:2])]
+
+
+class NearBoard:
+    """What each robot holds of every other robot's announcements (core.safety.Seen), in the simulator: sent every
+    tick to every robot, lost and delayed by the radio's model (its own stream, so the consensus draws of a run are
+    the same with the filter on or off). Robot ``i`` holds robot ``j``'s newest announcement that has arrived."""
+
+    def __init__(self, n: int, rate_hz: float, burst_length: float, delay_s: float, jitter_s: float, seed: int):
+        self.n, self.rate_hz = n, rate_hz
+        self.burst_length, self.delay_s, self.jitter_s = burst_length, delay_s, jitter_s
+        self.channels = LinkChannels(n * n, np.random.default_rng([seed, 0x5AFE]))
+        self.ring = int(np.floor((delay_s + jitter_s) * rate_hz + 1e-9)) + 2  # ticks an announcement can be on the way
+        self.sent = np.full((self.ring, n, 4), np.nan)  # per tick sent: each robot's x, y, vx, vy
+        self.arrive = np.full((self.ring, n, n), -1)  # per tick of arrival: the newest tick of j's arriving at i
+        self.held = np.full((n, n), -1)  # the tick of j's announcement i holds (-1: none)
+        self.value = np.full((n, n, 4), np.nan)  # and what it said
+
+    def send(self, k: int, point: np.ndarray, velocity: np.ndarray, sending: np.ndarray, loss: float) -> None:
+        """The announcements of tick ``k`` of the robots ``sending``: first held at tick ``k + 1 + delay``."""
+        self.sent[k % self.ring] = np.concatenate([point, velocity], axis=1)
+        lost = self.channels.lost(np.full(self.n * self.n, loss), self.burst_length).reshape(self.n, self.n)
+        ok = sending[None, :] & ~lost & ~np.eye(self.n, dtype=bool)
+        delay = np.floor(self.channels.delays(self.delay_s, self.jitter_s, (self.n, self.n)) * self.rate_hz
+                         + 1e-9).astype(int)
+        for d in np.unique(delay[ok]):
+            slot = self.arrive[(k + 1 + d) % self.ring]
+            m = ok & (delay == d)
+            slot[m] = np.maximum(slot[m], k)
+
+    def receive(self, k: int) -> None:
+        """Take what arrives at tick ``k``."""
+        slot = self.arrive[k % self.ring]
+        newer = slot > self.held
+        if newer.any():
+            i, j = np.nonzero(newer)
+            self.held[i, j] = slot[i, j]
+            self.value[i, j] = self.sent[slot[i, j] % self.ring, j]
+        slot[:] = -1

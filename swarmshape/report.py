@@ -39,7 +39,7 @@ def write_outputs(s: Series, sc: Scenario, out: Path, *, rate_hz: float, wall_s:
                   title: str = "", extra: dict[str, Any] | None = None) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     summary = summarize(s, scenario=sc.name, duration_s=sc.duration_s, rate_hz=rate_hz, wall_s=wall_s,
-                        metric_start_s=sc.metric_start_s, extra=extra)
+                        metric_start_s=sc.metric_start_s, extra=extra, safety=(sc.safety, sc.radii))
     write_summary(summary, out / "summary.json")
     s.save_npz(out / "series.npz")
     write_csv(s, out)
@@ -72,4 +72,8 @@ def format_summary(summary: dict[str, Any]) -> str:
            f"x{summary['slowest_clock_speed']:.3g} (x{summary.get('achieved_speed') or 0:.3g} over the run)"]
           if (summary.get("slowest_clock_speed") or math.inf) < summary.get("speed", 0) else []),
         *([f"  log messages left out: {summary['ignored']}"] if summary.get("ignored") else []),
+        *([f"  safety: closest approach {summary['min_separation_m']:.3f} m, collisions {summary['collisions']}, "
+           f"fence violations {summary['fence_violations']}, obstacle hits {summary['obstacle_hits']}, held back by "
+           f"the filter {summary['blocked_robot_s']:g} robot-s (longest {summary['blocked_longest_s']:g} s)"]
+          if summary.get("min_separation_m") is not None else []),
     ])

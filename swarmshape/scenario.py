@@ -18,7 +18,8 @@ from typing import Any
 import numpy as np
 
 from .core.consensus import EstimatorParams
-from .core.shape import abstract_shape
+from .core.safety import Circle, Obstacle, Polygon, SafetyParams, convex_polygon, polygon_distance
+from .core.shape import S1, S2, abstract_shape
 from .core.vehicle import VehicleParams, output
 from .hosts import NET_FAULT_KINDS, HostsError, HostSpec, NetFault, parse_hosts, parse_net_fault
 from .trajectory import Trajectory, TrajectoryError
@@ -108,6 +109,7 @@ class Scenario:
     hosts: tuple[HostSpec, ...] = ()  # [hosts.NAME]: which machine runs what (swarmshape/hosts.py); (): all here
     net_faults: tuple[NetFault, ...] = ()  # [[faults]] on hosts and links, executed by swarm netlab
     vehicles_simulated_by: str = "world"  # [vehicle] simulated_by: who integrates the simulated vehicles
+    safety: SafetyParams = field(default_factory=SafetyParams)  # [safety], [[obstacles]]: core.safety
 
     @property
     def simulated(self) -> list[int]:
@@ -139,6 +141,11 @@ class Scenario:
     def vehicle_of(self, rid: int) -> VehicleParams:
         """The vehicle robot ``rid`` drives: its own table where it has one, else the swarm's."""
         return self.robot(rid).vehicle or self.vehicle
+
+    @property
+    def radii(self) -> np.ndarray:
+        """Each robot's radius (its vehicle's ``radius_m``), in id order (the order of a run's Series)."""
+        return np.array([self.vehicle_of(i).radius for i in sorted(self.ids)])
 
     def require_swarm(self) -> None:
         """Refuse to drive a one-robot swarm: a shape (centre, orientation, spread) needs at least two robots, and a
@@ -288,11 +295,11 @@ def _floats(v: Any, n: int, where: str) -> tuple[float, ...]:
 
 
 # ----------------------------------------------------------------------------- robots and graph
-def _robots(d: dict) -> list[Robot]:
+def _robots(d: dict, min_separation: float) -> list[Robot]:
     if "robots" in d and "layout" in d:
         raise ScenarioError("give either [[robots]] or [layout], not both")
     if "layout" in d:
-        return _layout(_table(d, "layout"))
+        return _layout(_table(d, "layout"), min_separation)
     raw = d.get("robots")
     if not isinstance(raw, list) or not raw:
         raise ScenarioError("robots: expected at least one [[robots]] entry (or a [layout] table)")
@@ -321,7 +328,27 @@ def _robots(d: dict) -> list[Robot]:
     return out
 
 
-def _layout(t: dict) -> list[Robot]:
+LAYOUT_DRAWS = 1000  # draws per robot before a random layout gives up on keeping the separation
+
+
+def _separated_draws(rng: np.random.Generator, count: int, side: float, min_separation: float) -> list[tuple]:
+    """``count`` points uniform in the square of ``side``, drawn one at a time, each drawn again while it is closer
+    than ``min_separation`` to one drawn before (a layout that had no such pair is the same as without the rule)."""
+    pts: list[tuple[float, float]] = []
+    for n in range(count):
+        for _ in range(LAYOUT_DRAWS):
+            p = tuple(float(v) for v in rng.uniform(0, side, size=2))
+            if all(math.hypot(p[0] - a, p[1] - b) >= min_separation for a, b in pts):
+                break
+        else:
+            raise ScenarioError(f"layout: no place for robot {n + 1} of {count} at least {min_separation:g} m "
+                                f"from the others in a square of {side:g} m after {LAYOUT_DRAWS} draws; "
+                                "make layout.area larger")
+        pts.append(p)
+    return pts
+
+
+def _layout(t: dict, min_separation: float) -> list[Robot]:
     _check_keys(t, {"kind", "count", "spacing", "seed", "heading", "area"}, "layout")
     kind = t.get("kind", "grid")
     count = _int(t, "count", "layout", lo=1)
@@ -333,7 +360,7 @@ def _layout(t: dict) -> list[Robot]:
     elif kind == "random":
         rng = np.random.default_rng(_int(t, "seed", "layout", 1))
         side = _num(t, "area", "layout", 2.0 * math.sqrt(count), positive=True)
-        pts = [tuple(p) for p in rng.uniform(0, side, size=(count, 2))]
+        pts = _separated_draws(rng, count, side, min_separation)
     else:
         raise ScenarioError(f"layout.kind = {kind!r}: expected 'grid' or 'random'")
     return [Robot(k + 1, (float(x), float(y), heading, 0.0)) for k, (x, y) in enumerate(pts)]
@@ -440,9 +467,129 @@ def _faults(raw: Any, ids: set[int], edges: set[tuple[int, int]],
     return sorted(out, key=lambda x: x.at), sorted(net, key=lambda x: x.at)
 
 
+# ----------------------------------------------------------------------------- safety
+SEPARATION_MARGIN_M = 0.1  # the default separation: the two largest radii and this margin
+
+
+def _point_list(v: Any, where: str) -> list[tuple[float, float]]:
+    if not isinstance(v, list):
+        raise ScenarioError(f"{where}: expected a list of [x, y] points")
+    return [_floats(p, 2, f"{where}[{n}]") for n, p in enumerate(v)]
+
+
+def _polygon(v: Any, where: str) -> Polygon:
+    try:
+        return convex_polygon(_point_list(v, where), where)
+    except ValueError as exc:
+        raise ScenarioError(str(exc)) from None
+
+
+def _obstacles(raw: Any) -> tuple[Obstacle, ...]:
+    if raw is None:
+        return ()
+    if not isinstance(raw, list):
+        raise ScenarioError("obstacles: expected a list of [[obstacles]] tables")
+    out: list[Obstacle] = []
+    for n, o in enumerate(raw):
+        where = f"obstacles[{n}]"
+        if not isinstance(o, dict):
+            raise ScenarioError(f"{where}: expected a table")
+        kind = o.get("kind")
+        if kind == "circle":
+            _check_keys(o, {"kind", "centre", "radius_m"}, where)
+            x, y = _floats(o.get("centre"), 2, f"{where}.centre")
+            out.append(Circle(x, y, _num(o, "radius_m", where, positive=True)))
+        elif kind == "polygon":
+            _check_keys(o, {"kind", "vertices"}, where)
+            out.append(_polygon(o.get("vertices"), f"{where}.vertices"))
+        else:
+            raise ScenarioError(f"{where}.kind = {kind!r}: expected 'circle' or 'polygon'")
+    return tuple(out)
+
+
+def _safety(t: dict, radii: list[float], obstacles: Any) -> SafetyParams:
+    where = "safety"
+    _check_keys(t, {"enabled", "min_separation_m", "rate_per_s", "range_m", "stop_distance_m", "silent_after_s",
+                    "blocked_after_s", "fence"}, where)
+    enabled = t.get("enabled", True)
+    if not isinstance(enabled, bool):
+        raise ScenarioError(f"safety.enabled: expected true or false, got {enabled!r}")
+    two = sorted(radii)[-2:] if len(radii) > 1 else radii * 2
+    least = sum(two)
+    sep = _num(t, "min_separation_m", where, least + SEPARATION_MARGIN_M, positive=True)
+    if sep < least:
+        raise ScenarioError(f"safety.min_separation_m = {sep:g} m is below the sum of the two largest robot radii "
+                            f"({two[0]:g} + {two[1]:g} m): two robots that far apart would touch")
+    return SafetyParams(
+        enabled=enabled, min_separation=sep,
+        rate=_num(t, "rate_per_s", where, SafetyParams.rate, positive=True),
+        range_m=_num(t, "range_m", where, SafetyParams.range_m, positive=True),
+        stop_distance=_num(t, "stop_distance_m", where, SafetyParams.stop_distance, lo=0.0),
+        silent_after_s=_num(t, "silent_after_s", where, SafetyParams.silent_after_s, positive=True),
+        blocked_after_s=_num(t, "blocked_after_s", where, SafetyParams.blocked_after_s, positive=True),
+        fence=None if "fence" not in t else _polygon(t["fence"], "safety.fence"),
+        obstacles=_obstacles(obstacles))
+
+
+def _check_start(sc: Scenario) -> None:
+    """Refuse a start the safety filter cannot hold: two robots closer than the separation, a robot touching an
+    obstacle or outside the fence (the robots that start the mission; late ones are judged as they join)."""
+    p = sc.safety
+    if not p.enabled:
+        return
+    start = [r for r in sc.robots if r.join_at is None]
+    q = {r.id: output(np.array(r.state), sc.vehicle_of(r.id)) for r in start}
+    radius = {r.id: sc.vehicle_of(r.id).radius for r in start}
+    for a, i in enumerate(start):
+        for j in start[a + 1:]:
+            d = float(np.hypot(*(q[i.id] - q[j.id])))
+            if d < max(p.min_separation, radius[i.id] + radius[j.id]) - 1e-9:
+                raise ScenarioError(f"robots {i.id} and {j.id} start {d:.3f} m apart (their look-ahead points), "
+                                    f"closer than safety.min_separation_m = {p.min_separation:g} m")
+    for rid, (x, y) in q.items():
+        for n, ob in enumerate(p.obstacles):
+            gap = (math.hypot(x - ob.x, y - ob.y) - ob.radius if isinstance(ob, Circle)
+                   else polygon_distance(ob, x, y)[0]) - radius[rid]
+            if gap < 0:
+                raise ScenarioError(f"robot {rid} starts {-gap:.3f} m inside obstacles[{n}] (with its radius)")
+        if p.fence is not None and (gap := -polygon_distance(p.fence, x, y)[0] - radius[rid]) < 0:
+            raise ScenarioError(f"robot {rid} starts {-gap:.3f} m outside safety.fence (with its radius)")
+
+
+def safety_warnings(sc: Scenario, traj: Trajectory | None = None, samples: int = 601) -> list[str]:
+    """What the desired trajectory asks that the robots cannot do while they keep the separation and the fence,
+    by conditions every formation must meet (docs/safety.md): the filter then holds them back.
+
+    - ``N`` discs of radius ``rho = D / 2`` that do not overlap have ``s1 + s2 >= (N - 1) rho^2 / 2`` (the polar
+      moment of their union is at least that of one disc of the same area), so a shape with less spread cannot be
+      taken at separation ``D``.
+    - The centroid of points inside a convex fence is inside it, ``radius`` in from every edge."""
+    p, traj = sc.safety, traj or sc.trajectory
+    if not p.enabled:
+        return []
+    t = np.linspace(max(traj.start, 0.0), sc.duration_s, samples)
+    zeta, _ = traj.evaluate(t)
+    out = []
+    n = len(sc.robots)
+    least = (n - 1) * (p.min_separation / 2) ** 2 / 2
+    spread = zeta[:, S1] + zeta[:, S2]
+    if n > 1 and (k := int(np.argmin(spread))) >= 0 and spread[k] < least:
+        out.append(f"the desired spread s1 + s2 = {spread[k]:.3g} m^2 at t = {t[k]:.1f} s is below the "
+                   f"{least:.3g} m^2 that {n} robots need at {p.min_separation:g} m apart: the filter will hold "
+                   "them apart and the shape will not be reached")
+    if p.fence is not None:
+        r = max(sc.vehicle_of(i).radius for i in sc.ids)
+        gaps = np.array([-polygon_distance(p.fence, float(x), float(y))[0] - r for x, y in zeta[:, :2]])
+        if (k := int(np.argmin(gaps))) >= 0 and gaps[k] < 0:
+            out.append(f"the desired centre ({zeta[k, 0]:.2f}, {zeta[k, 1]:.2f}) at t = {t[k]:.1f} s is "
+                       f"{-gaps[k]:.2f} m outside safety.fence (less {r:g} m of robot radius): the robots will "
+                       "stop at the fence")
+    return out
+
+
 # ----------------------------------------------------------------------------- top level
 TOP_KEYS = {"name", "duration_s", "metrics", "rates", "vehicle", "gains", "estimator", "trajectory", "graph",
-            "robots", "layout", "faults", "radio", "network", "frame", "hosts", "security"}
+            "robots", "layout", "faults", "radio", "network", "frame", "hosts", "security", "safety", "obstacles"}
 
 
 SIMULATED_BY = ("world", "agent")  # [vehicle] simulated_by
@@ -451,7 +598,7 @@ SIMULATED_BY = ("world", "agent")  # [vehicle] simulated_by
 def _vehicle(v: dict, where: str, base: VehicleParams, own: bool = False) -> VehicleParams:
     """A vehicle table over ``base``. A robot's own table may not move the lookahead point: it is where the swarm's
     model puts each robot's controlled point, shared by all."""
-    keys = {"wheelbase_m", "max_speed_mps", "max_steering_rad", "max_steering_rate_radps"}
+    keys = {"wheelbase_m", "max_speed_mps", "max_steering_rad", "max_steering_rate_radps", "radius_m"}
     _check_keys(v, keys if own else keys | {"lookahead_m", "simulated_by"}, where)
     try:
         return VehicleParams(
@@ -460,6 +607,7 @@ def _vehicle(v: dict, where: str, base: VehicleParams, own: bool = False) -> Veh
             max_speed=_num(v, "max_speed_mps", where, base.max_speed, positive=True),
             max_steering=_num(v, "max_steering_rad", where, base.max_steering, positive=True),
             max_steering_rate=_num(v, "max_steering_rate_radps", where, base.max_steering_rate, positive=True),
+            radius=_num(v, "radius_m", where, base.radius, positive=True),
         )
     except ValueError as exc:
         raise ScenarioError(f"{where}: {exc}" if own else str(exc)) from None
@@ -473,7 +621,12 @@ def from_dict(d: dict, source: str = "<dict>", base_dir: Path | None = None) -> 
     name = d.get("name", "swarm")
     if not isinstance(name, str) or not name.replace("-", "").replace("_", "").isalnum() or len(name) > 64:
         raise ScenarioError(f"name: {name!r} must be 1-64 characters of letters, digits, '-' and '_'")
-    robots = _robots(d)
+    # the separation a random layout keeps: [safety]'s, or its default from the swarm's radius (own radii are
+    # for bridged robots, which a layout does not place)
+    layout_sep = _num(_table(d, "safety"), "min_separation_m", "safety",
+                      2 * _num(_table(d, "vehicle"), "radius_m", "vehicle", VehicleParams.radius, positive=True)
+                      + SEPARATION_MARGIN_M, positive=True)
+    robots = _robots(d, layout_sep if _table(d, "safety").get("enabled", True) is not False else 0.0)
     ids = [r.id for r in robots]
     edges = _graph(_table(d, "graph"), robots)
 
@@ -590,7 +743,9 @@ def from_dict(d: dict, source: str = "<dict>", base_dir: Path | None = None) -> 
         metric_start_s=_num(metrics, "window_start_s", "metrics", 30.0, lo=0.0),
         faults=tuple(faults), radio=radio, network=network, security=security, source=source, hosts=hosts,
         net_faults=tuple(net_faults), vehicles_simulated_by=simulated_by,
+        safety=_safety(_table(d, "safety"), [(r.vehicle or vehicle).radius for r in robots], d.get("obstacles")),
     )
+    _check_start(sc)
     if sc.metric_start_s >= sc.duration_s:
         raise ScenarioError(f"metrics.window_start_s = {sc.metric_start_s} must be below duration_s = "
                             f"{sc.duration_s}")

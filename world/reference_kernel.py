@@ -232,8 +232,9 @@ class ReferenceTicks:
         self.phi_next = np.empty((2, n))
 
     def run(self, tick0: int, tick1: int, x, q_ref, xi, active, alive, start_k, edge_ticks, zeta_all, zeta_dot_all,
-            zeta_tick0: int, record) -> int:
-        """Ticks ``tick0 .. tick1 - 1``; ``record(tick, self)`` after each tick's command, before the vehicles move.
+            zeta_tick0: int, record, guard=None) -> int:
+        """Ticks ``tick0 .. tick1 - 1``; ``guard(tick, self, q_ref_before)`` (the safety filter: it may change
+        ``self.u`` and ``q_ref``), then ``record(tick, self)`` after each tick's command, before the vehicles move.
         Returns the ticks with a saturated input."""
         P, dt, ei, ej, q, xs, z, g, targ = self.P, self.dt, self.ei, self.ej, self.q, self.xs, self.z, self.g, self.targ
         saturated = 0
@@ -249,9 +250,13 @@ class ReferenceTicks:
                     finish(q, xs, self.z_sub, gs, np.arctan2(gs[:, 2], gs[:, 3]), ei, ej, self.k, targ)
             tanph = np.tan(x[:, 3])
             zi = tick - zeta_tick0
+            q_ref_before = q_ref.copy() if guard is not None else None
             saturated += control(tick, dt, P, self.timeout_ticks, x, q, q_ref, g, atan, tanph, active, ei, ej, alive,
                                  start_k, edge_ticks, zeta_all[zi], zeta_dot_all[zi], self.est, self.u, self.moving,
                                  self.phi_next)
+            if guard is not None and guard(tick, self, q_ref_before):  # the RK4 stages' steering of the new inputs
+                self.phi_next[0] = x[:, 3] + 0.5 * dt * self.u[:, 1]
+                self.phi_next[1] = x[:, 3] + dt * self.u[:, 1]
             record(tick, self)
             integrate(x, self.u, dt, P, alive, tanph, np.tan(self.phi_next))
         return saturated

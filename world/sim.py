@@ -34,9 +34,10 @@ from swarmshape.core.frame import (
     shape_from_frame,
     to_frame,
 )
-from swarmshape.core.vehicle import integrate, output
+from swarmshape.core.safety import Seen, constraints, guard
+from swarmshape.core.vehicle import decoupling_matrix, integrate, output
 from swarmshape.metrics import Series
-from swarmshape.radio import SwarmRadio, held_ticks
+from swarmshape.radio import NearBoard, SwarmRadio, held_ticks
 from swarmshape.scenario import Scenario
 
 MODES = ("reference", "rate")
@@ -61,6 +62,62 @@ class SimResult:
     substeps: int
     saturated_ticks: int
     estimator_note: str
+
+
+class SimGuard:
+    """The safety filter (core.safety) of every robot of the simulator, on what each robot heard of the others
+    (radio.NearBoard: announcements sent every tick, lost and delayed as the radio's model says)."""
+
+    def __init__(self, sc: Scenario, ids: list[int], rate: float, seed: int, perfect: bool):
+        self.sc, self.ids, self.dt = sc, ids, 1.0 / rate
+        self.p = sc.safety
+        n = len(ids)
+        r = sc.radio
+        self.board = NearBoard(n, rate, 1.0, 0.0, 0.0, seed) if perfect else \
+            NearBoard(n, rate, r.burst_length, r.delay_s, r.jitter_s, seed)
+        self.vehicles = [sc.vehicle_of(i) for i in ids]
+        self.radius = np.array([v.radius for v in self.vehicles])
+        self.sep = np.maximum(self.p.min_separation, self.radius[:, None] + self.radius[None, :])
+        self.blocked_s = np.zeros(n)
+        self.held_back = np.zeros(n, dtype=bool)
+        self.scan_all = self.p.fence is not None or bool(self.p.obstacles)
+
+    def apply(self, tick: int, x: np.ndarray, q: np.ndarray, q_ref_before: np.ndarray, q_ref: np.ndarray,
+              u: np.ndarray, moving: np.ndarray, sending: np.ndarray, loss: float) -> bool:
+        """Filter the commands ``u`` of the ``moving`` robots in place (and move their reference where the filter
+        acts), then send every ``sending`` robot's announcement; returns whether any command changed."""
+        b, p, dt = self.board, self.p, self.dt
+        b.receive(tick)
+        self.held_back[:] = False
+        changed = False
+        near = np.zeros(len(self.ids), dtype=bool)
+        if moving.any() and (b.held >= 0).any():
+            age = (tick - b.held) * dt
+            speed = np.hypot(b.value[..., 2], b.value[..., 3])
+            reach = np.where(age > p.silent_after_s, np.minimum(speed * age, p.stop_distance), speed * age)
+            gap = np.hypot(q[:, None, 0] - b.value[..., 0], q[:, None, 1] - b.value[..., 1]) - reach - self.sep
+            near = ((b.held >= 0) & (gap <= p.range_m)).any(axis=1)
+        for i in np.flatnonzero(moving & (near | self.scan_all)):
+            seen = [Seen(self.ids[j], *b.value[i, j], self.radius[j], (tick - b.held[i, j]) * dt)
+                    for j in np.flatnonzero(b.held[i] >= 0)]
+            vp = self.vehicles[i]
+            qi = (q[i, 0], q[i, 1])
+            planes = constraints(self.ids[i], *qi, vp.radius, seen, p, dt)
+            if not planes:
+                self.blocked_s[i] = 0.0
+                continue
+            v_ref = ((q_ref[i, 0] - q_ref_before[i, 0]) / dt, (q_ref[i, 1] - q_ref_before[i, 1]) / dt)
+            g = guard(x[i], qi, (q_ref_before[i, 0], q_ref_before[i, 1]), v_ref, (u[i, 0], u[i, 1]), planes, vp,
+                      self.sc.kchk, dt, self.blocked_s[i], p)
+            self.blocked_s[i], self.held_back[i] = (0.0 if g.status == "free" else g.blocked_s), g.held_back
+            if g.status != "free":
+                u[i] = g.u
+                q_ref[i] = (qi[0] + g.v[0] * dt, qi[1] + g.v[1] * dt)
+                changed = True
+        self.blocked_s[~moving] = 0.0
+        velocity = np.einsum("...ij,...j->...i", decoupling_matrix(x, self.sc.vehicle), u)
+        b.send(tick, q, velocity, sending, loss)
+        return changed
 
 
 def edge_index(sc: Scenario) -> tuple[list[int], np.ndarray]:
@@ -171,12 +228,16 @@ def simulate(sc: Scenario, opts: SimOptions | None = None,
         T = np.tile(np.eye(2), (n, 1, 1))
         T[alive] = np.stack(mats)[inverse]
         return T
+    safety = SimGuard(sc, ids, rate, sc.radio.seed if opts.seed is None else opts.seed,
+                      perfect=opts.mode == "reference") if sc.safety.enabled else None
     record_every = max(1, int(round(rate / opts.record_hz))) if opts.record else 0
     rows = end_tick // record_every + 1 if record_every and end_tick >= 0 else 0
     rec = {"t": np.zeros(rows), "x": np.zeros((rows, n, 4)), "u": np.zeros((rows, n, 2)), "q": np.zeros((rows, n, 2)),
            "est": np.zeros((rows, n, 5)), "gamma": np.zeros((rows, n, 6)), "z": np.zeros((rows, n, 6)),
            "alive": np.zeros((rows, n), dtype=bool), "running": np.zeros((rows, n), dtype=bool),
-           "moving": np.zeros((rows, n), dtype=bool), "zeta": np.zeros((rows, 5))}
+           "moving": np.zeros((rows, n), dtype=bool), "zeta": np.zeros((rows, 5)),
+           "blocked": np.zeros((rows, n), dtype=bool)}
+    no_one = np.zeros(n, dtype=bool)
     rec_n = [0]  # rows recorded (a list: the compiled path's record callback adds to it too)
     compiled = opts.mode == "reference" and opts.compiled
     if compiled:  # imported here: numba costs its import only where it is used
@@ -188,9 +249,13 @@ def simulate(sc: Scenario, opts: SimOptions | None = None,
                 r = rec_n[0]
                 for key, v in (("t", tick * dt), ("x", x), ("u", k.u), ("q", k.q), ("est", k.est), ("gamma", k.g),
                                ("z", k.z), ("alive", alive), ("running", present), ("moving", k.moving),
-                               ("zeta", zeta_all[tick - start_tick])):
+                               ("zeta", zeta_all[tick - start_tick]),
+                               ("blocked", no_one if safety is None else safety.held_back)):
                     rec[key][r] = v
                 rec_n[0] = r + 1
+
+        def kernel_guard(tick: int, k: ReferenceTicks, q_ref_before: np.ndarray) -> bool:
+            return safety.apply(tick, x, k.q, q_ref_before, q_ref, k.u, k.moving, alive, 0.0)
     saturated_ticks = 0
     wall0 = time.perf_counter()
     next_progress = 1.0
@@ -217,7 +282,8 @@ def simulate(sc: Scenario, opts: SimOptions | None = None,
                        + [_first_tick(j, dt, tick) for j in join_at[~present]])
             est.set_active(edge_ok)
             saturated_ticks += kernel.run(tick, stop, x, q_ref, est.xi, est.active, alive, start_k, edge_ticks,
-                                          zeta_all, zeta_dot_all, start_tick, record)
+                                          zeta_all, zeta_dot_all, start_tick, record,
+                                          None if safety is None else kernel_guard)
             tick = stop
             t = (stop - 1) * dt
             if progress and t >= next_progress:
@@ -269,14 +335,18 @@ def simulate(sc: Scenario, opts: SimOptions | None = None,
                             anchor_k = np.append(anchor_k, tick)
                             anchor_of[i], frame_since[i] = len(anchors) - 1, tick
             anchor_at[tick % ring] = anchor_of
+        q_ref_before = q_ref
         u, q_ref, _, sat = robot_command(x, q_ref, estimate, zeta, zeta_dot, moving, kbar, sc.kchk,
                                          ep.spread_floor, vp, dt, q)
         saturated_ticks += int(sat.any())
+        if safety is not None:
+            safety.apply(tick, x, q, q_ref_before, q_ref, u, moving, alive,
+                         loss_global if opts.mode == "rate" else 0.0)
 
         if record_every and tick >= 0 and tick % record_every == 0:
             for k, v in (("t", t), ("x", x), ("u", u), ("q", q), ("est", estimate), ("gamma", out.gamma),
                          ("z", out.z), ("alive", alive), ("running", present), ("moving", moving),
-                         ("zeta", zeta)):
+                         ("zeta", zeta), ("blocked", no_one if safety is None else safety.held_back)):
                 rec[k][rec_n[0]] = v
             rec_n[0] += 1
 
@@ -293,6 +363,6 @@ def simulate(sc: Scenario, opts: SimOptions | None = None,
     if opts.record:
         series = Series(ids=ids, t=rec["t"], x=rec["x"], u=rec["u"], q=rec["q"], estimate=rec["est"],
                         gamma=rec["gamma"], z=rec["z"], alive=rec["alive"], running=rec["running"],
-                        moving=rec["moving"], zeta=rec["zeta"],
+                        moving=rec["moving"], zeta=rec["zeta"], blocked=rec["blocked"],
                         meta={"mode": opts.mode, "estimator": note})
     return SimResult(series, wall, end_tick - start_tick + 1, rate, substeps, saturated_ticks, note)

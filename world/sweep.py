@@ -242,7 +242,7 @@ def run_case(conn: Connection, table: dict, mode: str, seed: int | None, out: Pa
         res = simulate(sc, SimOptions(mode=mode, seed=seed))
         summary = summarize(res.series, scenario=sc.name, duration_s=sc.duration_s, rate_hz=res.rate_hz,
                             wall_s=res.wall_s, metric_start_s=sc.metric_start_s,
-                            extra={**summary_extra(mode, res), "seed": seed})
+                            extra={**summary_extra(mode, res), "seed": seed}, safety=(sc.safety, sc.radii))
         write_summary(summary, out / "summary.json")
         result = ("ok", summary)
     except Exception as exc:  # noqa: BLE001 - any failure of a case is that case's error row

@@ -24,6 +24,7 @@ class VehicleParams:
     max_speed: float = 5.0  # |v| (m/s)
     max_steering: float = 1.2  # |phi| (rad); must stay below pi/2 where Delta is singular
     max_steering_rate: float = 5.0  # |omega| (rad/s)
+    radius: float = 0.3  # m: the disc around the virtual point that holds the whole vehicle (core.safety)
 
     def __post_init__(self) -> None:
         if not self.wheelbase > 0:
@@ -32,6 +33,8 @@ class VehicleParams:
             raise ValueError("vehicle.lookahead_m must be non-zero (the decoupling matrix is singular at D = 0)")
         if not 0 < self.max_steering < np.pi / 2:
             raise ValueError(f"vehicle.max_steering_rad must be in (0, pi/2), got {self.max_steering}")
+        if not self.radius > 0:
+            raise ValueError(f"vehicle.radius_m must be > 0, got {self.radius}")
         if not self.max_speed > 0 or not self.max_steering_rate > 0:
             raise ValueError("vehicle.max_speed_mps and vehicle.max_steering_rate_radps must be > 0")
 
