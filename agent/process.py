@@ -34,6 +34,7 @@ import zenoh
 
 from swarmshape import plausible, protocol
 from swarmshape.clock import Clock, SimClock, WallClock
+from swarmshape.core.safety import Seen
 from swarmshape.protocol import DropCounter, Keys, Order, ProtocolError
 from swarmshape.radio import LOCKSTEP_WAIT_S, LockstepReceiver, RadioModel, RadioReceiver, held_ticks
 from swarmshape.scenario import MAX_CONSENSUS_COPIES, Scenario, load
@@ -41,9 +42,10 @@ from swarmshape.security import add_keys_argument, secured
 from swarmshape.trajectory import TrajectoryError
 from swarmshape.trajectory import from_dict as trajectory_from_dict
 from swarmshape.transport import LOCKSTEP_QOS, ZenohOptions, install_stop_handlers, latest_value_qos, lean_runtime
-from swarmshape.vehicle_sim import LOCKSTEP_NEEDS_WORLD, OnboardVehicle
+from swarmshape.vehicle_sim import LOCKSTEP_NEEDS_WORLD, OnboardVehicle, command_hold_s
 
 from .clock_offset import OffsetMeter
+from .near import NearTable, cell_of, cells_around
 from .ring import CountingRing
 from .robot import RobotController
 
@@ -125,7 +127,7 @@ class Agent:
         self.declared_keys: list[str] = []
         self._state: tuple[dict, float] | None = None  # latest state and its arrival (mission time)
         # [vehicle] simulated_by = "agent": this loop integrates its own vehicle, whose state it sends
-        self.onboard = OnboardVehicle(sc.robot(rid).state, sc.vehicle, 1.0 / sc.rate_hz) \
+        self.onboard = OnboardVehicle(sc.robot(rid).state, sc.vehicle, 1.0 / sc.rate_hz, command_hold_s(sc)) \
             if sc.simulates_onboard(rid) else None
         if self.onboard is not None and lockstep:
             raise ValueError(LOCKSTEP_NEEDS_WORLD)
@@ -134,6 +136,15 @@ class Agent:
         self.last_tick_error = ""
         self.seq = 0
         self._last_drain: float | None = None  # monotonic time of the last drain of the subscriptions
+        # the robots near it (agent/near.py): one ring for the cells it hears, re-declared as it moves between cells
+        # (in a lock-step run the world says what it holds of them, as the simulator draws it: _on_step)
+        self.near = NearTable(rid, sc.ids, sc.safety) if sc.safety.enabled and not lockstep else None
+        self._step_seen: tuple[int, list] | None = None  # lock-step: the tick and the world's word on who is near
+        self._near_ring = CountingRing(2 * len(sc.ids) + DRAIN_BUDGET)
+        self._near_subs: dict[tuple[int, int], Any] = {}
+        self._near_cell: tuple[int, int] | None = None
+        self._near_pub: zenoh.Publisher | None = None
+        self._ids = set(sc.ids)
 
     # ------------------------------------------------------------------ receive path (zenoh threads)
     def _handle(self, kind: str, handler, sample: zenoh.Sample, now: float) -> None:
@@ -196,6 +207,23 @@ class Agent:
         if isinstance(self.radio, LockstepReceiver):
             self.radio.alive(j, not gone)
 
+    def _on_near(self, sample: zenoh.Sample, now: float) -> None:
+        key = str(sample.key_expr)
+        parts = key.split("/")
+        j = self.keys.robot_id(key)
+        m = protocol.decode("near", sample.payload.to_bytes(), sender=j)
+        self.near.take((int(parts[3]), int(parts[4])), m, now)
+        self.counter.ok("near")
+
+    def _hear_cells_around(self, session: zenoh.Session, cell: tuple[int, int]) -> None:
+        """Subscribe to the announcements of the cells around ``cell`` (and no others)."""
+        want = set(cells_around(cell))
+        for c in set(self._near_subs) - want:
+            self._near_subs.pop(c).undeclare()
+        for c in want - set(self._near_subs):
+            self._near_subs[c] = session.declare_subscriber(self.keys.near_cell(c), self._near_ring)
+        self._near_cell = cell
+
     def _on_mission(self, sample: zenoh.Sample, now: float) -> None:
         m = protocol.decode("mission", sample.payload.to_bytes())
         plausible.check_start(m["trajectory"].get("start", 0.0), now)
@@ -213,6 +241,8 @@ class Agent:
         self.counter.ok("step")
         assert isinstance(self.radio, LockstepReceiver)
         self.radio.decide(m["k"] - 1, {j: due for j, due in m["arrivals"].items() if j in self.neighbours})
+        if "near" in m:
+            self._step_seen = (m["k"], m["near"])
 
     def _on_radio(self, sample: zenoh.Sample, now: float) -> None:
         m = protocol.decode("radio", sample.payload.to_bytes())
@@ -273,6 +303,8 @@ class Agent:
         if isinstance(self.clock, SimClock):
             subs.append((session.declare_subscriber(self.keys.clock, self._on_clock), None, "clock", None))
             self.declared_keys.append(self.keys.clock)
+        if self.near is not None:
+            subs.append((None, self._near_ring, "near", self._on_near))
         for j in self.neighbours:
             sub(self.keys.consensus(j), "consensus", self._on_consensus(j), on_sample=self._timed(j))
             if j in self.copied_from:
@@ -326,6 +358,8 @@ class Agent:
                 self.counter.drop(kind, ProtocolError("overflow", f"{overflowed} samples pushed out of the ring"),
                                   overflowed)
             budget = MISSION_BUDGET if kind == "mission" else DRAIN_BUDGET + min(missed, BACKLOG_BUDGET)
+            if kind == "near":  # one ring for every robot near: one announcement each per tick
+                budget = self._near_ring.depth
             if len(samples) > budget:
                 self.counter.drop(kind, ProtocolError("flood", f"{len(samples)} samples on one key in a tick"),
                                   len(samples) - budget)
@@ -403,6 +437,8 @@ class Agent:
                         self.stats.jitter_ms.append(self.clock.lateness(t) * 1e3)
                         del self.stats.jitter_ms[:-1000]
                         sent = self._send_tick(out, t, pub_cmd, pub_cons, pub_tel, pub_state)
+                        if self.near is not None and out.near is not None:
+                            self._announce(session, out.near, t)
                         if pub_copy is not None and sent is not None and behind <= 0:  # a late loop sends none
                             self._send_copies(pub_copy, sent, released, dt, stop)
                     except Exception as exc:  # noqa: BLE001 - the loop's own error: stop the vehicle, go on ticking
@@ -421,8 +457,22 @@ class Agent:
                 if token is not None:
                     token.undeclare()
                 for s, _, _, _ in subs:
+                    if s is not None:
+                        s.undeclare()
+                for s in self._near_subs.values():
                     s.undeclare()
         return self.stats
+
+    def _announce(self, session: zenoh.Session, body: dict[str, Any], t: float) -> None:
+        """Where this robot's body is, on its cell's key; the cells it hears follow it."""
+        cell = cell_of(body["x"], body["y"], self.near.size)
+        if cell != self._near_cell:
+            self._hear_cells_around(session, cell)
+            if self._near_pub is not None:
+                self._near_pub.undeclare()
+            self._near_pub = session.declare_publisher(self.keys.near(cell, self.rid),
+                                                       **latest_value_qos(self.lockstep))
+        self._publish(self._near_pub, "near", body, t)
 
     def _send_tick(self, out, t: float, pub_cmd, pub_cons, pub_tel, pub_state) -> bytes | None:
         """Encode everything first, then publish: a message that fails to encode sends none of the tick's.
@@ -483,7 +533,7 @@ class Agent:
                 self.counter.drop("consensus", exc)
         if self.onboard is not None:
             x = self.onboard.advance(t, disabled=self.rid in self.radio.model.disabled)
-            out = self.controller.step(k, x, True)
+            out = self.controller.step(k, x, True, self._seen(t))
             self.onboard.command(out.cmd, t)
             return out
         state = self._state
@@ -491,7 +541,19 @@ class Agent:
         if state is not None and t - state[1] <= self.sc.network.state_timeout_s:
             m = state[0]
             x = np.array([m["x"], m["y"], m["heading"], m["steering"]])
-        return self.controller.step(k, x, self._vehicle_ok(t))
+        return self.controller.step(k, x, self._vehicle_ok(t), self._seen(t))
+
+    def _seen(self, t: float) -> list[Seen]:
+        """The other robots as last heard (agent.near); in a lock-step run as the world says this robot holds
+        them at this tick."""
+        if self.near is not None:
+            return self.near.seen(t)
+        k = round(t * self.sc.rate_hz)
+        if self._step_seen is None or self._step_seen[0] != k or not self.sc.safety.enabled:
+            return []
+        dt = 1.0 / self.sc.rate_hz
+        return [Seen(j, x, y, vx, vy, self.sc.vehicle_of(j).radius, (k - sent) * dt)
+                for j, sent, x, y, vx, vy in self._step_seen[1] if j in self._ids and j != self.rid]
 
 
 # ---------------------------------------------------------------------------- command line

@@ -33,6 +33,10 @@ class CountingRing:
         if self._on_sample is not None:
             self._on_sample(sample)
 
+    @property
+    def depth(self) -> int:
+        return self._items.maxlen
+
     def take(self) -> tuple[list, int]:
         """Everything waiting, oldest first, and how many samples were pushed out unread since the last take."""
         if not self._items and not self._overflowed:  # most rings, most ticks; one arriving now waits for the next

@@ -12,6 +12,7 @@ reports healthy; otherwise it commands a stop (docs/method.md).
 from __future__ import annotations
 
 import bisect
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -28,6 +29,7 @@ from swarmshape.core.frame import (
     shape_from_frame,
     to_frame,
 )
+from swarmshape.core.safety import Decoupling, Seen, constraints, guard
 from swarmshape.core.vehicle import output
 from swarmshape.plausible import MAX_PENDING_MISSIONS
 from swarmshape.protocol import ProtocolError
@@ -41,6 +43,7 @@ class TickOutput:
     consensus: dict[str, Any] | None  # protocol "consensus" body, None when the robot has no position yet
     telemetry: dict[str, Any] | None
     mode: str
+    near: dict[str, Any] | None = None  # protocol "near" body: where its body is (None: no position yet)
 
 
 @dataclass
@@ -100,6 +103,8 @@ class RobotController:
         self._neighbour_start: dict[int, int] = {}  # what each neighbour's latest message said
         self._neighbour_anchor: dict[int, Anchor | None] = {}
         self.single = len(sc.ids) == 1
+        self.safety = sc.safety
+        self.blocked_s = 0.0  # how long the safety filter has held this robot back
 
     def receive(self, m: dict[str, Any], k_now: int) -> bool:
         """A validated consensus message of a neighbour, due at tick ``k_now``; False if it was not taken (old or
@@ -138,8 +143,9 @@ class RobotController:
             # the frame integrated ahead under the old mission is void from the tick the new one takes over
             self.frames.forget_after(max(int(np.floor(traj.start / self.dt)), self._last_k))
 
-    def step(self, k: int, x: np.ndarray | None, vehicle_ok: bool = True) -> TickOutput:
-        """One tick; ``x`` is the fresh vehicle state (X, Y, heading, steering) or None if stale."""
+    def step(self, k: int, x: np.ndarray | None, vehicle_ok: bool = True, seen: Sequence[Seen] = ()) -> TickOutput:
+        """One tick; ``x`` is the fresh vehicle state (X, Y, heading, steering) or None if stale; ``seen``: the other
+        robots as last heard (agent.near), for the safety filter."""
         t = k * self.dt
         fresh = x is not None
         if fresh:
@@ -191,9 +197,15 @@ class RobotController:
         u, q_ref_next, v_ref, saturated = robot_command(xv, self.q_ref, estimate, zeta, zeta_dot, moving, self.kbar,
                                                     self.sc.kchk, self.sc.estimator.spread_floor, self.vehicle,
                                                     self.dt, q)
+        safety = "off"
+        if self.safety.enabled and moving:
+            u, q_ref_next, safety = self._guard(xv, q, v_ref, u, q_ref_next, seen)
+        elif self.safety.enabled:
+            self.blocked_s, safety = 0.0, "standing"
         q_ref_now, self.q_ref = self.q_ref, q_ref_next
         self._v_ref, self._last_k = v_ref, k
         speed, steer_rate = float(u[0]), float(u[1])
+        vq = Decoupling.at(xv, self.vehicle, self.dt).velocity((speed, steer_rate))
         cmd = {"speed": speed, "steer_rate": steer_rate, "stop": not moving,
                "steering": float(np.clip(xv[3] + steer_rate * self.dt, -self.vehicle.max_steering,
                                          self.vehicle.max_steering)),
@@ -206,9 +218,28 @@ class RobotController:
             "zeta": zeta.tolist(),
             "disagreement": float(out.disagreement) if np.isfinite(out.disagreement) else None,
             "stats": {"saturated": bool(saturated), "degree": out.degree,
-                      "frame_anchor": None if self.anchor is None else list(self.anchor.key)},
+                      "frame_anchor": None if self.anchor is None else list(self.anchor.key),
+                      "safety": safety, "blocked_s": round(self.blocked_s, 3)},
         }
-        return TickOutput(cmd, out.message, telemetry, mode)
+        near = {"x": float(q[0]), "y": float(q[1]), "vx": vq[0], "vy": vq[1], "radius": self.vehicle.radius}
+        return TickOutput(cmd, out.message, telemetry, mode, near)
+
+    def _guard(self, x: np.ndarray, q: np.ndarray, v_ref: np.ndarray, u: np.ndarray, q_ref_next: np.ndarray,
+               seen: Sequence[Seen]) -> tuple[np.ndarray, np.ndarray, str]:
+        """The safety filter around this tick's command (core.safety.guard); returns the command, the next
+        reference and what the filter did (free, filtered, braked)."""
+        qi = (float(q[0]), float(q[1]))
+        planes = constraints(self.rid, *qi, self.vehicle.radius, seen, self.safety, self.dt)
+        if not planes:
+            self.blocked_s = 0.0
+            return u, q_ref_next, "free"
+        g = guard(x, qi, tuple(self.q_ref), tuple(v_ref), (float(u[0]), float(u[1])), planes, self.vehicle,
+                  self.sc.kchk, self.dt, self.blocked_s, self.safety)
+        if g.status == "free":
+            self.blocked_s = 0.0
+            return u, q_ref_next, "free"
+        self.blocked_s = g.blocked_s
+        return np.array(g.u), np.array([qi[0] + g.v[0] * self.dt, qi[1] + g.v[1] * self.dt]), g.status
 
     def _frame(self):
         """The frame this robot is in: its anchor's, else the swarm start's (None before the start: ``T = I``)."""

@@ -75,6 +75,7 @@ _BATCH_S = 0.02  # the writer takes what waits this often (one lock per batch, n
 _JSON = msgspec.json.Encoder()  # compact JSON, several times faster than json.dumps on the recorder's messages
 
 _COPY_SUFFIX = f"/{CONSENSUS_COPY}"
+_NEAR_PART = "/near/"  # the robots' announcements to each other (Keys.near)
 _ROBOT_KEYS: dict[str, Callable[[Keys, int], str]] = {
     "state": Keys.state, "cmd": Keys.cmd, "consensus": Keys.consensus,
     "telemetry": Keys.telemetry, "vehicle": Keys.vehicle_status,
@@ -109,6 +110,7 @@ def _field_schema(spec: Any) -> dict[str, Any]:
         "ids": ids,
         "pairs": {"type": "array", "items": {**ids, "minItems": 2, "maxItems": 2}},
         "pairloss": {"type": "array", "items": {"type": "array", "minItems": 3, "maxItems": 3}},
+        "seen": {"type": "array", "items": {"type": "array", "minItems": 6, "maxItems": 6}},
         "edges": {"type": "object", "additionalProperties": _field_schema(("floats", N_CHANNELS))},
         "ticks": {"type": "object", "additionalProperties": {"type": "integer"}},
         "anchor": {"type": "array", "items": {"type": "number"}, "minItems": ANCHOR_LENGTH,
@@ -183,6 +185,8 @@ class _Inbox:
         now = time.time_ns()
         key = str(sample.key_expr)
         if key.endswith(_COPY_SUFFIX):  # the bytes of a consensus message logged already (or lost on its way)
+            return
+        if _NEAR_PART in key:  # where the robots are: the log has it from their states
             return
         if len(key) > MAX_KEY_CHARS:
             self._refuse(ProtocolError("key_too_long", f"{len(key)} characters: {printable(key[:60])}..."))

@@ -131,8 +131,11 @@ class Keys:
         return f"{self.prefix}/world/events"
 
     def robot_id(self, key: str) -> int:
-        """The robot id in ``swarm/<name>/robot/<id>/...`` or ``swarm/<name>/alive/<id>``."""
+        """The robot id in ``swarm/<name>/robot/<id>/...``, ``swarm/<name>/alive/<id>`` or
+        ``swarm/<name>/near/<cx>/<cy>/<id>``."""
         parts = str(key).split("/")
+        if len(parts) == 6 and parts[:3] == ["swarm", self.name, "near"]:  # swarm/<name>/near/<cx>/<cy>/<id>
+            parts = parts[:2] + ["robot", parts[5]]
         if len(parts) >= 4 and parts[0] == "swarm" and parts[1] == self.name and parts[2] in ("robot", "alive"):
             digits = parts[3]
             # ASCII digits only: int() also reads other scripts' digits ("٣" is 3) and signs and spaces
@@ -180,8 +183,9 @@ SCHEMAS: dict[str, dict[str, Any]] = {
     "vehicle": {**_COMMON, "id": "int", "heartbeat_ok": "bool", "mode": "str", "armed": "bool",
                 "detail": "str?", "ready": "str?", "refusal": "str?"},
     # world -> agent, in a lock-step run (swarm run --lockstep), before the clock of tick k: which neighbours'
-    # consensus messages of tick k - 1 the radio lets through to this robot, each with the tick it is first used in.
-    "step": {**_COMMON, "id": "int", "k": "int", "arrivals": "ticks"},
+    # consensus messages of tick k - 1 the radio lets through to this robot, each with the tick it is first used in;
+    # and the other robots' announcements (near) the robot holds at tick k: [id, tick sent, x, y, vx, vy] each.
+    "step": {**_COMMON, "id": "int", "k": "int", "arrivals": "ticks", "near": "seen?"},
     # world -> all: simulation clock (t is the simulation time), speed-up factor.
     "clock": {**_COMMON, "speed": "float"},
     # world -> agents: the radio model the agents' receive path honours.
@@ -283,6 +287,18 @@ def _check_field(kind: str, name: str, spec: Any, value: Any) -> Any:
                 and all(_is_finite_number(x) for x in value[2:])):
             raise bad(f"expected [tick, robot id, {ANCHOR_LENGTH - 2} finite numbers]")
         return [int(value[0]), int(value[1]), *(float(x) for x in value[2:])]
+    if spec == "seen":
+        if not isinstance(value, (list, tuple)) or len(value) > 100000:
+            raise bad("expected a list of [id, tick, x, y, vx, vy]")
+        out = []
+        for e in value:
+            if not (isinstance(e, (list, tuple)) and len(e) == 6
+                    and isinstance(e[0], int) and not isinstance(e[0], bool) and e[0] >= 0
+                    and isinstance(e[1], int) and not isinstance(e[1], bool)
+                    and all(_is_finite_number(v) for v in e[2:])):
+                raise bad("each entry must be [id, tick, x, y, vx, vy] with finite numbers")
+            out.append([int(e[0]), int(e[1]), *(float(v) for v in e[2:])])
+        return out
     if spec == "pairs":
         if not isinstance(value, (list, tuple)) or len(value) > 100000:
             raise bad("expected a list of [i, j] pairs")
@@ -373,6 +389,7 @@ def _fast_type(spec: Any) -> Any:
         "pairloss": Annotated[list[tuple[_ID, _ID, Annotated[float, msgspec.Meta(ge=0.0, le=1.0)]]],
                               msgspec.Meta(max_length=100000)],
         "anchor": tuple[(_ID, _ID, *[Annotated[float, _FINITE]] * (ANCHOR_LENGTH - 2))],
+        "seen": Annotated[list[tuple[_ID, int, *[Annotated[float, _FINITE]] * 4]], msgspec.Meta(max_length=100000)],
     }[spec]
 
 
@@ -402,6 +419,8 @@ def _fast(kind: str, obj: Any) -> dict[str, Any] | None:
     out = {name: value for name in names if (value := getattr(obj, name)) is not None}
     if "anchor" in out:  # a list, as the Python path gives it
         out["anchor"] = list(out["anchor"])
+    if "near" in out and kind == "step":
+        out["near"] = [list(e) for e in out["near"]]
     return out
 
 

@@ -10,12 +10,23 @@ so that a robot's state and commands never cross a network, as on a real robot (
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
 
+from .core.safety import HOLD_TICKS
 from .core.vehicle import VehicleParams, integrate, saturate
 
+if TYPE_CHECKING:
+    from .scenario import Scenario
+
 CMD_TIMEOUT_S = 0.25  # a vehicle whose latest command is older than this stops
+
+
+def command_hold_s(sc: Scenario) -> float:
+    """How long a vehicle drives on its latest command: CMD_TIMEOUT_S, or with the safety filter on
+    core.safety.HOLD_TICKS control ticks if that is shorter (the filter judges a command for that long)."""
+    return min(CMD_TIMEOUT_S, HOLD_TICKS / sc.rate_hz) if sc.safety.enabled else CMD_TIMEOUT_S
 PHYSICS_PER_TICK = 2  # integration steps per control tick, by default (the world's --physics-hz: 2 x control rate)
 
 Command = tuple[dict, float]  # a decoded command message and the mission time it came

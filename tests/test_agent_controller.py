@@ -5,9 +5,10 @@ import pytest
 
 from swarmshape.agent.robot import RobotController
 from swarmshape.core.frame import Anchor
+from swarmshape.core.safety import Seen
 from swarmshape.core.vehicle import integrate
 from swarmshape.protocol import ProtocolError
-from swarmshape.radio import LockstepReceiver, SwarmRadio
+from swarmshape.radio import LockstepReceiver, NearBoard, SwarmRadio
 from swarmshape.scenario import dump_toml, from_dict, load, load_table
 from swarmshape.world.sim import SimOptions, edge_index, simulate
 
@@ -117,6 +118,9 @@ def test_agents_stepped_in_process_are_the_simulator_exactly(radio):
                      sc.radio.seed)
     robots = {i: RobotController(sc, i) for i in ids}
     receivers = {i: LockstepReceiver(dt, horizon=50) for i in ids}
+    # the robots' announcements of where they are, for their safety filters: lost and delayed as the simulator does
+    near = NearBoard(len(ids), sc.rate_hz, sc.radio.burst_length, sc.radio.delay_s, sc.radio.jitter_s, sc.radio.seed)
+    radius = sc.radii
     x = {i: np.array(sc.robot(i).state, dtype=float) for i in ids}
     sent: dict[int, dict] = {}
     heard: dict[int, dict[int, int]] = {i: {} for i in ids}
@@ -124,6 +128,7 @@ def test_agents_stepped_in_process_are_the_simulator_exactly(radio):
     for k in range(-int(round(sc.warmup_s * sc.rate_hz)), int(round(sc.duration_s * sc.rate_hz)) + 1):
         live = [i for i in ids if not (i == 2 and k * dt >= 6.0 - 1e-9)]
         out = {}
+        near.receive(k)
         for i in ids:  # a failed robot's agent goes on; the radio carries nothing of it
             rx = receivers[i]
             rx.decide(k - 1, heard[i])
@@ -133,7 +138,10 @@ def test_agents_stepped_in_process_are_the_simulator_exactly(radio):
             assert rx.ready(k)
             for m in rx.due(k * dt):
                 robots[i].receive(m, k)
-            out[i] = robots[i].step(k, x[i])
+            a = ids.index(i)
+            seen = [Seen(ids[b], *near.value[a, b], radius[b], (k - near.held[a, b]) * dt)
+                    for b in np.flatnonzero(near.held[a] >= 0)]
+            out[i] = robots[i].step(k, x[i], seen=seen)
         if k >= 0:
             row = int(np.argmin(np.abs(s.t - k * dt)))
             for i in live:
@@ -144,6 +152,9 @@ def test_agents_stepped_in_process_are_the_simulator_exactly(radio):
             x[i] = integrate(x[i], np.array([out[i].cmd["speed"], out[i].cmd["steer_rate"]]), dt, sc.vehicle)
             anchors.add(None if robots[i].anchor is None else robots[i].anchor.key)
         sent = {i: out[i].consensus for i in ids}
+        near.send(k, np.array([[out[i].near["x"], out[i].near["y"]] for i in ids]),
+                  np.array([[out[i].near["vx"], out[i].near["vy"]] for i in ids]),
+                  np.array([i in live for i in ids]), sc.radio.loss)
         arrived, delay = air.draw(np.full(len(edges), sc.radio.loss), np.array([a in live and b in live
                                                                                 for a, b in pairs]))
         heard = air.arrivals(pairs, arrived, delay, k, set(ids))

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from swarmshape.metrics import summarize
-from swarmshape.scenario import PAPER_TOML, from_dict, paper
+from swarmshape.scenario import PAPER_TOML, from_dict
 from swarmshape.world.sim import SimOptions, simulate
 
 FIXTURE = Path(__file__).parent / "data" / "reference_paper.npz"
@@ -18,7 +18,9 @@ TOL = 1e-9
 
 
 def test_the_paper_run_equals_the_stored_reference():
-    sc = paper()
+    """The stored run is the paper's law alone: without the safety filter, which slows the robots in their first
+    0.3 s (they start at full speed, 2 m apart)."""
+    sc = from_dict({**tomllib.loads(PAPER_TOML), "safety": {"enabled": False}})
     ref = np.load(FIXTURE)
     res = simulate(sc, SimOptions(mode="reference"))
     s, every = res.series, int(ref["every"])

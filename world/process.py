@@ -28,16 +28,18 @@ import numpy as np
 import zenoh
 
 from swarmshape import protocol
+from swarmshape.core.safety import Decoupling, contacts_at
+from swarmshape.core.vehicle import output
 from swarmshape.pace import Pace, SkipMeter
 from swarmshape.protocol import DropCounter, Keys, Order, ProtocolError
-from swarmshape.radio import LOCKSTEP_TIMEOUT_S, RadioModel, SwarmRadio
+from swarmshape.radio import LOCKSTEP_TIMEOUT_S, NearBoard, RadioModel, SwarmRadio
 from swarmshape.scenario import Scenario, load
 from swarmshape.security import add_keys_argument, secured
 from swarmshape.transport import ZenohOptions, install_stop_handlers, latest_value_qos
 from swarmshape.vehicle_sim import (
-    CMD_TIMEOUT_S,
     LOCKSTEP_NEEDS_WORLD,
     PHYSICS_PER_TICK,
+    command_hold_s,
     drive,
     held_inputs,
     state_body,
@@ -70,7 +72,7 @@ def check_lockstep(sc: Scenario, physics_hz: float | None = None) -> None:
 
 class World:
     def __init__(self, sc: Scenario, zopts: ZenohOptions, speed: float = 1.0, physics_hz: float | None = None,
-                 cmd_timeout_s: float = CMD_TIMEOUT_S, pace: bool = True, lockstep: bool = False,
+                 cmd_timeout_s: float | None = None, pace: bool = True, lockstep: bool = False,
                  lockstep_timeout_s: float = LOCKSTEP_TIMEOUT_S):
         if not speed > 0:
             raise ValueError("--speed must be > 0")
@@ -85,7 +87,8 @@ class World:
         self.skips = SkipMeter(sc.rate_hz)
         self.keys = Keys(sc.name)
         self.physics_hz = physics_hz or (sc.rate_hz if lockstep else PHYSICS_PER_TICK * sc.rate_hz)
-        self.cmd_timeout_s = cmd_timeout_s
+        self.cmd_timeout_s = command_hold_s(sc) if cmd_timeout_s is None else cmd_timeout_s
+        self._contacts: set[tuple[str, tuple[int, ...]]] = set()  # the contacts of the last tick (_judge_contacts)
         self.sim_ids = sc.world_vehicles  # the vehicles it integrates (not the bridged ones, nor the agents' own)
         self.clock_ids = sc.simulated  # the agents on its clock, whose skipped ticks pace it
         self.x = {rid: np.array(sc.robot(rid).state, dtype=float) for rid in self.sim_ids}
@@ -226,7 +229,9 @@ class World:
         return self.stats
 
     def _tick_start(self, faults: list, last_radio: float, pub_radio, pub_events, seq: list[int]) -> float:
-        """The faults due now, and the radio model when it changed or once a second; returns when it last went."""
+        """Contact, the faults due now, and the radio model when it changed or once a second; returns when it last
+        went."""
+        self._judge_contacts(pub_events, seq)
         changed = self._apply_faults(faults, pub_events, seq)
         if changed or self.t - last_radio >= 1.0:
             seq[0] += 1
@@ -287,6 +292,9 @@ class World:
         radio = SwarmRadio(len(edges), sc.rate_hz, sc.radio.burst_length, sc.radio.delay_s, sc.radio.jitter_s,
                            sc.radio.seed)
         arrivals: dict[int, dict[int, int]] = {rid: {} for rid in self.sim_ids}
+        # the robots' announcements to each other (the safety filter's), drawn as the simulator draws them
+        near = NearBoard(len(ids), sc.rate_hz, sc.radio.burst_length, sc.radio.delay_s, sc.radio.jitter_s,
+                         sc.radio.seed) if sc.safety.enabled else None
         last_radio = -1e9
         for k in range(-int(round(sc.warmup_s * sc.rate_hz)), int(round(sc.duration_s * sc.rate_hz)) + 1):
             if stop.is_set():
@@ -294,20 +302,45 @@ class World:
             self.t = k * dt
             try:
                 last_radio = self._tick_start(faults, last_radio, pub_radio, pub_events, seq)
+                held = self._near_held(near, ids, k)
                 for rid in filter(self._present, self.sim_ids):
                     seq[0] += 1
                     pub_step[rid].put(protocol.encode("step", {"id": rid, "t": self.t, "seq": seq[0], "k": k,
-                                                               "arrivals": arrivals[rid]}))
+                                                               "arrivals": arrivals[rid], "near": held.get(rid)}))
                 self._publish_tick(pubs, pub_clock, seq)
             except Exception as exc:  # noqa: BLE001 - the step's own error: report it, keep the clock going
                 self._step_failed(exc)
             answered = self._await_commands(k, stop, pub_events, seq)
             try:
+                if near is not None:
+                    self._near_send(near, ids, k)
                 self._integrate(dt)
                 self.stats.steps += 1
                 arrivals = self._arrivals(radio, pairs, k, answered)
             except Exception as exc:  # noqa: BLE001
                 self._step_failed(exc)
+
+    def _near_held(self, near: NearBoard | None, ids: list[int], k: int) -> dict[int, list]:
+        """Per robot, the announcements it holds at tick ``k`` ([id, tick, x, y, vx, vy]), as the simulator's."""
+        if near is None:
+            return {}
+        near.receive(k)
+        return {rid: [[ids[j], int(near.held[a, j]), *map(float, near.value[a, j])]
+                      for j in np.flatnonzero(near.held[a] >= 0)] for a, rid in enumerate(ids)}
+
+    def _near_send(self, near: NearBoard, ids: list[int], k: int) -> None:
+        """Every robot's announcement of tick ``k``: its point and the velocity its command gives it, computed as
+        its agent computes them (agent.robot), from the state and the command of the tick."""
+        with self._lock:
+            cmds = dict(self._cmd)
+        u, _ = held_inputs([cmds.get(rid) for rid in ids], self.t, self.cmd_timeout_s, [False] * len(ids))
+        x = np.array([self.x[rid] for rid in ids])
+        dt = 1.0 / self.sc.rate_hz
+        v = np.array([Decoupling.at(x[a], self.sc.vehicle_of(rid), dt).velocity((u[a, 0], u[a, 1]))
+                      for a, rid in enumerate(ids)])
+        r = self.radio
+        sending = np.array([self._present(rid) and rid not in r.disabled for rid in ids])
+        near.send(k, output(x, self.sc.vehicle), v, sending, r.loss)
 
     def _await_commands(self, k: int, stop: threading.Event, pub_events, seq: list[int]) -> set[int]:
         """Wait until every present robot's agent has sent its command of tick ``k``, but for those gone silent:
@@ -414,6 +447,27 @@ class World:
             seq[0] += 1
             pubs[rid].put(protocol.encode("state", {"id": rid, "t": self.t, "seq": seq[0],
                                                     **state_body(self.x[rid], self.speed_now[rid], "world")}))
+
+    def _judge_contacts(self, pub_events, seq: list[int]) -> None:
+        """Contact among the vehicles it integrates (core.safety.contacts_at): each one that begins is an event
+        (the log, the live view and the summary's counts) and told to the operator."""
+        ids = [rid for rid in self.sim_ids if self._present(rid)]
+        if not ids:
+            return
+        q = output(np.array([self.x[rid] for rid in ids]), self.sc.vehicle)
+        now = contacts_at(q, np.ones(len(ids), dtype=bool), np.array([self.sc.vehicle_of(r).radius for r in ids]),
+                          self.sc.safety)
+        found = ({("collision", (ids[a], ids[b])) for a, b in now.touching}
+                 | {("fence_violation", (ids[a],)) for a in now.outside}
+                 | {("obstacle_hit", (ids[a], n)) for a, n in now.hitting})
+        for kind, what in sorted(found - self._contacts):
+            detail = {"robots": list(what)} if kind == "collision" else {"robot": what[0]}
+            if kind == "obstacle_hit":
+                detail["obstacle"] = what[1]
+            seq[0] += 1
+            pub_events.put(protocol.encode("event", {"t": self.t, "seq": seq[0], "kind": kind, "detail": detail}))
+            print(f"world: t = {self.t:6.2f} s: {kind} {detail}", file=sys.stderr, flush=True)
+        self._contacts = found
 
     def _integrate(self, dt: float) -> None:
         """One physics step of every present vehicle at once (the core is vectorised over robots)."""

@@ -34,8 +34,8 @@ from swarmshape.core.frame import (
     shape_from_frame,
     to_frame,
 )
-from swarmshape.core.safety import Seen, constraints, guard
-from swarmshape.core.vehicle import decoupling_matrix, integrate, output
+from swarmshape.core.safety import Decoupling, Seen, constraints, guard
+from swarmshape.core.vehicle import integrate, output
 from swarmshape.metrics import Series
 from swarmshape.radio import NearBoard, SwarmRadio, held_ticks
 from swarmshape.scenario import Scenario
@@ -83,9 +83,10 @@ class SimGuard:
         self.scan_all = self.p.fence is not None or bool(self.p.obstacles)
 
     def apply(self, tick: int, x: np.ndarray, q: np.ndarray, q_ref_before: np.ndarray, q_ref: np.ndarray,
-              u: np.ndarray, moving: np.ndarray, sending: np.ndarray, loss: float) -> bool:
+              v_ref: np.ndarray | None, u: np.ndarray, moving: np.ndarray, sending: np.ndarray, loss: float) -> bool:
         """Filter the commands ``u`` of the ``moving`` robots in place (and move their reference where the filter
-        acts), then send every ``sending`` robot's announcement; returns whether any command changed."""
+        acts), then send every ``sending`` robot's announcement; returns whether any command changed. ``v_ref``:
+        the references' velocities (None: from the references' step)."""
         b, p, dt = self.board, self.p, self.dt
         b.receive(tick)
         self.held_back[:] = False
@@ -97,7 +98,9 @@ class SimGuard:
             reach = np.where(age > p.silent_after_s, np.minimum(speed * age, p.stop_distance), speed * age)
             gap = np.hypot(q[:, None, 0] - b.value[..., 0], q[:, None, 1] - b.value[..., 1]) - reach - self.sep
             near = ((b.held >= 0) & (gap <= p.range_m)).any(axis=1)
-        for i in np.flatnonzero(moving & (near | self.scan_all)):
+        examine = moving & (near | self.scan_all)
+        self.blocked_s[~examine] = 0.0  # nothing near: the filter is free (as constraints() is empty)
+        for i in np.flatnonzero(examine):
             seen = [Seen(self.ids[j], *b.value[i, j], self.radius[j], (tick - b.held[i, j]) * dt)
                     for j in np.flatnonzero(b.held[i] >= 0)]
             vp = self.vehicles[i]
@@ -106,16 +109,18 @@ class SimGuard:
             if not planes:
                 self.blocked_s[i] = 0.0
                 continue
-            v_ref = ((q_ref[i, 0] - q_ref_before[i, 0]) / dt, (q_ref[i, 1] - q_ref_before[i, 1]) / dt)
-            g = guard(x[i], qi, (q_ref_before[i, 0], q_ref_before[i, 1]), v_ref, (u[i, 0], u[i, 1]), planes, vp,
+            vr = ((q_ref[i, 0] - q_ref_before[i, 0]) / dt, (q_ref[i, 1] - q_ref_before[i, 1]) / dt) \
+                if v_ref is None else (v_ref[i, 0], v_ref[i, 1])
+            g = guard(x[i], qi, (q_ref_before[i, 0], q_ref_before[i, 1]), vr, (u[i, 0], u[i, 1]), planes, vp,
                       self.sc.kchk, dt, self.blocked_s[i], p)
             self.blocked_s[i], self.held_back[i] = (0.0 if g.status == "free" else g.blocked_s), g.held_back
             if g.status != "free":
                 u[i] = g.u
                 q_ref[i] = (qi[0] + g.v[0] * dt, qi[1] + g.v[1] * dt)
                 changed = True
-        self.blocked_s[~moving] = 0.0
-        velocity = np.einsum("...ij,...j->...i", decoupling_matrix(x, self.sc.vehicle), u)
+        # what each robot announces, computed as its agent does (agent.robot), to the bit
+        velocity = np.array([Decoupling.at(x[i], vp, dt).velocity((u[i, 0], u[i, 1]))
+                             for i, vp in enumerate(self.vehicles)]).reshape(-1, 2)
         b.send(tick, q, velocity, sending, loss)
         return changed
 
@@ -255,7 +260,7 @@ def simulate(sc: Scenario, opts: SimOptions | None = None,
                 rec_n[0] = r + 1
 
         def kernel_guard(tick: int, k: ReferenceTicks, q_ref_before: np.ndarray) -> bool:
-            return safety.apply(tick, x, k.q, q_ref_before, q_ref, k.u, k.moving, alive, 0.0)
+            return safety.apply(tick, x, k.q, q_ref_before, q_ref, None, k.u, k.moving, alive, 0.0)
     saturated_ticks = 0
     wall0 = time.perf_counter()
     next_progress = 1.0
@@ -336,11 +341,11 @@ def simulate(sc: Scenario, opts: SimOptions | None = None,
                             anchor_of[i], frame_since[i] = len(anchors) - 1, tick
             anchor_at[tick % ring] = anchor_of
         q_ref_before = q_ref
-        u, q_ref, _, sat = robot_command(x, q_ref, estimate, zeta, zeta_dot, moving, kbar, sc.kchk,
-                                         ep.spread_floor, vp, dt, q)
+        u, q_ref, v_ref, sat = robot_command(x, q_ref, estimate, zeta, zeta_dot, moving, kbar, sc.kchk,
+                                             ep.spread_floor, vp, dt, q)
         saturated_ticks += int(sat.any())
         if safety is not None:
-            safety.apply(tick, x, q, q_ref_before, q_ref, u, moving, alive,
+            safety.apply(tick, x, q, q_ref_before, q_ref, v_ref, u, moving, alive,
                          loss_global if opts.mode == "rate" else 0.0)
 
         if record_every and tick >= 0 and tick % record_every == 0:

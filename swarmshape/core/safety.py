@@ -45,6 +45,10 @@ Point = tuple[float, float]
 FEASIBLE_EPS = 1e-9  # m/s: how far outside a half-plane a velocity may be and still count as inside it (rounding)
 BLOCKED_FRACTION = 0.5  # a robot is blocked while the filter takes more than this share of its nominal speed
 BLOCKED_MIN_SPEED = 0.05  # m/s: below this nominal speed a robot is standing, not blocked
+# A vehicle drives on one command for at most this many control ticks, then stops (swarmshape/vehicle_sim.py):
+# a loop that falls behind by a tick or two (a loaded machine) must not leave its robot on a command the filter
+# judged for one tick only.
+HOLD_TICKS = 3
 TIE_BREAK_RAD = math.pi / 4  # a robot blocked for long turns its nominal velocity this far clockwise ("keep right")
 
 
@@ -72,7 +76,7 @@ class SafetyParams:
 
     enabled: bool = True
     min_separation: float = 0.7  # m: between two robots' look-ahead points (at least the sum of their radii)
-    rate: float = 5.0  # 1/s: a gap may close by at most rate * dt of itself per tick (the barrier's class-K gain)
+    rate: float = 10.0  # 1/s: a gap may close by at most rate * dt of itself per tick (the barrier's class-K gain)
     range_m: float = 3.0  # m: bodies whose gap is beyond this are not constraints this tick
     stop_distance: float = 0.5  # m: how far a robot that fell silent may have gone on before it stopped
     clearance: float = 0.05  # m: kept beyond a robot's radius from obstacles and the fence
@@ -82,8 +86,9 @@ class SafetyParams:
     obstacles: tuple[Obstacle, ...] = ()
 
     def gamma(self, dt: float) -> float:
-        """The share of a gap one tick may close: in (0, 1]."""
-        return min(1.0, self.rate * dt)
+        """The share of a gap one tick may close: at most 1 / HOLD_TICKS, so a command a vehicle holds for that many
+        ticks (a late loop) still closes no gap."""
+        return min(1.0 / HOLD_TICKS, self.rate * dt)
 
 
 @dataclass(frozen=True)
