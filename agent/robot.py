@@ -105,6 +105,7 @@ class RobotController:
         self.single = len(sc.ids) == 1
         self.safety = sc.safety
         self.blocked_s = 0.0  # how long the safety filter has held this robot back
+        self._held_back = False  # whether it did at the last tick (core.safety.blocked)
 
     def receive(self, m: dict[str, Any], k_now: int) -> bool:
         """A validated consensus message of a neighbour, due at tick ``k_now``; False if it was not taken (old or
@@ -197,7 +198,7 @@ class RobotController:
         u, q_ref_next, v_ref, saturated = robot_command(xv, self.q_ref, estimate, zeta, zeta_dot, moving, self.kbar,
                                                     self.sc.kchk, self.sc.estimator.spread_floor, self.vehicle,
                                                     self.dt, q)
-        safety = "off"
+        safety, self._held_back = "off", False
         if self.safety.enabled and moving:
             u, q_ref_next, safety = self._guard(xv, q, v_ref, u, q_ref_next, seen)
         elif self.safety.enabled:
@@ -219,7 +220,7 @@ class RobotController:
             "disagreement": float(out.disagreement) if np.isfinite(out.disagreement) else None,
             "stats": {"saturated": bool(saturated), "degree": out.degree,
                       "frame_anchor": None if self.anchor is None else list(self.anchor.key),
-                      "safety": safety, "blocked_s": round(self.blocked_s, 3)},
+                      "safety": safety, "held_back": self._held_back, "blocked_s": round(self.blocked_s, 3)},
         }
         near = {"x": float(q[0]), "y": float(q[1]), "vx": vq[0], "vy": vq[1], "radius": self.vehicle.radius}
         return TickOutput(cmd, out.message, telemetry, mode, near)
@@ -238,7 +239,7 @@ class RobotController:
         if g.status == "free":
             self.blocked_s = 0.0
             return u, q_ref_next, "free"
-        self.blocked_s = g.blocked_s
+        self.blocked_s, self._held_back = g.blocked_s, g.held_back
         return np.array(g.u), np.array([qi[0] + g.v[0] * self.dt, qi[1] + g.v[1] * self.dt]), g.status
 
     def _frame(self):

@@ -64,6 +64,7 @@ def series_from_log(path: Path | Sequence[Path], sc: Scenario, every: int = 1) -
     gamma, z = np.full((T, N, 6), nan), np.full((T, N, 6), nan)
     x_true = np.full((T, N, 4), nan)
     moving = np.zeros((T, N), dtype=bool)
+    blocked = np.zeros((T, N), dtype=bool)  # the safety filter held the robot back (its telemetry's stats)
     zeta = np.full((T, 5), nan)
     reported = np.zeros((T, N), dtype=bool)
     listed = np.zeros((T, N), dtype=bool)  # a robot a reporting neighbour listed among its live edges at that tick
@@ -110,6 +111,7 @@ def series_from_log(path: Path | Sequence[Path], sc: Scenario, every: int = 1) -
                     reported[k, r] = True
                     listed[k, [col[j] for j in m.get("neighbours", ()) if j in col]] = True
                     moving[k, r] = m["mode"] == "tracking"
+                    blocked[k, r] = m["stats"].get("held_back") is True
                     zeta[k] = m["zeta"]
                 elif kind == "state" and topic.startswith(f"{keys.prefix}/robot/"):
                     r, k = robot_of(topic), tick_of(m["t"])  # ground truth: the vehicle's own state stream
@@ -140,6 +142,7 @@ def series_from_log(path: Path | Sequence[Path], sc: Scenario, every: int = 1) -
     rows = np.arange(k0, k1 + 1, every)
     x, u, q, est, gamma, z = (a[rows] for a in (x, u, q, est, gamma, z))
     x_true, moving, zeta, reported, listed = x_true[rows], moving[rows], zeta[rows], reported[rows], listed[rows]
+    blocked = blocked[rows]
     truth = np.isfinite(x_true).all(axis=-1)
     x[truth] = x_true[truth]
     q[truth] = output(x_true[truth], sc.vehicle)
@@ -171,7 +174,7 @@ def series_from_log(path: Path | Sequence[Path], sc: Scenario, every: int = 1) -
         if np.isnan(zeta[i]).any():
             zeta[i] = zeta[i - 1]
     s = Series(ids=ids, t=t, x=x, u=u, q=q, estimate=est, gamma=gamma, z=z, alive=alive, running=running,
-               moving=moving, zeta=zeta, meta={"source": str(paths[0])})
+               moving=moving, zeta=zeta, blocked=blocked, meta={"source": str(paths[0])})
     facts["missing_telemetry"] = int((running & ~reported).sum())
     facts["segments"] = len(paths)
     facts["log_gaps_s"] = log_gaps([sp for sp in spans if sp is not None], dt)

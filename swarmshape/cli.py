@@ -32,6 +32,7 @@ SUBCOMMANDS = {
     "scene-plot": "swarmshape.deploy.scene_plot",
     "bench": "swarmshape.world.bench",
     "sweep": "swarmshape.world.sweep",
+    "safety": "swarmshape.world.safety_suite",
 }
 
 

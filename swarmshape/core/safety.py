@@ -50,6 +50,7 @@ BLOCKED_MIN_SPEED = 0.05  # m/s: below this nominal speed a robot is standing, n
 # judged for one tick only.
 HOLD_TICKS = 3
 TIE_BREAK_RAD = math.pi / 4  # a robot blocked for long turns its nominal velocity this far clockwise ("keep right")
+TIE_BREAK_STEPS = 3  # and this much further for each blocked_after_s it stays blocked, up to this many times
 
 
 @dataclass(frozen=True)
@@ -298,7 +299,8 @@ def blocked(v_nom: Point, v_safe: Point | None) -> bool:
 
 
 def nominal_with_tie_break(v_nom: Point, blocked_s: float, p: SafetyParams) -> Point:
-    """The nominal velocity, turned TIE_BREAK_RAD clockwise once the robot has been blocked ``blocked_after_s``.
+    """The nominal velocity, turned TIE_BREAK_RAD clockwise once the robot has been blocked ``blocked_after_s``,
+    twice that after twice as long, up to TIE_BREAK_STEPS times: a robot wedged between two bodies slides along them.
 
     Two robots that meet head on, or a robot and a body straight ahead, are a symmetric configuration the projection
     cannot leave: the nominal velocity points into the constraint and the least change is to stop. Every robot
@@ -306,7 +308,8 @@ def nominal_with_tie_break(v_nom: Point, blocked_s: float, p: SafetyParams) -> P
     changes only the target of the projection, never a constraint: safety holds as before."""
     if blocked_s < p.blocked_after_s:
         return v_nom
-    c, s = math.cos(-TIE_BREAK_RAD), math.sin(-TIE_BREAK_RAD)
+    turn = TIE_BREAK_RAD * min(TIE_BREAK_STEPS, math.floor(blocked_s / p.blocked_after_s))
+    c, s = math.cos(-turn), math.sin(-turn)
     return c * v_nom[0] - s * v_nom[1], s * v_nom[0] + c * v_nom[1]
 
 
