@@ -6,7 +6,7 @@ simulation or wall clock (deadline-based: tick ``k`` runs at mission time
 (validation, the radio model, liveliness), and the publishers. It subscribes
 to its own vehicle's keys (or, with ``[vehicle] simulated_by = "agent"``, integrates
 its vehicle itself and publishes the state: swarmshape/vehicle_sim.py), the
-swarm-wide mission/clock/radio keys and, of other robots, only its graph
+swarm-wide mission/stop/clock/radio keys and, of other robots, only its graph
 neighbours' consensus keys and liveliness tokens.
 
 Received samples wait in bounded rings (agent/ring.py: the callback appends, nothing more) and are decoded at the
@@ -35,6 +35,7 @@ import zenoh
 from swarmshape import plausible, protocol
 from swarmshape.clock import Clock, SimClock, WallClock
 from swarmshape.core.safety import Seen
+from swarmshape.operator_stop import DUPLICATE, TAKEN, StopLatch, StopOrder
 from swarmshape.protocol import DropCounter, Keys, Order, ProtocolError
 from swarmshape.radio import LOCKSTEP_WAIT_S, LockstepReceiver, RadioModel, RadioReceiver, held_ticks
 from swarmshape.scenario import MAX_CONSENSUS_COPIES, Scenario, load
@@ -103,10 +104,12 @@ class Agent:
     """All the I/O of one robot; ``run`` blocks until ``stop`` is set or the clock stops."""
 
     def __init__(self, sc: Scenario, rid: int, zopts: ZenohOptions, clock: Clock, seed: int = 0,
-                 lockstep: bool = False):
+                 lockstep: bool = False, latch: Path | None = None):
         self.sc, self.rid, self.zopts, self.clock = sc, rid, zopts, clock
         self.keys = Keys(sc.name)
         self.controller = RobotController(sc, rid)
+        self.latch = StopLatch(latch)  # the operator's newest order, as this robot last took it (swarm stop)
+        self.controller.operator_stopped = self.latch.stopped
         self.neighbours = self.controller.neighbours
         self.lockstep = lockstep
         if lockstep:  # the world's radio decides (swarmshape/radio.py); held no longer than a message can be late
@@ -235,6 +238,20 @@ class Agent:
         self.controller.add_mission(plausible.check_trajectory(traj, now, self.limits))
         self.counter.ok("mission")
 
+    def _on_stop(self, sample: zenoh.Sample, now: float) -> None:
+        """The operator's stop or resume: the newest order holds from this tick on (swarmshape/operator_stop.py)."""
+        order = StopOrder.from_message(protocol.decode("stop", sample.payload.to_bytes()))
+        verdict = self.latch.offer(order, time.time())
+        if verdict not in (TAKEN, DUPLICATE):
+            raise ProtocolError(verdict, f"stop order t = {order.t:.3f}, seq {order.seq}")
+        self.counter.ok("stop")
+        if verdict == TAKEN:
+            self.controller.operator_stopped = self.latch.stopped
+            what = "stop" if order.stop else "resume"
+            print(f"agent {self.rid}: t = {now:.2f} s: the operator's {what} of {order.t:.3f} "
+                  f"({protocol.printable(order.reason)[:80] or 'no reason given'})"
+                  + (f"; {self.latch.problem}" if self.latch.problem else ""), file=sys.stderr, flush=True)
+
     def _on_step(self, sample: zenoh.Sample, now: float) -> None:
         m = protocol.decode("step", sample.payload.to_bytes(), sender=self.rid)
         self.order.check("step", m)
@@ -297,6 +314,7 @@ class Agent:
             sub(self.keys.state(self.rid), "state", self._on_state)
             sub(self.keys.vehicle_status(self.rid), "vehicle", self._on_vehicle)
         sub(self.keys.mission, "mission", self._on_mission)
+        sub(self.keys.stop, "stop", self._on_stop)
         if self.lockstep:
             sub(self.keys.step(self.rid), "step", self._on_step)
         sub(self.keys.radio, "radio", self._on_radio)
@@ -486,6 +504,7 @@ class Agent:
             tel = out.telemetry
             tel["stats"] = {**tel["stats"], **self.stats.window(), "radio_lost": self.radio.lost,
                             "rx": sum(self.counter.accepted.values()), "dropped": self.counter.total_dropped,
+                            "stop_order": None if (held := self.latch.held) is None else list(held.rank),
                             "clock_offset_ms": self.offsets.offsets_ms()}
             if self.copies > 1:  # how often a copy stood in for a lost message, and how often it was not needed
                 tel["stats"].update(copies_used=self.counter.accepted["consensus_copy"],
@@ -571,6 +590,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--lockstep", action="store_true",
                    help="compute tick k only with the neighbours' messages of tick k - 1 that the world's radio "
                         "lets through (swarm world --lockstep decides which, and when they are used)")
+    p.add_argument("--latch", type=Path, default=None, metavar="FILE",
+                   help="keep the operator's latest stop or resume here and start from it (swarm stop: a restarted "
+                        "agent comes back stopped); swarm run gives each agent one in its output folder")
     add_keys_argument(p, "identity agent-ID; default: the scenario's security.keys")
     p.set_defaults(func=main)
 
@@ -602,9 +624,12 @@ def main(args: argparse.Namespace) -> int:
         raise ValueError("--lockstep ticks on the world's clock: leave --clock wall out")
     lean_runtime()
     agent = Agent(sc, args.id, zopts, make_clock(args.clock, args.epoch, sc.warmup_s, sc, args.lockstep),
-                  seed=args.seed, lockstep=args.lockstep)
+                  seed=args.seed, lockstep=args.lockstep, latch=args.latch)
     print(f"agent {args.id}: neighbours {agent.neighbours}, {sc.rate_hz:g} Hz, {args.clock} clock, "
           f"router {endpoint}", file=sys.stderr, flush=True)
+    if agent.latch.stopped:
+        print(f"agent {args.id}: starts stopped: the operator's stop of {agent.latch.held.t:.3f} holds "
+              f"({agent.latch.problem or args.latch}); swarm resume releases it", file=sys.stderr, flush=True)
     stats = agent.run(stop)
     print(f"agent {args.id}: stopped after {stats.ticks} ticks; {stats.window()}; "
           f"received {dict(agent.counter.accepted)}, dropped {dict(agent.counter.dropped)}, "

@@ -5,8 +5,9 @@ the formation frame, :mod:`swarmshape.core.frame`), the swarm controller and
 the tracking controller of the core, plus the rules that decide whether the
 robot may move at all. A robot moves only when the mission has started, it has
 started (its estimate settled, or a neighbour started: core.control.may_start),
-it has at least one live edge, its vehicle state is fresh and its vehicle
-reports healthy; otherwise it commands a stop (docs/method.md).
+it has at least one live edge, its vehicle state is fresh, its vehicle
+reports healthy and the operator has not stopped it (``swarm stop``);
+otherwise it commands a stop (docs/method.md).
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from swarmshape.core.control import NOT_STARTED, may_start, motion_mode, robot_command, swarm_start
+from swarmshape.core.control import NOT_STARTED, OPERATOR_STOPPED, may_start, motion_mode, robot_command, swarm_start
 from swarmshape.core.edges import RobotEstimator
 from swarmshape.core.frame import (
     Anchor,
@@ -105,6 +106,7 @@ class RobotController:
         self.single = len(sc.ids) == 1
         self.safety = sc.safety
         self.blocked_s = 0.0  # how long the safety filter has held this robot back
+        self.operator_stopped = False  # the operator's stop holds (swarm stop): stand still, whatever else holds
 
     def receive(self, m: dict[str, Any], k_now: int) -> bool:
         """A validated consensus message of a neighbour, due at tick ``k_now``; False if it was not taken (old or
@@ -177,6 +179,8 @@ class RobotController:
         self.start_k = start_k
         started = self.start_k < NOT_STARTED
         mode = str(motion_mode(t, fresh, vehicle_ok, started, has_edges))
+        if self.operator_stopped:  # not moving: the command is a stop and the reference is reset to q
+            mode = OPERATOR_STOPPED
         if self.in_frame:  # the frame of the next tick: the newest anchor heard, or this robot's own
             if started:
                 self._frame_since = min(self._frame_since, k)

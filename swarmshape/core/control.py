@@ -74,6 +74,7 @@ def swarm_start(start_k, starts_now, heard_start, tick: int):
 
 MOTION_MODES = ("warmup", "stale_state", "vehicle_fault", "settling", "isolated", "tracking")
 _MODE_LABELS = np.array(MOTION_MODES)
+OPERATOR_STOPPED = "stopped"  # a robot the operator stopped (swarm stop): above every mode of motion_mode
 
 
 def motion_mode(t, fresh, vehicle_ok, started, has_edges) -> np.ndarray:
