@@ -159,7 +159,7 @@ def grants(sc: Scenario, role: str) -> Grants:
     if kind == "world":
         sim = sc.world_vehicles
         return Grants(put=(*(k.state(i) for i in sim), *(k.step(i) for i in sim), k.clock, k.radio, k.events),
-                      sub=(*(k.cmd(i) for i in sim), *(k.telemetry(i) for i in sc.simulated)),
+                      sub=(*(k.cmd(i) for i in sim), *(k.telemetry(i) for i in sc.simulated), k.stop),
                       watch=(f"{k.prefix}/alive/*",))
     if kind == "operator":
         return Grants(put=(k.mission, k.stop))

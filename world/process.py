@@ -9,7 +9,8 @@ agent applies it on receive. Robots with a ``mavlink`` connection are not
 simulated here: their bridge publishes their state; nor, with ``[vehicle]
 simulated_by = "agent"``, is any: each agent integrates its own by the same
 rule (swarmshape/vehicle_sim.py), and the world keeps the clock, the radio and
-the faults.
+the faults. It hears the operator's stop and resume (``swarm stop``) only to log
+when it saw them: the agents stop the vehicles, by stop commands.
 
 With ``--lockstep`` the clock does not run free: the world advances one control tick at a time, once every
 live agent has answered, and decides what the radio delivers as ``swarm sim --mode rate`` does
@@ -30,6 +31,7 @@ import zenoh
 from swarmshape import protocol
 from swarmshape.core.safety import Decoupling, contacts_at
 from swarmshape.core.vehicle import output
+from swarmshape.operator_stop import DUPLICATE, TAKEN, StopLatch, StopOrder
 from swarmshape.pace import Pace, SkipMeter
 from swarmshape.protocol import DropCounter, Keys, Order, ProtocolError
 from swarmshape.radio import LOCKSTEP_TIMEOUT_S, NearBoard, RadioModel, SwarmRadio
@@ -106,6 +108,9 @@ class World:
                                 link_loss={(i, j): p for i, j, p in sc.radio.link_loss})
         self.t = -sc.warmup_s
         self.last_step_error = ""
+        # the operator's stop as the world hears it, for the log (the agents stop the vehicles: a stop command)
+        self.operator = StopLatch()
+        self._orders: list[StopOrder] = []  # orders taken, for the loop to announce as events
 
     def _on_cmd(self, rid: int):
         def cb(sample: zenoh.Sample) -> None:
@@ -131,6 +136,33 @@ class World:
                     self._cmd_tick[rid] = max(self._cmd_tick.get(rid, NO_TICK), tick)
                     self._alive_cv.notify_all()
         return cb
+
+    def _on_stop(self, sample: zenoh.Sample) -> None:
+        try:
+            order = StopOrder.from_message(protocol.decode("stop", sample.payload.to_bytes()))
+            with self._lock:
+                verdict = self.operator.offer(order, time.time())
+                if verdict == TAKEN:
+                    self._orders.append(order)
+            if verdict not in (TAKEN, DUPLICATE):
+                raise ProtocolError(verdict, f"stop order t = {order.t:.3f}, seq {order.seq}")
+            self.counter.ok("stop")
+        except ProtocolError as exc:
+            self.counter.drop("stop", exc)
+        except Exception as exc:  # noqa: BLE001 - nothing a peer sends may kill the world
+            self.counter.drop("stop", ProtocolError("handler_error", str(exc)))
+
+    def _announce_orders(self, pub_events, seq: list[int]) -> None:
+        """An event for each operator's order the world took since the last tick: when the swarm heard it."""
+        with self._lock:
+            orders, self._orders = self._orders, []
+        for order in orders:
+            what = "operator_stop" if order.stop else "operator_resume"
+            detail = {"order_t": order.t, "seq": order.seq, "reason": order.reason}
+            seq[0] += 1
+            pub_events.put(protocol.encode("event", {"t": self.t, "seq": seq[0], "kind": what, "detail": detail}))
+            print(f"world: t = {self.t:6.2f} s: {what} of {order.t:.3f} "
+                  f"({protocol.printable(order.reason)[:80] or 'no reason given'})", file=sys.stderr, flush=True)
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         try:
@@ -188,6 +220,7 @@ class World:
             subs = [session.declare_subscriber(self.keys.cmd(rid), self._on_cmd(rid)) for rid in self.sim_ids]
             subs.append(session.liveliness().declare_subscriber(f"{self.keys.prefix}/alive/*", self._on_alive,
                                                                 history=True))
+            subs.append(session.declare_subscriber(self.keys.stop, self._on_stop))
             # a vehicle state and the clock are only worth their latest value: best-effort, so a router link of
             # TCP and UDP (swarmshape/transport.py) carries them on UDP, where a lost sample does not hold up the
             # next (an agent whose clock sample is lost runs the next tick when the next one comes; over TCP the
@@ -229,9 +262,10 @@ class World:
         return self.stats
 
     def _tick_start(self, faults: list, last_radio: float, pub_radio, pub_events, seq: list[int]) -> float:
-        """Contact, the faults due now, and the radio model when it changed or once a second; returns when it last
-        went."""
+        """Contact, the operator's orders taken, the faults due now, and the radio model when it changed or once a
+        second; returns when it last went."""
         self._judge_contacts(pub_events, seq)
+        self._announce_orders(pub_events, seq)
         changed = self._apply_faults(faults, pub_events, seq)
         if changed or self.t - last_radio >= 1.0:
             seq[0] += 1
