@@ -9,13 +9,13 @@ import time
 import tomllib
 from pathlib import Path
 
-import zenoh
-
 from swarmshape import protocol
 from swarmshape.protocol import Keys
-from swarmshape.security import add_keys_argument, secured
+from swarmshape.security import add_keys_argument
 from swarmshape.trajectory import TRAJECTORIES, from_dict
 from swarmshape.transport import ZenohOptions
+
+from .operator import open_session, operator_options, publish_copies
 
 
 def parse_params(items: list[str]) -> dict:
@@ -32,24 +32,13 @@ def parse_params(items: list[str]) -> dict:
     return out
 
 
-def publish_mission(name: str, trajectory: dict, options: ZenohOptions, repeat: int = 3,
-                    wait_subscribers_s: float = 5.0) -> int:
-    """Validate and publish; returns how many times it was sent. Resent a few times: a mission is rare
-    and small, and an agent that missed one sample must still switch."""
+def publish_mission(name: str, trajectory: dict, options: ZenohOptions, repeat: int = 3) -> int:
+    """Validate and publish; returns how many times it was sent (deploy/operator.py says why copies)."""
     traj = from_dict(trajectory, where="mission")
-    keys = Keys(name)
-    with options.open() as session:
-        pub = session.declare_publisher(keys.mission, reliability=zenoh.Reliability.RELIABLE,
-                                        congestion_control=zenoh.CongestionControl.BLOCK)
-        deadline = time.monotonic() + wait_subscribers_s
-        while not pub.matching_status.matching and time.monotonic() < deadline:
-            time.sleep(0.05)
-        if not pub.matching_status.matching:
-            raise TimeoutError(f"no agent of swarm {name!r} subscribes to {keys.mission} "
-                               f"(is the swarm running, and is {options.connect} its router?)")
-        for seq in range(1, repeat + 1):
-            pub.put(protocol.encode("mission", {"t": time.time(), "seq": seq, "trajectory": traj.to_dict()}))
-        pub.undeclare()
+    with open_session(options) as session:
+        publish_copies(session, Keys(name).mission, [
+            protocol.encode("mission", {"t": time.time(), "seq": seq, "trajectory": traj.to_dict()})
+            for seq in range(1, repeat + 1)])
     return repeat
 
 
@@ -79,7 +68,7 @@ def main(args: argparse.Namespace) -> int:
         d = {"kind": args.kind, **parse_params(args.param)}
     if args.start is not None:
         d["start"] = args.start
-    n = publish_mission(args.name, d, secured(ZenohOptions(connect=[args.connect]), args.keys, "operator"))
+    n = publish_mission(args.name, d, operator_options(args.connect, args.keys))
     print(f"mission: sent {d.get('kind')} starting at t = {d.get('start', 0.0)} s to swarm {args.name!r} "
           f"({n} copies)", file=sys.stderr)
     return 0

@@ -22,6 +22,8 @@ SUBCOMMANDS = {
     "record": "swarmshape.deploy.record",
     "view": "swarmshape.deploy.view",
     "mission": "swarmshape.deploy.mission",
+    "stop": "swarmshape.deploy.stop",
+    "resume": "swarmshape.deploy.stop",
     "router": "swarmshape.deploy.router",
     "deploy": "swarmshape.deploy.systemd",
     "netlab": "swarmshape.deploy.netrun",
