@@ -35,7 +35,7 @@ import zenoh
 from swarmshape import plausible, protocol
 from swarmshape.clock import Clock, SimClock, WallClock
 from swarmshape.core.safety import Seen
-from swarmshape.operator_stop import DUPLICATE, TAKEN, StopLatch, StopOrder
+from swarmshape.operator_stop import DUPLICATE, TAKEN, StopLatch, StopOrder, latch_path
 from swarmshape.protocol import DropCounter, Keys, Order, ProtocolError
 from swarmshape.radio import LOCKSTEP_WAIT_S, LockstepReceiver, RadioModel, RadioReceiver, held_ticks
 from swarmshape.scenario import MAX_CONSENSUS_COPIES, Scenario, load
@@ -590,9 +590,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--lockstep", action="store_true",
                    help="compute tick k only with the neighbours' messages of tick k - 1 that the world's radio "
                         "lets through (swarm world --lockstep decides which, and when they are used)")
-    p.add_argument("--latch", type=Path, default=None, metavar="FILE",
-                   help="keep the operator's latest stop or resume here and start from it (swarm stop: a restarted "
-                        "agent comes back stopped); swarm run gives each agent one in its output folder")
+    p.add_argument("--latch", type=Path, default=None, metavar="DIR",
+                   help="the host's latch folder: keep the operator's latest stop or resume in DIR/agent-ID.stop and "
+                        "start from the newest order of every agent's file there (swarm stop: a restarted agent "
+                        "comes back stopped); swarm run gives its agents OUT/latch")
     add_keys_argument(p, "identity agent-ID; default: the scenario's security.keys")
     p.set_defaults(func=main)
 
@@ -623,13 +624,18 @@ def main(args: argparse.Namespace) -> int:
     if args.lockstep and args.clock != "sim":
         raise ValueError("--lockstep ticks on the world's clock: leave --clock wall out")
     lean_runtime()
+    latch = None
+    if args.latch is not None:
+        args.latch.mkdir(parents=True, exist_ok=True)
+        latch = latch_path(args.latch, args.id)
     agent = Agent(sc, args.id, zopts, make_clock(args.clock, args.epoch, sc.warmup_s, sc, args.lockstep),
-                  seed=args.seed, lockstep=args.lockstep, latch=args.latch)
+                  seed=args.seed, lockstep=args.lockstep, latch=latch)
     print(f"agent {args.id}: neighbours {agent.neighbours}, {sc.rate_hz:g} Hz, {args.clock} clock, "
           f"router {endpoint}", file=sys.stderr, flush=True)
     if agent.latch.stopped:
         print(f"agent {args.id}: starts stopped: the operator's stop of {agent.latch.held.t:.3f} holds "
-              f"({agent.latch.problem or args.latch}); swarm resume releases it", file=sys.stderr, flush=True)
+              f"({agent.latch.problem or f'latched in {args.latch}'}); swarm resume releases it", file=sys.stderr,
+              flush=True)
     stats = agent.run(stop)
     print(f"agent {args.id}: stopped after {stats.ticks} ticks; {stats.window()}; "
           f"received {dict(agent.counter.accepted)}, dropped {dict(agent.counter.dropped)}, "

@@ -178,7 +178,7 @@ class Deployment:
             self.connect = [tls_endpoint(c) for c in self.connect]
         self.wait_agents_s = wait_agents_s
         self.logs = out / "logs"
-        # each agent keeps the operator's latest stop or resume here (swarm stop): a run started again in the same
+        # the agents keep the operator's latest stop or resume here (swarm stop): a run started again in the same
         # folder, as a host's service is, starts as stopped as it was
         self.latches = out / "latch"
         self.mcap = out / "swarm.mcap"
@@ -310,12 +310,10 @@ class Deployment:
                 raise DeployError(f"swarm view did not get ready:\n{view.tail()}")
             self.say(f"run: live scene on ws://127.0.0.1:{self.live_port} (Foxglove: Open connection -> "
                      "Foxglove WebSocket; layout docs/foxglove-layout.json)")
-        self.latches.mkdir(exist_ok=True)
         for r in self.robots():
             self._spawn(f"agent{r.id}", self._cli("agent", scen, "--id", str(r.id), "--connect", self.endpoint,
-                                                  "--seed", str(self.sc.radio.seed), "--latch",
-                                                  str(self.latches / f"agent-{r.id}.stop"), *self._lockstep_arg()),
-                        False)
+                                                  "--seed", str(self.sc.radio.seed), "--latch", str(self.latches),
+                                                  *self._lockstep_arg()), False)
             if r.mavlink is not None:
                 self._spawn(f"bridge{r.id}", self._cli(*bridge_args(self.sc, r, self.endpoint)), False)
         if self.host is None or self.host.world:  # the mission clock starts once every bridged vehicle can move

@@ -116,24 +116,35 @@ def write_latch(path: Path, order: StopOrder) -> None:
         raise LatchError(f"latch {path}: {exc}") from None
 
 
-class StopLatch:
-    """The order one receiver holds, kept in a latch file when it has one (``path``).
+LATCH_SUFFIX = ".stop"
 
-    At start-up it holds what the file says. A file that is there but unreadable holds a stop (it may have said
-    one), which any well-formed resume releases: an agent that cannot tell whether it was stopped does not move
-    until the operator says so."""
+
+def latch_path(folder: Path, rid: int) -> Path:
+    """Robot ``rid``'s latch file in its host's latch folder."""
+    return folder / f"agent-{rid}{LATCH_SUFFIX}"
+
+
+class StopLatch:
+    """The order one receiver holds, kept in its latch file when it has one (``path``).
+
+    At start-up it holds the newest order of every latch file in that file's folder, its own and those of the
+    other agents of its host: an agent that was not running when an order came learns it from them. A latch file
+    that is there but unreadable counts as a stop (it may have said one), which any well-formed resume releases:
+    an agent that cannot tell whether it was stopped does not move until the operator says so."""
 
     UNREADABLE = StopOrder(t=0.0, seq=0, stop=True, reason="latch file unreadable")  # 1970: any order is newer
 
     def __init__(self, path: Path | None = None):
         self.path = path
-        self.problem = ""  # what went wrong with the file, if anything
+        self.problem = ""  # what went wrong with a latch file, if anything
         self.held: StopOrder | None = None
-        if path is not None:
+        for p in [] if path is None else sorted({path, *path.parent.glob(f"*{LATCH_SUFFIX}")}):
             try:
-                self.held = read_latch(path)
+                order = read_latch(p)
             except LatchError as exc:
-                self.held, self.problem = self.UNREADABLE, str(exc)
+                order, self.problem = self.UNREADABLE, str(exc)
+            if order is not None:
+                self.held, _ = newest(self.held, order, math.inf)  # each was checked when it was taken
 
     @property
     def stopped(self) -> bool:

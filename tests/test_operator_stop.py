@@ -32,6 +32,7 @@ from swarmshape.operator_stop import (
     TAKEN,
     StopLatch,
     StopOrder,
+    latch_path,
     newest,
     read_latch,
 )
@@ -90,7 +91,7 @@ def test_stop_wins_a_tie_and_a_newer_resume_releases():
 
 
 def test_the_latch_file_keeps_the_order_and_an_unreadable_one_holds_a_stop(tmp_path):
-    path = tmp_path / "agent-1.stop"
+    path = latch_path(tmp_path, 1)
     assert StopLatch(path).held is None and not path.exists()  # nothing latched yet: free to move
     latch = StopLatch(path)
     assert latch.offer(StopOrder(NOW, 1, True, "test"), NOW) == TAKEN
@@ -104,6 +105,13 @@ def test_the_latch_file_keeps_the_order_and_an_unreadable_one_holds_a_stop(tmp_p
         assert unreadable.stopped and unreadable.problem, garbage  # it may have said stop
         assert unreadable.offer(StopOrder(NOW, 1, False), NOW) == TAKEN and not unreadable.stopped
         assert read_latch(path) == StopOrder(NOW, 1, False)
+
+
+def test_an_agent_that_missed_an_order_takes_it_from_its_hosts_other_latches(tmp_path):
+    StopLatch(latch_path(tmp_path, 1)).offer(StopOrder(NOW, 1, True), NOW)  # agent 1 took a stop
+    assert StopLatch(latch_path(tmp_path, 7)).stopped  # agent 7 was not running then: it starts stopped
+    StopLatch(latch_path(tmp_path, 2)).offer(StopOrder(NOW + 1.0, 1, False), NOW)  # agent 2 took the resume
+    assert not StopLatch(latch_path(tmp_path, 1)).stopped  # agent 1 restarts released, though its file says stop
 
 
 def test_swarm_stop_without_a_router_says_so_in_one_line(tmp_path):
@@ -135,20 +143,39 @@ def _cli(*args: str) -> subprocess.CompletedProcess:
                           timeout=60)
 
 
+LATE, RESTARTED = 4, 2  # the agent down while the stop is sent, and the one killed while it holds
+
+
+def _kill(dep, rid: int) -> tuple[object, int]:
+    """SIGKILL robot ``rid``'s agent; returns its process and when it died (ns)."""
+    victim = next(p for p in dep.procs if p.name == f"agent{rid}")
+    victim.popen.kill()
+    victim.popen.wait()
+    return victim, time.time_ns()
+
+
 @pytest.fixture(scope="module")
 def stopped_run(tmp_path_factory):
-    """From t = 2 s agent-3's certificate sends a stop and the operator's malformed orders; at t = 4.5 s `swarm
-    stop`; at 6.5 s agent 2 is SIGKILLed and started again with its latch; a second after it ticks, `swarm
-    resume`."""
+    """From t = 2 s agent-3's certificate sends a stop and the operator's malformed orders; at t = 3.5 s agent LATE
+    is SIGKILLed; at 4.5 s `swarm stop`; at 5 s agent LATE is started again (its own latch says nothing: it never
+    took an order); at 6.5 s agent RESTARTED is SIGKILLed and started again; a second after both tick again, `swarm
+    resume`, and 3 s later the run ends. Each is started with its own command line: the run's latch folder."""
     tmp = tmp_path_factory.mktemp("stop")
     d = tmp / "keys"
     _, plain = small_scenario(tmp, "ids")  # the same robots: the identities to issue
     assert swarm(["keys", "init", str(d)]) == 0 and swarm(["keys", "issue", str(d), "--scenario", plain]) == 0
-    sc, path = small_scenario(tmp, "stop", duration_s=16.0, security={"keys": str(d)})
+    # long enough for a loaded machine's slow restarts: the run is ended once the resume has been seen
+    sc, path = small_scenario(tmp, "stop", duration_s=60.0, security={"keys": str(d)})
     k = Keys(sc.name)
     facts: dict = {}
 
     def during(dep):
+        try:
+            steps(dep)
+        finally:
+            dep.stop.set()
+
+    def steps(dep):
         forged = protocol.encode("stop", {"t": time.time(), "seq": 1, "stop": True, "reason": "forged by agent-3"})
         with secured(ZenohOptions(connect=[dep.endpoint]), d, "agent-3").open() as robot, \
                 secured(ZenohOptions(connect=[dep.endpoint]), d, "operator").open() as operator:
@@ -158,21 +185,22 @@ def stopped_run(tmp_path_factory):
                 for payload in _malformed_orders().values():
                     operator.put(k.stop, payload)
                 time.sleep(0.05)
+        wait_sim_time(dep, 3.5)
+        late, facts["late_killed_ns"] = _kill(dep, LATE)
         wait_sim_time(dep, 4.5)
         facts["stop"] = _cli("stop", path, "--connect", dep.endpoint, "--reason", REASON)
+        wait_sim_time(dep, 5.0)
+        dep._popen(late, "a")
         wait_sim_time(dep, 6.5)
-        victim = next(p for p in dep.procs if p.name == "agent2")
-        assert "--latch" in victim.argv
-        victim.popen.kill()
-        victim.popen.wait()
-        facts["killed_ns"] = time.time_ns()
-        dep._popen(victim, "a")  # the same command line: the same latch file
+        restarted, facts["killed_ns"] = _kill(dep, RESTARTED)
+        dep._popen(restarted, "a")
         deadline = time.monotonic() + 30
-        while victim.log.read_text().count("first tick") < 2 and time.monotonic() < deadline:
+        while time.monotonic() < deadline and not all(p.log.read_text().count("first tick") >= 2
+                                                      for p in (late, restarted)):
             time.sleep(0.05)
         wait_sim_time(dep, dep.progress.t + 1.0)
         facts["resume"] = _cli("resume", path, "--connect", dep.endpoint)
-        facts["resumed_at"] = dep.progress.t
+        wait_sim_time(dep, dep.progress.t + 3.0)
 
     summary = run_deployment(sc, path, tmp / "run", figures=False, quiet=True, during=during)
     return {"sc": sc, "summary": summary, "facts": facts, "out": tmp / "run",
@@ -194,18 +222,20 @@ def _states(log, k: Keys, rid: int) -> tuple[np.ndarray, np.ndarray]:
 def test_swarm_stop_halts_every_robot_within_half_a_second(stopped_run):
     sc, log, facts = stopped_run["sc"], stopped_run["log"], stopped_run["facts"]
     k = Keys(sc.name)
-    assert facts["stop"].returncode == 0, facts["stop"].stderr
-    assert "6 of 6 agents confirmed" in facts["stop"].stderr, facts["stop"].stderr
+    # the agent that was down does not confirm, and the command says so
+    assert facts["stop"].returncode == 1, facts["stop"].stderr
+    assert "5 of 6 agents confirmed" in facts["stop"].stderr, facts["stop"].stderr
+    assert f"robots [{LATE}] did not" in facts["stop"].stderr, facts["stop"].stderr
     stop_ns, resume_ns = _order_ns(log, k, True), _order_ns(log, k, False)
     halted = {}
     for rid in sc.ids:
         at, x = _states(log, k, rid)
         before = (at > stop_ns - 1e9) & (at < stop_ns)
-        assert x[before, 2].max() > 0.1, f"robot {rid} was not moving before the stop"
+        assert rid == LATE or x[before, 2].max() > 0.1, f"robot {rid} was not moving before the stop"
         held = (at >= stop_ns) & (at < resume_ns)
         moving = np.flatnonzero(held & (x[:, 2] != 0.0))
         last_moving = at[moving[-1]] if moving.size else stop_ns
-        halted[rid] = round((last_moving - stop_ns) / 1e9, 3)
+        halted[rid] = round(float(last_moving - stop_ns) / 1e9, 3)
         assert halted[rid] <= 0.5, f"robot {rid} still moved {halted[rid]:.3f} s after the stop"
         # kinematic vehicles brake at once (swarmshape/vehicle_sim.py): standing means not one micrometre of motion
         still = held & (at > last_moving)
@@ -219,19 +249,23 @@ def test_swarm_stop_halts_every_robot_within_half_a_second(stopped_run):
     assert [m["kind"] for m in events] == ["operator_stop", "operator_resume"], events  # 4 copies each: one event
 
 
-def test_a_restarted_agent_comes_back_stopped(stopped_run):
+@pytest.mark.parametrize(("rid", "killed"), [(RESTARTED, "killed_ns"), (LATE, "late_killed_ns")],
+                         ids=["killed while stopped", "down when the stop came"])
+def test_a_restarted_agent_comes_back_stopped(stopped_run, rid, killed):
+    """The agent killed while the stop held starts from its own latch, the one that was down when the stop came
+    from its host's other agents' latches: both stand still from their first tick to the resume."""
     sc, log, facts, out = stopped_run["sc"], stopped_run["log"], stopped_run["facts"], stopped_run["out"]
     k = Keys(sc.name)
     resume_ns = _order_ns(log, k, False)
-    after = [(m, lt) for m, lt in zip(log.messages[k.telemetry(2)], log.log_times[k.telemetry(2)], strict=True)
-             if facts["killed_ns"] < lt < resume_ns]
+    after = [(m, lt) for m, lt in zip(log.messages[k.telemetry(rid)], log.log_times[k.telemetry(rid)], strict=True)
+             if facts[killed] < lt < resume_ns]
     assert len(after) >= sc.rate_hz * 0.5, "the restarted agent did not run before the resume"
     assert {m["mode"] for m, _ in after} == {"stopped"}
-    cmds = [m for m, lt in zip(log.messages[k.cmd(2)], log.log_times[k.cmd(2)], strict=True)
-            if facts["killed_ns"] < lt < resume_ns]
+    cmds = [m for m, lt in zip(log.messages[k.cmd(rid)], log.log_times[k.cmd(rid)], strict=True)
+            if facts[killed] < lt < resume_ns]
     assert cmds and all(m["stop"] and m["speed"] == 0.0 for m in cmds)
-    assert "starts stopped: the operator's stop" in (out / "logs" / "agent2.log").read_text()
-    assert set(stopped_run["summary"]["failures"]) <= {"agent2 exited with code -9"}
+    assert "starts stopped: the operator's stop" in (out / "logs" / f"agent{rid}.log").read_text()
+    assert set(stopped_run["summary"]["failures"]) <= {f"agent{j} exited with code -9" for j in (LATE, RESTARTED)}
 
 
 def test_swarm_resume_releases_every_robot(stopped_run):
@@ -239,13 +273,12 @@ def test_swarm_resume_releases_every_robot(stopped_run):
     k = Keys(sc.name)
     assert facts["resume"].returncode == 0, facts["resume"].stderr
     assert "6 of 6 agents confirmed" in facts["resume"].stderr, facts["resume"].stderr
-    assert facts["resumed_at"] < sc.duration_s - 3.0, "the restarted agent came up too late to judge the resume"
     resume_ns = _order_ns(log, k, False)
     for rid in sc.ids:
         at, x = _states(log, k, rid)
         again = (at > resume_ns) & (at < resume_ns + 3e9)
         assert x[again, 2].max() > 0.1, f"robot {rid} did not move again within 3 s of the resume"
-    latch = read_latch(stopped_run["out"] / "latch" / "agent-1.stop")
+    latch = read_latch(latch_path(stopped_run["out"] / "latch", 1))
     assert latch is not None and not latch.stop
 
 
@@ -260,7 +293,7 @@ def test_a_robots_certificate_cannot_stop_the_swarm_and_malformed_orders_are_cou
                                                           log.log_times[k.telemetry(rid)], strict=True)
              if lt < stop_ns}
     assert "stopped" not in early and "tracking" in early, early
-    for rid in (1, 3, 4, 5, 6):  # agent 2's log ends with its second life, after the garbage
+    for rid in set(sc.ids) - {LATE, RESTARTED}:  # the others' logs end with their second lives, after the garbage
         last = (out / "logs" / f"agent{rid}.log").read_text().splitlines()[-1]
         dropped = ast.literal_eval(last.split("dropped ", 1)[1].split(", radio lost", 1)[0])
         assert {f"stop.{r}" for r in _malformed_orders()} <= set(dropped), (rid, dropped)
