@@ -249,8 +249,7 @@ class Agent:
             self.controller.operator_stopped = self.latch.stopped
             what = "stop" if order.stop else "resume"
             print(f"agent {self.rid}: t = {now:.2f} s: the operator's {what} of {order.t:.3f} "
-                  f"({protocol.printable(order.reason)[:80] or 'no reason given'})"
-                  + (f"; {self.latch.problem}" if self.latch.problem else ""), file=sys.stderr, flush=True)
+                  f"({protocol.printable(order.reason)[:80] or 'no reason given'})", file=sys.stderr, flush=True)
 
     def _on_step(self, sample: zenoh.Sample, now: float) -> None:
         m = protocol.decode("step", sample.payload.to_bytes(), sender=self.rid)
@@ -383,6 +382,9 @@ class Agent:
                                   len(samples) - budget)
             for sample in samples[-budget:]:
                 self._handle(kind, handler, sample, now)
+        if problem := self.latch.save():
+            print(f"agent {self.rid}: {problem}: restarted, it would not know the operator's latest order",
+                  file=sys.stderr, flush=True)
 
     def _publish(self, pub: zenoh.Publisher, kind: str, body: dict[str, Any], t: float) -> None:
         self.seq += 1

@@ -10,6 +10,7 @@ it could not confirm.
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
 from contextlib import ExitStack
@@ -18,7 +19,7 @@ from pathlib import Path
 import zenoh
 
 from swarmshape import protocol
-from swarmshape.operator_stop import StopOrder
+from swarmshape.operator_stop import StopOrder, order_problem
 from swarmshape.protocol import Keys, ProtocolError
 from swarmshape.scenario import load
 from swarmshape.security import Credentials, add_keys_argument
@@ -32,23 +33,23 @@ CONFIRM_S = 2.0  # default wait for the agents' word; an agent that took the ord
 READER = "recorder"  # the read-only identity the confirmation reads telemetry as, in a secured swarm
 
 
-def _reader(connect: str, keys: Path | None) -> ZenohOptions | None:
+def _reader(connect: str, keys: Path) -> ZenohOptions | None:
     """How to read the agents' telemetry in a secured swarm: as the recorder, if its certificate is in the keys
     folder (None: it is not)."""
     creds = Credentials(keys, READER)
     return operator_options(connect, keys, READER) if creds.cert.is_file() and creds.key.is_file() else None
 
 
-def _held(sample: zenoh.Sample, keys: Keys) -> tuple[int, tuple] | None:
+def _held(sample: zenoh.Sample, keys: Keys) -> tuple[int, tuple[float, int, bool]] | None:
     """(robot, the rank of the order it holds) from one telemetry sample; None for a sample that says none."""
     try:
         rid = keys.robot_id(str(sample.key_expr))
         held = protocol.decode("telemetry", sample.payload.to_bytes(), sender=rid)["stats"].get("stop_order")
     except ProtocolError:
         return None
-    if not (isinstance(held, list) and len(held) == 3):
+    if not (isinstance(held, list) and len(held) == 3) or order_problem(order := StopOrder(*held), math.inf):
         return None
-    return rid, tuple(held)
+    return rid, order.rank
 
 
 def send_order(name: str, ids: list[int], order: StopOrder, connect: str, keys: Path | None,

@@ -138,6 +138,7 @@ class StopLatch:
         self.path = path
         self.problem = ""  # what went wrong with a latch file, if anything
         self.held: StopOrder | None = None
+        self._unsaved = False  # an order taken since the last save
         for p in [] if path is None else sorted({path, *path.parent.glob(f"*{LATCH_SUFFIX}")}):
             try:
                 order = read_latch(p)
@@ -151,13 +152,22 @@ class StopLatch:
         return stopped(self.held)
 
     def offer(self, order: StopOrder, now: float) -> str:
-        """Apply :func:`newest`; a taken order is written to the file. Returns the verdict. A file that cannot be
-        written costs the latch across a restart, not the order: it is held all the same (``problem`` says why)."""
+        """Apply :func:`newest`; returns the verdict. A taken order waits for :meth:`save`."""
         self.held, verdict = newest(self.held, order, now)
-        if verdict == TAKEN and self.path is not None:
-            try:
-                write_latch(self.path, order)
-                self.problem = ""
-            except LatchError as exc:
-                self.problem = str(exc)
+        self._unsaved = self._unsaved or verdict == TAKEN
         return verdict
+
+    def save(self) -> str:
+        """Write the order held to the file if it changed (the agent: once a tick, so a flood of orders costs one
+        write a tick, not one each). Returns why the write failed, or "". A file that cannot be written costs the
+        latch across a restart, not the order: it is held all the same."""
+        if not self._unsaved or self.path is None or self.held is None:
+            return ""
+        self._unsaved = False
+        try:
+            write_latch(self.path, self.held)
+        except LatchError as exc:
+            self.problem = str(exc)
+            return self.problem
+        self.problem = ""
+        return ""

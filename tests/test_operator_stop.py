@@ -95,7 +95,8 @@ def test_the_latch_file_keeps_the_order_and_an_unreadable_one_holds_a_stop(tmp_p
     assert StopLatch(path).held is None and not path.exists()  # nothing latched yet: free to move
     latch = StopLatch(path)
     assert latch.offer(StopOrder(NOW, 1, True, "test"), NOW) == TAKEN
-    assert StopLatch(path).stopped and read_latch(path) == StopOrder(NOW, 1, True, "test")
+    assert not path.exists() and latch.save() == "" and StopLatch(path).stopped  # written when saved
+    assert read_latch(path) == StopOrder(NOW, 1, True, "test")
     assert latch.offer(StopOrder(NOW, 1, True, "test"), NOW) == DUPLICATE
     assert latch.offer(StopOrder(math.nan, 1, False), NOW) == "bad_field" and StopLatch(path).stopped
     assert [p.name for p in tmp_path.iterdir()] == [path.name]  # written beside it and renamed: no leftovers
@@ -104,14 +105,26 @@ def test_the_latch_file_keeps_the_order_and_an_unreadable_one_holds_a_stop(tmp_p
         unreadable = StopLatch(path)
         assert unreadable.stopped and unreadable.problem, garbage  # it may have said stop
         assert unreadable.offer(StopOrder(NOW, 1, False), NOW) == TAKEN and not unreadable.stopped
+        unreadable.save()
         assert read_latch(path) == StopOrder(NOW, 1, False)
 
 
+def _took(path, order: StopOrder) -> None:
+    latch = StopLatch(path)
+    assert latch.offer(order, NOW) == TAKEN and latch.save() == ""
+
+
 def test_an_agent_that_missed_an_order_takes_it_from_its_hosts_other_latches(tmp_path):
-    StopLatch(latch_path(tmp_path, 1)).offer(StopOrder(NOW, 1, True), NOW)  # agent 1 took a stop
+    _took(latch_path(tmp_path, 1), StopOrder(NOW, 1, True))  # agent 1 took a stop
     assert StopLatch(latch_path(tmp_path, 7)).stopped  # agent 7 was not running then: it starts stopped
-    StopLatch(latch_path(tmp_path, 2)).offer(StopOrder(NOW + 1.0, 1, False), NOW)  # agent 2 took the resume
+    _took(latch_path(tmp_path, 2), StopOrder(NOW + 1.0, 1, False))  # agent 2 took the resume after it
     assert not StopLatch(latch_path(tmp_path, 1)).stopped  # agent 1 restarts released, though its file says stop
+
+
+def test_a_latch_that_cannot_be_written_still_holds_the_order(tmp_path):
+    latch = StopLatch(tmp_path / "gone" / "agent-1.stop")  # its folder is not there
+    assert latch.offer(StopOrder(NOW, 1, True), NOW) == TAKEN
+    assert "gone" in latch.save() and latch.stopped
 
 
 def test_swarm_stop_without_a_router_says_so_in_one_line(tmp_path):

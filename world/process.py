@@ -23,6 +23,7 @@ import argparse
 import sys
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -110,7 +111,9 @@ class World:
         self.last_step_error = ""
         # the operator's stop as the world hears it, for the log (the agents stop the vehicles: a stop command)
         self.operator = StopLatch()
-        self._orders: list[StopOrder] = []  # orders taken, for the loop to announce as events
+        # orders taken, for the loop to announce as events: the newest few (a flood before the clock starts, when
+        # nothing announces them, costs no memory)
+        self._orders: deque[StopOrder] = deque(maxlen=8)
 
     def _on_cmd(self, rid: int):
         def cb(sample: zenoh.Sample) -> None:
@@ -155,7 +158,7 @@ class World:
     def _announce_orders(self, pub_events, seq: list[int]) -> None:
         """An event for each operator's order the world took since the last tick: when the swarm heard it."""
         with self._lock:
-            orders, self._orders = self._orders, []
+            orders, self._orders = self._orders, deque(maxlen=self._orders.maxlen)
         for order in orders:
             what = "operator_stop" if order.stop else "operator_resume"
             detail = {"order_t": order.t, "seq": order.seq, "reason": order.reason}
