@@ -3,7 +3,8 @@
 An order is ``(t, seq, stop)``: ``t`` the operator's wall clock (Unix seconds) when it was given, ``seq`` what
 breaks a tie of ``t``. Every receiver keeps the newest order it took (:func:`newest`, a pure rule) and a robot
 moves only while that order is not a stop. An agent also keeps it in a latch file (:class:`StopLatch`), written
-atomically on every change and read when it starts, so an agent that restarts comes back as stopped as it was.
+atomically when it changes, and starts from the newest order of its host's latch files, so an agent that
+restarts comes back as stopped as it was.
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -79,10 +81,6 @@ def newest(held: StopOrder | None, offered: StopOrder, now: float) -> tuple[Stop
     return held, DUPLICATE if offered.rank == held.rank else NOT_NEWER
 
 
-def stopped(held: StopOrder | None) -> bool:
-    return held is not None and held.stop
-
-
 # ----------------------------------------------------------------------------- the latch file
 class LatchError(ValueError):
     """A latch file that cannot be read or written."""
@@ -116,6 +114,17 @@ def write_latch(path: Path, order: StopOrder) -> None:
         raise LatchError(f"latch {path}: {exc}") from None
 
 
+def unreadable(path: Path) -> StopOrder:
+    """What a latch file that cannot be read counts as: a stop as new as the newest order it can have held. That
+    order was taken by the time the file was last written, and no further than MAX_AHEAD_S ahead of its host's
+    clock then, so only an order given after that releases it."""
+    try:
+        written = path.stat().st_mtime
+    except OSError:
+        written = time.time()
+    return StopOrder(t=written + MAX_AHEAD_S, seq=0, stop=True, reason="latch file unreadable")
+
+
 LATCH_SUFFIX = ".stop"
 
 
@@ -129,10 +138,8 @@ class StopLatch:
 
     At start-up it holds the newest order of every latch file in that file's folder, its own and those of the
     other agents of its host: an agent that was not running when an order came learns it from them. A latch file
-    that is there but unreadable counts as a stop (it may have said one), which any well-formed resume releases:
-    an agent that cannot tell whether it was stopped does not move until the operator says so."""
-
-    UNREADABLE = StopOrder(t=0.0, seq=0, stop=True, reason="latch file unreadable")  # 1970: any order is newer
+    that is there but unreadable counts as a stop as new as any order it can have held (:func:`unreadable`): an
+    agent that cannot tell whether it was stopped does not move until the operator resumes it afresh."""
 
     def __init__(self, path: Path | None = None):
         self.path = path
@@ -143,13 +150,13 @@ class StopLatch:
             try:
                 order = read_latch(p)
             except LatchError as exc:
-                order, self.problem = self.UNREADABLE, str(exc)
+                order, self.problem = unreadable(p), str(exc)
             if order is not None:
                 self.held, _ = newest(self.held, order, math.inf)  # each was checked when it was taken
 
     @property
     def stopped(self) -> bool:
-        return stopped(self.held)
+        return self.held is not None and self.held.stop
 
     def offer(self, order: StopOrder, now: float) -> str:
         """Apply :func:`newest`; returns the verdict. A taken order waits for :meth:`save`."""

@@ -102,23 +102,29 @@ def test_the_latch_file_keeps_the_order_and_an_unreadable_one_holds_a_stop(tmp_p
     assert [p.name for p in tmp_path.iterdir()] == [path.name]  # written beside it and renamed: no leftovers
     for garbage in ("", "{", '{"t": NaN, "seq": 1, "stop": false}', '{"t": 1.0, "seq": 1, "stop": "no"}', "[]"):
         path.write_text(garbage)
-        unreadable = StopLatch(path)
-        assert unreadable.stopped and unreadable.problem, garbage  # it may have said stop
-        assert unreadable.offer(StopOrder(NOW, 1, False), NOW) == TAKEN and not unreadable.stopped
-        unreadable.save()
-        assert read_latch(path) == StopOrder(NOW, 1, False)
+        latch = StopLatch(path)
+        assert latch.stopped and latch.problem, garbage  # it may have said stop
+        # released only by an order given after it was written: it may have held any order until then
+        written = path.stat().st_mtime + MAX_AHEAD_S
+        assert latch.offer(StopOrder(written - 1.0, 1, False), written) == NOT_NEWER and latch.stopped
+        assert latch.offer(StopOrder(written + 1.0, 1, False), written) == TAKEN and not latch.stopped
+        latch.save()
+        assert read_latch(path) == StopOrder(written + 1.0, 1, False)
 
 
 def _took(path, order: StopOrder) -> None:
     latch = StopLatch(path)
-    assert latch.offer(order, NOW) == TAKEN and latch.save() == ""
+    assert latch.offer(order, time.time()) == TAKEN and latch.save() == ""
 
 
 def test_an_agent_that_missed_an_order_takes_it_from_its_hosts_other_latches(tmp_path):
-    _took(latch_path(tmp_path, 1), StopOrder(NOW, 1, True))  # agent 1 took a stop
+    given = time.time() - 10.0  # on this machine's clock: an unreadable latch is judged by when it was written
+    _took(latch_path(tmp_path, 1), StopOrder(given, 1, True))  # agent 1 took a stop
     assert StopLatch(latch_path(tmp_path, 7)).stopped  # agent 7 was not running then: it starts stopped
-    _took(latch_path(tmp_path, 2), StopOrder(NOW + 1.0, 1, False))  # agent 2 took the resume after it
+    _took(latch_path(tmp_path, 2), StopOrder(given + 1.0, 1, False))  # agent 2 took the resume after it
     assert not StopLatch(latch_path(tmp_path, 1)).stopped  # agent 1 restarts released, though its file says stop
+    latch_path(tmp_path, 3).write_text("{")  # agent 3's latch broke after: it might have held a newer stop
+    assert StopLatch(latch_path(tmp_path, 1)).stopped and StopLatch(latch_path(tmp_path, 3)).stopped
 
 
 def test_a_latch_that_cannot_be_written_still_holds_the_order(tmp_path):
