@@ -628,7 +628,10 @@ def main(args: argparse.Namespace) -> int:
     lean_runtime()
     latch = None
     if args.latch is not None:
-        args.latch.mkdir(parents=True, exist_ok=True)
+        try:
+            args.latch.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise ValueError(f"--latch {args.latch}: {exc.strerror}") from None
         latch = latch_path(args.latch, args.id)
     agent = Agent(sc, args.id, zopts, make_clock(args.clock, args.epoch, sc.warmup_s, sc, args.lockstep),
                   seed=args.seed, lockstep=args.lockstep, latch=latch)
