@@ -59,6 +59,7 @@ from foxglove.messages import (
     Vector3,
 )
 
+from swarmshape.core.control import OPERATOR_STOPPED
 from swarmshape.core.shape import MU_X, MU_Y, S1, S2, SHAPE_NAMES, THETA, abstract_shape, shape_curve, wrap_axis
 
 SCENE_HZ = 10.0  # scene rate: the 3D view needs no more, and it keeps the recorder's cost small
@@ -131,11 +132,12 @@ def _rgba(r: float, g: float, b: float, a: float = 1.0) -> Color:
 STATUS_COLOURS = {
     "tracking": (0.20, 0.75, 0.35), "settling": (0.35, 0.55, 0.95), "warmup": (0.55, 0.55, 0.75),
     "stale_state": (0.95, 0.75, 0.10), "vehicle_fault": (0.95, 0.75, 0.10), "isolated": (1.0, 0.50, 0.0),
-    "failed": (0.90, 0.10, 0.10), "lost": (0.45, 0.45, 0.45), "stopped": (0.65, 0.25, 0.85),
+    "failed": (0.90, 0.10, 0.10), "lost": (0.45, 0.45, 0.45),
+    OPERATOR_STOPPED: (0.65, 0.25, 0.85),
 }
 LINK_COLOURS = {"two_way": (0.20, 0.80, 0.40), "one_way": (1.0, 0.60, 0.0), "down": (0.90, 0.10, 0.10)}
 TRUE_COLOUR, DESIRED_COLOUR, ESTIMATE_COLOUR = (1.0, 0.85, 0.1), (0.85, 0.30, 0.95), (0.30, 0.70, 1.0)
-_MARKED = {"failed", "lost", "isolated", "stopped"}  # statuses the label spells out
+_MARKED = {"failed", "lost", "isolated", OPERATOR_STOPPED}  # statuses the label spells out
 
 
 def _ts(ns: int) -> Timestamp:
