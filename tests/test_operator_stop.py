@@ -118,10 +118,10 @@ def _took(path, order: StopOrder) -> None:
 
 
 def test_an_agent_that_missed_an_order_takes_it_from_its_hosts_other_latches(tmp_path):
-    given = time.time() - 10.0  # on this machine's clock: an unreadable latch is judged by when it was written
-    _took(latch_path(tmp_path, 1), StopOrder(given, 1, True))  # agent 1 took a stop
+    at = time.time() - 10.0  # on this machine's clock: an unreadable latch is judged by when it was written
+    _took(latch_path(tmp_path, 1), StopOrder(at, 1, True))  # agent 1 took a stop
     assert StopLatch(latch_path(tmp_path, 7)).stopped  # agent 7 was not running then: it starts stopped
-    _took(latch_path(tmp_path, 2), StopOrder(given + 1.0, 1, False))  # agent 2 took the resume after it
+    _took(latch_path(tmp_path, 2), StopOrder(at + 1.0, 1, False))  # agent 2 took the resume after it
     assert not StopLatch(latch_path(tmp_path, 1)).stopped  # agent 1 restarts released, though its file says stop
     latch_path(tmp_path, 3).write_text("{")  # agent 3's latch broke after: it might have held a newer stop
     assert StopLatch(latch_path(tmp_path, 1)).stopped and StopLatch(latch_path(tmp_path, 3)).stopped
@@ -133,10 +133,14 @@ def test_a_latch_that_cannot_be_written_still_holds_the_order(tmp_path):
     assert "gone" in latch.save() and latch.stopped
 
 
+def _cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "swarmshape.cli", *args], capture_output=True, text=True,
+                          timeout=60)
+
+
 def test_swarm_stop_without_a_router_says_so_in_one_line(tmp_path):
     _, path = small_scenario(tmp_path, "norouter")
-    r = subprocess.run([sys.executable, "-m", "swarmshape.cli", "stop", path, "--connect",
-                        f"tcp/127.0.0.1:{free_port()}"], capture_output=True, text=True, timeout=60)
+    r = _cli("stop", path, "--connect", f"tcp/127.0.0.1:{free_port()}")
     assert r.returncode == 1, r.stderr
     assert r.stderr.startswith("swarm stop: error: no router reachable at tcp/127.0.0.1:"), r.stderr
     assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
@@ -155,11 +159,6 @@ def _malformed_orders() -> dict[str, bytes]:
         "implausible_future": protocol.encode("stop", {"t": time.time() + 3600.0, "seq": 1, "stop": False}),
         "not_a_map": msgpack.packb([1, 2, 3]),
     }
-
-
-def _cli(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "swarmshape.cli", *args], capture_output=True, text=True,
-                          timeout=60)
 
 
 LATE, RESTARTED = 4, 2  # the agent down while the stop is sent, and the one killed while it holds
