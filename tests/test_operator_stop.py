@@ -259,10 +259,11 @@ def test_swarm_stop_halts_every_robot_within_half_a_second(stopped_run):
         still = held & (at > last_moving)
         assert np.ptp(x[still, 0]) < 1e-6 and np.ptp(x[still, 1]) < 1e-6, f"robot {rid} crept while stopped"
     print(f"MEASURED stop: each robot's last moving state came {halted} s after the stop reached the recorder")
-    modes = {m["mode"] for rid in sc.ids for m, lt in zip(log.messages[k.telemetry(rid)],
-                                                          log.log_times[k.telemetry(rid)], strict=True)
-             if stop_ns + 0.5e9 <= lt < resume_ns}
-    assert modes == {"stopped"}, modes
+    reports = [m for rid in sc.ids for m, lt in zip(log.messages[k.telemetry(rid)], log.log_times[k.telemetry(rid)],
+                                                    strict=True) if stop_ns + 0.5e9 <= lt < resume_ns]
+    assert {m["mode"] for m in reports} == {"stopped"}
+    # the reference stays at the robot's own point: released, it starts from where it stands
+    assert max(np.hypot(*np.subtract(m["q_ref"], m["q"])) for m in reports) < 1e-9
     events = [m for m in log.messages[k.events] if m["kind"] in ("operator_stop", "operator_resume")]
     assert [m["kind"] for m in events] == ["operator_stop", "operator_resume"], events  # 4 copies each: one event
 
