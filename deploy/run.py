@@ -52,6 +52,7 @@ from swarmshape.deploy.record import KEY_RATE_MAX
 from swarmshape.deploy.routewatch import RouteWatch
 from swarmshape.deploy.vehicles import READY_TIMEOUT_S, VehiclesNotReadyError, bridge_args, wait_until_ready
 from swarmshape.hosts import host_of, host_sysctls, local_endpoint, router_endpoints, sysctls_unlike
+from swarmshape.operator_stop import StopLatch, latch_path
 from swarmshape.protocol import Keys, printable
 from swarmshape.report import format_summary, write_outputs
 from swarmshape.scenario import Scenario, dump_toml, load, load_table, override_table
@@ -310,6 +311,7 @@ class Deployment:
                 raise DeployError(f"swarm view did not get ready:\n{view.tail()}")
             self.say(f"run: live scene on ws://127.0.0.1:{self.live_port} (Foxglove: Open connection -> "
                      "Foxglove WebSocket; layout docs/foxglove-layout.json)")
+        self._say_latched()
         for r in self.robots():
             self._spawn(f"agent{r.id}", self._cli("agent", scen, "--id", str(r.id), "--connect", self.endpoint,
                                                   "--seed", str(self.sc.radio.seed), "--latch", str(self.latches),
@@ -334,6 +336,15 @@ class Deployment:
                                                                      ("recorder", self.host.recorder)) if on]
         self.say(f"run: host {self.host.name}: {', '.join(here)} and router on {self.listen}, linked to "
                  f"{', '.join(self.connect) or 'no other host'}; logs in {self.logs}")
+
+    def _say_latched(self) -> None:
+        """Say, even when quiet, that the operator's stop latched in this output folder holds: the agents will
+        start stopped (an agent's view of the folder: any robot's latch path reads every file in it)."""
+        latched = StopLatch(latch_path(self.latches, self.sc.ids[0]))
+        if latched.stopped:
+            when = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(latched.held.t))
+            print(f"run: the operator's stop of {when} holds ({latched.problem or self.latches}): every agent starts "
+                  "stopped; swarm resume releases them", file=sys.stderr, flush=True)
 
     def _lockstep_arg(self) -> list[str]:
         return ["--lockstep"] if self.lockstep else []
