@@ -34,7 +34,7 @@ import zenoh
 
 from swarmshape import plausible, protocol
 from swarmshape.clock import Clock, SimClock, WallClock
-from swarmshape.protocol import DropCounter, Keys, Order, ProtocolError
+from swarmshape.protocol import VEHICLE_STATUS_TIMEOUT_S, DropCounter, Keys, Order, ProtocolError
 from swarmshape.radio import LOCKSTEP_WAIT_S, LockstepReceiver, RadioModel, RadioReceiver, held_ticks
 from swarmshape.scenario import MAX_CONSENSUS_COPIES, Scenario, load
 from swarmshape.security import add_keys_argument, secured
@@ -57,7 +57,6 @@ HOLDOVER_TICKS = 0.25  # on the world's clock, a sample this late (in ticks) is 
 DRAIN_BUDGET = 8
 BACKLOG_BUDGET = 3 * DRAIN_BUDGET  # more after a stall: one honest sample per tick missed, up to this many
 MISSION_BUDGET = 3  # a mission is checked over its whole span (about a millisecond); `swarm mission` sends 3 copies
-VEHICLE_STATUS_TIMEOUT_S = 1.5  # a bridge repeats its vehicle status every 0.5 s: older than this, it says nothing
 
 
 def neighbours_elsewhere(sc: Scenario, rid: int) -> set[int]:

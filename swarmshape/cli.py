@@ -21,6 +21,7 @@ SUBCOMMANDS = {
     "world": "swarmshape.world.process",
     "record": "swarmshape.deploy.record",
     "view": "swarmshape.deploy.view",
+    "status": "swarmshape.deploy.status",
     "mission": "swarmshape.deploy.mission",
     "router": "swarmshape.deploy.router",
     "deploy": "swarmshape.deploy.systemd",

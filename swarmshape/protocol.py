@@ -203,6 +203,7 @@ SCHEMAS: dict[str, dict[str, Any]] = {
 
 VEHICLE_READY = ("connecting", "arming", "ready", "driving", "handed_off", "lost")  # the vehicle kind's ready
 VEHICLE_CAN_MOVE = ("ready", "driving")  # the ready states in which an agent may count its vehicle as able to move
+VEHICLE_STATUS_TIMEOUT_S = 1.5  # a bridge repeats its vehicle status every 0.5 s: older than this, it says nothing
 
 MAX_ID_DIGITS = 9  # robot ids below 10**9
 ANCHOR_LENGTH = 11  # a frame anchor on the wire: tick, proposer, T (2 x 2, row-major), nominal shape (5)
