@@ -3,9 +3,9 @@
 A zenoh client like any other swarm process, so any host of a running swarm can start one: it
 subscribes to the agents' telemetry, the world's events and radio model and the liveliness tokens
 (what ``deploy/scene.py`` builds the scene from), and serves the scene's channels with the Foxglove
-SDK's WebSocket server. Open Foxglove, *Open connection* -> *Foxglove WebSocket* ->
-``ws://HOST:PORT``, then import ``docs/foxglove-layout.json``. ``swarm run --live [PORT]`` starts
-one beside the recorder.
+SDK's WebSocket server, behind a proxy that also accepts the protocol's first name, ``foxglove.websocket.v1``
+(deploy/ws_names.py). Open Foxglove, *Open connection* -> *Foxglove WebSocket* -> ``ws://HOST:PORT``, then
+import ``docs/foxglove-layout.json``. ``swarm run --live [PORT]`` starts one beside the recorder.
 
 Subscriptions are zenoh ring channels drained once per scene frame in the main thread (no callback
 threads; the newest samples win when it falls behind, which the scene does not need anyway).
@@ -27,6 +27,7 @@ from swarmshape.security import add_keys_argument, secured
 from swarmshape.transport import ZenohOptions, install_stop_handlers, options_from_env
 
 from .scene import CHANNELS, SCENE_HZ, SwarmScene
+from .ws_names import FIRST_NAME, NameProxy
 
 RING_DEPTH = 4096  # samples a subscription holds between two frames: 9 agents' 50 Hz telemetry for 9 s
 
@@ -42,6 +43,7 @@ class LiveView:
         self.scene = SwarmScene(rate_hz=rate_hz)
         self.counter = protocol.DropCounter()
         self.published = 0
+        self.proxy: NameProxy | None = None
 
     def _drain(self, subs: list) -> None:
         """Fold what arrived into the scene; a sample that fails validation is counted and skipped."""
@@ -67,8 +69,9 @@ class LiveView:
     def run(self, stop: threading.Event, on_ready=None) -> None:
         """Serve until ``stop`` is set; ``on_ready(port)`` runs once the server listens and zenoh is subscribed."""
         ctx = foxglove.Context()
-        server = foxglove.start_server(name=f"swarmshape {self.keys.name}", host=self.host, port=self.port,
-                                       context=ctx)
+        # the SDK's server on a loopback port of its own; clients reach it through the proxy (both names)
+        server = foxglove.start_server(name=f"swarmshape {self.keys.name}", host="127.0.0.1", port=0, context=ctx)
+        self.proxy = NameProxy(self.host, self.port, server.port)
         channels = {t: foxglove.Channel(t, schema=c.schema, message_encoding=c.encoding, context=ctx)
                     for t, c in CHANNELS.items()}
 
@@ -76,13 +79,14 @@ class LiveView:
             return zenoh.handlers.RingChannel(RING_DEPTH)
 
         try:
+            self.proxy.start()
             with self.options.open() as session:
                 k = self.keys
                 subs = [session.declare_subscriber(f"{k.prefix}/robot/*/telemetry", ring()),
                         session.declare_subscriber(k.events, ring()), session.declare_subscriber(k.radio, ring()),
                         session.liveliness().declare_subscriber(f"{k.prefix}/alive/*", ring(), history=True)]
                 if on_ready:
-                    on_ready(server.port)
+                    on_ready(self.proxy.port)
                 try:
                     while not stop.is_set():
                         self._drain(subs)
@@ -96,6 +100,7 @@ class LiveView:
                     for s in subs:
                         s.undeclare()
         finally:
+            self.proxy.stop()
             server.stop()
 
 
@@ -133,10 +138,11 @@ def _main(args: argparse.Namespace) -> int:
     except zenoh.ZError as exc:
         _say(f"error: zenoh: {exc}")
         return 1
-    except RuntimeError as exc:  # the SDK's server (e.g. the port is taken)
+    except (RuntimeError, OSError) as exc:  # the SDK's server, the proxy (e.g. the port is taken)
         _say(f"error: {exc}")
         return 1
-    _say(f"done: {view.scene.frames} frames, {view.published} messages published; "
+    _say(f"done: {view.scene.frames} frames, {view.published} messages published, "
+         f"{view.proxy.translated} clients by the name {FIRST_NAME}; "
          f"received {dict(view.counter.accepted)}, invalid {dict(view.counter.dropped)}")
     return 0
 
