@@ -19,7 +19,7 @@ import pytest
 SWARM_MODULES = frozenset({
     "test_bench_floor", "test_bench_latency", "test_hostile", "test_hosts", "test_lockstep", "test_mixed_run",
     "test_netlab", "test_netns", "test_processes", "test_record", "test_router", "test_scene", "test_security",
-    "test_status",
+    "test_docs_run", "test_status",
 })
 # the modules that keep a core busy and time nothing: last on their worker, at the lowest priority
 CPU_BOUND_MODULES = frozenset({
