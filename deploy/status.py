@@ -15,6 +15,7 @@ robot's telemetry only the newest sample of a drain is decoded (the table shows 
 from __future__ import annotations
 
 import argparse
+import os
 import shutil
 import sys
 import threading
@@ -261,6 +262,16 @@ class StatusReader:
             board.tick(protocol.decode(kind, s.payload.to_bytes()), now)
 
 
+def fit(lines: list[str], size: os.terminal_size) -> list[str]:
+    """``lines`` cut to the terminal: each to its width, and to its height less one line (a full screen would
+    scroll), the last one left saying how many did not fit."""
+    lines = [line[:size.columns] for line in lines]
+    room = max(1, size.lines - 1)
+    if len(lines) <= room:
+        return lines
+    return [*lines[:room - 1], f"... {len(lines) - room + 1} more lines: a taller terminal, or --once"[:size.columns]]
+
+
 def watch(board: StatusBoard, options: ZenohOptions, stop: threading.Event, *, once_after: float | None,
           rate_hz: float, out=sys.stdout, on_ready=None) -> None:
     """Draw ``board`` until ``stop`` is set, in place on a terminal; with ``once_after`` seconds, print one
@@ -283,8 +294,8 @@ def watch(board: StatusBoard, options: ZenohOptions, stop: threading.Event, *, o
             try:
                 while not stop.is_set():
                     reader.drain()
-                    width = shutil.get_terminal_size().columns
-                    text = "".join(line[:width] + ANSI_CLEAR_LINE + "\n" for line in board.lines(time.monotonic()))
+                    text = "".join(line + ANSI_CLEAR_LINE + "\n" for line in fit(board.lines(time.monotonic()),
+                                                                                shutil.get_terminal_size()))
                     out.write(ANSI_HOME + text + ANSI_CLEAR_BELOW)
                     out.flush()
                     stop.wait(1.0 / rate_hz)

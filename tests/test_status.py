@@ -7,6 +7,7 @@ snapshot listens: the table must show its token gone, its telemetry silent and i
 
 from __future__ import annotations
 
+import os
 import re
 import subprocess
 import sys
@@ -19,7 +20,7 @@ from test_processes import small_scenario, wait_sim_time
 from swarmshape import protocol
 from swarmshape.cli import main as swarm
 from swarmshape.deploy.run import run_deployment
-from swarmshape.deploy.status import MAX_NEIGHBOURS, MAX_ROBOTS, SILENT_AFTER_S, StatusBoard
+from swarmshape.deploy.status import MAX_NEIGHBOURS, MAX_ROBOTS, SILENT_AFTER_S, StatusBoard, fit
 from swarmshape.protocol import Keys, ProtocolError
 from swarmshape.transport import ZenohOptions
 
@@ -145,3 +146,11 @@ def test_board_takes_odd_stats_bounds_its_memory_and_shows_vehicles():
     text = "\n".join(board.lines(now + SILENT_AFTER_S / 2))
     assert "lost HOLD\\x07 armed NO HEARTBEAT" in text and "\x07" not in text
     assert "silent" in "\n".join(board.lines(now + 60.0))
+
+
+def test_a_frame_fits_the_terminal_and_says_what_did_not():
+    lines = [f"row {i} " + "x" * 200 for i in range(50)]
+    shown = fit(lines, os.terminal_size((80, 24)))
+    assert len(shown) == 23 and all(len(line) <= 80 for line in shown)
+    assert shown[-1] == "... 28 more lines: a taller terminal, or --once" and shown[-2].startswith("row 21 ")
+    assert fit(lines[:3], os.terminal_size((80, 24))) == [line[:80] for line in lines[:3]]
