@@ -4,8 +4,8 @@ The parser's keys are read from the parser itself: every known-keys table it che
 (``scenario._check_keys``, recorded while it loads the paper's scenario, every shipped scenario and a variant for
 each branch they leave out), the hosts' table (``hosts.HOST_KEYS``) and the trajectories' dataclass fields. A check
 that none of the inputs reaches fails the test by its line, so a new table needs no edit here, only documenting
-(and, if no shipped scenario uses it, an input below). The documented keys are the key lines of the page's TOML
-blocks, commented out or not, under the table header above them.
+(and, if no shipped scenario uses it, an input below: the test says so). The documented keys are the key lines of
+the page's TOML blocks, commented out or not, under the table header above them.
 """
 
 from __future__ import annotations
@@ -87,8 +87,8 @@ def accepted(monkeypatch: pytest.MonkeyPatch) -> set[tuple[str, str]]:
     for table in inputs():
         scenario.from_dict(table, base_dir=REPO / "scenarios")
     missed = sorted(_check_sites() - set(seen))
-    assert not missed, (f"swarmshape/scenario.py line(s) {missed}: a table check no input reaches; add a scenario "
-                        "that uses that table to inputs() in this test")
+    assert not missed, (f"swarmshape/scenario.py line(s) {missed}: a table check no input reaches; a scenario "
+                        "that uses that table, in scenarios/ or in inputs() here, makes it read")
     out = set().union(*seen.values())
     out |= {("hosts", k) for k in HOST_KEYS}
     out |= {("trajectory", f) for cls in TRAJECTORIES.values() for f in cls.__dataclass_fields__} | {
