@@ -34,7 +34,7 @@ import zenoh
 
 from swarmshape import plausible, protocol
 from swarmshape.clock import Clock, SimClock, WallClock
-from swarmshape.protocol import VEHICLE_STATUS_TIMEOUT_S, DropCounter, Keys, Order, ProtocolError
+from swarmshape.protocol import DropCounter, Keys, Order, ProtocolError
 from swarmshape.radio import LOCKSTEP_WAIT_S, LockstepReceiver, RadioModel, RadioReceiver, held_ticks
 from swarmshape.scenario import MAX_CONSENSUS_COPIES, Scenario, load
 from swarmshape.security import add_keys_argument, secured
@@ -165,7 +165,7 @@ class Agent:
     def _vehicle_ok(self, t: float) -> bool:
         """The latest vehicle status, while fresh: one packet saying the vehicle failed cannot keep it failed."""
         v = self._vehicle
-        return v is None or v[0] or t - v[1] > VEHICLE_STATUS_TIMEOUT_S
+        return v is None or v[0] or t - v[1] > protocol.VEHICLE_STATUS_TIMEOUT_S
 
     def _on_consensus(self, j: int, kind: str = "consensus"):
         taken = self._taken.get(j)  # the ticks of j's latest messages taken, where j sends copies of them
