@@ -74,8 +74,8 @@ def _check_sites() -> set[int]:
             if isinstance(n, ast.Call) and isinstance(n.func, ast.Name) and n.func.id == "_check_keys"}
 
 
-def accepted(monkeypatch: pytest.MonkeyPatch) -> set[tuple[str, str]]:
-    """(table, key) of every key the parser takes; fails naming a table check no input reached."""
+def accepted(monkeypatch: pytest.MonkeyPatch) -> tuple[set[tuple[str, str]], list[int]]:
+    """(table, key) of every key the parser takes, and the lines of the table checks no input reached."""
     seen: dict[int, set[tuple[str, str]]] = {}
     check = scenario._check_keys
 
@@ -86,25 +86,26 @@ def accepted(monkeypatch: pytest.MonkeyPatch) -> set[tuple[str, str]]:
     monkeypatch.setattr(scenario, "_check_keys", recording)
     for table in inputs():
         scenario.from_dict(table, base_dir=REPO / "scenarios")
-    missed = sorted(_check_sites() - set(seen))
-    assert not missed, (f"swarmshape/scenario.py line(s) {missed}: a table check no input reaches; a scenario "
-                        "that uses that table, in scenarios/ or in inputs() here, makes it read")
     out = set().union(*seen.values())
     out |= {("hosts", k) for k in HOST_KEYS}
     out |= {("trajectory", f) for cls in TRAJECTORIES.values() for f in cls.__dataclass_fields__} | {
         ("trajectory", "kind")}
-    return out
+    return out, sorted(_check_sites() - set(seen))
 
 
 def test_every_key_the_parser_accepts_is_documented_and_every_documented_key_is_accepted(monkeypatch):
-    parser, doc = accepted(monkeypatch), documented()
+    (parser, missed), doc = accepted(monkeypatch), documented()
     name = {TOP: "the top level"}
 
     def listing(keys: set[tuple[str, str]]) -> str:
         return ", ".join(f"{name.get(t, f'[{t}]')} {k}" for t, k in sorted(keys))
 
-    assert not parser - doc, f"accepted but not in docs/scenario.md: {listing(parser - doc)}"
-    assert not doc - parser, f"in docs/scenario.md but not accepted: {listing(doc - parser)}"
+    problems = [*([f"accepted but not in docs/scenario.md: {listing(parser - doc)}"] if parser - doc else []),
+                *([f"in docs/scenario.md but not accepted: {listing(doc - parser)}"] if doc - parser else []),
+                *([f"swarmshape/scenario.py line(s) {missed}: a table check no input reaches (its keys are unknown "
+                   "here); a scenario that uses that table, in scenarios/ or in inputs() here, makes it read"]
+                  if missed else [])]
+    assert not problems, "\n".join(problems)
 
 
 def test_the_documented_keys_are_read_as_a_reader_reads_them():
