@@ -3,7 +3,8 @@
 A read-only zenoh client like ``swarm view`` (identity ``recorder`` in a secured swarm): it hears the agents'
 telemetry (mode, tick, loop statistics, the neighbours each one hears), their liveliness tokens, the bridges'
 vehicle status, the world's events and its clock, and draws one table, refreshed in place. Without a terminal
-(a pipe, a script, a test) or with ``--once`` it listens for ``--wait`` seconds and prints one snapshot.
+(a pipe, a script, a test) or with ``--once`` it listens for ``--wait`` seconds and prints one snapshot (or at
+once, of what it heard so far, on Ctrl-C or SIGTERM).
 
 Everything it reads is untrusted: each sample goes through ``protocol.decode`` and the sender order check, what
 fails is dropped and counted by kind and reason (the table's footer), text is escaped with
@@ -61,11 +62,9 @@ class RobotRow:
     heard_at: float | None = None  # its newest telemetry's arrival
     mode: str = ""
     k: int | None = None
-    mission_t: float | None = None
     hears: tuple[int, ...] = ()  # the neighbours its newest telemetry says it hears
     heard_once: set[int] = field(default_factory=set)  # every neighbour it was heard to hear, up to MAX_NEIGHBOURS
     skipped: int | None = None
-    overruns: int | None = None
     dropped: int | None = None
     vehicle: dict[str, Any] | None = None
     vehicle_at: float | None = None
@@ -100,14 +99,12 @@ class StatusBoard:
     def telemetry(self, rid: int, m: dict[str, Any], now: float) -> None:
         row = self.row(rid)
         self.order.check(("telemetry", rid), m)
-        row.heard_at, row.mode, row.k, row.mission_t = now, m["mode"], m["k"], m["mission_t"]
+        row.heard_at, row.mode, row.k = now, m["mode"], m["k"]
         row.hears = tuple(j for j in m["neighbours"][:MAX_NEIGHBOURS] if j != rid)
         for j in row.hears:
             if len(row.heard_once) < MAX_NEIGHBOURS:
                 row.heard_once.add(j)
-        stats = m["stats"]
-        row.skipped, row.overruns, row.dropped = _count(stats, "skipped"), _count(stats, "overruns"), \
-            _count(stats, "dropped")
+        row.skipped, row.dropped = _count(m["stats"], "skipped"), _count(m["stats"], "dropped")
 
     def alive(self, rid: int, up: bool) -> None:
         self.row(rid).alive = up
@@ -123,7 +120,7 @@ class StatusBoard:
             detail = detail[:EVENT_CHARS - 3] + "..."
         self.events.append(f"t = {m['t']:8.2f} s  {printable(m['kind'])[:40]}  {detail}")
 
-    def tick(self, m: dict[str, Any], now: float) -> None:
+    def heard_clock(self, m: dict[str, Any], now: float) -> None:
         m = plausible.check_clock(m)
         self.clock = (m["t"], m["speed"], now)
 
@@ -259,7 +256,7 @@ class StatusReader:
         elif kind == "event":
             board.event(protocol.decode(kind, s.payload.to_bytes()))
         else:
-            board.tick(protocol.decode(kind, s.payload.to_bytes()), now)
+            board.heard_clock(protocol.decode(kind, s.payload.to_bytes()), now)
 
 
 def fit(lines: list[str], size: os.terminal_size) -> list[str]:
@@ -313,8 +310,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         description="Join a running swarm as a read-only observer and show every robot's mode, liveliness token, "
                     "tick, skipped ticks, dropped messages and links to its neighbours, the bridged rovers' "
                     "vehicle status, the world's clock and the latest events, refreshed in place. Without a "
-                    "terminal, or with --once, print one snapshot after --wait seconds (exit code 1 if nothing "
-                    "of the swarm was heard).")
+                    "terminal, or with --once, print one snapshot after --wait seconds, or on Ctrl-C or SIGTERM "
+                    "(exit code 1 if nothing of the swarm was heard).")
     p.add_argument("scenario", nargs="?", type=Path, default=None,
                    help="the swarm's scenario TOML: its name, its robots (a robot never heard is listed too), its "
                         "graph (a link never heard shows lost) and its security.keys")

@@ -2,13 +2,14 @@
 
 Each run is a short six-robot `swarm run` (its own free port); `swarm status --once` runs as its own process
 beside it, as an operator would start it, and its printed table is read. Agent 3 is SIGKILLed while the second
-snapshot listens: the table must show its token gone, its telemetry silent and its neighbours' links to it lost.
+one listens: its table must show the token gone, the telemetry silent and the neighbours' links to it lost.
 """
 
 from __future__ import annotations
 
 import os
 import re
+import signal
 import subprocess
 import sys
 import time
@@ -46,9 +47,10 @@ def rows(text: str) -> dict[int, dict[str, str]]:
 
 @pytest.fixture(scope="module", params=["open", "secured"])
 def watched_run(request, tmp_path_factory):
-    """A 10 s run watched twice: a snapshot of the settled swarm (from t = 2.5 s, for 1.5 s), and one that listens
-    for 3 s across agent 3's SIGKILL at t = 5 s (or 0.5 s after it listens, if later). The open run also gets a
-    forged event and garbage while the second one listens."""
+    """A 10 s run watched by two `swarm status --once` started at once, each stopped (SIGTERM: it prints what it
+    heard) when the test has what it wants: the first at t = 3 s, the settled swarm; the second 1.5 s after agent
+    3's SIGKILL at t = 5 s. The open run also gets a forged event and garbage while the second one listens. Sim time
+    never runs ahead of wall time (the world only slows), so 1.5 s of it is past the status's 1 s silence."""
     tmp = tmp_path_factory.mktemp(request.param)
     secured = request.param == "secured"
     sc, path = small_scenario(tmp, f"status-{request.param}", duration_s=10.0, window_start_s=6.0)
@@ -60,28 +62,34 @@ def watched_run(request, tmp_path_factory):
                                   security={"keys": str(keys)})
     # the open run's status names the swarm only; the secured one reads name, robots, graph and keys from the file
     how = [path] if secured else ["--name", sc.name]
-    out = {}
+    out, errors = {}, []
 
     def during(dep):
-        wait_sim_time(dep, 2.5)
-        first = status(dep.endpoint, *how, wait=1.5)
-        wait_sim_time(dep, 4.5)
-        second = status(dep.endpoint, *how, wait=3.0)
-        assert "listening" in second.stderr.readline()  # subscribed: what follows is heard
-        if not secured:
-            k = Keys(sc.name)
-            with ZenohOptions(connect=[dep.endpoint]).open() as s:
-                s.put(k.events, protocol.encode("event", {"t": 4.6, "seq": 1, "kind": FORGED_KIND, "detail": {}}))
-                s.put(k.events, b"\xc1 not msgpack")
-                s.put(k.clock, msgpack.packb({"v": protocol.SCHEMA_VERSION, "t": 1.0, "seq": 1, "speed": -3.0}))
-        wait_sim_time(dep, max(5.0, dep.progress.t + 0.5))  # not before the status has heard robot 3 a while
-        next(p for p in dep.procs if p.name == "agent3").popen.kill()
-        out["killed_at"] = dep.progress.t
-        for name, p in (("first", first), ("second", second)):
-            stdout, stderr = p.communicate(timeout=30)
-            out[name] = (p.returncode, stdout, stderr)
+        try:
+            first, second = status(dep.endpoint, *how, wait=60), status(dep.endpoint, *how, wait=60)
+            for p in (first, second):
+                assert "listening" in p.stderr.readline()  # subscribed: what follows is heard
+            wait_sim_time(dep, max(3.0, (dep.progress.t or 0.0) + 1.0))
+            first.send_signal(signal.SIGTERM)
+            if not secured:
+                k = Keys(sc.name)
+                with ZenohOptions(connect=[dep.endpoint]).open() as s:
+                    s.put(k.events, protocol.encode("event", {"t": 4.6, "seq": 1, "kind": FORGED_KIND, "detail": {}}))
+                    s.put(k.events, b"\xc1 not msgpack")
+                    s.put(k.clock, msgpack.packb({"v": protocol.SCHEMA_VERSION, "t": 1.0, "seq": 1, "speed": -3.0}))
+            wait_sim_time(dep, 5.0)
+            next(p for p in dep.procs if p.name == "agent3").popen.kill()
+            out["killed_at"] = dep.progress.t
+            wait_sim_time(dep, out["killed_at"] + 1.5)
+            second.send_signal(signal.SIGTERM)
+            for name, p in (("first", first), ("second", second)):
+                stdout, stderr = p.communicate(timeout=30)
+                out[name] = (p.returncode, stdout, stderr)
+        except BaseException as exc:  # reported by the fixture, not lost in the thread
+            errors.append(exc)
 
     summary = run_deployment(sc, path, tmp / "out", figures=False, quiet=True, during=during)
+    assert not errors, errors
     assert summary["secured"] == secured
     return {"sc": sc, "secured": secured, **out}
 
@@ -130,12 +138,15 @@ def test_board_takes_odd_stats_bounds_its_memory_and_shows_vehicles():
     board = StatusBoard("b")
     now = time.monotonic()
     board.telemetry(1, _telemetry(1, 5, [2, 1, *range(3, 3 + 2 * MAX_NEIGHBOURS)],
-                                  {"skipped": "many", "dropped": -1, "overruns": 2.0}), now)
+                                  {"skipped": 2.0, "dropped": -1}), now)
     row = board.rows[1]
-    assert (row.skipped, row.dropped, row.overruns) == (None, None, 2)
-    assert len(row.hears) <= MAX_NEIGHBOURS and len(row.heard_once) <= MAX_NEIGHBOURS and 1 not in row.hears
+    assert (row.skipped, row.dropped) == (2, None)
+    assert len(row.hears) == len(row.heard_once) == MAX_NEIGHBOURS - 1 and 1 not in row.hears  # its own id: dropped
+    board.telemetry(1, _telemetry(1, 6, [2], {"skipped": "many", "dropped": True}), now)
+    assert (row.skipped, row.dropped, row.hears) == (None, None, (2,))
     with pytest.raises(ProtocolError, match="not_newer"):  # a replayed sample does not turn the table back
         board.telemetry(1, _telemetry(1, 4, [], {}), now)
+    assert row.k == 6
     for rid in range(2, MAX_ROBOTS + 1):
         board.alive(rid, True)
     with pytest.raises(ProtocolError, match="too_many_robots"):
