@@ -4,9 +4,9 @@ The blocks run one after another in one scratch folder (as a reader runs them fr
 ``bash -euo pipefail``, with this checkout's ``swarm`` first on PATH. The ``text`` block right after a ``sh`` block
 is what it promises: each of its lines must be a line of the block's output (stdout and stderr), in that order,
 where ``...`` stands for anything and a number with a decimal point or an exponent for any such number (wall
-times and errors vary; counts and ids do not). The one change to a command is the router's port: 7447, the
-default, becomes a free one, so that the test's swarm meets no other. ``console`` blocks (a clone, an interactive
-terminal) are shown only.
+times and errors vary; counts and ids do not). The one change to a command (and to what it promises) is the
+router's port: 7447, the default, becomes a free one, so that the test's swarm meets no other. ``console`` blocks
+(a clone, an interactive terminal) are shown only.
 """
 
 from __future__ import annotations
@@ -85,5 +85,5 @@ def test_every_command_of_the_page_runs_and_shows_what_it_promises(page, tmp_pat
         done = subprocess.run(["bash", "-euo", "pipefail", "-c", script], cwd=tmp_path, env=env, text=True,
                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, timeout=BLOCK_TIMEOUT_S)
         assert done.returncode == 0, f"docs/{page}: this block failed ({done.returncode}):\n{body}\n{done.stdout}"
-        missing = unkept(promised, done.stdout)
+        missing = unkept([re.sub(r"\b7447\b", port, line) for line in promised], done.stdout)
         assert not missing, f"docs/{page}: the output of\n{body}\ndoes not show {missing}:\n{done.stdout}"
