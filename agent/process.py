@@ -60,7 +60,6 @@ HOLDOVER_TICKS = 0.25  # on the world's clock, a sample this late (in ticks) is 
 DRAIN_BUDGET = 8
 BACKLOG_BUDGET = 3 * DRAIN_BUDGET  # more after a stall: one honest sample per tick missed, up to this many
 MISSION_BUDGET = 3  # a mission is checked over its whole span (about a millisecond); `swarm mission` sends 3 copies
-VEHICLE_STATUS_TIMEOUT_S = 1.5  # a bridge repeats its vehicle status every 0.5 s: older than this, it says nothing
 
 
 def neighbours_elsewhere(sc: Scenario, rid: int) -> set[int]:
@@ -180,7 +179,7 @@ class Agent:
     def _vehicle_ok(self, t: float) -> bool:
         """The latest vehicle status, while fresh: one packet saying the vehicle failed cannot keep it failed."""
         v = self._vehicle
-        return v is None or v[0] or t - v[1] > VEHICLE_STATUS_TIMEOUT_S
+        return v is None or v[0] or t - v[1] > protocol.VEHICLE_STATUS_TIMEOUT_S
 
     def _on_consensus(self, j: int, kind: str = "consensus"):
         taken = self._taken.get(j)  # the ticks of j's latest messages taken, where j sends copies of them
