@@ -66,6 +66,8 @@ def inputs() -> Iterator[dict]:
         yield tomllib.loads(path.read_text())
     yield {**paper, "graph": {"kind": "ring"}}
     yield {**paper, "radio": {"links": [{"link": paper["graph"]["edges"][0], "loss": 0.5}]}}
+    yield {**paper, "obstacles": [{"kind": "circle", "centre": [34.0, -2.8], "radius_m": 0.5},
+                                  {"kind": "polygon", "vertices": [[10.0, 5.0], [12.0, 5.0], [11.0, 7.0]]}]}
 
 
 def _check_sites() -> set[int]:
