@@ -78,6 +78,7 @@ class LoopStats:
     overruns: int = 0
     skipped: int = 0
     caught_up: int = 0  # ticks run late, right after the one before (a lost clock sample)
+    near_lost: int = 0  # announcements of robots near that the simulated radio lost
     jitter_ms: list[float] = field(default_factory=list)  # lateness of each tick in the last window
     compute_ms_max: float = 0.0
     published: int = 0
@@ -147,6 +148,7 @@ class Agent:
         self._near_cell: tuple[int, int] | None = None
         self._near_pub: zenoh.Publisher | None = None
         self._ids = set(sc.ids)
+        self._near_rng = np.random.default_rng([seed, rid, 0x5AFE])
 
     # ------------------------------------------------------------------ receive path (zenoh threads)
     def _handle(self, kind: str, handler, sample: zenoh.Sample, now: float) -> None:
@@ -214,6 +216,10 @@ class Agent:
         parts = key.split("/")
         j = self.keys.robot_id(key)
         m = protocol.decode("near", sample.payload.to_bytes(), sender=j)
+        # the simulated radio carries these too: nothing from a failed robot, each lost at its link's rate
+        if j != self.rid and self._near_rng.random() < self.radio.model.loss_of(j, self.rid):
+            self.stats.near_lost += 1
+            return
         self.near.take((int(parts[3]), int(parts[4])), m, now)
         self.counter.ok("near")
 

@@ -19,12 +19,12 @@ import pytest
 SWARM_MODULES = frozenset({
     "test_bench_floor", "test_bench_latency", "test_hostile", "test_hosts", "test_lockstep", "test_mixed_run",
     "test_netlab", "test_netns", "test_operator_stop", "test_processes", "test_record", "test_router", "test_scene",
-    "test_security", "test_docs_run", "test_status",
+    "test_security", "test_docs_run", "test_status", "test_safety_processes",
 })
 # the modules that keep a core busy and time nothing: last on their worker, at the lowest priority
 CPU_BOUND_MODULES = frozenset({
     "test_agent_controller", "test_estimator", "test_fast_reference", "test_paper_scenario", "test_plausible",
-    "test_start_and_gains", "test_sweep", "test_wheel", "test_safety",
+    "test_start_and_gains", "test_sweep", "test_wheel", "test_safety", "test_safety_suite",
 })
 BACKGROUND_NICE = 19
 
