@@ -314,7 +314,8 @@ class Deployment:
                 self._spawn(f"bridge{r.id}", self._cli(*bridge_args(self.sc, r, self.endpoint)), False)
         if self.host is None or self.host.world:  # the mission clock starts once every bridged vehicle can move
             try:
-                wait_until_ready(self.sc, self.endpoint, self._bridge_gone, self.say, self.stop, self.ready_timeout_s)
+                wait_until_ready(self.sc, self.endpoint, self._bridge_gone, self.say, self.stop, self.ready_timeout_s,
+                                 self.keys)
             except VehiclesNotReadyError as exc:
                 raise DeployError(str(exc)) from None
         world = ["world", scen, "--connect", self.endpoint, "--speed", str(self.speed),

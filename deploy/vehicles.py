@@ -14,6 +14,7 @@ import math
 import threading
 import time
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any
 
 import zenoh
@@ -21,6 +22,7 @@ import zenoh
 from swarmshape import protocol
 from swarmshape.protocol import Keys
 from swarmshape.scenario import Robot, Scenario
+from swarmshape.security import secured
 from swarmshape.transport import ZenohOptions
 
 READY_TIMEOUT_S = 150.0  # above the bridge's own start-up bounds (connect 30 s, GUIDED 30 s, arming 90 s)
@@ -43,12 +45,13 @@ def bridge_args(sc: Scenario, r: Robot, endpoint: str) -> list[str]:
 
 
 def wait_until_ready(sc: Scenario, endpoint: str, alive: Callable[[int], str | None], say: Callable[[str], None],
-                     stop: threading.Event, timeout_s: float = READY_TIMEOUT_S) -> float:
+                     stop: threading.Event, timeout_s: float = READY_TIMEOUT_S, keys: Path | None = None) -> float:
     """Block until every bridged robot's vehicle status says ``ready`` (or driving); returns the seconds waited.
 
     ``alive(rid)`` returns None while robot ``rid``'s bridge process runs, else why it is gone (its exit and last
     log lines). Raises VehiclesNotReadyError on a dead bridge, a stop request or the timeout, naming each vehicle's
-    state and last refusal.
+    state and last refusal. ``keys``: the swarm's keys folder; the wait then joins over TLS as a read-only observer
+    (the recorder's identity, as the run's supervisor does).
     """
     bridged = [r.id for r in sc.robots if r.mavlink is not None]
     if not bridged:
@@ -57,7 +60,7 @@ def wait_until_ready(sc: Scenario, endpoint: str, alive: Callable[[int], str | N
     seen: dict[int, tuple[str, str]] = {}
     say(f"run: waiting for the bridged vehicle(s) of robot(s) {bridged} to be ready (up to {timeout_s:g} s; SITL "
         "takes about 45 s after boot)")
-    with ZenohOptions(mode="client", connect=[endpoint]).open() as session:
+    with secured(ZenohOptions(mode="client", connect=[endpoint]), keys, "recorder").open() as session:
         subs = {rid: session.declare_subscriber(keys.vehicle_status(rid), zenoh.handlers.RingChannel(64))
                 for rid in bridged}
         next_report = t0 + _REPORT_S

@@ -155,7 +155,9 @@ def grants(sc: Scenario, role: str) -> Grants:
                       token=(k.alive(i),), watch=tuple(k.alive(j) for j in nb))
     if kind == "bridge":
         i = int(rid)
-        return Grants(put=(k.state(i), k.vehicle_status(i)), sub=(k.cmd(i), k.stop))
+        # what the bridge reads and writes (bridge/mavlink_bridge.py): the mission clock its commands are checked
+        # against, its agent's commands and liveliness (a lost agent is a stop), the operator's stop
+        return Grants(put=(k.state(i), k.vehicle_status(i)), sub=(k.cmd(i), k.stop, k.clock), watch=(k.alive(i),))
     if kind == "world":
         sim = sc.world_vehicles
         return Grants(put=(*(k.state(i) for i in sim), *(k.step(i) for i in sim), k.clock, k.radio, k.events),

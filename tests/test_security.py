@@ -177,6 +177,11 @@ def test_permissions_follow_the_design_and_deny_everything_else(keys):
     assert set(copying.put) - set(g.put) == {k.consensus_copy(3)}
     assert set(copying.sub) - set(g.sub) == {k.consensus_copy(j) for j in sc.neighbours(3)}
     assert not grants(sc, "recorder").put and grants(sc, "recorder").sub == (k.all,)
+    # a bridge hears the clock its commands are checked against and its agent's liveliness (issue 34: it heard
+    # neither, and dropped every command while its agent counted the robot as tracking)
+    b = grants(sc, "bridge-5")
+    assert set(b.put) == {k.state(5), k.vehicle_status(5)} and set(b.sub) == {k.cmd(5), k.stop, k.clock}
+    assert b.watch == (k.alive(5),) and not b.token
     # one host's share of a multi-host deployment: its router's settings and its processes'
     conf = host_configs(sc, keys["dir"], "router-a", ["agent-1", "agent-2"], ["router-a", "router-b"])
     assert set(conf) == {"router-a", "agent-1", "agent-2"}
