@@ -6,10 +6,15 @@ Like the agent's controller, every rule lives here once and is tested without a 
 (tests/test_bridge_core.py).
 
 - Command checks (:meth:`BridgeCore.offer`), as the agents check their neighbours' messages: a
-  command whose seq does not go forward, whose mission time ``t`` is off the bridge's clock by more
-  than the command window, or whose values exceed the vehicle's limits is dropped and counted, never
-  clipped into motion. A seq may start over only with a new agent process (its liveliness token
-  appeared: :meth:`BridgeCore.new_agent`).
+  command whose mission time ``t`` is off the bridge's clock by more than the command window, that is
+  not newer by ``(t, seq)`` than the last one taken, or whose values exceed the vehicle's limits is
+  dropped and counted, never clipped into motion. ``t`` orders first and is bounded by the window, so
+  a forged command with a huge seq is newer only until the honest agent's ``t`` passes its ``t``: at
+  most one window (a seq alone ordered them once, and one forged seq of 1e9 refused every later honest
+  command for the rest of the run). The first drop of each reason is logged with what fixes it
+  (:data:`DROP_FIXES`); commands that arrive while none is taken make the vehicle ``refusing``.
+- The operator's stop (:meth:`BridgeCore.operator`) latches: the vehicle brakes, holds and takes no
+  command until a resume newer than the stop arrives.
 - Stops brake (:meth:`BridgeCore.step`): on a stale command, the agent's stop, a lost agent or
   shutdown, the bridge sends zero-velocity GUIDED setpoints until the measured speed is below
   ``stop_speed`` or ``brake_timeout_s`` has passed, and only then selects HOLD. ArduRover's HOLD
@@ -17,7 +22,7 @@ Like the agent's controller, every rule lives here once and is tested without a 
   GUIDED is braked by the speed controller (AR_AttitudeControl::get_throttle_out_stop).
 - Mode supervision: a mode someone else selects is respected ("handed_off") until GUIDED is
   selected again; a mode the bridge asked for itself in the last ``OWN_REQUEST_S`` is its own.
-- Ready state: ``connecting``, ``arming``, ``ready``, ``driving``, ``handed_off``, ``lost``, with the
+- Ready state: ``connecting``, ``arming``, ``ready``, ``driving``, ``refusing``, ``handed_off``, ``lost``, with the
   last refusal the vehicle gave (protocol.VEHICLE_READY). Only ``ready`` and ``driving`` let an agent
   count as tracking (protocol.VEHICLE_CAN_MOVE).
 """
@@ -29,6 +34,7 @@ from collections import Counter, deque
 from dataclasses import dataclass, field
 from typing import Any
 
+from swarmshape import plausible
 from swarmshape.bridge import ardurover as ar
 from swarmshape.bridge.geodesy import Datum, yaw_ned_to_heading_enu
 
@@ -38,6 +44,28 @@ HOLD_CONFIRM_S = 1.5  # after braking, how long shutdown waits for the vehicle t
 TEXT_REPEAT_S = 60.0  # a vehicle text is logged again only after it has been absent this long
 _REFUSAL_PREFIXES = ("PreArm", "Arm", "Flight mode", "No such mode", "ERROR", "Mode change")
 _TOL = 1e-6  # relative slack of the limit checks: the agent's own saturation rounds to the limit
+OPERATOR_STOP = "operator stop"
+# each reason a command or an operator message is dropped for, and what would fix it (logged at its first drop)
+DROP_FIXES = {
+    "no_clock": "no clock: start the bridge with --epoch 0 (agents on the wall clock) or a world (swarm run starts "
+                "one); in a secured swarm the bridge's grant must let it hear world/clock",
+    "time_off_clock": "the command's mission time is off the bridge's clock by more than --cmd-timeout: the agent and "
+                      "the bridge follow different clocks (--epoch against the world's), or a sender replays or "
+                      "forges commands",
+    "not_newer": "the command is not newer (t, then seq) than the last one taken: a duplicate, a replay, or a second "
+                 "sender on this robot's key (in an open swarm anyone can publish there: secure it, docs/security.md)",
+    "speed_beyond_limit": "the command's speed is beyond --max-speed: give the agent and the bridge the same vehicle "
+                          "limits (swarm run does, from the scenario's vehicle table)",
+    "steer_rate_beyond_limit": "the command's steering rate is beyond --max-steer-rate: give the agent and the bridge "
+                               "the same vehicle limits",
+    "steering_beyond_limit": "the command's steering angle is beyond --max-steer: give the agent and the bridge the "
+                             "same vehicle limits",
+    "operator_stop": "the operator stopped the swarm: the vehicle holds until the operator resumes (swarm resume)",
+    "resume_off_clock": f"a resume whose time is more than {plausible.TIME_WINDOW_S:g} s off this host's clock: "
+                        "synchronise the operator's and this host's clocks (NTP), then resume again",
+    "resume_not_newer": "a resume not newer than the stop it would release (a replay, or the operator's clock is "
+                        "behind): resume again",
+}
 
 
 @dataclass(frozen=True)
@@ -288,6 +316,9 @@ class BridgeCore:
         self.brake_since: float | None = None
         self.braked = False  # the current stop has finished braking: HOLD
         self.shutdown_since: float | None = None
+        self.operator_stopped = False  # latched by the operator's stop until a newer resume
+        self._operator_order: tuple[float, int] | None = None  # (t, seq) of the newest plausible stop or resume
+        self._last_drop: float | None = None  # when the last command was dropped (monotonic)
         self._last_step: float | None = None
         self._texts: dict[str, float] = {}
 
@@ -297,21 +328,24 @@ class BridgeCore:
         reason = self._check(msg, arrival, mission_t)
         if reason is not None:
             self.drops[reason] += 1
+            self._last_drop = arrival
             return reason
         self.cmd = Command(float(msg["speed"]), float(msg["steer_rate"]), bool(msg["stop"]), float(msg["t"]),
                            int(msg["seq"]), arrival)
         return None
 
     def _check(self, msg: dict[str, Any], arrival: float, mission_t: float | None) -> str | None:
-        lim, last = self.cfg.limits, self.cmd
-        if last is not None and msg["seq"] <= last.seq:
-            return "seq_not_increasing"
+        lim, last, window = self.cfg.limits, self.cmd, self.cfg.cmd_window_s
+        if self.operator_stopped:
+            return "operator_stop"
         if mission_t is None:
             return "no_clock"
-        if abs(msg["t"] - mission_t) > self.cfg.cmd_window_s:
+        if abs(msg["t"] - mission_t) > window:
             return "time_off_clock"
-        if last is not None and msg["t"] < last.t and arrival - last.arrival <= self.cfg.cmd_window_s:
-            return "time_backwards"
+        # the order binds only within two windows of the last command taken: anything it could refuse after that
+        # is off the clock anyway, and a clock that started over (a new world) is not refused for good
+        if last is not None and arrival - last.arrival <= 2 * window and (msg["t"], msg["seq"]) <= (last.t, last.seq):
+            return "not_newer"
         if abs(msg["speed"]) > lim.max_speed * (1 + _TOL):
             return "speed_beyond_limit"
         if abs(msg["steer_rate"]) > lim.max_steer_rate * (1 + _TOL):
@@ -327,6 +361,42 @@ class BridgeCore:
 
     def fresh(self, now: float) -> bool:
         return self.cmd is not None and now - self.cmd.arrival <= self.cfg.cmd_timeout_s
+
+    def refusing(self, now: float) -> bool:
+        """Commands arrive and none is taken: the vehicle does not do what its agent asks (not "tracking")."""
+        recent = self._last_drop is not None and now - self._last_drop <= self.cfg.cmd_timeout_s
+        return recent and not self.fresh(now)
+
+    # -- the operator's stop
+    def operator(self, msg: dict[str, Any], wall_now: float) -> str | None:
+        """One decoded operator message (kind "stop", ``t`` the operator's wall clock); returns the drop reason
+        (counted) or None when taken.
+
+        A stop latches whatever its time (an operator whose clock is off must still stop the swarm); only one within
+        the window and not newer than the resume taken last is refused, as a duplicate delivered late. A resume
+        releases it only when it is newer by ``(t, seq)`` than the stop and within plausible.TIME_WINDOW_S of this
+        host's clock, so a forged resume from the far future neither releases a stop nor outranks the operator's
+        next one. Only times within that window enter the order, for the same reason."""
+        order = (msg["t"], msg["seq"])
+        on_time = abs(msg["t"] - wall_now) <= plausible.TIME_WINDOW_S
+        newer = self._operator_order is None or order > self._operator_order
+        reason = None
+        if msg["stop"]:
+            if on_time and not newer and not self.operator_stopped:
+                reason = "not_newer"
+            else:
+                self.operator_stopped = True
+        elif not on_time:
+            reason = "resume_off_clock"
+        elif not newer:
+            reason = "resume_not_newer"
+        elif self.operator_stopped:
+            self.operator_stopped, self.cmd = False, None  # a command from before the stop drives nothing
+        if reason is not None:
+            self.drops[reason] += 1
+        elif on_time and newer:
+            self._operator_order = order
+        return reason
 
     # -- vehicle texts
     def vehicle_text(self, text: str, now: float) -> bool:
@@ -366,7 +436,8 @@ class BridgeCore:
             return Decision((0.0, 0.0) if obs.mode == ar.GUIDED else None, request, "arming",
                             f"vehicle disarmed (last refusal: {self.refusal or 'none'})", obs.shutdown, events)
         cmd = self.cmd
-        moving = cmd is not None and self.fresh(now) and not cmd.stop and obs.agent_alive and not obs.shutdown
+        moving = (cmd is not None and self.fresh(now) and not cmd.stop and obs.agent_alive and not obs.shutdown
+                  and not self.operator_stopped)
         reason = self._stop_reason(obs, moving)
         if reason is None:
             self.stop_reason, self.brake_since, self.braked = None, None, False
@@ -414,6 +485,8 @@ class BridgeCore:
             note = f"{reason}: HOLD" if holding else f"selecting {ar.mode_name(target)}"
         if setpoint is not None:
             self.touched = True
+        if ready == "ready" and self.refusing(now):
+            ready = "refusing"
         finished = False
         if self.shutdown_since is not None:
             finished = (not self.touched or want is None or obs.mode == ar.HOLD
@@ -429,6 +502,8 @@ class BridgeCore:
             return None
         if obs.shutdown:
             return "shutting down"
+        if self.operator_stopped:
+            return OPERATOR_STOP
         if not obs.agent_alive:
             return "agent lost"
         if self.cmd is None:

@@ -24,8 +24,10 @@ Rover/mode_guided.cpp, ArduRover 4.7.0-dev; see docs/bridge.md):
   rear axle, so 0 is right there; on a real car measure it.
 
 Safety (the rules are bridge/core.py's, this module only does the I/O): commands are checked
-(seq, mission time against the bridge's clock, vehicle limits) and dropped, not clipped. A stale
-command, the agent's stop, a lost agent (its liveliness token gone) and SIGTERM/Ctrl-C all brake
+(mission time against the bridge's clock, order by (t, seq), vehicle limits) and dropped, not clipped;
+the vehicle status carries the drops by reason, and the first of each reason is logged with its fix.
+A stale command, the agent's stop, the operator's stop (latched until a resume), a lost agent (its
+liveliness token gone) and SIGTERM/Ctrl-C all brake
 with zero-velocity GUIDED setpoints until the vehicle is slower than ``stop_speed`` (or
 ``brake_timeout_s`` passed), then select HOLD; on SIGTERM the bridge returns after that, within
 ``brake_timeout_s + 1.5`` s and at most ``ZENOH_CLOSE_S`` more for its zenoh session. A mode
@@ -52,6 +54,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from swarmshape.bridge import ardurover as ar
 from swarmshape.bridge.core import (
+    DROP_FIXES,
     MODE_RESEND_S,
     BootClock,
     BridgeCore,
@@ -67,7 +70,7 @@ from swarmshape.bridge.core import (
 from swarmshape.bridge.geodesy import Datum, wrap_pi
 from swarmshape.bridge.link import BridgeError, MavlinkLink, check_connection
 from swarmshape.clock import Clock, SimClock, WallClock
-from swarmshape.protocol import DropCounter, Keys, ProtocolError, decode, encode
+from swarmshape.protocol import COUNTS_ITEMS, DropCounter, Keys, ProtocolError, decode, encode, printable
 from swarmshape.transport import ZenohOptions, close_within
 
 MAV = mavlink2
@@ -82,6 +85,7 @@ _ARM_RESEND_S = 1.0
 _GUIDED_SETTLE_S = 1.0  # GUIDED must hold this long (4 heartbeats) before start-up counts it as reached
 _FIX_STALE_S = 1.0
 ZENOH_CLOSE_S = 1.0  # after the vehicle is stopped, how long the bridge waits for its zenoh session to close
+STOPPING = "stopping: braking, then HOLD"
 
 
 class _StopRequestedError(Exception):
@@ -239,6 +243,7 @@ class Bridge:
         session = self.cfg.zenoh.open()
         try:
             subs = [session.declare_subscriber(self.keys.cmd(rid), self._on_cmd),
+                    session.declare_subscriber(self.keys.stop, self._on_stop),
                     session.liveliness().declare_subscriber(self.keys.alive(rid), self._on_alive, history=True)]
             if isinstance(self.clock, SimClock):
                 subs.append(session.declare_subscriber(self.keys.clock, self._on_clock))
@@ -270,20 +275,52 @@ class Bridge:
         try:
             msg = decode("cmd", sample.payload.to_bytes(), sender=self.cfg.robot_id)
         except ProtocolError as err:
-            self.drops.drop("cmd", err)
+            self._dropped("cmd", err)
             return
         with self._lock:
-            reason = self.core.offer(msg, time.monotonic(), self.clock.now())
+            mission_t = self.clock.now()
+            reason = self.core.offer(msg, time.monotonic(), mission_t)
         if reason is None:
             self.drops.ok("cmd")
         else:
-            self.drops.drop("cmd", ProtocolError(reason, f"seq {msg['seq']} t {msg['t']:.3f}: {reason}"))
+            clock = "none" if mission_t is None else f"{mission_t:.3f}"
+            self._dropped("cmd", ProtocolError(reason, f"seq {msg['seq']} t {msg['t']:.3f}, bridge's clock {clock}"))
+
+    def _on_stop(self, sample: Any) -> None:
+        """The operator's stop (latched: brake, HOLD, take no command) or resume."""
+        try:
+            msg = decode("stop", sample.payload.to_bytes())
+        except ProtocolError as err:
+            self._dropped("stop", err)
+            return
+        with self._lock:
+            was = self.core.operator_stopped
+            reason = self.core.operator(msg, time.time())
+            now = self.core.operator_stopped
+        if reason is not None:
+            self._dropped("stop", ProtocolError(reason, f"stop={msg['stop']} t {msg['t']:.3f} seq {msg['seq']}"))
+            return
+        self.drops.ok("stop")
+        if now != was:
+            why = printable(msg.get("reason", ""))[:200]
+            self._log(f"operator {'stop: braking, then HOLD until resumed' if now else 'resume: commands drive again'}"
+                      + (f" ({why})" if why else ""))
+
+    def _dropped(self, kind: str, err: ProtocolError) -> None:
+        """Count a dropped message by reason; the first of each reason is logged with what would fix it."""
+        label = f"{kind}.{err.reason}"
+        first = not self.drops.dropped[label]
+        self.drops.drop(kind, err)
+        if first:
+            fix = DROP_FIXES.get(err.reason, "a malformed or foreign message: check its sender")
+            self._log(f"dropped a {kind} message ({printable(err)[:160]}): {fix}; counting the rest as {label} "
+                      "in the vehicle status")
 
     def _on_clock(self, sample: Any) -> None:
         try:
             m = decode("clock", sample.payload.to_bytes())
         except ProtocolError as err:
-            self.drops.drop("clock", err)
+            self._dropped("clock", err)
             return
         assert isinstance(self.clock, SimClock)
         self.clock.update(m["t"], m["speed"])
@@ -316,9 +353,10 @@ class Bridge:
         if v.texts:
             parts.append(f"last: {v.texts[-1]}")
         ready = self.ready if self.phase != "stopped" else "lost"
+        drops = dict(sorted(self.drops.dropped.items())[:COUNTS_ITEMS])
         self._put(self._status_pub, "vehicle", {"heartbeat_ok": self._hb_ok, "mode": mode, "armed": v.armed,
                                                 "detail": "; ".join(parts)[:256], "ready": ready,
-                                                "refusal": self.core.refusal[:200]})
+                                                "refusal": self.core.refusal[:200], "drops": drops})
 
     def _publish_state(self, now: float) -> None:
         v, fix = self.vehicle, self.vehicle.fix
@@ -456,7 +494,7 @@ class Bridge:
             self._next_gcs_heartbeat = now + _GCS_HEARTBEAT_PERIOD_S
             self.link.send(MAV.MAVLink_heartbeat_message(MAV.MAV_TYPE_GCS, MAV.MAV_AUTOPILOT_INVALID, 0, 0,
                                                      MAV.MAV_STATE_ACTIVE, 3))
-        if self.phase != "running":
+        if self.phase not in ("running", STOPPING):  # start-up: the core has nothing to drive yet
             with self._lock:
                 self.ready = self.core.step(self._observe(now, started=False)).ready
         self._publish_status(now)
@@ -646,7 +684,7 @@ class Bridge:
         """The core's stop sequence until it says done: brake in GUIDED, then HOLD (bounded in time)."""
         if not self.core.touched or self.vehicle.mode is None:
             return
-        self.phase = "stopping: braking, then HOLD"
+        self.phase = STOPPING
         period = 1.0 / self.cfg.rate_hz
         end = time.monotonic() + self.cfg.core_config().exit_bound_s + 1.0  # the core ends first; a guard
         t_stop = time.monotonic()

@@ -146,7 +146,8 @@ class Keys:
 # A field spec is one of: "float" (finite), "int", "bool", "str", ("floats", n) (list of n finite floats),
 # ("floats?", n) (same, or None), "ids" (list of non-negative ints), "edges" (map int -> n floats),
 # "ticks" (map non-negative int -> int), "anchor" ([tick, robot id, 9 finite floats]),
-# "map" (any map; checked by the kind's own validator), plus optional fields marked with a trailing "?".
+# "map" (any map; checked by the kind's own validator), "counts" (map short label -> non-negative int), plus
+# optional fields marked with a trailing "?".
 _COMMON = {"v": "int", "t": "float", "seq": "int"}
 # Every message this build sends names its kind in KIND_FIELD, and a message that names another kind than its key's
 # is refused (reason wrong_kind). A message without it (an older build's, or packed by hand) is read as its key
@@ -176,9 +177,10 @@ SCHEMAS: dict[str, dict[str, Any]] = {
                   "mode": "str", "neighbours": "ids", "stats": "map", "mission_t": "float",
                   "zeta": ("floats", 5), "disagreement": "float?"},
     # bridge -> agent: the health of the real vehicle link. ready: what the vehicle can do (connecting, arming,
-    # ready, driving, handed_off, lost; only ready and driving can move); refusal: the vehicle's last refusal.
+    # ready, driving, refusing, handed_off, lost; only ready and driving can move); refusal: the vehicle's last
+    # refusal; drops: the messages the bridge dropped since it started, by "kind.reason" (cmd.no_clock, ...).
     "vehicle": {**_COMMON, "id": "int", "heartbeat_ok": "bool", "mode": "str", "armed": "bool",
-                "detail": "str?", "ready": "str?", "refusal": "str?"},
+                "detail": "str?", "ready": "str?", "refusal": "str?", "drops": "counts?"},
     # world -> agent, in a lock-step run (swarm run --lockstep), before the clock of tick k: which neighbours'
     # consensus messages of tick k - 1 the radio lets through to this robot, each with the tick it is first used in.
     "step": {**_COMMON, "id": "int", "k": "int", "arrivals": "ticks"},
@@ -201,12 +203,14 @@ SCHEMAS: dict[str, dict[str, Any]] = {
 }
 
 
-VEHICLE_READY = ("connecting", "arming", "ready", "driving", "handed_off", "lost")  # the vehicle kind's ready
+# the vehicle kind's ready; refusing: commands arrive and the bridge takes none of them (its drops say why)
+VEHICLE_READY = ("connecting", "arming", "ready", "driving", "refusing", "handed_off", "lost")
 VEHICLE_CAN_MOVE = ("ready", "driving")  # the ready states in which an agent may count its vehicle as able to move
 
 MAX_ID_DIGITS = 9  # robot ids below 10**9
 ANCHOR_LENGTH = 11  # a frame anchor on the wire: tick, proposer, T (2 x 2, row-major), nominal shape (5)
 MAP_DEPTH, MAP_ITEMS = 6, 256  # a free-form map field nests at most this deep and holds at most this many entries
+COUNTS_ITEMS, COUNTS_LABEL = 64, 64  # a counts field: at most this many entries, labels at most this long
 
 
 def printable(text: Any) -> str:
@@ -262,6 +266,13 @@ def _check_field(kind: str, name: str, spec: Any, value: Any) -> Any:
         if not _bounded_map(value):
             raise bad(f"map nested deeper than {MAP_DEPTH} or with more than {MAP_ITEMS} entries")
         return value
+    if spec == "counts":
+        if not (isinstance(value, dict) and len(value) <= COUNTS_ITEMS
+                and all(isinstance(k, str) and len(k) <= COUNTS_LABEL for k in value)
+                and all(isinstance(n, int) and not isinstance(n, bool) and n >= 0 for n in value.values())):
+            raise bad(f"expected a map of at most {COUNTS_ITEMS} labels of at most {COUNTS_LABEL} characters -> "
+                      "non-negative integer")
+        return dict(value)
     if spec == "ids":
         if not isinstance(value, (list, tuple)) or len(value) > 10000:
             raise bad("expected a list of robot ids")
@@ -367,6 +378,8 @@ def _fast_type(spec: Any) -> Any:
         "float": Annotated[float, _FINITE], "int": int, "bool": bool, "map": dict,
         "str": Annotated[str, msgspec.Meta(max_length=256)],
         "ids": Annotated[list[_ID], msgspec.Meta(max_length=10000)],
+        "counts": Annotated[dict[Annotated[str, msgspec.Meta(max_length=COUNTS_LABEL)], _ID],
+                            msgspec.Meta(max_length=COUNTS_ITEMS)],
         "ticks": Annotated[dict[_ID, int], msgspec.Meta(max_length=10000)],
         "edges": Annotated[dict[_ID, _floats(N_CHANNELS)], msgspec.Meta(max_length=10000)],
         "pairs": Annotated[list[tuple[_ID, _ID]], msgspec.Meta(max_length=100000)],

@@ -28,6 +28,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from swarmshape import protocol
 from swarmshape.bridge import ardurover as ar
+from swarmshape.bridge.core import DROP_FIXES
 from swarmshape.bridge.geodesy import Datum
 from swarmshape.bridge.mavlink_bridge import Bridge, BridgeConfig, BridgeError
 from swarmshape.bridge.rover_emulator import RoverConfig, RoverEmulator
@@ -376,19 +377,26 @@ def test_forged_and_out_of_limit_commands_are_dropped_not_clipped(swarm: Swarm, 
                                "stop": False}))
 
     end = time.monotonic() + 1.5
-    seq, fastest = 0, 0.0
+    seq, fastest, replayed = 0, 0.0, time.time()
     while time.monotonic() < end:
         seq += 1
         put(0.0, seq, 1.0)  # mission time far off the bridge's clock
-        put(time.time(), 7, 1.0)  # a constant seq (first accepted once at most)
+        put(replayed, 7, 1.0)  # one command replayed (first accepted once at most)
         put(time.time(), 10_000 + seq, 1e9)  # beyond the speed limit
         put(time.time(), 20_000 + seq, 1.0, steer_rate=50.0)  # beyond the steering-rate limit
         time.sleep(0.05)
         fastest = max(fastest, abs(emu.truth().speed))
     drops = rb.bridge.drops.dropped
     assert drops["cmd.time_off_clock"] >= 20 and drops["cmd.speed_beyond_limit"] >= 20
-    assert drops["cmd.steer_rate_beyond_limit"] >= 1 and drops["cmd.seq_not_increasing"] >= 1
-    assert rb.bridge.drops.accepted["cmd"] == 1, "only the first command with seq 7 was good"
+    assert drops["cmd.steer_rate_beyond_limit"] >= 1 and drops["cmd.not_newer"] >= 1
+    assert rb.bridge.drops.accepted["cmd"] == 1, "only the first of the replayed command was good"
+    # the status carries the drops by reason, and the log says once per reason what would fix it
+    status = wait_for(lambda: (v := swarm.last_vehicle(0)) and v.get("drops", {}).get("cmd.speed_beyond_limit", 0)
+                      >= 20 and v, 3, "drops by reason in the vehicle status")
+    assert {"cmd.time_off_clock", "cmd.not_newer", "cmd.steer_rate_beyond_limit"} <= set(status["drops"])
+    for reason in ("time_off_clock", "not_newer", "speed_beyond_limit", "steer_rate_beyond_limit"):
+        said = [line for line in rb.lines if f"counting the rest as cmd.{reason}" in line]
+        assert len(said) == 1 and DROP_FIXES[reason] in said[0], (reason, said)
     assert fastest < 1.0 + 1e-6, f"{fastest:.2f} m/s: only that 1 m/s command, for a command timeout, moved it"
 
 

@@ -11,6 +11,7 @@ import pytest
 
 from swarmshape.bridge import ardurover as ar
 from swarmshape.bridge.core import (
+    DROP_FIXES,
     BootClock,
     BridgeCore,
     CoreConfig,
@@ -292,11 +293,11 @@ def test_command_checks_drop_and_count() -> None:
     core = BridgeCore(CFG)
     assert core.offer(cmd(5, 10.0), 100.0, 10.0) is None
     cases = [
-        (cmd(5, 10.05), "seq_not_increasing"),
-        (cmd(4, 10.05), "seq_not_increasing"),
+        (cmd(5, 10.0), "not_newer"),  # a duplicate or replay
+        (cmd(4, 10.0), "not_newer"),
+        (cmd(6, 9.9), "not_newer"),  # overtaken: t orders first
         (cmd(6, 0.0), "time_off_clock"),
         (cmd(6, 10.6), "time_off_clock"),
-        (cmd(6, 9.9), "time_backwards"),
         (cmd(6, 10.05, speed=1e9), "speed_beyond_limit"),
         (cmd(6, 10.05, speed=-2.1), "speed_beyond_limit"),
         (cmd(6, 10.05, steer_rate=1.6), "steer_rate_beyond_limit"),
@@ -307,10 +308,71 @@ def test_command_checks_drop_and_count() -> None:
     assert core.cmd is not None and core.cmd.seq == 5 and core.cmd.speed == 1.0, "nothing was clipped in"
     assert sum(core.drops.values()) == len(cases) and core.drops["time_off_clock"] == 2
     assert core.offer(cmd(6, 10.05, speed=2.0, steer_rate=-1.5, steering=0.6), 100.05, 10.05) is None, "at the limit"
-    assert core.offer(cmd(1, 13.0), 103.0, 13.0) == "seq_not_increasing", "however long the gap"
+    assert core.offer(cmd(1, 10.05), 100.1, 10.1) == "not_newer", "a seq that starts over at the same t"
     core.new_agent()
-    assert core.offer(cmd(1, 13.0), 103.0, 13.0) is None, "a new agent process's seq starts over"
+    assert core.offer(cmd(1, 10.05), 100.1, 10.1) is None, "a new agent process's seq starts over"
     assert core.offer(cmd(2, 13.0), 103.0, None) == "no_clock"
+    assert set(core.drops) <= set(DROP_FIXES), "every reason says what fixes it"
+
+
+def test_a_forged_seq_far_ahead_refuses_the_honest_agent_for_at_most_one_window() -> None:
+    """Issue 34: one command with seq 1e9 was taken, then every honest command was refused as not newer for the
+    rest of the run. Now t orders first and is bounded by the command window, so the forged command outranks the
+    honest ones only until their t passes its t: at most the window (0.5 s here) of an agent at 20 Hz."""
+    for lead in (0.0, CFG.cmd_window_s):  # plausible values and t now, as in the issue; t at the window's edge
+        core, refused = BridgeCore(CFG), []
+        for i in range(60):  # 3 s of the honest agent at 20 Hz, arrival = mission time
+            t = 10.0 + i * 0.05
+            if i == 20:
+                assert core.offer(cmd(10**9, t + lead), t, t) is None, "plausible: taken (an open swarm)"
+            if core.offer(cmd(i + 1, t), t, t) is not None:
+                refused.append(t)
+        assert not refused or refused[-1] - refused[0] <= CFG.cmd_window_s + 1e-9, refused
+        assert core.cmd is not None and core.cmd.seq == 60, "the honest agent drives again"
+    assert core.offer(cmd(10**12, 10.0 + 3.0 + 60.0), 13.0, 13.0) == "time_off_clock", "far-future t: refused"
+
+
+def test_commands_that_arrive_and_are_all_dropped_make_the_vehicle_refusing() -> None:
+    """A bridge that drops every command of its agent (issue 34: no clock) must not pass for a ready vehicle, or
+    the agent counts its robot as tracking while the rover stands."""
+    core = BridgeCore(CFG)
+    core.supervisor.take_control()
+    for i in range(10):
+        assert core.offer(cmd(i + 1, i * 0.05), i * 0.05, None) == "no_clock"
+    assert core.step(Observation(0.5, True, ar.GUIDED, True, 0.0)).ready == "refusing"
+    assert core.step(Observation(0.45 + CFG.cmd_timeout_s + 0.01, True, ar.GUIDED, True, 0.0)).ready == "ready", \
+        "no command for a timeout: merely waiting"
+    assert core.offer(cmd(11, 1.0), 1.0, 1.0) is None
+    assert core.offer(cmd(10**6, 0.0), 1.0, 1.0) == "time_off_clock", "a stray command among taken ones"
+    assert core.step(Observation(1.0, True, ar.GUIDED, True, 0.0)).ready == "driving"
+
+
+def test_the_operators_stop_latches_until_a_newer_resume() -> None:
+    core, v, t = driving_core(1.0)
+    wall = 1_800_000_000.0
+    assert core.operator({"t": wall, "seq": 3, "stop": True}, wall) is None
+    t_hold, speed = brake_then_hold(v, t)
+    assert speed < CFG.stop_speed and t_hold - t < 1.0 + 0.3, "braked, then HOLD"
+    t = t_hold
+    for i in range(20):  # the agent goes on commanding: nothing moves, and the status says why
+        t += 0.05
+        assert core.offer(cmd(100 + i, t), t, t) == "operator_stop"
+        d = v.step(t)
+        assert v.mode == ar.HOLD and d.setpoint is None and d.ready == "refusing" and d.note == "operator stop: HOLD"
+    resume = {"t": wall + 2.0, "seq": 4, "stop": False}
+    assert core.operator({**resume, "t": wall - 1.0}, wall + 2.0) == "resume_not_newer"
+    assert core.operator({**resume, "t": wall + 60.0}, wall + 2.0) == "resume_off_clock", "forged far ahead"
+    assert core.operator({"t": wall + 1.0, "seq": 1, "stop": True}, wall + 2.0) is None, "a stop is always taken"
+    assert core.operator(resume, wall + 2.0) is None and not core.operator_stopped
+    assert core.operator({"t": wall + 1.0, "seq": 1, "stop": True}, wall + 2.5) == "not_newer", \
+        "a stop older than the resume, on time: a duplicate delivered late"
+    assert core.operator({"t": wall - 3600.0, "seq": 1, "stop": True}, wall + 2.5) is None and core.operator_stopped, \
+        "a stop from a clock an hour behind still stops"
+    assert core.operator({"t": wall + 3.0, "seq": 1, "stop": False}, wall + 3.0) is None
+    t += 0.05
+    assert core.offer(cmd(200, t), t, t) is None
+    assert v.step(t).request == ar.GUIDED
+    assert v.step(t + 0.05).ready == "driving"
 
 
 def test_steering_state_follows_accepted_commands_within_limits() -> None:

@@ -46,6 +46,7 @@ def field_value(spec):
         "float": numbers, "int": st.integers(-2**65, 2**65), "bool": st.booleans(),
         "str": texts, "map": st.dictionaries(st.text(max_size=8), free_form, max_size=8),
         "ids": st.lists(ids, max_size=8),
+        "counts": st.dictionaries(st.one_of(texts, ids), st.integers(-2**64, 2**64), max_size=8),
         "ticks": st.dictionaries(ids, st.integers(-2**64, 2**64), max_size=8),
         "edges": st.dictionaries(ids, st.lists(numbers, min_size=5, max_size=7), max_size=4),
         "pairs": st.lists(st.lists(ids, min_size=1, max_size=3), max_size=4),
@@ -84,6 +85,10 @@ def check_accepted(kind: str, m: dict) -> None:
             assert isinstance(v, str) and len(v) <= 256
         elif base == "map":
             assert protocol._bounded_map(v)
+        elif base == "counts":
+            assert len(v) <= protocol.COUNTS_ITEMS
+            assert all(isinstance(k, str) and len(k) <= protocol.COUNTS_LABEL and isinstance(n, int) and n >= 0
+                       for k, n in v.items())
         elif base in ("ids",):
             assert all(isinstance(i, int) and i >= 0 for i in v)
         elif base == "anchor":

@@ -21,7 +21,7 @@ VALID = {
                   "q_ref": [1.0, 2.0], "speed": 0.0, "steer_rate": 0.0, "heading": 0.0, "steering": 0.0,
                   "mode": "tracking", "neighbours": [1, 2], "stats": {"skipped": 0, "nested": {"a": [1, 2]}},
                   "mission_t": 0.14, "zeta": [0.0] * 5, "disagreement": None},
-    "vehicle": {"id": 3, "heartbeat_ok": True, "mode": "GUIDED", "armed": True},
+    "vehicle": {"id": 3, "heartbeat_ok": True, "mode": "GUIDED", "armed": True, "drops": {"cmd.no_clock": 4}},
     "clock": {"speed": 1.0},
     "radio": {"loss": 0.1, "delay_s": 0.0, "jitter_s": 0.0, "burst_length": 1.0, "disabled": [2],
               "cut": [[1, 2]], "link_loss": [[1, 3, 0.5], [2, 4, 1]]},
@@ -32,7 +32,8 @@ VALID = {
 # values a hostile or broken peer might put in any field
 HOSTILE = [None, True, False, 0, -1, 2**63, 1.5, math.nan, math.inf, -math.inf, "x", "y" * 300, b"raw", [], [1.0],
            [math.nan] * 6, [1.0] * 6, [True] * 5, [1, -2], [[1, 2]], [[1, -2]], [[1, 2, 1.5]], [[1, 2, "a"]],
-           {}, {1: 2}, {-1: 2}, {"a": 1}, {1: [0.0] * 6}, {1: [0.0] * 5}, {1: True}, {True: 1}, {1: 2.5},
+           {}, {1: 2}, {-1: 2}, {"a": 1}, {"a": -1}, {"a": True}, {"a" * 65: 1},
+           {1: [0.0] * 6}, {1: [0.0] * 5}, {1: True}, {True: 1}, {1: 2.5},
            [1, 2] + [0.0] * 9, [-1, 2] + [0.0] * 9, [1.5, 2] + [0.0] * 9, [1, True] + [0.0] * 9,
            [1, 2, math.nan] + [0.0] * 8, [1, 2] + [0.0] * 10]
 
