@@ -9,6 +9,7 @@ to one telemetry period (5 cm) plus a loop tick old, so 15 cm.
 
 from __future__ import annotations
 
+import itertools
 import math
 import os
 import signal
@@ -398,6 +399,65 @@ def test_forged_and_out_of_limit_commands_are_dropped_not_clipped(swarm: Swarm, 
         said = [line for line in rb.lines if f"counting the rest as cmd.{reason}" in line]
         assert len(said) == 1 and DROP_FIXES[reason] in said[0], (reason, said)
     assert fastest < 1.0 + 1e-6, f"{fastest:.2f} m/s: only that 1 m/s command, for a command timeout, moved it"
+
+
+def test_a_forged_seq_far_ahead_costs_the_honest_agent_half_a_second_at_most(swarm: Swarm, emulators: Any,
+                                                                             bridges: Any) -> None:
+    """Issue 34: one forged command with seq 1e9 and plausible values (an open swarm) was taken, and every later
+    command of the honest agent was dropped as not newer for the rest of the run: the rover braked and stayed in
+    HOLD. Commands are now ordered by t first, bounded by the command window (0.5 s): a forged command put as far
+    ahead as the window allows outranks the honest agent's (20 Hz) for at most 0.5 s, 10 commands."""
+    emu = emulators()
+    rb = bridges(emu, arm=True, cmd_timeout_s=0.5)
+    agent = start_driving(swarm, emu, rb)
+    forger = swarm.session.declare_publisher(swarm.keys.cmd(0), congestion_control=zenoh.CongestionControl.BLOCK,
+                                             reliability=zenoh.Reliability.RELIABLE)
+    taken = rb.bridge.drops.accepted["cmd"]
+    forger.put(encode("cmd", {"t": time.time() + 0.45, "seq": 10**9, "id": 0, "speed": 1.0, "steer_rate": 0.0,
+                              "stop": False}))
+    forger.put(encode("cmd", {"t": time.time() + 3600.0, "seq": 10**12, "id": 0, "speed": 1.0, "steer_rate": 0.0,
+                              "stop": False}))
+    wait_for(lambda: rb.bridge.drops.accepted["cmd"] > taken + 25, 5, "honest commands taken again")
+    dropped = rb.bridge.drops.dropped
+    assert dropped["cmd.time_off_clock"] == 1, "the far-future one was refused outright"
+    assert dropped["cmd.not_newer"] <= 10, f"{dropped['cmd.not_newer']} honest commands refused (0.5 s at 20 Hz: 10)"
+    assert emu.truth().mode == "GUIDED" and emu.truth().speed > 0.9, "the honest agent still drives the rover"
+    forger.undeclare()
+    agent.pause()
+
+
+def test_the_operators_stop_brakes_holds_and_latches_until_resumed(swarm: Swarm, emulators: Any,
+                                                                   bridges: Any) -> None:
+    """``swarm/<name>/operator/stop`` from a plain session: the rover brakes, then holds, and its agent's commands
+    (still coming) do not move it until a resume newer than the stop."""
+    emu = emulators()
+    rb = bridges(emu, arm=True)
+    agent = start_driving(swarm, emu, rb)
+    operator = swarm.session.declare_publisher(swarm.keys.stop, congestion_control=zenoh.CongestionControl.BLOCK,
+                                               reliability=zenoh.Reliability.RELIABLE)
+    sampler = Sampler(emu)
+    t0, stopped_at = time.monotonic(), time.time()
+    operator.put(encode("stop", {"t": stopped_at, "seq": 1, "stop": True, "reason": "test"}))
+    wait_for(lambda: sampler.rows and sampler.rows[-1][1] == "HOLD", 5, "HOLD")
+    check_braked_stop(sampler.rows[:], t0, bound_s=2.0)
+    held_from = time.monotonic()
+    time.sleep(1.0)  # the agent commands 1 m/s all along: 20 commands, none taken
+    rows = [r for r in sampler.close() if r[0] >= held_from]
+    assert rows and all(r[1] == "HOLD" for r in rows), "held"
+    # in HOLD it only coasts down from below the 0.1 m/s brake threshold: never faster, never further than that
+    assert all(b[2] <= a[2] + 1e-3 for a, b in itertools.pairwise(rows)), "the agent's commands did not speed it up"
+    assert math.hypot(rows[-1][3] - rows[0][3], rows[-1][4] - rows[0][4]) <= rows[0][2] * 1.0 + 0.01
+    status = wait_for(lambda: (v := swarm.last_vehicle(0)) and v["drops"].get("cmd.operator_stop", 0) >= 10 and v,
+                      3, "the drops in the status")
+    assert status["ready"] == "refusing" and "operator stop: HOLD" in status["detail"]
+    assert any("operator stop: braking, then HOLD until resumed (test)" in line for line in rb.lines)
+    operator.put(encode("stop", {"t": time.time() + 3600.0, "seq": 2, "stop": False}))  # forged, far ahead
+    wait_for(lambda: rb.bridge.drops.dropped["stop.resume_off_clock"] == 1, 3, "the forged resume refused")
+    assert emu.truth().mode == "HOLD"
+    operator.put(encode("stop", {"t": time.time(), "seq": 4, "stop": False}))
+    wait_for(lambda: emu.truth().mode == "GUIDED" and emu.truth().speed > 0.5, 4, "driving again after the resume")
+    operator.undeclare()
+    agent.pause()
 
 
 def test_autopilot_heartbeat_loss_is_reported_and_state_stops(swarm: Swarm, emulators: Any, bridges: Any) -> None:
