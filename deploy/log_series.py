@@ -2,8 +2,10 @@
 
 Samples are aligned on the agents' tick index ``k`` (they all tick on one
 clock). The vehicles' states (the world's, or a bridge's: the ground truth)
-give positions; each agent's telemetry gives what it believed and did
-(estimate, gamma, z, inputs, the zeta it tracked). A robot is *running* from its
+give positions; a bridge stamps its states with Unix time (when the autopilot made the fix), and they
+are put on the mission's ticks through the recorder's receive time of the latest clock sample (the
+vehicle's states before and after the mission are left out, not counted); each agent's telemetry gives
+what it believed and did (estimate, gamma, z, inputs, the zeta it tracked). A robot is *running* from its
 first telemetry (warm-up included) to its last (to the end of the log if that came within
 ``END_GRACE_S`` of it: the shutdown, not the robot, ended it), and on every tick a neighbour's telemetry lists
 it among its live edges (its own may not reach the recorder), and *alive* (part of the swarm's
@@ -73,6 +75,9 @@ def series_from_log(path: Path | Sequence[Path], sc: Scenario, every: int = 1) -
     silent: list[dict[str, Any]] = []  # robots a lock-step world stopped waiting for, and when
     spans: list[tuple[int, int] | None] = []  # each segment's telemetry ticks
     facts: dict[str, Any] = {"log_complete": True, "telemetry_messages": 0, "channels": 0}
+    clock_offset: float | None = None  # Unix time minus mission time, by the latest clock sample's receive time
+    # each bridged robot's vehicle statuses: how many, how many said its commands were refused, its latest drops
+    vehicles: dict[str, dict[str, Any]] = {}  # by robot id, as summary.json has it
 
     def robot_of(topic: str) -> int:
         rid = keys.robot_id(topic)
@@ -88,9 +93,12 @@ def series_from_log(path: Path | Sequence[Path], sc: Scenario, every: int = 1) -
     for seg in paths:
         seg_facts: dict[str, Any] = {}
         lo = hi = None
-        for topic, _, m in read_messages(seg, seg_facts):
+        for topic, log_ns, m in read_messages(seg, seg_facts):
             kind = topic.rsplit("/", 1)[-1]
             try:
+                if topic == keys.clock:
+                    clock_offset = log_ns * 1e-9 - float(m["t"])
+                    continue
                 if kind == "telemetry" and topic.startswith(f"{keys.prefix}/robot/"):
                     r = robot_of(topic)
                     k = m["k"]
@@ -112,9 +120,19 @@ def series_from_log(path: Path | Sequence[Path], sc: Scenario, every: int = 1) -
                     moving[k, r] = m["mode"] == "tracking"
                     zeta[k] = m["zeta"]
                 elif kind == "state" and topic.startswith(f"{keys.prefix}/robot/"):
-                    r, k = robot_of(topic), tick_of(m["t"])  # ground truth: the vehicle's own state stream
+                    r, t = robot_of(topic), m["t"]  # ground truth: the vehicle's own state stream
+                    if m.get("source") == "bridge":
+                        t = t - clock_offset if clock_offset is not None else math.nan
+                        if not k_lo * dt <= t <= k_hi * dt:
+                            continue  # the vehicle before or after the mission
+                    k = tick_of(t)
                     if k >= 0:
                         x_true[k, r] = [m["x"], m["y"], m["heading"], m["steering"]]
+                elif kind == "vehicle" and topic.startswith(f"{keys.prefix}/robot/"):
+                    v = vehicles.setdefault(str(ids[robot_of(topic)]), {"statuses": 0, "refusing": 0, "drops": {}})
+                    v["statuses"] += 1
+                    v["refusing"] += m.get("ready") == "refusing"
+                    v["drops"] = dict(m.get("drops") or {})
                 elif topic == keys.events and m["kind"] == "disable":
                     rid = m["detail"]["robot"]
                     if rid not in col:
@@ -176,6 +194,7 @@ def series_from_log(path: Path | Sequence[Path], sc: Scenario, every: int = 1) -
     facts["segments"] = len(paths)
     facts["log_gaps_s"] = log_gaps([sp for sp in spans if sp is not None], dt)
     facts["ignored"] = dict(ignored)
+    facts["vehicles"] = vehicles
     if silent:
         facts["lockstep_silent"] = silent[:1000]
     return s, facts

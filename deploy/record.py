@@ -106,6 +106,7 @@ def _field_schema(spec: Any) -> dict[str, Any]:
         "bool": {"type": "boolean"},
         "str": {"type": "string"},
         "map": {"type": "object"},
+        "counts": {"type": "object", "additionalProperties": {"type": "integer", "minimum": 0}},
         "ids": ids,
         "pairs": {"type": "array", "items": {**ids, "minItems": 2, "maxItems": 2}},
         "pairloss": {"type": "array", "items": {"type": "array", "minItems": 3, "maxItems": 3}},

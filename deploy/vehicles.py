@@ -45,12 +45,13 @@ def bridge_args(sc: Scenario, r: Robot, endpoint: str) -> list[str]:
 
 
 def wait_until_ready(sc: Scenario, endpoint: str, alive: Callable[[int], str | None], say: Callable[[str], None],
-                     stop: threading.Event, timeout_s: float = READY_TIMEOUT_S, keys: Path | None = None) -> float:
+                     stop: threading.Event, timeout_s: float = READY_TIMEOUT_S,
+                     keys_dir: Path | None = None) -> float:
     """Block until every bridged robot's vehicle status says ``ready`` (or driving); returns the seconds waited.
 
     ``alive(rid)`` returns None while robot ``rid``'s bridge process runs, else why it is gone (its exit and last
     log lines). Raises VehiclesNotReadyError on a dead bridge, a stop request or the timeout, naming each vehicle's
-    state and last refusal. ``keys``: the swarm's keys folder; the wait then joins over TLS as a read-only observer
+    state and last refusal. ``keys_dir``: the swarm's keys folder; the wait then joins over TLS as a read-only observer
     (the recorder's identity, as the run's supervisor does).
     """
     bridged = [r.id for r in sc.robots if r.mavlink is not None]
@@ -60,7 +61,7 @@ def wait_until_ready(sc: Scenario, endpoint: str, alive: Callable[[int], str | N
     seen: dict[int, tuple[str, str]] = {}
     say(f"run: waiting for the bridged vehicle(s) of robot(s) {bridged} to be ready (up to {timeout_s:g} s; SITL "
         "takes about 45 s after boot)")
-    with secured(ZenohOptions(mode="client", connect=[endpoint]), keys, "recorder").open() as session:
+    with secured(ZenohOptions(mode="client", connect=[endpoint]), keys_dir, "recorder").open() as session:
         subs = {rid: session.declare_subscriber(keys.vehicle_status(rid), zenoh.handlers.RingChannel(64))
                 for rid in bridged}
         next_report = t0 + _REPORT_S

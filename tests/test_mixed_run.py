@@ -7,13 +7,16 @@ starts the mission clock only once the bridge says its vehicle is ready; the swa
 The vehicle parameters are the emulated rover's (SIM_Rover: 0.63 m wheelbase, 35 degrees of wheel
 turn), so the car-like model the agents control is the vehicle they drive.
 
-Two runs: a rover ready within a second, and one that refuses to arm for as long as SITL does after boot
-(about 43 s: its EKF waits for GPS). Before the bridge reported readiness, the second one's agent counted
-as tracking while its rover stood still (RMS of the centre 0.80 m against 0.011 m); now its run must track
-as well as the first.
+Two runs: a rover ready within a second, in a secured swarm (`[security] keys`: every process, the
+bridge and the run's own wait for the rover included, joins over TLS with its identity), and one in an
+open swarm that refuses to arm for as long as SITL does after boot (about 43 s: its EKF waits for GPS).
+Before the bridge reported readiness, the second one's agent counted as tracking while its rover stood
+still (RMS of the centre 0.80 m against 0.011 m); now its run must track as well as the first. Before the
+bridge's grant let it hear the clock, the secured run could not start, and then its rover never moved.
 """
 
 import math
+import time
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -21,6 +24,7 @@ import pytest
 
 from swarmshape.bridge.geodesy import Datum
 from swarmshape.bridge.rover_emulator import RoverConfig, RoverEmulator
+from swarmshape.cli import main as swarm
 from swarmshape.deploy.log_series import series_from_log
 from swarmshape.deploy.mcap_log import load_log
 from swarmshape.deploy.run import run_deployment
@@ -34,7 +38,7 @@ SITL_ARM_S = 43.0  # ArduRover 4.7 SITL: boot to the first accepted arming (issu
 WINDOW_S = 20.0
 
 
-def mixed_run(tmp_path, arm_after_s: float) -> dict:
+def mixed_run(tmp_path, arm_after_s: float, secured: bool = False) -> dict:
     start = (6.0, 3.0)  # rear axle of robot 6 in the swarm frame
     lat, lon, _ = Datum(*SITL_HOME).to_geodetic(*start)
     cfg = RoverConfig(lat=lat, lon=lon, alt=SITL_HOME[2], heading_deg=90.0, init_s=0.5, ekf_ready_s=arm_after_s,
@@ -42,6 +46,7 @@ def mixed_run(tmp_path, arm_after_s: float) -> dict:
     # the emulator binds a port of its own choosing: a port picked free beforehand was taken before the emulator
     # bound it in a fresh-clone run ("Address already in use"; both runs start at once, and the other's processes
     # open connections from ports of the same range)
+    emulator_from_ns = time.time_ns()  # the emulator's boot starts after this (the recorder's clock)
     with RoverEmulator(cfg, ["tcp:127.0.0.1:0"]) as emu:
         d = {
             "name": "mixed", "duration_s": 30.0, "metrics": {"window_start_s": WINDOW_S},
@@ -58,18 +63,25 @@ def mixed_run(tmp_path, arm_after_s: float) -> dict:
         # the rover's own geometry (the simulated robots' is 0.4 m): it reaches the bridge and the agent's model
         d["robots"][BRIDGED - 1].update(mavlink=f"tcp:127.0.0.1:{emu.ports[0]}", vehicle={"wheelbase_m": 0.63})
         path = tmp_path / "mixed.toml"
+        if secured:  # the swarm's certificates, as an operator makes them
+            keys = tmp_path / "keys"
+            path.write_text(dump_toml(d))
+            assert swarm(["keys", "init", str(keys)]) == 0
+            assert swarm(["keys", "issue", str(keys), "--scenario", str(path)]) == 0
+            d["security"] = {"keys": str(keys)}
         path.write_text(dump_toml(d))
         sc = load(path)
         assert sc.robot(BRIDGED).state[:2] == start and sc.vehicle_of(BRIDGED).wheelbase == 0.63
         summary = run_deployment(sc, str(path), tmp_path / "out", figures=False, quiet=True)
     assert summary["failures"] == [], summary["failures"]
+    assert summary["secured"] == secured
     log = load_log(tmp_path / "out" / "swarm.mcap")
     s, _ = series_from_log(tmp_path / "out" / "swarm.mcap", sc)
     w = s.t >= WINDOW_S
     err = s.zeta[w] - s.true_shape()[w]
     bridge_log = (tmp_path / "out" / "logs" / f"bridge{BRIDGED}.log").read_text()
     return {"sc": sc, "log": log, "series": s, "err": err, "rms": np.sqrt(np.mean(err**2, axis=0)),
-            "bridge_log": bridge_log}
+            "bridge_log": bridge_log, "summary": summary, "emulator_from_ns": emulator_from_ns}
 
 
 @pytest.fixture(scope="module")
@@ -78,7 +90,7 @@ def runs(tmp_path_factory) -> dict:
     and the ready run's whole mission fits in that wait, so neither mission shares the machine with the other's."""
     with ThreadPoolExecutor(1) as pool:
         late = pool.submit(mixed_run, tmp_path_factory.mktemp("late"), SITL_ARM_S)
-        ready = mixed_run(tmp_path_factory.mktemp("ready"), arm_after_s=1.0)
+        ready = mixed_run(tmp_path_factory.mktemp("ready"), arm_after_s=1.0, secured=True)
         return {"ready": ready, "late": late.result()}
 
 
@@ -98,9 +110,14 @@ def check_converged(run: dict) -> None:
     assert np.abs(est - s.true_shape()[w][:, :2]).max() < 0.5
     # the scenario's limits, the rover's own wheelbase among them, reached the bridge
     assert "limits: max speed 2 m/s, steering 34.4 deg at 86 deg/s, wheelbase 0.63 m" in run["bridge_log"]
+    # the bridge took its agent's commands: none dropped for want of a clock, never refusing them; its states are
+    # the bridged robot's ground truth on the mission's ticks, none of them counted as left out
+    vehicle = run["summary"]["vehicles"][str(BRIDGED)]
+    assert vehicle["statuses"] > 0 and vehicle["refusing"] == 0 and "cmd.no_clock" not in vehicle["drops"]
+    assert not any(k.startswith("state.") for k in run["summary"]["ignored"]), run["summary"]["ignored"]
 
 
-def test_simulated_and_bridged_robots_converge_as_one_swarm(runs) -> None:
+def test_simulated_and_bridged_robots_converge_as_one_secured_swarm(runs) -> None:
     check_converged(runs["ready"])
 
 
@@ -113,7 +130,9 @@ def test_the_mission_waits_for_a_rover_that_arms_as_late_as_sitl(runs) -> None:
     arming = [m for m, t in zip(status, status_ns, strict=True) if t < ready_ns]
     assert arming and all(m["ready"] in ("connecting", "arming") for m in arming)
     assert any(m["refusal"].startswith("PreArm") for m in arming), "the refusals are shown while waiting"
-    assert (ready_ns - status_ns[0]) * 1e-9 > SITL_ARM_S - 5, "the rover was really unable to arm"
+    # from its boot, not from its bridge's first status: on a loaded machine the run's processes took more than
+    # 5 s to start while the other run made its keys
+    assert (ready_ns - run["emulator_from_ns"]) * 1e-9 > SITL_ARM_S, "the rover was really unable to arm"
     clock_ns = log.log_times[keys.clock][0]
     assert clock_ns >= ready_ns, "the mission clock started only once the rover was ready"
     # as well as with a rover ready from the start. The failure this guards against was RMS mu_x 0.80 m against
