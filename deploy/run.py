@@ -563,7 +563,12 @@ def run_deployment(sc: Scenario, scenario_path: str | None, out: Path, *, speed:
     logs = [p for p in dep.segments if p.exists()]
     if not logs:
         raise DeployError(f"{'; '.join(dep.failures) or 'the recorder did not run'}; no log was written ({dep.mcap})")
-    series, facts = series_from_log(logs, sc)
+    try:
+        series, facts = series_from_log(logs, sc)
+    except ValueError as exc:  # nothing to summarise: say first why the run ended (a vehicle that never got ready)
+        if not dep.failures:
+            raise
+        raise DeployError(f"{'; '.join(dep.failures)}; nothing to summarise ({exc})") from None
     extra = {"mode": "processes", "lockstep": lockstep, "secured": dep.keys is not None, "speed": speed,
              "achieved_speed": dep.progress.achieved_speed(), "slowest_clock_speed": dep.progress.slowest,
              "processes": dep.exit_codes(), "failures": dep.failures, "restarts": dep.restarts,
@@ -573,6 +578,16 @@ def run_deployment(sc: Scenario, scenario_path: str | None, out: Path, *, speed:
     summary = write_outputs(series, sc, out, rate_hz=sc.rate_hz, wall_s=wall, figures=figures,
                             title=f"{sc.name} (processes, {sc.rate_hz:g} Hz)", extra=extra)
     return summary
+
+
+def before_window(summary: dict) -> str | None:
+    """Why a run has no figures, if it ended before its metric window (they would all be NaN), else None."""
+    start_s, end_s = summary["metric_window_s"]
+    if end_s is not None and end_s >= start_s:
+        return None
+    at = "no mission time" if end_s is None else f"t = {end_s:.2f} s"
+    return (f"the run {'was interrupted' if summary['interrupted'] else 'ended'} at {at}, before the metric window "
+            f"(t >= {start_s:g} s): no figures" + "".join(f"; {f}" for f in summary["failures"]))
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -643,6 +658,9 @@ def main(args: argparse.Namespace) -> int:
         print(f"host {args.host}: done; processes {summary['processes']}"
               + (f"; the summary is on host {rec}" if rec else "; no host records this swarm"))
         return 1 if summary["failures"] else 0
+    if (short := before_window(summary)) is not None:
+        print(f"swarm run: error: {short} (logs in {args.out / 'logs'})", file=sys.stderr)
+        return 1
     print(format_summary(summary))
     print(f"wrote {args.out}/summary.json, swarm.mcap, series.npz, CSVs" + ("" if args.no_figures else ", figures"))
     return 1 if summary["failures"] else 0

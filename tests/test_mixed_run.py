@@ -16,6 +16,7 @@ bridge's grant let it hear the clock, the secured run could not start, and then 
 """
 
 import math
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 
@@ -27,52 +28,63 @@ from swarmshape.bridge.rover_emulator import RoverConfig, RoverEmulator
 from swarmshape.cli import main as swarm
 from swarmshape.deploy.log_series import series_from_log
 from swarmshape.deploy.mcap_log import load_log
-from swarmshape.deploy.run import run_deployment
+from swarmshape.deploy.run import DeployError, before_window, run_deployment
 from swarmshape.protocol import VEHICLE_CAN_MOVE, Keys
-from swarmshape.scenario import SITL_HOME, dump_toml, load
+from swarmshape.scenario import SITL_HOME, Scenario, dump_toml, load
 
 pytestmark = pytest.mark.slow
 
 BRIDGED = 6
 SITL_ARM_S = 43.0  # ArduRover 4.7 SITL: boot to the first accepted arming (issue 10's measurement)
 WINDOW_S = 20.0
+START = (6.0, 3.0)  # rear axle of robot 6 in the swarm frame
+
+
+def rover_config(arm_after_s: float) -> RoverConfig:
+    """The emulated rover where the scenario's robot 6 starts (rear axle at (6, 3), facing east)."""
+    lat, lon, _ = Datum(*SITL_HOME).to_geodetic(*START)
+    return RoverConfig(lat=lat, lon=lon, alt=SITL_HOME[2], heading_deg=90.0, init_s=0.5, ekf_ready_s=arm_after_s,
+                       wheelbase=0.63, max_steer_deg=math.degrees(0.6))
+
+
+def mixed_scenario(tmp_path, port: int, secured: bool = False) -> tuple[Scenario, str]:
+    """Five simulated robots and robot 6 behind a bridge to the emulator on ``port``; ``secured``: with the swarm's
+    certificates, made as an operator makes them."""
+    d = {
+        "name": "mixed", "duration_s": 30.0, "metrics": {"window_start_s": WINDOW_S},
+        "rates": {"control_hz": 20.0, "warmup_s": 2.0},
+        "vehicle": {"wheelbase_m": 0.4, "lookahead_m": 0.3, "max_speed_mps": 2.0, "max_steering_rad": 0.6,
+                    "max_steering_rate_radps": 1.5},
+        "gains": {"kbar": [1.0, 1.0, 1.0, 0.3, 0.3], "kchk": 0.0008},
+        "trajectory": {"kind": "line", "origin": [3.0, 1.5], "heading": 0.0, "speed": 0.3, "s2": 2.0, "s1": 6.0},
+        "graph": {"edges": [[1, 2], [2, 3], [3, 6], [6, 5], [5, 4], [4, 1], [2, 5]]},
+        "robots": [{"id": i + 1, "state": [3.0 * (i % 3), 3.0 * (i // 3), 0.0, 0.0]} for i in range(6)],
+        "frame": {"datum": list(SITL_HOME)},
+        "network": {"state_timeout_s": 0.5},
+    }
+    # the rover's own geometry (the simulated robots' is 0.4 m): it reaches the bridge and the agent's model
+    d["robots"][BRIDGED - 1].update(mavlink=f"tcp:127.0.0.1:{port}", vehicle={"wheelbase_m": 0.63})
+    path = tmp_path / "mixed.toml"
+    if secured:
+        keys = tmp_path / "keys"
+        path.write_text(dump_toml(d))
+        assert swarm(["keys", "init", str(keys)]) == 0
+        assert swarm(["keys", "issue", str(keys), "--scenario", str(path)]) == 0
+        d["security"] = {"keys": str(keys)}
+    path.write_text(dump_toml(d))
+    sc = load(path)
+    assert sc.robot(BRIDGED).state[:2] == START and sc.vehicle_of(BRIDGED).wheelbase == 0.63
+    return sc, str(path)
 
 
 def mixed_run(tmp_path, arm_after_s: float, secured: bool = False) -> dict:
-    start = (6.0, 3.0)  # rear axle of robot 6 in the swarm frame
-    lat, lon, _ = Datum(*SITL_HOME).to_geodetic(*start)
-    cfg = RoverConfig(lat=lat, lon=lon, alt=SITL_HOME[2], heading_deg=90.0, init_s=0.5, ekf_ready_s=arm_after_s,
-                      wheelbase=0.63, max_steer_deg=math.degrees(0.6))
     # the emulator binds a port of its own choosing: a port picked free beforehand was taken before the emulator
     # bound it in a fresh-clone run ("Address already in use"; both runs start at once, and the other's processes
     # open connections from ports of the same range)
     emulator_from_ns = time.time_ns()  # the emulator's boot starts after this (the recorder's clock)
-    with RoverEmulator(cfg, ["tcp:127.0.0.1:0"]) as emu:
-        d = {
-            "name": "mixed", "duration_s": 30.0, "metrics": {"window_start_s": WINDOW_S},
-            "rates": {"control_hz": 20.0, "warmup_s": 2.0},
-            "vehicle": {"wheelbase_m": 0.4, "lookahead_m": 0.3, "max_speed_mps": 2.0, "max_steering_rad": 0.6,
-                        "max_steering_rate_radps": 1.5},
-            "gains": {"kbar": [1.0, 1.0, 1.0, 0.3, 0.3], "kchk": 0.0008},
-            "trajectory": {"kind": "line", "origin": [3.0, 1.5], "heading": 0.0, "speed": 0.3, "s2": 2.0, "s1": 6.0},
-            "graph": {"edges": [[1, 2], [2, 3], [3, 6], [6, 5], [5, 4], [4, 1], [2, 5]]},
-            "robots": [{"id": i + 1, "state": [3.0 * (i % 3), 3.0 * (i // 3), 0.0, 0.0]} for i in range(6)],
-            "frame": {"datum": list(SITL_HOME)},
-            "network": {"state_timeout_s": 0.5},
-        }
-        # the rover's own geometry (the simulated robots' is 0.4 m): it reaches the bridge and the agent's model
-        d["robots"][BRIDGED - 1].update(mavlink=f"tcp:127.0.0.1:{emu.ports[0]}", vehicle={"wheelbase_m": 0.63})
-        path = tmp_path / "mixed.toml"
-        if secured:  # the swarm's certificates, as an operator makes them
-            keys = tmp_path / "keys"
-            path.write_text(dump_toml(d))
-            assert swarm(["keys", "init", str(keys)]) == 0
-            assert swarm(["keys", "issue", str(keys), "--scenario", str(path)]) == 0
-            d["security"] = {"keys": str(keys)}
-        path.write_text(dump_toml(d))
-        sc = load(path)
-        assert sc.robot(BRIDGED).state[:2] == start and sc.vehicle_of(BRIDGED).wheelbase == 0.63
-        summary = run_deployment(sc, str(path), tmp_path / "out", figures=False, quiet=True)
+    with RoverEmulator(rover_config(arm_after_s), ["tcp:127.0.0.1:0"]) as emu:
+        sc, path = mixed_scenario(tmp_path, emu.ports[0], secured)
+        summary = run_deployment(sc, path, tmp_path / "out", figures=False, quiet=True)
     assert summary["failures"] == [], summary["failures"]
     assert summary["secured"] == secured
     log = load_log(tmp_path / "out" / "swarm.mcap")
@@ -141,3 +153,36 @@ def test_the_mission_waits_for_a_rover_that_arms_as_late_as_sitl(runs) -> None:
     for ch, name in ((0, "mu_x"), (1, "mu_y"), (4, "s1")):
         worse, ref = run["rms"][ch], ready_run["rms"][ch]
         assert worse <= 2 * ref + 0.05, f"RMS {name} {worse:.3f} against {ref:.3f} with a rover ready at once"
+
+
+def test_a_rover_not_ready_in_time_ends_the_run_naming_it(tmp_path) -> None:
+    """The run's error names the vehicle and its state (it said "no agent telemetry after mission start; did the
+    agents run?", the summary's complaint about the empty log)."""
+    with RoverEmulator(rover_config(SITL_ARM_S), ["tcp:127.0.0.1:0"]) as emu:
+        sc, path = mixed_scenario(tmp_path, emu.ports[0])
+        with pytest.raises(DeployError, match=r"^vehicle\(s\) not ready after 8 s: robot 6: .*; nothing to summarise"):
+            run_deployment(sc, path, tmp_path / "out", figures=False, quiet=True, ready_timeout_s=8.0)
+
+
+def test_a_run_interrupted_before_the_metric_window_says_so_and_its_rover_stops(tmp_path) -> None:
+    """No NaN figures for a run stopped at t = 2 s of a window from 20 s: it says what happened (swarm run exits 1
+    on it); the bridged rover stops, and its status never says arming once it was ready."""
+    stop = threading.Event()
+
+    def interrupt_at_two_seconds(dep) -> None:
+        while not stop.is_set() and (dep.progress.t is None or dep.progress.t < 2.0):
+            stop.wait(0.05)
+        stop.set()
+
+    with RoverEmulator(rover_config(1.0), ["tcp:127.0.0.1:0"]) as emu:
+        sc, path = mixed_scenario(tmp_path, emu.ports[0])
+        summary = run_deployment(sc, path, tmp_path / "out", figures=False, quiet=True, stop=stop,
+                                 during=interrupt_at_two_seconds)
+        assert emu.truth().mode == "HOLD"
+    short = before_window(summary)
+    assert summary["interrupted"] and short is not None
+    assert short.startswith("the run was interrupted at t = ") and "before the metric window (t >= 20 s)" in short
+    status = load_log(tmp_path / "out" / "swarm.mcap").messages[Keys(sc.name).vehicle_status(BRIDGED)]
+    ready = [m["ready"] for m in status]
+    assert "arming" not in ready[ready.index("ready"):], "stopping is not arming"
+    assert "vehicle stopped in HOLD" in (tmp_path / "out" / "logs" / f"bridge{BRIDGED}.log").read_text()
