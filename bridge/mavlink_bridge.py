@@ -33,7 +33,7 @@ with zero-velocity GUIDED setpoints until the vehicle is slower than ``stop_spee
 ``brake_timeout_s + 1.5`` s and at most ``ZENOH_CLOSE_S`` more for its zenoh session. A mode
 someone else selects (an RC pilot, a ground station) is respected: the bridge stops commanding until
 GUIDED is selected again. The vehicle status says what the vehicle
-can do (``ready``: connecting, arming, ready, driving, handed_off, lost) and the last refusal; an
+can do (``ready``: connecting, arming, ready, driving, refusing, handed_off, lost) and the last refusal; an
 agent counts as tracking only when it is ready or driving. Nothing received on either side raises:
 swarm messages go through protocol.decode with drops counted, MAVLink through pymavlink's robust
 parser with bad frames, bad CRCs and rejected signatures counted.

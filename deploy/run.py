@@ -659,7 +659,8 @@ def main(args: argparse.Namespace) -> int:
               + (f"; the summary is on host {rec}" if rec else "; no host records this swarm"))
         return 1 if summary["failures"] else 0
     if (short := before_window(summary)) is not None:
-        print(f"swarm run: error: {short} (logs in {args.out / 'logs'})", file=sys.stderr)
+        print(f"swarm run: error: {short} (summary.json and swarm.mcap in {args.out}, logs in {args.out / 'logs'})",
+              file=sys.stderr)
         return 1
     print(format_summary(summary))
     print(f"wrote {args.out}/summary.json, swarm.mcap, series.npz, CSVs" + ("" if args.no_figures else ", figures"))

@@ -438,4 +438,8 @@ def test_ctrl_c_stops_the_run_cleanly_and_still_writes_the_summary(tmp_path):
     assert summary["failures"] == []
     assert all(code is not None for code in summary["processes"].values())
     assert summary["duration_s"] == 60.0 and summary["robots"] == 6
-    assert proc.returncode == 0, "".join(lines) + rest
+    # stopped at t = 2 s, before its metric window (t >= 10 s): it says so instead of printing NaN figures, and
+    # exits 1 (issue 34: NaN and exit 0)
+    last = rest.strip().splitlines()[-1]
+    assert proc.returncode == 1 and "nan" not in rest, "".join(lines) + rest
+    assert last.startswith("swarm run: error: the run was interrupted at t = ") and "(t >= 10 s): no figures" in last
