@@ -72,11 +72,11 @@ def format_summary(summary: dict[str, Any]) -> str:
            f"x{summary['slowest_clock_speed']:.3g} (x{summary.get('achieved_speed') or 0:.3g} over the run)"]
           if (summary.get("slowest_clock_speed") or math.inf) < summary.get("speed", 0) else []),
         *([f"  log messages left out: {summary['ignored']}"] if summary.get("ignored") else []),
-        *(_vehicle_lines(summary.get("vehicles") or {})),
+        *(vehicle_lines(summary.get("vehicles") or {})),
     ])
 
 
-def _vehicle_lines(vehicles: dict) -> list[str]:
+def vehicle_lines(vehicles: dict) -> list[str]:
     """The bridged robots whose bridge dropped commands, and how often it took none of its agent's (``refusing``:
     the robot did not do what its agent asked, and its agent did not count it as tracking)."""
     out = []

@@ -207,11 +207,17 @@ def bridges(router: str) -> Iterator[Callable[..., RunningBridge]]:
         rb.stop()
 
 
-def start_driving(swarm: Swarm, emu: RoverEmulator, rb: RunningBridge, rid: int = 0) -> CommandStream:
-    """Arm-and-GUIDED start-up done, agent sending 1 m/s straight, vehicle up to speed."""
+def start_commanding(swarm: Swarm, rb: RunningBridge, rid: int = 0) -> CommandStream:
+    """Start-up done, an agent sending 1 m/s straight."""
     wait_for(rb.running, 5, "bridge start-up")
     agent = swarm.agent(rid)
     agent.set(1.0, 0.0)
+    return agent
+
+
+def start_driving(swarm: Swarm, emu: RoverEmulator, rb: RunningBridge, rid: int = 0) -> CommandStream:
+    """Arm-and-GUIDED start-up done, agent sending 1 m/s straight, vehicle up to speed."""
+    agent = start_commanding(swarm, rb, rid)
     wait_for(lambda: emu.truth().mode == "GUIDED" and emu.truth().speed > 0.95, 5, "vehicle at 1 m/s in GUIDED")
     return agent
 
@@ -424,6 +430,22 @@ def test_a_forged_seq_far_ahead_costs_the_honest_agent_half_a_second_at_most(swa
     assert emu.truth().mode == "GUIDED" and emu.truth().speed > 0.9, "the honest agent still drives the rover"
     forger.undeclare()
     agent.pause()
+
+
+def test_a_bridge_without_a_clock_says_why_it_takes_no_command(swarm: Swarm, emulators: Any, bridges: Any) -> None:
+    """Issue 34: the docs' hand-made commands to a bridge without --epoch were all dropped, and neither the status
+    nor the log said why, while the status said ready. Now the status says refusing, with the drops by reason, and
+    the log says once what fixes it."""
+    emu = emulators()
+    rb = bridges(emu, arm=True, epoch=None)  # no --epoch, and no world publishing a clock
+    agent = start_commanding(swarm, rb)
+    status = wait_for(lambda: (v := swarm.last_vehicle(0)) and v["drops"].get("cmd.no_clock", 0) >= 10 and v, 5,
+                      "no_clock drops in the status")
+    assert status["ready"] == "refusing" and abs(emu.truth().speed) < 1e-3, "standing, and saying why"
+    said = [line for line in rb.lines if "counting the rest as cmd.no_clock" in line]
+    assert len(said) == 1 and DROP_FIXES["no_clock"] in said[0], said
+    agent.pause()
+    wait_for(lambda: (v := swarm.last_vehicle(0)) and v["ready"] == "ready", 3, "merely waiting once they stop")
 
 
 def test_the_operators_stop_brakes_holds_and_latches_until_resumed(swarm: Swarm, emulators: Any,

@@ -30,6 +30,7 @@ from swarmshape.deploy.log_series import series_from_log
 from swarmshape.deploy.mcap_log import load_log
 from swarmshape.deploy.run import DeployError, before_window, run_deployment
 from swarmshape.protocol import VEHICLE_CAN_MOVE, Keys
+from swarmshape.report import vehicle_lines
 from swarmshape.scenario import SITL_HOME, Scenario, dump_toml, load
 
 pytestmark = pytest.mark.slow
@@ -186,3 +187,10 @@ def test_a_run_interrupted_before_the_metric_window_says_so_and_its_rover_stops(
     ready = [m["ready"] for m in status]
     assert "arming" not in ready[ready.index("ready"):], "stopping is not arming"
     assert "vehicle stopped in HOLD" in (tmp_path / "out" / "logs" / f"bridge{BRIDGED}.log").read_text()
+
+
+def test_the_summary_names_a_robot_whose_bridge_refused_its_commands() -> None:
+    vehicles = {"6": {"statuses": 60, "refusing": 40, "drops": {"cmd.no_clock": 200, "clock.bad_field": 1}},
+                "5": {"statuses": 60, "refusing": 0, "drops": {}}}
+    assert vehicle_lines(vehicles) == ["  robot 6's bridge refused its commands in 40 of 60 vehicle statuses; "
+                                       "commands dropped: cmd.no_clock 200"]
