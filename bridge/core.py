@@ -63,6 +63,7 @@ DROP_FIXES = {
     "operator_stop": "the operator stopped the swarm: the vehicle holds until the operator resumes (swarm resume)",
     "resume_off_clock": f"a resume whose time is more than {plausible.TIME_WINDOW_S:g} s off this host's clock: "
                         "synchronise the operator's and this host's clocks (NTP), then resume again",
+    "stop_not_newer": "a stop older than the resume taken last, and on time: a duplicate delivered late, or a replay",
     "resume_not_newer": "a resume not newer than the stop it would release (a replay, or the operator's clock is "
                         "behind): resume again",
 }
@@ -383,7 +384,7 @@ class BridgeCore:
         reason = None
         if msg["stop"]:
             if on_time and not newer and not self.operator_stopped:
-                reason = "not_newer"
+                reason = "stop_not_newer"
             else:
                 self.operator_stopped = True
         elif not on_time:

@@ -364,11 +364,12 @@ def test_the_operators_stop_latches_until_a_newer_resume() -> None:
     assert core.operator({**resume, "t": wall + 60.0}, wall + 2.0) == "resume_off_clock", "forged far ahead"
     assert core.operator({"t": wall + 1.0, "seq": 1, "stop": True}, wall + 2.0) is None, "a stop is always taken"
     assert core.operator(resume, wall + 2.0) is None and not core.operator_stopped
-    assert core.operator({"t": wall + 1.0, "seq": 1, "stop": True}, wall + 2.5) == "not_newer", \
+    assert core.operator({"t": wall + 1.0, "seq": 1, "stop": True}, wall + 2.5) == "stop_not_newer", \
         "a stop older than the resume, on time: a duplicate delivered late"
     assert core.operator({"t": wall - 3600.0, "seq": 1, "stop": True}, wall + 2.5) is None and core.operator_stopped, \
         "a stop from a clock an hour behind still stops"
     assert core.operator({"t": wall + 3.0, "seq": 1, "stop": False}, wall + 3.0) is None
+    assert set(core.drops) <= set(DROP_FIXES), "every reason says what fixes it"
     t += 0.05
     assert core.offer(cmd(200, t), t, t) is None
     assert v.step(t).request == ar.GUIDED
