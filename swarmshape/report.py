@@ -76,4 +76,18 @@ def format_summary(summary: dict[str, Any]) -> str:
            f"fence violations {summary['fence_violations']}, obstacle hits {summary['obstacle_hits']}, held back by "
            f"the filter {summary['blocked_robot_s']:g} robot-s (longest {summary['blocked_longest_s']:g} s)"]
           if summary.get("min_separation_m") is not None else []),
+        *(vehicle_lines(summary.get("vehicles") or {})),
     ])
+
+
+def vehicle_lines(vehicles: dict) -> list[str]:
+    """The bridged robots whose bridge dropped commands, and how often it took none of its agent's (``refusing``:
+    the robot did not do what its agent asked, and its agent did not count it as tracking)."""
+    out = []
+    for rid, v in sorted(vehicles.items(), key=lambda kv: int(kv[0])):
+        drops = {k: n for k, n in v.get("drops", {}).items() if k.startswith("cmd.")}
+        if drops or v.get("refusing"):
+            out.append(f"  robot {rid}'s bridge refused its commands in {v.get('refusing', 0)} of "
+                       f"{v.get('statuses', 0)} vehicle statuses; commands dropped: "
+                       + (", ".join(f"{k} {n}" for k, n in sorted(drops.items())) or "none"))
+    return out
