@@ -79,9 +79,55 @@ def controller_ticks(sc, ticks: int, idle_s: float = 0.0) -> dict:
         "cpu_us_per_robot_tick": round(sum(cpu.values()) / n * 1e6, 1)}
 
 
+def safety_filter_cost(in_range: int = 10, ticks: int = 2000) -> dict:
+    """The safety filter's work in one robot's tick with ``in_range`` robots near it (agent.robot's path: their
+    Seen records, the constraints, the guard), thread CPU in microseconds: where no constraint binds (the common
+    case, the command kept) and where the robots close in and the projection acts."""
+    import math
+
+    from swarmshape.core.safety import SafetyParams, Seen, constraints, guard
+    from swarmshape.core.vehicle import VehicleParams
+
+    vp, p, dt = VehicleParams(), SafetyParams(), 0.02
+    x, q = (0.0, 0.0, 0.3, 0.1), (0.25, 0.05)
+    out = {"case": "safety-filter", "robots_in_range": in_range, "ticks": ticks}
+    for label, d, closing in (("free", 2.0, 0.0), ("acting", 0.9, 1.0)):  # standing 2 m off, or driving at it
+        table = {j: (0.0, q[0] + d * math.cos(a), q[1] + d * math.sin(a), -closing * math.cos(a),
+                     -closing * math.sin(a), 0.3)
+                 for j, a in enumerate((2 * math.pi * n / in_range for n in range(in_range)), start=2)}
+        statuses = set()
+        t0 = time.thread_time()
+        for _ in range(ticks):
+            seen = [Seen(j, px, py, vx, vy, r, dt - t) for j, (t, px, py, vx, vy, r) in table.items()]
+            g = guard(x, q, q, (1.0, 0.2), (1.0, 0.4), constraints(1, *q, vp.radius, seen, p, dt), vp, 0.0008, dt,
+                      0.0, p)
+            statuses.add(g.status)
+        out[f"{label}_us"] = round((time.thread_time() - t0) / ticks * 1e6, 1)
+        out[f"{label}_status"] = sorted(statuses)
+    # and hearing them: each one's announcement decoded and taken into the table (agent.near)
+    from swarmshape import protocol
+    from swarmshape.agent.near import NearTable, cell_of
+
+    near = NearTable(1, list(range(1, in_range + 2)), p)
+    wire = [(cell_of(px, py, near.size), protocol.encode("near", {"id": j, "t": 0.0, "seq": 0, "x": px, "y": py,
+                                                                  "vx": vx, "vy": vy, "radius": r}))
+            for j, (_, px, py, vx, vy, r) in table.items()]
+    t0 = time.thread_time()
+    for k in range(ticks):
+        for (j, _), (cell, payload) in zip(table.items(), wire, strict=True):
+            m = protocol.decode("near", payload, sender=j)
+            m["seq"] = k  # as the next tick's would be
+            near.take(cell, m, 0.0)
+    out["receive_us"] = round((time.thread_time() - t0) / ticks * 1e6, 1)
+    return out
+
+
 def bench(cases: list[str], duration_s: float) -> list[dict]:
     out = []
     for case in cases:
+        if case == "safety-filter":
+            out.append(safety_filter_cost())
+            continue
         if case == "paper-controllers":
             sc = paper()
             ticks = int(round(min(duration_s, 30.0) * sc.rate_hz))
@@ -130,7 +176,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                        description="Times the paper's scenario at 1 kHz (reference) and at 50 Hz (rate), and a "
                                    "large random-geometric swarm at 50 Hz.")
     p.add_argument("--cases", default="paper-reference,paper-rate,paper-controllers,rgg1000",
-                   help="comma-separated: paper-reference, paper-rate, paper-controllers (the agents' per-tick work "
+                   help="comma-separated: paper-reference, paper-rate, safety-filter (its cost in one robot's tick "
+                        "with 10 robots near), paper-controllers (the agents' per-tick work "
                         "in-process, without zenoh, tick after tick), paper-controllers-idle (the same with a control "
                         "period's sleep before each robot's tick, as in an agent), rggN (N robots)")
     p.add_argument("--duration", type=float, default=60.0, help="simulated mission seconds per case")
@@ -171,6 +218,10 @@ def main(args: argparse.Namespace) -> int:
     for r in rows:
         if args.json:
             print(json.dumps(r))
+        elif r["case"] == "safety-filter":
+            print(f"{r['case']:>16}: {r['robots_in_range']} robots in range: {r['free_us']} us CPU per robot tick "
+                  f"where no constraint binds ({'/'.join(r['free_status'])}), {r['acting_us']} us where the filter "
+                  f"acts ({'/'.join(r['acting_status'])}); hearing their announcements {r['receive_us']} us")
         elif "cpu_us_per_robot_tick" in r:
             idle = (f"; {r['idle_over_back_to_back']}x the {r['back_to_back_us_per_robot_tick']} us of ticks back to "
                     "back" if "idle_over_back_to_back" in r else "")
