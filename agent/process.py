@@ -38,7 +38,7 @@ from swarmshape.core.safety import Seen
 from swarmshape.operator_stop import DUPLICATE, TAKEN, StopLatch, StopOrder, latch_path
 from swarmshape.protocol import DropCounter, Keys, Order, ProtocolError
 from swarmshape.radio import LOCKSTEP_WAIT_S, LockstepReceiver, RadioModel, RadioReceiver, held_ticks
-from swarmshape.scenario import MAX_CONSENSUS_COPIES, Scenario, load
+from swarmshape.scenario import MAX_CONSENSUS_COPIES, Scenario, load, safety_warnings
 from swarmshape.security import add_keys_argument, secured
 from swarmshape.trajectory import TrajectoryError
 from swarmshape.trajectory import from_dict as trajectory_from_dict
@@ -242,6 +242,8 @@ class Agent:
         self.order.check("mission", m)
         self.controller.add_mission(plausible.check_trajectory(traj, now, self.limits))
         self.counter.ok("mission")
+        for w in safety_warnings(self.sc, traj):  # what the robots cannot do while they keep apart (docs/safety.md)
+            print(f"agent {self.rid}: mission starting at t = {traj.start:g} s: {w}", file=sys.stderr, flush=True)
 
     def _on_stop(self, sample: zenoh.Sample, now: float) -> None:
         """The operator's stop or resume: the newest order holds from this tick on (swarmshape/operator_stop.py)."""

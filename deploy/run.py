@@ -55,7 +55,7 @@ from swarmshape.hosts import host_of, host_sysctls, local_endpoint, router_endpo
 from swarmshape.operator_stop import StopLatch, latch_path
 from swarmshape.protocol import Keys, printable
 from swarmshape.report import format_summary, write_outputs
-from swarmshape.scenario import Scenario, dump_toml, load, load_table, override_table
+from swarmshape.scenario import Scenario, dump_toml, load, load_table, override_table, safety_warnings
 from swarmshape.security import (
     LOCAL_ROUTER,
     add_keys_argument,
@@ -635,6 +635,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def main(args: argparse.Namespace) -> int:
     sc = load(args.scenario, args.duration, args.loss)
+    for w in safety_warnings(sc):
+        print(f"run: warning: {w}", file=sys.stderr)
     scenario_path = args.scenario
     if args.duration is not None or args.loss is not None:
         # agents and world read the scenario from a file: write the overridden one into the output folder

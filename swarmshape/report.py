@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from .metrics import Series, summarize, write_summary
-from .scenario import Scenario
+from .scenario import Scenario, safety_warnings
 
 
 def write_csv(s: Series, out: Path) -> None:
@@ -40,6 +40,7 @@ def write_outputs(s: Series, sc: Scenario, out: Path, *, rate_hz: float, wall_s:
     out.mkdir(parents=True, exist_ok=True)
     summary = summarize(s, scenario=sc.name, duration_s=sc.duration_s, rate_hz=rate_hz, wall_s=wall_s,
                         metric_start_s=sc.metric_start_s, extra=extra, safety=(sc.safety, sc.radii))
+    summary["safety_warnings"] = safety_warnings(sc)
     write_summary(summary, out / "summary.json")
     s.save_npz(out / "series.npz")
     write_csv(s, out)
@@ -77,6 +78,7 @@ def format_summary(summary: dict[str, Any]) -> str:
            f"the filter {summary['blocked_robot_s']:g} robot-s (longest {summary['blocked_longest_s']:g} s)"]
           if summary.get("min_separation_m") is not None else []),
         *(vehicle_lines(summary.get("vehicles") or {})),
+        *(f"  warning: {w}" for w in summary.get("safety_warnings") or ()),
     ])
 
 

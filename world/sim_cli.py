@@ -7,7 +7,7 @@ import sys
 
 from swarmshape.cli import add_scenario_run_args
 from swarmshape.report import format_summary, write_outputs
-from swarmshape.scenario import load
+from swarmshape.scenario import load, safety_warnings
 
 from .sim import MODES, SimOptions, SimResult, simulate
 
@@ -32,6 +32,8 @@ def summary_extra(mode: str, res: SimResult) -> dict:
 
 def run(args: argparse.Namespace) -> int:
     sc = load(args.scenario, args.duration, args.loss)
+    for w in safety_warnings(sc):
+        print(f"sim: warning: {w}", file=sys.stderr)
     if args.rate is not None and not 0 < args.rate <= 100000:
         raise ValueError("--rate must be in (0, 100000] Hz")
 
