@@ -45,7 +45,7 @@ from mcap.writer import Writer
 
 from swarmshape.deploy.mcap_log import FLUSH_EVERY_S, new_writer
 from swarmshape.deploy.scene import CHANNELS as SCENE_CHANNELS
-from swarmshape.deploy.scene import SwarmScene
+from swarmshape.deploy.scene import SafetyField, SwarmScene
 from swarmshape.protocol import (
     ANCHOR_LENGTH,
     CONSENSUS_COPY,
@@ -59,6 +59,7 @@ from swarmshape.protocol import (
     decode,
     printable,
 )
+from swarmshape.scenario import load
 from swarmshape.security import add_keys_argument, secured
 from swarmshape.transport import ZenohOptions, options_from_env
 
@@ -400,12 +401,13 @@ def record(name: str, out_path: str | os.PathLike[str], options: ZenohOptions, s
            duration: float | None = None, *, on_ready: Callable[[], None] | None = None,
            on_progress: Callable[[RecordStats], None] | None = None,
            progress_every: float = 2.0, scene: bool = True, ids: set[int] | None = None,
-           key_rate: int = KEY_RATE_MAX) -> RecordStats:
+           key_rate: int = KEY_RATE_MAX, field: SafetyField | None = None) -> RecordStats:
     """Record swarm ``name`` into ``out_path`` until ``stop`` is set or ``duration`` seconds pass.
 
     ``on_ready`` runs once the subscriptions are declared; ``on_progress`` every ``progress_every``
     seconds. Both run in this thread, which is also the only one that writes the file. ``scene``
-    adds the Foxglove scene channels. ``ids``: the swarm's robots; samples of others are refused. ``key_rate``:
+    adds the Foxglove scene channels (``field``: with the safety discs, the fence and the obstacles). ``ids``: the
+    swarm's robots; samples of others are refused. ``key_rate``:
     samples per second one key may queue.
     """
     if duration is not None and not duration > 0:
@@ -417,7 +419,7 @@ def record(name: str, out_path: str | os.PathLike[str], options: ZenohOptions, s
         writer = new_writer(f, library=f"swarmshape record (wire schema v{SCHEMA_VERSION})")
         writer.add_metadata("swarmshape", {"swarm": name, "prefix": keys.prefix,
                                            "schema_version": str(SCHEMA_VERSION)})
-        sink = _Sink(writer, keys, stats, SwarmScene() if scene else None, ids)
+        sink = _Sink(writer, keys, stats, SwarmScene(field=field) if scene else None, ids)
         subscribers = [
             session.liveliness().declare_subscriber(f"{keys.prefix}/alive/*", inbox.on_alive, history=True),
             session.declare_subscriber(keys.all, inbox.on_data),
@@ -480,6 +482,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
     p.add_argument("--progress-every", type=float, default=2.0, metavar="S",
                    help="seconds between progress lines on stderr (default 2)")
+    p.add_argument("--scenario", default=None, metavar="TOML",
+                   help="the swarm's scenario ('paper': the built-in one): the scene draws each robot's safety disc, "
+                        "the fence and the obstacles")
     p.add_argument("--ids", default=None, metavar="1,2,...",
                    help="the swarm's robot ids: samples of other robots are refused and counted (default: any)")
     p.add_argument("--key-rate", type=int, default=KEY_RATE_MAX, metavar="N",
@@ -510,11 +515,12 @@ def _main(args: argparse.Namespace) -> int:
         ids = None if args.ids is None else {int(i) for i in args.ids.split(",") if i.strip()}
     except ValueError:
         raise ValueError(f"--ids {args.ids!r}: expected comma-separated robot ids, e.g. 1,2,3") from None
+    field = None if args.scenario is None else SafetyField.of(load(args.scenario))
     try:
         stats = record(args.name, args.out, options, stop, args.duration,
                        on_ready=lambda: _say(f"ready: recording {Keys(args.name).all} to {args.out}"),
                        on_progress=progress, progress_every=args.progress_every, scene=not args.no_scene, ids=ids,
-                       key_rate=args.key_rate)
+                       key_rate=args.key_rate, field=field)
     except zenoh.ZError as exc:
         _say(f"error: zenoh: {exc}")
         return 1

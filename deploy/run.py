@@ -233,7 +233,7 @@ class Deployment:
         path = self.mcap if n == 0 else self.mcap.with_suffix(f".{n}{self.mcap.suffix}")
         self.segments.append(path)
         return self._cli("record", "--name", self.sc.name, "--out", str(path), "--connect", self.endpoint,
-                         "--ids", ",".join(str(i) for i in self.sc.ids),
+                         "--ids", ",".join(str(i) for i in self.sc.ids), "--scenario", self._scenario_arg or "paper",
                          # honest keys carry one sample per tick; a lock-step run goes as fast as it can
                          "--key-rate", str(KEY_RATE_MAX if self.lockstep else int(5 * self.sc.rate_hz)))
 
@@ -306,7 +306,8 @@ class Deployment:
                 raise DeployError(f"recorder did not get ready:\n{rec.tail()}")
         if self.live_port is not None:
             view = self._spawn("view", self._cli("view", "--name", self.sc.name, "--connect", self.endpoint,
-                                                 "--port", str(self.live_port)), False)
+                                                 "--port", str(self.live_port),
+                                                 "--scenario", self._scenario_arg or "paper"), False)
             if not wait_for_line(view.log, "swarm view: ready", 20.0, view.popen):
                 raise DeployError(f"swarm view did not get ready:\n{view.tail()}")
             self.say(f"run: live scene on ws://127.0.0.1:{self.live_port} (Foxglove: Open connection -> "

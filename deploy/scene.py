@@ -41,6 +41,7 @@ from foxglove.messages import (
     ArrowPrimitive,
     Color,
     CubePrimitive,
+    CylinderPrimitive,
     FrameTransform,
     FrameTransforms,
     KeyValuePair,
@@ -60,6 +61,7 @@ from foxglove.messages import (
 )
 
 from swarmshape.core.control import OPERATOR_STOPPED
+from swarmshape.core.safety import Circle, SafetyParams
 from swarmshape.core.shape import MU_X, MU_Y, S1, S2, SHAPE_NAMES, THETA, abstract_shape, shape_curve, wrap_axis
 
 SCENE_HZ = 10.0  # scene rate: the 3D view needs no more, and it keeps the recorder's cost small
@@ -69,6 +71,7 @@ STALE_S = 1.0  # a robot whose telemetry is older than this (wall time) is drawn
 CURVE_POINTS = 73  # points of a drawn shape (every 5 degrees)
 
 TOPIC_ROBOTS, TOPIC_TRAILS, TOPIC_SHAPES = "/scene/robots", "/scene/trails", "/scene/shapes"
+FENCE_COLOUR = (1.0, 0.35, 0.1)  # the fence and the obstacles
 TOPIC_ESTIMATES, TOPIC_GRAPH, TOPIC_TF = "/scene/estimates", "/scene/graph", "/tf"
 TOPIC_METRICS, TOPIC_LOG = "/scene/metrics", "/scene/log"
 
@@ -172,11 +175,46 @@ class _Robot:
     status: str = ""
 
 
+@dataclass(frozen=True)
+class SafetyField:
+    """What the safety filter keeps, drawn in the scene: each robot's disc, the fence and the obstacles."""
+
+    radius: dict[int, float]  # robot id -> its disc's radius (m)
+    safety: SafetyParams
+
+    @classmethod
+    def of(cls, sc: Any) -> SafetyField:
+        """The field of a scenario (swarmshape.scenario.Scenario)."""
+        return cls({i: sc.vehicle_of(i).radius for i in sc.ids}, sc.safety)
+
+    def entities(self, ts: Timestamp) -> list[SceneEntity]:
+        out = []
+        if self.safety.fence is not None:
+            pts = [*self.safety.fence.vertices, self.safety.fence.vertices[0]]
+            out.append(SceneEntity(timestamp=ts, frame_id=FRAME, id="safety/fence", lines=[LinePrimitive(
+                type=LinePrimitiveLineType.LineStrip, thickness=0.08, color=_rgba(*FENCE_COLOUR),
+                points=[Point3(x=x, y=y, z=0.0) for x, y in pts])]))
+        for n, ob in enumerate(self.safety.obstacles):
+            if isinstance(ob, Circle):
+                prim = {"cylinders": [CylinderPrimitive(pose=_pose(ob.x, ob.y, 0.1), size=Vector3(
+                    x=2 * ob.radius, y=2 * ob.radius, z=0.2), bottom_scale=1.0, top_scale=1.0,
+                    color=_rgba(*FENCE_COLOUR, 0.8))]}
+            else:
+                pts = [*ob.vertices, ob.vertices[0]]
+                prim = {"lines": [LinePrimitive(type=LinePrimitiveLineType.LineStrip, thickness=0.08,
+                                                color=_rgba(*FENCE_COLOUR), points=[Point3(x=x, y=y, z=0.0)
+                                                                                     for x, y in pts])]}
+            out.append(SceneEntity(timestamp=ts, frame_id=FRAME, id=f"safety/obstacle/{n}", **prim))
+        return out
+
+
 class SwarmScene:
     """The swarm's scene; feed it with :meth:`telemetry`, :meth:`event`, :meth:`radio`, :meth:`alive`,
-    take messages with :meth:`frame` when :meth:`due`."""
+    take messages with :meth:`frame` when :meth:`due`. With a :class:`SafetyField` it also draws each robot's
+    safety disc, the fence and the obstacles."""
 
-    def __init__(self, rate_hz: float = SCENE_HZ, trail_s: float = TRAIL_S):
+    def __init__(self, rate_hz: float = SCENE_HZ, trail_s: float = TRAIL_S, field: SafetyField | None = None):
+        self.field = field
         if not rate_hz > 0:
             raise ValueError(f"scene rate must be > 0, got {rate_hz}")
         self.period_ns = int(1e9 / rate_hz)
@@ -344,6 +382,9 @@ class SwarmScene:
                                      color=_rgba(1, 1, 1))]
             + ([SpherePrimitive(pose=_pose(x, y, 0.1), size=Vector3(x=0.6, y=0.6, z=0.05), color=_rgba(*rgb, 0.35))]
                if r.status in _MARKED else []),
+            cylinders=[CylinderPrimitive(pose=_pose(x, y, 0.005), size=Vector3(x=2 * radius, y=2 * radius, z=0.01),
+                                         bottom_scale=1.0, top_scale=1.0, color=_rgba(*rgb, 0.15))
+                       for radius in ([self.field.radius[rid]] if self.field and rid in self.field.radius else [])],
             texts=[TextPrimitive(pose=_pose(x, y, 0.45), billboard=True, font_size=14.0, scale_invariant=True,
                                  color=_rgba(1, 1, 1) if r.status not in _MARKED else _rgba(*rgb), text=label)])
 
@@ -361,7 +402,7 @@ class SwarmScene:
             out.append(_shape_entity("shape/true", true_shape, TRUE_COLOUR, 0.06, 1.0, ts, {}))
         if self.zeta is not None:
             out.append(_shape_entity("shape/desired", self.zeta, DESIRED_COLOUR, 0.06, 1.0, ts, {}))
-        return out
+        return out + (self.field.entities(ts) if self.field is not None else [])
 
     def _graph(self, links: dict[tuple[int, int], str], ts: Timestamp) -> SceneEntity:
         points, colours = [], []

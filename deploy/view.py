@@ -23,10 +23,11 @@ import zenoh
 
 from swarmshape import protocol
 from swarmshape.protocol import Keys
+from swarmshape.scenario import load
 from swarmshape.security import add_keys_argument, secured
 from swarmshape.transport import ZenohOptions, install_stop_handlers, options_from_env
 
-from .scene import CHANNELS, SCENE_HZ, SwarmScene
+from .scene import CHANNELS, SCENE_HZ, SafetyField, SwarmScene
 from .ws_names import FIRST_NAME, NameProxy
 
 RING_DEPTH = 4096  # samples a subscription holds between two frames: 9 agents' 50 Hz telemetry for 9 s
@@ -36,11 +37,11 @@ class LiveView:
     """A scene fed from zenoh and published to Foxglove WebSocket clients."""
 
     def __init__(self, name: str, options: ZenohOptions, host: str = "127.0.0.1", port: int = 8765,
-                 rate_hz: float = SCENE_HZ):
+                 rate_hz: float = SCENE_HZ, field: SafetyField | None = None):
         self.keys = Keys(name)
         self.options = options
         self.host, self.port = host, port
-        self.scene = SwarmScene(rate_hz=rate_hz)
+        self.scene = SwarmScene(rate_hz=rate_hz, field=field)
         self.counter = protocol.DropCounter()
         self.published = 0
         self.proxy: NameProxy | None = None
@@ -117,6 +118,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                                                        "0.0.0.0 serves other hosts)")
     p.add_argument("--port", type=int, default=8765, help="WebSocket port (default 8765, Foxglove's; 0: a free one)")
     p.add_argument("--rate", type=float, default=SCENE_HZ, help=f"scene frames per second (default {SCENE_HZ:g})")
+    p.add_argument("--scenario", default=None, metavar="TOML",
+                   help="the swarm's scenario ('paper': the built-in one): the scene draws each robot's safety disc, "
+                        "the fence and the obstacles")
     add_keys_argument(p, "identity recorder: a read-only observer")
     p.set_defaults(func=_main)
 
@@ -128,7 +132,8 @@ def _main(args: argparse.Namespace) -> int:
     install_stop_handlers(stop)
     options = secured(ZenohOptions(connect=args.connect) if args.connect else options_from_env(), args.keys,
                       "recorder")
-    view = LiveView(args.name, options, args.host, args.port, args.rate)
+    view = LiveView(args.name, options, args.host, args.port, args.rate,
+                    None if args.scenario is None else SafetyField.of(load(args.scenario)))
 
     def ready(port: int) -> None:
         _say(f"ready: serving swarm {args.name} on ws://{args.host}:{port}")

@@ -221,3 +221,25 @@ def test_a_random_layout_keeps_the_separation():
     assert d[np.triu_indices(len(q), 1)].min() >= sc.safety.min_separation
     with pytest.raises(ScenarioError, match="no place for robot"):
         from_dict({**t, "layout": {**t["layout"], "count": 200, "area": 4.0}})
+
+
+def test_the_scene_draws_the_safety_discs_the_fence_and_the_obstacles():
+    from swarmshape.deploy.scene import CHANNELS, TOPIC_ROBOTS, TOPIC_SHAPES, SafetyField, SwarmScene
+    from swarmshape.deploy.scene_plot import decoder
+
+    sc = scenario(safety={"fence": [[-10, -20], [80, -20], [80, 20], [-10, 20]]},
+                  obstacles=[{"kind": "circle", "centre": [34.0, -2.8], "radius_m": 0.5},
+                             {"kind": "polygon", "vertices": [[10.0, 5.0], [12.0, 5.0], [11.0, 7.0]]}])
+    scene = SwarmScene(field=SafetyField.of(sc))
+    scene.telemetry(3, {"q": [1.0, 2.0], "estimate": [0.0] * 5, "heading": 0.0, "mode": "tracking", "k": 1,
+                        "neighbours": [], "stats": {}, "gamma": [0.0] * 6, "z": [0.0] * 6, "zeta": [0.0] * 5,
+                        "mission_t": 0.02}, 1)
+    frames = {f.topic: f for f in scene.frame(2)}
+    schema = CHANNELS
+    decode = {t: decoder(schema[t].schema.name, schema[t].schema.data) for t in (TOPIC_ROBOTS, TOPIC_SHAPES)}
+    robot = decode[TOPIC_ROBOTS](frames[TOPIC_ROBOTS].data).entities[0]
+    assert robot.cylinders[0].size.x == pytest.approx(2 * sc.vehicle.radius)
+    shapes = {e.id: e for e in decode[TOPIC_SHAPES](frames[TOPIC_SHAPES].data).entities}
+    assert len(shapes["safety/fence"].lines[0].points) == 5
+    assert shapes["safety/obstacle/0"].cylinders[0].size.x == pytest.approx(1.0)
+    assert len(shapes["safety/obstacle/1"].lines[0].points) == 4
