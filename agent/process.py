@@ -565,11 +565,13 @@ class Agent:
             self.onboard.command(out.cmd, t)
             return out
         state = self._state
-        x = None
+        x, age = None, 0.0
         if state is not None and t - state[1] <= self.sc.network.state_timeout_s:
             m = state[0]
             x = np.array([m["x"], m["y"], m["heading"], m["steering"]])
-        return self.controller.step(k, x, self._vehicle_ok(t), self._seen(t))
+            # how old it is on the world's clock (a bridge's states are stamped in Unix time: since it came)
+            age = t - (m["t"] if m.get("source") != "bridge" else state[1])
+        return self.controller.step(k, x, self._vehicle_ok(t), self._seen(t), age)
 
     def _seen(self, t: float) -> list[Seen]:
         """The other robots as last heard (agent.near); in a lock-step run as the world says this robot holds

@@ -13,6 +13,7 @@ otherwise it commands a stop (docs/method.md).
 from __future__ import annotations
 
 import bisect
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -107,6 +108,7 @@ class RobotController:
         self.safety = sc.safety
         self.blocked_s = 0.0  # how long the safety filter has held this robot back
         self._held_back = False  # whether it did at the last tick (core.safety.blocked)
+        self._speed = 0.0  # the speed its last command gave its point (m/s)
         self.operator_stopped = False  # the operator's stop holds (swarm stop): stand still, whatever else holds
 
     def receive(self, m: dict[str, Any], k_now: int) -> bool:
@@ -146,9 +148,10 @@ class RobotController:
             # the frame integrated ahead under the old mission is void from the tick the new one takes over
             self.frames.forget_after(max(int(np.floor(traj.start / self.dt)), self._last_k))
 
-    def step(self, k: int, x: np.ndarray | None, vehicle_ok: bool = True, seen: Sequence[Seen] = ()) -> TickOutput:
-        """One tick; ``x`` is the fresh vehicle state (X, Y, heading, steering) or None if stale; ``seen``: the other
-        robots as last heard (agent.near), for the safety filter."""
+    def step(self, k: int, x: np.ndarray | None, vehicle_ok: bool = True, seen: Sequence[Seen] = (),
+             state_age: float = 0.0) -> TickOutput:
+        """One tick; ``x`` is the fresh vehicle state (X, Y, heading, steering) or None if stale, ``state_age`` how
+        old it is (s); ``seen``: the other robots as last heard (agent.near), for the safety filter."""
         t = k * self.dt
         fresh = x is not None
         if fresh:
@@ -204,13 +207,14 @@ class RobotController:
                                                     self.dt, q)
         safety, self._held_back = "off", False
         if self.safety.enabled and moving:
-            u, q_ref_next, safety = self._guard(xv, q, v_ref, u, q_ref_next, seen)
+            u, q_ref_next, safety = self._guard(xv, q, v_ref, u, q_ref_next, seen, state_age)
         elif self.safety.enabled:
             self.blocked_s, safety = 0.0, "standing"
         q_ref_now, self.q_ref = self.q_ref, q_ref_next
         self._v_ref, self._last_k = v_ref, k
         speed, steer_rate = float(u[0]), float(u[1])
         vq = Decoupling.at(xv, self.vehicle, self.dt).velocity((speed, steer_rate))
+        self._speed = math.hypot(*vq)
         cmd = {"speed": speed, "steer_rate": steer_rate, "stop": not moving,
                "steering": float(np.clip(xv[3] + steer_rate * self.dt, -self.vehicle.max_steering,
                                          self.vehicle.max_steering)),
@@ -230,11 +234,13 @@ class RobotController:
         return TickOutput(cmd, out.message, telemetry, mode, near)
 
     def _guard(self, x: np.ndarray, q: np.ndarray, v_ref: np.ndarray, u: np.ndarray, q_ref_next: np.ndarray,
-               seen: Sequence[Seen]) -> tuple[np.ndarray, np.ndarray, str]:
+               seen: Sequence[Seen], state_age: float) -> tuple[np.ndarray, np.ndarray, str]:
         """The safety filter around this tick's command (core.safety.guard); returns the command, the next
-        reference and what the filter did (free, filtered, braked)."""
+        reference and what the filter did (free, filtered, braked). A state older than this tick (a loaded loop, a
+        late sample) is uncertain by how far the robot drove on since: its last command's speed for that long."""
         qi = (float(q[0]), float(q[1]))
-        planes = constraints(self.rid, *qi, self.vehicle.radius, seen, self.safety, self.dt)
+        planes = constraints(self.rid, *qi, self.vehicle.radius, seen, self.safety, self.dt,
+                             self._speed * max(0.0, state_age))
         if not planes:
             self.blocked_s = 0.0
             return u, q_ref_next, "free"

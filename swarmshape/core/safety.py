@@ -158,10 +158,12 @@ def _away(nx: float, ny: float, gap: float, share: float) -> HalfPlane:
 
 
 def constraints(rid: int, qx: float, qy: float, radius: float, seen: Iterable[Seen], p: SafetyParams,
-                dt: float) -> list[HalfPlane]:
+                dt: float, own_reach: float = 0.0) -> list[HalfPlane]:
     """The half-planes of every body within ``range_m`` of robot ``rid``'s point ``q`` (its disc of ``radius``):
-    other robots, obstacles, the fence."""
+    other robots, obstacles, the fence. ``own_reach``: how far the robot may be from ``q`` itself (its state is
+    that old and it was moving): every gap is that much shorter."""
     g = p.gamma(dt) / dt  # per second
+    radius = radius + own_reach
     out: list[HalfPlane] = []
     for o in seen:
         speed = math.hypot(o.vx, o.vy)
@@ -169,7 +171,7 @@ def constraints(rid: int, qx: float, qy: float, radius: float, seen: Iterable[Se
         reach = min(speed * o.age, p.stop_distance) if silent else speed * o.age
         dx, dy = qx - o.x, qy - o.y
         d = math.hypot(dx, dy)
-        gap = d - reach - max(p.min_separation, radius + o.radius)
+        gap = d - reach - own_reach - max(p.min_separation, radius - own_reach + o.radius)
         if gap > p.range_m:
             continue
         if d < 1e-9:  # on top of each other: any direction is away; opposite ones by id keep the two apart
