@@ -63,7 +63,9 @@ def test_two_by_two_sweep_writes_one_row_per_case_folders_and_heat_maps(tmp_path
                      "--jobs", "2", "--out", str(out)])
     err = capsys.readouterr().err
     assert rc == 0, err
-    assert "sweep: 4/4 done, 0 running" in err
+    # one line per finished run: its values and seed, and whether it diverged
+    assert re.search(r"sweep: 4/4 done, eta 0 s: case \d \(metrics.window_start_s=1.5 radio.delay_s=\S+ "
+                     r"radio.loss=\S+ seed=1\) (ok|diverged: )", err)
     rows = read_csv(out / "sweep.csv")
     cols = list(rows[0])
     assert cols[:5] == ["case", "metrics.window_start_s", "radio.delay_s", "radio.loss", "seed"]
