@@ -23,7 +23,7 @@ SWARM_MODULES = frozenset({
 # the modules that keep a core busy and time nothing: last on their worker, at the lowest priority
 CPU_BOUND_MODULES = frozenset({
     "test_agent_controller", "test_estimator", "test_fast_reference", "test_paper_scenario", "test_plausible",
-    "test_start_and_gains", "test_sweep", "test_wheel",
+    "test_start_and_gains", "test_sweep", "test_sweep_cluster", "test_wheel",
 })
 BACKGROUND_NICE = 19
 
