@@ -21,7 +21,7 @@ from swarmshape.cli import main as swarm_main
 from swarmshape.metrics import summarize
 from swarmshape.scenario import ScenarioError, from_dict, load_table
 from swarmshape.world.sim import SimOptions, simulate
-from swarmshape.world.sweep import divergence, flatten, parse_set, set_path, split_values
+from swarmshape.world.sweep import build_cases, divergence, flatten, parse_set, set_path, split_values
 
 REPO = Path(__file__).resolve().parents[1]
 SHORT = ["--duration", "3", "--set", "metrics.window_start_s=1.5"]  # 3 s of the paper's scenario, 2 s warm-up
@@ -120,12 +120,43 @@ def test_two_by_two_sweep_writes_one_row_per_case_folders_and_heat_maps(tmp_path
     ([*SHORT, "--set", "radio.loss=0,0.1", "--mode", "reference"], 2, "radio keys and --seeds have no effect"),
     ([*SHORT, "--set", "radio.loss=0", "--jobs", "0"], 2, "--jobs must be >= 1"),
     ([*SHORT, "--set", "metrics.window_start_s=2"], 2, "a key is given twice"),
+    ([*SHORT, "--seeds", "0"], 2, "--seeds must be >= 1"),
+    ([*SHORT, "--set", "seed=1,x"], 2, "--set seed=1,x: seeds are whole numbers >= 0"),
+    ([*SHORT, "--set", "seed=1,-2"], 2, "seeds are whole numbers >= 0"),
+    ([*SHORT, "--seeds", "2", "--set", "seed=1,2"], 2, "--seeds N and --set seed=... both give the seeds"),
+    ([*SHORT, "--seeds", "2", "--mode", "reference"], 2, "the seeds have no effect"),
+    ([*SHORT, "--seeds", "2", "--set", "radio.seed=4"], 2, "the seeds have no effect"),
+    (["--duration", "3"], 2, "nothing to sweep: give --set KEY=V1,V2,... or --seeds N"),
 ])
 def test_a_bad_set_is_refused_before_any_case_runs(tmp_path, capsys, argv, code, message):
     out = tmp_path / "sw"
     assert swarm_main(["sweep", *argv, "--out", str(out)]) == code
     assert message in capsys.readouterr().err
     assert not out.exists()
+
+
+def random_layout_table() -> dict:
+    """The paper's scenario with four robots placed at random on a ring."""
+    d = {k: v for k, v in load_table(None).items() if k not in ("robots", "graph")}
+    return {**d, "layout": {"kind": "random", "count": 4, "area": 4.0, "seed": 7}, "graph": {"kind": "ring"}}
+
+
+def test_a_runs_seed_is_its_radio_and_layout_seed_unless_a_set_gives_them():
+    base = random_layout_table()
+    runs = build_cases(base, [], [1, 2, 3], "rate")
+    assert [(c.seed, c.table["radio"]["seed"], c.table["layout"]["seed"]) for c in runs] == [(1, 1, 1), (2, 2, 2),
+                                                                                             (3, 3, 3)]
+    starts = {tuple(r.state for r in from_dict(c.table).robots) for c in runs}
+    assert len(starts) == 3  # three layouts
+    # a key given with --set is the user's: the seed sets only the other one
+    runs = build_cases(base, [parse_set("radio.seed=5")], [1, 2], "rate")
+    assert [(c.table["radio"]["seed"], c.table["layout"]["seed"]) for c in runs] == [(5, 1), (5, 2)]
+    # a perfect network has no radio seed: the seeds are layouts
+    runs = build_cases(base, [], [1, 2], "reference")
+    assert [("radio" in c.table, c.table["layout"]["seed"]) for c in runs] == [(False, 1), (False, 2)]
+    # no seeds: the scenario's own, untouched
+    (run,) = build_cases(base, [], None, "rate")
+    assert run.table == base and run.seed == 1
 
 
 def test_a_case_that_fails_is_an_error_row_and_the_others_run(tmp_path, capsys):
