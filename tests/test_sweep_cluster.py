@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -73,6 +74,22 @@ def test_seeds_give_one_row_per_run_and_a_summary_per_case(in_process):
                 == (s["radio.loss"], s["radio.delay_s"]))
         assert int(s["diverged"]) == k and float(s["diverged_share"]) == pytest.approx(k / 3)
         assert (float(s["diverged_ci_low"]), float(s["diverged_ci_high"])) == pytest.approx(WILSON_OF_3[k], abs=1e-4)
+
+
+def test_a_finished_sweep_run_again_runs_nothing_and_redraws_its_maps(in_process, tmp_path, capsys):
+    out = tmp_path / "sw"
+    shutil.copytree(in_process, out)
+    argv = [a for a in GRID if a != "--no-figures"]
+    assert swarm_main(["sweep", *argv, "--stat", "diverged", "--out", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert f"{RUNS} already in" in err and "done" not in err
+    assert (out / "sweep.csv").read_text() == (in_process / "sweep.csv").read_text()  # read back, written the same
+    assert (out / "sweep_diverged.png").read_bytes()[:4] == b"\x89PNG"
+    assert not list(out.glob("sweep_tracking_*.png"))  # --stat diverged: the one map of the diverged share
+    assert swarm_main(["sweep", *argv, "--stat", "p95", "--quiet", "--out", str(out)]) == 0
+    assert {p.name for p in out.glob("sweep_*.png")} == {"sweep_diverged.png", "sweep_tracking_mu.png",
+                                                          "sweep_tracking_theta.png", "sweep_estimator_mu.png",
+                                                          "sweep_invariant.png"}
 
 
 def test_the_cluster_gives_the_rows_of_the_local_pool(cluster, in_process, tmp_path, capsys):

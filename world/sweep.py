@@ -512,9 +512,11 @@ def read_rows(path: Path, keys: list[str]) -> list[dict[str, Any]]:
                 if k in text_cols or v == "":
                     row[k] = v
                     continue
-                try:
-                    row[k] = float(v)
-                except ValueError:
+                for number in (int, float):  # an int stays exact: it is written back as it was read
+                    with contextlib.suppress(ValueError):
+                        row[k] = number(v)
+                        break
+                else:
                     row[k] = v
             rows.append(row)
     return rows
