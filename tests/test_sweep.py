@@ -45,6 +45,12 @@ def test_values_are_toml_split_at_top_level_commas():
             parse_set(bad)
 
 
+def test_the_sweep_imports_no_dask_until_a_scheduler_is_asked_for():
+    code = "import sys, swarmshape.world.sweep; print(sorted(m for m in sys.modules if m.split('.')[0] in " \
+           "('dask', 'distributed')))"
+    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout == "[]\n"
+
+
 def test_set_path_creates_tables_indexes_lists_and_refuses_to_descend_into_a_value():
     d = load_table(None)
     set_path(d, ("radio", "delay_s"), 0.1)  # the paper's table has no [radio]

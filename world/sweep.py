@@ -50,7 +50,7 @@ from swarmshape.scenario import ScenarioError, dump_toml, from_dict, load_table,
 from .sim import MODES, SimOptions, simulate
 from .sim_cli import summary_extra
 
-# A case has diverged when one of these summary numbers is above its bound, or any tracking or estimator
+# A run has diverged when one of these summary numbers is above its bound, or any tracking or estimator
 # number (tracking_rms.*, estimator_max_error.*, invariant_*) is not finite. The paper's scenario at 50 Hz
 # measures 0.008 m, 0.004 rad, 2 and 1 m^2 and an estimator error of 0.14 m (README, "Measured results").
 # The spreads converge slowly (time constants 12-17 s): a healthy 3 s run of the paper's scenario still measures
@@ -66,10 +66,10 @@ DIVERGED_ABOVE: dict[str, tuple[float, str]] = {
 }
 FINITE_PREFIXES = ("tracking_rms.", "estimator_max_error.", "invariant_")
 DIVERGED_HELP = textwrap.fill(
-    "A case has diverged (the CSV's diverged column) when any tracking or estimator number (tracking_rms.*, "
+    "A run has diverged (the CSV's diverged column) when any tracking or estimator number (tracking_rms.*, "
     "estimator_max_error.*, invariant_*) is not finite or one of these is above its bound: "
     + ", ".join(f"{k} > {v:g} {unit}" for k, (v, unit) in DIVERGED_ABOVE.items())
-    + ". The diverged_by column names what a case crossed.", width=100)
+    + ". The diverged_by column names what a run crossed.", width=100)
 
 
 # ----------------------------------------------------------------------------- the grid
@@ -278,7 +278,7 @@ def flatten(summary: dict[str, Any], prefix: str = "") -> dict[str, Any]:
 
 
 def divergence(flat: dict[str, Any]) -> list[str]:
-    """Why a case counts as diverged (empty: it did not); see :data:`DIVERGED_ABOVE`."""
+    """Why a run counts as diverged (empty: it did not); see :data:`DIVERGED_ABOVE`."""
     why = [f"{k} not finite" for k, v in flat.items()
            if k.startswith(FINITE_PREFIXES) and isinstance(v, (int, float)) and not math.isfinite(v)]
     why += [f"{k}={flat[k]:.3g}>{bound:g}" for k, (bound, _) in DIVERGED_ABOVE.items()
