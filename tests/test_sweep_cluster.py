@@ -18,6 +18,7 @@ import distributed  # the test extra's: a missing install fails here instead of 
 import pytest
 
 from swarmshape.cli import main as swarm_main
+from swarmshape.scenario import dump_toml, load_table
 from swarmshape.world import sweep
 
 pytestmark = pytest.mark.slow
@@ -101,6 +102,25 @@ def test_the_cluster_gives_the_rows_of_the_local_pool(cluster, in_process, tmp_p
     assert len(re.findall(r"^sweep: \d+/12 done", err, re.M)) == RUNS  # streamed back one by one
     assert untimed(read_csv(out / "sweep.csv")) == untimed(read_csv(in_process / "sweep.csv"))
     assert read_csv(out / "summary.csv") == read_csv(in_process / "summary.csv")
+
+
+def test_a_run_that_fails_on_the_cluster_is_a_row_with_its_error(cluster, tmp_path, capsys):
+    """Four robots at random: layout seed 3 leaves robot 2 out of radio range, seed 4 connects them all."""
+    address, _ = cluster
+    d = {k: v for k, v in load_table(None).items() if k not in ("robots", "graph")}
+    scenario = tmp_path / "random4.toml"
+    scenario.write_text(dump_toml({**d, "layout": {"kind": "random", "count": 4, "area": 6.0, "seed": 4},
+                                   "graph": {"kind": "random_geometric", "radius": 3.0}}))
+    out = tmp_path / "sw"
+    assert swarm_main(["sweep", str(scenario), "--duration", "2", "--set", "metrics.window_start_s=1",
+                       "--set", "radio.loss=0,0.2", "--set", "seed=3,4", "--no-figures", "--scheduler", address,
+                       "--out", str(out)]) == 1  # the sweep finished, not every run ran
+    assert "case 3 failed: ScenarioError: graph: not connected" in capsys.readouterr().err
+    rows = read_csv(out / "sweep.csv")
+    assert [(r["radio.loss"], r["seed"], r["error"].split(":")[0]) for r in rows] == [
+        ("0", "3", "ScenarioError"), ("0", "4", ""), ("0.2", "3", "ScenarioError"), ("0.2", "4", "")]
+    assert all(float(r["tracking_rms.mu_x"]) < 0.5 for r in rows if not r["error"])
+    assert [s["failed"] for s in read_csv(out / "summary.csv")] == ["1", "1"]
 
 
 def _kill_a_busy_worker(client: distributed.Client, killed: list[dict]) -> None:

@@ -893,8 +893,8 @@ def run(args: argparse.Namespace) -> int:
         grid = " x ".join(str(len(a.values)) for a in axes) or "1"
         print(f"sweep: {len(cases)} runs ({grid} cases{f' x {len(seeds)} seeds' if seeds else ''})"
               + (f", {len(rows)} already in {out}/sweep.csv" if rows else "")
-              + (f", {len(todo)} to run " + (f"on the Dask cluster {args.scheduler}" if scheduler is not None
-                                            else f", {jobs} at a time") if todo else ""),
+              + (f", {len(todo)} to run" + (f" on the Dask cluster {args.scheduler}" if scheduler is not None
+                                           else f", {jobs} at a time") if todo else ""),
               file=sys.stderr, flush=True)
     progress = Progress(keys, len(cases), len(rows), args.quiet)
     previous = signal.signal(signal.SIGTERM, _stop)
