@@ -328,7 +328,7 @@ class Running:
 
 
 def pool_results(cases: list[Case], mode: str, jobs: int) -> Iterator[Outcome]:
-    """Run every case in its own process, at most ``jobs`` at once, and yield each as it finishes. Closing the
+    """Simulate each run in its own process, at most ``jobs`` at once, and yield each as it finishes. Closing the
     generator (or Ctrl-C while it waits) terminates the running ones."""
     ctx = mp.get_context("forkserver")
     # the heavy imports, once; not this module, whose import of swarmshape.cli would make runpy warn in every
@@ -384,7 +384,7 @@ CLUSTER_EXTRA = "pip install swarmshape[cluster]"
 
 
 def _distributed() -> Any:
-    """The ``distributed`` package, imported only on the --scheduler path (it costs a second of start-up)."""
+    """The ``distributed`` package, imported only on the --scheduler path: the pool's start-up does not pay for it."""
     try:
         import distributed
     except ImportError:
@@ -413,7 +413,7 @@ def parse_scheduler(text: str) -> str | int:
 
 
 def dask_results(cases: list[Case], mode: str, scheduler: str | int, quiet: bool) -> Iterator[Outcome]:
-    """Send every case to a Dask scheduler (``int``: a local cluster of that many worker processes, on loopback)
+    """Send every run to a Dask scheduler (``int``: a local cluster of that many worker processes, on loopback)
     and yield each as it finishes. Closing the generator cancels the rest."""
     distributed = _distributed()
     with contextlib.ExitStack() as stack:
