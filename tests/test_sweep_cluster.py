@@ -175,11 +175,12 @@ def test_a_stopped_sweep_resumes_without_rerunning_what_it_finished(cluster, in_
             proc.kill()
     assert "stopped after" in rest and "Traceback" not in rest
     first = read_csv(out / "sweep.csv")
-    assert 4 <= len(first) < RUNS
+    assert 4 <= len(first) < RUNS and not [r["error"] for r in first if r["error"]]
     written = {r["case"]: (out / "cases" / r["case"] / "summary.json").stat().st_mtime_ns for r in first}
 
-    assert swarm_main(argv) == 0  # the same command again
+    rc = swarm_main(argv)  # the same command again
     err = capsys.readouterr().err
+    assert rc == 0, err
     assert f"{RUNS} runs (1 x 2 x 2 cases x 3 seeds), {len(first)} already in" in err
     ran = re.findall(r"^sweep: (\d+)/12 done", err, re.M)
     assert [int(n) for n in ran] == list(range(len(first) + 1, RUNS + 1))  # only the runs that were missing
