@@ -310,6 +310,17 @@ def _stop(signum: int, frame: Any) -> None:
     raise KeyboardInterrupt  # SIGTERM stops a sweep as Ctrl-C does
 
 
+@contextlib.contextmanager
+def _signals_held() -> Iterator[None]:
+    """Ctrl-C and SIGTERM wait until the block is done. A KeyboardInterrupt raised inside a finalizer that a garbage
+    collection runs (a Process object's, which closes its pipes) is printed and dropped: the sweep would go on."""
+    signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)
+
+
 def _pool_child(conn: Connection, table: dict, mode: str, seed: int | None) -> None:
     """A pool process: one run, its outcome sent back."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle: it terminates us
@@ -338,9 +349,7 @@ def pool_results(cases: list[Case], mode: str, jobs: int) -> Iterator[Outcome]:
     try:
         while todo or running:
             while todo and len(running) < jobs:
-                # Ctrl-C waits until the new process is in `running`, so that it is terminated with the others
-                signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
-                try:
+                with _signals_held():  # so that the new process is in `running`, to be terminated with the others
                     case = todo.pop(0)
                     recv, send = ctx.Pipe(duplex=False)
                     proc = ctx.Process(target=_pool_child, args=(send, case.table, mode, case.seed),
@@ -348,8 +357,6 @@ def pool_results(cases: list[Case], mode: str, jobs: int) -> Iterator[Outcome]:
                     proc.start()
                     send.close()
                     running.append(Running(case, proc, recv))
-                finally:
-                    signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)
             wait([r.conn for r in running] + [r.proc.sentinel for r in running], timeout=1.0)
             for r in list(running):
                 alive = r.proc.is_alive()  # before the poll: a case that sends and exits in between is not lost
@@ -360,12 +367,13 @@ def pool_results(cases: list[Case], mode: str, jobs: int) -> Iterator[Outcome]:
                         r.result = ("error", "the case process ended without a result")
                 if r.result is None and alive:
                     continue
-                r.proc.join()
-                if r.result is None:
-                    r.result = ("error", f"the case process died (exit code {r.proc.exitcode})")
-                r.conn.close()
-                running.remove(r)
-                yield r.case, *r.result
+                with _signals_held():  # the process's finalizer runs here, not at a garbage collection (above)
+                    r.proc.join()
+                    exitcode = r.proc.exitcode
+                    r.proc.close()
+                    r.conn.close()
+                    running.remove(r)
+                yield r.case, *(r.result or ("error", f"the case process died (exit code {exitcode})"))
     finally:
         for r in running:
             r.proc.terminate()
