@@ -49,8 +49,8 @@ BLOCKED_MIN_SPEED = 0.05  # m/s: below this nominal speed a robot is standing, n
 # a loop that falls behind by a tick or two (a loaded machine) must not leave its robot on a command the filter
 # judged for one tick only.
 HOLD_TICKS = 3
-TIE_BREAK_RAD = math.pi / 4  # a robot blocked for long turns its nominal velocity this far clockwise ("keep right")
-TIE_BREAK_STEPS = 3  # and this much further for each blocked_after_s it stays blocked, up to this many times
+TIE_BREAK_RAD = math.pi / 4  # a robot blocked for long turns its nominal velocity this far clockwise ("keep right"),
+# and this much further for each blocked_after_s it stays blocked
 
 
 @dataclass(frozen=True)
@@ -302,7 +302,8 @@ def blocked(v_nom: Point, v_safe: Point | None) -> bool:
 
 def nominal_with_tie_break(v_nom: Point, blocked_s: float, p: SafetyParams) -> Point:
     """The nominal velocity, turned TIE_BREAK_RAD clockwise once the robot has been blocked ``blocked_after_s``,
-    twice that after twice as long, up to TIE_BREAK_STEPS times: a robot wedged between two bodies slides along them.
+    twice that after twice as long, and so on: a robot wedged between two bodies slides along them, and one blocked
+    for eight such periods has tried every direction.
 
     Two robots that meet head on, or a robot and a body straight ahead, are a symmetric configuration the projection
     cannot leave: the nominal velocity points into the constraint and the least change is to stop. Every robot
@@ -310,7 +311,7 @@ def nominal_with_tie_break(v_nom: Point, blocked_s: float, p: SafetyParams) -> P
     changes only the target of the projection, never a constraint: safety holds as before."""
     if blocked_s < p.blocked_after_s:
         return v_nom
-    turn = TIE_BREAK_RAD * min(TIE_BREAK_STEPS, math.floor(blocked_s / p.blocked_after_s))
+    turn = TIE_BREAK_RAD * math.floor(blocked_s / p.blocked_after_s)
     c, s = math.cos(-turn), math.sin(-turn)
     return c * v_nom[0] - s * v_nom[1], s * v_nom[0] + c * v_nom[1]
 
