@@ -569,15 +569,18 @@ class Agent:
         if state is not None and t - state[1] <= self.sc.network.state_timeout_s:
             m = state[0]
             x = np.array([m["x"], m["y"], m["heading"], m["steering"]])
-            # how old it is on the world's clock (a bridge's states are stamped in Unix time: since it came)
-            age = t - (m["t"] if m.get("source") != "bridge" else state[1])
+            # how old it is now, on the world's clock (a loop late on its tick computes from a state the vehicle has
+            # driven on from meanwhile; a bridge's states are stamped in Unix time: since it came); a lock-step
+            # world waits for the command before it moves on
+            if not self.lockstep:
+                age = max(0.0, self._now() - (m["t"] if m.get("source") != "bridge" else state[1]))
         return self.controller.step(k, x, self._vehicle_ok(t), self._seen(t), age)
 
     def _seen(self, t: float) -> list[Seen]:
-        """The other robots as last heard (agent.near); in a lock-step run as the world says this robot holds
-        them at this tick."""
+        """The other robots as last heard (agent.near), aged to now (a loop late on its tick: they drove on
+        meanwhile); in a lock-step run as the world says this robot holds them at this tick."""
         if self.near is not None:
-            return self.near.seen(t)
+            return self.near.seen(max(t, self._now()))
         k = round(t * self.sc.rate_hz)
         if self._step_seen is None or self._step_seen[0] != k or not self.sc.safety.enabled:
             return []
