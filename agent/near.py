@@ -21,12 +21,6 @@ MAX_RADIUS_M = 10.0  # a robot's announced radius above this is no robot's
 FUTURE_S = 0.5  # an announcement stamped further ahead of the receiver's clock than this is refused
 
 
-def cell_size(p: SafetyParams) -> float:
-    """The side of a cell: the farthest a body can be and still constrain a robot (its range beyond the largest
-    separation and the inflation of a silent robot), so the cells around a robot's own hold every such body."""
-    return p.range_m + 2 * p.min_separation + p.stop_distance
-
-
 def cell_of(x: float, y: float, size: float) -> tuple[int, int]:
     return math.floor(x / size), math.floor(y / size)
 
@@ -39,7 +33,7 @@ class NearTable:
     """The latest announcement of each other robot of the swarm, bounded by the scenario's robots."""
 
     def __init__(self, rid: int, ids: list[int], p: SafetyParams):
-        self.rid, self.ids, self.size = rid, set(ids), cell_size(p)
+        self.rid, self.ids, self.size = rid, set(ids), p.cell_m
         self.order = Order()
         self.latest: dict[int, tuple[float, float, float, float, float, float]] = {}  # id -> t, x, y, vx, vy, r
 

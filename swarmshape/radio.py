@@ -271,38 +271,53 @@ class LockstepReceiver:
 
 
 class NearBoard:
-    """What each robot holds of every other robot's announcements (core.safety.Seen), in the simulator: sent every
-    tick to every robot, lost and delayed by the radio's model (its own stream, so the consensus draws of a run are
-    the same with the filter on or off). Robot ``i`` holds robot ``j``'s newest announcement that has arrived."""
+    """What each robot holds of every other robot's announcements (core.safety.Seen), in the simulator: each robot
+    announces every tick to the robots within ``reach_m`` of it (an agent hears the cells around its own), lost and
+    delayed by the radio's model, from a stream of its own (so the consensus draws of a run are the same with the
+    filter on or off). Robot ``i`` holds robot ``j``'s newest announcement that has arrived: ``held[i, j]`` its
+    tick (-1: none), ``value[i, j]`` what it said (x, y, vx, vy)."""
 
-    def __init__(self, n: int, rate_hz: float, burst_length: float, delay_s: float, jitter_s: float, seed: int):
-        self.n, self.rate_hz = n, rate_hz
+    def __init__(self, n: int, rate_hz: float, burst_length: float, delay_s: float, jitter_s: float, seed: int,
+                 reach_m: float):
+        self.n, self.rate_hz, self.reach_m = n, rate_hz, reach_m
         self.burst_length, self.delay_s, self.jitter_s = burst_length, delay_s, jitter_s
-        self.channels = LinkChannels(n * n, np.random.default_rng([seed, 0x5AFE]))
+        self.channels = LinkChannels(n * n, np.random.default_rng([seed, 0x5AFE]))  # one per directed pair
         self.ring = int(np.floor((delay_s + jitter_s) * rate_hz + 1e-9)) + 2  # ticks an announcement can be on the way
         self.sent = np.full((self.ring, n, 4), np.nan)  # per tick sent: each robot's x, y, vx, vy
-        self.arrive = np.full((self.ring, n, n), -1)  # per tick of arrival: the newest tick of j's arriving at i
-        self.held = np.full((n, n), -1)  # the tick of j's announcement i holds (-1: none)
-        self.value = np.full((n, n, 4), np.nan)  # and what it said
+        # per tick of arrival: (receivers, senders, the tick sent) of what arrives then
+        self.arrive: list[list[tuple[np.ndarray, np.ndarray, int]]] = [[] for _ in range(self.ring)]
+        self.held = np.full((n, n), -1)
+        self.value = np.full((n, n, 4), np.nan)
+
+    def pairs(self, point: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Every directed pair (receiver, sender) of robots within ``reach_m`` of each other, in a fixed order."""
+        from scipy.spatial import cKDTree  # scipy's import costs the agents, which never build a board
+
+        p = cKDTree(point).query_pairs(self.reach_m, output_type="ndarray")
+        p = p[np.lexsort((p[:, 1], p[:, 0]))] if len(p) else p.reshape(0, 2)
+        return np.concatenate([p[:, 0], p[:, 1]]), np.concatenate([p[:, 1], p[:, 0]])
 
     def send(self, k: int, point: np.ndarray, velocity: np.ndarray, sending: np.ndarray, loss: float) -> None:
         """The announcements of tick ``k`` of the robots ``sending``: first held at tick ``k + 1 + delay``."""
         self.sent[k % self.ring] = np.concatenate([point, velocity], axis=1)
-        lost = self.channels.lost(np.full(self.n * self.n, loss), self.burst_length).reshape(self.n, self.n)
-        ok = sending[None, :] & ~lost & ~np.eye(self.n, dtype=bool)
-        delay = np.floor(self.channels.delays(self.delay_s, self.jitter_s, (self.n, self.n)) * self.rate_hz
+        dst, src = self.pairs(point)
+        on = np.asarray(sending)[src]
+        dst, src = dst[on], src[on]
+        if not len(dst):
+            return
+        lost = self.channels.lost(np.full(len(dst), loss), self.burst_length, dst * self.n + src)
+        delay = np.floor(self.channels.delays(self.delay_s, self.jitter_s, len(dst)) * self.rate_hz
                          + 1e-9).astype(int)
-        for d in np.unique(delay[ok]):
-            slot = self.arrive[(k + 1 + d) % self.ring]
-            m = ok & (delay == d)
-            slot[m] = np.maximum(slot[m], k)
+        for d in np.unique(delay[~lost]):
+            m = ~lost & (delay == d)
+            self.arrive[(k + 1 + d) % self.ring].append((dst[m], src[m], k))
 
     def receive(self, k: int) -> None:
-        """Take what arrives at tick ``k``."""
+        """Take what arrives at tick ``k`` (the newest of each sender, where several arrive at once)."""
         slot = self.arrive[k % self.ring]
-        newer = slot > self.held
-        if newer.any():
-            i, j = np.nonzero(newer)
-            self.held[i, j] = slot[i, j]
-            self.value[i, j] = self.sent[slot[i, j] % self.ring, j]
-        slot[:] = -1
+        for dst, src, sent in sorted(slot, key=lambda a: a[2]):  # oldest first: the newest is written last
+            newer = sent > self.held[dst, src]
+            i, j = dst[newer], src[newer]
+            self.held[i, j] = sent
+            self.value[i, j] = self.sent[sent % self.ring, j]
+        slot.clear()

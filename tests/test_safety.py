@@ -34,7 +34,7 @@ plane = st.tuples(angle, st.floats(-1.0, 3.0, allow_nan=False)).map(lambda ab: (
                                                                                 ab[1]))
 
 
-def brute_projection(v: tuple[float, float], planes: list) -> tuple[float, float] | None:
+def brute_projection(v: tuple[float, float], planes: list, eps: float = 1e-7) -> tuple[float, float] | None:
     """The nearest feasible point by enumeration: the optimum of a projection onto a polygon in the plane is the
     point itself, its projection onto one edge's line, or a vertex (two lines' intersection)."""
     cands = [v]
@@ -45,7 +45,7 @@ def brute_projection(v: tuple[float, float], planes: list) -> tuple[float, float
         det = a1 * b2 - a2 * b1
         if abs(det) > 1e-9:
             cands.append(((c1 * b2 - c2 * b1) / det, (a1 * c2 - a2 * c1) / det))
-    ok = [c for c in cands if satisfies(*c, planes, eps=1e-7)]
+    ok = [c for c in cands if satisfies(*c, planes, eps=eps)]
     return min(ok, key=lambda c: math.hypot(c[0] - v[0], c[1] - v[1])) if ok else None
 
 
@@ -56,7 +56,10 @@ def test_projection_is_the_nearest_admissible_velocity(v, planes):
     if want is None:  # empty, or as good as empty (a sliver thinner than rounding)
         assert got is None or satisfies(*got, planes, eps=1e-7)
         return
-    assert got is not None and satisfies(*got, planes, eps=1e-7)
+    if got is None:  # empty but for rounding: no point of the enumeration is inside to 1e-10
+        assert brute_projection(v, planes, eps=1e-10) is None
+        return
+    assert satisfies(*got, planes, eps=1e-7)
     dist = math.hypot(got[0] - v[0], got[1] - v[1])
     assert dist <= math.hypot(want[0] - v[0], want[1] - v[1]) + 1e-7  # the least change
 

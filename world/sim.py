@@ -73,8 +73,9 @@ class SimGuard:
         self.p = sc.safety
         n = len(ids)
         r = sc.radio
-        self.board = NearBoard(n, rate, 1.0, 0.0, 0.0, seed) if perfect else \
-            NearBoard(n, rate, r.burst_length, r.delay_s, r.jitter_s, seed)
+        reach = 2 * self.p.cell_m  # an agent hears the cells around its own: the robots within about two cells
+        self.board = NearBoard(n, rate, 1.0, 0.0, 0.0, seed, reach) if perfect else \
+            NearBoard(n, rate, r.burst_length, r.delay_s, r.jitter_s, seed, reach)
         self.vehicles = [sc.vehicle_of(i) for i in ids]
         self.radius = np.array([v.radius for v in self.vehicles])
         self.sep = np.maximum(self.p.min_separation, self.radius[:, None] + self.radius[None, :])
@@ -92,12 +93,16 @@ class SimGuard:
         self.held_back[:] = False
         changed = False
         near = np.zeros(len(self.ids), dtype=bool)
-        if moving.any() and (b.held >= 0).any():
-            age = (tick - b.held) * dt
-            speed = np.hypot(b.value[..., 2], b.value[..., 3])
+        if moving.any():  # who holds an announcement of a robot within its range (robots far apart: none)
+            i, j = b.pairs(q)
+            heard = b.held[i, j] >= 0
+            i, j = i[heard], j[heard]
+            age = (tick - b.held[i, j]) * dt
+            value = b.value[i, j]
+            speed = np.hypot(value[:, 2], value[:, 3])
             reach = np.where(age > p.silent_after_s, np.minimum(speed * age, p.stop_distance), speed * age)
-            gap = np.hypot(q[:, None, 0] - b.value[..., 0], q[:, None, 1] - b.value[..., 1]) - reach - self.sep
-            near = ((b.held >= 0) & (gap <= p.range_m)).any(axis=1)
+            gap = np.hypot(q[i, 0] - value[:, 0], q[i, 1] - value[:, 1]) - reach - self.sep[i, j]
+            near[i[gap <= p.range_m]] = True
         examine = moving & (near | self.scan_all)
         self.blocked_s[~examine] = 0.0  # nothing near: the filter is free (as constraints() is empty)
         for i in np.flatnonzero(examine):

@@ -86,6 +86,13 @@ class SafetyParams:
     fence: Polygon | None = None
     obstacles: tuple[Obstacle, ...] = ()
 
+    @property
+    def cell_m(self) -> float:
+        """The side of the cells robots announce themselves in (agent.near): the farthest a body can be and still
+        constrain a robot (its range beyond the largest separation and a silent robot's growth), so the cells
+        around a robot's own hold every such body."""
+        return self.range_m + 2 * self.min_separation + self.stop_distance
+
     def gamma(self, dt: float) -> float:
         """The share of a gap one tick may close: at most 1 / HOLD_TICKS, so a command a vehicle holds for that many
         ticks (a late loop) still closes no gap."""
