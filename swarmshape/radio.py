@@ -272,7 +272,8 @@ class LockstepReceiver:
 
 class NearBoard:
     """What each robot holds of every other robot's announcements (core.safety.Seen), in the simulator: each robot
-    announces every tick to the robots within ``reach_m`` of it (an agent hears the cells around its own), lost and
+    announces every tick to the robots within ``reach_m`` of it (an agent hears the cells around its own: at least
+    everyone within one cell), lost and
     delayed by the radio's model, from a stream of its own (so the consensus draws of a run are the same with the
     filter on or off). Robot ``i`` holds robot ``j``'s newest announcement that has arrived: ``held[i, j]`` its
     tick (-1: none), ``value[i, j]`` what it said (x, y, vx, vy)."""
@@ -289,11 +290,12 @@ class NearBoard:
         self.held = np.full((n, n), -1)
         self.value = np.full((n, n, 4), np.nan)
 
-    def pairs(self, point: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Every directed pair (receiver, sender) of robots within ``reach_m`` of each other, in a fixed order."""
+    def pairs(self, point: np.ndarray, reach_m: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Every directed pair (receiver, sender) of robots within ``reach_m`` (default: the board's) of each other,
+        in a fixed order."""
         from scipy.spatial import cKDTree  # scipy's import costs the agents, which never build a board
 
-        p = cKDTree(point).query_pairs(self.reach_m, output_type="ndarray")
+        p = cKDTree(point).query_pairs(reach_m or self.reach_m, output_type="ndarray")
         p = p[np.lexsort((p[:, 1], p[:, 0]))] if len(p) else p.reshape(0, 2)
         return np.concatenate([p[:, 0], p[:, 1]]), np.concatenate([p[:, 1], p[:, 0]])
 

@@ -120,7 +120,7 @@ def test_agents_stepped_in_process_are_the_simulator_exactly(radio):
     receivers = {i: LockstepReceiver(dt, horizon=50) for i in ids}
     # the robots' announcements of where they are, for their safety filters: lost and delayed as the simulator does
     near = NearBoard(len(ids), sc.rate_hz, sc.radio.burst_length, sc.radio.delay_s, sc.radio.jitter_s, sc.radio.seed,
-                     2 * sc.safety.cell_m)
+                     sc.safety.cell_m)
     radius = sc.radii
     x = {i: np.array(sc.robot(i).state, dtype=float) for i in ids}
     sent: dict[int, dict] = {}
@@ -160,7 +160,9 @@ def test_agents_stepped_in_process_are_the_simulator_exactly(radio):
                                                                                 for a, b in pairs]))
         heard = air.arrivals(pairs, arrived, delay, k, set(ids))
     final = {robots[i].anchor.key for i in live}
-    assert len(final) == 1 and next(iter(final))[0] * dt > 6.0  # one frame again, anchored after the failure
+    # the live robots in frames anchored after the failure: one, or the newest on its way (proposed a tick or two
+    # before the end)
+    assert min(key[0] for key in final) * dt > 6.0 and len(final) <= 2
     assert len(anchors) >= 3  # the start's frame, an anchor at the start, one after the failure
     if radio:
         assert sum(rx.lost for rx in receivers.values()) > 0.15 * len(edges) * 2 * len(s.t)

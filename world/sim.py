@@ -73,7 +73,7 @@ class SimGuard:
         self.p = sc.safety
         n = len(ids)
         r = sc.radio
-        reach = 2 * self.p.cell_m  # an agent hears the cells around its own: the robots within about two cells
+        reach = self.p.cell_m  # an agent hears the cells around its own: at least the robots within one cell
         self.board = NearBoard(n, rate, 1.0, 0.0, 0.0, seed, reach) if perfect else \
             NearBoard(n, rate, r.burst_length, r.delay_s, r.jitter_s, seed, reach)
         self.vehicles = [sc.vehicle_of(i) for i in ids]
@@ -94,7 +94,9 @@ class SimGuard:
         changed = False
         near = np.zeros(len(self.ids), dtype=bool)
         if moving.any():  # who holds an announcement of a robot within its range (robots far apart: none)
-            i, j = b.pairs(q)
+            # of the robots within two cells now: a robot whose announcement is within range of another is within
+            # one cell of it, and has moved less than another since
+            i, j = b.pairs(q, 2 * b.reach_m)
             heard = b.held[i, j] >= 0
             i, j = i[heard], j[heard]
             age = (tick - b.held[i, j]) * dt
