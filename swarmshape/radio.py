@@ -270,6 +270,22 @@ class LockstepReceiver:
         return [m for _, _, m in sorted(out, key=lambda e: e[:2])]
 
 
+DENSE_PAIRS = 64  # up to this many robots a distance matrix finds the pairs near each other faster than a k-d tree
+
+
+def near_pairs(point: np.ndarray, reach_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Every directed pair (receiver, sender) of points within ``reach_m`` of each other, in a fixed order."""
+    if len(point) <= DENSE_PAIRS:
+        d = np.hypot(point[:, None, 0] - point[None, :, 0], point[:, None, 1] - point[None, :, 1])
+        p = np.argwhere(np.triu(d <= reach_m, 1))
+    else:
+        from scipy.spatial import cKDTree  # scipy's import costs the agents, which never build a board
+
+        p = cKDTree(point).query_pairs(reach_m, output_type="ndarray")
+        p = p[np.lexsort((p[:, 1], p[:, 0]))] if len(p) else p.reshape(0, 2)
+    return np.concatenate([p[:, 0], p[:, 1]]), np.concatenate([p[:, 1], p[:, 0]])
+
+
 class NearBoard:
     """What each robot holds of every other robot's announcements (core.safety.Seen), in the simulator: each robot
     announces every tick to the robots within ``reach_m`` of it (an agent hears the cells around its own: at least
@@ -291,13 +307,7 @@ class NearBoard:
         self.value = np.full((n, n, 4), np.nan)
 
     def pairs(self, point: np.ndarray, reach_m: float | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """Every directed pair (receiver, sender) of robots within ``reach_m`` (default: the board's) of each other,
-        in a fixed order."""
-        from scipy.spatial import cKDTree  # scipy's import costs the agents, which never build a board
-
-        p = cKDTree(point).query_pairs(reach_m or self.reach_m, output_type="ndarray")
-        p = p[np.lexsort((p[:, 1], p[:, 0]))] if len(p) else p.reshape(0, 2)
-        return np.concatenate([p[:, 0], p[:, 1]]), np.concatenate([p[:, 1], p[:, 0]])
+        return near_pairs(point, reach_m or self.reach_m)
 
     def send(self, k: int, point: np.ndarray, velocity: np.ndarray, sending: np.ndarray, loss: float) -> None:
         """The announcements of tick ``k`` of the robots ``sending``: first held at tick ``k + 1 + delay``."""
@@ -323,3 +333,25 @@ class NearBoard:
             self.held[i, j] = sent
             self.value[i, j] = self.sent[sent % self.ring, j]
         slot.clear()
+
+
+class PerfectBoard:
+    """:class:`NearBoard` on a perfect network (the continuous-time reference): every robot holds every other's
+    announcement of the tick before, and a silent one's last. Per sender, not per pair: ``held`` and ``value`` are
+    views with a receiver axis."""
+
+    def __init__(self, n: int, reach_m: float):
+        self.reach_m = reach_m
+        self._tick, self._value = np.full(n, -1), np.full((n, 4), np.nan)
+        self.held = np.broadcast_to(self._tick, (n, n))
+        self.value = np.broadcast_to(self._value, (n, n, 4))
+
+    pairs = NearBoard.pairs
+
+    def receive(self, k: int) -> None:
+        """Nothing is on the way."""
+
+    def send(self, k: int, point: np.ndarray, velocity: np.ndarray, sending: np.ndarray, loss: float) -> None:
+        on = np.asarray(sending)
+        self._tick[on] = k
+        self._value[on] = np.concatenate([point, velocity], axis=1)[on]

@@ -52,16 +52,17 @@ def brute_projection(v: tuple[float, float], planes: list, eps: float = 1e-7) ->
 @settings(max_examples=400, deadline=None)
 @given(st.tuples(finite, finite), st.lists(plane, max_size=10))
 def test_projection_is_the_nearest_admissible_velocity(v, planes):
-    got, want = project(*v, planes), brute_projection(v, planes)
-    if want is None:  # empty, or as good as empty (a sliver thinner than rounding)
+    got, loose = project(*v, planes), brute_projection(v, planes)
+    if loose is None:  # empty, or as good as empty (a sliver thinner than rounding)
         assert got is None or satisfies(*got, planes, eps=1e-7)
         return
+    want = brute_projection(v, planes, eps=1e-10)  # a point 1e-7 outside a thin wedge can be nearer than its tip
     if got is None:  # empty but for rounding: no point of the enumeration is inside to 1e-10
-        assert brute_projection(v, planes, eps=1e-10) is None
+        assert want is None
         return
     assert satisfies(*got, planes, eps=1e-7)
-    dist = math.hypot(got[0] - v[0], got[1] - v[1])
-    assert dist <= math.hypot(want[0] - v[0], want[1] - v[1]) + 1e-7  # the least change
+    if want is not None:
+        assert math.dist(got, v) <= math.dist(want, v) + 1e-7  # the least change
 
 
 @settings(max_examples=300, deadline=None)

@@ -34,10 +34,10 @@ from swarmshape.core.frame import (
     shape_from_frame,
     to_frame,
 )
-from swarmshape.core.safety import Decoupling, Seen, constraints, guard
-from swarmshape.core.vehicle import integrate, output
+from swarmshape.core.safety import Circle, Decoupling, Seen, constraints, guard, polygon_distance, polygon_edges
+from swarmshape.core.vehicle import decoupling_matrix, integrate, output
 from swarmshape.metrics import Series
-from swarmshape.radio import NearBoard, SwarmRadio, held_ticks
+from swarmshape.radio import NearBoard, PerfectBoard, SwarmRadio, held_ticks
 from swarmshape.scenario import Scenario
 
 MODES = ("reference", "rate")
@@ -74,14 +74,35 @@ class SimGuard:
         n = len(ids)
         r = sc.radio
         reach = self.p.cell_m  # an agent hears the cells around its own: at least the robots within one cell
-        self.board = NearBoard(n, rate, 1.0, 0.0, 0.0, seed, reach) if perfect else \
+        self.board = PerfectBoard(n, reach) if perfect else \
             NearBoard(n, rate, r.burst_length, r.delay_s, r.jitter_s, seed, reach)
         self.vehicles = [sc.vehicle_of(i) for i in ids]
         self.radius = np.array([v.radius for v in self.vehicles])
         self.sep = np.maximum(self.p.min_separation, self.radius[:, None] + self.radius[None, :])
         self.blocked_s = np.zeros(n)
         self.held_back = np.zeros(n, dtype=bool)
-        self.scan_all = self.p.fence is not None or bool(self.p.obstacles)
+        self.exact = not perfect  # rate mode: every number as the agents compute it, to the bit
+        fence = self.p.fence
+        # the fence's edges as (outward normal, offset) rows, and the circles: judged for all robots at once
+        self.fence = np.array([(nx, ny, c) for *_, nx, ny, c in polygon_edges(fence)]) if fence is not None \
+            else np.zeros((0, 3))
+        self.circles = np.array([(o.x, o.y, o.radius) for o in self.p.obstacles
+                                 if isinstance(o, Circle)]).reshape(-1, 3)
+        self.polygons = [o for o in self.p.obstacles if not isinstance(o, Circle)]
+        self.scan_all = fence is not None or bool(self.p.obstacles)
+
+    def _static_near(self, q: np.ndarray) -> np.ndarray:
+        """The robots within range of the fence or an obstacle (a superset of those it constrains)."""
+        p, r = self.p, self.radius + self.p.clearance
+        near = np.zeros(len(q), dtype=bool)
+        if len(self.fence):
+            near |= (self.fence[:, 2] - (q @ self.fence[:, :2].T) - r[:, None] <= p.range_m).any(axis=1)
+        if len(self.circles):
+            d = np.hypot(q[:, None, 0] - self.circles[:, 0], q[:, None, 1] - self.circles[:, 1])
+            near |= (d - self.circles[:, 2] - r[:, None] <= p.range_m).any(axis=1)
+        for poly in self.polygons:
+            near |= np.array([polygon_distance(poly, x, y)[0] for x, y in q]) - r <= p.range_m
+        return near
 
     def apply(self, tick: int, x: np.ndarray, q: np.ndarray, q_ref_before: np.ndarray, q_ref: np.ndarray,
               v_ref: np.ndarray | None, u: np.ndarray, moving: np.ndarray, sending: np.ndarray, loss: float) -> bool:
@@ -93,6 +114,7 @@ class SimGuard:
         self.held_back[:] = False
         changed = False
         near = np.zeros(len(self.ids), dtype=bool)
+        velocity = np.zeros((len(self.ids), 2))
         if moving.any():  # who holds an announcement of a robot within its range (robots far apart: none)
             # of the robots within two cells now: a robot whose announcement is within range of another is within
             # one cell of it, and has moved less than another since
@@ -102,14 +124,25 @@ class SimGuard:
             age = (tick - b.held[i, j]) * dt
             value = b.value[i, j]
             speed = np.hypot(value[:, 2], value[:, 3])
-            reach = np.where(age > p.silent_after_s, np.minimum(speed * age, p.stop_distance), speed * age)
-            gap = np.hypot(q[i, 0] - value[:, 0], q[i, 1] - value[:, 1]) - reach - self.sep[i, j]
-            near[i[gap <= p.range_m]] = True
-        examine = moving & (near | self.scan_all)
+            silent = age > p.silent_after_s
+            reach = np.where(silent, np.minimum(speed * age, p.stop_distance), speed * age)
+            dx, dy = q[i, 0] - value[:, 0], q[i, 1] - value[:, 1]
+            d = np.hypot(dx, dy)
+            gap = d - reach - self.sep[i, j]
+            close = gap <= p.range_m
+            # and of those, the ones whose command may not meet the barrier: a command that meets every robot's
+            # by a margin far above rounding is free (core.safety.filter_velocity says so too), no need to ask
+            v = velocity = np.einsum("...ij,...j->...i", decoupling_matrix(x, self.sc.vehicle), u)
+            share = np.where(silent, 1.0, 0.5) * p.gamma(dt) / dt
+            slack = (dx * v[i, 0] + dy * v[i, 1]) / np.maximum(d, 1e-9) + share * gap
+            near[i[close & (slack < 1e-6)]] = True
+            if self.scan_all:
+                near |= self._static_near(q)
+        examine = moving & near
         self.blocked_s[~examine] = 0.0  # nothing near: the filter is free (as constraints() is empty)
         for i in np.flatnonzero(examine):
             seen = [Seen(self.ids[j], *b.value[i, j], self.radius[j], (tick - b.held[i, j]) * dt)
-                    for j in np.flatnonzero(b.held[i] >= 0)]
+                    for j in np.flatnonzero(b.held[i] >= 0) if j != i]
             vp = self.vehicles[i]
             qi = (q[i, 0], q[i, 1])
             planes = constraints(self.ids[i], *qi, vp.radius, seen, p, dt)
@@ -124,10 +157,11 @@ class SimGuard:
             if g.status != "free":
                 u[i] = g.u
                 q_ref[i] = (qi[0] + g.v[0] * dt, qi[1] + g.v[1] * dt)
+                velocity[i] = g.v
                 changed = True
-        # what each robot announces, computed as its agent does (agent.robot), to the bit
-        velocity = np.array([Decoupling.at(x[i], vp, dt).velocity((u[i, 0], u[i, 1]))
-                             for i, vp in enumerate(self.vehicles)]).reshape(-1, 2)
+        if self.exact:  # what each robot announces, computed as its agent does (agent.robot), to the bit
+            velocity = np.array([Decoupling.at(x[i], vp, dt).velocity((u[i, 0], u[i, 1]))
+                                 for i, vp in enumerate(self.vehicles)]).reshape(-1, 2)
         b.send(tick, q, velocity, sending, loss)
         return changed
 

@@ -131,7 +131,7 @@ def convex_polygon(points: Sequence[Sequence[float]], what: str) -> Polygon:
     return Polygon(tuple(pts))
 
 
-def _edges(poly: Polygon) -> Iterable[tuple[Point, Point, float, float, float]]:
+def polygon_edges(poly: Polygon) -> Iterable[tuple[Point, Point, float, float, float]]:
     """Each edge ``(a, b)`` with its outward unit normal ``(nx, ny)`` and offset ``c``: inside is ``n . p <= c``."""
     v = poly.vertices
     for k in range(len(v)):
@@ -145,11 +145,11 @@ def _edges(poly: Polygon) -> Iterable[tuple[Point, Point, float, float, float]]:
 def polygon_distance(poly: Polygon, px: float, py: float) -> tuple[float, float, float]:
     """``(d, nx, ny)``: the signed distance from ``p`` to the polygon (negative inside) and the unit normal from the
     polygon towards ``p`` (inside: towards the nearest edge's outside)."""
-    inside = max((nx * px + ny * py - c, nx, ny) for _, _, nx, ny, c in _edges(poly))
+    inside = max((nx * px + ny * py - c, nx, ny) for _, _, nx, ny, c in polygon_edges(poly))
     if inside[0] <= 0:
         return inside
     best = (math.inf, 0.0, 0.0)
-    for (ax, ay), (bx, by), *_ in _edges(poly):
+    for (ax, ay), (bx, by), *_ in polygon_edges(poly):
         ex, ey = bx - ax, by - ay
         s = min(1.0, max(0.0, ((px - ax) * ex + (py - ay) * ey) / (ex * ex + ey * ey)))
         dx, dy = px - (ax + s * ex), py - (ay + s * ey)
@@ -196,7 +196,7 @@ def constraints(rid: int, qx: float, qy: float, radius: float, seen: Iterable[Se
         if gap <= p.range_m:
             out.append(_away(nx, ny, gap, g))
     if p.fence is not None:
-        for _, _, nx, ny, c in _edges(p.fence):
+        for _, _, nx, ny, c in polygon_edges(p.fence):
             gap = c - radius - p.clearance - (nx * qx + ny * qy)
             if gap <= p.range_m:
                 out.append((nx, ny, g * gap))  # n . v <= gamma gap: towards the edge no faster than the gap allows
