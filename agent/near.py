@@ -6,7 +6,8 @@ tick, on a key that names its cell of the swarm frame (``Keys.near``); a robot s
 own (:func:`cells_around`), so a large swarm does not send everything to everyone.
 
 A robot that falls silent stays in the table at its last point: its body is still there. core.safety inflates it
-with the age of what was heard. An entry is replaced only by a newer announcement of the same robot.
+with the age of what was heard. Each announcement passes on the silent robots its sender holds, so a robot that
+comes near one after it fell silent knows of it too. An entry is replaced only by a newer word of the same robot.
 """
 
 from __future__ import annotations
@@ -14,8 +15,8 @@ from __future__ import annotations
 import math
 from typing import Any
 
-from swarmshape.core.safety import SafetyParams, Seen
-from swarmshape.protocol import Order, ProtocolError
+from swarmshape.core.safety import SafetyParams, Seen, stays_a_body
+from swarmshape.protocol import MAX_SILENT, Order, ProtocolError
 
 MAX_RADIUS_M = 10.0  # a robot's announced radius above this is no robot's
 FUTURE_S = 0.5  # an announcement stamped further ahead of the receiver's clock than this is refused
@@ -33,12 +34,15 @@ class NearTable:
     """The latest announcement of each other robot of the swarm, bounded by the scenario's robots."""
 
     def __init__(self, rid: int, ids: list[int], p: SafetyParams):
-        self.rid, self.ids, self.size = rid, set(ids), p.cell_m
+        self.rid, self.ids, self.size, self.silent_after_s = rid, set(ids), p.cell_m, p.silent_after_s
         self.order = Order()
-        self.latest: dict[int, tuple[float, float, float, float, float, float]] = {}  # id -> t, x, y, vx, vy, r
+        # id -> t, x, y, vx, vy, r, and whether its silence would mean it stopped there (core.safety.stays_a_body)
+        self.latest: dict[int, tuple[float, float, float, float, float, float, bool]] = {}
 
-    def take(self, key_cell: tuple[int, int], m: dict[str, Any], now: float) -> None:
-        """A validated announcement that came on the key of ``key_cell``; raises ProtocolError if no honest robot
+    def take(self, key_cell: tuple[int, int], m: dict[str, Any], now: float,
+             here: tuple[float, float, float, float] = (math.nan,) * 4) -> None:
+        """A validated announcement that came on the key of ``key_cell``, heard ``here`` (this robot's own last
+        announcement: x, y, vx, vy); raises ProtocolError if no honest robot
         sends it (not a robot of the swarm, from the future, an absurd radius, a point outside its key's
         cell: a robot announces in the cell it is in)."""
         j = m["id"]
@@ -53,7 +57,26 @@ class NearTable:
         if cell_of(m["x"], m["y"], self.size) != key_cell:
             raise ProtocolError("wrong_cell", f"near ({m['x']:.2f}, {m['y']:.2f}) on the key of cell {key_cell}")
         self.order.check(j, m)
-        self.latest[j] = (m["t"], m["x"], m["y"], m["vx"], m["vy"], m["radius"])
+        hx, hy, hvx, hvy = here
+        deep = stays_a_body(math.hypot(m["x"] - hx, m["y"] - hy), math.hypot(m["vx"] - hvx, m["vy"] - hvy),
+                            self.silent_after_s, self.size)
+        self.latest[j] = (m["t"], m["x"], m["y"], m["vx"], m["vy"], m["radius"], deep)
+        for s, x, y, vx, vy, r, t in m.get("silent", ()):  # robots the sender holds that fell silent
+            held = self.latest.get(s)
+            if s != self.rid and s in self.ids and t <= m["t"] and 0 < r <= MAX_RADIUS_M and (held is None
+                                                                                            or held[0] < t):
+                self.latest[s] = (t, x, y, vx, vy, r, True)
 
     def seen(self, now: float) -> list[Seen]:
-        return [Seen(j, x, y, vx, vy, r, max(0.0, now - t)) for j, (t, x, y, vx, vy, r) in self.latest.items()]
+        """The robots it counts: heard lately, or fallen silent where it heard them (not gone out of earshot)."""
+        return [Seen(j, x, y, vx, vy, r, max(0.0, now - t)) for j, (t, x, y, vx, vy, r, deep) in self.latest.items()
+                if deep or now - t <= self.silent_after_s]
+
+    def silent(self, now: float, x: float, y: float) -> list[list]:
+        """The robots it holds that fell silent where it heard them (unheard for ``silent_after_s``), nearest first,
+        at most protocol.MAX_SILENT: its announcements pass them on, so a robot that comes near one later knows it
+        is there."""
+        out = sorted(((x - bx) ** 2 + (y - by) ** 2, [j, bx, by, vx, vy, r, t])
+                     for j, (t, bx, by, vx, vy, r, deep) in self.latest.items()
+                     if deep and now - t > self.silent_after_s)
+        return [e for _, e in out[:MAX_SILENT]]

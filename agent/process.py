@@ -147,6 +147,7 @@ class Agent:
         self._near_subs: dict[tuple[int, int], Any] = {}
         self._near_cell: tuple[int, int] | None = None
         self._near_pub: zenoh.Publisher | None = None
+        self._here = (math.nan,) * 4  # its own last announcement: where it heard the others from
         self._ids = set(sc.ids)
         self._near_rng = np.random.default_rng([seed, rid, 0x5AFE])
 
@@ -220,7 +221,7 @@ class Agent:
         if j != self.rid and self._near_rng.random() < self.radio.model.loss_of(j, self.rid):
             self.stats.near_lost += 1
             return
-        self.near.take((int(parts[3]), int(parts[4])), m, now)
+        self.near.take((int(parts[3]), int(parts[4])), m, now, self._here)
         self.counter.ok("near")
 
     def _hear_cells_around(self, session: zenoh.Session, cell: tuple[int, int]) -> None:
@@ -499,7 +500,9 @@ class Agent:
                 self._near_pub.undeclare()
             self._near_pub = session.declare_publisher(self.keys.near(cell, self.rid),
                                                        **latest_value_qos(self.lockstep))
-        self._publish(self._near_pub, "near", body, t)
+        self._here = (body["x"], body["y"], body["vx"], body["vy"])
+        silent = self.near.silent(t, body["x"], body["y"])
+        self._publish(self._near_pub, "near", {**body, "silent": silent} if silent else body, t)
 
     def _send_tick(self, out, t: float, pub_cmd, pub_cons, pub_tel, pub_state) -> bytes | None:
         """Encode everything first, then publish: a message that fails to encode sends none of the tick's.

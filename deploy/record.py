@@ -114,6 +114,7 @@ def _field_schema(spec: Any) -> dict[str, Any]:
         "pairs": {"type": "array", "items": {**ids, "minItems": 2, "maxItems": 2}},
         "pairloss": {"type": "array", "items": {"type": "array", "minItems": 3, "maxItems": 3}},
         "seen": {"type": "array", "items": {"type": "array", "minItems": 6, "maxItems": 6}},
+        "bodies": {"type": "array", "items": {"type": "array", "minItems": 7, "maxItems": 7}},
         "edges": {"type": "object", "additionalProperties": _field_schema(("floats", N_CHANNELS))},
         "ticks": {"type": "object", "additionalProperties": {"type": "integer"}},
         "anchor": {"type": "array", "items": {"type": "number"}, "minItems": ANCHOR_LENGTH,

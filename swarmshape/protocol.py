@@ -202,8 +202,10 @@ SCHEMAS: dict[str, dict[str, Any]] = {
     # t is the operator's wall clock (Unix seconds): the newest order wins, wherever it was heard first.
     "stop": {**_COMMON, "stop": "bool", "reason": "str?"},
     # agent -> robots near it: its look-ahead point (x, y, m, swarm frame), the velocity it commands that point to
-    # (m/s) and the radius of its body around the point (m); t on the swarm clock.
-    "near": {**_COMMON, "id": "int", "x": "float", "y": "float", "vx": "float", "vy": "float", "radius": "float"},
+    # (m/s) and the radius of its body around the point (m); t on the swarm clock. silent: the robots it holds that
+    # fell silent, each [id, x, y, vx, vy, radius, t last heard], so a robot that comes near one later knows it.
+    "near": {**_COMMON, "id": "int", "x": "float", "y": "float", "vx": "float", "vy": "float", "radius": "float",
+             "silent": "bodies?"},
 }
 
 
@@ -213,6 +215,7 @@ VEHICLE_CAN_MOVE = ("ready", "driving")  # the ready states in which an agent ma
 VEHICLE_STATUS_TIMEOUT_S = 1.5  # a bridge repeats its vehicle status every 0.5 s: older than this, it says nothing
 
 MAX_ID_DIGITS = 9  # robot ids below 10**9
+MAX_SILENT = 32  # silent robots one announcement passes on (near.silent)
 ANCHOR_LENGTH = 11  # a frame anchor on the wire: tick, proposer, T (2 x 2, row-major), nominal shape (5)
 MAP_DEPTH, MAP_ITEMS = 6, 256  # a free-form map field nests at most this deep and holds at most this many entries
 COUNTS_ITEMS, COUNTS_LABEL = 64, 64  # a counts field: at most this many entries, labels at most this long
@@ -311,6 +314,16 @@ def _check_field(kind: str, name: str, spec: Any, value: Any) -> Any:
                 raise bad("each entry must be [id, tick, x, y, vx, vy] with finite numbers")
             out.append([int(e[0]), int(e[1]), *(float(v) for v in e[2:])])
         return out
+    if spec == "bodies":
+        if not isinstance(value, (list, tuple)) or len(value) > MAX_SILENT:
+            raise bad(f"expected at most {MAX_SILENT} bodies [id, x, y, vx, vy, radius, t]")
+        out = []
+        for e in value:
+            if not (isinstance(e, (list, tuple)) and len(e) == 7 and isinstance(e[0], int)
+                    and not isinstance(e[0], bool) and e[0] >= 0 and all(_is_finite_number(v) for v in e[1:])):
+                raise bad("each body must be [id, x, y, vx, vy, radius, t] with finite numbers")
+            out.append([int(e[0]), *(float(v) for v in e[1:])])
+        return out
     if spec == "pairs":
         if not isinstance(value, (list, tuple)) or len(value) > 100000:
             raise bad("expected a list of [i, j] pairs")
@@ -404,6 +417,7 @@ def _fast_type(spec: Any) -> Any:
                               msgspec.Meta(max_length=100000)],
         "anchor": tuple[(_ID, _ID, *[Annotated[float, _FINITE]] * (ANCHOR_LENGTH - 2))],
         "seen": Annotated[list[tuple[_ID, int, *[Annotated[float, _FINITE]] * 4]], msgspec.Meta(max_length=100000)],
+        "bodies": Annotated[list[tuple[_ID, *[Annotated[float, _FINITE]] * 6]], msgspec.Meta(max_length=MAX_SILENT)],
     }[spec]
 
 
@@ -435,6 +449,8 @@ def _fast(kind: str, obj: Any) -> dict[str, Any] | None:
         out["anchor"] = list(out["anchor"])
     if "near" in out and kind == "step":
         out["near"] = [list(e) for e in out["near"]]
+    if "silent" in out:
+        out["silent"] = [list(e) for e in out["silent"]]
     return out
 
 

@@ -31,6 +31,8 @@ from typing import Any
 
 import numpy as np
 
+from .core.safety import stays_a_body
+
 # How long the lock-step world waits for an agent's command of a tick before it goes on without that agent (a hung
 # or dead process), and how long an agent waits for a message the world said would come. The agent's wait is the
 # shorter: an agent short of a message still answers in time, counts it, and is not taken for a hung one.
@@ -292,11 +294,12 @@ class NearBoard:
     everyone within one cell), lost and
     delayed by the radio's model, from a stream of its own (so the consensus draws of a run are the same with the
     filter on or off). Robot ``i`` holds robot ``j``'s newest announcement that has arrived: ``held[i, j]`` its
-    tick (-1: none), ``value[i, j]`` what it said (x, y, vx, vy)."""
+    tick (-1: none), ``value[i, j]`` what it said (x, y, vx, vy); and each announcement passes on the robots its
+    sender holds that fell silent (unheard for more than ``silent_ticks``), as an agent's does."""
 
     def __init__(self, n: int, rate_hz: float, burst_length: float, delay_s: float, jitter_s: float, seed: int,
-                 reach_m: float):
-        self.n, self.rate_hz, self.reach_m = n, rate_hz, reach_m
+                 reach_m: float, silent_ticks: float):
+        self.n, self.rate_hz, self.reach_m, self.silent_ticks = n, rate_hz, reach_m, silent_ticks
         self.burst_length, self.delay_s, self.jitter_s = burst_length, delay_s, jitter_s
         self.channels = LinkChannels(n * n, np.random.default_rng([seed, 0x5AFE]))  # one per directed pair
         self.ring = int(np.floor((delay_s + jitter_s) * rate_hz + 1e-9)) + 2  # ticks an announcement can be on the way
@@ -305,9 +308,17 @@ class NearBoard:
         self.arrive: list[list[tuple[np.ndarray, np.ndarray, int]]] = [[] for _ in range(self.ring)]
         self.held = np.full((n, n), -1)
         self.value = np.full((n, n, 4), np.nan)
+        self.deep = np.zeros((n, n), dtype=bool)  # a body once silent (core.safety.stays_a_body)
 
     def pairs(self, point: np.ndarray, reach_m: float | None = None) -> tuple[np.ndarray, np.ndarray]:
         return near_pairs(point, reach_m or self.reach_m)
+
+    def kept(self, k: int) -> np.ndarray:
+        """(n, n): the announcements each robot counts at tick ``k``: heard lately, or of a robot that fell silent
+        where it was heard (not one gone out of earshot), never its own."""
+        out = (self.held >= 0) & ((k - self.held <= self.silent_ticks) | self.deep)
+        np.fill_diagonal(out, False)
+        return out
 
     def send(self, k: int, point: np.ndarray, velocity: np.ndarray, sending: np.ndarray, loss: float) -> None:
         """The announcements of tick ``k`` of the robots ``sending``: first held at tick ``k + 1 + delay``."""
@@ -327,11 +338,25 @@ class NearBoard:
     def receive(self, k: int) -> None:
         """Take what arrives at tick ``k`` (the newest of each sender, where several arrive at once)."""
         slot = self.arrive[k % self.ring]
-        for dst, src, sent in sorted(slot, key=lambda a: a[2]):  # oldest first: the newest is written last
+        arrived = sorted(slot, key=lambda a: a[2])  # oldest first: the newest is written last
+        # the robots someone holds as fallen silent where it heard them: their last word is passed on
+        gone = (self.held >= 0) & (k - self.held > self.silent_ticks) & self.deep
+        silent = np.flatnonzero(gone.any(axis=0))
+        here = self.sent[(k - 1) % self.ring]  # where each receiver was, as it last announced itself
+        silent_s = self.silent_ticks / self.rate_hz
+        for dst, src, sent in arrived:
             newer = sent > self.held[dst, src]
             i, j = dst[newer], src[newer]
             self.held[i, j] = sent
-            self.value[i, j] = self.sent[sent % self.ring, j]
+            self.value[i, j] = v = self.sent[sent % self.ring, j]
+            self.deep[i, j] = stays_a_body(np.hypot(v[:, 0] - here[i, 0], v[:, 1] - here[i, 1]),
+                                           np.hypot(v[:, 2] - here[i, 2], v[:, 3] - here[i, 3]), silent_s, self.reach_m)
+        for c in silent:  # an announcement passes on the silent robots its sender holds (agent.near)
+            for dst, src, _ in arrived:
+                passed = gone[src, c] & (self.held[src, c] > self.held[dst, c]) & (dst != c)
+                self.held[dst[passed], c] = self.held[src[passed], c]
+                self.value[dst[passed], c] = self.value[src[passed], c]
+                self.deep[dst[passed], c] = True
         slot.clear()
 
 
@@ -347,6 +372,11 @@ class PerfectBoard:
         self.value = np.broadcast_to(self._value, (n, n, 4))
 
     pairs = NearBoard.pairs
+
+    def kept(self, k: int) -> np.ndarray:
+        out = self.held >= 0
+        np.fill_diagonal(out, False)
+        return out
 
     def receive(self, k: int) -> None:
         """Nothing is on the way."""

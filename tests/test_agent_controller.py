@@ -120,7 +120,7 @@ def test_agents_stepped_in_process_are_the_simulator_exactly(radio):
     receivers = {i: LockstepReceiver(dt, horizon=50) for i in ids}
     # the robots' announcements of where they are, for their safety filters: lost and delayed as the simulator does
     near = NearBoard(len(ids), sc.rate_hz, sc.radio.burst_length, sc.radio.delay_s, sc.radio.jitter_s, sc.radio.seed,
-                     sc.safety.cell_m)
+                     sc.safety.cell_m, sc.safety.silent_after_s * sc.rate_hz)
     radius = sc.radii
     x = {i: np.array(sc.robot(i).state, dtype=float) for i in ids}
     sent: dict[int, dict] = {}
@@ -130,6 +130,7 @@ def test_agents_stepped_in_process_are_the_simulator_exactly(radio):
         live = [i for i in ids if not (i == 2 and k * dt >= 6.0 - 1e-9)]
         out = {}
         near.receive(k)
+        kept = near.kept(k)
         for i in ids:  # a failed robot's agent goes on; the radio carries nothing of it
             rx = receivers[i]
             rx.decide(k - 1, heard[i])
@@ -141,7 +142,7 @@ def test_agents_stepped_in_process_are_the_simulator_exactly(radio):
                 robots[i].receive(m, k)
             a = ids.index(i)
             seen = [Seen(ids[b], *near.value[a, b], radius[b], (k - near.held[a, b]) * dt)
-                    for b in np.flatnonzero(near.held[a] >= 0)]
+                    for b in np.flatnonzero(kept[a])]
             out[i] = robots[i].step(k, x[i], seen=seen)
         if k >= 0:
             row = int(np.argmin(np.abs(s.t - k * dt)))

@@ -331,7 +331,8 @@ class World:
         arrivals: dict[int, dict[int, int]] = {rid: {} for rid in self.sim_ids}
         # the robots' announcements to each other (the safety filter's), drawn as the simulator draws them
         near = NearBoard(len(ids), sc.rate_hz, sc.radio.burst_length, sc.radio.delay_s, sc.radio.jitter_s,
-                         sc.radio.seed, sc.safety.cell_m) if sc.safety.enabled else None
+                         sc.radio.seed, sc.safety.cell_m, sc.safety.silent_after_s * sc.rate_hz) \
+            if sc.safety.enabled else None
         last_radio = -1e9
         for k in range(-int(round(sc.warmup_s * sc.rate_hz)), int(round(sc.duration_s * sc.rate_hz)) + 1):
             if stop.is_set():
@@ -362,8 +363,9 @@ class World:
         if near is None:
             return {}
         near.receive(k)
+        kept = near.kept(k)
         return {rid: [[ids[j], int(near.held[a, j]), *map(float, near.value[a, j])]
-                      for j in np.flatnonzero(near.held[a] >= 0)] for a, rid in enumerate(ids)}
+                      for j in np.flatnonzero(kept[a])] for a, rid in enumerate(ids)}
 
     def _near_send(self, near: NearBoard, ids: list[int], k: int) -> None:
         """Every robot's announcement of tick ``k``: its point and the velocity its command gives it, computed as

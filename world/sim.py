@@ -75,7 +75,7 @@ class SimGuard:
         r = sc.radio
         reach = self.p.cell_m  # an agent hears the cells around its own: at least the robots within one cell
         self.board = PerfectBoard(n, reach) if perfect else \
-            NearBoard(n, rate, r.burst_length, r.delay_s, r.jitter_s, seed, reach)
+            NearBoard(n, rate, r.burst_length, r.delay_s, r.jitter_s, seed, reach, self.p.silent_after_s * rate)
         self.vehicles = [sc.vehicle_of(i) for i in ids]
         self.radius = np.array([v.radius for v in self.vehicles])
         self.sep = np.maximum(self.p.min_separation, self.radius[:, None] + self.radius[None, :])
@@ -111,6 +111,7 @@ class SimGuard:
         the references' velocities (None: from the references' step)."""
         b, p, dt = self.board, self.p, self.dt
         b.receive(tick)
+        kept = b.kept(tick)
         self.held_back[:] = False
         changed = False
         near = np.zeros(len(self.ids), dtype=bool)
@@ -119,7 +120,7 @@ class SimGuard:
             # of the robots within two cells now: a robot whose announcement is within range of another is within
             # one cell of it, and has moved less than another since
             i, j = b.pairs(q, 2 * b.reach_m)
-            heard = b.held[i, j] >= 0
+            heard = kept[i, j]
             i, j = i[heard], j[heard]
             age = (tick - b.held[i, j]) * dt
             value = b.value[i, j]
@@ -142,7 +143,7 @@ class SimGuard:
         self.blocked_s[~examine] = 0.0  # nothing near: the filter is free (as constraints() is empty)
         for i in np.flatnonzero(examine):
             seen = [Seen(self.ids[j], *b.value[i, j], self.radius[j], (tick - b.held[i, j]) * dt)
-                    for j in np.flatnonzero(b.held[i] >= 0) if j != i]
+                    for j in np.flatnonzero(kept[i])]
             vp = self.vehicles[i]
             qi = (q[i, 0], q[i, 1])
             planes = constraints(self.ids[i], *qi, vp.radius, seen, p, dt)

@@ -112,6 +112,15 @@ class Seen:
     age: float  # s
 
 
+def stays_a_body(distance, relative_speed, silent_after_s: float, cell_m: float):
+    """Whether another robot, heard at ``distance`` from this one and moving away at no more than
+    ``relative_speed``, is a body that fell silent once it goes unheard: at that speed it cannot have left this
+    robot's hearing (at least a cell around it, agent.near) within ``silent_after_s``, so its silence means it
+    stopped there. Otherwise it may just have gone out of earshot, and it is forgotten. Robots of a formation move
+    alike: one that fails within a cell of another is kept by it. Scalars or arrays."""
+    return distance + relative_speed * silent_after_s < cell_m
+
+
 def convex_polygon(points: Sequence[Sequence[float]], what: str) -> Polygon:
     """The convex polygon through ``points`` (counter-clockwise); ValueError naming ``what`` if it is not one."""
     pts = [(float(p[0]), float(p[1])) for p in points]
