@@ -33,7 +33,7 @@ import numpy as np
 import zenoh
 
 from swarmshape import plausible, protocol
-from swarmshape.clock import Clock, SimClock, WallClock
+from swarmshape.clock import Clock, SimClock, WallClock, world_clock
 from swarmshape.protocol import DropCounter, Keys, Order, ProtocolError
 from swarmshape.radio import LOCKSTEP_WAIT_S, LockstepReceiver, RadioModel, RadioReceiver, held_ticks
 from swarmshape.scenario import MAX_CONSENSUS_COPIES, Scenario, load
@@ -51,7 +51,6 @@ from .robot import RobotController
 # the ticks it missed one after the other, up to this many, instead of skipping them (a skipped tick sends nothing,
 # which to the neighbours is one more lost message). On the wall clock a late tick is a slow loop: it skips.
 CATCH_UP_TICKS = 2
-HOLDOVER_TICKS = 0.25  # on the world's clock, a sample this late (in ticks) is taken as lost: the clock runs on
 # Samples of one subscription decoded per tick: honest senders send about one per tick. A flood on one key costs
 # that key: the latest ones are decoded, the older rest taken off the ring and counted as dropped ("flood").
 DRAIN_BUDGET = 8
@@ -227,7 +226,7 @@ class Agent:
             m = plausible.check_clock(protocol.decode("clock", sample.payload.to_bytes()))
             assert isinstance(self.clock, SimClock)
             if not self.clock.update(m["t"], m["speed"]):
-                raise ProtocolError("implausible_jump", f"clock t = {m['t']:.6g} s")
+                raise ProtocolError(self.clock.refusal, f"clock t = {m['t']:.6g} s, speed {m['speed']:.6g}")
         except ProtocolError as exc:
             self.counter.drop("clock", exc)
 
@@ -509,20 +508,23 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--lockstep", action="store_true",
                    help="compute tick k only with the neighbours' messages of tick k - 1 that the world's radio "
                         "lets through (swarm world --lockstep decides which, and when they are used)")
+    p.add_argument("--speed", type=float, default=1.0,
+                   help="the speed the world was asked for (swarm world --speed): clock samples claiming a faster "
+                        "clock are refused")
     add_keys_argument(p, "identity agent-ID; default: the scenario's security.keys")
     p.set_defaults(func=main)
 
 
 def make_clock(kind: str, epoch: float | None, warmup_s: float, sc: Scenario | None = None,
-               lockstep: bool = False) -> Clock:
+               lockstep: bool = False, speed: float = 1.0) -> Clock:
     if kind == "sim":
-        # a clock sample HOLDOVER_TICKS overdue was lost (or the world is cut off): run on at the world's speed. A
-        # lost sample then costs this tick that much lateness, not a whole tick (waiting for the next sample sent
-        # this robot's message a tick late, which to its neighbours is one more lost message); cut off, the loop
-        # keeps ticking, sees its state go stale and commands stops (the clock stops at the scenario's end)
-        if sc is None or lockstep:  # a lock-step clock moves only when the world says
+        # a clock sample overdue was lost (or the world is cut off): run on at the world's speed. A lost sample then
+        # costs this tick a little lateness, not a whole tick (waiting for the next sample sent this robot's message
+        # a tick late, which to its neighbours is one more lost message); cut off, the loop keeps ticking, sees its
+        # state go stale and commands stops, then the clock stops (swarmshape/clock.py world_clock)
+        if sc is None:
             return SimClock()
-        return SimClock(holdover_s=HOLDOVER_TICKS / sc.rate_hz, end=sc.duration_s)
+        return world_clock(sc.rate_hz, sc.duration_s, speed, lockstep)
     return WallClock(epoch if epoch is not None else time.time() + warmup_s)
 
 
@@ -539,8 +541,8 @@ def main(args: argparse.Namespace) -> int:
     if args.lockstep and args.clock != "sim":
         raise ValueError("--lockstep ticks on the world's clock: leave --clock wall out")
     lean_runtime()
-    agent = Agent(sc, args.id, zopts, make_clock(args.clock, args.epoch, sc.warmup_s, sc, args.lockstep),
-                  seed=args.seed, lockstep=args.lockstep)
+    clock = make_clock(args.clock, args.epoch, sc.warmup_s, sc, args.lockstep, args.speed)
+    agent = Agent(sc, args.id, zopts, clock, seed=args.seed, lockstep=args.lockstep)
     print(f"agent {args.id}: neighbours {agent.neighbours}, {sc.rate_hz:g} Hz, {args.clock} clock, "
           f"router {endpoint}", file=sys.stderr, flush=True)
     stats = agent.run(stop)

@@ -47,7 +47,7 @@ import zenoh
 
 from swarmshape import plausible, protocol
 from swarmshape.cli import add_scenario_run_args
-from swarmshape.clock import SimClock
+from swarmshape.clock import SimClock, world_clock
 from swarmshape.deploy.record import KEY_RATE_MAX
 from swarmshape.deploy.routewatch import RouteWatch
 from swarmshape.deploy.vehicles import READY_TIMEOUT_S, VehiclesNotReadyError, bridge_args, wait_until_ready
@@ -137,7 +137,7 @@ class Progress:
     last: tuple[float, float] | None = None
     modes: dict[int, str] = field(default_factory=dict)
     alive: set[int] = field(default_factory=set)
-    clock: SimClock = field(default_factory=SimClock)  # judges each sample as an agent's clock does
+    clock: SimClock = field(default_factory=SimClock)  # judges each sample as an agent's clock does (world_clock)
     slowest: float | None = None  # the lowest speed the world's clock ran at (it paces to the agents)
 
     def saw_clock(self, t: float, speed: float = 1.0) -> None:
@@ -181,7 +181,7 @@ class Deployment:
         self.mcap = out / "swarm.mcap"
         self.procs: list[Proc] = []
         self.python = python
-        self.progress = Progress()
+        self.progress = Progress(clock=world_clock(sc.rate_hz, sc.duration_s, speed, lockstep))
         self.stop = threading.Event()
         self.failures: list[str] = []
         self.drops = protocol.DropCounter()  # samples the supervisor could not read, by kind and reason
@@ -309,7 +309,8 @@ class Deployment:
                      "Foxglove WebSocket; layout docs/foxglove-layout.json)")
         for r in self.robots():
             self._spawn(f"agent{r.id}", self._cli("agent", scen, "--id", str(r.id), "--connect", self.endpoint,
-                                                  "--seed", str(self.sc.radio.seed), *self._lockstep_arg()), False)
+                                                  "--seed", str(self.sc.radio.seed), "--speed", str(self.speed),
+                                                  *self._lockstep_arg()), False)
             if r.mavlink is not None:
                 self._spawn(f"bridge{r.id}", self._cli(*bridge_args(self.sc, r, self.endpoint)), False)
         if self.host is None or self.host.world:  # the mission clock starts once every bridged vehicle can move

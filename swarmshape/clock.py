@@ -48,6 +48,7 @@ class WallClock(Clock):
 
 
 RESYNC_S = 1.0  # wall seconds a stream of samples the clock refuses must run before the clock takes it
+AHEAD_REFILL_S = 10.0  # wall seconds in which a spent ahead budget (SimClock.ahead_budget_s) is whole again
 
 
 class SimClock(Clock):
@@ -59,11 +60,16 @@ class SimClock(Clock):
     cut off, its vehicle state goes stale and it commands stops, its neighbours time out, liveliness
     changes are handled. The next sample sets the clock again, also back: a loop that ticked ahead then
     waits for the world to reach its next tick (ticks never repeat). ``holdover_s=None`` (the default):
-    the clock stops while no sample comes. ``wall`` is the monotonic wall clock it reckons with (a test's own).
+    the clock stops while no sample comes. It runs on at most ``run_on_s`` past its latest sample, then stops
+    (it ran on to ``end`` once, and one forged sample at speed 1000 took every agent to the scenario's end).
+    ``max_speed``: the speed the world was asked for; ``ahead_budget_s``: how far samples may move the clock
+    ahead of its reckoning in all (:meth:`_within_budget`). ``wall`` is the monotonic wall clock it reckons
+    with (a test's own). :func:`world_clock` is the one configuration every process of a swarm uses.
     """
 
     def __init__(self, holdover_s: float | None = None, end: float | None = None, max_jump_s: float = 1.0,
-                 resync_after: int = 100, wall: Callable[[], float] = time.monotonic) -> None:
+                 resync_after: int = 100, wall: Callable[[], float] = time.monotonic, max_speed: float | None = None,
+                 run_on_s: float | None = None, ahead_budget_s: float | None = None) -> None:
         self._t: float | None = None
         self._arrived = 0.0  # monotonic wall time of the latest sample
         self._wall = wall
@@ -73,9 +79,15 @@ class SimClock(Clock):
         self._cv = threading.Condition()
         self.speed = 1.0
         self.holdover_s = holdover_s
+        self.run_on_s = run_on_s  # in holdover the clock runs on at most this far past its latest sample, then stops
         self.end = end
         self.max_jump_s, self.resync_after = max_jump_s, resync_after
+        self.max_speed = max_speed  # a sample claiming a faster clock is refused (the speed the world was asked for)
+        # how far, in all, taken samples may put the clock ahead of its reckoning; refilled over AHEAD_REFILL_S
+        self.ahead_budget_s = ahead_budget_s
+        self._ahead_left, self._ahead_wall = ahead_budget_s or 0.0, wall()
         self.rejected = 0  # samples not taken: backwards, or jumping ahead
+        self.refusal = ""  # why the latest sample refused was: a drop reason (implausible_speed, implausible_jump)
         # the samples refused since the last one taken, as a running clock: (samples, since, t, wall)
         self._stream: tuple[int, float, float, float] | None = None
 
@@ -85,6 +97,8 @@ class SimClock(Clock):
         run_on = (wall - self._arrived) * self.speed - self.holdover_s
         if run_on <= 0:
             return self._t
+        if self.run_on_s is not None:
+            run_on = min(run_on, self.run_on_s)
         t = self._t + run_on
         return t if self.end is None else max(self._t, min(t, self.end))
 
@@ -110,12 +124,17 @@ class SimClock(Clock):
         a row, and the supervisor's clock went back 10 s. Returns whether it was."""
         with self._cv:
             wall = self._wall()
+            if self.max_speed is not None and speed > self.max_speed:
+                self.rejected += 1
+                self.refusal = "implausible_speed"
+                return False
             reach = t
             if self._t is not None:
                 expected = self._reckon(self._reach, self._reach_wall, wall, self.speed)
-                if not self._t < t <= expected + self.max_jump_s:
+                if not (self._t < t <= expected + self.max_jump_s and self._within_budget(t - expected, wall)):
                     self.rejected += 1
                     if not self._in_stream(t, speed, wall):
+                        self.refusal = "implausible_jump"
                         return False
                 else:
                     reach = max(t, expected)
@@ -124,6 +143,22 @@ class SimClock(Clock):
             self._stream = None
             self._cv.notify_all()
             return True
+
+    def _within_budget(self, ahead: float, wall: float) -> bool:
+        """Whether a sample ``ahead`` of the reckoning fits the ahead budget (which it then spends). One forged
+        sample moves the clock ahead at most by the budget, and a ratchet of them, each just inside the jump,
+        by no more in all (the first version took each: 60 samples each 0.45 s ahead put every agent's clock at
+        the scenario's end). A world's own samples are ahead of the reckoning only by how much faster one came
+        than the fastest before it."""
+        if self.ahead_budget_s is None or ahead <= 0:
+            return True
+        self._ahead_left = min(self.ahead_budget_s, self._ahead_left
+                               + (wall - self._ahead_wall) * self.ahead_budget_s / AHEAD_REFILL_S)
+        self._ahead_wall = wall
+        if ahead > self._ahead_left:
+            return False
+        self._ahead_left -= ahead
+        return True
 
     @staticmethod
     def _reckon(t: float, since: float, wall: float, speed: float) -> float:
@@ -156,7 +191,8 @@ class SimClock(Clock):
                 if left <= 0 or stop.is_set():
                     return False
                 wait = min(left, 0.05)
-                if now is not None and self.holdover_s is not None and (self.end is None or t <= self.end):
+                if now is not None and self.holdover_s is not None and (self.end is None or t <= self.end) \
+                        and (self.run_on_s is None or t <= self._t + self.run_on_s):
                     # holdover may reach t before a sample comes: wake then
                     due = self._arrived + (self.holdover_s + t - self._t) / max(self.speed, 1e-9) - wall
                     wait = min(wait, max(due, 0.0005))
@@ -173,3 +209,26 @@ class SimClock(Clock):
                 return max(now - t, 0.0) / max(self.speed, 1e-9)
             behind = 0.0 if self._t is None else max(self._t - t, 0.0) / max(self.speed, 1e-9)
             return wall - self._arrived + behind
+
+
+HOLDOVER_TICKS = 0.25  # on the world's clock, a sample this late (in ticks) is taken as lost: the clock runs on
+# Cut off from the world, the clock runs on this long and stops: long enough that its vehicle state goes stale and the
+# agent commands stops, its neighbours time out, and the samples of a world it refuses come as a stream and are
+# taken (100 at 50 Hz: 2 s) before it stops.
+RUN_ON_S = 2.5
+# How far samples may put the clock ahead of where it reckons the world is, in all (refilled over AHEAD_REFILL_S), and
+# one sample at most: a world's own samples come at most that much sooner than the soonest before them.
+MAX_AHEAD_S = 0.25
+
+
+def world_clock(rate_hz: float, end: float, speed: float, lockstep: bool = False,
+                wall: Callable[[], float] = time.monotonic) -> SimClock:
+    """The clock every process of a simulated run keeps from the world's samples, by one rule (the agents, and the
+    supervisor of ``swarm run``): no sample faster than ``speed`` (the speed the world was asked for), no more
+    than MAX_AHEAD_S ahead; in holdover it runs on up to RUN_ON_S (never past ``end``). A lock-step clock moves
+    only when the world says, and its world runs as fast as its agents answer: no holdover, no ahead budget."""
+    max_speed = speed * (1.0 + 1e-9)
+    if lockstep:
+        return SimClock(max_speed=max_speed, wall=wall)
+    return SimClock(holdover_s=HOLDOVER_TICKS / rate_hz, end=end, max_jump_s=MAX_AHEAD_S, max_speed=max_speed,
+                    run_on_s=RUN_ON_S, ahead_budget_s=MAX_AHEAD_S, wall=wall)

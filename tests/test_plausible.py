@@ -18,7 +18,7 @@ from hypothesis import strategies as st
 
 from swarmshape import plausible, protocol
 from swarmshape.agent.robot import MissionPlan
-from swarmshape.clock import RESYNC_S, SimClock
+from swarmshape.clock import AHEAD_REFILL_S, MAX_AHEAD_S, RESYNC_S, RUN_ON_S, SimClock, world_clock
 from swarmshape.core.frame import MAX_CONDITION, MAX_SPREAD, Anchor, anchor_problem
 from swarmshape.protocol import MAP_DEPTH, MAP_ITEMS, MAX_PAYLOAD_BYTES, SCHEMAS, ProtocolError, decode
 from swarmshape.scenario import load
@@ -342,3 +342,52 @@ def test_an_accepted_frame_anchor_is_within_its_bounds(wire, k_msg):
     sv = np.linalg.svd(np.reshape(anchor.T, (2, 2)), compute_uv=False)
     assert sv[-1] > 0 and sv[0] / sv[-1] <= MAX_CONDITION and sv[0] <= MAX_CONDITION
     assert 0 < anchor.a[3] <= MAX_SPREAD and 0 < anchor.a[4] <= MAX_SPREAD
+
+
+# ----------------------------------------------------------------------------- the swarm's clock rule (issue 33)
+def _on_time(clock, wall, n0: int, n1: int, speed: float = 1.0) -> None:
+    """The world's samples of ticks n0 .. n1 - 1 at 50 Hz, each on time."""
+    for n in range(n0, n1):
+        wall[0] = 0.02 * n / speed
+        assert clock.update(0.02 * n, speed), n
+
+
+def test_one_forged_sample_ahead_at_speed_1000_is_refused_and_the_clock_stays_the_worlds():
+    """Issue 33: one sample 0.5 s ahead claiming speed 1000 ran every agent's clock to the scenario's end."""
+    wall = [0.0]
+    clock = world_clock(50.0, 30.0, 1.0, wall=lambda: wall[0])
+    _on_time(clock, wall, 0, 100)
+    assert not clock.update(clock.now() + 0.5, 1000.0) and clock.refusal == "implausible_speed"
+    assert not clock.update(clock.now() + 0.5, 1.0) and clock.refusal == "implausible_jump"  # beyond MAX_AHEAD_S
+    _on_time(clock, wall, 100, 110)
+    assert clock.now() == pytest.approx(0.02 * 109)
+
+
+def test_a_ratchet_of_samples_each_just_inside_the_jump_moves_the_clock_no_further_than_the_budget():
+    """60 samples each MAX_AHEAD_S ahead of the clock's reckoning, between the world's own: the clock ends at most
+    MAX_AHEAD_S (and what refilled meanwhile) ahead of the world, and the world's samples set it again after."""
+    wall = [0.0]
+    clock = world_clock(50.0, 30.0, 1.0, wall=lambda: wall[0])
+    _on_time(clock, wall, 0, 100)
+    for n in range(100, 160):
+        wall[0] = 0.02 * n
+        clock.update(clock.now() + MAX_AHEAD_S * 0.99, 1.0)  # forged
+        clock.update(0.02 * n, 1.0)  # the world's, refused while the clock is ahead of it
+    ahead = clock.now() - wall[0]
+    assert 0 < ahead <= MAX_AHEAD_S * (1 + 1.2 / AHEAD_REFILL_S) + 1e-9
+    took = []
+    for n in range(160, 200):
+        wall[0] = 0.02 * n
+        took.append(clock.update(0.02 * n, 1.0))
+    assert all(took[math.ceil(ahead / 0.02):])  # the world's again once it is past the last forged one
+    assert clock.now() == pytest.approx(0.02 * 199)
+
+
+def test_a_clock_in_holdover_runs_on_and_then_stops():
+    wall = [0.0]
+    clock = world_clock(50.0, 30.0, 1.0, wall=lambda: wall[0])
+    _on_time(clock, wall, 0, 50)
+    wall[0] += 100.0  # nothing from the world for 100 s
+    assert clock.now() == pytest.approx(0.98 + RUN_ON_S)
+    lock = world_clock(50.0, 30.0, 1.0, lockstep=True)
+    assert lock.update(1.0, 1.0) and not lock.update(1.02, 2.0)  # never faster than the speed asked
