@@ -131,13 +131,17 @@ class Keys:
         return f"{self.prefix}/world/events"
 
     def robot_id(self, key: str) -> int:
-        """The robot id in ``swarm/<name>/robot/<id>/...`` or ``swarm/<name>/alive/<id>``."""
+        """The robot id in ``swarm/<name>/robot/<id>/...`` or ``swarm/<name>/alive/<id>``, written as ``str(id)``
+        writes it (no sign, no leading zero): every process reads ids from keys with this one function."""
         parts = str(key).split("/")
         if len(parts) >= 4 and parts[0] == "swarm" and parts[1] == self.name and parts[2] in ("robot", "alive"):
             digits = parts[3]
-            # ASCII digits only: int() also reads other scripts' digits ("٣" is 3) and signs and spaces
-            if not (digits.isascii() and digits.isdigit() and len(digits) <= MAX_ID_DIGITS):
-                raise ProtocolError("bad_key", f"robot id in {printable(key[:80])!r} is not a decimal robot id")
+            # ASCII digits only: int() also reads other scripts' digits ("٣" is 3) and signs and spaces; and in one
+            # form: with "03" read as 3, a token alive/03 going away made the world take robot 3 for silent
+            if not (digits.isascii() and digits.isdigit() and len(digits) <= MAX_ID_DIGITS
+                    and (digits == "0" or not digits.startswith("0"))):
+                raise ProtocolError("bad_key", f"robot id in {printable(key[:80])!r} is not a canonical decimal "
+                                    "robot id")
             return int(digits)
         raise ProtocolError("bad_key", f"{key!r} is not a robot key of swarm {self.name!r}")
 

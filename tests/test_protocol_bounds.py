@@ -10,10 +10,11 @@ from swarmshape.protocol import MAP_DEPTH, MAP_ITEMS, SCHEMA_VERSION, Keys, Prot
 KEYS = Keys("demo")
 
 
-@pytest.mark.parametrize("rid", ["٣", "+3", " 3", "3 ", "-1", "1e3", "0x1", "1234567890", "", "３"])
+@pytest.mark.parametrize("rid", ["٣", "+3", " 3", "3 ", "-1", "1e3", "0x1", "1234567890", "", "３", "03", "00003",
+                                 "00"])
 def test_robot_ids_are_ascii_decimal_only(rid):
-    """``int()`` reads "٣" (Arabic-Indic three) and the fullwidth "３" as 3, "+3" and " 3" too: none of them is
-    robot 3's key."""
+    """``int()`` reads "٣" (Arabic-Indic three) and the fullwidth "３" as 3, "+3", " 3" and "03" too: none of them
+    is robot 3's key (issue 33: a token alive/03 made a lock-step world wait no more for robot 3)."""
     with pytest.raises(ProtocolError) as exc:
         KEYS.robot_id(f"swarm/demo/alive/{rid}")
     assert exc.value.reason == "bad_key"
