@@ -6,7 +6,11 @@ neighbours it looks like a lossy link, and at ``--speed 4`` on two cores the swa
 reads the agents' own counts of skipped ticks from their telemetry and paces its clock: :class:`Pace` is the
 rule, a pure step over explicit state, so that it is tested without processes.
 
-The rule is multiplicative decrease, slow increase: once the worst agent has skipped more than ``SLOW_ABOVE``
+No one robot's report moves the clock: the share paced on is the second-worst robot's (:meth:`SkipMeter.share`), so
+one agent's own trouble, or telemetry forged on its key in an open swarm (1200 such messages once slowed a world from
+x0.69 to x0.17), does not slow the whole swarm.
+
+The rule is multiplicative decrease, slow increase: once the second-worst agent has skipped more than ``SLOW_ABOVE``
 of its ticks in ``OVER_WINDOWS`` windows in a row, each such window cuts the speed in proportion (by the share
 skipped, at most by half; a single window's spike, such as a host's processes starting, is no overload); after
 ``QUIET_WINDOWS`` windows in a row below ``FAST_BELOW`` it grows by ``SPEED_UP`` towards the speed asked, never
@@ -42,7 +46,7 @@ class Pace:
         self.speed = self.asked
 
     def update(self, skip_share: float) -> float:
-        """The speed after a window whose worst agent skipped ``skip_share`` of its ticks."""
+        """The speed after a window whose second-worst agent skipped ``skip_share`` of its ticks."""
         if skip_share > SLOW_ABOVE:
             self.quiet = 0
             self.over += 1
@@ -67,17 +71,19 @@ class SkipMeter:
         self.rate_hz = rate_hz
         self._last: dict[int, tuple[float, int]] = {}  # robot -> (mission time, skipped) at the last read
 
-    def worst_share(self, latest: dict[int, tuple[float, int]]) -> float | None:
-        """The largest share of ticks skipped by any robot since the last read; ``latest``: robot -> (mission time,
-        cumulative skipped) of its newest telemetry. None until some robot has two reads a tick or more apart."""
-        worst = None
+    def share(self, latest: dict[int, tuple[float, int]]) -> float | None:
+        """The share of ticks skipped since the last read by the second-worst robot (by the one robot, when only one
+        reports); ``latest``: robot -> (mission time, cumulative skipped) of its newest telemetry. None until some
+        robot has two reads a tick or more apart."""
+        shares = []
         for rid, (t, skipped) in latest.items():
             prev = self._last.get(rid)
             if prev is not None and t > prev[0] and skipped >= prev[1]:
                 ticks = (t - prev[0]) * self.rate_hz
                 if ticks >= 1.0:
-                    share = min(1.0, (skipped - prev[1]) / ticks)
-                    worst = share if worst is None else max(worst, share)
+                    shares.append(min(1.0, (skipped - prev[1]) / ticks))
             if prev is None or t > prev[0] or skipped < prev[1]:  # a restarted agent counts from 0 again
                 self._last[rid] = (t, skipped)
-        return worst
+        if not shares:
+            return None
+        return sorted(shares)[-2] if len(shares) > 1 else shares[0]

@@ -94,6 +94,7 @@ class World:
         self._lock = threading.Lock()
         self.counter = DropCounter()
         self._order = Order()  # per robot: a replayed or overtaken command never displaces a newer one
+        self._tel_order = Order()  # and telemetry: the pace reads each robot's in time order
         self.alive_tokens: set[int] = set()
         self._tokens_seen: set[int] = set()
         self._alive_cv = threading.Condition()
@@ -360,28 +361,14 @@ class World:
         return {rid: heard.get(rid, {}) for rid in self.sim_ids}
 
     def _repace(self, tel: dict[int, zenoh.Subscriber], pub_events, seq: list[int]) -> bool:
-        """One pace window: the worst agent's share of skipped ticks (each robot's newest telemetry) sets the
+        """One pace window: the second-worst agent's share of skipped ticks (each robot's newest telemetry) sets the
         clock's speed; a change is announced as an event. Returns whether the speed changed."""
-        latest: dict[int, zenoh.Sample] = {}
+        counts: dict[int, tuple[float, int]] = {}
         for rid, sub in tel.items():
             while (sample := sub.try_recv()) is not None:
-                latest[rid] = sample
-        counts: dict[int, tuple[float, int]] = {}
-        for rid, sample in latest.items():
-            try:
-                m = protocol.decode("telemetry", sample.payload.to_bytes(), sender=rid)
-                t, skipped = float(m["mission_t"]), m["stats"]["skipped"]
-                # from the run's start: an agent far behind the clock is the one the clock must wait for (refused
-                # once more than 5 s behind, an agent skipping 86 % of its ticks at x6 went unseen and the clock
-                # never slowed); not from beyond the next tick
-                if not -self.sc.warmup_s - 1.0 <= t <= self.t + 1.0 or not isinstance(skipped, int):
-                    raise ProtocolError("implausible_telemetry", f"robot {rid} at t = {t:.6g}")
-            except (ProtocolError, KeyError, TypeError, ValueError) as exc:
-                err = exc if isinstance(exc, ProtocolError) else ProtocolError("bad_field", str(exc))
-                self.counter.drop("telemetry", err)
-                continue
-            counts[rid] = (t, skipped)
-        share = self.skips.worst_share(counts)
+                if (m := self._skips_of(rid, sample)) is not None:
+                    counts[rid] = m
+        share = self.skips.share(counts)
         if share is None or self.pace is None:
             return False
         old = self.speed
@@ -395,6 +382,24 @@ class World:
         print(f"world: t = {self.t:6.2f} s: the agents skipped {share:.1%} of their ticks: clock {how} to "
               f"x{self.speed:.3g} (asked x{self.pace.asked:g})", file=sys.stderr, flush=True)
         return True
+
+    def _skips_of(self, rid: int, sample: zenoh.Sample) -> tuple[float, int] | None:
+        """(mission time, skipped ticks) of robot ``rid``'s telemetry on its own key, in time order (a replayed or
+        overtaken one is dropped: not_newer), or None, counted, if it is not usable."""
+        try:
+            m = protocol.decode("telemetry", sample.payload.to_bytes(), sender=rid)
+            t, skipped = float(m["mission_t"]), m["stats"]["skipped"]
+            # from the run's start: an agent far behind the clock is the one the clock must wait for (refused
+            # once more than 5 s behind, an agent skipping 86 % of its ticks at x6 went unseen and the clock
+            # never slowed); not from beyond the next tick
+            if not -self.sc.warmup_s - 1.0 <= t <= self.t + 1.0 or not isinstance(skipped, int):
+                raise ProtocolError("implausible_telemetry", f"robot {rid} at t = {t:.6g}")
+            self._tel_order.check(rid, m)
+        except (ProtocolError, KeyError, TypeError, ValueError) as exc:
+            err = exc if isinstance(exc, ProtocolError) else ProtocolError("bad_field", str(exc))
+            self.counter.drop("telemetry", err)
+            return None
+        return t, skipped
 
     def _step_failed(self, exc: Exception) -> None:
         self.stats.step_errors += 1
