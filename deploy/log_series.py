@@ -37,6 +37,47 @@ from .mcap_log import read_messages
 
 # a robot whose last telemetry came this close to the log's last tick ran to the end of the run (log_series)
 END_GRACE_S = 0.1
+GAP_MIN_S = 1.0  # mission seconds in which no robot's telemetry was recorded that make a gap in the log
+# A robot's ticks in the log may run ahead of the wall time between its records (times the run's speed) by this much:
+# its clock may be ahead of the world's by clock.MAX_AHEAD_S, and its messages are held up on the way unevenly.
+AHEAD_SLACK_S = 1.0
+RESTART_AFTER = 25  # records refused in a row, in order among themselves, after which the order restarts from them
+
+
+class TickOrder:
+    """Each robot's records (its telemetry, its vehicle's states) taken in time order, once per tick, no further
+    ahead than the wall time since its last one allows: a record for a tick taken already or before it is
+    ``not_newer``, one too far ahead ``ahead_of_time``. The first version took every record, and telemetry and
+    states forged for past ticks went into the summary (issue 33: 4.9/6.0 m, the truth 0.34/0.10 m). A forged
+    record ahead costs at most AHEAD_SLACK_S of that robot's honest ones; and ``RESTART_AFTER`` refused records in
+    order among themselves (a robot's own, behind a forged first one) restart the order from them."""
+
+    def __init__(self, rate_hz: float, speed: float | None) -> None:
+        self.rate_hz, self.speed = rate_hz, speed  # speed None: a lock-step run, as fast as its agents answer
+        self._last: dict[int, tuple[int, int]] = {}  # robot -> (tick, log time ns) of the last record taken
+        self._refused: dict[int, tuple[int, int, int]] = {}  # robot -> (records, tick, log time) refused in order
+
+    def _ahead_ok(self, k: int, since: tuple[int, int], log_time: int) -> bool:
+        if self.speed is None:
+            return True
+        wall = max(0, log_time - since[1]) / 1e9
+        return k <= since[0] + math.ceil((wall * self.speed + AHEAD_SLACK_S) * self.rate_hz)
+
+    def take(self, r: int, k: int, log_time: int) -> None:
+        """Take robot ``r``'s record of tick ``k`` (received at ``log_time``) or raise ProtocolError."""
+        last = self._last.get(r)
+        if last is None or (k > last[0] and self._ahead_ok(k, last, log_time)):
+            self._last[r] = (k, log_time)
+            self._refused.pop(r, None)
+            return
+        run = self._refused.get(r)
+        n = run[0] + 1 if run is not None and k > run[1] and self._ahead_ok(k, run[1:], log_time) else 1
+        self._refused[r] = (n, k, log_time)
+        if n >= RESTART_AFTER:
+            self._last[r] = (k, log_time)
+            del self._refused[r]
+            return
+        raise ProtocolError("not_newer" if k <= last[0] else "ahead_of_time")
 
 
 def segments(path: Path) -> list[Path]:
@@ -48,9 +89,11 @@ def segments(path: Path) -> list[Path]:
     return [p for p in out if p.exists()]
 
 
-def series_from_log(path: Path | Sequence[Path], sc: Scenario, every: int = 1) -> tuple[Series, dict]:
+def series_from_log(path: Path | Sequence[Path], sc: Scenario, every: int = 1,
+                    speed: float | None = 1.0) -> tuple[Series, dict]:
     """Read the log at ``path`` (and its later segments, or the given list of segments); ``every`` keeps one tick
-    in ``every``. Returns the series and log facts."""
+    in ``every``; ``speed``: the run's (None: lock-step, as fast as the agents answer). Returns the series and log
+    facts."""
     paths = segments(Path(path)) if isinstance(path, (str, Path)) else [Path(p) for p in path]
     keys = Keys(sc.name)
     ids = sorted(sc.ids)
@@ -73,6 +116,7 @@ def series_from_log(path: Path | Sequence[Path], sc: Scenario, every: int = 1) -
     silent: list[dict[str, Any]] = []  # robots a lock-step world stopped waiting for, and when
     spans: list[tuple[int, int] | None] = []  # each segment's telemetry ticks
     facts: dict[str, Any] = {"log_complete": True, "telemetry_messages": 0, "channels": 0}
+    telemetry_order, state_order = TickOrder(sc.rate_hz, speed), TickOrder(sc.rate_hz, speed)
 
     def robot_of(topic: str) -> int:
         rid = keys.robot_id(topic)
@@ -88,7 +132,7 @@ def series_from_log(path: Path | Sequence[Path], sc: Scenario, every: int = 1) -
     for seg in paths:
         seg_facts: dict[str, Any] = {}
         lo = hi = None
-        for topic, _, m in read_messages(seg, seg_facts):
+        for topic, log_time, m in read_messages(seg, seg_facts):
             kind = topic.rsplit("/", 1)[-1]
             try:
                 if kind == "telemetry" and topic.startswith(f"{keys.prefix}/robot/"):
@@ -96,6 +140,7 @@ def series_from_log(path: Path | Sequence[Path], sc: Scenario, every: int = 1) -
                     k = m["k"]
                     if not (isinstance(k, int) and k_lo <= k <= k_hi):
                         raise ProtocolError("tick_outside_run")
+                    telemetry_order.take(r, k, log_time)
                     first_k[r] = min(first_k[r], k)
                     lo, hi = (k, k) if lo is None else (min(lo, k), max(hi, k))
                     facts["telemetry_messages"] += 1
@@ -113,6 +158,7 @@ def series_from_log(path: Path | Sequence[Path], sc: Scenario, every: int = 1) -
                     zeta[k] = m["zeta"]
                 elif kind == "state" and topic.startswith(f"{keys.prefix}/robot/"):
                     r, k = robot_of(topic), tick_of(m["t"])  # ground truth: the vehicle's own state stream
+                    state_order.take(r, k, log_time)
                     if k >= 0:
                         x_true[k, r] = [m["x"], m["y"], m["heading"], m["steering"]]
                 elif topic == keys.events and m["kind"] == "disable":
@@ -174,14 +220,24 @@ def series_from_log(path: Path | Sequence[Path], sc: Scenario, every: int = 1) -
                moving=moving, zeta=zeta, meta={"source": str(paths[0])})
     facts["missing_telemetry"] = int((running & ~reported).sum())
     facts["segments"] = len(paths)
-    facts["log_gaps_s"] = log_gaps([sp for sp in spans if sp is not None], dt)
+    facts["log_gaps_s"] = log_gaps([sp for sp in spans if sp is not None], dt, rows[reported.any(axis=1)], every)
     facts["ignored"] = dict(ignored)
     if silent:
         facts["lockstep_silent"] = silent[:1000]
     return s, facts
 
 
-def log_gaps(spans: list[tuple[int, int]], dt: float) -> list[list[float]]:
-    """The mission-time intervals between consecutive segments that no segment recorded (a recorder restart)."""
-    return [[round((a[1] + 1) * dt, 4), round(b[0] * dt, 4)] for a, b in zip(spans, spans[1:], strict=False)
-            if b[0] > a[1] + 1]
+def log_gaps(spans: list[tuple[int, int]], dt: float, heard: np.ndarray, every: int = 1) -> list[list[float]]:
+    """The mission-time intervals ``[start, end]`` the log holds nothing of: between consecutive segments (a recorder
+    restart), and of at least GAP_MIN_S in which no robot's telemetry was recorded (``heard``: the ticks some robot's
+    was; a router that froze, a recorder that missed it)."""
+    gaps = [(a[1] + 1, b[0]) for a, b in zip(spans, spans[1:], strict=False) if b[0] > a[1] + 1]
+    gaps += [(int(a) + every, int(b)) for a, b in zip(heard, heard[1:], strict=False)
+             if (b - a) * dt >= GAP_MIN_S + every * dt]
+    merged: list[list[int]] = []
+    for a, b in sorted(gaps):
+        if merged and a <= merged[-1][1]:
+            merged[-1][1] = max(merged[-1][1], b)
+        else:
+            merged.append([a, b])
+    return [[round(a * dt, 4), round(b * dt, 4)] for a, b in merged]

@@ -563,7 +563,7 @@ def run_deployment(sc: Scenario, scenario_path: str | None, out: Path, *, speed:
     logs = [p for p in dep.segments if p.exists()]
     if not logs:
         raise DeployError(f"{'; '.join(dep.failures) or 'the recorder did not run'}; no log was written ({dep.mcap})")
-    series, facts = series_from_log(logs, sc)
+    series, facts = series_from_log(logs, sc, speed=None if lockstep else speed)
     extra = {"mode": "processes", "lockstep": lockstep, "secured": dep.keys is not None, "speed": speed,
              "achieved_speed": dep.progress.achieved_speed(), "slowest_clock_speed": dep.progress.slowest,
              "processes": dep.exit_codes(), "failures": dep.failures, "restarts": dep.restarts,

@@ -396,8 +396,10 @@ def test_sigkill_of_router_and_recorder_mid_run(tmp_path):
     assert s["failures"] == [] and s["segments"] == 2
     assert s["metric_window_s"][1] == pytest.approx(sc.duration_s, abs=0.05)
     assert shape_rms(s) < RMS_BOUND_M, s["tracking_rms"]
-    (gap,) = s["log_gaps_s"]
-    assert killed["recorder"] - 1.0 <= gap[0] <= killed["recorder"] + 0.5 and gap[1] - gap[0] < 5.0
+    # the recorder's gap, and the router's if its clients took a second or more to be back (log_series.GAP_MIN_S)
+    gap = next(g for g in s["log_gaps_s"] if killed["recorder"] - 1.0 <= g[0] <= killed["recorder"] + 0.5)
+    assert gap[1] - gap[0] < 5.0
+    assert all(killed["router"] - 1.0 <= g[0] <= killed["router"] + 0.5 for g in s["log_gaps_s"] if g != gap)
     series, _ = series_from_log(tmp_path / "out" / "swarm.mcap", sc)
     after = series.t > gap[1] + 1.0
     assert after.any() and series.running[after].all()
