@@ -53,6 +53,7 @@ from swarmshape.deploy.routewatch import RouteWatch
 from swarmshape.deploy.vehicles import READY_TIMEOUT_S, VehiclesNotReadyError, bridge_args, wait_until_ready
 from swarmshape.hosts import host_of, host_sysctls, local_endpoint, router_endpoints, sysctls_unlike
 from swarmshape.protocol import Keys, printable
+from swarmshape.radio import LOCKSTEP_TIMEOUT_S
 from swarmshape.report import format_summary, write_outputs
 from swarmshape.scenario import Scenario, dump_toml, load, load_table, override_table
 from swarmshape.security import (
@@ -73,6 +74,9 @@ class DeployError(RuntimeError):
 
 
 MAX_RESTARTS = 5  # restarts of the router or the recorder in one run before its death ends the run
+# Wall seconds without a clock sample, the world running, that the supervisor reports as a silence: the world's clock
+# sends 2.5 samples a second even paced down to its floor (a lock-step world may wait LOCKSTEP_TIMEOUT_S longer).
+SILENCE_S = 2.0
 RESTARTABLE = ("router", "recorder")
 
 
@@ -186,6 +190,8 @@ class Deployment:
         self.failures: list[str] = []
         self.drops = protocol.DropCounter()  # samples the supervisor could not read, by kind and reason
         self.restarts: list[dict] = []  # {process, exit_code, t[, reason]}: each restart of the router or recorder
+        self.silences: list[dict] = []  # {t, wall_s, stopped}: each stretch without a clock sample (_watch_silence)
+        self._silent_since: float | None = None  # wall time of the last clock sample before the current silence
         # on a host of several, the restart of a router that lost its routes to another host (deploy/routewatch.py)
         self.route_watch = RouteWatch(set(sc.ids) - set(self.host.robots), time.monotonic(),
                                       world_host=next(h.robots for h in sc.hosts if h.world),
@@ -255,7 +261,7 @@ class Deployment:
                               **({} if why is None else {"reason": f"routes lost: {why}"})})
         where = f"log segment {self.segments[-1].name}" if p.name == "recorder" else self.endpoint
         what = f"{p.name} exited with code {rc}" if why is None else f"{why}: this host's router lost its routes"
-        self.say(f"run: t = {self.progress.t} s: {what}; restarted it ({where})")
+        self.alert(f"run: t = {self.progress.t} s: {what}; restarted it ({where})")
 
     def _restart_router_for(self, why: str) -> None:
         """Stop this host's router and start it again: it has lost routes, as ``why`` says (deploy/routewatch.py)."""
@@ -271,6 +277,41 @@ class Deployment:
     def say(self, msg: str) -> None:
         if not self.quiet:
             print(msg, file=sys.stderr, flush=True)
+
+    def alert(self, msg: str) -> None:
+        """What the operator must hear even from a quiet run: a process died, the swarm went silent."""
+        print(msg, file=sys.stderr, flush=True)
+
+    def _stopped(self) -> list[str]:
+        """This run's processes that are stopped (SIGSTOP, a debugger): a frozen process answers nothing."""
+        out = []
+        for p in self.procs:
+            try:
+                stat = Path(f"/proc/{p.popen.pid}/stat").read_text()
+            except OSError:
+                continue
+            if stat.rpartition(")")[2].split()[0] in ("T", "t"):
+                out.append(p.name)
+        return out
+
+    def _watch_silence(self, now: float) -> None:
+        """Say when no clock sample has come for SILENCE_S while the world runs (a router frozen, the world
+        stalled), naming the processes that are stopped, and when the clock is heard again; each silence goes into
+        the summary (``silences``: mission time, wall seconds, the stopped processes)."""
+        last = self.progress.last
+        if last is None:
+            return
+        quiet_s, limit = now - last[1], SILENCE_S + (LOCKSTEP_TIMEOUT_S if self.lockstep else 0.0)
+        if self._silent_since is None and quiet_s >= limit:
+            stopped = self._stopped()
+            self._silent_since = last[1]
+            self.silences.append({"t": round(last[0], 3), "wall_s": None, "stopped": stopped})
+            self.alert(f"run: t = {last[0]:.2f} s: no clock sample for {quiet_s:.1f} s"
+                       + (f"; stopped: {', '.join(stopped)}" if stopped else "; no process of this run is stopped"))
+        elif self._silent_since is not None and quiet_s < limit:
+            self.silences[-1]["wall_s"] = round(last[1] - self._silent_since, 2)
+            self.alert(f"run: the clock is heard again after {self.silences[-1]['wall_s']:.1f} s")
+            self._silent_since = None
 
     # ------------------------------------------------------------------ start
     def start(self) -> None:
@@ -460,13 +501,18 @@ class Deployment:
                             p.reported = True
                             msg = f"run: {p.name} exited unexpectedly with code {rc}; last lines:\n{p.tail()}"
                             self.failures.append(f"{p.name} exited with code {rc}")
-                            self.say(msg)
+                            self.alert(msg)
                             if p.critical:
                                 raise DeployError(msg)
                     if world is not None and world.popen.poll() is not None:
+                        if world.popen.returncode != 0 and not self.stop.is_set():
+                            self.alert(f"run: t = {self.progress.t} s: the world exited with code "
+                                       f"{world.popen.returncode}; the run ends here; last lines:\n{world.tail()}")
                         break
                     for e in self._drain(subs):
                         self.say(f"run: event {e}")
+                    if world is not None:
+                        self._watch_silence(time.monotonic())
                     if self.route_watch is not None and (
                             why := self.route_watch.verdict(time.monotonic(), self._agents_running())):
                         self._restart_router_for(why)
@@ -567,7 +613,8 @@ def run_deployment(sc: Scenario, scenario_path: str | None, out: Path, *, speed:
     extra = {"mode": "processes", "lockstep": lockstep, "secured": dep.keys is not None, "speed": speed,
              "achieved_speed": dep.progress.achieved_speed(), "slowest_clock_speed": dep.progress.slowest,
              "processes": dep.exit_codes(), "failures": dep.failures, "restarts": dep.restarts,
-             "supervisor_dropped": dict(dep.drops.dropped), "interrupted": interrupted, "log": str(dep.mcap), **facts}
+             "supervisor_dropped": dict(dep.drops.dropped), "silences": dep.silences, "interrupted": interrupted,
+             "log": str(dep.mcap), **facts}
     if dep.host is not None:
         extra.update(host=dep.host.name)
     summary = write_outputs(series, sc, out, rate_hz=sc.rate_hz, wall_s=wall, figures=figures,

@@ -67,7 +67,12 @@ def format_summary(summary: dict[str, Any]) -> str:
           if summary.get("never_moved") else []),
         *(["  restarted: " + ", ".join(f"{r['process']} (t = {r['t']})" for r in summary["restarts"])]
           if summary.get("restarts") else []),
-        *([f"  not recorded (recorder restarts): {summary['log_gaps_s']} s"] if summary.get("log_gaps_s") else []),
+        *([f"  failures: {'; '.join(summary['failures'])}"] if summary.get("failures") else []),
+        *(["  no clock sample: " + ", ".join(f"t = {s['t']} s for {s['wall_s']} s wall"
+                                             + (f" ({', '.join(s['stopped'])} stopped)" if s["stopped"] else "")
+                                             for s in summary["silences"])] if summary.get("silences") else []),
+        *([f"  not recorded (recorder restarts, no telemetry): {summary['log_gaps_s']} s"]
+          if summary.get("log_gaps_s") else []),
         *([f"  the agents could not keep up with x{summary['speed']:g}: the world slowed its clock to as low as "
            f"x{summary['slowest_clock_speed']:.3g} (x{summary.get('achieved_speed') or 0:.3g} over the run)"]
           if (summary.get("slowest_clock_speed") or math.inf) < summary.get("speed", 0) else []),

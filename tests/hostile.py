@@ -153,3 +153,36 @@ _STATS = re.compile(r"stopped after (\d+) ticks; (\{[^}]*\})")
 def agent_stats(log: Path) -> tuple[int, dict]:
     ticks, stats = _STATS.findall(log.read_text(errors="replace"))[-1]
     return int(ticks), ast.literal_eval(stats)
+
+
+def forged_skips(rid: int, k: int, n: int) -> bytes:
+    """Robot ``rid``'s telemetry of tick ``k`` claiming it skipped ``n`` ticks so far (issue 33: to slow the world)."""
+    return telemetry(rid, k, stats={"skipped": n})
+
+
+def issue_33_attacks(put, keys: Keys, ids: list[int], now) -> dict[str, int]:
+    """Issue 33's one-message attacks, sent through ``put(key, payload)``; ``now()`` is the swarm's clock as the
+    attacker hears it. Returns what was sent, by attack. Takes about 3 s."""
+    sent = Counter()
+    put(keys.clock, clock(now() + 0.5, 1000.0))  # one sample 0.5 s ahead at speed 1000
+    sent["clock_speed"] += 1
+    t = now()
+    for n in range(60):  # a ratchet: each 0.45 s ahead of the one before
+        put(keys.clock, clock(t + 0.45 * (n + 1) + 0.02 * n))
+        sent["clock_ratchet"] += 1
+        time.sleep(0.02)
+    for n in range(1200):  # robot 3's telemetry claiming every tick skipped, at 1000/s
+        k = round(now() * 50)
+        put(keys.telemetry(3), forged_skips(3, k, 10**6 + n))
+        sent["telemetry_skips"] += 1
+        if n % 10 == 0:
+            time.sleep(0.01)
+    k = round(now() * 50)
+    for rid in ids:  # telemetry and states for past ticks, with values far from the truth
+        for back in (100, 50, 10):
+            put(keys.telemetry(rid), pack(**{**msgpack.unpackb(telemetry(rid, k - back), raw=False),
+                                             "gamma": [99.0] * 6, "q": [99.0, 99.0]}))
+            put(keys.state(rid), pack(t=(k - back) / 50, id=rid, x=99.0, y=99.0, heading=0.0, steering=0.0,
+                                      source="world"))
+            sent["past_ticks"] += 1
+    return sent

@@ -32,6 +32,7 @@ from hostile import (
     consensus,
     event,
     fuzz_payload,
+    issue_33_attacks,
     memory,
     mission,
     nested,
@@ -40,8 +41,8 @@ from hostile import (
     telemetry,
     vehicle,
 )
+from test_processes import shape_errors_at, small_scenario, wait_sim_time
 from test_processes import skipped_between as ticks_skipped
-from test_processes import small_scenario, wait_sim_time
 
 from swarmshape.deploy.log_series import series_from_log
 from swarmshape.deploy.mcap_log import load_log
@@ -539,3 +540,73 @@ def test_a_run_that_cannot_start_ends_with_one_line_not_a_traceback(tmp_path, ca
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 1 and err[-1].startswith("swarm run: error: zenoh router did not come up"), err
     assert not any("Traceback" in line for line in err)
+
+
+# ----------------------------------------------------------------------------- issue 33: no lasting state, told
+def test_issue_33_one_message_attacks_leave_no_lasting_state_and_a_frozen_router_is_told(tmp_path, capsys):
+    """An open swarm gets issue 33's attacks at t = 3 s (tests/hostile.py issue_33_attacks: one clock sample 0.5 s
+    ahead at speed 1000, a ratchet of 60 each 0.45 s ahead, 1200 of robot 3's telemetry claiming every tick skipped,
+    telemetry and states for past ticks, a token alive/03), each dropped and counted by its reason; it tracks at
+    baseline from 2 s after they end. Then its router is frozen (SIGSTOP) for 5 s: the supervisor names it on the
+    terminal and in the summary, and the log shows the gap."""
+    import signal
+
+    sc, path = small_scenario(tmp_path, "i33", duration_s=22.0, window_start_s=6.0)
+    keys = Keys(sc.name)
+    facts: dict = {}
+
+    def during(dep):
+        with ZenohOptions(connect=[dep.endpoint]).open() as s:
+            def put(key, payload):
+                s.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
+
+            wait_sim_time(dep, 3.0)
+            token = s.liveliness().declare_token(f"{keys.prefix}/alive/03")
+            facts["sent"] = issue_33_attacks(put, keys, sc.ids, lambda: dep.progress.t)
+            token.undeclare()
+            facts["attacks_end"] = dep.progress.t
+        wait_sim_time(dep, 13.0)
+        router = next(p for p in dep.procs if p.name == "router")
+        facts["frozen_at"] = dep.progress.t
+        os.kill(router.popen.pid, signal.SIGSTOP)
+        time.sleep(5.0)
+        os.kill(router.popen.pid, signal.SIGCONT)
+
+    s = run_deployment(sc, path, tmp_path / "out", figures=False, quiet=True, during=during)
+    err = capsys.readouterr().err
+    f = facts
+    assert f["attacks_end"] < 8.0, f
+    series, _ = series_from_log(tmp_path / "out" / "swarm.mcap", sc)
+    track, est = shape_errors_at(series, f["attacks_end"] + 2.0, f["frozen_at"])
+    print(f"MEASURED open swarm after issue 33's attacks: centre tracking {track[:2]}, estimate {est[:2]} (m)")
+    assert track[0] < 0.15 and track[1] < 0.15 and est[0] < 0.25 and est[1] < 0.25, (track, est)
+    assert np.nanmax(np.abs(series.gamma)) < 50.0  # no forged past tick in the summary's series
+    assert s["ignored"].get("telemetry.not_newer", 0) + s["ignored"].get("telemetry.ahead_of_time", 0) >= 6
+    assert s["ignored"].get("state.not_newer", 0) >= 6, s["ignored"]
+    for rid in sc.ids:
+        d = agent_drops(tmp_path / "out" / "logs" / f"agent{rid}.log")
+        assert d["clock.implausible_speed"] >= 1 and d["clock.implausible_jump"] >= f["sent"]["clock_ratchet"], d
+    log = load_log(tmp_path / "out" / "swarm.mcap")
+    paced = [m["detail"] for m in log.messages[keys.events] if m["kind"] == "pace"]
+    assert all(p["skipped_share"] < 0.99 for p in paced), paced  # robot 3's forged reports did not pace the clock
+    world = (tmp_path / "out" / "logs" / "world.log").read_text()
+    assert "'alive.bad_key'" in world and "'telemetry." in world.rsplit("dropped", 1)[1], world[-600:]
+    # the frozen router: said when it happened, in the summary, and a gap in the log
+    assert "no clock sample for" in err and "stopped: router" in err and "the clock is heard again" in err, err
+    (silence,) = s["silences"]
+    assert silence["stopped"] == ["router"] and 4.0 <= silence["wall_s"] <= 8.0, silence
+    assert any(f["frozen_at"] - 1.0 <= g[0] <= f["frozen_at"] + 1.0 and g[1] - g[0] >= 3.0 for g in s["log_gaps_s"]), \
+        s["log_gaps_s"]
+
+
+def test_a_killed_world_is_told_on_the_terminal_and_in_the_summary(tmp_path, capsys):
+    sc, path = small_scenario(tmp_path, "deadworld", duration_s=10.0, window_start_s=1.0)
+
+    def during(dep):
+        wait_sim_time(dep, 2.0)
+        next(p for p in dep.procs if p.name == "world").popen.kill()
+
+    s = run_deployment(sc, path, tmp_path / "out", figures=False, quiet=True, during=during)
+    err = capsys.readouterr().err
+    assert "the world exited with code -9" in err, err
+    assert s["failures"] == ["world exited with code -9"]
