@@ -244,6 +244,15 @@ def provide(keys_dir: Path, roles: Sequence[str], addresses: dict[str, Sequence[
     return issued
 
 
+def run_authority(keys_dir: Path, roles: Sequence[str], name: str) -> Path:
+    """A new authority in ``keys_dir`` and every identity of ``roles`` issued by it: how ``swarm run`` secures a
+    run on one host when the scenario names no keys. The files of an earlier run there are replaced."""
+    init(keys_dir, name=name, force=True)
+    for role in roles:
+        issue(keys_dir, role, force=True)
+    return keys_dir
+
+
 # ----------------------------------------------------------------------------- command line
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("keys", help="the swarm's certificate authority and per-identity certificates",

@@ -38,7 +38,12 @@ def publish_mission(name: str, trajectory: dict, options: ZenohOptions, repeat: 
     and small, and an agent that missed one sample must still switch."""
     traj = from_dict(trajectory, where="mission")
     keys = Keys(name)
-    with options.open() as session:
+    try:
+        session = options.open()
+    except zenoh.ZError as exc:  # the router is not there, or refused this process's certificate
+        raise TimeoutError(f"no router of swarm {name!r} took a session at {', '.join(options.connect)} (is the "
+                           f"swarm running there, and with keys, is --keys its folder?): {exc}") from None
+    with session:
         pub = session.declare_publisher(keys.mission, reliability=zenoh.Reliability.RELIABLE,
                                         congestion_control=zenoh.CongestionControl.BLOCK)
         deadline = time.monotonic() + wait_subscribers_s

@@ -58,6 +58,7 @@ from swarmshape.report import format_summary, write_outputs
 from swarmshape.scenario import Scenario, dump_toml, load, load_table, override_table
 from swarmshape.security import (
     LOCAL_ROUTER,
+    SecurityError,
     add_keys_argument,
     host_identities,
     identities,
@@ -565,8 +566,11 @@ def run_deployment(sc: Scenario, scenario_path: str | None, out: Path, *, speed:
                    during: Callable[[Deployment], None] | None = None, live_port: int | None = None,
                    host: str | None = None, wait_agents_s: float = 30.0, keys: Path | None = None,
                    ready_timeout_s: float = READY_TIMEOUT_S, hold_speed: bool = False,
-                   lockstep: bool = False) -> dict:
+                   lockstep: bool = False, open_swarm: bool = False) -> dict:
     """Run, supervise, stop, summarise; returns the summary dict (also written to ``out/summary.json``).
+
+    ``keys``: the swarm's keys folder (default: the scenario's ``[security] keys``; ``swarm run`` makes one for the
+    run when there is none); ``open_swarm``: none, even when the scenario names one.
 
     ``during(dep)``, if given, runs in a thread once everything is started (tests use it to inject
     faults into a live run: kill an agent, publish garbage).
@@ -581,7 +585,8 @@ def run_deployment(sc: Scenario, scenario_path: str | None, out: Path, *, speed:
     if lockstep and speed != 1.0:
         raise ValueError("--lockstep runs as fast as the agents answer; leave --speed out")
     dep = Deployment(sc, scenario_path, out, speed=speed, port=port, quiet=quiet, live_port=live_port, host=host,
-                     wait_agents_s=wait_agents_s, keys=keys if keys is not None else sc.security.keys,
+                     wait_agents_s=wait_agents_s,
+                     keys=None if open_swarm else keys if keys is not None else sc.security.keys,
                      hold_speed=hold_speed, lockstep=lockstep)
     dep.ready_timeout_s = ready_timeout_s
     if stop is not None:
@@ -646,8 +651,24 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--live", type=int, nargs="?", const=8765, default=None, metavar="PORT",
                    help="also serve the scene live over Foxglove's WebSocket protocol on 127.0.0.1:PORT "
                         "(default 8765), through a `swarm view` process")
-    add_keys_argument(p, "default: the scenario's security.keys; without keys the swarm is open on loopback")
+    add_keys_argument(p, "default: the scenario's security.keys, or on one host a new authority for the run, in "
+                         "OUT/keys")
+    p.add_argument("--open", action="store_true",
+                   help="run the swarm open: no certificates, plain TCP, anyone who reaches the router may join "
+                        "(docs/security.md)")
     p.set_defaults(func=main)
+
+
+def run_keys(sc: Scenario, out: Path, args: argparse.Namespace) -> Path | None:
+    """The keys folder a run uses: ``--keys``, the scenario's, or (on one host, unless ``--open``) a new authority
+    of the run's own in ``OUT/keys`` with every identity the run needs, as ``swarm netlab`` makes one."""
+    if args.open and args.keys is not None:
+        raise ValueError("--open runs without keys: leave --keys out")
+    if args.open or args.keys is not None or sc.security.keys is not None or args.host is not None:
+        return args.keys
+    from .keys import run_authority
+
+    return run_authority(out / "keys", identities(sc), f"{sc.name} run")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -678,10 +699,14 @@ def main(args: argparse.Namespace) -> int:
         print("run: the scenario's network faults (net_loss, partition, kill_host, ...) need swarm netlab; "
               "ignored here", file=sys.stderr)
     try:
+        keys = run_keys(sc, args.out, args)
         summary = run_deployment(sc, scenario_path, args.out, speed=args.speed, port=args.port,
                                  figures=not args.no_figures, quiet=args.quiet, stop=stop, live_port=args.live,
-                                 host=args.host, wait_agents_s=args.wait_agents, keys=args.keys,
-                                 hold_speed=args.hold_speed, lockstep=args.lockstep)
+                                 host=args.host, wait_agents_s=args.wait_agents, keys=keys,
+                                 hold_speed=args.hold_speed, lockstep=args.lockstep, open_swarm=args.open)
+    except SecurityError as exc:  # what is wrong with the keys, every line of it
+        print(f"swarm run: error: {exc}", file=sys.stderr)
+        return 1
     except (DeployError, ValueError) as exc:  # one line for the user; the processes' logs have the rest
         print(f"swarm run: error: {str(exc).splitlines()[0]} (logs in {args.out / 'logs'})", file=sys.stderr)
         return 1

@@ -210,7 +210,10 @@ VEHICLE_CAN_MOVE = ("ready", "driving")  # the ready states in which an agent ma
 
 MAX_ID_DIGITS = 9  # robot ids below 10**9
 ANCHOR_LENGTH = 11  # a frame anchor on the wire: tick, proposer, T (2 x 2, row-major), nominal shape (5)
-MAP_DEPTH, MAP_ITEMS = 6, 256  # a free-form map field nests at most this deep and holds at most this many entries
+# A free-form map field nests at most MAP_DEPTH deep and holds at most MAP_ITEMS entries in all, every list element and
+# every coordinate counted: a waypoint mission of trajectory.MAX_WAYPOINTS (512) points holds 3 a point and a few
+# parameters (with 256, missions of more than 84 points were refused as too large).
+MAP_DEPTH, MAP_ITEMS = 6, 2048
 
 
 def printable(text: Any) -> str:

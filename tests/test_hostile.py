@@ -610,3 +610,13 @@ def test_a_killed_world_is_told_on_the_terminal_and_in_the_summary(tmp_path, cap
     err = capsys.readouterr().err
     assert "the world exited with code -9" in err, err
     assert s["failures"] == ["world exited with code -9"]
+
+
+def test_a_mission_without_a_router_to_reach_ends_with_one_line_not_a_traceback(capsys):
+    from swarmshape.cli import main
+    from swarmshape.deploy.run import free_port
+
+    code = main(["mission", "--name", "nobody", "--kind", "hold", "--connect", f"tcp/127.0.0.1:{free_port()}"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 1 and err[-1].startswith("swarm mission: error: no router of swarm 'nobody' took a session"), err
+    assert not any("Traceback" in line for line in err)

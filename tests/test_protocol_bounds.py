@@ -55,3 +55,20 @@ def test_control_characters_are_escaped_for_the_terminal():
     assert "\x1b" not in out and "\r" not in out and "\n" not in out
     assert "all agents healthy" in out and out.startswith("\\x1b[2J")
     assert printable("robot 3: tracking -> settling") == "robot 3: tracking -> settling"
+
+
+def test_a_waypoint_mission_of_max_waypoints_points_is_a_valid_message_and_one_more_is_not():
+    """The bounds of a mission message agree with the trajectory's own: 512 points pass (84 did once, MAP_ITEMS),
+    513 are refused by the trajectory's check, not the message's."""
+    from swarmshape.protocol import MAX_PAYLOAD_BYTES, encode
+    from swarmshape.trajectory import MAX_WAYPOINTS, TrajectoryError, from_dict
+
+    def mission(n: int) -> dict:
+        return {"kind": "waypoints", "speed": 0.5, "points": [[float(i), float(i % 7) + 0.123456789] for i in range(n)]}
+
+    data = encode("mission", {"t": 0.0, "seq": 1, "trajectory": mission(MAX_WAYPOINTS)})
+    assert len(data) < MAX_PAYLOAD_BYTES
+    assert len(from_dict(decode("mission", data)["trajectory"]).points) == MAX_WAYPOINTS
+    too_many = decode("mission", encode("mission", {"t": 0.0, "seq": 1, "trajectory": mission(MAX_WAYPOINTS + 1)}))
+    with pytest.raises(TrajectoryError, match="at most 512"):
+        from_dict(too_many["trajectory"])

@@ -481,3 +481,42 @@ def test_the_operator_changes_a_secured_swarms_mission(secured_run):
             t = m["mission_t"]
             want = (new if t >= NEW_MISSION["start"] - 1e-9 else old).evaluate(max(t, 0.0))[0]
             np.testing.assert_allclose(m["zeta"], want, atol=1e-9, err_msg=f"robot {rid} at t = {t}")
+
+
+# ----------------------------------------------------------------------------- the quick start, secured by default
+def test_swarm_run_is_secured_by_default_and_a_client_without_a_certificate_cannot_join(tmp_path):
+    """`swarm run` without keys makes an authority of its own for the run (OUT/keys): its router listens on TLS only,
+    a plain zenoh client, or one without a certificate, cannot open a session; one with the run's recorder
+    certificate can (the control)."""
+    _, path = small_scenario(tmp_path, "quick", duration_s=6.0, window_start_s=2.0)
+    port, out = free_port(), tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "swarmshape.cli", "run", path, "--out", str(out), "--port",
+                             str(port), "--no-figures"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        assert wait_for_line(out / "logs" / "router.log", "router: listening", 60, proc)
+        ca = {"transport/link/tls/root_ca_certificate": json.dumps(str(out / "keys" / "ca.crt"))}
+        attempts = {
+            "plain TCP": ZenohOptions(connect=[f"tcp/127.0.0.1:{port}"]),
+            "TLS without a certificate": ZenohOptions(connect=[f"tls/127.0.0.1:{port}"], extra_json5=dict(ca)),
+            "the run's recorder": secured(ZenohOptions(connect=[f"tls/127.0.0.1:{port}"]), out / "keys", "recorder"),
+        }
+
+        def opened(opts: ZenohOptions) -> bool:
+            opts.extra_json5["connect/timeout_ms"] = "1500"
+            try:
+                opts.open().close()
+            except zenoh.ZError:
+                return False
+            return True
+
+        with ThreadPoolExecutor(len(attempts)) as pool:
+            results = dict(zip(attempts, pool.map(opened, attempts.values()), strict=True))
+        said, _ = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert [k for k, ok in results.items() if ok] == ["the run's recorder"], results
+    assert proc.returncode == 0, said[-3000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["secured"] is True and summary["failures"] == []
+    assert "OPEN" not in said and _mode(out / "keys") == 0o700
