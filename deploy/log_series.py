@@ -107,7 +107,7 @@ def series_from_log(path: Path | Sequence[Path], sc: Scenario, every: int = 1,
     gamma, z = np.full((T, N, 6), nan), np.full((T, N, 6), nan)
     x_true = np.full((T, N, 4), nan)
     moving = np.zeros((T, N), dtype=bool)
-    zeta = np.full((T, 5), nan)
+    zeta = np.full((T, N, 5), nan)  # the desired shape each robot tracked; the series has the median
     reported = np.zeros((T, N), dtype=bool)
     listed = np.zeros((T, N), dtype=bool)  # a robot a reporting neighbour listed among its live edges at that tick
     first_k = np.full(N, np.iinfo(np.int64).max)  # each robot's first telemetry tick, warm-up included
@@ -155,7 +155,7 @@ def series_from_log(path: Path | Sequence[Path], sc: Scenario, every: int = 1,
                     reported[k, r] = True
                     listed[k, [col[j] for j in m.get("neighbours", ()) if j in col]] = True
                     moving[k, r] = m["mode"] == "tracking"
-                    zeta[k] = m["zeta"]
+                    zeta[k, r] = m["zeta"]
                 elif kind == "state" and topic.startswith(f"{keys.prefix}/robot/"):
                     r, k = robot_of(topic), tick_of(m["t"])  # ground truth: the vehicle's own state stream
                     state_order.take(r, k, log_time)
@@ -185,7 +185,10 @@ def series_from_log(path: Path | Sequence[Path], sc: Scenario, every: int = 1,
     k0, k1 = int(have[0]), int(have[-1])
     rows = np.arange(k0, k1 + 1, every)
     x, u, q, est, gamma, z = (a[rows] for a in (x, u, q, est, gamma, z))
-    x_true, moving, zeta, reported, listed = x_true[rows], moving[rows], zeta[rows], reported[rows], listed[rows]
+    x_true, moving, reported, listed = x_true[rows], moving[rows], reported[rows], listed[rows]
+    # each tick's desired shape is the one most robots tracked: no one robot's report (its own, or forged on its key)
+    # moves what the swarm is judged against (the robots of a run all track the same, so it is theirs to the bit)
+    zeta = _median(zeta[rows])
     truth = np.isfinite(x_true).all(axis=-1)
     x[truth] = x_true[truth]
     q[truth] = output(x_true[truth], sc.vehicle)
@@ -225,6 +228,15 @@ def series_from_log(path: Path | Sequence[Path], sc: Scenario, every: int = 1,
     if silent:
         facts["lockstep_silent"] = silent[:1000]
     return s, facts
+
+
+def _median(zeta: np.ndarray) -> np.ndarray:
+    """Per tick, the median over robots of the shapes they reported (NaN where none did), without numpy's warning
+    for a tick of none."""
+    out = np.full(zeta.shape[::2], np.nan)
+    some = ~np.isnan(zeta).all(axis=(1, 2))
+    out[some] = np.nanmedian(zeta[some], axis=1)
+    return out
 
 
 def log_gaps(spans: list[tuple[int, int]], dt: float, heard: np.ndarray, every: int = 1) -> list[list[float]]:

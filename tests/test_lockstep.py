@@ -41,11 +41,23 @@ def lossy_paper(tmp_path, duration_s: float, faults: list[dict]):
 
 
 def test_a_lockstep_run_of_the_processes_is_the_simulator_exactly(tmp_path):
+    """... also while a stranger holds a token alive/03 from t = 1 s to 2 s (issue 33: the world read it as robot 3's,
+    and when it went away took robot 3 for silent for the rest of the run)."""
     sc, path = lossy_paper(tmp_path, 9.0, [
         {"kind": "cut", "at": 2.0, "link": [2, 5]}, {"kind": "restore", "at": 4.0, "link": [2, 5]},
         {"kind": "loss", "at": 5.0, "loss": 0.3}, {"kind": "disable", "at": 6.0, "robot": 2}])
-    summary = run_deployment(sc, path, tmp_path / "run", figures=False, quiet=True, lockstep=True)
+
+    def stranger(dep):
+        with ZenohOptions(connect=[dep.endpoint]).open() as s:
+            wait_sim_time(dep, 1.0)
+            token = s.liveliness().declare_token(f"swarm/{sc.name}/alive/03")
+            wait_sim_time(dep, 2.0)
+            token.undeclare()
+            wait_sim_time(dep, 3.0)
+
+    summary = run_deployment(sc, path, tmp_path / "run", figures=False, quiet=True, lockstep=True, during=stranger)
     assert summary["failures"] == [] and summary["lockstep"] and "lockstep_silent" not in summary
+    assert "'alive.bad_key'" in (tmp_path / "run" / "logs" / "world.log").read_text()
     ran, facts = series_from_log(tmp_path / "run" / "swarm.mcap", sc)
     ref = simulate(sc, SimOptions(mode="rate"))
     sim = ref.series

@@ -52,7 +52,8 @@ def test_a_robot_its_neighbours_list_live_runs_though_the_recorder_no_longer_hea
 def test_records_forged_for_past_ticks_or_far_ahead_leave_the_series_as_the_robots_sent_it(tmp_path):
     """Issue 33: telemetry and states forged for past ticks went into the log, and the summary believed them (4.9 m
     against a true 0.34 m). Each robot's records are taken in time order, once per tick, no further ahead than the
-    log's wall time allows; a silence of every robot's telemetry is a gap of the log."""
+    log's wall time allows; the desired shape is the one most robots report; a silence of every robot's telemetry
+    is a gap of the log."""
     sc = from_dict({"name": "ls", "duration_s": 8.0, "metrics": {"window_start_s": 1.0},
                     "rates": {"control_hz": 50.0, "warmup_s": 0.0}, "graph": {"edges": EDGES},
                     "robots": [{"id": i, "state": [float(i), 0.0, 0.0, 0.0]} for i in (1, 2, 3)]})
@@ -68,7 +69,10 @@ def test_records_forged_for_past_ticks_or_far_ahead_leave_the_series_as_the_robo
             if 200 <= k < 250:
                 continue
             for rid in (1, 2, 3):
-                w.add_message(tel[rid], wall, json.dumps(telemetry(rid, k, dt, lists[rid])).encode(), wall, k)
+                m = telemetry(rid, k, dt, lists[rid])
+                if rid == 3:  # robot 3 reports another desired shape: the swarm's is the one most robots tracked
+                    m["zeta"] = [50.0, 0.0, 0.0, 1.0, 1.0]
+                w.add_message(tel[rid], wall, json.dumps(m).encode(), wall, k)
                 state = {"t": k * dt, "x": float(rid), "y": 0.0, "heading": 0.0, "steering": 0.0}
                 w.add_message(st[rid], wall, json.dumps(state).encode(), wall, k)
             if k in (100, 150):  # forged: robot 1's telemetry and state for past ticks, and a tick far ahead
@@ -83,6 +87,7 @@ def test_records_forged_for_past_ticks_or_far_ahead_leave_the_series_as_the_robo
     col = s.ids.index(1)
     assert (s.x[:, col, 0] == 1.0).all() and (s.x[:, col, 1] == 0.0).all()
     assert np.nanmax(np.abs(s.gamma[:, col] - 1.0)) == 0.0
+    assert (s.zeta == [1.0, 0.0, 0.0, 1.0, 1.0]).all()
     ign = facts["ignored"]
     for kind in ("telemetry", "state"):
         assert ign.get(f"{kind}.not_newer", 0) + ign.get(f"{kind}.ahead_of_time", 0) == ignored_sent[kind], ign

@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
+from hostile import issue_33_attacks
 from test_processes import NEW_MISSION, shape_errors_at, small_scenario, wait_sim_time
 
 from swarmshape import protocol
@@ -424,7 +425,7 @@ def secured_run(keys):
                 _session(dep.endpoint, keys["dir"], "agent-3") as passive, \
                 _session(dep.endpoint, keys["dir"], "recorder") as rec:
             read = Inbox(passive, f"{k.prefix}/robot/1/**")
-            wait_sim_time(dep, 3.0)
+            wait_sim_time(dep, 0.5)
             forged_cons = protocol.encode("consensus", {"id": 5, "t": 3.0, "seq": 1, "k": 2**40, "gamma": [0.0] * 6,
                                                         "degree": 1, "edges": {}, "peers": {}})
             forged_clock = protocol.encode("clock", {"t": 1003.0, "seq": 10**9, "speed": 1.0})
@@ -440,6 +441,11 @@ def secured_run(keys):
                 attacker.put(k.state(5), forged_state)
                 rec.put(k.mission, forged_mission)
                 time.sleep(0.05)
+            # issue 33's, with robot 3's key: of them only robot 3's own telemetry passes the router
+            token = attacker.liveliness().declare_token(f"{k.prefix}/alive/03")
+            facts["issue_33"] = issue_33_attacks(attacker.put, k, [3], lambda: dep.progress.t)
+            token.undeclare()
+            facts["issue_33_end"] = dep.progress.t
             wait_sim_time(dep, 6.0)
             facts["passive_read"] = len(read.got)
         publish_mission(sc.name, NEW_MISSION, secured(ZenohOptions(connect=[dep.endpoint]), keys["dir"], "operator"))
@@ -455,7 +461,8 @@ def test_a_secured_swarm_tracks_and_nothing_forged_gets_in(secured_run):
     k = Keys(sc.name)
     assert secured_run["summary"]["secured"] and not secured_run["summary"]["failures"]
     # settled, before the new mission: the bounds test_processes.py holds the same swarm to when it is open
-    track, est = shape_errors_at(s, 6.0, 10.5)
+    # from 2 s after the attacks' end (robot 3's key may report what it likes as robot 3's estimate meanwhile)
+    track, est = shape_errors_at(s, max(6.0, secured_run["facts"]["issue_33_end"] + 2.0), 10.5)
     print(f"MEASURED secured swarm: max centre tracking error {track[:2]}, estimate {est[:2]}")
     assert track[0] < 0.15 and track[1] < 0.15, f"centre tracking error {track[:2]}"
     assert est[0] < 0.25 and est[1] < 0.25, f"estimate centre error {est[:2]}"
@@ -472,12 +479,29 @@ def test_a_secured_swarm_tracks_and_nothing_forged_gets_in(secured_run):
         assert not any(r in dropped for r in ("implausible", "id_mismatch", "not_newer")), last
 
 
+def test_issue_33s_attacks_with_robot_3s_key_leave_the_pace_and_the_summary_alone(secured_run):
+    """Robot 3's key may publish robot 3's telemetry, and nothing else of the attacks: 1200 of it claiming every tick
+    skipped do not pace the clock (one robot's report alone), its telemetry for past ticks is not in the series,
+    and the swarm tracks at baseline from 2 s after the attacks' end."""
+    sc, log, f = secured_run["sc"], secured_run["log"], secured_run["facts"]
+    assert f["issue_33"]["telemetry_skips"] == 1200 and f["issue_33_end"] + 2.0 < 10.0, f
+    track, est = shape_errors_at(secured_run["series"], f["issue_33_end"] + 2.0, 10.5)
+    assert track[0] < 0.15 and track[1] < 0.15 and est[0] < 0.25 and est[1] < 0.25, (track, est)
+    paced = [m["detail"] for m in log.messages[Keys(sc.name).events] if m["kind"] == "pace"]
+    assert all(p["skipped_share"] < 0.99 for p in paced), paced
+    assert np.nanmax(np.abs(secured_run["series"].gamma)) < 50.0
+    ignored = secured_run["summary"]["ignored"]
+    assert ignored.get("telemetry.not_newer", 0) + ignored.get("telemetry.ahead_of_time", 0) >= 3, ignored
+
+
 def test_the_operator_changes_a_secured_swarms_mission(secured_run):
     sc, log = secured_run["sc"], secured_run["log"]
     assert secured_run["facts"]["mission_sent_at"] < NEW_MISSION["start"]
     new, old = trajectory_from_dict(NEW_MISSION), sc.trajectory
     for rid in sc.ids:
         for m in log.messages[Keys(sc.name).telemetry(rid)]:
+            if m["stats"].get("skipped", 0) >= 10**6 or m["gamma"][0] == 99.0:  # robot 3's key's, issue 33
+                continue
             t = m["mission_t"]
             want = (new if t >= NEW_MISSION["start"] - 1e-9 else old).evaluate(max(t, 0.0))[0]
             np.testing.assert_allclose(m["zeta"], want, atol=1e-9, err_msg=f"robot {rid} at t = {t}")
