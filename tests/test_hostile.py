@@ -589,8 +589,12 @@ def test_issue_33_one_message_attacks_leave_no_lasting_state_and_a_frozen_router
     log = load_log(tmp_path / "out" / "swarm.mcap")
     paced = [m["detail"] for m in log.messages[keys.events] if m["kind"] == "pace"]
     assert all(p["skipped_share"] < 0.99 for p in paced), paced  # robot 3's forged reports did not pace the clock
-    world = (tmp_path / "out" / "logs" / "world.log").read_text()
-    assert "'alive.bad_key'" in world and "'telemetry." in world.rsplit("dropped", 1)[1], world[-600:]
+    # the world: the token alive/03 refused; every telemetry sample read or counted (the forged ones among them)
+    world_log = tmp_path / "out" / "logs" / "world.log"
+    world_drops, world_read = agent_drops(world_log), agent_received(world_log)
+    assert world_drops["alive.bad_key"] >= 1, world_drops
+    counted = world_read["telemetry"] + sum(n for r, n in world_drops.items() if r.startswith("telemetry."))
+    assert counted >= f["sent"]["telemetry_skips"] + 0.9 * s["telemetry_messages"], (counted, world_drops)
     # the frozen router: said when it happened, in the summary, and a gap in the log
     assert "no clock sample for" in err and "stopped: router" in err and "the clock is heard again" in err, err
     (silence,) = s["silences"]

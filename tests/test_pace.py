@@ -2,9 +2,10 @@
 
 import pytest
 from hostile import telemetry
-from zenoh_fakes import Ring
+from zenoh_fakes import Sample
 
 from swarmshape import protocol
+from swarmshape.agent.ring import CountingRing
 from swarmshape.pace import FAST_BELOW, MIN_SHARE, QUIET_WINDOWS, SLOW_ABOVE, Pace, SkipMeter
 from swarmshape.scenario import from_dict
 from swarmshape.transport import ZenohOptions
@@ -76,10 +77,14 @@ def test_the_world_paces_on_an_agent_far_behind_its_clock():
     slowed = []
     for window in range(4):  # the agents' newest telemetry in each pace window: 8 s behind, skipping 80 %
         t = 4.0 + 2.0 * window
-        tel = {rid: Ring(telemetry(rid, round(t * 50), stats={"skipped": 80 * window})) for rid in (1, 2)}
+        tel = {rid: CountingRing(4) for rid in (1, 2)}
+        for rid, ring in tel.items():
+            ring(Sample(telemetry(rid, round(t * 50), stats={"skipped": 80 * window})))
         slowed.append(world._repace(tel, _Events(), seq))
         world.t += 2.0
     assert any(slowed) and world.speed < 6.0 and not world.counter.dropped
     ahead = telemetry(1, round((world.t + 2.0) * 50), stats={"skipped": 0})  # from beyond the next tick: refused
-    world._repace({1: Ring(ahead)}, _Events(), seq)
+    ring = CountingRing(4)
+    ring(Sample(ahead))
+    world._repace({1: ring}, _Events(), seq)
     assert world.counter.dropped["telemetry.implausible_telemetry"] == 1

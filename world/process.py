@@ -28,6 +28,7 @@ import numpy as np
 import zenoh
 
 from swarmshape import protocol
+from swarmshape.agent.ring import CountingRing
 from swarmshape.pace import Pace, SkipMeter
 from swarmshape.protocol import DropCounter, Keys, Order, ProtocolError
 from swarmshape.radio import LOCKSTEP_TIMEOUT_S, RadioModel, SwarmRadio
@@ -47,6 +48,7 @@ from .sim import edge_index
 
 NO_TICK = -(2**62)  # the command tick of an agent that sent none yet
 PACE_WINDOW_TICKS = 100  # control ticks of mission time between two looks at the agents' skipped ticks
+PACE_RING = 4  # each robot's newest telemetry samples a pace window reads
 
 
 @dataclass
@@ -199,10 +201,10 @@ class World:
             pub_radio = session.declare_publisher(self.keys.radio)
             pub_events = session.declare_publisher(self.keys.events)
             # the agents' telemetry, for their skipped ticks (swarmshape/pace.py): per robot (a secured swarm grants
-            # the world its robots' keys, not a wildcard) a ring of the newest few, drained once a window
-            tel = {rid: session.declare_subscriber(self.keys.telemetry(rid), zenoh.handlers.RingChannel(4))
-                   for rid in self.clock_ids}
-            subs += tel.values()
+            # the world its robots' keys, not a wildcard) a ring of the newest few, drained once a window; what it
+            # pushed out unread is counted (telemetry.unread: only each window's newest count for the pace)
+            tel = {rid: CountingRing(PACE_RING) for rid in self.clock_ids}
+            subs += [session.declare_subscriber(self.keys.telemetry(rid), ring) for rid, ring in tel.items()]
             seq = [0]
             try:
                 starters = [r.id for r in sc.robots if r.join_at is None]
@@ -360,12 +362,15 @@ class World:
         heard = radio.arrivals(pairs, *radio.draw(loss, live), k, answered)
         return {rid: heard.get(rid, {}) for rid in self.sim_ids}
 
-    def _repace(self, tel: dict[int, zenoh.Subscriber], pub_events, seq: list[int]) -> bool:
+    def _repace(self, tel: dict[int, CountingRing], pub_events, seq: list[int]) -> bool:
         """One pace window: the second-worst agent's share of skipped ticks (each robot's newest telemetry) sets the
         clock's speed; a change is announced as an event. Returns whether the speed changed."""
         counts: dict[int, tuple[float, int]] = {}
-        for rid, sub in tel.items():
-            while (sample := sub.try_recv()) is not None:
+        for rid, ring in tel.items():
+            samples, unread = ring.take()
+            if unread:
+                self.counter.drop("telemetry", ProtocolError("unread", "older than a pace window's newest"), unread)
+            for sample in samples:
                 if (m := self._skips_of(rid, sample)) is not None:
                     counts[rid] = m
         share = self.skips.share(counts)
@@ -399,6 +404,7 @@ class World:
             err = exc if isinstance(exc, ProtocolError) else ProtocolError("bad_field", str(exc))
             self.counter.drop("telemetry", err)
             return None
+        self.counter.ok("telemetry")
         return t, skipped
 
     def _step_failed(self, exc: Exception) -> None:
@@ -467,5 +473,5 @@ def main(args: argparse.Namespace) -> int:
     silent = f", robots gone silent {sorted(world.silent)}" if world.silent else ""
     print(f"world: done at t = {world.t:.2f} s; {stats.steps} steps, {stats.late_steps} late{silent}, "
           f"{stats.step_errors} failed, "
-          f"commands {dict(world.counter.accepted)}, dropped {dict(world.counter.dropped)}", file=sys.stderr)
+          f"received {dict(world.counter.accepted)}, dropped {dict(world.counter.dropped)}", file=sys.stderr)
     return 0
