@@ -6,7 +6,7 @@ simulation or wall clock (deadline-based: tick ``k`` runs at mission time
 (validation, the radio model, liveliness), and the publishers. It subscribes
 to its own vehicle's keys (or, with ``[vehicle] simulated_by = "agent"``, integrates
 its vehicle itself and publishes the state: swarmshape/vehicle_sim.py), the
-swarm-wide mission/clock/radio keys and, of other robots, only its graph
+swarm-wide mission/stop/clock/radio keys and, of other robots, only its graph
 neighbours' consensus keys and liveliness tokens.
 
 Received samples wait in bounded rings (agent/ring.py: the callback appends, nothing more) and are decoded at the
@@ -34,16 +34,19 @@ import zenoh
 
 from swarmshape import plausible, protocol
 from swarmshape.clock import Clock, SimClock, WallClock, world_clock
+from swarmshape.core.safety import Seen
+from swarmshape.operator_stop import DUPLICATE, TAKEN, StopLatch, StopOrder, latch_path
 from swarmshape.protocol import DropCounter, Keys, Order, ProtocolError
 from swarmshape.radio import LOCKSTEP_WAIT_S, LockstepReceiver, RadioModel, RadioReceiver, held_ticks
-from swarmshape.scenario import MAX_CONSENSUS_COPIES, Scenario, load
+from swarmshape.scenario import MAX_CONSENSUS_COPIES, Scenario, load, safety_warnings
 from swarmshape.security import add_keys_argument, secured
 from swarmshape.trajectory import TrajectoryError
 from swarmshape.trajectory import from_dict as trajectory_from_dict
 from swarmshape.transport import LOCKSTEP_QOS, ZenohOptions, install_stop_handlers, latest_value_qos, lean_runtime
-from swarmshape.vehicle_sim import LOCKSTEP_NEEDS_WORLD, OnboardVehicle
+from swarmshape.vehicle_sim import LOCKSTEP_NEEDS_WORLD, OnboardVehicle, command_hold_s
 
 from .clock_offset import OffsetMeter
+from .near import NearTable, cell_of, cells_around
 from .ring import CountingRing
 from .robot import RobotController
 
@@ -56,7 +59,6 @@ CATCH_UP_TICKS = 2
 DRAIN_BUDGET = 8
 BACKLOG_BUDGET = 3 * DRAIN_BUDGET  # more after a stall: one honest sample per tick missed, up to this many
 MISSION_BUDGET = 3  # a mission is checked over its whole span (about a millisecond); `swarm mission` sends 3 copies
-VEHICLE_STATUS_TIMEOUT_S = 1.5  # a bridge repeats its vehicle status every 0.5 s: older than this, it says nothing
 
 
 def neighbours_elsewhere(sc: Scenario, rid: int) -> set[int]:
@@ -75,6 +77,7 @@ class LoopStats:
     overruns: int = 0
     skipped: int = 0
     caught_up: int = 0  # ticks run late, right after the one before (a lost clock sample)
+    near_lost: int = 0  # announcements of robots near that the simulated radio lost
     jitter_ms: list[float] = field(default_factory=list)  # lateness of each tick in the last window
     compute_ms_max: float = 0.0
     published: int = 0
@@ -100,10 +103,12 @@ class Agent:
     """All the I/O of one robot; ``run`` blocks until ``stop`` is set or the clock stops."""
 
     def __init__(self, sc: Scenario, rid: int, zopts: ZenohOptions, clock: Clock, seed: int = 0,
-                 lockstep: bool = False):
+                 lockstep: bool = False, latch: Path | None = None):
         self.sc, self.rid, self.zopts, self.clock = sc, rid, zopts, clock
         self.keys = Keys(sc.name)
         self.controller = RobotController(sc, rid)
+        self.latch = StopLatch(latch)  # the operator's newest order, as this robot last took it (swarm stop)
+        self.controller.operator_stopped = self.latch.stopped
         self.neighbours = self.controller.neighbours
         self.lockstep = lockstep
         if lockstep:  # the world's radio decides (swarmshape/radio.py); held no longer than a message can be late
@@ -124,7 +129,7 @@ class Agent:
         self.declared_keys: list[str] = []
         self._state: tuple[dict, float] | None = None  # latest state and its arrival (mission time)
         # [vehicle] simulated_by = "agent": this loop integrates its own vehicle, whose state it sends
-        self.onboard = OnboardVehicle(sc.robot(rid).state, sc.vehicle, 1.0 / sc.rate_hz) \
+        self.onboard = OnboardVehicle(sc.robot(rid).state, sc.vehicle, 1.0 / sc.rate_hz, command_hold_s(sc)) \
             if sc.simulates_onboard(rid) else None
         if self.onboard is not None and lockstep:
             raise ValueError(LOCKSTEP_NEEDS_WORLD)
@@ -133,6 +138,16 @@ class Agent:
         self.last_tick_error = ""
         self.seq = 0
         self._last_drain: float | None = None  # monotonic time of the last drain of the subscriptions
+        # the robots near it (agent/near.py): one ring for the cells it hears, re-declared as it moves between cells
+        # (in a lock-step run the world says what it holds of them, as the simulator draws it: _on_step)
+        self.near = NearTable(rid, sc.ids, sc.safety) if sc.safety.enabled and not lockstep else None
+        self._step_seen: tuple[int, list] | None = None  # lock-step: the tick and the world's word on who is near
+        self._near_ring = CountingRing(2 * len(sc.ids) + DRAIN_BUDGET)
+        self._near_subs: dict[tuple[int, int], Any] = {}
+        self._near_cell: tuple[int, int] | None = None
+        self._near_pub: zenoh.Publisher | None = None
+        self._ids = set(sc.ids)
+        self._near_rng = np.random.default_rng([seed, rid, 0x5AFE])
 
     # ------------------------------------------------------------------ receive path (zenoh threads)
     def _handle(self, kind: str, handler, sample: zenoh.Sample, now: float) -> None:
@@ -165,7 +180,7 @@ class Agent:
     def _vehicle_ok(self, t: float) -> bool:
         """The latest vehicle status, while fresh: one packet saying the vehicle failed cannot keep it failed."""
         v = self._vehicle
-        return v is None or v[0] or t - v[1] > VEHICLE_STATUS_TIMEOUT_S
+        return v is None or v[0] or t - v[1] > protocol.VEHICLE_STATUS_TIMEOUT_S
 
     def _on_consensus(self, j: int, kind: str = "consensus"):
         taken = self._taken.get(j)  # the ticks of j's latest messages taken, where j sends copies of them
@@ -195,6 +210,27 @@ class Agent:
         if isinstance(self.radio, LockstepReceiver):
             self.radio.alive(j, not gone)
 
+    def _on_near(self, sample: zenoh.Sample, now: float) -> None:
+        key = str(sample.key_expr)
+        parts = key.split("/")
+        j = self.keys.robot_id(key)
+        m = protocol.decode("near", sample.payload.to_bytes(), sender=j)
+        # the simulated radio carries these too: nothing from a failed robot, each lost at its link's rate
+        if j != self.rid and self._near_rng.random() < self.radio.model.loss_of(j, self.rid):
+            self.stats.near_lost += 1
+            return
+        self.near.take((int(parts[3]), int(parts[4])), m, now)
+        self.counter.ok("near")
+
+    def _hear_cells_around(self, session: zenoh.Session, cell: tuple[int, int]) -> None:
+        """Subscribe to the announcements of the cells around ``cell`` (and no others)."""
+        want = set(cells_around(cell))
+        for c in set(self._near_subs) - want:
+            self._near_subs.pop(c).undeclare()
+        for c in want - set(self._near_subs):
+            self._near_subs[c] = session.declare_subscriber(self.keys.near_cell(c), self._near_ring)
+        self._near_cell = cell
+
     def _on_mission(self, sample: zenoh.Sample, now: float) -> None:
         m = protocol.decode("mission", sample.payload.to_bytes())
         plausible.check_start(m["trajectory"].get("start", 0.0), now)
@@ -205,6 +241,21 @@ class Agent:
         self.order.check("mission", m)
         self.controller.add_mission(plausible.check_trajectory(traj, now, self.limits))
         self.counter.ok("mission")
+        for w in safety_warnings(self.sc, traj):  # what the robots cannot do while they keep apart (docs/safety.md)
+            print(f"agent {self.rid}: mission starting at t = {traj.start:g} s: {w}", file=sys.stderr, flush=True)
+
+    def _on_stop(self, sample: zenoh.Sample, now: float) -> None:
+        """The operator's stop or resume: the newest order holds from this tick on (swarmshape/operator_stop.py)."""
+        order = StopOrder.from_message(protocol.decode("stop", sample.payload.to_bytes()))
+        verdict = self.latch.offer(order, time.time())
+        if verdict not in (TAKEN, DUPLICATE):
+            raise ProtocolError(verdict, f"stop order t = {order.t:.3f}, seq {order.seq}")
+        self.counter.ok("stop")
+        if verdict == TAKEN:
+            self.controller.operator_stopped = self.latch.stopped
+            what = "stop" if order.stop else "resume"
+            print(f"agent {self.rid}: t = {now:.2f} s: the operator's {what} of {order.t:.3f} "
+                  f"({protocol.printable(order.reason)[:80] or 'no reason given'})", file=sys.stderr, flush=True)
 
     def _on_step(self, sample: zenoh.Sample, now: float) -> None:
         m = protocol.decode("step", sample.payload.to_bytes(), sender=self.rid)
@@ -212,6 +263,8 @@ class Agent:
         self.counter.ok("step")
         assert isinstance(self.radio, LockstepReceiver)
         self.radio.decide(m["k"] - 1, {j: due for j, due in m["arrivals"].items() if j in self.neighbours})
+        if "near" in m:
+            self._step_seen = (m["k"], m["near"])
 
     def _on_radio(self, sample: zenoh.Sample, now: float) -> None:
         m = protocol.decode("radio", sample.payload.to_bytes())
@@ -266,12 +319,15 @@ class Agent:
             sub(self.keys.state(self.rid), "state", self._on_state)
             sub(self.keys.vehicle_status(self.rid), "vehicle", self._on_vehicle)
         sub(self.keys.mission, "mission", self._on_mission)
+        sub(self.keys.stop, "stop", self._on_stop)
         if self.lockstep:
             sub(self.keys.step(self.rid), "step", self._on_step)
         sub(self.keys.radio, "radio", self._on_radio)
         if isinstance(self.clock, SimClock):
             subs.append((session.declare_subscriber(self.keys.clock, self._on_clock), None, "clock", None))
             self.declared_keys.append(self.keys.clock)
+        if self.near is not None:
+            subs.append((None, self._near_ring, "near", self._on_near))
         for j in self.neighbours:
             sub(self.keys.consensus(j), "consensus", self._on_consensus(j), on_sample=self._timed(j))
             if j in self.copied_from:
@@ -325,11 +381,16 @@ class Agent:
                 self.counter.drop(kind, ProtocolError("overflow", f"{overflowed} samples pushed out of the ring"),
                                   overflowed)
             budget = MISSION_BUDGET if kind == "mission" else DRAIN_BUDGET + min(missed, BACKLOG_BUDGET)
+            if kind == "near":  # one ring for every robot near: one announcement each per tick
+                budget = self._near_ring.depth
             if len(samples) > budget:
                 self.counter.drop(kind, ProtocolError("flood", f"{len(samples)} samples on one key in a tick"),
                                   len(samples) - budget)
             for sample in samples[-budget:]:
                 self._handle(kind, handler, sample, now)
+        if problem := self.latch.save():
+            print(f"agent {self.rid}: {problem}: restarted, it would not know the operator's latest order",
+                  file=sys.stderr, flush=True)
 
     def _publish(self, pub: zenoh.Publisher, kind: str, body: dict[str, Any], t: float) -> None:
         self.seq += 1
@@ -402,6 +463,8 @@ class Agent:
                         self.stats.jitter_ms.append(self.clock.lateness(t) * 1e3)
                         del self.stats.jitter_ms[:-1000]
                         sent = self._send_tick(out, t, pub_cmd, pub_cons, pub_tel, pub_state)
+                        if self.near is not None and out.near is not None:
+                            self._announce(session, out.near, t)
                         if pub_copy is not None and sent is not None and behind <= 0:  # a late loop sends none
                             self._send_copies(pub_copy, sent, released, dt, stop)
                     except Exception as exc:  # noqa: BLE001 - the loop's own error: stop the vehicle, go on ticking
@@ -420,8 +483,22 @@ class Agent:
                 if token is not None:
                     token.undeclare()
                 for s, _, _, _ in subs:
+                    if s is not None:
+                        s.undeclare()
+                for s in self._near_subs.values():
                     s.undeclare()
         return self.stats
+
+    def _announce(self, session: zenoh.Session, body: dict[str, Any], t: float) -> None:
+        """Where this robot's body is, on its cell's key; the cells it hears follow it."""
+        cell = cell_of(body["x"], body["y"], self.near.size)
+        if cell != self._near_cell:
+            self._hear_cells_around(session, cell)
+            if self._near_pub is not None:
+                self._near_pub.undeclare()
+            self._near_pub = session.declare_publisher(self.keys.near(cell, self.rid),
+                                                       **latest_value_qos(self.lockstep))
+        self._publish(self._near_pub, "near", body, t)
 
     def _send_tick(self, out, t: float, pub_cmd, pub_cons, pub_tel, pub_state) -> bytes | None:
         """Encode everything first, then publish: a message that fails to encode sends none of the tick's.
@@ -435,6 +512,7 @@ class Agent:
             tel = out.telemetry
             tel["stats"] = {**tel["stats"], **self.stats.window(), "radio_lost": self.radio.lost,
                             "rx": sum(self.counter.accepted.values()), "dropped": self.counter.total_dropped,
+                            "stop_order": None if (held := self.latch.held) is None else list(held.rank),
                             "clock_offset_ms": self.offsets.offsets_ms()}
             if self.copies > 1:  # how often a copy stood in for a lost message, and how often it was not needed
                 tel["stats"].update(copies_used=self.counter.accepted["consensus_copy"],
@@ -482,7 +560,7 @@ class Agent:
                 self.counter.drop("consensus", exc)
         if self.onboard is not None:
             x = self.onboard.advance(t, disabled=self.rid in self.radio.model.disabled)
-            out = self.controller.step(k, x, True)
+            out = self.controller.step(k, x, True, self._seen(t))
             self.onboard.command(out.cmd, t)
             return out
         state = self._state
@@ -490,7 +568,19 @@ class Agent:
         if state is not None and t - state[1] <= self.sc.network.state_timeout_s:
             m = state[0]
             x = np.array([m["x"], m["y"], m["heading"], m["steering"]])
-        return self.controller.step(k, x, self._vehicle_ok(t))
+        return self.controller.step(k, x, self._vehicle_ok(t), self._seen(t))
+
+    def _seen(self, t: float) -> list[Seen]:
+        """The other robots as last heard (agent.near); in a lock-step run as the world says this robot holds
+        them at this tick."""
+        if self.near is not None:
+            return self.near.seen(t)
+        k = round(t * self.sc.rate_hz)
+        if self._step_seen is None or self._step_seen[0] != k or not self.sc.safety.enabled:
+            return []
+        dt = 1.0 / self.sc.rate_hz
+        return [Seen(j, x, y, vx, vy, self.sc.vehicle_of(j).radius, (k - sent) * dt)
+                for j, sent, x, y, vx, vy in self._step_seen[1] if j in self._ids and j != self.rid]
 
 
 # ---------------------------------------------------------------------------- command line
@@ -511,6 +601,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--speed", type=float, default=1.0,
                    help="the speed the world was asked for (swarm world --speed): clock samples claiming a faster "
                         "clock are refused")
+    p.add_argument("--latch", type=Path, default=None, metavar="DIR",
+                   help="the host's latch folder: keep the operator's latest stop or resume in DIR/agent-ID.stop and "
+                        "start from the newest order of every agent's file there (swarm stop: a restarted agent "
+                        "comes back stopped); swarm run gives its agents OUT/latch")
     add_keys_argument(p, "identity agent-ID; default: the scenario's security.keys")
     p.set_defaults(func=main)
 
@@ -541,10 +635,21 @@ def main(args: argparse.Namespace) -> int:
     if args.lockstep and args.clock != "sim":
         raise ValueError("--lockstep ticks on the world's clock: leave --clock wall out")
     lean_runtime()
+    latch = None
+    if args.latch is not None:
+        try:
+            args.latch.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise ValueError(f"--latch {args.latch}: {exc.strerror}") from None
+        latch = latch_path(args.latch, args.id)
     clock = make_clock(args.clock, args.epoch, sc.warmup_s, sc, args.lockstep, args.speed)
-    agent = Agent(sc, args.id, zopts, clock, seed=args.seed, lockstep=args.lockstep)
+    agent = Agent(sc, args.id, zopts, clock, seed=args.seed, lockstep=args.lockstep, latch=latch)
     print(f"agent {args.id}: neighbours {agent.neighbours}, {sc.rate_hz:g} Hz, {args.clock} clock, "
           f"router {endpoint}", file=sys.stderr, flush=True)
+    if agent.latch.stopped:
+        print(f"agent {args.id}: starts stopped: the operator's stop of {agent.latch.held.t:.3f} holds "
+              f"({agent.latch.problem or f'latched in {args.latch}'}); swarm resume releases it", file=sys.stderr,
+              flush=True)
     stats = agent.run(stop)
     print(f"agent {args.id}: stopped after {stats.ticks} ticks; {stats.window()}; "
           f"received {dict(agent.counter.accepted)}, dropped {dict(agent.counter.dropped)}, "

@@ -2,8 +2,10 @@
 
 Samples are aligned on the agents' tick index ``k`` (they all tick on one
 clock). The vehicles' states (the world's, or a bridge's: the ground truth)
-give positions; each agent's telemetry gives what it believed and did
-(estimate, gamma, z, inputs, the zeta it tracked). A robot is *running* from its
+give positions; a bridge stamps its states with Unix time (when the autopilot made the fix), and they
+are put on the mission's ticks through the recorder's receive time of the latest clock sample (the
+vehicle's states before and after the mission are left out, not counted); each agent's telemetry gives
+what it believed and did (estimate, gamma, z, inputs, the zeta it tracked). A robot is *running* from its
 first telemetry (warm-up included) to its last (to the end of the log if that came within
 ``END_GRACE_S`` of it: the shutdown, not the robot, ended it), and on every tick a neighbour's telemetry lists
 it among its live edges (its own may not reach the recorder), and *alive* (part of the swarm's
@@ -107,6 +109,7 @@ def series_from_log(path: Path | Sequence[Path], sc: Scenario, every: int = 1,
     gamma, z = np.full((T, N, 6), nan), np.full((T, N, 6), nan)
     x_true = np.full((T, N, 4), nan)
     moving = np.zeros((T, N), dtype=bool)
+    blocked = np.zeros((T, N), dtype=bool)  # the safety filter held the robot back (its telemetry's stats)
     zeta = np.full((T, N, 5), nan)  # the desired shape each robot tracked; the series has the median
     reported = np.zeros((T, N), dtype=bool)
     listed = np.zeros((T, N), dtype=bool)  # a robot a reporting neighbour listed among its live edges at that tick
@@ -117,6 +120,9 @@ def series_from_log(path: Path | Sequence[Path], sc: Scenario, every: int = 1,
     spans: list[tuple[int, int] | None] = []  # each segment's telemetry ticks
     facts: dict[str, Any] = {"log_complete": True, "telemetry_messages": 0, "channels": 0}
     telemetry_order, state_order = TickOrder(sc.rate_hz, speed), TickOrder(sc.rate_hz, speed)
+    clock_offset: float | None = None  # Unix time minus mission time, by the latest clock sample's receive time
+    # each bridged robot's vehicle statuses: how many, how many said its commands were refused, its latest drops
+    vehicles: dict[str, dict[str, Any]] = {}  # by robot id, as summary.json has it
 
     def robot_of(topic: str) -> int:
         rid = keys.robot_id(topic)
@@ -132,15 +138,18 @@ def series_from_log(path: Path | Sequence[Path], sc: Scenario, every: int = 1,
     for seg in paths:
         seg_facts: dict[str, Any] = {}
         lo = hi = None
-        for topic, log_time, m in read_messages(seg, seg_facts):
+        for topic, log_ns, m in read_messages(seg, seg_facts):
             kind = topic.rsplit("/", 1)[-1]
             try:
+                if topic == keys.clock:
+                    clock_offset = log_ns * 1e-9 - float(m["t"])
+                    continue
                 if kind == "telemetry" and topic.startswith(f"{keys.prefix}/robot/"):
                     r = robot_of(topic)
                     k = m["k"]
                     if not (isinstance(k, int) and k_lo <= k <= k_hi):
                         raise ProtocolError("tick_outside_run")
-                    telemetry_order.take(r, k, log_time)
+                    telemetry_order.take(r, k, log_ns)
                     first_k[r] = min(first_k[r], k)
                     lo, hi = (k, k) if lo is None else (min(lo, k), max(hi, k))
                     facts["telemetry_messages"] += 1
@@ -155,12 +164,23 @@ def series_from_log(path: Path | Sequence[Path], sc: Scenario, every: int = 1,
                     reported[k, r] = True
                     listed[k, [col[j] for j in m.get("neighbours", ()) if j in col]] = True
                     moving[k, r] = m["mode"] == "tracking"
+                    blocked[k, r] = m["stats"].get("held_back") is True
                     zeta[k, r] = m["zeta"]
                 elif kind == "state" and topic.startswith(f"{keys.prefix}/robot/"):
-                    r, k = robot_of(topic), tick_of(m["t"])  # ground truth: the vehicle's own state stream
-                    state_order.take(r, k, log_time)
+                    r, t = robot_of(topic), m["t"]  # ground truth: the vehicle's own state stream
+                    if m.get("source") == "bridge":
+                        t = t - clock_offset if clock_offset is not None else math.nan
+                        if not k_lo * dt <= t <= k_hi * dt:
+                            continue  # the vehicle before or after the mission
+                    k = tick_of(t)
+                    state_order.take(r, k, log_ns)
                     if k >= 0:
                         x_true[k, r] = [m["x"], m["y"], m["heading"], m["steering"]]
+                elif kind == "vehicle" and topic.startswith(f"{keys.prefix}/robot/"):
+                    v = vehicles.setdefault(str(ids[robot_of(topic)]), {"statuses": 0, "refusing": 0, "drops": {}})
+                    v["statuses"] += 1
+                    v["refusing"] += m.get("ready") == "refusing"
+                    v["drops"] = dict(m.get("drops") or {})
                 elif topic == keys.events and m["kind"] == "disable":
                     rid = m["detail"]["robot"]
                     if rid not in col:
@@ -186,6 +206,7 @@ def series_from_log(path: Path | Sequence[Path], sc: Scenario, every: int = 1,
     rows = np.arange(k0, k1 + 1, every)
     x, u, q, est, gamma, z = (a[rows] for a in (x, u, q, est, gamma, z))
     x_true, moving, reported, listed = x_true[rows], moving[rows], reported[rows], listed[rows]
+    blocked = blocked[rows]
     # each tick's desired shape is the one most robots tracked: no one robot's report (its own, or forged on its key)
     # moves what the swarm is judged against (the robots of a run all track the same, so it is theirs to the bit)
     zeta = _median(zeta[rows])
@@ -220,11 +241,12 @@ def series_from_log(path: Path | Sequence[Path], sc: Scenario, every: int = 1,
         if np.isnan(zeta[i]).any():
             zeta[i] = zeta[i - 1]
     s = Series(ids=ids, t=t, x=x, u=u, q=q, estimate=est, gamma=gamma, z=z, alive=alive, running=running,
-               moving=moving, zeta=zeta, meta={"source": str(paths[0])})
+               moving=moving, zeta=zeta, blocked=blocked, meta={"source": str(paths[0])})
     facts["missing_telemetry"] = int((running & ~reported).sum())
     facts["segments"] = len(paths)
     facts["log_gaps_s"] = log_gaps([sp for sp in spans if sp is not None], dt, rows[reported.any(axis=1)], every)
     facts["ignored"] = dict(ignored)
+    facts["vehicles"] = vehicles
     if silent:
         facts["lockstep_silent"] = silent[:1000]
     return s, facts

@@ -52,10 +52,11 @@ from swarmshape.deploy.record import KEY_RATE_MAX
 from swarmshape.deploy.routewatch import RouteWatch
 from swarmshape.deploy.vehicles import READY_TIMEOUT_S, VehiclesNotReadyError, bridge_args, wait_until_ready
 from swarmshape.hosts import host_of, host_sysctls, local_endpoint, router_endpoints, sysctls_unlike
+from swarmshape.operator_stop import StopLatch, latch_path
 from swarmshape.protocol import Keys, printable
 from swarmshape.radio import LOCKSTEP_TIMEOUT_S
 from swarmshape.report import format_summary, write_outputs
-from swarmshape.scenario import Scenario, dump_toml, load, load_table, override_table
+from swarmshape.scenario import Scenario, dump_toml, load, load_table, override_table, safety_warnings
 from swarmshape.security import (
     LOCAL_ROUTER,
     SecurityError,
@@ -183,6 +184,9 @@ class Deployment:
             self.connect = [tls_endpoint(c) for c in self.connect]
         self.wait_agents_s = wait_agents_s
         self.logs = out / "logs"
+        # the agents keep the operator's latest stop or resume here (swarm stop): a run started again in the same
+        # folder, as a host's service is, starts as stopped as it was
+        self.latches = out / "latch"
         self.mcap = out / "swarm.mcap"
         self.procs: list[Proc] = []
         self.python = python
@@ -349,15 +353,18 @@ class Deployment:
                 raise DeployError(f"swarm view did not get ready:\n{view.tail()}")
             self.say(f"run: live scene on ws://127.0.0.1:{self.live_port} (Foxglove: Open connection -> "
                      "Foxglove WebSocket; layout docs/foxglove-layout.json)")
+        self._say_latched()
         for r in self.robots():
             self._spawn(f"agent{r.id}", self._cli("agent", scen, "--id", str(r.id), "--connect", self.endpoint,
                                                   "--seed", str(self.sc.radio.seed), "--speed", str(self.speed),
+                                                  "--latch", str(self.latches),
                                                   *self._lockstep_arg()), False)
             if r.mavlink is not None:
                 self._spawn(f"bridge{r.id}", self._cli(*bridge_args(self.sc, r, self.endpoint)), False)
         if self.host is None or self.host.world:  # the mission clock starts once every bridged vehicle can move
             try:
-                wait_until_ready(self.sc, self.endpoint, self._bridge_gone, self.say, self.stop, self.ready_timeout_s)
+                wait_until_ready(self.sc, self.endpoint, self._bridge_gone, self.say, self.stop, self.ready_timeout_s,
+                                 self.keys)
             except VehiclesNotReadyError as exc:
                 raise DeployError(str(exc)) from None
         world = ["world", scen, "--connect", self.endpoint, "--speed", str(self.speed),
@@ -373,6 +380,15 @@ class Deployment:
                                                                      ("recorder", self.host.recorder)) if on]
         self.say(f"run: host {self.host.name}: {', '.join(here)} and router on {self.listen}, linked to "
                  f"{', '.join(self.connect) or 'no other host'}; logs in {self.logs}")
+
+    def _say_latched(self) -> None:
+        """Say, even when quiet, that the operator's stop latched in this output folder holds: the agents will
+        start stopped (an agent's view of the folder: any robot's latch path reads every file in it)."""
+        latched = StopLatch(latch_path(self.latches, self.sc.ids[0]))
+        if latched.stopped:
+            when = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(latched.held.t))
+            print(f"run: the operator's stop of {when} holds ({latched.problem or self.latches}): every agent starts "
+                  "stopped; swarm resume releases them", file=sys.stderr, flush=True)
 
     def _lockstep_arg(self) -> list[str]:
         return ["--lockstep"] if self.lockstep else []
@@ -614,7 +630,12 @@ def run_deployment(sc: Scenario, scenario_path: str | None, out: Path, *, speed:
     logs = [p for p in dep.segments if p.exists()]
     if not logs:
         raise DeployError(f"{'; '.join(dep.failures) or 'the recorder did not run'}; no log was written ({dep.mcap})")
-    series, facts = series_from_log(logs, sc, speed=None if lockstep else speed)
+    try:
+        series, facts = series_from_log(logs, sc, speed=None if lockstep else speed)
+    except ValueError as exc:  # nothing to summarise: say first why the run ended (a vehicle that never got ready)
+        if not dep.failures:
+            raise
+        raise DeployError(f"{'; '.join(dep.failures)}; nothing to summarise ({exc})") from None
     extra = {"mode": "processes", "lockstep": lockstep, "secured": dep.keys is not None, "speed": speed,
              "achieved_speed": dep.progress.achieved_speed(), "slowest_clock_speed": dep.progress.slowest,
              "processes": dep.exit_codes(), "failures": dep.failures, "restarts": dep.restarts,
@@ -625,6 +646,16 @@ def run_deployment(sc: Scenario, scenario_path: str | None, out: Path, *, speed:
     summary = write_outputs(series, sc, out, rate_hz=sc.rate_hz, wall_s=wall, figures=figures,
                             title=f"{sc.name} (processes, {sc.rate_hz:g} Hz)", extra=extra)
     return summary
+
+
+def before_window(summary: dict) -> str | None:
+    """Why a run has no figures, if it ended before its metric window (they would all be NaN), else None."""
+    start_s, end_s = summary["metric_window_s"]
+    if end_s is not None and end_s >= start_s:
+        return None
+    at = "no mission time" if end_s is None else f"t = {end_s:.2f} s"
+    return (f"the run {'was interrupted' if summary['interrupted'] else 'ended'} at {at}, before the metric window "
+            f"(t >= {start_s:g} s): no figures" + "".join(f"; {f}" for f in summary["failures"]))
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -673,6 +704,8 @@ def run_keys(sc: Scenario, out: Path, args: argparse.Namespace) -> Path | None:
 
 def main(args: argparse.Namespace) -> int:
     sc = load(args.scenario, args.duration, args.loss)
+    for w in safety_warnings(sc):
+        print(f"run: warning: {w}", file=sys.stderr)
     scenario_path = args.scenario
     if args.duration is not None or args.loss is not None:
         # agents and world read the scenario from a file: write the overridden one into the output folder
@@ -715,6 +748,10 @@ def main(args: argparse.Namespace) -> int:
         print(f"host {args.host}: done; processes {summary['processes']}"
               + (f"; the summary is on host {rec}" if rec else "; no host records this swarm"))
         return 1 if summary["failures"] else 0
+    if (short := before_window(summary)) is not None:
+        print(f"swarm run: error: {short} (summary.json and swarm.mcap in {args.out}, logs in {args.out / 'logs'})",
+              file=sys.stderr)
+        return 1
     print(format_summary(summary))
     print(f"wrote {args.out}/summary.json, swarm.mcap, series.npz, CSVs" + ("" if args.no_figures else ", figures"))
     return 1 if summary["failures"] else 0

@@ -21,7 +21,10 @@ SUBCOMMANDS = {
     "world": "swarmshape.world.process",
     "record": "swarmshape.deploy.record",
     "view": "swarmshape.deploy.view",
+    "status": "swarmshape.deploy.status",
     "mission": "swarmshape.deploy.mission",
+    "stop": "swarmshape.deploy.stop",
+    "resume": "swarmshape.deploy.stop",
     "router": "swarmshape.deploy.router",
     "deploy": "swarmshape.deploy.systemd",
     "netlab": "swarmshape.deploy.netrun",
@@ -32,6 +35,7 @@ SUBCOMMANDS = {
     "scene-plot": "swarmshape.deploy.scene_plot",
     "bench": "swarmshape.world.bench",
     "sweep": "swarmshape.world.sweep",
+    "safety": "swarmshape.world.safety_suite",
 }
 
 

@@ -131,9 +131,12 @@ class Keys:
         return f"{self.prefix}/world/events"
 
     def robot_id(self, key: str) -> int:
-        """The robot id in ``swarm/<name>/robot/<id>/...`` or ``swarm/<name>/alive/<id>``, written as ``str(id)``
-        writes it (no sign, no leading zero): every process reads ids from keys with this one function."""
+        """The robot id in ``swarm/<name>/robot/<id>/...``, ``swarm/<name>/alive/<id>`` or
+        ``swarm/<name>/near/<cx>/<cy>/<id>``, written as ``str(id)`` writes it (no sign, no leading zero): every
+        process reads ids from keys with this one function."""
         parts = str(key).split("/")
+        if len(parts) == 6 and parts[:3] == ["swarm", self.name, "near"]:  # swarm/<name>/near/<cx>/<cy>/<id>
+            parts = parts[:2] + ["robot", parts[5]]
         if len(parts) >= 4 and parts[0] == "swarm" and parts[1] == self.name and parts[2] in ("robot", "alive"):
             digits = parts[3]
             # ASCII digits only: int() also reads other scripts' digits ("٣" is 3) and signs and spaces; and in one
@@ -150,7 +153,8 @@ class Keys:
 # A field spec is one of: "float" (finite), "int", "bool", "str", ("floats", n) (list of n finite floats),
 # ("floats?", n) (same, or None), "ids" (list of non-negative ints), "edges" (map int -> n floats),
 # "ticks" (map non-negative int -> int), "anchor" ([tick, robot id, 9 finite floats]),
-# "map" (any map; checked by the kind's own validator), plus optional fields marked with a trailing "?".
+# "map" (any map; checked by the kind's own validator), "counts" (map short label -> non-negative int), plus
+# optional fields marked with a trailing "?".
 _COMMON = {"v": "int", "t": "float", "seq": "int"}
 # Every message this build sends names its kind in KIND_FIELD, and a message that names another kind than its key's
 # is refused (reason wrong_kind). A message without it (an older build's, or packed by hand) is read as its key
@@ -180,12 +184,14 @@ SCHEMAS: dict[str, dict[str, Any]] = {
                   "mode": "str", "neighbours": "ids", "stats": "map", "mission_t": "float",
                   "zeta": ("floats", 5), "disagreement": "float?"},
     # bridge -> agent: the health of the real vehicle link. ready: what the vehicle can do (connecting, arming,
-    # ready, driving, handed_off, lost; only ready and driving can move); refusal: the vehicle's last refusal.
+    # ready, driving, refusing, handed_off, lost; only ready and driving can move); refusal: the vehicle's last
+    # refusal; drops: the messages the bridge dropped since it started, by "kind.reason" (cmd.no_clock, ...).
     "vehicle": {**_COMMON, "id": "int", "heartbeat_ok": "bool", "mode": "str", "armed": "bool",
-                "detail": "str?", "ready": "str?", "refusal": "str?"},
+                "detail": "str?", "ready": "str?", "refusal": "str?", "drops": "counts?"},
     # world -> agent, in a lock-step run (swarm run --lockstep), before the clock of tick k: which neighbours'
-    # consensus messages of tick k - 1 the radio lets through to this robot, each with the tick it is first used in.
-    "step": {**_COMMON, "id": "int", "k": "int", "arrivals": "ticks"},
+    # consensus messages of tick k - 1 the radio lets through to this robot, each with the tick it is first used in;
+    # and the other robots' announcements (near) the robot holds at tick k: [id, tick sent, x, y, vx, vy] each.
+    "step": {**_COMMON, "id": "int", "k": "int", "arrivals": "ticks", "near": "seen?"},
     # world -> all: simulation clock (t is the simulation time), speed-up factor.
     "clock": {**_COMMON, "speed": "float"},
     # world -> agents: the radio model the agents' receive path honours.
@@ -205,8 +211,10 @@ SCHEMAS: dict[str, dict[str, Any]] = {
 }
 
 
-VEHICLE_READY = ("connecting", "arming", "ready", "driving", "handed_off", "lost")  # the vehicle kind's ready
+# the vehicle kind's ready; refusing: commands arrive and the bridge takes none of them (its drops say why)
+VEHICLE_READY = ("connecting", "arming", "ready", "driving", "refusing", "handed_off", "lost")
 VEHICLE_CAN_MOVE = ("ready", "driving")  # the ready states in which an agent may count its vehicle as able to move
+VEHICLE_STATUS_TIMEOUT_S = 1.5  # a bridge repeats its vehicle status every 0.5 s: older than this, it says nothing
 
 MAX_ID_DIGITS = 9  # robot ids below 10**9
 ANCHOR_LENGTH = 11  # a frame anchor on the wire: tick, proposer, T (2 x 2, row-major), nominal shape (5)
@@ -214,6 +222,7 @@ ANCHOR_LENGTH = 11  # a frame anchor on the wire: tick, proposer, T (2 x 2, row-
 # every coordinate counted: a waypoint mission of trajectory.MAX_WAYPOINTS (512) points holds 3 a point and a few
 # parameters (with 256, missions of more than 84 points were refused as too large).
 MAP_DEPTH, MAP_ITEMS = 6, 2048
+COUNTS_ITEMS, COUNTS_LABEL = 64, 64  # a counts field: at most this many entries, labels at most this long
 
 
 def printable(text: Any) -> str:
@@ -269,6 +278,13 @@ def _check_field(kind: str, name: str, spec: Any, value: Any) -> Any:
         if not _bounded_map(value):
             raise bad(f"map nested deeper than {MAP_DEPTH} or with more than {MAP_ITEMS} entries")
         return value
+    if spec == "counts":
+        if not (isinstance(value, dict) and len(value) <= COUNTS_ITEMS
+                and all(isinstance(k, str) and len(k) <= COUNTS_LABEL for k in value)
+                and all(isinstance(n, int) and not isinstance(n, bool) and n >= 0 for n in value.values())):
+            raise bad(f"expected a map of at most {COUNTS_ITEMS} labels of at most {COUNTS_LABEL} characters -> "
+                      "non-negative integer")
+        return dict(value)
     if spec == "ids":
         if not isinstance(value, (list, tuple)) or len(value) > 10000:
             raise bad("expected a list of robot ids")
@@ -290,6 +306,18 @@ def _check_field(kind: str, name: str, spec: Any, value: Any) -> Any:
                 and all(_is_finite_number(x) for x in value[2:])):
             raise bad(f"expected [tick, robot id, {ANCHOR_LENGTH - 2} finite numbers]")
         return [int(value[0]), int(value[1]), *(float(x) for x in value[2:])]
+    if spec == "seen":
+        if not isinstance(value, (list, tuple)) or len(value) > 100000:
+            raise bad("expected a list of [id, tick, x, y, vx, vy]")
+        out = []
+        for e in value:
+            if not (isinstance(e, (list, tuple)) and len(e) == 6
+                    and isinstance(e[0], int) and not isinstance(e[0], bool) and e[0] >= 0
+                    and isinstance(e[1], int) and not isinstance(e[1], bool)
+                    and all(_is_finite_number(v) for v in e[2:])):
+                raise bad("each entry must be [id, tick, x, y, vx, vy] with finite numbers")
+            out.append([int(e[0]), int(e[1]), *(float(v) for v in e[2:])])
+        return out
     if spec == "pairs":
         if not isinstance(value, (list, tuple)) or len(value) > 100000:
             raise bad("expected a list of [i, j] pairs")
@@ -374,12 +402,15 @@ def _fast_type(spec: Any) -> Any:
         "float": Annotated[float, _FINITE], "int": int, "bool": bool, "map": dict,
         "str": Annotated[str, msgspec.Meta(max_length=256)],
         "ids": Annotated[list[_ID], msgspec.Meta(max_length=10000)],
+        "counts": Annotated[dict[Annotated[str, msgspec.Meta(max_length=COUNTS_LABEL)], _ID],
+                            msgspec.Meta(max_length=COUNTS_ITEMS)],
         "ticks": Annotated[dict[_ID, int], msgspec.Meta(max_length=10000)],
         "edges": Annotated[dict[_ID, _floats(N_CHANNELS)], msgspec.Meta(max_length=10000)],
         "pairs": Annotated[list[tuple[_ID, _ID]], msgspec.Meta(max_length=100000)],
         "pairloss": Annotated[list[tuple[_ID, _ID, Annotated[float, msgspec.Meta(ge=0.0, le=1.0)]]],
                               msgspec.Meta(max_length=100000)],
         "anchor": tuple[(_ID, _ID, *[Annotated[float, _FINITE]] * (ANCHOR_LENGTH - 2))],
+        "seen": Annotated[list[tuple[_ID, int, *[Annotated[float, _FINITE]] * 4]], msgspec.Meta(max_length=100000)],
     }[spec]
 
 
@@ -409,6 +440,8 @@ def _fast(kind: str, obj: Any) -> dict[str, Any] | None:
     out = {name: value for name in names if (value := getattr(obj, name)) is not None}
     if "anchor" in out:  # a list, as the Python path gives it
         out["anchor"] = list(out["anchor"])
+    if "near" in out and kind == "step":
+        out["near"] = [list(e) for e in out["near"]]
     return out
 
 

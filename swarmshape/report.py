@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from .metrics import Series, summarize, write_summary
-from .scenario import Scenario
+from .scenario import Scenario, safety_warnings
 
 
 def write_csv(s: Series, out: Path) -> None:
@@ -39,7 +39,8 @@ def write_outputs(s: Series, sc: Scenario, out: Path, *, rate_hz: float, wall_s:
                   title: str = "", extra: dict[str, Any] | None = None) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     summary = summarize(s, scenario=sc.name, duration_s=sc.duration_s, rate_hz=rate_hz, wall_s=wall_s,
-                        metric_start_s=sc.metric_start_s, extra=extra)
+                        metric_start_s=sc.metric_start_s, extra=extra, safety=(sc.safety, sc.radii))
+    summary["safety_warnings"] = safety_warnings(sc)
     write_summary(summary, out / "summary.json")
     s.save_npz(out / "series.npz")
     write_csv(s, out)
@@ -77,4 +78,23 @@ def format_summary(summary: dict[str, Any]) -> str:
            f"x{summary['slowest_clock_speed']:.3g} (x{summary.get('achieved_speed') or 0:.3g} over the run)"]
           if (summary.get("slowest_clock_speed") or math.inf) < summary.get("speed", 0) else []),
         *([f"  log messages left out: {summary['ignored']}"] if summary.get("ignored") else []),
+        *([f"  safety: closest approach {summary['min_separation_m']:.3f} m, collisions {summary['collisions']}, "
+           f"fence violations {summary['fence_violations']}, obstacle hits {summary['obstacle_hits']}, held back by "
+           f"the filter {summary['blocked_robot_s']:g} robot-s (longest {summary['blocked_longest_s']:g} s)"]
+          if summary.get("min_separation_m") is not None else []),
+        *(vehicle_lines(summary.get("vehicles") or {})),
+        *(f"  warning: {w}" for w in summary.get("safety_warnings") or ()),
     ])
+
+
+def vehicle_lines(vehicles: dict) -> list[str]:
+    """The bridged robots whose bridge dropped commands, and how often it took none of its agent's (``refusing``:
+    the robot did not do what its agent asked, and its agent did not count it as tracking)."""
+    out = []
+    for rid, v in sorted(vehicles.items(), key=lambda kv: int(kv[0])):
+        drops = {k: n for k, n in v.get("drops", {}).items() if k.startswith("cmd.")}
+        if drops or v.get("refusing"):
+            out.append(f"  robot {rid}'s bridge refused its commands in {v.get('refusing', 0)} of "
+                       f"{v.get('statuses', 0)} vehicle statuses; commands dropped: "
+                       + (", ".join(f"{k} {n}" for k, n in sorted(drops.items())) or "none"))
+    return out
