@@ -19,7 +19,8 @@ def telemetry(rid: int, k: int, dt: float, live: list[int]) -> dict:
     """A telemetry sample whose gamma and z agree (the invariant holds over every robot)."""
     return {"k": k, "mission_t": k * dt, "q": [float(rid), 0.0], "heading": 0.0, "steering": 0.0, "speed": 0.0,
             "steer_rate": 0.0, "estimate": [1.0, 0.0, 0.0, 1.0, 1.0], "gamma": [float(rid)] * 6,
-            "z": [float(rid)] * 6, "mode": "tracking", "zeta": [1.0, 0.0, 0.0, 1.0, 1.0], "neighbours": live}
+            "z": [float(rid)] * 6, "mode": "tracking", "zeta": [1.0, 0.0, 0.0, 1.0, 1.0], "neighbours": live,
+            "stats": {}}
 
 
 def test_a_robot_its_neighbours_list_live_runs_though_the_recorder_no_longer_hears_it(tmp_path):
