@@ -53,6 +53,9 @@ def field_value(spec):
         "pairloss": st.lists(st.tuples(ids, ids, numbers), max_size=4),
         "anchor": st.one_of(st.tuples(ids, ids).flatmap(lambda kb: st.lists(numbers, min_size=9, max_size=9).map(
             lambda rest: [*kb, *rest])), st.lists(numbers, max_size=12)),
+        "seen": st.lists(st.one_of(st.tuples(ids, st.integers(-2**64, 2**64)).flatmap(
+            lambda it: st.lists(numbers, min_size=4, max_size=4).map(lambda rest: [*it, *rest])),
+            st.lists(numbers, max_size=7)), max_size=4),
     }[spec]
 
 
@@ -91,6 +94,9 @@ def check_accepted(kind: str, m: dict) -> None:
                        for k, n in v.items())
         elif base in ("ids",):
             assert all(isinstance(i, int) and i >= 0 for i in v)
+        elif base == "seen":
+            assert all(len(e) == 6 and isinstance(e[0], int) and e[0] >= 0 and isinstance(e[1], int)
+                       and all(isinstance(x, float) and math.isfinite(x) for x in e[2:]) for e in v)
         elif base == "anchor":
             assert len(v) == protocol.ANCHOR_LENGTH and all(isinstance(i, int) and i >= 0 for i in v[:2])
             assert all(isinstance(x, float) and math.isfinite(x) for x in v[2:])
