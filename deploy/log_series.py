@@ -120,6 +120,7 @@ def series_from_log(path: Path | Sequence[Path], sc: Scenario, every: int = 1,
     spans: list[tuple[int, int] | None] = []  # each segment's telemetry ticks
     facts: dict[str, Any] = {"log_complete": True, "telemetry_messages": 0, "channels": 0}
     telemetry_order, state_order = TickOrder(sc.rate_hz, speed), TickOrder(sc.rate_hz, speed)
+    bridge_order = TickOrder(1000.0, speed)  # a bridge's states, stamped in Unix time, in order by the millisecond
     clock_offset: float | None = None  # Unix time minus mission time, by the latest clock sample's receive time
     # each bridged robot's vehicle statuses: how many, how many said its commands were refused, its latest drops
     vehicles: dict[str, dict[str, Any]] = {}  # by robot id, as summary.json has it
@@ -168,12 +169,15 @@ def series_from_log(path: Path | Sequence[Path], sc: Scenario, every: int = 1,
                     zeta[k, r] = m["zeta"]
                 elif kind == "state" and topic.startswith(f"{keys.prefix}/robot/"):
                     r, t = robot_of(topic), m["t"]  # ground truth: the vehicle's own state stream
-                    if m.get("source") == "bridge":
+                    if m.get("source") == "bridge":  # at the vehicle's own rate: in time order, by the millisecond
+                        bridge_order.take(r, round(t * 1000), log_ns)  # t is finite: the recorder decoded it
                         t = t - clock_offset if clock_offset is not None else math.nan
                         if not k_lo * dt <= t <= k_hi * dt:
                             continue  # the vehicle before or after the mission
-                    k = tick_of(t)
-                    state_order.take(r, k, log_ns)
+                        k = tick_of(t)
+                    else:
+                        k = tick_of(t)
+                        state_order.take(r, k, log_ns)
                     if k >= 0:
                         x_true[k, r] = [m["x"], m["y"], m["heading"], m["steering"]]
                 elif kind == "vehicle" and topic.startswith(f"{keys.prefix}/robot/"):
