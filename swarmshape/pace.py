@@ -6,11 +6,12 @@ neighbours it looks like a lossy link, and at ``--speed 4`` on two cores the swa
 reads the agents' own counts of skipped ticks from their telemetry and paces its clock: :class:`Pace` is the
 rule, a pure step over explicit state, so that it is tested without processes.
 
-No one robot's report moves the clock: the share paced on is the second-worst robot's (:meth:`SkipMeter.share`), so
-one agent's own trouble, or telemetry forged on its key in an open swarm (1200 such messages once slowed a world from
-x0.69 to x0.17), does not slow the whole swarm.
+No one robot's report moves the clock alone: the share paced on is the worst robot's, but at most CORROBORATION times
+the second-worst's (:meth:`SkipMeter.share`), so telemetry forged on one robot's key in an open swarm (1200 such
+messages once slowed a world from x0.69 to x0.17) does not slow the whole swarm, while a machine that cannot keep up
+makes every agent skip (they share its cores) and is paced on its worst.
 
-The rule is multiplicative decrease, slow increase: once the second-worst agent has skipped more than ``SLOW_ABOVE``
+The rule is multiplicative decrease, slow increase: once that share has been more than ``SLOW_ABOVE``
 of its ticks in ``OVER_WINDOWS`` windows in a row, each such window cuts the speed in proportion (by the share
 skipped, at most by half; a single window's spike, such as a host's processes starting, is no overload); after
 ``QUIET_WINDOWS`` windows in a row below ``FAST_BELOW`` it grows by ``SPEED_UP`` towards the speed asked, never
@@ -31,6 +32,7 @@ QUIET_WINDOWS = 2
 OVER_WINDOWS = 2  # windows in a row over SLOW_ABOVE before the clock slows (then each further one slows it)
 SPEED_UP = 1.25
 MIN_SHARE = 0.05  # the clock never goes below this share of the speed asked
+CORROBORATION = 2.0  # the share paced on is at most this many times the second-worst robot's
 
 
 @dataclass
@@ -46,7 +48,7 @@ class Pace:
         self.speed = self.asked
 
     def update(self, skip_share: float) -> float:
-        """The speed after a window whose second-worst agent skipped ``skip_share`` of its ticks."""
+        """The speed after a window whose agents skipped ``skip_share`` of their ticks (:meth:`SkipMeter.share`)."""
         if skip_share > SLOW_ABOVE:
             self.quiet = 0
             self.over += 1
@@ -72,9 +74,9 @@ class SkipMeter:
         self._last: dict[int, tuple[float, int]] = {}  # robot -> (mission time, skipped) at the last read
 
     def share(self, latest: dict[int, tuple[float, int]]) -> float | None:
-        """The share of ticks skipped since the last read by the second-worst robot (by the one robot, when only one
-        reports); ``latest``: robot -> (mission time, cumulative skipped) of its newest telemetry. None until some
-        robot has two reads a tick or more apart."""
+        """The share of ticks skipped since the last read by the worst robot, at most CORROBORATION times the
+        second-worst's (the one robot's, when only one reports); ``latest``: robot -> (mission time, cumulative
+        skipped) of its newest telemetry. None until some robot has two reads a tick or more apart."""
         shares = []
         for rid, (t, skipped) in latest.items():
             prev = self._last.get(rid)
@@ -86,4 +88,5 @@ class SkipMeter:
                 self._last[rid] = (t, skipped)
         if not shares:
             return None
-        return sorted(shares)[-2] if len(shares) > 1 else shares[0]
+        shares.sort()
+        return min(shares[-1], CORROBORATION * shares[-2]) if len(shares) > 1 else shares[0]

@@ -491,10 +491,10 @@ def test_an_error_in_the_tick_commands_a_stop_that_says_why_and_the_loop_goes_on
         agent = Agent(sc, 1, ZenohOptions(connect=[ep]), SimClock())
         step = agent.controller.step
 
-        def failing(k, x, ok=True):
+        def failing(k, x, *rest):
             if 20 <= k < 30:
                 raise protocol.ProtocolError("bad_field", "telemetry.q_ref: all entries must be finite numbers")
-            return step(k, x, ok)
+            return step(k, x, *rest)
 
         agent.controller.step = failing
         stop = threading.Event()

@@ -6,7 +6,7 @@ from zenoh_fakes import Sample
 
 from swarmshape import protocol
 from swarmshape.agent.ring import CountingRing
-from swarmshape.pace import FAST_BELOW, MIN_SHARE, QUIET_WINDOWS, SLOW_ABOVE, Pace, SkipMeter
+from swarmshape.pace import CORROBORATION, FAST_BELOW, MIN_SHARE, QUIET_WINDOWS, SLOW_ABOVE, Pace, SkipMeter
 from swarmshape.scenario import from_dict
 from swarmshape.transport import ZenohOptions
 from swarmshape.world.process import World
@@ -43,13 +43,16 @@ def test_it_holds_between_the_thresholds_and_returns_to_the_speed_asked_never_be
         Pace(0.0)
 
 
-def test_the_skip_meter_takes_the_second_worst_robot_over_the_interval():
+def test_the_skip_meter_takes_the_worst_robot_as_far_as_the_second_worst_bears_it_out():
     """One robot's report alone does not move the clock (issue 33: telemetry forged on one robot's key slowed an
     open swarm's world from x0.69 to x0.17); with one robot reporting, it is that one."""
     m = SkipMeter(50.0)
     assert m.share({1: (1.0, 0), 2: (1.0, 5), 3: (1.0, 0)}) is None  # one read each: no interval yet
     # robot 1 skipped 5 of 50 ticks, robot 2 all of them, robot 3 none
-    assert m.share({1: (2.0, 5), 2: (2.0, 55), 3: (2.0, 0)}) == pytest.approx(0.1)
+    assert m.share({1: (2.0, 5), 2: (2.0, 55), 3: (2.0, 0)}) == pytest.approx(CORROBORATION * 0.1)
+    assert m.share({1: (3.0, 6), 2: (3.0, 105), 3: (3.0, 0)}) == pytest.approx(CORROBORATION * 0.02)
+    assert CORROBORATION * 0.02 < SLOW_ABOVE  # so a forged 100 % beside honest agents' 2 % slows nothing
+    assert m.share({1: (4.0, 16), 2: (4.0, 117), 3: (4.0, 0)}) == pytest.approx(0.24)  # the worst, borne out
     assert m.share({1: (2.0, 5)}) is None  # nothing newer
     # robot 2 restarted (its count from 0): a new baseline, not a negative share
     assert m.share({2: (3.0, 0)}) is None

@@ -433,8 +433,8 @@ class World:
         return {rid: heard.get(rid, {}) for rid in self.sim_ids}
 
     def _repace(self, tel: dict[int, CountingRing], pub_events, seq: list[int]) -> bool:
-        """One pace window: the second-worst agent's share of skipped ticks (each robot's newest telemetry) sets the
-        clock's speed; a change is announced as an event. Returns whether the speed changed."""
+        """One pace window: the agents' share of skipped ticks (each robot's newest telemetry; SkipMeter.share) sets
+        the clock's speed; a change is announced as an event. Returns whether the speed changed."""
         counts: dict[int, tuple[float, int]] = {}
         for rid, ring in tel.items():
             samples, unread = ring.take()
