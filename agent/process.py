@@ -33,7 +33,7 @@ import numpy as np
 import zenoh
 
 from swarmshape import plausible, protocol
-from swarmshape.clock import Clock, SimClock, WallClock
+from swarmshape.clock import Clock, SimClock, WallClock, world_clock
 from swarmshape.core.safety import Seen
 from swarmshape.operator_stop import DUPLICATE, TAKEN, StopLatch, StopOrder, latch_path
 from swarmshape.protocol import DropCounter, Keys, Order, ProtocolError
@@ -54,7 +54,6 @@ from .robot import RobotController
 # the ticks it missed one after the other, up to this many, instead of skipping them (a skipped tick sends nothing,
 # which to the neighbours is one more lost message). On the wall clock a late tick is a slow loop: it skips.
 CATCH_UP_TICKS = 2
-HOLDOVER_TICKS = 0.25  # on the world's clock, a sample this late (in ticks) is taken as lost: the clock runs on
 # Samples of one subscription decoded per tick: honest senders send about one per tick. A flood on one key costs
 # that key: the latest ones are decoded, the older rest taken off the ring and counted as dropped ("flood").
 DRAIN_BUDGET = 8
@@ -281,7 +280,7 @@ class Agent:
             m = plausible.check_clock(protocol.decode("clock", sample.payload.to_bytes()))
             assert isinstance(self.clock, SimClock)
             if not self.clock.update(m["t"], m["speed"]):
-                raise ProtocolError("implausible_jump", f"clock t = {m['t']:.6g} s")
+                raise ProtocolError(self.clock.refusal, f"clock t = {m['t']:.6g} s, speed {m['speed']:.6g}")
         except ProtocolError as exc:
             self.counter.drop("clock", exc)
 
@@ -607,6 +606,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--lockstep", action="store_true",
                    help="compute tick k only with the neighbours' messages of tick k - 1 that the world's radio "
                         "lets through (swarm world --lockstep decides which, and when they are used)")
+    p.add_argument("--speed", type=float, default=1.0,
+                   help="the speed the world was asked for (swarm world --speed): clock samples claiming a faster "
+                        "clock are refused")
     p.add_argument("--latch", type=Path, default=None, metavar="DIR",
                    help="the host's latch folder: keep the operator's latest stop or resume in DIR/agent-ID.stop and "
                         "start from the newest order of every agent's file there (swarm stop: a restarted agent "
@@ -616,15 +618,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def make_clock(kind: str, epoch: float | None, warmup_s: float, sc: Scenario | None = None,
-               lockstep: bool = False) -> Clock:
+               lockstep: bool = False, speed: float = 1.0) -> Clock:
     if kind == "sim":
-        # a clock sample HOLDOVER_TICKS overdue was lost (or the world is cut off): run on at the world's speed. A
-        # lost sample then costs this tick that much lateness, not a whole tick (waiting for the next sample sent
-        # this robot's message a tick late, which to its neighbours is one more lost message); cut off, the loop
-        # keeps ticking, sees its state go stale and commands stops (the clock stops at the scenario's end)
-        if sc is None or lockstep:  # a lock-step clock moves only when the world says
+        # a clock sample overdue was lost (or the world is cut off): run on at the world's speed. A lost sample then
+        # costs this tick a little lateness, not a whole tick (waiting for the next sample sent this robot's message
+        # a tick late, which to its neighbours is one more lost message); cut off, the loop keeps ticking, sees its
+        # state go stale and commands stops, then the clock stops (swarmshape/clock.py world_clock)
+        if sc is None:
             return SimClock()
-        return SimClock(holdover_s=HOLDOVER_TICKS / sc.rate_hz, end=sc.duration_s)
+        return world_clock(sc.rate_hz, sc.duration_s, speed, lockstep)
     return WallClock(epoch if epoch is not None else time.time() + warmup_s)
 
 
@@ -648,8 +650,8 @@ def main(args: argparse.Namespace) -> int:
         except OSError as exc:
             raise ValueError(f"--latch {args.latch}: {exc.strerror}") from None
         latch = latch_path(args.latch, args.id)
-    agent = Agent(sc, args.id, zopts, make_clock(args.clock, args.epoch, sc.warmup_s, sc, args.lockstep),
-                  seed=args.seed, lockstep=args.lockstep, latch=latch)
+    clock = make_clock(args.clock, args.epoch, sc.warmup_s, sc, args.lockstep, args.speed)
+    agent = Agent(sc, args.id, zopts, clock, seed=args.seed, lockstep=args.lockstep, latch=latch)
     print(f"agent {args.id}: neighbours {agent.neighbours}, {sc.rate_hz:g} Hz, {args.clock} clock, "
           f"router {endpoint}", file=sys.stderr, flush=True)
     if agent.latch.stopped:

@@ -47,17 +47,19 @@ import zenoh
 
 from swarmshape import plausible, protocol
 from swarmshape.cli import add_scenario_run_args
-from swarmshape.clock import SimClock
+from swarmshape.clock import SimClock, world_clock
 from swarmshape.deploy.record import KEY_RATE_MAX
 from swarmshape.deploy.routewatch import RouteWatch
 from swarmshape.deploy.vehicles import READY_TIMEOUT_S, VehiclesNotReadyError, bridge_args, wait_until_ready
 from swarmshape.hosts import host_of, host_sysctls, local_endpoint, router_endpoints, sysctls_unlike
 from swarmshape.operator_stop import StopLatch, latch_path
 from swarmshape.protocol import Keys, printable
+from swarmshape.radio import LOCKSTEP_TIMEOUT_S
 from swarmshape.report import format_summary, write_outputs
 from swarmshape.scenario import Scenario, dump_toml, load, load_table, override_table, safety_warnings
 from swarmshape.security import (
     LOCAL_ROUTER,
+    SecurityError,
     add_keys_argument,
     host_identities,
     identities,
@@ -74,6 +76,9 @@ class DeployError(RuntimeError):
 
 
 MAX_RESTARTS = 5  # restarts of the router or the recorder in one run before its death ends the run
+# Wall seconds without a clock sample, the world running, that the supervisor reports as a silence: the world's clock
+# sends 2.5 samples a second even paced down to its floor (a lock-step world may wait LOCKSTEP_TIMEOUT_S longer).
+SILENCE_S = 2.0
 RESTARTABLE = ("router", "recorder")
 
 
@@ -138,7 +143,7 @@ class Progress:
     last: tuple[float, float] | None = None
     modes: dict[int, str] = field(default_factory=dict)
     alive: set[int] = field(default_factory=set)
-    clock: SimClock = field(default_factory=SimClock)  # judges each sample as an agent's clock does
+    clock: SimClock = field(default_factory=SimClock)  # judges each sample as an agent's clock does (world_clock)
     slowest: float | None = None  # the lowest speed the world's clock ran at (it paces to the agents)
 
     def saw_clock(self, t: float, speed: float = 1.0) -> None:
@@ -185,11 +190,13 @@ class Deployment:
         self.mcap = out / "swarm.mcap"
         self.procs: list[Proc] = []
         self.python = python
-        self.progress = Progress()
+        self.progress = Progress(clock=world_clock(sc.rate_hz, sc.duration_s, speed, lockstep))
         self.stop = threading.Event()
         self.failures: list[str] = []
         self.drops = protocol.DropCounter()  # samples the supervisor could not read, by kind and reason
         self.restarts: list[dict] = []  # {process, exit_code, t[, reason]}: each restart of the router or recorder
+        self.silences: list[dict] = []  # {t, wall_s, stopped}: each stretch without a clock sample (_watch_silence)
+        self._silent_since: float | None = None  # wall time of the last clock sample before the current silence
         # on a host of several, the restart of a router that lost its routes to another host (deploy/routewatch.py)
         self.route_watch = RouteWatch(set(sc.ids) - set(self.host.robots), time.monotonic(),
                                       world_host=next(h.robots for h in sc.hosts if h.world),
@@ -259,7 +266,7 @@ class Deployment:
                               **({} if why is None else {"reason": f"routes lost: {why}"})})
         where = f"log segment {self.segments[-1].name}" if p.name == "recorder" else self.endpoint
         what = f"{p.name} exited with code {rc}" if why is None else f"{why}: this host's router lost its routes"
-        self.say(f"run: t = {self.progress.t} s: {what}; restarted it ({where})")
+        self.alert(f"run: t = {self.progress.t} s: {what}; restarted it ({where})")
 
     def _restart_router_for(self, why: str) -> None:
         """Stop this host's router and start it again: it has lost routes, as ``why`` says (deploy/routewatch.py)."""
@@ -275,6 +282,41 @@ class Deployment:
     def say(self, msg: str) -> None:
         if not self.quiet:
             print(msg, file=sys.stderr, flush=True)
+
+    def alert(self, msg: str) -> None:
+        """What the operator must hear even from a quiet run: a process died, the swarm went silent."""
+        print(msg, file=sys.stderr, flush=True)
+
+    def _stopped(self) -> list[str]:
+        """This run's processes that are stopped (SIGSTOP, a debugger): a frozen process answers nothing."""
+        out = []
+        for p in self.procs:
+            try:
+                stat = Path(f"/proc/{p.popen.pid}/stat").read_text()
+            except OSError:
+                continue
+            if stat.rpartition(")")[2].split()[0] in ("T", "t"):
+                out.append(p.name)
+        return out
+
+    def _watch_silence(self, now: float) -> None:
+        """Say when no clock sample has come for SILENCE_S while the world runs (a router frozen, the world
+        stalled), naming the processes that are stopped, and when the clock is heard again; each silence goes into
+        the summary (``silences``: mission time, wall seconds, the stopped processes)."""
+        last = self.progress.last
+        if last is None:
+            return
+        quiet_s, limit = now - last[1], SILENCE_S + (LOCKSTEP_TIMEOUT_S if self.lockstep else 0.0)
+        if self._silent_since is None and quiet_s >= limit:
+            stopped = self._stopped()
+            self._silent_since = last[1]
+            self.silences.append({"t": round(last[0], 3), "wall_s": None, "stopped": stopped})
+            self.alert(f"run: t = {last[0]:.2f} s: no clock sample for {quiet_s:.1f} s"
+                       + (f"; stopped: {', '.join(stopped)}" if stopped else "; no process of this run is stopped"))
+        elif self._silent_since is not None and quiet_s < limit:
+            self.silences[-1]["wall_s"] = round(last[1] - self._silent_since, 2)
+            self.alert(f"run: the clock is heard again after {self.silences[-1]['wall_s']:.1f} s")
+            self._silent_since = None
 
     # ------------------------------------------------------------------ start
     def start(self) -> None:
@@ -315,7 +357,8 @@ class Deployment:
         self._say_latched()
         for r in self.robots():
             self._spawn(f"agent{r.id}", self._cli("agent", scen, "--id", str(r.id), "--connect", self.endpoint,
-                                                  "--seed", str(self.sc.radio.seed), "--latch", str(self.latches),
+                                                  "--seed", str(self.sc.radio.seed), "--speed", str(self.speed),
+                                                  "--latch", str(self.latches),
                                                   *self._lockstep_arg()), False)
             if r.mavlink is not None:
                 self._spawn(f"bridge{r.id}", self._cli(*bridge_args(self.sc, r, self.endpoint)), False)
@@ -476,13 +519,18 @@ class Deployment:
                             p.reported = True
                             msg = f"run: {p.name} exited unexpectedly with code {rc}; last lines:\n{p.tail()}"
                             self.failures.append(f"{p.name} exited with code {rc}")
-                            self.say(msg)
+                            self.alert(msg)
                             if p.critical:
                                 raise DeployError(msg)
                     if world is not None and world.popen.poll() is not None:
+                        if world.popen.returncode != 0 and not self.stop.is_set():
+                            self.alert(f"run: t = {self.progress.t} s: the world exited with code "
+                                       f"{world.popen.returncode}; the run ends here; last lines:\n{world.tail()}")
                         break
                     for e in self._drain(subs):
                         self.say(f"run: event {e}")
+                    if world is not None:
+                        self._watch_silence(time.monotonic())
                     if self.route_watch is not None and (
                             why := self.route_watch.verdict(time.monotonic(), self._agents_running())):
                         self._restart_router_for(why)
@@ -535,8 +583,11 @@ def run_deployment(sc: Scenario, scenario_path: str | None, out: Path, *, speed:
                    during: Callable[[Deployment], None] | None = None, live_port: int | None = None,
                    host: str | None = None, wait_agents_s: float = 30.0, keys: Path | None = None,
                    ready_timeout_s: float = READY_TIMEOUT_S, hold_speed: bool = False,
-                   lockstep: bool = False) -> dict:
+                   lockstep: bool = False, open_swarm: bool = False) -> dict:
     """Run, supervise, stop, summarise; returns the summary dict (also written to ``out/summary.json``).
+
+    ``keys``: the swarm's keys folder (default: the scenario's ``[security] keys``; ``swarm run`` makes one for the
+    run when there is none); ``open_swarm``: none, even when the scenario names one.
 
     ``during(dep)``, if given, runs in a thread once everything is started (tests use it to inject
     faults into a live run: kill an agent, publish garbage).
@@ -551,7 +602,8 @@ def run_deployment(sc: Scenario, scenario_path: str | None, out: Path, *, speed:
     if lockstep and speed != 1.0:
         raise ValueError("--lockstep runs as fast as the agents answer; leave --speed out")
     dep = Deployment(sc, scenario_path, out, speed=speed, port=port, quiet=quiet, live_port=live_port, host=host,
-                     wait_agents_s=wait_agents_s, keys=keys if keys is not None else sc.security.keys,
+                     wait_agents_s=wait_agents_s,
+                     keys=None if open_swarm else keys if keys is not None else sc.security.keys,
                      hold_speed=hold_speed, lockstep=lockstep)
     dep.ready_timeout_s = ready_timeout_s
     if stop is not None:
@@ -580,7 +632,7 @@ def run_deployment(sc: Scenario, scenario_path: str | None, out: Path, *, speed:
     if not logs:
         raise DeployError(f"{'; '.join(dep.failures) or 'the recorder did not run'}; no log was written ({dep.mcap})")
     try:
-        series, facts = series_from_log(logs, sc)
+        series, facts = series_from_log(logs, sc, speed=None if lockstep else speed)
     except ValueError as exc:  # nothing to summarise: say first why the run ended (a vehicle that never got ready)
         if not dep.failures:
             raise
@@ -588,7 +640,8 @@ def run_deployment(sc: Scenario, scenario_path: str | None, out: Path, *, speed:
     extra = {"mode": "processes", "lockstep": lockstep, "secured": dep.keys is not None, "speed": speed,
              "achieved_speed": dep.progress.achieved_speed(), "slowest_clock_speed": dep.progress.slowest,
              "processes": dep.exit_codes(), "failures": dep.failures, "restarts": dep.restarts,
-             "supervisor_dropped": dict(dep.drops.dropped), "interrupted": interrupted, "log": str(dep.mcap), **facts}
+             "supervisor_dropped": dict(dep.drops.dropped), "silences": dep.silences, "interrupted": interrupted,
+             "log": str(dep.mcap), **facts}
     if dep.host is not None:
         extra.update(host=dep.host.name)
     summary = write_outputs(series, sc, out, rate_hz=sc.rate_hz, wall_s=wall, figures=figures,
@@ -630,8 +683,24 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--live", type=int, nargs="?", const=8765, default=None, metavar="PORT",
                    help="also serve the scene live over Foxglove's WebSocket protocol on 127.0.0.1:PORT "
                         "(default 8765), through a `swarm view` process")
-    add_keys_argument(p, "default: the scenario's security.keys; without keys the swarm is open on loopback")
+    add_keys_argument(p, "default: the scenario's security.keys, or on one host a new authority for the run, in "
+                         "OUT/keys")
+    p.add_argument("--open", action="store_true",
+                   help="run the swarm open: no certificates, plain TCP, anyone who reaches the router may join "
+                        "(docs/security.md)")
     p.set_defaults(func=main)
+
+
+def run_keys(sc: Scenario, out: Path, args: argparse.Namespace) -> Path | None:
+    """The keys folder a run uses: ``--keys``, the scenario's, or (on one host, unless ``--open``) a new authority
+    of the run's own in ``OUT/keys`` with every identity the run needs, as ``swarm netlab`` makes one."""
+    if args.open and args.keys is not None:
+        raise ValueError("--open runs without keys: leave --keys out")
+    if args.open or args.keys is not None or sc.security.keys is not None or args.host is not None:
+        return args.keys
+    from .keys import run_authority
+
+    return run_authority(out / "keys", identities(sc), f"{sc.name} run")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -664,10 +733,14 @@ def main(args: argparse.Namespace) -> int:
         print("run: the scenario's network faults (net_loss, partition, kill_host, ...) need swarm netlab; "
               "ignored here", file=sys.stderr)
     try:
+        keys = run_keys(sc, args.out, args)
         summary = run_deployment(sc, scenario_path, args.out, speed=args.speed, port=args.port,
                                  figures=not args.no_figures, quiet=args.quiet, stop=stop, live_port=args.live,
-                                 host=args.host, wait_agents_s=args.wait_agents, keys=args.keys,
-                                 hold_speed=args.hold_speed, lockstep=args.lockstep)
+                                 host=args.host, wait_agents_s=args.wait_agents, keys=keys,
+                                 hold_speed=args.hold_speed, lockstep=args.lockstep, open_swarm=args.open)
+    except SecurityError as exc:  # what is wrong with the keys, every line of it
+        print(f"swarm run: error: {exc}", file=sys.stderr)
+        return 1
     except (DeployError, ValueError) as exc:  # one line for the user; the processes' logs have the rest
         print(f"swarm run: error: {str(exc).splitlines()[0]} (logs in {args.out / 'logs'})", file=sys.stderr)
         return 1

@@ -132,15 +132,19 @@ class Keys:
 
     def robot_id(self, key: str) -> int:
         """The robot id in ``swarm/<name>/robot/<id>/...``, ``swarm/<name>/alive/<id>`` or
-        ``swarm/<name>/near/<cx>/<cy>/<id>``."""
+        ``swarm/<name>/near/<cx>/<cy>/<id>``, written as ``str(id)`` writes it (no sign, no leading zero): every
+        process reads ids from keys with this one function."""
         parts = str(key).split("/")
         if len(parts) == 6 and parts[:3] == ["swarm", self.name, "near"]:  # swarm/<name>/near/<cx>/<cy>/<id>
             parts = parts[:2] + ["robot", parts[5]]
         if len(parts) >= 4 and parts[0] == "swarm" and parts[1] == self.name and parts[2] in ("robot", "alive"):
             digits = parts[3]
-            # ASCII digits only: int() also reads other scripts' digits ("٣" is 3) and signs and spaces
-            if not (digits.isascii() and digits.isdigit() and len(digits) <= MAX_ID_DIGITS):
-                raise ProtocolError("bad_key", f"robot id in {printable(key[:80])!r} is not a decimal robot id")
+            # ASCII digits only: int() also reads other scripts' digits ("٣" is 3) and signs and spaces; and in one
+            # form: with "03" read as 3, a token alive/03 going away made the world take robot 3 for silent
+            if not (digits.isascii() and digits.isdigit() and len(digits) <= MAX_ID_DIGITS
+                    and (digits == "0" or not digits.startswith("0"))):
+                raise ProtocolError("bad_key", f"robot id in {printable(key[:80])!r} is not a canonical decimal "
+                                    "robot id")
             return int(digits)
         raise ProtocolError("bad_key", f"{key!r} is not a robot key of swarm {self.name!r}")
 
@@ -217,7 +221,10 @@ VEHICLE_STATUS_TIMEOUT_S = 1.5  # a bridge repeats its vehicle status every 0.5 
 MAX_ID_DIGITS = 9  # robot ids below 10**9
 MAX_SILENT = 32  # silent robots one announcement passes on (near.silent)
 ANCHOR_LENGTH = 11  # a frame anchor on the wire: tick, proposer, T (2 x 2, row-major), nominal shape (5)
-MAP_DEPTH, MAP_ITEMS = 6, 256  # a free-form map field nests at most this deep and holds at most this many entries
+# A free-form map field nests at most MAP_DEPTH deep and holds at most MAP_ITEMS entries in all, every list element and
+# every coordinate counted: a waypoint mission of trajectory.MAX_WAYPOINTS (512) points holds 3 a point and a few
+# parameters (with 256, missions of more than 84 points were refused as too large).
+MAP_DEPTH, MAP_ITEMS = 6, 2048
 COUNTS_ITEMS, COUNTS_LABEL = 64, 64  # a counts field: at most this many entries, labels at most this long
 
 

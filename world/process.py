@@ -30,6 +30,7 @@ import numpy as np
 import zenoh
 
 from swarmshape import protocol
+from swarmshape.agent.ring import CountingRing
 from swarmshape.core.safety import Decoupling, contacts_at
 from swarmshape.core.vehicle import output
 from swarmshape.operator_stop import DUPLICATE, TAKEN, StopLatch, StopOrder
@@ -52,6 +53,7 @@ from .sim import edge_index
 
 NO_TICK = -(2**62)  # the command tick of an agent that sent none yet
 PACE_WINDOW_TICKS = 100  # control ticks of mission time between two looks at the agents' skipped ticks
+PACE_RING = 4  # each robot's newest telemetry samples a pace window reads
 
 
 @dataclass
@@ -100,6 +102,7 @@ class World:
         self._lock = threading.Lock()
         self.counter = DropCounter()
         self._order = Order()  # per robot: a replayed or overtaken command never displaces a newer one
+        self._tel_order = Order()  # and telemetry: the pace reads each robot's in time order
         self.alive_tokens: set[int] = set()
         self._tokens_seen: set[int] = set()
         self._alive_cv = threading.Condition()
@@ -237,10 +240,10 @@ class World:
             pub_radio = session.declare_publisher(self.keys.radio)
             pub_events = session.declare_publisher(self.keys.events)
             # the agents' telemetry, for their skipped ticks (swarmshape/pace.py): per robot (a secured swarm grants
-            # the world its robots' keys, not a wildcard) a ring of the newest few, drained once a window
-            tel = {rid: session.declare_subscriber(self.keys.telemetry(rid), zenoh.handlers.RingChannel(4))
-                   for rid in self.clock_ids}
-            subs += tel.values()
+            # the world its robots' keys, not a wildcard) a ring of the newest few, drained once a window; what it
+            # pushed out unread is counted (telemetry.unread: only each window's newest count for the pace)
+            tel = {rid: CountingRing(PACE_RING) for rid in self.clock_ids}
+            subs += [session.declare_subscriber(self.keys.telemetry(rid), ring) for rid, ring in tel.items()]
             seq = [0]
             try:
                 starters = [r.id for r in sc.robots if r.join_at is None]
@@ -431,29 +434,18 @@ class World:
         heard = radio.arrivals(pairs, *radio.draw(loss, live), k, answered)
         return {rid: heard.get(rid, {}) for rid in self.sim_ids}
 
-    def _repace(self, tel: dict[int, zenoh.Subscriber], pub_events, seq: list[int]) -> bool:
-        """One pace window: the worst agent's share of skipped ticks (each robot's newest telemetry) sets the
-        clock's speed; a change is announced as an event. Returns whether the speed changed."""
-        latest: dict[int, zenoh.Sample] = {}
-        for rid, sub in tel.items():
-            while (sample := sub.try_recv()) is not None:
-                latest[rid] = sample
+    def _repace(self, tel: dict[int, CountingRing], pub_events, seq: list[int]) -> bool:
+        """One pace window: the agents' share of skipped ticks (each robot's newest telemetry; SkipMeter.share) sets
+        the clock's speed; a change is announced as an event. Returns whether the speed changed."""
         counts: dict[int, tuple[float, int]] = {}
-        for rid, sample in latest.items():
-            try:
-                m = protocol.decode("telemetry", sample.payload.to_bytes(), sender=rid)
-                t, skipped = float(m["mission_t"]), m["stats"]["skipped"]
-                # from the run's start: an agent far behind the clock is the one the clock must wait for (refused
-                # once more than 5 s behind, an agent skipping 86 % of its ticks at x6 went unseen and the clock
-                # never slowed); not from beyond the next tick
-                if not -self.sc.warmup_s - 1.0 <= t <= self.t + 1.0 or not isinstance(skipped, int):
-                    raise ProtocolError("implausible_telemetry", f"robot {rid} at t = {t:.6g}")
-            except (ProtocolError, KeyError, TypeError, ValueError) as exc:
-                err = exc if isinstance(exc, ProtocolError) else ProtocolError("bad_field", str(exc))
-                self.counter.drop("telemetry", err)
-                continue
-            counts[rid] = (t, skipped)
-        share = self.skips.worst_share(counts)
+        for rid, ring in tel.items():
+            samples, unread = ring.take()
+            if unread:
+                self.counter.drop("telemetry", ProtocolError("unread", "older than a pace window's newest"), unread)
+            for sample in samples:
+                if (m := self._skips_of(rid, sample)) is not None:
+                    counts[rid] = m
+        share = self.skips.share(counts)
         if share is None or self.pace is None:
             return False
         old = self.speed
@@ -467,6 +459,25 @@ class World:
         print(f"world: t = {self.t:6.2f} s: the agents skipped {share:.1%} of their ticks: clock {how} to "
               f"x{self.speed:.3g} (asked x{self.pace.asked:g})", file=sys.stderr, flush=True)
         return True
+
+    def _skips_of(self, rid: int, sample: zenoh.Sample) -> tuple[float, int] | None:
+        """(mission time, skipped ticks) of robot ``rid``'s telemetry on its own key, in time order (a replayed or
+        overtaken one is dropped: not_newer), or None, counted, if it is not usable."""
+        try:
+            m = protocol.decode("telemetry", sample.payload.to_bytes(), sender=rid)
+            t, skipped = float(m["mission_t"]), m["stats"]["skipped"]
+            # from the run's start: an agent far behind the clock is the one the clock must wait for (refused
+            # once more than 5 s behind, an agent skipping 86 % of its ticks at x6 went unseen and the clock
+            # never slowed); not from beyond the next tick
+            if not -self.sc.warmup_s - 1.0 <= t <= self.t + 1.0 or not isinstance(skipped, int):
+                raise ProtocolError("implausible_telemetry", f"robot {rid} at t = {t:.6g}")
+            self._tel_order.check(rid, m)
+        except (ProtocolError, KeyError, TypeError, ValueError) as exc:
+            err = exc if isinstance(exc, ProtocolError) else ProtocolError("bad_field", str(exc))
+            self.counter.drop("telemetry", err)
+            return None
+        self.counter.ok("telemetry")
+        return t, skipped
 
     def _step_failed(self, exc: Exception) -> None:
         self.stats.step_errors += 1
@@ -555,5 +566,5 @@ def main(args: argparse.Namespace) -> int:
     silent = f", robots gone silent {sorted(world.silent)}" if world.silent else ""
     print(f"world: done at t = {world.t:.2f} s; {stats.steps} steps, {stats.late_steps} late{silent}, "
           f"{stats.step_errors} failed, "
-          f"commands {dict(world.counter.accepted)}, dropped {dict(world.counter.dropped)}", file=sys.stderr)
+          f"received {dict(world.counter.accepted)}, dropped {dict(world.counter.dropped)}", file=sys.stderr)
     return 0
