@@ -13,25 +13,16 @@ otherwise it commands a stop (docs/method.md).
 from __future__ import annotations
 
 import bisect
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-import numpy as np
-
-from swarmshape.core.control import NOT_STARTED, OPERATOR_STOPPED, may_start, motion_mode, robot_command, swarm_start
+from swarmshape.core import scalar
+from swarmshape.core.control import NOT_STARTED, OPERATOR_STOPPED
 from swarmshape.core.edges import RobotEstimator
-from swarmshape.core.frame import (
-    Anchor,
-    FrameBook,
-    anchor_age_limit,
-    anchor_due,
-    anchor_problem,
-    shape_from_frame,
-    to_frame,
-)
+from swarmshape.core.frame import Anchor, FrameBook, anchor_age_limit, anchor_problem
 from swarmshape.core.safety import Decoupling, Seen, constraints, guard
-from swarmshape.core.vehicle import output
 from swarmshape.plausible import MAX_PENDING_MISSIONS
 from swarmshape.protocol import ProtocolError
 from swarmshape.scenario import Scenario
@@ -94,11 +85,11 @@ class RobotController:
         ei = sc.estimator
         self.anchor_ticks = int(round(ei.anchor_interval_s * sc.rate_hz)) if ei.anchor_interval_s > 0 else 0
         self.max_anchor_age = anchor_age_limit(sc.rate_hz, self.anchor_ticks)
-        self.kbar = np.array(sc.kbar)
-        self.q_ref: np.ndarray | None = None
-        self._v_ref = np.zeros(2)  # the reference's velocity at the last tick (zero while standing)
+        self.kbar = tuple(float(v) for v in sc.kbar)
+        self.q_ref: scalar.Point | None = None
+        self._v_ref = (0.0, 0.0)  # the reference's velocity at the last tick (zero while standing)
         self._last_k: int | None = None
-        self.last_x: np.ndarray | None = None
+        self.last_x: tuple[float, float, float, float] | None = None
         self.start_k = NOT_STARTED  # the tick the swarm started, as far as this robot knows
         self.edge_ticks = 0  # ticks with a live edge, without a break
         self._neighbour_start: dict[int, int] = {}  # what each neighbour's latest message said
@@ -144,42 +135,42 @@ class RobotController:
         self.mission.add(traj)
         if self._last_k is not None:
             # the frame integrated ahead under the old mission is void from the tick the new one takes over
-            self.frames.forget_after(max(int(np.floor(traj.start / self.dt)), self._last_k))
+            self.frames.forget_after(max(math.floor(traj.start / self.dt), self._last_k))
 
-    def step(self, k: int, x: np.ndarray | None, vehicle_ok: bool = True, seen: Sequence[Seen] = ()) -> TickOutput:
+    def step(self, k: int, x: Sequence[float] | None, vehicle_ok: bool = True, seen: Sequence[Seen] = ()) -> TickOutput:
         """One tick; ``x`` is the fresh vehicle state (X, Y, heading, steering) or None if stale; ``seen``: the other
-        robots as last heard (agent.near), for the safety filter."""
+        robots as last heard (agent.near), for the safety filter. Plain floats throughout (core.scalar)."""
         t = k * self.dt
         fresh = x is not None
         if fresh:
-            self.last_x = np.asarray(x, dtype=float)
+            self.last_x = (float(x[0]), float(x[1]), float(x[2]), float(x[3]))
         traj = self.mission.at(max(t, 0.0))
         if self._zeta_table.traj is not traj:
             self._zeta_table = TickTable(traj, self.dt)
-        zeta, zeta_dot = self._zeta_table.at(k)
+        zeta, zeta_dot = (tuple(v.tolist()) for v in self._zeta_table.at(k))
         if self.last_x is None:  # never had a position: nothing to estimate with, nothing to say
             return TickOutput(self.stop_command("no vehicle state"), None, None, "waiting_state")
         xv = self.last_x
-        q = output(xv, self.vehicle)
+        q = scalar.output(xv, self.vehicle)
         if self.in_frame:
             frame = self._frame()
-            T = np.eye(2) if frame is None else frame.matrix(k, self.mission.trajectory_at)
-            centre = zeta[:2]
+            T = (scalar.IDENTITY if frame is None
+                 else tuple(frame.matrix(k, self.mission.trajectory_at).ravel().tolist()))
+            centre = zeta[0], zeta[1]
         else:
-            T, centre = np.eye(2), np.zeros(2)
-        out = self.estimator.step(k, to_frame(q, T, centre))
-        estimate = shape_from_frame(out.gamma, T, centre)
+            T, centre = scalar.IDENTITY, (0.0, 0.0)
+        out = self.estimator.step(k, scalar.to_frame(q, T, centre))
+        estimate = scalar.shape_from_frame(out.gamma, T, centre)
         has_edges = out.degree > 0 or self.single
         elapsed = 1 if self._last_k is None else k - self._last_k
         self.edge_ticks = self.edge_ticks + elapsed if has_edges else 0
         settled = self.single or out.disagreement <= self.sc.estimator.settle_tol
         live = out.live
         heard = min((self._neighbour_start.get(j, NOT_STARTED) for j in live), default=NOT_STARTED)
-        starts = bool(may_start(t, settled, heard < NOT_STARTED, self.edge_ticks, self.timeout_ticks))
-        start_k = int(swarm_start(self.start_k, starts, heard, k))
-        self.start_k = start_k
+        starts = scalar.may_start(t, settled, heard < NOT_STARTED, self.edge_ticks, self.timeout_ticks)
+        self.start_k = scalar.swarm_start(self.start_k, starts, heard, k)
         started = self.start_k < NOT_STARTED
-        mode = str(motion_mode(t, fresh, vehicle_ok, started, has_edges))
+        mode = scalar.motion_mode(t, fresh, vehicle_ok, started, has_edges)
         if self.operator_stopped:  # not moving: the command is a stop and the reference is reset to q
             mode = OPERATOR_STOPPED
         if self.in_frame:  # the frame of the next tick: the newest anchor heard, or this robot's own
@@ -198,10 +189,11 @@ class RobotController:
             self.q_ref = q
         if self._last_k is not None and k - self._last_k > 1:
             # a late loop skipped ticks: the vehicle went on with the last command meanwhile, so does the reference
-            self.q_ref = self.q_ref + self._v_ref * (k - self._last_k - 1) * self.dt
-        u, q_ref_next, v_ref, saturated = robot_command(xv, self.q_ref, estimate, zeta, zeta_dot, moving, self.kbar,
-                                                    self.sc.kchk, self.sc.estimator.spread_floor, self.vehicle,
-                                                    self.dt, q)
+            gap = k - self._last_k - 1
+            self.q_ref = tuple(r + v * gap * self.dt for r, v in zip(self.q_ref, self._v_ref, strict=True))
+        u, q_ref_next, v_ref, saturated = scalar.robot_command(xv, self.q_ref, estimate, zeta, zeta_dot, moving,
+                                                               self.kbar, self.sc.kchk,
+                                                               self.sc.estimator.spread_floor, self.vehicle, self.dt, q)
         safety, self._held_back = "off", False
         if self.safety.enabled and moving:
             u, q_ref_next, safety = self._guard(xv, q, v_ref, u, q_ref_next, seen)
@@ -209,42 +201,41 @@ class RobotController:
             self.blocked_s, safety = 0.0, "standing"
         q_ref_now, self.q_ref = self.q_ref, q_ref_next
         self._v_ref, self._last_k = v_ref, k
-        speed, steer_rate = float(u[0]), float(u[1])
+        speed, steer_rate = u
         vq = Decoupling.at(xv, self.vehicle, self.dt).velocity((speed, steer_rate))
+        max_steering = self.vehicle.max_steering
         cmd = {"speed": speed, "steer_rate": steer_rate, "stop": not moving,
-               "steering": float(np.clip(xv[3] + steer_rate * self.dt, -self.vehicle.max_steering,
-                                         self.vehicle.max_steering)),
+               "steering": min(max(xv[3] + steer_rate * self.dt, -max_steering), max_steering),
                "reason": mode}
         telemetry = {
-            "k": k, "estimate": estimate.tolist(), "gamma": out.gamma.tolist(), "z": out.z.tolist(),
-            "q": q.tolist(), "q_ref": np.asarray(q_ref_now).tolist(), "speed": speed, "steer_rate": steer_rate,
-            "heading": float(xv[2]), "steering": float(xv[3]), "mode": mode,
+            "k": k, "estimate": list(estimate), "gamma": list(out.gamma), "z": list(out.z),
+            "q": list(q), "q_ref": list(q_ref_now), "speed": speed, "steer_rate": steer_rate,
+            "heading": xv[2], "steering": xv[3], "mode": mode,
             "neighbours": sorted(live), "mission_t": t,
-            "zeta": zeta.tolist(),
-            "disagreement": float(out.disagreement) if np.isfinite(out.disagreement) else None,
-            "stats": {"saturated": bool(saturated), "degree": out.degree,
+            "zeta": list(zeta),
+            "disagreement": out.disagreement if math.isfinite(out.disagreement) else None,
+            "stats": {"saturated": saturated, "degree": out.degree,
                       "frame_anchor": None if self.anchor is None else list(self.anchor.key),
                       "safety": safety, "held_back": self._held_back, "blocked_s": round(self.blocked_s, 3)},
         }
-        near = {"x": float(q[0]), "y": float(q[1]), "vx": vq[0], "vy": vq[1], "radius": self.vehicle.radius}
+        near = {"x": q[0], "y": q[1], "vx": vq[0], "vy": vq[1], "radius": self.vehicle.radius}
         return TickOutput(cmd, out.message, telemetry, mode, near)
 
-    def _guard(self, x: np.ndarray, q: np.ndarray, v_ref: np.ndarray, u: np.ndarray, q_ref_next: np.ndarray,
-               seen: Sequence[Seen]) -> tuple[np.ndarray, np.ndarray, str]:
+    def _guard(self, x: Sequence[float], q: scalar.Point, v_ref: scalar.Point, u: scalar.Point,
+               q_ref_next: scalar.Point, seen: Sequence[Seen]) -> tuple[scalar.Point, scalar.Point, str]:
         """The safety filter around this tick's command (core.safety.guard); returns the command, the next
         reference and what the filter did (free, filtered, braked)."""
-        qi = (float(q[0]), float(q[1]))
-        planes = constraints(self.rid, *qi, self.vehicle.radius, seen, self.safety, self.dt)
+        planes = constraints(self.rid, *q, self.vehicle.radius, seen, self.safety, self.dt)
         if not planes:
             self.blocked_s = 0.0
             return u, q_ref_next, "free"
-        g = guard(x, qi, tuple(self.q_ref), tuple(v_ref), (float(u[0]), float(u[1])), planes, self.vehicle,
-                  self.sc.kchk, self.dt, self.blocked_s, self.safety)
+        g = guard(x, q, self.q_ref, v_ref, u, planes, self.vehicle, self.sc.kchk, self.dt, self.blocked_s,
+                  self.safety)
         if g.status == "free":
             self.blocked_s = 0.0
             return u, q_ref_next, "free"
         self.blocked_s, self._held_back = g.blocked_s, g.held_back
-        return np.array(g.u), np.array([qi[0] + g.v[0] * self.dt, qi[1] + g.v[1] * self.dt]), g.status
+        return g.u, (q[0] + g.v[0] * self.dt, q[1] + g.v[1] * self.dt), g.status
 
     def _frame(self):
         """The frame this robot is in: its anchor's, else the swarm start's (None before the start: ``T = I``)."""
@@ -252,7 +243,7 @@ class RobotController:
             return None
         return self.frames.frame(self.start_k, self.anchor)
 
-    def _propose_anchor(self, k: int, T: np.ndarray, estimate: np.ndarray, settled: bool) -> None:
+    def _propose_anchor(self, k: int, T: scalar.Matrix, estimate: scalar.Vec, settled: bool) -> None:
         """Anchor the frame on this robot's estimate when it tracks and has settled away from the frame's nominal
         shape (core.frame.anchor_due), at most once per anchor interval of the frame's last anchor. A robot that
         stands still (stale state, a vehicle fault, no edges) never anchors: cut off from the swarm, its few
@@ -260,13 +251,14 @@ class RobotController:
         stopped robots on theirs, and the frame ran away)."""
         if not (self.anchor_ticks and settled and k - self._frame_since >= self.anchor_ticks):
             return
-        if anchor_due(estimate, self._frame().nominal(k, self.mission.trajectory_at), self.sc.estimator.anchor_tol):
-            anchor = Anchor.make(k, self.rid, T, estimate)
+        nominal = self._frame().nominal(k, self.mission.trajectory_at).tolist()
+        if scalar.anchor_due(estimate, nominal, self.sc.estimator.anchor_tol):
+            anchor = Anchor(k, self.rid, T, estimate)
             if anchor_problem(anchor, k) is None:  # what its neighbours would refuse, it does not propose
                 self.anchor, self._frame_since = anchor, k
 
     def stop_command(self, reason: str) -> dict[str, Any]:
-        steering = float(self.last_x[3]) if self.last_x is not None else 0.0
+        steering = self.last_x[3] if self.last_x is not None else 0.0
         return {"speed": 0.0, "steer_rate": 0.0, "stop": True, "steering": steering, "reason": reason}
 
 

@@ -246,7 +246,7 @@ def test_agents_that_skip_ticks_keep_the_invariant_under_delay():
             for dst in robots[src].neighbours:
                 in_flight.append((tick + 2, dst, src, out.message))
         if tick > 100 and len(outs) == n:
-            err = sum(o.gamma for o in outs.values()) - sum(o.z for o in outs.values())
+            err = np.sum([o.gamma for o in outs.values()], axis=0) - np.sum([o.z for o in outs.values()], axis=0)
             worst, checked = max(worst, float(np.max(np.abs(err)))), checked + 1
     assert checked > 100
     assert worst < 1e-9, worst

@@ -61,14 +61,17 @@ Both are pure: no clocks, no sockets; ticks are integers.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from . import scalar
 from .consensus import (
     N_CHANNELS,
     EdgeScatter,
     EstimatorParams,
+    delay_safe_beta,
     disagreement,
     edge_increment,
     estimates,
@@ -288,49 +291,164 @@ class EdgeEnds:
 
 class RobotEstimator:
     """Robot ``rid``'s side of the edge protocol, for an agent process: the rows of its own edges, filled from
-    decoded consensus messages."""
+    decoded consensus messages.
+
+    :class:`EdgeEnds` of one robot in plain floats (core.scalar): the same rows in the same order, the same
+    operations, the same bits (tests/test_scalar.py holds the two together). ``z`` and ``gamma`` of its output
+    are tuples."""
 
     def __init__(self, rid: int, neighbours, params: EstimatorParams, dt: float, timeout_ticks: int):
+        if timeout_ticks < 1:
+            raise ValueError("timeout_ticks must be >= 1")
         self.rid = int(rid)
         self.neighbours = tuple(dict.fromkeys(int(j) for j in neighbours if j != rid))
         rows = sorted(self.neighbours, key=lambda j: j < self.rid)  # owned edges first, each kept in order
-        self.ends = EdgeEnds([self.rid], np.zeros(len(rows), dtype=int), rows, params, dt, timeout_ticks)
         self._row = {j: r for r, j in enumerate(rows)}
         self._order = [self._row[j] for j in self.neighbours]  # rows in the order the neighbours were given
         self._other = rows
-        self._zero = np.zeros(N_CHANNELS)
+        self.params, self.dt, self.timeout_ticks = params, dt, timeout_ticks
+        self._rate = step_rate(params, dt)
+        self._paper_slope = 2.0 * params.rho * params.c * dt  # consensus.step_slope's uncapped slope
+        self._beta: dict[int, float] = {}  # delay_safe_beta by lag (numpy's exp: math.exp differs in the last bit)
+        R = len(rows)
+        self.n_owned = O = sum(j > self.rid for j in rows)
+        zero = (0.0,) * N_CHANNELS
+        self._zero = zero
+        # every row: the latest message of its neighbour (as EdgeEnds) ...
+        self.heard_tick, self.rx_k, self.rx_held = [NEVER] * R, [NEVER] * R, [NEVER] * R
+        self.rx_gamma, self.rx_xi = [zero] * R, [zero] * R
+        self.rx_degree, self.rx_hears = [0] * R, [False] * R
+        self.active = [False] * R
+        # ... owning rows only
+        self.xi, self.used_k, self.since = [zero] * O, [NEVER] * O, [NEVER] * O
+        self.ages = [[_NO_AGE] * O for _ in range(age_window(timeout_ticks))]
+        self.sent_xi = [[zero] * O for _ in range(HISTORY_TICKS + 1)]  # the last slot stays zeros
+        self.sent_tick = [NEVER] * HISTORY_TICKS
+        self.history, self.history_tick = [zero] * HISTORY_TICKS, [NEVER] * HISTORY_TICKS
+        self._tick = 0
+        self._steps = 0
 
     def receive(self, j: int, k: int, gamma, degree: int, edges: dict, peers: dict) -> bool:
         """Take a validated consensus message of neighbour ``j`` (``peers``: robot id -> tick of its message
         ``j`` held); False if ``j`` is not a neighbour or the message is not newer than the last."""
         row = self._row.get(j)
-        if row is None:
+        if row is None or not k > self.rx_k[row]:
             return False
         xi = edges.get(self.rid)
         held = peers.get(self.rid)
-        return bool(self.ends.receive(row, k, gamma, degree, self._zero if xi is None else xi, held is not None,
-                                      NEVER if held is None else held))
+        self.heard_tick[row] = self._tick + 1
+        self.rx_k[row] = int(k)
+        self.rx_gamma[row] = tuple(map(float, gamma))
+        self.rx_degree[row] = int(degree)
+        self.rx_xi[row] = self._zero if xi is None else tuple(map(float, xi))
+        self.rx_hears[row] = held is not None
+        self.rx_held[row] = NEVER if held is None else int(held)
+        return True
 
     def forget(self, j: int) -> None:
         """Drop the edge to ``j`` now (its liveliness token vanished or the link was cut)."""
         row = self._row.get(j)
-        if row is not None:
-            self.ends.forget(row)
+        if row is None:
+            return
+        if row < self.n_owned:
+            self._reset(row)
+        self.heard_tick[row] = self.rx_k[row] = NEVER
+        self.rx_hears[row] = self.active[row] = False
+
+    def _reset(self, row: int) -> None:
+        """An owned edge that goes loses its state; it starts again at zero."""
+        self.xi[row], self.used_k[row] = self._zero, NEVER
+        for window in self.ages:
+            window[row] = _NO_AGE
+
+    def _slope(self, deg_i: int, deg_j: int, lag: int) -> float:
+        """consensus.step_slope of one edge."""
+        beta = self._beta.get(lag)
+        if beta is None:
+            beta = self._beta[lag] = float(delay_safe_beta(self.params.beta, lag))
+        return min(self._paper_slope, beta / (1.0 + max(deg_i, deg_j)))
 
     def step(self, tick: int, q) -> EstimatorOutput:
-        out = self.ends.step(tick, np.asarray(q, dtype=float).reshape(1, 2))
-        active, heard, xi, held = self.ends.active.tolist(), out.heard.tolist(), out.xi.tolist(), out.held.tolist()
-        worst = out.disagreement.item()
-        other, owned = self._other, self.ends.n_owned
+        """EdgeEnds.step of this robot, at its point ``q``."""
+        if self._steps and tick <= self._tick:
+            raise ValueError(f"tick {tick} after tick {self._tick}: ticks must increase")
+        O, H, T = self.n_owned, HISTORY_TICKS, self.timeout_ticks
+        rx_k, rx_held = self.rx_k, self.rx_held
+        # 1. active edges
+        heard = [tick - h <= T for h in self.heard_tick]
+        active = [h and e for h, e in zip(heard, self.rx_hears, strict=True)]
+        for r in range(O):
+            if active[r] != self.active[r]:
+                if active[r]:
+                    self.since[r] = tick
+                else:
+                    self._reset(r)
+        self.active = active
+        ages = self.ages[self._steps % len(self.ages)]
+        age = [rx_k[r] - rx_held[r] for r in range(O)]
+        for r in range(O):
+            ages[r] = max(age[r], 1) if active[r] else _NO_AGE
+        lag = [min(window[r] for window in self.ages) for r in range(O)]
+        stalled = [active[r] and age[r] > lag[r] + STALL_SLACK for r in range(O)]
+        if self._steps and tick - self._tick > 1:
+            last = self.sent_xi[self._tick % H]
+            for skipped in range(max(self._tick + 1, tick - H), tick):
+                self.sent_xi[skipped % H] = list(last)
+                self.sent_tick[skipped % H] = skipped
+        owned_sum = other_sum = None
+        for r in range(O):
+            if not active[r]:
+                continue
+            m = tick - lag[r]
+            if stalled[r]:
+                m = min(m, rx_held[r])
+            if m < self.since[r]:
+                continue  # before the edge came up: zero
+            slot = m % H
+            if self.sent_tick[slot] != m:
+                slot = self._tick % H  # older than the history: the latest value sent
+            v = self.sent_xi[slot][r]
+            owned_sum = v if owned_sum is None else tuple(a + b for a, b in zip(owned_sum, v, strict=True))
+        for r in range(O, len(active)):
+            if active[r]:
+                v = tuple(-a for a in self.rx_xi[r])  # the other end: xi_ji = -xi_ij as received
+                other_sum = v if other_sum is None else tuple(a + b for a, b in zip(other_sum, v, strict=True))
+        zero = self._zero
+        xi_sum = tuple(a + b for a, b in zip(owned_sum or zero, other_sum or zero, strict=True))
+        # 2. the estimates
+        z, gamma = scalar.estimates((float(q[0]), float(q[1])), xi_sum)
+        slot = tick % H
+        self.history[slot], self.history_tick[slot] = gamma, tick
+        degree = sum(active)
+        # 3. time-paired: owners step their edges with each sample not used yet
+        worst = 0.0 if degree > 0 else math.inf
+        for r, is_active in enumerate(active):
+            k_r = rx_k[r]
+            if not (is_active and self.history_tick[k_r % H] == k_r):
+                continue
+            own = self.history[k_r % H]
+            worst = max(worst, scalar.disagreement(own, self.rx_gamma[r]))
+            if r < O and k_r > self.used_k[r] and not stalled[r]:
+                slope = self._slope(degree, self.rx_degree[r], max(tick - k_r, 1) + max(lag[r], 1) - 1)
+                rate = self._rate
+                ratio, nrate = slope / rate, -rate
+                self.xi[r] = tuple(x + nrate * scalar.tanh(ratio * (a - b))
+                                   for x, a, b in zip(self.xi[r], own, self.rx_gamma[r], strict=True))
+                self.used_k[r] = k_r
+        # 4. the message
+        self.sent_xi[slot] = list(self.xi)
+        self.sent_tick[slot] = tick
+        self._tick, self._steps = tick, self._steps + 1
+        other, xi = self._other, self.xi
         message = {
             "k": tick,
-            "gamma": out.gamma[0].tolist(),
-            "degree": out.degree.item(),
-            "edges": {other[r]: xi[r] for r in self._order if r < owned and active[r]},
-            "peers": {other[r]: held[r] for r in self._order if heard[r]},
+            "gamma": list(gamma),
+            "degree": degree,
+            "edges": {other[r]: list(xi[r]) for r in self._order if r < O and active[r]},
+            "peers": {other[r]: rx_k[r] for r in self._order if heard[r]},
         }
         live = [other[r] for r in self._order if active[r]]
-        return EstimatorOutput(out.z[0], out.gamma[0], worst, message["degree"], message, live)
+        return EstimatorOutput(z, gamma, worst, degree, message, live)
 
 
 class SwarmEstimator:

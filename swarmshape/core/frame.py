@@ -43,7 +43,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .shape import S1, S2, THETA, shape_error, stack_last, wrap_axis
+from .shape import S1, S2, THETA, shape_error, stack_last, wrap_axis, wrap_axis_float
 
 SPREAD_FLOOR = 1e-3  # m^2: the flow's spread terms divide by the desired spreads
 FLOW_SPEED_SHARE = 0.5  # of the vehicles' top speed: the fastest nominal flow the frame follows
@@ -71,12 +71,6 @@ def flow_matrix(zeta: np.ndarray, zeta_dot: np.ndarray) -> np.ndarray:
     b[..., 0, 0], b[..., 1, 1] = b00, b11
     b[..., 0, 1] = b[..., 1, 0] = b01
     return b
-
-
-def _wrap_axis(a: float) -> float:
-    """:func:`~swarmshape.core.shape.wrap_axis` of one float (the same operations)."""
-    w = (a + math.pi / 2) % math.pi - math.pi / 2
-    return math.pi / 2 if w == -math.pi / 2 else w
 
 
 class FormationFrame:
@@ -149,7 +143,7 @@ class FormationFrame:
     def _rates(self, zeta, zeta_dot, a, T):
         """``(a_nom', T')`` as tuples of floats (zeta, zeta_dot, a: 5; T: 2x2 row-major 4): one RK4 stage."""
         kb = self._kbar
-        a_dot = [kb[i] * ((zeta[i] - a[i]) if i != THETA else _wrap_axis(zeta[i] - a[i])) + zeta_dot[i]
+        a_dot = [kb[i] * ((zeta[i] - a[i]) if i != THETA else wrap_axis_float(zeta[i] - a[i])) + zeta_dot[i]
                  for i in range(5)]
         s1, s2 = max(a[S1], SPREAD_FLOOR), max(a[S2], SPREAD_FLOOR)
         b00, b11, b01 = _flow(a[THETA], a_dot[THETA], s1, s2, a_dot[S1], a_dot[S2], math.cos, math.sin)
@@ -315,16 +309,18 @@ def shape_from_frame(gamma: np.ndarray, T: np.ndarray, centre: np.ndarray) -> np
     p_y^2 = |d|^2``), so the covariance is an average of the robots' inputs and nothing else. (Reading ``s1, s2``
     from channels 4 and 5 alone, as the paper does, mixes variances along every robot's own axis estimate, which
     is ill-conditioned whenever the shape is nearly round.) The covariance then maps back with ``C = T C_y T^T``.
+
+    The products are written out, not ``T @ C_y @ T^T``: the BLAS behind ``@`` fuses multiply-adds (an FMA, with
+    its own rounding), which one robot's floats (core.scalar.shape_from_frame, an agent's) cannot repeat.
     """
     trace = gamma[..., 4] + gamma[..., 5]
     cxx, cyy, cxy = 0.5 * (trace + gamma[..., 3]), 0.5 * (trace - gamma[..., 3]), 0.5 * gamma[..., 2]
-    cov_y = np.empty(np.shape(cxx) + (2, 2))
-    cov_y[..., 0, 0], cov_y[..., 0, 1], cov_y[..., 1, 0], cov_y[..., 1, 1] = cxx, cxy, cxy, cyy
-    cov = T @ cov_y @ np.swapaxes(T, -1, -2)
-    sxx, syy, sxy = cov[..., 0, 0], cov[..., 1, 1], cov[..., 0, 1]
+    a, b, c, e = T[..., 0, 0], T[..., 0, 1], T[..., 1, 0], T[..., 1, 1]
+    m00, m01, m10, m11 = a * cxx + b * cxy, a * cxy + b * cyy, c * cxx + e * cxy, c * cxy + e * cyy  # T C_y
+    sxx, sxy, syy = m00 * a + m01 * b, m00 * c + m01 * e, m10 * c + m11 * e  # (T C_y) T^T
     th = wrap_axis(0.5 * np.arctan2(2 * sxy, sxx - syy))
-    c, s = np.cos(th), np.sin(th)
-    s1 = c * c * sxx + 2 * c * s * sxy + s * s * syy
-    s2 = s * s * sxx - 2 * c * s * sxy + c * c * syy
-    mu = np.einsum("...ij,...j->...i", T, gamma[..., 0:2]) + centre
-    return stack_last(mu[..., 0], mu[..., 1], th, s2, s1)
+    cs, sn = np.cos(th), np.sin(th)
+    s1 = cs * cs * sxx + 2 * cs * sn * sxy + sn * sn * syy
+    s2 = sn * sn * sxx - 2 * cs * sn * sxy + cs * cs * syy
+    return stack_last(a * gamma[..., 0] + b * gamma[..., 1] + centre[..., 0],
+                      c * gamma[..., 0] + e * gamma[..., 1] + centre[..., 1], th, s2, s1)

@@ -7,6 +7,8 @@ major and minor axes, with one normaliser 1/N everywhere.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 MU_X, MU_Y, THETA, S2, S1 = range(5)
@@ -27,6 +29,12 @@ def wrap_axis(angle: np.ndarray | float) -> np.ndarray:
     a = np.asarray(angle, dtype=float)
     w = np.mod(a + np.pi / 2, np.pi) - np.pi / 2
     return np.where(w == -np.pi / 2, np.pi / 2, w)
+
+
+def wrap_axis_float(a: float) -> float:
+    """:func:`wrap_axis` of one float, without numpy (the same operations, the same bits)."""
+    w = (a + math.pi / 2) % math.pi - math.pi / 2
+    return math.pi / 2 if w == -math.pi / 2 else w
 
 
 def shape_error(target: np.ndarray, actual: np.ndarray) -> np.ndarray:
