@@ -147,7 +147,7 @@ class RobotController:
         traj = self.mission.at(max(t, 0.0))
         if self._zeta_table.traj is not traj:
             self._zeta_table = TickTable(traj, self.dt)
-        zeta, zeta_dot = (tuple(v.tolist()) for v in self._zeta_table.at(k))
+        zeta, zeta_dot = self._zeta_table.at(k)
         if self.last_x is None:  # never had a position: nothing to estimate with, nothing to say
             return TickOutput(self.stop_command("no vehicle state"), None, None, "waiting_state")
         xv = self.last_x

@@ -60,15 +60,17 @@ class TickTable:
     def __init__(self, traj: Trajectory, dt: float):
         self.traj, self.dt = traj, dt
         self._k0 = 0
-        self._zeta = self._rate = np.empty((0, 5))
+        self._zeta: list[tuple[float, ...]] = []
+        self._rate: list[tuple[float, ...]] = []
 
-    def at(self, k: int) -> tuple[np.ndarray, np.ndarray]:
-        """``(zeta, zetadot)`` at tick ``k`` (copies: the caller may keep them)."""
+    def at(self, k: int) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """``(zeta, zetadot)`` at tick ``k``, as tuples of floats (an agent's tick works on floats: core.scalar)."""
         i = k - self._k0
         if not 0 <= i < len(self._zeta):
             self._k0, i = k, 0
-            self._zeta, self._rate = self.traj.evaluate(np.maximum(np.arange(k, k + self.CHUNK) * self.dt, 0.0))
-        return self._zeta[i].copy(), self._rate[i].copy()
+            zeta, rate = self.traj.evaluate(np.maximum(np.arange(k, k + self.CHUNK) * self.dt, 0.0))
+            self._zeta, self._rate = list(map(tuple, zeta.tolist())), list(map(tuple, rate.tolist()))
+        return self._zeta[i], self._rate[i]
 
 
 def _stack(*cols) -> np.ndarray:

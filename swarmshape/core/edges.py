@@ -321,7 +321,7 @@ class RobotEstimator:
         self.active = [False] * R
         # ... owning rows only
         self.xi, self.used_k, self.since = [zero] * O, [NEVER] * O, [NEVER] * O
-        self.ages = [[_NO_AGE] * O for _ in range(age_window(timeout_ticks))]
+        self.ages = [[_NO_AGE] * age_window(timeout_ticks) for _ in range(O)]  # by row: its window
         self.sent_xi = [[zero] * O for _ in range(HISTORY_TICKS + 1)]  # the last slot stays zeros
         self.sent_tick = [NEVER] * HISTORY_TICKS
         self.history, self.history_tick = [zero] * HISTORY_TICKS, [NEVER] * HISTORY_TICKS
@@ -358,8 +358,7 @@ class RobotEstimator:
     def _reset(self, row: int) -> None:
         """An owned edge that goes loses its state; it starts again at zero."""
         self.xi[row], self.used_k[row] = self._zero, NEVER
-        for window in self.ages:
-            window[row] = _NO_AGE
+        self.ages[row] = [_NO_AGE] * len(self.ages[row])
 
     def _slope(self, deg_i: int, deg_j: int, lag: int) -> float:
         """consensus.step_slope of one edge."""
@@ -384,11 +383,11 @@ class RobotEstimator:
                 else:
                     self._reset(r)
         self.active = active
-        ages = self.ages[self._steps % len(self.ages)]
         age = [rx_k[r] - rx_held[r] for r in range(O)]
-        for r in range(O):
-            ages[r] = max(age[r], 1) if active[r] else _NO_AGE
-        lag = [min(window[r] for window in self.ages) for r in range(O)]
+        lag = []
+        for r, window in enumerate(self.ages):
+            window[self._steps % len(window)] = max(age[r], 1) if active[r] else _NO_AGE
+            lag.append(min(window))
         stalled = [active[r] and age[r] > lag[r] + STALL_SLACK for r in range(O)]
         if self._steps and tick - self._tick > 1:
             last = self.sent_xi[self._tick % H]
@@ -408,13 +407,13 @@ class RobotEstimator:
             if self.sent_tick[slot] != m:
                 slot = self._tick % H  # older than the history: the latest value sent
             v = self.sent_xi[slot][r]
-            owned_sum = v if owned_sum is None else tuple(a + b for a, b in zip(owned_sum, v, strict=True))
+            owned_sum = v if owned_sum is None else _add(owned_sum, v)
         for r in range(O, len(active)):
             if active[r]:
-                v = tuple(-a for a in self.rx_xi[r])  # the other end: xi_ji = -xi_ij as received
-                other_sum = v if other_sum is None else tuple(a + b for a, b in zip(other_sum, v, strict=True))
+                v = self.rx_xi[r]  # the other end: xi_ji = -xi_ij as received
+                other_sum = (-v[0], -v[1], -v[2], -v[3], -v[4], -v[5]) if other_sum is None else _sub(other_sum, v)
         zero = self._zero
-        xi_sum = tuple(a + b for a, b in zip(owned_sum or zero, other_sum or zero, strict=True))
+        xi_sum = _add(owned_sum or zero, other_sum or zero)
         # 2. the estimates
         z, gamma = scalar.estimates((float(q[0]), float(q[1])), xi_sum)
         slot = tick % H
@@ -422,19 +421,25 @@ class RobotEstimator:
         degree = sum(active)
         # 3. time-paired: owners step their edges with each sample not used yet
         worst = 0.0 if degree > 0 else math.inf
+        stepped, tanh_args = [], []  # the owned edges stepped now and tanh's arguments: one numpy call for all
         for r, is_active in enumerate(active):
             k_r = rx_k[r]
             if not (is_active and self.history_tick[k_r % H] == k_r):
                 continue
-            own = self.history[k_r % H]
-            worst = max(worst, scalar.disagreement(own, self.rx_gamma[r]))
+            own, other = self.history[k_r % H], self.rx_gamma[r]
+            worst = max(worst, scalar.disagreement(own, other))
             if r < O and k_r > self.used_k[r] and not stalled[r]:
-                slope = self._slope(degree, self.rx_degree[r], max(tick - k_r, 1) + max(lag[r], 1) - 1)
-                rate = self._rate
-                ratio, nrate = slope / rate, -rate
-                self.xi[r] = tuple(x + nrate * scalar.tanh(ratio * (a - b))
-                                   for x, a, b in zip(self.xi[r], own, self.rx_gamma[r], strict=True))
+                ratio = self._slope(degree, self.rx_degree[r], max(tick - k_r, 1) + max(lag[r], 1) - 1) / self._rate
+                stepped.append(r)
+                tanh_args += (ratio * (own[0] - other[0]), ratio * (own[1] - other[1]), ratio * (own[2] - other[2]),
+                           ratio * (own[3] - other[3]), ratio * (own[4] - other[4]), ratio * (own[5] - other[5]))
                 self.used_k[r] = k_r
+        if stepped:
+            t, nrate = np.tanh(tanh_args).tolist(), -self._rate  # consensus.edge_increment
+            for n, r in enumerate(stepped):
+                x, i = self.xi[r], 6 * n
+                self.xi[r] = (x[0] + nrate * t[i], x[1] + nrate * t[i + 1], x[2] + nrate * t[i + 2],
+                              x[3] + nrate * t[i + 3], x[4] + nrate * t[i + 4], x[5] + nrate * t[i + 5])
         # 4. the message
         self.sent_xi[slot] = list(self.xi)
         self.sent_tick[slot] = tick
@@ -449,6 +454,15 @@ class RobotEstimator:
         }
         live = [other[r] for r in self._order if active[r]]
         return EstimatorOutput(z, gamma, worst, degree, message, live)
+
+
+def _add(a: tuple, b: tuple) -> tuple:
+    return a[0] + b[0], a[1] + b[1], a[2] + b[2], a[3] + b[3], a[4] + b[4], a[5] + b[5]
+
+
+def _sub(a: tuple, b: tuple) -> tuple:
+    """``a + (-b)``, as the vectorised sum adds the negated rows (the same bits: x - y is x + (-y))."""
+    return a[0] - b[0], a[1] - b[1], a[2] - b[2], a[3] - b[3], a[4] - b[4], a[5] - b[5]
 
 
 class SwarmEstimator:

@@ -10,7 +10,8 @@ the simulator to the last bit (tests/test_agent_controller.py, tests/test_lockst
 every pair equal over random inputs (tests/test_scalar.py). ``+ - * /``, ``sqrt``, ``%``, ``sin`` and ``cos``
 of ``math`` give numpy's bits; ``tanh``, ``tan`` and ``arctan2`` do not (numpy has its own vectorised code for
 them, different in the last bit for a few percent of arguments), so those three are numpy's ufuncs called on
-floats (:data:`tanh`, :data:`tan`, :data:`atan2`): a microsecond each, a handful per tick.
+floats (:func:`tan`, :func:`atan2`; the estimator's tanh, one call a tick for all its edges): a microsecond each,
+a handful per tick.
 """
 
 from __future__ import annotations
@@ -31,10 +32,6 @@ Point = tuple[float, float]
 Matrix = tuple[float, float, float, float]  # 2x2, row-major
 
 IDENTITY: Matrix = (1.0, 0.0, 0.0, 1.0)
-
-
-def tanh(v: float) -> float:
-    return float(np.tanh(v))
 
 
 def tan(v: float) -> float:
