@@ -142,9 +142,10 @@ class FormationFrame:
 
     def _rates(self, zeta, zeta_dot, a, T):
         """``(a_nom', T')`` as tuples of floats (zeta, zeta_dot, a: 5; T: 2x2 row-major 4): one RK4 stage."""
-        kb = self._kbar
-        a_dot = [kb[i] * ((zeta[i] - a[i]) if i != THETA else wrap_axis_float(zeta[i] - a[i])) + zeta_dot[i]
-                 for i in range(5)]
+        kb = self._kbar  # written out per entry (THETA = 2: wrapped): a loop cost more than the arithmetic
+        a_dot = (kb[0] * (zeta[0] - a[0]) + zeta_dot[0], kb[1] * (zeta[1] - a[1]) + zeta_dot[1],
+                 kb[2] * wrap_axis_float(zeta[2] - a[2]) + zeta_dot[2], kb[3] * (zeta[3] - a[3]) + zeta_dot[3],
+                 kb[4] * (zeta[4] - a[4]) + zeta_dot[4])
         s1, s2 = max(a[S1], SPREAD_FLOOR), max(a[S2], SPREAD_FLOOR)
         b00, b11, b01 = _flow(a[THETA], a_dot[THETA], s1, s2, a_dot[S1], a_dot[S2], math.cos, math.sin)
         # The nominal loop knows no actuator limit. Where its flow would move a robot at the RMS radius
@@ -178,17 +179,22 @@ class FormationFrame:
         zeta, zeta_dot = zeta.tolist(), zeta_dot.tolist()
         h, h2, h6, rates = dt, 0.5 * dt, dt / 6.0, self._rates
 
-        def ahead(x, step, k):
-            return [xi + step * ki for xi, ki in zip(x, k, strict=True)]
+        def ahead5(x, step, k):
+            return x[0] + step * k[0], x[1] + step * k[1], x[2] + step * k[2], x[3] + step * k[3], x[4] + step * k[4]
+
+        def ahead4(x, step, k):
+            return x[0] + step * k[0], x[1] + step * k[1], x[2] + step * k[2], x[3] + step * k[3]
+
+        def rk4(x, k1, k2, k3, k4):
+            return [xi + h6 * (a + 2 * b + 2 * c + d) for xi, a, b, c, d in zip(x, k1, k2, k3, k4, strict=True)]
 
         for m in range(n):
             (z0, zh, z1), (d0, dh, d1) = zeta[m], zeta_dot[m]
             ka1, kt1 = rates(z0, d0, a, T)
-            ka2, kt2 = rates(zh, dh, ahead(a, h2, ka1), ahead(T, h2, kt1))
-            ka3, kt3 = rates(zh, dh, ahead(a, h2, ka2), ahead(T, h2, kt2))
-            ka4, kt4 = rates(z1, d1, ahead(a, h, ka3), ahead(T, h, kt3))
-            a = [x + h6 * (k1 + 2 * k2 + 2 * k3 + k4) for x, k1, k2, k3, k4 in zip(a, ka1, ka2, ka3, ka4, strict=True)]
-            T = [x + h6 * (k1 + 2 * k2 + 2 * k3 + k4) for x, k1, k2, k3, k4 in zip(T, kt1, kt2, kt3, kt4, strict=True)]
+            ka2, kt2 = rates(zh, dh, ahead5(a, h2, ka1), ahead4(T, h2, kt1))
+            ka3, kt3 = rates(zh, dh, ahead5(a, h2, ka2), ahead4(T, h2, kt2))
+            ka4, kt4 = rates(z1, d1, ahead5(a, h, ka3), ahead4(T, h, kt3))
+            a, T = rk4(a, ka1, ka2, ka3, ka4), rk4(T, kt1, kt2, kt3, kt4)
             T_out[m], a_out[m] = T, a
         return T_out.reshape(n, 2, 2), a_out
 
