@@ -18,7 +18,7 @@ vec6 = st.tuples(*[st.floats(-20, 20)] * 6)
 point = st.tuples(coord, coord)
 a_shape = st.tuples(coord, coord, angle, spread, spread)  # (mu_x, mu_y, theta, s2, s1)
 state = st.tuples(coord, coord, angle, st.floats(-1.19, 1.19))
-matrix = st.tuples(st.floats(0.2, 3), st.floats(-1, 1), st.floats(-1, 1), st.floats(0.2, 3))
+matrix = st.tuples(st.floats(0.2, 3), st.floats(-0.15, 0.15), st.floats(-0.15, 0.15), st.floats(0.2, 3))  # det > 0
 VP = vehicle.VehicleParams()
 
 

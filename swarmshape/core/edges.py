@@ -376,29 +376,32 @@ class RobotEstimator:
         # 1. active edges
         heard = [tick - h <= T for h in self.heard_tick]
         active = [h and e for h, e in zip(heard, self.rx_hears, strict=True)]
-        for r in range(O):
-            if active[r] != self.active[r]:
-                if active[r]:
-                    self.since[r] = tick
-                else:
-                    self._reset(r)
-        self.active = active
-        age = [rx_k[r] - rx_held[r] for r in range(O)]
-        lag = []
-        for r, window in enumerate(self.ages):
-            window[self._steps % len(window)] = max(age[r], 1) if active[r] else _NO_AGE
-            lag.append(min(window))
-        stalled = [active[r] and age[r] > lag[r] + STALL_SLACK for r in range(O)]
         if self._steps and tick - self._tick > 1:
             last = self.sent_xi[self._tick % H]
             for skipped in range(max(self._tick + 1, tick - H), tick):
                 self.sent_xi[skipped % H] = list(last)
                 self.sent_tick[skipped % H] = skipped
+        # per owned edge, in one pass: its age window, the delay and stall it shows, the value counted
+        lag, stalled = [], []
         owned_sum = other_sum = None
-        for r in range(O):
+        for r, window in enumerate(self.ages):
+            if active[r] != self.active[r]:
+                if active[r]:
+                    self.since[r] = tick
+                else:
+                    self._reset(r)
+                    window = self.ages[r]
             if not active[r]:
+                window[self._steps % len(window)] = _NO_AGE
+                lag.append(min(window))
+                stalled.append(False)
                 continue
-            m = tick - lag[r]
+            age = rx_k[r] - rx_held[r]
+            window[self._steps % len(window)] = max(age, 1)
+            lag_r = min(window)
+            lag.append(lag_r)
+            stalled.append(age > lag_r + STALL_SLACK)
+            m = tick - lag_r
             if stalled[r]:
                 m = min(m, rx_held[r])
             if m < self.since[r]:
@@ -408,6 +411,7 @@ class RobotEstimator:
                 slot = self._tick % H  # older than the history: the latest value sent
             v = self.sent_xi[slot][r]
             owned_sum = v if owned_sum is None else _add(owned_sum, v)
+        self.active = active
         for r in range(O, len(active)):
             if active[r]:
                 v = self.rx_xi[r]  # the other end: xi_ji = -xi_ij as received
