@@ -174,7 +174,7 @@ class FormationFrame:
             steps = 2 * np.arange(last - first)[:, None] + np.arange(3)
             zeta[first:last], zeta_dot[first:last] = z[steps], zd[steps]
             first = last
-        T_out, a_out = np.empty((n, 4)), np.empty((n, 5))
+        T_out, a_out = [], []
         T, a = self.matrices[-1].reshape(4).tolist(), self._nominal[-1].tolist()
         zeta, zeta_dot = zeta.tolist(), zeta_dot.tolist()
         h, h2, h6, rates = dt, 0.5 * dt, dt / 6.0, self._rates
@@ -186,7 +186,7 @@ class FormationFrame:
             return x[0] + step * k[0], x[1] + step * k[1], x[2] + step * k[2], x[3] + step * k[3]
 
         def rk4(x, k1, k2, k3, k4):
-            return [xi + h6 * (a + 2 * b + 2 * c + d) for xi, a, b, c, d in zip(x, k1, k2, k3, k4, strict=True)]
+            return tuple(xi + h6 * (a + 2 * b + 2 * c + d) for xi, a, b, c, d in zip(x, k1, k2, k3, k4, strict=True))
 
         for m in range(n):
             (z0, zh, z1), (d0, dh, d1) = zeta[m], zeta_dot[m]
@@ -195,8 +195,9 @@ class FormationFrame:
             ka3, kt3 = rates(zh, dh, ahead5(a, h2, ka2), ahead4(T, h2, kt2))
             ka4, kt4 = rates(z1, d1, ahead5(a, h, ka3), ahead4(T, h, kt3))
             a, T = rk4(a, ka1, ka2, ka3, ka4), rk4(T, kt1, kt2, kt3, kt4)
-            T_out[m], a_out[m] = T, a
-        return T_out.reshape(n, 2, 2), a_out
+            T_out.append(T)
+            a_out.append(a)
+        return np.array(T_out).reshape(n, 2, 2), np.array(a_out)
 
 
 @dataclass(frozen=True)

@@ -136,8 +136,10 @@ def saturate(u: Point, x: Sequence[float], dt: float, vp: VehicleParams) -> tupl
 
 def shape_rate_command(zeta: Vec, zeta_dot: Vec, estimate: Vec, gain: Vec) -> Vec:
     """:func:`~swarmshape.core.control.shape_rate_command` of one robot."""
-    return tuple(g * (wrap_axis(z - e) if i == THETA else z - e) + zd
-                 for i, (z, zd, e, g) in enumerate(zip(zeta, zeta_dot, estimate, gain, strict=True)))
+    z, zd, e, g = zeta, zeta_dot, estimate, gain  # written out per entry: a loop cost more than the arithmetic
+    return (g[MU_X] * (z[MU_X] - e[MU_X]) + zd[MU_X], g[MU_Y] * (z[MU_Y] - e[MU_Y]) + zd[MU_Y],
+            g[THETA] * wrap_axis(z[THETA] - e[THETA]) + zd[THETA], g[S2] * (z[S2] - e[S2]) + zd[S2],
+            g[S1] * (z[S1] - e[S1]) + zd[S1])
 
 
 def reference_velocity(q: Point, estimate: Vec, w: Vec, spread_floor: float) -> Point:
