@@ -16,6 +16,7 @@ import bisect
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from operator import attrgetter
 from typing import Any
 
 from swarmshape.core import scalar
@@ -176,8 +177,7 @@ class RobotController:
         if self.in_frame:  # the frame of the next tick: the newest anchor heard, or this robot's own
             if started:
                 self._frame_since = min(self._frame_since, k)
-            heard = max((a for j in live if (a := self._neighbour_anchor.get(j))),
-                        key=lambda a: a.key, default=None)
+            heard = max((a for j in live if (a := self._neighbour_anchor.get(j))), key=_ANCHOR_ORDER, default=None)
             if _newer(heard, self.anchor) and 0 <= k - heard.k <= self.max_anchor_age:
                 self.anchor, self._frame_since = heard, k
             if mode == "tracking":
@@ -260,6 +260,9 @@ class RobotController:
     def stop_command(self, reason: str) -> dict[str, Any]:
         steering = self.last_x[3] if self.last_x is not None else 0.0
         return {"speed": 0.0, "steer_rate": 0.0, "stop": True, "steering": steering, "reason": reason}
+
+
+_ANCHOR_ORDER = attrgetter("k", "by")  # Anchor.key without the property's call
 
 
 def _newer(anchor: Anchor | None, than: Anchor | None) -> bool:

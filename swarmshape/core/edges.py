@@ -412,9 +412,10 @@ class RobotEstimator:
             v = self.sent_xi[slot][r]
             owned_sum = v if owned_sum is None else _add(owned_sum, v)
         self.active = active
+        rx_xi = self.rx_xi
         for r in range(O, len(active)):
             if active[r]:
-                v = self.rx_xi[r]  # the other end: xi_ji = -xi_ij as received
+                v = rx_xi[r]  # the other end: xi_ji = -xi_ij as received
                 other_sum = (-v[0], -v[1], -v[2], -v[3], -v[4], -v[5]) if other_sum is None else _sub(other_sum, v)
         zero = self._zero
         xi_sum = _add(owned_sum or zero, other_sum or zero)
@@ -422,21 +423,23 @@ class RobotEstimator:
         z, gamma = scalar.estimates((float(q[0]), float(q[1])), xi_sum)
         slot = tick % H
         self.history[slot], self.history_tick[slot] = gamma, tick
-        degree = sum(active)
+        live_rows = [r for r, is_active in enumerate(active) if is_active]
+        degree = len(live_rows)
         # 3. time-paired: owners step their edges with each sample not used yet
         worst = 0.0 if degree > 0 else math.inf
         stepped, tanh_args = [], []  # the owned edges stepped now and tanh's arguments: one numpy call for all
-        for r, is_active in enumerate(active):
+        history, history_tick = self.history, self.history_tick
+        for r in live_rows:
             k_r = rx_k[r]
-            if not (is_active and self.history_tick[k_r % H] == k_r):
+            if history_tick[k_r % H] != k_r:
                 continue
-            own, other = self.history[k_r % H], self.rx_gamma[r]
+            own, other = history[k_r % H], self.rx_gamma[r]
             worst = max(worst, scalar.disagreement(own, other))
             if r < O and k_r > self.used_k[r] and not stalled[r]:
                 ratio = self._slope(degree, self.rx_degree[r], max(tick - k_r, 1) + max(lag[r], 1) - 1) / self._rate
                 stepped.append(r)
                 tanh_args += (ratio * (own[0] - other[0]), ratio * (own[1] - other[1]), ratio * (own[2] - other[2]),
-                           ratio * (own[3] - other[3]), ratio * (own[4] - other[4]), ratio * (own[5] - other[5]))
+                              ratio * (own[3] - other[3]), ratio * (own[4] - other[4]), ratio * (own[5] - other[5]))
                 self.used_k[r] = k_r
         if stepped:
             t, nrate = np.tanh(tanh_args).tolist(), -self._rate  # consensus.edge_increment

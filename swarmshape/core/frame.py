@@ -185,8 +185,8 @@ class FormationFrame:
         def ahead4(x, step, k):
             return x[0] + step * k[0], x[1] + step * k[1], x[2] + step * k[2], x[3] + step * k[3]
 
-        def rk4(x, k1, k2, k3, k4):
-            return tuple(xi + h6 * (a + 2 * b + 2 * c + d) for xi, a, b, c, d in zip(x, k1, k2, k3, k4, strict=True))
+        def rk4(x, k1, k2, k3, k4, i):
+            return x[i] + h6 * (k1[i] + 2 * k2[i] + 2 * k3[i] + k4[i])
 
         for m in range(n):
             (z0, zh, z1), (d0, dh, d1) = zeta[m], zeta_dot[m]
@@ -194,7 +194,10 @@ class FormationFrame:
             ka2, kt2 = rates(zh, dh, ahead5(a, h2, ka1), ahead4(T, h2, kt1))
             ka3, kt3 = rates(zh, dh, ahead5(a, h2, ka2), ahead4(T, h2, kt2))
             ka4, kt4 = rates(z1, d1, ahead5(a, h, ka3), ahead4(T, h, kt3))
-            a, T = rk4(a, ka1, ka2, ka3, ka4), rk4(T, kt1, kt2, kt3, kt4)
+            a = (rk4(a, ka1, ka2, ka3, ka4, 0), rk4(a, ka1, ka2, ka3, ka4, 1), rk4(a, ka1, ka2, ka3, ka4, 2),
+                 rk4(a, ka1, ka2, ka3, ka4, 3), rk4(a, ka1, ka2, ka3, ka4, 4))
+            T = (rk4(T, kt1, kt2, kt3, kt4, 0), rk4(T, kt1, kt2, kt3, kt4, 1), rk4(T, kt1, kt2, kt3, kt4, 2),
+                 rk4(T, kt1, kt2, kt3, kt4, 3))
             T_out.append(T)
             a_out.append(a)
         return np.array(T_out).reshape(n, 2, 2), np.array(a_out)
