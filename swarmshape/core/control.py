@@ -54,7 +54,7 @@ def may_start(t, settled, neighbour_started, edge_ticks, patience_ticks: int) ->
     robot whose neighbours move can wait for ever for a disagreement that only its own standing still keeps up
     (its input runs away from the formation's), while the swarm is stationary before anyone starts, so there the
     estimates do settle. Since the graph is connected, once one robot starts every robot starts within a few
-    ticks per hop. Works on scalars (an agent) and arrays (the simulator).
+    ticks per hop. Works on scalars and arrays (the simulator); an agent runs core.scalar.may_start.
     """
     edges_up = np.asarray(edge_ticks) > 0
     waited = np.asarray(edge_ticks) >= patience_ticks
@@ -82,7 +82,7 @@ def motion_mode(t, fresh, vehicle_ok, started, has_edges) -> np.ndarray:
 
     The mission has started, its vehicle state is fresh, its vehicle is healthy, it has started (see
     :func:`may_start`), and it has a live edge; the first of these that fails names the mode. Works on scalars
-    (an agent) and arrays (the simulator).
+    and arrays (the simulator); an agent runs core.scalar.motion_mode.
     """
     code = np.where(np.asarray(has_edges), 5, 4)  # np.select on strings cost ~100 us a call: a chain of wheres
     for i, ok in ((3, started), (2, vehicle_ok), (1, fresh)):

@@ -41,7 +41,7 @@ One tick ``k`` of robot ``i``:
 4. send ``gamma_i(k)``, the degree, the owned edge states and, per neighbour heard, the tick of its
    message this tick used (the heard list, and the owner's echo).
 
-The protocol is written once, in :class:`EdgeEnds`, vectorised over *edge
+The protocol is defined in :class:`EdgeEnds`, vectorised over *edge
 ends*: one row per (robot, neighbour) pair, its state the latest message taken
 from that neighbour and, at the owner, the edge state, the values it sent over
 the last ``HISTORY_TICKS`` ticks (a tick the robot skipped sent nothing: the
@@ -51,7 +51,10 @@ fields: gamma, degree, the owner's edge state, the heard list and its ticks.
 
 - :class:`RobotEstimator`, what an agent process runs, holds the rows of its
   own edges and fills them from decoded zenoh messages (:meth:`~RobotEstimator.receive`);
-  its step returns the wire message.
+  its step returns the wire message. It is EdgeEnds of one robot in plain floats
+  (core.scalar): on a handful of rows numpy's per-call cost was the whole cost of
+  an agent's tick. The same rows, the same operations in the same order: it gives
+  the simulator's bits, and tests/test_scalar.py holds the two together.
 - :class:`SwarmEstimator`, the in-process simulator's, holds all ``2 E`` rows
   and fills them from the radio's decisions (:meth:`~SwarmEstimator.deliver`:
   which directed messages arrive, and how many ticks late, one delay per message).
@@ -102,8 +105,8 @@ def loop_delay(age_back, age_out):
 
 @dataclass
 class EstimatorOutput:
-    z: np.ndarray
-    gamma: np.ndarray
+    z: np.ndarray | tuple[float, ...]  # per robot (..., 6); one robot's tuple from a RobotEstimator
+    gamma: np.ndarray | tuple[float, ...]
     disagreement: float  # largest time-paired consensus.disagreement over active edges (inf if none)
     degree: int
     message: dict  # the consensus message body (protocol kind "consensus" minus v, t, seq, id)

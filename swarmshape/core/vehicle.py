@@ -3,7 +3,8 @@
 State ``x = (X, Y, theta, phi)`` (rear axle, heading, steering angle), input
 ``u = (v, omega)`` (forward speed, steering rate). Every function takes arrays
 whose last axis is the state or input, so one robot and a whole swarm use the
-same code (docs/method.md section 1).
+same code (docs/method.md section 1); an agent's tick runs their twins in plain
+floats (core.scalar).
 """
 
 from __future__ import annotations
