@@ -171,10 +171,16 @@ def swarm_start(start_k: int, starts_now: bool, heard_start: int, tick: int) -> 
 
 def motion_mode(t: float, fresh: bool, vehicle_ok: bool, started: bool, has_edges: bool) -> str:
     """:func:`~swarmshape.core.control.motion_mode` of one robot."""
-    for i, ok in enumerate((t >= 0, fresh, vehicle_ok, started, has_edges)):
-        if not ok:
-            return MOTION_MODES[i]
-    return MOTION_MODES[-1]
+    warmup, stale_state, vehicle_fault, settling, isolated, tracking = MOTION_MODES
+    if t < 0:
+        return warmup
+    if not fresh:
+        return stale_state
+    if not vehicle_ok:
+        return vehicle_fault
+    if not started:
+        return settling
+    return tracking if has_edges else isolated
 
 
 def robot_command(x: Sequence[float], q_ref: Point, estimate: Vec, zeta: Vec, zeta_dot: Vec, moving: bool,
