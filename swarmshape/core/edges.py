@@ -41,7 +41,7 @@ One tick ``k`` of robot ``i``:
 4. send ``gamma_i(k)``, the degree, the owned edge states and, per neighbour heard, the tick of its
    message this tick used (the heard list, and the owner's echo).
 
-The protocol is written once, in :class:`EdgeEnds`, vectorised over *edge
+The protocol is defined in :class:`EdgeEnds`, vectorised over *edge
 ends*: one row per (robot, neighbour) pair, its state the latest message taken
 from that neighbour and, at the owner, the edge state, the values it sent over
 the last ``HISTORY_TICKS`` ticks (a tick the robot skipped sent nothing: the
@@ -51,7 +51,10 @@ fields: gamma, degree, the owner's edge state, the heard list and its ticks.
 
 - :class:`RobotEstimator`, what an agent process runs, holds the rows of its
   own edges and fills them from decoded zenoh messages (:meth:`~RobotEstimator.receive`);
-  its step returns the wire message.
+  its step returns the wire message. It is EdgeEnds of one robot in plain floats
+  (core.scalar): on a handful of rows numpy's per-call cost was the whole cost of
+  an agent's tick. The same rows, the same operations in the same order: it gives
+  the simulator's bits, and tests/test_scalar.py holds the two together.
 - :class:`SwarmEstimator`, the in-process simulator's, holds all ``2 E`` rows
   and fills them from the radio's decisions (:meth:`~SwarmEstimator.deliver`:
   which directed messages arrive, and how many ticks late, one delay per message).
@@ -61,14 +64,17 @@ Both are pure: no clocks, no sockets; ticks are integers.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from . import scalar
 from .consensus import (
     N_CHANNELS,
     EdgeScatter,
     EstimatorParams,
+    delay_safe_beta,
     disagreement,
     edge_increment,
     estimates,
@@ -99,8 +105,8 @@ def loop_delay(age_back, age_out):
 
 @dataclass
 class EstimatorOutput:
-    z: np.ndarray
-    gamma: np.ndarray
+    z: np.ndarray | tuple[float, ...]  # per robot (..., 6); one robot's tuple from a RobotEstimator
+    gamma: np.ndarray | tuple[float, ...]
     disagreement: float  # largest time-paired consensus.disagreement over active edges (inf if none)
     degree: int
     message: dict  # the consensus message body (protocol kind "consensus" minus v, t, seq, id)
@@ -288,49 +294,185 @@ class EdgeEnds:
 
 class RobotEstimator:
     """Robot ``rid``'s side of the edge protocol, for an agent process: the rows of its own edges, filled from
-    decoded consensus messages."""
+    decoded consensus messages.
+
+    :class:`EdgeEnds` of one robot in plain floats (core.scalar): the same rows in the same order, the same
+    operations, the same bits (tests/test_scalar.py holds the two together). ``z`` and ``gamma`` of its output
+    are tuples."""
 
     def __init__(self, rid: int, neighbours, params: EstimatorParams, dt: float, timeout_ticks: int):
+        if timeout_ticks < 1:
+            raise ValueError("timeout_ticks must be >= 1")
         self.rid = int(rid)
         self.neighbours = tuple(dict.fromkeys(int(j) for j in neighbours if j != rid))
         rows = sorted(self.neighbours, key=lambda j: j < self.rid)  # owned edges first, each kept in order
-        self.ends = EdgeEnds([self.rid], np.zeros(len(rows), dtype=int), rows, params, dt, timeout_ticks)
         self._row = {j: r for r, j in enumerate(rows)}
         self._order = [self._row[j] for j in self.neighbours]  # rows in the order the neighbours were given
         self._other = rows
-        self._zero = np.zeros(N_CHANNELS)
+        self.params, self.dt, self.timeout_ticks = params, dt, timeout_ticks
+        self._rate = step_rate(params, dt)
+        self._paper_slope = 2.0 * params.rho * params.c * dt  # consensus.step_slope's uncapped slope
+        self._beta: dict[int, float] = {}  # delay_safe_beta by lag (numpy's exp: math.exp differs in the last bit)
+        R = len(rows)
+        self.n_owned = O = sum(j > self.rid for j in rows)
+        zero = (0.0,) * N_CHANNELS
+        self._zero = zero
+        # every row: the latest message of its neighbour (as EdgeEnds) ...
+        self.heard_tick, self.rx_k, self.rx_held = [NEVER] * R, [NEVER] * R, [NEVER] * R
+        self.rx_gamma, self.rx_xi = [zero] * R, [zero] * R
+        self.rx_degree, self.rx_hears = [0] * R, [False] * R
+        self.active = [False] * R
+        # ... owning rows only
+        self.xi, self.used_k, self.since = [zero] * O, [NEVER] * O, [NEVER] * O
+        self.ages = [[_NO_AGE] * age_window(timeout_ticks) for _ in range(O)]  # by row: its window
+        self.sent_xi = [[zero] * O for _ in range(HISTORY_TICKS + 1)]  # the last slot stays zeros
+        self.sent_tick = [NEVER] * HISTORY_TICKS
+        self.history, self.history_tick = [zero] * HISTORY_TICKS, [NEVER] * HISTORY_TICKS
+        self._tick = 0
+        self._steps = 0
 
     def receive(self, j: int, k: int, gamma, degree: int, edges: dict, peers: dict) -> bool:
         """Take a validated consensus message of neighbour ``j`` (``peers``: robot id -> tick of its message
         ``j`` held); False if ``j`` is not a neighbour or the message is not newer than the last."""
         row = self._row.get(j)
-        if row is None:
+        if row is None or not k > self.rx_k[row]:
             return False
         xi = edges.get(self.rid)
         held = peers.get(self.rid)
-        return bool(self.ends.receive(row, k, gamma, degree, self._zero if xi is None else xi, held is not None,
-                                      NEVER if held is None else held))
+        self.heard_tick[row] = self._tick + 1
+        self.rx_k[row] = int(k)
+        self.rx_gamma[row] = tuple(map(float, gamma))
+        self.rx_degree[row] = int(degree)
+        self.rx_xi[row] = self._zero if xi is None else tuple(map(float, xi))
+        self.rx_hears[row] = held is not None
+        self.rx_held[row] = NEVER if held is None else int(held)
+        return True
 
     def forget(self, j: int) -> None:
         """Drop the edge to ``j`` now (its liveliness token vanished or the link was cut)."""
         row = self._row.get(j)
-        if row is not None:
-            self.ends.forget(row)
+        if row is None:
+            return
+        if row < self.n_owned:
+            self._reset(row)
+        self.heard_tick[row] = self.rx_k[row] = NEVER
+        self.rx_hears[row] = self.active[row] = False
+
+    def _reset(self, row: int) -> None:
+        """An owned edge that goes loses its state; it starts again at zero."""
+        self.xi[row], self.used_k[row] = self._zero, NEVER
+        self.ages[row] = [_NO_AGE] * len(self.ages[row])
+
+    def _slope(self, deg_i: int, deg_j: int, lag: int) -> float:
+        """consensus.step_slope of one edge."""
+        beta = self._beta.get(lag)
+        if beta is None:
+            beta = self._beta[lag] = float(delay_safe_beta(self.params.beta, lag))
+        return min(self._paper_slope, beta / (1.0 + max(deg_i, deg_j)))
 
     def step(self, tick: int, q) -> EstimatorOutput:
-        out = self.ends.step(tick, np.asarray(q, dtype=float).reshape(1, 2))
-        active, heard, xi, held = self.ends.active.tolist(), out.heard.tolist(), out.xi.tolist(), out.held.tolist()
-        worst = out.disagreement.item()
-        other, owned = self._other, self.ends.n_owned
+        """EdgeEnds.step of this robot, at its point ``q``."""
+        if self._steps and tick <= self._tick:
+            raise ValueError(f"tick {tick} after tick {self._tick}: ticks must increase")
+        O, H, T = self.n_owned, HISTORY_TICKS, self.timeout_ticks
+        rx_k, rx_held = self.rx_k, self.rx_held
+        # 1. active edges
+        heard = [tick - h <= T for h in self.heard_tick]
+        active = [h and e for h, e in zip(heard, self.rx_hears, strict=True)]
+        if self._steps and tick - self._tick > 1:
+            last = self.sent_xi[self._tick % H]
+            for skipped in range(max(self._tick + 1, tick - H), tick):
+                self.sent_xi[skipped % H] = list(last)
+                self.sent_tick[skipped % H] = skipped
+        # per owned edge, in one pass: its age window, the delay and stall it shows, the value counted
+        lag, stalled = [], []
+        owned_sum = other_sum = None
+        for r, window in enumerate(self.ages):
+            if active[r] != self.active[r]:
+                if active[r]:
+                    self.since[r] = tick
+                else:
+                    self._reset(r)
+                    window = self.ages[r]
+            if not active[r]:
+                window[self._steps % len(window)] = _NO_AGE
+                lag.append(min(window))
+                stalled.append(False)
+                continue
+            age = rx_k[r] - rx_held[r]
+            window[self._steps % len(window)] = max(age, 1)
+            lag_r = min(window)
+            lag.append(lag_r)
+            stalled.append(age > lag_r + STALL_SLACK)
+            m = tick - lag_r
+            if stalled[r]:
+                m = min(m, rx_held[r])
+            if m < self.since[r]:
+                continue  # before the edge came up: zero
+            slot = m % H
+            if self.sent_tick[slot] != m:
+                slot = self._tick % H  # older than the history: the latest value sent
+            v = self.sent_xi[slot][r]
+            owned_sum = v if owned_sum is None else _add(owned_sum, v)
+        self.active = active
+        rx_xi = self.rx_xi
+        for r in range(O, len(active)):
+            if active[r]:
+                v = rx_xi[r]  # the other end: xi_ji = -xi_ij as received
+                other_sum = (-v[0], -v[1], -v[2], -v[3], -v[4], -v[5]) if other_sum is None else _sub(other_sum, v)
+        zero = self._zero
+        xi_sum = _add(owned_sum or zero, other_sum or zero)
+        # 2. the estimates
+        z, gamma = scalar.estimates((float(q[0]), float(q[1])), xi_sum)
+        slot = tick % H
+        self.history[slot], self.history_tick[slot] = gamma, tick
+        live_rows = [r for r, is_active in enumerate(active) if is_active]
+        degree = len(live_rows)
+        # 3. time-paired: owners step their edges with each sample not used yet
+        worst = 0.0 if degree > 0 else math.inf
+        stepped, tanh_args = [], []  # the owned edges stepped now and tanh's arguments: one numpy call for all
+        history, history_tick = self.history, self.history_tick
+        for r in live_rows:
+            k_r = rx_k[r]
+            if history_tick[k_r % H] != k_r:
+                continue
+            own, other = history[k_r % H], self.rx_gamma[r]
+            worst = max(worst, scalar.disagreement(own, other))
+            if r < O and k_r > self.used_k[r] and not stalled[r]:
+                ratio = self._slope(degree, self.rx_degree[r], max(tick - k_r, 1) + max(lag[r], 1) - 1) / self._rate
+                stepped.append(r)
+                tanh_args += (ratio * (own[0] - other[0]), ratio * (own[1] - other[1]), ratio * (own[2] - other[2]),
+                              ratio * (own[3] - other[3]), ratio * (own[4] - other[4]), ratio * (own[5] - other[5]))
+                self.used_k[r] = k_r
+        if stepped:
+            t, nrate = np.tanh(tanh_args).tolist(), -self._rate  # consensus.edge_increment
+            for n, r in enumerate(stepped):
+                x, i = self.xi[r], 6 * n
+                self.xi[r] = (x[0] + nrate * t[i], x[1] + nrate * t[i + 1], x[2] + nrate * t[i + 2],
+                              x[3] + nrate * t[i + 3], x[4] + nrate * t[i + 4], x[5] + nrate * t[i + 5])
+        # 4. the message
+        self.sent_xi[slot] = list(self.xi)
+        self.sent_tick[slot] = tick
+        self._tick, self._steps = tick, self._steps + 1
+        other, xi = self._other, self.xi
         message = {
             "k": tick,
-            "gamma": out.gamma[0].tolist(),
-            "degree": out.degree.item(),
-            "edges": {other[r]: xi[r] for r in self._order if r < owned and active[r]},
-            "peers": {other[r]: held[r] for r in self._order if heard[r]},
+            "gamma": list(gamma),
+            "degree": degree,
+            "edges": {other[r]: list(xi[r]) for r in self._order if r < O and active[r]},
+            "peers": {other[r]: rx_k[r] for r in self._order if heard[r]},
         }
         live = [other[r] for r in self._order if active[r]]
-        return EstimatorOutput(out.z[0], out.gamma[0], worst, message["degree"], message, live)
+        return EstimatorOutput(z, gamma, worst, degree, message, live)
+
+
+def _add(a: tuple, b: tuple) -> tuple:
+    return a[0] + b[0], a[1] + b[1], a[2] + b[2], a[3] + b[3], a[4] + b[4], a[5] + b[5]
+
+
+def _sub(a: tuple, b: tuple) -> tuple:
+    """``a + (-b)``, as the vectorised sum adds the negated rows (the same bits: x - y is x + (-y))."""
+    return a[0] - b[0], a[1] - b[1], a[2] - b[2], a[3] - b[3], a[4] - b[4], a[5] - b[5]
 
 
 class SwarmEstimator:

@@ -43,7 +43,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .shape import S1, S2, THETA, shape_error, stack_last, wrap_axis
+from .shape import S1, S2, THETA, shape_error, stack_last, wrap_axis, wrap_axis_float
 
 SPREAD_FLOOR = 1e-3  # m^2: the flow's spread terms divide by the desired spreads
 FLOW_SPEED_SHARE = 0.5  # of the vehicles' top speed: the fastest nominal flow the frame follows
@@ -71,12 +71,6 @@ def flow_matrix(zeta: np.ndarray, zeta_dot: np.ndarray) -> np.ndarray:
     b[..., 0, 0], b[..., 1, 1] = b00, b11
     b[..., 0, 1] = b[..., 1, 0] = b01
     return b
-
-
-def _wrap_axis(a: float) -> float:
-    """:func:`~swarmshape.core.shape.wrap_axis` of one float (the same operations)."""
-    w = (a + math.pi / 2) % math.pi - math.pi / 2
-    return math.pi / 2 if w == -math.pi / 2 else w
 
 
 class FormationFrame:
@@ -148,9 +142,10 @@ class FormationFrame:
 
     def _rates(self, zeta, zeta_dot, a, T):
         """``(a_nom', T')`` as tuples of floats (zeta, zeta_dot, a: 5; T: 2x2 row-major 4): one RK4 stage."""
-        kb = self._kbar
-        a_dot = [kb[i] * ((zeta[i] - a[i]) if i != THETA else _wrap_axis(zeta[i] - a[i])) + zeta_dot[i]
-                 for i in range(5)]
+        kb = self._kbar  # written out per entry (THETA = 2: wrapped): a loop cost more than the arithmetic
+        a_dot = (kb[0] * (zeta[0] - a[0]) + zeta_dot[0], kb[1] * (zeta[1] - a[1]) + zeta_dot[1],
+                 kb[2] * wrap_axis_float(zeta[2] - a[2]) + zeta_dot[2], kb[3] * (zeta[3] - a[3]) + zeta_dot[3],
+                 kb[4] * (zeta[4] - a[4]) + zeta_dot[4])
         s1, s2 = max(a[S1], SPREAD_FLOOR), max(a[S2], SPREAD_FLOOR)
         b00, b11, b01 = _flow(a[THETA], a_dot[THETA], s1, s2, a_dot[S1], a_dot[S2], math.cos, math.sin)
         # The nominal loop knows no actuator limit. Where its flow would move a robot at the RMS radius
@@ -179,24 +174,33 @@ class FormationFrame:
             steps = 2 * np.arange(last - first)[:, None] + np.arange(3)
             zeta[first:last], zeta_dot[first:last] = z[steps], zd[steps]
             first = last
-        T_out, a_out = np.empty((n, 4)), np.empty((n, 5))
+        T_out, a_out = [], []
         T, a = self.matrices[-1].reshape(4).tolist(), self._nominal[-1].tolist()
         zeta, zeta_dot = zeta.tolist(), zeta_dot.tolist()
         h, h2, h6, rates = dt, 0.5 * dt, dt / 6.0, self._rates
 
-        def ahead(x, step, k):
-            return [xi + step * ki for xi, ki in zip(x, k, strict=True)]
+        def ahead5(x, step, k):
+            return x[0] + step * k[0], x[1] + step * k[1], x[2] + step * k[2], x[3] + step * k[3], x[4] + step * k[4]
+
+        def ahead4(x, step, k):
+            return x[0] + step * k[0], x[1] + step * k[1], x[2] + step * k[2], x[3] + step * k[3]
+
+        def rk4(x, k1, k2, k3, k4, i):
+            return x[i] + h6 * (k1[i] + 2 * k2[i] + 2 * k3[i] + k4[i])
 
         for m in range(n):
             (z0, zh, z1), (d0, dh, d1) = zeta[m], zeta_dot[m]
             ka1, kt1 = rates(z0, d0, a, T)
-            ka2, kt2 = rates(zh, dh, ahead(a, h2, ka1), ahead(T, h2, kt1))
-            ka3, kt3 = rates(zh, dh, ahead(a, h2, ka2), ahead(T, h2, kt2))
-            ka4, kt4 = rates(z1, d1, ahead(a, h, ka3), ahead(T, h, kt3))
-            a = [x + h6 * (k1 + 2 * k2 + 2 * k3 + k4) for x, k1, k2, k3, k4 in zip(a, ka1, ka2, ka3, ka4, strict=True)]
-            T = [x + h6 * (k1 + 2 * k2 + 2 * k3 + k4) for x, k1, k2, k3, k4 in zip(T, kt1, kt2, kt3, kt4, strict=True)]
-            T_out[m], a_out[m] = T, a
-        return T_out.reshape(n, 2, 2), a_out
+            ka2, kt2 = rates(zh, dh, ahead5(a, h2, ka1), ahead4(T, h2, kt1))
+            ka3, kt3 = rates(zh, dh, ahead5(a, h2, ka2), ahead4(T, h2, kt2))
+            ka4, kt4 = rates(z1, d1, ahead5(a, h, ka3), ahead4(T, h, kt3))
+            a = (rk4(a, ka1, ka2, ka3, ka4, 0), rk4(a, ka1, ka2, ka3, ka4, 1), rk4(a, ka1, ka2, ka3, ka4, 2),
+                 rk4(a, ka1, ka2, ka3, ka4, 3), rk4(a, ka1, ka2, ka3, ka4, 4))
+            T = (rk4(T, kt1, kt2, kt3, kt4, 0), rk4(T, kt1, kt2, kt3, kt4, 1), rk4(T, kt1, kt2, kt3, kt4, 2),
+                 rk4(T, kt1, kt2, kt3, kt4, 3))
+            T_out.append(T)
+            a_out.append(a)
+        return np.array(T_out).reshape(n, 2, 2), np.array(a_out)
 
 
 @dataclass(frozen=True)
@@ -315,16 +319,18 @@ def shape_from_frame(gamma: np.ndarray, T: np.ndarray, centre: np.ndarray) -> np
     p_y^2 = |d|^2``), so the covariance is an average of the robots' inputs and nothing else. (Reading ``s1, s2``
     from channels 4 and 5 alone, as the paper does, mixes variances along every robot's own axis estimate, which
     is ill-conditioned whenever the shape is nearly round.) The covariance then maps back with ``C = T C_y T^T``.
+
+    The products are written out, not ``T @ C_y @ T^T``: the BLAS behind ``@`` fuses multiply-adds (an FMA, with
+    its own rounding), which one robot's floats (core.scalar.shape_from_frame, an agent's) cannot repeat.
     """
     trace = gamma[..., 4] + gamma[..., 5]
     cxx, cyy, cxy = 0.5 * (trace + gamma[..., 3]), 0.5 * (trace - gamma[..., 3]), 0.5 * gamma[..., 2]
-    cov_y = np.empty(np.shape(cxx) + (2, 2))
-    cov_y[..., 0, 0], cov_y[..., 0, 1], cov_y[..., 1, 0], cov_y[..., 1, 1] = cxx, cxy, cxy, cyy
-    cov = T @ cov_y @ np.swapaxes(T, -1, -2)
-    sxx, syy, sxy = cov[..., 0, 0], cov[..., 1, 1], cov[..., 0, 1]
+    a, b, c, e = T[..., 0, 0], T[..., 0, 1], T[..., 1, 0], T[..., 1, 1]
+    m00, m01, m10, m11 = a * cxx + b * cxy, a * cxy + b * cyy, c * cxx + e * cxy, c * cxy + e * cyy  # T C_y
+    sxx, sxy, syy = m00 * a + m01 * b, m00 * c + m01 * e, m10 * c + m11 * e  # (T C_y) T^T
     th = wrap_axis(0.5 * np.arctan2(2 * sxy, sxx - syy))
-    c, s = np.cos(th), np.sin(th)
-    s1 = c * c * sxx + 2 * c * s * sxy + s * s * syy
-    s2 = s * s * sxx - 2 * c * s * sxy + c * c * syy
-    mu = np.einsum("...ij,...j->...i", T, gamma[..., 0:2]) + centre
-    return stack_last(mu[..., 0], mu[..., 1], th, s2, s1)
+    cs, sn = np.cos(th), np.sin(th)
+    s1 = cs * cs * sxx + 2 * cs * sn * sxy + sn * sn * syy
+    s2 = sn * sn * sxx - 2 * cs * sn * sxy + cs * cs * syy
+    return stack_last(a * gamma[..., 0] + b * gamma[..., 1] + centre[..., 0],
+                      c * gamma[..., 0] + e * gamma[..., 1] + centre[..., 1], th, s2, s1)
