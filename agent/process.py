@@ -570,7 +570,7 @@ class Agent:
         x, age = None, 0.0
         if state is not None and t - state[1] <= self.sc.network.state_timeout_s:
             m = state[0]
-            x = np.array([m["x"], m["y"], m["heading"], m["steering"]])
+            x = (m["x"], m["y"], m["heading"], m["steering"])
             # how old it is now, on the world's clock (a loop late on its tick computes from a state the vehicle has
             # driven on from meanwhile; a bridge's states are stamped in Unix time: since it came); a lock-step
             # world waits for the command before it moves on

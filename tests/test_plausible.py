@@ -56,6 +56,8 @@ def field_value(spec):
         "seen": st.lists(st.one_of(st.tuples(ids, st.integers(-2**64, 2**64)).flatmap(
             lambda it: st.lists(numbers, min_size=4, max_size=4).map(lambda rest: [*it, *rest])),
             st.lists(numbers, max_size=7)), max_size=4),
+        "bodies": st.lists(st.one_of(ids.flatmap(lambda i: st.lists(numbers, min_size=6, max_size=6).map(
+            lambda rest: [i, *rest])), st.lists(numbers, max_size=8)), max_size=4),
     }[spec]
 
 
