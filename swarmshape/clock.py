@@ -213,9 +213,10 @@ class SimClock(Clock):
 
 HOLDOVER_TICKS = 0.25  # on the world's clock, a sample this late (in ticks) is taken as lost: the clock runs on
 # Cut off from the world, the clock runs on this long and stops: long enough that its vehicle state goes stale and the
-# agent commands stops, its neighbours time out, and the samples of a world it refuses come as a stream and are
-# taken (100 at 50 Hz: 2 s) before it stops.
-RUN_ON_S = 2.5
+# agent commands stops, its neighbours time out, the samples of a world it refuses come as a stream and are taken
+# (100 at 50 Hz: 2 s) before it stops, and a host cut off for a few seconds keeps its agents ticking (commanding
+# stops, judging their links) until it is back.
+RUN_ON_S = 10.0
 # How far samples may put the clock ahead of where it reckons the world is, in all (refilled over AHEAD_REFILL_S), and
 # one sample at most: a world's own samples come at most that much sooner than the soonest before them.
 MAX_AHEAD_S = 0.25
