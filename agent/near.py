@@ -62,9 +62,9 @@ class NearTable:
                             self.silent_after_s, self.size)
         self.latest[j] = (m["t"], m["x"], m["y"], m["vx"], m["vy"], m["radius"], deep)
         for s, x, y, vx, vy, r, t in m.get("silent", ()):  # robots the sender holds that fell silent
-            held = self.latest.get(s)
-            if s != self.rid and s in self.ids and t <= m["t"] and 0 < r <= MAX_RADIUS_M and (held is None
-                                                                                            or held[0] < t):
+            held = self.latest.get(s)  # taken if newer than what it holds, or as new as a word it would forget
+            if s != self.rid and s in self.ids and t <= m["t"] and 0 < r <= MAX_RADIUS_M and (
+                    held is None or held[0] < t or (held[0] == t and not held[6])):
                 self.latest[s] = (t, x, y, vx, vy, r, True)
 
     def seen(self, now: float) -> list[Seen]:

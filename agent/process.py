@@ -34,7 +34,7 @@ import zenoh
 
 from swarmshape import plausible, protocol
 from swarmshape.clock import Clock, SimClock, WallClock, world_clock
-from swarmshape.core.safety import Seen
+from swarmshape.core.safety import ANNOUNCE_EVERY, Seen
 from swarmshape.operator_stop import DUPLICATE, TAKEN, StopLatch, StopOrder, latch_path
 from swarmshape.protocol import DropCounter, Keys, Order, ProtocolError
 from swarmshape.radio import LOCKSTEP_WAIT_S, LockstepReceiver, RadioModel, RadioReceiver, held_ticks
@@ -464,7 +464,7 @@ class Agent:
                         self.stats.jitter_ms.append(self.clock.lateness(t) * 1e3)
                         del self.stats.jitter_ms[:-1000]
                         sent = self._send_tick(out, t, pub_cmd, pub_cons, pub_tel, pub_state)
-                        if self.near is not None and out.near is not None:
+                        if self.near is not None and out.near is not None and k % ANNOUNCE_EVERY == 0:
                             self._announce(session, out.near, t)
                         if pub_copy is not None and sent is not None and behind <= 0:  # a late loop sends none
                             self._send_copies(pub_copy, sent, released, dt, stop)

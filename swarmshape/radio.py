@@ -353,7 +353,9 @@ class NearBoard:
                                            np.hypot(v[:, 2] - here[i, 2], v[:, 3] - here[i, 3]), silent_s, self.reach_m)
         for c in silent:  # an announcement passes on the silent robots its sender holds (agent.near)
             for dst, src, _ in arrived:
-                passed = gone[src, c] & (self.held[src, c] > self.held[dst, c]) & (dst != c)
+                # taken if newer than what the receiver holds, or as new as a word it would forget
+                passed = gone[src, c] & (dst != c) & ((self.held[src, c] > self.held[dst, c])
+                                                      | ((self.held[src, c] == self.held[dst, c]) & ~self.deep[dst, c]))
                 self.held[dst[passed], c] = self.held[src[passed], c]
                 self.value[dst[passed], c] = self.value[src[passed], c]
                 self.deep[dst[passed], c] = True

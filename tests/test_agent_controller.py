@@ -5,7 +5,7 @@ import pytest
 
 from swarmshape.agent.robot import RobotController
 from swarmshape.core.frame import Anchor
-from swarmshape.core.safety import Seen
+from swarmshape.core.safety import ANNOUNCE_EVERY, Seen
 from swarmshape.core.vehicle import integrate
 from swarmshape.protocol import ProtocolError
 from swarmshape.radio import LockstepReceiver, NearBoard, SwarmRadio
@@ -154,9 +154,10 @@ def test_agents_stepped_in_process_are_the_simulator_exactly(radio):
             x[i] = integrate(x[i], np.array([out[i].cmd["speed"], out[i].cmd["steer_rate"]]), dt, sc.vehicle)
             anchors.add(None if robots[i].anchor is None else robots[i].anchor.key)
         sent = {i: out[i].consensus for i in ids}
-        near.send(k, np.array([[out[i].near["x"], out[i].near["y"]] for i in ids]),
-                  np.array([[out[i].near["vx"], out[i].near["vy"]] for i in ids]),
-                  np.array([i in live for i in ids]), sc.radio.loss)
+        if k % ANNOUNCE_EVERY == 0:
+            near.send(k, np.array([[out[i].near["x"], out[i].near["y"]] for i in ids]),
+                      np.array([[out[i].near["vx"], out[i].near["vy"]] for i in ids]),
+                      np.array([i in live for i in ids]), sc.radio.loss)
         arrived, delay = air.draw(np.full(len(edges), sc.radio.loss), np.array([a in live and b in live
                                                                                 for a, b in pairs]))
         heard = air.arrivals(pairs, arrived, delay, k, set(ids))

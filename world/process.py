@@ -31,7 +31,7 @@ import zenoh
 
 from swarmshape import protocol
 from swarmshape.agent.ring import CountingRing
-from swarmshape.core.safety import Decoupling, contacts_at
+from swarmshape.core.safety import ANNOUNCE_EVERY, Decoupling, contacts_at
 from swarmshape.core.vehicle import output
 from swarmshape.operator_stop import DUPLICATE, TAKEN, StopLatch, StopOrder
 from swarmshape.pace import Pace, SkipMeter
@@ -353,7 +353,7 @@ class World:
                 self._step_failed(exc)
             answered = self._await_commands(k, stop, pub_events, seq)
             try:
-                if near is not None:
+                if near is not None and k % ANNOUNCE_EVERY == 0:
                     self._near_send(near, ids, k)
                 self._integrate(dt)
                 self.stats.steps += 1

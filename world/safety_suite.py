@@ -64,6 +64,8 @@ def cases() -> dict[str, dict[str, Any]]:
         out[f"fail-{r}-lossy"] = _paper(faults=[{"kind": "disable", "at": 20.0, "robot": r}], radio=LOSSY_RADIO)
     for seed in range(1, 21):
         out[f"random-{seed}"] = _random(seed)
+    out["failed-on-path"] = _paper(duration_s=15.0, metrics={"window_start_s": 10.0},  # robots a cell away from it
+                                   faults=[{"kind": "disable", "at": 5.0, "robot": 9}])
     out["squeezed"] = _paper(trajectory={"kind": "winding_road", "s1": 0.15, "s2": 0.15})
     robots = [dict(r) for r in load_table(None)["robots"]]
     robots[-1] = {**robots[-1], "state": [36.0, 1.0, 1.2, 0.0], "join_at": 25.0}  # on the road, ahead of the swarm
@@ -80,8 +82,8 @@ def cases() -> dict[str, dict[str, Any]]:
 
 
 # the cases the test suite runs in-process (a few of each kind: the full suite is `swarm safety`)
-QUICK = ("fail-4", "fail-7", "fail-8", "fail-7-lossy", "random-1", "random-20", "squeezed", "join-on-path", "reverse",
-         "fence-across-road", "obstacle-on-road")
+QUICK = ("fail-4", "fail-7", "fail-8", "fail-7-lossy", "failed-on-path", "random-1", "random-20", "squeezed",
+         "join-on-path", "reverse", "fence-across-road", "obstacle-on-road")
 
 COLUMNS = ("case", "robots", "how", "min_separation_m", "collisions", "fence_violations", "obstacle_hits",
            "blocked_longest_s", "blocked_robot_s", "tracking_rms_mu", "passed", "warnings")

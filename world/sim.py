@@ -34,7 +34,16 @@ from swarmshape.core.frame import (
     shape_from_frame,
     to_frame,
 )
-from swarmshape.core.safety import Circle, Decoupling, Seen, constraints, guard, polygon_distance, polygon_edges
+from swarmshape.core.safety import (
+    ANNOUNCE_EVERY,
+    Circle,
+    Decoupling,
+    Seen,
+    constraints,
+    guard,
+    polygon_distance,
+    polygon_edges,
+)
 from swarmshape.core.vehicle import decoupling_matrix, integrate, output
 from swarmshape.metrics import Series
 from swarmshape.radio import NearBoard, PerfectBoard, SwarmRadio, held_ticks
@@ -163,7 +172,8 @@ class SimGuard:
         if self.exact:  # what each robot announces, computed as its agent does (agent.robot), to the bit
             velocity = np.array([Decoupling.at(x[i], vp, dt).velocity((u[i, 0], u[i, 1]))
                                  for i, vp in enumerate(self.vehicles)]).reshape(-1, 2)
-        b.send(tick, q, velocity, sending, loss)
+        if tick % ANNOUNCE_EVERY == 0:
+            b.send(tick, q, velocity, sending, loss)
         return changed
 
 

@@ -49,6 +49,9 @@ BLOCKED_MIN_SPEED = 0.05  # m/s: below this nominal speed a robot is standing, n
 # a loop that falls behind by a tick or two (a loaded machine) must not leave its robot on a command the filter
 # judged for one tick only.
 HOLD_TICKS = 3
+# A robot announces where it is every this many ticks (its own tick's number a multiple of it): half the traffic of
+# every tick, for announcements at most a tick older
+ANNOUNCE_EVERY = 2
 TIE_BREAK_RAD = math.pi / 4  # a robot blocked for long turns its nominal velocity this far clockwise ("keep right"),
 # and this much further for each blocked_after_s it stays blocked
 
