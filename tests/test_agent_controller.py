@@ -110,6 +110,7 @@ def test_agents_stepped_in_process_are_the_simulator_exactly(radio):
     robot 2 failing, produce the simulator's estimates and vehicle states bit for bit, anchors of the formation
     frame included; with no loss and with 20 % loss in bursts and a jitter that reorders messages."""
     sc = from_dict({**load_table(None), "duration_s": 12.0, "metrics": {"window_start_s": 1.0}, "radio": radio,
+                    "safety": {"enabled": True},
                     "faults": [{"kind": "disable", "at": 6.0, "robot": 2}]})
     s = simulate(sc, SimOptions(mode="rate")).series
     dt, (ids, edges) = 1.0 / sc.rate_hz, edge_index(sc)

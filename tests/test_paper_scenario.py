@@ -77,12 +77,8 @@ def test_fifty_hertz_version_stays_stable_and_close(runs):
 def test_on_a_radio_of_100_ms_with_jitter_and_20_percent_loss_the_swarm_tracks_and_estimates():
     """The radio the project is built for: 100 +- 20 ms one way, messages reordered, a fifth lost, and robot 2
     failing at 20 s. Tracking within 5 cm and 0.03 rad, every estimate within 0.1 m of the centre, and the
-    consensus invariant held. Over this radio each robot hears the others' announcements 0.1 s late, and the
-    safety filter holds robots back near the failed robot until about 28 s; the estimates are judged from 34 s,
-    once they have re-converged (measured with the window from 30 s: RMS 6.7, 3.8 mm, 2.8 mrad; the estimates
-    0.19 m at 30 s, under 0.07 m from 32 s)."""
-    sc = from_dict({**load_table(None), "radio": {"delay_s": 0.1, "jitter_s": 0.02, "loss": 0.2},
-                    "metrics": {"window_start_s": 34.0}})
+    consensus invariant held (measured: RMS 8.3, 6.3 mm, 0.4 mrad; estimate 14, 19 mm; invariant p99 0.033)."""
+    sc = from_dict({**load_table(None), "radio": {"delay_s": 0.1, "jitter_s": 0.02, "loss": 0.2}})
     res = simulate(sc, SimOptions(mode="rate"))
     summary = summarize(res.series, scenario=sc.name, duration_s=sc.duration_s, rate_hz=res.rate_hz,
                         wall_s=res.wall_s, metric_start_s=sc.metric_start_s)

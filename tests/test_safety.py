@@ -190,6 +190,7 @@ def test_contacts_are_judged_on_discs_around_the_points():
 def scenario(**tables):
     t = load_table(None)
     t.update(tables)
+    t["safety"] = {"enabled": True, **t.get("safety", {})}
     return from_dict(t)
 
 
@@ -199,7 +200,7 @@ def test_the_scenario_refuses_what_the_filter_cannot_hold():
     robots[1]["state"] = [robots[0]["state"][0] + 0.3, robots[0]["state"][1], robots[0]["state"][2],
                           robots[0]["state"][3]]
     with pytest.raises(ScenarioError, match=r"robots 1 and 2 start 0.300 m apart"):
-        from_dict({**t, "robots": robots})
+        from_dict({**t, "robots": robots, "safety": {"enabled": True}})
     with pytest.raises(ScenarioError, match="below the sum of the two largest robot radii"):
         scenario(safety={"min_separation_m": 0.5})
     with pytest.raises(ScenarioError, match="not convex"):
@@ -217,7 +218,7 @@ def test_the_scenario_refuses_what_the_filter_cannot_hold():
 
 
 def test_a_random_layout_keeps_the_separation():
-    t = {"name": "r", "layout": {"kind": "random", "count": 30, "seed": 3, "area": 8.0},
+    t = {"name": "r", "layout": {"kind": "random", "count": 30, "seed": 3, "area": 8.0}, "safety": {"enabled": True},
          "graph": {"kind": "random_geometric", "radius": 4.0}, "trajectory": {"kind": "winding_road"}}
     sc = from_dict(t)
     q = np.array([output(np.array(r.state), sc.vehicle) for r in sc.robots])

@@ -39,6 +39,7 @@ def _paper(**changes: Any) -> dict[str, Any]:
     t = load_table(None)
     t.update({"duration_s": 40.0, "metrics": {"window_start_s": 30.0}, "faults": []})
     t.update(changes)
+    t["safety"] = {"enabled": True, **t.get("safety", {})}
     return t
 
 
@@ -53,7 +54,7 @@ def _random(seed: int) -> dict[str, Any]:
             "graph": {"kind": "random_geometric", "radius": 4.0},
             "trajectory": {"kind": "line", "origin": [side / 2, side / 2], "heading": 0.3 * seed, "speed": 0.5,
                            "s1": spread, "s2": spread},
-            "faults": [{"kind": "disable", "at": 8.0, "robot": 1 + seed % n}]}
+            "faults": [{"kind": "disable", "at": 8.0, "robot": 1 + seed % n}], "safety": {"enabled": True}}
 
 
 def cases() -> dict[str, dict[str, Any]]:

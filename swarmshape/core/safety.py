@@ -78,7 +78,7 @@ class SafetyParams:
     """What the filter keeps, per swarm (the scenario's ``[safety]`` and ``[[obstacles]]``; each robot's radius is
     its vehicle's, ``[vehicle] radius_m``)."""
 
-    enabled: bool = True
+    enabled: bool = False  # [safety] enabled = true turns it on (docs/safety.md says why not yet by default)
     min_separation: float = 0.7  # m: between two robots' look-ahead points (at least the sum of their radii)
     rate: float = 10.0  # 1/s: a gap may close by at most rate * dt of itself per tick (the barrier's class-K gain)
     range_m: float = 3.0  # m: bodies whose gap is beyond this are not constraints this tick
