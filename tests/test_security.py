@@ -80,6 +80,16 @@ def _mode(p: Path) -> int:
 
 
 # ----------------------------------------------------------------------------- swarm keys
+
+def opened(opts: ZenohOptions) -> bool:
+    """Whether a session with these options opens (within 1.5 s) at all: a refused one raises."""
+    opts.extra_json5["connect/timeout_ms"] = "1500"
+    try:
+        opts.open().close()
+    except zenoh.ZError:
+        return False
+    return True
+
 def test_keys_are_private_listed_with_expiry_and_rotated_only_on_request(keys, capsys):
     d = keys["dir"]
     assert _mode(d) == 0o700
@@ -285,14 +295,6 @@ def test_no_certificate_or_another_authoritys_cannot_connect(lab):
         # are the certificates' doing
         "our agent-3 over QUIC datagrams": over_quic(secured(ZenohOptions(connect=[lab["a"]]), d, "agent-3")),
     }
-    def opened(opts: ZenohOptions) -> bool:
-        opts.extra_json5["connect/timeout_ms"] = "1500"
-        try:
-            opts.open().close()
-        except zenoh.ZError:
-            return False
-        return True
-
     with ThreadPoolExecutor(len(attempts)) as pool:  # each waits out its connect timeout: together
         results = dict(zip(attempts, pool.map(opened, attempts.values()), strict=True))
     assert [k for k, ok in results.items() if ok] == ["our agent-3 over QUIC datagrams"], results
@@ -529,14 +531,6 @@ def test_swarm_run_is_secured_by_default_and_a_client_without_a_certificate_cann
             "TLS without a certificate": ZenohOptions(connect=[f"tls/127.0.0.1:{port}"], extra_json5=dict(ca)),
             "the run's recorder": secured(ZenohOptions(connect=[f"tls/127.0.0.1:{port}"]), out / "keys", "recorder"),
         }
-
-        def opened(opts: ZenohOptions) -> bool:
-            opts.extra_json5["connect/timeout_ms"] = "1500"
-            try:
-                opts.open().close()
-            except zenoh.ZError:
-                return False
-            return True
 
         with ThreadPoolExecutor(len(attempts)) as pool:
             results = dict(zip(attempts, pool.map(opened, attempts.values()), strict=True))
