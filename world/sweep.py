@@ -37,6 +37,7 @@ import time
 import tomllib
 from collections.abc import Iterator
 from dataclasses import dataclass, field
+from multiprocessing import forkserver
 from multiprocessing.connection import Connection, wait
 from pathlib import Path
 from typing import Any
@@ -303,27 +304,62 @@ Outcome = tuple[Case, str, Any]  # a finished run, its status ("ok" or "error") 
 
 
 # ----------------------------------------------------------------------------- the local pool
-STOP_SIGNALS = {signal.SIGINT, signal.SIGTERM}
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 
 def _stop(signum: int, frame: Any) -> None:
     raise KeyboardInterrupt  # SIGTERM stops a sweep as Ctrl-C does
 
 
-@contextlib.contextmanager
-def _signals_held() -> Iterator[None]:
-    """Ctrl-C and SIGTERM wait until the block is done. A KeyboardInterrupt raised inside a finalizer that a garbage
-    collection runs (a Process object's, which closes its pipes) is printed and dropped: the sweep would go on."""
-    signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
+class StopRequests:
+    """Ctrl-C and SIGTERM noted while the pool runs, and acted on only where the pool can stop cleanly.
+
+    A handler that raised would raise wherever the main thread happens to be: between a connect and a send to the
+    forkserver (which then prints a traceback), or in a finalizer (where the interrupt is printed and dropped).
+    Masking the signals in the main thread is not enough: the kernel gives a process's signal to any thread that
+    does not mask it, numpy's BLAS threads among them, and Python then runs the handler in the main thread anyway.
+    So the handler does nothing, and the signal's byte on the wake-up pipe both wakes the pool's wait and says
+    that a stop was asked for."""
+
+    def __init__(self) -> None:
+        self.read_fd, self._write_fd = os.pipe()
+        os.set_blocking(self.read_fd, False)
+        os.set_blocking(self._write_fd, False)
+        self._previous_fd = signal.set_wakeup_fd(self._write_fd)
+        self._previous = {sig: signal.signal(sig, lambda signum, frame: None) for sig in STOP_SIGNALS}
+        self.asked = False
+
+    def check(self) -> None:
+        """Raise KeyboardInterrupt if Ctrl-C or SIGTERM came since the pool started."""
+        with contextlib.suppress(BlockingIOError):
+            self.asked |= any(b in STOP_SIGNALS for b in os.read(self.read_fd, 1024))
+        if self.asked:
+            raise KeyboardInterrupt
+
+    def close(self) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+        signal.set_wakeup_fd(self._previous_fd)
+        os.close(self.read_fd)
+        os.close(self._write_fd)
+
+
+def _start_forkserver_deaf_to_stops() -> None:
+    """Start the forkserver with Ctrl-C and SIGTERM ignored, so that it and every process it forks ignore them
+    from their first instruction. A terminal's Ctrl-C goes to the whole foreground group, and so does a
+    ``kill -- -PGID``: a case process that took Ctrl-C while it was still importing would print a traceback, and a
+    forkserver killed by SIGTERM would fail the start of the next case. Stopping the cases is the sweep's job: it
+    kills them."""
+    previous = {sig: signal.signal(sig, signal.SIG_IGN) for sig in STOP_SIGNALS}
     try:
-        yield
+        forkserver.ensure_running()
     finally:
-        signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
 
 
 def _pool_child(conn: Connection, table: dict, mode: str, seed: int | None) -> None:
     """A pool process: one run, its outcome sent back."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle: it terminates us
     result = simulate_case(table, mode, seed)
     with contextlib.suppress(BrokenPipeError):  # the sweep has gone: nobody to tell
         conn.send(result)
@@ -340,24 +376,27 @@ class Running:
 
 def pool_results(cases: list[Case], mode: str, jobs: int) -> Iterator[Outcome]:
     """Simulate each run in its own process, at most ``jobs`` at once, and yield each as it finishes. Closing the
-    generator (or Ctrl-C while it waits) terminates the running ones."""
+    generator (or Ctrl-C or SIGTERM, which raise KeyboardInterrupt here) kills the running ones."""
     ctx = mp.get_context("forkserver")
     # the heavy imports, once; not this module, whose import of swarmshape.cli would make runpy warn in every
     # case under `python -m swarmshape.cli` (multiprocessing re-runs the main module in each child)
     ctx.set_forkserver_preload(["swarmshape.world.sim", "swarmshape.scenario", "swarmshape.metrics"])
+    stops = StopRequests()
     todo, running = list(cases), []
     try:
+        _start_forkserver_deaf_to_stops()
         while todo or running:
+            stops.check()
             while todo and len(running) < jobs:
-                with _signals_held():  # so that the new process is in `running`, to be terminated with the others
-                    case = todo.pop(0)
-                    recv, send = ctx.Pipe(duplex=False)
-                    proc = ctx.Process(target=_pool_child, args=(send, case.table, mode, case.seed),
-                                       name=f"sweep-case-{case.n}", daemon=True)
-                    proc.start()
-                    send.close()
-                    running.append(Running(case, proc, recv))
-            wait([r.conn for r in running] + [r.proc.sentinel for r in running], timeout=1.0)
+                case = todo.pop(0)
+                recv, send = ctx.Pipe(duplex=False)
+                proc = ctx.Process(target=_pool_child, args=(send, case.table, mode, case.seed),
+                                   name=f"sweep-case-{case.n}", daemon=True)
+                proc.start()
+                send.close()
+                running.append(Running(case, proc, recv))
+            wait([r.conn for r in running] + [r.proc.sentinel for r in running] + [stops.read_fd], timeout=1.0)
+            stops.check()
             for r in list(running):
                 alive = r.proc.is_alive()  # before the poll: a case that sends and exits in between is not lost
                 if r.result is None and r.conn.poll():
@@ -367,19 +406,19 @@ def pool_results(cases: list[Case], mode: str, jobs: int) -> Iterator[Outcome]:
                         r.result = ("error", "the case process ended without a result")
                 if r.result is None and alive:
                     continue
-                with _signals_held():  # the process's finalizer runs here, not at a garbage collection (above)
-                    r.proc.join()
-                    exitcode = r.proc.exitcode
-                    r.proc.close()
-                    r.conn.close()
-                    running.remove(r)
+                r.proc.join()
+                exitcode = r.proc.exitcode
+                r.proc.close()
+                r.conn.close()
+                running.remove(r)
                 yield r.case, *(r.result or ("error", f"the case process died (exit code {exitcode})"))
     finally:
         for r in running:
-            r.proc.terminate()
+            r.proc.kill()  # they ignore SIGTERM (above)
         for r in running:
             r.proc.join()
             r.conn.close()
+        stops.close()
 
 
 # ----------------------------------------------------------------------------- a Dask cluster
