@@ -309,6 +309,7 @@ class NearBoard:
         self.held = np.full((n, n), -1)
         self.value = np.full((n, n, 4), np.nan)
         self.deep = np.zeros((n, n), dtype=bool)  # a body once silent (core.safety.stays_a_body)
+        self.own = np.full((n, 4), np.nan)  # each robot's own last announcement: where it hears the others from
 
     def pairs(self, point: np.ndarray, reach_m: float | None = None) -> tuple[np.ndarray, np.ndarray]:
         return near_pairs(point, reach_m or self.reach_m)
@@ -322,9 +323,11 @@ class NearBoard:
 
     def send(self, k: int, point: np.ndarray, velocity: np.ndarray, sending: np.ndarray, loss: float) -> None:
         """The announcements of tick ``k`` of the robots ``sending``: first held at tick ``k + 1 + delay``."""
-        self.sent[k % self.ring] = np.concatenate([point, velocity], axis=1)
+        self.sent[k % self.ring] = said = np.concatenate([point, velocity], axis=1)
+        sending = np.asarray(sending, dtype=bool)
+        self.own[sending] = said[sending]
         dst, src = self.pairs(point)
-        on = np.asarray(sending)[src]
+        on = sending[src]
         dst, src = dst[on], src[on]
         if not len(dst):
             return
@@ -342,7 +345,7 @@ class NearBoard:
         # the robots someone holds as fallen silent where it heard them: their last word is passed on
         gone = (self.held >= 0) & (k - self.held > self.silent_ticks) & self.deep
         silent = np.flatnonzero(gone.any(axis=0))
-        here = self.sent[(k - 1) % self.ring]  # where each receiver was, as it last announced itself
+        here = self.own
         silent_s = self.silent_ticks / self.rate_hz
         for dst, src, sent in arrived:
             newer = sent > self.held[dst, src]

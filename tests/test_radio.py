@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from swarmshape.radio import LinkChannels, LockstepReceiver, RadioModel, RadioReceiver
+from swarmshape.core.safety import ANNOUNCE_EVERY
+from swarmshape.radio import LinkChannels, LockstepReceiver, NearBoard, RadioModel, RadioReceiver
 
 
 def test_jitter_is_uniform_around_the_delay_and_never_negative():
@@ -118,3 +119,22 @@ def test_a_lockstep_receiver_refuses_what_no_honest_world_or_neighbour_sends_and
             rx.offer(2, k * dt, {"k": k, "id": 2})
             rx.due(k * dt)
     assert len(joiner._msgs) <= 40 and len(joiner._word) <= 11 and not free._held
+
+
+@pytest.mark.parametrize(("delay_s", "jitter_s"), [(0.0, 0.0), (0.02, 0.0), (0.1, 0.02), (0.05, 0.03)])
+def test_the_near_board_judges_a_body_from_where_its_receiver_last_announced_whatever_the_delay(delay_s, jitter_s):
+    """Robots announce every ANNOUNCE_EVERY ticks; an announcement that arrives on a tick after one its receiver
+    did not announce on must still be judged from the receiver's own last word (as agent.near does): a body heard
+    1 m away, both standing, stays a body if it falls silent, whenever its word arrives."""
+    board = NearBoard(2, 50.0, 1.0, delay_s, jitter_s, 7, reach_m=4.9, silent_ticks=25)
+    point, still = np.array([[0.0, 0.0], [1.0, 0.0]]), np.zeros((2, 2))
+    arrivals = 0
+    for k in range(60):
+        before = board.held.copy()
+        board.receive(k)
+        arrived = board.held != before
+        arrivals += arrived.sum()
+        assert board.deep[arrived].all(), f"tick {k}"
+        if k % ANNOUNCE_EVERY == 0:
+            board.send(k, point, still, np.array([True, True]), 0.0)
+    assert arrivals >= 40
