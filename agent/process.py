@@ -9,7 +9,7 @@ its vehicle itself and publishes the state: swarmshape/vehicle_sim.py), the
 swarm-wide mission/stop/clock/radio keys and, of other robots, only its graph
 neighbours' consensus keys and liveliness tokens.
 
-Received samples wait in bounded rings (agent/ring.py: the callback appends, nothing more) and are decoded at the
+Received samples wait in bounded rings (swarmshape/ring.py: the callback appends, nothing more) and are decoded at the
 start of each tick, in the loop's own thread: no handling in zenoh's threads contending for the interpreter
 (measured: that contention made agents miss ticks on a loaded 2-core machine), and no locks around the
 controller. A ring, not a FIFO: a full FIFO channel blocks zenoh's receive path, so one slow agent would stop
@@ -38,6 +38,7 @@ from swarmshape.core.safety import ANNOUNCE_EVERY, Seen
 from swarmshape.operator_stop import DUPLICATE, TAKEN, StopLatch, StopOrder, latch_path
 from swarmshape.protocol import DropCounter, Keys, Order, ProtocolError
 from swarmshape.radio import LOCKSTEP_WAIT_S, LockstepReceiver, RadioModel, RadioReceiver, held_ticks
+from swarmshape.ring import CountingRing
 from swarmshape.scenario import MAX_CONSENSUS_COPIES, Scenario, load, safety_warnings
 from swarmshape.security import add_keys_argument, secured
 from swarmshape.trajectory import TrajectoryError
@@ -47,7 +48,6 @@ from swarmshape.vehicle_sim import LOCKSTEP_NEEDS_WORLD, OnboardVehicle, command
 
 from .clock_offset import OffsetMeter
 from .near import NearTable, cell_of, cells_around
-from .ring import CountingRing
 from .robot import RobotController
 
 # On the world's clock a tick can come late only because its clock sample was lost on the way: the loop then runs

@@ -5,8 +5,8 @@ from hostile import telemetry
 from zenoh_fakes import Sample
 
 from swarmshape import protocol
-from swarmshape.agent.ring import CountingRing
 from swarmshape.pace import CORROBORATION, FAST_BELOW, MIN_SHARE, QUIET_WINDOWS, SLOW_ABOVE, Pace, SkipMeter
+from swarmshape.ring import CountingRing
 from swarmshape.scenario import from_dict
 from swarmshape.transport import ZenohOptions
 from swarmshape.world.process import World

@@ -1,8 +1,8 @@
-"""The agent's receive ring: a flood longer than the ring is counted, not lost without a trace."""
+"""The receive ring (the agents' and the world's): a flood longer than the ring is counted, not lost without a trace."""
 
 import threading
 
-from swarmshape.agent.ring import CountingRing
+from swarmshape.ring import CountingRing
 
 
 def test_a_ring_keeps_the_latest_and_counts_what_it_pushed_out():

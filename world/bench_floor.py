@@ -64,8 +64,8 @@ def _skeleton(role: str, endpoint: str, scenario: str | None, rid: int, epoch: f
     """One skeleton process, ticking on CLOCK_MONOTONIC from ``epoch`` until SIGTERM; then it prints how many
     ticks it ran and how many samples each subscription got from ``SETTLE_S`` after the epoch on, when every
     skeleton is up (a floor only counts if the messages flowed)."""
-    from swarmshape.agent.ring import CountingRing
     from swarmshape.protocol import Keys
+    from swarmshape.ring import CountingRing
     from swarmshape.transport import ZenohOptions, install_stop_handlers, latest_value_qos, lean_runtime
 
     lean_runtime()

@@ -30,13 +30,13 @@ import numpy as np
 import zenoh
 
 from swarmshape import protocol
-from swarmshape.agent.ring import CountingRing
 from swarmshape.core.safety import ANNOUNCE_EVERY, Decoupling, contacts_at
 from swarmshape.core.vehicle import output
 from swarmshape.operator_stop import DUPLICATE, TAKEN, StopLatch, StopOrder
 from swarmshape.pace import Pace, SkipMeter
 from swarmshape.protocol import DropCounter, Keys, Order, ProtocolError
 from swarmshape.radio import LOCKSTEP_TIMEOUT_S, NearBoard, RadioModel, SwarmRadio
+from swarmshape.ring import CountingRing
 from swarmshape.scenario import Scenario, load
 from swarmshape.security import add_keys_argument, secured
 from swarmshape.transport import ZenohOptions, install_stop_handlers, latest_value_qos
