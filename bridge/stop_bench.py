@@ -232,7 +232,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--id", type=int, default=1)
     p.add_argument("--port", type=int, default=None, help="zenoh router port on 127.0.0.1 (default: a free one)")
     args = p.parse_args(argv)
-    from swarmshape.deploy.run import free_port
+    from swarmshape.deploy.launch.run import free_port
 
     router = f"tcp/127.0.0.1:{args.port or free_port()}"
     wake(args.bridge)

@@ -156,7 +156,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--wheelbase", type=float, default=0.63)
     p.add_argument("--id", type=int, default=1)
     args = p.parse_args(argv)
-    from swarmshape.deploy.run import free_port
+    from swarmshape.deploy.launch.run import free_port
 
     datum = Datum.parse(args.datum)
     router = f"tcp/127.0.0.1:{free_port()}"

@@ -3,7 +3,7 @@
 A secured swarm (a scenario's ``[security] keys = "DIR"``) has one certificate
 authority and one certificate per identity, named by its role: ``agent-I``,
 ``bridge-I``, ``world``, ``recorder``, ``operator``, ``router-HOST``
-(``swarm keys``, deploy/keys.py, makes them). Every router listens on TLS only
+(``swarm keys``, deploy/launch/keys.py, makes them). Every router listens on TLS only
 (and, with the ``tcp+udp`` router link, on QUIC datagrams under the same TLS) and
 requires a client certificate from that authority (mutual TLS); a process
 without one cannot open a session, and plain TCP has no listener to reach.

@@ -14,7 +14,7 @@ zenoh's default peer-to-peer routing forward what their clients publish to
 every peer they are linked to, and what those send them to their clients: one
 hop, no graph to get wrong. A link that comes back declares its interests
 afresh (in one netlab heal of five it came back with its keys mismapped, which
-the route watch mends: deploy/routewatch.py). The price is that every pair of
+the route watch mends: deploy/routing/routewatch.py). The price is that every pair of
 hosts needs its own link (hosts.py refuses a mesh with a pair missing), which
 on an IP network costs one connection. Gossip is off: a peer dials only the
 hosts its scenario names, so no two peers dial each other (docs/operations.md,

@@ -1,7 +1,7 @@
 """Three hosts' routers under cycles of partition and heavy loss: how soon each host hears each other again.
 
-The measurement behind deploy/beats.py (docs/operations.md, *The routers' beats*). Three network namespaces, each
-with a real ``swarm router`` (``--link`` as given) and a client of it that publishes a robot-sized burst every
+The measurement behind deploy/routing/beats.py (docs/operations.md, *The routers' beats*). Three network namespaces,
+each with a real ``swarm router`` (``--link`` as given) and a client of it that publishes a robot-sized burst every
 50 ms: nine best-effort samples and one reliable, 300 bytes each. Each cycle cuts host b off for 5 s, heals it, and
 8 s later puts 30 % loss on every link for 10 s, then clears it for 8 s. After each heal and each end of loss the
 script prints, for every ordered pair of hosts, how long until the listener heard the talker at half its rate
@@ -53,7 +53,7 @@ while True:
 
 def run(out: Path, cycles: int, link: str) -> list[tuple[float, str]]:
     sys.path.insert(0, str(REPO))
-    from swarmshape.deploy.netlab import NetnsLab
+    from swarmshape.deploy.netlab.namespaces import NetnsLab
 
     env = {"PYTHONPATH": str(REPO)}
     events: list[tuple[float, str]] = []

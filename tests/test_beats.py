@@ -1,5 +1,5 @@
-"""The routers' beats (deploy/beats.py): when a host's router finds that another no longer routes to it, and when it
-must not (a stall under loss, a transport zenoh is closing, a peer that is not a router, a late beat)."""
+"""The routers' beats (deploy/routing/beats.py): when a host's router finds that another no longer routes to it, and
+when it must not (a stall under loss, a transport zenoh is closing, a peer that is not a router, a late beat)."""
 
 from __future__ import annotations
 
@@ -14,7 +14,8 @@ import msgspec
 from hypothesis import given
 from hypothesis import strategies as st
 
-from swarmshape.deploy.beats import (
+from swarmshape.deploy.launch.run import free_port, wait_for_port
+from swarmshape.deploy.routing.beats import (
     AGE_SKEW_S,
     BEAT_KEY,
     MAX_PEERS,
@@ -24,7 +25,6 @@ from swarmshape.deploy.beats import (
     decode_beat,
     encode_beat,
 )
-from swarmshape.deploy.run import free_port, wait_for_port
 from swarmshape.transport import ZenohOptions, client_options
 
 REPO = Path(__file__).resolve().parents[1]

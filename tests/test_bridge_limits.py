@@ -17,8 +17,8 @@ from swarmshape.bridge.cli import config_from_args
 from swarmshape.cli import build_parser
 from swarmshape.cli import main as swarm_main
 from swarmshape.clock import SimClock
-from swarmshape.deploy.run import run_deployment
-from swarmshape.deploy.vehicles import bridge_args
+from swarmshape.deploy.launch.run import run_deployment
+from swarmshape.deploy.launch.vehicles import bridge_args
 from swarmshape.protocol import encode
 from swarmshape.scenario import ScenarioError, dump_toml, from_dict
 from swarmshape.transport import ZenohOptions

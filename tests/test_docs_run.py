@@ -19,7 +19,7 @@ from pathlib import Path
 
 import pytest
 
-from swarmshape.deploy.run import free_port
+from swarmshape.deploy.launch.run import free_port
 
 REPO = Path(__file__).resolve().parents[1]
 PAGES = ["tutorial.md"]

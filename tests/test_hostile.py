@@ -44,9 +44,9 @@ from hostile import (
 from test_processes import shape_errors_at, small_scenario, wait_sim_time
 from test_processes import skipped_between as ticks_skipped
 
-from swarmshape.deploy.log_series import series_from_log
-from swarmshape.deploy.mcap_log import load_log
-from swarmshape.deploy.run import run_deployment
+from swarmshape.deploy.launch.run import run_deployment
+from swarmshape.deploy.recording.log_series import series_from_log
+from swarmshape.deploy.recording.mcap_log import load_log
 from swarmshape.protocol import Keys
 from swarmshape.transport import ZenohOptions
 
@@ -480,7 +480,7 @@ def test_an_error_in_the_tick_commands_a_stop_that_says_why_and_the_loop_goes_on
     from swarmshape import protocol
     from swarmshape.agent.process import Agent
     from swarmshape.clock import SimClock
-    from swarmshape.deploy.run import free_port
+    from swarmshape.deploy.launch.run import free_port
     from swarmshape.transport import router_options
 
     sc, _ = small_scenario(tmp_path, "tickerr")

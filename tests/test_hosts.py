@@ -12,9 +12,9 @@ from pathlib import Path
 import pytest
 
 from swarmshape.agent.clock_offset import BUCKET_S, WINDOW_S, OffsetMeter
-from swarmshape.deploy import netrun
-from swarmshape.deploy.run import Deployment
-from swarmshape.deploy.systemd import exec_start, write_deployment
+from swarmshape.deploy.launch.run import Deployment
+from swarmshape.deploy.launch.systemd import exec_start, write_deployment
+from swarmshape.deploy.netlab.run import _check, run_netlab
 from swarmshape.hosts import host_sysctls, router_endpoints, sysctls_unlike
 from swarmshape.scenario import ScenarioError, dump_toml, from_dict, load
 
@@ -139,7 +139,7 @@ def test_network_faults_are_kept_apart_from_the_worlds_robot_faults():
                                                        ("restart_router", 9.0)]
     assert sc.net_faults[0].link == ("a", "c") and sc.net_faults[1].hosts == ("b",)
     with pytest.raises(ValueError, match="kill_host of host 'a', which runs the world"):
-        netrun._check(from_dict({**table(), "faults": [{"kind": "kill_host", "at": 1.0, "host": "a"}]}))
+        _check(from_dict({**table(), "faults": [{"kind": "kill_host", "at": 1.0, "host": "a"}]}))
 
 
 def _deploy(*args: str) -> subprocess.CompletedProcess:
@@ -182,7 +182,7 @@ def test_deploy_is_secured_by_default_and_each_host_carries_only_its_credentials
     folder has the authority's certificate and its own identities, never the authority's key."""
     import stat
 
-    from swarmshape.deploy.systemd import host_credentials
+    from swarmshape.deploy.launch.systemd import host_credentials
     from swarmshape.security import Credentials
 
     out = tmp_path / "deploy"
@@ -244,15 +244,15 @@ def test_run_host_refuses_what_it_cannot_do(tmp_path):
 
 
 def test_netlab_without_root_says_it_needs_root(tmp_path, monkeypatch):
-    from swarmshape.deploy import netlab
+    from swarmshape.deploy.netlab import namespaces
 
-    monkeypatch.setattr(netlab, "_unavailable", ["network namespace tests need root (ip netns, veth, nftables)"])
+    monkeypatch.setattr(namespaces, "_unavailable", ["network namespace tests need root (ip netns, veth, nftables)"])
     with pytest.raises(PermissionError, match="swarm netlab builds network namespaces: .*need root"):
-        netrun.run_netlab(str(SHIPPED), tmp_path)
+        run_netlab(str(SHIPPED), tmp_path)
     p = tmp_path / "nohosts.toml"
     p.write_text(dump_toml({k: v for k, v in table().items() if k != "hosts"}))
     with pytest.raises(ValueError, match="needs a scenario with"):
-        netrun.run_netlab(str(p), tmp_path)
+        run_netlab(str(p), tmp_path)
 
 
 def test_offset_meter_keeps_the_minimum_age_over_its_window_and_warns_once():
@@ -290,7 +290,7 @@ def test_agents_on_skewed_wall_clocks_measure_the_offset_report_it_and_warn(tmp_
     import time
 
     from swarmshape import protocol
-    from swarmshape.deploy.run import free_port, wait_for_line, wait_for_port
+    from swarmshape.deploy.launch.run import free_port, wait_for_line, wait_for_port
     from swarmshape.protocol import Keys
     from swarmshape.transport import ZenohOptions
 

@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 
 from swarmshape import protocol
-from swarmshape.deploy.log_series import series_from_log
-from swarmshape.deploy.run import run_deployment
+from swarmshape.deploy.launch.run import run_deployment
+from swarmshape.deploy.recording.log_series import series_from_log
 from swarmshape.metrics import summarize
 from swarmshape.scenario import dump_toml, load, load_table
 from swarmshape.transport import ZenohOptions

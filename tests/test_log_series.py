@@ -1,13 +1,13 @@
-"""Reading a run's log into a series (deploy/log_series.py): which robots count as running, so that the invariant
-is judged on complete ticks only."""
+"""Reading a run's log into a series (deploy/recording/log_series.py): which robots count as running, so that the
+invariant is judged on complete ticks only."""
 
 import json
 from collections import Counter
 
 import numpy as np
 
-from swarmshape.deploy.log_series import series_from_log
-from swarmshape.deploy.mcap_log import new_writer
+from swarmshape.deploy.recording.log_series import series_from_log
+from swarmshape.deploy.recording.mcap_log import new_writer
 from swarmshape.metrics import invariant_per_tick
 from swarmshape.protocol import Keys
 from swarmshape.scenario import from_dict

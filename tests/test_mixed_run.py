@@ -26,9 +26,9 @@ import pytest
 from swarmshape.bridge.geodesy import Datum
 from swarmshape.bridge.rover_emulator import RoverConfig, RoverEmulator
 from swarmshape.cli import main as swarm
-from swarmshape.deploy.log_series import series_from_log
-from swarmshape.deploy.mcap_log import load_log
-from swarmshape.deploy.run import DeployError, before_window, run_deployment
+from swarmshape.deploy.launch.run import DeployError, before_window, run_deployment
+from swarmshape.deploy.recording.log_series import series_from_log
+from swarmshape.deploy.recording.mcap_log import load_log
 from swarmshape.protocol import VEHICLE_CAN_MOVE, Keys
 from swarmshape.report import vehicle_lines
 from swarmshape.scenario import SITL_HOME, Scenario, dump_toml, load

@@ -15,7 +15,7 @@ shipped scenario says, ``tcp+udp``: TLS, and QUIC datagrams for the best-effort 
 once for both (docs/operations.md, *Router links*).
 
 Every host's share is started by the command of its unit from swarm deploy, in its namespace. The
-tests read faults.csv (deploy/netfaults.py says how each column is measured) and the recorder's series.
+tests read faults.csv (deploy/netlab/faults.py says how each column is measured) and the recorder's series.
 The bounds are stated per test; the times are those of a loaded 2-core machine, where starting a
 host's Python processes alone takes several seconds.
 
@@ -38,8 +38,10 @@ import numpy as np
 import pytest
 
 from swarmshape import pace
-from swarmshape.deploy import netfaults, netlab, netrun
-from swarmshape.deploy.mcap_log import read_messages
+from swarmshape.deploy.netlab import namespaces
+from swarmshape.deploy.netlab.faults import TOL_M
+from swarmshape.deploy.netlab.run import WORKDIR, run_netlab
+from swarmshape.deploy.recording.mcap_log import read_messages
 from swarmshape.metrics import Series, invariant_per_tick
 from swarmshape.scenario import dump_toml
 from swarmshape.world.process import PACE_WINDOW_TICKS
@@ -51,7 +53,7 @@ pytestmark = [pytest.mark.netns, pytest.mark.slow]
 
 
 def require() -> None:
-    reason = netlab.unavailable_reason()
+    reason = namespaces.unavailable_reason()
     if reason is not None:
         pytest.skip(reason)
 
@@ -102,7 +104,7 @@ def network_run(tmp_path_factory):
         {"kind": "net_loss", "at": 12.0, "loss": 0.1}, {"kind": "net_loss", "at": 18.0, "loss": 0.3},
         {"kind": "net_loss", "at": 24.0, "loss": 0.0}])
     out = tmp / "network"
-    res = netrun.run_netlab(str(path), out, quiet=True)
+    res = run_netlab(str(path), out, quiet=True)
     return res, out
 
 
@@ -115,7 +117,7 @@ def hosts_run(tmp_path_factory):
         {"kind": "partition", "at": 34.0, "hosts": ["b"]}, {"kind": "heal", "at": 39.0},
         {"kind": "restart_router", "at": 50.0, "host": "b"}])
     out = tmp / "hosts"
-    res = netrun.run_netlab(str(path), out, quiet=True)
+    res = run_netlab(str(path), out, quiet=True)
     return res, out
 
 
@@ -125,7 +127,7 @@ def test_the_units_commands_make_one_secured_swarm_across_three_namespaces(netwo
     for h in "abc":  # what ran in each namespace is the ExecStart of that host's unit, in the host's folder
         unit = (out / "deploy" / h / f"swarmshape-paper3hosts-{h}.service").read_text()
         line = next(ln for ln in unit.splitlines() if ln.startswith("ExecStart="))[len("ExecStart="):]
-        assert res["commands"][h] == line.replace(netrun.WORKDIR, str(out / "deploy" / h)).split()
+        assert res["commands"][h] == line.replace(WORKDIR, str(out / "deploy" / h)).split()
         assert f"--host {h} " in line
     s = Series.load_npz(out / "series.npz")
     assert res["summary"]["secured"] and not (out / "deploy" / "a" / "keys" / "ca.key").exists()
@@ -134,8 +136,8 @@ def test_the_units_commands_make_one_secured_swarm_across_three_namespaces(netwo
     # within the tolerance of faults.csv (0.3 m; 2-10 cm measured; on an overloaded machine the swarm took until
     # 8-10 s to get there)
     err = window(s, centre_error(s), 10.0, 12.0)
-    assert len(err) > 50 and err.max() < netfaults.TOL_M, err.max()
-    assert not [ns for ns in netlab.list_namespaces() if ns.startswith(netlab.PREFIX + f"-{os.getpid()}-")]
+    assert len(err) > 50 and err.max() < TOL_M, err.max()
+    assert not [ns for ns in namespaces.list_namespaces() if ns.startswith(namespaces.PREFIX + f"-{os.getpid()}-")]
 
 
 @pytest.mark.xfail(strict=False, reason="open (issue 33): after 30 % loss on every link ends, a pair of routers can "
@@ -305,7 +307,7 @@ def test_ctrl_c_and_a_killed_run_leave_nothing_behind(tmp_path):
         return p
 
     def mine(pid: int) -> list[str]:
-        return [ns for ns in netlab.list_namespaces() if ns.startswith(f"{netlab.PREFIX}-{pid}-")]
+        return [ns for ns in namespaces.list_namespaces() if ns.startswith(f"{namespaces.PREFIX}-{pid}-")]
 
     p = start(tmp_path / "int")
     assert len(mine(p.pid)) == 4  # three hosts and the bridge
@@ -317,7 +319,7 @@ def test_ctrl_c_and_a_killed_run_leave_nothing_behind(tmp_path):
     assert len(left) == 4
     k.kill()
     k.wait()
-    assert mine(k.pid) == left and any(netlab.namespace_pids(ns) for ns in left)
-    with netlab.NetnsLab(["a", "b"]) as lab:
+    assert mine(k.pid) == left and any(namespaces.namespace_pids(ns) for ns in left)
+    with namespaces.NetnsLab(["a", "b"]) as lab:
         assert set(left) <= set(lab.stale_removed)
     assert mine(k.pid) == []

@@ -1,6 +1,6 @@
 """The swarm across two hosts over a real network, with faults injected below zenoh.
 
-Two "hosts" are network namespaces joined by a veth pair (deploy/netlab.py):
+Two "hosts" are network namespaces joined by a veth pair (deploy/netlab/namespaces.py):
 host A (10.231.0.1) runs a zenoh router, agents 1-3, the world and the
 recorder; host B (10.231.0.2) runs a router linked to A's and agents 4-6.
 Every agent is a client of its own host's router, so all traffic between the
@@ -8,14 +8,14 @@ halves of the swarm crosses the one inter-host link: consensus on the five
 cross edges (1-4, 1-5, 2-5, 3-5, 3-6), the world's clock and the vehicle
 states of robots 4-6, their commands back, and liveliness.
 
-One observer process per host (deploy/netobserve.py, swarm netlab's, writing
+One observer process per host (deploy/netlab/observe.py, swarm netlab's, writing
 every telemetry sample; a zenoh client of that host's router) writes what its
 host sees, with receive wall times, to a JSON-lines file: the clock, every
 agent's telemetry (mode and neighbours) and liveliness. The tests wait on it
 (simulated time reached), and the two files side by side give the one-way
 latency across the link of the same sample. The recorder's MCAP (host A) gives the time series.
 
-Faults (host B's veth, both directions; deploy/netlab.py): a random fraction of
+Faults (host B's veth, both directions; deploy/netlab/namespaces.py): a random fraction of
 packets dropped (5 % then 20 % in one run), a full partition for 6 s, and, with
 the routers linked by TCP and UDP (best-effort samples on UDP), 20 % loss then
 20 ms +- 5 ms of delay with the same loss. ``SWARMTEST_LIGHT_LOSS`` / ``SWARMTEST_HEAVY_LOSS`` (percent)
@@ -45,8 +45,8 @@ import numpy as np
 import pytest
 from test_processes import invariant_by_tick, shape_errors_at, small_scenario
 
-from swarmshape.deploy import netlab as netns
-from swarmshape.deploy.netobserve import Tail
+from swarmshape.deploy.netlab import namespaces as netns
+from swarmshape.deploy.netlab.observe import Tail
 from swarmshape.hosts import host_sysctls
 from swarmshape.metrics import invariant_per_tick
 from swarmshape.scenario import Network
@@ -70,7 +70,7 @@ def require() -> None:
 
 # ----------------------------------------------------------------------------- the observer
 class Observed:
-    """A host's observer's file (deploy/netobserve.py, every telemetry sample), read incrementally while it grows;
+    """A host's observer's file (deploy/netlab/observe.py, every telemetry sample), read incrementally while it grows;
     receive wall times as integer ns, to compare with ``time.time_ns()``."""
 
     def __init__(self, path: Path):
@@ -153,8 +153,8 @@ def two_host_run(tmp: Path, name: str, duration_s: float, window_start_s: float,
 
     ``during(lab, obs, marks)`` runs in this thread once the world's clock is running (inject faults there).
     """
-    from swarmshape.deploy.log_series import series_from_log
-    from swarmshape.deploy.mcap_log import load_log
+    from swarmshape.deploy.recording.log_series import series_from_log
+    from swarmshape.deploy.recording.mcap_log import load_log
 
     out = tmp / name
     out.mkdir(parents=True)
@@ -182,7 +182,7 @@ def two_host_run(tmp: Path, name: str, duration_s: float, window_start_s: float,
                                                                "--connect", ea), env)
             for h, ep in (("a", ea), ("b", eb)):
                 procs[f"observer_{h}"] = lab.spawn(h, f"observer_{h}", [
-                    sys.executable, "-m", "swarmshape.deploy.netobserve", "--connect", ep, "--name", sc.name,
+                    sys.executable, "-m", "swarmshape.deploy.netlab.observe", "--connect", ep, "--name", sc.name,
                     "--out", str(out / f"observed_{h}.jsonl"), "--telemetry-every", "1"], env)
                 run.obs[h] = Observed(out / f"observed_{h}.jsonl")
             procs["recorder"].wait_for_line("ready", 30)
@@ -243,7 +243,8 @@ def pct(a: np.ndarray, q: float) -> float:
 
 # ----------------------------------------------------------------------------- the lab itself
 def test_lab_links_hosts_injects_faults_and_leaves_nothing_behind(tmp_path):
-    """deploy/netlab.py: three hosts on a bridge, private addresses only inside, loss, partition, full clean-up."""
+    """deploy/netlab/namespaces.py: three hosts on a bridge, private addresses only inside, loss, partition, full
+    clean-up."""
     require()
     # a namespace left by a crashed run (its owner process is gone) is removed on entry
     dead = subprocess.Popen(["true"])
@@ -965,7 +966,8 @@ def test_best_effort_link_the_swarm_tracks_through_delay_jitter_and_loss(udp_run
     trip plus a tick old (B's agents tick on a clock that is itself 20 ms late), and the swarm keeps tracking.
     Once the link is clean again the whole swarm is within the baseline's bounds. (It was marked as expected to
     fail after fresh-clone runs failed at the run's very end: robots whose last telemetry was lost to the
-    shutdown were left out of the last sample's true shape. deploy/log_series.py now keeps them to the end.)"""
+    shutdown were left out of the last sample's true shape. deploy/recording/log_series.py now keeps them to the
+    end.)"""
     run, m, s = udp_run, udp_run.marks, udp_run.series
     _ok_processes(run)
     assert "0 verdicts refused" in m["delayer_log"], m["delayer_log"]

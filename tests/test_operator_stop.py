@@ -23,8 +23,8 @@ from test_processes import small_scenario, wait_sim_time
 
 from swarmshape import protocol
 from swarmshape.cli import main as swarm
-from swarmshape.deploy.mcap_log import load_log
-from swarmshape.deploy.run import free_port, run_deployment
+from swarmshape.deploy.launch.run import free_port, run_deployment
+from swarmshape.deploy.recording.mcap_log import load_log
 from swarmshape.operator_stop import (
     DUPLICATE,
     MAX_AHEAD_S,

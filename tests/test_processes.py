@@ -17,11 +17,11 @@ from swarmshape import protocol
 from swarmshape.agent.process import Agent
 from swarmshape.clock import SimClock
 from swarmshape.core.shape import abstract_shape, shape_error
-from swarmshape.deploy.log_series import series_from_log
-from swarmshape.deploy.mcap_log import load_log
-from swarmshape.deploy.mission import publish_mission
-from swarmshape.deploy.record import INVALID_PER_S
-from swarmshape.deploy.run import free_port, run_deployment
+from swarmshape.deploy.launch.run import free_port, run_deployment
+from swarmshape.deploy.operator.mission import publish_mission
+from swarmshape.deploy.recording.log_series import series_from_log
+from swarmshape.deploy.recording.mcap_log import load_log
+from swarmshape.deploy.recording.record import INVALID_PER_S
 from swarmshape.metrics import invariant_per_tick, summarize
 from swarmshape.protocol import Keys
 from swarmshape.scenario import dump_toml, load

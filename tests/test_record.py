@@ -23,9 +23,9 @@ import pytest
 import zenoh
 from mcap.reader import make_reader
 
-from swarmshape.deploy.mcap_log import load_log, new_writer, read_messages, recover
-from swarmshape.deploy.record import json_schema
-from swarmshape.deploy.scene import CHANNELS as SCENE_CHANNELS
+from swarmshape.deploy.recording.mcap_log import load_log, new_writer, read_messages, recover
+from swarmshape.deploy.recording.record import json_schema
+from swarmshape.deploy.viewing.scene import CHANNELS as SCENE_CHANNELS
 from swarmshape.protocol import SCHEMA_VERSION, SCHEMAS, Keys, encode, validate
 from swarmshape.transport import client_options, router_options
 

@@ -14,8 +14,8 @@ import sys
 import time
 from pathlib import Path
 
-from swarmshape.deploy.router import CLOSE_BOUND_S
-from swarmshape.deploy.run import free_port, wait_for_port
+from swarmshape.deploy.launch.run import free_port, wait_for_port
+from swarmshape.deploy.routing.router import CLOSE_BOUND_S
 from swarmshape.transport import ZenohOptions
 
 REPO = Path(__file__).resolve().parents[1]

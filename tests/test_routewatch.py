@@ -1,7 +1,7 @@
-"""The route watch (deploy/routewatch.py): when a host's supervisor restarts its router for lost routes, and when
-it must not (a partition, a dead host, start-up, right after a restart)."""
+"""The route watch (deploy/routing/routewatch.py): when a host's supervisor restarts its router for lost routes, and
+when it must not (a partition, a dead host, start-up, right after a restart)."""
 
-from swarmshape.deploy.routewatch import (
+from swarmshape.deploy.routing.routewatch import (
     COOLDOWN_S,
     LINK_STALL_S,
     MISROUTED_S,

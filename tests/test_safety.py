@@ -229,8 +229,8 @@ def test_a_random_layout_keeps_the_separation():
 
 
 def test_the_scene_draws_the_safety_discs_the_fence_and_the_obstacles():
-    from swarmshape.deploy.scene import CHANNELS, TOPIC_ROBOTS, TOPIC_SHAPES, SafetyField, SwarmScene
-    from swarmshape.deploy.scene_plot import decoder
+    from swarmshape.deploy.recording.scene_plot import decoder
+    from swarmshape.deploy.viewing.scene import CHANNELS, TOPIC_ROBOTS, TOPIC_SHAPES, SafetyField, SwarmScene
 
     sc = scenario(safety={"fence": [[-10, -20], [80, -20], [80, 20], [-10, 20]]},
                   obstacles=[{"kind": "circle", "centre": [34.0, -2.8], "radius_m": 0.5},

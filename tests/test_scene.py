@@ -21,11 +21,11 @@ from mcap.reader import make_reader
 from websockets.sync.client import connect
 
 from swarmshape.core.shape import abstract_shape
-from swarmshape.deploy.layout import layout_json
-from swarmshape.deploy.mcap_log import load_log
-from swarmshape.deploy.run import free_port, run_deployment
-from swarmshape.deploy.scene import CHANNELS, METRICS_SCHEMA, SCENE_HZ
-from swarmshape.deploy.scene_plot import decoder, plot_scene, read_scene
+from swarmshape.deploy.launch.run import free_port, run_deployment
+from swarmshape.deploy.recording.mcap_log import load_log
+from swarmshape.deploy.recording.scene_plot import decoder, plot_scene, read_scene
+from swarmshape.deploy.viewing.layout import layout_json
+from swarmshape.deploy.viewing.scene import CHANNELS, METRICS_SCHEMA, SCENE_HZ
 from swarmshape.protocol import Keys
 from swarmshape.scenario import dump_toml, load
 
@@ -209,7 +209,8 @@ def test_scene_plot_draws_the_recorded_scene(live_run, tmp_path):
 
 def test_committed_layout_is_the_generated_one():
     committed = (REPO / "docs" / "foxglove-layout.json").read_text()
-    assert committed == layout_json(), "regenerate: python -m swarmshape.deploy.layout > docs/foxglove-layout.json"
+    assert committed == layout_json(), (
+        "regenerate: python -m swarmshape.deploy.viewing.layout > docs/foxglove-layout.json")
     text = json.dumps(json.loads(committed))
     for path in (p for p in text.split('"') if p.startswith("/scene/metrics.")):
         node = METRICS_SCHEMA

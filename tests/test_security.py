@@ -32,12 +32,12 @@ from test_processes import NEW_MISSION, shape_errors_at, small_scenario, wait_si
 
 from swarmshape import protocol
 from swarmshape.cli import main as swarm
-from swarmshape.deploy.beats import BEAT_KEY
-from swarmshape.deploy.keys import check_usable, entries
-from swarmshape.deploy.log_series import series_from_log
-from swarmshape.deploy.mcap_log import load_log
-from swarmshape.deploy.mission import publish_mission
-from swarmshape.deploy.run import free_port, run_deployment, wait_for_line
+from swarmshape.deploy.launch.keys import check_usable, entries
+from swarmshape.deploy.launch.run import free_port, run_deployment, wait_for_line
+from swarmshape.deploy.operator.mission import publish_mission
+from swarmshape.deploy.recording.log_series import series_from_log
+from swarmshape.deploy.recording.mcap_log import load_log
+from swarmshape.deploy.routing.beats import BEAT_KEY
 from swarmshape.protocol import Keys, Order, ProtocolError
 from swarmshape.scenario import ScenarioError, dump_toml, load
 from swarmshape.security import (

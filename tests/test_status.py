@@ -20,8 +20,8 @@ from test_processes import small_scenario, wait_sim_time
 
 from swarmshape import protocol
 from swarmshape.cli import main as swarm
-from swarmshape.deploy.run import run_deployment
-from swarmshape.deploy.status import MAX_NEIGHBOURS, MAX_ROBOTS, SILENT_AFTER_S, StatusBoard, fit
+from swarmshape.deploy.launch.run import run_deployment
+from swarmshape.deploy.operator.status import MAX_NEIGHBOURS, MAX_ROBOTS, SILENT_AFTER_S, StatusBoard, fit
 from swarmshape.protocol import Keys, ProtocolError
 from swarmshape.transport import ZenohOptions
 

@@ -18,10 +18,10 @@ from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
 
 from swarmshape import protocol
-from swarmshape.deploy.run import free_port
-from swarmshape.deploy.scene import CHANNELS, TOPIC_ROBOTS
-from swarmshape.deploy.view import LiveView
-from swarmshape.deploy.ws_names import FIRST_NAME, MAX_HEAD_BYTES, SDK_NAME, offered
+from swarmshape.deploy.launch.run import free_port
+from swarmshape.deploy.viewing.scene import CHANNELS, TOPIC_ROBOTS
+from swarmshape.deploy.viewing.view import LiveView
+from swarmshape.deploy.viewing.ws_names import FIRST_NAME, MAX_HEAD_BYTES, SDK_NAME, offered
 from swarmshape.protocol import Keys
 from swarmshape.transport import ZenohOptions
 

@@ -59,7 +59,7 @@ def test_wheel_in_a_fresh_virtualenv(tmp_path: Path) -> None:
     work = tmp_path / "elsewhere"
     work.mkdir()
     swarm = venv / "bin" / "swarm"
-    where = run([str(vpy), "-c", "import swarmshape.deploy.scene as m; print(m.__file__)"], work).strip()
+    where = run([str(vpy), "-c", "import swarmshape.deploy.viewing.scene as m; print(m.__file__)"], work).strip()
     assert Path(where).is_relative_to(site), where  # the wheel's copy, not the checkout's
     assert run([str(swarm), "--version"], work).strip() == f"swarmshape {_version()}"
     out = run([str(swarm), "sim", "--mode", "rate", "--duration", "31", "--out", "sim", "--no-figures", "--quiet"],

@@ -34,7 +34,7 @@ _CLK = os.sysconf("SC_CLK_TCK")
 @contextmanager
 def local_router() -> Iterator[tuple[str, subprocess.Popen]]:
     """A zenoh router of the benches' own on a free loopback port: its endpoint and process, stopped at the end."""
-    from swarmshape.deploy.run import free_port, wait_for_port
+    from swarmshape.deploy.launch.run import free_port, wait_for_port
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     router = subprocess.Popen([sys.executable, "-m", "swarmshape.cli", "router", "--listen", endpoint],
@@ -104,7 +104,7 @@ def steady_skipped_pct(mcap: Path, from_t: float, rate_hz: float) -> float | Non
     """The worst agent's share of ticks skipped from mission time ``from_t`` on (%), from the cumulative counts in
     its recorded telemetry: what it sustains once started, without the start-up's transients (all agents' first
     ticks at once, which on two cores stalled every agent of a 16-robot run for one 300-450 ms tick)."""
-    from swarmshape.deploy.mcap_log import read_messages
+    from swarmshape.deploy.recording.mcap_log import read_messages
 
     first: dict[str, tuple[float, int]] = {}
     last: dict[str, tuple[float, int]] = {}
@@ -123,7 +123,7 @@ def steady_skipped_pct(mcap: Path, from_t: float, rate_hz: float) -> float | Non
 
 def bench_processes(scenario: str | None, duration_s: float, out: Path | None = None) -> dict[str, Any]:
     """Run the scenario as processes for ``duration_s`` of mission time; returns one row of numbers."""
-    from swarmshape.deploy.run import run_deployment
+    from swarmshape.deploy.launch.run import run_deployment
 
     out = Path(out or tempfile.mkdtemp(prefix="swarm-bench-"))
     out.mkdir(parents=True, exist_ok=True)

@@ -2,9 +2,9 @@
 
 A zenoh client like any other swarm process, so any host of a running swarm can start one: it
 subscribes to the agents' telemetry, the world's events and radio model and the liveliness tokens
-(what ``deploy/scene.py`` builds the scene from), and serves the scene's channels with the Foxglove
+(what ``deploy/viewing/scene.py`` builds the scene from), and serves the scene's channels with the Foxglove
 SDK's WebSocket server, behind a proxy that also accepts the protocol's first name, ``foxglove.websocket.v1``
-(deploy/ws_names.py). Open Foxglove, *Open connection* -> *Foxglove WebSocket* -> ``ws://HOST:PORT``, then
+(deploy/viewing/ws_names.py). Open Foxglove, *Open connection* -> *Foxglove WebSocket* -> ``ws://HOST:PORT``, then
 import ``docs/foxglove-layout.json``. ``swarm run --live [PORT]`` starts one beside the recorder.
 
 Subscriptions are zenoh ring channels drained once per scene frame in the main thread (no callback

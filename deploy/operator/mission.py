@@ -15,7 +15,7 @@ from swarmshape.security import add_keys_argument
 from swarmshape.trajectory import TRAJECTORIES, from_dict
 from swarmshape.transport import ZenohOptions
 
-from .operator import open_session, operator_options, publish_copies
+from .session import open_session, operator_options, publish_copies
 
 
 def parse_params(items: list[str]) -> dict:
@@ -33,7 +33,7 @@ def parse_params(items: list[str]) -> dict:
 
 
 def publish_mission(name: str, trajectory: dict, options: ZenohOptions, repeat: int = 3) -> int:
-    """Validate and publish; returns how many times it was sent (deploy/operator.py says why copies)."""
+    """Validate and publish; returns how many times it was sent (deploy/operator/session.py says why copies)."""
     traj = from_dict(trajectory, where="mission")
     with open_session(options) as session:
         publish_copies(session, Keys(name).mission, [

@@ -9,7 +9,7 @@ also hands over the metadata records in the same single pass), chunk CRCs checke
 truncated record ends the read: every message of every complete chunk is yielded, nothing of the
 partial one. :func:`recover` rewrites that into a valid file. The readers here return the JSON
 channels (the raw keys, ``/scene/metrics``); the scene's protobuf channels are left to Foxglove and
-``deploy/scene_plot.py``.
+``deploy/recording/scene_plot.py``.
 """
 
 from __future__ import annotations

@@ -25,7 +25,7 @@ from swarmshape.scenario import load
 from swarmshape.security import Credentials, add_keys_argument
 from swarmshape.transport import ZenohOptions
 
-from .operator import open_session, operator_options, publish_copies
+from .session import open_session, operator_options, publish_copies
 
 COPIES = 4
 COPY_SPAN_S = 0.3

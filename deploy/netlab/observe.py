@@ -1,6 +1,6 @@
 """What one host of a netlab sees of the swarm, as JSON lines with receive wall times (a lab instrument).
 
-``python -m swarmshape.deploy.netobserve --connect EP --name N --out F`` runs inside a host's namespace,
+``python -m swarmshape.deploy.netlab.observe --connect EP --name N --out F`` runs inside a host's namespace,
 a zenoh client of that host's router, and writes the clock (``c``: t, ``s``: seq, ``w``), the agents'
 telemetry (one sample in ``--telemetry-every``, :data:`TELEMETRY_EVERY` by default, per robot; ``r``: robot,
 ``t``: mission time, ``n``: neighbours, ``q``: its point, ``z``: the desired shape it tracks, ``s``: seq,

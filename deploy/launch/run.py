@@ -10,7 +10,7 @@ dies is started again (its clients reconnect), so a host rides out a router rest
 Start order: a zenoh router, the recorder (waited for until it subscribes),
 with ``--live`` a ``swarm view`` serving the scene to Foxglove (waited for until it listens),
 one agent per robot (and one bridge per MAVLink robot; the world waits until every
-bridged vehicle is ready, deploy/vehicles.py), then the world, which
+bridged vehicle is ready, deploy/launch/vehicles.py), then the world, which
 waits for the agents' liveliness tokens before its clock starts. Every
 process logs to ``DIR/logs/<name>.log``. The supervisor prints progress from
 the swarm's own telemetry, reports any process that dies (exit code and last
@@ -24,7 +24,7 @@ router on the same endpoint (zenoh clients reconnect by themselves), the recorde
 (``swarm.1.mcap``, ...; the summary reads every segment and reports the gap). Only the world's death
 ends a simulated run. However the run ends, the summary is written from what was recorded. On a host of
 several, a router whose routes to another host's robots are lost while the rest of the swarm hears them is
-restarted too (deploy/routewatch.py).
+restarted too (deploy/routing/routewatch.py).
 """
 
 from __future__ import annotations
@@ -48,9 +48,9 @@ import zenoh
 from swarmshape import plausible, protocol
 from swarmshape.cli import add_scenario_run_args
 from swarmshape.clock import SimClock, world_clock
-from swarmshape.deploy.record import KEY_RATE_MAX
-from swarmshape.deploy.routewatch import RouteWatch
-from swarmshape.deploy.vehicles import READY_TIMEOUT_S, VehiclesNotReadyError, bridge_args, wait_until_ready
+from swarmshape.deploy.launch.vehicles import READY_TIMEOUT_S, VehiclesNotReadyError, bridge_args, wait_until_ready
+from swarmshape.deploy.recording.record import KEY_RATE_MAX
+from swarmshape.deploy.routing.routewatch import RouteWatch
 from swarmshape.hosts import host_of, host_sysctls, local_endpoint, router_endpoints, sysctls_unlike
 from swarmshape.operator_stop import StopLatch, latch_path
 from swarmshape.protocol import Keys, printable
@@ -197,7 +197,8 @@ class Deployment:
         self.restarts: list[dict] = []  # {process, exit_code, t[, reason]}: each restart of the router or recorder
         self.silences: list[dict] = []  # {t, wall_s, stopped}: each stretch without a clock sample (_watch_silence)
         self._silent_since: float | None = None  # wall time of the last clock sample before the current silence
-        # on a host of several, the restart of a router that lost its routes to another host (deploy/routewatch.py)
+        # on a host of several, the restart of a router that lost its routes to another host
+        # (deploy/routing/routewatch.py)
         self.route_watch = RouteWatch(set(sc.ids) - set(self.host.robots), time.monotonic(),
                                       world_host=next(h.robots for h in sc.hosts if h.world),
                                       world_elsewhere=not self.host.world,
@@ -269,7 +270,8 @@ class Deployment:
         self.alert(f"run: t = {self.progress.t} s: {what}; restarted it ({where})")
 
     def _restart_router_for(self, why: str) -> None:
-        """Stop this host's router and start it again: it has lost routes, as ``why`` says (deploy/routewatch.py)."""
+        """Stop this host's router and start it again: it has lost routes, as ``why`` says
+        (deploy/routing/routewatch.py)."""
         p = next(p for p in self.procs if p.name == "router")
         p.popen.terminate()
         try:
@@ -592,7 +594,7 @@ def run_deployment(sc: Scenario, scenario_path: str | None, out: Path, *, speed:
     ``during(dep)``, if given, runs in a thread once everything is started (tests use it to inject
     faults into a live run: kill an agent, publish garbage).
     """
-    from .log_series import series_from_log
+    from swarmshape.deploy.recording.log_series import series_from_log
 
     sc.require_swarm()
     if speed != 1.0 and any(r.mavlink is not None for r in sc.robots):

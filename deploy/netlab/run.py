@@ -1,12 +1,12 @@
 """``swarm netlab``: a multi-host scenario deployed on this machine, one network namespace per host, with faults.
 
 It does what an operator does with ``swarm deploy``, on one machine: the scenario's hosts become
-namespaces of a :class:`~swarmshape.deploy.netlab.NetnsLab` (a bridge, one address each; the
+namespaces of a :class:`~swarmshape.deploy.netlab.namespaces.NetnsLab` (a bridge, one address each; the
 scenario's ``listen`` addresses are replaced by the lab's, ports kept, in ``DIR/scenario.toml``),
 ``swarm deploy`` writes ``DIR/deploy/<host>/`` (the "copy" to each host), and each host's unit
 command (``ExecStart``, the unit's directory being that folder) runs in its namespace. An observer per
-host (deploy/netobserve.py) reads the clock; each network fault of the scenario is applied when the
-clock reaches its time (deploy/netfaults.py). At the end it copies the recorder host's summary and
+host (deploy/netlab/observe.py) reads the clock; each network fault of the scenario is applied when the
+clock reaches its time (deploy/netlab/faults.py). At the end it copies the recorder host's summary and
 figures to ``DIR`` and writes ``DIR/faults.csv``.
 
 Every exit, an error or Ctrl-C included, leaves the lab: its processes are stopped and its namespaces
@@ -27,14 +27,15 @@ import threading
 import time
 from pathlib import Path
 
+from swarmshape.deploy.launch import keys
+from swarmshape.deploy.launch.systemd import default_swarm, exec_start, provide_keys, unit_name, write_deployment
 from swarmshape.hosts import host_sysctls
 from swarmshape.protocol import printable
 from swarmshape.scenario import Scenario, dump_toml, load, load_table, override_table
 from swarmshape.security import tls_endpoint
 
-from . import keys, netfaults, netobserve
-from .netlab import NetnsError, NetnsLab, NsProc, namespace_pids, unavailable_reason
-from .systemd import default_swarm, exec_start, provide_keys, unit_name, write_deployment
+from . import faults, observe
+from .namespaces import NetnsError, NetnsLab, NsProc, namespace_pids, unavailable_reason
 
 STARTUP_S = 180.0  # how long the hosts may take to come up and the world's clock to start
 WORKDIR = "/srv/swarmshape/netlab"  # the units' directory, which each host's folder under DIR/deploy stands for
@@ -46,7 +47,7 @@ class NetlabError(RuntimeError):
 
 class Hosts:
     """The hosts' shares in the lab: start one, kill one (every process in its namespace but the lab's
-    instruments), kill one's router. Implements netfaults.HostControl."""
+    instruments), kill one's router. Implements faults.HostControl."""
 
     def __init__(self, lab: NetnsLab, sc: Scenario, deploy: Path):
         self.lab, self.sc, self.deploy = lab, sc, deploy
@@ -149,7 +150,7 @@ def run_netlab(scenario: str, out: Path, *, duration: float | None = None, stop:
         obs = {}
         for h in sc.hosts:
             p = lab.spawn(h.name, f"observer_{h.name}", [
-                sys.executable, "-m", "swarmshape.deploy.netobserve", "--name", sc.name,
+                sys.executable, "-m", "swarmshape.deploy.netlab.observe", "--name", sc.name,
                 "--connect", tls_endpoint(h.listen) if keys_dir else h.listen,
                 "--out", str(out / "lab" / f"observed_{h.name}.jsonl"),
                 *(["--keys", str(keys_dir)] if keys_dir else [])])
@@ -161,7 +162,7 @@ def run_netlab(scenario: str, out: Path, *, duration: float | None = None, stop:
             f"logs in {out / 'lab'}, {deploy}/<host>/run/logs")
         world_host = next(h.name for h in sc.hosts if h.world)
         clock = _Clock(out / "lab" / f"observed_{world_host}.jsonl")
-        injected: list[netfaults.Injected] = []
+        injected: list[faults.Injected] = []
         # the mission, a start-up of STARTUP_S (the world waits for every agent) and the end: beyond, give up
         deadline = time.monotonic() + STARTUP_S + sc.warmup_s + sc.duration_s + 60.0
         try:
@@ -177,8 +178,8 @@ def run_netlab(scenario: str, out: Path, *, duration: float | None = None, stop:
                 t0 = clock.t()
                 if injected:
                     injected[-1].dropped += lab.dropped()
-                netfaults.apply(lab, sc, f, hosts)
-                injected.append(netfaults.Injected(f, t0, clock.t() - t0, -lab.dropped()))
+                faults.apply(lab, sc, f, hosts)
+                injected.append(faults.Injected(f, t0, clock.t() - t0, -lab.dropped()))
                 say(f"t = {t0:.2f} s: {f.kind} {','.join(f.hosts) or (f.link and '-'.join(f.link)) or ''} "
                     f"(in place {injected[-1].apply_s:.2f} s later)")
             while not stop.is_set() and hosts.procs[world_host].running() and time.monotonic() < deadline:
@@ -191,11 +192,11 @@ def run_netlab(scenario: str, out: Path, *, duration: float | None = None, stop:
             codes = lab.stop_all([hosts.procs[world_host]], grace=60.0)
             codes.update(lab.stop_all(others, grace=30.0))
             lab.stop_all(list(obs.values()), grace=10.0)
-        records = [netobserve.read(out / "lab" / f"observed_{h.name}.jsonl") for h in sc.hosts]
+        records = [observe.read(out / "lab" / f"observed_{h.name}.jsonl") for h in sc.hosts]
         result["commands"] = dict(hosts.argv)
         result["exit_codes"] = codes
-    rows = netfaults.analyse(sc, injected, records, sc.duration_s)
-    netfaults.write_csv(rows, out / "faults.csv")
+    rows = faults.analyse(sc, injected, records, sc.duration_s)
+    faults.write_csv(rows, out / "faults.csv")
     result["faults"] = rows
     rec = next((h.name for h in sc.hosts if h.recorder), None)
     if rec is not None and (deploy / rec / "run" / "summary.json").exists():
@@ -213,7 +214,7 @@ class _Clock:
     """The simulation clock as the world's host's observer last wrote it."""
 
     def __init__(self, path: Path):
-        self._tail, self.last = netobserve.Tail(path), None
+        self._tail, self.last = observe.Tail(path), None
 
     def t(self) -> float | None:
         for d in self._tail.new():

@@ -24,7 +24,7 @@ topic                  schema             what
 Everything is in the swarm's east-north frame ``swarm`` (z up). Timestamps and log times are the wall
 time the scene was built (ns), the time base Foxglove uses for live data and the recorder for ``log_time``;
 the mission time is in the metrics message. The same :class:`Frame` records go into the recorder's MCAP
-(``deploy/record.py``) and over Foxglove's WebSocket protocol (``deploy/view.py``).
+(``deploy/recording/record.py``) and over Foxglove's WebSocket protocol (``deploy/viewing/view.py``).
 """
 
 from __future__ import annotations

@@ -2,7 +2,7 @@
 
 Built with the Foxglove SDK's layout types from the scene's own topic names, so it cannot name a topic
 the scene does not publish; ``tests/test_scene.py`` checks the committed file equals :func:`layout_json`.
-Regenerate with ``python -m swarmshape.deploy.layout > docs/foxglove-layout.json``.
+Regenerate with ``python -m swarmshape.deploy.viewing.layout > docs/foxglove-layout.json``.
 """
 
 from __future__ import annotations

@@ -27,7 +27,7 @@ sender let it go (at the sender's egress its TCP would see the drop, and not bac
 packets to and from those hosts' addresses (one link of the bridge).
 :meth:`NetnsLab.set_delay` holds each IPv4 packet for ``delay +- jitter``
 (uniform): an NFQUEUE rule hands it to a delayer process in the namespace
-(deploy/netdelay.py), which lets it go when it is due. :meth:`NetnsLab.clear`
+(deploy/netlab/delay.py), which lets it go when it is due. :meth:`NetnsLab.clear`
 removes all of it (the link is whole again). Counters of what passed and what
 was dropped are read back with :meth:`NetnsLab.counters`.
 
@@ -409,7 +409,7 @@ class NetnsLab:
     def set_delay(self, host: Host | str, delay_s: float, jitter_s: float = 0.0, seed: int = 0) -> None:
         """Hold every IPv4 packet in and out of ``host``'s veth for ``delay_s`` +- ``jitter_s`` (uniform, per
         packet) before it goes on, so a round trip through ``host`` takes ``2 delay_s`` on average. Loss and
-        delay combine (the drop rules sit at the device, below the delay). A delayer (deploy/netdelay.py) in
+        delay combine (the drop rules sit at the device, below the delay). A delayer (deploy/netlab/delay.py) in
         the host's namespace takes the packets from a netfilter queue; a later call hands it the new values
         (packets it holds keep theirs), so the rules, and with them the packets in flight, stay."""
         if not (delay_s >= 0 and jitter_s >= 0) or jitter_s > delay_s:
@@ -424,7 +424,7 @@ class NetnsLab:
         d = f["delayer"]
         if d is None:
             d = self.spawn(host, f"netdelay_{host.label}", [
-                sys.executable, "-m", "swarmshape.deploy.netdelay", "--queue", str(DELAY_QUEUE),
+                sys.executable, "-m", "swarmshape.deploy.netlab.delay", "--queue", str(DELAY_QUEUE),
                 "--params", str(params), "--seed", str(seed)])
             f["delayer"] = d
             d.wait_for_line(f"delay: {f['generation']} ready", 20)

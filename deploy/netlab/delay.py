@@ -1,8 +1,8 @@
 """A packet delayer below every socket: nftables ``queue`` rules feed it, it holds each packet, then accepts it.
 
-``python -m swarmshape.deploy.netdelay --queue N --params FILE [--seed K]`` runs inside a host's network
-namespace (deploy/netlab.py starts it with :meth:`NetnsLab.set_delay`). FILE holds ``GENERATION DELAY_S JITTER_S``;
-it is read at the start and again on SIGHUP, and each reading is acknowledged with
+``python -m swarmshape.deploy.netlab.delay --queue N --params FILE [--seed K]`` runs inside a host's network
+namespace (deploy/netlab/namespaces.py starts it with :meth:`NetnsLab.set_delay`). FILE holds
+``GENERATION DELAY_S JITTER_S``; it is read at the start and again on SIGHUP, and each reading is acknowledged with
 ``delay: GENERATION ready`` (packets already held keep their due times). It binds netfilter queue ``N``
 over a plain netlink socket (no libnetfilter_queue, no pip package: the messages are a few structs),
 asks for the packets' metadata only (the payload stays in the kernel), and gives each packet the

@@ -1,8 +1,9 @@
-"""The network faults of a scenario, executed on a :class:`~swarmshape.deploy.netlab.NetnsLab`, and faults.csv.
+"""The network faults of a scenario, executed on a :class:`~swarmshape.deploy.netlab.namespaces.NetnsLab`, and
+faults.csv.
 
 :func:`apply` turns one :class:`~swarmshape.hosts.NetFault` into nftables rules, a delayer, or a
 process action through a :class:`HostControl` (kill a host's processes, start its share again, kill its
-router). :func:`analyse` reads what every host's observer saw (deploy/netobserve.py) and gives one row
+router). :func:`analyse` reads what every host's observer saw (deploy/netlab/observe.py) and gives one row
 per fault:
 
 - ``injected_t``: mission time it was applied; ``apply_s``: how long that took (each host's rules in turn, a
@@ -37,7 +38,7 @@ import numpy as np
 from swarmshape.hosts import NetFault
 from swarmshape.scenario import Scenario
 
-from .netlab import NetnsLab
+from .namespaces import NetnsLab
 
 GRID_S = 0.1  # the analysis' time step
 HEARD_S = 0.5  # a robot counts as there if its telemetry (every tick) came this recently: the neighbour timeout

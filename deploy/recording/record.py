@@ -9,7 +9,7 @@ re-encoded from the msgpack wire format to JSON with a JSON Schema derived from
 - ``recorder/invalid``: one record ``{key, kind, reason, detail, size}`` per sample that failed
   ``protocol.decode`` (or had no message key of the swarm); the payload itself is not written.
 
-Beside the raw keys, the swarm as a Foxglove scene (``deploy/scene.py``: ``/scene/*`` and ``/tf``,
+Beside the raw keys, the swarm as a Foxglove scene (``deploy/viewing/scene.py``: ``/scene/*`` and ``/tf``,
 Foxglove's well-known protobuf schemas, at ``scene.SCENE_HZ``), built in the writer thread from the
 messages it records; ``--no-scene`` leaves it out.
 
@@ -43,9 +43,9 @@ import msgspec
 import zenoh
 from mcap.writer import Writer
 
-from swarmshape.deploy.mcap_log import FLUSH_EVERY_S, new_writer
-from swarmshape.deploy.scene import CHANNELS as SCENE_CHANNELS
-from swarmshape.deploy.scene import SafetyField, SwarmScene
+from swarmshape.deploy.recording.mcap_log import FLUSH_EVERY_S, new_writer
+from swarmshape.deploy.viewing.scene import CHANNELS as SCENE_CHANNELS
+from swarmshape.deploy.viewing.scene import SafetyField, SwarmScene
 from swarmshape.protocol import (
     ANCHOR_LENGTH,
     CONSENSUS_COPY,

@@ -133,7 +133,13 @@ def plot_scene(path: str | os.PathLike[str], out: str | os.PathLike[str], at: fl
     ax.grid(alpha=0.3)
     ax.set_xlabel("east (m)")
     ax.set_ylabel("north (m)")
-    from .scene import DESIRED_COLOUR, ESTIMATE_COLOUR, LINK_COLOURS, STATUS_COLOURS, TRUE_COLOUR
+    from swarmshape.deploy.viewing.scene import (
+        DESIRED_COLOUR,
+        ESTIMATE_COLOUR,
+        LINK_COLOURS,
+        STATUS_COLOURS,
+        TRUE_COLOUR,
+    )
 
     legend = [Line2D([], [], color=TRUE_COLOUR, lw=2, label="true shape"),
               Line2D([], [], color=DESIRED_COLOUR, lw=2, label="desired shape ζ(t)"),

@@ -4,7 +4,7 @@ It runs zenoh in peer mode, linked to every other host's router: it forwards its
 routers it links to, and theirs to its clients, one hop, without zenoh routers' link-state graph
 (swarmshape/transport.py says why).
 
-It beats to the other hosts' routers and listens for theirs (deploy/beats.py). When their beats show that one
+It beats to the other hosts' routers and listens for theirs (deploy/routing/beats.py). When their beats show that one
 of them no longer routes to this host, the router starts afresh: it closes its session and executes itself again,
 the same process with a new zenoh id, so every transport and declaration is made anew. Its clients reconnect by
 themselves, as after a restart. (A session opened again in the same process could not listen while the old one
@@ -28,7 +28,15 @@ from pathlib import Path
 
 import zenoh
 
-from swarmshape.deploy.beats import BEAT_GAP_S, BEAT_KEY, BEAT_PERIOD_S, Beat, BeatWatch, decode_beat, encode_beat
+from swarmshape.deploy.routing.beats import (
+    BEAT_GAP_S,
+    BEAT_KEY,
+    BEAT_PERIOD_S,
+    Beat,
+    BeatWatch,
+    decode_beat,
+    encode_beat,
+)
 from swarmshape.security import LOCAL_ROUTER, Credentials, open_notice, router_config, secure
 from swarmshape.transport import LINKS, close_within, install_stop_handlers, router_options
 
@@ -97,7 +105,7 @@ def main(args: argparse.Namespace) -> int:
 
 def _route(session: zenoh.Session, stop: threading.Event) -> str | None:
     """Beat, and judge the other routers' beats, until ``stop`` (None) or until they show that one no longer
-    routes to this host (then why: deploy/beats.py). A new process has a new zenoh id, so no other router holds
+    routes to this host (then why: deploy/routing/beats.py). A new process has a new zenoh id, so no other router holds
     a transport to it that either sign could judge before there is new evidence: no cooldown is needed."""
     me = str(session.info.zid())
     watch = BeatWatch(me)

@@ -1,0 +1,1 @@
+"""Starting a swarm: ``swarm run`` and its bridged vehicles, ``swarm deploy``'s units, ``swarm keys``."""

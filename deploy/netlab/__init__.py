@@ -1,0 +1,1 @@
+"""``swarm netlab``: hosts as network namespaces on one machine, their faults, the delayer and the observers."""

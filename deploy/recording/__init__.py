@@ -1,0 +1,1 @@
+"""``swarm record``'s MCAP logs and what is read and drawn from them: series, ``swarm plot``, ``swarm scene-plot``."""

@@ -1,0 +1,1 @@
+"""The hosts' routers (``swarm router``), their beats, and the route watch of ``swarm run``'s supervisor."""
