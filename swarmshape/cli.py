@@ -33,7 +33,7 @@ SUBCOMMANDS = {
     "rover-emulator": "swarmshape.bridge.cli",
     "plot": "swarmshape.deploy.recording.plot",
     "scene-plot": "swarmshape.deploy.recording.scene_plot",
-    "bench": "swarmshape.world.bench",
+    "bench": "swarmshape.bench.cli",
     "sweep": "swarmshape.world.sweep",
     "safety": "swarmshape.world.safety_suite",
 }

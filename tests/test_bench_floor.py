@@ -5,8 +5,8 @@ costs. The idle case: the controllers' ticks, with a sleep before each."""
 import pytest
 
 from swarmshape import protocol
+from swarmshape.bench.floor import bench_floor, message_sizes
 from swarmshape.scenario import load
-from swarmshape.world.bench_floor import bench_floor, message_sizes
 
 pytestmark = pytest.mark.slow
 
@@ -29,7 +29,7 @@ def test_the_floor_bench_runs_the_swarms_messages_between_processes():
 
 
 def test_the_idle_controller_case_times_the_same_ticks_with_a_sleep_before_each():
-    from swarmshape.world.bench import bench
+    from swarmshape.bench.cli import bench
 
     (row,) = bench(["paper-controllers-idle"], duration_s=0.2)
     assert row["ticks"] == 10 and row["robots"] == 9

@@ -1,10 +1,10 @@
-"""The search of ``swarm bench --largest`` (world/bench_largest.py) and the swarms it tries."""
+"""The search of ``swarm bench --largest`` (bench/largest.py) and the swarms it tries."""
 
 import pytest
 
+from swarmshape.bench.cli import _rates
+from swarmshape.bench.largest import grid_table, largest_holding
 from swarmshape.scenario import dump_toml, load
-from swarmshape.world.bench import _rates
-from swarmshape.world.bench_largest import grid_table, largest_holding
 
 
 @pytest.mark.parametrize("limit, cap, expected", [(11, 64, 10), (37, 64, 36), (4, 64, 4), (100, 64, 64),

@@ -3,7 +3,7 @@ both paths received, one-way times that a loopback link can have."""
 
 import pytest
 
-from swarmshape.world.bench_latency import bench_latency
+from swarmshape.bench.latency import bench_latency
 
 pytestmark = pytest.mark.slow
 

@@ -28,12 +28,12 @@ import zenoh
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from swarmshape import protocol
+from swarmshape.bench.bridge_stop import CommandStream
 from swarmshape.bridge import ardurover as ar
 from swarmshape.bridge.core import DROP_FIXES
 from swarmshape.bridge.geodesy import Datum
 from swarmshape.bridge.mavlink_bridge import Bridge, BridgeConfig, BridgeError
 from swarmshape.bridge.rover_emulator import RoverConfig, RoverEmulator
-from swarmshape.bridge.stop_bench import CommandStream
 from swarmshape.cli import main as swarm_main
 from swarmshape.protocol import Keys, decode, encode
 from swarmshape.transport import ZenohOptions, client_options, router_options

@@ -2,7 +2,7 @@
 
 A trial runs N robots on a grid graph, following a line at 0.5 m/s. This is the scale scenario of
 docs/network.md (``scenarios/grid49-line.toml`` with ``layout.count = N``), run as processes by
-world/bench_processes.py with the clock held at the rate asked, for a short mission. A size holds when no agent
+bench/processes.py with the clock held at the rate asked, for a short mission. A size holds when no agent
 skipped :data:`HOLD_SKIPPED_PCT` of its ticks or more over the second half of the mission: the rate is what a
 started swarm sustains (the start, every agent's first ticks at once, stalled a 16-robot run at 20 Hz for one
 300-450 ms tick: 5-9 skipped ticks of 280 each, reported apart). N doubles from :data:`START` while it holds; then the
@@ -19,7 +19,7 @@ from typing import Any
 
 from swarmshape.scenario import dump_toml, from_dict
 
-from .bench_processes import bench_processes
+from .processes import bench_processes
 
 HOLD_SKIPPED_PCT = 1.0  # a size holds when its worst agent skipped less than this share of its ticks
 START = 4

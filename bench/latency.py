@@ -33,7 +33,7 @@ def send(mode: str, connect: str, count: int, rate_hz: float) -> None:
     path, robot 1's consensus message of the paper's scenario (three neighbours, the edges it owns)."""
     from swarmshape.scenario import load
 
-    from .bench_floor import first_tick_messages
+    from .floor import first_tick_messages
 
     body = first_tick_messages(load(None))["consensus"]
     with ZenohOptions(mode="client", connect=[connect]).open() as session:
@@ -51,7 +51,7 @@ def send(mode: str, connect: str, count: int, rate_hz: float) -> None:
 
 def bench_latency(rounds: int = 3, count: int = 150, rate_hz: float = 50.0) -> dict[str, Any]:
     """``rounds`` rounds of each path, alternating, ``count`` messages each; returns one row of numbers (us)."""
-    from .bench_processes import local_router
+    from .processes import local_router
 
     got: dict[str, list[float]] = {m: [] for m in MODES}
     mode = ["zenoh"]
@@ -72,7 +72,7 @@ def bench_latency(rounds: int = 3, count: int = 150, rate_hz: float = 50.0) -> d
         for _ in range(rounds):
             for m in MODES:
                 mode[0] = m
-                subprocess.run([sys.executable, "-m", "swarmshape.world.bench_latency", "--send", m,
+                subprocess.run([sys.executable, "-m", "swarmshape.bench.latency", "--send", m,
                                 "--connect", endpoint, "--count", str(count), "--rate", str(rate_hz)],
                                check=True, timeout=60)
         sub.undeclare()

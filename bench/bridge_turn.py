@@ -1,10 +1,10 @@
 """Measure turn rate and heading through the bridge against Rover SITL: asked against measured, published against truth.
 
-    python -m swarmshape.bridge.turn_bench --bridge tcp:127.0.0.1:5760 --observe tcp:127.0.0.1:5762 \\
+    python -m swarmshape.bench.bridge_turn --bridge tcp:127.0.0.1:5760 --observe tcp:127.0.0.1:5762 \\
         --datum=-35.363261,149.165230,584
 
 drives circles at fixed steering angles phi and speeds through a real ``swarm bridge`` process (as
-``stop_bench`` does: its own zenoh router, a stand-in agent with a liveliness token), with the agent's
+``bridge_stop`` does: its own zenoh router, a stand-in agent with a liveliness token), with the agent's
 steering-rate commands bringing the bridge's steering state to phi and then holding it. A second MAVLink link
 (SITL's SERIAL1) watches what the autopilot and the simulator say: ATTITUDE (the EKF's yaw and yaw rate),
 PID_TUNING of the steering-rate controller (``GCS_PID_MASK`` 1: its desired and achieved rate), and SITL's
@@ -32,9 +32,9 @@ from typing import Any
 
 from pymavlink import mavutil
 
+from swarmshape.bench.bridge_stop import BENCH_SWARM, Agent, Observer, wake
 from swarmshape.bridge.core import BootClock
 from swarmshape.bridge.geodesy import Datum, wrap_pi, yaw_ned_to_heading_enu
-from swarmshape.bridge.stop_bench import BENCH_SWARM, Agent, Observer, wake
 from swarmshape.protocol import Keys, decode
 from swarmshape.transport import client_options, router_options
 
@@ -145,7 +145,7 @@ def analyse(watch: Watch, states: list[dict], datum: Datum, t0: float, t1: float
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m swarmshape.bridge.turn_bench", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m swarmshape.bench.bridge_turn", description=__doc__.split("\n\n")[0])
     p.add_argument("--bridge", required=True, help="the bridge's MAVLink connection (SITL SERIAL0: tcp:127.0.0.1:5760)")
     p.add_argument("--observe", required=True, help="a second link to the vehicle (SITL SERIAL1: tcp:127.0.0.1:5762)")
     p.add_argument("--datum", required=True, metavar="LAT,LON[,ALT]", help="the swarm frame's datum (SITL's home)")
@@ -181,7 +181,7 @@ def main(argv: list[str] | None = None) -> int:
             end = time.monotonic() + 150
             while not (ready and ready[-1] in ("ready", "driving")):
                 if time.monotonic() > end or bridge.poll() is not None:
-                    raise SystemExit("turn_bench: the bridge did not get ready")
+                    raise SystemExit("bridge_turn: the bridge did not get ready")
                 time.sleep(0.1)
             time.sleep(3.0)
             still = analyse(watch, states, datum, time.time() - 3.0, time.time(), args.wheelbase)

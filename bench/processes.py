@@ -25,8 +25,7 @@ from typing import Any
 import numpy as np
 
 from swarmshape.scenario import dump_toml, load, load_table, override_table
-
-from .sim import SimOptions, simulate
+from swarmshape.world.sim import SimOptions, simulate
 
 _CLK = os.sysconf("SC_CLK_TCK")
 

@@ -27,7 +27,7 @@ import numpy as np
 
 from swarmshape.scenario import load
 
-from .bench_processes import cpu_s, local_router
+from .processes import cpu_s, local_router
 
 SETTLE_S = 3.0  # after the epoch, before the CPU window: sessions open, routes declared, first ticks out
 
@@ -124,7 +124,7 @@ def bench_floor(scenario: str | None, duration_s: float = 20.0) -> dict[str, Any
         skeletons: dict[str, subprocess.Popen] = {}
         try:
             for name, role, rid in [("world", "world", 0), *((f"agent{r}", "agent", r) for r in sc.ids)]:
-                skeletons[name] = subprocess.Popen([sys.executable, "-m", "swarmshape.world.bench_floor", "--role",
+                skeletons[name] = subprocess.Popen([sys.executable, "-m", "swarmshape.bench.floor", "--role",
                                                     role, "--id", str(rid), *common], stdout=subprocess.PIPE, text=True)
             procs = {"router": router, **skeletons}
             time.sleep(2 * SETTLE_S)  # the CPU window starts once every skeleton has ticked for a while

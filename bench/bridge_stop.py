@@ -1,6 +1,6 @@
 """Measure the bridge's stops against a vehicle: stopping time and distance per trigger and speed.
 
-    python -m swarmshape.bridge.stop_bench --bridge tcp:127.0.0.1:5760 --observe tcp:127.0.0.1:5762
+    python -m swarmshape.bench.bridge_stop --bridge tcp:127.0.0.1:5760 --observe tcp:127.0.0.1:5762
 
 drives the vehicle straight at each ``--speeds`` through a real ``swarm bridge`` process (its own zenoh
 router on loopback, a stand-in agent publishing commands with a liveliness token), then stops it by each
@@ -51,7 +51,7 @@ def wake(connection: str, timeout: float = 60.0) -> None:
     conn = mavutil.mavlink_connection(connection, source_system=251, source_component=191)
     try:
         if conn.wait_heartbeat(timeout=timeout) is None:
-            raise SystemExit(f"stop_bench: no heartbeat on {connection}")
+            raise SystemExit(f"bridge_stop: no heartbeat on {connection}")
     finally:
         conn.close()
 
@@ -65,7 +65,7 @@ class Observer:
                                                dialect="ardupilotmega", autoreconnect=True)
         hb = self.conn.wait_heartbeat(timeout=30)
         if hb is None:
-            raise SystemExit(f"stop_bench: no heartbeat on {connection}")
+            raise SystemExit(f"bridge_stop: no heartbeat on {connection}")
         self.target = (hb.get_srcSystem(), hb.get_srcComponent())
         for msg_id, interval_us in ((mavutil.mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 25_000),
                                     (mavutil.mavlink.MAVLINK_MSG_ID_HEARTBEAT, 100_000)):
@@ -165,14 +165,14 @@ def run_one(args: argparse.Namespace, router: str, session: Any, obs: Observer, 
         end = time.monotonic() + 150
         while not (ready and ready[-1] in ("ready", "driving")):
             if time.monotonic() > end or bridge.poll() is not None:
-                raise SystemExit(f"stop_bench: bridge not ready:\n{bridge.stderr.read() if bridge.stderr else ''}")
+                raise SystemExit(f"bridge_stop: bridge not ready:\n{bridge.stderr.read() if bridge.stderr else ''}")
             time.sleep(0.1)
         agent.set(speed)
         steady_since = None
         end = time.monotonic() + 30
         while steady_since is None or time.monotonic() - steady_since < 1.0:
             if time.monotonic() > end:
-                raise SystemExit(f"stop_bench: the vehicle did not reach {speed} m/s")
+                raise SystemExit(f"bridge_stop: the vehicle did not reach {speed} m/s")
             # steady: within 3 % for a second (SITL overshoots by a quarter before its speed controller settles)
             near = abs(obs.speed() - speed) <= 0.03 * speed
             steady_since = None if not near else steady_since if steady_since is not None else time.monotonic()
@@ -224,7 +224,7 @@ def run_one(args: argparse.Namespace, router: str, session: Any, obs: Observer, 
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m swarmshape.bridge.stop_bench", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m swarmshape.bench.bridge_stop", description=__doc__.split("\n\n")[0])
     p.add_argument("--bridge", required=True, help="the bridge's MAVLink connection (SITL SERIAL0: tcp:127.0.0.1:5760)")
     p.add_argument("--observe", required=True, help="a second link to the vehicle (SITL SERIAL1: tcp:127.0.0.1:5762)")
     p.add_argument("--speeds", type=float, nargs="+", default=[1.0, 2.0])

@@ -1,5 +1,5 @@
 """``swarm bench``: how fast the in-process simulators are and, with ``--processes``, what a run of real
-processes costs (world/bench_processes.py). Prints a table, writes JSON; asserts nothing."""
+processes costs (bench/processes.py). Prints a table, writes JSON; asserts nothing."""
 
 from __future__ import annotations
 
@@ -10,8 +10,7 @@ import time
 from pathlib import Path
 
 from swarmshape.scenario import ScenarioError, from_dict, paper
-
-from .sim import SimOptions, simulate
+from swarmshape.world.sim import SimOptions, simulate
 
 
 def large_swarm(n: int, duration_s: float):
@@ -190,14 +189,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--process-out", type=Path, default=None, help="folder of the process run (default: a temp dir)")
     p.add_argument("--largest", default=None, metavar="RATES",
                    help="also search, for each comma-separated rate (Hz), the largest grid swarm of real processes "
-                        "that holds it with < 1 %% skipped ticks (world/bench_largest.py; minutes per rate)")
+                        "that holds it with < 1 %% skipped ticks (bench/largest.py; minutes per rate)")
     p.add_argument("--largest-max", type=int, default=64, help="the largest swarm --largest tries")
     p.add_argument("--latency", action="store_true",
                    help="also measure the one-way latency of an agent's consensus message between two processes "
-                        "against bare zenoh-python, in the same run (world/bench_latency.py)")
+                        "against bare zenoh-python, in the same run (bench/latency.py)")
     p.add_argument("--floor", action="store_true",
                    help="also run the transport floor of the --processes scenario (default: the paper's): skeleton "
-                        "processes with the agents' messages and sessions and no controller (world/bench_floor.py); "
+                        "processes with the agents' messages and sessions and no controller (bench/floor.py); "
                         "with --processes, the agents' CPU as a multiple of it")
     p.set_defaults(func=main)
 
@@ -237,7 +236,7 @@ def main(args: argparse.Namespace) -> int:
         print(json.dumps(r) if args.json else f"{r['case']:>16}: {line}")
 
     if args.processes is not None:
-        from .bench_processes import bench_processes
+        from .processes import bench_processes
 
         r = bench_processes(None if args.processes == "paper" else args.processes, args.process_duration,
                             args.process_out)
@@ -249,7 +248,7 @@ def main(args: argparse.Namespace) -> int:
                   f"{r['recorder_us_per_message']} us CPU/message, tracking mu RMS {r['tracking_mu_rms_m']} m "
                   f"(sim rate {r['sim_rate_mu_rms_m']} m)")
     if args.floor:
-        from .bench_floor import bench_floor
+        from .floor import bench_floor
 
         r = bench_floor(None if args.processes in (None, "paper") else args.processes)
         agents = next((a for a in rows if a["case"].startswith("processes:")), None)
@@ -261,7 +260,7 @@ def main(args: argparse.Namespace) -> int:
                   f"({r['agent_cpu_ms_per_tick']} ms/tick, all threads), all processes {r['all_processes_cores']} "
                   f"cores{over}")
     if largest:
-        from .bench_largest import bench_largest
+        from .largest import bench_largest
     for rate in largest:
         r = bench_largest(rate, cap=args.largest_max, say=lambda line: print(line, file=sys.stderr, flush=True))
         tried = ", ".join(f"{t['robots']}: {t['skipped_pct_max_steady']} %" for t in r["trials"])
@@ -269,7 +268,7 @@ def main(args: argparse.Namespace) -> int:
         report(r, f"{held} {rate:g} Hz with < {r['hold_skipped_pct']:g} % skipped ticks once started (worst agent "
                   f"over the second half, per size tried: {tried})")
     if args.latency:
-        from .bench_latency import bench_latency
+        from .latency import bench_latency
 
         r = bench_latency()
         report(r, f"one-way, {r['sent_per_path']} messages a path at {r['rate_hz']:g} Hz: bare zenoh "
