@@ -1,4 +1,5 @@
-"""``swarm bridge`` and ``swarm rover-emulator``: the command lines of the MAVLink bridge and its test vehicle."""
+"""``swarm bridge``: the command line of the MAVLink bridge (its test vehicle, ``swarm rover-emulator``, is
+tools/rover_emulator.py)."""
 
 from __future__ import annotations
 
@@ -15,7 +16,6 @@ import zenoh
 from swarmshape.bridge.ardurover import read_key_file
 from swarmshape.bridge.geodesy import Datum
 from swarmshape.bridge.mavlink_bridge import Bridge, BridgeConfig, BridgeError
-from swarmshape.bridge.rover_emulator import RoverConfig, RoverEmulator
 from swarmshape.cli import UsageError
 from swarmshape.security import add_keys_argument, secured
 from swarmshape.transport import ZenohOptions, options_from_env
@@ -115,34 +115,6 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                    help="the bridge's own MAVLink system id (default 255, Rover's MAV_GCS_SYSID default)")
     b.set_defaults(func=_bridge)
 
-    e = subparsers.add_parser(
-        "rover-emulator", help="a MAVLink endpoint that behaves as ArduPilot Rover in GUIDED (for tests)",
-        description="Emulate an ArduPilot Rover 4.x autopilot and its vehicle on MAVLink 2, following "
-                    "ArduPilot's source: boot, modes, arming checks, SET_MESSAGE_INTERVAL, GUIDED setpoints "
-                    "and their 3 s timeout, signing. Each --listen is one serial port, SERIAL0 first.")
-    e.add_argument("--listen", action="append", metavar="ENDPOINT",
-                   help="tcp:HOST:PORT or udp:HOST:PORT, repeatable (default tcp:127.0.0.1:5760)")
-    e.add_argument("--lat", type=float, default=RoverConfig.lat, help="start latitude, degrees")
-    e.add_argument("--lon", type=float, default=RoverConfig.lon, help="start longitude, degrees")
-    e.add_argument("--alt", type=float, default=RoverConfig.alt, help="altitude, m AMSL")
-    e.add_argument("--heading", type=float, default=0.0, metavar="DEG",
-                   help="start heading, compass degrees (from north, clockwise), like SITL's --home")
-    e.add_argument("--origin", metavar="LAT,LON[,ALT]",
-                   help="EKF origin, as --origin=LAT,LON when LAT is negative (default: where the vehicle is "
-                        "when its EKF starts)")
-    e.add_argument("--sysid", type=int, default=1, help="MAVLink system id (default 1)")
-    e.add_argument("--init-s", type=float, default=2.0, metavar="S", help="time in INITIALISING (default 2)")
-    e.add_argument("--ekf-s", type=float, default=5.0, metavar="S",
-                   help="time from boot until the EKF has an origin and arming passes (default 5; ArduRover SITL "
-                        "takes about 43 s: use that to rehearse a swarm waiting for its rover)")
-    e.add_argument("--model", choices=("car", "skid"), default="car", help="steering model (default car)")
-    e.add_argument("--wheelbase", type=float, default=RoverConfig.wheelbase, metavar="M")
-    e.add_argument("--max-steer", type=float, default=RoverConfig.max_steer_deg, metavar="DEG")
-    e.add_argument("--speed-max", type=float, default=RoverConfig.speed_max, metavar="M_S",
-                   help="WP_SPEED: cap of velocity targets (default 5)")
-    e.add_argument("--signing-key", metavar="FILE", help="a signing key already stored on the vehicle")
-    e.set_defaults(func=_emulate)
-
 
 def config_from_args(args: argparse.Namespace) -> BridgeConfig:
     """The bridge's configuration from its command line; a bad value is a usage error."""
@@ -185,27 +157,3 @@ def _bridge(args: argparse.Namespace) -> int:
         os._exit(code)
     return code
 
-
-def _emulate(args: argparse.Namespace) -> int:
-    try:
-        origin = Datum.parse(args.origin) if args.origin else None
-        cfg = RoverConfig(lat=args.lat, lon=args.lon, alt=args.alt, heading_deg=args.heading,
-                          origin=(origin.lat, origin.lon, origin.alt) if origin else None, sysid=args.sysid,
-                          init_s=args.init_s, ekf_ready_s=args.ekf_s, model=args.model, wheelbase=args.wheelbase,
-                          max_steer_deg=args.max_steer, speed_max=args.speed_max,
-                          signing_key=_key(args.signing_key))
-        emulator = RoverEmulator(cfg, args.listen or ["tcp:127.0.0.1:5760"])
-    except ValueError as exc:
-        raise UsageError(str(exc)) from None
-    except OSError as exc:
-        print(f"swarm rover-emulator: error: {exc}", file=sys.stderr)
-        return 1
-    stop = _stop_on_signals()
-    ports = ", ".join(f"SERIAL{link.index}={link.kind}:{link.port}" for link in emulator.links)
-    print(f"swarm rover-emulator: system {cfg.sysid} at {cfg.lat:.7f},{cfg.lon:.7f} on {ports}",
-          file=sys.stderr, flush=True)
-    try:
-        emulator.run(stop)
-    finally:
-        emulator.stop()
-    return 0

@@ -30,7 +30,7 @@ SUBCOMMANDS = {
     "netlab": "swarmshape.deploy.netlab.run",
     "keys": "swarmshape.deploy.launch.keys",
     "bridge": "swarmshape.bridge.cli",
-    "rover-emulator": "swarmshape.bridge.cli",
+    "rover-emulator": "swarmshape.tools.rover_emulator",
     "plot": "swarmshape.deploy.recording.plot",
     "scene-plot": "swarmshape.deploy.recording.scene_plot",
     "bench": "swarmshape.bench.cli",

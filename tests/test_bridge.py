@@ -33,9 +33,9 @@ from swarmshape.bridge import ardurover as ar
 from swarmshape.bridge.core import DROP_FIXES
 from swarmshape.bridge.geodesy import Datum
 from swarmshape.bridge.mavlink_bridge import Bridge, BridgeConfig, BridgeError
-from swarmshape.bridge.rover_emulator import RoverConfig, RoverEmulator
 from swarmshape.cli import main as swarm_main
 from swarmshape.protocol import Keys, decode, encode
+from swarmshape.tools.rover_emulator import RoverConfig, RoverEmulator
 from swarmshape.transport import ZenohOptions, client_options, router_options
 
 REPO = Path(__file__).resolve().parents[1]

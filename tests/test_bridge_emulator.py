@@ -1,4 +1,4 @@
-"""The Rover emulator obeys the ArduPilot rules the bridge relies on (see bridge/rover_emulator.py for
+"""The Rover emulator obeys the ArduPilot rules the bridge relies on (see tools/rover_emulator.py for
 the source each rule comes from), checked with a raw pymavlink client over loopback TCP and UDP."""
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from swarmshape.bridge import ardurover as ar
-from swarmshape.bridge.rover_emulator import RoverConfig, RoverEmulator, parse_endpoint
+from swarmshape.tools.rover_emulator import RoverConfig, RoverEmulator, parse_endpoint
 
 M = mavlink2
 FAST = {"init_s": 0.3, "ekf_ready_s": 0.8}

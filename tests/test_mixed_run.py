@@ -1,6 +1,6 @@
 """A mixed swarm: five robots simulated by the world, one an emulated ArduPilot Rover behind `swarm bridge`.
 
-The emulated rover is the same stand-in the bridge tests use (bridge/rover_emulator.py, written from
+The emulated rover is the same stand-in the bridge tests use (tools/rover_emulator.py, written from
 ArduPilot's source): real MAVLink bytes over TCP, GUIDED mode, arming, setpoint timeout. `swarm run`
 starts the bridge for the robot the scenario marks `mavlink = ...` with that robot's vehicle limits, and
 starts the mission clock only once the bridge says its vehicle is ready; the swarm converges as one.
@@ -24,7 +24,6 @@ import numpy as np
 import pytest
 
 from swarmshape.bridge.geodesy import Datum
-from swarmshape.bridge.rover_emulator import RoverConfig, RoverEmulator
 from swarmshape.cli import main as swarm
 from swarmshape.deploy.launch.run import DeployError, before_window, run_deployment
 from swarmshape.deploy.recording.log_series import series_from_log
@@ -32,6 +31,7 @@ from swarmshape.deploy.recording.mcap_log import load_log
 from swarmshape.protocol import VEHICLE_CAN_MOVE, Keys
 from swarmshape.report import vehicle_lines
 from swarmshape.scenario import SITL_HOME, Scenario, dump_toml, load
+from swarmshape.tools.rover_emulator import RoverConfig, RoverEmulator
 
 pytestmark = pytest.mark.slow
 

@@ -53,7 +53,7 @@ def test_wheel_in_a_fresh_virtualenv(tmp_path: Path) -> None:
         tmp_path)
     added = set(p.name for p in site.iterdir()) - before
     assert {n for n in added if not n.endswith(".dist-info")} == {"swarmshape"}, added
-    for generic in ("agent", "world", "bridge", "deploy", "bench"):
+    for generic in ("agent", "world", "bridge", "deploy", "bench", "tools"):
         assert not (site / generic).exists()
 
     work = tmp_path / "elsewhere"

@@ -1,4 +1,5 @@
-"""A MAVLink 2 endpoint that behaves as ArduPilot Rover 4.x in GUIDED mode, for tests and dry runs.
+"""``swarm rover-emulator``: a MAVLink 2 endpoint that behaves as ArduPilot Rover 4.x in GUIDED mode, for tests
+and dry runs.
 
 Why: the bridge must be tested against real MAVLink bytes and ArduPilot's actual rules (dropped mode
 changes at boot, arming refusals, the fixed 3 s target timeout, type-mask rules, signing per link),
@@ -30,10 +31,12 @@ time and accept the next one when it leaves, like SITL's TCP ports; UDP links an
 
 from __future__ import annotations
 
+import argparse
 import math
 import queue
 import select
 import socket
+import sys
 import threading
 import time
 from collections import Counter, deque
@@ -50,6 +53,7 @@ from swarmshape.bridge.geodesy import (
     wrap_pi,
     yaw_ned_to_heading_enu,
 )
+from swarmshape.cli import UsageError
 
 MAV = mavlink2
 _MAX_READ = 65536
@@ -772,3 +776,70 @@ class RoverEmulator:
                   else MAV.MAV_STATE_STANDBY if self._mode == ar.HOLD else MAV.MAV_STATE_ACTIVE)
         return MAV.MAVLink_heartbeat_message(self.cfg.vehicle_type, self.cfg.autopilot, base, self._mode,
                                              status, 3)
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> None:
+    e = subparsers.add_parser(
+        "rover-emulator", help="a MAVLink endpoint that behaves as ArduPilot Rover in GUIDED (for tests)",
+        description="Emulate an ArduPilot Rover 4.x autopilot and its vehicle on MAVLink 2, following "
+                    "ArduPilot's source: boot, modes, arming checks, SET_MESSAGE_INTERVAL, GUIDED setpoints "
+                    "and their 3 s timeout, signing. Each --listen is one serial port, SERIAL0 first.")
+    e.add_argument("--listen", action="append", metavar="ENDPOINT",
+                   help="tcp:HOST:PORT or udp:HOST:PORT, repeatable (default tcp:127.0.0.1:5760)")
+    e.add_argument("--lat", type=float, default=RoverConfig.lat, help="start latitude, degrees")
+    e.add_argument("--lon", type=float, default=RoverConfig.lon, help="start longitude, degrees")
+    e.add_argument("--alt", type=float, default=RoverConfig.alt, help="altitude, m AMSL")
+    e.add_argument("--heading", type=float, default=0.0, metavar="DEG",
+                   help="start heading, compass degrees (from north, clockwise), like SITL's --home")
+    e.add_argument("--origin", metavar="LAT,LON[,ALT]",
+                   help="EKF origin, as --origin=LAT,LON when LAT is negative (default: where the vehicle is "
+                        "when its EKF starts)")
+    e.add_argument("--sysid", type=int, default=1, help="MAVLink system id (default 1)")
+    e.add_argument("--init-s", type=float, default=2.0, metavar="S", help="time in INITIALISING (default 2)")
+    e.add_argument("--ekf-s", type=float, default=5.0, metavar="S",
+                   help="time from boot until the EKF has an origin and arming passes (default 5; ArduRover SITL "
+                        "takes about 43 s: use that to rehearse a swarm waiting for its rover)")
+    e.add_argument("--model", choices=("car", "skid"), default="car", help="steering model (default car)")
+    e.add_argument("--wheelbase", type=float, default=RoverConfig.wheelbase, metavar="M")
+    e.add_argument("--max-steer", type=float, default=RoverConfig.max_steer_deg, metavar="DEG")
+    e.add_argument("--speed-max", type=float, default=RoverConfig.speed_max, metavar="M_S",
+                   help="WP_SPEED: cap of velocity targets (default 5)")
+    e.add_argument("--signing-key", metavar="FILE", help="a signing key already stored on the vehicle")
+    e.set_defaults(func=_emulate)
+
+
+def _signing_key(path: str | None) -> bytes | None:
+    if path is None:
+        return None
+    try:
+        return ar.read_key_file(path)
+    except OSError as exc:
+        raise UsageError(f"cannot read signing key {path}: {exc.strerror or exc}") from None
+
+
+def _emulate(args: argparse.Namespace) -> int:
+    from swarmshape.transport import install_stop_handlers  # only here: the emulator itself needs no zenoh
+
+    try:
+        origin = Datum.parse(args.origin) if args.origin else None
+        cfg = RoverConfig(lat=args.lat, lon=args.lon, alt=args.alt, heading_deg=args.heading,
+                          origin=(origin.lat, origin.lon, origin.alt) if origin else None, sysid=args.sysid,
+                          init_s=args.init_s, ekf_ready_s=args.ekf_s, model=args.model, wheelbase=args.wheelbase,
+                          max_steer_deg=args.max_steer, speed_max=args.speed_max,
+                          signing_key=_signing_key(args.signing_key))
+        emulator = RoverEmulator(cfg, args.listen or ["tcp:127.0.0.1:5760"])
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    except OSError as exc:
+        print(f"swarm rover-emulator: error: {exc}", file=sys.stderr)
+        return 1
+    stop = threading.Event()
+    install_stop_handlers(stop)
+    ports = ", ".join(f"SERIAL{link.index}={link.kind}:{link.port}" for link in emulator.links)
+    print(f"swarm rover-emulator: system {cfg.sysid} at {cfg.lat:.7f},{cfg.lon:.7f} on {ports}",
+          file=sys.stderr, flush=True)
+    try:
+        emulator.run(stop)
+    finally:
+        emulator.stop()
+    return 0
