@@ -1,12 +1,15 @@
-"""Docs that run: every ``sh`` block of the tutorial, as written, in order, and what each promises to show.
+"""Docs that run: every ``sh`` block of the tutorial and the how-to pages, as written, in order, and what each
+promises to show.
 
-The blocks run one after another in one scratch folder (as a reader runs them from theirs), each with
-``bash -euo pipefail``, with this checkout's ``swarm`` first on PATH. The ``text`` block right after a ``sh`` block
-is what it promises: each of its lines must be a line of the block's output (stdout and stderr), in that order,
-where ``...`` stands for anything and a number with a decimal point or an exponent for any such number (wall
-times and errors vary; counts and ids do not). The one change to a command (and to what it promises) is the
-router's port: 7447, the default, becomes a free one, so that the test's swarm meets no other. ``console`` blocks
-(a clone, an interactive terminal) are shown only.
+The blocks of a page run one after another in one scratch folder (as a reader runs them from theirs), each with
+``bash -euo pipefail``, with this checkout's ``swarm`` first on PATH. The folder links the repository's
+``scenarios`` and ``docs``, as the repository's folder (where the how-to pages run) has them. The ``text`` block
+right after a ``sh`` block is what it promises: each of its lines must be a line of the block's output (stdout
+and stderr), in that order, where ``...`` stands for anything and a number with a decimal point or an exponent
+for any such number (wall times and errors vary; counts and ids do not). The one change to a command (and to
+what it promises) is its fixed ports: the router's 7447, the rover emulator's 5760 and the live view's 8765 each
+become a free one, so that the test's swarm meets no other. ``console`` blocks (a clone, an interactive
+terminal, root, an ArduPilot build, several machines) are shown only.
 """
 
 from __future__ import annotations
@@ -22,7 +25,8 @@ import pytest
 from swarmshape.deploy.run import free_port
 
 REPO = Path(__file__).resolve().parents[1]
-PAGES = ["tutorial.md"]
+PAGES = ["tutorial.md", *sorted(p.name for p in (REPO / "docs").glob("how-to-*.md"))]
+PORTS = ("7447", "5760", "8765")  # fixed ports of the pages, each replaced by a free one
 BLOCK = re.compile(r"^```(\w*)\n(.*?)^```", re.S | re.M)
 DECIMAL = re.compile(r"-?\d+(?:\.\d+(?:e[-+]?\d+)?|e[-+]?\d+)")
 BLOCK_TIMEOUT_S = 180
@@ -77,13 +81,21 @@ def test_promises_are_matched_as_written():
 @pytest.mark.parametrize("page", PAGES)
 def test_every_command_of_the_page_runs_and_shows_what_it_promises(page, tmp_path):
     env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}"}
-    port = str(free_port())
+    for folder in ("scenarios", "docs"):
+        (tmp_path / folder).symlink_to(REPO / folder)
+    free: dict[str, str] = {}
+    while len(set(free.values())) < len(PORTS):
+        free = {p: str(free_port()) for p in PORTS}
+    ports = re.compile(r"\b(" + "|".join(PORTS) + r")\b")
+
+    def local(text: str) -> str:
+        return ports.sub(lambda m: free[m.group(1)], text)
+
     ran = steps(page)
     assert ran, f"docs/{page} has no sh blocks"
     for body, promised in ran:
-        script = re.sub(r"\b7447\b", port, body)
-        done = subprocess.run(["bash", "-euo", "pipefail", "-c", script], cwd=tmp_path, env=env, text=True,
+        done = subprocess.run(["bash", "-euo", "pipefail", "-c", local(body)], cwd=tmp_path, env=env, text=True,
                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, timeout=BLOCK_TIMEOUT_S)
         assert done.returncode == 0, f"docs/{page}: this block failed ({done.returncode}):\n{body}\n{done.stdout}"
-        missing = unkept([re.sub(r"\b7447\b", port, line) for line in promised], done.stdout)
+        missing = unkept([local(line) for line in promised], done.stdout)
         assert not missing, f"docs/{page}: the output of\n{body}\ndoes not show {missing}:\n{done.stdout}"
