@@ -344,10 +344,11 @@ class _Sink:
         if self.scene is not None:
             self.scene.alive(rid, msg["alive"], s.log_time)
 
-    def write_scene(self, now_ns: int) -> None:
-        """The scene's messages for ``now_ns``, if one is due: the caller has written every sample received by
-        then, so the frame misses none of them."""
-        if self.scene is None or not self.scene.due(now_ns):
+    def write_scene(self, now_ns: int, last: bool = False) -> None:
+        """The scene's messages for ``now_ns``, if one is due (or it is the ``last``, which ends the log with the
+        swarm as it was heard last): the caller has written every sample received by then, so the frame misses
+        none of them."""
+        if self.scene is None or not (last or self.scene.due(now_ns)):
             return
         for f in self.scene.frame(now_ns):
             channel = self._channels.get(f.topic)
@@ -439,6 +440,7 @@ def record(name: str, out_path: str | os.PathLike[str], options: ZenohOptions, s
                     sink.write(sample)
                 else:
                     inbox.dropped += 1
+            sink.write_scene(time.time_ns(), last=True)
             stats.queue_drops = inbox.dropped
             stats.stopped_ns = time.time_ns()
             writer.add_metadata("swarmshape.recorder", stats.metadata())
