@@ -15,7 +15,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
-from swarmshape.core.safety import SafetyParams, Seen, stays_a_body
+from swarmshape.core.safety import SafetyParams, Seen, distance_at, stays_a_body
 from swarmshape.protocol import MAX_SILENT, Order, ProtocolError
 
 MAX_RADIUS_M = 10.0  # a robot's announced radius above this is no robot's
@@ -40,9 +40,9 @@ class NearTable:
         self.latest: dict[int, tuple[float, float, float, float, float, float, bool]] = {}
 
     def take(self, key_cell: tuple[int, int], m: dict[str, Any], now: float,
-             here: tuple[float, float, float, float] = (math.nan,) * 4) -> None:
+             here: tuple[float, float, float, float, float] = (math.nan,) * 5) -> None:
         """A validated announcement that came on the key of ``key_cell``, heard ``here`` (this robot's own last
-        announcement: x, y, vx, vy); raises ProtocolError if no honest robot
+        announcement: t, x, y, vx, vy); raises ProtocolError if no honest robot
         sends it (not a robot of the swarm, from the future, an absurd radius, a point outside its key's
         cell: a robot announces in the cell it is in)."""
         j = m["id"]
@@ -57,8 +57,9 @@ class NearTable:
         if cell_of(m["x"], m["y"], self.size) != key_cell:
             raise ProtocolError("wrong_cell", f"near ({m['x']:.2f}, {m['y']:.2f}) on the key of cell {key_cell}")
         self.order.check(j, m)
-        hx, hy, hvx, hvy = here
-        deep = stays_a_body(math.hypot(m["x"] - hx, m["y"] - hy), math.hypot(m["vx"] - hvx, m["vy"] - hvy),
+        ht, hx, hy, hvx, hvy = here
+        word = (m["x"], m["y"], m["vx"], m["vy"])
+        deep = stays_a_body(distance_at(word, (hx, hy), ht - m["t"]), math.hypot(m["vx"] - hvx, m["vy"] - hvy),
                             self.silent_after_s, self.size)
         self.latest[j] = (m["t"], m["x"], m["y"], m["vx"], m["vy"], m["radius"], deep)
         for s, x, y, vx, vy, r, t in m.get("silent", ()):  # robots the sender holds that fell silent

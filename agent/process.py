@@ -146,7 +146,7 @@ class Agent:
         self._near_subs: dict[tuple[int, int], Any] = {}
         self._near_cell: tuple[int, int] | None = None
         self._near_pub: zenoh.Publisher | None = None
-        self._here = (math.nan,) * 4  # its own last announcement: where it heard the others from
+        self._here = (math.nan,) * 5  # its own last announcement (t, x, y, vx, vy): where it heard the others from
         self._ids = set(sc.ids)
         self._near_rng = np.random.default_rng([seed, rid, 0x5AFE])
 
@@ -499,7 +499,7 @@ class Agent:
                 self._near_pub.undeclare()
             self._near_pub = session.declare_publisher(self.keys.near(cell, self.rid),
                                                        **latest_value_qos(self.lockstep))
-        self._here = (body["x"], body["y"], body["vx"], body["vy"])
+        self._here = (t, body["x"], body["y"], body["vx"], body["vy"])
         silent = self.near.silent(t, body["x"], body["y"])
         self._publish(self._near_pub, "near", {**body, "silent": silent} if silent else body, t)
 

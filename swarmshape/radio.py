@@ -310,6 +310,7 @@ class NearBoard:
         self.value = np.full((n, n, 4), np.nan)
         self.deep = np.zeros((n, n), dtype=bool)  # a body once silent (core.safety.stays_a_body)
         self.own = np.full((n, 4), np.nan)  # each robot's own last announcement: where it hears the others from
+        self.own_tick = np.zeros(n, dtype=int)  # and its tick
 
     def pairs(self, point: np.ndarray, reach_m: float | None = None) -> tuple[np.ndarray, np.ndarray]:
         return near_pairs(point, reach_m or self.reach_m)
@@ -325,7 +326,7 @@ class NearBoard:
         """The announcements of tick ``k`` of the robots ``sending``: first held at tick ``k + 1 + delay``."""
         self.sent[k % self.ring] = said = np.concatenate([point, velocity], axis=1)
         sending = np.asarray(sending, dtype=bool)
-        self.own[sending] = said[sending]
+        self.own[sending], self.own_tick[sending] = said[sending], k
         dst, src = self.pairs(point)
         on = sending[src]
         dst, src = dst[on], src[on]
@@ -352,7 +353,9 @@ class NearBoard:
             i, j = dst[newer], src[newer]
             self.held[i, j] = sent
             self.value[i, j] = v = self.sent[sent % self.ring, j]
-            self.deep[i, j] = stays_a_body(np.hypot(v[:, 0] - here[i, 0], v[:, 1] - here[i, 1]),
+            ahead = (self.own_tick[i] - sent) / self.rate_hz  # the word carried on to the receiver's own (distance_at)
+            self.deep[i, j] = stays_a_body(np.hypot(v[:, 0] + v[:, 2] * ahead - here[i, 0],
+                                                    v[:, 1] + v[:, 3] * ahead - here[i, 1]),
                                            np.hypot(v[:, 2] - here[i, 2], v[:, 3] - here[i, 3]), silent_s, self.reach_m)
         for c in silent:  # an announcement passes on the silent robots its sender holds (agent.near)
             for dst, src, _ in arrived:

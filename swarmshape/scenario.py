@@ -511,7 +511,7 @@ def _safety(t: dict, radii: list[float], obstacles: Any) -> SafetyParams:
     where = "safety"
     _check_keys(t, {"enabled", "min_separation_m", "rate_per_s", "range_m", "stop_distance_m", "silent_after_s",
                     "blocked_after_s", "fence"}, where)
-    enabled = t.get("enabled", False)
+    enabled = t.get("enabled", SafetyParams.enabled)
     if not isinstance(enabled, bool):
         raise ScenarioError(f"safety.enabled: expected true or false, got {enabled!r}")
     two = sorted(radii)[-2:] if len(radii) > 1 else radii * 2
@@ -626,7 +626,7 @@ def from_dict(d: dict, source: str = "<dict>", base_dir: Path | None = None) -> 
     layout_sep = _num(_table(d, "safety"), "min_separation_m", "safety",
                       2 * _num(_table(d, "vehicle"), "radius_m", "vehicle", VehicleParams.radius, positive=True)
                       + SEPARATION_MARGIN_M, positive=True)
-    robots = _robots(d, layout_sep if _table(d, "safety").get("enabled", False) is True else 0.0)
+    robots = _robots(d, layout_sep if _table(d, "safety").get("enabled", SafetyParams.enabled) is True else 0.0)
     ids = [r.id for r in robots]
     edges = _graph(_table(d, "graph"), robots)
 

@@ -77,7 +77,8 @@ def test_fifty_hertz_version_stays_stable_and_close(runs):
 def test_on_a_radio_of_100_ms_with_jitter_and_20_percent_loss_the_swarm_tracks_and_estimates():
     """The radio the project is built for: 100 +- 20 ms one way, messages reordered, a fifth lost, and robot 2
     failing at 20 s. Tracking within 5 cm and 0.03 rad, every estimate within 0.1 m of the centre, and the
-    consensus invariant held (measured: RMS 8.3, 6.3 mm, 0.4 mrad; estimate 14, 19 mm; invariant p99 0.033)."""
+    consensus invariant held, with the safety filter on (measured: RMS 2.6, 2.4 mm, 2 mrad; estimate 53, 21 mm, the
+    worst just after the failure, as robots pass the failed one; invariant p99 0.031)."""
     sc = from_dict({**load_table(None), "radio": {"delay_s": 0.1, "jitter_s": 0.02, "loss": 0.2}})
     res = simulate(sc, SimOptions(mode="rate"))
     summary = summarize(res.series, scenario=sc.name, duration_s=sc.duration_s, rate_hz=res.rate_hz,

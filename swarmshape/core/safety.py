@@ -78,7 +78,7 @@ class SafetyParams:
     """What the filter keeps, per swarm (the scenario's ``[safety]`` and ``[[obstacles]]``; each robot's radius is
     its vehicle's, ``[vehicle] radius_m``)."""
 
-    enabled: bool = False  # [safety] enabled = true turns it on (docs/safety.md says why not yet by default)
+    enabled: bool = True  # [safety] enabled = false turns it off
     min_separation: float = 0.7  # m: between two robots' look-ahead points (at least the sum of their radii)
     rate: float = 10.0  # 1/s: a gap may close by at most rate * dt of itself per tick (the barrier's class-K gain)
     range_m: float = 3.0  # m: bodies whose gap is beyond this are not constraints this tick
@@ -120,8 +120,16 @@ def stays_a_body(distance, relative_speed, silent_after_s: float, cell_m: float)
     ``relative_speed``, is a body that fell silent once it goes unheard: at that speed it cannot have left this
     robot's hearing (at least a cell around it, agent.near) within ``silent_after_s``, so its silence means it
     stopped there. Otherwise it may just have gone out of earshot, and it is forgotten. Robots of a formation move
-    alike: one that fails within a cell of another is kept by it. Scalars or arrays."""
+    alike: one that fails within a cell of another is kept by it. ``distance`` is at the time of the hearer's own
+    last word (:func:`distance_at`): a word that took a tenth of a second to arrive is that far behind. Scalars or
+    arrays."""
     return distance + relative_speed * silent_after_s < cell_m
+
+
+def distance_at(word: Sequence[float], here: Sequence[float], ahead_s: float) -> float:
+    """How far a word of another robot (x, y, vx, vy), carried ``ahead_s`` on along its velocity, is from ``here``
+    (this robot's own last word: x, y)."""
+    return math.hypot(word[0] + word[2] * ahead_s - here[0], word[1] + word[3] * ahead_s - here[1])
 
 
 def convex_polygon(points: Sequence[Sequence[float]], what: str) -> Polygon:
