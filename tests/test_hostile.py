@@ -19,6 +19,7 @@ import threading
 import time
 from collections import Counter
 
+import msgpack
 import numpy as np
 import pytest
 import zenoh
@@ -567,8 +568,14 @@ def test_issue_33_one_message_attacks_leave_no_lasting_state_and_a_frozen_router
             facts["attacks_end"] = dep.progress.t
         wait_sim_time(dep, 13.0)
         router = next(p for p in dep.procs if p.name == "router")
-        facts["frozen_at"] = dep.progress.t
+        heard: list[bytes] = []
+        with ZenohOptions(connect=[dep.endpoint]).open() as s:  # the clock as the router passes it on
+            sub = s.declare_subscriber(keys.clock, lambda sample: heard.append(sample.payload.to_bytes()))
+            while not heard:
+                time.sleep(0.01)
+            sub.undeclare()
         os.kill(router.popen.pid, signal.SIGSTOP)
+        facts["frozen_at"] = msgpack.unpackb(heard[-1], raw=False)["t"]
         time.sleep(5.0)
         os.kill(router.popen.pid, signal.SIGCONT)
 
@@ -594,7 +601,11 @@ def test_issue_33_one_message_attacks_leave_no_lasting_state_and_a_frozen_router
     world_drops, world_read = agent_drops(world_log), agent_received(world_log)
     assert world_drops["alive.bad_key"] >= 1, world_drops
     counted = world_read["telemetry"] + sum(n for r, n in world_drops.items() if r.startswith("telemetry."))
-    assert counted >= f["sent"]["telemetry_skips"] + 0.9 * s["telemetry_messages"], (counted, world_drops)
+    # the agents' own, as the recorder logged them while the world's clock ran (the world stops first)
+    world_end = max(m["t"] for m in log.messages[keys.clock])
+    genuine = sum(m["t"] <= world_end and m["stats"].get("skipped", 0) < 10**6
+                  for rid in sc.ids for m in log.messages.get(keys.telemetry(rid), []))
+    assert counted >= f["sent"]["telemetry_skips"] + 0.98 * genuine, (counted, genuine, world_drops)
     # the frozen router: said when it happened, in the summary, and a gap in the log
     assert "no clock sample for" in err and "stopped: router" in err and "the clock is heard again" in err, err
     (silence,) = s["silences"]

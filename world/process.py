@@ -265,6 +265,9 @@ class World:
             finally:
                 for s in subs:
                     s.undeclare()
+                for ring in tel.values():  # what came after the last pace window: counted, not lost
+                    samples, unread = ring.take()
+                    self._unread(unread + len(samples))
         return self.stats
 
     def _tick_start(self, faults: list, last_radio: float, pub_radio, pub_events, seq: list[int]) -> float:
@@ -434,14 +437,18 @@ class World:
         heard = radio.arrivals(pairs, *radio.draw(loss, live), k, answered)
         return {rid: heard.get(rid, {}) for rid in self.sim_ids}
 
+    def _unread(self, n: int) -> None:
+        """Count telemetry samples the pace did not read (it reads only each window's newest)."""
+        if n:
+            self.counter.drop("telemetry", ProtocolError("unread", "not a pace window's newest"), n)
+
     def _repace(self, tel: dict[int, CountingRing], pub_events, seq: list[int]) -> bool:
         """One pace window: the agents' share of skipped ticks (each robot's newest telemetry; SkipMeter.share) sets
         the clock's speed; a change is announced as an event. Returns whether the speed changed."""
         counts: dict[int, tuple[float, int]] = {}
         for rid, ring in tel.items():
             samples, unread = ring.take()
-            if unread:
-                self.counter.drop("telemetry", ProtocolError("unread", "older than a pace window's newest"), unread)
+            self._unread(unread)
             for sample in samples:
                 if (m := self._skips_of(rid, sample)) is not None:
                     counts[rid] = m
