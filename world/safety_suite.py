@@ -5,8 +5,8 @@ in turn (a failed robot stops where it is, and the formation's motion carries th
 same over a radio of 100 +- 20 ms and 20 % loss, random starts of 9 to 49 robots, a shape squeezed below what the
 robots can take, a robot joining on the formation's path, a mission that turns the formation back on itself, a
 fence across the road and an obstacle on it. A case passes when no two robots came closer than
-``min_separation_m`` less :data:`TOLERANCE_M`, the world counted no collision, fence violation or obstacle hit, and
-no robot was held back for more than :data:`MOST_BLOCKED_S` at a stretch (docs/safety.md).
+min_separation_m less 2 cm, the world counted no collision, fence violation or obstacle hit, and no robot was held
+back for more than 10 s at a stretch (docs/safety.md).
 """
 
 from __future__ import annotations
