@@ -8,6 +8,8 @@ own (:func:`cells_around`), so a large swarm does not send everything to everyon
 A robot that falls silent stays in the table at its last point: its body is still there. core.safety inflates it
 with the age of what was heard. Each announcement passes on the silent robots its sender holds, so a robot that
 comes near one after it fell silent knows of it too. An entry is replaced only by a newer word of the same robot.
+It goes when the operator clears it (``swarm clear``: the body was carried off): no word of that robot said before
+the order is taken again, heard or passed on, and a word said after it (the robot is back) is.
 """
 
 from __future__ import annotations
@@ -16,10 +18,12 @@ import math
 from typing import Any
 
 from swarmshape.core.safety import SafetyParams, Seen, distance_at, stays_a_body
+from swarmshape.plausible import TIME_WINDOW_S
 from swarmshape.protocol import MAX_SILENT, Order, ProtocolError
 
 MAX_RADIUS_M = 10.0  # a robot's announced radius above this is no robot's
 FUTURE_S = 0.5  # an announcement stamped further ahead of the receiver's clock than this is refused
+CLEAR_FRESH_S = 30.0  # an operator's clear given longer ago than this (by the wall clock) is a replay: refused
 
 
 def cell_of(x: float, y: float, size: float) -> tuple[int, int]:
@@ -30,12 +34,36 @@ def cells_around(cell: tuple[int, int]) -> list[tuple[int, int]]:
     return [(cell[0] + dx, cell[1] + dy) for dx in (-1, 0, 1) for dy in (-1, 0, 1)]
 
 
+class Cleared:
+    """The operator's clears: for each robot cleared, the swarm time up to which its words are no body (the
+    time the order was heard: a silent robot said nothing after). One entry per robot of the scenario at most."""
+
+    def __init__(self, ids: list[int]):
+        self.ids, self.until = set(ids), {}
+
+    def take(self, m: dict[str, Any], now: float, wall: float) -> int:
+        """An operator's ``clear`` message heard at swarm time ``now`` and wall time ``wall``: the robot it clears;
+        raises ProtocolError for a robot not of the swarm or an order from the future or long ago (a replay)."""
+        j = m["robot"]
+        if j not in self.ids:
+            raise ProtocolError("unknown_robot", f"clear of robot {j}")
+        if not -CLEAR_FRESH_S <= m["t"] - wall <= TIME_WINDOW_S:
+            raise ProtocolError("implausible_time", f"clear given at {m['t']:.3f}, {wall - m['t']:.1f} s ago")
+        self.until[j] = max(self.until.get(j, -math.inf), now)
+        return j
+
+    def refuses(self, j: int, t: float) -> bool:
+        """Whether a word of robot ``j`` said at ``t`` is one the operator cleared."""
+        return t <= self.until.get(j, -math.inf)
+
+
 class NearTable:
     """The latest announcement of each other robot of the swarm, bounded by the scenario's robots."""
 
-    def __init__(self, rid: int, ids: list[int], p: SafetyParams):
+    def __init__(self, rid: int, ids: list[int], p: SafetyParams, cleared: Cleared | None = None):
         self.rid, self.ids, self.size, self.silent_after_s = rid, set(ids), p.cell_m, p.silent_after_s
         self.order = Order()
+        self.cleared = cleared or Cleared(ids)
         # id -> t, x, y, vx, vy, r, and whether its silence would mean it stopped there (core.safety.stays_a_body)
         self.latest: dict[int, tuple[float, float, float, float, float, float, bool]] = {}
 
@@ -57,6 +85,8 @@ class NearTable:
         if cell_of(m["x"], m["y"], self.size) != key_cell:
             raise ProtocolError("wrong_cell", f"near ({m['x']:.2f}, {m['y']:.2f}) on the key of cell {key_cell}")
         self.order.check(j, m)
+        if self.cleared.refuses(j, m["t"]):
+            raise ProtocolError("cleared", f"near of robot {j} at t = {m['t']:.3f} s, cleared by the operator")
         ht, hx, hy, hvx, hvy = here
         word = (m["x"], m["y"], m["vx"], m["vy"])
         deep = stays_a_body(distance_at(word, (hx, hy), ht - m["t"]), math.hypot(m["vx"] - hvx, m["vy"] - hvy),
@@ -64,9 +94,19 @@ class NearTable:
         self.latest[j] = (m["t"], m["x"], m["y"], m["vx"], m["vy"], m["radius"], deep)
         for s, x, y, vx, vy, r, t in m.get("silent", ()):  # robots the sender holds that fell silent
             held = self.latest.get(s)  # taken if newer than what it holds, or as new as a word it would forget
-            if s != self.rid and s in self.ids and t <= m["t"] and 0 < r <= MAX_RADIUS_M and (
-                    held is None or held[0] < t or (held[0] == t and not held[6])):
+            if s != self.rid and s in self.ids and t <= m["t"] and 0 < r <= MAX_RADIUS_M and not \
+                    self.cleared.refuses(s, t) and (held is None or held[0] < t or (held[0] == t and not held[6])):
                 self.latest[s] = (t, x, y, vx, vy, r, True)
+
+    def forget_cleared(self) -> None:
+        """Drop what the operator cleared (Cleared.take)."""
+        for j in [j for j, e in self.latest.items() if self.cleared.refuses(j, e[0])]:
+            del self.latest[j]
+
+    def bodies(self, now: float) -> list[int]:
+        """The robots it holds as fallen silent where it heard them, at most protocol.MAX_SILENT (its telemetry
+        says them, for the operator)."""
+        return sorted(e[0] for e in self.silent(now, 0.0, 0.0))
 
     def seen(self, now: float) -> list[Seen]:
         """The robots it counts: heard lately, or fallen silent where it heard them (not gone out of earshot)."""

@@ -47,7 +47,7 @@ from swarmshape.transport import LOCKSTEP_QOS, ZenohOptions, install_stop_handle
 from swarmshape.vehicle_sim import LOCKSTEP_NEEDS_WORLD, OnboardVehicle, command_hold_s
 
 from .clock_offset import OffsetMeter
-from .near import NearTable, cell_of, cells_around
+from .near import Cleared, NearTable, cell_of, cells_around
 from .robot import RobotController
 
 # On the world's clock a tick can come late only because its clock sample was lost on the way: the loop then runs
@@ -140,7 +140,8 @@ class Agent:
         self._last_drain: float | None = None  # monotonic time of the last drain of the subscriptions
         # the robots near it (agent/near.py): one ring for the cells it hears, re-declared as it moves between cells
         # (in a lock-step run the world says what it holds of them, as the simulator draws it: _on_step)
-        self.near = NearTable(rid, sc.ids, sc.safety) if sc.safety.enabled and not lockstep else None
+        self.cleared = Cleared(sc.ids)  # the operator's clears of silent robots' bodies (swarm clear)
+        self.near = NearTable(rid, sc.ids, sc.safety, self.cleared) if sc.safety.enabled and not lockstep else None
         self._step_seen: tuple[int, list] | None = None  # lock-step: the tick and the world's word on who is near
         self._near_ring = CountingRing(2 * len(sc.ids) + DRAIN_BUDGET)
         self._near_subs: dict[tuple[int, int], Any] = {}
@@ -258,6 +259,15 @@ class Agent:
             print(f"agent {self.rid}: t = {now:.2f} s: the operator's {what} of {order.t:.3f} "
                   f"({protocol.printable(order.reason)[:80] or 'no reason given'})", file=sys.stderr, flush=True)
 
+    def _on_clear(self, sample: zenoh.Sample, now: float) -> None:
+        """The operator's clear of a silent robot's body (agent/near.py Cleared)."""
+        j = self.cleared.take(protocol.decode("clear", sample.payload.to_bytes()), now, time.time())
+        if self.near is not None:
+            self.near.forget_cleared()
+        self.counter.ok("clear")
+        print(f"agent {self.rid}: t = {now:.2f} s: the operator cleared robot {j}'s body", file=sys.stderr,
+              flush=True)
+
     def _on_step(self, sample: zenoh.Sample, now: float) -> None:
         m = protocol.decode("step", sample.payload.to_bytes(), sender=self.rid)
         self.order.check("step", m)
@@ -321,6 +331,8 @@ class Agent:
             sub(self.keys.vehicle_status(self.rid), "vehicle", self._on_vehicle)
         sub(self.keys.mission, "mission", self._on_mission)
         sub(self.keys.stop, "stop", self._on_stop)
+        if self.sc.safety.enabled:
+            sub(self.keys.clear, "clear", self._on_clear)
         if self.lockstep:
             sub(self.keys.step(self.rid), "step", self._on_step)
         sub(self.keys.radio, "radio", self._on_radio)
@@ -516,6 +528,8 @@ class Agent:
             tel["stats"] = {**tel["stats"], **self.stats.window(), "radio_lost": self.radio.lost,
                             "rx": sum(self.counter.accepted.values()), "dropped": self.counter.total_dropped,
                             "stop_order": None if (held := self.latch.held) is None else list(held.rank),
+                            "bodies": [] if self.near is None else self.near.bodies(t),
+                            "cleared": sorted(self.cleared.until),
                             "clock_offset_ms": self.offsets.offsets_ms()}
             if self.copies > 1:  # how often a copy stood in for a lost message, and how often it was not needed
                 tel["stats"].update(copies_used=self.counter.accepted["consensus_copy"],
@@ -588,7 +602,8 @@ class Agent:
             return []
         dt = 1.0 / self.sc.rate_hz
         return [Seen(j, x, y, vx, vy, self.sc.vehicle_of(j).radius, (k - sent) * dt)
-                for j, sent, x, y, vx, vy in self._step_seen[1] if j in self._ids and j != self.rid]
+                for j, sent, x, y, vx, vy in self._step_seen[1]
+                if j in self._ids and j != self.rid and not self.cleared.refuses(j, sent * dt)]
 
 
 # ---------------------------------------------------------------------------- command line

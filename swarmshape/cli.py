@@ -25,6 +25,7 @@ SUBCOMMANDS = {
     "mission": "swarmshape.deploy.operator.mission",
     "stop": "swarmshape.deploy.operator.stop",
     "resume": "swarmshape.deploy.operator.stop",
+    "clear": "swarmshape.deploy.operator.clear",
     "router": "swarmshape.deploy.routing.router",
     "deploy": "swarmshape.deploy.launch.systemd",
     "netlab": "swarmshape.deploy.netlab.run",

@@ -101,6 +101,11 @@ class Keys:
         """Operator -> every agent and bridge: stop every robot now and stay stopped, or resume (``swarm stop``)."""
         return f"{self.prefix}/operator/stop"
 
+    @property
+    def clear(self) -> str:
+        """Operator -> every agent: a silent robot's body is not there any more (``swarm clear``)."""
+        return f"{self.prefix}/operator/clear"
+
     def near(self, cell: tuple[int, int], rid: int | str) -> str:
         """Agent -> every robot near it: where its body is (``core.safety``). The key names the robot's cell of the
         swarm frame, so a robot subscribes only to the cells around it (:meth:`near_cell`)."""
@@ -205,6 +210,9 @@ SCHEMAS: dict[str, dict[str, Any]] = {
     # operator -> agents and bridges: stop=True stops every robot and latches; stop=False (swarm resume) releases.
     # t is the operator's wall clock (Unix seconds): the newest order wins, wherever it was heard first.
     "stop": {**_COMMON, "stop": "bool", "reason": "str?"},
+    # operator -> agents: robot ``robot``, which fell silent, is not where it was last heard (it was carried off):
+    # no word of it said before the order is a body any more. t is the operator's wall clock, as for stop.
+    "clear": {**_COMMON, "robot": "int"},
     # agent -> robots near it: its look-ahead point (x, y, m, swarm frame), the velocity it commands that point to
     # (m/s) and the radius of its body around the point (m); t on the swarm clock. silent: the robots it holds that
     # fell silent, each [id, x, y, vx, vy, radius, t last heard], so a robot that comes near one later knows it.

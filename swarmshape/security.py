@@ -150,7 +150,7 @@ def grants(sc: Scenario, role: str) -> Grants:
         return Grants(put=(k.cmd(i), k.consensus(i), k.near_any_cell(i), *((k.consensus_copy(i),) if copies else ()),
                            k.telemetry(i), *((k.state(i),) if own else ())),
                       sub=(*(() if own else (k.state(i), k.vehicle_status(i))), k.step(i), k.mission, k.clock, k.radio,
-                           k.stop, k.near_all,
+                           k.stop, k.clear, k.near_all,
                            *(k.consensus(j) for j in nb), *(k.consensus_copy(j) for j in nb if copies)),
                       token=(k.alive(i),), watch=tuple(k.alive(j) for j in nb))
     if kind == "bridge":
@@ -164,7 +164,7 @@ def grants(sc: Scenario, role: str) -> Grants:
                       sub=(*(k.cmd(i) for i in sim), *(k.telemetry(i) for i in sc.simulated), k.stop),
                       watch=(f"{k.prefix}/alive/*",))
     if kind == "operator":
-        return Grants(put=(k.mission, k.stop))
+        return Grants(put=(k.mission, k.stop, k.clear))
     if kind == "recorder":
         return Grants(sub=(k.all,), watch=(f"{k.prefix}/alive/*",))
     raise SecurityError(f"identity {role}: a router's rights are all of them (access_control), not grants")

@@ -5,8 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from swarmshape.agent.near import NearTable, cell_of
+from swarmshape.agent.near import Cleared, NearTable, cell_of
 from swarmshape.core.safety import SafetyParams
+from swarmshape.protocol import ProtocolError
 from swarmshape.radio import NearBoard
 
 P = SafetyParams()  # cell 4.9 m, silent after 0.5 s
@@ -19,7 +20,7 @@ def word(t: float, x: float, y: float, vx: float, vy: float, rid: int = 2) -> di
 def heard(t_word: float, x: float, here_t: float, here_x: float, v: float = 1.0, own_v: float = 1.0) -> NearTable:
     """Robot 1 at ``here_x`` (its own word of ``here_t``) hears robot 2's word of ``t_word`` at ``x``; both drive
     east, robot 2 at ``v`` and robot 1 at ``own_v``."""
-    table = NearTable(1, [1, 2], P)
+    table = NearTable(1, [1, 2, 3], P)
     m = word(t_word, x, 0.0, v, 0.0)
     table.take(cell_of(x, 0.0, table.size), m, now=here_t + 0.02, here=(here_t, here_x, 0.0, own_v, 0.0))
     return table
@@ -59,3 +60,31 @@ def test_the_agent_and_the_simulators_board_judge_a_word_alike(ahead_s):
         board.arrive[(k_word + 1) % board.ring].append((np.array([0]), np.array([1]), k_word))
         board.receive(k_word + 1)
         assert bool(board.deep[0, 1]) == table.latest[2][6], x
+
+
+def test_a_cleared_body_is_gone_and_no_word_of_it_from_before_comes_back():
+    """The operator's clear at swarm time 20 s: robot 2's body (heard last at 10 s) goes; its old word is refused
+    when heard late and when another robot passes it on; a word it says after the clear (it is back) is taken."""
+    table = heard(10.0, 3.0, 10.1, 0.0)
+    assert table.bodies(20.0) == [2]
+    wall = 1.8e9
+    assert table.cleared.take({"t": wall, "seq": 1, "robot": 2}, 20.0, wall) == 2
+    table.forget_cleared()
+    assert table.bodies(20.0) == [] and not table.seen(20.0)
+    with pytest.raises(ProtocolError, match="cleared"):
+        table.take(cell_of(3.0, 0.0, table.size), word(19.0, 3.0, 0.0, 0.0, 0.0), now=20.1)
+    gossip = {**word(20.1, 1.0, 0.0, 0.0, 0.0, rid=3), "silent": [[2, 3.0, 0.0, 0.0, 0.0, 0.3, 10.0]]}
+    table.take(cell_of(1.0, 0.0, table.size), gossip, now=20.1)
+    assert 2 not in table.latest
+    table.take(cell_of(3.5, 0.0, table.size), word(20.5, 3.5, 0.0, 0.0, 0.0), now=20.6)
+    assert sorted(s.rid for s in table.seen(20.6)) == [2, 3]
+
+
+@pytest.mark.parametrize(("robot", "ago_s", "reason"), [(9, 0.0, "unknown_robot"), (2, 31.0, "implausible_time"),
+                                                         (2, -6.0, "implausible_time")])
+def test_a_clear_of_no_robot_of_the_swarm_or_from_another_time_is_refused(robot, ago_s, reason):
+    cleared = Cleared([1, 2])
+    wall = 1.8e9
+    with pytest.raises(ProtocolError) as err:
+        cleared.take({"t": wall - ago_s, "seq": 1, "robot": robot}, 20.0, wall)
+    assert err.value.reason == reason and not cleared.until

@@ -172,14 +172,15 @@ def test_permissions_follow_the_design_and_deny_everything_else(keys):
     assert acl["default_permission"] == "deny"
     g = grants(sc, "agent-3")
     assert set(g.put) == {k.cmd(3), k.consensus(3), k.telemetry(3), k.near_any_cell(3)} and g.token == (k.alive(3),)
-    assert set(g.sub) == {k.state(3), k.step(3), k.vehicle_status(3), k.mission, k.clock, k.radio, k.stop, k.near_all,
+    assert set(g.sub) == {k.state(3), k.step(3), k.vehicle_status(3), k.mission, k.clock, k.radio, k.stop, k.clear,
+                          k.near_all,
                           *(k.consensus(j) for j in sc.neighbours(3))}
     put_by = {}
     for rule in acl["rules"]:
         if rule["flows"] == ["ingress"] and "put" in rule["messages"]:
             for key in rule["key_exprs"]:
                 put_by.setdefault(key, set()).add(rule["id"].split("/")[0])
-    assert put_by[k.mission] == {"operator"} and put_by[k.stop] == {"operator"}
+    assert put_by[k.mission] == put_by[k.stop] == put_by[k.clear] == {"operator"}
     assert put_by[k.clock] == {"world"} and put_by[k.consensus(5)] == {"agent-5"}
     assert put_by[k.state(5)] == {"bridge-5"} and put_by[k.state(2)] == {"world"}  # robot 5 is bridged
     assert put_by[k.step(2)] == {"world"} and k.step(5) not in put_by

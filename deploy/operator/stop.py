@@ -1,10 +1,7 @@
 """``swarm stop`` and ``swarm resume``: the operator stops every robot of a running swarm, or releases them.
 
-The order (swarmshape/operator_stop.py) goes out in COPIES copies over COPY_SPAN_S, all the same ``t`` and
-``seq``, so a receiver takes it once. Then the command reads the agents' telemetry, where each says the newest
-order it holds, and reports which agents took this one. In a secured swarm the operator may only publish; it
-reads as the recorder (read-only) when the recorder's certificate is in the keys folder, and otherwise says that
-it could not confirm.
+The order (swarmshape/operator_stop.py) goes out as every operator's order does (session.send_watching); each
+agent's telemetry says the newest order it holds, and the command reports which agents took this one.
 """
 
 from __future__ import annotations
@@ -13,43 +10,27 @@ import argparse
 import math
 import sys
 import time
-from contextlib import ExitStack
+from collections.abc import Callable
 from pathlib import Path
-
-import zenoh
+from typing import Any
 
 from swarmshape import protocol
 from swarmshape.operator_stop import StopOrder, order_problem
-from swarmshape.protocol import Keys, ProtocolError
+from swarmshape.protocol import Keys
 from swarmshape.scenario import load
-from swarmshape.security import Credentials, add_keys_argument
-from swarmshape.transport import ZenohOptions
+from swarmshape.security import add_keys_argument
 
-from .session import open_session, operator_options, publish_copies
-
-COPIES = 4
-COPY_SPAN_S = 0.3
-CONFIRM_S = 2.0  # default wait for the agents' word; an agent that took the order says so in its next tick
-READER = "recorder"  # the read-only identity the confirmation reads telemetry as, in a secured swarm
+from .session import CONFIRM_S, COPIES, COPY_SPAN_S, READER, send_watching
 
 
-def _reader(connect: str, keys: Path) -> ZenohOptions | None:
-    """How to read the agents' telemetry in a secured swarm: as the recorder, if its certificate is in the keys
-    folder (None: it is not)."""
-    creds = Credentials(keys, READER)
-    return operator_options(connect, keys, READER) if creds.cert.is_file() and creds.key.is_file() else None
-
-
-def _held(sample: zenoh.Sample, keys: Keys) -> tuple[int, tuple[float, int, bool]] | None:
-    """(robot, the rank of the order it holds) from one telemetry sample; None for a sample that says none."""
-    try:
-        rid = keys.robot_id(str(sample.key_expr))
-        held = protocol.decode("telemetry", sample.payload.to_bytes(), sender=rid)["stats"].get("stop_order")
-    except ProtocolError:
-        return None
-    if not (isinstance(held, list) and len(held) == 3) or order_problem(order := StopOrder(*held), math.inf):
-        return None
-    return rid, order.rank
+def _took(order: StopOrder) -> Callable[[dict[str, Any]], bool]:
+    """Whether an agent's telemetry stats say it holds ``order`` or a newer one."""
+    def took(stats: dict[str, Any]) -> bool:
+        held = stats.get("stop_order")
+        if not (isinstance(held, list) and len(held) == 3) or order_problem(h := StopOrder(*held), math.inf):
+            return False
+        return h.rank >= order.rank
+    return took
 
 
 def send_order(name: str, ids: list[int], order: StopOrder, connect: str, keys: Path | None,
@@ -57,29 +38,8 @@ def send_order(name: str, ids: list[int], order: StopOrder, connect: str, keys: 
     """Publish ``order`` to swarm ``name`` through router ``connect`` and wait up to ``confirm_s`` for agents ``ids``
     to hold it (or a newer one). Returns, for each agent that did, how long after the first copy it said so (s);
     None when there is no way to read them."""
-    k = Keys(name)
-    took: dict[int, float] = {}  # written in zenoh's thread, read here: single dict operations
-
-    def on_telemetry(sample: zenoh.Sample) -> None:
-        got = _held(sample, k)
-        if got is not None and got[0] in ids and got[0] not in took and got[1] >= order.rank:
-            took[got[0]] = time.monotonic()
-
-    with ExitStack() as stack:
-        session = stack.enter_context(open_session(operator_options(connect, keys)))
-        reader = session if keys is None else _reader(connect, keys)
-        if isinstance(reader, ZenohOptions):
-            reader = stack.enter_context(open_session(reader))
-        tel = None if reader is None else reader.declare_subscriber(f"{k.prefix}/robot/*/telemetry", on_telemetry)
-        t0 = publish_copies(session, k.stop, [protocol.encode("stop", order.to_dict())] * COPIES,
-                            COPY_SPAN_S / (COPIES - 1))
-        if tel is None:
-            return None
-        deadline = t0 + confirm_s
-        while len(took) < len(set(ids)) and time.monotonic() < deadline:
-            time.sleep(0.02)
-        tel.undeclare()
-    return {rid: at - t0 for rid, at in sorted(took.items())}
+    return send_watching(name, ids, Keys(name).stop, protocol.encode("stop", order.to_dict()), connect, keys,
+                         confirm_s, _took(order))
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:

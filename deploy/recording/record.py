@@ -86,7 +86,7 @@ _ROBOT_KEYS: dict[str, Callable[[Keys, int], str]] = {
 def classify(keys: Keys, key: str) -> tuple[str, int | None]:
     """The message kind a key carries and the robot id in it; raises ProtocolError if it carries none."""
     fixed = {keys.clock: "clock", keys.radio: "radio", keys.events: "event", keys.mission: "mission",
-             keys.stop: "stop"}
+             keys.stop: "stop", keys.clear: "clear"}
     if key in fixed:
         return fixed[key], None
     kind = key.rsplit("/", 1)[-1]
