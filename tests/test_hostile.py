@@ -610,8 +610,10 @@ def test_issue_33_one_message_attacks_leave_no_lasting_state_and_a_frozen_router
     assert "no clock sample for" in err and "stopped: router" in err and "the clock is heard again" in err, err
     (silence,) = s["silences"]
     assert silence["stopped"] == ["router"] and 4.0 <= silence["wall_s"] <= 8.0, silence
-    assert any(f["frozen_at"] - 1.0 <= g[0] <= f["frozen_at"] + 1.0 and g[1] - g[0] >= 3.0 for g in s["log_gaps_s"]), \
-        s["log_gaps_s"]
+    # it begins up to a second or so after the freeze: what the agents' sessions had queued for the router when it
+    # stopped (their zenoh queues, about a second of telemetry) reaches the recorder when it goes on
+    assert any(f["frozen_at"] - 1.0 <= g[0] <= f["frozen_at"] + 2.0 and g[1] - g[0] >= 3.0 for g in s["log_gaps_s"]), \
+        (f["frozen_at"], s["log_gaps_s"])
 
 
 def test_a_killed_world_is_told_on_the_terminal_and_in_the_summary(tmp_path, capsys):
