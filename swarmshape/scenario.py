@@ -795,13 +795,17 @@ def load(path: str | Path | None, duration: float | None = None, loss: float | N
 def dump_toml(d: dict, prefix: str = "") -> str:
     """A small TOML writer for scenario tables (scalars, lists, tables, arrays of tables)."""
     def val(v):
+        if isinstance(v, np.generic):  # a number computed with numpy: its Python value
+            v = v.item()
         if isinstance(v, bool):
             return "true" if v else "false"
         if isinstance(v, str):
             return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
         if isinstance(v, (list, tuple)):
             return "[" + ", ".join(val(x) for x in v) + "]"
-        return repr(v)
+        if isinstance(v, (int, float)):
+            return repr(v)
+        raise TypeError(f"cannot write {type(v).__name__} {v!r} as a TOML value")
 
     lines, tables, arrays = [], [], []
     for k, v in d.items():

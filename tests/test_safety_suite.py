@@ -3,8 +3,11 @@
 
 from __future__ import annotations
 
+import tomllib
+
 import pytest
 
+from swarmshape.scenario import dump_toml, from_dict
 from swarmshape.world.safety_suite import QUICK, _paper, cases, format_row, run_in_process
 
 
@@ -24,3 +27,11 @@ def test_on_the_papers_road_the_filter_changes_the_tracking_by_under_ten_percent
                                              safety={"enabled": False}))
     assert on["passed"]
     assert abs(on["tracking_rms_mu"] - off["tracking_rms_mu"]) <= 0.1 * off["tracking_rms_mu"], (on, off)
+
+
+def test_every_case_is_written_as_a_scenario_the_processes_read_back_the_same():
+    """`swarm safety --processes` writes each case's table for `swarm run`: numbers computed with numpy included."""
+    for name, table in cases().items():
+        assert from_dict(tomllib.loads(dump_toml(table))) == from_dict(table), name
+    with pytest.raises(TypeError, match="as a TOML value"):
+        dump_toml({"x": object()})

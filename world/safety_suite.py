@@ -128,11 +128,15 @@ def run_as_processes(name: str, table: dict[str, Any], out: Path, extra: list[st
 
 def _one(item: tuple[str, dict[str, Any]]) -> dict[str, Any]:
     name, table = item
+    return _row_of(name, "in-process", run_in_process, name, table)
+
+
+def _row_of(name: str, how: str, run_case: Any, *args: Any) -> dict[str, Any]:
+    """``run_case(*args)``'s row; a case that fails to run is a failed row, not a lost suite."""
     try:
-        return run_in_process(name, table)
-    except Exception as exc:  # noqa: BLE001 - a case that fails to run is a failed row, not a lost suite
-        return {"case": name, "robots": None, "how": "in-process", "passed": False,
-                "warnings": f"{type(exc).__name__}: {exc}"}
+        return run_case(*args)
+    except Exception as exc:  # noqa: BLE001 - whatever stopped the run is that row's error
+        return {"case": name, "robots": None, "how": how, "passed": False, "warnings": f"{type(exc).__name__}: {exc}"}
 
 
 def write_table(rows: list[dict[str, Any]], out: Path) -> None:
@@ -184,7 +188,7 @@ def run(args: argparse.Namespace) -> int:
             print(f"[{len(rows)}/{len(names) + len(procs)}, {time.monotonic() - t0:5.0f} s] {format_row(row)}",
                   flush=True)
     for name in procs:
-        rows.append(run_as_processes(name, every[name], args.out / "runs" / name))
+        rows.append(_row_of(name, "processes", run_as_processes, name, every[name], args.out / "runs" / name))
         print(f"[{len(rows)}/{len(names) + len(procs)}, {time.monotonic() - t0:5.0f} s] {format_row(rows[-1])}",
               flush=True)
     write_table(rows, args.out)
