@@ -39,7 +39,8 @@ class Cleared:
     time the order was heard: a silent robot said nothing after). One entry per robot of the scenario at most."""
 
     def __init__(self, ids: list[int]):
-        self.ids, self.until = set(ids), {}
+        self.ids = set(ids)
+        self.until: dict[int, float] = {}
 
     def take(self, m: dict[str, Any], now: float, wall: float) -> int:
         """An operator's ``clear`` message heard at swarm time ``now`` and wall time ``wall``: the robot it clears;
