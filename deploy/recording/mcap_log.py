@@ -64,18 +64,22 @@ class _Scan:
 def read_messages(path: str | os.PathLike[str],
                   facts: dict[str, Any] | None = None) -> Iterator[tuple[str, int, dict[str, Any]]]:
     """Yield ``(topic, log_time_ns, message)`` of the JSON channels in file order, from a complete or a
-    truncated log. ``facts``, if given, gets ``complete`` (the file has its footer) and ``topics`` (how many
-    JSON channels) once the iteration is done."""
+    truncated log. ``facts``, if given, gets ``complete`` (the file has its footer), ``topics`` (how many
+    JSON channels) and ``metadata`` (its metadata records by name) once the iteration is done."""
     channels: dict[int, Channel] = {}
+    metadata: dict[str, dict[str, str]] = {}
     scan = _Scan(path)
     for rec in scan:
         if isinstance(rec, Channel):
             channels[rec.id] = rec
         elif isinstance(rec, Message) and channels[rec.channel_id].message_encoding == "json":
             yield channels[rec.channel_id].topic, rec.log_time, json.loads(rec.data)
+        elif isinstance(rec, Metadata):
+            metadata[rec.name] = dict(rec.metadata)
     if facts is not None:
         facts["complete"] = scan.complete
         facts["topics"] = len({c.topic for c in channels.values() if c.message_encoding == "json"})
+        facts["metadata"] = metadata
 
 
 @dataclass
@@ -90,19 +94,11 @@ class Log:
 
 def load_log(path: str | os.PathLike[str]) -> Log:
     """Load every readable JSON message and metadata record of a log."""
-    log = Log()
-    channels: dict[int, Channel] = {}
-    scan = _Scan(path)
-    for rec in scan:
-        if isinstance(rec, Channel):
-            channels[rec.id] = rec
-        elif isinstance(rec, Message) and channels[rec.channel_id].message_encoding == "json":
-            topic = channels[rec.channel_id].topic
-            log.messages.setdefault(topic, []).append(json.loads(rec.data))
-            log.log_times.setdefault(topic, []).append(rec.log_time)
-        elif isinstance(rec, Metadata):
-            log.metadata[rec.name] = dict(rec.metadata)
-    log.complete = scan.complete
+    log, facts = Log(), {}
+    for topic, log_time, m in read_messages(path, facts):
+        log.messages.setdefault(topic, []).append(m)
+        log.log_times.setdefault(topic, []).append(log_time)
+    log.metadata, log.complete = facts["metadata"], facts["complete"]
     return log
 
 
