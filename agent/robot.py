@@ -99,7 +99,8 @@ class RobotController:
         self.safety = sc.safety
         self.blocked_s = 0.0  # how long the safety filter has held this robot back
         self._held_back = False  # whether it did at the last tick (core.safety.blocked)
-        self._speed = 0.0  # the speed its last command gave its point (m/s)
+        self._vq = (0.0, 0.0)  # the velocity its last command gave its point (m/s)
+        self._speed = 0.0  # and its speed
         self.operator_stopped = False  # the operator's stop holds (swarm stop): stand still, whatever else holds
 
     def receive(self, m: dict[str, Any], k_now: int) -> bool:
@@ -206,7 +207,10 @@ class RobotController:
         self._v_ref, self._last_k = v_ref, k
         speed, steer_rate = u
         vq = Decoupling.at(xv, self.vehicle, self.dt).velocity((speed, steer_rate))
-        self._speed = math.hypot(*vq)
+        # where its point is at this tick: a state older than the tick is where it was, and it drove on meanwhile
+        # at its last command's velocity (the robots near it count on the word being of this tick's time)
+        here = (q[0] + self._vq[0] * state_age, q[1] + self._vq[1] * state_age) if state_age > 0 else q
+        self._vq, self._speed = vq, math.hypot(*vq)
         max_steering = self.vehicle.max_steering
         cmd = {"speed": speed, "steer_rate": steer_rate, "stop": not moving,
                "steering": min(max(xv[3] + steer_rate * self.dt, -max_steering), max_steering),
@@ -222,7 +226,7 @@ class RobotController:
                       "frame_anchor": None if self.anchor is None else list(self.anchor.key),
                       "safety": safety, "held_back": self._held_back, "blocked_s": round(self.blocked_s, 3)},
         }
-        near = {"x": q[0], "y": q[1], "vx": vq[0], "vy": vq[1], "radius": self.vehicle.radius}
+        near = {"x": here[0], "y": here[1], "vx": vq[0], "vy": vq[1], "radius": self.vehicle.radius}
         return TickOutput(cmd, out.message, telemetry, mode, near)
 
     def _guard(self, x: Sequence[float], q: scalar.Point, v_ref: scalar.Point, u: scalar.Point,

@@ -46,6 +46,29 @@ def test_skipped_ticks_do_not_hold_the_reference_back(tmp_path):
     assert err < 1e-9, (err, 4 * step)
 
 
+def test_a_robot_announces_where_its_point_is_at_the_tick_not_where_its_late_state_had_it(tmp_path):
+    """A state that reached the loop a tick late is where the point was then; the point drove on at its last
+    command's velocity since. The robots near it inflate the word by its speed times its age from the tick's time,
+    so a word left at the old place misses that drive: at 3 m/s and a state 20 ms late, 6 cm (as real processes,
+    one tick in ten used the state of the tick before)."""
+    sc = single_robot(tmp_path, kchk=1.0)
+    robot = RobotController(sc, 1)
+    x = np.array([0.0, 0.0, 0.0, 0.0])
+    for k in range(30):
+        out = robot.step(k, x)
+    assert out.mode == "tracking"
+    v = (out.near["vx"], out.near["vy"])
+    assert np.hypot(*v) > 0.1  # it is moving
+    fresh = robot.step(30, x)
+    late = RobotController(sc, 1)
+    for k in range(30):
+        late.step(k, x)
+    stale = late.step(30, x, state_age=0.02)
+    assert (fresh.near["x"], fresh.near["y"]) == tuple(fresh.telemetry["q"])
+    assert stale.near["x"] == pytest.approx(fresh.near["x"] + v[0] * 0.02, abs=1e-12)
+    assert stale.near["y"] == pytest.approx(fresh.near["y"] + v[1] * 0.02, abs=1e-12)
+
+
 def two_robots(tmp_path):
     d = {"name": "two", "duration_s": 5.0, "metrics": {"window_start_s": 1.0}, "rates": {"warmup_s": 0.0},
          "trajectory": {"kind": "hold", "shape": [1.0, 0.5, 0.0, 0.7, 2.0]}, "graph": {"edges": [[1, 2]]},
