@@ -3,7 +3,9 @@
 Who is near is not who is a neighbour: the consensus graph says whom a robot averages with, safety needs every
 robot within range. Each robot announces its point, the velocity it commands that point to and its radius every
 tick, on a key that names its cell of the swarm frame (``Keys.near``); a robot subscribes to the cells around its
-own (:func:`cells_around`), so a large swarm does not send everything to everyone.
+own (:func:`cells_around`), so a large swarm does not send everything to everyone, and to its graph neighbours'
+announcements wherever they are (``Keys.near_any_cell``): the graph is connected, so every robot is heard by
+someone, and a graph neighbour that falls silent has stopped, not gone out of earshot.
 
 A robot that falls silent stays in the table at its last point: its body is still there. core.safety inflates it
 with the age of what was heard. Each announcement passes on the silent robots its sender holds, so a robot that
@@ -61,8 +63,11 @@ class Cleared:
 class NearTable:
     """The latest announcement of each other robot of the swarm, bounded by the scenario's robots."""
 
-    def __init__(self, rid: int, ids: list[int], p: SafetyParams, cleared: Cleared | None = None):
+    def __init__(self, rid: int, ids: list[int], p: SafetyParams, cleared: Cleared | None = None,
+                 neighbours: frozenset[int] = frozenset()):
+        """``neighbours``: the robots it hears wherever they are (its graph neighbours): their silence is a body."""
         self.rid, self.ids, self.size, self.silent_after_s = rid, set(ids), p.cell_m, p.silent_after_s
+        self.neighbours = neighbours
         self.order = Order()
         self.cleared = cleared or Cleared(ids)
         # id -> t, x, y, vx, vy, r, and whether its silence would mean it stopped there (core.safety.stays_a_body)
@@ -90,8 +95,9 @@ class NearTable:
             raise ProtocolError("cleared", f"near of robot {j} at t = {m['t']:.3f} s, cleared by the operator")
         ht, hx, hy, hvx, hvy = here
         word = (m["x"], m["y"], m["vx"], m["vy"])
-        deep = stays_a_body(distance_at(word, (hx, hy), ht - m["t"]), math.hypot(m["vx"] - hvx, m["vy"] - hvy),
-                            self.silent_after_s, self.size)
+        deep = j in self.neighbours or stays_a_body(distance_at(word, (hx, hy), ht - m["t"]),
+                                                    math.hypot(m["vx"] - hvx, m["vy"] - hvy), self.silent_after_s,
+                                                    self.size)
         self.latest[j] = (m["t"], m["x"], m["y"], m["vx"], m["vy"], m["radius"], deep)
         for s, x, y, vx, vy, r, t in m.get("silent", ()):  # robots the sender holds that fell silent
             held = self.latest.get(s)  # taken if newer than what it holds, or as new as a word it would forget

@@ -59,6 +59,7 @@ CATCH_UP_TICKS = 2
 DRAIN_BUDGET = 8
 BACKLOG_BUDGET = 3 * DRAIN_BUDGET  # more after a stall: one honest sample per tick missed, up to this many
 MISSION_BUDGET = 3  # a mission is checked over its whole span (about a millisecond); `swarm mission` sends 3 copies
+NEAR_TWICE_WITHIN = 4  # a graph neighbour's announcement, heard on two keys, comes again within this many of its own
 
 
 def neighbours_elsewhere(sc: Scenario, rid: int) -> set[int]:
@@ -141,7 +142,8 @@ class Agent:
         # the robots near it (agent/near.py): one ring for the cells it hears, re-declared as it moves between cells
         # (in a lock-step run the world says what it holds of them, as the simulator draws it: _on_step)
         self.cleared = Cleared(sc.ids)  # the operator's clears of silent robots' bodies (swarm clear)
-        self.near = NearTable(rid, sc.ids, sc.safety, self.cleared) if sc.safety.enabled and not lockstep else None
+        self.near = NearTable(rid, sc.ids, sc.safety, self.cleared, frozenset(self.neighbours)) \
+            if sc.safety.enabled and not lockstep else None
         self._step_seen: tuple[int, list] | None = None  # lock-step: the tick and the world's word on who is near
         self._near_ring = CountingRing(2 * len(sc.ids) + DRAIN_BUDGET)
         self._near_subs: dict[tuple[int, int], Any] = {}
@@ -150,6 +152,7 @@ class Agent:
         self._here = (math.nan,) * 5  # its own last announcement (t, x, y, vx, vy): where it heard the others from
         self._ids = set(sc.ids)
         self._near_rng = np.random.default_rng([seed, rid, 0x5AFE])
+        self._near_said: dict[int, deque] = {}  # each robot's last announcements delivered: (t, seq)
 
     # ------------------------------------------------------------------ receive path (zenoh threads)
     def _handle(self, kind: str, handler, sample: zenoh.Sample, now: float) -> None:
@@ -217,6 +220,12 @@ class Agent:
         parts = key.split("/")
         j = self.keys.robot_id(key)
         m = protocol.decode("near", sample.payload.to_bytes(), sender=j)
+        said = (m["t"], m["seq"])
+        if j in self._ids:  # a graph neighbour's is heard on its cell's key and on its own: one word
+            recent = self._near_said.setdefault(j, deque(maxlen=NEAR_TWICE_WITHIN))
+            if said in recent:
+                return
+            recent.append(said)
         # the simulated radio carries these too: nothing from a failed robot, each lost at its link's rate
         if j != self.rid and self._near_rng.random() < self.radio.model.loss_of(j, self.rid):
             self.stats.near_lost += 1
@@ -341,6 +350,10 @@ class Agent:
             self.declared_keys.append(self.keys.clock)
         if self.near is not None:
             subs.append((None, self._near_ring, "near", self._on_near))
+            for j in self.neighbours:  # heard wherever they are (agent/near.py): into the ring of the cells heard
+                subs.append((session.declare_subscriber(self.keys.near_any_cell(j), self._near_ring), None, "near",
+                             None))
+                self.declared_keys.append(self.keys.near_any_cell(j))
         for j in self.neighbours:
             sub(self.keys.consensus(j), "consensus", self._on_consensus(j), on_sample=self._timed(j))
             if j in self.copied_from:

@@ -291,14 +291,15 @@ def near_pairs(point: np.ndarray, reach_m: float) -> tuple[np.ndarray, np.ndarra
 class NearBoard:
     """What each robot holds of every other robot's announcements (core.safety.Seen), in the simulator: each robot
     announces every tick to the robots within ``reach_m`` of it (an agent hears the cells around its own: at least
-    everyone within one cell), lost and
+    everyone within one cell) and to its graph neighbours (``graph``, index pairs) wherever they are, lost and
     delayed by the radio's model, from a stream of its own (so the consensus draws of a run are the same with the
     filter on or off). Robot ``i`` holds robot ``j``'s newest announcement that has arrived: ``held[i, j]`` its
     tick (-1: none), ``value[i, j]`` what it said (x, y, vx, vy); and each announcement passes on the robots its
-    sender holds that fell silent (unheard for more than ``silent_ticks``), as an agent's does."""
+    sender holds that fell silent (unheard for more than ``silent_ticks``), as an agent's does. A graph
+    neighbour's silence is always a body (agent.near.NearTable)."""
 
     def __init__(self, n: int, rate_hz: float, burst_length: float, delay_s: float, jitter_s: float, seed: int,
-                 reach_m: float, silent_ticks: float):
+                 reach_m: float, silent_ticks: float, graph: np.ndarray | None = None):
         self.n, self.rate_hz, self.reach_m, self.silent_ticks = n, rate_hz, reach_m, silent_ticks
         self.burst_length, self.delay_s, self.jitter_s = burst_length, delay_s, jitter_s
         self.channels = LinkChannels(n * n, np.random.default_rng([seed, 0x5AFE]))  # one per directed pair
@@ -311,6 +312,10 @@ class NearBoard:
         self.deep = np.zeros((n, n), dtype=bool)  # a body once silent (core.safety.stays_a_body)
         self.own = np.full((n, 4), np.nan)  # each robot's own last announcement: where it hears the others from
         self.own_tick = np.zeros(n, dtype=int)  # and its tick
+        g = np.zeros((0, 2), dtype=int) if graph is None else np.asarray(graph, dtype=int).reshape(-1, 2)
+        self.graph_dst, self.graph_src = np.concatenate([g[:, 0], g[:, 1]]), np.concatenate([g[:, 1], g[:, 0]])
+        self.always = np.zeros((n, n), dtype=bool)  # who hears whom wherever they are: the graph's neighbours
+        self.always[self.graph_dst, self.graph_src] = True
 
     def pairs(self, point: np.ndarray, reach_m: float | None = None) -> tuple[np.ndarray, np.ndarray]:
         return near_pairs(point, reach_m or self.reach_m)
@@ -328,6 +333,9 @@ class NearBoard:
         sending = np.asarray(sending, dtype=bool)
         self.own[sending], self.own_tick[sending] = said[sending], k
         dst, src = self.pairs(point)
+        if len(self.graph_dst):  # and the graph's pairs not near
+            far = ~np.isin(self.graph_dst * self.n + self.graph_src, dst * self.n + src)
+            dst, src = np.concatenate([dst, self.graph_dst[far]]), np.concatenate([src, self.graph_src[far]])
         on = sending[src]
         dst, src = dst[on], src[on]
         if not len(dst):
@@ -354,9 +362,9 @@ class NearBoard:
             self.held[i, j] = sent
             self.value[i, j] = v = self.sent[sent % self.ring, j]
             ahead = (self.own_tick[i] - sent) / self.rate_hz  # the word carried on to the receiver's own (distance_at)
-            self.deep[i, j] = stays_a_body(np.hypot(v[:, 0] + v[:, 2] * ahead - here[i, 0],
-                                                    v[:, 1] + v[:, 3] * ahead - here[i, 1]),
-                                           np.hypot(v[:, 2] - here[i, 2], v[:, 3] - here[i, 3]), silent_s, self.reach_m)
+            self.deep[i, j] = self.always[i, j] | stays_a_body(
+                np.hypot(v[:, 0] + v[:, 2] * ahead - here[i, 0], v[:, 1] + v[:, 3] * ahead - here[i, 1]),
+                np.hypot(v[:, 2] - here[i, 2], v[:, 3] - here[i, 3]), silent_s, self.reach_m)
         for c in silent:  # an announcement passes on the silent robots its sender holds (agent.near)
             for dst, src, _ in arrived:
                 # taken if newer than what the receiver holds, or as new as a word it would forget

@@ -144,7 +144,7 @@ def test_agents_stepped_in_process_are_the_simulator_exactly(radio):
     receivers = {i: LockstepReceiver(dt, horizon=50) for i in ids}
     # the robots' announcements of where they are, for their safety filters: lost and delayed as the simulator does
     near = NearBoard(len(ids), sc.rate_hz, sc.radio.burst_length, sc.radio.delay_s, sc.radio.jitter_s, sc.radio.seed,
-                     sc.safety.cell_m, sc.safety.silent_after_s * sc.rate_hz)
+                     sc.safety.cell_m, sc.safety.silent_after_s * sc.rate_hz, edges)
     radius = sc.radii
     x = {i: np.array(sc.robot(i).state, dtype=float) for i in ids}
     sent: dict[int, dict] = {}

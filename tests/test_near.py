@@ -88,3 +88,29 @@ def test_a_clear_of_no_robot_of_the_swarm_or_from_another_time_is_refused(robot,
     with pytest.raises(ProtocolError) as err:
         cleared.take({"t": wall - ago_s, "seq": 1, "robot": robot}, 20.0, wall)
     assert err.value.reason == reason and not cleared.until
+
+
+def test_a_graph_neighbour_that_falls_silent_anywhere_stays_a_body():
+    """A graph neighbour is heard wherever it is: 20 m away (four cells) it did not go out of earshot when it
+    falls silent, it stopped; a robot that is no neighbour, as far, may have driven off and is forgotten."""
+    m = word(10.0, 20.0, 0.0, 1.0, 0.0)
+    for neighbours, kept in ((frozenset({2}), True), (frozenset(), False)):
+        table = NearTable(1, [1, 2, 3], P, neighbours=neighbours)
+        table.take(cell_of(20.0, 0.0, table.size), m, now=10.02, here=(10.0, 0.0, 0.0, 1.0, 0.0))
+        assert kept_after_silence(table, 10.0) is kept
+
+
+def test_the_board_holds_a_graph_neighbour_far_off_and_spreads_its_body_along_the_graph():
+    """Three robots 20 m apart on a line, graph 0 - 1 - 2, none within a cell of another. Robot 0 falls silent:
+    robot 1 (its neighbour) holds its body, and passes it on to robot 2, which never heard robot 0 itself; the
+    board (the simulator's) and an agent's table (above) judge alike. Without the graph nobody would know it."""
+    rate, silent_ticks = 50.0, P.silent_after_s * 50.0
+    board = NearBoard(3, rate, 1.0, 0.0, 0.0, 1, reach_m=P.cell_m, silent_ticks=silent_ticks,
+                      graph=np.array([[0, 1], [1, 2]]))
+    point, still = np.array([[0.0, 0.0], [20.0, 0.0], [40.0, 0.0]]), np.zeros((3, 2))
+    for k in range(80):
+        board.receive(k)
+        board.send(k, point, still, np.array([k < 10, True, True]), 0.0)
+    kept = board.kept(80)
+    assert kept[1, 0] and kept[2, 0] and board.held[2, 0] == 9 and tuple(board.value[2, 0, :2]) == (0.0, 0.0)
+    assert kept[2, 1] and not kept[0, 2]  # a neighbour heard lately; no word of a robot far and no neighbour

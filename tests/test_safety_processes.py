@@ -58,3 +58,12 @@ def test_swarm_clear_makes_every_agent_forget_a_silent_robots_body(tmp_path):
     after = facts["cleared_by"] + 1.0
     assert all(not any(6 in b for t, b in bodies[i] if t >= after) for i in sc.ids if i != 6)
     assert all(any(t >= after + 2.0 for t, _ in bodies[i]) for i in sc.ids if i != 6)  # they ran on, and said so
+
+
+@pytest.mark.slow
+def test_a_swarm_of_processes_knows_of_a_robot_that_failed_where_no_robot_was_near(tmp_path):
+    """Robot 9 fails at 1 s on the road 11 m ahead of the swarm, beyond every other robot's cells: only its graph
+    neighbours hear it there (agent/near.py), and its body reaches the robots that drive up to it through their
+    announcements. Heard by cells alone, robot 5 drives within 0.06 m of it by 15 s (in-process)."""
+    row = run_as_processes("fail-unheard", cases()["fail-unheard"], tmp_path / "run")
+    assert row["passed"], format_row(row)

@@ -337,7 +337,7 @@ class World:
         arrivals: dict[int, dict[int, int]] = {rid: {} for rid in self.sim_ids}
         # the robots' announcements to each other (the safety filter's), drawn as the simulator draws them
         near = NearBoard(len(ids), sc.rate_hz, sc.radio.burst_length, sc.radio.delay_s, sc.radio.jitter_s,
-                         sc.radio.seed, sc.safety.cell_m, sc.safety.silent_after_s * sc.rate_hz) \
+                         sc.radio.seed, sc.safety.cell_m, sc.safety.silent_after_s * sc.rate_hz, edges) \
             if sc.safety.enabled else None
         last_radio = -1e9
         for k in range(-int(round(sc.warmup_s * sc.rate_hz)), int(round(sc.duration_s * sc.rate_hz)) + 1):

@@ -2,7 +2,8 @@
 
 Each case is a scenario table built from the paper's or from a random layout: every one of the nine robots failing
 in turn (a failed robot stops where it is, and the formation's motion carries the others through its place), the
-same over a radio of 100 +- 20 ms and 20 % loss, random starts of 9 to 49 robots, a shape squeezed below what the
+same over a radio of 100 +- 20 ms and 20 % loss, a robot failing far ahead of the others where none of them hears
+it by cells, random starts of 9 to 49 robots, a shape squeezed below what the
 robots can take, a robot joining on the formation's path, a mission that turns the formation back on itself, a
 fence across the road and an obstacle on it. A case passes when no two robots came closer than
 min_separation_m less 2 cm, the world counted no collision, fence violation or obstacle hit, and no robot was held
@@ -67,6 +68,10 @@ def cases() -> dict[str, dict[str, Any]]:
         out[f"random-{seed}"] = _random(seed)
     out["failed-on-path"] = _paper(duration_s=15.0, metrics={"window_start_s": 10.0},  # robots a cell away from it
                                    faults=[{"kind": "disable", "at": 5.0, "robot": 9}])
+    robots = [dict(r) for r in load_table(None)["robots"]]
+    robots[-1] = {**robots[-1], "state": [20.0, 1.0, 1.2, 0.0]}  # on the road 11 m ahead: beyond every robot's cells
+    out["fail-unheard"] = _paper(robots=robots, duration_s=20.0, metrics={"window_start_s": 15.0},
+                                 faults=[{"kind": "disable", "at": 1.0, "robot": 9}])
     out["squeezed"] = _paper(trajectory={"kind": "winding_road", "s1": 0.15, "s2": 0.15})
     robots = [dict(r) for r in load_table(None)["robots"]]
     robots[-1] = {**robots[-1], "state": [36.0, 1.0, 1.2, 0.0], "join_at": 25.0}  # on the road, ahead of the swarm
@@ -165,6 +170,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--processes", default="",
                    help="comma-separated cases to run again as real processes (swarm run), one after another")
     p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="in-process cases at a time")
+    p.add_argument("--speed", type=float, default=1.0,
+                   help="simulated seconds per wall second of the process runs (swarm run --speed): below 1 for "
+                        "swarms of more agents than the machine ticks in real time")
     p.set_defaults(func=run)
 
 
@@ -180,6 +188,9 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"unknown case(s) {unknown}; swarm safety --out DIR --list shows them")
     if args.jobs < 1:
         raise UsageError("--jobs must be >= 1")
+    if not 0 < args.speed <= 100:
+        raise UsageError(f"--speed {args.speed:g}: expected a pace in (0, 100]")
+    extra = [] if args.speed == 1.0 else ["--speed", f"{args.speed:g}"]
     t0 = time.monotonic()
     rows: list[dict[str, Any]] = []
     with mp.get_context("spawn").Pool(min(args.jobs, len(names))) as pool:
@@ -188,7 +199,8 @@ def run(args: argparse.Namespace) -> int:
             print(f"[{len(rows)}/{len(names) + len(procs)}, {time.monotonic() - t0:5.0f} s] {format_row(row)}",
                   flush=True)
     for name in procs:
-        rows.append(_row_of(name, "processes", run_as_processes, name, every[name], args.out / "runs" / name))
+        rows.append(_row_of(name, "processes", run_as_processes, name, every[name], args.out / "runs" / name,
+                            extra))
         print(f"[{len(rows)}/{len(names) + len(procs)}, {time.monotonic() - t0:5.0f} s] {format_row(rows[-1])}",
               flush=True)
     write_table(rows, args.out)

@@ -77,14 +77,14 @@ class SimGuard:
     """The safety filter (core.safety) of every robot of the simulator, on what each robot heard of the others
     (radio.NearBoard: announcements sent every tick, lost and delayed as the radio's model says)."""
 
-    def __init__(self, sc: Scenario, ids: list[int], rate: float, seed: int, perfect: bool):
+    def __init__(self, sc: Scenario, ids: list[int], edges: np.ndarray, rate: float, seed: int, perfect: bool):
         self.sc, self.ids, self.dt = sc, ids, 1.0 / rate
         self.p = sc.safety
         n = len(ids)
         r = sc.radio
         reach = self.p.cell_m  # an agent hears the cells around its own: at least the robots within one cell
         self.board = PerfectBoard(n, reach) if perfect else \
-            NearBoard(n, rate, r.burst_length, r.delay_s, r.jitter_s, seed, reach, self.p.silent_after_s * rate)
+            NearBoard(n, rate, r.burst_length, r.delay_s, r.jitter_s, seed, reach, self.p.silent_after_s * rate, edges)
         self.vehicles = [sc.vehicle_of(i) for i in ids]
         self.radius = np.array([v.radius for v in self.vehicles])
         self.sep = np.maximum(self.p.min_separation, self.radius[:, None] + self.radius[None, :])
@@ -285,7 +285,7 @@ def simulate(sc: Scenario, opts: SimOptions | None = None,
         T = np.tile(np.eye(2), (n, 1, 1))
         T[alive] = np.stack(mats)[inverse]
         return T
-    safety = SimGuard(sc, ids, rate, sc.radio.seed if opts.seed is None else opts.seed,
+    safety = SimGuard(sc, ids, edges, rate, sc.radio.seed if opts.seed is None else opts.seed,
                       perfect=opts.mode == "reference") if sc.safety.enabled else None
     record_every = max(1, int(round(rate / opts.record_hz))) if opts.record else 0
     rows = end_tick // record_every + 1 if record_every and end_tick >= 0 else 0
