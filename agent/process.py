@@ -44,7 +44,7 @@ from swarmshape.security import add_keys_argument, secured
 from swarmshape.trajectory import TrajectoryError
 from swarmshape.trajectory import from_dict as trajectory_from_dict
 from swarmshape.transport import LOCKSTEP_QOS, ZenohOptions, install_stop_handlers, latest_value_qos, lean_runtime
-from swarmshape.vehicle_sim import LOCKSTEP_NEEDS_WORLD, OnboardVehicle, command_hold_s
+from swarmshape.vehicle_sim import LOCKSTEP_NEEDS_WORLD, OnboardVehicle, carried_on, command_hold_s
 
 from .clock_offset import OffsetMeter
 from .near import Cleared, NearTable, cell_of, cells_around
@@ -59,6 +59,7 @@ CATCH_UP_TICKS = 2
 DRAIN_BUDGET = 8
 BACKLOG_BUDGET = 3 * DRAIN_BUDGET  # more after a stall: one honest sample per tick missed, up to this many
 MISSION_BUDGET = 3  # a mission is checked over its whole span (about a millisecond); `swarm mission` sends 3 copies
+SENT_CMDS = 8  # its last commands, to carry a late state on to its tick (_carried_on): longer than a state is used
 NEAR_TWICE_WITHIN = 4  # a graph neighbour's announcement, heard on two keys, comes again within this many of its own
 
 
@@ -85,6 +86,7 @@ class LoopStats:
     tick_errors: int = 0  # ticks whose own work raised: the robot commanded a stop instead
     lockstep_timeouts: int = 0  # lock-step ticks computed without a message the world said would come
     copies_redundant: int = 0  # consensus copies that came after the message they copy (network.consensus_copies)
+    states_carried: int = 0  # ticks computed from the world's state of a tick before, carried on to theirs
 
     _cached: dict[str, float] = field(default_factory=dict)
 
@@ -153,6 +155,7 @@ class Agent:
         self._ids = set(sc.ids)
         self._near_rng = np.random.default_rng([seed, rid, 0x5AFE])
         self._near_said: dict[int, deque] = {}  # each robot's last announcements delivered: (t, seq)
+        self._sent_cmds: deque[tuple[float, dict]] = deque(maxlen=SENT_CMDS)  # (mission time, command) it sent
 
     # ------------------------------------------------------------------ receive path (zenoh threads)
     def _handle(self, kind: str, handler, sample: zenoh.Sample, now: float) -> None:
@@ -489,6 +492,7 @@ class Agent:
                         self.stats.jitter_ms.append(self.clock.lateness(t) * 1e3)
                         del self.stats.jitter_ms[:-1000]
                         sent = self._send_tick(out, t, pub_cmd, pub_cons, pub_tel, pub_state)
+                        self._sent_cmds.append((t, out.cmd))
                         if self.near is not None and out.near is not None and k % ANNOUNCE_EVERY == 0:
                             self._announce(session, out.near, t)
                         if pub_copy is not None and sent is not None and behind <= 0:  # a late loop sends none
@@ -580,6 +584,7 @@ class Agent:
         if self.onboard is not None:
             self.onboard.command(stop, t)
         self._publish(pub_cmd, "cmd", stop, t)
+        self._sent_cmds.append((t, stop))
 
     def _tick(self, k: int, t: float):
         for m in self.radio.due(t):
@@ -602,8 +607,21 @@ class Agent:
             # driven on from meanwhile; a bridge's states are stamped in Unix time: since it came); a lock-step
             # world waits for the command before it moves on
             if not self.lockstep:
-                age = max(0.0, self._now() - (m["t"] if m.get("source") != "bridge" else state[1]))
+                since = m["t"] if m.get("source") != "bridge" else state[1]
+                if m.get("source") != "bridge" and since < t - 1e-9:  # the world's state of a tick before this one
+                    x, since = self._carried_on(x, since, t), t
+                age = max(0.0, self._now() - since)
         return self.controller.step(k, x, self._vehicle_ok(t), self._seen(t), age)
+
+    def _carried_on(self, x: tuple, t_state: float, t: float) -> tuple:
+        """The world's state of ``t_state`` driven on to ``t`` by the commands this agent sent meanwhile: the loop
+        woke on its tick before the world's state of that tick came, and a filter judging the car at its old
+        heading would steer it where it did not mean."""
+        self.stats.states_carried += 1
+        if self.rid in self.radio.model.disabled:  # a failed robot stands
+            return x
+        return carried_on(x, t_state, t, self._sent_cmds, self.sc.vehicle_of(self.rid), 1.0 / self.sc.rate_hz,
+                          command_hold_s(self.sc))
 
     def _seen(self, t: float) -> list[Seen]:
         """The other robots as last heard (agent.near), aged to now (a loop late on its tick: they drove on
@@ -689,5 +707,5 @@ def main(args: argparse.Namespace) -> int:
     stats = agent.run(stop)
     print(f"agent {args.id}: stopped after {stats.ticks} ticks; {stats.window()}; "
           f"received {dict(agent.counter.accepted)}, dropped {dict(agent.counter.dropped)}, "
-          f"radio lost {agent.radio.lost}", file=sys.stderr, flush=True)
+          f"radio lost {agent.radio.lost}, states carried on {stats.states_carried}", file=sys.stderr, flush=True)
     return 0

@@ -101,3 +101,20 @@ class OnboardVehicle:
     def state(self) -> dict:
         """The body of its state message."""
         return state_body(self.x, self.speed, "agent")
+
+
+def carried_on(x: Sequence[float], t_state: float, t: float, sent: Sequence[tuple[float, dict]],
+               params: VehicleParams, tick_s: float, hold_s: float) -> tuple[float, float, float, float]:
+    """A simulated vehicle's state of mission time ``t_state`` driven on to ``t`` by the commands ``sent`` (its
+    agent's, (time, command) oldest first), as the world drives it: the command in force at ``t_state``, then each
+    one from its time. Exact when the world took each command at the tick it was sent for."""
+    car = OnboardVehicle(x, params, tick_s, hold_s)
+    car.advance(t_state, disabled=False)
+    for at, cmd in sent:
+        if at >= t - 1e-9:
+            break
+        if at > t_state + 1e-9:
+            car.advance(at, disabled=False)
+        car.command(cmd, at)
+    out = car.advance(t, disabled=False)
+    return float(out[0]), float(out[1]), float(out[2]), float(out[3])

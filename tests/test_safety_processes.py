@@ -16,15 +16,6 @@ from swarmshape.transport import ZenohOptions
 from swarmshape.world.safety_suite import cases, format_row, run_as_processes
 
 
-@pytest.mark.slow
-def test_a_swarm_of_processes_drives_round_a_robot_that_failed_on_its_path(tmp_path):
-    """Robot 9 fails at 5 s: without the filter robot 3, then 5.7 m from it, drives within 0.12 m of it by 15 s
-    (measured in-process; 0.034 m and a collision as processes), so robot 3 knows of it only from the robots near
-    it. With the filter every robot keeps the separation and the world counts no contact."""
-    row = run_as_processes("failed-on-path", cases()["failed-on-path"], tmp_path / "run")
-    assert row["passed"], format_row(row)
-
-
 def test_swarm_clear_makes_every_agent_forget_a_silent_robots_body(tmp_path):
     """Robot 6 fails at 3 s; the agents near it hold it as a standing body (their telemetry says so). `swarm
     clear --robot 6` at 6 s: every other agent confirms, no agent holds it as a body after, and none takes it back
@@ -64,6 +55,7 @@ def test_swarm_clear_makes_every_agent_forget_a_silent_robots_body(tmp_path):
 def test_a_swarm_of_processes_knows_of_a_robot_that_failed_where_no_robot_was_near(tmp_path):
     """Robot 9 fails at 1 s on the road 11 m ahead of the swarm, beyond every other robot's cells: only its graph
     neighbours hear it there (agent/near.py), and its body reaches the robots that drive up to it through their
-    announcements. Heard by cells alone, robot 5 drives within 0.06 m of it by 15 s (in-process)."""
+    announcements. Heard by cells alone, robot 5 drives within 0.06 m of it by 15 s in-process, 0.41 m (a
+    collision) as processes. (`failed-on-path`, a robot failing near others, runs in tests/test_safety_suite.py.)"""
     row = run_as_processes("fail-unheard", cases()["fail-unheard"], tmp_path / "run")
     assert row["passed"], format_row(row)

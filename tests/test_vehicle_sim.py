@@ -9,7 +9,7 @@ from swarmshape.core.vehicle import VehicleParams, integrate
 from swarmshape.protocol import Keys
 from swarmshape.scenario import PAPER_TOML, ScenarioError, from_dict
 from swarmshape.security import grants
-from swarmshape.vehicle_sim import CMD_TIMEOUT_S, OnboardVehicle, held_inputs
+from swarmshape.vehicle_sim import CMD_TIMEOUT_S, OnboardVehicle, carried_on, held_inputs
 
 P = VehicleParams()
 TICK = 0.02
@@ -79,3 +79,22 @@ def test_a_lock_step_run_refuses_vehicles_simulated_by_their_agents():
     check_lockstep(paper("world"))
     with pytest.raises(ValueError, match=r'simulated_by = "world"'):
         check_lockstep(paper("agent"))
+
+
+@pytest.mark.parametrize("late_ticks", [1, 2, 3])
+def test_a_late_state_carried_on_by_the_commands_sent_since_is_the_vehicles_state_at_the_tick(late_ticks):
+    """An agent that wakes on tick k before the world's state of tick k came has the state of tick k - late:
+    carried on by the commands it sent since (one of them a stop), it is the state the vehicle has at tick k."""
+    rng = np.random.default_rng(late_ticks)
+    hold = 3 * TICK
+    vehicle = OnboardVehicle([1.0, 2.0, 0.3, 0.1], P, TICK, hold)
+    states, sent = {}, []
+    for k in range(12):
+        states[k] = tuple(vehicle.advance(k * TICK, disabled=False))
+        c = cmd(stop=True) if k == 9 else cmd(rng.uniform(-1.0, 2.0), rng.uniform(-3.0, 3.0))
+        vehicle.command(c, k * TICK)
+        sent.append((k * TICK, c))
+    k = 11
+    got = carried_on(states[k - late_ticks], (k - late_ticks) * TICK, k * TICK, sent[-8:], P, TICK, hold)
+    assert np.allclose(got, states[k], rtol=0.0, atol=1e-12), (got, states[k])
+    assert not np.allclose(states[k - late_ticks], states[k], atol=1e-3)  # it did drive on meanwhile

@@ -88,8 +88,8 @@ def cases() -> dict[str, dict[str, Any]]:
 
 
 # the cases the test suite runs in-process (a few of each kind: the full suite is `swarm safety`)
-QUICK = ("fail-4", "fail-7", "fail-8", "fail-7-lossy", "failed-on-path", "random-1", "random-20", "squeezed",
-         "join-on-path", "reverse", "fence-across-road", "obstacle-on-road")
+QUICK = ("fail-4", "fail-7", "fail-8", "fail-7-lossy", "failed-on-path", "fail-unheard", "random-1", "random-20",
+         "squeezed", "join-on-path", "reverse", "fence-across-road", "obstacle-on-road")
 
 COLUMNS = ("case", "robots", "how", "min_separation_m", "collisions", "fence_violations", "obstacle_hits",
            "blocked_longest_s", "blocked_robot_s", "tracking_rms_mu", "passed", "warnings")
