@@ -21,6 +21,7 @@ from swarmshape.core.safety import (
     convex_polygon,
     filter_velocity,
     guard,
+    not_closer,
     polygon_distance,
     project,
     satisfies,
@@ -66,23 +67,30 @@ def test_projection_is_the_nearest_admissible_velocity(v, planes):
 
 
 @settings(max_examples=300, deadline=None)
-@given(st.tuples(finite, finite), st.lists(plane, max_size=8), st.floats(-1.0, 1.0), st.floats(0.0, 2 * math.pi))
-def test_the_filter_meets_every_constraint_or_brakes(v, safety_planes, phi, heading):
+@given(st.tuples(finite, finite), st.lists(plane, max_size=8), st.floats(-1.0, 1.0), st.floats(0.0, 2 * math.pi),
+       st.booleans())
+def test_the_filter_meets_every_constraint_or_brakes(v, safety_planes, phi, heading, pinched):
     vp = VehicleParams()
     x = (0.0, 0.0, heading, phi)
     dec = Decoupling.at(x, vp, 0.02)
     box = dec.box(vp.max_speed)
-    out, status = filter_velocity(v, v, safety_planes, box)
+    out, status = filter_velocity(v, v, safety_planes, box, pinched)
     if status == "free":
         assert satisfies(*v, safety_planes)
     elif status == "filtered":
-        assert satisfies(*out, safety_planes, eps=1e-7) and satisfies(*out, box, eps=1e-7)
+        # every half-plane where one velocity meets them all; where none does, a pinched robot comes no closer to
+        # a body it is too close to (core.safety.not_closer)
+        strict = project(*v, [*box, *safety_planes]) is not None
+        assert strict or pinched
+        assert satisfies(*out, safety_planes if strict else not_closer(safety_planes), eps=1e-7)
+        assert satisfies(*out, box, eps=1e-7)
         u = dec.command(out, vp.max_speed)
         assert math.dist(dec.velocity(u), out) < 1e-6  # realisable: the command needs no saturation
     else:
         assert out == (0.0, 0.0) and project(*v, [*box, *safety_planes]) is None
-    # whenever every gap is not negative, standing still is admissible: the filter never has to brake there
-    if all(b >= 0 for *_, b in safety_planes):
+    # whenever every gap is not negative, standing still is admissible: the filter never has to brake there; nor
+    # for a pinched robot, which standing still always lets come no closer
+    if pinched or all(b >= 0 for *_, b in safety_planes):
         assert status != "braked"
 
 

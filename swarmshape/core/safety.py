@@ -302,20 +302,31 @@ def project(vx: float, vy: float, planes: Sequence[HalfPlane]) -> Point | None:
 
 
 def filter_velocity(v_nom: Point, v_real: Point, safety: Sequence[HalfPlane],
-                    box: Sequence[HalfPlane]) -> tuple[Point | None, str]:
+                    box: Sequence[HalfPlane], pinched: bool = False) -> tuple[Point | None, str]:
     """Robot point velocity after the filter, and what the filter did: ``"free"`` (None: keep the nominal command
     unchanged), ``"filtered"`` (the velocity to command instead), ``"braked"`` ((0, 0): no admissible velocity).
 
     ``v_nom`` is what the tracking law asks of the point, ``v_real`` what its saturated command gives; a command
     whose real velocity meets every safety half-plane is kept as it is, so where nothing is near the filter changes
     no bit of the controller's output. Otherwise the least change to ``v_nom`` that meets the safety half-planes and
-    the actuator box, so the command needs no saturation afterwards."""
+    the actuator box, so the command needs no saturation afterwards. Where none exists, the robot brakes; a robot
+    ``pinched`` (braked or held back for ``blocked_after_s``) is asked instead only not to come closer
+    (:func:`not_closer`)."""
     if satisfies(*v_real, safety):
         return None, "free"
     v = project(*v_nom, [*box, *safety])
+    if v is None and pinched:  # a gap is negative and its half-plane asks the car away faster than it can go
+        v = project(*v_nom, [*box, *not_closer(safety)])
     if v is None:
         return (0.0, 0.0), "braked"
     return v, "filtered"
+
+
+def not_closer(planes: Iterable[HalfPlane]) -> list[HalfPlane]:
+    """The half-planes with every negative gap read as zero: asked not to come closer to what it is too close to,
+    instead of to leave it at a rate. Standing still meets them all, so a car pinched between a neighbour and the
+    grown disc of a robot that fell silent slides along or away, where the strict set would brake it for good."""
+    return [(a, b, max(c, 0.0)) for a, b, c in planes]
 
 
 def blocked(v_nom: Point, v_safe: Point | None) -> bool:
@@ -364,7 +375,7 @@ def guard(x: Sequence[float], q: Point, q_ref: Point, v_ref: Point, u: Point, pl
     v_nom = (v_ref[0] + kchk * (q_ref[0] - q[0]), v_ref[1] + kchk * (q_ref[1] - q[1]))
     v_real = dec.velocity(u)
     v_safe, status = filter_velocity(nominal_with_tie_break(v_nom, blocked_s, p), v_real, planes,
-                                     dec.box(vp.max_speed))
+                                     dec.box(vp.max_speed), pinched=blocked_s >= p.blocked_after_s)
     if v_safe is None:
         return Guarded(u, v_real, status, False, 0.0)
     u_safe = dec.command(v_safe, vp.max_speed)
