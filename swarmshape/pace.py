@@ -11,12 +11,17 @@ the second-worst's (:meth:`SkipMeter.share`), so telemetry forged on one robot's
 messages once slowed a world from x0.69 to x0.17) does not slow the whole swarm, while a machine that cannot keep up
 makes every agent skip (they share its cores) and is paced on its worst.
 
-The rule is multiplicative decrease, slow increase: once that share has been more than ``SLOW_ABOVE``
-of its ticks in ``OVER_WINDOWS`` windows in a row, each such window cuts the speed in proportion (by the share
-skipped, at most by half; a single window's spike, such as a host's processes starting, is no overload); after
-``QUIET_WINDOWS`` windows in a row below ``FAST_BELOW`` it grows by ``SPEED_UP`` towards the speed asked, never
-beyond. Between the two thresholds it holds, so that it does not hunt. The agents' timeouts are in mission
-time, so a slower clock gives a slow agent more wall time and no neighbour drops it for being slow.
+The rule is multiplicative decrease, slow increase, with a memory: once that share has been more than
+``SLOW_ABOVE`` of its ticks in ``OVER_WINDOWS`` windows in a row, each such window cuts the speed in proportion
+(by the share skipped, at most by half; a single window's spike, such as a host's processes starting, is no
+overload) and sets the clock's limit to ``HOLD_BELOW`` of the speed that proved too fast. After ``QUIET_WINDOWS``
+windows in a row below ``FAST_BELOW`` the clock grows by ``SPEED_UP`` up to that limit and no further, so that it
+settles below what overloaded the machine instead of climbing back into it every few windows. The machine's
+load may fall, so after ``probe_after`` quiet windows at the limit it probes: the limit rises by ``SPEED_UP``
+(never beyond the speed asked). A probe that overloads puts the limit back where it held and doubles the wait
+before the next (up to ``MAX_PROBE_WINDOWS``); one that holds ``PROBE_WINDOWS`` windows is the new limit. Between
+the two thresholds the clock holds, so that it does not hunt. The agents' timeouts are in mission time, so a
+slower clock gives a slow agent more wall time and no neighbour drops it for being slow.
 """
 
 from __future__ import annotations
@@ -31,6 +36,9 @@ FAST_BELOW = 0.01  # ... and that says "keeps up easily"
 QUIET_WINDOWS = 2
 OVER_WINDOWS = 2  # windows in a row over SLOW_ABOVE before the clock slows (then each further one slows it)
 SPEED_UP = 1.25
+HOLD_BELOW = 0.9  # after a cut the clock rises to this share of the speed that proved too fast, and holds there
+PROBE_WINDOWS = 10  # quiet windows in a row at the limit before the first probe above it
+MAX_PROBE_WINDOWS = 80  # the longest wait between probes, after probes that failed
 MIN_SHARE = 0.05  # the clock never goes below this share of the speed asked
 CORROBORATION = 2.0  # the share paced on is at most this many times the second-worst robot's
 
@@ -39,30 +47,47 @@ CORROBORATION = 2.0  # the share paced on is at most this many times the second-
 class Pace:
     asked: float
     speed: float = field(init=False)
-    quiet: int = field(default=0, init=False)
-    over: int = field(default=0, init=False)
+    limit: float = field(init=False)  # the fastest the clock rises to: below the last speed that proved too fast
+    quiet: int = field(default=0, init=False)  # windows in a row under FAST_BELOW
+    over: int = field(default=0, init=False)  # windows in a row over SLOW_ABOVE
+    probe_after: int = field(default=PROBE_WINDOWS, init=False)
+    held: float | None = field(default=None, init=False)  # while a probe is on: the limit that held before it
 
     def __post_init__(self) -> None:
         if not self.asked > 0:
             raise ValueError(f"speed must be > 0, got {self.asked}")
-        self.speed = self.asked
+        self.speed = self.limit = self.asked
 
     def update(self, skip_share: float) -> float:
         """The speed after a window whose agents skipped ``skip_share`` of their ticks (:meth:`SkipMeter.share`)."""
+        floor = self.asked * MIN_SHARE
         if skip_share > SLOW_ABOVE:
             self.quiet = 0
             self.over += 1
             if self.over >= OVER_WINDOWS:  # sustained: one window's spike (start-up, a host restarting) is not
-                self.speed = max(self.asked * MIN_SHARE, self.speed * max(0.5, 1.0 - skip_share))
+                if self.held is not None:  # the probe overloaded: back to what held, and wait longer for the next
+                    self.limit, self.held = self.held, None
+                    self.probe_after = min(MAX_PROBE_WINDOWS, 2 * self.probe_after)
+                else:
+                    self.limit = max(floor, HOLD_BELOW * self.speed)
+                self.speed = max(floor, self.speed * max(0.5, 1.0 - skip_share))
             return self.speed
         self.over = 0
-        if skip_share < FAST_BELOW and self.speed < self.asked:
-            self.quiet += 1
+        if skip_share >= FAST_BELOW or self.speed >= self.asked:
+            self.quiet = 0
+            return self.speed
+        self.quiet += 1
+        if self.speed < self.limit:
             if self.quiet >= QUIET_WINDOWS:
                 self.quiet = 0
-                self.speed = min(self.asked, self.speed * SPEED_UP)
-        else:
+                self.speed = min(self.limit, self.speed * SPEED_UP)
+            return self.speed
+        if self.held is not None and self.quiet >= PROBE_WINDOWS:  # the probe held: its limit is the machine's
+            self.held, self.probe_after = None, PROBE_WINDOWS
+        if self.quiet >= self.probe_after:
             self.quiet = 0
+            self.held = self.limit
+            self.speed = self.limit = min(self.asked, self.limit * SPEED_UP)
         return self.speed
 
 

@@ -5,7 +5,20 @@ from hostile import telemetry
 from zenoh_fakes import Sample
 
 from swarmshape import protocol
-from swarmshape.pace import CORROBORATION, FAST_BELOW, MIN_SHARE, QUIET_WINDOWS, SLOW_ABOVE, Pace, SkipMeter
+from swarmshape.pace import (
+    CORROBORATION,
+    FAST_BELOW,
+    HOLD_BELOW,
+    MAX_PROBE_WINDOWS,
+    MIN_SHARE,
+    OVER_WINDOWS,
+    PROBE_WINDOWS,
+    QUIET_WINDOWS,
+    SLOW_ABOVE,
+    SPEED_UP,
+    Pace,
+    SkipMeter,
+)
 from swarmshape.ring import CountingRing
 from swarmshape.scenario import from_dict
 from swarmshape.transport import ZenohOptions
@@ -41,6 +54,57 @@ def test_it_holds_between_the_thresholds_and_returns_to_the_speed_asked_never_be
     assert p.speed == 2.0
     with pytest.raises(ValueError):
         Pace(0.0)
+
+
+def test_it_settles_below_the_speed_that_proved_too_fast_instead_of_climbing_back_into_it():
+    """Issue 30: without a memory the rule cut x6 to x3 and climbed back (x3.75, x4.69, x5.86) into the overload
+    every few windows. A machine that holds x4.5 and skips 30 % of the ticks beyond: after the descent the clock
+    stays at or below x4.5 but for its probes, each of which waits twice as long as the one before."""
+    holds = 4.5
+
+    def share(speed: float) -> float:
+        return 0.0 if speed <= holds else 0.3
+
+    p = Pace(6.0)
+    speeds = [p.update(share(p.speed)) for _ in range(200)]
+    over = [share(s) > 0 for s in speeds]
+    descent = next(i for i in range(len(speeds)) if not any(over[i:i + PROBE_WINDOWS]))
+    assert descent < 20  # three cuts, four windows apart
+    assert min(speeds[descent:]) >= HOLD_BELOW * holds * (1.0 - 0.3) * HOLD_BELOW
+    probes = [i for i in range(descent, len(speeds)) if over[i] and not over[i - 1]]
+    gaps = [b - a for a, b in zip(probes, probes[1:], strict=False)]
+    assert len(probes) <= 5 and all(b > a for a, b in zip(gaps, gaps[1:], strict=False)), probes  # backing off
+    assert sum(over[descent:]) <= OVER_WINDOWS * len(probes)  # each probe costs the windows that end it
+
+
+def test_a_probe_that_holds_becomes_the_limit_up_to_the_speed_asked():
+    """The load that made the clock slow may go away: after PROBE_WINDOWS quiet windows at the limit it rises,
+    and keeps rising while the machine keeps up, never beyond the speed asked."""
+    p = Pace(4.0)
+    p.update(0.5)
+    p.update(0.5)
+    assert p.speed == pytest.approx(2.0) and p.limit == pytest.approx(HOLD_BELOW * 4.0)
+    for _ in range(QUIET_WINDOWS * 3):
+        p.update(0.0)
+    assert p.speed == pytest.approx(HOLD_BELOW * 4.0)  # up to the limit, and held there
+    for _ in range(PROBE_WINDOWS - 1):
+        assert p.update(0.0) == pytest.approx(HOLD_BELOW * 4.0)
+    assert p.update(0.0) == pytest.approx(4.0)  # the probe, never beyond the speed asked
+    for _ in range(3 * MAX_PROBE_WINDOWS):
+        assert p.update(0.0) == pytest.approx(4.0)
+
+
+def test_a_probe_that_overloads_goes_back_to_what_held_and_waits_twice_as_long():
+    p = Pace(8.0)
+    for _ in range(3):
+        p.update(0.5)  # cuts: x4 (limit x7.2), x2 (limit x3.6)
+    for _ in range(QUIET_WINDOWS * 3 + PROBE_WINDOWS):  # up to the limit (x2.5, x3.125, x3.6), then held there
+        p.update(0.0)
+    assert p.speed == pytest.approx(HOLD_BELOW * 4.0 * SPEED_UP)  # the probe
+    p.update(0.3)
+    p.update(0.3)  # it overloaded
+    assert p.limit == pytest.approx(HOLD_BELOW * 4.0) and p.speed < p.limit
+    assert p.probe_after == 2 * PROBE_WINDOWS
 
 
 def test_the_skip_meter_takes_the_worst_robot_as_far_as_the_second_worst_bears_it_out():

@@ -23,6 +23,7 @@ from swarmshape.deploy.recording.log_series import series_from_log
 from swarmshape.deploy.recording.mcap_log import load_log
 from swarmshape.deploy.recording.record import INVALID_PER_S
 from swarmshape.metrics import invariant_per_tick, summarize
+from swarmshape.pace import CORROBORATION
 from swarmshape.protocol import Keys
 from swarmshape.scenario import dump_toml, load
 from swarmshape.trajectory import from_dict as trajectory_from_dict
@@ -316,11 +317,13 @@ def test_a_speed_the_machine_cannot_hold_is_paced_to_what_the_agents_sustain(los
         assert "clock slowed to" in world_log
     else:  # held: nothing to pace
         assert max(skip_shares(fast, 0.0, LOSSY_S).values()) < 0.1
-    # paced, no agent falls behind for long: the rule cuts the speed whenever one skips over 10 % of a window's
-    # ticks, so over the last 8 s of the run (several windows) none skipped a fifth of its ticks (unpaced at x6:
-    # most of them, 611 of 850 for one agent, and the swarm 2.5 m off)
-    late = skip_shares(fast, LOSSY_S - 8.0, LOSSY_S)
-    assert max(late.values()) < 0.2, late
+    # paced, the swarm does not fall behind for long: the rule cuts the speed whenever the share it paces on (the
+    # worst agent's, as far as the second-worst bears it out) is over 10 % of a window's ticks two windows in a
+    # row, so over the last 8 s of the run (four windows) that share stays under a fifth (unpaced at x6: most of
+    # the ticks, 611 of 850 for one agent, and the swarm 2.5 m off). One agent alone may skip more: one robot's
+    # report alone does not move the clock (issue 33), and a CI run had one agent at 26 % beside the others' 5 %
+    late = sorted(skip_shares(fast, LOSSY_S - 8.0, LOSSY_S).values())
+    assert min(late[-1], CORROBORATION * late[-2]) < 0.2, late
     assert not summary["never_moved"] and summary["failures"] == []
     # paced, it tracks once the rule has stopped cutting: within the lossy loopback run's 0.15 m (at x2 without
     # pacing 2.8-51 mm was measured, at x4 the paper's swarm flew apart). Not from the metrics window's start at

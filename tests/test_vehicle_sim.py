@@ -98,3 +98,42 @@ def test_a_late_state_carried_on_by_the_commands_sent_since_is_the_vehicles_stat
     got = carried_on(states[k - late_ticks], (k - late_ticks) * TICK, k * TICK, sent[-8:], P, TICK, hold)
     assert np.allclose(got, states[k], rtol=0.0, atol=1e-12), (got, states[k])
     assert not np.allclose(states[k - late_ticks], states[k], atol=1e-3)  # it did drive on meanwhile
+
+
+def test_the_world_holds_a_command_from_the_tick_it_was_judged_for_not_from_when_it_came():
+    """A loop that falls behind the world sends commands of ticks gone by. The safety filter judged each on the
+    state of its tick, for at most HOLD_TICKS ticks (core.safety): the world drives one only for what remains of
+    that, and one older leaves the car standing. Held from when they came instead, commands of an overloaded swarm
+    (`swarm run --speed 4` on two cores) were driven ticks after the state they were judged on, and robots ran into
+    each other in each of three runs."""
+    from zenoh_fakes import Sample
+
+    from swarmshape import protocol
+    from swarmshape.transport import ZenohOptions
+    from swarmshape.world.process import World
+
+    sc = from_dict({"name": "hold", "duration_s": 10.0, "metrics": {"window_start_s": 1.0},
+                    "graph": {"edges": [[1, 2]]},
+                    "robots": [{"id": i, "state": [2.0 * i, 0.0, 0.0, 0.0]} for i in (1, 2)]})
+    world = World(sc, ZenohOptions())
+    hold, dt = world.cmd_timeout_s, 1.0 / sc.rate_hz
+    world.t = 5.0
+    on_cmd = world._on_cmd(1)
+    on_cmd(Sample(protocol.encode("cmd", {"id": 1, "t": 5.0 - 2 * dt, "seq": 1, "speed": 0.5, "steer_rate": 0.0,
+                                          "stop": False})))  # two ticks late: one tick of its hold is left
+    x0 = world.x[1].copy()
+    world._integrate(dt / 2)
+    assert world.x[1][0] > x0[0]  # driven
+    world.t = 5.0 + hold - 2 * dt + dt / 2
+    x1 = world.x[1].copy()
+    world._integrate(dt / 2)
+    assert (world.x[1] == x1).all() and world.stats.stale_commands == 1  # its hold ran out: standing
+    world.t = 6.0
+    on_cmd(Sample(protocol.encode("cmd", {"id": 1, "t": 6.0 - 4 * dt, "seq": 2, "speed": 0.5, "steer_rate": 0.0,
+                                          "stop": False})))  # older than its hold when it came: never driven
+    x2 = world.x[1].copy()
+    world._integrate(dt / 2)
+    assert (world.x[1] == x2).all()
+    on_cmd(Sample(protocol.encode("cmd", {"id": 1, "t": 6.5, "seq": 3, "speed": 0.5, "steer_rate": 0.0,
+                                          "stop": False})))  # from a clock ahead of the world's: held from now
+    assert world._cmd[1][1] == 6.0

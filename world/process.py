@@ -134,7 +134,9 @@ class World:
                 except ProtocolError as exc:
                     self.counter.drop("cmd", exc)
                     return
-                self._cmd[rid] = (m, self.t)
+                # held from the tick it was judged for, not from when it came: a late loop's command is good
+                # for what remains of its HOLD_TICKS (core.safety), and one older than that leaves the car standing
+                self._cmd[rid] = (m, min(self.t, m["t"]))
             self.counter.ok("cmd")
             if self.lockstep:
                 with self._alive_cv:
