@@ -24,8 +24,8 @@ CMD_TIMEOUT_S = 0.25  # a vehicle whose latest command is older than this stops
 
 
 def command_hold_s(sc: Scenario) -> float:
-    """How long a vehicle drives on its latest command: CMD_TIMEOUT_S, or with the safety filter on
-    core.safety.HOLD_TICKS control ticks if that is shorter (the filter judges a command for that long)."""
+    """How long a vehicle drives on its latest command, from the tick it was judged for: CMD_TIMEOUT_S, or with the
+    safety filter on core.safety.HOLD_TICKS control ticks if that is shorter (the filter vouches for that long)."""
     return min(CMD_TIMEOUT_S, HOLD_TICKS / sc.rate_hz) if sc.safety.enabled else CMD_TIMEOUT_S
 PHYSICS_PER_TICK = 2  # integration steps per control tick, by default (the world's --physics-hz: 2 x control rate)
 

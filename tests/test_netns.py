@@ -964,10 +964,12 @@ def test_best_effort_link_keeps_the_newest_sample_fresh_under_loss(udp_run):
 def test_best_effort_link_the_swarm_tracks_through_delay_jitter_and_loss(udp_run):
     """20 ms +- 5 ms each way (a tick, 50 Hz) and 20 % loss: the newest sample from host B is about a round
     trip plus a tick old (B's agents tick on a clock that is itself 20 ms late), and the swarm keeps tracking.
-    Once the link is clean again the whole swarm is within the baseline's bounds. (It was marked as expected to
-    fail after fresh-clone runs failed at the run's very end: robots whose last telemetry was lost to the
-    shutdown were left out of the last sample's true shape. deploy/recording/log_series.py now keeps them to the
-    end.)"""
+    B's commands reach the world two ticks after the states they were judged on, with one tick of their hold
+    left (vehicle_sim.command_hold_s): the world slows its clock until they come in time (swarmshape/pace.py,
+    LateMeter; about x0.5 here). Once the link is clean again the whole swarm is within the baseline's bounds.
+    (It was marked as expected to fail after fresh-clone runs failed at the run's very end: robots whose last
+    telemetry was lost to the shutdown were left out of the last sample's true shape.
+    deploy/recording/log_series.py now keeps them to the end.)"""
     run, m, s = udp_run, udp_run.marks, udp_run.series
     _ok_processes(run)
     assert "0 verdicts refused" in m["delayer_log"], m["delayer_log"]

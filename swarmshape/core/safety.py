@@ -45,9 +45,10 @@ Point = tuple[float, float]
 FEASIBLE_EPS = 1e-9  # m/s: how far outside a half-plane a velocity may be and still count as inside it (rounding)
 BLOCKED_FRACTION = 0.5  # a robot is blocked while the filter takes more than this share of its nominal speed
 BLOCKED_MIN_SPEED = 0.05  # m/s: below this nominal speed a robot is standing, not blocked
-# A vehicle drives on one command for at most this many control ticks, then stops (swarmshape/vehicle_sim.py):
-# a loop that falls behind by a tick or two (a loaded machine) must not leave its robot on a command the filter
-# judged for one tick only.
+# A vehicle drives on one command for at most this many control ticks from the tick it was judged for, then stops
+# (swarmshape/vehicle_sim.py): a loop that falls behind by a tick or two (a loaded machine) must not leave its robot
+# on a command the filter judged for one tick only. Longer is not safe: the filter judges a straight line for one
+# tick, and a car at 5 m/s steered 0.35 rad turns by 0.18 rad a tick (at 50 Hz, the default geometry).
 HOLD_TICKS = 3
 # A robot announces where it is every this many ticks (its own tick's number a multiple of it): half the traffic of
 # every tick, for announcements at most a tick older
