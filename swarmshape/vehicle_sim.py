@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from .core import scalar
 from .core.safety import HOLD_TICKS
 from .core.vehicle import VehicleParams, integrate, saturate
 
@@ -66,11 +67,13 @@ def drive(x: np.ndarray, u: np.ndarray, dt: float, params: VehicleParams) -> tup
 class OnboardVehicle:
     """An agent's own simulated vehicle, integrated in the agent's loop: at each tick it is advanced to the tick's
     mission time on the command it holds, then given the tick's command. A loop that skipped ticks finds it where
-    it drove meanwhile (the held command, then standing once that went stale), as the world's would be."""
+    it drove meanwhile (the held command, then standing once that went stale), as the world's would be. In plain
+    floats (core.scalar), one vehicle being what an agent integrates: the same steps as :func:`held_inputs` and
+    :func:`drive` (tests/test_vehicle_sim.py holds them equal)."""
 
     def __init__(self, state: Sequence[float], params: VehicleParams, tick_s: float,
                  timeout_s: float = CMD_TIMEOUT_S, steps_per_tick: int = PHYSICS_PER_TICK):
-        self.x = np.array(state, dtype=float)
+        self.x = (float(state[0]), float(state[1]), float(state[2]), float(state[3]))
         self.params, self.timeout_s = params, timeout_s
         self.step_s = tick_s / steps_per_tick
         self.t: float | None = None  # mission time the state is at; None until the first tick
@@ -78,22 +81,23 @@ class OnboardVehicle:
         self.stale_commands = 0
         self._cmd: Command | None = None
 
-    def advance(self, t: float, disabled: bool) -> np.ndarray:
+    def advance(self, t: float, disabled: bool) -> tuple[float, float, float, float]:
         """The state at mission time ``t`` (never back in time), driven there on the held command."""
         if self.t is None:
             self.t = t
         while self.t < t - 1e-9:
-            u, stale = held_inputs([self._cmd], self.t, self.timeout_s, [disabled])
-            self.stale_commands += stale
-            if stale:
-                self._cmd = None  # counted once; it stands from here on
-            if not u.any():  # standing: no input moves it, whatever the time
+            c = None if disabled else self._cmd
+            if c is not None and self.t - c[1] > self.timeout_s:
+                self.stale_commands += 1
+                self._cmd = c = None  # counted once; it stands from here on
+            u = (0.0, 0.0) if c is None or c[0]["stop"] else (c[0]["speed"], c[0]["steer_rate"])
+            if u == (0.0, 0.0):  # standing: no input moves it, whatever the time
                 self.speed, self.t = 0.0, t
                 break
             h = min(self.step_s, t - self.t)
-            x, speed = drive(self.x, u[0], h, self.params)
-            self.x, self.speed, self.t = x, float(speed), self.t + h
-        return self.x.copy()
+            u, _ = scalar.saturate(u, self.x, h, self.params)
+            self.x, self.speed, self.t = scalar.integrate(self.x, u, h, self.params), u[0], self.t + h
+        return self.x
 
     def command(self, cmd: dict, t: float) -> None:
         self._cmd = (cmd, t)
@@ -116,5 +120,4 @@ def carried_on(x: Sequence[float], t_state: float, t: float, sent: Sequence[tupl
         if at > t_state + 1e-9:
             car.advance(at, disabled=False)
         car.command(cmd, at)
-    out = car.advance(t, disabled=False)
-    return float(out[0]), float(out[1]), float(out[2]), float(out[3])
+    return car.advance(t, disabled=False)

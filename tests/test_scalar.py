@@ -55,6 +55,11 @@ def test_anchor_due(estimate, nominal, tol):
                                                                               tol))
 
 
+@given(state, st.tuples(st.floats(-5, 5), st.floats(-5, 5)), st.floats(1e-4, 0.05))
+def test_integrate(x, u, dt):
+    close(scalar.integrate(x, u, dt, VP), vehicle.integrate(np.array(x), np.array(u), dt, VP))
+
+
 @given(state, point, point, st.floats(0, 5), st.tuples(st.floats(-10, 10), st.floats(-10, 10)))
 def test_vehicle(x, q_ref, qdot_ref, gain, u):
     xa = np.array(x)

@@ -9,7 +9,7 @@ from swarmshape.core.vehicle import VehicleParams, integrate
 from swarmshape.protocol import Keys
 from swarmshape.scenario import PAPER_TOML, ScenarioError, from_dict
 from swarmshape.security import grants
-from swarmshape.vehicle_sim import CMD_TIMEOUT_S, OnboardVehicle, carried_on, held_inputs
+from swarmshape.vehicle_sim import CMD_TIMEOUT_S, OnboardVehicle, carried_on, drive, held_inputs
 
 P = VehicleParams()
 TICK = 0.02
@@ -28,14 +28,40 @@ def test_held_inputs_move_only_on_a_fresh_command_that_is_no_stop():
 
 def test_onboard_vehicle_drives_the_held_command_in_the_worlds_steps():
     v = OnboardVehicle([0.0, 0.0, 0.0, 0.0], P, TICK)
-    assert v.advance(0.0, disabled=False).tolist() == [0.0, 0.0, 0.0, 0.0]
+    assert v.advance(0.0, disabled=False) == (0.0, 0.0, 0.0, 0.0)
     v.command(cmd(1.0, 0.5), 0.0)
     x = v.advance(TICK, disabled=False)
     expected = np.zeros(4)
     for _ in range(2):  # two physics steps per tick, as the world's default --physics-hz
         expected = integrate(expected, np.array([1.0, 0.5]), TICK / 2, P)
-    assert np.allclose(x, expected) and v.speed == 1.0
+    assert np.allclose(x, expected, rtol=0.0, atol=1e-12) and v.speed == 1.0
     assert v.state()["source"] == "agent" and v.state()["x"] == pytest.approx(expected[0])
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_onboard_vehicle_in_floats_is_the_worlds_rule(seed):
+    """The agent's own vehicle (plain floats) and the world's (held_inputs, then drive, on arrays) step alike:
+    random commands beyond the limits, stops, and commands that go stale between ticks."""
+    rng = np.random.default_rng(seed)
+    x0 = [rng.uniform(-5, 5), rng.uniform(-5, 5), rng.uniform(-3, 3), rng.uniform(-1.1, 1.1)]
+    hold = 3 * TICK
+    v = OnboardVehicle(x0, P, TICK, hold)
+    v.advance(0.0, disabled=False)  # its clock starts at its first tick
+    world_x, latest = np.array([x0]), None
+    t = 0.0
+    for k in range(60):
+        t_next = t + TICK * (1 if rng.random() < 0.8 else int(rng.integers(2, 6)))  # some ticks skipped
+        if rng.random() < 0.9:
+            c = cmd(stop=True) if rng.random() < 0.1 else cmd(rng.uniform(-7, 7), rng.uniform(-8, 8))
+            v.command(c, t)
+            latest = (c, t)
+        got = v.advance(t_next, disabled=False)
+        while t < t_next - 1e-9:  # the world's physics steps between the two ticks
+            u, _ = held_inputs([latest], t, hold, [False])
+            world_x, _ = drive(world_x, u, TICK / 2, P)
+            t += TICK / 2
+        t = t_next
+        assert np.allclose(got, world_x[0], rtol=0.0, atol=1e-12), (k, got, world_x[0])
 
 
 def test_onboard_vehicle_after_skipped_ticks_drove_until_its_command_went_stale_then_stood():
@@ -53,7 +79,7 @@ def test_a_disabled_onboard_vehicle_stands_where_it_stopped():
     v = OnboardVehicle([1.0, 2.0, 0.3, 0.1], P, TICK)
     v.advance(0.0, disabled=False)
     v.command(cmd(1.0, 1.0), 0.0)
-    assert v.advance(0.5, disabled=True).tolist() == [1.0, 2.0, 0.3, 0.1] and v.speed == 0.0
+    assert v.advance(0.5, disabled=True) == (1.0, 2.0, 0.3, 0.1) and v.speed == 0.0
 
 
 def paper(simulated_by):

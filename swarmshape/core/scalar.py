@@ -132,6 +132,24 @@ def saturate(u: Point, x: Sequence[float], dt: float, vp: VehicleParams) -> tupl
     return (v, om), abs(v - u[0]) > 1e-12 or abs(om - u[1]) > 1e-12
 
 
+def integrate(x: Sequence[float], u: Point, dt: float, vp: VehicleParams) -> tuple[float, float, float, float]:
+    """:func:`~swarmshape.core.vehicle.integrate` of one vehicle: one RK4 step on ``u`` held, the steering clipped
+    at its stop."""
+    v, om, L = u[0], u[1], vp.wheelbase
+
+    def derivative(th: float, ph: float) -> tuple[float, float, float, float]:
+        return v * math.cos(th), v * math.sin(th), v * tan(ph) / L, om
+
+    h = 0.5 * dt
+    k1 = derivative(x[2], x[3])
+    k2 = derivative(x[2] + h * k1[2], x[3] + h * k1[3])
+    k3 = derivative(x[2] + h * k2[2], x[3] + h * k2[3])
+    k4 = derivative(x[2] + dt * k3[2], x[3] + dt * k3[3])
+    w = dt / 6.0
+    out = [x[i] + w * (k1[i] + 2 * k2[i] + 2 * k3[i] + k4[i]) for i in range(4)]
+    return out[0], out[1], out[2], min(max(out[3], -vp.max_steering), vp.max_steering)
+
+
 # core.control
 
 def shape_rate_command(zeta: Vec, zeta_dot: Vec, estimate: Vec, gain: Vec) -> Vec:
