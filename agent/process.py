@@ -481,6 +481,10 @@ class Agent:
                     c0 = time.perf_counter()
                     if not self.lockstep:
                         self._drain(subs, t)
+                        if (ahead := self._world_ahead(k)) > 0:  # the world's state of a later tick came: this
+                            self.stats.skipped += ahead  # one is over, and a command for it would come late
+                            k, behind = k + ahead, behind + ahead
+                            t = k * dt
                     try:
                         out = self._tick(k, t)
                         self.stats.compute_ms_max = max(self.stats.compute_ms_max,
@@ -585,6 +589,17 @@ class Agent:
             self.onboard.command(stop, t)
         self._publish(pub_cmd, "cmd", stop, t)
         self._sent_cmds.append((t, stop))
+
+    def _world_ahead(self, k: int) -> int:
+        """How many ticks the world's newest state of this robot is past tick ``k`` (at most CATCH_UP_TICKS + 1, so
+        that no message moves the loop far ahead of its clock). A loop that fell behind the world (its process
+        starved, its clock's samples taken late) otherwise runs the ticks it missed one after the other, and their
+        commands reach the world ticks after the states they were judged on, with little or nothing left of their
+        hold (vehicle_sim.command_hold_s): the paper's swarm asked x4 sent one command in two a tick late or more.
+        Skipped instead, they count where the world's pace reads them."""
+        if self._state is None or self.onboard is not None or self._state[0].get("source") == "bridge":
+            return 0
+        return min(CATCH_UP_TICKS + 1, max(0, round(self._state[0]["t"] * self.sc.rate_hz) - k))
 
     def _tick(self, k: int, t: float):
         for m in self.radio.due(t):

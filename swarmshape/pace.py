@@ -6,12 +6,6 @@ neighbours it looks like a lossy link, and at ``--speed 4`` on two cores the swa
 reads the agents' own counts of skipped ticks from their telemetry and paces its clock: :class:`Pace` is the
 rule, a pure step over explicit state, so that it is tested without processes.
 
-Skipping is not the only sign: a loop that keeps every tick but runs behind the world sends its commands ticks
-after the states they were judged on, and the world drives each only for what is left of its hold (the paper's
-swarm paced to x1.6 on skips alone: one command in two a tick late or more, tracking at 0.05-0.33 m against
-1.3 mm at x1). So the world also counts, per robot, the commands that came a tick and a half or more after their
-tick (:class:`LateMeter`), and paces on the larger of the two shares.
-
 No one robot's report moves the clock alone: the share paced on is the worst robot's, but at most CORROBORATION times
 the second-worst's (:meth:`SkipMeter.share`), so telemetry forged on one robot's key in an open swarm (1200 such
 messages once slowed a world from x0.69 to x0.17) does not slow the whole swarm, while a machine that cannot keep up
@@ -117,42 +111,7 @@ class SkipMeter:
                     shares.append(min(1.0, (skipped - prev[1]) / ticks))
             if prev is None or t > prev[0] or skipped < prev[1]:  # a restarted agent counts from 0 again
                 self._last[rid] = (t, skipped)
-        return corroborated(shares)
-
-
-def corroborated(shares: list[float]) -> float | None:
-    """The worst robot's share, at most CORROBORATION times the second-worst's (the one robot's, when only one
-    counts); None when none does."""
-    if not shares:
-        return None
-    shares = sorted(shares)
-    return min(shares[-1], CORROBORATION * shares[-2]) if len(shares) > 1 else shares[0]
-
-
-class LateMeter:
-    """Per robot, the commands the world took in a pace window and how many came LATE_TICKS or more after the tick
-    they were judged for (the world's time when it came against the command's own). From the tick itself, whatever
-    made it late: a loop behind the world, or the network between a host's agents and the world (two ticks each
-    way in a two-host lab): either way the vehicle drives it for only what is left of its hold
-    (vehicle_sim.command_hold_s), and a slower clock mends both, a network's delay being in wall time. A command
-    that came within the tick after its own is what a loaded loop's jitter does at any speed, and the hold covers
-    it; at two ticks or more half the hold is gone (the paper's swarm paced on those alone tracked at 9-170 mm)."""
-
-    LATE_TICKS = 1.5
-
-    def __init__(self, rate_hz: float):
-        self.late_s = self.LATE_TICKS / rate_hz - 1e-9
-        self._counts: dict[int, list[int]] = {}  # robot -> [commands, late ones] since the last read
-
-    def took(self, rid: int, lag_s: float) -> None:
-        """A command of robot ``rid`` that came ``lag_s`` mission seconds after its tick."""
-        c = self._counts.setdefault(rid, [0, 0])
-        c[0] += 1
-        c[1] += lag_s >= self.late_s
-
-    def share(self) -> float | None:
-        """The share of commands that came late since the last read (:func:`corroborated` over the robots that
-        sent any), and a new window."""
-        shares = [late / n for n, late in self._counts.values()]
-        self._counts.clear()
-        return corroborated(shares)
+        if not shares:
+            return None
+        shares.sort()
+        return min(shares[-1], CORROBORATION * shares[-2]) if len(shares) > 1 else shares[0]

@@ -279,15 +279,14 @@ def test_the_estimates_stay_true_through_every_fault(hosts_run):
 
 def kept_up(t: np.ndarray, out: Path) -> np.ndarray:
     """Ticks outside the spans where the agents could not keep up, from the world's pace events in the log: an event
-    whose worst agent skipped more than ``pace.SLOW_ABOVE`` of its ticks (or sent that many of its commands late)
-    ends the ``OVER_WINDOWS`` windows that slowed the clock; each such span and the second after it, while the
-    estimates settle, are left out."""
+    whose worst agent skipped more than ``pace.SLOW_ABOVE`` of its ticks ends the ``OVER_WINDOWS`` windows that
+    slowed the clock; each such span and the second after it, while the estimates settle, are left out."""
     window_s = PACE_WINDOW_TICKS * (t[1] - t[0])  # the series has a sample per control tick
     ok = np.ones(len(t), dtype=bool)
     for log in sorted((out / "deploy").glob("*/run/swarm*.mcap")):
         for topic, _, m in read_messages(log):
             if topic.endswith("/world/events") and m.get("kind") == "pace" and \
-                    max(m["detail"]["skipped_share"], m["detail"].get("late_share", 0.0)) > pace.SLOW_ABOVE:
+                    m["detail"]["skipped_share"] > pace.SLOW_ABOVE:
                 ok &= ~((t > m["t"] - pace.OVER_WINDOWS * window_s) & (t < m["t"] + 1.0))
     return ok
 

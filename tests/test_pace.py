@@ -16,7 +16,6 @@ from swarmshape.pace import (
     QUIET_WINDOWS,
     SLOW_ABOVE,
     SPEED_UP,
-    LateMeter,
     Pace,
     SkipMeter,
 )
@@ -122,22 +121,6 @@ def test_the_skip_meter_takes_the_worst_robot_as_far_as_the_second_worst_bears_i
     # robot 2 restarted (its count from 0): a new baseline, not a negative share
     assert m.share({2: (3.0, 0)}) is None
     assert m.share({2: (4.0, 50)}) == pytest.approx(1.0)
-
-
-def test_the_late_meter_counts_commands_a_tick_and_a_half_or_more_after_their_tick_per_window():
-    m = LateMeter(50.0)
-    assert m.share() is None  # no command yet
-    for lag in (0.0, 0.01, 0.0299, 0.03, 0.05):  # the world's physics steps at 100 Hz: 0.01 is the same tick
-        m.took(1, lag)
-    for _ in range(5):
-        m.took(2, 0.0)
-        m.took(2, 0.04)
-        m.took(3, 0.02)  # within the tick after its own: the hold covers it
-    assert m.share() == pytest.approx(0.5)  # robot 2 half late, borne out by robot 1's 2/5
-    assert m.share() is None  # a new window
-    m.took(2, 1.0)
-    m.took(2, -5.0)  # from a clock ahead of the world's
-    assert m.share() == 0.5  # one robot alone: its own
 
 
 class _Events:

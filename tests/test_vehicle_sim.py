@@ -163,3 +163,33 @@ def test_the_world_holds_a_command_from_the_tick_it_was_judged_for_not_from_when
     on_cmd(Sample(protocol.encode("cmd", {"id": 1, "t": 6.5, "seq": 3, "speed": 0.5, "steer_rate": 0.0,
                                           "stop": False})))  # from a clock ahead of the world's: held from now
     assert world._cmd[1][1] == 6.0
+
+
+def test_a_loop_behind_the_world_skips_the_ticks_whose_states_are_past():
+    """The world's state of a later tick has come: the ticks before it are over (a command for one of them would
+    reach the world with little of its hold left), so the loop skips to the state's tick, at most a few ticks
+    ahead whatever a message says; a bridge's states (Unix time) and an agent's own vehicle are not judged so."""
+    from zenoh_fakes import Sample
+
+    from swarmshape import protocol
+    from swarmshape.agent.process import CATCH_UP_TICKS, Agent
+    from swarmshape.clock import SimClock
+    from swarmshape.transport import ZenohOptions
+
+    sc = from_dict(tomllib.loads(PAPER_TOML))
+    agent = Agent(sc, 3, ZenohOptions(), SimClock())
+    assert agent._world_ahead(100) == 0  # no state yet
+
+    def state(k: int, source: str = "world") -> None:
+        agent._on_state(Sample(protocol.encode("state", {"t": k / sc.rate_hz, "seq": k, "id": 3, "x": 0.0, "y": 0.0,
+                                                         "heading": 0.0, "steering": 0.0, "speed": 0.0,
+                                                         "source": source})), k / sc.rate_hz)
+
+    state(100)
+    assert agent._world_ahead(100) == 0 and agent._world_ahead(101) == 0  # of this tick, or behind it
+    state(102)
+    assert agent._world_ahead(100) == 2
+    state(200)
+    assert agent._world_ahead(100) == CATCH_UP_TICKS + 1  # bounded
+    onboard = Agent(paper("agent"), 3, ZenohOptions(), SimClock())
+    assert onboard._world_ahead(0) == 0

@@ -33,7 +33,7 @@ from swarmshape import protocol
 from swarmshape.core.safety import ANNOUNCE_EVERY, Decoupling, contacts_at
 from swarmshape.core.vehicle import output
 from swarmshape.operator_stop import DUPLICATE, TAKEN, StopLatch, StopOrder
-from swarmshape.pace import LateMeter, Pace, SkipMeter
+from swarmshape.pace import Pace, SkipMeter
 from swarmshape.protocol import DropCounter, Keys, Order, ProtocolError
 from swarmshape.radio import LOCKSTEP_TIMEOUT_S, NearBoard, RadioModel, SwarmRadio
 from swarmshape.ring import CountingRing
@@ -90,7 +90,6 @@ class World:
         # a bridged vehicle moves in real time: its swarm's clock keeps the speed asked (1)
         self.pace = Pace(speed) if pace and not lockstep and all(r.mavlink is None for r in sc.robots) else None
         self.skips = SkipMeter(sc.rate_hz)
-        self.late = LateMeter(sc.rate_hz)
         self.keys = Keys(sc.name)
         self.physics_hz = physics_hz or (sc.rate_hz if lockstep else PHYSICS_PER_TICK * sc.rate_hz)
         self.cmd_timeout_s = command_hold_s(sc) if cmd_timeout_s is None else cmd_timeout_s
@@ -138,7 +137,6 @@ class World:
                 # held from the tick it was judged for, not from when it came: a late loop's command is good for
                 # what remains of its hold (vehicle_sim.command_hold_s), and one older leaves the car standing
                 self._cmd[rid] = (m, min(self.t, m["t"]))
-                self.late.took(rid, self.t - m["t"])
             self.counter.ok("cmd")
             if self.lockstep:
                 with self._alive_cv:
@@ -456,24 +454,19 @@ class World:
             for sample in samples:
                 if (m := self._skips_of(rid, sample)) is not None:
                     counts[rid] = m
-        skipped = self.skips.share(counts)
-        with self._lock:
-            late = self.late.share()
-        if self.pace is None or (skipped is None and late is None):
+        share = self.skips.share(counts)
+        if share is None or self.pace is None:
             return False
-        share = max(skipped or 0.0, late or 0.0)
         old = self.speed
         self.speed = self.pace.update(share)
         if self.speed == old:
             return False
         seq[0] += 1
-        detail = {"speed": round(self.speed, 4), "asked": self.pace.asked, "skipped_share": round(skipped or 0.0, 4),
-                  "late_share": round(late or 0.0, 4)}
+        detail = {"speed": round(self.speed, 4), "asked": self.pace.asked, "skipped_share": round(share, 4)}
         pub_events.put(protocol.encode("event", {"t": self.t, "seq": seq[0], "kind": "pace", "detail": detail}))
         how = "slowed" if self.speed < old else "sped up"
-        print(f"world: t = {self.t:6.2f} s: the agents skipped {skipped or 0.0:.1%} of their ticks and sent "
-              f"{late or 0.0:.1%} of their commands 1.5 ticks late or more: clock {how} to x{self.speed:.3g} "
-              f"(asked x{self.pace.asked:g})", file=sys.stderr, flush=True)
+        print(f"world: t = {self.t:6.2f} s: the agents skipped {share:.1%} of their ticks: clock {how} to "
+              f"x{self.speed:.3g} (asked x{self.pace.asked:g})", file=sys.stderr, flush=True)
         return True
 
     def _skips_of(self, rid: int, sample: zenoh.Sample) -> tuple[float, int] | None:
