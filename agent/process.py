@@ -592,12 +592,14 @@ class Agent:
 
     def _world_ahead(self, k: int) -> int:
         """How many ticks the world's newest state of this robot is past tick ``k`` (at most CATCH_UP_TICKS + 1, so
-        that no message moves the loop far ahead of its clock). A loop that fell behind the world (its process
-        starved, its clock's samples taken late) otherwise runs the ticks it missed one after the other, and their
-        commands reach the world ticks after the states they were judged on, with little or nothing left of their
-        hold (vehicle_sim.command_hold_s): the paper's swarm asked x4 sent one command in two a tick late or more.
-        Skipped instead, they count where the world's pace reads them."""
-        if self._state is None or self.onboard is not None or self._state[0].get("source") == "bridge":
+        that no message moves the loop far ahead of its clock), on the world's clock. A loop that fell behind the
+        world (its process starved, its clock's samples taken late) otherwise runs the ticks it missed one after
+        the other, and their commands reach the world ticks after the states they were judged on, with little or
+        nothing left of their hold (vehicle_sim.command_hold_s): the paper's swarm asked x4 sent one command in two
+        a tick late or more. Skipped instead, they count where the world's pace reads them. On the wall clock the
+        world's time is another clock's, and a bridge's states are stamped in Unix time: neither is judged so."""
+        if self._state is None or not isinstance(self.clock, SimClock) or self.onboard is not None \
+                or self._state[0].get("source") == "bridge":
             return 0
         return min(CATCH_UP_TICKS + 1, max(0, round(self._state[0]["t"] * self.sc.rate_hz) - k))
 

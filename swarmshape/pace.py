@@ -70,7 +70,7 @@ class Pace:
                     self.probe_after = min(MAX_PROBE_WINDOWS, 2 * self.probe_after)
                 else:
                     self.limit = max(floor, HOLD_BELOW * self.speed)
-                self.speed = max(floor, self.speed * max(0.5, 1.0 - skip_share))
+                self.speed = min(self.limit, max(floor, self.speed * max(0.5, 1.0 - skip_share)))
             return self.speed
         self.over = 0
         if skip_share >= FAST_BELOW or self.speed >= self.asked:

@@ -105,6 +105,11 @@ def test_a_probe_that_overloads_goes_back_to_what_held_and_waits_twice_as_long()
     p.update(0.3)  # it overloaded
     assert p.limit == pytest.approx(HOLD_BELOW * 4.0) and p.speed < p.limit
     assert p.probe_after == 2 * PROBE_WINDOWS
+    for _ in range(QUIET_WINDOWS * 2 + 2 * PROBE_WINDOWS):
+        p.update(0.0)
+    p.update(0.12)
+    p.update(0.12)  # a probe that overloads a little: the cut goes no higher than what held
+    assert p.speed <= p.limit == pytest.approx(HOLD_BELOW * 4.0)
 
 
 def test_the_skip_meter_takes_the_worst_robot_as_far_as_the_second_worst_bears_it_out():

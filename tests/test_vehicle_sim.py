@@ -173,7 +173,7 @@ def test_a_loop_behind_the_world_skips_the_ticks_whose_states_are_past():
 
     from swarmshape import protocol
     from swarmshape.agent.process import CATCH_UP_TICKS, Agent
-    from swarmshape.clock import SimClock
+    from swarmshape.clock import SimClock, WallClock
     from swarmshape.transport import ZenohOptions
 
     sc = from_dict(tomllib.loads(PAPER_TOML))
@@ -193,3 +193,6 @@ def test_a_loop_behind_the_world_skips_the_ticks_whose_states_are_past():
     assert agent._world_ahead(100) == CATCH_UP_TICKS + 1  # bounded
     onboard = Agent(paper("agent"), 3, ZenohOptions(), SimClock())
     assert onboard._world_ahead(0) == 0
+    walled = Agent(sc, 3, ZenohOptions(), WallClock(0.0))  # the world's time is another clock's
+    walled._state = agent._state
+    assert walled._world_ahead(100) == 0
