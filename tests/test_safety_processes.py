@@ -20,7 +20,7 @@ def test_swarm_clear_makes_every_agent_forget_a_silent_robots_body(tmp_path):
     """Robot 6 fails at 3 s; the agents near it hold it as a standing body (their telemetry says so). `swarm
     clear --robot 6` at 6 s: every other agent confirms, no agent holds it as a body after, and none takes it back
     from another's announcements (which passed it on until then)."""
-    sc, path = small_scenario(tmp_path, "clear", duration_s=11.0, window_start_s=8.0,
+    sc, path = small_scenario(tmp_path, "clear", duration_s=14.0, window_start_s=8.0,
                               faults=[{"kind": "disable", "at": 3.0, "robot": 6}])
     k = Keys(sc.name)
     bodies: dict[int, list[tuple[float, list[int]]]] = {i: [] for i in sc.ids}
@@ -38,7 +38,8 @@ def test_swarm_clear_makes_every_agent_forget_a_silent_robots_body(tmp_path):
             facts["clear"] = subprocess.run([sys.executable, "-m", "swarmshape.cli", "clear", path, "--robot", "6",
                                              "--connect", dep.endpoint], capture_output=True, text=True, timeout=60)
             facts["cleared_by"] = dep.progress.t
-            wait_sim_time(dep, 10.0)
+            # the command's own start-up can take seconds of a loaded machine: wait past what is judged below
+            wait_sim_time(dep, min(sc.duration_s - 0.5, max(10.0, facts["cleared_by"] + 3.5)))
             sub.undeclare()
 
     run_deployment(sc, path, tmp_path / "out", figures=False, quiet=True, during=during, open_swarm=True)
