@@ -41,20 +41,25 @@ def state_body(x: np.ndarray, speed: float, source: str) -> dict:
             "speed": speed, "source": source}
 
 
+def held_input(c: Command | None, t: float, timeout_s: float, standing: bool) -> tuple[tuple[float, float], bool]:
+    """The input (speed, steering rate) one vehicle holds at mission time ``t``: its latest command while fresh and
+    not a stop; zero where it has none, where that is stale, or where ``standing`` (a failed robot stands where
+    it stopped). Returns the input and whether the command was stale."""
+    if standing or c is None:
+        return (0.0, 0.0), False
+    if t - c[1] > timeout_s:
+        return (0.0, 0.0), True
+    return ((0.0, 0.0) if c[0]["stop"] else (c[0]["speed"], c[0]["steer_rate"])), False
+
+
 def held_inputs(commands: Sequence[Command | None], t: float, timeout_s: float,
                 standing: Sequence[bool]) -> tuple[np.ndarray, int]:
-    """The input (speed, steering rate) each vehicle holds at mission time ``t``: its latest command while fresh
-    and not a stop; zero where it has none, where that is stale, or where ``standing`` (a failed robot stands
-    where it stopped). Returns the inputs, shape (n, 2), and how many commands were stale."""
+    """:func:`held_input` of every vehicle: the inputs, shape (n, 2), and how many commands were stale."""
     u = np.zeros((len(commands), 2))
     stale = 0
     for n, (c, still) in enumerate(zip(commands, standing, strict=True)):
-        if still or c is None:
-            continue
-        if t - c[1] > timeout_s:
-            stale += 1
-        elif not c[0]["stop"]:
-            u[n] = c[0]["speed"], c[0]["steer_rate"]
+        u[n], was_stale = held_input(c, t, timeout_s, still)
+        stale += was_stale
     return u, stale
 
 
@@ -68,7 +73,7 @@ class OnboardVehicle:
     """An agent's own simulated vehicle, integrated in the agent's loop: at each tick it is advanced to the tick's
     mission time on the command it holds, then given the tick's command. A loop that skipped ticks finds it where
     it drove meanwhile (the held command, then standing once that went stale), as the world's would be. In plain
-    floats (core.scalar), one vehicle being what an agent integrates: the same steps as :func:`held_inputs` and
+    floats (core.scalar), one vehicle being what an agent integrates: the same steps as :func:`held_input` and
     :func:`drive` (tests/test_vehicle_sim.py holds them equal)."""
 
     def __init__(self, state: Sequence[float], params: VehicleParams, tick_s: float,
@@ -86,11 +91,10 @@ class OnboardVehicle:
         if self.t is None:
             self.t = t
         while self.t < t - 1e-9:
-            c = None if disabled else self._cmd
-            if c is not None and self.t - c[1] > self.timeout_s:
+            u, stale = held_input(self._cmd, self.t, self.timeout_s, disabled)
+            if stale:
                 self.stale_commands += 1
-                self._cmd = c = None  # counted once; it stands from here on
-            u = (0.0, 0.0) if c is None or c[0]["stop"] else (c[0]["speed"], c[0]["steer_rate"])
+                self._cmd = None  # counted once; it stands from here on
             if u == (0.0, 0.0):  # standing: no input moves it, whatever the time
                 self.speed, self.t = 0.0, t
                 break
