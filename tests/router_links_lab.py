@@ -125,7 +125,8 @@ def judge(out: Path, events: list[tuple[float, str]]) -> None:
     for h in HOSTS:
         log = (out / f"router-{h}.log").read_text()
         print(f"router {h}: started afresh {log.count('starting afresh')} times "
-              f"({log.count('replaced')} replaced, {log.count('no beat from it')} silent)")
+              f"({log.count('replaced')} replaced, {log.count('probes arrive')} deaf, "
+              f"{log.count('linked, and no beat from it')} silent)")
 
 
 def main() -> int:

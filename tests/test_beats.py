@@ -1,9 +1,11 @@
-"""The routers' beats (deploy/routing/beats.py): when a host's router finds that another no longer routes to it, and
-when it must not (a stall under loss, a transport zenoh is closing, a peer that is not a router, a late beat)."""
+"""The routers' beats and probes (deploy/routing/beats.py, probes.py): when a host's router finds that another no
+longer routes to it, and when it must not (a stall under loss, a transport zenoh is closing, a peer that is not a
+router, a late beat, a forged or replayed probe)."""
 
 from __future__ import annotations
 
 import os
+import socket
 import subprocess
 import sys
 import threading
@@ -18,12 +20,23 @@ from swarmshape.deploy.launch.run import free_port, wait_for_port
 from swarmshape.deploy.routing.beats import (
     AGE_SKEW_S,
     BEAT_KEY,
+    DEAF_S,
     MAX_PEERS,
     SILENT_S,
     Beat,
     BeatWatch,
     decode_beat,
     encode_beat,
+)
+from swarmshape.deploy.routing.probes import (
+    CLEAR_LOST,
+    CLEAR_WINDOW,
+    MAX_KEYS,
+    PROBE_LATE_S,
+    PROBES_PER_BEAT,
+    ProbeSender,
+    ProbeWatch,
+    host_of,
 )
 from swarmshape.transport import ZenohOptions, client_options
 
@@ -115,6 +128,110 @@ def test_any_bytes_decode_to_a_valid_beat_or_none(payload):
     assert beat is None or (len(beat.zid) <= 32 and len(beat.ages) <= MAX_PEERS)
 
 
+def probed(sender: ProbeSender, zid: str = OTHER) -> ProbeWatch:
+    w = ProbeWatch()
+    w.learn(zid, sender.key)
+    return w
+
+
+@given(st.lists(st.booleans(), min_size=1, max_size=150), st.integers(0, 3), st.randoms(use_true_random=False))
+def test_a_path_is_clear_exactly_when_the_last_windows_probes_came_with_at_most_one_lost(delivered, spread, rnd):
+    """Any pattern of loss, and probes that overtake each other by up to ``spread`` places: clear iff at most
+    CLEAR_LOST of the CLEAR_WINDOW sequence numbers up to the highest heard are missing (and the newest fresh)."""
+    sender = ProbeSender(9)
+    sent = [d for _ in range((len(delivered) + PROBES_PER_BEAT - 1) // PROBES_PER_BEAT) for d in sender.next()]
+    arriving = [(i + rnd.uniform(0, spread), d) for i, (d, ok) in enumerate(zip(sent, delivered, strict=False)) if ok]
+    w, heard = probed(sender), set()
+    for _, d in sorted(arriving):
+        seq = msgspec.msgpack.decode(d)[1]
+        fits = not heard or seq > max(heard) - CLEAR_WINDOW
+        assert w.heard(d, 1.0) == (None if fits and seq not in heard else "replayed")
+        assert w.heard(d, 1.0) == "replayed"  # the same probe again
+        heard |= {seq} if fits else set()
+    in_window = {q for q in heard if heard and q > max(heard) - CLEAR_WINDOW}
+    assert (OTHER in w.clear(1.0)) == (len(in_window) >= CLEAR_WINDOW - CLEAR_LOST)
+    assert w.clear(1.0 + PROBE_LATE_S + 0.01) == set()  # the newest is stale: not clear, whatever came before
+
+
+def test_probes_of_another_key_a_forged_signature_or_garbage_are_refused_by_name():
+    sender, stranger = ProbeSender(9), ProbeSender(9)
+    w = probed(sender)
+    good = sender.next()[0]
+    forged = bytearray(good)
+    forged[-1] ^= 1
+    for bad, why in ((stranger.next()[0], "unknown"), (bytes(forged), "forged"), (b"", "malformed"),
+                     (b"\xc1", "malformed"), (msgspec.msgpack.encode([1, 2, 3]), "malformed")):
+        assert w.heard(bad, 0.0) == why, bad
+    assert w.heard(good, 0.0) is None
+
+
+def test_keys_outlive_transports_within_a_bound():
+    """A router process keeps its key for life, so another keeps it past a transport's end; a swarm of routers
+    coming and going leaves at most MAX_KEYS."""
+    first = ProbeSender(9)
+    w = BeatWatch(ME)
+    w.opened(OTHER, 0.0)
+    w.beat(Beat(OTHER, {}, first.key), 0.0)
+    w.closed(OTHER)
+    assert w.probes.ports() == {OTHER: 9}
+    for i in range(MAX_KEYS + 3):
+        w.probes.learn(f"{i:x}", ProbeSender(100 + i).key)
+    assert len(w.probes.ports()) == MAX_KEYS
+
+
+def test_host_of_a_locator():
+    assert host_of("tls/10.231.0.2:7447") == "10.231.0.2"
+    assert host_of("quic/10.0.0.1:7447?rel=0") == "10.0.0.1"
+    assert host_of("udp/[::1]:40000") == "::1"
+
+
+def probes_clear(w: BeatWatch, sender: ProbeSender, t0: float, t1: float, lose=lambda seq: False) -> None:
+    t = t0
+    while t < t1:
+        w.links({OTHER: 2}, t)
+        for d in sender.next():
+            if not lose(msgspec.msgpack.decode(d)[1]):
+                assert w.probes.heard(d, t) is None
+        t += 0.1
+
+
+def test_a_router_whose_beats_stop_on_a_clear_path_is_deaf_within_a_second_and_a_lossy_path_waits():
+    sender = ProbeSender(9)
+    w = linked_watch()
+    w.beat(Beat(OTHER, {ME: 0.0}, sender.key), 0.0)
+    beats(w, 0.0, 5.0)
+    probes_clear(w, sender, 0.0, 5.0 + DEAF_S - 0.2)
+    assert w.lost(5.0 + DEAF_S - 0.2) == []  # nine beats lost in a row: not yet
+    probes_clear(w, sender, 5.0 + DEAF_S - 0.2, 5.0 + DEAF_S + 0.05)
+    assert [(z, why.startswith("its probes arrive")) for z, why in w.lost(5.0 + DEAF_S + 0.05)] == [(OTHER, True)]
+    lossy = linked_watch()  # 30 % loss: beats stall for seconds, and the probes say the path is not clear
+    lossy.beat(Beat(OTHER, {ME: 0.0}, sender.key), 0.0)
+    probes_clear(lossy, sender, 0.0, SILENT_S - 0.1, lose=lambda seq: seq % 10 < 3)
+    assert lossy.lost(SILENT_S - 0.1) == []
+    probes_clear(lossy, sender, SILENT_S - 0.1, SILENT_S + 0.05, lose=lambda seq: seq % 10 < 3)
+    assert [z for z, _ in lossy.lost(SILENT_S + 0.05)] == [OTHER]  # the beats' own rule still holds
+
+
+def test_after_a_partition_the_end_that_made_a_new_transport_still_probes_and_the_other_judges_it():
+    """After a partition one end keeps its old transport (its links came back to it), the other makes a new one
+    on which neither hears the other's beats. The new end kept the old end's key, so it still probes it; the old
+    end, whose transport beat before, judges it deaf once the probes are clear. The new end does not judge a
+    transport that has not beaten: a new one takes a second or two to carry beats."""
+    sender = ProbeSender(9)
+    old_end = linked_watch()
+    old_end.beat(Beat(OTHER, {ME: 0.0}, sender.key), 0.0)
+    beats(old_end, 0.0, 2.0)
+    probes_clear(old_end, sender, 10.0, 10.0 + 1.05)  # healed at 10 s: the probes come again
+    assert [(z, why.startswith("its probes arrive")) for z, why in old_end.lost(11.05)] == [(OTHER, True)]
+    new_end = linked_watch()
+    new_end.beat(Beat(OTHER, {ME: 0.0}, sender.key), 0.0)
+    new_end.closed(OTHER)  # the partition
+    assert new_end.probes.ports() == {OTHER: 9}  # the key outlives the transport: it probes the other end still
+    new_end.opened(OTHER, 10.0)
+    probes_clear(new_end, sender, 10.0, 10.0 + SILENT_S + 1.0)
+    assert new_end.lost(10.0 + SILENT_S + 1.0) == []
+
+
 def test_malformed_beats_are_refused():
     enc = msgspec.msgpack.encode
     for bad in (enc([ME]), enc(["not hex", {}]), enc([ME, {OTHER: -1.0}]), enc([ME, {OTHER: float("nan")}]),
@@ -140,7 +257,8 @@ def test_a_router_told_it_was_replaced_starts_afresh_and_routes_again(tmp_path):
         peer_opts = ZenohOptions(mode="peer", connect=[endpoint])
         with peer_opts.open() as peer, client_options(endpoint).open() as client:
             me = str(peer.info.zid())
-            peer.declare_subscriber(BEAT_KEY, lambda s: router_zids.add(decode_beat(s.payload.to_bytes()).zid))
+            peer.declare_subscriber(BEAT_KEY, lambda s: (z := decode_beat(s.payload.to_bytes()).zid) != me
+                                    and router_zids.add(z))  # zenoh gives the peer its own beats too
             client.declare_subscriber("beats-test/x", lambda s: (heard.append(s.payload.to_string()), got.set()))
             deadline = time.monotonic() + 10.0
             while not router_zids and time.monotonic() < deadline:
@@ -164,6 +282,61 @@ def test_a_router_told_it_was_replaced_starts_afresh_and_routes_again(tmp_path):
     finally:
         router.terminate()
         router.wait(timeout=10)
+
+
+def test_a_router_that_hears_probes_and_no_beats_starts_afresh_within_a_second_and_probes_back(tmp_path):
+    """A real router, and a peer that beats as another host's router with its probes' key, then stops beating and
+    only probes (a transport that lost its routes on a clear network): the router starts afresh within DEAF_S
+    and the time its process takes to start again. Its own probes reach the peer, signed with the key its beats
+    give."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    with open(tmp_path / "router.log", "w") as log:
+        router = subprocess.Popen([sys.executable, "-m", "swarmshape.cli", "router", "--listen", endpoint],
+                                  env=env, cwd=REPO, stderr=log, text=True)
+    try:
+        assert wait_for_port(endpoint, 15.0), "router did not come up"
+        router_beats: list[Beat] = []
+        with ZenohOptions(mode="peer", connect=[endpoint]).open() as peer, \
+                socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+            sock.bind(("127.0.0.1", 0))
+            sock.settimeout(0.05)
+            me, sender = str(peer.info.zid()), ProbeSender(sock.getsockname()[1])
+            peer.declare_subscriber(BEAT_KEY, lambda s: (b := decode_beat(s.payload.to_bytes())).zid != me
+                                    and router_beats.append(b))  # zenoh gives the peer its own beats too
+            theirs, t0, stopped = ProbeWatch(), time.monotonic(), None
+            while time.monotonic() - t0 < 15.0 and len({b.zid for b in router_beats}) < 2:
+                if router_beats and router_beats[0].probe is not None:
+                    theirs.learn(router_beats[0].zid, router_beats[0].probe)
+                    for d in sender.next():
+                        sock.sendto(d, ("127.0.0.1", router_beats[0].probe.port))
+                if stopped is None:
+                    peer.put(BEAT_KEY, encode_beat(Beat(me, {}, sender.key)))
+                    if _path_clear(theirs, sock) and time.monotonic() - t0 > 2.0:
+                        stopped = time.monotonic()  # the router has heard beats and probes for a while: go deaf
+                else:
+                    _path_clear(theirs, sock)
+                time.sleep(0.1)
+            assert stopped is not None, f"no probe from the router:\n{_text(tmp_path)}"
+            took = time.monotonic() - stopped
+            assert len({b.zid for b in router_beats}) == 2, f"the router kept its session for {took:.1f} s:\n" \
+                                                            f"{_text(tmp_path)}"
+        assert router.poll() is None
+        assert f"router {me} no longer routes to this host: its probes arrive and no beat" in _text(tmp_path)
+        print(f"\nMEASURED deaf router: started afresh {took:.2f} s after the peer's last beat")
+        assert took < DEAF_S + 5.0, took  # the rest is Python starting the router again on a loaded machine
+    finally:
+        router.terminate()
+        router.wait(timeout=10)
+
+
+def _path_clear(watch: ProbeWatch, sock: socket.socket) -> bool:
+    """Read the probes waiting on ``sock``; whether the router's path to it is clear by them."""
+    while True:
+        try:
+            watch.heard(sock.recv(64), time.monotonic())
+        except (TimeoutError, BlockingIOError):
+            return bool(watch.clear(time.monotonic()))
 
 
 def _text(tmp_path: Path) -> str:

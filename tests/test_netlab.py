@@ -140,9 +140,6 @@ def test_the_units_commands_make_one_secured_swarm_across_three_namespaces(netwo
     assert not [ns for ns in namespaces.list_namespaces() if ns.startswith(namespaces.PREFIX + f"-{os.getpid()}-")]
 
 
-@pytest.mark.xfail(strict=False, reason="open (issue 33): after 30 % loss on every link ends, a pair of routers can "
-                   "stay deaf until the beats' 10 s silence rule restarts one, and the swarm is not whole again by the "
-                   "run's end; mending such a pair within 2 s needs a new link design")
 def test_loss_on_every_link_keeps_one_swarm_and_the_invariant_bounded(network_run):
     res, out = network_run
     s = Series.load_npz(out / "series.npz")
@@ -152,7 +149,9 @@ def test_loss_on_every_link_keeps_one_swarm_and_the_invariant_bounded(network_ru
                                                                        (26.0, 30.0)))
     rms = [float(np.sqrt(np.mean(e**2))) for e in (clean, l10, l30)]
     r = {row["value"]: row for row in rows(out) if row["kind"] == "net_loss"}
-    _say("netlab loss", rms_clean_m=rms[0], rms_10pct_m=rms[1], rms_30pct_m=rms[2],
+    clean_end = r["0.0"]
+    _say("netlab loss", whole_after_loss_s=clean_end["whole_s"] or "never",
+         rms_clean_m=rms[0], rms_10pct_m=rms[1], rms_30pct_m=rms[2],
          ratio_10=rms[1] / rms[0], ratio_30=rms[2] / rms[0],
          inv_ticks=(len(inv_clean), len(inv10), len(inv30), len(inv_after)),
          **{f"inv_{w}_{what}": float(f(v.max(axis=1))) if len(v) else float("nan")
@@ -169,8 +168,8 @@ def test_loss_on_every_link_keeps_one_swarm_and_the_invariant_bounded(network_ru
     # swings with it (docs/operations.md, *Peers, not zenoh routers*)
     half_length = float(np.sqrt(np.median(window(s, s.zeta[:, 4], 19.0, 24.0))))
     assert max(rms[1:]) < half_length, (rms, half_length)
-    # and it is one swarm again soon after the loss ends
-    clean_end = next(row for row in rows(out) if row["kind"] == "net_loss" and row["value"] == "0.0")
+    # and it is one swarm again soon after the loss ends: a pair of routers left deaf by the loss is found by its
+    # probes and started afresh within about 2 s of its end (docs/operations.md, *The routers' beats*)
     assert num(clean_end, "whole_s") is not None and num(clean_end, "whole_s") < 5.0, clean_end
     # the invariant (the mean of gamma minus that of z, per tick its worst channel) does not drift. Loss leaves
     # a residue of a tick or two on an edge (core/edges.py), which goes once the edge's two ends agree again. So

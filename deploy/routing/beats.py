@@ -13,10 +13,16 @@ a transport to another router no longer carries this host's routes, and the rout
   never declared its subscriptions again. The two ends of one transport open it within a handshake, and a beat
   that comes late only makes its sender's age look younger; so the end that made the new transport judges, on
   the first beat it hears from the other.
-- *Silent*: a router that beat on its present transport, linked throughout, and not for :data:`SILENT_S`. Its
-  links' lease proves it reachable, so it has lost this router's subscriptions: a pair deaf both ways, as one
-  was for three minutes in a three-host lab cycling partitions and 30 % loss. Under that loss beats stopped for
-  up to 8.9 s and came back by themselves, on links that stayed up; so this sign waits longer than that.
+- *Deaf*: a router that beat on its present transport, linked throughout, and not for :data:`DEAF_S`, while
+  its probes show the path from it clear (deploy/routing/probes.py): the network carries its datagrams, so its
+  transport has lost this router's routes or stalls past the loss (TCP backed off). Judged within about a
+  second of a loss's or a partition's end. A transport that has not beaten yet is not judged so: a new one
+  takes a second or two to carry beats (its links race at the start), and its other end judges the old one.
+- *Silent*: a router that beat on its present transport, linked throughout, and not for :data:`SILENT_S`, its
+  probes unheard or lossy (a firewall between the hosts that drops them, a radio that stays lossy). Its links'
+  lease proves it reachable, so it has lost this router's subscriptions: a pair deaf both ways, as one was for
+  three minutes in a three-host lab cycling partitions and 30 % loss. Under that loss beats stopped for up to
+  8.9 s and came back by themselves, on links that stayed up; so this sign waits longer than that.
 
 Only routers that beat are judged, so a peer that is not one of the swarm's routers (a user's zenoh tool) never
 counts, and a transport with no link left (zenoh closing it) is not judged silent. The measurements are in
@@ -30,10 +36,13 @@ from typing import Annotated
 
 import msgspec
 
+from swarmshape.deploy.routing.probes import ProbeKey, ProbeWatch
+
 BEAT_KEY = "swarmshape/router/beat"  # outside every swarm's keys (swarm/NAME/...), so no swarm process sees it
 BEAT_PERIOD_S = 0.1
 BEAT_GAP_S = 1.0  # a linked router's beats that come again after at least this long are logged: a stalled link
 AGE_SKEW_S = 5.0  # beyond a handshake's time under heavy loss (TCP's retransmissions of its last message)
+DEAF_S = 1.0  # ten beats in a row lost on a clear path: no stall of a working transport
 SILENT_S = 10.0
 MAX_PEERS = 64  # transports a beat may list
 
@@ -42,10 +51,12 @@ _Age = Annotated[float, msgspec.Meta(ge=0.0, le=1e9)]
 
 
 class Beat(msgspec.Struct, array_like=True, forbid_unknown_fields=True):
-    """One router's beat: its zenoh id, and the age in seconds of its transport to each router it links to."""
+    """One router's beat: its zenoh id, the age in seconds of its transport to each router it links to, and its
+    probes' key."""
 
     zid: _Zid
     ages: Annotated[dict[_Zid, _Age], msgspec.Meta(max_length=MAX_PEERS)]
+    probe: ProbeKey | None = None
 
 
 _decoder = msgspec.msgpack.Decoder(Beat)
@@ -61,8 +72,9 @@ def decode_beat(payload: bytes) -> Beat | None:
 
 
 class BeatWatch:
-    """Fed the transports to other routers as zenoh opens and closes them, their links (each poll) and their
-    beats; :meth:`lost` names the routers whose routes here are lost, and why."""
+    """Fed the transports to other routers as zenoh opens and closes them, their links (each poll), their
+    beats and their probes (:attr:`probes`); :meth:`lost` names the routers whose routes here are lost, and
+    why."""
 
     def __init__(self, me: str) -> None:
         self.me = me  # this router's zenoh id, under which the others' beats give their transport's age
@@ -70,6 +82,7 @@ class BeatWatch:
         self._beat: dict[str, float] = {}  # ... the latest beat on that transport, once it has beaten
         self._linked_since: dict[str, float] = {}  # ... since when it has had a link without a break
         self._replaced: set[str] = set()  # ... whose beats say they kept a transport this end replaced
+        self.probes = ProbeWatch()  # the probes of the routers whose beats gave their key
 
     def opened(self, zid: str, now: float) -> None:
         """A transport to ``zid`` opened: what its last transport showed does not count for this one."""
@@ -102,14 +115,22 @@ class BeatWatch:
         theirs = beat.ages.get(self.me)
         if theirs is not None and theirs - (now - opened) > AGE_SKEW_S:
             self._replaced.add(beat.zid)
+        if beat.probe is not None:
+            self.probes.learn(beat.zid, beat.probe)
         gap = now - self._beat.get(beat.zid, -math.inf)
         self._beat[beat.zid] = now
         return gap
 
     def lost(self, now: float) -> list[tuple[str, str]]:
         """(zid, why) of each router whose routes here are lost (module docstring)."""
+        clear = self.probes.clear(now)
         out = [(z, "it kept a transport to this router that this one replaced") for z in sorted(self._replaced)]
-        out += [(z, f"linked, and no beat from it for {now - t:.1f} s") for z, t in sorted(self._beat.items())
-                if z not in self._replaced and now - t >= SILENT_S
-                and now - self._linked_since.get(z, now) >= SILENT_S]
+        for z, t in sorted(self._beat.items()):
+            silent, linked = now - t, now - self._linked_since.get(z, now)
+            if z in self._replaced or min(silent, linked) < DEAF_S:
+                continue
+            if z in clear:
+                out.append((z, f"its probes arrive and no beat from it for {silent:.1f} s"))
+            elif min(silent, linked) >= SILENT_S:
+                out.append((z, f"linked, and no beat from it for {silent:.1f} s"))
         return out

@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import socket
 import sys
 import threading
 import time
@@ -37,6 +38,7 @@ from swarmshape.deploy.routing.beats import (
     decode_beat,
     encode_beat,
 )
+from swarmshape.deploy.routing.probes import MAX_DATAGRAMS, ProbeSender, host_of, probe_socket
 from swarmshape.security import LOCAL_ROUTER, Credentials, open_notice, router_config, secure
 from swarmshape.transport import LINKS, close_within, install_stop_handlers, router_options
 
@@ -87,26 +89,26 @@ def main(args: argparse.Namespace) -> int:
         routers = list(dict.fromkeys([args.identity, *args.trust_router]))
         opts = secure(opts, router_config(sc, Credentials(keys, args.identity), routers))
     else:
-        print(f"router: {open_notice(args.listen)}", file=sys.stderr, flush=True)
+        _log(open_notice(args.listen))
     session = opts.open()
-    print(f"router: listening on {args.listen}" + (f", linked to {args.connect}" if args.connect else "")
-          + f" ({args.link}" + (f", TLS as {args.identity}" if keys else "") + ")", file=sys.stderr, flush=True)
-    why = _route(session, stop)
+    _log(f"listening on {args.listen}" + (f", linked to {args.connect}" if args.connect else "")
+         + f" ({args.link}" + (f", TLS as {args.identity}" if keys else "") + ")")
+    why = _route(session, stop, args.listen)
     closed = close_within(session, CLOSE_BOUND_S)  # a session that closes tells the other routers at once
     if why is not None and not stop.is_set():
-        print(f"router: {why}; starting afresh", file=sys.stderr, flush=True)
+        _log(f"{why}; starting afresh")
         os.execv(sys.executable, [sys.executable, *sys.orig_argv[1:]])
     if not closed:
-        print(f"router: session not closed within {CLOSE_BOUND_S:g} s (a client link still closing); exiting",
-              file=sys.stderr, flush=True)
+        _log(f"session not closed within {CLOSE_BOUND_S:g} s (a client link still closing); exiting")
         os._exit(0)
     return 0
 
 
-def _route(session: zenoh.Session, stop: threading.Event) -> str | None:
-    """Beat, and judge the other routers' beats, until ``stop`` (None) or until they show that one no longer
-    routes to this host (then why: deploy/routing/beats.py). A new process has a new zenoh id, so no other router holds
-    a transport to it that either sign could judge before there is new evidence: no cooldown is needed."""
+def _route(session: zenoh.Session, stop: threading.Event, listen: str) -> str | None:
+    """Beat and probe, and judge the other routers' beats and probes, until ``stop`` (None) or until they show that
+    one no longer routes to this host (then why: deploy/routing/beats.py). A new process has a new zenoh id, so no
+    other router holds a transport to it that any sign could judge before there is new evidence: no cooldown is
+    needed."""
     me = str(session.info.zid())
     watch = BeatWatch(me)
     # drained each beat, so zenoh never waits on this process (256 events in 0.1 s would be a storm of links)
@@ -116,28 +118,60 @@ def _route(session: zenoh.Session, stop: threading.Event) -> str | None:
     # (no declare_keyexpr), so a link whose mapping of declared keys is off still carries it
     beat = session.declare_publisher(BEAT_KEY, reliability=zenoh.Reliability.BEST_EFFORT,
                                      priority=zenoh.Priority.INTERACTIVE_HIGH, express=True)
-    malformed, why = 0, None
-    while why is None and not stop.wait(BEAT_PERIOD_S):
-        now = time.monotonic()
-        while (event := transports.try_recv()) is not None:
-            if event.transport.whatami == zenoh.WhatAmI.PEER:  # another host's router; clients are not judged
-                zid = str(event.transport.zid)
-                if event.kind == zenoh.SampleKind.PUT:
-                    watch.opened(zid, now)
-                else:
-                    watch.closed(zid)
-        watch.links(Counter(str(link.zid) for link in session.info.links()), now)
-        beat.put(encode_beat(Beat(me, watch.ages(now))))
-        while (sample := beats.try_recv()) is not None:
-            heard = decode_beat(sample.payload.to_bytes())
-            if heard is None:
-                malformed += 1
-            elif (gap := watch.beat(heard, now)) is not None and gap >= BEAT_GAP_S:
-                again = "" if math.isinf(gap) else f" again after {gap:.1f} s"
-                print(f"router: beats from router {heard.zid}{again}", file=sys.stderr, flush=True)
-        lost = watch.lost(now)
-        if lost:
-            why = "; ".join(f"router {zid} no longer routes to this host: {reason}" for zid, reason in lost)
+    with probe_socket(listen) as probes:
+        prober = ProbeSender(probes.getsockname()[1])
+        malformed, refused, why = 0, Counter(), None
+        while why is None and not stop.wait(BEAT_PERIOD_S):
+            now = time.monotonic()
+            while (event := transports.try_recv()) is not None:
+                if event.transport.whatami == zenoh.WhatAmI.PEER:  # another host's router; clients are not judged
+                    zid = str(event.transport.zid)
+                    if event.kind == zenoh.SampleKind.PUT:
+                        watch.opened(zid, now)
+                    else:
+                        watch.closed(zid)
+            links = session.info.links()
+            watch.links(Counter(str(link.zid) for link in links), now)
+            beat.put(encode_beat(Beat(me, watch.ages(now), prober.key)))
+            _probe(probes, prober.next(), {str(link.zid): host_of(link.dst) for link in links}, watch.probes.ports())
+            for _ in range(MAX_DATAGRAMS):
+                try:
+                    if (reason := watch.probes.heard(probes.recv(64), now)) is not None:
+                        refused[reason] += 1
+                except BlockingIOError:
+                    break
+                except OSError:  # an ICMP error a send left on the socket: the next read goes on
+                    refused["socket errors"] += 1
+            while (sample := beats.try_recv()) is not None:
+                heard = decode_beat(sample.payload.to_bytes())
+                if heard is None:
+                    malformed += 1
+                elif (gap := watch.beat(heard, now)) is not None and gap >= BEAT_GAP_S:
+                    again = "" if math.isinf(gap) else f" again after {gap:.1f} s"
+                    _log(f"beats from router {heard.zid}{again}")
+            lost = watch.lost(now)
+            if lost:
+                why = "; ".join(f"router {zid} no longer routes to this host: {reason}" for zid, reason in lost)
     if malformed:
-        print(f"router: {malformed} malformed beats dropped", file=sys.stderr, flush=True)
+        _log(f"{malformed} malformed beats dropped")
+    if refused:  # "unknown" ones are mostly a router's probes that came before its first beat here
+        _log("probes dropped: " + ", ".join(f"{n} {reason}" for reason, n in sorted(refused.items())))
     return why
+
+
+def _log(text: str) -> None:
+    """A line of the router's log, with its time (UTC, as zenoh's own lines have theirs)."""
+    now = time.time()
+    stamp = time.strftime("%H:%M:%S", time.gmtime(now)) + f".{int(now % 1 * 1000):03d}Z"
+    print(f"router: {text} [{stamp}]", file=sys.stderr, flush=True)
+
+
+def _probe(sock: socket.socket, datagrams: list[bytes], hosts: dict[str, str], ports: dict[str, int]) -> None:
+    """Send one beat's probes to each linked router whose probes' port its beats gave."""
+    for zid, port in ports.items():
+        if zid in hosts:
+            for d in datagrams:
+                try:
+                    sock.sendto(d, (hosts[zid], port))
+                except OSError:  # no route now (a partition, an interface down): the probes' loss says it
+                    break
