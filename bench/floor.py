@@ -30,6 +30,7 @@ from swarmshape.scenario import load
 from .processes import cpu_s, local_router
 
 SETTLE_S = 3.0  # after the epoch, before the CPU window: sessions open, routes declared, first ticks out
+CLOSE_BOUND_S = 2.0  # how long a stopping skeleton waits for its session to close
 
 
 def first_tick_messages(sc) -> dict[str, dict]:
@@ -66,40 +67,42 @@ def _skeleton(role: str, endpoint: str, scenario: str | None, rid: int, epoch: f
     skeleton is up (a floor only counts if the messages flowed)."""
     from swarmshape.protocol import Keys
     from swarmshape.ring import CountingRing
-    from swarmshape.transport import ZenohOptions, install_stop_handlers, latest_value_qos, lean_runtime
+    from swarmshape.transport import ZenohOptions, close_within, install_stop_handlers, latest_value_qos, lean_runtime
 
     lean_runtime()
     stop = threading.Event()
     install_stop_handlers(stop)
     sc = load(scenario)
     keys, dt, latest = Keys(sc.name), 1.0 / sc.rate_hz, latest_value_qos(False)
-    with ZenohOptions(mode="client", connect=[endpoint]).open() as session:
-        if role == "world":
-            rings = [CountingRing(64)]
-            _subs = [session.declare_subscriber(keys.cmd("*"), rings[0])]  # held as long as the session
-            pubs = [(session.declare_publisher(keys.clock, **latest), b"c" * sizes["clock"])]
-            pubs += [(session.declare_publisher(keys.state(r), **latest), b"s" * sizes["state"]) for r in sc.ids]
-            lead = 0.0
-        else:
-            heard = [keys.clock, keys.state(rid), *(keys.consensus(j) for j in sc.neighbours(rid))]
-            rings = [CountingRing(8) for _ in heard]
-            _subs = [session.declare_subscriber(key, ring) for key, ring in zip(heard, rings, strict=True)]
-            pubs = [(session.declare_publisher(keys.cmd(rid), **latest), b"m" * sizes["cmd"]),
-                    (session.declare_publisher(keys.consensus(rid), **latest), b"x" * sizes["consensus"]),
-                    (session.declare_publisher(keys.telemetry(rid)), b"t" * sizes["telemetry"])]
-            lead = dt / 10  # an agent ticks once the world's tick is out, as on the world's clock
-        k = max(0, math.ceil((time.monotonic() - epoch) / dt))  # a process up late does not catch up in a burst
-        count_from, counted = max(k, math.ceil(SETTLE_S / dt)), [0] * len(rings)
-        while not stop.wait(max(0.0, epoch + k * dt + lead - time.monotonic())):
-            if k == count_from:
-                counted = [ring.arrived for ring in rings]
-            for ring in rings:
-                ring.take()
-            for pub, payload in pubs:
-                pub.put(payload)
-            k += 1
+    session = ZenohOptions(mode="client", connect=[endpoint]).open()
+    if role == "world":
+        rings = [CountingRing(64)]
+        _subs = [session.declare_subscriber(keys.cmd("*"), rings[0])]  # held as long as the session
+        pubs = [(session.declare_publisher(keys.clock, **latest), b"c" * sizes["clock"])]
+        pubs += [(session.declare_publisher(keys.state(r), **latest), b"s" * sizes["state"]) for r in sc.ids]
+        lead = 0.0
+    else:
+        heard = [keys.clock, keys.state(rid), *(keys.consensus(j) for j in sc.neighbours(rid))]
+        rings = [CountingRing(8) for _ in heard]
+        _subs = [session.declare_subscriber(key, ring) for key, ring in zip(heard, rings, strict=True)]
+        pubs = [(session.declare_publisher(keys.cmd(rid), **latest), b"m" * sizes["cmd"]),
+                (session.declare_publisher(keys.consensus(rid), **latest), b"x" * sizes["consensus"]),
+                (session.declare_publisher(keys.telemetry(rid)), b"t" * sizes["telemetry"])]
+        lead = dt / 10  # an agent ticks once the world's tick is out, as on the world's clock
+    k = max(0, math.ceil((time.monotonic() - epoch) / dt))  # a process up late does not catch up in a burst
+    count_from, counted = max(k, math.ceil(SETTLE_S / dt)), [0] * len(rings)
+    while not stop.wait(max(0.0, epoch + k * dt + lead - time.monotonic())):
+        if k == count_from:
+            counted = [ring.arrived for ring in rings]
+        for ring in rings:
+            ring.take()
+        for pub, payload in pubs:
+            pub.put(payload)
+        k += 1
     arrived = [ring.arrived - before for ring, before in zip(rings, counted, strict=True)]
     print(json.dumps({"ticks": k - count_from, "arrived": arrived}), flush=True)
+    if not close_within(session, CLOSE_BOUND_S):  # what it had to say is said; a close held up by the router
+        os._exit(0)  # (every skeleton closing at once) must not hold the bench
 
 
 def _report(name: str, out: str) -> dict[str, Any]:
