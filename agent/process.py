@@ -33,7 +33,7 @@ import numpy as np
 import zenoh
 
 from swarmshape import plausible, protocol
-from swarmshape.clock import Clock, SimClock, WallClock, world_clock
+from swarmshape.clock import Clock, SimClock, WallClock, freeze_startup_objects, world_clock
 from swarmshape.core.safety import ANNOUNCE_EVERY, Seen
 from swarmshape.operator_stop import DUPLICATE, TAKEN, StopLatch, StopOrder, latch_path
 from swarmshape.protocol import DropCounter, Keys, Order, ProtocolError
@@ -446,6 +446,7 @@ class Agent:
             k: int | None = None
             last_clock_wall = time.monotonic()
             catch_up = CATCH_UP_TICKS if isinstance(self.clock, SimClock) else 0
+            freeze_startup_objects()
             try:
                 while not stop.is_set():
                     now = self.clock.now()

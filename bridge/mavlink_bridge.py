@@ -69,7 +69,7 @@ from swarmshape.bridge.core import (
 )
 from swarmshape.bridge.geodesy import Datum, wrap_pi
 from swarmshape.bridge.link import BridgeError, MavlinkLink, check_connection
-from swarmshape.clock import Clock, SimClock, WallClock
+from swarmshape.clock import Clock, SimClock, WallClock, freeze_startup_objects
 from swarmshape.protocol import COUNTS_ITEMS, DropCounter, Keys, ProtocolError, decode, encode, printable
 from swarmshape.transport import ZenohOptions, close_within
 
@@ -660,6 +660,7 @@ class Bridge:
     def _drive(self, stop: threading.Event) -> None:
         self.phase = "running"
         period = 1.0 / self.cfg.rate_hz
+        freeze_startup_objects()
         next_tick = time.monotonic()
         while not stop.is_set():
             now = time.monotonic()

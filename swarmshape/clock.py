@@ -7,6 +7,7 @@ wait for the next tick's deadline. A loop computes tick ``k`` at mission time
 
 from __future__ import annotations
 
+import gc
 import threading
 import time
 from collections.abc import Callable
@@ -233,3 +234,13 @@ def world_clock(rate_hz: float, end: float, speed: float, lockstep: bool = False
         return SimClock(max_speed=max_speed, wall=wall)
     return SimClock(holdover_s=HOLDOVER_TICKS / rate_hz, end=end, max_jump_s=MAX_AHEAD_S, max_speed=max_speed,
                     run_on_s=RUN_ON_S, ahead_budget_s=MAX_AHEAD_S, wall=wall)
+
+
+def freeze_startup_objects() -> None:
+    """Before a fixed-rate loop: collect once, then keep every object alive now (modules, classes, the scenario,
+    the sessions: some 45 000 in an agent) out of the garbage collector's reach (``gc.freeze``). A full collection
+    of them cost an agent 30-40 ms of CPU, and it came at the same tick in every agent of a swarm (they allocate
+    alike), so on a shared host it stalled them all at once for a few hundred milliseconds. What a loop allocates
+    after is young and short-lived, and collecting it stays cheap."""
+    gc.collect()
+    gc.freeze()

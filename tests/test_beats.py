@@ -10,6 +10,7 @@ import subprocess
 import sys
 import threading
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import msgspec
@@ -239,11 +240,9 @@ def test_malformed_beats_are_refused():
         assert decode_beat(bad) is None, bad
 
 
-def test_a_router_told_it_was_replaced_starts_afresh_and_routes_again(tmp_path):
-    """A real router, a peer that beats as another host's router would after zenoh joined a redial to the transport
-    it kept (its age of the router's transport far older than the router's of it), and a client of the router:
-    the router starts afresh at once, in the same process with a new zenoh id, and routes the peer's samples
-    again."""
+@contextmanager
+def running_router(tmp_path: Path):
+    """A real ``swarm router`` on a loopback port of its own, its log in ``tmp_path``; yields (endpoint, process)."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     with open(tmp_path / "router.log", "w") as log:
@@ -251,6 +250,18 @@ def test_a_router_told_it_was_replaced_starts_afresh_and_routes_again(tmp_path):
                                   env=env, cwd=REPO, stderr=log, text=True)
     try:
         assert wait_for_port(endpoint, 15.0), "router did not come up"
+        yield endpoint, router
+    finally:
+        router.terminate()
+        router.wait(timeout=10)
+
+
+def test_a_router_told_it_was_replaced_starts_afresh_and_routes_again(tmp_path):
+    """A real router, a peer that beats as another host's router would after zenoh joined a redial to the transport
+    it kept (its age of the router's transport far older than the router's of it), and a client of the router:
+    the router starts afresh at once, in the same process with a new zenoh id, and routes the peer's samples
+    again."""
+    with running_router(tmp_path) as (endpoint, router):
         heard: list[str] = []
         router_zids: set[str] = set()
         got = threading.Event()
@@ -279,9 +290,6 @@ def test_a_router_told_it_was_replaced_starts_afresh_and_routes_again(tmp_path):
                 time.sleep(0.2)
             assert "after" in heard, "nothing routed after the router started afresh"
         assert f"router {me} no longer routes to this host: it kept a transport" in _text(tmp_path)
-    finally:
-        router.terminate()
-        router.wait(timeout=10)
 
 
 def test_a_router_that_hears_probes_and_no_beats_starts_afresh_within_a_second_and_probes_back(tmp_path):
@@ -289,54 +297,47 @@ def test_a_router_that_hears_probes_and_no_beats_starts_afresh_within_a_second_a
     only probes (a transport that lost its routes on a clear network): the router starts afresh within DEAF_S
     and the time its process takes to start again. Its own probes reach the peer, signed with the key its beats
     give."""
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    env = {**os.environ, "PYTHONPATH": str(REPO)}
-    with open(tmp_path / "router.log", "w") as log:
-        router = subprocess.Popen([sys.executable, "-m", "swarmshape.cli", "router", "--listen", endpoint],
-                                  env=env, cwd=REPO, stderr=log, text=True)
-    try:
-        assert wait_for_port(endpoint, 15.0), "router did not come up"
+    with running_router(tmp_path) as (endpoint, router), \
+            ZenohOptions(mode="peer", connect=[endpoint]).open() as peer, \
+            socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        sock.setblocking(False)
+        me, sender, theirs = str(peer.info.zid()), ProbeSender(sock.getsockname()[1]), ProbeWatch()
         router_beats: list[Beat] = []
-        with ZenohOptions(mode="peer", connect=[endpoint]).open() as peer, \
-                socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
-            sock.bind(("127.0.0.1", 0))
-            sock.settimeout(0.05)
-            me, sender = str(peer.info.zid()), ProbeSender(sock.getsockname()[1])
-            peer.declare_subscriber(BEAT_KEY, lambda s: (b := decode_beat(s.payload.to_bytes())).zid != me
-                                    and router_beats.append(b))  # zenoh gives the peer its own beats too
-            theirs, t0, stopped = ProbeWatch(), time.monotonic(), None
-            while time.monotonic() - t0 < 15.0 and len({b.zid for b in router_beats}) < 2:
-                if router_beats and router_beats[0].probe is not None:
-                    theirs.learn(router_beats[0].zid, router_beats[0].probe)
-                    for d in sender.next():
-                        sock.sendto(d, ("127.0.0.1", router_beats[0].probe.port))
-                if stopped is None:
-                    peer.put(BEAT_KEY, encode_beat(Beat(me, {}, sender.key)))
-                    if _path_clear(theirs, sock) and time.monotonic() - t0 > 2.0:
-                        stopped = time.monotonic()  # the router has heard beats and probes for a while: go deaf
-                else:
-                    _path_clear(theirs, sock)
-                time.sleep(0.1)
-            assert stopped is not None, f"no probe from the router:\n{_text(tmp_path)}"
-            took = time.monotonic() - stopped
-            assert len({b.zid for b in router_beats}) == 2, f"the router kept its session for {took:.1f} s:\n" \
-                                                            f"{_text(tmp_path)}"
+        peer.declare_subscriber(BEAT_KEY, lambda s: (b := decode_beat(s.payload.to_bytes())).zid != me
+                                and router_beats.append(b))  # zenoh gives the peer its own beats too
+
+        def beat_period(beats: bool) -> None:
+            """The peer's probes to the router (once the router's beat gave their port), its beat if it still
+            beats, and the router's probes read."""
+            if router_beats:
+                first = router_beats[0]
+                theirs.learn(first.zid, first.probe)
+                for d in sender.next():
+                    sock.sendto(d, ("127.0.0.1", first.probe.port))
+            if beats:
+                peer.put(BEAT_KEY, encode_beat(Beat(me, {}, sender.key)))
+            while True:
+                try:
+                    theirs.heard(sock.recv(64), time.monotonic())
+                except BlockingIOError:
+                    break
+            time.sleep(0.1)
+
+        deadline = time.monotonic() + 15.0  # until the router's probes reach the peer clear: it knows the peer
+        while not theirs.clear(time.monotonic()) and time.monotonic() < deadline:
+            beat_period(beats=True)
+        assert theirs.clear(time.monotonic()), f"no clear path of probes from the router:\n{_text(tmp_path)}"
+        stopped = time.monotonic()  # the peer goes deaf: probes only
+        while len({b.zid for b in router_beats}) < 2 and time.monotonic() - stopped < 10.0:
+            beat_period(beats=False)
+        took = time.monotonic() - stopped
+        assert len({b.zid for b in router_beats}) == 2, f"the router kept its session for {took:.1f} s:\n" \
+                                                        f"{_text(tmp_path)}"
         assert router.poll() is None
-        assert f"router {me} no longer routes to this host: its probes arrive and no beat" in _text(tmp_path)
-        print(f"\nMEASURED deaf router: started afresh {took:.2f} s after the peer's last beat")
-        assert took < DEAF_S + 5.0, took  # the rest is Python starting the router again on a loaded machine
-    finally:
-        router.terminate()
-        router.wait(timeout=10)
-
-
-def _path_clear(watch: ProbeWatch, sock: socket.socket) -> bool:
-    """Read the probes waiting on ``sock``; whether the router's path to it is clear by them."""
-    while True:
-        try:
-            watch.heard(sock.recv(64), time.monotonic())
-        except (TimeoutError, BlockingIOError):
-            return bool(watch.clear(time.monotonic()))
+    assert f"router {me} no longer routes to this host: its probes arrive and no beat" in _text(tmp_path)
+    print(f"\nMEASURED deaf router: started afresh {took:.2f} s after the peer's last beat")
+    assert took < DEAF_S + 5.0, took  # the rest is Python starting the router again on a loaded machine
 
 
 def _text(tmp_path: Path) -> str:

@@ -30,6 +30,7 @@ import numpy as np
 import zenoh
 
 from swarmshape import protocol
+from swarmshape.clock import freeze_startup_objects
 from swarmshape.core.safety import ANNOUNCE_EVERY, Decoupling, contacts_at
 from swarmshape.core.vehicle import output
 from swarmshape.operator_stop import DUPLICATE, TAKEN, StopLatch, StopOrder
@@ -258,6 +259,7 @@ class World:
                         else f"{len(self.clock_ids)} vehicles simulated by their agents")
                 print(f"world: {what}, physics {self.physics_hz:g} Hz, "
                       f"{pace}, t = {self.t:g} .. {sc.duration_s:g} s", file=sys.stderr, flush=True)
+                freeze_startup_objects()
                 if self.lockstep:
                     self._run_lockstep(stop, faults, pubs, pub_clock, pub_radio, pub_events, pub_step, seq)
                 else:

@@ -87,8 +87,8 @@ class ProbeWatch:
 
     A key is a router process's for its whole life, so it is kept when a transport to that router closes: after
     a partition, the end that made a new transport, on which the other's beats may never come, still probes the
-    end that kept the old one, which then judges it. At most
-    :data:`MAX_KEYS` are kept; a new one beyond them replaces the one heard from least recently."""
+    end that kept the old one, which then judges it. At most :data:`MAX_KEYS` are kept; a new one beyond them
+    replaces the one heard from least recently."""
 
     def __init__(self) -> None:
         self._paths: dict[bytes, _Path] = {}  # probe id -> that router's path
