@@ -1,9 +1,10 @@
 """Whether another host's router still routes to this one: the routers' beats.
 
-Every host's router puts a beat on :data:`BEAT_KEY` each :data:`BEAT_PERIOD_S`: its zenoh id and, for each
-router it has a transport to, how old that transport is. It listens for the others' beats. Two signs say that
-a transport to another router no longer carries this host's routes, and the router then starts afresh
-(deploy/routing/router.py): a new zenoh id, new transports at both ends, every declaration made again.
+Every host's router puts a beat on :data:`BEAT_KEY` each :data:`BEAT_PERIOD_S`: its zenoh id, for each router
+it has a transport to how old that transport is, and its probes' key (deploy/routing/probes.py). It listens for
+the others' beats and probes. Three signs say that a transport to another router no longer carries this host's
+routes, and the router then starts afresh (deploy/routing/router.py): a new zenoh id, new transports at both
+ends, every declaration made again.
 
 - *Replaced*: the other router's transport to this one is older than this one's to it by :data:`AGE_SKEW_S`.
   Zenoh 1.10 gets there two ways: a partitioned host's router kept a transport whose links had all expired,
