@@ -21,6 +21,8 @@ from mcap.reader import make_reader
 SCENE_UPDATE_TOPICS = ("/scene/graph", "/scene/trails", "/scene/estimates", "/scene/shapes", "/scene/robots")
 
 
+END_MARGIN_S = 0.5  # the default instant, before the mission's end (plot_scene)
+
 def decoder(schema_name: str, schema_data: bytes) -> Callable[[bytes], Any]:
     """A decoder for protobuf messages of ``schema_name``, from a serialized FileDescriptorSet."""
     fds = descriptor_pb2.FileDescriptorSet.FromString(schema_data)
@@ -105,7 +107,8 @@ def latest_before(msgs: list[tuple[int, Any]], t_ns: int) -> Any | None:
 
 def plot_scene(path: str | os.PathLike[str], out: str | os.PathLike[str], at: float | None = None,
                title: str | None = None) -> dict[str, int]:
-    """Draw the scene at mission time ``at`` (default: the end); returns entity counts per topic."""
+    """Draw the scene at mission time ``at`` (default: END_MARGIN_S before the end); returns entity counts per
+    topic."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -118,8 +121,8 @@ def plot_scene(path: str | os.PathLike[str], out: str | os.PathLike[str], at: fl
     metrics = [(lt, m) for topic, lt, m in read_messages(path) if topic == "/scene/metrics"]
     if not metrics or not scene["/scene/robots"]:
         raise ValueError(f"{path}: no scene recorded (was it written with --no-scene?)")
-    if at is None:  # the end of the mission: after it the agents stop and the scene shows them lost
-        at = max(m["t"] for _, m in metrics)
+    if at is None:  # the end of the mission, less a margin: as the mission ends the agents stop, and the scene
+        at = max(m["t"] for _, m in metrics) - END_MARGIN_S  # shows them lost from the frame that saw them go
     t_ns, m_at = next(((lt, m) for lt, m in metrics if m["t"] >= at), metrics[-1])
     t_mission = m_at["t"]
     fig, ax = plt.subplots(figsize=(9, 6.5))
@@ -163,7 +166,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                                           "file and draw the scene at one mission time, top-down.")
     p.add_argument("log", type=Path, help="the run's swarm.mcap")
     p.add_argument("--out", type=Path, required=True, help="PNG to write")
-    p.add_argument("--at", type=float, default=None, metavar="T", help="mission time (default: the end)")
+    p.add_argument("--at", type=float, default=None, metavar="T",
+                   help=f"mission time (default: {END_MARGIN_S:g} s before the end)")
     p.set_defaults(func=_main)
 
 
