@@ -84,6 +84,12 @@ def check_endpoint(endpoint: str) -> str:
     return endpoint
 
 
+def endpoint_address(endpoint: str) -> tuple[str, int]:
+    """The host and port of a zenoh endpoint or locator (``tls/10.0.0.2:7447``, ``quic/[::1]:7447?rel=0``)."""
+    host, _, port = endpoint.split("/", 1)[-1].split("?", 1)[0].split("#", 1)[0].rpartition(":")
+    return host.strip("[]"), int(port)
+
+
 # zenoh's five runtimes (transmit, receive, accept, application, network) on one worker thread: a client that sends a
 # few small messages a tick gains nothing from a pool per runtime and pays for the hand-offs between them. In one
 # paper run with four agents on it and five without, each way round: 4-12 % less CPU per agent; p50 latency of

@@ -37,9 +37,8 @@ from swarmshape.deploy.routing.probes import (
     PROBES_PER_BEAT,
     ProbeSender,
     ProbeWatch,
-    host_of,
 )
-from swarmshape.transport import ZenohOptions, client_options
+from swarmshape.transport import ZenohOptions, client_options, endpoint_address
 
 REPO = Path(__file__).resolve().parents[1]
 ME, OTHER = "a" * 32, "b" * 32
@@ -180,10 +179,10 @@ def test_keys_outlive_transports_within_a_bound():
     assert len(w.probes.ports()) == MAX_KEYS
 
 
-def test_host_of_a_locator():
-    assert host_of("tls/10.231.0.2:7447") == "10.231.0.2"
-    assert host_of("quic/10.0.0.1:7447?rel=0") == "10.0.0.1"
-    assert host_of("udp/[::1]:40000") == "::1"
+def test_the_address_of_a_locator():
+    assert endpoint_address("tls/10.231.0.2:7447") == ("10.231.0.2", 7447)
+    assert endpoint_address("quic/10.0.0.1:7447?rel=0") == ("10.0.0.1", 7447)
+    assert endpoint_address("udp/[::1]:40000") == ("::1", 40000)
 
 
 def probes_clear(w: BeatWatch, sender: ProbeSender, t0: float, t1: float, lose=lambda seq: False) -> None:

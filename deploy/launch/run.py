@@ -67,7 +67,7 @@ from swarmshape.security import (
     secured,
     tls_endpoint,
 )
-from swarmshape.transport import ZenohOptions, install_stop_handlers
+from swarmshape.transport import ZenohOptions, endpoint_address, install_stop_handlers
 from swarmshape.world.process import check_lockstep
 
 
@@ -105,14 +105,9 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def _endpoint_port(endpoint: str) -> tuple[str, int]:
-    host, _, port = endpoint.split("/", 1)[1].rpartition(":")
-    return host.strip("[]"), int(port)
-
-
 def wait_for_port(endpoint: str, timeout: float, proc: subprocess.Popen | None = None) -> bool:
     """Whether something listens on ``endpoint`` within ``timeout`` s (False at once if ``proc`` exits)."""
-    host, port = _endpoint_port(endpoint)
+    host, port = endpoint_address(endpoint)
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline and (proc is None or proc.poll() is None):
         try:

@@ -26,6 +26,8 @@ from typing import Annotated
 
 import msgspec
 
+from swarmshape.transport import endpoint_address
+
 PROBES_PER_BEAT = 3  # 30 a second: under 30 % loss, 29 of 30 get through once in 3000 windows
 CLEAR_WINDOW = 30  # the probes a clear path is judged on (the last second's)
 CLEAR_LOST = 1  # of which at most this many may be lost
@@ -143,15 +145,9 @@ class ProbeWatch:
 def probe_socket(listen: str) -> socket.socket:
     """A non-blocking UDP socket on the address of the router's ``listen`` endpoint, on a port of the system's
     choosing (the beats tell it)."""
-    host = host_of(listen)
+    host, _ = endpoint_address(listen)
     family, _, _, _, addr = socket.getaddrinfo(host, 0, type=socket.SOCK_DGRAM)[0]
     sock = socket.socket(family, socket.SOCK_DGRAM)
     sock.bind(addr)
     sock.setblocking(False)
     return sock
-
-
-def host_of(locator: str) -> str:
-    """The host of a zenoh locator or endpoint (``tls/10.0.0.2:7447``, ``udp/[::1]:7447?rel=0``)."""
-    addr = locator.split("/", 1)[-1].split("?", 1)[0].split("#", 1)[0]
-    return addr.rsplit(":", 1)[0].strip("[]")

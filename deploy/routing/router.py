@@ -38,9 +38,9 @@ from swarmshape.deploy.routing.beats import (
     decode_beat,
     encode_beat,
 )
-from swarmshape.deploy.routing.probes import MAX_DATAGRAMS, ProbeSender, host_of, probe_socket
+from swarmshape.deploy.routing.probes import MAX_DATAGRAMS, ProbeSender, probe_socket
 from swarmshape.security import LOCAL_ROUTER, Credentials, open_notice, router_config, secure
-from swarmshape.transport import LINKS, close_within, install_stop_handlers, router_options
+from swarmshape.transport import LINKS, close_within, endpoint_address, install_stop_handlers, router_options
 
 CLOSE_BOUND_S = 0.8  # how long a stopping router waits for its session to close
 
@@ -133,7 +133,8 @@ def _route(session: zenoh.Session, stop: threading.Event, listen: str) -> str | 
             links = session.info.links()
             watch.links(Counter(str(link.zid) for link in links), now)
             beat.put(encode_beat(Beat(me, watch.ages(now), prober.key)))
-            _probe(probes, prober.next(), {str(link.zid): host_of(link.dst) for link in links}, watch.probes.ports())
+            hosts = {str(link.zid): endpoint_address(link.dst)[0] for link in links}
+            _probe(probes, prober.next(), hosts, watch.probes.ports())
             for _ in range(MAX_DATAGRAMS):
                 try:
                     if (reason := watch.probes.heard(probes.recv(64), now)) is not None:
