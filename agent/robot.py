@@ -23,7 +23,7 @@ from swarmshape.core import scalar
 from swarmshape.core.control import NOT_STARTED, OPERATOR_STOPPED
 from swarmshape.core.edges import RobotEstimator
 from swarmshape.core.frame import Anchor, FrameBook, anchor_age_limit, anchor_problem
-from swarmshape.core.safety import Decoupling, Seen, constraints, guard
+from swarmshape.core.safety import ANNOUNCE_EVERY, Decoupling, Seen, SpeedPromise, constraints, guard
 from swarmshape.plausible import MAX_PENDING_MISSIONS
 from swarmshape.protocol import ProtocolError
 from swarmshape.scenario import Scenario
@@ -98,6 +98,7 @@ class RobotController:
         self.single = len(sc.ids) == 1
         self.safety = sc.safety
         self.blocked_s = 0.0  # how long the safety filter has held this robot back
+        self.promise = SpeedPromise(sc.safety)  # what its announcements said of its speed (core.safety)
         self._held_back = False  # whether it did at the last tick (core.safety.blocked)
         self._vq = (0.0, 0.0)  # the velocity its last command gave its point (m/s)
         self._speed = 0.0  # and its speed
@@ -200,7 +201,7 @@ class RobotController:
                                                                self.sc.estimator.spread_floor, self.vehicle, self.dt, q)
         safety, self._held_back = "off", False
         if self.safety.enabled and moving:
-            u, q_ref_next, safety = self._guard(xv, q, v_ref, u, q_ref_next, seen, state_age)
+            u, q_ref_next, safety = self._guard(xv, q, v_ref, u, q_ref_next, seen, state_age, self.promise.cap(t))
         elif self.safety.enabled:
             self.blocked_s, safety = 0.0, "standing"
         q_ref_now, self.q_ref = self.q_ref, q_ref_next
@@ -211,6 +212,8 @@ class RobotController:
         # at its last command's velocity (the robots near it count on the word being of this tick's time)
         here = (q[0] + self._vq[0] * state_age, q[1] + self._vq[1] * state_age) if state_age > 0 else q
         self._vq, self._speed = vq, math.hypot(*vq)
+        if self.safety.enabled and k % ANNOUNCE_EVERY == 0:  # the tick its agent announces this word
+            self.promise.said(t, self._speed)
         max_steering = self.vehicle.max_steering
         cmd = {"speed": speed, "steer_rate": steer_rate, "stop": not moving,
                "steering": min(max(xv[3] + steer_rate * self.dt, -max_steering), max_steering),
@@ -230,18 +233,19 @@ class RobotController:
         return TickOutput(cmd, out.message, telemetry, mode, near)
 
     def _guard(self, x: Sequence[float], q: scalar.Point, v_ref: scalar.Point, u: scalar.Point,
-               q_ref_next: scalar.Point, seen: Sequence[Seen],
-               state_age: float) -> tuple[scalar.Point, scalar.Point, str]:
+               q_ref_next: scalar.Point, seen: Sequence[Seen], state_age: float,
+               cap: float) -> tuple[scalar.Point, scalar.Point, str]:
         """The safety filter around this tick's command (core.safety.guard); returns the command, the next
         reference and what the filter did (free, filtered, braked). A state older than this tick (a loaded loop, a
-        late sample) is uncertain by how far the robot drove on since: its last command's speed for that long."""
+        late sample) is uncertain by how far the robot drove on since: its last command's speed for that long.
+        ``cap``: the speed its own words let its point go (core.safety.SpeedPromise)."""
         planes = constraints(self.rid, *q, self.vehicle.radius, seen, self.safety, self.dt,
                              self._speed * max(0.0, state_age))
-        if not planes:
+        if not planes and cap == math.inf:
             self.blocked_s = 0.0
             return u, q_ref_next, "free"
         g = guard(x, q, self.q_ref, v_ref, u, planes, self.vehicle, self.sc.kchk, self.dt, self.blocked_s,
-                  self.safety)
+                  self.safety, cap)
         if g.status == "free":
             self.blocked_s = 0.0
             return u, q_ref_next, "free"

@@ -80,26 +80,33 @@ def controller_ticks(sc, ticks: int, idle_s: float = 0.0) -> dict:
 
 def safety_filter_cost(in_range: int = 10, ticks: int = 2000) -> dict:
     """The safety filter's work in one robot's tick with ``in_range`` robots near it (agent.robot's path: their
-    Seen records, the constraints, the guard), thread CPU in microseconds: where no constraint binds (the common
-    case, the command kept) and where the robots close in and the projection acts."""
+    Seen records, the constraints, its speed cap, the guard, its word's promise), thread CPU in microseconds: where
+    no constraint binds (the common case, the command kept), where the robots close in and the projection acts,
+    and where a robot braked to a stop is asked its top speed (the cap binds: the second projection)."""
     import math
 
-    from swarmshape.core.safety import SafetyParams, Seen, constraints, guard
+    from swarmshape.core.safety import ANNOUNCE_EVERY, SafetyParams, Seen, SpeedPromise, constraints, guard
     from swarmshape.core.vehicle import VehicleParams
 
     vp, p, dt = VehicleParams(), SafetyParams(), 0.02
     x, q = (0.0, 0.0, 0.3, 0.1), (0.25, 0.05)
     out = {"case": "safety-filter", "robots_in_range": in_range, "ticks": ticks}
-    for label, d, closing in (("free", 2.0, 0.0), ("acting", 0.9, 1.0)):  # standing 2 m off, or driving at it
+    for label, d, closing, ask in (("free", 2.0, 0.0, 1.0), ("acting", 0.9, 1.0, 1.0), ("capped", 2.0, 0.0, 5.0)):
         table = {j: (0.0, q[0] + d * math.cos(a), q[1] + d * math.sin(a), -closing * math.cos(a),
                      -closing * math.sin(a), 0.3)
                  for j, a in enumerate((2 * math.pi * n / in_range for n in range(in_range)), start=2)}
         statuses = set()
+        promise = SpeedPromise(p)
         t0 = time.thread_time()
-        for _ in range(ticks):
+        for k in range(ticks):
+            if label == "capped":  # its last word said it stands
+                promise.words.clear()
+                promise.said(k * dt - dt, 0.0)
             seen = [Seen(j, px, py, vx, vy, r, dt - t) for j, (t, px, py, vx, vy, r) in table.items()]
-            g = guard(x, q, q, (1.0, 0.2), (1.0, 0.4), constraints(1, *q, vp.radius, seen, p, dt), vp, 0.0008, dt,
-                      0.0, p)
+            g = guard(x, q, q, (ask, 0.2), (ask, 0.4), constraints(1, *q, vp.radius, seen, p, dt), vp, 0.0008, dt,
+                      0.0, p, promise.cap(k * dt))
+            if k % ANNOUNCE_EVERY == 0:
+                promise.said(k * dt, math.hypot(*g.v))
             statuses.add(g.status)
         out[f"{label}_us"] = round((time.thread_time() - t0) / ticks * 1e6, 1)
         out[f"{label}_status"] = sorted(statuses)
@@ -220,7 +227,8 @@ def main(args: argparse.Namespace) -> int:
         elif r["case"] == "safety-filter":
             print(f"{r['case']:>16}: {r['robots_in_range']} robots in range: {r['free_us']} us CPU per robot tick "
                   f"where no constraint binds ({'/'.join(r['free_status'])}), {r['acting_us']} us where the filter "
-                  f"acts ({'/'.join(r['acting_status'])}); hearing their announcements {r['receive_us']} us")
+                  f"acts ({'/'.join(r['acting_status'])}), {r['capped_us']} us where its own words cap its speed "
+                  f"({'/'.join(r['capped_status'])}); hearing their announcements {r['receive_us']} us")
         elif "cpu_us_per_robot_tick" in r:
             idle = (f"; {r['idle_over_back_to_back']}x the {r['back_to_back_us_per_robot_tick']} us of ticks back to "
                     "back" if "idle_over_back_to_back" in r else "")

@@ -510,7 +510,7 @@ def _obstacles(raw: Any) -> tuple[Obstacle, ...]:
 def _safety(t: dict, radii: list[float], obstacles: Any) -> SafetyParams:
     where = "safety"
     _check_keys(t, {"enabled", "min_separation_m", "rate_per_s", "range_m", "stop_distance_m", "silent_after_s",
-                    "blocked_after_s", "fence"}, where)
+                    "blocked_after_s", "speed_margin_mps", "speed_up_mps2", "fence"}, where)
     enabled = t.get("enabled", SafetyParams.enabled)
     if not isinstance(enabled, bool):
         raise ScenarioError(f"safety.enabled: expected true or false, got {enabled!r}")
@@ -527,6 +527,8 @@ def _safety(t: dict, radii: list[float], obstacles: Any) -> SafetyParams:
         stop_distance=_num(t, "stop_distance_m", where, SafetyParams.stop_distance, lo=0.0),
         silent_after_s=_num(t, "silent_after_s", where, SafetyParams.silent_after_s, positive=True),
         blocked_after_s=_num(t, "blocked_after_s", where, SafetyParams.blocked_after_s, positive=True),
+        speed_margin=_num(t, "speed_margin_mps", where, SafetyParams.speed_margin, lo=0.0),
+        speed_up=_num(t, "speed_up_mps2", where, SafetyParams.speed_up, lo=0.0),
         fence=None if "fence" not in t else _polygon(t["fence"], "safety.fence"),
         obstacles=_obstacles(obstacles))
 

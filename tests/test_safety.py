@@ -12,19 +12,23 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from swarmshape.core.safety import (
+    ANNOUNCE_EVERY,
     Circle,
     Decoupling,
     SafetyParams,
     Seen,
+    SpeedPromise,
     constraints,
     contacts_at,
     convex_polygon,
     filter_velocity,
     guard,
+    least_change,
     not_closer,
     polygon_distance,
     project,
     satisfies,
+    speed_cap,
 )
 from swarmshape.core.vehicle import VehicleParams, integrate, output, saturate, tracking_input
 from swarmshape.scenario import ScenarioError, from_dict, load_table, safety_warnings
@@ -92,6 +96,79 @@ def test_the_filter_meets_every_constraint_or_brakes(v, safety_planes, phi, head
     # for a pinched robot, which standing still always lets come no closer
     if pinched or all(b >= 0 for *_, b in safety_planes):
         assert status != "braked"
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.tuples(finite, finite), st.lists(plane, max_size=6), st.floats(0.0, 4.0))
+def test_the_least_change_within_a_cap_is_no_faster_and_nearest(v, planes, cap):
+    got = least_change(v, planes, cap)
+    free = project(*v, planes)
+    if free is None:
+        assert got is None
+        return
+    if math.hypot(*free) <= cap:  # the cap does not bind: the projection onto the half-planes alone
+        assert got == free
+        return
+    octagon = speed_cap(cap, v)
+    want = brute_projection(v, [*planes, *octagon], eps=1e-10)
+    if got is None:  # the half-planes leave nothing within the cap (but for rounding)
+        assert want is None or not satisfies(*want, planes, eps=1e-9)
+        return
+    assert math.hypot(*got) <= cap + 1e-7 and satisfies(*got, planes, eps=1e-7)
+    if want is not None:
+        assert math.dist(got, v) <= math.dist(want, v) + 1e-7
+    if not planes:  # nothing else: the nominal velocity slowed down to the cap, its direction kept
+        assert math.isclose(math.hypot(*got), cap, abs_tol=1e-9)
+        assert abs(got[0] * v[1] - got[1] * v[0]) <= 1e-9 * max(1.0, math.hypot(*v))
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.tuples(st.floats(0.0, 5.0), angle, st.booleans()), min_size=1, max_size=80),
+       st.floats(0.0, 1.0), st.floats(0.0, 8.0), st.floats(0.05, 1.0))
+def test_a_robot_is_always_where_its_words_say(wishes, margin, speed_up, silent_after_s):
+    """Whatever its controller asks (stops, dashes to full speed, turns), a robot that goes no faster than its
+    SpeedPromise's cap is, at every instant, within SafetyParams.reach of every point it announced that a listener
+    still takes as live, at that word's age: the receivers' assumption holds by construction. Half the wishes
+    come with a half-plane through zero the filter also meets (a braked robot)."""
+    p = SafetyParams(speed_margin=margin, speed_up=speed_up, silent_after_s=silent_after_s)
+    dt, promise, q = 0.02, SpeedPromise(p), (0.0, 0.0)
+    words, path = [], [(0.0, q, (0.0, 0.0))]  # (t, point, velocity held from t)
+    for k, (speed, heading, braked) in enumerate(wishes):
+        t = k * dt
+        v_nom = (speed * math.cos(heading), speed * math.sin(heading))
+        v = least_change(v_nom, [(math.cos(heading), math.sin(heading), 0.0)] if braked else [], promise.cap(t))
+        assert v is not None
+        if k % ANNOUNCE_EVERY == 0:
+            promise.said(t, math.hypot(*v))
+            words.append((t, q, math.hypot(*v)))
+        path.append((t, q, v))
+        q = (q[0] + v[0] * dt, q[1] + v[1] * dt)
+    for t, q0, v in path[1:]:
+        for frac in (0.0, 0.5, 1.0):  # within the tick too: the point moves on a line, the reach grows
+            now = t + frac * dt
+            here = (q0[0] + v[0] * frac * dt, q0[1] + v[1] * frac * dt)
+            for tw, pw, sw in words:
+                if 0.0 <= now - tw <= silent_after_s:
+                    assert math.dist(here, pw) <= p.reach(sw, now - tw) + 1e-9
+
+
+def test_a_robot_braked_to_a_stop_speeds_up_as_its_words_let_it_and_is_not_blocked_by_that():
+    """After a word that says it stands, a robot whose controller asks 5 m/s goes at speed_margin at once and
+    speeds up at speed_up: the others' reach of its word is where it can be. The cap is not a block (no tie-break
+    turn): the filter's share is judged against the nominal velocity slowed down to the cap."""
+    vp, dt, p = VehicleParams(), 0.02, SafetyParams(speed_margin=0.25, speed_up=4.0)
+    x = (0.0, 0.0, 0.0, 0.0)
+    q = tuple(output(np.array(x), vp))
+    promise = SpeedPromise(p)
+    promise.said(0.0, 0.0)
+    g = guard(x, q, q, (5.0, 0.0), (5.0, 0.0), [], vp, 0.0, dt, 0.0, p, promise.cap(dt))
+    assert g.status == "filtered" and math.isclose(math.hypot(*g.v), p.speed_margin + p.speed_up * dt, rel_tol=1e-6)
+    assert not g.held_back and g.blocked_s == 0.0
+    assert math.isclose(promise.cap(0.3), p.speed_margin + p.speed_up * 0.3)
+    promise.said(0.3, 1.5)
+    assert math.isclose(promise.cap(0.32), p.speed_margin + p.speed_up * 0.32)  # the older word still binds
+    assert math.isclose(promise.cap(0.3 + p.silent_after_s), 1.5 + p.speed_margin + p.speed_up * p.silent_after_s)
+    assert len(promise.words) == 1  # the word no listener takes as live any more is gone
 
 
 def test_a_command_nothing_constrains_is_kept_to_the_bit():

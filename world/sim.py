@@ -16,6 +16,7 @@ join late are applied at their mission times.
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -39,6 +40,7 @@ from swarmshape.core.safety import (
     Circle,
     Decoupling,
     Seen,
+    SpeedPromise,
     constraints,
     guard,
     polygon_distance,
@@ -90,6 +92,7 @@ class SimGuard:
         self.sep = np.maximum(self.p.min_separation, self.radius[:, None] + self.radius[None, :])
         self.blocked_s = np.zeros(n)
         self.held_back = np.zeros(n, dtype=bool)
+        self.promises = [SpeedPromise(self.p) for _ in ids]  # what each robot's words said of its speed
         self.exact = not perfect  # rate mode: every number as the agents compute it, to the bit
         fence = self.p.fence
         # the fence's edges as (outward normal, offset) rows, and the circles: judged for all robots at once
@@ -125,6 +128,7 @@ class SimGuard:
         changed = False
         near = np.zeros(len(self.ids), dtype=bool)
         velocity = np.zeros((len(self.ids), 2))
+        cap = np.array([pr.cap(tick * dt) for pr in self.promises])
         if moving.any():  # who holds an announcement of a robot within its range (robots far apart: none)
             # of the robots within two cells now: a robot whose announcement is within range of another is within
             # one cell of it, and has moved less than another since
@@ -133,9 +137,9 @@ class SimGuard:
             i, j = i[heard], j[heard]
             age = (tick - b.held[i, j]) * dt
             value = b.value[i, j]
-            speed = np.hypot(value[:, 2], value[:, 3])
             silent = age > p.silent_after_s
-            reach = np.where(silent, np.minimum(speed * age, p.stop_distance), speed * age)
+            reach = p.reach(np.hypot(value[:, 2], value[:, 3]), age)
+            reach = np.where(silent, np.minimum(reach, p.stop_distance), reach)
             dx, dy = q[i, 0] - value[:, 0], q[i, 1] - value[:, 1]
             d = np.hypot(dx, dy)
             gap = d - reach - self.sep[i, j]
@@ -148,6 +152,7 @@ class SimGuard:
             near[i[close & (slack < 1e-6)]] = True
             if self.scan_all:
                 near |= self._static_near(q)
+            near |= np.hypot(v[:, 0], v[:, 1]) > cap - 1e-6  # faster than its own words let it go
         examine = moving & near
         self.blocked_s[~examine] = 0.0  # nothing near: the filter is free (as constraints() is empty)
         for i in np.flatnonzero(examine):
@@ -156,13 +161,13 @@ class SimGuard:
             vp = self.vehicles[i]
             qi = (q[i, 0], q[i, 1])
             planes = constraints(self.ids[i], *qi, vp.radius, seen, p, dt)
-            if not planes:
+            if not planes and cap[i] == np.inf:
                 self.blocked_s[i] = 0.0
                 continue
             vr = ((q_ref[i, 0] - q_ref_before[i, 0]) / dt, (q_ref[i, 1] - q_ref_before[i, 1]) / dt) \
                 if v_ref is None else (v_ref[i, 0], v_ref[i, 1])
             g = guard(x[i], qi, (q_ref_before[i, 0], q_ref_before[i, 1]), vr, (u[i, 0], u[i, 1]), planes, vp,
-                      self.sc.kchk, dt, self.blocked_s[i], p)
+                      self.sc.kchk, dt, self.blocked_s[i], p, float(cap[i]))
             self.blocked_s[i], self.held_back[i] = (0.0 if g.status == "free" else g.blocked_s), g.held_back
             if g.status != "free":
                 u[i] = g.u
@@ -174,6 +179,8 @@ class SimGuard:
                                  for i, vp in enumerate(self.vehicles)]).reshape(-1, 2)
         if tick % ANNOUNCE_EVERY == 0:
             b.send(tick, q, velocity, sending, loss)
+            for pr, (vx, vy) in zip(self.promises, velocity.tolist(), strict=True):
+                pr.said(tick * dt, math.hypot(vx, vy))
         return changed
 
 

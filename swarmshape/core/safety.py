@@ -10,7 +10,9 @@ Model and assumptions (each function below relies on them):
   on an arc, not a line; the difference is second order in ``dt`` (millimetres at 50 Hz), which is what the
   tolerance of the tests is for.
 - Another robot's point is known as it announced it ``age`` seconds ago with its commanded velocity. Wherever it is
-  now, it is within ``speed * age`` of that (it held its velocity, or braked): its disc is inflated by that much.
+  now, it is within ``SafetyParams.reach(speed, age)`` of that: its disc is inflated by that much. That is a
+  promise its sender keeps (:class:`SpeedPromise`): its point's speed exceeds what a word said by at most
+  ``speed_margin`` at once and ``speed_up`` per second since, for as long as anybody takes the word as live.
   A robot that keeps announcing runs this same filter and takes its half of each pairwise constraint; one that fell
   silent is a standing body at its last point whose disc grows with the age of what was heard, up to
   ``stop_distance`` (how far it can have gone before it stopped).
@@ -32,6 +34,7 @@ Everything here is scalar Python on floats and tuples: it runs once per robot pe
 from __future__ import annotations
 
 import math
+from collections import deque
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 
@@ -87,6 +90,8 @@ class SafetyParams:
     clearance: float = 0.05  # m: kept beyond a robot's radius from obstacles and the fence
     silent_after_s: float = 0.5  # s: a robot unheard this long no longer filters for itself (a standing body)
     blocked_after_s: float = 1.0  # s: blocked this long, a robot breaks the tie (:func:`nominal_with_tie_break`)
+    speed_margin: float = 0.5  # m/s: a robot's point goes at most this much faster than its word said, at once
+    speed_up: float = 8.0  # m/s^2: and speeds up beyond that by at most this much per second of the word's age
     fence: Polygon | None = None
     obstacles: tuple[Obstacle, ...] = ()
 
@@ -96,6 +101,11 @@ class SafetyParams:
         constrain a robot (its range beyond the largest separation and a silent robot's growth), so the cells
         around a robot's own hold every such body."""
         return self.range_m + 2 * self.min_separation + self.stop_distance
+
+    def reach(self, speed, age):
+        """How far from the point it announced ``age`` seconds ago, at ``speed``, a robot can be now: what its
+        :class:`SpeedPromise` lets it drive. Scalars or arrays."""
+        return (speed + self.speed_margin) * age + 0.5 * self.speed_up * age * age
 
     def gamma(self, dt: float) -> float:
         """The share of a gap one tick may close: at most 1 / HOLD_TICKS, so a command a vehicle holds for that many
@@ -114,6 +124,29 @@ class Seen:
     vy: float
     radius: float
     age: float  # s
+
+
+class SpeedPromise:
+    """The speeds a robot's own announcements promised, so that it keeps them: a word of speed ``s`` said at ``t_w``
+    lets the robot's point go at most ``s + speed_margin + speed_up (t - t_w)`` while anybody takes the word as live
+    (``silent_after_s``), so it is within ``SafetyParams.reach`` of the announced point however old the word a
+    listener holds (a word or two lost). A robot braked to a stop cannot then dash off at full speed behind a word
+    that says it stands. Bounded: a word a tick at most, dropped once past the window."""
+
+    def __init__(self, p: SafetyParams):
+        self.margin, self.speed_up, self.window = p.speed_margin, p.speed_up, p.silent_after_s
+        self.words: deque[tuple[float, float]] = deque()  # (t, speed), oldest first
+
+    def said(self, t: float, speed: float) -> None:
+        """The robot announced its point at ``t`` with a velocity of ``speed``."""
+        self.words.append((t, speed))
+
+    def cap(self, t: float) -> float:
+        """The fastest its point may go from ``t`` (inf while no word is live)."""
+        words = self.words
+        while words and t - words[0][0] > self.window:
+            words.popleft()
+        return min((s + self.margin + self.speed_up * (t - tw) for tw, s in words), default=math.inf)
 
 
 def stays_a_body(distance, relative_speed, silent_after_s: float, cell_m: float):
@@ -194,9 +227,10 @@ def constraints(rid: int, qx: float, qy: float, radius: float, seen: Iterable[Se
     radius = radius + own_reach
     out: list[HalfPlane] = []
     for o in seen:
-        speed = math.hypot(o.vx, o.vy)
         silent = o.age > p.silent_after_s
-        reach = min(speed * o.age, p.stop_distance) if silent else speed * o.age
+        reach = p.reach(math.hypot(o.vx, o.vy), o.age)
+        if silent:
+            reach = min(reach, p.stop_distance)
         dx, dy = qx - o.x, qy - o.y
         d = math.hypot(dx, dy)
         gap = d - reach - own_reach - max(p.min_separation, radius - own_reach + o.radius)
@@ -303,24 +337,50 @@ def project(vx: float, vy: float, planes: Sequence[HalfPlane]) -> Point | None:
 
 
 def filter_velocity(v_nom: Point, v_real: Point, safety: Sequence[HalfPlane],
-                    box: Sequence[HalfPlane], pinched: bool = False) -> tuple[Point | None, str]:
+                    box: Sequence[HalfPlane], pinched: bool = False,
+                    cap: float = math.inf) -> tuple[Point | None, str]:
     """Robot point velocity after the filter, and what the filter did: ``"free"`` (None: keep the nominal command
     unchanged), ``"filtered"`` (the velocity to command instead), ``"braked"`` ((0, 0): no admissible velocity).
 
     ``v_nom`` is what the tracking law asks of the point, ``v_real`` what its saturated command gives; a command
-    whose real velocity meets every safety half-plane is kept as it is, so where nothing is near the filter changes
-    no bit of the controller's output. Otherwise the least change to ``v_nom`` that meets the safety half-planes and
-    the actuator box, so the command needs no saturation afterwards. Where none exists, the robot brakes; a robot
-    ``pinched`` (braked or held back for ``blocked_after_s``) is asked instead only not to come closer
-    (:func:`not_closer`)."""
-    if satisfies(*v_real, safety):
+    whose real velocity meets every safety half-plane and the speed ``cap`` (:class:`SpeedPromise`) is kept as it
+    is, so where nothing is near the filter changes no bit of the controller's output. Otherwise the least change
+    to ``v_nom`` that meets the safety half-planes, the actuator box and the cap (:func:`least_change`), so the
+    command needs no saturation afterwards. Where none exists, the robot brakes; a robot ``pinched`` (braked or
+    held back for ``blocked_after_s``) is asked instead only not to come closer (:func:`not_closer`)."""
+    if satisfies(*v_real, safety) and math.hypot(*v_real) <= cap:
         return None, "free"
-    v = project(*v_nom, [*box, *safety])
+    v = least_change(v_nom, [*box, *safety], cap)
     if v is None and pinched:  # a gap is negative and its half-plane asks the car away faster than it can go
-        v = project(*v_nom, [*box, *not_closer(safety)])
+        v = least_change(v_nom, [*box, *not_closer(safety)], cap)
     if v is None:
         return (0.0, 0.0), "braked"
     return v, "filtered"
+
+
+def least_change(v_nom: Point, planes: Sequence[HalfPlane], cap: float) -> Point | None:
+    """The velocity nearest ``v_nom`` within the half-planes and no faster than ``cap``, or None where the
+    half-planes leave none. Where the nearest one within the half-planes alone is within the cap, it is the answer
+    (the problem is convex, so a constraint it meets changes nothing); otherwise the cap's disc is held by the
+    regular octagon inscribed in it with a vertex on ``v_nom``'s direction (:func:`speed_cap`): exact along that
+    direction, within ``cos(pi/8)`` (92 %) of the cap elsewhere, and never faster than it."""
+    v = project(*v_nom, planes)
+    if v is None or math.hypot(*v) <= cap:
+        return v
+    return project(*v_nom, [*planes, *speed_cap(cap, v_nom)])
+
+
+def within(v: Point, cap: float) -> Point:
+    """``v`` slowed down to ``cap`` if it is faster."""
+    speed = math.hypot(*v)
+    return v if speed <= cap else (v[0] * cap / speed, v[1] * cap / speed)
+
+
+def speed_cap(cap: float, toward: Point) -> list[HalfPlane]:
+    """The eight half-planes of the regular octagon inscribed in the disc ``|v| <= cap``, a vertex on ``toward``."""
+    a0 = math.atan2(toward[1], toward[0]) + math.pi / 8
+    inner = cap * math.cos(math.pi / 8)
+    return [(math.cos(a0 + k * math.pi / 4), math.sin(a0 + k * math.pi / 4), inner) for k in range(8)]
 
 
 def not_closer(planes: Iterable[HalfPlane]) -> list[HalfPlane]:
@@ -367,20 +427,22 @@ class Guarded:
 
 
 def guard(x: Sequence[float], q: Point, q_ref: Point, v_ref: Point, u: Point, planes: Sequence[HalfPlane],
-          vp: VehicleParams, kchk: float, dt: float, blocked_s: float, p: SafetyParams) -> Guarded:
+          vp: VehicleParams, kchk: float, dt: float, blocked_s: float, p: SafetyParams,
+          cap: float = math.inf) -> Guarded:
     """The filter around one robot's tracking command ``u`` (core.control.robot_command's, saturated): the nominal
-    point velocity is the tracking law's ``v_ref + kchk (q_ref - q)``, what ``u`` realises is ``Delta u``. Where
-    the filter changes the command the caller moves the reference to where the robot goes (``q + v dt``), so it
-    does not run ahead of a robot held back."""
+    point velocity is the tracking law's ``v_ref + kchk (q_ref - q)``, what ``u`` realises is ``Delta u``; ``cap``
+    the speed its own words let its point go (:meth:`SpeedPromise.cap`). Where the filter changes the command the
+    caller moves the reference to where the robot goes (``q + v dt``), so it does not run ahead of a robot held
+    back."""
     dec = Decoupling.at(x, vp, dt)
     v_nom = (v_ref[0] + kchk * (q_ref[0] - q[0]), v_ref[1] + kchk * (q_ref[1] - q[1]))
     v_real = dec.velocity(u)
     v_safe, status = filter_velocity(nominal_with_tie_break(v_nom, blocked_s, p), v_real, planes,
-                                     dec.box(vp.max_speed), pinched=blocked_s >= p.blocked_after_s)
+                                     dec.box(vp.max_speed), pinched=blocked_s >= p.blocked_after_s, cap=cap)
     if v_safe is None:
         return Guarded(u, v_real, status, False, 0.0)
     u_safe = dec.command(v_safe, vp.max_speed)
-    held = blocked(v_nom, v_safe)
+    held = blocked(within(v_nom, cap), v_safe)  # the cap slows a robot down, it does not block it
     return Guarded(u_safe, dec.velocity(u_safe), status, held, blocked_s + dt if held else blocked_s)
 
 
