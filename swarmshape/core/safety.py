@@ -131,22 +131,30 @@ class SpeedPromise:
     lets the robot's point go at most ``s + speed_margin + speed_up (t - t_w)`` while anybody takes the word as live
     (``silent_after_s``), so it is within ``SafetyParams.reach`` of the announced point however old the word a
     listener holds (a word or two lost). A robot braked to a stop cannot then dash off at full speed behind a word
-    that says it stands. Bounded: a word a tick at most, dropped once past the window."""
+    that says it stands.
+
+    The least of those bounds is ``speed_margin + speed_up t`` plus the least ``s - speed_up t_w`` of the live words:
+    a sliding window's minimum, kept as the words that can still be it (each one lower than every word before it),
+    so a tick costs O(1) and the deque stays short even at the reference simulator's kilohertz."""
 
     def __init__(self, p: SafetyParams):
         self.margin, self.speed_up, self.window = p.speed_margin, p.speed_up, p.silent_after_s
-        self.words: deque[tuple[float, float]] = deque()  # (t, speed), oldest first
+        self.words: deque[tuple[float, float]] = deque()  # (t_w, s - speed_up t_w), increasing in both
 
     def said(self, t: float, speed: float) -> None:
         """The robot announced its point at ``t`` with a velocity of ``speed``."""
-        self.words.append((t, speed))
+        key = speed - self.speed_up * t
+        words = self.words
+        while words and words[-1][1] >= key:  # an older word that promised more never binds again
+            words.pop()
+        words.append((t, key))
 
     def cap(self, t: float) -> float:
         """The fastest its point may go from ``t`` (inf while no word is live)."""
         words = self.words
         while words and t - words[0][0] > self.window:
             words.popleft()
-        return min((s + self.margin + self.speed_up * (t - tw) for tw, s in words), default=math.inf)
+        return self.margin + self.speed_up * t + words[0][1] if words else math.inf
 
 
 def stays_a_body(distance, relative_speed, silent_after_s: float, cell_m: float):
