@@ -527,7 +527,8 @@ def _safety(t: dict, radii: list[float], obstacles: Any) -> SafetyParams:
         stop_distance=_num(t, "stop_distance_m", where, SafetyParams.stop_distance, lo=0.0),
         silent_after_s=_num(t, "silent_after_s", where, SafetyParams.silent_after_s, positive=True),
         blocked_after_s=_num(t, "blocked_after_s", where, SafetyParams.blocked_after_s, positive=True),
-        speed_margin=_num(t, "speed_margin_mps", where, SafetyParams.speed_margin, lo=0.0),
+        # above zero: a robot whose words said it stands could otherwise never move again
+        speed_margin=_num(t, "speed_margin_mps", where, SafetyParams.speed_margin, positive=True),
         speed_up=_num(t, "speed_up_mps2", where, SafetyParams.speed_up, lo=0.0),
         fence=None if "fence" not in t else _polygon(t["fence"], "safety.fence"),
         obstacles=_obstacles(obstacles))

@@ -292,6 +292,10 @@ def test_the_scenario_refuses_what_the_filter_cannot_hold():
         scenario(safety={"fence": [[0, 0], [10, 0], [5, 2], [10, 10], [0, 10]]})
     with pytest.raises(ScenarioError, match="outside safety.fence"):
         scenario(safety={"fence": [[0, 0], [1, 0], [1, 1], [0, 1]]})
+    with pytest.raises(ScenarioError, match="speed_margin_mps"):  # a robot standing could never start
+        scenario(safety={"speed_margin_mps": 0.0})
+    with pytest.raises(ScenarioError, match="speed_up_mps2"):
+        scenario(safety={"speed_up_mps2": -1.0})
     with pytest.raises(ScenarioError, match=r"obstacles\[0\]"):
         x, y = t["robots"][0]["state"][:2]
         scenario(obstacles=[{"kind": "circle", "centre": [x, y], "radius_m": 0.5}])
