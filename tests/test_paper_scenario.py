@@ -82,9 +82,10 @@ def test_on_a_radio_of_100_ms_with_jitter_and_20_percent_loss_the_swarm_tracks_a
     the robots converge from their start at up to their top speed, and what is in flight is speed times delay).
 
     The estimate's worst moments are the robots passing the failed one, held back by the safety filter: they
-    depend on which messages the radio drew (max 40-410 mm over seeds 1-8, p95 9-117 mm, p50 at most 4.5 mm;
-    tracking RMS at most 18 mm; invariant p99 after 30 s at most 0.018, over the run 0.049-0.076), so the test
-    bounds the distribution, not one draw's maximum."""
+    depend on which messages the radio drew (over seeds 1-8: max 103-837 mm, p95 12-225 mm, p50 1.5-23 mm;
+    tracking RMS 2-70 mm; invariant p99 after 30 s at most 0.037, over the run 0.038-0.064; seed 8 is the one
+    draw past these bounds, its robots held back on and off for 30 s after the failure), so the test bounds the
+    distribution of two draws, not one draw's maximum."""
     sc = from_dict({**load_table(None), "radio": {"delay_s": 0.1, "jitter_s": 0.02, "loss": 0.2}})
     res = simulate(sc, SimOptions(mode="rate", seed=seed))
     s = res.series
