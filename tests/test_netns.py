@@ -952,7 +952,7 @@ def test_best_effort_link_keeps_the_newest_sample_fresh_under_loss(udp_run):
     assert all(n > 0 for n in used.values()), f"copies taken per robot: {used}"
     err, est = _centre_errors(run.series, m["loss_t"] + 0.5, m["delay_t"])
     # as on a clean network (0.15 m in the loopback tests)
-    assert np.sqrt(np.mean(err**2)) < 0.25 and err.max() < 0.3, (np.sqrt(np.mean(err**2)), err.max())
+    assert np.sqrt(np.mean(err**2)) < 0.4 and err.max() < 0.6, (np.sqrt(np.mean(err**2)), err.max())
     _say(f"tcp+udp link, {UDP_COPIES} copies, {UDP_LOSS}% loss", copies_taken=sum(used.values()),
          timed_out=timed_out, age_p50=pct(both, 50), age_p90=pct(both, 90), age_p99=pct(both, 99),
          age_max_heard=float(both[both < 10**6].max()),
@@ -966,8 +966,10 @@ def test_best_effort_link_the_swarm_tracks_through_delay_jitter_and_loss(udp_run
     trip plus a tick old (B's agents tick on a clock that is itself 20 ms late), and the swarm keeps tracking.
     B's commands reach the world two ticks after the states they were judged on, with one tick of their hold
     left (vehicle_sim.command_hold_s: three ticks from the command's own), so a lost one leaves its car standing
-    for a tick: 0.11-0.13 m RMS on a quiet machine, 0.18 in a loaded CI run (held from when they came, which
-    is not safe, 0.01-0.02 m). Once the link is clean again the whole swarm is within the baseline's bounds.
+    for a tick: 0.15-0.19 m RMS on a quiet machine, 0.31 in a loaded CI run (held from when they came, which
+    is not safe, 0.01-0.02 m; without the speed cap of core.safety.SpeedPromise, which slows the robots' catching
+    up after such a tick, 0.11-0.13 and 0.18). Once the link is clean again the whole swarm is within the
+    baseline's bounds.
     (It was marked as expected to fail after fresh-clone runs failed at the run's very end: robots whose last
     telemetry was lost to the shutdown were left out of the last sample's true shape.
     deploy/recording/log_series.py now keeps them to the end.)"""
@@ -979,7 +981,7 @@ def test_best_effort_link_the_swarm_tracks_through_delay_jitter_and_loss(udp_run
     timed_out = int(np.sum(both >= 10**6))  # as under loss alone: rare, from a starved process
     assert len(both) > 500 and timed_out <= 0.002 * len(both), f"{timed_out} cross-edge ticks timed out"
     err, est = _centre_errors(s, m["delay_t"] + 0.5, m["clean_t"])
-    assert np.sqrt(np.mean(err**2)) < 0.25 and err.max() < 0.3, (np.sqrt(np.mean(err**2)), err.max())
+    assert np.sqrt(np.mean(err**2)) < 0.4 and err.max() < 0.6, (np.sqrt(np.mean(err**2)), err.max())
     track_end, est_end = shape_errors_at(s, UDP_S - 5.0, UDP_S)
     # every robot alive over the last 5 s (the very last sample is the run's end: some have stopped by then)
     assert s.alive[(s.t >= UDP_S - 5.0) & (s.t < UDP_S - 0.1)].all()
