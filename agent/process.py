@@ -43,7 +43,14 @@ from swarmshape.scenario import MAX_CONSENSUS_COPIES, Scenario, load, safety_war
 from swarmshape.security import add_keys_argument, secured
 from swarmshape.trajectory import TrajectoryError
 from swarmshape.trajectory import from_dict as trajectory_from_dict
-from swarmshape.transport import LOCKSTEP_QOS, ZenohOptions, install_stop_handlers, latest_value_qos, lean_runtime
+from swarmshape.transport import (
+    LOCKSTEP_QOS,
+    ZenohOptions,
+    direct,
+    install_stop_handlers,
+    latest_value_qos,
+    lean_runtime,
+)
 from swarmshape.vehicle_sim import LOCKSTEP_NEEDS_WORLD, OnboardVehicle, carried_on, command_hold_s
 
 from .clock_offset import OffsetMeter
@@ -242,7 +249,7 @@ class Agent:
         for c in set(self._near_subs) - want:
             self._near_subs.pop(c).undeclare()
         for c in want - set(self._near_subs):
-            self._near_subs[c] = session.declare_subscriber(self.keys.near_cell(c), self._near_ring)
+            self._near_subs[c] = session.declare_subscriber(self.keys.near_cell(c), direct(self._near_ring))
         self._near_cell = cell
 
     def _on_mission(self, sample: zenoh.Sample, now: float) -> None:
@@ -332,9 +339,9 @@ class Agent:
                 on_sample = self._waking(on_sample)
             ring = CountingRing(MISSION_BUDGET if kind == "mission" else DRAIN_BUDGET + BACKLOG_BUDGET, on_sample)
             if liveliness:
-                subscriber = session.liveliness().declare_subscriber(key, ring, history=True)
+                subscriber = session.liveliness().declare_subscriber(key, direct(ring), history=True)
             else:
-                subscriber = session.declare_subscriber(key, ring)
+                subscriber = session.declare_subscriber(key, direct(ring))
             subs.append((subscriber, ring, kind, handler))
             self.declared_keys.append(key)
 
@@ -349,13 +356,13 @@ class Agent:
             sub(self.keys.step(self.rid), "step", self._on_step)
         sub(self.keys.radio, "radio", self._on_radio)
         if isinstance(self.clock, SimClock):
-            subs.append((session.declare_subscriber(self.keys.clock, self._on_clock), None, "clock", None))
+            subs.append((session.declare_subscriber(self.keys.clock, direct(self._on_clock)), None, "clock", None))
             self.declared_keys.append(self.keys.clock)
         if self.near is not None:
             subs.append((None, self._near_ring, "near", self._on_near))
             for j in self.neighbours:  # heard wherever they are (agent/near.py): into the ring of the cells heard
-                subs.append((session.declare_subscriber(self.keys.near_any_cell(j), self._near_ring), None, "near",
-                             None))
+                heard = session.declare_subscriber(self.keys.near_any_cell(j), direct(self._near_ring))
+                subs.append((heard, None, "near", None))
                 self.declared_keys.append(self.keys.near_any_cell(j))
         for j in self.neighbours:
             sub(self.keys.consensus(j), "consensus", self._on_consensus(j), on_sample=self._timed(j))

@@ -41,6 +41,7 @@ from __future__ import annotations
 import json
 import os
 import re
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import zenoh
@@ -72,6 +73,13 @@ def latest_value_qos(lockstep: bool) -> dict:
     best-effort, so a router link of TCP and UDP carries them on UDP (module docstring); in a lock-step run
     LOCKSTEP_QOS."""
     return LOCKSTEP_QOS if lockstep else {"reliability": zenoh.Reliability.BEST_EFFORT}
+
+
+def direct(callback: Callable[[zenoh.Sample], None]) -> zenoh.handlers.Callback:
+    """A subscription callback run on the zenoh thread that received the sample. zenoh-python's default runs each
+    subscription's callback on a Python thread of its own, so every sample costs a thread wake-up and a hand-over
+    of the interpreter lock; a callback given here must only append, count or notify, never block."""
+    return zenoh.handlers.Callback(callback, indirect=False)
 
 
 class TransportError(ValueError):

@@ -245,6 +245,47 @@ def test_agent_subscribes_only_to_its_neighbours(tmp_path):
         assert not th.is_alive()
 
 
+def test_a_state_sent_before_the_clock_is_there_when_the_clock_releases_the_tick(tmp_path):
+    """The world sends each tick's vehicle states, then the clock sample that releases the tick. The agent handles
+    its subscriptions' samples in the order they come (transport.direct): on each of 150 ticks the state of that
+    tick is in hand when the tick runs, and no tick is computed from the state of the tick before, carried on.
+    (With a Python thread per subscription, the clock's thread often released the tick before the state's thread
+    had put the state in its ring: one tick in six of the paper's run.)"""
+    sc, _ = small_scenario(tmp_path, "order")
+    from swarmshape.transport import latest_value_qos, router_options
+    from swarmshape.vehicle_sim import state_body
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    keys = Keys(sc.name)
+    with router_options(ep).open():
+        agent = Agent(sc, 4, ZenohOptions(connect=[ep]), SimClock())  # no holdover: only a sample releases a tick
+        stop = threading.Event()
+        th = threading.Thread(target=agent.run, args=(stop,), daemon=True)
+        th.start()
+        try:
+            with ZenohOptions(connect=[ep]).open() as s:
+                pub_state = s.declare_publisher(keys.state(4), **latest_value_qos(False))
+                pub_clock = s.declare_publisher(keys.clock, **latest_value_qos(False))
+                deadline = time.monotonic() + 10
+                while len(agent.declared_keys) < 5 and time.monotonic() < deadline:
+                    time.sleep(0.02)
+                time.sleep(0.5)  # the declarations reach the router
+                x = np.array(sc.robot(4).state, dtype=float)
+                for n in range(1, 200):
+                    t = -1.0 + 0.02 * n
+                    pub_state.put(protocol.encode("state", {"id": 4, "t": t, "seq": 2 * n,
+                                                            **state_body(x, 0.0, "world")}))
+                    pub_clock.put(protocol.encode("clock", {"t": t, "seq": 2 * n + 1, "speed": 1.0}))
+                    time.sleep(0.02)
+        finally:
+            stop.set()
+            th.join(10)
+        assert not th.is_alive()
+    assert agent.stats.ticks >= 150
+    assert agent.stats.states_carried == 0
+    assert agent.counter.accepted["state"] >= agent.stats.ticks
+
+
 # ----------------------------------------------------------------------------- loss and speed
 FAST_SPEED = 6.0
 LOSSY_S = 16.0  # mission seconds of each of these runs
