@@ -212,7 +212,7 @@ class Agent:
                     return
                 taken.append(m["k"])
             self.counter.ok(kind)
-            self.radio.offer(j, now, m)
+            self.radio.offer(j, now, m, sent=m["t"])
         return handler
 
     def _on_alive(self, sample: zenoh.Sample, now: float) -> None:
@@ -237,7 +237,7 @@ class Agent:
                 return
             recent.append(said)
         # the simulated radio carries these too: nothing from a failed robot, each lost at its link's rate
-        if j != self.rid and self._near_rng.random() < self.radio.model.loss_of(j, self.rid):
+        if j != self.rid and self._near_rng.random() < self.radio.model_at(m["t"]).loss_of(j, self.rid):
             self.stats.near_lost += 1
             return
         self.near.take((int(parts[3]), int(parts[4])), m, now, self._here)
@@ -300,7 +300,7 @@ class Agent:
         m = protocol.decode("radio", sample.payload.to_bytes())
         self.order.check("radio", m)
         self.counter.ok("radio")
-        self.radio.set_model(RadioModel.from_message(m))
+        self.radio.set_model(RadioModel.from_message(m), since=m["t"])
 
     def _on_clock(self, sample: zenoh.Sample) -> None:
         """The one callback: it runs in a zenoh thread and wakes the loop. It decodes the one sample and hands it

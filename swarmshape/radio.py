@@ -15,6 +15,12 @@ probabilities chosen so that the stationary loss rate is the link's ``loss``
 is independent loss. :class:`LinkChannels` is that model vectorised over links;
 the agents' receive path and the in-process simulator both draw from it.
 
+A message is judged by the model in force when it was sent (its stamp), as the simulator judges a tick's
+messages by that tick's model: a robot that fails at ``t`` sends its messages stamped before ``t`` and none after,
+to every neighbour alike, however the world's word of the failure and those messages raced on the way. Judged by
+the model in force on arrival, a neighbour that heard of the failure a moment sooner dropped a message another
+still took, the two ends of an edge timed it out a tick apart, and the swarm's invariant jumped for that tick.
+
 :class:`SwarmRadio` decides a whole swarm's messages of one tick from one random
 stream: the simulator's radio, and the world's in a lock-step run of the real
 processes (``swarm run --lockstep``), which tells each agent what its radio let
@@ -25,7 +31,9 @@ from __future__ import annotations
 
 import heapq
 import itertools
+import math
 import threading
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -146,12 +154,19 @@ class RadioModel:
         return self.link_loss.get(key, self.loss)
 
 
+MODELS_KEPT = 16  # radio models a receiver keeps with the time each came into force (RadioReceiver.model_at)
+
+
 class RadioReceiver:
-    """One robot's receive side: drops by the model, then delays what survives (thread-safe)."""
+    """One robot's receive side: drops by the model in force when a message was sent, then delays what survives
+    (thread-safe)."""
 
     def __init__(self, me: int, seed: int):
         self.me = me
         self.model = RadioModel()
+        # (mission time it holds from, model), oldest first: the first model the world says holds from the start
+        self._models: deque[tuple[float, RadioModel]] = deque([(-math.inf, self.model)], maxlen=MODELS_KEPT)
+        self._told = False
         self._seed = seed
         self._channels: LinkChannels | None = None  # made at the first draw (_draws)
         self._link: dict[int, int] = {}  # sender -> its channel
@@ -160,25 +175,42 @@ class RadioReceiver:
         self._lock = threading.Lock()
         self.lost = 0
 
-    def set_model(self, model: RadioModel) -> None:
+    def set_model(self, model: RadioModel, since: float = -math.inf) -> None:
+        """The world's model, in force from mission time ``since`` (its message's time) on."""
         with self._lock:
-            self.model = model
+            if not self._told:  # the first word of the world: the model of the whole run so far
+                self._models[0] = (-math.inf, model)
+                self._told = True
+            elif model != self.model:
+                self._models.append((since, model))
+            self.model = self._models[-1][1]
 
-    def offer(self, src: int, now: float, item: Any) -> None:
-        """A message from ``src`` arrived at mission time ``now``; keep it if the radio lets it through."""
+    def model_at(self, sent: float) -> RadioModel:
+        """The model in force at mission time ``sent``: the oldest kept for a time before all of them."""
+        with self._lock:
+            for since, model in reversed(self._models):
+                if since <= sent + 1e-9:
+                    return model
+            return self._models[0][1]
+
+    def offer(self, src: int, now: float, item: Any, sent: float | None = None) -> None:
+        """A message from ``src`` sent at mission time ``sent`` (now, if not given) arrived at ``now``; keep it if
+        the radio in force when it was sent lets it through."""
+        model = self.model_at(now if sent is None else sent)
         with self._lock:
             ch = self._link.get(src)
             if ch is None:
                 ch = self._link[src] = len(self._link)
                 if self._channels is not None:
                     self._channels.bad = np.append(self._channels.bad, False)
-            p = self.model.loss_of(src, self.me)
+            p = model.loss_of(src, self.me)
             # a disabled robot or a cut link (p = 1) loses everything without a draw
-            if p >= 1.0 or (p > 0 and self._draws().lost(np.array([p]), self.model.burst_length, np.array([ch]))[0]):
+            if p >= 1.0 or (p > 0 and self._draws().lost(np.array([p]), model.burst_length, np.array([ch]))[0]):
                 self.lost += 1
                 return
-            m = self.model  # a fixed delay draws nothing: no numpy call on the receive path of every message
-            delay = float(self._draws().delays(m.delay_s, m.jitter_s, 1)[0]) if m.jitter_s > 0 else m.delay_s
+            # a fixed delay draws nothing: no numpy call on the receive path of every message
+            delay = float(self._draws().delays(model.delay_s, model.jitter_s, 1)[0]) if model.jitter_s > 0 \
+                else model.delay_s
             heapq.heappush(self._held, (now + delay, next(self._order), item))
 
     def _draws(self) -> LinkChannels:
@@ -217,7 +249,7 @@ class LockstepReceiver:
     def _near(self, k: int) -> bool:
         return self._tick is None or abs(k - self._tick) <= self.horizon
 
-    def set_model(self, model: RadioModel) -> None:
+    def set_model(self, model: RadioModel, since: float = -math.inf) -> None:
         """The world's radio model is the world's to apply in a lock-step run."""
 
     def decide(self, sent_k: int, arrivals: dict[int, int]) -> None:
@@ -227,7 +259,8 @@ class LockstepReceiver:
             return
         self._word[sent_k] = dict(arrivals)
 
-    def offer(self, src: int, now: float, item: Any) -> None:
+    def offer(self, src: int, now: float, item: Any, sent: float | None = None) -> None:
+        """A message of ``src`` (the world's word says whether and when it arrives, whenever it was sent)."""
         if not self._near(item["k"]):
             self.refused += 1
             return

@@ -30,6 +30,38 @@ def test_a_receiver_with_jitter_reorders_messages():
     assert sum(b < a for a, b in zip(got, got[1:], strict=False)) > 20  # but many overtook an earlier one
 
 
+def test_a_message_is_judged_by_the_radio_in_force_when_it_was_sent():
+    """Robot 2 fails at t = 20 s. Its message of the tick before, arriving after the world's word of the failure,
+    is delivered, as the simulator delivers it; one sent at 20 s or after is lost, however early it arrives. Both
+    ends of an edge then hold each other's last message of the same tick (module docstring)."""
+    rx = RadioReceiver(me=1, seed=3)
+    rx.set_model(RadioModel(), since=-2.0)  # the world's first word holds from the start
+    assert rx.model_at(-100.0) == RadioModel()
+    rx.set_model(RadioModel(disabled=frozenset({2})), since=20.0)
+    rx.set_model(RadioModel(disabled=frozenset({2})), since=21.0)  # said again, the same: not a change
+    rx.offer(2, now=20.001, item="sent before the failure", sent=19.98)
+    rx.offer(2, now=20.001, item="sent at it", sent=20.0)
+    rx.offer(2, now=20.03, item="sent after it", sent=20.02)
+    rx.offer(3, now=20.03, item="from a robot still up", sent=20.02)
+    assert rx.due(20.04) == ["sent before the failure", "from a robot still up"]
+    assert rx.lost == 2
+    assert rx.model_at(20.5) is rx.model_at(22.0) is rx.model
+    assert rx.model_at(19.99) == RadioModel()
+
+
+def test_a_receiver_keeps_a_bounded_history_of_radio_models():
+    """A flood of models (a forged radio key in an open swarm) is held to MODELS_KEPT; a message sent before all of
+    them is judged by the oldest kept."""
+    from swarmshape.radio import MODELS_KEPT
+
+    rx = RadioReceiver(me=1, seed=3)
+    for n in range(1, 200):
+        rx.set_model(RadioModel(loss=n / 1000), since=float(n))
+    assert len(rx._models) == MODELS_KEPT
+    assert rx.model_at(0.0) == RadioModel(loss=(200 - MODELS_KEPT) / 1000)
+    assert rx.model_at(190.5) == RadioModel(loss=0.19)
+
+
 def burst_lengths(lost: np.ndarray) -> np.ndarray:
     edges = np.diff(np.concatenate([[0], lost.astype(int), [0]]))
     return np.flatnonzero(edges == -1) - np.flatnonzero(edges == 1)
