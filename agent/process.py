@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import random
 import sys
 import threading
 import time
@@ -160,7 +161,8 @@ class Agent:
         self._near_pub: zenoh.Publisher | None = None
         self._here = (math.nan,) * 5  # its own last announcement (t, x, y, vx, vy): where it heard the others from
         self._ids = set(sc.ids)
-        self._near_rng = np.random.default_rng([seed, rid, 0x5AFE])
+        # the simulated radio's losses of announcements: Python's own generator (numpy.random costs 6 MB)
+        self._near_rng = random.Random(f"near {seed} {rid}")
         self._near_said: dict[int, deque] = {}  # each robot's last announcements delivered: (t, seq)
         self._sent_cmds: deque[tuple[float, dict]] = deque(maxlen=SENT_CMDS)  # (mission time, command) it sent
 
