@@ -30,6 +30,8 @@ restarted too (deploy/routing/routewatch.py).
 from __future__ import annotations
 
 import argparse
+import compileall
+import importlib
 import os
 import signal
 import socket
@@ -319,6 +321,7 @@ class Deployment:
     def start(self) -> None:
         self.out.mkdir(parents=True, exist_ok=True)
         self.logs.mkdir(exist_ok=True)
+        compile_bytecode()
         scen = self._scenario_arg or "paper"
         if self.keys:
             from .keys import check_usable
@@ -573,6 +576,19 @@ class Deployment:
 
     def exit_codes(self) -> dict[str, int | None]:
         return {p.name: p.popen.returncode for p in self.procs}
+
+
+PROCESS_PACKAGES = ("swarmshape", "swarmshape.agent", "swarmshape.world", "swarmshape.bridge", "swarmshape.deploy")
+
+
+def compile_bytecode() -> None:
+    """Write the bytecode of what the run's processes import, once, before they start. Where none is written (a
+    fresh checkout, an editable install, PYTHONDONTWRITEBYTECODE set) every process compiled every module from
+    source at its start: 0.1-0.15 s of CPU each, a third of an agent's start-up. Up to date, this only reads the
+    files' times; a folder it may not write is left as it is."""
+    for name in PROCESS_PACKAGES:
+        for folder in importlib.import_module(name).__path__:
+            compileall.compile_dir(folder, quiet=2)
 
 
 def run_deployment(sc: Scenario, scenario_path: str | None, out: Path, *, speed: float = 1.0, port: int | None = None,
