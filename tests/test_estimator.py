@@ -252,6 +252,35 @@ def test_agents_that_skip_ticks_keep_the_invariant_under_delay():
     assert worst < 1e-9, worst
 
 
+@pytest.mark.parametrize("late, early", [(0, 0), (1, 0), (0, 1), (1, 1)])
+def test_both_ends_time_out_an_edge_at_the_same_tick_however_its_last_messages_came(late, early):
+    """Robots 0 and 1 go silent to each other at tick 40 (a failure): both last messages are of tick 39. Robot 1's
+    comes to robot 0 ``late`` ticks late; robot 0's came to robot 1 ``early``, before robot 1 ran tick 39 (robot 0
+    ahead on its tick). Each end drops the edge when its latest message is ``timeout`` ticks old, counted from the
+    tick it was sent: at the same tick, so for no tick does one end count the edge's state and the other not.
+    (Counted from when each message was taken, a late or early one moved its end's drop by a tick, and the
+    swarm's invariant jumped by the edge's state for that tick.)"""
+    timeout, silent_at = 5, 40
+    robots = [RobotEstimator(0, [1], P, 0.02, timeout), RobotEstimator(1, [0], P, 0.02, timeout)]
+    inbox: dict[int, list] = {0: [], 1: []}  # (tick before whose step it is taken, message)
+    dropped: dict[int, int] = {}
+    for tick in range(80):
+        q = moving_points(2, tick * 0.02)
+        for r in (0, 1):
+            for due, m in [item for item in inbox[r] if item[0] <= tick]:
+                inbox[r].remove((due, m))
+                robots[r].receive(1 - r, m["k"], m["gamma"], m["degree"], m["edges"], m["peers"])
+            out = robots[r].step(tick, q[r])
+            if not out.live and tick > 10:
+                dropped.setdefault(r, tick)
+            if tick < silent_at:
+                delay = late if r == 1 and tick == silent_at - 1 else 0
+                # robot 0's last message taken by robot 1 before its own step of that tick: it ran ahead
+                due = tick if r == 0 and tick == silent_at - 1 and early else tick + 1 + delay
+                inbox[1 - r].append((due, out.message))
+    assert dropped[0] == dropped[1] == silent_at + timeout + 1  # the last heard of tick 39: live up to 45
+
+
 def run_reordering(ticks: int, delays=(1, 2, 3), loss: float = 0.0, seed: int = 21):
     """The paper's graph with every directed message delayed by a delay drawn from ``delays``, so that messages on
     a link overtake each other; the simulator's estimator and one RobotEstimator per robot get the same arrivals

@@ -4,7 +4,7 @@ inputs: the twins must compute the same, so that they cannot drift apart."""
 import math
 
 import numpy as np
-from hypothesis import given, settings
+from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from swarmshape.core import consensus, control, frame, scalar, shape, vehicle
@@ -108,7 +108,7 @@ def test_start_and_mode_rules(t, settled, neighbour_started, edge_ticks, patienc
 @st.composite
 def message_stream(draw):
     """One robot, its neighbours and per tick what it receives: messages of any age, order and content (lost,
-    late, reordered, a neighbour that stops listing it, one that stalls), edges forgotten, ticks skipped."""
+    late, early, reordered, a neighbour that stops listing it, one that stalls), edges forgotten, ticks skipped."""
     rid = draw(st.integers(1, 6))
     neighbours = draw(st.lists(st.integers(0, 7).filter(lambda j: j != rid), min_size=1, max_size=4, unique=True))
     events = []
@@ -119,7 +119,7 @@ def message_stream(draw):
         for j in neighbours:
             if draw(st.floats(0, 1)) < 0.3:
                 continue  # lost
-            k = tick - draw(st.integers(1, 6))
+            k = tick - draw(st.integers(-2, 6))  # 0 and below: a sender ahead on its tick, or a forged stamp
             hears = draw(st.floats(0, 1)) < 0.9
             held = k - draw(st.integers(1, 8)) if hears else None
             msgs.append((j, k, draw(vec6), draw(st.integers(1, 4)), draw(vec6), hears, held))
@@ -129,7 +129,8 @@ def message_stream(draw):
     return rid, neighbours, events
 
 
-@settings(max_examples=60, deadline=None)
+# a stream of up to 80 ticks of messages is large by design: hypothesis's size check fails on some draws of it
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.data_too_large])
 @given(message_stream())
 def test_the_robot_estimator_is_edge_ends_of_one_robot(stream):
     """RobotEstimator (floats) and EdgeEnds of one robot (arrays) fed the same messages, tick by tick."""

@@ -33,7 +33,10 @@ One tick ``k`` of robot ``i``:
 1. decide which edges are active: a neighbour heard within ``timeout`` ticks
    whose own latest message lists ``i`` as heard (a two-way check, so both ends
    agree an edge exists; a robot that joins, or a link that comes back, starts
-   that edge at zero);
+   that edge at zero). Heard counts from the tick after the one its latest
+   message was sent at, not from when that message came: when a robot falls
+   silent both ends hold messages of the same tick from each other, and one
+   that came a tick late does not keep its end of the edge a tick longer;
 2. ``gamma_i(k) = stages(q_i, sum of active edge states)``;
 3. for each owned active edge with a neighbour sample ``gamma_j(k')`` not used
    yet, step the edge with the time-paired difference ``gamma_i(k') -
@@ -161,7 +164,10 @@ class EdgeEnds:
         self._rate = step_rate(params, dt)
         R = len(robot)
         # every row: the latest message of its neighbour ...
-        self.heard_tick = np.full(R, NEVER)  # own tick that first uses it
+        # the tick after the latest message's own, the tick it is first used on a fast link: both ends of an edge
+        # time it out at the same tick when their last messages are of the same tick, however late or early each
+        # came (a sender ahead on its tick: one tick at most; a message from further ahead counts as of that tick)
+        self.heard_tick = np.full(R, NEVER)
         self.rx_k = np.full(R, NEVER)  # the neighbour's tick of it
         self.rx_gamma = np.zeros((R, N_CHANNELS))
         self.rx_degree = np.zeros(R, dtype=int)
@@ -203,7 +209,7 @@ class EdgeEnds:
                 return new
         elif not new.all():
             rows, k, gamma, degree, xi, hears, held = (a[new] for a in (rows, k, gamma, degree, xi, hears, held))
-        self.heard_tick[rows] = self._tick + 1
+        self.heard_tick[rows] = np.minimum(k, self._tick + 1) + 1
         self.rx_k[rows] = k
         self.rx_gamma[rows] = gamma
         self.rx_degree[rows] = degree
@@ -339,7 +345,7 @@ class RobotEstimator:
             return False
         xi = edges.get(self.rid)
         held = peers.get(self.rid)
-        self.heard_tick[row] = self._tick + 1
+        self.heard_tick[row] = min(int(k), self._tick + 1) + 1
         self.rx_k[row] = int(k)
         self.rx_gamma[row] = tuple(map(float, gamma))
         self.rx_degree[row] = int(degree)
