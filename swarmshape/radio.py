@@ -17,9 +17,10 @@ the agents' receive path and the in-process simulator both draw from it.
 
 A message is judged by the model in force when it was sent (its stamp), as the simulator judges a tick's
 messages by that tick's model: a robot that fails at ``t`` sends its messages stamped before ``t`` and none after,
-to every neighbour alike, however the world's word of the failure and those messages raced on the way. Judged by
-the model in force on arrival, a neighbour that heard of the failure a moment sooner dropped a message another
-still took, the two ends of an edge timed it out a tick apart, and the swarm's invariant jumped for that tick.
+to every neighbour alike, however the world's word of the failure and those messages race on the way. Judged by
+the model in force on arrival, a neighbour that hears of the failure a moment sooner would drop a message another
+still takes, the two ends of an edge would time it out a tick apart, and the swarm's invariant would jump for that
+tick.
 
 :class:`SwarmRadio` decides a whole swarm's messages of one tick from one random
 stream: the simulator's radio, and the world's in a lock-step run of the real
