@@ -164,9 +164,8 @@ class RadioReceiver:
 
     def __init__(self, me: int, seed: int):
         self.me = me
-        self.model = RadioModel()
         # (mission time it holds from, model), oldest first: the first model the world says holds from the start
-        self._models: deque[tuple[float, RadioModel]] = deque([(-math.inf, self.model)], maxlen=MODELS_KEPT)
+        self._models: deque[tuple[float, RadioModel]] = deque([(-math.inf, RadioModel())], maxlen=MODELS_KEPT)
         self._told = False
         self._seed = seed
         self._channels: LinkChannels | None = None  # made at the first draw (_draws)
@@ -176,6 +175,11 @@ class RadioReceiver:
         self._lock = threading.Lock()
         self.lost = 0
 
+    @property
+    def model(self) -> RadioModel:
+        """The model in force now: the newest the world said."""
+        return self._models[-1][1]
+
     def set_model(self, model: RadioModel, since: float = -math.inf) -> None:
         """The world's model, in force from mission time ``since`` (its message's time) on."""
         with self._lock:
@@ -184,7 +188,6 @@ class RadioReceiver:
                 self._told = True
             elif model != self.model:
                 self._models.append((since, model))
-            self.model = self._models[-1][1]
 
     def model_at(self, sent: float) -> RadioModel:
         """The model in force at mission time ``sent``: the oldest kept for a time before all of them."""

@@ -139,7 +139,6 @@ class SimGuard:
             value = b.value[i, j]
             silent = age > p.silent_after_s
             reach = p.reach(np.hypot(value[:, 2], value[:, 3]), age)
-            reach = np.where(silent, np.minimum(reach, p.stop_distance), reach)
             dx, dy = q[i, 0] - value[:, 0], q[i, 1] - value[:, 1]
             d = np.hypot(dx, dy)
             gap = d - reach - self.sep[i, j]

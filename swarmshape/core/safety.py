@@ -104,8 +104,12 @@ class SafetyParams:
 
     def reach(self, speed, age):
         """How far from the point it announced ``age`` seconds ago, at ``speed``, a robot can be now: what its
-        :class:`SpeedPromise` lets it drive. Scalars or arrays."""
-        return (speed + self.speed_margin) * age + 0.5 * self.speed_up * age * age
+        :class:`SpeedPromise` lets it drive, and for a word older than ``silent_after_s`` (a robot that fell silent
+        and stopped) at most ``stop_distance``. Scalars (the agents' filter) or arrays (the simulator's screen)."""
+        driven = (speed + self.speed_margin) * age + 0.5 * self.speed_up * age * age
+        if isinstance(driven, np.ndarray):
+            return np.where(age > self.silent_after_s, np.minimum(driven, self.stop_distance), driven)
+        return min(driven, self.stop_distance) if age > self.silent_after_s else driven
 
     def gamma(self, dt: float) -> float:
         """The share of a gap one tick may close: at most 1 / HOLD_TICKS, so a command a vehicle holds for that many
@@ -237,8 +241,6 @@ def constraints(rid: int, qx: float, qy: float, radius: float, seen: Iterable[Se
     for o in seen:
         silent = o.age > p.silent_after_s
         reach = p.reach(math.hypot(o.vx, o.vy), o.age)
-        if silent:
-            reach = min(reach, p.stop_distance)
         dx, dy = qx - o.x, qy - o.y
         d = math.hypot(dx, dy)
         gap = d - reach - own_reach - max(p.min_separation, radius - own_reach + o.radius)
